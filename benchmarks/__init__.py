@@ -1,0 +1,1 @@
+"""Benchmarks and reproductions; each writes its tables and plots to docs/."""

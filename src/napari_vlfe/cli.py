@@ -1,0 +1,79 @@
+"""Command line: ``napari-vlfe`` (or ``python -m napari_vlfe``)."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+from . import __version__
+
+
+def _tqdm_progress():
+    """A progress callback drawing one tqdm bar per step message on stderr."""
+    from tqdm import tqdm
+
+    state = {"bar": None, "step": None}
+
+    def progress(done: int, total: int, message: str) -> None:
+        # "step: detail" messages share one bar per step; the detail is shown beside it.
+        step, _, detail = message.partition(": ")
+        if state["step"] != step or state["bar"] is None:
+            if state["bar"] is not None:
+                state["bar"].close()
+            state["bar"] = tqdm(total=total, desc=step, file=sys.stderr, leave=False)
+            state["step"] = step
+        bar = state["bar"]
+        bar.set_postfix_str(detail, refresh=False)
+        bar.total = total
+        bar.n = done
+        bar.refresh()
+        if done >= total:
+            bar.close()
+            state["bar"] = None
+
+    return progress
+
+
+def _cmd_info(args) -> int:
+    from ._tables import sampling_table_text
+    from .core.setup_io import load_setup
+
+    setup = load_setup(args.setup)
+    if setup.description:
+        print(setup.description)
+        print()
+    print(sampling_table_text(setup))
+    return 0
+
+
+def _cmd_demo(args) -> int:
+    from .demo import run_demo
+
+    report = run_demo(Path(args.out), progress=None if args.quiet else _tqdm_progress())
+    print(f"demo written to {Path(args.out).resolve()} (report: {report})")
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="napari-vlfe", description="Volumetric light-field excitation tools.")
+    parser.add_argument("--version", action="version", version=f"napari-vlfe {__version__}")
+    sub = parser.add_subparsers(dest="command", required=True)
+    info = sub.add_parser("info", help="print the sampling of both sides of an optical set-up")
+    info.add_argument("setup", help="set-up JSON (napari-vlfe) or napari-LF metadata.txt")
+    info.set_defaults(func=_cmd_info)
+    demo = sub.add_parser("demo", help="run the headless pipeline on the shipped sample")
+    demo.add_argument("--out", default="out", help="output folder (default: out)")
+    demo.add_argument("--quiet", action="store_true", help="no progress bars")
+    demo.set_defaults(func=_cmd_demo)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        return int(args.func(args) or 0)
+    except (ValueError, FileNotFoundError) as exc:
+        print(f"napari-vlfe {args.command}: error: {exc}", file=sys.stderr)
+        return 2

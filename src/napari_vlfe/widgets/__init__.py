@@ -1,0 +1,1 @@
+"""napari widgets: one per pipeline step, thin (parameters in, one core call, layers out)."""

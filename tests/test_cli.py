@@ -1,0 +1,30 @@
+import subprocess
+import sys
+
+from napari_vlfe.cli import main
+
+
+def test_info_prints_both_sides(capsys, guv_dir):
+    assert main(["info", str(guv_dir / "setup.json")]) == 0
+    out = capsys.readouterr().out
+    assert "imaging" in out and "illumination" in out
+    assert "S " in out and "F " in out
+
+
+def test_info_bad_file_exits_2(capsys, tmp_path):
+    path = tmp_path / "bad.json"
+    path.write_text("{}")
+    assert main(["info", str(path)]) == 2
+    assert "imaging: missing section" in capsys.readouterr().err
+
+
+def test_module_entry_point(guv_dir):
+    result = subprocess.run([sys.executable, "-m", "napari_vlfe", "info", str(guv_dir / "metadata.txt")],
+                            capture_output=True, text=True, check=True)
+    assert "imaging" in result.stdout
+
+
+def test_demo_writes_outputs(tmp_path):
+    assert main(["demo", "--out", str(tmp_path), "--quiet"]) == 0
+    assert (tmp_path / "report.md").is_file()
+    assert (tmp_path / "raw_nominal_grid.png").stat().st_size > 10_000

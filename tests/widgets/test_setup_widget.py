@@ -1,0 +1,26 @@
+from napari_vlfe.widgets._setup_widget import OpticalSetupWidget
+
+
+def test_widget_docks_and_loads_guv(make_napari_viewer, guv_dir):
+    viewer = make_napari_viewer()
+    widget = OpticalSetupWidget(viewer)
+    viewer.window.add_dock_widget(widget, name="Optical set-up")
+    widget.path.value = guv_dir / "setup.json"
+    widget.load()
+    assert widget.pitch_um.value == 100
+    assert "focusable range" in widget.table.value
+
+
+def test_widget_reports_bad_form_without_raising(make_napari_viewer):
+    viewer = make_napari_viewer()
+    widget = OpticalSetupWidget(viewer)
+    widget.immersion_index.value = 1.0
+    widget.numerical_aperture.value = 1.2
+    widget.update_sampling()
+    assert "numerical_aperture" in widget.status.value
+
+
+def test_plugin_widget_docks_through_napari(make_napari_viewer):
+    viewer = make_napari_viewer()
+    dock, widget = viewer.window.add_plugin_dock_widget("napari-vlfe", "Optical set-up")
+    assert isinstance(widget, OpticalSetupWidget)

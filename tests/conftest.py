@@ -28,3 +28,35 @@ def paper_40x_side():
         )
 
     return make
+
+
+@pytest.fixture(scope="session")
+def small_side():
+    """A small imaging side for synthetic tests: 40x/0.95 dry, 125 um lenslets, 7.4 um pixels."""
+    from napari_vlfe.core.optics import MicrolensArray, Objective, OpticalSide, PixelDevice
+
+    return OpticalSide(Objective(40, 0.95, 1.0), MicrolensArray(125, 2631), PixelDevice(7.4, 2048, 2048), 470)
+
+
+@pytest.fixture(scope="session")
+def guv_frames(guv_dir):
+    from napari_vlfe.core.raw_io import read_raw_image
+
+    return {
+        "raw": read_raw_image(guv_dir / "Lightfield_GUVExperim1.tif"),
+        "white": read_raw_image(guv_dir / "Radiometry_GUVExperim1.tif"),
+        "dark": read_raw_image(guv_dir / "DarkFrame_GUVExperim1.tif"),
+    }
+
+
+@pytest.fixture(scope="session")
+def guv_lightfield(guv_dir, guv_frames):
+    from napari_vlfe.core.calibration import calibrate_lenslet_grid
+    from napari_vlfe.core.lightfield import decode_lightfield
+    from napari_vlfe.core.raw_io import correct_raw
+    from napari_vlfe.core.setup_io import load_setup
+
+    side = load_setup(guv_dir / "setup.json").imaging
+    grid = calibrate_lenslet_grid(guv_frames["white"], side.lenslet_pitch_px, dark=guv_frames["dark"])
+    corrected = correct_raw(guv_frames["raw"], guv_frames["dark"], guv_frames["white"])
+    return decode_lightfield(corrected, grid, side)

@@ -1,0 +1,36 @@
+"""Linear-interpolation projectors between light-field rays and a volume grid.
+
+Rays are separable (DESIGN.md): x depends only on (s, u) and y only on (t, v). At depth z, ray
+(u, s) crosses ``x = x0(s) + z tan(theta_u)``; its weight on grid column i is the linear hat
+``max(0, 1 - |x - x_i| / dx)``. Forward projection (volume -> light field) gathers with these
+weights, back-projection (light field -> plane) is its exact transpose, so refocusing and the
+forward model use one operator.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+
+def hat_weights(positions: np.ndarray, grid_axis: np.ndarray) -> np.ndarray:
+    """Dense linear interpolation weights, shape ``positions.shape + (len(grid_axis),)``.
+
+    ``grid_axis`` must be evenly spaced; positions outside it get zero weight beyond one spacing.
+    """
+    if grid_axis.size == 1:
+        spacing = 1.0
+    else:
+        spacing = float(grid_axis[1] - grid_axis[0])
+    distance = np.abs(positions[..., None] - grid_axis) / spacing
+    return np.clip(1.0 - distance, 0.0, None)
+
+
+def ray_positions(n_lenslets: int, lenslet_spacing_um: float, tangents: np.ndarray, z_um: float) -> np.ndarray:
+    """Lateral position (um) of every (direction, lenslet) ray at depth z, shape (n_dirs, n_lenslets)."""
+    x0 = (np.arange(n_lenslets) - (n_lenslets - 1) / 2) * lenslet_spacing_um
+    return x0[None, :] + z_um * tangents[:, None]
+
+
+def axis_weights(n_lenslets, lenslet_spacing_um, tangents, z_um, grid_axis) -> np.ndarray:
+    """Weights W[dir, lenslet, grid index] of each ray on a lateral grid axis at depth z."""
+    return hat_weights(ray_positions(n_lenslets, lenslet_spacing_um, tangents, z_um), grid_axis)

@@ -1,0 +1,93 @@
+import numpy as np
+import pytest
+
+from napari_vlfe.core.deconvolution import focal_stack_psf, richardson_lucy, richardson_lucy_dask
+from napari_vlfe.core.forward import synthetic_microsphere_sample
+from napari_vlfe.core.lightfield import decode_lightfield
+from napari_vlfe.core.raw_io import correct_raw
+from napari_vlfe.core.refocus import focal_stack
+
+
+def _fwhm_planes(profile):
+    profile = profile / profile.max()
+    above = np.flatnonzero(profile >= 0.5)
+    return above[-1] - above[0] + 1
+
+
+@pytest.fixture(scope="module")
+def point_stack(small_side):
+    depths = small_side.default_depths_um()
+    sample = synthetic_microsphere_sample(small_side, (20, 20), centres_um=[(depths[6], 0.0, 0.0)],
+                                          radii_um=1.0, seed=0)
+    lf = decode_lightfield(correct_raw(sample.raw, sample.dark, sample.white), sample.lenslet_grid, small_side)
+    stack = focal_stack(lf)
+    return lf, stack, focal_stack_psf(lf, stack.grid)
+
+
+def test_psf_is_normalised_centred_and_symmetric(point_stack):
+    _, stack, psf = point_stack
+    assert psf.shape[0] == 2 * stack.data.shape[0] - 1
+    assert psf.sum() == pytest.approx(1.0, rel=1e-5)
+    assert np.unravel_index(np.argmax(psf), psf.shape) == tuple(n // 2 for n in psf.shape)
+    assert np.allclose(psf, psf[::-1], atol=1e-7)  # defocus blur is symmetric about the focus
+    assert np.allclose(psf, psf[:, ::-1, ::-1], atol=1e-7)
+
+
+def test_deconvolution_narrows_the_axial_profile(point_stack):
+    _, stack, psf = point_stack
+    zstack = richardson_lucy(stack, psf, 30)
+    before = _fwhm_planes(stack.data[:, 9:11, 9:11].mean(axis=(1, 2)))
+    after = _fwhm_planes(zstack.data[:, 9:11, 9:11].mean(axis=(1, 2)))
+    assert after < before
+    assert np.argmax(zstack.data.max(axis=(1, 2))) == 6
+    assert zstack.data.min() >= 0 and np.isfinite(zstack.data).all()
+
+
+def test_flux_is_kept_and_error_decreases():
+    truth = np.zeros((9, 40, 40))
+    truth[4, 20, 20] = truth[2, 10, 30] = truth[6, 30, 8] = 1.0
+    z, y, x = np.mgrid[-4:5, -6:7, -6:7]
+    psf = np.exp(-(x**2 + y**2) / 4.0 - z**2 / 2.0)
+    psf /= psf.sum()
+    from scipy.signal import fftconvolve
+
+    observed = fftconvolve(truth, psf, mode="same")
+    errors = [np.abs(richardson_lucy(observed, psf, k) - truth).sum() for k in (1, 10, 50)]
+    assert errors[0] > errors[1] > errors[2]
+    assert richardson_lucy(observed, psf, 20).sum() == pytest.approx(observed.sum(), rel=0.02)
+
+
+def test_dask_map_overlap_equals_in_memory(point_stack):
+    _, stack, psf = point_stack
+    reference = richardson_lucy(stack, psf, 8).data
+    chunked = richardson_lucy_dask(stack, psf, 8, chunks=(7, 9)).data
+    assert np.allclose(chunked, reference, rtol=1e-4, atol=1e-6 * reference.max())
+
+
+def test_dask_on_local_cluster(point_stack):
+    distributed = pytest.importorskip("distributed")
+    _, stack, psf = point_stack
+    reference = richardson_lucy(stack.data, psf, 3)
+    with distributed.LocalCluster(n_workers=1, threads_per_worker=2, processes=False, dashboard_address=None) as cluster:
+        with distributed.Client(cluster) as client:
+            result = richardson_lucy_dask(stack.data, psf, 3, chunks=(10, 10), client=client)
+    assert np.allclose(result, reference, rtol=1e-4, atol=1e-6 * reference.max())
+
+
+def test_zero_and_tiny_inputs_stay_finite():
+    psf = np.ones((3, 3, 3)) / 27
+    assert np.all(richardson_lucy(np.zeros((4, 5, 5)), psf, 5) == 0)
+    tiny = np.full((4, 5, 5), 1e-30)
+    assert np.isfinite(richardson_lucy(tiny, psf, 5)).all()
+
+
+def test_bad_input():
+    psf = np.ones((3, 3, 3)) / 27
+    with pytest.raises(ValueError, match="NaN or inf"):
+        richardson_lucy(np.full((3, 3, 3), np.nan), psf, 2)
+    with pytest.raises(ValueError, match="3D"):
+        richardson_lucy(np.ones((3, 3)), psf, 2)
+    with pytest.raises(ValueError, match="n_iter"):
+        richardson_lucy(np.ones((3, 3, 3)), psf, -1)
+    with pytest.raises(ValueError, match="non-negative"):
+        richardson_lucy(np.ones((3, 3, 3)), -psf, 2)

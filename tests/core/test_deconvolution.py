@@ -91,3 +91,38 @@ def test_bad_input():
         richardson_lucy(np.ones((3, 3, 3)), psf, -1)
     with pytest.raises(ValueError, match="non-negative"):
         richardson_lucy(np.ones((3, 3, 3)), -psf, 2)
+
+
+def test_factorised_psf_equals_projecting_and_refocusing_a_point(small_side, point_stack):
+    from napari_vlfe.core.forward import project_volume
+    from napari_vlfe.core.grid import Volume, VolumeGrid
+
+    lf, stack, psf = point_stack
+    n_z = 4
+    grid = VolumeGrid.centred(stack.grid.z_um[:n_z], 5, 5, *stack.grid.spacing_um[1:])
+    small_psf = focal_stack_psf(lf, grid)
+    r = small_psf.shape[1] // 2
+    n = 2 * (2 * r + 2) + 1  # wide enough that no shifted ray leaves the lenslet array
+    depths = (np.arange(2 * n_z - 1) - (n_z - 1)) * grid.spacing_um[0]
+    point_grid = VolumeGrid.centred(depths, n, n, lf.lenslet_spacing_um, lf.lenslet_spacing_um)
+    point = np.zeros(point_grid.shape, np.float32)
+    point[n_z - 1, n // 2, n // 2] = 1
+    point_lf = project_volume(Volume(point, point_grid), small_side, (n, n), lf.data.shape[0])
+    reference = focal_stack(point_lf, depths, allow_outside_range=True).data[:, n // 2 - r:n // 2 + r + 1, n // 2 - r:n // 2 + r + 1]
+    reference = reference / reference.sum()
+    assert np.allclose(small_psf, reference, atol=1e-6)
+
+
+def test_float32_agrees_with_float64(point_stack):
+    _, stack, psf = point_stack
+    single = richardson_lucy(stack.data, psf, 20, precision="float32")
+    double = richardson_lucy(stack.data, psf, 20, precision="float64")
+    assert np.isfinite(single).all()
+    assert np.abs(single - double).max() <= 1e-3 * double.max()
+
+
+def test_dask_float64_equals_in_memory_float64(point_stack):
+    _, stack, psf = point_stack
+    reference = richardson_lucy(stack.data, psf, 5, precision="float64")
+    chunked = richardson_lucy_dask(stack.data, psf, 5, chunks=(8, 8), precision="float64")
+    assert np.allclose(chunked, reference, rtol=1e-9, atol=1e-12 * reference.max())

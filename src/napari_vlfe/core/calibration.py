@@ -179,16 +179,26 @@ def _whole_lattice(anchor_xy, step_s, step_t, image_shape, residual=float("nan")
 
 
 def _flatten(white: np.ndarray, pitch_px: float) -> np.ndarray:
-    """Divide out the slow envelope (vignetting, uneven illumination) and remove the mean."""
-    envelope = ndimage.gaussian_filter(white, sigma=2.0 * pitch_px, mode="nearest")
+    """Divide out the slow envelope (vignetting, uneven illumination) and remove the mean.
+
+    The envelope is a box average two lenslets wide, computed twice (a box of a whole number of
+    lattice periods averages the lattice out; O(N) whatever the pitch).
+    """
+    size = max(3, int(round(2 * pitch_px)))
+    envelope = ndimage.uniform_filter(ndimage.uniform_filter(white, size=size, mode="nearest"), size=size, mode="nearest")
     floor = max(float(np.percentile(envelope, 99)) * 1e-3, np.finfo(np.float64).tiny)
     flat = white / np.maximum(envelope, floor)
     return flat - flat.mean()
 
 
 def _dtft(image: np.ndarray, ex: np.ndarray, ey: np.ndarray, k: np.ndarray) -> complex:
-    # sum_{y,x} I(y, x) exp(-i (kx x + ky y)): separable in x and y.
-    return complex(np.exp(-1j * k[1] * ey) @ (image @ np.exp(-1j * k[0] * ex)))
+    """``sum_{y,x} I(y, x) exp(-i (kx x + ky y))``, separable: two real matrix-vector products."""
+    cx, sx = np.cos(k[0] * ex), np.sin(k[0] * ex)
+    cy, sy = np.cos(k[1] * ey), np.sin(k[1] * ey)
+    real_x, imag_x = image @ cx, image @ sx  # sum_x I exp(-i kx x) = real_x - i imag_x
+    real = cy @ real_x - sy @ imag_x
+    imag = -(cy @ imag_x + sy @ real_x)
+    return complex(real, imag)
 
 
 def calibrate_lenslet_grid(
@@ -290,9 +300,12 @@ def calibrate_lenslet_grid(
     bin_width = 2 * np.pi / min(h, w)
 
     def refine(k0):
-        cost = lambda k: -abs(_dtft(weighted, ex, ey, k))  # noqa: E731
+        # relative magnitude, so that the tolerance means the same on any image; 1e-7 rad/px in k is
+        # far below 1e-3 px of pitch for any pitch up to hundreds of pixels
+        scale = abs(_dtft(weighted, ex, ey, k0)) or 1.0
+        cost = lambda k: -abs(_dtft(weighted, ex, ey, k)) / scale  # noqa: E731
         result = optimize.minimize(cost, k0, method="Nelder-Mead",
-                                   options={"xatol": 1e-7, "fatol": 1e-9, "initial_simplex": [
+                                   options={"xatol": 1e-7, "fatol": 1e-12, "initial_simplex": [
                                        k0, k0 + [bin_width / 2, 0], k0 + [0, bin_width / 2]]})
         return result.x
 
@@ -322,31 +335,29 @@ def calibrate_lenslet_grid(
 def _centroid_residual(image: np.ndarray, grid: LensletGrid) -> tuple[float, int]:
     """RMS distance of lenslet-image centroids from the lattice; dim (dead) lenslets are skipped."""
     centres = grid.centres_xy().reshape(-1, 2)
-    half = 0.5 * grid.pitch_px
     h, w = image.shape
-    yy, xx = np.mgrid[0:h, 0:w]
-    labels = np.full((h, w), -1, dtype=np.int64)
-    # assign each pixel to its nearest lenslet centre through the lattice coordinates
-    basis = np.column_stack([grid.step_s_xy, grid.step_t_xy])
-    st = np.linalg.solve(basis, np.stack([xx.ravel() - grid.origin_xy[0], yy.ravel() - grid.origin_xy[1]]))
-    s_idx = np.rint(st[0]).astype(np.int64).reshape(h, w)
-    t_idx = np.rint(st[1]).astype(np.int64).reshape(h, w)
+    # lattice coordinates of every pixel: linear in x and y, so two outer sums instead of a solve
+    inverse = np.linalg.inv(np.column_stack([grid.step_s_xy, grid.step_t_xy]))
+    x = np.arange(w, dtype=np.float64) - grid.origin_xy[0]
+    y = np.arange(h, dtype=np.float64) - grid.origin_xy[1]
+    s_idx = np.rint(inverse[0, 0] * x[None, :] + inverse[0, 1] * y[:, None]).astype(np.int64)
+    t_idx = np.rint(inverse[1, 0] * x[None, :] + inverse[1, 1] * y[:, None]).astype(np.int64)
     ok = (s_idx >= 0) & (s_idx < grid.n_s) & (t_idx >= 0) & (t_idx < grid.n_t)
-    labels[ok] = (t_idx * grid.n_s + s_idx)[ok]
+    labels = (t_idx * grid.n_s + s_idx)[ok]
     n = grid.n_s * grid.n_t
-    # background: the dark gaps; weight only what is above the local gap level
-    weights = np.clip(image - np.percentile(image, 5), 0, None)
-    index = np.arange(n)
-    mass = ndimage.sum_labels(weights, labels, index)
-    cx = ndimage.sum_labels(weights * xx, labels, index) / np.maximum(mass, 1e-300)
-    cy = ndimage.sum_labels(weights * yy, labels, index) / np.maximum(mass, 1e-300)
-    alive = mass > 0.3 * np.median(mass[mass > 0]) if np.any(mass > 0) else np.zeros(n, bool)
-    if not alive.any():
+    # weight only what is above the level of the dark gaps
+    weights = np.clip(image - np.percentile(image, 5), 0, None)[ok]
+    xx = np.broadcast_to(np.arange(w, dtype=np.float64)[None, :], (h, w))[ok]
+    yy = np.broadcast_to(np.arange(h, dtype=np.float64)[:, None], (h, w))[ok]
+    mass = np.bincount(labels, weights=weights, minlength=n)
+    cx = np.bincount(labels, weights=weights * xx, minlength=n) / np.maximum(mass, 1e-300)
+    cy = np.bincount(labels, weights=weights * yy, minlength=n) / np.maximum(mass, 1e-300)
+    if not np.any(mass > 0):
         return float("nan"), 0
+    alive = mass > 0.3 * np.median(mass[mass > 0])
     d = np.hypot(cx - centres[:, 0], cy - centres[:, 1])[alive]
     # a robust RMS: lenslets clipped by a dead neighbour or an edge are outliers, not the fit
     keep = d <= max(3 * np.median(d), 1e-9) if d.size > 4 else np.ones_like(d, bool)
-    _ = half
     return float(np.sqrt(np.mean(d[keep] ** 2))), int(keep.sum())
 
 

@@ -13,11 +13,10 @@ import math
 import numpy as np
 from scipy import fft as sp_fft
 
-from .forward import project_volume
+from ._projector import hat_weights
 from .grid import Volume, VolumeGrid
 from .lightfield import LightField
 from .progress import ProgressCallback, report
-from .refocus import focal_stack
 
 __all__ = ["focal_stack_psf", "richardson_lucy", "richardson_lucy_dask", "FFTConvolver"]
 
@@ -27,32 +26,52 @@ def focal_stack_psf(lightfield: LightField, grid: VolumeGrid, supersample: int =
 
     The point sits on the optical axis at the middle plane of a grid with the spacing of ``grid``;
     R covers the widest defocus blur, ``(Z - 1) dz tan(theta_max) / dx`` pixels, plus one.
+
+    Notes
+    -----
+    A point on the axis lights exactly the central lenslet's rays (one per direction), so the focal
+    stack of its light field factorises per direction: plane dz is
+    ``P_y^T a P_x / sum(a)`` with ``P_x[u, x] = hat((dz tan(theta_u) - x) / dx)`` the refocusing
+    weights of the central lenslet and a the pupil mask. This equals projecting the point with
+    :func:`~.forward.project_volume` and refocusing it with :func:`~.refocus.focal_stack` (a test
+    checks it) at a cost of O(Z U X) instead of O(Z U^2 S^2 X).
     """
     n_z = grid.shape[0]
     dz, _, dx = grid.spacing_um
-    tan_max = float(np.max(np.abs(lightfield.tangents()[1])))
+    tan_v, tan_u = lightfield.tangents()
+    tan_max = float(max(np.max(np.abs(tan_u)), np.max(np.abs(tan_v))))
     radius_px = int(math.ceil((n_z - 1) * dz * tan_max / dx)) + 1
-    # a lenslet grid large enough to hold the blur, odd so that a lenslet centre is on the axis
-    radius_lenslets = int(math.ceil(radius_px / supersample)) + 1
-    n_lenslets = 2 * radius_lenslets + 1
-    depths = (np.arange(2 * n_z - 1) - (n_z - 1)) * dz
-    point_grid = VolumeGrid.centred(depths, n_lenslets, n_lenslets, lightfield.lenslet_spacing_um, lightfield.lenslet_spacing_um)
-    point = np.zeros(point_grid.shape, dtype=np.float32)
-    point[n_z - 1, radius_lenslets, radius_lenslets] = 1.0
-    n_dirs = lightfield.data.shape[0]
-    point_lf = project_volume(Volume(point, point_grid), lightfield.side, (n_lenslets, n_lenslets), n_dirs)
-    stack = focal_stack(point_lf, depths, supersample=supersample, allow_outside_range=True).data
-    centre = radius_lenslets * supersample
-    psf = stack[:, centre - radius_px:centre + radius_px + 1, centre - radius_px:centre + radius_px + 1]
-    psf = np.clip(psf, 0, None).astype(np.float64)
+    d = lightfield.lenslet_spacing_um
+    axis = (np.arange(2 * radius_px + 1) - radius_px) * (d / supersample)
+    aperture = lightfield.aperture.astype(np.float64)
+    # Away from the borders of the lenslet array every output pixel is reached by one ray of each
+    # direction (the hat weights over s sum to 1), so the refocusing count is the pupil's size: the
+    # PSF is that of an unbounded lenslet array, the shift-invariant kernel deconvolution assumes.
+    count = aperture.sum()
+    psf = np.empty((2 * n_z - 1, axis.size, axis.size), dtype=np.float64)
+    for k, delta_z in enumerate((np.arange(2 * n_z - 1) - (n_z - 1)) * dz):
+        # weights of the central lenslet's rays (x0 = 0) on the output axis
+        px = hat_weights(delta_z * tan_u, axis)  # (U, X)
+        py = hat_weights(delta_z * tan_v, axis)  # (V, Y)
+        psf[k] = py.T @ aperture @ px / count
+    psf = np.clip(psf, 0, None)
     return (psf / psf.sum()).astype(np.float32)
 
 
 class FFTConvolver:
-    """Linear ('same'-size, zero boundary) 3D convolution with a fixed PSF, its transform cached per shape."""
+    """Linear ('same'-size, zero boundary) 3D convolution with a fixed PSF, its transform cached per shape.
 
-    def __init__(self, psf: np.ndarray, workers: int | None = None):
-        psf = np.asarray(psf, dtype=np.float64)
+    The FFT length per axis is ``N + (M - 1) / 2`` (N data, M kernel), not ``N + M - 1``: for the
+    'same' window of a centred kernel the wrapped-around part of a circular convolution of that
+    length falls only on the discarded samples, so the result is the linear convolution, with up
+    to 3x fewer samples per transform when the kernel is as large as the data.
+    """
+
+    def __init__(self, psf: np.ndarray, workers: int | None = None, dtype=np.float64):
+        self.dtype = np.dtype(dtype)
+        if self.dtype not in (np.float32, np.float64):
+            raise ValueError(f"dtype must be float32 or float64, got {dtype}")
+        psf = np.asarray(psf, dtype=self.dtype)
         if psf.ndim != 3 or any(n % 2 == 0 for n in psf.shape):
             raise ValueError(f"psf must be 3D with odd sizes (centred), got shape {psf.shape}")
         self.psf = psf
@@ -66,7 +85,7 @@ class FFTConvolver:
 
     def _transforms(self, shape):
         if shape not in self._cache:
-            full = tuple(sp_fft.next_fast_len(s + p - 1, real=True) for s, p in zip(shape, self.psf.shape))
+            full = tuple(sp_fft.next_fast_len(s + p // 2, real=True) for s, p in zip(shape, self.psf.shape))
             self._cache[shape] = (
                 full,
                 sp_fft.rfftn(self.psf, s=full, workers=self.workers),
@@ -77,7 +96,7 @@ class FFTConvolver:
     def __call__(self, volume: np.ndarray, mirrored: bool = False) -> np.ndarray:
         shape = volume.shape
         full, h, h_mirror = self._transforms(shape)
-        spectrum = sp_fft.rfftn(volume, s=full, workers=self.workers)
+        spectrum = sp_fft.rfftn(np.asarray(volume, dtype=self.dtype), s=full, workers=self.workers)
         out = sp_fft.irfftn(spectrum * (h_mirror if mirrored else h), s=full, workers=self.workers)
         c = self.half
         return out[c[0]:c[0] + shape[0], c[1]:c[1] + shape[1], c[2]:c[2] + shape[2]]
@@ -106,6 +125,7 @@ def richardson_lucy(
     n_iter: int = 30,
     *,
     workers: int | None = None,
+    precision: str = "float32",
     progress: ProgressCallback = None,
     history: list | None = None,
 ):
@@ -121,6 +141,9 @@ def richardson_lucy(
         Iterations (0 returns the flat start estimate's first blur-consistent form: the input mean).
     workers : int, optional
         Threads for scipy.fft (default: all cores).
+    precision : {"float32", "float64"}
+        Arithmetic of the FFTs and updates; float32 is about twice as fast and agrees with float64
+        to ~1e-4 relative (tested). Flux sums are always float64.
     progress : callable, optional
         ``progress(done, total, message)`` after each iteration; raise ``Cancelled`` to stop.
     history : list, optional
@@ -135,25 +158,30 @@ def richardson_lucy(
     -----
     ``x_{k+1} = x_k . H^T (y / (H x_k))`` (Richardson 1972; Lucy 1974) with H the 3D convolution by
     the PSF and H^T the convolution by its mirror image. Multiplicative updates keep x >= 0; the
-    PSF's unit sum keeps total flux. Accumulation is float64.
+    PSF's unit sum keeps total flux.
     """
+    if precision not in ("float32", "float64"):
+        raise ValueError(f"precision must be 'float32' or 'float64', got {precision!r}")
+    dtype = np.dtype(precision)
     volume = stack if isinstance(stack, Volume) else None
-    observed = np.asarray(volume.data if volume is not None else stack, dtype=np.float64)
+    observed = np.asarray(volume.data if volume is not None else stack)
     psf = np.asarray(psf, dtype=np.float64)
     _validate(observed, psf, n_iter)
     if not np.isfinite(observed).all():
         raise ValueError("stack contains NaN or inf; expected finite values")
-    observed = np.clip(observed, 0.0, None)
-    convolve = FFTConvolver(psf / psf.sum(), workers=workers)
+    observed = np.clip(observed.astype(dtype), 0.0, None)
+    convolve = FFTConvolver(psf / psf.sum(), workers=workers, dtype=dtype)
     scale = float(observed.max()) if observed.size else 0.0
-    eps = max(scale, 1e-30) * 1e-12
-    estimate = np.full(observed.shape, observed.mean() if observed.size else 0.0)
+    # relative guard, well above float32's smallest normal number
+    eps = max(scale, 1e-30) * (1e-7 if dtype == np.float32 else 1e-12)
+    mean = float(observed.mean(dtype=np.float64)) if observed.size else 0.0
+    estimate = np.full(observed.shape, mean, dtype=dtype)
     n_iter = int(n_iter)
     for k in range(n_iter):
         report(progress, k, n_iter, "deconvolve: Richardson-Lucy iterations")
         blurred = convolve(estimate)
         updated = _rl_update(estimate, observed, blurred, lambda r: convolve(r, mirrored=True), eps)
-        updated = np.clip(updated, 0.0, None)
+        updated = np.clip(updated, 0.0, None).astype(dtype, copy=False)
         if history is not None:
             history.append(float(np.linalg.norm(updated - estimate) / max(np.linalg.norm(updated), 1e-300)))
         estimate = updated
@@ -170,6 +198,7 @@ def richardson_lucy_dask(
     n_iter: int = 30,
     *,
     chunks: tuple[int, int] = (128, 128),
+    precision: str = "float32",
     progress: ProgressCallback = None,
     client=None,
 ):
@@ -185,6 +214,8 @@ def richardson_lucy_dask(
     stack : Volume, ndarray or dask array (Z, Y, X)
     chunks : (ny, nx)
         Lateral tile size; tiles smaller than the PSF half width are widened by dask.
+    precision : {"float32", "float64"}
+        As in :func:`richardson_lucy`.
     client : dask.distributed.Client, optional
         Persist and compute on this cluster.
 
@@ -199,22 +230,25 @@ def richardson_lucy_dask(
     data = volume.data if volume is not None else stack
     psf = np.asarray(psf, dtype=np.float64)
     _validate(data if hasattr(data, "ndim") else np.asarray(data), psf, n_iter)
+    if precision not in ("float32", "float64"):
+        raise ValueError(f"precision must be 'float32' or 'float64', got {precision!r}")
+    dtype = np.dtype(precision)
     half = tuple(n // 2 for n in psf.shape)
     ny, nx = (int(c) for c in chunks)
     if ny < 1 or nx < 1:
         raise ValueError(f"chunks must be two positive tile sizes (ny, nx), got {chunks!r}")
     # dask widens tiles smaller than the halo (the PSF half width) itself
-    observed = da.asarray(data).astype(np.float64).rechunk((data.shape[0], ny, nx))
+    observed = da.asarray(data).astype(dtype).rechunk((data.shape[0], ny, nx))
     observed = da.clip(observed, 0.0, None)
     if client is not None:
         observed = client.persist(observed)
     else:
         observed = observed.persist()
-    convolve = FFTConvolver(psf / psf.sum(), workers=1)
+    convolve = FFTConvolver(psf / psf.sum(), workers=1, dtype=dtype)
     scale = float(observed.max().compute()) if observed.size else 0.0
-    eps = max(scale, 1e-30) * 1e-12
-    mean = float(observed.mean().compute()) if observed.size else 0.0
-    estimate = da.full(observed.shape, mean, chunks=observed.chunks, dtype=np.float64)
+    eps = max(scale, 1e-30) * (1e-7 if dtype == np.float32 else 1e-12)
+    mean = float(observed.mean(dtype=np.float64).compute()) if observed.size else 0.0
+    estimate = da.full(observed.shape, mean, chunks=observed.chunks, dtype=dtype)
     # a halo wider than the array holds only zeros beyond it: n - 1 is then already exact
     depth = {0: 0, 1: min(half[1], max(observed.shape[1] - 1, 0)), 2: min(half[2], max(observed.shape[2] - 1, 0))}
 
@@ -228,10 +262,10 @@ def richardson_lucy_dask(
     n_iter = int(n_iter)
     for k in range(n_iter):
         report(progress, k, n_iter, "deconvolve: Richardson-Lucy iterations (dask)")
-        blurred = estimate.map_overlap(blur, depth=depth, boundary=0, dtype=np.float64)
-        ratio = da.where(blurred > eps, observed / da.maximum(blurred, eps), 0.0)
-        correction = ratio.map_overlap(blur_mirrored, depth=depth, boundary=0, dtype=np.float64)
-        estimate = da.clip(estimate * correction, 0.0, None)
+        blurred = estimate.map_overlap(blur, depth=depth, boundary=0, dtype=dtype)
+        ratio = da.where(blurred > eps, observed / da.maximum(blurred, eps), 0.0).astype(dtype)
+        correction = ratio.map_overlap(blur_mirrored, depth=depth, boundary=0, dtype=dtype)
+        estimate = da.clip(estimate * correction, 0.0, None).astype(dtype)
         estimate = client.persist(estimate) if client is not None else estimate.persist()
     report(progress, n_iter, n_iter, "deconvolve: Richardson-Lucy iterations (dask)")
     if client is not None:

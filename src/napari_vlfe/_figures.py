@@ -48,3 +48,56 @@ def raw_with_grid(raw: np.ndarray, centres_xy: np.ndarray, pitch_px: float, titl
     ax.set_xlabel("sensor x (px)")
     ax.set_ylabel("sensor y (px)")
     return save_figure(fig, path)
+
+
+def perspective_montage(views: np.ndarray, path: str | Path, step: int = 2, title: str = "") -> Path:
+    """Grid of sub-aperture views L[v, u] (every ``step``-th direction inside the NA)."""
+    plt = _pyplot()
+    n_v, n_u = views.shape[:2]
+    vs = list(range(step // 2, n_v, step))
+    us = list(range(step // 2, n_u, step))
+    finite = views[np.isfinite(views)]
+    lo, hi = (np.percentile(finite, [1, 99.5]) if finite.size else (0, 1))
+    fig, axes = plt.subplots(len(vs), len(us), figsize=(1.2 * len(us), 1.2 * len(vs)))
+    for i, v in enumerate(vs):
+        for j, u in enumerate(us):
+            ax = np.atleast_2d(axes)[i, j]
+            ax.axis("off")
+            if np.isfinite(views[v, u]).any():
+                ax.imshow(views[v, u], cmap="gray", vmin=lo, vmax=hi, interpolation="nearest")
+    fig.suptitle(title or "perspective views L[v, u] (blank: outside the NA)", fontsize=9)
+    return save_figure(fig, path)
+
+
+def volume_montage(volumes: dict, path: str | Path, n_planes: int = 6, title: str = "") -> Path:
+    """One row per volume: evenly chosen xy planes, then an xz section through the brightest row."""
+    plt = _pyplot()
+    names = list(volumes)
+    first = volumes[names[0]]
+    n_z = first.data.shape[0]
+    planes = np.unique(np.linspace(0, n_z - 1, min(n_planes, n_z)).round().astype(int))
+    fig, axes = plt.subplots(len(names), len(planes) + 1, figsize=(1.9 * (len(planes) + 1), 2.0 * len(names)),
+                             squeeze=False)
+    for r, name in enumerate(names):
+        vol = volumes[name]
+        data = np.asarray(vol.data, dtype=np.float32)
+        hi = float(np.percentile(data, 99.9)) or 1.0
+        dz, dy, dx = vol.grid.spacing_um
+        for c, k in enumerate(planes):
+            ax = axes[r, c]
+            ax.imshow(data[k], cmap="magma", vmin=0, vmax=hi, interpolation="nearest",
+                      extent=(vol.grid.x_um[0], vol.grid.x_um[-1], vol.grid.y_um[-1], vol.grid.y_um[0]))
+            ax.set_title(f"{name}\nz = {vol.grid.z_um[k]:.1f} um", fontsize=7)
+            ax.tick_params(labelsize=5)
+        row = int(np.argmax(data.sum(axis=(0, 2))))
+        ax = axes[r, -1]
+        ax.imshow(data[:, row, :], cmap="magma", vmin=0, vmax=hi, aspect=dz / dx, interpolation="nearest",
+                  extent=(vol.grid.x_um[0], vol.grid.x_um[-1], vol.grid.z_um[-1], vol.grid.z_um[0]))
+        ax.set_title(f"xz at y = {vol.grid.y_um[row]:.1f} um", fontsize=7)
+        ax.set_xlabel("x (um)", fontsize=6)
+        ax.set_ylabel("z (um)", fontsize=6)
+        ax.tick_params(labelsize=5)
+    if title:
+        fig.suptitle(title, fontsize=9)
+    fig.tight_layout()
+    return save_figure(fig, path)

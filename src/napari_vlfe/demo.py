@@ -63,9 +63,92 @@ def _stage_raw_nominal_grid(ctx: DemoContext) -> None:
                 f"grid (pitch m/p = {pitch:.3f} px): `{path.name}`.")
 
 
+def _stage_guv_imaging(ctx: DemoContext) -> None:
+    from ._figures import perspective_montage, raw_with_grid, volume_montage
+    from .core.calibration import save_lenslet_grid
+    from .core.lightfield import perspective_views
+    from .core.pipeline import DEFAULT_RL_ITERATIONS, open_raw_lightfield, reconstruct
+    from .core.volume_io import write_ome_tiff
+
+    sample = open_raw_lightfield(sample_data_dir() / "guv" / "Lightfield_GUVExperim1.tif")
+    side = sample.setup.imaging
+    result = reconstruct(sample.raw, side, white=sample.white, dark=sample.dark, progress=ctx.progress)
+    grid = result.lenslet_grid
+    save_lenslet_grid(grid, ctx.out / "guv_lenslet_grid.json")
+    raw_with_grid(sample.white.astype(np.float32), grid.centres_xy(), grid.pitch_px,
+                  f"GUV white image with the fitted grid: pitch {grid.pitch_x_px:.3f} x {grid.pitch_y_px:.3f} px, "
+                  f"rotation {grid.rotation_deg:+.3f} deg, residual {grid.residual_px:.3f} px",
+                  ctx.out / "guv_calibration.png", rotation_deg=grid.rotation_deg)
+    raw_with_grid(sample.raw.astype(np.float32), grid.centres_xy(), grid.pitch_px,
+                  "GUV raw light field with the fitted lenslet grid", ctx.out / "guv_raw_grid.png",
+                  rotation_deg=grid.rotation_deg)
+    perspective_montage(perspective_views(result.lightfield), ctx.out / "guv_perspective_views.png",
+                        title="GUV perspective views L[v, u], every 2nd direction (blank: outside the NA)")
+    write_ome_tiff(result.focal_stack, ctx.out / "guv_focal_stack.ome.tif", "GUV focal stack")
+    write_ome_tiff(result.zstack, ctx.out / "guv_zstack.ome.tif", "GUV z-stack")
+    # a finer display stack: 1 um planes, 2 pixels per lenslet (as napari-LF's 10-slice example)
+    fine = reconstruct(sample.raw, side, white=sample.white, dark=sample.dark, lenslet_grid=grid,
+                       depths_um=np.arange(-7.0, 7.5, 1.0), supersample=2)
+    write_ome_tiff(fine.zstack, ctx.out / "guv_zstack_fine.ome.tif", "GUV z-stack, 1 um planes")
+    volume_montage({"focal stack": fine.focal_stack, "z-stack": fine.zstack}, ctx.out / "guv_zstack_montage.png",
+                   title="GUV: focal stack and Richardson-Lucy z-stack (1 um planes, 2 px per lenslet)")
+    ctx.state["guv"] = result
+    t = result.timings_s
+    ctx.section("GUV imaging pipeline (real data)", f"""
+Lenslet grid from the white image: pitch {grid.pitch_x_px:.3f} px (x) and {grid.pitch_y_px:.3f} px (y),
+rotation {grid.rotation_deg:+.3f} deg, {grid.n_s} x {grid.n_t} lenslets, centroid residual {grid.residual_px:.3f} px
+over {grid.n_lenslets_fitted} lenslets (napari-LF 0.1.7 on the same image: 15.40 px, -0.116 deg).
+Light field {result.lightfield.shape} (V, U, T, S); focal stack {result.focal_stack.data.shape} at
+{result.focal_stack.grid.spacing_um[0]:.2f} um spacing (S) over the focusable range; z-stack by
+{DEFAULT_RL_ITERATIONS} Richardson-Lucy iterations.
+
+Times (s): calibrate {t["calibrate"]:.3f}, decode {t["decode"]:.3f}, refocus {t["refocus"]:.3f}, deconvolve {t["deconvolve"]:.3f}.
+
+Files: `guv_lenslet_grid.json`, `guv_calibration.png`, `guv_raw_grid.png`, `guv_perspective_views.png`,
+`guv_focal_stack.ome.tif`, `guv_zstack.ome.tif`, `guv_zstack_fine.ome.tif`, `guv_zstack_montage.png`.
+""")
+
+
+def _stage_synthetic_imaging(ctx: DemoContext) -> None:
+    import tifffile
+
+    from ._figures import volume_montage
+    from .core.pipeline import reconstruct
+    from .core.samples import microsphere_sample
+    from .core.volume_io import write_ome_tiff
+
+    sample = microsphere_sample()
+    for name, frame in (("raw", sample.raw), ("white", sample.white), ("dark", sample.dark)):
+        from .core._atomic import atomic_path
+
+        with atomic_path(ctx.out / f"microspheres_{name}.tif") as tmp:
+            tifffile.imwrite(tmp, frame)
+    result = reconstruct(sample.raw, sample.side, white=sample.white, dark=sample.dark, progress=ctx.progress)
+    truth = sample.truth
+    write_ome_tiff(truth, ctx.out / "microspheres_truth.ome.tif", "microspheres: ground truth")
+    write_ome_tiff(result.zstack, ctx.out / "microspheres_zstack.ome.tif", "microspheres: z-stack")
+    volume_montage({"truth": truth, "focal stack": result.focal_stack, "z-stack": result.zstack},
+                   ctx.out / "microspheres_montage.png",
+                   title="Synthetic 10-20 um microspheres, 60x/1.2 NA water, 250 um lenslets: truth, focal stack, z-stack")
+    from .core.metrics import scaled_relative_error
+
+    err_fs = scaled_relative_error(result.focal_stack.data, truth.data)
+    err_zs = scaled_relative_error(result.zstack.data, truth.data)
+    ctx.state["microspheres"] = (sample, result)
+    ctx.section("Synthetic microspheres (known volume)", f"""
+Raw frame {sample.raw.shape[1]} x {sample.raw.shape[0]} px rendered by the forward model (Poisson and read noise);
+the pipeline recovers the lenslet grid (pitch {result.lenslet_grid.pitch_px:.3f} px, true {sample.lenslet_grid.pitch_px:.3f} px).
+Relative error against the truth (after the best intensity scale): focal stack {err_fs:.3f}, z-stack {err_zs:.3f}.
+Files: `microspheres_raw.tif` (with `_white`, `_dark`), `microspheres_truth.ome.tif`, `microspheres_zstack.ome.tif`,
+`microspheres_montage.png`.
+""")
+
+
 STAGES = [
     ("optical set-up", _stage_setup),
     ("raw image and nominal grid", _stage_raw_nominal_grid),
+    ("GUV imaging", _stage_guv_imaging),
+    ("synthetic microspheres", _stage_synthetic_imaging),
 ]
 
 

@@ -1,0 +1,46 @@
+"""npe2 reader: a raw light-field frame (TIFF/PNG) with its optics metadata beside it.
+
+Returns the raw frame as an Image layer scaled to sample space (sensor pixel pitch / M, in um);
+the set-up, and the white and dark frames when found, travel in the layer's metadata so that the
+calibration widget can pick them up. Files without light-field metadata beside them are left to
+other readers (``None``).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from .core.raw_io import RAW_SUFFIXES
+
+
+def _has_metadata(path: Path) -> bool:
+    folder = path.parent
+    return (folder / "setup.json").is_file() or (folder / "metadata.txt").is_file() or any(folder.glob("*.lfc"))
+
+
+def get_reader(path):
+    if isinstance(path, list):
+        if len(path) != 1:
+            return None
+        path = path[0]
+    path = Path(path)
+    if path.suffix.lower() not in RAW_SUFFIXES or not path.is_file() or not _has_metadata(path):
+        return None
+    lowered = path.name.lower()
+    if any(hint in lowered for hint in ("dark", "radiometry", "white", "flat")):
+        return None  # calibration frames are opened with their light field, not alone
+    return read_raw_lightfield
+
+
+def read_raw_lightfield(path):
+    from .core.pipeline import open_raw_lightfield
+
+    if isinstance(path, list):
+        path = path[0]
+    sample = open_raw_lightfield(path)
+    side = sample.setup.imaging
+    pixel_um = side.device.pixel_pitch_um / side.objective.magnification
+    metadata = {"napari_vlfe": {"kind": "raw light field", "setup": sample.setup, "white": sample.white,
+                                "dark": sample.dark, "source": str(sample.source)}}
+    return [(sample.raw, {"name": Path(path).stem, "scale": (pixel_um, pixel_um), "units": ("um", "um"),
+                          "metadata": metadata, "colormap": "gray"}, "image")]

@@ -267,32 +267,34 @@ def calibrate_lenslet_grid(
     window = np.outer(np.hanning(h), np.hanning(w))
     weighted = flat * window
 
-    # 1. coarse: spectral peaks within the allowed pitch band
-    spectrum = np.abs(np.fft.fft2(weighted)) ** 2
-    fy = np.fft.fftfreq(h)[:, None]
-    fx = np.fft.fftfreq(w)[None, :]
+    # 1. coarse: spectral peaks within the allowed pitch band (half spectrum: +k and -k are one peak)
+    spectrum = np.abs(np.fft.rfft2(weighted)).astype(np.float32) ** 2
+    fy = np.fft.fftfreq(h).astype(np.float32)[:, None]
+    fx = np.fft.rfftfreq(w).astype(np.float32)[None, :]
     radius = np.hypot(fx, fy)
     band = (radius >= 1.0 / max_pitch_px) & (radius <= 1.0 / min_pitch_px)
     if not band.any():
         raise ValueError("white image is too small for the pitch range searched")
     masked = np.where(band, spectrum, 0.0)
-    contrast = masked.max() / (np.median(spectrum[band]) + 1e-300)
+    contrast = masked.max() / (np.median(spectrum[band]) + 1e-30)
     if contrast < 50:
         raise ValueError(
             f"no lenslet grid found in the white image (strongest periodic component only {contrast:.1f}x "
             "the median spectrum); expected a lattice of lenslet images"
         )
     i1 = np.unravel_index(np.argmax(masked), masked.shape)
-    k1 = 2 * np.pi * np.array([fx[0, i1[1]], fy[i1[0], 0]])
+    k1 = 2 * np.pi * np.array([fx[0, i1[1]], fy[i1[0], 0]], dtype=np.float64)
     # the second fundamental: strongest peak roughly perpendicular to the first and of similar length
     angle = np.arctan2(fy, fx) - math.atan2(k1[1], k1[0])
     perpendicular = np.abs(np.cos(angle)) < 0.35
     length_ok = np.abs(radius / np.hypot(*k1) * 2 * np.pi - 1) < 0.25
     masked2 = np.where(band & perpendicular & length_ok, spectrum, 0.0)
+    del masked, angle, radius
     if masked2.max() <= 0:
         raise ValueError("no second lattice direction found in the white image; expected a square lenslet lattice")
     i2 = np.unravel_index(np.argmax(masked2), masked2.shape)
-    k2 = 2 * np.pi * np.array([fx[0, i2[1]], fy[i2[0], 0]])
+    k2 = 2 * np.pi * np.array([fx[0, i2[1]], fy[i2[0], 0]], dtype=np.float64)
+    del masked2, spectrum
 
     # 2. fine: maximise the DTFT magnitude around each coarse peak
     ex = np.arange(w, dtype=np.float64)

@@ -75,7 +75,10 @@ class FFTConvolver:
         if psf.ndim != 3 or any(n % 2 == 0 for n in psf.shape):
             raise ValueError(f"psf must be 3D with odd sizes (centred), got shape {psf.shape}")
         self.psf = psf
-        self.mirror = psf[::-1, ::-1, ::-1].copy()
+        mirror = psf[::-1, ::-1, ::-1]
+        # a point-symmetric PSF (every focal-stack PSF is) is its own mirror: one transform serves both
+        self.symmetric = bool(np.allclose(mirror, psf, rtol=1e-5, atol=1e-7 * float(np.abs(psf).max() or 1.0)))
+        self.mirror = psf if self.symmetric else mirror.copy()
         self.workers = workers if workers is not None else -1
         self._cache: dict[tuple, tuple] = {}
 
@@ -86,11 +89,9 @@ class FFTConvolver:
     def _transforms(self, shape):
         if shape not in self._cache:
             full = tuple(sp_fft.next_fast_len(s + p // 2, real=True) for s, p in zip(shape, self.psf.shape))
-            self._cache[shape] = (
-                full,
-                sp_fft.rfftn(self.psf, s=full, workers=self.workers),
-                sp_fft.rfftn(self.mirror, s=full, workers=self.workers),
-            )
+            h = sp_fft.rfftn(self.psf, s=full, workers=self.workers)
+            h_mirror = h if self.symmetric else sp_fft.rfftn(self.mirror, s=full, workers=self.workers)
+            self._cache[shape] = (full, h, h_mirror)
         return self._cache[shape]
 
     def __call__(self, volume: np.ndarray, mirrored: bool = False) -> np.ndarray:
@@ -249,8 +250,12 @@ def richardson_lucy_dask(
     eps = max(scale, 1e-30) * (1e-7 if dtype == np.float32 else 1e-12)
     mean = float(observed.mean(dtype=np.float64).compute()) if observed.size else 0.0
     estimate = da.full(observed.shape, mean, chunks=observed.chunks, dtype=dtype)
-    # a halo wider than the array holds only zeros beyond it: n - 1 is then already exact
-    depth = {0: 0, 1: min(half[1], max(observed.shape[1] - 1, 0)), 2: min(half[2], max(observed.shape[2] - 1, 0))}
+    # A halo wider than the array holds only zeros beyond it: n - 1 is then already exact. Along an
+    # axis held in one chunk no halo is needed at all: the FFT's own zero padding is the boundary.
+    depth = {0: 0}
+    for axis in (1, 2):
+        single = len(observed.chunks[axis]) == 1
+        depth[axis] = 0 if single else min(half[axis], max(observed.shape[axis] - 1, 0))
 
     def blur(block):
         # the axis-0 PSF extent is handled inside the block (all planes present, zero boundary)

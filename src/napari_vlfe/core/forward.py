@@ -132,12 +132,14 @@ def synthetic_microsphere_sample(
     peak_counts: float = 2000.0,
     seed: int | None = 0,
     n_directions: int | None = None,
+    image_shape: tuple[int, int] | None = None,
 ) -> SyntheticSample:
     """Render a light-field frame of fluorescent microspheres through ``side``'s geometry.
 
     The lateral grid is the lenslet grid (spacing m/M); the axial grid is ``depths_um`` (default:
     spacing S over F). With ``seed`` not None, Poisson shot noise and a Gaussian read noise of 2
-    counts are added; white and dark frames come from the same geometry.
+    counts are added; white and dark frames come from the same geometry. ``image_shape`` pads the
+    sensor to a given size (the lenslet block stays centred).
     """
     pitch = side.lenslet_pitch_px if lenslet_pitch_px is None else float(lenslet_pitch_px)
     n_t, n_s = n_lenslets
@@ -155,6 +157,10 @@ def synthetic_microsphere_sample(
     theta = math.radians(rotation_deg)
     extent = pitch * (abs(math.cos(theta)) + abs(math.sin(theta)))
     shape = (int(math.ceil(n_t * extent)) + 2 * margin, int(math.ceil(n_s * extent)) + 2 * margin)
+    if image_shape is not None:
+        if image_shape[0] < shape[0] or image_shape[1] < shape[1]:
+            raise ValueError(f"image_shape {image_shape} is smaller than the {shape} the lenslets need")
+        shape = tuple(int(v) for v in image_shape)
     lenslet_grid = LensletGrid.regular(pitch, shape, rotation_deg, n_lenslets=(n_t, n_s))
     if (lenslet_grid.n_t, lenslet_grid.n_s) != (n_t, n_s):
         raise ValueError(f"cannot place {n_t} x {n_s} lenslets of {pitch} px on a {shape} sensor")

@@ -16,7 +16,7 @@ from .calibration import LensletGrid
 from .grid import VolumeGrid
 from .optics import OpticalSide
 
-__all__ = ["LightField", "decode_lightfield", "pupil_mask", "perspective_views", "encode_raw"]
+__all__ = ["LightField", "decode_lightfield", "decode_rows", "rows_needed", "pupil_mask", "perspective_views", "encode_raw"]
 
 
 def pupil_mask(n_v: int, n_u: int) -> np.ndarray:
@@ -74,15 +74,37 @@ class LightField:
         return VolumeGrid.centred(depths_um, (n_t - 1) * supersample + 1, (n_s - 1) * supersample + 1, d, d)
 
 
-def _sample_positions(grid: LensletGrid, n_v: int, n_u: int) -> tuple[np.ndarray, np.ndarray]:
-    """Sensor (x, y) of every sample (v, u, t, s): lenslet centre plus the offset of (u, v) in it."""
-    centres = grid.centres_xy()  # (T, S, 2)
+def _sample_positions(grid: LensletGrid, n_v: int, n_u: int, rows: slice = slice(None)) -> tuple[np.ndarray, np.ndarray]:
+    """Sensor (x, y) of every sample (v, u, t, s) of the lenslet rows ``rows``: lenslet centre plus
+    the offset of (u, v) inside the lenslet."""
+    centres = grid.centres_xy()[rows]  # (T, S, 2)
     fu = (np.arange(n_u) + 0.5) / n_u - 0.5
     fv = (np.arange(n_v) + 0.5) / n_v - 0.5
     step_s, step_t = np.asarray(grid.step_s_xy), np.asarray(grid.step_t_xy)
     offset = fv[:, None, None] * step_t + fu[None, :, None] * step_s  # (V, U, 2)
     pos = centres[None, None] + offset[:, :, None, None, :]  # (V, U, T, S, 2)
     return pos[..., 0], pos[..., 1]
+
+
+def decode_rows(image_rows: np.ndarray, first_row: int, lenslet_grid: LensletGrid, n_directions: int,
+                t_start: int, t_stop: int) -> np.ndarray:
+    """Decode lenslet rows ``t_start:t_stop`` from a horizontal band of the frame.
+
+    ``image_rows`` holds sensor rows ``first_row`` onwards and must cover :func:`rows_needed`;
+    bilinear interpolation is local, so a band gives exactly what the whole frame gives.
+    """
+    n = int(n_directions)
+    x, y = _sample_positions(lenslet_grid, n, n, slice(t_start, t_stop))
+    data = ndimage.map_coordinates(np.asarray(image_rows, dtype=np.float32), [(y - first_row).ravel(), x.ravel()],
+                                   order=1, mode="nearest").reshape(x.shape)
+    data[~pupil_mask(n, n)] = 0.0
+    return data.astype(np.float32, copy=False)
+
+
+def rows_needed(lenslet_grid: LensletGrid, n_directions: int, t_start: int, t_stop: int, height: int) -> tuple[int, int]:
+    """Sensor rows [first, last) that decoding lenslet rows ``t_start:t_stop`` reads."""
+    _, y = _sample_positions(lenslet_grid, n_directions, n_directions, slice(t_start, t_stop))
+    return max(0, int(np.floor(y.min())) - 1), min(height, int(np.ceil(y.max())) + 2)
 
 
 def decode_lightfield(
@@ -126,11 +148,13 @@ def decode_lightfield(
     if int(n_directions) != n_directions or n_directions < 1:
         raise ValueError(f"n_directions must be a positive integer, got {n_directions!r}")
     n = int(n_directions)
-    x, y = _sample_positions(lenslet_grid, n, n)
-    data = ndimage.map_coordinates(image, [y.ravel(), x.ravel()], order=1, mode="nearest").reshape(x.shape)
-    aperture = pupil_mask(n, n)
-    data[~aperture] = 0.0
-    return LightField(data=data.astype(np.float32, copy=False), side=side, aperture=aperture, lenslet_grid=lenslet_grid)
+    # lenslet rows in bands: the sample-position arrays of a band, not of the whole frame, are live
+    data = np.empty((n, n, lenslet_grid.n_t, lenslet_grid.n_s), dtype=np.float32)
+    band = max(1, 2**20 // max(1, n * n * lenslet_grid.n_s))
+    for t0 in range(0, lenslet_grid.n_t, band):
+        t1 = min(lenslet_grid.n_t, t0 + band)
+        data[:, :, t0:t1] = decode_rows(image, 0, lenslet_grid, n, t0, t1)
+    return LightField(data=data, side=side, aperture=pupil_mask(n, n), lenslet_grid=lenslet_grid)
 
 
 def encode_raw(lightfield: LightField, lenslet_grid: LensletGrid, image_shape: tuple[int, int]) -> np.ndarray:

@@ -14,7 +14,7 @@ import numpy as np
 
 from .optics import MicrolensArray, Objective, OpticalSetup, OpticalSide, PixelDevice
 
-__all__ = ["read_raw_image", "correct_raw", "read_lfc", "LfcCalibration", "RAW_SUFFIXES"]
+__all__ = ["read_raw_image", "correct_raw", "white_statistics", "read_lfc", "LfcCalibration", "RAW_SUFFIXES"]
 
 RAW_SUFFIXES = (".tif", ".tiff", ".png")
 
@@ -60,11 +60,28 @@ def read_raw_image(path: str | os.PathLike) -> np.ndarray:
     return image
 
 
+def white_statistics(white: np.ndarray, dark: np.ndarray | None = None, white_floor: float = 0.05) -> tuple[float, float]:
+    """(threshold, scale) of a white frame: pixels below ``threshold`` are gaps; lit pixels are
+    divided by the white and multiplied by ``scale`` (the median lit white value)."""
+    if not 0.0 <= white_floor < 1.0:
+        raise ValueError(f"white_floor must be in [0, 1), got {white_floor}")
+    white_f = np.asarray(white).astype(np.float32)
+    if dark is not None:
+        white_f -= np.asarray(dark).astype(np.float32)
+        np.clip(white_f, 0.0, None, out=white_f)
+    top = float(np.percentile(white_f, 99))
+    if top <= 0:
+        raise ValueError("white frame is dark everywhere (after dark subtraction); expected a lit flat field")
+    threshold = white_floor * top
+    return threshold, float(np.median(white_f[white_f > threshold]))
+
+
 def correct_raw(
     raw: np.ndarray,
     dark: np.ndarray | None = None,
     white: np.ndarray | None = None,
     white_floor: float = 0.05,
+    white_stats: tuple[float, float] | None = None,
 ) -> np.ndarray:
     """Dark-subtract and white-normalise a raw frame; returns float32, never modifies inputs.
 
@@ -79,38 +96,42 @@ def correct_raw(
     white_floor : float
         Pixels whose white value is below this fraction of the white's 99th percentile (the gaps
         between lenslets) are set to 0 instead of being divided by a number close to zero.
+    white_stats : (threshold, scale), optional
+        From :func:`white_statistics` of the whole white frame; pass it when correcting a band of a
+        frame, so that every band uses the frame's statistics.
     """
     raw = np.asarray(raw)
     if raw.ndim != 2:
         raise ValueError(f"raw must be a 2D frame (H, W), got shape {raw.shape}")
-    out = raw.astype(np.float64)
+    # float32 holds every 16-bit count exactly and halves the working set of a 2048 x 2048 frame
+    out = raw.astype(np.float32)
     if not np.all(np.isfinite(out)):
         raise ValueError(f"raw contains {int((~np.isfinite(out)).sum())} NaN or inf pixels; expected finite values")
     dark_f = None
     if dark is not None:
-        dark_f = np.asarray(dark).astype(np.float64)
+        dark_f = np.asarray(dark).astype(np.float32)
         if dark_f.shape != out.shape:
             raise ValueError(f"dark frame has shape {dark_f.shape}; expected the raw frame's shape {out.shape}")
         if not np.all(np.isfinite(dark_f)):
             raise ValueError("dark frame contains NaN or inf pixels; expected finite values")
-        out = np.clip(out - dark_f, 0.0, None)
+        out -= dark_f
+        np.clip(out, 0.0, None, out=out)
     if white is not None:
-        white_f = np.asarray(white).astype(np.float64)
+        white_f = np.asarray(white).astype(np.float32)
         if white_f.shape != out.shape:
             raise ValueError(f"white frame has shape {white_f.shape}; expected the raw frame's shape {out.shape}")
         if not np.all(np.isfinite(white_f)):
             raise ValueError("white frame contains NaN or inf pixels; expected finite values")
+        threshold, scale = white_stats if white_stats is not None else white_statistics(white_f, dark_f, white_floor)
         if dark_f is not None:
-            white_f = np.clip(white_f - dark_f, 0.0, None)
-        if not 0.0 <= white_floor < 1.0:
-            raise ValueError(f"white_floor must be in [0, 1), got {white_floor}")
-        top = float(np.percentile(white_f, 99))
-        if top <= 0:
-            raise ValueError("white frame is dark everywhere (after dark subtraction); expected a lit flat field")
-        lit = white_f > white_floor * top
-        scale = float(np.median(white_f[lit]))
-        out = np.where(lit, out / np.where(lit, white_f, 1.0) * scale, 0.0)
-    return out.astype(np.float32)
+            white_f -= dark_f
+            np.clip(white_f, 0.0, None, out=white_f)
+        lit = white_f > threshold
+        white_f[~lit] = 1.0
+        out /= white_f
+        out *= scale
+        out[~lit] = 0.0
+    return out
 
 
 @dataclass(frozen=True)

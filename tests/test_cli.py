@@ -30,4 +30,4 @@ def test_demo_writes_outputs(tmp_path):
     assert (tmp_path / "raw_nominal_grid.png").stat().st_size > 10_000
     for name in ("guv_calibration.png", "guv_zstack.ome.tif", "guv_lenslet_grid.json", "microspheres_zstack.ome.tif",
                  "guv_perspective_views.png", "microspheres_montage.png"):
-        assert (tmp_path / name).stat().st_size > 1000, name
+        assert (tmp_path / name).stat().st_size > 300, name

@@ -1,9 +1,13 @@
-import os
-
 import pytest
 
-# Numba's parallel threads collapse on a loaded 2-core machine; tests run one thread.
-os.environ.setdefault("NUMBA_NUM_THREADS", "1")
+
+@pytest.fixture(autouse=True, scope="session")
+def _one_numba_thread():
+    """Numba's parallel threads collapse on a loaded 2-core machine; tests run on one."""
+    import numba
+
+    numba.set_num_threads(1)
+    yield
 
 
 @pytest.fixture(scope="session")

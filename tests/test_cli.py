@@ -29,5 +29,14 @@ def test_demo_writes_outputs(tmp_path):
     assert (tmp_path / "report.md").is_file()
     assert (tmp_path / "raw_nominal_grid.png").stat().st_size > 10_000
     for name in ("guv_calibration.png", "guv_zstack.ome.tif", "guv_lenslet_grid.json", "microspheres_zstack.ome.tif",
+                 "mask_S1.tif", "mask_S2.tif", "mask_S3.tif", "mask_SART50.tif", "mask_accuracy_time.md",
+                 "microspheres_labels.tif", "mask_S2_through_T.tif",
                  "guv_perspective_views.png", "microspheres_montage.png"):
         assert (tmp_path / name).stat().st_size > 300, name
+
+
+def test_bench_masks_quick_writes_table_and_plot(tmp_path):
+    assert main(["bench", "masks", "--quick", "--docs", str(tmp_path)]) == 0
+    text = (tmp_path / "mask_benchmark.md").read_text()
+    assert "S2" in text and "SART 10" in text and "FISTA" in text
+    assert (tmp_path / "mask_pareto.png").stat().st_size > 10_000

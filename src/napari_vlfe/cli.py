@@ -55,6 +55,19 @@ def _cmd_demo(args) -> int:
     return 0
 
 
+def _cmd_bench(args) -> int:
+    from .bench import bench_masks
+
+    if args.numba_threads:
+        import numba
+
+        numba.set_num_threads(args.numba_threads)
+    if args.what == "masks":
+        path = bench_masks(Path(args.docs), quick=args.quick)
+        print(f"wrote {path}")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="napari-vlfe", description="Volumetric light-field excitation tools.")
     parser.add_argument("--version", action="version", version=f"napari-vlfe {__version__}")
@@ -66,6 +79,12 @@ def build_parser() -> argparse.ArgumentParser:
     demo.add_argument("--out", default="out", help="output folder (default: out)")
     demo.add_argument("--quiet", action="store_true", help="no progress bars")
     demo.set_defaults(func=_cmd_demo)
+    bench = sub.add_parser("bench", help="benchmarks that write tables and plots to docs/")
+    bench.add_argument("what", choices=["masks"], help="masks: S1/S2/S3 against SART and FISTA, accuracy and time")
+    bench.add_argument("--docs", default="docs", help="output folder (default: docs)")
+    bench.add_argument("--quick", action="store_true", help="two scenes and short solves (a smoke run)")
+    bench.add_argument("--numba-threads", type=int, default=0, help="numba threads (default: all cores)")
+    bench.set_defaults(func=_cmd_bench)
     return parser
 
 

@@ -144,11 +144,114 @@ Files: `microspheres_raw.tif` (with `_white`, `_dark`), `microspheres_truth.ome.
 """)
 
 
+def _write_tiff(path: Path, data: np.ndarray, axes: str) -> Path:
+    import tifffile
+
+    from .core._atomic import atomic_path
+
+    with atomic_path(path) as tmp:
+        tifffile.imwrite(tmp, data, metadata={"axes": axes}, photometric="minisblack")
+    return path
+
+
+def _stage_masks(ctx: DemoContext) -> None:
+    from ._tables import format_markdown_table
+    from .core.raycast import STRATEGIES, raycast_masks
+    from .core.rays import RayBundle
+    from .core.samples import paper_60x_setup
+    from .core.segmentation import classify_objects, segment_objects
+    from .core.structured_light import (
+        Misalignment, capture_patterns, decode_calibration, fit_misalignment, gray_code_patterns,
+        imaging_to_illumination, simulate_mirror_transport,
+    )
+    from .core.transport import METRIC_HEADER, mask_metrics, projected_fista, sart, transport_matrix
+
+    sample, result = ctx.state["microspheres"]
+    zstack = result.zstack
+    objects = segment_objects(zstack.data)
+    n_objects = int(objects.max())
+    excite = list(range(1, n_objects + 1, 2))  # every other sphere, brightest first
+    spare = list(range(2, n_objects + 1, 2))
+    labels = classify_objects(objects, excite, spare)
+    _write_tiff(ctx.out / "microspheres_labels.tif", labels, "ZYX")
+    setup = paper_60x_setup()
+    illumination = RayBundle.from_side(setup.illumination)
+    alpha = 0.9
+    rows, masks, timings = [], {}, {}
+    start = time.perf_counter()
+    masks.update(raycast_masks(labels, zstack.grid, illumination))
+    t_cast = time.perf_counter() - start
+    start = time.perf_counter()
+    B = transport_matrix(labels, zstack.grid, illumination, alpha)
+    t_b = time.perf_counter() - start
+    s2 = masks["S2"]
+    scale = mask_metrics(B, s2).mean_e or 1.0
+    start = time.perf_counter()
+    solved = sart(B, n_iter=50, x0=s2 / scale)
+    t_sart = time.perf_counter() - start
+    start = time.perf_counter()
+    fista = projected_fista(B, n_iter=500, target_residual=solved.residuals[-1])
+    t_fista = time.perf_counter() - start
+    masks["SART50"] = solved.r.reshape(illumination.shape).astype(np.float32)
+    masks["FISTA"] = fista.r.reshape(illumination.shape).astype(np.float32)
+    timings.update({s: t_cast / 3 for s in STRATEGIES})
+    timings.update({"SART50": t_b + t_sart, "FISTA": t_b + t_fista})
+    for name, mask in masks.items():
+        _write_tiff(ctx.out / f"mask_{name}.tif", mask, "QQYX")  # (V, U, T, S)
+        rows.append([name, f"{timings[name]:.4f}"] + mask_metrics(B, mask, masks["S1"]).as_row())
+    table = format_markdown_table(["mask", "time (s)"] + METRIC_HEADER, rows)
+    from .core._atomic import write_text_atomic
+
+    write_text_atomic(ctx.out / "mask_accuracy_time.md", "# Masks of the demo scene: accuracy and time\n\n" + table + "\n")
+    ctx.state["masks"] = (labels, zstack.grid, illumination, masks, B)
+
+    # imaging-to-illumination calibration T, simulated with a known misalignment
+    imaging = RayBundle(sample.side, result.lightfield.shape[0], *result.lightfield.shape[2:])
+    known = Misalignment(shift_um=(2.0, -1.5), rotation_deg=0.5, scale=1.01, blur_lenslets=0.3, noise=0.01)
+    start = time.perf_counter()
+    true_transport = simulate_mirror_transport(illumination, imaging, known)
+    patterns, order = gray_code_patterns(illumination)
+    captured = capture_patterns(true_transport, patterns, noise=known.noise)
+    calibration = decode_calibration(captured, order, illumination, imaging)
+    found = fit_misalignment(calibration)
+    t_cal = time.perf_counter() - start
+    imaging_masks = raycast_masks(labels, zstack.grid, imaging)
+    B_imaging = transport_matrix(labels, zstack.grid, imaging, alpha)
+    mapped = imaging_to_illumination(imaging_masks["S2"], calibration)
+    _write_tiff(ctx.out / "mask_S2_through_T.tif", mapped, "QQYX")
+    # the imaging-space light field the mapped mask produces, T r', relative to a fully lit ray
+    light = calibration.matrix @ mapped.ravel().astype(np.float64)
+    light /= max(float(calibration.matrix.max()), 1e-300)
+    through_t = mask_metrics(B_imaging, light, imaging_masks["S1"])
+    ctx.section("Illumination masks (demo microspheres)", f"""
+Segmented {n_objects} microspheres in the z-stack (Otsu threshold, connected components); objects
+{excite} are E and {spare} are N (`microspheres_labels.tif`). Illumination light field: the paper's
+1024 x 768 DMD behind 300 um lenslets, {illumination.n_s} x {illumination.n_t} lenslets of
+{illumination.n_directions} x {illumination.n_directions} rays ({illumination.n_rays:,} rays), alpha = {alpha}.
+
+{table}
+
+Masks: `mask_S1.tif`, `mask_S2.tif`, `mask_S3.tif`, `mask_SART50.tif` (50 SART iterations warm-started
+from S2), `mask_FISTA.tif` (projected FISTA to the same residual), each (V, U, T, S); the table is also in
+`mask_accuracy_time.md`.
+
+Calibration T by {len(patterns)} Gray-code patterns on a simulated mirror with a known misalignment
+(shift {known.shift_um} um, rotation {known.rotation_deg} deg, scale {known.scale}, blur, 1 % noise):
+recovered shift ({found.shift_um[0]:.2f}, {found.shift_um[1]:.2f}) um, rotation {found.rotation_deg:.2f} deg,
+scale {found.scale:.4f}; {100 * calibration.fraction_mapped:.1f} % of the imaging rays decoded, in {t_cal:.2f} s.
+S2 computed in imaging ray space and mapped through T (`mask_S2_through_T.tif`) puts
+mean v = {through_t.mean_e:.2f} on E and {through_t.mean_n:.3f} on N (v = B T r', B on imaging rays; the N light
+comes from the misalignment's blur and the multi-mappings of two lenslet pitches). The same mask cast directly in
+imaging space, S2 there, puts {mask_metrics(B_imaging, imaging_masks["S2"]).mean_e:.2f} on E and exactly 0 on N.
+""")
+
+
 STAGES = [
     ("optical set-up", _stage_setup),
     ("raw image and nominal grid", _stage_raw_nominal_grid),
     ("GUV imaging", _stage_guv_imaging),
     ("synthetic microspheres", _stage_synthetic_imaging),
+    ("illumination masks", _stage_masks),
 ]
 
 

@@ -1,0 +1,70 @@
+import numpy as np
+import pytest
+
+from napari_vlfe.core.optics import PixelDevice, OpticalSide
+from napari_vlfe.core.rays import RayBundle
+from napari_vlfe.core.samples import paper_60x_setup
+from napari_vlfe.core.structured_light import gray_code_patterns
+from napari_vlfe.device.frames import Mla2Geometry, frame_to_mask, mask_to_bitplanes, mask_to_frame, pattern_frames
+
+
+@pytest.fixture(scope="module")
+def geometry():
+    ill = paper_60x_setup().illumination
+    rays = RayBundle(ill, 22, 12, 16)
+    return Mla2Geometry(rays, (12 * 22 + 10, 16 * 22 + 6), 22.0)  # integer pitch: every ray owns pixels
+
+
+def test_round_trip_is_exact_on_the_lenslet_grid(geometry):
+    rng = np.random.default_rng(0)
+    mask = (rng.random(geometry.rays.shape) > 0.5).astype(np.float32)
+    frame = mask_to_frame(mask, geometry)
+    back, counts = frame_to_mask(frame, geometry)
+    assert np.all(counts == 1)
+    assert np.array_equal(back, mask)
+
+
+def test_lenslet_inverts_directions(geometry):
+    mask = np.zeros(geometry.rays.shape, np.float32)
+    mask[:, 0] = 1  # direction u = 0 (towards -x)
+    frame = mask_to_frame(mask, geometry)
+    lit_columns = np.flatnonzero(frame.any(axis=0))
+    centre = (frame.shape[1] - 1) / 2
+    # u = 0 is lit by the right-most pixel column of every lenslet
+    first_lenslet_right_edge = centre - (geometry.rays.n_s / 2 - 1) * 22
+    assert lit_columns[0] == pytest.approx(first_lenslet_right_edge, abs=1.0)
+
+
+def test_non_integer_pitch_and_rotation_stay_consistent():
+    ill = paper_60x_setup().illumination
+    rays = RayBundle.from_side(ill)
+    geometry = Mla2Geometry(rays, (1080, 1920), ill.lenslet_pitch_px, rotation_deg=0.3)
+    mask = np.zeros(rays.shape, np.float32)
+    mask[10, 11, 17, 23] = 1
+    frame = mask_to_frame(mask, geometry)
+    back, counts = frame_to_mask(frame, geometry)
+    owned = counts > 0
+    assert np.array_equal(back[owned] > 0.5, mask[owned] > 0.5)
+
+
+def test_bitplanes_reproduce_grey_levels(geometry):
+    rng = np.random.default_rng(1)
+    mask = rng.random(geometry.rays.shape).astype(np.float32)
+    frames, weights = mask_to_bitplanes(mask, geometry, 6)
+    shown = sum(w * frame_to_mask(f, geometry)[0] for f, w in zip(frames, weights))
+    assert np.abs(shown - mask).max() <= 0.5 / 63 + 1e-6
+
+
+def test_structured_light_patterns_as_frames(geometry):
+    patterns, order = gray_code_patterns(geometry.rays)
+    frames = pattern_frames(patterns[:3], geometry)
+    assert frames.shape == (3,) + tuple(geometry.dmd_shape) and frames.dtype == bool
+
+
+def test_bad_masks(geometry):
+    with pytest.raises(ValueError, match="illumination light field"):
+        mask_to_frame(np.zeros((2, 2, 2, 2)), geometry)
+    with pytest.raises(ValueError, match=r"\[0, 1\]"):
+        mask_to_bitplanes(np.full(geometry.rays.shape, 2.0), geometry)
+    with pytest.raises(ValueError, match="pitch_px"):
+        Mla2Geometry(geometry.rays, (10, 10), 0.0)

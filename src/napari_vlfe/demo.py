@@ -246,12 +246,50 @@ imaging space, S2 there, puts {mask_metrics(B_imaging, imaging_masks["S2"]).mean
 """)
 
 
+def _stage_dmd(ctx: DemoContext) -> None:
+    from .core._atomic import atomic_path
+    from .device import DLPC900Driver, VirtualBackend, VirtualDLPC900
+    from .device import protocol as p
+    from .device.frames import Mla2Geometry, mask_to_bitplanes, mask_to_frame, save_frames
+
+    labels, grid, illumination, masks, B = ctx.state["masks"]
+    dmd = ctx.out / "dmd"
+    geometry = Mla2Geometry(illumination, (1080, 1920), illumination.side.lenslet_pitch_px)
+    index = geometry.pixel_rays()
+    binary = np.stack([mask_to_frame(masks[name], geometry, 0.5, index) for name in ("S1", "S2", "S3")])
+    save_frames(binary, dmd, prefix="binary", exposures_us=[10_000] * 3)
+    grey, weights = mask_to_bitplanes(masks["SART50"] / max(float(masks["SART50"].max()), 1e-12), geometry, 6)
+    exposures = [int(round(10_000 * w * 63 / 32)) for w in weights]  # 10 ms for the top bit plane, halving
+    save_frames(grey, dmd, prefix="sart_bitplane", exposures_us=exposures)
+    frames = np.concatenate([binary, grey])
+    blob = p.splash_image(p.pack_patterns(frames))
+    with atomic_path(dmd / "sequence_image0.splash") as tmp:
+        tmp.write_bytes(blob)
+    # the whole upload, over real pyusb calls, into the virtual DLPC900
+    device = VirtualDLPC900()
+    with DLPC900Driver(backend=VirtualBackend(device)) as driver:
+        report = driver.upload_sequence(binary, exposure_us=10_000)
+        driver.start()
+        shown = device.displayed_sequence()
+    same = len(shown) == binary.shape[0] and all(np.array_equal(a, b) for a, b in zip(shown, binary))
+    ctx.section("DMD frames (DLP LightCrafter 6500, 1920 x 1080)", f"""
+S1, S2 and S3 rendered through MLA2 ({geometry.pitch_px:.2f} DMD pixels per lenslet, lenslets invert
+directions) as binary frames `dmd/binary_000.png`..`002.png`; the SART-50 mask as 6 bit planes with
+binary-weighted exposures {exposures} us (`dmd/sart_bitplane_*.png`); each folder has a
+`*_sequence.json`. All {frames.shape[0]} patterns packed in one 24-bit image and ERLE-compressed:
+`dmd/sequence_image0.splash`, {len(blob):,} bytes ({100 * len(blob) / (1920 * 1080 * 3):.2f} % of raw).
+Uploaded to the virtual DLPC900 over pyusb: {report.reports_sent:,} HID reports in {report.seconds:.2f} s;
+the mirror sequence it holds {"equals" if same else "DIFFERS FROM"} the masks sent.
+""")
+
+
 STAGES = [
     ("optical set-up", _stage_setup),
     ("raw image and nominal grid", _stage_raw_nominal_grid),
     ("GUV imaging", _stage_guv_imaging),
     ("synthetic microspheres", _stage_synthetic_imaging),
     ("illumination masks", _stage_masks),
+    ("DMD frames", _stage_dmd),
 ]
 
 

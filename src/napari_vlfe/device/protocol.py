@@ -179,10 +179,11 @@ def pack_patterns(patterns) -> np.ndarray:
     patterns = np.asarray(patterns)
     if patterns.ndim != 3 or not 1 <= patterns.shape[0] <= 24:
         raise ValueError(f"patterns must be (N, H, W) with 1 <= N <= 24, got shape {patterns.shape}")
-    bits = np.zeros(patterns.shape[1:], dtype=np.uint32)
+    image = np.zeros(patterns.shape[1:] + (3,), dtype=np.uint8)
     for k in range(patterns.shape[0]):
-        bits |= (patterns[k] != 0).astype(np.uint32) << k
-    return np.stack([(bits >> (8 * c)) & 0xFF for c in range(3)], axis=-1).astype(np.uint8)
+        # pattern k is bit k % 8 of colour byte k // 8
+        image[..., k // 8] |= (patterns[k] != 0).view(np.uint8) << np.uint8(k % 8)
+    return image
 
 
 def unpack_patterns(image: np.ndarray, count: int = 24) -> np.ndarray:
@@ -209,8 +210,8 @@ def erle_encode(image: np.ndarray) -> bytes:
     (copy ``count`` pixels from the previous line); ``0x00, 0x00`` ends a line and
     ``0x00, 0x01, 0x00`` ends the image.
 
-    Vectorised over the whole image: runs, copied lines and line ends become tokens whose byte
-    offsets come from one cumulative sum, and every token kind is written with one fancy-indexed
+    Vectorised over the whole image: the byte offset of every run and copied line comes from
+    cumulative sums of line and run sizes, and each kind of code is written with one fancy-indexed
     assignment (no Python loop over lines or runs).
     """
     image = np.ascontiguousarray(image, dtype=np.uint8)
@@ -236,36 +237,30 @@ def erle_encode(image: np.ndarray) -> bytes:
     run_length = run_end - run_start
     run_pixel = image[run_row, run_start]  # (R, 3)
 
-    # tokens, ordered by (line, kind order within the line: runs or copy first, then end of line)
-    n_runs, n_copy = run_row.size, int(copy_row.sum())
-    copy_rows = np.flatnonzero(copy_row)
-    token_row = np.concatenate([run_row, copy_rows, np.arange(height)])
-    token_kind = np.concatenate([np.zeros(n_runs, np.int8), np.ones(n_copy, np.int8), np.full(height, 2, np.int8)])
-    token_pos = np.concatenate([run_start, np.zeros(n_copy, np.int64), np.full(height, width, np.int64)])
-    order = np.lexsort((token_pos, token_row))
-    two_byte_count = 1 if width >= 128 else 0
-    sizes_by_kind = {0: 4 + (run_length >= 128).astype(np.int64), 1: np.full(n_copy, 3 + two_byte_count),
-                     2: np.full(height, 2)}
-    size = np.concatenate([sizes_by_kind[0], sizes_by_kind[1], sizes_by_kind[2]])[order]
-    offset = np.zeros(size.size + 1, dtype=np.int64)
-    np.cumsum(size, out=offset[1:])
-    position = np.empty(size.size, dtype=np.int64)
-    position[order] = offset[:-1]
-    out = np.zeros(offset[-1] + 3, dtype=np.uint8)
-    # runs
-    at = position[:n_runs]
+    # Byte layout, line by line: a coded line is its runs then 0x00 0x00; a copied line is
+    # 0x00 0x01 count then 0x00 0x00. Line sizes -> line offsets -> run offsets, no sorting.
     long_run = run_length >= 128
+    run_size = 4 + long_run.astype(np.int64)
+    count = _count_bytes(width)
+    line_size = np.full(height, 2 + 2 + len(count), dtype=np.int64)  # copied lines
+    line_size[coded_rows] = 2 + np.bincount(run_row, weights=run_size, minlength=height)[coded_rows].astype(np.int64)
+    line_offset = np.zeros(height + 1, dtype=np.int64)
+    np.cumsum(line_size, out=line_offset[1:])
+    run_cumulative = np.cumsum(run_size) - run_size  # bytes of the runs before each run, over the image
+    first_run_of_line = np.zeros(height, dtype=np.int64)
+    first_index = np.flatnonzero(np.concatenate(([True], run_row[1:] != run_row[:-1])))
+    first_run_of_line[run_row[first_index]] = run_cumulative[first_index]
+    at = line_offset[run_row] + run_cumulative - first_run_of_line[run_row]
+    out = np.zeros(line_offset[-1] + 3, dtype=np.uint8)
     out[at] = np.where(long_run, (run_length & 0x7F) | 0x80, run_length).astype(np.uint8)
     out[at[long_run] + 1] = (run_length[long_run] >> 7).astype(np.uint8)
     pixel_at = at + 1 + long_run
     for channel in range(3):
         out[pixel_at + channel] = run_pixel[:, channel]
-    # copied lines: 0x00 0x01 count
-    at = position[n_runs:n_runs + n_copy]
-    out[at + 1] = 1
-    count = _count_bytes(width)
+    copy_at = line_offset[np.flatnonzero(copy_row)]
+    out[copy_at + 1] = 1
     for k, byte in enumerate(count):
-        out[at + 2 + k] = byte
+        out[copy_at + 2 + k] = byte
     # line ends are 0x00 0x00 (already zero); the image end is 0x00 0x01 0x00
     out[-2] = 1
     return out.tobytes()

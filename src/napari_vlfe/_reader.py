@@ -1,4 +1,4 @@
-"""npe2 reader: a raw light-field frame (TIFF/PNG) with its optics metadata beside it.
+"""npe2 reader: a raw light-field frame (TIFF/PNG) with its optics metadata beside it, or a saved session folder.
 
 Returns the raw frame as an Image layer scaled to sample space (sensor pixel pitch / M, in um);
 the set-up, and the white and dark frames when found, travel in the layer's metadata so that the
@@ -24,6 +24,10 @@ def get_reader(path):
             return None
         path = path[0]
     path = Path(path)
+    from .core.session import is_session
+
+    if is_session(path):
+        return read_session
     if path.suffix.lower() not in RAW_SUFFIXES or not path.is_file() or not _has_metadata(path):
         return None
     lowered = path.name.lower()
@@ -44,3 +48,11 @@ def read_raw_lightfield(path):
                                 "dark": sample.dark, "source": str(sample.source)}}
     return [(sample.raw, {"name": Path(path).stem, "scale": (pixel_um, pixel_um), "units": ("um", "um"),
                           "metadata": metadata, "colormap": "gray"}, "image")]
+
+
+def read_session(path):
+    from .widgets._session import session_layers
+
+    if isinstance(path, list):
+        path = path[0]
+    return session_layers(path)

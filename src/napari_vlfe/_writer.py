@@ -1,0 +1,53 @@
+"""npe2 writers: volumes as OME-TIFF with physical sizes; masks as DMD-ready frames (PNG or TIFF)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from .widgets._common import META
+
+
+def write_volume(path: str, data, meta: dict) -> list[str]:
+    """A 3D image layer on a volume grid -> OME-TIFF (PhysicalSize in um)."""
+    from .core.grid import Volume, VolumeGrid
+    from .core.volume_io import write_ome_tiff
+
+    data = np.asarray(data)
+    if data.ndim != 3:
+        raise ValueError(f"only 3D volumes are written as OME-TIFF, got shape {data.shape}")
+    grid = meta.get("metadata", {}).get(META, {}).get("grid")
+    if grid is None:
+        scale = tuple(meta.get("scale", (1.0, 1.0, 1.0)))
+        translate = tuple(meta.get("translate", (0.0, 0.0, 0.0)))
+        grid = VolumeGrid(data.shape, scale, translate)
+    target = path if str(path).lower().endswith((".ome.tif", ".ome.tiff")) else str(Path(path).with_suffix("")) + ".ome.tif"
+    write_ome_tiff(Volume(data, grid, meta.get("name", "volume")), target, meta.get("name"))
+    return [target]
+
+
+def write_dmd_frames(path: str, data, meta: dict) -> list[str]:
+    """A mask layer (V, U, T, S) -> DMD frames through MLA2 (PNG: one file per frame; TIFF: a stack)."""
+    from .device.frames import Mla2Geometry, mask_to_bitplanes, mask_to_frame, save_frames
+
+    info = meta.get("metadata", {}).get(META, {})
+    rays = info.get("rays")
+    if rays is None:
+        raise ValueError("the layer is not an illumination mask (no ray geometry in its metadata)")
+    mask = np.asarray(data, dtype=np.float32)
+    geometry = Mla2Geometry.nominal(rays)
+    if set(np.unique(mask)) <= {0.0, 1.0}:
+        frames = mask_to_frame(mask, geometry)[None]
+    else:
+        frames, _ = mask_to_bitplanes(mask / max(float(mask.max()), 1e-12), geometry, 6)
+    target = Path(path)
+    if target.suffix.lower() in (".tif", ".tiff"):
+        import tifffile
+
+        from .core._atomic import atomic_path
+
+        with atomic_path(target) as tmp:
+            tifffile.imwrite(tmp, frames.astype(np.uint8) * 255, photometric="minisblack")
+        return [str(target)]
+    return [str(p) for p in save_frames(frames, target.parent, prefix=target.stem)]

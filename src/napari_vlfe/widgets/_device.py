@@ -1,0 +1,132 @@
+"""Device dock: connect a DLPC900 (real or simulated), upload a mask or sequence, run it."""
+
+import numpy as np
+from magicgui.widgets import CheckBox, ComboBox, Label, PushButton, SpinBox
+
+from ._common import META, StepWidget, notify
+from ._imaging import _LayerChoice
+
+
+class DeviceDock(StepWidget):
+    """Drive the DMD: every device error is a message, uploads run in a worker with progress and cancel."""
+
+    run_label = "Upload mask"
+    busy_text = "uploading to the DMD"
+
+    def __init__(self, viewer: "napari.viewer.Viewer"):
+        super().__init__(viewer)
+        self.simulated = CheckBox(label="simulated DLPC900 (no hardware)", value=True)
+        self.connect_button = PushButton(text="Connect")
+        self.disconnect_button = PushButton(text="Disconnect", enabled=False)
+        self.info = Label(value="not connected")
+        self.mask_layer = _LayerChoice(self, "mask", "mask")
+        self.exposure_us = SpinBox(label="exposure (us)", value=10_000, min=105, max=16_777_215, step=100)
+        self.dark_us = SpinBox(label="dark time (us)", value=0, min=0, max=16_777_215, step=100)
+        self.trigger = ComboBox(label="trigger", choices=["internal", "external (wait for trigger)"], value="internal")
+        self.start_button = PushButton(text="Start", enabled=False)
+        self.stop_button = PushButton(text="Stop", enabled=False)
+        self.live = Label(value="")
+        self.extend([self.simulated, self.connect_button, self.disconnect_button, self.info, self.mask_layer,
+                     self.exposure_us, self.dark_us, self.trigger])
+        self.finish_layout()
+        self.extend([self.start_button, self.stop_button, self.live])
+        self.driver = None
+        self.virtual_device = None
+        self.connect_button.changed.connect(self.connect)
+        self.disconnect_button.changed.connect(self.disconnect)
+        self.start_button.changed.connect(lambda *_: self._command("start"))
+        self.stop_button.changed.connect(lambda *_: self._command("stop"))
+        viewer.layers.events.inserted.connect(lambda e: self.mask_layer.reset_choices())
+        from qtpy.QtCore import QTimer
+
+        # parented to the dock's widget, so it stops and dies with the dock
+        self._timer = QTimer(self.native)
+        self._timer.setInterval(1000)
+        self._timer.timeout.connect(self.refresh_status)
+
+    def _fail(self, exc: Exception) -> None:
+        self.live.value = f"error: {exc}"
+        notify(f"DMD: {exc}", error=True)
+
+    def connect(self, *_):
+        from ..device import DeviceError, DLPC900Driver, VirtualBackend, VirtualDLPC900
+
+        try:
+            backend = None
+            if self.simulated.value:
+                self.virtual_device = VirtualDLPC900()
+                backend = VirtualBackend(self.virtual_device)
+            self.driver = DLPC900Driver(backend=backend).connect()
+            self.info.value = (f"{self.driver.commands.name}, firmware {self.driver.firmware_version()}, "
+                               f"hardware status {self.driver.hardware_status():#04x}")
+        except (DeviceError, TimeoutError, OSError, ValueError) as exc:
+            self.driver = None
+            self.info.value = "not connected"
+            self._fail(exc)
+            return False
+        for button in (self.disconnect_button, self.start_button, self.stop_button):
+            button.enabled = True
+        self._timer.start()
+        return True
+
+    def disconnect(self, *_):
+        self._timer.stop()
+        if self.driver is not None:
+            self.driver.close()
+        self.driver = None
+        self.info.value = "not connected"
+        for button in (self.disconnect_button, self.start_button, self.stop_button):
+            button.enabled = False
+
+    def refresh_status(self):
+        if not self.native.isVisible() and self.worker is None and self.driver is None:
+            return
+        if self.driver is None or not self.driver.connected or (self.worker is not None and self.worker.is_running):
+            return
+        try:
+            status = self.driver.main_status()
+        except Exception as exc:  # a status poll must never take the UI down
+            self._timer.stop()
+            self._fail(exc)
+            return
+        self.live.value = "running" if status["running"] else "stopped"
+
+    def _command(self, name: str):
+        try:
+            getattr(self.driver, name)()
+        except Exception as exc:
+            self._fail(exc)
+            return False
+        self.refresh_status()
+        return True
+
+    def frames(self) -> np.ndarray:
+        from ..device.frames import Mla2Geometry, mask_to_bitplanes, mask_to_frame
+
+        layer = self.mask_layer.value
+        mask = self.layer_meta(layer, "mask", "an illumination mask")
+        rays = layer.metadata[META]["rays"]
+        c = self.driver.commands
+        geometry = Mla2Geometry(rays, (c.dmd_height, c.dmd_width), rays.side.lenslet_pitch_px)
+        if set(np.unique(mask)) <= {0.0, 1.0}:
+            return mask_to_frame(mask, geometry)[None]
+        frames, _ = mask_to_bitplanes(mask / max(float(mask.max()), 1e-12), geometry, 6)
+        return frames
+
+    def prepare(self):
+        if self.driver is None:
+            raise ValueError("connect the DMD first")
+        frames = self.frames()
+        exposure, dark = int(self.exposure_us.value), int(self.dark_us.value)
+        wait = self.trigger.value != "internal"
+        driver = self.driver
+
+        def job(progress):
+            return driver.upload_sequence(frames, exposure_us=exposure, dark_time_us=dark, wait_for_trigger=wait,
+                                          progress=progress)
+
+        def done(report):
+            self.live.value = (f"uploaded {report.n_patterns} pattern(s): {report.encoded_bytes:,} bytes in "
+                               f"{report.reports_sent:,} HID reports ({report.seconds:.2f} s)")
+
+        return job, done

@@ -1,0 +1,165 @@
+"""Light-field import and calibration; focal stack and deconvolution."""
+
+from pathlib import Path
+
+import numpy as np
+from magicgui.widgets import ComboBox, FileEdit, FloatSpinBox, PushButton, SpinBox
+
+from ._common import META, StepWidget, notify
+
+
+def _image_layers(widget):
+    viewer = widget._viewer
+    return [layer for layer in viewer.layers if type(layer).__name__ == "Image"]
+
+
+class _LayerChoice(ComboBox):
+    """A combo box of the viewer's layers that carry a given pipeline key."""
+
+    def __init__(self, owner, key: str, label: str, kinds=("Image",)):
+        self._owner, self._key, self._kinds = owner, key, kinds
+        super().__init__(label=label, choices=self._choices)
+
+    def _choices(self, *_):
+        viewer = self._owner._viewer
+        return [(layer.name, layer) for layer in viewer.layers
+                if type(layer).__name__ in self._kinds and self._key in layer.metadata.get(META, {})]
+
+
+class CalibrationWidget(StepWidget):
+    """Open a raw light field with its white and dark frames, fit the lenslet grid, decode to 4D."""
+
+    run_label = "Calibrate and decode"
+    busy_text = "calibrating the lenslet grid"
+
+    def __init__(self, viewer: "napari.viewer.Viewer"):
+        super().__init__(viewer)
+        self.raw_file = FileEdit(label="raw light field", filter="*.tif *.tiff *.png", mode="r")
+        self.open_button = PushButton(text="Open with its metadata")
+        self.raw_layer = _LayerChoice(self, "setup", "raw layer")
+        self.n_directions = SpinBox(label="directions per lenslet (0: auto)", value=0, min=0, max=64)
+        self.extend([self.raw_file, self.open_button, self.raw_layer, self.n_directions])
+        self.finish_layout()
+        self.open_button.changed.connect(self.open_file)
+        viewer.layers.events.inserted.connect(lambda e: self.raw_layer.reset_choices())
+
+    def open_file(self, *_):
+        from .._reader import read_raw_lightfield
+
+        try:
+            [(data, kwargs, _)] = read_raw_lightfield(str(self.raw_file.value))
+        except (ValueError, FileNotFoundError, OSError) as exc:
+            notify(str(exc), error=True)
+            self.status.value = f"error: {exc}"
+            return None
+        layer = self._viewer.add_image(data, **kwargs)
+        self.raw_layer.reset_choices()
+        self.raw_layer.value = layer
+        return layer
+
+    def prepare(self):
+        from ..core.calibration import calibrate_lenslet_grid
+        from ..core.lightfield import decode_lightfield
+        from ..core.raw_io import correct_raw
+
+        layer = self.raw_layer.value
+        meta = layer.metadata.get(META, {}) if layer is not None else {}
+        setup = self.layer_meta(layer, "setup", "light-field optics (open a raw frame with its metadata)")
+        white, dark = meta.get("white"), meta.get("dark")
+        if white is None:
+            raise ValueError(f"no white (radiometry) frame was found beside '{layer.name}'; it is needed to calibrate")
+        raw = np.asarray(layer.data)
+        side = setup.imaging
+        n_directions = self.n_directions.value or None
+
+        def job(progress):
+            progress(0, 2, "calibrating the lenslet grid")
+            grid = calibrate_lenslet_grid(white, side.lenslet_pitch_px, dark=dark)
+            progress(1, 2, "decoding the 4D light field")
+            lf = decode_lightfield(correct_raw(raw, dark, white), grid, side, n_directions)
+            progress(2, 2, "decoded")
+            return grid, lf
+
+        def done(result):
+            from ..core.lightfield import perspective_views
+
+            grid, lf = result
+            pixel_um = side.device.pixel_pitch_um / side.objective.magnification
+            centres = grid.centres_xy().reshape(-1, 2)[:, ::-1] * pixel_um  # (y, x) in um
+            self.add_or_update("lenslet centres", centres, "points", size=pixel_um * 2, face_color="cyan",
+                               units=("um", "um"), metadata={META: {"lenslet_grid": grid}})
+            d = lf.lenslet_spacing_um
+            views = perspective_views(lf)
+            self.add_or_update("perspective views", views, "image", scale=(1, 1, d, d),
+                               axis_labels=("v", "u", "t", "s"),
+                               metadata={META: {"lightfield": lf, "lenslet_grid": grid, "setup": setup}})
+            self.status.value = (f"pitch {grid.pitch_x_px:.3f} x {grid.pitch_y_px:.3f} px, rotation "
+                                 f"{grid.rotation_deg:+.3f} deg, residual {grid.residual_px:.3f} px")
+
+        return job, done
+
+
+class ReconstructionWidget(StepWidget):
+    """Focal stack (synthetic aperture) and Richardson-Lucy z-stack from a decoded light field."""
+
+    run_label = "Refocus and deconvolve"
+    busy_text = "reconstructing the z-stack"
+
+    def __init__(self, viewer: "napari.viewer.Viewer"):
+        super().__init__(viewer)
+        from ..core.pipeline import DEFAULT_RL_ITERATIONS
+
+        self.lightfield_layer = _LayerChoice(self, "lightfield", "light field")
+        self.z_min = FloatSpinBox(label="first depth (um)", value=0.0, min=-10000, max=10000, step=0.5)
+        self.z_max = FloatSpinBox(label="last depth (um)", value=0.0, min=-10000, max=10000, step=0.5)
+        self.dz = FloatSpinBox(label="spacing (um, 0: S)", value=0.0, min=0.0, max=1000, step=0.1)
+        self.supersample = SpinBox(label="pixels per lenslet", value=1, min=1, max=8)
+        self.n_iter = SpinBox(label="Richardson-Lucy iterations", value=DEFAULT_RL_ITERATIONS, min=0, max=1000)
+        self.defaults_button = PushButton(text="Defaults from the optics (S over F)")
+        self.extend([self.lightfield_layer, self.defaults_button, self.z_min, self.z_max, self.dz, self.supersample,
+                     self.n_iter])
+        self.finish_layout()
+        self.defaults_button.changed.connect(self.use_defaults)
+        self.lightfield_layer.changed.connect(self.use_defaults)
+        viewer.layers.events.inserted.connect(lambda e: self.lightfield_layer.reset_choices())
+
+    def use_defaults(self, *_):
+        layer = self.lightfield_layer.value
+        if layer is None:
+            return
+        side = layer.metadata[META]["lightfield"].side
+        depths = side.default_depths_um()
+        self.z_min.value, self.z_max.value, self.dz.value = float(depths[0]), float(depths[-1]), float(
+            side.depth_of_field_um())
+
+    def depths(self) -> np.ndarray | None:
+        if self.z_min.value == self.z_max.value == 0 and self.dz.value == 0:
+            return None
+        spacing = self.dz.value
+        if spacing <= 0:
+            raise ValueError("spacing must be positive (or all three depth fields 0 for the defaults)")
+        if self.z_max.value < self.z_min.value:
+            raise ValueError("the last depth must not be above the first")
+        n = int(np.floor((self.z_max.value - self.z_min.value) / spacing + 1e-9)) + 1
+        return self.z_min.value + np.arange(n) * spacing
+
+    def prepare(self):
+        from ..core.deconvolution import focal_stack_psf, richardson_lucy
+        from ..core.refocus import focal_stack
+
+        lf = self.layer_meta(self.lightfield_layer.value, "lightfield", "a decoded light field")
+        depths, supersample, n_iter = self.depths(), self.supersample.value, self.n_iter.value
+
+        def job(progress):
+            stack = focal_stack(lf, depths, supersample=supersample, progress=progress)
+            psf = focal_stack_psf(lf, stack.grid, supersample=supersample)
+            return stack, richardson_lucy(stack, psf, n_iter, progress=progress)
+
+        def done(result):
+            stack, zstack = result
+            for name, volume in (("focal stack", stack), ("z-stack", zstack)):
+                self.add_or_update(name, volume.data, "image", **volume.grid.napari_kwargs(),
+                                   metadata={META: {"grid": volume.grid, "volume": volume}})
+            self.status.value = f"z-stack {zstack.data.shape}, {zstack.grid.spacing_um[0]:.2f} um planes"
+
+        return job, done

@@ -1,0 +1,29 @@
+import pytest
+
+
+def _wait_for(qtbot, widget, timeout=60_000):
+    """Wait until the widget's worker finished (returned, errored or was cancelled)."""
+    worker = widget.worker
+    assert worker is not None, "the widget started no worker"
+    qtbot.waitUntil(lambda: not widget.cancel_button.enabled, timeout=timeout)
+    return worker
+
+
+@pytest.fixture
+def wait_for():
+    return _wait_for
+
+
+@pytest.fixture
+def viewer(make_napari_viewer):
+    return make_napari_viewer()
+
+
+@pytest.fixture
+def microspheres(viewer):
+    from napari_vlfe._sample_data import microsphere_lightfield
+
+    layers = []
+    for data, kwargs, kind in microsphere_lightfield():
+        layers.append(getattr(viewer, f"add_{kind}")(data, **kwargs))
+    return layers

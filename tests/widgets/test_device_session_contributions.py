@@ -1,0 +1,113 @@
+import numpy as np
+import pytest
+
+from napari_vlfe.core.rays import RayBundle
+from napari_vlfe.core.samples import paper_60x_setup
+from napari_vlfe.widgets._common import META
+from napari_vlfe.widgets._device import DeviceDock
+from napari_vlfe.widgets._session import SessionWidget
+
+
+@pytest.fixture
+def mask_layer(viewer):
+    rays = RayBundle.from_side(paper_60x_setup().illumination)
+    mask = np.zeros(rays.shape, np.float32)
+    mask[:, :, 10:20, 10:30] = 1
+    return viewer.add_image(mask, name="mask S2", metadata={META: {"mask": mask, "rays": rays}})
+
+
+def test_dock_connects_uploads_and_runs_a_simulated_dmd(viewer, qtbot, wait_for, mask_layer):
+    dock = DeviceDock(viewer)
+    viewer.window.add_dock_widget(dock, name="DMD")
+    assert dock.connect()
+    assert "firmware 6.6.0" in dock.info.value
+    dock.mask_layer.reset_choices()
+    dock.mask_layer.value = mask_layer
+    dock.exposure_us.value = 2000
+    dock._start()
+    wait_for(qtbot, dock)
+    assert "uploaded 1 pattern" in dock.live.value
+    assert dock._command("start")
+    assert dock.live.value == "running"
+    shown = dock.virtual_device.displayed_sequence()
+    assert len(shown) == 1 and shown[0].sum() == dock.frames()[0].sum() > 0
+    assert dock._command("stop") and dock.live.value == "stopped"
+    dock.disconnect()
+    assert dock.info.value == "not connected"
+
+
+def test_dock_reports_device_errors_without_raising(viewer, qtbot, wait_for, mask_layer):
+    dock = DeviceDock(viewer)
+    viewer.window.add_dock_widget(dock)
+    assert dock._start() is None and "connect the DMD first" in dock.status.value
+    dock.connect()
+    dock.mask_layer.reset_choices()
+    dock.mask_layer.value = mask_layer
+    dock.virtual_device.unplug_after_reports = dock.virtual_device.reports_received + 5
+    dock._start()
+    wait_for(qtbot, dock)
+    assert "disconnected" in dock.status.value
+    dock.virtual_device.replug()
+    assert dock.connect()  # usable again after reconnecting
+    dock.disconnect()
+
+
+def test_dock_upload_can_be_cancelled(viewer, qtbot, wait_for, mask_layer):
+    dock = DeviceDock(viewer)
+    viewer.window.add_dock_widget(dock)
+    dock.connect()
+    dock.mask_layer.reset_choices()
+    grey = np.random.default_rng(0).random(mask_layer.data.shape).astype(np.float32)
+    mask_layer.data = grey
+    mask_layer.metadata[META]["mask"] = grey
+    dock.mask_layer.value = mask_layer
+    job, _ = dock.prepare()  # 6 bit planes of a grey mask
+    from napari_vlfe.core.progress import Cancelled
+
+    def report(done, total, message):
+        raise Cancelled()
+
+    with pytest.raises(Cancelled):
+        job(report)  # what the worker's progress callback does once Cancel is pressed
+    assert not dock.virtual_device.running  # the upload stopped the device on its way out
+    dock.disconnect()
+
+
+def test_session_save_and_reopen(viewer, tmp_path, mask_layer, microspheres):
+    from napari_vlfe.widgets._annotation import make_class_layer
+
+    grid = microspheres[1].metadata[META]["grid"]
+    labels = make_class_layer(viewer, grid)
+    data = np.array(labels.data)
+    data[2:4, 5:8, 5:8] = 1
+    labels.data = data
+    widget = SessionWidget(viewer)
+    widget.folder.value = tmp_path / "session"
+    assert widget.save() is not None
+    reopened = SessionWidget(viewer)
+    reopened.folder.value = tmp_path / "session"
+    viewer.layers.clear()
+    layers = reopened.open()
+    assert {layer.name for layer in layers} == {"E/N/O labels", "mask S2"}
+    assert np.array_equal(viewer.layers["E/N/O labels"].data, data)
+    assert viewer.layers["mask S2"].data.shape == mask_layer.data.shape
+    # napari can open the folder through the plugin's reader too
+    opened = viewer.open(str(tmp_path / "session"), plugin="napari-vlfe")
+    assert len(opened) == 2
+
+
+def test_sample_data_and_writers(viewer, tmp_path, mask_layer):
+    viewer.open_sample("napari-vlfe", "guv")
+    assert viewer.layers[-1].data.shape == (436, 436)
+    viewer.open_sample("napari-vlfe", "microspheres")
+    truth = viewer.layers["microspheres ground truth"]
+    from napari_vlfe._writer import write_dmd_frames, write_volume
+    from napari_vlfe.core.volume_io import read_ome_tiff
+
+    [path] = write_volume(str(tmp_path / "truth.ome.tif"), truth.data, {"name": truth.name, "metadata": truth.metadata})
+    volume = read_ome_tiff(path)
+    assert volume.grid.spacing_um == pytest.approx(truth.metadata[META]["grid"].spacing_um)
+    frames = write_dmd_frames(str(tmp_path / "dmd.png"), mask_layer.data, {"metadata": mask_layer.metadata})
+    assert len(frames) == 1 and frames[0].endswith("dmd_000.png")
+    with pytest.raises(ValueError, match="not an illumination mask"):
+        write_dmd_frames(str(tmp_path / "x.png"), mask_layer.data, {"metadata": {}})

@@ -1,0 +1,146 @@
+"""Every step widget in a real napari viewer: docks, runs on sample data, gives layers of the right
+shape, scale and units, cancels, and answers bad input with a message instead of an exception."""
+
+import numpy as np
+import pytest
+
+from napari_vlfe.widgets._annotation import AnnotationWidget
+from napari_vlfe.widgets._common import META
+from napari_vlfe.widgets._imaging import CalibrationWidget, ReconstructionWidget
+from napari_vlfe.widgets._masks import MaskWidget
+
+
+
+def _calibrate(viewer, qtbot, layer, wait_for):
+    widget = CalibrationWidget(viewer)
+    viewer.window.add_dock_widget(widget)
+    widget.raw_layer.reset_choices()
+    widget.raw_layer.value = layer
+    widget._start()
+    wait_for(qtbot, widget)
+    return widget
+
+
+def test_calibration_on_guv_file(viewer, qtbot, guv_dir, wait_for):
+    widget = CalibrationWidget(viewer)
+    viewer.window.add_dock_widget(widget)
+    widget.raw_file.value = guv_dir / "Lightfield_GUVExperim1.tif"
+    raw = widget.open_file()
+    assert tuple(raw.scale) == pytest.approx((6.5 / 60, 6.5 / 60))
+    widget._start()
+    wait_for(qtbot, widget)
+    views = viewer.layers["perspective views"]
+    assert views.data.shape == (15, 15, 28, 28)
+    assert tuple(views.scale[2:]) == pytest.approx((100 / 60, 100 / 60))
+    assert "pitch 15.3" in widget.status.value or "pitch 15.4" in widget.status.value
+    assert viewer.layers["lenslet centres"].data.shape[1] == 2
+
+
+def test_calibration_without_metadata_is_a_message(viewer, qtbot, wait_for):
+    viewer.add_image(np.zeros((50, 50)), name="plain")
+    widget = CalibrationWidget(viewer)
+    viewer.window.add_dock_widget(widget)
+    assert widget._start() is None
+    assert "choose a layer" in widget.status.value or "carries no" in widget.status.value
+
+
+def test_reconstruction_cancel_and_run(viewer, qtbot, microspheres, wait_for):
+    _calibrate(viewer, qtbot, microspheres[0], wait_for)
+    widget = ReconstructionWidget(viewer)
+    viewer.window.add_dock_widget(widget)
+    widget.lightfield_layer.reset_choices()
+    widget.lightfield_layer.value = viewer.layers["perspective views"]
+    # a long run, cancelled: the viewer keeps processing events meanwhile and no layer appears
+    widget.n_iter.value = 1000
+    ticks = []
+    from qtpy.QtCore import QTimer
+
+    timer = QTimer()
+    timer.timeout.connect(lambda: ticks.append(1))
+    timer.start(10)
+    widget._start()
+    qtbot.wait(150)
+    widget.cancel()
+    wait_for(qtbot, widget)
+    timer.stop()
+    assert widget.status.value == "cancelled"
+    assert len(ticks) >= 3  # the event loop ran while the worker computed
+    assert "z-stack" not in viewer.layers
+    widget.n_iter.value = 10
+    widget._start()
+    wait_for(qtbot, widget)
+    zstack = viewer.layers["z-stack"]
+    grid = zstack.metadata[META]["grid"]
+    assert zstack.data.shape == grid.shape
+    assert tuple(zstack.scale) == pytest.approx(grid.spacing_um)
+    assert [str(u) for u in zstack.units] == ["micrometer"] * 3
+
+
+def test_reconstruction_bad_depths(viewer, qtbot, microspheres, wait_for):
+    _calibrate(viewer, qtbot, microspheres[0], wait_for)
+    widget = ReconstructionWidget(viewer)
+    viewer.window.add_dock_widget(widget)
+    widget.lightfield_layer.reset_choices()
+    widget.lightfield_layer.value = viewer.layers["perspective views"]
+    widget.z_min.value, widget.z_max.value, widget.dz.value = -500.0, 500.0, 5.0
+    widget._start()
+    wait_for(qtbot, widget)
+    assert "outside the focusable range" in widget.status.value
+
+
+def test_annotation_mask_and_illumination(viewer, qtbot, microspheres, wait_for):
+    truth = microspheres[1]
+    annotation = AnnotationWidget(viewer)
+    viewer.window.add_dock_widget(annotation)
+    annotation.volume_layer.reset_choices()
+    annotation.volume_layer.value = truth
+    annotation._start()
+    wait_for(qtbot, annotation)
+    objects = viewer.layers["objects"]
+    assert objects.data.max() >= 4
+    classes = viewer.layers["E/N/O labels"]
+    assert classes.n_edit_dimensions == 3 and tuple(classes.scale) == pytest.approx(truth.scale)
+    assert annotation.assign(1, "E") > 0 and annotation.assign(2, "N") > 0
+    assert set(np.unique(classes.data)) == {0, 1, 2}
+    # clicking an object through the layer's callback
+    annotation.click_class.value = "N"
+    centre = np.argwhere(objects.data == 3).mean(axis=0)
+    world = objects.data_to_world(centre)
+    viewer.dims.set_point(0, world[0])  # a click in 2D happens on the displayed plane
+
+    class Event:
+        position = tuple(world)
+        view_direction = None
+        dims_displayed = [1, 2]
+
+    annotation.assign_on_click(objects, Event())
+    assert np.all(classes.data[objects.data == 3] == 2)
+
+    masks = MaskWidget(viewer)
+    viewer.window.add_dock_widget(masks)
+    masks.labels_layer.reset_choices()
+    masks.labels_layer.value = classes
+    masks.strategy.value = "S2"
+    masks._start()
+    wait_for(qtbot, masks)
+    mask = viewer.layers["mask S2"]
+    rays = mask.metadata[META]["rays"]
+    assert mask.data.shape == rays.shape and set(np.unique(mask.data)) <= {0.0, 1.0}
+    illumination = viewer.layers["illumination S2"]
+    assert illumination.data.shape == truth.data.shape
+    assert np.all(illumination.data[classes.data == 2] == 0)  # S2 leaves N dark
+    assert "inf (N dark)" in masks.metrics.value
+    assert masks._canvas is not None
+
+
+def test_mask_without_labels_is_a_message(viewer, qtbot, wait_for):
+    widget = MaskWidget(viewer)
+    viewer.window.add_dock_widget(widget)
+    assert widget._start() is None
+    assert "choose a layer" in widget.status.value
+
+
+def test_annotation_assign_needs_objects(viewer, microspheres):
+    widget = AnnotationWidget(viewer)
+    with pytest.raises(ValueError, match="auto-seed"):
+        widget.assign(1, "E")

@@ -23,12 +23,14 @@ def test_point_refocuses_sharpest_at_its_depth(small_side, plane):
     assert np.argmax(peak) == plane  # in practice exactly on its plane
 
 
-def test_uniform_light_field_refocuses_uniform_to_the_borders(small_side):
+@pytest.mark.parametrize("supersample", [1, 3])
+def test_uniform_light_field_refocuses_uniform_to_the_borders(small_side, supersample):
     aperture_lf, _ = _decoded(small_side, (0.0, 0.0, 0.0))
     flat = LightField(np.where(aperture_lf.aperture[:, :, None, None], 1.0, 0.0).astype(np.float32)
                       * np.ones_like(aperture_lf.data), small_side, aperture_lf.aperture)
-    stack = focal_stack(flat)
-    # normalised by the rays reaching each pixel: no darkening at the borders
+    stack = focal_stack(flat, supersample=supersample)
+    # normalised by the rays reaching each pixel: no darkening at the borders, and no holes between
+    # lenslets on a supersampled grid, even on the native plane
     assert np.allclose(stack.data, 1.0, atol=1e-5)
 
 

@@ -12,16 +12,15 @@ from __future__ import annotations
 import numpy as np
 
 
-def hat_weights(positions: np.ndarray, grid_axis: np.ndarray) -> np.ndarray:
+def hat_weights(positions: np.ndarray, grid_axis: np.ndarray, width: float | None = None) -> np.ndarray:
     """Dense linear interpolation weights, shape ``positions.shape + (len(grid_axis),)``.
 
-    ``grid_axis`` must be evenly spaced; positions outside it get zero weight beyond one spacing.
+    ``grid_axis`` must be evenly spaced. The hat's half width is ``width`` (default the grid
+    spacing: linear interpolation); positions farther than that from every node get no weight.
     """
-    if grid_axis.size == 1:
-        spacing = 1.0
-    else:
-        spacing = float(grid_axis[1] - grid_axis[0])
-    distance = np.abs(positions[..., None] - grid_axis) / spacing
+    if width is None:
+        width = 1.0 if grid_axis.size == 1 else float(grid_axis[1] - grid_axis[0])
+    distance = np.abs(positions[..., None] - grid_axis) / width
     return np.clip(1.0 - distance, 0.0, None)
 
 
@@ -31,6 +30,11 @@ def ray_positions(n_lenslets: int, lenslet_spacing_um: float, tangents: np.ndarr
     return x0[None, :] + z_um * tangents[:, None]
 
 
-def axis_weights(n_lenslets, lenslet_spacing_um, tangents, z_um, grid_axis) -> np.ndarray:
-    """Weights W[dir, lenslet, grid index] of each ray on a lateral grid axis at depth z."""
-    return hat_weights(ray_positions(n_lenslets, lenslet_spacing_um, tangents, z_um), grid_axis)
+def axis_weights(n_lenslets, lenslet_spacing_um, tangents, z_um, grid_axis, width=None) -> np.ndarray:
+    """Weights W[dir, lenslet, grid index] of each ray on a lateral grid axis at depth z.
+
+    ``width``: the hat's half width (default the grid spacing). Refocusing passes the lenslet
+    spacing: a ray carries the light of a whole lenslet, so on a grid finer than the lenslets
+    (supersampling) it still covers one lenslet's width and the native plane has no holes.
+    """
+    return hat_weights(ray_positions(n_lenslets, lenslet_spacing_um, tangents, z_um), grid_axis, width)

@@ -40,8 +40,8 @@ def _band_partial(raw_rows, dark_rows, white_rows, white_stats, first_row, grid,
     weighted_2d = weighted.transpose(0, 2, 1, 3).reshape(n * tb, n * n_s)
     out = np.empty((len(depths), y_axis.size, x_axis.size), dtype=np.float32)
     for k, z in enumerate(depths):
-        wx = axis_weights(n_s, d, tan_u, z, x_axis).reshape(n * n_s, -1).astype(np.float32)
-        wy = axis_weights(n_t, d, tan_v, z, y_axis)[:, t0:t1].reshape(n * tb, -1).astype(np.float32)
+        wx = axis_weights(n_s, d, tan_u, z, x_axis, width=d).reshape(n * n_s, -1).astype(np.float32)
+        wy = axis_weights(n_t, d, tan_v, z, y_axis, width=d)[:, t0:t1].reshape(n * tb, -1).astype(np.float32)
         out[k] = wy.T @ (weighted_2d @ wx)
     return out
 
@@ -50,7 +50,8 @@ def _ray_count(aperture, tan_v, tan_u, n_t, n_s, d, depths, y_axis, x_axis):
     ap = aperture.astype(np.float64)
     count = np.empty((len(depths), y_axis.size, x_axis.size))
     for k, z in enumerate(depths):
-        count[k] = axis_weights(n_t, d, tan_v, z, y_axis).sum(axis=1).T @ ap @ axis_weights(n_s, d, tan_u, z, x_axis).sum(axis=1)
+        count[k] = (axis_weights(n_t, d, tan_v, z, y_axis, width=d).sum(axis=1).T @ ap
+                    @ axis_weights(n_s, d, tan_u, z, x_axis, width=d).sum(axis=1))
     return count
 
 

@@ -25,7 +25,7 @@ def focal_stack_psf(lightfield: LightField, grid: VolumeGrid, supersample: int =
     """Focal stack of a point source, normalised to unit sum, shape (2Z - 1, 2R + 1, 2R + 1).
 
     The point sits on the optical axis at the middle plane of a grid with the spacing of ``grid``;
-    R covers the widest defocus blur, ``(Z - 1) dz tan(theta_max) / dx`` pixels, plus one.
+    R covers the widest defocus blur, ``(Z - 1) dz tan(theta_max) / dx`` pixels, plus one lenslet.
 
     Notes
     -----
@@ -40,19 +40,22 @@ def focal_stack_psf(lightfield: LightField, grid: VolumeGrid, supersample: int =
     dz, _, dx = grid.spacing_um
     tan_v, tan_u = lightfield.tangents()
     tan_max = float(max(np.max(np.abs(tan_u)), np.max(np.abs(tan_v))))
-    radius_px = int(math.ceil((n_z - 1) * dz * tan_max / dx)) + 1
+    # the widest defocus shift, plus the refocusing hat (one lenslet = supersample pixels)
+    radius_px = int(math.ceil((n_z - 1) * dz * tan_max / dx)) + supersample
     d = lightfield.lenslet_spacing_um
     axis = (np.arange(2 * radius_px + 1) - radius_px) * (d / supersample)
     aperture = lightfield.aperture.astype(np.float64)
     # Away from the borders of the lenslet array every output pixel is reached by one ray of each
     # direction (the hat weights over s sum to 1), so the refocusing count is the pupil's size: the
     # PSF is that of an unbounded lenslet array, the shift-invariant kernel deconvolution assumes.
+    # With supersampling the hats are a lenslet wide, so the count is the same for every pixel of
+    # the finer grid (its sub-lenslet phase does not matter).
     count = aperture.sum()
     psf = np.empty((2 * n_z - 1, axis.size, axis.size), dtype=np.float64)
     for k, delta_z in enumerate((np.arange(2 * n_z - 1) - (n_z - 1)) * dz):
         # weights of the central lenslet's rays (x0 = 0) on the output axis
-        px = hat_weights(delta_z * tan_u, axis)  # (U, X)
-        py = hat_weights(delta_z * tan_v, axis)  # (V, Y)
+        px = hat_weights(delta_z * tan_u, axis, width=d)  # (U, X), the refocusing hat of one lenslet
+        py = hat_weights(delta_z * tan_v, axis, width=d)  # (V, Y)
         psf[k] = py.T @ aperture @ px / count
     psf = np.clip(psf, 0, None)
     return (psf / psf.sum()).astype(np.float32)

@@ -42,8 +42,8 @@ def _refocus_block(weighted_2d, aperture, tan_v, tan_u, n_t, n_s, d, z_values, y
     out = np.empty((len(z_values), y_axis.size, x_axis.size), dtype=np.float32)
     ap = aperture.astype(np.float64)
     for k, z in enumerate(z_values):
-        wx = axis_weights(n_s, d, tan_u, z, x_axis)  # (U, S, X)
-        wy = axis_weights(n_t, d, tan_v, z, y_axis)  # (V, T, Y)
+        wx = axis_weights(n_s, d, tan_u, z, x_axis, width=d)  # (U, S, X)
+        wy = axis_weights(n_t, d, tan_v, z, y_axis, width=d)  # (V, T, Y)
         along_s = weighted_2d @ wx.reshape(n_u * n_s, -1).astype(np.float32)  # (V*T, X)
         plane = wy.reshape(n_v * n_t, -1).T.astype(np.float32) @ along_s  # (Y, X)
         # number of rays (inside the NA) landing on each output pixel

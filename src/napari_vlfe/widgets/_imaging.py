@@ -91,7 +91,7 @@ class CalibrationWidget(StepWidget):
             d = lf.lenslet_spacing_um
             views = perspective_views(lf)
             self.add_or_update("perspective views", views, "image", scale=(1, 1, d, d),
-                               axis_labels=("v", "u", "t", "s"),
+                               axis_labels=("v", "u", "t", "s"), units=("pixel", "pixel", "um", "um"),
                                metadata={META: {"lightfield": lf, "lenslet_grid": grid, "setup": setup}})
             self.status.value = (f"pitch {grid.pitch_x_px:.3f} x {grid.pitch_y_px:.3f} px, rotation "
                                  f"{grid.rotation_deg:+.3f} deg, residual {grid.residual_px:.3f} px")

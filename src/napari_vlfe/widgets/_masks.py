@@ -88,7 +88,7 @@ class MaskWidget(StepWidget):
             rays, mask, metrics, illumination, curve = result
             d = rays.lenslet_spacing_um
             self.add_or_update(f"mask {strategy}", mask, "image", scale=(1, 1, d, d), colormap="gray",
-                               axis_labels=("v", "u", "t", "s"),
+                               axis_labels=("v", "u", "t", "s"), units=("pixel", "pixel", "um", "um"),
                                metadata={META: {"mask": mask, "rays": rays, "strategy": strategy}})
             self.add_or_update(f"illumination {strategy}", illumination, "image", **grid.napari_kwargs(),
                                colormap="inferno", blending="additive",

@@ -1,0 +1,18 @@
+"""Run every benchmark and reproduction; each writes its tables and plots to docs/."""
+
+from napari_vlfe.bench import bench_masks
+
+from . import deconvolution_accuracy, dmd_encoding, imaging, table1_sampling
+from ._common import DOCS
+
+
+def main() -> None:
+    table1_sampling.main()
+    imaging.main()
+    deconvolution_accuracy.main()
+    dmd_encoding.main()
+    print(bench_masks(DOCS))
+
+
+if __name__ == "__main__":
+    main()

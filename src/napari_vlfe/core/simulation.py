@@ -1,0 +1,410 @@
+"""Optical simulation of light-field excitation: scenes that declare their effects.
+
+A :class:`Scene` holds a volume grid, spherical objects of class E/N/O (each with its own
+transmission), both optical sides, the mask to apply and the list of optical **effects** it calls
+for. :func:`simulate` composes exactly those effects and nothing else; the work of an effect that
+is not listed is never done.
+
+Effects (parameters in brackets):
+
+``geometric`` (always)
+    Each illumination ray deposits its intensity in the voxel it crosses in every plane (nearest
+    voxel, one sample per plane, as the ray cast and B).
+``attenuation`` []
+    Rays lose intensity through objects: after crossing a voxel of an object its intensity is
+    multiplied by that object's transmission (accumulated in log space; 0 is opaque).
+``diffraction`` []
+    Each ray is a Gaussian beamlet filling 1/U of the pupil: NA_b = NA / U, waist
+    ``w0 = lambda / (pi NA_b)``, Rayleigh range ``z_R = pi n w0^2 / lambda``,
+    ``w(z) = w0 sqrt(1 + (z / z_R)^2)``; every plane is blurred by a Gaussian of sigma w(z) / 2
+    (the 1/e^2 radius is two sigmas). No factor is fitted to the paper's figures.
+``scattering`` [extinction_per_um, blur_um_per_um]
+    Exponential extinction of the ballistic light, ``exp(-mu z)`` at depth z below the first plane,
+    and the scattered remainder spread by a Gaussian of sigma ``b z``.
+``misalignment`` [shift_um: [dx, dy], scale]
+    The illumination rays land shifted and scaled against the nominal geometry the mask was
+    computed for (a perturbed T).
+``camera_noise`` [photons_per_unit, read_noise]
+    Poisson shot noise and Gaussian read noise (in photons) on the re-recorded raw frame.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numba
+import numpy as np
+from scipy import ndimage
+
+from ._atomic import write_text_atomic
+from .grid import VolumeGrid
+from .optics import OpticalSide
+from .progress import ProgressCallback, report
+from .raycast import LABEL_E, LABEL_N, LABEL_O, STRATEGIES, raycast_masks
+from .rays import RayBundle
+
+__all__ = ["EFFECTS", "Sphere", "Effect", "Scene", "SimulationResult", "simulate", "scene_labels",
+           "scene_from_dict", "scene_to_dict", "load_scene", "save_scene", "poisson_disk_points"]
+
+# effect name -> the parameters it takes, with defaults
+EFFECTS = {
+    "geometric": {},
+    "attenuation": {},
+    "diffraction": {},
+    "scattering": {"extinction_per_um": 0.01, "blur_um_per_um": 0.1},
+    "misalignment": {"shift_um": [0.0, 0.0], "scale": 1.0},
+    "camera_noise": {"photons_per_unit": 100.0, "read_noise": 2.0},
+}
+CLASS_CODES = {"O": LABEL_O, "E": LABEL_E, "N": LABEL_N}
+
+
+@dataclass(frozen=True)
+class Sphere:
+    centre_um: tuple[float, float, float]  # (z, y, x)
+    radius_um: float
+    cls: str = "E"
+    transmission: float = 1.0
+
+    def __post_init__(self):
+        if len(self.centre_um) != 3 or not all(math.isfinite(v) for v in self.centre_um):
+            raise ValueError(f"sphere centre_um must be three finite numbers (z, y, x), got {self.centre_um!r}")
+        if not (self.radius_um > 0 and math.isfinite(self.radius_um)):
+            raise ValueError(f"sphere radius_um must be positive, got {self.radius_um!r}")
+        if self.cls not in CLASS_CODES:
+            raise ValueError(f"sphere cls must be one of {sorted(CLASS_CODES)}, got {self.cls!r}")
+        if not 0.0 <= self.transmission <= 1.0:
+            raise ValueError(f"sphere transmission must be in [0, 1], got {self.transmission!r}")
+
+
+@dataclass(frozen=True)
+class Effect:
+    name: str
+    params: dict = field(default_factory=dict)
+
+    def __post_init__(self):
+        if self.name not in EFFECTS:
+            raise ValueError(f"unknown effect {self.name!r}; the simulator knows {sorted(EFFECTS)}")
+        unknown = set(self.params) - set(EFFECTS[self.name])
+        if unknown:
+            takes = sorted(EFFECTS[self.name]) or "no parameters"
+            raise ValueError(f"effect {self.name!r} does not take {sorted(unknown)}; it takes {takes}")
+
+    def get(self, key):
+        return self.params.get(key, EFFECTS[self.name][key])
+
+
+@dataclass
+class Scene:
+    """What to simulate. ``mask`` is a strategy name (S1/S2/S3, ray cast on the scene's labels) or an
+    array (V, U, T, S) on the illumination side's rays."""
+
+    grid: VolumeGrid
+    objects: list
+    imaging: OpticalSide
+    illumination: OpticalSide
+    mask: object = "S2"
+    effects: list = field(default_factory=list)
+    name: str = "scene"
+
+    def __post_init__(self):
+        self.effects = [e if isinstance(e, Effect) else Effect(e) if isinstance(e, str) else Effect(**e)
+                        for e in self.effects]
+        names = [e.name for e in self.effects]
+        if len(set(names)) != len(names):
+            raise ValueError(f"an effect is listed twice: {names}")
+        if min(self.grid.shape) < 1:
+            raise ValueError(f"the scene's volume is empty: grid shape {self.grid.shape}")
+        if isinstance(self.mask, str) and self.mask not in STRATEGIES:
+            raise ValueError(f"mask must be one of {STRATEGIES} or an array, got {self.mask!r}")
+
+    def effect(self, name: str) -> Effect | None:
+        return next((e for e in self.effects if e.name == name), None)
+
+    def rays(self) -> RayBundle:
+        return RayBundle.from_side(self.illumination)
+
+
+def scene_labels(scene: Scene) -> tuple[np.ndarray, np.ndarray]:
+    """(labels uint8, transmission float64) voxel volumes of the scene's spheres.
+
+    Voxels whose centre lies inside a sphere take its class and transmission; where spheres
+    overlap, the later one in the list wins (documented order). Spheres may cross the boundary:
+    the part inside the grid is kept.
+    """
+    labels = np.zeros(scene.grid.shape, np.uint8)
+    transmission = np.ones(scene.grid.shape, np.float64)
+    z, y, x = (scene.grid.axis_um(a) for a in range(3))
+    for sphere in scene.objects:
+        c, r = sphere.centre_um, sphere.radius_um
+        sel = [np.flatnonzero(np.abs(axis - c[a]) <= r + 1e-9) for a, axis in enumerate((z, y, x))]
+        if any(s.size == 0 for s in sel):
+            continue
+        zz, yy, xx = np.ix_(*sel)
+        inside = (z[zz] - c[0]) ** 2 + (y[yy] - c[1]) ** 2 + (x[xx] - c[2]) ** 2 <= r * r
+        region = (slice(sel[0][0], sel[0][-1] + 1), slice(sel[1][0], sel[1][-1] + 1), slice(sel[2][0], sel[2][-1] + 1))
+        labels[region][inside] = CLASS_CODES[sphere.cls]
+        transmission[region][inside] = sphere.transmission
+    return labels, transmission
+
+
+# --- effects ------------------------------------------------------------------------------------
+
+@numba.njit(parallel=True, cache=True)
+def _deposit(rays_2d, iy, ix, n_y, n_x):
+    """Geometric transport: every ray adds its intensity to the voxel it crosses in each plane."""
+    n_z = iy.shape[0]
+    out = np.zeros((n_z, n_y, n_x))
+    for k in numba.prange(n_z):
+        plane = out[k]
+        for r in range(iy.shape[1]):
+            y = iy[k, r]
+            if y < 0:
+                continue
+            row = rays_2d[r]
+            for c in range(ix.shape[1]):
+                x = ix[k, c]
+                if x >= 0 and row[c] != 0:
+                    plane[y, x] += row[c]
+    return out
+
+
+@numba.njit(cache=True)
+def _deposit_attenuated(rays_2d, iy, ix, log_transmission, n_y, n_x):
+    """Transport with attenuation: a ray deposits in a voxel, then loses that voxel's transmission.
+
+    Serial: rays of different rows meet in the same voxels, and each ray's planes must run in order.
+    """
+    n_z = iy.shape[0]
+    n_rows, n_cols = rays_2d.shape
+    out = np.zeros((n_z, n_y, n_x))
+    for r in range(n_rows):
+        for c in range(n_cols):
+            intensity = rays_2d[r, c]
+            if intensity == 0:
+                continue
+            log_t = 0.0
+            for k in range(n_z):
+                y = iy[k, r]
+                x = ix[k, c]
+                if y < 0 or x < 0:
+                    continue
+                if log_t == -np.inf:
+                    break
+                out[k, y, x] += intensity * math.exp(log_t)
+                log_t += log_transmission[k, y, x]
+    return out
+
+
+def _tables(scene: Scene, rays: RayBundle):
+    misalignment = scene.effect("misalignment")
+    if misalignment is None:
+        return rays.index_tables(scene.grid)
+    # the DMD's rays land shifted and scaled against the nominal geometry (separable, exact tables)
+    shift = misalignment.get("shift_um")
+    scale = float(misalignment.get("scale"))
+    if len(shift) != 2 or not scale > 0:
+        raise ValueError(f"misalignment takes shift_um [dx, dy] and a positive scale, got {shift}, {scale}")
+    grid = scene.grid
+    moved = VolumeGrid(grid.shape, (grid.spacing_um[0], grid.spacing_um[1] / scale, grid.spacing_um[2] / scale),
+                       (grid.origin_um[0], (grid.origin_um[1] - shift[1]) / scale, (grid.origin_um[2] - shift[0]) / scale))
+    return rays.index_tables(moved)
+
+
+def _blur_planes(volume: np.ndarray, sigma_um: np.ndarray, grid: VolumeGrid) -> np.ndarray:
+    out = np.empty_like(volume)
+    for k in range(volume.shape[0]):
+        sigma_px = (sigma_um[k] / grid.spacing_um[1], sigma_um[k] / grid.spacing_um[2])
+        out[k] = ndimage.gaussian_filter(volume[k], sigma_px, mode="constant") if max(sigma_px) > 1e-3 else volume[k]
+    return out
+
+
+def beamlet_sigma_um(side: OpticalSide, n_directions: int, z_um: np.ndarray) -> np.ndarray:
+    """Gaussian-beamlet sigma (um) of one ray at depth z (see the module docstring, diffraction)."""
+    wavelength = side.wavelength_um
+    na_beam = side.objective.numerical_aperture / n_directions
+    w0 = wavelength / (math.pi * na_beam)
+    z_rayleigh = math.pi * side.objective.immersion_index * w0**2 / wavelength
+    return 0.5 * w0 * np.sqrt(1.0 + (np.asarray(z_um) / z_rayleigh) ** 2)
+
+
+@dataclass
+class SimulationResult:
+    illumination: np.ndarray  # (Z, Y, X) light per voxel
+    labels: np.ndarray
+    mask: np.ndarray
+    metrics: dict
+    timings_s: dict
+    fluorescence: np.ndarray | None = None
+    raw: np.ndarray | None = None
+
+
+def simulate(scene: Scene, *, rerecord: bool = False, n_lenslets_imaging: tuple[int, int] | None = None,
+             seed: int = 0, progress: ProgressCallback = None) -> SimulationResult:
+    """Simulate a scene: the 3D illumination of its mask, with exactly the effects it lists.
+
+    With ``rerecord``, also the fluorescence (illumination x the objects' emission) and the raw
+    light field the imaging side would record of it (the paper's Fig. 2 "orange" row).
+
+    Metrics: mean illumination at E and at N voxels and their ratio (the paper's contrast).
+    """
+    timings = {}
+    rays = scene.rays()
+    start = time.perf_counter()
+    labels, transmission = scene_labels(scene)
+    if isinstance(scene.mask, str):
+        mask = raycast_masks(labels, scene.grid, rays, (scene.mask,))[scene.mask]
+    else:
+        mask = np.asarray(scene.mask, dtype=np.float64)
+        if mask.shape != rays.shape:
+            raise ValueError(f"the scene's mask has shape {mask.shape}; its illumination rays are {rays.shape}")
+    timings["mask"] = time.perf_counter() - start
+    report(progress, 0, 4, "simulation: transport")
+    start = time.perf_counter()
+    iy, ix = _tables(scene, rays)
+    rays_2d = rays.from_lightfield_layout(mask).astype(np.float64)
+    n_y, n_x = scene.grid.shape[1:]
+    if scene.effect("attenuation") is not None:
+        with np.errstate(divide="ignore"):
+            log_t = np.log(transmission)
+        illumination = _deposit_attenuated(rays_2d, iy, ix, log_t, n_y, n_x)
+        timings["attenuation"] = time.perf_counter() - start
+    else:
+        illumination = _deposit(rays_2d, iy, ix, n_y, n_x)
+        timings["geometric"] = time.perf_counter() - start
+    z_depth = scene.grid.z_um
+    if scene.effect("diffraction") is not None:
+        report(progress, 1, 4, "simulation: diffraction")
+        start = time.perf_counter()
+        illumination = _blur_planes(illumination, beamlet_sigma_um(scene.illumination, rays.n_directions, z_depth),
+                                    scene.grid)
+        timings["diffraction"] = time.perf_counter() - start
+    scattering = scene.effect("scattering")
+    if scattering is not None:
+        report(progress, 2, 4, "simulation: scattering")
+        start = time.perf_counter()
+        mu = float(scattering.get("extinction_per_um"))
+        b = float(scattering.get("blur_um_per_um"))
+        if mu < 0 or b < 0:
+            raise ValueError(f"scattering extinction_per_um and blur_um_per_um must be >= 0, got {mu}, {b}")
+        depth = z_depth - z_depth[0]
+        ballistic = np.exp(-mu * depth)[:, None, None]
+        scattered = _blur_planes(illumination, b * depth, scene.grid)
+        illumination = ballistic * illumination + (1.0 - ballistic) * scattered
+        timings["scattering"] = time.perf_counter() - start
+    illumination = np.clip(illumination, 0.0, None)
+    is_e, is_n = labels == LABEL_E, labels == LABEL_N
+    mean_e = float(illumination[is_e].mean()) if is_e.any() else 0.0
+    mean_n = float(illumination[is_n].mean()) if is_n.any() else 0.0
+    metrics = {"mean_e": mean_e, "mean_n": mean_n, "n_leakage_zero": bool(not is_n.any() or mean_n == 0.0),
+               # no light on N: infinite contrast if E is lit, 0 if nothing is lit at all
+               "contrast": (math.inf if mean_e > 0 else 0.0) if mean_n == 0 else mean_e / mean_n}
+    result = SimulationResult(illumination.astype(np.float32), labels, mask.astype(np.float32), metrics, timings)
+    if rerecord:
+        report(progress, 3, 4, "simulation: re-recording")
+        start = time.perf_counter()
+        result.fluorescence, result.raw = _rerecord(scene, labels, illumination, n_lenslets_imaging, seed)
+        timings["rerecord"] = time.perf_counter() - start
+    report(progress, 4, 4, "simulation: done")
+    return result
+
+
+def _rerecord(scene: Scene, labels, illumination, n_lenslets, seed):
+    from .calibration import LensletGrid
+    from .forward import project_volume
+    from .grid import Volume
+    from .lightfield import encode_raw
+
+    fluorescence = (illumination * (labels != LABEL_O)).astype(np.float32)
+    side = scene.imaging
+    d = side.lateral_sample_spacing_um
+    if n_lenslets is None:
+        n_lenslets = (max(1, int(round(scene.grid.shape[1] * scene.grid.spacing_um[1] / d))),
+                      max(1, int(round(scene.grid.shape[2] * scene.grid.spacing_um[2] / d))))
+    n = max(1, int(round(side.lenslet_pitch_px)))
+    lf = project_volume(Volume(fluorescence, scene.grid), side, n_lenslets, n)
+    pitch = side.lenslet_pitch_px
+    shape = (int(math.ceil(n_lenslets[0] * pitch)) + 4, int(math.ceil(n_lenslets[1] * pitch)) + 4)
+    raw = encode_raw(lf, LensletGrid.regular(pitch, shape, n_lenslets=n_lenslets), shape).astype(np.float64)
+    noise = scene.effect("camera_noise")
+    if noise is not None:
+        photons = float(noise.get("photons_per_unit"))
+        read = float(noise.get("read_noise"))
+        if photons <= 0 or read < 0:
+            raise ValueError(f"camera_noise needs photons_per_unit > 0 and read_noise >= 0, got {photons}, {read}")
+        rng = np.random.default_rng(seed)
+        raw = rng.poisson(np.clip(raw * photons, 0, None)).astype(np.float64) + rng.normal(0, read, raw.shape)
+        raw = np.clip(raw, 0, None)
+    return fluorescence, raw.astype(np.float32)
+
+
+# --- scene files --------------------------------------------------------------------------------
+
+def scene_to_dict(scene: Scene) -> dict:
+    from .setup_io import _side_to_dict
+
+    if not isinstance(scene.mask, str):
+        raise ValueError("only scenes whose mask is a strategy name can be written as JSON")
+    g = scene.grid
+    return {"format": "napari-vlfe/scene", "version": 1, "name": scene.name,
+            "grid": {"shape": list(g.shape), "spacing_um": list(g.spacing_um), "origin_um": list(g.origin_um)},
+            "objects": [{"centre_um": list(o.centre_um), "radius_um": o.radius_um, "class": o.cls,
+                         "transmission": o.transmission} for o in scene.objects],
+            "imaging": _side_to_dict(scene.imaging), "illumination": _side_to_dict(scene.illumination),
+            "mask": scene.mask, "effects": [{"name": e.name, "params": e.params} for e in scene.effects]}
+
+
+def scene_from_dict(data: dict, source: str = "<scene>") -> Scene:
+    from .setup_io import SetupError, _Collector, _side_from_dict
+
+    if not isinstance(data, dict) or data.get("format") != "napari-vlfe/scene":
+        raise ValueError(f"{source}: expected a 'napari-vlfe/scene' JSON object")
+    c = _Collector()
+    imaging = _side_from_dict(c, c.section(data, "imaging", ""), "imaging")
+    illumination = _side_from_dict(c, c.section(data, "illumination", ""), "illumination")
+    if c.problems:
+        raise SetupError(source, c.problems)
+    try:
+        g = data["grid"]
+        grid = VolumeGrid(tuple(g["shape"]), tuple(g["spacing_um"]), tuple(g.get("origin_um", (0, 0, 0))))
+        objects = [Sphere(tuple(o["centre_um"]), float(o["radius_um"]), o.get("class", "E"),
+                          float(o.get("transmission", 1.0))) for o in data.get("objects", [])]
+        effects = [Effect(e["name"], dict(e.get("params", {}))) if isinstance(e, dict) else Effect(e)
+                   for e in data.get("effects", [])]
+    except KeyError as exc:
+        raise ValueError(f"{source}: missing field {exc}") from None
+    return Scene(grid, objects, imaging, illumination, data.get("mask", "S2"), effects, data.get("name", "scene"))
+
+
+def load_scene(path: str | os.PathLike) -> Scene:
+    path = Path(path)
+    try:
+        data = json.loads(path.read_text(encoding="utf-8"))
+    except json.JSONDecodeError as exc:
+        raise ValueError(f"{path}: not valid JSON ({exc.msg}, line {exc.lineno})") from None
+    return scene_from_dict(data, str(path))
+
+
+def save_scene(scene: Scene, path: str | os.PathLike) -> Path:
+    return write_text_atomic(path, json.dumps(scene_to_dict(scene), indent=2) + "\n")
+
+
+def poisson_disk_points(extent_um, min_distance_um: float, n_points: int | None = None, seed: int = 0) -> np.ndarray:
+    """Points in a box (z, y, x extents in um) no closer than ``min_distance_um``: Bridson's
+    algorithm as scipy.stats.qmc.PoissonDisk implements it (in the box's own bounds, so thin boxes
+    cost no more than cubes). ``n_points``: at most this many (fewer when the box is full);
+    None fills the box."""
+    from scipy.stats import qmc
+
+    extent = np.asarray(extent_um, dtype=np.float64)
+    if extent.shape != (3,) or np.any(extent <= 0):
+        raise ValueError(f"extent_um must be three positive lengths, got {extent_um!r}")
+    if not min_distance_um > 0:
+        raise ValueError(f"min_distance_um must be positive, got {min_distance_um!r}")
+    engine = qmc.PoissonDisk(d=3, radius=float(min_distance_um), l_bounds=[0.0, 0.0, 0.0], u_bounds=extent, rng=seed)
+    points = engine.fill_space() if n_points is None else engine.random(int(n_points))
+    return np.asarray(points, dtype=np.float64)

@@ -55,6 +55,41 @@ def _cmd_demo(args) -> int:
     return 0
 
 
+def _cmd_simulate(args) -> int:
+    import json
+
+    from ._figures import volume_montage
+    from .core._atomic import write_text_atomic
+    from .core.grid import Volume
+    from .core.simulation import load_scene, simulate
+    from .core.volume_io import write_ome_tiff
+
+    scene = load_scene(args.scene)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    result = simulate(scene, rerecord=args.rerecord, progress=None if args.quiet else _tqdm_progress())
+    illumination = Volume(result.illumination, scene.grid, "illumination")
+    write_ome_tiff(illumination, out / f"{scene.name}_illumination.ome.tif", f"{scene.name}: illumination")
+    labels = Volume(result.labels.astype("float32"), scene.grid, "labels")
+    volume_montage({"E (1) / N (2)": labels, "illumination": illumination}, out / f"{scene.name}_illumination.png",
+                   title=f"{scene.name}: mask {scene.mask if isinstance(scene.mask, str) else 'array'}, effects "
+                         f"{[e.name for e in scene.effects] or ['geometric']}")
+    metrics = {**result.metrics, "contrast": None if result.metrics["contrast"] == float("inf") else result.metrics["contrast"],
+               "timings_s": result.timings_s, "effects": [e.name for e in scene.effects]}
+    write_text_atomic(out / f"{scene.name}_metrics.json", json.dumps(metrics, indent=2) + "\n")
+    if result.raw is not None:
+        import tifffile
+
+        from .core._atomic import atomic_path
+
+        with atomic_path(out / f"{scene.name}_rerecorded_raw.tif") as tmp:
+            tifffile.imwrite(tmp, result.raw)
+    contrast = "inf (N dark)" if result.metrics["n_leakage_zero"] else f"{result.metrics['contrast']:.3f}"
+    print(f"{scene.name}: mean illumination E {result.metrics['mean_e']:.4g}, N {result.metrics['mean_n']:.4g}, "
+          f"contrast {contrast}; wrote {out}")
+    return 0
+
+
 def _cmd_bench(args) -> int:
     from .bench import bench_masks
 
@@ -79,6 +114,12 @@ def build_parser() -> argparse.ArgumentParser:
     demo.add_argument("--out", default="out", help="output folder (default: out)")
     demo.add_argument("--quiet", action="store_true", help="no progress bars")
     demo.set_defaults(func=_cmd_demo)
+    simulate = sub.add_parser("simulate", help="simulate a scene: illumination volume, metrics, figures")
+    simulate.add_argument("scene", help="scene JSON (format napari-vlfe/scene)")
+    simulate.add_argument("--out", default="out/simulation", help="output folder (default: out/simulation)")
+    simulate.add_argument("--rerecord", action="store_true", help="also render the re-recorded raw light field")
+    simulate.add_argument("--quiet", action="store_true", help="no progress bars")
+    simulate.set_defaults(func=_cmd_simulate)
     bench = sub.add_parser("bench", help="benchmarks that write tables and plots to docs/")
     bench.add_argument("what", choices=["masks"], help="masks: S1/S2/S3 against SART and FISTA, accuracy and time")
     bench.add_argument("--docs", default="docs", help="output folder (default: docs)")

@@ -144,6 +144,47 @@ Files: `microspheres_raw.tif` (with `_white`, `_dark`), `microspheres_truth.ome.
 """)
 
 
+def _stage_simulation(ctx: DemoContext) -> None:
+    from ._figures import volume_montage
+    from .core.grid import Volume
+    from .core.simulation import Effect, Scene, simulate
+    from .core.volume_io import write_ome_tiff
+
+    labels, grid, illumination, masks, B = ctx.state["masks"]
+    sample, result = ctx.state["microspheres"]
+    rows = []
+    volumes = {"E (1) / N (2)": Volume(labels.astype(np.float32), grid)}
+    for name in ("S1", "S2", "SART50"):
+        scene = Scene(grid, [], sample.side, illumination.side, masks[name],
+                      [Effect("attenuation"), Effect("diffraction"), Effect("camera_noise", {"photons_per_unit": 20.0})],
+                      name=f"demo_{name}", labels=labels, label_transmission=0.9)
+        simulated = simulate(scene, rerecord=name == "S2")
+        m = simulated.metrics
+        contrast = "inf" if m["n_leakage_zero"] else f"{m['contrast']:.2f}"
+        rows.append([name, f"{m['mean_e']:.4g}", f"{m['mean_n']:.4g}", contrast,
+                     f"{sum(simulated.timings_s.values()):.2f}"])
+        volume = Volume(simulated.illumination, grid, "illumination")
+        write_ome_tiff(volume, ctx.out / f"simulated_illumination_{name}.ome.tif", f"simulated illumination {name}")
+        volumes[f"illumination {name}"] = volume
+        if simulated.raw is not None:
+            _write_tiff(ctx.out / "simulated_rerecording_S2.tif", simulated.raw, "YX")
+            rerecorded = simulated
+    volume_montage(volumes, ctx.out / "simulated_illumination.png",
+                   title="Predicted illumination of the demo masks (attenuation alpha 0.9, diffraction)")
+    from ._tables import format_markdown_table
+
+    ctx.section("Simulated excitation of the demo masks", f"""
+The demo's masks applied to its labelled microspheres, effects: attenuation (transmission 0.9), diffraction
+(Gaussian beamlets), and, for the re-recording, camera noise. Predicted illumination (mean per voxel):
+
+{format_markdown_table(["mask", "mean at E", "mean at N", "predicted contrast E/N", "time (s)"], rows)}
+
+Files: `simulated_illumination_*.ome.tif`, `simulated_illumination.png`, and the predicted re-recording of the
+raw light field under S2 excitation, `simulated_rerecording_S2.tif` ({rerecorded.raw.shape[1]} x
+{rerecorded.raw.shape[0]} px): the paper's Fig. 2 "orange" row, predicted.
+""")
+
+
 def _write_tiff(path: Path, data: np.ndarray, axes: str) -> Path:
     import tifffile
 
@@ -289,6 +330,7 @@ STAGES = [
     ("GUV imaging", _stage_guv_imaging),
     ("synthetic microspheres", _stage_synthetic_imaging),
     ("illumination masks", _stage_masks),
+    ("simulated excitation", _stage_simulation),
     ("DMD frames", _stage_dmd),
 ]
 

@@ -17,6 +17,9 @@ contributions:
     - id: napari-vlfe.mask_widget
       python_name: napari_vlfe.widgets._masks:MaskWidget
       title: Illumination mask
+    - id: napari-vlfe.simulation_widget
+      python_name: napari_vlfe.widgets._simulation:SimulationWidget
+      title: Simulated excitation
     - id: napari-vlfe.device_dock
       python_name: napari_vlfe.widgets._device:DeviceDock
       title: DMD device
@@ -49,8 +52,10 @@ contributions:
       display_name: 3 E/N/O annotation
     - command: napari-vlfe.mask_widget
       display_name: 4 Illumination mask
+    - command: napari-vlfe.simulation_widget
+      display_name: 5 Simulated excitation
     - command: napari-vlfe.device_dock
-      display_name: 5 DMD device
+      display_name: 6 DMD device
     - command: napari-vlfe.session_widget
       display_name: Session
   readers:

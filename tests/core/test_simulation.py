@@ -146,3 +146,29 @@ def test_poisson_disk_minimum_distance():
     distance, _ = cKDTree(points).query(points, k=2)
     assert distance[:, 1].min() >= 5.1 * (1 - 1e-9)
     assert np.all(points >= 0) and np.all(points <= [22.2, 263, 351])
+
+
+def test_fig6_laws_contrast_falls_and_s2_highest():
+    """The paper's Fig. 6 findings on a small volume of setting (a): 5.1 um points at 0.5e-3 um^-3."""
+    from napari_vlfe.core.optics import MicrolensArray, Objective, OpticalSide, PixelDevice
+
+    objective = Objective(40, 0.95, 1.0)
+    illumination = OpticalSide(objective, MicrolensArray(125, 2631), PixelDevice(13.7, 1024, 768, "dmd"), 470,
+                               name="illumination")
+    imaging = OpticalSide(objective, MicrolensArray(125, 2631), PixelDevice(7.4, 2048, 2048), 520)
+    d = 125 / 40
+    grid = VolumeGrid.centred(np.linspace(-11.1, 11.1, 8), 40, 40, d, d)
+    extent = (22.2, 40 * d, 40 * d)
+    points = poisson_disk_points(extent, 5.1, n_points=int(np.prod(extent) * 0.5e-3), seed=2)
+    centres = points - np.array(extent) / 2
+    curves = {}
+    for strategy in ("S1", "S2", "S3"):
+        curves[strategy] = []
+        for n_e in (1, 5, 20, 50):
+            objects = [Sphere(tuple(c), 2.55, "E" if i < n_e else "N") for i, c in enumerate(centres)]
+            scene = Scene(grid, objects, imaging, illumination, strategy, ["diffraction"])
+            curves[strategy].append(simulate(scene).metrics["contrast"])
+    for strategy, values in curves.items():
+        assert values[-1] < values[0], strategy  # contrast falls as |E| grows
+    for s1, s2, s3 in zip(curves["S1"], curves["S2"], curves["S3"]):
+        assert s2 >= s3 >= s1  # S2 highest, S1 lowest

@@ -144,3 +144,36 @@ def test_annotation_assign_needs_objects(viewer, microspheres):
     widget = AnnotationWidget(viewer)
     with pytest.raises(ValueError, match="auto-seed"):
         widget.assign(1, "E")
+
+
+def test_simulation_widget_runs_the_chosen_effects(viewer, qtbot, microspheres, wait_for):
+    from napari_vlfe.widgets._annotation import make_class_layer
+    from napari_vlfe.widgets._simulation import SimulationWidget
+
+    truth = microspheres[1]
+    grid = truth.metadata[META]["grid"]
+    labels = make_class_layer(viewer, grid)
+    data = np.zeros(grid.shape, np.uint8)
+    data[truth.data > 0.5 * truth.data.max()] = 1
+    data[:, :3] = 2
+    labels.data = data
+    masks = MaskWidget(viewer)
+    viewer.window.add_dock_widget(masks)
+    masks.labels_layer.reset_choices()
+    masks.labels_layer.value = labels
+    masks._start()
+    wait_for(qtbot, masks)
+    widget = SimulationWidget(viewer)
+    viewer.window.add_dock_widget(widget)
+    for combo in (widget.labels_layer, widget.mask_layer):
+        combo.reset_choices()
+    widget.labels_layer.value = labels
+    widget.mask_layer.value = viewer.layers["mask S2"]
+    widget.attenuation.value = True
+    widget._start()
+    wait_for(qtbot, widget)
+    illumination = viewer.layers["simulated illumination"]
+    assert illumination.data.shape == grid.shape and tuple(illumination.scale) == pytest.approx(grid.spacing_um)
+    assert "re-recorded light field" in viewer.layers
+    assert "attenuation" in widget.metrics.value and "diffraction" in widget.metrics.value
+    assert "geometric" not in widget.metrics.value  # attenuation replaces the plain transport

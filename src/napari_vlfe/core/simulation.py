@@ -110,6 +110,8 @@ class Scene:
     mask: object = "S2"
     effects: list = field(default_factory=list)
     name: str = "scene"
+    labels: np.ndarray | None = None  # a drawn E/N/O volume instead of spheres
+    label_transmission: float = 1.0  # transmission of E and N voxels of ``labels``
 
     def __post_init__(self):
         self.effects = [e if isinstance(e, Effect) else Effect(e) if isinstance(e, str) else Effect(**e)
@@ -132,10 +134,18 @@ class Scene:
 def scene_labels(scene: Scene) -> tuple[np.ndarray, np.ndarray]:
     """(labels uint8, transmission float64) voxel volumes of the scene's spheres.
 
-    Voxels whose centre lies inside a sphere take its class and transmission; where spheres
-    overlap, the later one in the list wins (documented order). Spheres may cross the boundary:
-    the part inside the grid is kept.
+    Voxels whose centre lies inside a sphere take its class and transmission (a sphere smaller
+    than a voxel marks the voxel nearest its centre); where spheres overlap, the later one in the
+    list wins (documented order). Spheres may cross the boundary: the part inside the grid is kept.
     """
+    if scene.labels is not None:
+        labels = np.asarray(scene.labels)
+        if labels.shape != scene.grid.shape:
+            raise ValueError(f"scene labels have shape {labels.shape}; the grid is {scene.grid.shape}")
+        if not 0.0 <= scene.label_transmission <= 1.0:
+            raise ValueError(f"label_transmission must be in [0, 1], got {scene.label_transmission}")
+        labels = labels.astype(np.uint8)
+        return labels, np.where(labels > 0, float(scene.label_transmission), 1.0)
     labels = np.zeros(scene.grid.shape, np.uint8)
     transmission = np.ones(scene.grid.shape, np.float64)
     z, y, x = (scene.grid.axis_um(a) for a in range(3))
@@ -146,6 +156,9 @@ def scene_labels(scene: Scene) -> tuple[np.ndarray, np.ndarray]:
             continue
         zz, yy, xx = np.ix_(*sel)
         inside = (z[zz] - c[0]) ** 2 + (y[yy] - c[1]) ** 2 + (x[xx] - c[2]) ** 2 <= r * r
+        if not inside.any():
+            # a sphere smaller than a voxel still marks the voxel nearest its centre
+            inside[tuple(int(np.argmin(np.abs(axis[s] - c[a]))) for a, (axis, s) in enumerate(zip((z, y, x), sel)))] = True
         region = (slice(sel[0][0], sel[0][-1] + 1), slice(sel[1][0], sel[1][-1] + 1), slice(sel[2][0], sel[2][-1] + 1))
         labels[region][inside] = CLASS_CODES[sphere.cls]
         transmission[region][inside] = sphere.transmission

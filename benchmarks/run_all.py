@@ -2,7 +2,7 @@
 
 from napari_vlfe.bench import bench_masks
 
-from . import deconvolution_accuracy, dmd_encoding, imaging, table1_sampling
+from . import deconvolution_accuracy, dmd_encoding, fig3_fig7, fig4_fig5, imaging, simulation, table1_sampling
 from ._common import DOCS
 
 
@@ -11,6 +11,9 @@ def main() -> None:
     imaging.main()
     deconvolution_accuracy.main()
     dmd_encoding.main()
+    simulation.main()
+    fig4_fig5.main()
+    fig3_fig7.main()
     print(bench_masks(DOCS))
 
 

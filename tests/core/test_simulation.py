@@ -172,3 +172,15 @@ def test_fig6_laws_contrast_falls_and_s2_highest():
         assert values[-1] < values[0], strategy  # contrast falls as |E| grows
     for s1, s2, s3 in zip(curves["S1"], curves["S2"], curves["S3"]):
         assert s2 >= s3 >= s1  # S2 highest, S1 lowest
+
+
+def test_beam_width_adds_aperture_angle_and_diffraction(setup):
+    side = setup.illumination
+    z = np.array([0.0, 50.0])
+    total = sim.beam_sigma_um(side, 22, z)
+    d = side.lateral_sample_spacing_um
+    diffraction = sim.beamlet_sigma_um(side, 22, z)
+    assert total[0] == pytest.approx(np.hypot(d / np.sqrt(12), diffraction[0]))
+    assert total[1] > total[0]  # the beam grows with the angular pixel width away from focus
+    # a nearest-voxel deposit on a grid of one lenslet already holds the aperture's spread
+    assert sim.beam_blur_sigma_um(side, 22, z, d)[0] == pytest.approx(diffraction[0])

@@ -14,10 +14,14 @@ Effects (parameters in brackets):
     Rays lose intensity through objects: after crossing a voxel of an object its intensity is
     multiplied by that object's transmission (accumulated in log space; 0 is opaque).
 ``diffraction`` []
-    Each ray is a Gaussian beamlet filling 1/U of the pupil: NA_b = NA / U, waist
-    ``w0 = lambda / (pi NA_b)``, Rayleigh range ``z_R = pi n w0^2 / lambda``,
-    ``w(z) = w0 sqrt(1 + (z / z_R)^2)``; every plane is blurred by a Gaussian of sigma w(z) / 2
-    (the 1/e^2 radius is two sigmas). No factor is fitted to the paper's figures.
+    The finite beam of each illumination ray. Three widths add in quadrature (as variances):
+    the lenslet aperture (a box of width d = m/M in the sample: variance d^2/12), the angular
+    width of one DMD pixel (a box of width |z| dtan, dtan the tangent step between neighbouring
+    directions: variance (z dtan)^2/12), and the diffraction of the sub-aperture the pixel fills,
+    a Gaussian beamlet with NA_b = NA / U, waist ``w0 = lambda / (pi NA_b)``, Rayleigh range
+    ``z_R = pi n w0^2 / lambda`` and ``w(z) = w0 sqrt(1 + (z / z_R)^2)`` (sigma = w / 2). The
+    nearest-voxel deposit already spreads light over one voxel (variance dx^2/12); every plane is
+    blurred by a Gaussian with the remaining variance. No factor is fitted to the paper's figures.
 ``scattering`` [extinction_per_um, blur_um_per_um]
     Exponential extinction of the ballistic light, ``exp(-mu z)`` at depth z below the first plane,
     and the scattered remainder spread by a Gaussian of sigma ``b z``.
@@ -245,6 +249,22 @@ def beamlet_sigma_um(side: OpticalSide, n_directions: int, z_um: np.ndarray) -> 
     return 0.5 * w0 * np.sqrt(1.0 + (np.asarray(z_um) / z_rayleigh) ** 2)
 
 
+def beam_sigma_um(side: OpticalSide, n_directions: int, z_um: np.ndarray) -> np.ndarray:
+    """Total lateral sigma (um) of one illumination ray's beam at depth z: lenslet aperture,
+    angular pixel width and sub-aperture diffraction, added as variances."""
+    z = np.asarray(z_um, dtype=np.float64)
+    d = side.lateral_sample_spacing_um
+    tangents = side.ray_direction_tangents(n_directions)
+    # the tangent step between neighbouring directions, at the centre of the pupil (the smallest)
+    d_tan = float(np.min(np.diff(tangents))) if n_directions > 1 else 2 * side.objective.numerical_aperture
+    return np.sqrt(d * d / 12.0 + (z * d_tan) ** 2 / 12.0 + beamlet_sigma_um(side, n_directions, z) ** 2)
+
+
+def beam_blur_sigma_um(side: OpticalSide, n_directions: int, z_um: np.ndarray, voxel_um: float) -> np.ndarray:
+    """The blur still to apply after a nearest-voxel deposit (which spreads by voxel^2 / 12)."""
+    return np.sqrt(np.maximum(beam_sigma_um(side, n_directions, z_um) ** 2 - voxel_um**2 / 12.0, 0.0))
+
+
 @dataclass
 class SimulationResult:
     illumination: np.ndarray  # (Z, Y, X) light per voxel
@@ -293,8 +313,8 @@ def simulate(scene: Scene, *, rerecord: bool = False, n_lenslets_imaging: tuple[
     if scene.effect("diffraction") is not None:
         report(progress, 1, 4, "simulation: diffraction")
         start = time.perf_counter()
-        illumination = _blur_planes(illumination, beamlet_sigma_um(scene.illumination, rays.n_directions, z_depth),
-                                    scene.grid)
+        illumination = _blur_planes(illumination, beam_blur_sigma_um(scene.illumination, rays.n_directions, z_depth,
+                                                                     scene.grid.spacing_um[2]), scene.grid)
         timings["diffraction"] = time.perf_counter() - start
     scattering = scene.effect("scattering")
     if scattering is not None:
@@ -421,3 +441,39 @@ def poisson_disk_points(extent_um, min_distance_um: float, n_points: int | None 
     engine = qmc.PoissonDisk(d=3, radius=float(min_distance_um), l_bounds=[0.0, 0.0, 0.0], u_bounds=extent, rng=seed)
     points = engine.fill_space() if n_points is None else engine.random(int(n_points))
     return np.asarray(points, dtype=np.float64)
+
+
+def focus_mask(rays: RayBundle, point_um) -> np.ndarray:
+    """The mask that focuses on one point (z, y, x): for each direction, the ray passing nearest it."""
+    z, y, x = (float(v) for v in point_um)
+    tangents = rays.tangents()
+    d = rays.lenslet_spacing_um
+    s = np.rint((x - z * tangents) / d + (rays.n_s - 1) / 2).astype(int)  # per u
+    t = np.rint((y - z * tangents) / d + (rays.n_t - 1) / 2).astype(int)  # per v
+    mask = np.zeros(rays.shape, np.float32)
+    for v in range(rays.n_directions):
+        for u in range(rays.n_directions):
+            if 0 <= s[u] < rays.n_s and 0 <= t[v] < rays.n_t:
+                mask[v, u, t[v], s[u]] = 1.0
+    return mask
+
+
+def light_field_focus_psf(side: OpticalSide, z_focus_um: float, half_extent_um: float = 12.0,
+                          spacing_um: float = 0.5, imaging: OpticalSide | None = None):
+    """Illumination around a light-field focus at (z_focus, 0, 0) with the diffraction effect, and its
+    lateral and axial FWHM (um). Returns (illumination, grid, lateral_fwhm_um, axial_fwhm_um)."""
+    from .metrics import fwhm
+
+    n = int(round(half_extent_um / spacing_um))
+    axis = (np.arange(2 * n + 1) - n) * spacing_um
+    grid = VolumeGrid((axis.size, axis.size, axis.size), (spacing_um,) * 3, (z_focus_um - n * spacing_um,
+                                                                            -n * spacing_um, -n * spacing_um))
+    rays = RayBundle.from_side(side)
+    mask = focus_mask(rays, (z_focus_um, 0.0, 0.0))
+    scene = Scene(grid, [], imaging or side, side, mask, ["diffraction"], name="focus",
+                  labels=np.zeros(grid.shape, np.uint8))
+    illumination = simulate(scene).illumination.astype(np.float64)
+    k, j, i = np.unravel_index(np.argmax(illumination), illumination.shape)
+    lateral = 0.5 * (fwhm(illumination[k, j, :], spacing_um) + fwhm(illumination[k, :, i], spacing_um))
+    axial = fwhm(illumination[:, j, i], spacing_um)
+    return illumination, grid, lateral, axial

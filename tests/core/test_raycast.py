@@ -10,13 +10,8 @@ from napari_vlfe.core.transport import mask_metrics, transport_matrix
 
 
 @pytest.fixture(scope="module")
-def scene():
-    side = OpticalSide(Objective(40, 0.95, 1.0), MicrolensArray(125, 2631), PixelDevice(13.7, 300, 250, "dmd"), 470,
-                       name="illumination")
-    rays = RayBundle.from_side(side)
-    d = side.lateral_sample_spacing_um
-    grid = VolumeGrid.centred(np.linspace(-10, 10, 15), 24, 26, d * 0.8, d * 0.8)
-    return side, rays, grid
+def scene(small_illumination):
+    return small_illumination
 
 
 def _reference_states(labels, grid, rays):

@@ -11,14 +11,9 @@ from napari_vlfe.core.transport import mask_metrics, projected_fista, sart, tran
 
 
 @pytest.fixture(scope="module")
-def scene():
-    side = OpticalSide(Objective(40, 0.95, 1.0), MicrolensArray(125, 2631), PixelDevice(13.7, 300, 250, "dmd"), 470,
-                       name="illumination")
-    rays = RayBundle.from_side(side)
-    d = side.lateral_sample_spacing_um
-    grid = VolumeGrid.centred(np.linspace(-10, 10, 15), 24, 26, d * 0.8, d * 0.8)
-    labels = random_sphere_labels(grid, 0.12, radius_range_um=(2, 5), seed=0)
-    return side, rays, grid, labels
+def scene(small_illumination):
+    side, rays, grid = small_illumination
+    return side, rays, grid, random_sphere_labels(grid, 0.12, radius_range_um=(2, 5), seed=0)
 
 
 def _straight_ray(n_planes, labels_value=2):

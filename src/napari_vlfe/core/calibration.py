@@ -371,11 +371,10 @@ def save_lenslet_grid(grid: LensletGrid, path: str | os.PathLike) -> Path:
 
 def load_lenslet_grid(path: str | os.PathLike) -> LensletGrid:
     """Read a calibration written by :func:`save_lenslet_grid`."""
+    from .setup_io import read_json
+
     path = Path(path)
-    try:
-        data = json.loads(path.read_text(encoding="utf-8"))
-    except json.JSONDecodeError as exc:
-        raise ValueError(f"{path} is not a valid lenslet-grid JSON: {exc.msg} at line {exc.lineno}") from None
-    if data.get("format") != "napari-vlfe/lenslet-grid":
+    data = read_json(path, "lenslet-grid")
+    if not isinstance(data, dict) or data.get("format") != "napari-vlfe/lenslet-grid":
         raise ValueError(f"{path}: expected format 'napari-vlfe/lenslet-grid', got {data.get('format')!r}")
     return LensletGrid.from_dict(data)

@@ -245,17 +245,21 @@ def save_setup(setup: OpticalSetup, path: str | os.PathLike) -> Path:
     return write_text_atomic(path, json.dumps(setup_to_dict(setup), indent=2) + "\n")
 
 
-def _read_json(path: Path) -> Any:
+def read_json(path: str | os.PathLike, what: str = "set-up") -> Any:
+    """Parse a JSON file; a missing file, non-UTF-8 text or bad JSON is an error naming the file."""
+    path = Path(path)
     try:
         text = path.read_text(encoding="utf-8")
     except FileNotFoundError:
-        raise FileNotFoundError(f"set-up file not found: {path}") from None
+        raise FileNotFoundError(f"{what} file not found: {path}") from None
     except UnicodeDecodeError as exc:
         raise SetupError(str(path), [f"not UTF-8 text: {exc}"]) from None
     try:
         return json.loads(text)
     except json.JSONDecodeError as exc:
         raise SetupError(str(path), [f"not valid JSON (line {exc.lineno}, column {exc.colno}): {exc.msg}"]) from None
+
+
 
 
 def read_napari_lf_metadata(
@@ -277,7 +281,7 @@ def read_napari_lf_metadata(
     ``center_wavelength`` in nm and ``tubelens_focal_length`` in mm.
     """
     path = Path(path)
-    data = _read_json(path)
+    data = read_json(path)
     c = _Collector()
     cal = c.section(data, "calibrate", "")
     if cal is None:
@@ -317,7 +321,7 @@ def load_setup(path: str | os.PathLike, device_shape_px: tuple[int, int] | None 
     The format is recognised from the content: a ``calibrate`` section means napari-LF.
     """
     path = Path(path)
-    data = _read_json(path)
+    data = read_json(path)
     if isinstance(data, dict) and "calibrate" in data and "imaging" not in data:
         return read_napari_lf_metadata(path, device_shape_px=device_shape_px)
     return setup_from_dict(data, source=str(path))

@@ -414,12 +414,9 @@ def scene_from_dict(data: dict, source: str = "<scene>") -> Scene:
 
 
 def load_scene(path: str | os.PathLike) -> Scene:
-    path = Path(path)
-    try:
-        data = json.loads(path.read_text(encoding="utf-8"))
-    except json.JSONDecodeError as exc:
-        raise ValueError(f"{path}: not valid JSON ({exc.msg}, line {exc.lineno})") from None
-    return scene_from_dict(data, str(path))
+    from .setup_io import read_json
+
+    return scene_from_dict(read_json(path, "scene"), str(path))
 
 
 def save_scene(scene: Scene, path: str | os.PathLike) -> Path:

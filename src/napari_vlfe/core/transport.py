@@ -50,38 +50,10 @@ def _check_alpha(name: str, value: float) -> float:
 
 
 @numba.njit(parallel=True, cache=True)
-def _count_kernel(row_of_voxel, log_alpha, iy, ix, planes, n_u, n_t, n_s, counts):
-    n_rows = iy.shape[1]
-    n_cols = ix.shape[1]
-    n_y = row_of_voxel.shape[1]
-    n_x = row_of_voxel.shape[2]
-    for r in numba.prange(n_rows):
-        v = r // n_t
-        t = r % n_t
-        for c in range(n_cols):
-            u = c // n_s
-            s = c % n_s
-            log_t = 0.0
-            n = 0
-            for p in range(planes.shape[0]):
-                k = planes[p]
-                y = iy[k, r]
-                x = ix[k, c]
-                if y < 0 or x < 0:
-                    continue
-                row = row_of_voxel[k, y, x]
-                if row < 0:
-                    continue
-                if log_t == -np.inf:
-                    break
-                n += 1
-                log_t += log_alpha[row]
-            counts[((v * n_u + u) * n_t + t) * n_s + s] = n
-    return counts
-
-
-@numba.njit(parallel=True, cache=True)
-def _fill_kernel(row_of_voxel, log_alpha, iy, ix, planes, n_u, n_t, n_s, indptr, indices, data):
+def _walk_kernel(row_of_voxel, log_alpha, iy, ix, planes, n_u, n_t, n_s, fill, counts, indptr, indices, data):
+    """Walk every ray through the labelled planes. First pass (``fill`` False): count the E/N voxels
+    each ray reaches into ``counts``. Second pass: write their rows and transmissions into the CSC
+    slots from ``indptr``. One walk serves both, so the pattern and the values cannot disagree."""
     n_rows = iy.shape[1]
     n_cols = ix.shape[1]
     for r in numba.prange(n_rows):
@@ -91,7 +63,7 @@ def _fill_kernel(row_of_voxel, log_alpha, iy, ix, planes, n_u, n_t, n_s, indptr,
             u = c // n_s
             s = c % n_s
             j = ((v * n_u + u) * n_t + t) * n_s + s
-            slot = indptr[j]
+            slot = indptr[j] if fill else 0
             log_t = 0.0
             for p in range(planes.shape[0]):
                 k = planes[p]
@@ -103,11 +75,14 @@ def _fill_kernel(row_of_voxel, log_alpha, iy, ix, planes, n_u, n_t, n_s, indptr,
                 if row < 0:
                     continue
                 if log_t == -np.inf:
-                    break
-                indices[slot] = row
-                data[slot] = math.exp(log_t)  # transmission of everything before this voxel
+                    break  # an opaque voxel stopped the ray
+                if fill:
+                    indices[slot] = row
+                    data[slot] = math.exp(log_t)  # transmission of everything before this voxel
                 slot += 1
                 log_t += log_alpha[row]
+            if not fill:
+                counts[j] = slot
 
 
 def _block(row_of_voxel, log_alpha, iy, ix, planes, rays, v0, v1, n_rows_total):
@@ -116,12 +91,14 @@ def _block(row_of_voxel, log_alpha, iy, ix, planes, rays, v0, v1, n_rows_total):
     iy_block = np.ascontiguousarray(iy[:, v0 * n_t:v1 * n_t])
     n_cols = (v1 - v0) * n_u * n_t * n_s
     counts = np.zeros(n_cols, dtype=np.int64)
-    _count_kernel(row_of_voxel, log_alpha, iy_block, ix, planes, n_u, n_t, n_s, counts)
+    no_slots = np.zeros(1, dtype=np.int64)
+    _walk_kernel(row_of_voxel, log_alpha, iy_block, ix, planes, n_u, n_t, n_s, False, counts, no_slots,
+                 np.zeros(1, np.int32), np.zeros(1))
     indptr = np.zeros(n_cols + 1, dtype=np.int64)
     np.cumsum(counts, out=indptr[1:])
     indices = np.empty(indptr[-1], dtype=np.int32)
     data = np.empty(indptr[-1], dtype=np.float64)
-    _fill_kernel(row_of_voxel, log_alpha, iy_block, ix, planes, n_u, n_t, n_s, indptr, indices, data)
+    _walk_kernel(row_of_voxel, log_alpha, iy_block, ix, planes, n_u, n_t, n_s, True, counts, indptr, indices, data)
     return sparse.csc_matrix((data, indices, indptr), shape=(n_rows_total, n_cols))
 
 

@@ -166,7 +166,8 @@ def bench_masks(docs: Path = Path("docs"), quick: bool = False) -> Path:
                                               [[r[0], f"{r[1]:.4f}"] + r[2].as_row() + [r[3]] for r in rows]))
         sart_time = next(r[1] for r in rows if r[0] == f"SART {max(sart_iterations)}")
         perf.append([scene, f"{1e3 * t_cast / 3:.2f}", f"{1e3 * t_b:.1f}", f"{sart_time:.2f}",
-                     f"{t_b + t_fista:.2f}"])
+                     f"{t_b + t_fista:.2f}",
+                     ("met" if t_cast / 3 <= 5e-3 else "not met") + " / " + ("met" if t_b + t_fista <= 1.0 else "not met")])
     _pareto(all_rows, docs / "mask_pareto.png")
     scaling = _scaling(setup, grid, *chosen["dense, 12.25 % E/N"])
     text = f"""# Illumination masks: what accuracy costs in time
@@ -191,13 +192,16 @@ SART and FISTA solve for v = 1 exactly, so their coverage relative to S1 is smal
 
 ## Speed against the paper and the targets
 
-| scene | ray cast per strategy (ms) | B (ms) | SART {max(sart_iterations)} (s) | B + FISTA to SART-{max(sart_iterations)} residual (s) |
-|---|---|---|---|---|
+| scene | ray cast per strategy (ms) | B (ms) | SART {max(sart_iterations)} (s) | B + FISTA to SART-{max(sart_iterations)} residual (s) | targets: cast <= 5 ms / B + solve <= 1 s |
+|---|---|---|---|---|---|
 """ + "\n".join("| " + " | ".join(r) + " |" for r in perf) + f"""
 
 Paper: 7-10 s for the ray-cast masks (Matlab, i7 2.7 GHz); up to 8 hours for B plus SART at 12.25 %
 non-zero voxels. Targets: <= 5 ms per strategy; B plus a solution with the residual of 500 SART
-iterations in <= 1 s.
+iterations in <= 1 s. Where "not met": at 12.25 % non-zero voxels B has about 5 million entries and each
+product with B or its transpose is memory-bound at ~10-15 ms on this 2-core machine, so the ~70 FISTA
+iterations (plus 8 power iterations for the step) that reach SART-500's residual take 2-3 s; SART itself
+needs 500 such iterations. Meeting 1 s there needs fewer products (a better preconditioner) or a GPU.
 
 ## Scaling (dense scene)
 

@@ -41,3 +41,22 @@ def test_bench_masks_quick_writes_table_and_plot(tmp_path):
     text = (tmp_path / "mask_benchmark.md").read_text()
     assert "S2" in text and "SART 10" in text and "FISTA" in text
     assert (tmp_path / "mask_pareto.png").stat().st_size > 10_000
+
+
+def test_simulate_a_shipped_scene(tmp_path):
+    import json
+
+    from napari_vlfe import sample_data_dir
+
+    scene = sample_data_dir() / "scenes" / "fig3_S2.json"
+    assert main(["simulate", str(scene), "--out", str(tmp_path), "--quiet", "--rerecord"]) == 0
+    metrics = json.loads((tmp_path / "fig3_S2_metrics.json").read_text())
+    assert metrics["mean_e"] > metrics["mean_n"] >= 0 and metrics["effects"] == ["attenuation", "diffraction"]
+    for name in ("fig3_S2_illumination.ome.tif", "fig3_S2_illumination.png", "fig3_S2_rerecorded_raw.tif"):
+        assert (tmp_path / name).stat().st_size > 1000
+
+
+def test_simulate_rejects_a_bad_scene(tmp_path, capsys):
+    (tmp_path / "bad.json").write_text('{"format": "napari-vlfe/scene", "grid": {}}')
+    assert main(["simulate", str(tmp_path / "bad.json"), "--out", str(tmp_path)]) == 2
+    assert "error" in capsys.readouterr().err

@@ -10,27 +10,22 @@ from . import __version__
 
 
 def _tqdm_progress():
-    """A progress callback drawing one tqdm bar per step message on stderr."""
+    """A progress callback with one tqdm bar per step ("step: detail" messages), nested steps below."""
     from tqdm import tqdm
 
-    state = {"bar": None, "step": None}
+    bars: dict = {}
 
     def progress(done: int, total: int, message: str) -> None:
-        # "step: detail" messages share one bar per step; the detail is shown beside it.
         step, _, detail = message.partition(": ")
-        if state["step"] != step or state["bar"] is None:
-            if state["bar"] is not None:
-                state["bar"].close()
-            state["bar"] = tqdm(total=total, desc=step, file=sys.stderr, leave=False)
-            state["step"] = step
-        bar = state["bar"]
-        bar.set_postfix_str(detail, refresh=False)
+        bar = bars.get(step)
+        if bar is None:
+            bar = bars[step] = tqdm(total=total, desc=step, file=sys.stderr, leave=False, position=len(bars))
         bar.total = total
         bar.n = done
+        bar.set_postfix_str(detail, refresh=False)
         bar.refresh()
         if done >= total:
-            bar.close()
-            state["bar"] = None
+            bars.pop(step).close()
 
     return progress
 

@@ -17,6 +17,7 @@ from __future__ import annotations
 import struct
 from dataclasses import dataclass
 
+import numba
 import numpy as np
 
 __all__ = [
@@ -202,17 +203,73 @@ def _count_bytes(n: int) -> bytes:
     return bytes([(n & 0x7F) | 0x80, n >> 7])
 
 
+@numba.njit(cache=True)
+def _erle_pass(packed, image, out, fill):
+    """One pass over the lines: with ``fill`` False it returns the encoded size, else it writes."""
+    height, width = packed.shape
+    pos = 0
+    for y in range(height):
+        same = y > 0
+        if same:
+            for x in range(width):
+                if packed[y, x] != packed[y - 1, x]:
+                    same = False
+                    break
+        if same:  # 0x00 0x01 count: copy the line above
+            if fill:
+                out[pos] = 0
+                out[pos + 1] = 1
+            pos += 2
+            if width < 128:
+                if fill:
+                    out[pos] = width
+                pos += 1
+            else:
+                if fill:
+                    out[pos] = (width & 0x7F) | 0x80
+                    out[pos + 1] = width >> 7
+                pos += 2
+        else:
+            x = 0
+            while x < width:
+                start = x
+                value = packed[y, x]
+                while x < width and packed[y, x] == value:
+                    x += 1
+                n = x - start
+                if n < 128:
+                    if fill:
+                        out[pos] = n
+                    pos += 1
+                else:
+                    if fill:
+                        out[pos] = (n & 0x7F) | 0x80
+                        out[pos + 1] = n >> 7
+                    pos += 2
+                if fill:
+                    out[pos] = image[y, start, 0]
+                    out[pos + 1] = image[y, start, 1]
+                    out[pos + 2] = image[y, start, 2]
+                pos += 3
+        if fill:  # end of line
+            out[pos] = 0
+            out[pos + 1] = 0
+        pos += 2
+    if fill:  # end of image
+        out[pos] = 0
+        out[pos + 1] = 1
+        out[pos + 2] = 0
+    return pos + 3
+
+
 def erle_encode(image: np.ndarray) -> bytes:
     """Enhanced run-length encoding of a 24-bit image (H, W, 3).
 
     Per line: runs of equal pixels as ``count, b0, b1, b2`` (count in one byte below 128, else two
     with the high bit of the first set); a line equal to the one above as ``0x00, 0x01, count``
     (copy ``count`` pixels from the previous line); ``0x00, 0x00`` ends a line and
-    ``0x00, 0x01, 0x00`` ends the image.
-
-    Vectorised over the whole image: the byte offset of every run and copied line comes from
-    cumulative sums of line and run sizes, and each kind of code is written with one fancy-indexed
-    assignment (no Python loop over lines or runs).
+    ``0x00, 0x01, 0x00`` ends the image. A numba kernel walks the lines twice, once to size the
+    output and once to write it (the line-by-line reference is ``_erle_encode_reference``).
     """
     image = np.ascontiguousarray(image, dtype=np.uint8)
     if image.ndim != 3 or image.shape[2] != 3:
@@ -221,48 +278,9 @@ def erle_encode(image: np.ndarray) -> bytes:
     if width >= 1 << 15:
         raise ValueError(f"image width {width} exceeds the ERLE count range")
     packed = image[..., 0].astype(np.uint32) | (image[..., 1].astype(np.uint32) << 8) | (image[..., 2].astype(np.uint32) << 16)
-    copy_row = np.zeros(height, dtype=bool)
-    copy_row[1:] = np.all(packed[1:] == packed[:-1], axis=1)
-    coded_rows = np.flatnonzero(~copy_row)
-    rows = packed[coded_rows]
-    change = np.ones(rows.shape, dtype=bool)
-    change[:, 1:] = rows[:, 1:] != rows[:, :-1]
-    run_row_local, run_start = np.nonzero(change)
-    run_row = coded_rows[run_row_local]
-    run_end = np.empty_like(run_start)
-    run_end[:-1] = run_start[1:]
-    last_in_row = np.ones(run_start.size, dtype=bool)
-    last_in_row[:-1] = run_row[1:] != run_row[:-1]
-    run_end[last_in_row] = width
-    run_length = run_end - run_start
-    run_pixel = image[run_row, run_start]  # (R, 3)
-
-    # Byte layout, line by line: a coded line is its runs then 0x00 0x00; a copied line is
-    # 0x00 0x01 count then 0x00 0x00. Line sizes -> line offsets -> run offsets, no sorting.
-    long_run = run_length >= 128
-    run_size = 4 + long_run.astype(np.int64)
-    count = _count_bytes(width)
-    line_size = np.full(height, 2 + 2 + len(count), dtype=np.int64)  # copied lines
-    line_size[coded_rows] = 2 + np.bincount(run_row, weights=run_size, minlength=height)[coded_rows].astype(np.int64)
-    line_offset = np.zeros(height + 1, dtype=np.int64)
-    np.cumsum(line_size, out=line_offset[1:])
-    run_cumulative = np.cumsum(run_size) - run_size  # bytes of the runs before each run, over the image
-    first_run_of_line = np.zeros(height, dtype=np.int64)
-    first_index = np.flatnonzero(np.concatenate(([True], run_row[1:] != run_row[:-1])))
-    first_run_of_line[run_row[first_index]] = run_cumulative[first_index]
-    at = line_offset[run_row] + run_cumulative - first_run_of_line[run_row]
-    out = np.zeros(line_offset[-1] + 3, dtype=np.uint8)
-    out[at] = np.where(long_run, (run_length & 0x7F) | 0x80, run_length).astype(np.uint8)
-    out[at[long_run] + 1] = (run_length[long_run] >> 7).astype(np.uint8)
-    pixel_at = at + 1 + long_run
-    for channel in range(3):
-        out[pixel_at + channel] = run_pixel[:, channel]
-    copy_at = line_offset[np.flatnonzero(copy_row)]
-    out[copy_at + 1] = 1
-    for k, byte in enumerate(count):
-        out[copy_at + 2 + k] = byte
-    # line ends are 0x00 0x00 (already zero); the image end is 0x00 0x01 0x00
-    out[-2] = 1
+    size = _erle_pass(packed, image, np.zeros(1, np.uint8), False)
+    out = np.empty(size, dtype=np.uint8)
+    _erle_pass(packed, image, out, True)
     return out.tobytes()
 
 

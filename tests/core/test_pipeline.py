@@ -41,3 +41,26 @@ def test_scaled_error_ignores_scale_only():
     assert scaled_relative_error(7 * t, t) == pytest.approx(0.0, abs=1e-12)
     with pytest.raises(ValueError, match="all zero"):
         scaled_relative_error(t, np.zeros(100))
+
+
+def test_corrupt_session_and_volume_files(tmp_path):
+    from napari_vlfe.core.session import load_session
+    from napari_vlfe.core.volume_io import read_ome_tiff
+
+    (tmp_path / "s").mkdir()
+    (tmp_path / "s" / "session.json").write_text("{broken")
+    with pytest.raises(ValueError, match="not valid JSON"):
+        load_session(tmp_path / "s")
+    (tmp_path / "s" / "session.json").write_text('{"format": "something else"}')
+    with pytest.raises(ValueError, match="napari-vlfe/session"):
+        load_session(tmp_path / "s")
+    with pytest.raises(FileNotFoundError):
+        load_session(tmp_path / "nothing")
+    (tmp_path / "v.ome.tif").write_bytes(b"II*\x00garbage")
+    with pytest.raises(ValueError, match=r"cannot read OME-TIFF|expected a \(Z, Y, X\) volume"):
+        read_ome_tiff(tmp_path / "v.ome.tif")
+    import tifffile
+
+    tifffile.imwrite(tmp_path / "plain.tif", np.zeros((2, 3, 4), np.float32), photometric="minisblack")
+    with pytest.raises(ValueError, match="OME"):
+        read_ome_tiff(tmp_path / "plain.tif")

@@ -60,6 +60,16 @@ def read_raw_image(path: str | os.PathLike) -> np.ndarray:
     return image
 
 
+def _calibration_frame(name: str, frame, shape) -> np.ndarray:
+    """A dark or white frame as float32, checked against the raw frame's shape and for NaN/inf."""
+    frame = np.asarray(frame).astype(np.float32)
+    if frame.shape != tuple(shape):
+        raise ValueError(f"{name} frame has shape {frame.shape}; expected the raw frame's shape {tuple(shape)}")
+    if not np.all(np.isfinite(frame)):
+        raise ValueError(f"{name} frame contains NaN or inf pixels; expected finite values")
+    return frame
+
+
 def white_statistics(white: np.ndarray, dark: np.ndarray | None = None, white_floor: float = 0.05) -> tuple[float, float]:
     """(threshold, scale) of a white frame: pixels below ``threshold`` are gaps; lit pixels are
     divided by the white and multiplied by ``scale`` (the median lit white value)."""
@@ -109,19 +119,11 @@ def correct_raw(
         raise ValueError(f"raw contains {int((~np.isfinite(out)).sum())} NaN or inf pixels; expected finite values")
     dark_f = None
     if dark is not None:
-        dark_f = np.asarray(dark).astype(np.float32)
-        if dark_f.shape != out.shape:
-            raise ValueError(f"dark frame has shape {dark_f.shape}; expected the raw frame's shape {out.shape}")
-        if not np.all(np.isfinite(dark_f)):
-            raise ValueError("dark frame contains NaN or inf pixels; expected finite values")
+        dark_f = _calibration_frame("dark", dark, out.shape)
         out -= dark_f
         np.clip(out, 0.0, None, out=out)
     if white is not None:
-        white_f = np.asarray(white).astype(np.float32)
-        if white_f.shape != out.shape:
-            raise ValueError(f"white frame has shape {white_f.shape}; expected the raw frame's shape {out.shape}")
-        if not np.all(np.isfinite(white_f)):
-            raise ValueError("white frame contains NaN or inf pixels; expected finite values")
+        white_f = _calibration_frame("white", white, out.shape)
         threshold, scale = white_stats if white_stats is not None else white_statistics(white_f, dark_f, white_floor)
         if dark_f is not None:
             white_f -= dark_f

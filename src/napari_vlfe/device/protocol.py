@@ -204,6 +204,19 @@ def _count_bytes(n: int) -> bytes:
 
 
 @numba.njit(cache=True)
+def _put_count(out, pos, n, fill):
+    """An ERLE count: one byte below 128, else two with the high bit of the first set."""
+    if n < 128:
+        if fill:
+            out[pos] = n
+        return pos + 1
+    if fill:
+        out[pos] = (n & 0x7F) | 0x80
+        out[pos + 1] = n >> 7
+    return pos + 2
+
+
+@numba.njit(cache=True)
 def _erle_pass(packed, image, out, fill):
     """One pass over the lines: with ``fill`` False it returns the encoded size, else it writes."""
     height, width = packed.shape
@@ -219,16 +232,7 @@ def _erle_pass(packed, image, out, fill):
             if fill:
                 out[pos] = 0
                 out[pos + 1] = 1
-            pos += 2
-            if width < 128:
-                if fill:
-                    out[pos] = width
-                pos += 1
-            else:
-                if fill:
-                    out[pos] = (width & 0x7F) | 0x80
-                    out[pos + 1] = width >> 7
-                pos += 2
+            pos = _put_count(out, pos + 2, width, fill)
         else:
             x = 0
             while x < width:
@@ -236,16 +240,7 @@ def _erle_pass(packed, image, out, fill):
                 value = packed[y, x]
                 while x < width and packed[y, x] == value:
                     x += 1
-                n = x - start
-                if n < 128:
-                    if fill:
-                        out[pos] = n
-                    pos += 1
-                else:
-                    if fill:
-                        out[pos] = (n & 0x7F) | 0x80
-                        out[pos + 1] = n >> 7
-                    pos += 2
+                pos = _put_count(out, pos, x - start, fill)
                 if fill:
                     out[pos] = image[y, start, 0]
                     out[pos + 1] = image[y, start, 1]

@@ -209,6 +209,12 @@ class _Operator:
         return _csr_matvec(*self.adjoint, np.ascontiguousarray(y, dtype=np.float64), np.empty(self.shape[1]))
 
 
+def _norm(a: np.ndarray) -> float:
+    # not np.linalg.norm: its BLAS call leaves OpenBLAS threads spinning, which starves the numba
+    # threads of the next sparse product on a 2-core machine (measured: 5 ms products became 18 ms)
+    return math.sqrt(float(np.sum(a * a)))
+
+
 def _select_columns(B: sparse.csc_matrix, keep: np.ndarray) -> sparse.csc_matrix:
     """Columns ``keep`` (sorted indices) of a CSC matrix by slicing its arrays (no general indexing)."""
     starts, ends = B.indptr[keep], B.indptr[keep + 1]
@@ -301,7 +307,7 @@ def sart(
     previous = None
     for k in range(int(n_iter)):
         residual = v - op.matvec(r)
-        norm = float(np.linalg.norm(residual))
+        norm = _norm(residual)
         result.residuals.append(norm)
         result.times_s.append(time.perf_counter() - start)
         if previous is not None and tol > 0 and abs(previous - norm) <= tol * max(previous, 1e-300):
@@ -313,7 +319,7 @@ def sart(
         result.iterations = k + 1
         if k % 10 == 0:
             report(progress, k, int(n_iter), "SART")
-    result.residuals.append(float(np.linalg.norm(v - op.matvec(r))))
+    result.residuals.append(_norm(v - op.matvec(r)))
     result.times_s.append(time.perf_counter() - start)
     r_full = r_full.copy()
     r_full[active] = r
@@ -359,7 +365,7 @@ def projected_fista(
     lipschitz = 0.0
     for _ in range(8):
         y = op.rmatvec(op.matvec(sqrt_p * x)) * sqrt_p
-        lipschitz = float(np.linalg.norm(y))
+        lipschitz = _norm(y)
         if lipschitz == 0:
             break
         x = y / lipschitz
@@ -383,7 +389,7 @@ def projected_fista(
         z = r_next + beta * (r_next - r)
         Bz = B_next + beta * (B_next - Br_r)
         r, Br_r, momentum = r_next, B_next, momentum_next
-        norm = float(np.linalg.norm(Br_r - v))
+        norm = _norm(Br_r - v)
         if previous is not None and norm > previous:
             # adaptive restart (O'Donoghue & Candes 2015): drop the momentum when it overshoots
             z, Bz, momentum = r.copy(), Br_r.copy(), 1.0
@@ -448,5 +454,5 @@ def mask_metrics(transport: TransportMatrix, mask, s1_mask=None) -> MaskMetrics:
         coverage = mean_e / s1_e if s1_e > 0 else 0.0
     else:
         coverage = math.nan
-    residual = float(np.linalg.norm(v - transport.target))
+    residual = _norm(v - transport.target)
     return MaskMetrics(mean_e, mean_n, contrast, leakage_zero, coverage, residual, float(np.mean(r > 0)))

@@ -198,10 +198,12 @@ SART and FISTA solve for v = 1 exactly, so their coverage relative to S1 is smal
 
 Paper: 7-10 s for the ray-cast masks (Matlab, i7 2.7 GHz); up to 8 hours for B plus SART at 12.25 %
 non-zero voxels. Targets: <= 5 ms per strategy; B plus a solution with the residual of 500 SART
-iterations in <= 1 s. Where "not met": at 12.25 % non-zero voxels B has about 5 million entries and each
-product with B or its transpose is memory-bound at ~10-15 ms on this 2-core machine, so the ~70 FISTA
-iterations (plus 8 power iterations for the step) that reach SART-500's residual take 2-3 s; SART itself
-needs 500 such iterations. Meeting 1 s there needs fewer products (a better preconditioner) or a GPU.
+iterations in <= 1 s. Where "not met": at 12.25 % non-zero voxels B has about 5 million entries (4 million
+after dropping rays that reach no E) and each product with B or its transpose is memory-bound at 5-9 ms
+on this 2-core machine, so the ~70 FISTA iterations (about 150 products, with the power iteration for the
+step) that reach SART-500's residual take about 1.5 s; SART itself needs 1000 such products. Meeting 1 s
+there needs fewer products (a better preconditioner) or a GPU. The ray cast of the dense scene sits at
+the 5 ms line and crosses it when the shared machine is busy (4.7-6.3 ms over runs).
 
 ## Scaling (dense scene)
 

@@ -51,14 +51,15 @@ def focal_stack_psf(lightfield: LightField, grid: VolumeGrid, supersample: int =
     # With supersampling the hats are a lenslet wide, so the count is the same for every pixel of
     # the finer grid (its sub-lenslet phase does not matter).
     count = aperture.sum()
-    psf = np.empty((2 * n_z - 1, axis.size, axis.size), dtype=np.float64)
+    # float32 storage, each plane computed in float64; normalised in place (no full-size copies)
+    psf = np.empty((2 * n_z - 1, axis.size, axis.size), dtype=np.float32)
     for k, delta_z in enumerate((np.arange(2 * n_z - 1) - (n_z - 1)) * dz):
         # weights of the central lenslet's rays (x0 = 0) on the output axis
         px = hat_weights(delta_z * tan_u, axis, width=d)  # (U, X), the refocusing hat of one lenslet
         py = hat_weights(delta_z * tan_v, axis, width=d)  # (V, Y)
-        psf[k] = py.T @ aperture @ px / count
-    psf = np.clip(psf, 0, None)
-    return (psf / psf.sum()).astype(np.float32)
+        psf[k] = np.clip(py.T @ aperture @ px / count, 0, None)
+    psf /= np.float32(psf.sum(dtype=np.float64))
+    return psf
 
 
 class FFTConvolver:
@@ -74,13 +75,17 @@ class FFTConvolver:
         self.dtype = np.dtype(dtype)
         if self.dtype not in (np.float32, np.float64):
             raise ValueError(f"dtype must be float32 or float64, got {dtype}")
-        psf = np.asarray(psf, dtype=self.dtype)
+        psf = np.array(psf, dtype=self.dtype)  # a copy, normalised to unit sum in place
         if psf.ndim != 3 or any(n % 2 == 0 for n in psf.shape):
             raise ValueError(f"psf must be 3D with odd sizes (centred), got shape {psf.shape}")
+        psf /= psf.dtype.type(psf.sum(dtype=np.float64))
         self.psf = psf
         mirror = psf[::-1, ::-1, ::-1]
         # a point-symmetric PSF (every focal-stack PSF is) is its own mirror: one transform serves both
-        self.symmetric = bool(np.allclose(mirror, psf, rtol=1e-5, atol=1e-7 * float(np.abs(psf).max() or 1.0)))
+        difference = mirror - psf
+        np.abs(difference, out=difference)
+        self.symmetric = bool(difference.max() <= 1e-5 * float(psf.max() or 1.0))
+        del difference
         self.mirror = psf if self.symmetric else mirror.copy()
         self.workers = workers if workers is not None else -1
         self._cache: dict[tuple, tuple] = {}
@@ -113,7 +118,7 @@ def _validate(stack: np.ndarray, psf: np.ndarray, n_iter: int) -> None:
         raise ValueError(f"psf must be 3D, got shape {psf.shape}")
     if isinstance(n_iter, bool) or int(n_iter) != n_iter or n_iter < 0:
         raise ValueError(f"n_iter must be a non-negative integer, got {n_iter!r}")
-    if not np.isfinite(psf).all() or psf.min() < 0 or psf.sum() <= 0:
+    if not np.issubdtype(psf.dtype, np.number) or not np.isfinite(psf).all() or psf.min() < 0 or psf.sum() <= 0:
         raise ValueError("psf must be finite, non-negative and not all zero")
 
 
@@ -169,12 +174,12 @@ def richardson_lucy(
     dtype = np.dtype(precision)
     volume = stack if isinstance(stack, Volume) else None
     observed = np.asarray(volume.data if volume is not None else stack)
-    psf = np.asarray(psf, dtype=np.float64)
+    psf = np.asarray(psf)
     _validate(observed, psf, n_iter)
     if not np.isfinite(observed).all():
         raise ValueError("stack contains NaN or inf; expected finite values")
     observed = np.clip(observed.astype(dtype), 0.0, None)
-    convolve = FFTConvolver(psf / psf.sum(), workers=workers, dtype=dtype)
+    convolve = FFTConvolver(psf, workers=workers, dtype=dtype)
     scale = float(observed.max()) if observed.size else 0.0
     # relative guard, well above float32's smallest normal number
     eps = max(scale, 1e-30) * (1e-7 if dtype == np.float32 else 1e-12)
@@ -232,7 +237,7 @@ def richardson_lucy_dask(
 
     volume = stack if isinstance(stack, Volume) else None
     data = volume.data if volume is not None else stack
-    psf = np.asarray(psf, dtype=np.float64)
+    psf = np.asarray(psf)
     _validate(data if hasattr(data, "ndim") else np.asarray(data), psf, n_iter)
     if precision not in ("float32", "float64"):
         raise ValueError(f"precision must be 'float32' or 'float64', got {precision!r}")
@@ -248,7 +253,7 @@ def richardson_lucy_dask(
         observed = client.persist(observed)
     else:
         observed = observed.persist()
-    convolve = FFTConvolver(psf / psf.sum(), workers=1, dtype=dtype)
+    convolve = FFTConvolver(psf, workers=1, dtype=dtype)
     scale = float(observed.max().compute()) if observed.size else 0.0
     eps = max(scale, 1e-30) * (1e-7 if dtype == np.float32 else 1e-12)
     mean = float(observed.mean(dtype=np.float64).compute()) if observed.size else 0.0

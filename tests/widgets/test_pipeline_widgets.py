@@ -177,3 +177,23 @@ def test_simulation_widget_runs_the_chosen_effects(viewer, qtbot, microspheres, 
     assert "re-recorded light field" in viewer.layers
     assert "attenuation" in widget.metrics.value and "diffraction" in widget.metrics.value
     assert "geometric" not in widget.metrics.value  # attenuation replaces the plain transport
+
+
+def test_calibration_with_explicit_frames_and_bad_shapes(viewer, qtbot, guv_dir, tmp_path, wait_for):
+    import tifffile
+
+    widget = CalibrationWidget(viewer)
+    viewer.window.add_dock_widget(widget)
+    widget.raw_file.value = guv_dir / "Lightfield_GUVExperim1.tif"
+    widget.open_file()
+    assert "60x/1.2 NA" in widget.optics.value  # prefilled from the metadata
+    widget.white_file.value = guv_dir / "Radiometry_GUVExperim1.tif"
+    widget.dark_file.value = guv_dir / "DarkFrame_GUVExperim1.tif"
+    widget.setup_file.value = guv_dir / "metadata.txt"
+    widget._start()
+    wait_for(qtbot, widget)
+    assert viewer.layers["perspective views"].data.shape[2:] == (28, 28)
+    tifffile.imwrite(tmp_path / "small.tif", np.ones((50, 50), np.uint16))
+    widget.white_file.value = tmp_path / "small.tif"
+    assert widget._start() is None
+    assert "the white frame is (50, 50)" in widget.status.value

@@ -3,7 +3,7 @@
 from pathlib import Path
 
 import numpy as np
-from magicgui.widgets import ComboBox, FileEdit, FloatSpinBox, PushButton, SpinBox
+from magicgui.widgets import ComboBox, FileEdit, FloatSpinBox, Label, PushButton, SpinBox
 
 from ._common import META, StepWidget, notify
 
@@ -37,11 +37,35 @@ class CalibrationWidget(StepWidget):
         self.raw_file = FileEdit(label="raw light field", filter="*.tif *.tiff *.png", mode="r")
         self.open_button = PushButton(text="Open with its metadata")
         self.raw_layer = _LayerChoice(self, "setup", "raw layer")
+        self.white_file = FileEdit(label="white frame (optional: else found beside the raw)", filter="*.tif *.tiff *.png",
+                                   mode="r")
+        self.dark_file = FileEdit(label="dark frame (optional)", filter="*.tif *.tiff *.png", mode="r")
+        self.setup_file = FileEdit(label="set-up (optional: else the metadata)", filter="*.json *.txt", mode="r")
+        self.optics = Label(value="")
         self.n_directions = SpinBox(label="directions per lenslet (0: auto)", value=0, min=0, max=64)
-        self.extend([self.raw_file, self.open_button, self.raw_layer, self.n_directions])
+        self.extend([self.raw_file, self.open_button, self.raw_layer, self.white_file, self.dark_file,
+                     self.setup_file, self.optics, self.n_directions])
         self.finish_layout()
         self.open_button.changed.connect(self.open_file)
+        self.raw_layer.changed.connect(self.show_optics)
         viewer.layers.events.inserted.connect(lambda e: self.raw_layer.reset_choices())
+
+    @staticmethod
+    def _given(file_edit) -> Path | None:
+        value = file_edit.value
+        return None if value is None or str(value) in ("", ".") else Path(value)
+
+    def show_optics(self, *_):
+        """One line of the optics the layer's metadata (or the chosen set-up file) prefills."""
+        layer = self.raw_layer.value
+        if layer is None:
+            self.optics.value = ""
+            return
+        side = layer.metadata.get(META, {}).get("setup").imaging
+        o = side.objective
+        self.optics.value = (f"{o.magnification:g}x/{o.numerical_aperture:g} NA, n = {o.immersion_index:g}, "
+                             f"lenslets {side.microlens_array.pitch_um:g} um, pixels {side.device.pixel_pitch_um:g} um, "
+                             f"{side.wavelength_nm:g} nm (edit in the Optical set-up widget)")
 
     def open_file(self, *_):
         from .._reader import read_raw_lightfield
@@ -62,10 +86,22 @@ class CalibrationWidget(StepWidget):
         from ..core.lightfield import decode_lightfield
         from ..core.raw_io import correct_raw
 
+        from ..core.raw_io import read_raw_image
+        from ..core.setup_io import load_setup
+
         layer = self.raw_layer.value
         meta = layer.metadata.get(META, {}) if layer is not None else {}
         setup = self.layer_meta(layer, "setup", "light-field optics (open a raw frame with its metadata)")
         white, dark = meta.get("white"), meta.get("dark")
+        if self._given(self.white_file):
+            white = read_raw_image(self._given(self.white_file))
+        if self._given(self.dark_file):
+            dark = read_raw_image(self._given(self.dark_file))
+        if self._given(self.setup_file):
+            setup = load_setup(self._given(self.setup_file), device_shape_px=layer.data.shape)
+        for name, frame in (("white", white), ("dark", dark)):
+            if frame is not None and frame.shape != layer.data.shape:
+                raise ValueError(f"the {name} frame is {frame.shape}; the raw frame is {layer.data.shape}")
         if white is None:
             raise ValueError(f"no white (radiometry) frame was found beside '{layer.name}'; it is needed to calibrate")
         raw = np.asarray(layer.data)

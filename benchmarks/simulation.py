@@ -5,8 +5,6 @@ Run: ``.venv/bin/python -m benchmarks.simulation`` (writes docs/simulation.md, d
 
 from __future__ import annotations
 
-import statistics
-import time
 from dataclasses import replace
 
 import numpy as np
@@ -19,17 +17,12 @@ from napari_vlfe.core.grid import VolumeGrid
 from napari_vlfe.core.optics import MicrolensArray, Objective, OpticalSide, PixelDevice
 from napari_vlfe.core.simulation import Effect, Scene, Sphere, load_scene, poisson_disk_points, simulate
 
-from ._common import DOCS, machine
+from ._common import DOCS, machine, measure
 
 
 def _median(function, repeats=3):
-    function()
-    times = []
-    for _ in range(repeats):
-        start = time.perf_counter()
-        result = function()
-        times.append(time.perf_counter() - start)
-    return result, statistics.median(times)
+    result, seconds, _ = measure(function, repeats)  # warm-up, then the median of the repeats
+    return result, seconds
 
 
 def effect_costs():

@@ -43,11 +43,8 @@ def write_dmd_frames(path: str, data, meta: dict) -> list[str]:
         frames, _ = mask_to_bitplanes(mask / max(float(mask.max()), 1e-12), geometry, 6)
     target = Path(path)
     if target.suffix.lower() in (".tif", ".tiff"):
-        import tifffile
+        from .core.volume_io import write_tiff
 
-        from .core._atomic import atomic_path
-
-        with atomic_path(target) as tmp:
-            tifffile.imwrite(tmp, frames.astype(np.uint8) * 255, photometric="minisblack")
+        write_tiff(target, frames.astype(np.uint8) * 255, "QYX")
         return [str(target)]
     return [str(p) for p in save_frames(frames, target.parent, prefix=target.stem)]

@@ -57,7 +57,7 @@ def _cmd_simulate(args) -> int:
     from .core._atomic import write_text_atomic
     from .core.grid import Volume
     from .core.simulation import load_scene, simulate
-    from .core.volume_io import write_ome_tiff
+    from .core.volume_io import write_ome_tiff, write_tiff
 
     scene = load_scene(args.scene)
     out = Path(args.out)
@@ -73,12 +73,7 @@ def _cmd_simulate(args) -> int:
                "timings_s": result.timings_s, "effects": [e.name for e in scene.effects]}
     write_text_atomic(out / f"{scene.name}_metrics.json", json.dumps(metrics, indent=2) + "\n")
     if result.raw is not None:
-        import tifffile
-
-        from .core._atomic import atomic_path
-
-        with atomic_path(out / f"{scene.name}_rerecorded_raw.tif") as tmp:
-            tifffile.imwrite(tmp, result.raw)
+        write_tiff(out / f"{scene.name}_rerecorded_raw.tif", result.raw, "YX")
     contrast = "inf (N dark)" if result.metrics["n_leakage_zero"] else f"{result.metrics['contrast']:.3f}"
     print(f"{scene.name}: mean illumination E {result.metrics['mean_e']:.4g}, N {result.metrics['mean_n']:.4g}, "
           f"contrast {contrast}; wrote {out}")

@@ -16,6 +16,7 @@ from ._paths import sample_data_dir
 from ._tables import format_markdown_table, sampling_rows, sampling_table_text
 from .core._atomic import write_text_atomic
 from .core.progress import ProgressCallback, report
+from .core.volume_io import write_tiff
 
 
 @dataclass
@@ -43,12 +44,11 @@ def _stage_setup(ctx: DemoContext) -> None:
 
 
 def _stage_raw_nominal_grid(ctx: DemoContext) -> None:
-    import tifffile
-
     from ._figures import raw_with_grid
+    from .core.raw_io import read_raw_image
 
     guv = sample_data_dir() / "guv"
-    raw = tifffile.imread(guv / "Lightfield_GUVExperim1.tif").astype(np.float32)
+    raw = read_raw_image(guv / "Lightfield_GUVExperim1.tif").astype(np.float32)
     side = ctx.state["setup"].imaging
     pitch = side.lenslet_pitch_px
     # The nominal grid: pitch m/p from the optics, no rotation, centred on the sensor.
@@ -110,8 +110,6 @@ Files: `guv_lenslet_grid.json`, `guv_calibration.png`, `guv_raw_grid.png`, `guv_
 
 
 def _stage_synthetic_imaging(ctx: DemoContext) -> None:
-    import tifffile
-
     from ._figures import volume_montage
     from .core.pipeline import reconstruct
     from .core.samples import microsphere_sample
@@ -119,10 +117,7 @@ def _stage_synthetic_imaging(ctx: DemoContext) -> None:
 
     sample = microsphere_sample()
     for name, frame in (("raw", sample.raw), ("white", sample.white), ("dark", sample.dark)):
-        from .core._atomic import atomic_path
-
-        with atomic_path(ctx.out / f"microspheres_{name}.tif") as tmp:
-            tifffile.imwrite(tmp, frame)
+        write_tiff(ctx.out / f"microspheres_{name}.tif", frame, "YX")
     result = reconstruct(sample.raw, sample.side, white=sample.white, dark=sample.dark, progress=ctx.progress)
     truth = sample.truth
     write_ome_tiff(truth, ctx.out / "microspheres_truth.ome.tif", "microspheres: ground truth")
@@ -167,7 +162,7 @@ def _stage_simulation(ctx: DemoContext) -> None:
         write_ome_tiff(volume, ctx.out / f"simulated_illumination_{name}.ome.tif", f"simulated illumination {name}")
         volumes[f"illumination {name}"] = volume
         if simulated.raw is not None:
-            _write_tiff(ctx.out / "simulated_rerecording_S2.tif", simulated.raw, "YX")
+            write_tiff(ctx.out / "simulated_rerecording_S2.tif", simulated.raw, "YX")
             rerecorded = simulated
     volume_montage(volumes, ctx.out / "simulated_illumination.png",
                    title="Predicted illumination of the demo masks (attenuation alpha 0.9, diffraction)")
@@ -183,16 +178,6 @@ Files: `simulated_illumination_*.ome.tif`, `simulated_illumination.png`, and the
 raw light field under S2 excitation, `simulated_rerecording_S2.tif` ({rerecorded.raw.shape[1]} x
 {rerecorded.raw.shape[0]} px): the paper's Fig. 2 "orange" row, predicted.
 """)
-
-
-def _write_tiff(path: Path, data: np.ndarray, axes: str) -> Path:
-    import tifffile
-
-    from .core._atomic import atomic_path
-
-    with atomic_path(path) as tmp:
-        tifffile.imwrite(tmp, data, metadata={"axes": axes}, photometric="minisblack")
-    return path
 
 
 def _stage_masks(ctx: DemoContext) -> None:
@@ -214,7 +199,7 @@ def _stage_masks(ctx: DemoContext) -> None:
     excite = list(range(1, n_objects + 1, 2))  # every other sphere, brightest first
     spare = list(range(2, n_objects + 1, 2))
     labels = classify_objects(objects, excite, spare)
-    _write_tiff(ctx.out / "microspheres_labels.tif", labels, "ZYX")
+    write_tiff(ctx.out / "microspheres_labels.tif", labels, "ZYX")
     setup = paper_60x_setup()
     illumination = RayBundle.from_side(setup.illumination)
     alpha = 0.9
@@ -238,7 +223,7 @@ def _stage_masks(ctx: DemoContext) -> None:
     timings.update({s: t_cast / 3 for s in STRATEGIES})
     timings.update({"SART50": t_b + t_sart, "FISTA": t_b + t_fista})
     for name, mask in masks.items():
-        _write_tiff(ctx.out / f"mask_{name}.tif", mask, "QQYX")  # (V, U, T, S)
+        write_tiff(ctx.out / f"mask_{name}.tif", mask, "QQYX")  # (V, U, T, S)
         rows.append([name, f"{timings[name]:.4f}"] + mask_metrics(B, mask, masks["S1"]).as_row())
     table = format_markdown_table(["mask", "time (s)"] + METRIC_HEADER, rows)
     from .core._atomic import write_text_atomic
@@ -259,7 +244,7 @@ def _stage_masks(ctx: DemoContext) -> None:
     imaging_masks = raycast_masks(labels, zstack.grid, imaging)
     B_imaging = transport_matrix(labels, zstack.grid, imaging, alpha)
     mapped = imaging_to_illumination(imaging_masks["S2"], calibration)
-    _write_tiff(ctx.out / "mask_S2_through_T.tif", mapped, "QQYX")
+    write_tiff(ctx.out / "mask_S2_through_T.tif", mapped, "QQYX")
     # the imaging-space light field the mapped mask produces, T r', relative to a fully lit ray
     light = calibration.matrix @ mapped.ravel().astype(np.float64)
     light /= max(float(calibration.matrix.max()), 1e-300)

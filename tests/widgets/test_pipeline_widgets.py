@@ -11,11 +11,18 @@ from napari_vlfe.widgets._masks import MaskWidget
 
 
 
-def _calibrate(viewer, qtbot, layer, wait_for):
-    widget = CalibrationWidget(viewer)
+def _dock(viewer, widget_class, **layers):
+    """Dock a step widget and choose its input layers (combo name -> layer)."""
+    widget = widget_class(viewer)
     viewer.window.add_dock_widget(widget)
-    widget.raw_layer.reset_choices()
-    widget.raw_layer.value = layer
+    for combo, layer in layers.items():
+        getattr(widget, combo).reset_choices()
+        getattr(widget, combo).value = layer
+    return widget
+
+
+def _calibrate(viewer, qtbot, layer, wait_for):
+    widget = _dock(viewer, CalibrationWidget, raw_layer=layer)
     widget._start()
     wait_for(qtbot, widget)
     return widget
@@ -46,10 +53,7 @@ def test_calibration_without_metadata_is_a_message(viewer, qtbot, wait_for):
 
 def test_reconstruction_cancel_and_run(viewer, qtbot, microspheres, wait_for):
     _calibrate(viewer, qtbot, microspheres[0], wait_for)
-    widget = ReconstructionWidget(viewer)
-    viewer.window.add_dock_widget(widget)
-    widget.lightfield_layer.reset_choices()
-    widget.lightfield_layer.value = viewer.layers["perspective views"]
+    widget = _dock(viewer, ReconstructionWidget, lightfield_layer=viewer.layers["perspective views"])
     # a long run, cancelled: the viewer keeps processing events meanwhile and no layer appears
     widget.n_iter.value = 1000
     ticks = []
@@ -78,10 +82,7 @@ def test_reconstruction_cancel_and_run(viewer, qtbot, microspheres, wait_for):
 
 def test_reconstruction_bad_depths(viewer, qtbot, microspheres, wait_for):
     _calibrate(viewer, qtbot, microspheres[0], wait_for)
-    widget = ReconstructionWidget(viewer)
-    viewer.window.add_dock_widget(widget)
-    widget.lightfield_layer.reset_choices()
-    widget.lightfield_layer.value = viewer.layers["perspective views"]
+    widget = _dock(viewer, ReconstructionWidget, lightfield_layer=viewer.layers["perspective views"])
     widget.z_min.value, widget.z_max.value, widget.dz.value = -500.0, 500.0, 5.0
     widget._start()
     wait_for(qtbot, widget)
@@ -90,10 +91,7 @@ def test_reconstruction_bad_depths(viewer, qtbot, microspheres, wait_for):
 
 def test_annotation_mask_and_illumination(viewer, qtbot, microspheres, wait_for):
     truth = microspheres[1]
-    annotation = AnnotationWidget(viewer)
-    viewer.window.add_dock_widget(annotation)
-    annotation.volume_layer.reset_choices()
-    annotation.volume_layer.value = truth
+    annotation = _dock(viewer, AnnotationWidget, volume_layer=truth)
     annotation._start()
     wait_for(qtbot, annotation)
     objects = viewer.layers["objects"]
@@ -116,10 +114,7 @@ def test_annotation_mask_and_illumination(viewer, qtbot, microspheres, wait_for)
     annotation.assign_on_click(objects, Event())
     assert np.all(classes.data[objects.data == 3] == 2)
 
-    masks = MaskWidget(viewer)
-    viewer.window.add_dock_widget(masks)
-    masks.labels_layer.reset_choices()
-    masks.labels_layer.value = classes
+    masks = _dock(viewer, MaskWidget, labels_layer=classes)
     masks.strategy.value = "S2"
     masks._start()
     wait_for(qtbot, masks)
@@ -157,10 +152,7 @@ def test_simulation_widget_runs_the_chosen_effects(viewer, qtbot, microspheres, 
     data[truth.data > 0.5 * truth.data.max()] = 1
     data[:, :3] = 2
     labels.data = data
-    masks = MaskWidget(viewer)
-    viewer.window.add_dock_widget(masks)
-    masks.labels_layer.reset_choices()
-    masks.labels_layer.value = labels
+    masks = _dock(viewer, MaskWidget, labels_layer=labels)
     masks._start()
     wait_for(qtbot, masks)
     widget = SimulationWidget(viewer)

@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import numpy as np
 
-from ._projector import axis_weights
 from .calibration import LensletGrid
 from .deconvolution import focal_stack_psf, richardson_lucy_dask
 from .grid import Volume
@@ -24,7 +23,7 @@ from .lightfield import LightField, decode_rows, pupil_mask, rows_needed
 from .optics import OpticalSide
 from .progress import ProgressCallback
 from .raw_io import correct_raw, white_statistics
-from .refocus import check_depths
+from .refocus import check_depths, normalised_by_ray_count, refocus_weights
 
 __all__ = ["reconstruct_chunked"]
 
@@ -40,19 +39,20 @@ def _band_partial(raw_rows, dark_rows, white_rows, white_stats, first_row, grid,
     weighted_2d = weighted.transpose(0, 2, 1, 3).reshape(n * tb, n * n_s)
     out = np.empty((len(depths), y_axis.size, x_axis.size), dtype=np.float32)
     for k, z in enumerate(depths):
-        wx = axis_weights(n_s, d, tan_u, z, x_axis, width=d).reshape(n * n_s, -1).astype(np.float32)
-        wy = axis_weights(n_t, d, tan_v, z, y_axis, width=d)[:, t0:t1].reshape(n * tb, -1).astype(np.float32)
+        wy, wx = refocus_weights(tan_v, tan_u, n_t, n_s, d, z, y_axis, x_axis)
+        wx = wx.reshape(n * n_s, -1).astype(np.float32)
+        wy = wy[:, t0:t1].reshape(n * tb, -1).astype(np.float32)
         out[k] = wy.T @ (weighted_2d @ wx)
     return out
 
 
-def _ray_count(aperture, tan_v, tan_u, n_t, n_s, d, depths, y_axis, x_axis):
-    ap = aperture.astype(np.float64)
-    count = np.empty((len(depths), y_axis.size, x_axis.size))
+def _normalise(total, aperture, tan_v, tan_u, n_t, n_s, d, depths, y_axis, x_axis):
+    """The summed band contributions divided by the ray count, plane by plane (as in refocus)."""
+    out = np.empty(total.shape, dtype=np.float32)
     for k, z in enumerate(depths):
-        count[k] = (axis_weights(n_t, d, tan_v, z, y_axis, width=d).sum(axis=1).T @ ap
-                    @ axis_weights(n_s, d, tan_u, z, x_axis, width=d).sum(axis=1))
-    return count
+        wy, wx = refocus_weights(tan_v, tan_u, n_t, n_s, d, z, y_axis, x_axis)
+        out[k] = normalised_by_ray_count(total[k], wy, wx, aperture)
+    return out
 
 
 def reconstruct_chunked(
@@ -122,9 +122,8 @@ def reconstruct_chunked(
                      depths, y_axis, x_axis)
         partials.append(da.from_delayed(value, shape=grid.shape, dtype=np.float32))
     total = da.stack(partials).sum(axis=0, split_every=4)
-    count = _ray_count(geometry.aperture, tan_v, tan_u, n_t, n_s, d, depths, y_axis, x_axis)
-    valid = count > 1e-6 * geometry.aperture.sum()
-    stack = da.where(valid, total / np.where(valid, count, 1.0), 0.0).astype(np.float32)
+    stack = da.map_blocks(_normalise, total.rechunk(grid.shape), geometry.aperture, tan_v, tan_u, n_t, n_s, d,
+                          depths, y_axis, x_axis, dtype=np.float32)
     stack = (client.persist(stack) if client is not None else stack.persist())
     focal = Volume(stack, grid, kind="focal stack")
     psf = focal_stack_psf(geometry, grid)

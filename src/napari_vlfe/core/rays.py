@@ -59,29 +59,20 @@ class RayBundle:
     def tangents(self) -> np.ndarray:
         return self.side.ray_direction_tangents(self.n_directions)
 
-    def positions_um(self, z_um: float) -> tuple[np.ndarray, np.ndarray]:
-        """x of every (u, s) and y of every (v, t) ray at depth z: arrays (U, S) and (V, T)."""
-        tan = self.tangents()
-        d = self.lenslet_spacing_um
-        xs = (np.arange(self.n_s) - (self.n_s - 1) / 2) * d
-        ts = (np.arange(self.n_t) - (self.n_t - 1) / 2) * d
-        return xs[None, :] + z_um * tan[:, None], ts[None, :] + z_um * tan[:, None]
-
     def index_tables(self, grid: VolumeGrid) -> tuple[np.ndarray, np.ndarray]:
         """Nearest-voxel tables ``iy`` (Z, V*T) and ``ix`` (Z, U*S), int32, -1 where outside the grid.
 
         One sample per grid plane, at the plane's depth: the step along a ray is dz / cos(theta).
         """
+        from ._projector import ray_positions
+
         n_z, n_y, n_x = grid.shape
         _, dy, dx = grid.spacing_um
         _, y0, x0 = grid.origin_um
-        z = grid.z_um[:, None, None]
-        tan = self.tangents()[None, :, None]
-        d = self.lenslet_spacing_um
-        xs = ((np.arange(self.n_s) - (self.n_s - 1) / 2) * d)[None, None, :]
-        ts = ((np.arange(self.n_t) - (self.n_t - 1) / 2) * d)[None, None, :]
-        jx = np.rint((xs + z * tan - x0) / dx).reshape(n_z, -1)
-        jy = np.rint((ts + z * tan - y0) / dy).reshape(n_z, -1)
+        z = grid.z_um[:, None, None]  # every plane at once: positions (Z, U, S) and (Z, V, T)
+        tan, d = self.tangents(), self.lenslet_spacing_um
+        jx = np.rint((ray_positions(self.n_s, d, tan, z) - x0) / dx).reshape(n_z, -1)
+        jy = np.rint((ray_positions(self.n_t, d, tan, z) - y0) / dy).reshape(n_z, -1)
         ix = np.where((jx >= 0) & (jx < n_x), jx, -1).astype(np.int32)
         iy = np.where((jy >= 0) & (jy < n_y), jy, -1).astype(np.int32)
         return iy, ix

@@ -36,20 +36,33 @@ def check_depths(lightfield: LightField, depths_um, allow_outside_range: bool = 
     return depths
 
 
+def refocus_weights(tan_v, tan_u, n_t, n_s, d, z, y_axis, x_axis) -> tuple[np.ndarray, np.ndarray]:
+    """The refocusing operator at depth z: weights ``wy`` (V, T, Y) and ``wx`` (U, S, X).
+
+    The hats are one lenslet wide (a ray carries a whole lenslet's light), so a grid finer than
+    the lenslets has no holes on the native plane.
+    """
+    return axis_weights(n_t, d, tan_v, z, y_axis, width=d), axis_weights(n_s, d, tan_u, z, x_axis, width=d)
+
+
+def normalised_by_ray_count(plane: np.ndarray, wy: np.ndarray, wx: np.ndarray, aperture: np.ndarray) -> np.ndarray:
+    """Divide a back-projected plane (Y, X) by the number of rays inside the NA landing on each
+    pixel, so borders are not dark; pixels (almost) no ray reaches are 0, not a division by ~0."""
+    ap = aperture.astype(np.float64)
+    count = wy.sum(axis=1).T @ ap @ wx.sum(axis=1)  # (Y, V) (V, U) (U, X)
+    valid = count > 1e-6 * max(float(ap.sum()), 1.0)
+    return np.where(valid, plane / np.where(valid, count, 1.0), 0.0)
+
+
 def _refocus_block(weighted_2d, aperture, tan_v, tan_u, n_t, n_s, d, z_values, y_axis, x_axis) -> np.ndarray:
     """Refocused planes for the given depths on the (y_axis, x_axis) tile; float32 (nz, ny, nx)."""
     n_v, n_u = aperture.shape
     out = np.empty((len(z_values), y_axis.size, x_axis.size), dtype=np.float32)
-    ap = aperture.astype(np.float64)
     for k, z in enumerate(z_values):
-        wx = axis_weights(n_s, d, tan_u, z, x_axis, width=d)  # (U, S, X)
-        wy = axis_weights(n_t, d, tan_v, z, y_axis, width=d)  # (V, T, Y)
+        wy, wx = refocus_weights(tan_v, tan_u, n_t, n_s, d, z, y_axis, x_axis)
         along_s = weighted_2d @ wx.reshape(n_u * n_s, -1).astype(np.float32)  # (V*T, X)
         plane = wy.reshape(n_v * n_t, -1).T.astype(np.float32) @ along_s  # (Y, X)
-        # number of rays (inside the NA) landing on each output pixel
-        count = wy.sum(axis=1).T @ ap @ wx.sum(axis=1)  # (Y, V) (V, U) (U, X)
-        valid = count > 1e-6 * max(float(ap.sum()), 1.0)
-        out[k] = np.where(valid, plane / np.where(valid, count, 1.0), 0.0)
+        out[k] = normalised_by_ray_count(plane, wy, wx, aperture)
     return out
 
 

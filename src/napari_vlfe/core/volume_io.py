@@ -10,7 +10,17 @@ import numpy as np
 from ._atomic import atomic_path
 from .grid import Volume, VolumeGrid
 
-__all__ = ["write_ome_tiff", "read_ome_tiff"]
+__all__ = ["write_tiff", "write_ome_tiff", "read_ome_tiff"]
+
+
+def write_tiff(path: str | os.PathLike, data, axes: str | None = None) -> Path:
+    """A plain (non-OME) TIFF of any array, written atomically; ``axes`` (e.g. "ZYX") is stored."""
+    import tifffile
+
+    metadata = {"axes": axes} if axes else None
+    with atomic_path(path) as tmp:
+        tifffile.imwrite(tmp, np.asarray(data), metadata=metadata, photometric="minisblack")
+    return Path(path)
 
 
 def write_ome_tiff(volume: Volume, path: str | os.PathLike, name: str | None = None) -> Path:

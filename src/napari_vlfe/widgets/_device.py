@@ -79,8 +79,6 @@ class DeviceDock(StepWidget):
             button.enabled = False
 
     def refresh_status(self):
-        if not self.native.isVisible() and self.worker is None and self.driver is None:
-            return
         if self.driver is None or not self.driver.connected or (self.worker is not None and self.worker.is_running):
             return
         try:

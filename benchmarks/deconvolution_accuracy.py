@@ -13,11 +13,11 @@ import numpy as np
 
 from napari_vlfe._figures import _pyplot, save_figure
 from napari_vlfe._tables import format_markdown_table
-from napari_vlfe.core._atomic import write_text_atomic
-from napari_vlfe.core.deconvolution import focal_stack_psf, richardson_lucy
+from napari_vlfe.core.imaging.deconvolution import focal_stack_psf, richardson_lucy
+from napari_vlfe.core.imaging.pipeline import DEFAULT_RL_ITERATIONS, reconstruct
+from napari_vlfe.core.io.atomic import write_text_atomic
 from napari_vlfe.core.metrics import scaled_relative_error
-from napari_vlfe.core.pipeline import DEFAULT_RL_ITERATIONS, reconstruct
-from napari_vlfe.core.samples import microsphere_sample
+from napari_vlfe.core.simulation.samples import microsphere_sample
 
 from ._common import DOCS, machine, measure
 
@@ -65,7 +65,7 @@ Error: ``min_a ||a x - t|| / ||t||`` (relative L2 after the best intensity scale
 100 iterations cost {times[-1] / times[ITERATIONS.index(30)]:.1f}x the time of 30 and end at {errors[-1]:.3f}
 ({"higher: the extra iterations sharpen noise" if errors[-1] > errors[ITERATIONS.index(30)] else "a small further gain"}).
 The demo and widgets therefore use **{DEFAULT_RL_ITERATIONS}** iterations
-(`napari_vlfe.core.pipeline.DEFAULT_RL_ITERATIONS`).
+(`napari_vlfe.core.imaging.pipeline.DEFAULT_RL_ITERATIONS`).
 """
     write_text_atomic(DOCS / "deconvolution_accuracy.md", text)
     print(text)

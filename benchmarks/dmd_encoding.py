@@ -9,11 +9,11 @@ from __future__ import annotations
 import numpy as np
 
 from napari_vlfe._tables import format_markdown_table
-from napari_vlfe.core._atomic import write_text_atomic
-from napari_vlfe.core.raycast import raycast_masks
-from napari_vlfe.core.rays import RayBundle
-from napari_vlfe.core.samples import paper_60x_setup
-from napari_vlfe.core.scenes import paper_fig2_grid, random_sphere_labels
+from napari_vlfe.core.illumination.raycast import raycast_masks
+from napari_vlfe.core.io.atomic import write_text_atomic
+from napari_vlfe.core.optics.presets import paper_60x_setup
+from napari_vlfe.core.optics.rays import RayBundle
+from napari_vlfe.core.simulation.samples import paper_fig2_grid, random_sphere_labels
 from napari_vlfe.device import protocol as p
 from napari_vlfe.device.frames import Mla2Geometry, mask_to_frame
 

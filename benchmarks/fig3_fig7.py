@@ -1,7 +1,7 @@
 """Fig. 3g-i and Fig. 7 reproduced as renderings of simulated scenes.
 
 Fig. 3g-i: eight E and eight N regions in an axial slab, S1/S2/S3 with occlusion (attenuation) and
-diffraction (scenes `sample_data/scenes/fig3_S*.json`). Fig. 7: the Fig. 6a points with 20 of them
+diffraction (scenes `src/napari_vlfe/sample_data/scenes/fig3_S*.json`). Fig. 7: the Fig. 6a points with 20 of them
 excited by S2, and the resulting illumination.
 Run: ``.venv/bin/python -m benchmarks.fig3_fig7`` (writes docs/fig3_fig7.md and two PNGs).
 """
@@ -13,9 +13,11 @@ import numpy as np
 from napari_vlfe._figures import _pyplot, save_figure
 from napari_vlfe._paths import sample_data_dir
 from napari_vlfe._tables import format_markdown_table
-from napari_vlfe.core._atomic import write_text_atomic
-from napari_vlfe.core.raycast import LABEL_E, LABEL_N
-from napari_vlfe.core.simulation import load_scene, simulate
+from napari_vlfe.core.illumination.raycast import LABEL_E, LABEL_N
+from napari_vlfe.core.io.atomic import write_text_atomic
+from napari_vlfe.core.metrics import format_contrast
+from napari_vlfe.core.simulation.engine import simulate
+from napari_vlfe.core.simulation.scene import load_scene
 
 from ._common import DOCS, machine
 
@@ -36,13 +38,13 @@ def main() -> None:
         ax.contour(grid.x_um, grid.z_um, labels == LABEL_E, levels=[0.5], colors="white", linewidths=0.8)
         ax.contour(grid.x_um, grid.z_um, labels == LABEL_N, levels=[0.5], colors="cyan", linewidths=0.8)
         m = result.metrics
-        contrast = 'inf' if m['n_leakage_zero'] else f"{m['contrast']:.1f}"
+        contrast = format_contrast(m["contrast"])
         ax.set_title(f"{strategy}: contrast {contrast}",
                      fontsize=9)
         ax.set_xlabel("x (um)")
         ax.set_ylabel("z (um), objective at the top")
         rows.append([strategy, f"{m['mean_e']:.2f}", f"{m['mean_n']:.3f}",
-                     "inf" if m["n_leakage_zero"] else f"{m['contrast']:.2f}"])
+                     format_contrast(m["contrast"])])
     fig.suptitle("Fig. 3g-i reproduced: axial slice, 8 E (white) and 8 N (cyan) regions, attenuation 0.7 and diffraction",
                  fontsize=10)
     fig.tight_layout()

@@ -14,9 +14,9 @@ import numpy as np
 
 from napari_vlfe._figures import _pyplot, save_figure
 from napari_vlfe._tables import format_markdown_table
-from napari_vlfe.core._atomic import write_text_atomic
-from napari_vlfe.core.optics import MicrolensArray, Objective, OpticalSide, PixelDevice
-from napari_vlfe.core.simulation import light_field_focus_psf
+from napari_vlfe.core.io.atomic import write_text_atomic
+from napari_vlfe.core.optics.sampling import MicrolensArray, Objective, OpticalSide, PixelDevice
+from napari_vlfe.core.simulation.engine import light_field_focus_psf
 
 from ._common import DOCS, machine
 

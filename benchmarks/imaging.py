@@ -14,16 +14,16 @@ import numpy as np
 
 from napari_vlfe._paths import sample_data_dir
 from napari_vlfe._tables import format_markdown_table
-from napari_vlfe.core._atomic import write_text_atomic
-from napari_vlfe.core.calibration import calibrate_lenslet_grid
-from napari_vlfe.core.chunked import reconstruct_chunked
-from napari_vlfe.core.deconvolution import focal_stack_psf, richardson_lucy
-from napari_vlfe.core.forward import synthetic_microsphere_sample
-from napari_vlfe.core.lightfield import decode_lightfield
-from napari_vlfe.core.pipeline import open_raw_lightfield, reconstruct
-from napari_vlfe.core.raw_io import correct_raw, white_statistics
-from napari_vlfe.core.refocus import focal_stack
-from napari_vlfe.core.samples import paper_60x_setup
+from napari_vlfe.core.imaging.calibration import calibrate_lenslet_grid
+from napari_vlfe.core.imaging.chunked import reconstruct_chunked
+from napari_vlfe.core.imaging.deconvolution import focal_stack_psf, richardson_lucy
+from napari_vlfe.core.imaging.forward import synthetic_microsphere_sample
+from napari_vlfe.core.imaging.lightfield import decode_lightfield
+from napari_vlfe.core.imaging.pipeline import open_raw_lightfield, reconstruct
+from napari_vlfe.core.imaging.raw_io import correct_raw, white_statistics
+from napari_vlfe.core.imaging.refocus import focal_stack
+from napari_vlfe.core.io.atomic import write_text_atomic
+from napari_vlfe.core.optics.presets import paper_60x_setup
 
 from ._common import DOCS, machine, measure
 

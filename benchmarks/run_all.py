@@ -1,8 +1,6 @@
 """Run every benchmark and reproduction; each writes its tables and plots to docs/."""
 
-from napari_vlfe.bench import bench_masks
-
-from . import deconvolution_accuracy, dmd_encoding, fig3_fig7, fig4_fig5, imaging, simulation, table1_sampling
+from . import deconvolution_accuracy, dmd_encoding, fig3_fig7, fig4_fig5, imaging, masks, simulation, table1_sampling
 from ._common import DOCS
 
 
@@ -14,7 +12,7 @@ def main() -> None:
     simulation.main()
     fig4_fig5.main()
     fig3_fig7.main()
-    print(bench_masks(DOCS))
+    print(masks.bench_masks(DOCS))
 
 
 if __name__ == "__main__":

@@ -20,7 +20,7 @@ def guv_dir():
 @pytest.fixture
 def paper_40x_side():
     """The paper's Fig. 4 illumination side: 40x/0.95 NA dry, m = 125 um, 470 nm, p = 13.7 um DMD."""
-    from napari_vlfe.core.optics import MicrolensArray, Objective, OpticalSide, PixelDevice
+    from napari_vlfe.core.optics.sampling import MicrolensArray, Objective, OpticalSide, PixelDevice
 
     def make(pitch_um=125.0):
         return OpticalSide(
@@ -37,14 +37,14 @@ def paper_40x_side():
 @pytest.fixture(scope="session")
 def small_side():
     """A small imaging side for synthetic tests: 40x/0.95 dry, 125 um lenslets, 7.4 um pixels."""
-    from napari_vlfe.core.optics import MicrolensArray, Objective, OpticalSide, PixelDevice
+    from napari_vlfe.core.optics.sampling import MicrolensArray, Objective, OpticalSide, PixelDevice
 
     return OpticalSide(Objective(40, 0.95, 1.0), MicrolensArray(125, 2631), PixelDevice(7.4, 2048, 2048), 470)
 
 
 @pytest.fixture(scope="session")
 def guv_frames(guv_dir):
-    from napari_vlfe.core.raw_io import read_raw_image
+    from napari_vlfe.core.imaging.raw_io import read_raw_image
 
     return {
         "raw": read_raw_image(guv_dir / "Lightfield_GUVExperim1.tif"),
@@ -55,10 +55,10 @@ def guv_frames(guv_dir):
 
 @pytest.fixture(scope="session")
 def guv_lightfield(guv_dir, guv_frames):
-    from napari_vlfe.core.calibration import calibrate_lenslet_grid
-    from napari_vlfe.core.lightfield import decode_lightfield
-    from napari_vlfe.core.raw_io import correct_raw
-    from napari_vlfe.core.setup_io import load_setup
+    from napari_vlfe.core.imaging.calibration import calibrate_lenslet_grid
+    from napari_vlfe.core.imaging.lightfield import decode_lightfield
+    from napari_vlfe.core.imaging.raw_io import correct_raw
+    from napari_vlfe.core.optics.setup_io import load_setup
 
     side = load_setup(guv_dir / "setup.json").imaging
     grid = calibrate_lenslet_grid(guv_frames["white"], side.lenslet_pitch_px, dark=guv_frames["dark"])

@@ -36,13 +36,6 @@ def test_demo_writes_outputs(tmp_path):
         assert (tmp_path / name).stat().st_size > 300, name
 
 
-def test_bench_masks_quick_writes_table_and_plot(tmp_path):
-    assert main(["bench", "masks", "--quick", "--docs", str(tmp_path)]) == 0
-    text = (tmp_path / "mask_benchmark.md").read_text()
-    assert "S2" in text and "SART 10" in text and "FISTA" in text
-    assert (tmp_path / "mask_pareto.png").stat().st_size > 10_000
-
-
 def test_simulate_a_shipped_scene(tmp_path):
     import json
 

@@ -2,6 +2,6 @@
 
 __version__ = "0.1.0"
 
-from ._paths import sample_data_dir  # noqa: E402
+from napari_vlfe._paths import sample_data_dir  # noqa: E402
 
 __all__ = ["__version__", "sample_data_dir"]

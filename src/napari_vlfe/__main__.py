@@ -1,3 +1,3 @@
-from .cli import main
+from napari_vlfe.cli import main
 
 raise SystemExit(main())

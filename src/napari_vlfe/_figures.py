@@ -6,7 +6,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .core._atomic import atomic_path
+from napari_vlfe.core.io.atomic import atomic_path
 
 
 def _pyplot():

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from .core.raw_io import RAW_SUFFIXES
+from napari_vlfe.core.imaging.raw_io import RAW_SUFFIXES
 
 
 def _has_metadata(path: Path) -> bool:
@@ -24,7 +24,7 @@ def get_reader(path):
             return None
         path = path[0]
     path = Path(path)
-    from .core.session import is_session
+    from napari_vlfe.core.io.session import is_session
 
     if is_session(path):
         return read_session
@@ -37,21 +37,18 @@ def get_reader(path):
 
 
 def read_raw_lightfield(path):
-    from .core.pipeline import open_raw_lightfield
+    from napari_vlfe._layers import raw_layer
+    from napari_vlfe.core.imaging.pipeline import open_raw_lightfield
 
     if isinstance(path, list):
         path = path[0]
     sample = open_raw_lightfield(path)
-    side = sample.setup.imaging
-    pixel_um = side.device.pixel_pitch_um / side.objective.magnification
-    metadata = {"napari_vlfe": {"kind": "raw light field", "setup": sample.setup, "white": sample.white,
-                                "dark": sample.dark, "source": str(sample.source)}}
-    return [(sample.raw, {"name": Path(path).stem, "scale": (pixel_um, pixel_um), "units": ("um", "um"),
-                          "metadata": metadata, "colormap": "gray"}, "image")]
+    return [raw_layer(sample.raw, sample.setup, Path(path).stem, white=sample.white, dark=sample.dark,
+                      source=str(sample.source))]
 
 
 def read_session(path):
-    from .widgets._session import session_layers
+    from napari_vlfe._layers import session_layers
 
     if isinstance(path, list):
         path = path[0]

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from .core.optics import OpticalSetup
+from napari_vlfe.core.optics.sampling import OpticalSetup
 
 
 def sampling_rows(setup: OpticalSetup) -> tuple[list[str], list[list[str]]]:

@@ -6,13 +6,13 @@ from pathlib import Path
 
 import numpy as np
 
-from .widgets._common import META
+from napari_vlfe._layers import META
 
 
 def write_volume(path: str, data, meta: dict) -> list[str]:
     """A 3D image layer on a volume grid -> OME-TIFF (PhysicalSize in um)."""
-    from .core.grid import Volume, VolumeGrid
-    from .core.volume_io import write_ome_tiff
+    from napari_vlfe.core.grid import Volume, VolumeGrid
+    from napari_vlfe.core.io.volume_io import write_ome_tiff
 
     data = np.asarray(data)
     if data.ndim != 3:
@@ -29,21 +29,16 @@ def write_volume(path: str, data, meta: dict) -> list[str]:
 
 def write_dmd_frames(path: str, data, meta: dict) -> list[str]:
     """A mask layer (V, U, T, S) -> DMD frames through MLA2 (PNG: one file per frame; TIFF: a stack)."""
-    from .device.frames import Mla2Geometry, mask_to_bitplanes, mask_to_frame, save_frames
+    from napari_vlfe.device.frames import mask_to_dmd_frames, save_frames
 
     info = meta.get("metadata", {}).get(META, {})
     rays = info.get("rays")
     if rays is None:
         raise ValueError("the layer is not an illumination mask (no ray geometry in its metadata)")
-    mask = np.asarray(data, dtype=np.float32)
-    geometry = Mla2Geometry.nominal(rays)
-    if set(np.unique(mask)) <= {0.0, 1.0}:
-        frames = mask_to_frame(mask, geometry)[None]
-    else:
-        frames, _ = mask_to_bitplanes(mask / max(float(mask.max()), 1e-12), geometry, 6)
+    frames, _ = mask_to_dmd_frames(np.asarray(data, dtype=np.float32), rays)
     target = Path(path)
     if target.suffix.lower() in (".tif", ".tiff"):
-        from .core.volume_io import write_tiff
+        from napari_vlfe.core.io.volume_io import write_tiff
 
         write_tiff(target, frames.astype(np.uint8) * 255, "QYX")
         return [str(target)]

@@ -6,7 +6,7 @@ import argparse
 import sys
 from pathlib import Path
 
-from . import __version__
+from napari_vlfe import __version__
 
 
 def _tqdm_progress():
@@ -31,8 +31,8 @@ def _tqdm_progress():
 
 
 def _cmd_info(args) -> int:
-    from ._tables import sampling_table_text
-    from .core.setup_io import load_setup
+    from napari_vlfe._tables import sampling_table_text
+    from napari_vlfe.core.optics.setup_io import load_setup
 
     setup = load_setup(args.setup)
     if setup.description:
@@ -43,7 +43,7 @@ def _cmd_info(args) -> int:
 
 
 def _cmd_demo(args) -> int:
-    from .demo import run_demo
+    from napari_vlfe.demo import run_demo
 
     report = run_demo(Path(args.out), progress=None if args.quiet else _tqdm_progress())
     print(f"demo written to {Path(args.out).resolve()} (report: {report})")
@@ -53,11 +53,13 @@ def _cmd_demo(args) -> int:
 def _cmd_simulate(args) -> int:
     import json
 
-    from ._figures import volume_montage
-    from .core._atomic import write_text_atomic
-    from .core.grid import Volume
-    from .core.simulation import load_scene, simulate
-    from .core.volume_io import write_ome_tiff, write_tiff
+    from napari_vlfe._figures import volume_montage
+    from napari_vlfe.core.grid import Volume
+    from napari_vlfe.core.io.atomic import write_text_atomic
+    from napari_vlfe.core.io.volume_io import write_ome_tiff, write_tiff
+    from napari_vlfe.core.metrics import format_contrast
+    from napari_vlfe.core.simulation.engine import simulate
+    from napari_vlfe.core.simulation.scene import load_scene
 
     scene = load_scene(args.scene)
     out = Path(args.out)
@@ -74,22 +76,9 @@ def _cmd_simulate(args) -> int:
     write_text_atomic(out / f"{scene.name}_metrics.json", json.dumps(metrics, indent=2) + "\n")
     if result.raw is not None:
         write_tiff(out / f"{scene.name}_rerecorded_raw.tif", result.raw, "YX")
-    contrast = "inf (N dark)" if result.metrics["n_leakage_zero"] else f"{result.metrics['contrast']:.3f}"
+    contrast = format_contrast(result.metrics["contrast"])
     print(f"{scene.name}: mean illumination E {result.metrics['mean_e']:.4g}, N {result.metrics['mean_n']:.4g}, "
           f"contrast {contrast}; wrote {out}")
-    return 0
-
-
-def _cmd_bench(args) -> int:
-    from .bench import bench_masks
-
-    if args.numba_threads:
-        import numba
-
-        numba.set_num_threads(args.numba_threads)
-    if args.what == "masks":
-        path = bench_masks(Path(args.docs), quick=args.quick)
-        print(f"wrote {path}")
     return 0
 
 
@@ -110,12 +99,6 @@ def build_parser() -> argparse.ArgumentParser:
     simulate.add_argument("--rerecord", action="store_true", help="also render the re-recorded raw light field")
     simulate.add_argument("--quiet", action="store_true", help="no progress bars")
     simulate.set_defaults(func=_cmd_simulate)
-    bench = sub.add_parser("bench", help="benchmarks that write tables and plots to docs/")
-    bench.add_argument("what", choices=["masks"], help="masks: S1/S2/S3 against SART and FISTA, accuracy and time")
-    bench.add_argument("--docs", default="docs", help="output folder (default: docs)")
-    bench.add_argument("--quick", action="store_true", help="two scenes and short solves (a smoke run)")
-    bench.add_argument("--numba-threads", type=int, default=0, help="numba threads (default: all cores)")
-    bench.set_defaults(func=_cmd_bench)
     return parser
 
 

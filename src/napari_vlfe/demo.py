@@ -12,11 +12,12 @@ from pathlib import Path
 
 import numpy as np
 
-from ._paths import sample_data_dir
-from ._tables import format_markdown_table, sampling_rows, sampling_table_text
-from .core._atomic import write_text_atomic
-from .core.progress import ProgressCallback, report
-from .core.volume_io import write_tiff
+from napari_vlfe._paths import sample_data_dir
+from napari_vlfe._tables import format_markdown_table, sampling_rows, sampling_table_text
+from napari_vlfe.core.io.atomic import write_text_atomic
+from napari_vlfe.core.io.volume_io import write_tiff
+from napari_vlfe.core.metrics import format_contrast
+from napari_vlfe.core.progress import ProgressCallback, report
 
 
 @dataclass
@@ -32,7 +33,7 @@ class DemoContext:
 
 
 def _stage_setup(ctx: DemoContext) -> None:
-    from .core.setup_io import load_setup
+    from napari_vlfe.core.optics.setup_io import load_setup
 
     guv = sample_data_dir() / "guv"
     setup = load_setup(guv / "setup.json")
@@ -44,8 +45,8 @@ def _stage_setup(ctx: DemoContext) -> None:
 
 
 def _stage_raw_nominal_grid(ctx: DemoContext) -> None:
-    from ._figures import raw_with_grid
-    from .core.raw_io import read_raw_image
+    from napari_vlfe._figures import raw_with_grid
+    from napari_vlfe.core.imaging.raw_io import read_raw_image
 
     guv = sample_data_dir() / "guv"
     raw = read_raw_image(guv / "Lightfield_GUVExperim1.tif").astype(np.float32)
@@ -64,11 +65,11 @@ def _stage_raw_nominal_grid(ctx: DemoContext) -> None:
 
 
 def _stage_guv_imaging(ctx: DemoContext) -> None:
-    from ._figures import perspective_montage, raw_with_grid, volume_montage
-    from .core.calibration import save_lenslet_grid
-    from .core.lightfield import perspective_views
-    from .core.pipeline import DEFAULT_RL_ITERATIONS, open_raw_lightfield, reconstruct
-    from .core.volume_io import write_ome_tiff
+    from napari_vlfe._figures import perspective_montage, raw_with_grid, volume_montage
+    from napari_vlfe.core.imaging.calibration import save_lenslet_grid
+    from napari_vlfe.core.imaging.lightfield import perspective_views
+    from napari_vlfe.core.imaging.pipeline import DEFAULT_RL_ITERATIONS, open_raw_lightfield, reconstruct
+    from napari_vlfe.core.io.volume_io import write_ome_tiff
 
     sample = open_raw_lightfield(sample_data_dir() / "guv" / "Lightfield_GUVExperim1.tif")
     side = sample.setup.imaging
@@ -110,10 +111,10 @@ Files: `guv_lenslet_grid.json`, `guv_calibration.png`, `guv_raw_grid.png`, `guv_
 
 
 def _stage_synthetic_imaging(ctx: DemoContext) -> None:
-    from ._figures import volume_montage
-    from .core.pipeline import reconstruct
-    from .core.samples import microsphere_sample
-    from .core.volume_io import write_ome_tiff
+    from napari_vlfe._figures import volume_montage
+    from napari_vlfe.core.imaging.pipeline import reconstruct
+    from napari_vlfe.core.io.volume_io import write_ome_tiff
+    from napari_vlfe.core.simulation.samples import microsphere_sample
 
     sample = microsphere_sample()
     for name, frame in (("raw", sample.raw), ("white", sample.white), ("dark", sample.dark)):
@@ -125,7 +126,7 @@ def _stage_synthetic_imaging(ctx: DemoContext) -> None:
     volume_montage({"truth": truth, "focal stack": result.focal_stack, "z-stack": result.zstack},
                    ctx.out / "microspheres_montage.png",
                    title="Synthetic 10-20 um microspheres, 60x/1.2 NA water, 250 um lenslets: truth, focal stack, z-stack")
-    from .core.metrics import scaled_relative_error
+    from napari_vlfe.core.metrics import scaled_relative_error
 
     err_fs = scaled_relative_error(result.focal_stack.data, truth.data)
     err_zs = scaled_relative_error(result.zstack.data, truth.data)
@@ -140,10 +141,11 @@ Files: `microspheres_raw.tif` (with `_white`, `_dark`), `microspheres_truth.ome.
 
 
 def _stage_simulation(ctx: DemoContext) -> None:
-    from ._figures import volume_montage
-    from .core.grid import Volume
-    from .core.simulation import Effect, Scene, simulate
-    from .core.volume_io import write_ome_tiff
+    from napari_vlfe._figures import volume_montage
+    from napari_vlfe.core.grid import Volume
+    from napari_vlfe.core.io.volume_io import write_ome_tiff
+    from napari_vlfe.core.simulation.engine import simulate
+    from napari_vlfe.core.simulation.scene import Effect, Scene
 
     labels, grid, illumination, masks, B = ctx.state["masks"]
     sample, result = ctx.state["microspheres"]
@@ -155,7 +157,7 @@ def _stage_simulation(ctx: DemoContext) -> None:
                       name=f"demo_{name}", labels=labels, label_transmission=0.9)
         simulated = simulate(scene, rerecord=name == "S2")
         m = simulated.metrics
-        contrast = "inf" if m["n_leakage_zero"] else f"{m['contrast']:.2f}"
+        contrast = format_contrast(m["contrast"])
         rows.append([name, f"{m['mean_e']:.4g}", f"{m['mean_n']:.4g}", contrast,
                      f"{sum(simulated.timings_s.values()):.2f}"])
         volume = Volume(simulated.illumination, grid, "illumination")
@@ -166,7 +168,7 @@ def _stage_simulation(ctx: DemoContext) -> None:
             rerecorded = simulated
     volume_montage(volumes, ctx.out / "simulated_illumination.png",
                    title="Predicted illumination of the demo masks (attenuation alpha 0.9, diffraction)")
-    from ._tables import format_markdown_table
+    from napari_vlfe._tables import format_markdown_table
 
     ctx.section("Simulated excitation of the demo masks", f"""
 The demo's masks applied to its labelled microspheres, effects: attenuation (transmission 0.9), diffraction
@@ -181,16 +183,23 @@ raw light field under S2 excitation, `simulated_rerecording_S2.tif` ({rerecorded
 
 
 def _stage_masks(ctx: DemoContext) -> None:
-    from ._tables import format_markdown_table
-    from .core.raycast import STRATEGIES, raycast_masks
-    from .core.rays import RayBundle
-    from .core.samples import paper_60x_setup
-    from .core.segmentation import classify_objects, segment_objects
-    from .core.structured_light import (
-        Misalignment, capture_patterns, decode_calibration, fit_misalignment, gray_code_patterns,
-        imaging_to_illumination, simulate_mirror_transport,
+    from napari_vlfe._tables import format_markdown_table
+    from napari_vlfe.core.illumination.metrics import METRIC_HEADER, mask_metrics
+    from napari_vlfe.core.illumination.raycast import STRATEGIES, raycast_masks
+    from napari_vlfe.core.illumination.segmentation import classify_objects, segment_objects
+    from napari_vlfe.core.illumination.solvers import projected_fista, sart
+    from napari_vlfe.core.illumination.structured_light import (
+        Misalignment,
+        capture_patterns,
+        decode_calibration,
+        fit_misalignment,
+        gray_code_patterns,
+        imaging_to_illumination,
+        simulate_mirror_transport,
     )
-    from .core.transport import METRIC_HEADER, mask_metrics, projected_fista, sart, transport_matrix
+    from napari_vlfe.core.illumination.transport import transport_matrix
+    from napari_vlfe.core.optics.presets import paper_60x_setup
+    from napari_vlfe.core.optics.rays import RayBundle
 
     sample, result = ctx.state["microspheres"]
     zstack = result.zstack
@@ -226,7 +235,7 @@ def _stage_masks(ctx: DemoContext) -> None:
         write_tiff(ctx.out / f"mask_{name}.tif", mask, "QQYX")  # (V, U, T, S)
         rows.append([name, f"{timings[name]:.4f}"] + mask_metrics(B, mask, masks["S1"]).as_row())
     table = format_markdown_table(["mask", "time (s)"] + METRIC_HEADER, rows)
-    from .core._atomic import write_text_atomic
+    from napari_vlfe.core.io.atomic import write_text_atomic
 
     write_text_atomic(ctx.out / "mask_accuracy_time.md", "# Masks of the demo scene: accuracy and time\n\n" + table + "\n")
     ctx.state["masks"] = (labels, zstack.grid, illumination, masks, B)
@@ -273,19 +282,18 @@ imaging space, S2 there, puts {mask_metrics(B_imaging, imaging_masks["S2"]).mean
 
 
 def _stage_dmd(ctx: DemoContext) -> None:
-    from .core._atomic import atomic_path
-    from .device import DLPC900Driver, VirtualBackend, VirtualDLPC900
-    from .device import protocol as p
-    from .device.frames import Mla2Geometry, mask_to_bitplanes, mask_to_frame, save_frames
+    from napari_vlfe.core.io.atomic import atomic_path
+    from napari_vlfe.device import DLPC900Driver, VirtualBackend, VirtualDLPC900
+    from napari_vlfe.device import protocol as p
+    from napari_vlfe.device.frames import mask_to_dmd_frames, save_frames
 
     labels, grid, illumination, masks, B = ctx.state["masks"]
     dmd = ctx.out / "dmd"
-    geometry = Mla2Geometry(illumination, (1080, 1920), illumination.side.lenslet_pitch_px)
-    index = geometry.pixel_rays()
-    binary = np.stack([mask_to_frame(masks[name], geometry, 0.5, index) for name in ("S1", "S2", "S3")])
+    dmd_shape = (1080, 1920)  # the DLP LightCrafter 6500 the virtual controller emulates
+    binary = np.concatenate([mask_to_dmd_frames(masks[name], illumination, dmd_shape)[0] for name in ("S1", "S2", "S3")])
     save_frames(binary, dmd, prefix="binary", exposures_us=[10_000] * 3)
-    grey, weights = mask_to_bitplanes(masks["SART50"] / max(float(masks["SART50"].max()), 1e-12), geometry, 6)
-    exposures = [int(round(10_000 * w * 63 / 32)) for w in weights]  # 10 ms for the top bit plane, halving
+    grey, weights = mask_to_dmd_frames(masks["SART50"], illumination, dmd_shape)
+    exposures = [int(round(10_000 * w / weights[-1])) for w in weights]  # 10 ms for the top bit plane, halving
     save_frames(grey, dmd, prefix="sart_bitplane", exposures_us=exposures)
     frames = np.concatenate([binary, grey])
     blob = p.splash_image(p.pack_patterns(frames))
@@ -299,7 +307,7 @@ def _stage_dmd(ctx: DemoContext) -> None:
         shown = device.displayed_sequence()
     same = len(shown) == binary.shape[0] and all(np.array_equal(a, b) for a, b in zip(shown, binary))
     ctx.section("DMD frames (DLP LightCrafter 6500, 1920 x 1080)", f"""
-S1, S2 and S3 rendered through MLA2 ({geometry.pitch_px:.2f} DMD pixels per lenslet, lenslets invert
+S1, S2 and S3 rendered through MLA2 ({illumination.side.lenslet_pitch_px:.2f} DMD pixels per lenslet, lenslets invert
 directions) as binary frames `dmd/binary_000.png`..`002.png`; the SART-50 mask as 6 bit planes with
 binary-weighted exposures {exposures} us (`dmd/sart_bitplane_*.png`); each folder has a
 `*_sequence.json`. All {frames.shape[0]} patterns packed in one 24-bit image and ERLE-compressed:

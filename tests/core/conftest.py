@@ -7,8 +7,8 @@ def small_illumination():
     """A small illumination side (40x/0.95, 125 um lenslets, 300 x 250 DMD) and a volume grid of
     voxels a little finer than its lenslets: (side, rays, grid)."""
     from napari_vlfe.core.grid import VolumeGrid
-    from napari_vlfe.core.optics import MicrolensArray, Objective, OpticalSide, PixelDevice
-    from napari_vlfe.core.rays import RayBundle
+    from napari_vlfe.core.optics.rays import RayBundle
+    from napari_vlfe.core.optics.sampling import MicrolensArray, Objective, OpticalSide, PixelDevice
 
     side = OpticalSide(Objective(40, 0.95, 1.0), MicrolensArray(125, 2631), PixelDevice(13.7, 300, 250, "dmd"), 470,
                        name="illumination")

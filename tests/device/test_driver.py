@@ -5,7 +5,12 @@ import pytest
 import usb.core
 
 from napari_vlfe.device import (
-    DeviceDisconnected, DeviceError, DeviceNotFound, DLPC900Driver, VirtualBackend, VirtualDLPC900,
+    DeviceDisconnected,
+    DeviceError,
+    DeviceNotFound,
+    DLPC900Driver,
+    VirtualBackend,
+    VirtualDLPC900,
 )
 
 

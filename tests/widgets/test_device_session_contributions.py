@@ -1,8 +1,8 @@
 import numpy as np
 import pytest
 
-from napari_vlfe.core.rays import RayBundle
-from napari_vlfe.core.samples import paper_60x_setup
+from napari_vlfe.core.optics.presets import paper_60x_setup
+from napari_vlfe.core.optics.rays import RayBundle
 from napari_vlfe.widgets._common import META
 from napari_vlfe.widgets._device import DeviceDock
 from napari_vlfe.widgets._session import SessionWidget
@@ -102,7 +102,7 @@ def test_sample_data_and_writers(viewer, tmp_path, mask_layer):
     viewer.open_sample("napari-vlfe", "microspheres")
     truth = viewer.layers["microspheres ground truth"]
     from napari_vlfe._writer import write_dmd_frames, write_volume
-    from napari_vlfe.core.volume_io import read_ome_tiff
+    from napari_vlfe.core.io.volume_io import read_ome_tiff
 
     [path] = write_volume(str(tmp_path / "truth.ome.tif"), truth.data, {"name": truth.name, "metadata": truth.metadata})
     volume = read_ome_tiff(path)

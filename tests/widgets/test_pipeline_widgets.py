@@ -10,7 +10,6 @@ from napari_vlfe.widgets._imaging import CalibrationWidget, ReconstructionWidget
 from napari_vlfe.widgets._masks import MaskWidget
 
 
-
 def _dock(viewer, widget_class, **layers):
     """Dock a step widget and choose its input layers (combo name -> layer)."""
     widget = widget_class(viewer)

@@ -1,37 +1,62 @@
-"""The functional core of napari-vlfe: numpy/dask/numba only, no Qt and no napari.
+"""The functional core of napari-vlfe: numpy, scipy, dask and numba only; no Qt and no napari.
 
-The public surface, one function per algorithm; each module's docstring gives the model.
+The tree is the pipeline (``../shared/DESIGN.md``):
+
+``optics``        objective, microlens arrays, camera and DMD, their sampling (o, D, S, F); the
+                  rays of a side; set-up files; the paper's set-ups.
+``imaging``       raw frames, lenslet calibration, decoding to L[v, u, t, s], refocusing, the
+                  focal-stack PSF and Richardson-Lucy, the forward model, the one-call pipeline
+                  and its chunked (dask) twin.
+``illumination``  ray traversal, ray-cast masks S1/S2/S3, the transport matrix B and its solvers,
+                  mask metrics, the structured-light calibration T, segmentation for E/N seeds.
+``simulation``    scenes that declare their optical effects, the simulator, synthetic samples.
+``io``            sessions, OME-TIFF volumes, atomic file writing.
+
+Shared by all: ``grid`` (the volume grid and the sphere rasteriser), ``progress`` (progress and
+cancel), ``metrics`` (FWHM, scaled error, contrast).
+
+Every public name below is importable from here; the modules load on first use, so
+``import napari_vlfe.core`` is instant.
 """
 
-from .calibration import LensletGrid, calibrate_lenslet_grid, load_lenslet_grid, save_lenslet_grid
-from .chunked import reconstruct_chunked
-from .deconvolution import focal_stack_psf, richardson_lucy, richardson_lucy_dask
-from .forward import microsphere_volume, project_volume, synthetic_microsphere_sample
-from .grid import Volume, VolumeGrid
-from .lightfield import LightField, decode_lightfield, perspective_views
-from .optics import MicrolensArray, Objective, OpticalSetup, OpticalSide, PixelDevice, ray_direction_sines
-from .pipeline import DEFAULT_RL_ITERATIONS, open_raw_lightfield, reconstruct
-from .raw_io import correct_raw, read_lfc, read_raw_image
-from .raycast import raycast_mask, raycast_masks, ray_states
-from .rays import RayBundle
-from .refocus import focal_stack, focal_stack_dask
-from .segmentation import classify_objects, segment_objects
-from .session import load_session, save_session
-from .setup_io import SetupError, load_setup, read_napari_lf_metadata, save_setup
-from .simulation import Effect, Scene, Sphere, load_scene, poisson_disk_points, save_scene, simulate
-from .structured_light import decode_calibration, gray_code_patterns, imaging_to_illumination
-from .transport import mask_metrics, projected_fista, sart, transport_matrix
-from .volume_io import read_ome_tiff, write_ome_tiff
+from napari_vlfe._lazy import lazy_exports
 
-__all__ = [
-    "DEFAULT_RL_ITERATIONS", "Effect", "LensletGrid", "LightField", "MicrolensArray", "Objective", "OpticalSetup",
-    "OpticalSide", "PixelDevice", "RayBundle", "Scene", "SetupError", "Sphere", "Volume", "VolumeGrid",
-    "calibrate_lenslet_grid", "classify_objects", "correct_raw", "decode_calibration", "decode_lightfield",
-    "focal_stack", "focal_stack_dask", "focal_stack_psf", "gray_code_patterns", "imaging_to_illumination",
-    "load_lenslet_grid", "load_scene", "load_session", "load_setup", "mask_metrics", "microsphere_volume",
-    "open_raw_lightfield", "perspective_views", "poisson_disk_points", "project_volume", "projected_fista",
-    "ray_direction_sines", "ray_states", "raycast_mask", "raycast_masks", "read_lfc", "read_napari_lf_metadata",
-    "read_ome_tiff", "read_raw_image", "reconstruct", "reconstruct_chunked", "richardson_lucy",
-    "richardson_lucy_dask", "sart", "save_lenslet_grid", "save_scene", "save_session", "save_setup",
-    "segment_objects", "simulate", "synthetic_microsphere_sample", "transport_matrix", "write_ome_tiff",
-]
+_EXPORTS = {
+    # optics
+    "MicrolensArray": "optics.sampling", "Objective": "optics.sampling", "OpticalSetup": "optics.sampling",
+    "OpticalSide": "optics.sampling", "PixelDevice": "optics.sampling", "ray_direction_sines": "optics.rays",
+    "RayBundle": "optics.rays", "SetupError": "optics.setup_io", "load_setup": "optics.setup_io",
+    "read_napari_lf_metadata": "optics.setup_io", "save_setup": "optics.setup_io",
+    "paper_60x_setup": "optics.presets",
+    # shared
+    "Volume": "grid", "VolumeGrid": "grid", "sphere_coverage": "grid", "fwhm": "metrics",
+    "scaled_relative_error": "metrics", "contrast_ratio": "metrics", "Cancelled": "progress",
+    # imaging
+    "LensletGrid": "imaging.calibration", "calibrate_lenslet_grid": "imaging.calibration",
+    "load_lenslet_grid": "imaging.calibration", "save_lenslet_grid": "imaging.calibration",
+    "reconstruct_chunked": "imaging.chunked", "focal_stack_psf": "imaging.deconvolution",
+    "richardson_lucy": "imaging.deconvolution", "richardson_lucy_dask": "imaging.deconvolution",
+    "microsphere_volume": "imaging.forward", "project_volume": "imaging.forward",
+    "synthetic_microsphere_sample": "imaging.forward", "LightField": "imaging.lightfield",
+    "decode_lightfield": "imaging.lightfield", "perspective_views": "imaging.lightfield",
+    "DEFAULT_RL_ITERATIONS": "imaging.pipeline", "open_raw_lightfield": "imaging.pipeline",
+    "reconstruct": "imaging.pipeline", "correct_raw": "imaging.raw_io", "read_lfc": "imaging.raw_io",
+    "read_raw_image": "imaging.raw_io", "focal_stack": "imaging.refocus", "focal_stack_dask": "imaging.refocus",
+    # illumination
+    "ray_states": "illumination.raycast", "raycast_mask": "illumination.raycast",
+    "raycast_masks": "illumination.raycast", "transport_matrix": "illumination.transport",
+    "sart": "illumination.solvers", "projected_fista": "illumination.solvers", "mask_metrics": "illumination.metrics",
+    "decode_calibration": "illumination.structured_light", "gray_code_patterns": "illumination.structured_light",
+    "imaging_to_illumination": "illumination.structured_light", "classify_objects": "illumination.segmentation",
+    "segment_objects": "illumination.segmentation",
+    # simulation
+    "Effect": "simulation.scene", "Scene": "simulation.scene", "Sphere": "simulation.scene",
+    "load_scene": "simulation.scene", "save_scene": "simulation.scene", "simulate": "simulation.engine",
+    "microsphere_sample": "simulation.samples", "poisson_disk_points": "simulation.samples",
+    "random_sphere_labels": "simulation.samples",
+    # io
+    "load_session": "io.session", "save_session": "io.session", "read_ome_tiff": "io.volume_io",
+    "write_ome_tiff": "io.volume_io",
+}
+__all__ = sorted(_EXPORTS)
+__getattr__, __dir__ = lazy_exports(__name__, _EXPORTS)

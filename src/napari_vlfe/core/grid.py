@@ -52,7 +52,7 @@ class VolumeGrid:
         return self.axis_um(2)
 
     @classmethod
-    def centred(cls, depths_um, n_y: int, n_x: int, dy_um: float, dx_um: float) -> "VolumeGrid":
+    def centred(cls, depths_um, n_y: int, n_x: int, dy_um: float, dx_um: float) -> VolumeGrid:
         """Grid with the given (evenly spaced) depths and a lateral grid centred on the optical axis."""
         depths = np.asarray(depths_um, dtype=np.float64)
         if depths.ndim != 1 or depths.size == 0:
@@ -84,3 +84,57 @@ class Volume:
     def __post_init__(self):
         if tuple(self.data.shape) != self.grid.shape:
             raise ValueError(f"volume data shape {tuple(self.data.shape)} does not match grid shape {self.grid.shape}")
+
+
+def sphere_coverage(grid: VolumeGrid, centre_um, radius_um: float, supersample: int = 1,
+                    mark_nearest: bool = False) -> tuple[tuple[slice, slice, slice], np.ndarray]:
+    """The voxels a sphere covers: the grid region around it and the covered fraction of each voxel.
+
+    The one sphere rasteriser of the project (labels of scenes and benchmarks, emission of the
+    synthetic microspheres).
+
+    Parameters
+    ----------
+    grid : VolumeGrid
+    centre_um : (z, y, x) in um
+    radius_um : float
+        > 0.
+    supersample : int
+        Sub-samples per voxel and axis: the fraction is the share of the ``supersample**3`` points
+        of each voxel inside the sphere; 1 is the voxel-centre rule (1 inside, 0 outside).
+    mark_nearest : bool
+        A sphere that covers no sub-sample at all still marks the voxel nearest its centre, as long
+        as that voxel lies within one radius of the centre along every axis (a sphere smaller than a
+        voxel is not lost).
+
+    Returns
+    -------
+    region : tuple of three slices
+        The part of the grid the fraction covers (empty slices when the sphere misses the grid).
+    fraction : ndarray of float64, the region's shape
+    """
+    centre = np.asarray(centre_um, dtype=np.float64)
+    if centre.shape != (3,) or not np.all(np.isfinite(centre)):
+        raise ValueError(f"centre_um must be three finite numbers (z, y, x), got {centre_um!r}")
+    radius = float(radius_um)
+    if not (radius > 0 and np.isfinite(radius)):
+        raise ValueError(f"radius_um must be a positive finite length, got {radius_um!r}")
+    if isinstance(supersample, bool) or int(supersample) != supersample or supersample < 1:
+        raise ValueError(f"supersample must be a positive integer, got {supersample!r}")
+    spacing, origin = np.asarray(grid.spacing_um), np.asarray(grid.origin_um)
+    lo = np.maximum(0, np.floor((centre - radius - origin) / spacing).astype(int) - 1)
+    hi = np.minimum(grid.shape, np.ceil((centre + radius - origin) / spacing).astype(int) + 2)
+    region = tuple(slice(int(a), int(max(a, b))) for a, b in zip(lo, hi))
+    if np.any(hi <= lo):
+        return region, np.zeros([max(0, int(b - a)) for a, b in zip(lo, hi)])
+    offsets = (np.arange(int(supersample)) + 0.5) / supersample - 0.5
+    # sub-sample offsets from the centre per axis: (voxels, sub-samples)
+    d = [grid.axis_um(a)[lo[a]:hi[a], None] + offsets[None, :] * spacing[a] - centre[a] for a in range(3)]
+    inside = (d[0][:, None, None, :, None, None] ** 2 + d[1][None, :, None, None, :, None] ** 2
+              + d[2][None, None, :, None, None, :] ** 2) <= radius * radius
+    fraction = inside.mean(axis=(3, 4, 5))
+    if mark_nearest and not fraction.any():
+        nearest = np.clip(np.rint((centre - origin) / spacing).astype(int), lo, hi - 1)
+        if np.all(np.abs(origin + nearest * spacing - centre) <= radius + 1e-9):
+            fraction[tuple(nearest - lo)] = 1.0
+    return region, fraction

@@ -2,9 +2,40 @@
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
-__all__ = ["scaled_relative_error", "fwhm"]
+__all__ = ["scaled_relative_error", "fwhm", "contrast_ratio", "format_contrast"]
+
+
+def contrast_ratio(mean_e: float, mean_n: float) -> float:
+    """The paper's contrast (Fig. 6): mean light on E over mean light on N, with one rule for the
+    unlit cases, used by mask metrics, the simulator, the CLI and the widgets.
+
+    * E receives no light: 0, whatever N receives (nothing to excite is the worst outcome);
+    * E lit, N receives none (or there is no N): ``inf`` ("N dark"), never a division by zero;
+    * otherwise ``mean_e / mean_n``.
+
+    Negative or non-finite means are refused: they are not amounts of light.
+    """
+    mean_e, mean_n = float(mean_e), float(mean_n)
+    if not (math.isfinite(mean_e) and math.isfinite(mean_n)) or mean_e < 0 or mean_n < 0:
+        raise ValueError(f"mean light on E and N must be finite and >= 0, got {mean_e!r} and {mean_n!r}")
+    if mean_e == 0.0:
+        return 0.0
+    if mean_n == 0.0:
+        return math.inf
+    return mean_e / mean_n
+
+
+def format_contrast(contrast: float) -> str:
+    """``contrast_ratio`` for people: "inf (N dark)", "0 (E dark)" or three decimals."""
+    if math.isinf(contrast):
+        return "inf (N dark)"
+    if contrast == 0.0:
+        return "0 (E dark)"
+    return f"{contrast:.3f}"
 
 
 def scaled_relative_error(estimate, truth) -> float:

@@ -8,7 +8,8 @@ next chunk boundary and nothing half-written is left behind.
 
 from __future__ import annotations
 
-from typing import Callable, Optional
+from collections.abc import Callable
+from typing import Optional
 
 ProgressCallback = Optional[Callable[[int, int, str], None]]
 

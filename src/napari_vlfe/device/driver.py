@@ -10,15 +10,16 @@ from __future__ import annotations
 import errno
 import struct
 import time
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Callable, NewType, Sequence
+from typing import NewType
 
 import numpy as np
 import usb.core
 import usb.util
 
-from . import protocol as p
+from napari_vlfe.device import protocol as p
 
 __all__ = ["Microseconds", "DeviceError", "DeviceNotFound", "DeviceDisconnected", "DLPC900Driver", "UploadReport"]
 
@@ -93,7 +94,7 @@ class DLPC900Driver:
     def connected(self) -> bool:
         return self.device is not None
 
-    def connect(self) -> "DLPC900Driver":
+    def connect(self) -> DLPC900Driver:
         backend = self.backend if self.backend is not None else _default_backend()
         c = self.commands
         device = usb.core.find(idVendor=c.vendor_id, idProduct=c.product_id, backend=backend)
@@ -170,7 +171,7 @@ class DLPC900Driver:
                     payload = report[4:4 + length]
                     if flags & p.FLAG_ERROR:
                         code = self.error_code() if command != self.commands.error_code else None
-                        from .virtual import ERROR_CODES
+                        from napari_vlfe.device.virtual import ERROR_CODES
 
                         raise DeviceError(f"command {command:#06x} failed: error {code} "
                                           f"({ERROR_CODES.get(code, 'unknown')})", code)
@@ -251,7 +252,7 @@ class DLPC900Driver:
             raise ValueError(f"between 1 and {c.max_binary_patterns} binary patterns fit the pattern memory, got "
                              f"{frames.shape[0]}")
         if keep_dir is not None:
-            from .frames import save_frames
+            from napari_vlfe.device.frames import save_frames
 
             save_frames(frames, keep_dir)
         start = time.perf_counter()

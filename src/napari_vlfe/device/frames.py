@@ -17,10 +17,11 @@ from pathlib import Path
 
 import numpy as np
 
-from ..core._atomic import atomic_path, write_text_atomic
-from ..core.rays import RayBundle
+from napari_vlfe.core.io.atomic import atomic_path, write_text_atomic
+from napari_vlfe.core.optics.rays import RayBundle
 
-__all__ = ["Mla2Geometry", "mask_to_frame", "frame_to_mask", "mask_to_bitplanes", "save_frames", "pattern_frames"]
+__all__ = ["Mla2Geometry", "mask_to_frame", "frame_to_mask", "mask_to_bitplanes", "mask_to_dmd_frames", "save_frames",
+           "pattern_frames"]
 
 
 @dataclass(frozen=True)
@@ -41,7 +42,7 @@ class Mla2Geometry:
             raise ValueError(f"dmd_shape must be positive (height, width), got {self.dmd_shape}")
 
     @classmethod
-    def nominal(cls, rays: RayBundle, dmd_shape: tuple[int, int] | None = None) -> "Mla2Geometry":
+    def nominal(cls, rays: RayBundle, dmd_shape: tuple[int, int] | None = None) -> Mla2Geometry:
         """Pitch m/p, no rotation, the lenslet block centred on the DMD."""
         side = rays.side
         shape = dmd_shape or (side.device.height_px, side.device.width_px)
@@ -116,6 +117,42 @@ def mask_to_bitplanes(mask, geometry: Mla2Geometry, bit_depth: int = 8) -> tuple
     index = geometry.pixel_rays()
     frames = np.stack([mask_to_frame((quantised >> b) & 1, geometry, 0.5, index) for b in range(bit_depth)])
     return frames, (2.0 ** np.arange(bit_depth)) / levels
+
+
+def mask_to_dmd_frames(mask, rays: RayBundle, dmd_shape: tuple[int, int] | None = None, *, bit_depth: int = 6,
+                       ) -> tuple[np.ndarray, np.ndarray]:
+    """The frames a DMD shows for a mask, and the relative exposure of each: the one rule used by the
+    writer, the DMD dock and the demo.
+
+    Parameters
+    ----------
+    mask : (V, U, T, S) array in [0, 1]
+    rays : RayBundle
+        The illumination rays of the mask.
+    dmd_shape : (height, width), optional
+        The DMD the frames are for (a connected controller's size); default the set-up's DMD. The
+        lenslet block is centred on it at the nominal pitch m/p (:meth:`Mla2Geometry.nominal`).
+    bit_depth : int
+        Bit planes for a continuous mask.
+
+    Returns
+    -------
+    frames : (K, H, W) bool
+        One frame for a binary mask; ``bit_depth`` bit planes for a continuous one, whose grey
+        levels are relative to the brightest ray (the absolute dose is set by the exposure).
+    weights : (K,) float64
+        Relative exposure of each frame: ``[1]`` for a binary mask, ``2^b / (2^bit_depth - 1)`` for
+        bit plane b, so exposures proportional to them give each mirror its grey level.
+    """
+    mask = np.asarray(mask, dtype=np.float32)
+    geometry = Mla2Geometry.nominal(rays, dmd_shape)
+    _check_mask(mask, geometry)
+    if mask.size and (mask.min() < 0 or mask.max() > 1):
+        raise ValueError(f"mask values must lie in [0, 1], got [{mask.min():g}, {mask.max():g}]")
+    if np.isin(mask, (0.0, 1.0)).all():
+        return mask_to_frame(mask, geometry)[None], np.ones(1)
+    peak = float(mask.max())
+    return mask_to_bitplanes(mask / peak, geometry, bit_depth)
 
 
 def pattern_frames(patterns: np.ndarray, geometry: Mla2Geometry) -> np.ndarray:

@@ -162,7 +162,7 @@ class PatternEntry:
                 + int(self.dark_time_us).to_bytes(3, "little") + bytes([0]) + struct.pack("<H", image))
 
     @classmethod
-    def decode(cls, data: bytes) -> "PatternEntry":
+    def decode(cls, data: bytes) -> PatternEntry:
         if len(data) != 12:
             raise ValueError(f"a pattern entry is 12 bytes, got {len(data)}")
         index = struct.unpack_from("<H", data)[0]

@@ -20,7 +20,7 @@ import numpy as np
 import usb.backend
 import usb.core
 
-from . import protocol as p
+from napari_vlfe.device import protocol as p
 
 __all__ = ["VirtualDLPC900", "VirtualBackend", "ERROR_CODES"]
 

@@ -1,30 +1,26 @@
 """E/N/O annotation on a Labels layer: class colours and names, 3D painting, auto-seeding."""
 
+from typing import TYPE_CHECKING
+
 import numpy as np
 from magicgui.widgets import ComboBox, FloatSpinBox, PushButton, SpinBox
 
-from ..core.raycast import LABEL_E, LABEL_N, LABEL_O
-from ._common import META, StepWidget, notify
-from ._imaging import _LayerChoice
+from napari_vlfe._layers import META, class_labels_kwargs
+from napari_vlfe.core.illumination.raycast import LABEL_E, LABEL_N, LABEL_O
+from napari_vlfe.widgets._common import StepWidget, notify
+from napari_vlfe.widgets._imaging import _LayerChoice
 
-CLASS_NAMES = {LABEL_O: "O (ignore)", LABEL_E: "E (excite)", LABEL_N: "N (do not excite)"}
-CLASS_COLOURS = {LABEL_O: "transparent", LABEL_E: "#ff3030", LABEL_N: "#3080ff", None: "transparent"}
+if TYPE_CHECKING:
+    import napari
 
-
-def make_class_layer(viewer, grid, name: str = "E/N/O labels", data=None):
-    """Create (or adopt) the E/N/O Labels layer on a volume grid: fixed colours, class names, 3D painting."""
-    import pandas as pd
-    from napari.utils.colormaps import DirectLabelColormap
-
+def make_class_layer(viewer, grid, name: str = "E/N/O labels", data=None, **meta):
+    """Create (or replace) the E/N/O Labels layer on a volume grid: fixed colours, class names, 3D painting."""
     labels = np.zeros(grid.shape, np.uint8) if data is None else np.asarray(data, np.uint8)
     if labels.shape != grid.shape:
         raise ValueError(f"labels of shape {labels.shape} do not fit the volume grid {grid.shape}")
     if name in viewer.layers:
         viewer.layers.remove(name)
-    layer = viewer.add_labels(labels, name=name, **grid.napari_kwargs(), metadata={META: {"grid": grid, "classes": True}})
-    layer.colormap = DirectLabelColormap(color_dict=CLASS_COLOURS)
-    # the status bar shows the class name of the label under the cursor
-    layer.features = pd.DataFrame({"index": [0, 1, 2], "class": [CLASS_NAMES[k] for k in (0, 1, 2)]})
+    layer = viewer.add_labels(labels, **class_labels_kwargs(grid, name, **meta))
     layer.n_edit_dimensions = 3
     layer.selected_label = LABEL_E
     return layer
@@ -66,7 +62,7 @@ class AnnotationWidget(StepWidget):
         return self.create_labels()
 
     def prepare(self):
-        from ..core.segmentation import segment_objects
+        from napari_vlfe.core.illumination.segmentation import segment_objects
 
         volume_layer = self.volume_layer.value
         grid = self._grid()

@@ -2,14 +2,15 @@
 reporting failures as notifications, and finding the pipeline objects that layers carry."""
 
 import threading
-from typing import Callable
+from collections.abc import Callable
 
 from magicgui.widgets import Container, Label, PushButton
 from qtpy.QtCore import QObject, Signal, Slot
 
-from ..core.progress import Cancelled
+from napari_vlfe._layers import META
+from napari_vlfe.core.progress import Cancelled
 
-META = "napari_vlfe"
+__all__ = ["META", "StepWidget", "notify"]
 
 
 class _Relay(QObject):

@@ -1,10 +1,15 @@
 """Device dock: connect a DLPC900 (real or simulated), upload a mask or sequence, run it."""
 
+from typing import TYPE_CHECKING
+
 import numpy as np
 from magicgui.widgets import CheckBox, ComboBox, Label, PushButton, SpinBox
 
-from ._common import META, StepWidget, notify
-from ._imaging import _LayerChoice
+from napari_vlfe.widgets._common import META, StepWidget, notify
+from napari_vlfe.widgets._imaging import _LayerChoice
+
+if TYPE_CHECKING:
+    import napari
 
 
 class DeviceDock(StepWidget):
@@ -49,7 +54,7 @@ class DeviceDock(StepWidget):
         notify(f"DMD: {exc}", error=True)
 
     def connect(self, *_):
-        from ..device import DeviceError, DLPC900Driver, VirtualBackend, VirtualDLPC900
+        from napari_vlfe.device import DeviceError, DLPC900Driver, VirtualBackend, VirtualDLPC900
 
         try:
             backend = None
@@ -99,16 +104,12 @@ class DeviceDock(StepWidget):
         return True
 
     def frames(self) -> np.ndarray:
-        from ..device.frames import Mla2Geometry, mask_to_bitplanes, mask_to_frame
+        from napari_vlfe.device.frames import mask_to_dmd_frames
 
         layer = self.mask_layer.value
         mask = self.layer_meta(layer, "mask", "an illumination mask")
-        rays = layer.metadata[META]["rays"]
         c = self.driver.commands
-        geometry = Mla2Geometry(rays, (c.dmd_height, c.dmd_width), rays.side.lenslet_pitch_px)
-        if set(np.unique(mask)) <= {0.0, 1.0}:
-            return mask_to_frame(mask, geometry)[None]
-        frames, _ = mask_to_bitplanes(mask / max(float(mask.max()), 1e-12), geometry, 6)
+        frames, _ = mask_to_dmd_frames(mask, layer.metadata[META]["rays"], (c.dmd_height, c.dmd_width))
         return frames
 
     def prepare(self):

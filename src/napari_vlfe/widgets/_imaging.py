@@ -1,11 +1,15 @@
 """Light-field import and calibration; focal stack and deconvolution."""
 
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 from magicgui.widgets import ComboBox, FileEdit, FloatSpinBox, Label, PushButton, SpinBox
 
-from ._common import META, StepWidget, notify
+from napari_vlfe.widgets._common import META, StepWidget, notify
+
+if TYPE_CHECKING:
+    import napari
 
 
 def _image_layers(widget):
@@ -68,7 +72,7 @@ class CalibrationWidget(StepWidget):
                              f"{side.wavelength_nm:g} nm (edit in the Optical set-up widget)")
 
     def open_file(self, *_):
-        from .._reader import read_raw_lightfield
+        from napari_vlfe._reader import read_raw_lightfield
 
         try:
             [(data, kwargs, _)] = read_raw_lightfield(str(self.raw_file.value))
@@ -82,12 +86,10 @@ class CalibrationWidget(StepWidget):
         return layer
 
     def prepare(self):
-        from ..core.calibration import calibrate_lenslet_grid
-        from ..core.lightfield import decode_lightfield
-        from ..core.raw_io import correct_raw
-
-        from ..core.raw_io import read_raw_image
-        from ..core.setup_io import load_setup
+        from napari_vlfe.core.imaging.calibration import calibrate_lenslet_grid
+        from napari_vlfe.core.imaging.lightfield import decode_lightfield
+        from napari_vlfe.core.imaging.raw_io import correct_raw, read_raw_image
+        from napari_vlfe.core.optics.setup_io import load_setup
 
         layer = self.raw_layer.value
         meta = layer.metadata.get(META, {}) if layer is not None else {}
@@ -117,7 +119,7 @@ class CalibrationWidget(StepWidget):
             return grid, lf
 
         def done(result):
-            from ..core.lightfield import perspective_views
+            from napari_vlfe.core.imaging.lightfield import perspective_views
 
             grid, lf = result
             pixel_um = side.device.pixel_pitch_um / side.objective.magnification
@@ -143,7 +145,7 @@ class ReconstructionWidget(StepWidget):
 
     def __init__(self, viewer: "napari.viewer.Viewer"):
         super().__init__(viewer)
-        from ..core.pipeline import DEFAULT_RL_ITERATIONS
+        from napari_vlfe.core.imaging.pipeline import DEFAULT_RL_ITERATIONS
 
         self.lightfield_layer = _LayerChoice(self, "lightfield", "light field")
         self.z_min = FloatSpinBox(label="first depth (um)", value=0.0, min=-10000, max=10000, step=0.5)
@@ -180,8 +182,8 @@ class ReconstructionWidget(StepWidget):
         return self.z_min.value + np.arange(n) * spacing
 
     def prepare(self):
-        from ..core.deconvolution import focal_stack_psf, richardson_lucy
-        from ..core.refocus import focal_stack
+        from napari_vlfe.core.imaging.deconvolution import focal_stack_psf, richardson_lucy
+        from napari_vlfe.core.imaging.refocus import focal_stack
 
         lf = self.layer_meta(self.lightfield_layer.value, "lightfield", "a decoded light field")
         depths, supersample, n_iter = self.depths(), self.supersample.value, self.n_iter.value

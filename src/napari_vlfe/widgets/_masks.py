@@ -1,20 +1,25 @@
 """Mask computation: S1/S2/S3 ray casts or SART/FISTA on v = B r, with metrics and accuracy-time plot."""
 
 import time
+from typing import TYPE_CHECKING
 
 import numpy as np
 from magicgui.widgets import ComboBox, FileEdit, FloatSpinBox, Label, SpinBox
 
-from ._common import META, StepWidget
-from ._imaging import _LayerChoice
+from napari_vlfe.core.metrics import format_contrast
+from napari_vlfe.widgets._common import META, StepWidget
+from napari_vlfe.widgets._imaging import _LayerChoice
+
+if TYPE_CHECKING:
+    import napari
 
 STRATEGY_CHOICES = ["S1", "S2", "S3", "SART", "FISTA"]
 
 
 def _illumination_side(viewer, setup_file):
     """The illumination side: from a set-up file, else from a layer's set-up, else the paper's 60x path."""
-    from ..core.samples import paper_60x_setup
-    from ..core.setup_io import load_setup
+    from napari_vlfe.core.optics.presets import paper_60x_setup
+    from napari_vlfe.core.optics.setup_io import load_setup
 
     if setup_file:
         setup = load_setup(setup_file)
@@ -49,9 +54,11 @@ class MaskWidget(StepWidget):
         viewer.layers.events.inserted.connect(lambda e: self.labels_layer.reset_choices())
 
     def prepare(self):
-        from ..core.raycast import raycast_masks
-        from ..core.rays import RayBundle
-        from ..core.transport import mask_metrics, projected_fista, sart, transport_matrix
+        from napari_vlfe.core.illumination.metrics import mask_metrics
+        from napari_vlfe.core.illumination.raycast import raycast_masks
+        from napari_vlfe.core.illumination.solvers import projected_fista, sart
+        from napari_vlfe.core.illumination.transport import transport_matrix
+        from napari_vlfe.core.optics.rays import RayBundle
 
         layer = self.labels_layer.value
         grid = self.layer_meta(layer, "grid", "a volume grid")
@@ -93,7 +100,7 @@ class MaskWidget(StepWidget):
             self.add_or_update(f"illumination {strategy}", illumination, "image", **grid.napari_kwargs(),
                                colormap="inferno", blending="additive",
                                metadata={META: {"grid": grid, "illumination": True}})
-            contrast = "inf (N dark)" if metrics.n_leakage_zero else f"{metrics.contrast:.2f}"
+            contrast = format_contrast(metrics.contrast)
             self.metrics.value = (f"{strategy}: contrast E/N {contrast}, E coverage vs S1 {metrics.coverage_vs_s1:.3f}, "
                                   f"residual {metrics.residual:.3g}, rays lit {100 * metrics.fraction_lit:.2f} %")
             self._plot(curve)

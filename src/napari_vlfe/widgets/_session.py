@@ -1,12 +1,18 @@
 """Save the working session (set-up, calibration, labels, masks) to a folder, and reopen it."""
 
+from typing import TYPE_CHECKING
+
 from magicgui.widgets import Container, FileEdit, Label, PushButton
 
-from ._common import META, notify
+from napari_vlfe._layers import META, session_layers
+from napari_vlfe.widgets._common import notify
+
+if TYPE_CHECKING:
+    import napari
 
 
 def session_from_viewer(viewer):
-    from ..core.session import Session
+    from napari_vlfe.core.io.session import Session
 
     session = Session()
     for layer in viewer.layers:
@@ -22,29 +28,6 @@ def session_from_viewer(viewer):
     return session
 
 
-def session_layers(folder):
-    """Layer data of a saved session (used by the reader and the widget)."""
-    import numpy as np
-
-    from ..core.session import load_session
-    from ._annotation import CLASS_COLOURS
-
-    session = load_session(folder)
-    layers = []
-    if session.labels is not None:
-        layers.append((session.labels, {"name": "E/N/O labels", **session.grid.napari_kwargs(),
-                                         "metadata": {META: {"grid": session.grid, "classes": True,
-                                                             "setup": session.setup,
-                                                             "lenslet_grid": session.lenslet_grid}}}, "labels"))
-    for name, (mask, rays) in session.masks.items():
-        d = rays.lenslet_spacing_um
-        layers.append((np.asarray(mask), {"name": name, "scale": (1, 1, d, d),
-                                          "metadata": {META: {"mask": np.asarray(mask), "rays": rays}}}, "image"))
-    if not layers and session.setup is not None:
-        raise ValueError(f"the session in {folder} holds a set-up only, no labels or masks to show")
-    return layers
-
-
 class SessionWidget(Container):
     def __init__(self, viewer: "napari.viewer.Viewer"):
         super().__init__(labels=True)
@@ -58,7 +41,7 @@ class SessionWidget(Container):
         self.open_button.changed.connect(self.open)
 
     def save(self, *_):
-        from ..core.session import save_session
+        from napari_vlfe.core.io.session import save_session
 
         try:
             path = save_session(session_from_viewer(self._viewer), self.folder.value)
@@ -70,7 +53,7 @@ class SessionWidget(Container):
         return path
 
     def open(self, *_):
-        from ._annotation import make_class_layer
+        from napari_vlfe.widgets._annotation import make_class_layer
 
         try:
             layers = session_layers(self.folder.value)
@@ -81,8 +64,8 @@ class SessionWidget(Container):
         added = []
         for data, kwargs, kind in layers:
             if kind == "labels":
-                layer = make_class_layer(self._viewer, kwargs["metadata"][META]["grid"], data=data)
-                layer.metadata = kwargs["metadata"]
+                meta = dict(kwargs["metadata"][META])
+                layer = make_class_layer(self._viewer, meta.pop("grid"), data=data, **{k: v for k, v in meta.items() if k != "classes"})
             else:
                 layer = self._viewer.add_image(data, **kwargs)
             added.append(layer)

@@ -6,9 +6,9 @@ from typing import TYPE_CHECKING
 
 from magicgui.widgets import Container, FileEdit, FloatSpinBox, Label, PushButton, SpinBox, TextEdit
 
-from .._tables import sampling_table_text
-from ..core.optics import MicrolensArray, Objective, OpticalSetup, OpticalSide, PixelDevice
-from ..core.setup_io import load_setup, save_setup
+from napari_vlfe._tables import sampling_table_text
+from napari_vlfe.core.optics.sampling import MicrolensArray, Objective, OpticalSetup, OpticalSide, PixelDevice
+from napari_vlfe.core.optics.setup_io import load_setup, save_setup
 
 if TYPE_CHECKING:
     import napari

@@ -1,10 +1,16 @@
 """Simulation: pick the optical effects for the current scene, run, show illumination and re-recording."""
 
+from typing import TYPE_CHECKING
+
 import numpy as np
 from magicgui.widgets import CheckBox, FloatSpinBox, Label
 
-from ._common import META, StepWidget
-from ._imaging import _LayerChoice
+from napari_vlfe.core.metrics import format_contrast
+from napari_vlfe.widgets._common import META, StepWidget
+from napari_vlfe.widgets._imaging import _LayerChoice
+
+if TYPE_CHECKING:
+    import napari
 
 
 class SimulationWidget(StepWidget):
@@ -34,7 +40,7 @@ class SimulationWidget(StepWidget):
             viewer.layers.events.inserted.connect(lambda e, c=combo: c.reset_choices())
 
     def effects(self) -> list:
-        from ..core.simulation import Effect
+        from napari_vlfe.core.simulation.scene import Effect
 
         chosen = []
         if self.attenuation.value:
@@ -49,8 +55,9 @@ class SimulationWidget(StepWidget):
         return chosen
 
     def prepare(self):
-        from ..core.samples import paper_60x_setup
-        from ..core.simulation import Scene, SimulationResult, simulate
+        from napari_vlfe.core.optics.presets import paper_60x_setup
+        from napari_vlfe.core.simulation.engine import SimulationResult, simulate
+        from napari_vlfe.core.simulation.scene import Scene
 
         labels_layer, mask_layer = self.labels_layer.value, self.mask_layer.value
         grid = self.layer_meta(labels_layer, "grid", "a volume grid")
@@ -79,7 +86,7 @@ class SimulationWidget(StepWidget):
                 self.add_or_update("re-recorded light field", result.raw, "image", scale=(pixel_um, pixel_um),
                                    units=("um", "um"), colormap="gray")
             m = result.metrics
-            contrast = "inf (N dark)" if m["n_leakage_zero"] else f"{m['contrast']:.2f}"
+            contrast = format_contrast(m["contrast"])
             costs = ", ".join(f"{k} {v:.3f} s" for k, v in result.timings_s.items())
             self.metrics.value = f"contrast E/N {contrast}; {costs}"
 

@@ -1,0 +1,9 @@
+"""Illumination: which rays of the illumination light field to switch on.
+
+rays through the volume (traversal) -> ray-cast masks S1/S2/S3 (raycast) or the transport matrix B
+(transport) solved by SART or projected FISTA (solvers) -> what a mask does (metrics); the
+structured-light calibration T between imaging and illumination rays (structured_light); E/N seeds
+from a z-stack (segmentation).
+
+May import: ``core.grid``, ``core.progress``, ``core.metrics``, ``core.optics``.
+"""

@@ -1,0 +1,62 @@
+"""How good a mask is: the light v = B r it puts on E and N voxels, contrast, coverage and residual."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from napari_vlfe.core.illumination.raycast import LABEL_E, LABEL_N
+from napari_vlfe.core.illumination.solvers import _norm
+from napari_vlfe.core.illumination.transport import TransportMatrix
+from napari_vlfe.core.metrics import contrast_ratio, format_contrast
+
+__all__ = ["MaskMetrics", "METRIC_HEADER", "mask_metrics"]
+
+
+@dataclass
+class MaskMetrics:
+    mean_e: float
+    mean_n: float
+    contrast: float
+    n_leakage_zero: bool
+    coverage_vs_s1: float
+    residual: float
+    fraction_lit: float
+
+    def as_row(self) -> list[str]:
+        return [f"{self.mean_e:.4f}", f"{self.mean_n:.4f}", format_contrast(self.contrast), f"{self.coverage_vs_s1:.3f}",
+                f"{self.residual:.3f}", f"{self.fraction_lit:.4f}"]
+
+
+METRIC_HEADER = ["mean v at E", "mean v at N", "contrast E/N", "E coverage vs S1", "residual ||Br - v||",
+                 "rays lit"]
+
+
+def mask_metrics(transport: TransportMatrix, mask, s1_mask=None) -> MaskMetrics:
+    """Illumination v = B r at E and N, contrast (paper Fig. 6), leakage, coverage and residual.
+
+    Contrast is mean(v at E) / mean(v at N) by :func:`~napari_vlfe.core.metrics.contrast_ratio` (infinite
+    when E is lit and N dark, 0 when E is dark); ``n_leakage_zero`` says that no N voxel receives light.
+    """
+    r = np.asarray(mask, dtype=np.float64).ravel()
+    B = transport.matrix
+    if r.shape != (B.shape[1],):
+        raise ValueError(f"mask has {r.size} rays; B has {B.shape[1]} columns")
+    if not np.all(np.isfinite(r)):
+        raise ValueError("mask must be finite")
+    v = B @ r
+    is_e = transport.row_class == LABEL_E
+    is_n = transport.row_class == LABEL_N
+    mean_e = float(v[is_e].mean()) if is_e.any() else 0.0
+    mean_n = float(v[is_n].mean()) if is_n.any() else 0.0
+    leakage_zero = not is_n.any() or bool(np.all(v[is_n] == 0))
+    contrast = contrast_ratio(mean_e, max(mean_n, 0.0))
+    if s1_mask is not None:
+        s1_e = float((B @ np.asarray(s1_mask, dtype=np.float64).ravel())[is_e].mean()) if is_e.any() else 0.0
+        coverage = mean_e / s1_e if s1_e > 0 else 0.0
+    else:
+        coverage = math.nan
+    residual = _norm(v - transport.target)
+    return MaskMetrics(mean_e, mean_n, contrast, leakage_zero, coverage, residual, float(np.mean(r > 0)))

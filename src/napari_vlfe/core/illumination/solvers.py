@@ -1,0 +1,263 @@
+"""Bounded solvers for v = B r (Eq. 1): SART, as in the paper, and Jacobi-preconditioned projected FISTA.
+
+Both keep every ray in [0, 1] (a DMD mirror is on for a fraction of the exposure, never negative or
+above full), drop the rays that cannot change the residual before iterating, and run their
+products with B and B^T as parallel numba CSR kernels with float32 coefficients and float64 sums.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+
+import numba
+import numpy as np
+from scipy import sparse
+
+from napari_vlfe.core.illumination.transport import TransportMatrix
+from napari_vlfe.core.progress import ProgressCallback, report
+
+__all__ = ["SolverResult", "sart", "projected_fista"]
+
+
+@dataclass
+class SolverResult:
+    """A continuous mask r in [0, 1] (flattened rays) and how the solver got there."""
+
+    r: np.ndarray
+    iterations: int
+    residuals: list = field(default_factory=list)
+    times_s: list = field(default_factory=list)
+    converged: bool = False
+
+
+@numba.njit(parallel=True, cache=True)
+def _csr_matvec(indptr, indices, data, x, out):
+    # float32 coefficients halve the memory traffic; each row still accumulates in float64
+    for i in numba.prange(out.shape[0]):
+        acc = 0.0
+        for q in range(indptr[i], indptr[i + 1]):
+            acc += np.float64(data[q]) * x[indices[q]]
+        out[i] = acc
+    return out
+
+
+class _Operator:
+    """B and B^T as parallel numba CSR products (float32 coefficients, float64 vectors and sums),
+    from B in CSC form.
+
+    The CSC arrays of B are the CSR arrays of B^T, so only B's CSR copy is built."""
+
+    def __init__(self, csc: sparse.csc_matrix):
+        self.shape = csc.shape
+        self.adjoint = (csc.indptr.astype(np.int64), csc.indices.astype(np.int32), csc.data.astype(np.float32))
+        csr = csc.tocsr()
+        self.forward = (csr.indptr.astype(np.int64), csr.indices.astype(np.int32), csr.data.astype(np.float32))
+
+    def matvec(self, x):
+        return _csr_matvec(*self.forward, np.ascontiguousarray(x, dtype=np.float64), np.empty(self.shape[0]))
+
+    def rmatvec(self, y):
+        return _csr_matvec(*self.adjoint, np.ascontiguousarray(y, dtype=np.float64), np.empty(self.shape[1]))
+
+
+def _norm(a: np.ndarray) -> float:
+    # not np.linalg.norm: its BLAS call leaves OpenBLAS threads spinning, which starves the numba
+    # threads of the next sparse product on a 2-core machine (measured: 5 ms products became 18 ms)
+    return math.sqrt(float(np.sum(a * a)))
+
+
+def _select_columns(B: sparse.csc_matrix, keep: np.ndarray) -> sparse.csc_matrix:
+    """Columns ``keep`` (sorted indices) of a CSC matrix by slicing its arrays (no general indexing)."""
+    starts, ends = B.indptr[keep], B.indptr[keep + 1]
+    lengths = ends - starts
+    indptr = np.zeros(keep.size + 1, dtype=np.int64)
+    np.cumsum(lengths, out=indptr[1:])
+    take = np.repeat(starts - indptr[:-1], lengths) + np.arange(indptr[-1])
+    return sparse.csc_matrix((B.data[take], B.indices[take], indptr), shape=(B.shape[0], keep.size))
+
+
+def _reduced(B: sparse.csc_matrix, rows_that_count: np.ndarray | None = None):
+    """Drop rays that reach no E/N voxel (zero columns), or, given a boolean per row, rays that
+    reach none of those rows: they cannot change the residual."""
+    B = sparse.csc_matrix(B)
+    if rows_that_count is None:
+        keep = np.flatnonzero(np.diff(B.indptr) > 0)
+    else:
+        # one zero appended so that reduceat never indexes past the end at empty trailing columns
+        hits = np.append(rows_that_count[B.indices].astype(np.int64), 0)
+        per_column = np.add.reduceat(hits, B.indptr[:-1])
+        per_column[np.diff(B.indptr) == 0] = 0  # reduceat gives the next value for empty columns
+        keep = np.flatnonzero(per_column > 0)
+    return _select_columns(B, keep), keep
+
+
+def _prepare(transport, target, x0):
+    B = transport.matrix if isinstance(transport, TransportMatrix) else sparse.csc_matrix(transport)
+    v = transport.target if target is None else np.asarray(target, dtype=np.float64)
+    if v.shape != (B.shape[0],):
+        raise ValueError(f"target must have one value per row of B ({B.shape[0]}), got shape {v.shape}")
+    if not np.all(np.isfinite(v)):
+        raise ValueError("target must be finite")
+    r = np.zeros(B.shape[1], dtype=np.float64)
+    if x0 is not None:
+        x0 = np.asarray(x0, dtype=np.float64).ravel()
+        if x0.shape != (B.shape[1],):
+            raise ValueError(f"x0 must have one value per ray ({B.shape[1]}), got {x0.size}")
+        if not np.all(np.isfinite(x0)):
+            raise ValueError("x0 must be finite")
+        r = np.clip(x0, 0.0, 1.0)
+    return sparse.csc_matrix(B), v, r
+
+
+def sart(
+    transport,
+    target=None,
+    n_iter: int = 500,
+    *,
+    relaxation: float = 1.0,
+    x0=None,
+    tol: float = 0.0,
+    progress: ProgressCallback = None,
+) -> SolverResult:
+    """SART for v = B r with r clamped to [0, 1] (paper: 500 iterations).
+
+    Parameters
+    ----------
+    transport : TransportMatrix or sparse matrix
+    target : array, optional
+        v; default 1 at E and 0 at N.
+    n_iter : int
+    relaxation : float
+        lambda in (0, 2).
+    x0 : array, optional
+        Warm start (e.g. the S2 mask), flattened or (V, U, T, S).
+    tol : float
+        Stop when the relative change of the residual between iterations falls below ``tol``.
+
+    Notes
+    -----
+    ``r <- clip(r + lambda C^-1 B^T R^-1 (v - B r), 0, 1)`` with R and C the row and column sums of
+    B (Andersen & Kak 1984). Rows or columns summing to zero (voxels no ray reaches, rays that
+    reach nothing) get a zero weight instead of a division by zero; rays that reach no E or N voxel
+    are removed before iterating and stay at their start value (0 unless warm-started).
+    """
+    if not 0 < relaxation < 2:
+        raise ValueError(f"relaxation must be in (0, 2), got {relaxation}")
+    if isinstance(n_iter, bool) or int(n_iter) != n_iter or n_iter < 0:
+        raise ValueError(f"n_iter must be a non-negative integer, got {n_iter!r}")
+    B, v, r_full = _prepare(transport, target, x0)
+    Br, active = _reduced(B)
+    r = r_full[active]
+    row_sums = np.asarray(Br.sum(axis=1)).ravel()
+    col_sums = np.asarray(Br.sum(axis=0)).ravel()
+    inv_row = np.divide(1.0, row_sums, out=np.zeros_like(row_sums), where=row_sums > 0)
+    inv_col = np.divide(relaxation, col_sums, out=np.zeros_like(col_sums), where=col_sums > 0)
+    op = _Operator(Br)
+    result = SolverResult(r_full, 0)
+    start = time.perf_counter()
+    previous = None
+    for k in range(int(n_iter)):
+        residual = v - op.matvec(r)
+        norm = _norm(residual)
+        result.residuals.append(norm)
+        result.times_s.append(time.perf_counter() - start)
+        if previous is not None and tol > 0 and abs(previous - norm) <= tol * max(previous, 1e-300):
+            result.converged = True
+            break
+        previous = norm
+        r += inv_col * op.rmatvec(residual * inv_row)
+        np.clip(r, 0.0, 1.0, out=r)
+        result.iterations = k + 1
+        if k % 10 == 0:
+            report(progress, k, int(n_iter), "SART")
+    result.residuals.append(_norm(v - op.matvec(r)))
+    result.times_s.append(time.perf_counter() - start)
+    r_full = r_full.copy()
+    r_full[active] = r
+    result.r = r_full
+    return result
+
+
+def projected_fista(
+    transport,
+    target=None,
+    n_iter: int = 100,
+    *,
+    x0=None,
+    tol: float = 0.0,
+    target_residual: float | None = None,
+    progress: ProgressCallback = None,
+) -> SolverResult:
+    """Bounded least squares ``min ||B r - v||, 0 <= r <= 1`` by Jacobi-preconditioned projected FISTA.
+
+    Notes
+    -----
+    With D = diag(column norms^2 of B) and the substitution r = D^-1/2 y, the box stays a box, so
+    accelerated projected gradient (Beck & Teboulle 2009) on the scaled problem is valid; its step
+    is 1/L with L = ||B D^-1/2||^2 from a power iteration. It minimises the plain residual that the
+    metrics report, where SART minimises a row-weighted one. Stops after ``n_iter``, or when the
+    residual reaches ``target_residual``, or when its relative change falls below ``tol``.
+    """
+    if isinstance(n_iter, bool) or int(n_iter) != n_iter or n_iter < 0:
+        raise ValueError(f"n_iter must be a non-negative integer, got {n_iter!r}")
+    B, v, r_full = _prepare(transport, target, x0)
+    # A ray that reaches only N voxels has a non-negative gradient wherever r >= 0 (it only adds
+    # light where the target is 0), so the bounded optimum holds it at 0: drop it with the rays
+    # that reach nothing.
+    Br, active = _reduced(B, v > 0)
+    nonzero = np.flatnonzero(np.diff(B.indptr) > 0)
+    only_n = np.setdiff1d(nonzero, active, assume_unique=True)
+    op = _Operator(Br)
+    col_sq = np.add.reduceat(Br.data**2, Br.indptr[:-1]) if Br.nnz else np.zeros(Br.shape[1])
+    precond = np.divide(1.0, col_sq, out=np.zeros_like(col_sq), where=col_sq > 0)
+    sqrt_p = np.sqrt(precond)
+    # power iteration for L = ||B P^(1/2)||^2
+    x = np.random.default_rng(0).random(Br.shape[1])
+    lipschitz = 0.0
+    for _ in range(8):
+        y = op.rmatvec(op.matvec(sqrt_p * x)) * sqrt_p
+        lipschitz = _norm(y)
+        if lipschitz == 0:
+            break
+        x = y / lipschitz
+    # the power estimate approaches L from below: a 20 % margin, and the restart below, keep it stable
+    step = precond / (1.2 * lipschitz) if lipschitz > 0 else np.zeros_like(precond)
+    r = r_full[active].copy()
+    r_full = r_full.copy()
+    r_full[only_n] = 0.0
+    Br_r = op.matvec(r)
+    z, Bz = r.copy(), Br_r.copy()
+    momentum = 1.0
+    result = SolverResult(r_full, 0)
+    start = time.perf_counter()
+    previous = None
+    for k in range(int(n_iter)):
+        r_next = np.clip(z - step * op.rmatvec(Bz - v), 0.0, 1.0)
+        B_next = op.matvec(r_next)
+        momentum_next = 0.5 * (1 + math.sqrt(1 + 4 * momentum * momentum))
+        beta = (momentum - 1) / momentum_next
+        # B is linear: B z follows from B r without another product
+        z = r_next + beta * (r_next - r)
+        Bz = B_next + beta * (B_next - Br_r)
+        r, Br_r, momentum = r_next, B_next, momentum_next
+        norm = _norm(Br_r - v)
+        if previous is not None and norm > previous:
+            # adaptive restart (O'Donoghue & Candes 2015): drop the momentum when it overshoots
+            z, Bz, momentum = r.copy(), Br_r.copy(), 1.0
+        result.residuals.append(norm)
+        result.times_s.append(time.perf_counter() - start)
+        result.iterations = k + 1
+        if target_residual is not None and norm <= target_residual:
+            result.converged = True
+            break
+        if previous is not None and tol > 0 and abs(previous - norm) <= tol * max(previous, 1e-300):
+            result.converged = True
+            break
+        previous = norm
+        if k % 10 == 0:
+            report(progress, k, int(n_iter), "projected FISTA")
+    r_full[active] = r
+    result.r = r_full
+    return result

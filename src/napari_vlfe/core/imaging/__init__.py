@@ -1,0 +1,9 @@
+"""Imaging: from a raw light-field frame to a z-stack, and back (the forward model).
+
+raw_io (frames, dark/white correction, napari-LF ``.lfc``) -> calibration (lenslet grid from a white
+image) -> lightfield (decoding to L[v, u, t, s]) -> refocus (focal stack) -> deconvolution
+(focal-stack PSF, Richardson-Lucy) ; pipeline (all of it in one call), chunked (the same as one
+dask graph), forward (volume -> light field -> raw frame).
+
+May import: ``core.grid``, ``core.progress``, ``core.metrics``, ``core.optics``, ``core.io``.
+"""

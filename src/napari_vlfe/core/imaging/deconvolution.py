@@ -1,0 +1,290 @@
+"""3D deconvolution of a focal stack (paper Fig. 2, step 3): focal-stack PSF and Richardson-Lucy.
+
+The focal-stack PSF is the focal stack of a point source, computed through the same geometry as the
+data (forward projection, then refocusing). In the ray model refocusing a point at z' onto plane z
+depends only on z - z', so the PSF is shift-invariant and deconvolution is a 3D convolution
+problem solved with Richardson-Lucy and FFTs (scipy.fft, the PSF transformed once).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from scipy import fft as sp_fft
+
+from napari_vlfe.core.grid import Volume, VolumeGrid
+from napari_vlfe.core.imaging._projector import hat_weights
+from napari_vlfe.core.imaging.lightfield import LightField
+from napari_vlfe.core.progress import ProgressCallback, report
+
+__all__ = ["focal_stack_psf", "richardson_lucy", "richardson_lucy_dask", "FFTConvolver"]
+
+
+def focal_stack_psf(lightfield: LightField, grid: VolumeGrid, supersample: int = 1) -> np.ndarray:
+    """Focal stack of a point source, normalised to unit sum, shape (2Z - 1, 2R + 1, 2R + 1).
+
+    The point sits on the optical axis at the middle plane of a grid with the spacing of ``grid``;
+    R covers the widest defocus blur, ``(Z - 1) dz tan(theta_max) / dx`` pixels, plus one lenslet.
+
+    Notes
+    -----
+    A point on the axis lights exactly the central lenslet's rays (one per direction), so the focal
+    stack of its light field factorises per direction: plane dz is
+    ``P_y^T a P_x / sum(a)`` with ``P_x[u, x] = hat((dz tan(theta_u) - x) / dx)`` the refocusing
+    weights of the central lenslet and a the pupil mask. This equals projecting the point with
+    :func:`~.forward.project_volume` and refocusing it with :func:`~.refocus.focal_stack` (a test
+    checks it) at a cost of O(Z U X) instead of O(Z U^2 S^2 X).
+    """
+    n_z = grid.shape[0]
+    dz, _, dx = grid.spacing_um
+    tan_v, tan_u = lightfield.tangents()
+    tan_max = float(max(np.max(np.abs(tan_u)), np.max(np.abs(tan_v))))
+    # the widest defocus shift, plus the refocusing hat (one lenslet = supersample pixels)
+    radius_px = int(math.ceil((n_z - 1) * dz * tan_max / dx)) + supersample
+    d = lightfield.lenslet_spacing_um
+    axis = (np.arange(2 * radius_px + 1) - radius_px) * (d / supersample)
+    aperture = lightfield.aperture.astype(np.float64)
+    # Away from the borders of the lenslet array every output pixel is reached by one ray of each
+    # direction (the hat weights over s sum to 1), so the refocusing count is the pupil's size: the
+    # PSF is that of an unbounded lenslet array, the shift-invariant kernel deconvolution assumes.
+    # With supersampling the hats are a lenslet wide, so the count is the same for every pixel of
+    # the finer grid (its sub-lenslet phase does not matter).
+    count = aperture.sum()
+    # float32 storage, each plane computed in float64; normalised in place (no full-size copies)
+    psf = np.empty((2 * n_z - 1, axis.size, axis.size), dtype=np.float32)
+    for k, delta_z in enumerate((np.arange(2 * n_z - 1) - (n_z - 1)) * dz):
+        # weights of the central lenslet's rays (x0 = 0) on the output axis
+        px = hat_weights(delta_z * tan_u, axis, width=d)  # (U, X), the refocusing hat of one lenslet
+        py = hat_weights(delta_z * tan_v, axis, width=d)  # (V, Y)
+        psf[k] = np.clip(py.T @ aperture @ px / count, 0, None)
+    psf /= np.float32(psf.sum(dtype=np.float64))
+    return psf
+
+
+class FFTConvolver:
+    """Linear ('same'-size, zero boundary) 3D convolution with a fixed PSF, its transform cached per shape.
+
+    The FFT length per axis is ``N + (M - 1) / 2`` (N data, M kernel), not ``N + M - 1``: for the
+    'same' window of a centred kernel the wrapped-around part of a circular convolution of that
+    length falls only on the discarded samples, so the result is the linear convolution, with up
+    to 3x fewer samples per transform when the kernel is as large as the data.
+    """
+
+    def __init__(self, psf: np.ndarray, workers: int | None = None, dtype=np.float64):
+        self.dtype = np.dtype(dtype)
+        if self.dtype not in (np.float32, np.float64):
+            raise ValueError(f"dtype must be float32 or float64, got {dtype}")
+        psf = np.array(psf, dtype=self.dtype)  # a copy, normalised to unit sum in place
+        if psf.ndim != 3 or any(n % 2 == 0 for n in psf.shape):
+            raise ValueError(f"psf must be 3D with odd sizes (centred), got shape {psf.shape}")
+        psf /= psf.dtype.type(psf.sum(dtype=np.float64))
+        self.psf = psf
+        mirror = psf[::-1, ::-1, ::-1]
+        # a point-symmetric PSF (every focal-stack PSF is) is its own mirror: one transform serves both
+        difference = mirror - psf
+        np.abs(difference, out=difference)
+        self.symmetric = bool(difference.max() <= 1e-5 * float(psf.max() or 1.0))
+        del difference
+        self.mirror = psf if self.symmetric else mirror.copy()
+        self.workers = workers if workers is not None else -1
+        self._cache: dict[tuple, tuple] = {}
+
+    @property
+    def half(self) -> tuple[int, int, int]:
+        return tuple(n // 2 for n in self.psf.shape)
+
+    def _transforms(self, shape):
+        if shape not in self._cache:
+            full = tuple(sp_fft.next_fast_len(s + p // 2, real=True) for s, p in zip(shape, self.psf.shape))
+            h = sp_fft.rfftn(self.psf, s=full, workers=self.workers)
+            h_mirror = h if self.symmetric else sp_fft.rfftn(self.mirror, s=full, workers=self.workers)
+            self._cache[shape] = (full, h, h_mirror)
+        return self._cache[shape]
+
+    def __call__(self, volume: np.ndarray, mirrored: bool = False) -> np.ndarray:
+        shape = volume.shape
+        full, h, h_mirror = self._transforms(shape)
+        spectrum = sp_fft.rfftn(np.asarray(volume, dtype=self.dtype), s=full, workers=self.workers)
+        out = sp_fft.irfftn(spectrum * (h_mirror if mirrored else h), s=full, workers=self.workers)
+        c = self.half
+        return out[c[0]:c[0] + shape[0], c[1]:c[1] + shape[1], c[2]:c[2] + shape[2]]
+
+
+def _validate(stack: np.ndarray, psf: np.ndarray, n_iter: int) -> None:
+    if stack.ndim != 3:
+        raise ValueError(f"stack must be 3D (Z, Y, X), got shape {stack.shape}")
+    if psf.ndim != 3:
+        raise ValueError(f"psf must be 3D, got shape {psf.shape}")
+    if isinstance(n_iter, bool) or int(n_iter) != n_iter or n_iter < 0:
+        raise ValueError(f"n_iter must be a non-negative integer, got {n_iter!r}")
+    if not np.issubdtype(psf.dtype, np.number) or not np.isfinite(psf).all() or psf.min() < 0 or psf.sum() <= 0:
+        raise ValueError("psf must be finite, non-negative and not all zero")
+
+
+def _rl_update(estimate, observed, blurred, convolve_mirrored, eps):
+    # Richardson-Lucy: x <- x * H^T (y / H x); a ratio over a vanishing blur is set to 0, not inf.
+    ratio = np.where(blurred > eps, observed / np.maximum(blurred, eps), 0.0)
+    return estimate * convolve_mirrored(ratio)
+
+
+def richardson_lucy(
+    stack,
+    psf: np.ndarray,
+    n_iter: int = 30,
+    *,
+    workers: int | None = None,
+    precision: str = "float32",
+    progress: ProgressCallback = None,
+    history: list | None = None,
+):
+    """Richardson-Lucy deconvolution of a focal stack with its focal-stack PSF.
+
+    Parameters
+    ----------
+    stack : Volume or ndarray (Z, Y, X)
+        Focal stack, non-negative (negative values are clipped to 0).
+    psf : ndarray
+        From :func:`focal_stack_psf` (odd sizes, centred), normalised to unit sum.
+    n_iter : int
+        Iterations (0 returns the flat start estimate's first blur-consistent form: the input mean).
+    workers : int, optional
+        Threads for scipy.fft (default: all cores).
+    precision : {"float32", "float64"}
+        Arithmetic of the FFTs and updates; float32 is about twice as fast and agrees with float64
+        to ~1e-4 relative (tested). Flux sums are always float64.
+    progress : callable, optional
+        ``progress(done, total, message)`` after each iteration; raise ``Cancelled`` to stop.
+    history : list, optional
+        If given, the relative change ``||x_k - x_{k-1}|| / ||x_k||`` of each iteration is appended.
+
+    Returns
+    -------
+    Volume or ndarray
+        Same type as ``stack``: the non-negative z-stack, float32.
+
+    Notes
+    -----
+    ``x_{k+1} = x_k . H^T (y / (H x_k))`` (Richardson 1972; Lucy 1974) with H the 3D convolution by
+    the PSF and H^T the convolution by its mirror image. Multiplicative updates keep x >= 0; the
+    PSF's unit sum keeps total flux.
+    """
+    if precision not in ("float32", "float64"):
+        raise ValueError(f"precision must be 'float32' or 'float64', got {precision!r}")
+    dtype = np.dtype(precision)
+    volume = stack if isinstance(stack, Volume) else None
+    observed = np.asarray(volume.data if volume is not None else stack)
+    psf = np.asarray(psf)
+    _validate(observed, psf, n_iter)
+    if not np.isfinite(observed).all():
+        raise ValueError("stack contains NaN or inf; expected finite values")
+    observed = np.clip(observed.astype(dtype), 0.0, None)
+    convolve = FFTConvolver(psf, workers=workers, dtype=dtype)
+    scale = float(observed.max()) if observed.size else 0.0
+    # relative guard, well above float32's smallest normal number
+    eps = max(scale, 1e-30) * (1e-7 if dtype == np.float32 else 1e-12)
+    mean = float(observed.mean(dtype=np.float64)) if observed.size else 0.0
+    estimate = np.full(observed.shape, mean, dtype=dtype)
+    n_iter = int(n_iter)
+    for k in range(n_iter):
+        report(progress, k, n_iter, "deconvolve: Richardson-Lucy iterations")
+        blurred = convolve(estimate)
+        updated = _rl_update(estimate, observed, blurred, lambda r: convolve(r, mirrored=True), eps)
+        updated = np.clip(updated, 0.0, None).astype(dtype, copy=False)
+        if history is not None:
+            history.append(float(np.linalg.norm(updated - estimate) / max(np.linalg.norm(updated), 1e-300)))
+        estimate = updated
+    report(progress, n_iter, n_iter, "deconvolve: Richardson-Lucy iterations")
+    result = estimate.astype(np.float32)
+    if volume is not None:
+        return Volume(result, volume.grid, kind="z-stack")
+    return result
+
+
+def richardson_lucy_dask(
+    stack,
+    psf: np.ndarray,
+    n_iter: int = 30,
+    *,
+    chunks: tuple[int, int] = (128, 128),
+    precision: str = "float32",
+    progress: ProgressCallback = None,
+    client=None,
+):
+    """Chunked Richardson-Lucy for stacks larger than memory; equal to :func:`richardson_lucy`.
+
+    The stack is split into lateral tiles (all planes in each); every convolution is a dask
+    ``map_overlap`` whose halo is the PSF's half width (derived from the PSF, not guessed) with a
+    zero boundary, which is exactly the linear convolution of the in-memory version. Each iteration
+    is persisted, so memory holds a few tiles' worth of work, not the graph of every iteration.
+
+    Parameters
+    ----------
+    stack : Volume, ndarray or dask array (Z, Y, X)
+    chunks : (ny, nx)
+        Lateral tile size; tiles smaller than the PSF half width are widened by dask.
+    precision : {"float32", "float64"}
+        As in :func:`richardson_lucy`.
+    client : dask.distributed.Client, optional
+        Persist and compute on this cluster.
+
+    Returns
+    -------
+    Volume or ndarray
+        float32; a numpy array (or Volume) computed from the chunked graph.
+    """
+    import dask.array as da
+
+    volume = stack if isinstance(stack, Volume) else None
+    data = volume.data if volume is not None else stack
+    psf = np.asarray(psf)
+    _validate(data if hasattr(data, "ndim") else np.asarray(data), psf, n_iter)
+    if precision not in ("float32", "float64"):
+        raise ValueError(f"precision must be 'float32' or 'float64', got {precision!r}")
+    dtype = np.dtype(precision)
+    half = tuple(n // 2 for n in psf.shape)
+    ny, nx = (int(c) for c in chunks)
+    if ny < 1 or nx < 1:
+        raise ValueError(f"chunks must be two positive tile sizes (ny, nx), got {chunks!r}")
+    # dask widens tiles smaller than the halo (the PSF half width) itself
+    observed = da.asarray(data).astype(dtype).rechunk((data.shape[0], ny, nx))
+    observed = da.clip(observed, 0.0, None)
+    if client is not None:
+        observed = client.persist(observed)
+    else:
+        observed = observed.persist()
+    convolve = FFTConvolver(psf, workers=1, dtype=dtype)
+    scale = float(observed.max().compute()) if observed.size else 0.0
+    eps = max(scale, 1e-30) * (1e-7 if dtype == np.float32 else 1e-12)
+    mean = float(observed.mean(dtype=np.float64).compute()) if observed.size else 0.0
+    estimate = da.full(observed.shape, mean, chunks=observed.chunks, dtype=dtype)
+    # A halo wider than the array holds only zeros beyond it: n - 1 is then already exact. Along an
+    # axis held in one chunk no halo is needed at all: the FFT's own zero padding is the boundary.
+    depth = {0: 0}
+    for axis in (1, 2):
+        single = len(observed.chunks[axis]) == 1
+        depth[axis] = 0 if single else min(half[axis], max(observed.shape[axis] - 1, 0))
+
+    def blur(block):
+        # the axis-0 PSF extent is handled inside the block (all planes present, zero boundary)
+        return convolve(block)
+
+    def blur_mirrored(block):
+        return convolve(block, mirrored=True)
+
+    n_iter = int(n_iter)
+    for k in range(n_iter):
+        report(progress, k, n_iter, "deconvolve: Richardson-Lucy iterations (dask)")
+        blurred = estimate.map_overlap(blur, depth=depth, boundary=0, dtype=dtype)
+        ratio = da.where(blurred > eps, observed / da.maximum(blurred, eps), 0.0).astype(dtype)
+        correction = ratio.map_overlap(blur_mirrored, depth=depth, boundary=0, dtype=dtype)
+        estimate = da.clip(estimate * correction, 0.0, None).astype(dtype)
+        estimate = client.persist(estimate) if client is not None else estimate.persist()
+    report(progress, n_iter, n_iter, "deconvolve: Richardson-Lucy iterations (dask)")
+    if client is not None:
+        result = client.compute(estimate.astype(np.float32)).result()
+    else:
+        result = estimate.astype(np.float32).compute()
+    if volume is not None:
+        return Volume(np.asarray(result), volume.grid, kind="z-stack")
+    return np.asarray(result)

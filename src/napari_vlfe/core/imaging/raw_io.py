@@ -1,0 +1,212 @@
+"""Reading raw light-field frames and napari-LF calibration files.
+
+Readers never modify their inputs: files are opened read-only and arrays are copied before any
+correction.
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from napari_vlfe.core.optics.sampling import MicrolensArray, Objective, OpticalSetup, OpticalSide, PixelDevice
+
+__all__ = ["read_raw_image", "correct_raw", "white_statistics", "read_lfc", "LfcCalibration", "RAW_SUFFIXES"]
+
+RAW_SUFFIXES = (".tif", ".tiff", ".png")
+
+
+def read_raw_image(path: str | os.PathLike) -> np.ndarray:
+    """Read a raw sensor frame (TIFF or PNG; uint8, uint16 or float) as a 2D array, dtype kept.
+
+    Raises
+    ------
+    FileNotFoundError
+        If there is no such file.
+    ValueError
+        For an unknown suffix, a truncated or corrupt file, or an image that is not 2D
+        (an RGB PNG is accepted only when its channels are equal).
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"raw light-field file not found: {path}")
+    suffix = path.suffix.lower()
+    if suffix not in RAW_SUFFIXES:
+        raise ValueError(f"{path.name}: unknown raw image type {suffix!r}; expected one of {RAW_SUFFIXES}")
+    try:
+        if suffix in (".tif", ".tiff"):
+            import tifffile
+
+            image = tifffile.imread(path)
+        else:
+            import imageio.v3 as iio
+
+            image = iio.imread(path, plugin="pillow")
+    except Exception as exc:  # tifffile/imageio raise many types for truncated or corrupt files
+        raise ValueError(f"{path.name}: cannot read the image (truncated or corrupt file?): {exc}") from None
+    image = np.asarray(image)
+    if image.ndim == 3 and image.shape[-1] in (3, 4):
+        rgb = image[..., :3]
+        if not (np.array_equal(rgb[..., 0], rgb[..., 1]) and np.array_equal(rgb[..., 0], rgb[..., 2])):
+            raise ValueError(f"{path.name}: a colour image; expected a monochrome sensor frame")
+        image = rgb[..., 0]
+    if image.ndim != 2:
+        raise ValueError(f"{path.name}: expected a 2D sensor frame, got an array of shape {image.shape}")
+    if not (np.issubdtype(image.dtype, np.integer) or np.issubdtype(image.dtype, np.floating)):
+        raise ValueError(f"{path.name}: unsupported pixel type {image.dtype}")
+    return image
+
+
+def _calibration_frame(name: str, frame, shape) -> np.ndarray:
+    """A dark or white frame as float32, checked against the raw frame's shape and for NaN/inf."""
+    frame = np.asarray(frame).astype(np.float32)
+    if frame.shape != tuple(shape):
+        raise ValueError(f"{name} frame has shape {frame.shape}; expected the raw frame's shape {tuple(shape)}")
+    if not np.all(np.isfinite(frame)):
+        raise ValueError(f"{name} frame contains NaN or inf pixels; expected finite values")
+    return frame
+
+
+def white_statistics(white: np.ndarray, dark: np.ndarray | None = None, white_floor: float = 0.05) -> tuple[float, float]:
+    """(threshold, scale) of a white frame: pixels below ``threshold`` are gaps; lit pixels are
+    divided by the white and multiplied by ``scale`` (the median lit white value)."""
+    if not 0.0 <= white_floor < 1.0:
+        raise ValueError(f"white_floor must be in [0, 1), got {white_floor}")
+    white_f = np.asarray(white).astype(np.float32)
+    if dark is not None:
+        white_f -= np.asarray(dark).astype(np.float32)
+        np.clip(white_f, 0.0, None, out=white_f)
+    top = float(np.percentile(white_f, 99))
+    if top <= 0:
+        raise ValueError("white frame is dark everywhere (after dark subtraction); expected a lit flat field")
+    threshold = white_floor * top
+    return threshold, float(np.median(white_f[white_f > threshold]))
+
+
+def correct_raw(
+    raw: np.ndarray,
+    dark: np.ndarray | None = None,
+    white: np.ndarray | None = None,
+    white_floor: float = 0.05,
+    white_stats: tuple[float, float] | None = None,
+) -> np.ndarray:
+    """Dark-subtract and white-normalise a raw frame; returns float32, never modifies inputs.
+
+    Parameters
+    ----------
+    raw : ndarray (H, W)
+    dark : ndarray (H, W), optional
+        Dark frame; ``raw - dark`` is clipped at 0 (unsigned integers would otherwise wrap).
+    white : ndarray (H, W), optional
+        White (radiometry) frame, dark-subtracted the same way; the result is divided by it and
+        rescaled by its median over the lit pixels, so intensities stay in raw units.
+    white_floor : float
+        Pixels whose white value is below this fraction of the white's 99th percentile (the gaps
+        between lenslets) are set to 0 instead of being divided by a number close to zero.
+    white_stats : (threshold, scale), optional
+        From :func:`white_statistics` of the whole white frame; pass it when correcting a band of a
+        frame, so that every band uses the frame's statistics.
+    """
+    raw = np.asarray(raw)
+    if raw.ndim != 2:
+        raise ValueError(f"raw must be a 2D frame (H, W), got shape {raw.shape}")
+    # float32 holds every 16-bit count exactly and halves the working set of a 2048 x 2048 frame
+    out = raw.astype(np.float32)
+    if not np.all(np.isfinite(out)):
+        raise ValueError(f"raw contains {int((~np.isfinite(out)).sum())} NaN or inf pixels; expected finite values")
+    dark_f = None
+    if dark is not None:
+        dark_f = _calibration_frame("dark", dark, out.shape)
+        out -= dark_f
+        np.clip(out, 0.0, None, out=out)
+    if white is not None:
+        white_f = _calibration_frame("white", white, out.shape)
+        threshold, scale = white_stats if white_stats is not None else white_statistics(white_f, dark_f, white_floor)
+        if dark_f is not None:
+            white_f -= dark_f
+            np.clip(white_f, 0.0, None, out=white_f)
+        lit = white_f > threshold
+        white_f[~lit] = 1.0
+        out /= white_f
+        out *= scale
+        out[~lit] = 0.0
+    return out
+
+
+@dataclass(frozen=True)
+class LfcCalibration:
+    """What napari-vlfe reads from a napari-LF ``.lfc`` file (HDF5), without unpickling anything."""
+
+    setup: OpticalSetup
+    n_s: int
+    n_t: int
+    n_u: int
+    n_v: int
+    pitch_x_px: float
+    pitch_y_px: float
+    rotation_deg: float
+    reverse_coefficients: np.ndarray
+    dark_frame: np.ndarray | None
+    num_z_slices: int
+    um_per_z_slice: float
+
+
+def read_lfc(path: str | os.PathLike, device_shape_px: tuple[int, int] | None = None) -> LfcCalibration:
+    """Read geometry and optics from napari-LF's ``.lfc`` calibration (HDF5 attributes only).
+
+    The ``psf_db`` dataset is a Python pickle and is never read. The linear terms of napari-LF's
+    ``reverseCoefficients`` (lenslet index -> pixel) give the lattice vectors.
+    """
+    import h5py
+
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"napari-LF calibration not found: {path}")
+    try:
+        h5 = h5py.File(path, "r")
+    except OSError as exc:
+        raise ValueError(f"{path.name}: not a readable HDF5 .lfc file: {exc}") from None
+    with h5:
+        problems = []
+        for group in ("geometry", "optics"):
+            if group not in h5:
+                problems.append(f"/{group}: missing group")
+        if problems:
+            raise ValueError(f"{path.name}: " + "; ".join(problems))
+        geo, opt = h5["geometry"].attrs, h5["optics"].attrs
+        need_geo = ["ns", "nt", "nu", "nv"]
+        need_opt = ["objective_magnification", "objective_na", "medium_index", "ulens_pitch", "ulens_focal_length",
+                    "pixel_size", "center_wavelength"]
+        problems += [f"/geometry attribute {k}: missing" for k in need_geo if k not in geo]
+        problems += [f"/optics attribute {k}: missing" for k in need_opt if k not in opt]
+        if "reverseCoefficients" not in h5["geometry"]:
+            problems.append("/geometry/reverseCoefficients: missing dataset")
+        if problems:
+            raise ValueError(f"{path.name}: " + "; ".join(problems))
+        reverse = np.array(h5["geometry/reverseCoefficients"], dtype=np.float64)
+        dark = np.array(h5["radiometry/dark_frame"]) if "radiometry/dark_frame" in h5 else None
+        rs = h5["rayspread"].attrs if "rayspread" in h5 else {}
+        n_s, n_t = int(geo["ns"]), int(geo["nt"])
+        pixel = float(opt["pixel_size"])
+        shape = device_shape_px or (dark.shape if dark is not None else (n_t * 16, n_s * 16))
+        side = OpticalSide(
+            objective=Objective(float(opt["objective_magnification"]), float(opt["objective_na"]),
+                                float(opt["medium_index"]), float(opt.get("tubelens_focal_length", 200.0))),
+            microlens_array=MicrolensArray(float(opt["ulens_pitch"]), float(opt["ulens_focal_length"])),
+            device=PixelDevice(pixel, int(shape[1]), int(shape[0]), "camera"),
+            wavelength_nm=float(opt["center_wavelength"]),
+            name="imaging",
+        )
+        step_s = reverse[:, 1]  # d(pixel x, pixel y) / d s
+        step_t = reverse[:, 2]
+        rotation = np.degrees(0.5 * (np.arctan2(step_s[1], step_s[0]) + np.arctan2(-step_t[0], step_t[1])))
+        return LfcCalibration(
+            setup=OpticalSetup(imaging=side, description=f"from napari-LF calibration {path.name}"),
+            n_s=n_s, n_t=n_t, n_u=int(geo["nu"]), n_v=int(geo["nv"]),
+            pitch_x_px=float(np.hypot(*step_s)), pitch_y_px=float(np.hypot(*step_t)), rotation_deg=float(rotation),
+            reverse_coefficients=reverse, dark_frame=dark,
+            num_z_slices=int(rs.get("num_z_slices", 0)), um_per_z_slice=float(rs.get("um_per_z_slice", 0.0)),
+        )

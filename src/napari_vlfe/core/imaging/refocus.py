@@ -1,0 +1,199 @@
+"""Synthetic-aperture refocusing: a focal stack from a 4D light field (paper Fig. 2, step 2).
+
+The plane at depth z collects every ray where it crosses z; with the separable ray geometry this is
+two matrix products per plane (along s for every u, then along t for every v), normalised by the
+number of rays that reach each output pixel so that borders are not darkened.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from napari_vlfe.core.grid import Volume
+from napari_vlfe.core.imaging._projector import axis_weights
+from napari_vlfe.core.imaging.lightfield import LightField
+from napari_vlfe.core.progress import ProgressCallback, report
+
+__all__ = ["focal_stack", "focal_stack_dask", "check_depths"]
+
+
+def check_depths(lightfield: LightField, depths_um, allow_outside_range: bool = False) -> np.ndarray:
+    """Validate refocus depths: finite, increasing, evenly spaced and within the focusable range F."""
+    if depths_um is None:
+        return lightfield.side.default_depths_um()
+    depths = np.atleast_1d(np.asarray(depths_um, dtype=np.float64))
+    if depths.ndim != 1 or depths.size == 0 or not np.all(np.isfinite(depths)):
+        raise ValueError("depths_um must be a non-empty 1D sequence of finite depths in um")
+    if depths.size > 1 and np.any(np.diff(depths) <= 0):
+        raise ValueError("depths_um must increase strictly (z grows into the sample)")
+    half = 0.5 * lightfield.side.focusable_range_um()
+    if not allow_outside_range and np.any(np.abs(depths) > half * (1 + 1e-9)):
+        worst = depths[np.argmax(np.abs(depths))]
+        raise ValueError(
+            f"depth {worst:g} um is outside the focusable range +/-{half:.3f} um (F = {2 * half:.3f} um) of this "
+            "light field; pass allow_outside_range=True to refocus there anyway"
+        )
+    return depths
+
+
+def refocus_weights(tan_v, tan_u, n_t, n_s, d, z, y_axis, x_axis) -> tuple[np.ndarray, np.ndarray]:
+    """The refocusing operator at depth z: weights ``wy`` (V, T, Y) and ``wx`` (U, S, X).
+
+    The hats are one lenslet wide (a ray carries a whole lenslet's light), so a grid finer than
+    the lenslets has no holes on the native plane.
+    """
+    return axis_weights(n_t, d, tan_v, z, y_axis, width=d), axis_weights(n_s, d, tan_u, z, x_axis, width=d)
+
+
+def normalised_by_ray_count(plane: np.ndarray, wy: np.ndarray, wx: np.ndarray, aperture: np.ndarray) -> np.ndarray:
+    """Divide a back-projected plane (Y, X) by the number of rays inside the NA landing on each
+    pixel, so borders are not dark; pixels (almost) no ray reaches are 0, not a division by ~0."""
+    ap = aperture.astype(np.float64)
+    count = wy.sum(axis=1).T @ ap @ wx.sum(axis=1)  # (Y, V) (V, U) (U, X)
+    valid = count > 1e-6 * max(float(ap.sum()), 1.0)
+    return np.where(valid, plane / np.where(valid, count, 1.0), 0.0)
+
+
+def _refocus_block(weighted_2d, aperture, tan_v, tan_u, n_t, n_s, d, z_values, y_axis, x_axis) -> np.ndarray:
+    """Refocused planes for the given depths on the (y_axis, x_axis) tile; float32 (nz, ny, nx)."""
+    n_v, n_u = aperture.shape
+    out = np.empty((len(z_values), y_axis.size, x_axis.size), dtype=np.float32)
+    for k, z in enumerate(z_values):
+        wy, wx = refocus_weights(tan_v, tan_u, n_t, n_s, d, z, y_axis, x_axis)
+        along_s = weighted_2d @ wx.reshape(n_u * n_s, -1).astype(np.float32)  # (V*T, X)
+        plane = wy.reshape(n_v * n_t, -1).T.astype(np.float32) @ along_s  # (Y, X)
+        out[k] = normalised_by_ray_count(plane, wy, wx, aperture)
+    return out
+
+
+def _prepare(lightfield: LightField):
+    data = np.asarray(lightfield.data, dtype=np.float32)
+    if not np.all(np.isfinite(data)):
+        raise ValueError("light field contains NaN or inf samples; expected finite values")
+    n_v, n_u, n_t, n_s = data.shape
+    weighted = np.where(lightfield.aperture[:, :, None, None], data, 0.0).astype(np.float32)
+    # (V, U, T, S) -> (V*T, U*S): rows pair (v, t), columns pair (u, s)
+    weighted_2d = np.ascontiguousarray(weighted.transpose(0, 2, 1, 3).reshape(n_v * n_t, n_u * n_s))
+    tan_v, tan_u = lightfield.tangents()
+    return weighted_2d, tan_v, tan_u, n_t, n_s
+
+
+def focal_stack(
+    lightfield: LightField,
+    depths_um=None,
+    *,
+    supersample: int = 1,
+    allow_outside_range: bool = False,
+    chunks: tuple[int, int, int] | None = None,
+    client=None,
+    progress: ProgressCallback = None,
+) -> Volume:
+    """Refocus a light field to a focal stack.
+
+    Parameters
+    ----------
+    lightfield : LightField
+    depths_um : sequence of float, optional
+        Plane depths in um, evenly spaced and increasing; default spacing S over the focusable
+        range F of the imaging side (:meth:`OpticalSide.default_depths_um`).
+    supersample : int
+        Output pixels per lenslet along x and y (1: the lenslet grid, spacing m/M).
+    allow_outside_range : bool
+        Refocus beyond F/2 without raising.
+    chunks : (nz, ny, nx), optional
+        Compute with dask in blocks of this size (see :func:`focal_stack_dask`).
+    client : dask.distributed.Client, optional
+        Run the chunked graph on this cluster (implies ``chunks``, default one block per plane).
+    progress : callable, optional
+        ``progress(done, total, message)``; raise :class:`~.progress.Cancelled` in it to stop.
+
+    Returns
+    -------
+    Volume
+        float32 (Z, Y, X) on a :class:`VolumeGrid` in um.
+
+    Notes
+    -----
+    Ray (v, u, t, s) crosses depth z at ``x = (s - (S-1)/2) d + z tan(theta_u)`` (and likewise y), so
+    plane z is ``I_z(y, x) = sum_{v,u,t,s} w_y w_x a_vu L[v,u,t,s] / sum w_y w_x a_vu`` with linear-hat
+    weights w and the pupil mask a: the synthetic-aperture rendering of Levoy et al. (2006) used in
+    the paper's Fig. 2, step 2. Each plane is two matrix products, O(V T U S X) operations.
+    """
+    depths = check_depths(lightfield, depths_um, allow_outside_range)
+    grid = lightfield.lateral_grid(depths, supersample)
+    if chunks is not None or client is not None:
+        stack = focal_stack_dask(lightfield, depths, supersample=supersample, allow_outside_range=True,
+                                 chunks=chunks or (1, grid.shape[1], grid.shape[2]))
+        if client is not None:
+            data = client.compute(stack.data).result()
+        else:
+            data = _compute_with_progress(stack.data, progress, "refocus")
+        return Volume(np.asarray(data), grid, kind="focal stack")
+    weighted_2d, tan_v, tan_u, n_t, n_s = _prepare(lightfield)
+    out = np.empty(grid.shape, dtype=np.float32)
+    d = lightfield.lenslet_spacing_um
+    for k, z in enumerate(depths):
+        report(progress, k, depths.size, f"refocus: plane {k + 1}/{depths.size} at z = {z:.2f} um")
+        out[k] = _refocus_block(weighted_2d, lightfield.aperture, tan_v, tan_u, n_t, n_s, d, [z], grid.y_um, grid.x_um)[0]
+    report(progress, depths.size, depths.size, "refocus: done")
+    return Volume(out, grid, kind="focal stack")
+
+
+def focal_stack_dask(
+    lightfield: LightField,
+    depths_um=None,
+    *,
+    supersample: int = 1,
+    allow_outside_range: bool = False,
+    chunks: tuple[int, int, int] = (1, 256, 256),
+) -> Volume:
+    """The lazy, chunked twin of :func:`focal_stack`: a dask array of planes x tiles.
+
+    The light field enters the graph once (one key), so a distributed scheduler ships it to each
+    worker once; every block refocuses its planes on its lateral tile only.
+    """
+    import dask
+    import dask.array as da
+
+    depths = check_depths(lightfield, depths_um, allow_outside_range)
+    grid = lightfield.lateral_grid(depths, supersample)
+    if len(chunks) != 3 or any(int(c) < 1 for c in chunks):
+        raise ValueError(f"chunks must be three positive block sizes (nz, ny, nx), got {chunks!r}")
+    weighted_2d, tan_v, tan_u, n_t, n_s = _prepare(lightfield)
+    shared = dask.delayed(weighted_2d, pure=True)
+    d = lightfield.lenslet_spacing_um
+    z_axis, y_axis, x_axis = grid.z_um, grid.y_um, grid.x_um
+    block = dask.delayed(_refocus_block, pure=True)
+    rows = []
+    for z0 in range(0, grid.shape[0], int(chunks[0])):
+        zs = z_axis[z0:z0 + int(chunks[0])]
+        plane_row = []
+        for y0 in range(0, grid.shape[1], int(chunks[1])):
+            ys = y_axis[y0:y0 + int(chunks[1])]
+            tile_row = []
+            for x0 in range(0, grid.shape[2], int(chunks[2])):
+                xs = x_axis[x0:x0 + int(chunks[2])]
+                value = block(shared, lightfield.aperture, tan_v, tan_u, n_t, n_s, d, zs, ys, xs)
+                tile_row.append(da.from_delayed(value, shape=(zs.size, ys.size, xs.size), dtype=np.float32))
+            plane_row.append(tile_row)
+        rows.append(plane_row)
+    return Volume(da.block(rows), grid, kind="focal stack")
+
+
+def _compute_with_progress(array, progress: ProgressCallback, step: str):
+    """Compute a dask array on the local scheduler, reporting finished tasks to ``progress``."""
+    if progress is None:
+        return array.compute()
+    from dask.callbacks import Callback
+
+    class _Report(Callback):
+        def _start_state(self, dsk, state):
+            self.total = max(1, len(state["ready"]) + len(state["waiting"]) + len(state["finished"]))
+            self.done = 0
+
+        def _posttask(self, key, result, dsk, state, worker_id):
+            self.done += 1
+            report(progress, self.done, self.total, f"{step}: dask tasks")
+
+    with _Report():
+        return array.compute()

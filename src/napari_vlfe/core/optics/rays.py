@@ -1,0 +1,88 @@
+"""The rays of a light field (imaging or illumination side) and where they cross a volume grid.
+
+Ray (v, u, t, s) crosses z = 0 at ``x = (s - (S-1)/2) d``, ``y = (t - (T-1)/2) d`` with
+d = m / M, and has ``sin(theta_x) = ((u + 0.5)/U * 2 - 1) NA / n`` (DESIGN.md). The geometry is
+separable: x depends on (u, s) only and y on (v, t) only, so the voxel a ray visits in plane k is
+given by two small index tables, ``ix[k, u*S + s]`` and ``iy[k, v*T + t]``, instead of one entry
+per ray and plane.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from napari_vlfe.core.grid import VolumeGrid
+from napari_vlfe.core.optics.sampling import OpticalSide
+
+__all__ = ["RayBundle"]
+
+
+@dataclass(frozen=True)
+class RayBundle:
+    """The rays of one side: ``n_directions`` x ``n_directions`` per lenslet, ``n_t`` x ``n_s`` lenslets."""
+
+    side: OpticalSide
+    n_directions: int
+    n_t: int
+    n_s: int
+
+    def __post_init__(self):
+        for name in ("n_directions", "n_t", "n_s"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or int(value) != value or value < 1:
+                raise ValueError(f"{name} must be a positive integer, got {value!r}")
+
+    @classmethod
+    def from_side(cls, side: OpticalSide) -> RayBundle:
+        """Every whole lenslet on the device, ``round(m / p)`` directions per lenslet and axis.
+
+        For the paper's 1024 x 768 DMD behind 300 um lenslets: 46 x 35 lenslets of 22 x 22 rays.
+        """
+        n_s, n_t = side.sampling().lenslets
+        return cls(side, max(1, int(round(side.lenslet_pitch_px))), n_t, n_s)
+
+    @property
+    def shape(self) -> tuple[int, int, int, int]:
+        """(V, U, T, S) of a light field of these rays."""
+        return (self.n_directions, self.n_directions, self.n_t, self.n_s)
+
+    @property
+    def n_rays(self) -> int:
+        return self.n_directions**2 * self.n_t * self.n_s
+
+    @property
+    def lenslet_spacing_um(self) -> float:
+        return self.side.lateral_sample_spacing_um
+
+    def tangents(self) -> np.ndarray:
+        return self.side.ray_direction_tangents(self.n_directions)
+
+    def index_tables(self, grid: VolumeGrid) -> tuple[np.ndarray, np.ndarray]:
+        """Nearest-voxel tables ``iy`` (Z, V*T) and ``ix`` (Z, U*S), int32, -1 where outside the grid.
+
+        One sample per grid plane, at the plane's depth: the step along a ray is dz / cos(theta).
+        """
+        from napari_vlfe.core.imaging._projector import ray_positions
+
+        n_z, n_y, n_x = grid.shape
+        _, dy, dx = grid.spacing_um
+        _, y0, x0 = grid.origin_um
+        z = grid.z_um[:, None, None]  # every plane at once: positions (Z, U, S) and (Z, V, T)
+        tan, d = self.tangents(), self.lenslet_spacing_um
+        jx = np.rint((ray_positions(self.n_s, d, tan, z) - x0) / dx).reshape(n_z, -1)
+        jy = np.rint((ray_positions(self.n_t, d, tan, z) - y0) / dy).reshape(n_z, -1)
+        ix = np.where((jx >= 0) & (jx < n_x), jx, -1).astype(np.int32)
+        iy = np.where((jy >= 0) & (jy < n_y), jy, -1).astype(np.int32)
+        return iy, ix
+
+    def to_lightfield_layout(self, per_ray_2d: np.ndarray) -> np.ndarray:
+        """(V*T, U*S) -> (V, U, T, S)."""
+        n, t, s = self.n_directions, self.n_t, self.n_s
+        return per_ray_2d.reshape(n, t, n, s).transpose(0, 2, 1, 3)
+
+    def from_lightfield_layout(self, lf: np.ndarray) -> np.ndarray:
+        """(V, U, T, S) -> (V*T, U*S)."""
+        n, t, s = self.n_directions, self.n_t, self.n_s
+        return np.ascontiguousarray(np.asarray(lf).transpose(0, 2, 1, 3).reshape(n * t, n * s))

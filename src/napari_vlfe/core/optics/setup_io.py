@@ -1,0 +1,327 @@
+"""Reading and writing optical set-ups.
+
+Two formats:
+
+* the project's own JSON (``format: "napari-vlfe/setup"``), both sides, every dimensional value
+  written with its unit: ``{"value": 100, "unit": "um"}`` or the string ``"100 um"``;
+* napari-LF's ``metadata.txt`` (JSON with a ``calibrate`` section), imaging side only.
+
+Loading collects *every* missing or invalid field and raises one :class:`SetupError` naming them
+all, so a user fixes a file in one pass.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import re
+from pathlib import Path
+from typing import Any
+
+from napari_vlfe.core.io.atomic import write_text_atomic
+from napari_vlfe.core.optics.sampling import MicrolensArray, Objective, OpticalSetup, OpticalSide, PixelDevice
+
+__all__ = [
+    "SetupError",
+    "load_setup",
+    "save_setup",
+    "setup_to_dict",
+    "setup_from_dict",
+    "read_napari_lf_metadata",
+]
+
+FORMAT = "napari-vlfe/setup"
+VERSION = 1
+
+# Length units and their factor to um; wavelengths are converted to nm at the edge.
+_LENGTH_TO_UM = {"nm": 1e-3, "um": 1.0, "µm": 1.0, "μm": 1.0, "micron": 1.0, "mm": 1e3, "cm": 1e4, "m": 1e6}
+
+
+class SetupError(ValueError):
+    """A set-up file is missing fields or has invalid ones; ``problems`` lists each by name."""
+
+    def __init__(self, source: str, problems: list[str]):
+        self.source = source
+        self.problems = list(problems)
+        super().__init__(f"invalid optical set-up in {source}:\n  - " + "\n  - ".join(self.problems))
+
+
+class _Collector:
+    def __init__(self):
+        self.problems: list[str] = []
+
+    def get(self, mapping: Any, key: str, where: str, kind: str, unit: str | None = None, required=True):
+        """Fetch ``mapping[key]``; ``kind`` is 'length' (returns um), 'number', 'int' or 'str'."""
+        name = f"{where}.{key}"
+        if not isinstance(mapping, dict):
+            return None
+        if key not in mapping or mapping[key] is None:
+            if required:
+                self.problems.append(f"{name}: missing")
+            return None
+        raw = mapping[key]
+        try:
+            if kind == "length":
+                return _parse_length_um(raw, default_unit=unit)
+            if kind == "number":
+                if isinstance(raw, bool) or not isinstance(raw, (int, float)):
+                    raise ValueError(f"expected a number, got {raw!r}")
+                if not math.isfinite(raw):
+                    raise ValueError(f"expected a finite number, got {raw!r}")
+                return float(raw)
+            if kind == "int":
+                if isinstance(raw, bool) or not isinstance(raw, (int, float)) or int(raw) != raw:
+                    raise ValueError(f"expected a whole number, got {raw!r}")
+                return int(raw)
+            if kind == "str":
+                if not isinstance(raw, str):
+                    raise ValueError(f"expected text, got {raw!r}")
+                return raw
+        except ValueError as exc:
+            self.problems.append(f"{name}: {exc}")
+            return None
+        raise AssertionError(kind)
+
+    def section(self, mapping: Any, key: str, where: str, required=True):
+        name = f"{where}.{key}" if where else key
+        if not isinstance(mapping, dict):
+            return None
+        value = mapping.get(key)
+        if value is None:
+            if required:
+                self.problems.append(f"{name}: missing section")
+            return None
+        if not isinstance(value, dict):
+            self.problems.append(f"{name}: expected an object, got {type(value).__name__}")
+            return None
+        return value
+
+
+def _parse_length_um(raw: Any, default_unit: str | None = None) -> float:
+    """A length as ``{"value": v, "unit": u}``, ``"v u"`` or a bare number with ``default_unit``."""
+    if isinstance(raw, dict):
+        if "value" not in raw or "unit" not in raw:
+            raise ValueError(f"expected {{'value': number, 'unit': one of {sorted(_LENGTH_TO_UM)}}}, got {raw!r}")
+        value, unit = raw["value"], raw["unit"]
+    elif isinstance(raw, str):
+        match = re.fullmatch(r"\s*([-+0-9.eE]+)\s*([A-Za-zµμ]+)\s*", raw)
+        if not match:
+            raise ValueError(f"expected '<number> <unit>' such as '100 um', got {raw!r}")
+        value, unit = float(match.group(1)), match.group(2)
+    elif isinstance(raw, (int, float)) and not isinstance(raw, bool) and default_unit is not None:
+        value, unit = raw, default_unit
+    else:
+        raise ValueError(f"expected a length with a unit such as {{'value': 100, 'unit': 'um'}}, got {raw!r}")
+    if not isinstance(unit, str) or unit not in _LENGTH_TO_UM:
+        raise ValueError(f"unknown unit {unit!r}; expected one of {sorted(_LENGTH_TO_UM)}")
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
+        raise ValueError(f"expected a finite number, got {value!r}")
+    return float(value) * _LENGTH_TO_UM[unit]
+
+
+def _length(value_um: float, unit: str = "um") -> dict:
+    return {"value": round(value_um / _LENGTH_TO_UM[unit], 12), "unit": unit}
+
+
+def _build(collector: _Collector, where: str, factory, **kwargs):
+    """Construct an optics object if all its fields were read; record its own validation error."""
+    if any(v is None for v in kwargs.values()):
+        return None
+    try:
+        return factory(**kwargs)
+    except ValueError as exc:
+        collector.problems.append(f"{where}: {exc}")
+        return None
+
+
+def _side_from_dict(c: _Collector, data: dict, where: str) -> OpticalSide | None:
+    obj = c.section(data, "objective", where)
+    mla = c.section(data, "microlens_array", where)
+    dev = c.section(data, "device", where)
+    w = f"{where}.objective"
+    objective = None
+    if obj is not None:
+        tube = c.get(obj, "tube_lens_focal_length", w, "length", required=False)
+        objective = _build(
+            c,
+            w,
+            Objective,
+            magnification=c.get(obj, "magnification", w, "number"),
+            numerical_aperture=c.get(obj, "numerical_aperture", w, "number"),
+            immersion_index=c.get(obj, "immersion_index", w, "number"),
+            tube_lens_focal_length_mm=200.0 if tube is None else tube * 1e-3,
+        )
+    microlens_array = None
+    if mla is not None:
+        w = f"{where}.microlens_array"
+        microlens_array = _build(
+            c,
+            w,
+            MicrolensArray,
+            pitch_um=c.get(mla, "pitch", w, "length"),
+            focal_length_um=c.get(mla, "focal_length", w, "length"),
+        )
+    device = None
+    if dev is not None:
+        w = f"{where}.device"
+        device = _build(
+            c,
+            w,
+            PixelDevice,
+            pixel_pitch_um=c.get(dev, "pixel_pitch", w, "length"),
+            width_px=c.get(dev, "width_px", w, "int"),
+            height_px=c.get(dev, "height_px", w, "int"),
+            kind=c.get(dev, "kind", w, "str", required=False) or ("camera" if where == "imaging" else "dmd"),
+        )
+    wavelength_um = c.get(data, "wavelength", where, "length")
+    if None in (objective, microlens_array, device, wavelength_um):
+        return None
+    return _build(
+        c,
+        where,
+        OpticalSide,
+        objective=objective,
+        microlens_array=microlens_array,
+        device=device,
+        wavelength_nm=wavelength_um * 1e3,
+        name=where,
+    )
+
+
+def setup_from_dict(data: dict, source: str = "<dict>") -> OpticalSetup:
+    """Build an :class:`OpticalSetup` from the project's JSON structure (see module docstring)."""
+    c = _Collector()
+    if not isinstance(data, dict):
+        raise SetupError(source, [f"top level: expected a JSON object, got {type(data).__name__}"])
+    fmt = data.get("format")
+    if fmt is not None and fmt != FORMAT:
+        c.problems.append(f"format: expected {FORMAT!r}, got {fmt!r}")
+    version = data.get("version", VERSION)
+    if version != VERSION:
+        c.problems.append(f"version: expected {VERSION}, got {version!r}")
+    imaging_data = c.section(data, "imaging", "")
+    imaging = _side_from_dict(c, imaging_data, "imaging") if imaging_data is not None else None
+    illumination = None
+    if data.get("illumination") is not None:
+        ill = c.section(data, "illumination", "")
+        if ill is not None:
+            illumination = _side_from_dict(c, ill, "illumination")
+    description = data.get("description", "")
+    if not isinstance(description, str):
+        c.problems.append("description: expected text")
+    if c.problems:
+        raise SetupError(source, c.problems)
+    extra = {k: v for k, v in data.items() if k not in {"format", "version", "imaging", "illumination", "description"}}
+    return OpticalSetup(imaging=imaging, illumination=illumination, description=description, extra=extra)
+
+
+def _side_to_dict(side: OpticalSide) -> dict:
+    o, m, d = side.objective, side.microlens_array, side.device
+    return {
+        "objective": {
+            "magnification": o.magnification,
+            "numerical_aperture": o.numerical_aperture,
+            "immersion_index": o.immersion_index,
+            "tube_lens_focal_length": _length(o.tube_lens_focal_length_mm * 1e3, "mm"),
+        },
+        "microlens_array": {"pitch": _length(m.pitch_um), "focal_length": _length(m.focal_length_um)},
+        "device": {"kind": d.kind, "pixel_pitch": _length(d.pixel_pitch_um), "width_px": d.width_px, "height_px": d.height_px},
+        "wavelength": _length(side.wavelength_nm * 1e-3, "nm"),
+    }
+
+
+def setup_to_dict(setup: OpticalSetup) -> dict:
+    """The JSON structure of a set-up, units explicit."""
+    out = {"format": FORMAT, "version": VERSION, "description": setup.description}
+    out["imaging"] = _side_to_dict(setup.imaging)
+    out["illumination"] = None if setup.illumination is None else _side_to_dict(setup.illumination)
+    out.update(setup.extra)
+    return out
+
+
+def save_setup(setup: OpticalSetup, path: str | os.PathLike) -> Path:
+    """Write a set-up as JSON, atomically."""
+    return write_text_atomic(path, json.dumps(setup_to_dict(setup), indent=2) + "\n")
+
+
+def read_json(path: str | os.PathLike, what: str = "set-up") -> Any:
+    """Parse a JSON file; a missing file, non-UTF-8 text or bad JSON is an error naming the file."""
+    path = Path(path)
+    try:
+        text = path.read_text(encoding="utf-8")
+    except FileNotFoundError:
+        raise FileNotFoundError(f"{what} file not found: {path}") from None
+    except UnicodeDecodeError as exc:
+        raise SetupError(str(path), [f"not UTF-8 text: {exc}"]) from None
+    try:
+        return json.loads(text)
+    except json.JSONDecodeError as exc:
+        raise SetupError(str(path), [f"not valid JSON (line {exc.lineno}, column {exc.colno}): {exc.msg}"]) from None
+
+
+
+
+def read_napari_lf_metadata(
+    path: str | os.PathLike, device_shape_px: tuple[int, int] | None = None
+) -> OpticalSetup:
+    """Read napari-LF's ``metadata.txt`` (its ``calibrate`` section) as an imaging-only set-up.
+
+    Parameters
+    ----------
+    path : path-like
+        The metadata file.
+    device_shape_px : (height, width), optional
+        Sensor size; napari-LF does not store it, so pass the raw image's shape. Without it, the
+        device is taken as a single lenslet's worth of pixels (enough for the sampling formulas).
+
+    Notes
+    -----
+    napari-LF stores ``ulens_pitch``, ``pixel_size`` and ``ulens_focal_length`` in um,
+    ``center_wavelength`` in nm and ``tubelens_focal_length`` in mm.
+    """
+    path = Path(path)
+    data = read_json(path)
+    c = _Collector()
+    cal = c.section(data, "calibrate", "")
+    if cal is None:
+        raise SetupError(str(path), c.problems)
+    w = "calibrate"
+    pitch = c.get(cal, "ulens_pitch", w, "length", unit="um")
+    pixel = c.get(cal, "pixel_size", w, "length", unit="um")
+    focal = c.get(cal, "ulens_focal_length", w, "length", unit="um")
+    mag = c.get(cal, "objective_magnification", w, "number")
+    na = c.get(cal, "objective_na", w, "number")
+    n = c.get(cal, "medium_index", w, "number")
+    wavelength_nm = c.get(cal, "center_wavelength", w, "number")
+    tube_mm = c.get(cal, "tubelens_focal_length", w, "number", required=False)
+    if c.problems:
+        raise SetupError(str(path), c.problems)
+    if device_shape_px is None:
+        side_px = max(1, math.ceil(pitch / pixel))
+        device_shape_px = (side_px, side_px)
+    objective = _build(c, "calibrate", Objective, magnification=mag, numerical_aperture=na, immersion_index=n,
+                       tube_lens_focal_length_mm=tube_mm or 200.0)
+    mla = _build(c, "calibrate", MicrolensArray, pitch_um=pitch, focal_length_um=focal)
+    device = _build(c, "calibrate", PixelDevice, pixel_pitch_um=pixel, width_px=device_shape_px[1],
+                    height_px=device_shape_px[0], kind="camera")
+    side = None
+    if None not in (objective, mla, device):
+        side = _build(c, "calibrate", OpticalSide, objective=objective, microlens_array=mla, device=device,
+                      wavelength_nm=wavelength_nm, name="imaging")
+    if c.problems:
+        raise SetupError(str(path), c.problems)
+    comments = data.get("main", {}).get("comments", "") if isinstance(data.get("main"), dict) else ""
+    return OpticalSetup(imaging=side, illumination=None, description=str(comments))
+
+
+def load_setup(path: str | os.PathLike, device_shape_px: tuple[int, int] | None = None) -> OpticalSetup:
+    """Load a set-up from the project's JSON or from napari-LF's ``metadata.txt``.
+
+    The format is recognised from the content: a ``calibrate`` section means napari-LF.
+    """
+    path = Path(path)
+    data = read_json(path)
+    if isinstance(data, dict) and "calibrate" in data and "imaging" not in data:
+        return read_napari_lf_metadata(path, device_shape_px=device_shape_px)
+    return setup_from_dict(data, source=str(path))

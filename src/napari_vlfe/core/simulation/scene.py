@@ -1,0 +1,176 @@
+"""What a simulation is asked to do: a scene (grid, E/N/O spheres or drawn labels, both optical sides,
+the mask) and the optical effects it declares, with their JSON file format.
+
+The effects a scene can declare and their parameters are listed in :data:`EFFECTS`; what each one
+models is described in :mod:`napari_vlfe.core.simulation.engine`.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from napari_vlfe.core.grid import VolumeGrid, sphere_coverage
+from napari_vlfe.core.illumination.raycast import LABEL_E, LABEL_N, LABEL_O, STRATEGIES
+from napari_vlfe.core.io.atomic import write_text_atomic
+from napari_vlfe.core.optics.rays import RayBundle
+from napari_vlfe.core.optics.sampling import OpticalSide
+
+__all__ = ["EFFECTS", "CLASS_CODES", "Sphere", "Effect", "Scene", "scene_labels", "scene_from_dict", "scene_to_dict",
+           "load_scene", "save_scene"]
+
+# effect name -> the parameters it takes, with defaults
+EFFECTS = {
+    "geometric": {},
+    "attenuation": {},
+    "diffraction": {},
+    "scattering": {"extinction_per_um": 0.01, "blur_um_per_um": 0.1},
+    "misalignment": {"shift_um": [0.0, 0.0], "scale": 1.0},
+    "camera_noise": {"photons_per_unit": 100.0, "read_noise": 2.0},
+}
+CLASS_CODES = {"O": LABEL_O, "E": LABEL_E, "N": LABEL_N}
+
+
+@dataclass(frozen=True)
+class Sphere:
+    centre_um: tuple[float, float, float]  # (z, y, x)
+    radius_um: float
+    cls: str = "E"
+    transmission: float = 1.0
+
+    def __post_init__(self):
+        if len(self.centre_um) != 3 or not all(math.isfinite(v) for v in self.centre_um):
+            raise ValueError(f"sphere centre_um must be three finite numbers (z, y, x), got {self.centre_um!r}")
+        if not (self.radius_um > 0 and math.isfinite(self.radius_um)):
+            raise ValueError(f"sphere radius_um must be positive, got {self.radius_um!r}")
+        if self.cls not in CLASS_CODES:
+            raise ValueError(f"sphere cls must be one of {sorted(CLASS_CODES)}, got {self.cls!r}")
+        if not 0.0 <= self.transmission <= 1.0:
+            raise ValueError(f"sphere transmission must be in [0, 1], got {self.transmission!r}")
+
+
+@dataclass(frozen=True)
+class Effect:
+    name: str
+    params: dict = field(default_factory=dict)
+
+    def __post_init__(self):
+        if self.name not in EFFECTS:
+            raise ValueError(f"unknown effect {self.name!r}; the simulator knows {sorted(EFFECTS)}")
+        unknown = set(self.params) - set(EFFECTS[self.name])
+        if unknown:
+            takes = sorted(EFFECTS[self.name]) or "no parameters"
+            raise ValueError(f"effect {self.name!r} does not take {sorted(unknown)}; it takes {takes}")
+
+    def get(self, key):
+        return self.params.get(key, EFFECTS[self.name][key])
+
+
+@dataclass
+class Scene:
+    """What to simulate. ``mask`` is a strategy name (S1/S2/S3, ray cast on the scene's labels) or an
+    array (V, U, T, S) on the illumination side's rays."""
+
+    grid: VolumeGrid
+    objects: list
+    imaging: OpticalSide
+    illumination: OpticalSide
+    mask: object = "S2"
+    effects: list = field(default_factory=list)
+    name: str = "scene"
+    labels: np.ndarray | None = None  # a drawn E/N/O volume instead of spheres
+    label_transmission: float = 1.0  # transmission of E and N voxels of ``labels``
+
+    def __post_init__(self):
+        self.effects = [e if isinstance(e, Effect) else Effect(e) if isinstance(e, str) else Effect(**e)
+                        for e in self.effects]
+        names = [e.name for e in self.effects]
+        if len(set(names)) != len(names):
+            raise ValueError(f"an effect is listed twice: {names}")
+        if min(self.grid.shape) < 1:
+            raise ValueError(f"the scene's volume is empty: grid shape {self.grid.shape}")
+        if isinstance(self.mask, str) and self.mask not in STRATEGIES:
+            raise ValueError(f"mask must be one of {STRATEGIES} or an array, got {self.mask!r}")
+
+    def effect(self, name: str) -> Effect | None:
+        return next((e for e in self.effects if e.name == name), None)
+
+    def rays(self) -> RayBundle:
+        return RayBundle.from_side(self.illumination)
+
+
+def scene_labels(scene: Scene) -> tuple[np.ndarray, np.ndarray]:
+    """(labels uint8, transmission float64) voxel volumes of the scene's spheres.
+
+    Voxels whose centre lies inside a sphere take its class and transmission (a sphere smaller
+    than a voxel marks the voxel nearest its centre); where spheres overlap, the later one in the
+    list wins (documented order). Spheres may cross the boundary: the part inside the grid is kept.
+    """
+    if scene.labels is not None:
+        labels = np.asarray(scene.labels)
+        if labels.shape != scene.grid.shape:
+            raise ValueError(f"scene labels have shape {labels.shape}; the grid is {scene.grid.shape}")
+        if not 0.0 <= scene.label_transmission <= 1.0:
+            raise ValueError(f"label_transmission must be in [0, 1], got {scene.label_transmission}")
+        labels = labels.astype(np.uint8)
+        return labels, np.where(labels > 0, float(scene.label_transmission), 1.0)
+    labels = np.zeros(scene.grid.shape, np.uint8)
+    transmission = np.ones(scene.grid.shape, np.float64)
+    for sphere in scene.objects:
+        region, covered = sphere_coverage(scene.grid, sphere.centre_um, sphere.radius_um, mark_nearest=True)
+        inside = covered > 0
+        labels[region][inside] = CLASS_CODES[sphere.cls]
+        transmission[region][inside] = sphere.transmission
+    return labels, transmission
+
+
+
+def scene_to_dict(scene: Scene) -> dict:
+    from napari_vlfe.core.optics.setup_io import _side_to_dict
+
+    if not isinstance(scene.mask, str):
+        raise ValueError("only scenes whose mask is a strategy name can be written as JSON")
+    g = scene.grid
+    return {"format": "napari-vlfe/scene", "version": 1, "name": scene.name,
+            "grid": {"shape": list(g.shape), "spacing_um": list(g.spacing_um), "origin_um": list(g.origin_um)},
+            "objects": [{"centre_um": list(o.centre_um), "radius_um": o.radius_um, "class": o.cls,
+                         "transmission": o.transmission} for o in scene.objects],
+            "imaging": _side_to_dict(scene.imaging), "illumination": _side_to_dict(scene.illumination),
+            "mask": scene.mask, "effects": [{"name": e.name, "params": e.params} for e in scene.effects]}
+
+
+def scene_from_dict(data: dict, source: str = "<scene>") -> Scene:
+    from napari_vlfe.core.optics.setup_io import SetupError, _Collector, _side_from_dict
+
+    if not isinstance(data, dict) or data.get("format") != "napari-vlfe/scene":
+        raise ValueError(f"{source}: expected a 'napari-vlfe/scene' JSON object")
+    c = _Collector()
+    imaging = _side_from_dict(c, c.section(data, "imaging", ""), "imaging")
+    illumination = _side_from_dict(c, c.section(data, "illumination", ""), "illumination")
+    if c.problems:
+        raise SetupError(source, c.problems)
+    try:
+        g = data["grid"]
+        grid = VolumeGrid(tuple(g["shape"]), tuple(g["spacing_um"]), tuple(g.get("origin_um", (0, 0, 0))))
+        objects = [Sphere(tuple(o["centre_um"]), float(o["radius_um"]), o.get("class", "E"),
+                          float(o.get("transmission", 1.0))) for o in data.get("objects", [])]
+        effects = [Effect(e["name"], dict(e.get("params", {}))) if isinstance(e, dict) else Effect(e)
+                   for e in data.get("effects", [])]
+    except KeyError as exc:
+        raise ValueError(f"{source}: missing field {exc}") from None
+    return Scene(grid, objects, imaging, illumination, data.get("mask", "S2"), effects, data.get("name", "scene"))
+
+
+def load_scene(path: str | os.PathLike) -> Scene:
+    from napari_vlfe.core.optics.setup_io import read_json
+
+    return scene_from_dict(read_json(path, "scene"), str(path))
+
+
+def save_scene(scene: Scene, path: str | os.PathLike) -> Path:
+    return write_text_atomic(path, json.dumps(scene_to_dict(scene), indent=2) + "\n")

@@ -1,0 +1,146 @@
+import numpy as np
+import pytest
+
+from napari_vlfe.core.grid import VolumeGrid
+from napari_vlfe.core.illumination.metrics import mask_metrics
+from napari_vlfe.core.illumination.raycast import HIT_E, HIT_N, N_BEFORE_E, ray_states, raycast_mask, raycast_masks
+from napari_vlfe.core.illumination.transport import transport_matrix
+from napari_vlfe.core.simulation.samples import random_sphere_labels, sphere_labels
+
+
+@pytest.fixture(scope="module")
+def scene(small_illumination):
+    return small_illumination
+
+
+def _reference_states(labels, grid, rays):
+    """The definition, ray by ray, plane by plane."""
+    iy, ix = rays.index_tables(grid)
+    n_u = rays.n_directions
+    out = np.zeros(rays.shape, np.uint8)
+    for v in range(n_u):
+        for u in range(n_u):
+            for t in range(rays.n_t):
+                for s in range(rays.n_s):
+                    state = 0
+                    for k in range(grid.shape[0]):
+                        y, x = iy[k, v * rays.n_t + t], ix[k, u * rays.n_s + s]
+                        if y < 0 or x < 0:
+                            continue
+                        lab = labels[k, y, x]
+                        if lab == 1:
+                            state |= HIT_E
+                        elif lab == 2:
+                            state |= HIT_N | (0 if state & HIT_E else N_BEFORE_E)
+                    out[v, u, t, s] = state
+    return out
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_states_follow_the_definition(scene, seed):
+    side, rays, grid = scene
+    labels = random_sphere_labels(grid, 0.15, radius_range_um=(2, 5), seed=seed)
+    assert np.array_equal(ray_states(labels, grid, rays), _reference_states(labels, grid, rays))
+
+
+def test_dense_kernel_for_coarse_voxels_agrees(scene):
+    side, rays, _ = scene
+    coarse = VolumeGrid.centred(np.linspace(-10, 10, 9), 6, 7, 12.0, 12.0)  # voxels wider than lenslets
+    labels = random_sphere_labels(coarse, 0.2, radius_range_um=(8, 14), seed=3)
+    assert np.array_equal(ray_states(labels, coarse, rays), _reference_states(labels, coarse, rays))
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_laws_on_random_scenes(scene, seed):
+    side, rays, grid = scene
+    labels = random_sphere_labels(grid, 0.1, radius_range_um=(2, 5), seed=seed)
+    m = raycast_masks(labels, grid, rays)
+    assert set(np.unique(m["S1"])) <= {0.0, 1.0} and m["S1"].dtype == np.float32
+    # S2 is contained in S3, which is contained in S1: coverage S1 >= S3 >= S2
+    assert np.all(m["S2"] <= m["S3"]) and np.all(m["S3"] <= m["S1"])
+    for alpha in (1.0, 0.5):
+        B = transport_matrix(labels, grid, rays, alpha)
+        metrics = {k: mask_metrics(B, v, m["S1"]) for k, v in m.items()}
+        assert metrics["S2"].n_leakage_zero and metrics["S2"].mean_n == 0.0  # exactly zero, geometrically
+        assert metrics["S1"].mean_e >= metrics["S3"].mean_e >= metrics["S2"].mean_e
+        assert metrics["S1"].coverage_vs_s1 == pytest.approx(1.0)
+
+
+def test_e_entirely_behind_n(scene):
+    side, rays, grid = scene
+    labels = np.zeros(grid.shape, np.uint8)
+    labels[2] = 2  # an N layer covering the whole field near the objective
+    labels[10, 10:14, 10:14] = 1  # E behind it
+    m = raycast_masks(labels, grid, rays)
+    assert m["S1"].sum() > 0
+    assert m["S2"].sum() == 0 and m["S3"].sum() == 0
+    # in front of the layer, S3 would light it again
+    labels[1, 10:14, 10:14] = 1
+    m = raycast_masks(labels, grid, rays)
+    assert m["S3"].sum() > 0 and m["S2"].sum() == 0
+
+
+def test_rays_that_hit_nothing_stay_dark(scene):
+    side, rays, grid = scene
+    labels = np.zeros(grid.shape, np.uint8)
+    labels[7, 12, 13] = 1  # one voxel near the axis
+    m = raycast_mask(labels, grid, rays, "S1")
+    assert 0 < m.sum() < 0.05 * m.size  # the rays through it, and no other
+
+
+def test_e_voxels_no_ray_reaches(scene):
+    side, rays, _ = scene
+    wide = VolumeGrid.centred(np.linspace(-10, 10, 5), 10, 400, 3.0, 3.0)  # far wider than the field of view
+    labels = np.zeros(wide.shape, np.uint8)
+    labels[2, 4:7, 199:202] = 1  # on the axis: reached
+    labels[2, 5, 399] = 1  # 600 um off axis: no ray reaches it
+    m = raycast_masks(labels, wide, rays)
+    B = transport_matrix(labels, wide, rays, 0.8)
+    far_row = int(np.flatnonzero(B.voxel_index == np.ravel_multi_index((2, 5, 399), wide.shape))[0])
+    assert B.matrix.tocsr()[far_row].nnz == 0  # a voxel no ray reaches is an empty row
+    metrics = mask_metrics(B, m["S1"], m["S1"])
+    assert np.isfinite(metrics.mean_e) and metrics.mean_e > 0
+
+
+def test_all_e_all_n_and_empty(scene):
+    side, rays, grid = scene
+    all_e = np.ones(grid.shape, np.uint8)
+    m = raycast_masks(all_e, grid, rays)
+    assert np.array_equal(m["S1"], m["S2"]) and np.array_equal(m["S1"], m["S3"])
+    with pytest.warns(UserWarning, match="no E"):
+        m = raycast_masks(np.full(grid.shape, 2, np.uint8), grid, rays)
+    assert all(v.sum() == 0 for v in m.values())
+    with pytest.warns(UserWarning, match="no E"):
+        m = raycast_masks(np.zeros(grid.shape, np.uint8), grid, rays)
+    assert all(v.sum() == 0 for v in m.values())
+
+
+@pytest.mark.parametrize("labels, message", [
+    (np.zeros((3, 3, 3), np.uint8), "expected the volume grid's shape"),
+    (np.full((15, 24, 26), 3, np.uint8), "0 \\(O\\), 1 \\(E\\) or 2 \\(N\\)"),
+    (np.full((15, 24, 26), 1.0), "integers"),
+])
+def test_bad_labels(scene, labels, message):
+    side, rays, grid = scene
+    with pytest.raises(ValueError, match=message):
+        raycast_masks(labels, grid, rays)
+
+
+def test_optics_that_miss_the_volume(scene):
+    side, rays, _ = scene
+    far = VolumeGrid((3, 4, 4), (1.0, 1.0, 1.0), (0.0, 5000.0, 5000.0))
+    labels = np.ones(far.shape, np.uint8)
+    with pytest.raises(ValueError, match="do not match the volume"):
+        raycast_masks(labels, far, rays)
+
+
+def test_unknown_strategy(scene):
+    side, rays, grid = scene
+    with pytest.raises(ValueError, match="strategy"):
+        raycast_mask(np.zeros(grid.shape, np.uint8), grid, rays, "S4")
+
+
+def test_sphere_labels_later_wins():
+    grid = VolumeGrid((5, 5, 5), (1, 1, 1), (-2, -2, -2))
+    labels = sphere_labels(grid, [(0, 0, 0), (0, 0, 0)], [2.0, 1.0], [1, 2])
+    assert labels[2, 2, 2] == 2 and labels[2, 2, 0] == 1

@@ -1,0 +1,128 @@
+import numpy as np
+import pytest
+
+from napari_vlfe.core.imaging.deconvolution import focal_stack_psf, richardson_lucy, richardson_lucy_dask
+from napari_vlfe.core.imaging.forward import synthetic_microsphere_sample
+from napari_vlfe.core.imaging.lightfield import decode_lightfield
+from napari_vlfe.core.imaging.raw_io import correct_raw
+from napari_vlfe.core.imaging.refocus import focal_stack
+
+
+def _fwhm_planes(profile):
+    profile = profile / profile.max()
+    above = np.flatnonzero(profile >= 0.5)
+    return above[-1] - above[0] + 1
+
+
+@pytest.fixture(scope="module")
+def point_stack(small_side):
+    depths = small_side.default_depths_um()
+    sample = synthetic_microsphere_sample(small_side, (20, 20), centres_um=[(depths[6], 0.0, 0.0)],
+                                          radii_um=1.0, seed=0)
+    lf = decode_lightfield(correct_raw(sample.raw, sample.dark, sample.white), sample.lenslet_grid, small_side)
+    stack = focal_stack(lf)
+    return lf, stack, focal_stack_psf(lf, stack.grid)
+
+
+def test_psf_is_normalised_centred_and_symmetric(point_stack):
+    _, stack, psf = point_stack
+    assert psf.shape[0] == 2 * stack.data.shape[0] - 1
+    assert psf.sum() == pytest.approx(1.0, rel=1e-5)
+    assert np.unravel_index(np.argmax(psf), psf.shape) == tuple(n // 2 for n in psf.shape)
+    assert np.allclose(psf, psf[::-1], atol=1e-7)  # defocus blur is symmetric about the focus
+    assert np.allclose(psf, psf[:, ::-1, ::-1], atol=1e-7)
+
+
+def test_deconvolution_narrows_the_axial_profile(point_stack):
+    _, stack, psf = point_stack
+    zstack = richardson_lucy(stack, psf, 30)
+    before = _fwhm_planes(stack.data[:, 9:11, 9:11].mean(axis=(1, 2)))
+    after = _fwhm_planes(zstack.data[:, 9:11, 9:11].mean(axis=(1, 2)))
+    assert after < before
+    assert np.argmax(zstack.data.max(axis=(1, 2))) == 6
+    assert zstack.data.min() >= 0 and np.isfinite(zstack.data).all()
+
+
+def test_flux_is_kept_and_error_decreases():
+    truth = np.zeros((9, 40, 40))
+    truth[4, 20, 20] = truth[2, 10, 30] = truth[6, 30, 8] = 1.0
+    z, y, x = np.mgrid[-4:5, -6:7, -6:7]
+    psf = np.exp(-(x**2 + y**2) / 4.0 - z**2 / 2.0)
+    psf /= psf.sum()
+    from scipy.signal import fftconvolve
+
+    observed = fftconvolve(truth, psf, mode="same")
+    errors = [np.abs(richardson_lucy(observed, psf, k) - truth).sum() for k in (1, 10, 50)]
+    assert errors[0] > errors[1] > errors[2]
+    assert richardson_lucy(observed, psf, 20).sum() == pytest.approx(observed.sum(), rel=0.02)
+
+
+def test_dask_map_overlap_equals_in_memory(point_stack):
+    _, stack, psf = point_stack
+    reference = richardson_lucy(stack, psf, 8).data
+    chunked = richardson_lucy_dask(stack, psf, 8, chunks=(7, 9)).data
+    assert np.allclose(chunked, reference, rtol=1e-4, atol=1e-6 * reference.max())
+
+
+def test_dask_on_local_cluster(point_stack):
+    distributed = pytest.importorskip("distributed")
+    _, stack, psf = point_stack
+    reference = richardson_lucy(stack.data, psf, 3)
+    with distributed.LocalCluster(n_workers=1, threads_per_worker=2, processes=False, dashboard_address=None) as cluster:
+        with distributed.Client(cluster) as client:
+            result = richardson_lucy_dask(stack.data, psf, 3, chunks=(10, 10), client=client)
+    assert np.allclose(result, reference, rtol=1e-4, atol=1e-6 * reference.max())
+
+
+def test_zero_and_tiny_inputs_stay_finite():
+    psf = np.ones((3, 3, 3)) / 27
+    assert np.all(richardson_lucy(np.zeros((4, 5, 5)), psf, 5) == 0)
+    tiny = np.full((4, 5, 5), 1e-30)
+    assert np.isfinite(richardson_lucy(tiny, psf, 5)).all()
+
+
+def test_bad_input():
+    psf = np.ones((3, 3, 3)) / 27
+    with pytest.raises(ValueError, match="NaN or inf"):
+        richardson_lucy(np.full((3, 3, 3), np.nan), psf, 2)
+    with pytest.raises(ValueError, match="3D"):
+        richardson_lucy(np.ones((3, 3)), psf, 2)
+    with pytest.raises(ValueError, match="n_iter"):
+        richardson_lucy(np.ones((3, 3, 3)), psf, -1)
+    with pytest.raises(ValueError, match="non-negative"):
+        richardson_lucy(np.ones((3, 3, 3)), -psf, 2)
+
+
+def test_factorised_psf_equals_projecting_and_refocusing_a_point(small_side, point_stack):
+    from napari_vlfe.core.grid import Volume, VolumeGrid
+    from napari_vlfe.core.imaging.forward import project_volume
+
+    lf, stack, psf = point_stack
+    n_z = 4
+    grid = VolumeGrid.centred(stack.grid.z_um[:n_z], 5, 5, *stack.grid.spacing_um[1:])
+    small_psf = focal_stack_psf(lf, grid)
+    r = small_psf.shape[1] // 2
+    n = 2 * (2 * r + 2) + 1  # wide enough that no shifted ray leaves the lenslet array
+    depths = (np.arange(2 * n_z - 1) - (n_z - 1)) * grid.spacing_um[0]
+    point_grid = VolumeGrid.centred(depths, n, n, lf.lenslet_spacing_um, lf.lenslet_spacing_um)
+    point = np.zeros(point_grid.shape, np.float32)
+    point[n_z - 1, n // 2, n // 2] = 1
+    point_lf = project_volume(Volume(point, point_grid), small_side, (n, n), lf.data.shape[0])
+    reference = focal_stack(point_lf, depths, allow_outside_range=True).data[:, n // 2 - r:n // 2 + r + 1, n // 2 - r:n // 2 + r + 1]
+    reference = reference / reference.sum()
+    assert np.allclose(small_psf, reference, atol=1e-6)
+
+
+def test_float32_agrees_with_float64(point_stack):
+    _, stack, psf = point_stack
+    single = richardson_lucy(stack.data, psf, 20, precision="float32")
+    double = richardson_lucy(stack.data, psf, 20, precision="float64")
+    assert np.isfinite(single).all()
+    assert np.abs(single - double).max() <= 1e-3 * double.max()
+
+
+def test_dask_float64_equals_in_memory_float64(point_stack):
+    _, stack, psf = point_stack
+    reference = richardson_lucy(stack.data, psf, 5, precision="float64")
+    chunked = richardson_lucy_dask(stack.data, psf, 5, chunks=(8, 8), precision="float64")
+    assert np.allclose(chunked, reference, rtol=1e-9, atol=1e-12 * reference.max())

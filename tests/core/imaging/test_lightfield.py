@@ -1,0 +1,62 @@
+import numpy as np
+import pytest
+
+from napari_vlfe.core.imaging.calibration import LensletGrid
+from napari_vlfe.core.imaging.forward import synthetic_microsphere_sample
+from napari_vlfe.core.imaging.lightfield import decode_lightfield, encode_raw, perspective_views, pupil_mask
+from napari_vlfe.core.imaging.raw_io import correct_raw
+
+
+def test_guv_decodes_to_expected_shape(guv_lightfield):
+    lf = guv_lightfield
+    assert lf.shape == (15, 15, 28, 28)
+    assert lf.data.dtype == np.float32 and np.isfinite(lf.data).all()
+    # corners of the lenslet lie outside the NA: marked, and zero
+    assert not lf.aperture[0, 0] and lf.aperture[7, 7]
+    assert np.all(lf.data[~lf.aperture] == 0)
+
+
+def test_perspective_views_mark_outside_na_as_nan(guv_lightfield):
+    views = perspective_views(guv_lightfield)
+    assert np.isnan(views[0, 0]).all()
+    assert np.isfinite(views[7, 7]).all()
+    assert np.isfinite(guv_lightfield.data).all()  # the light field itself is untouched
+
+
+def test_pupil_is_circular_and_symmetric():
+    mask = pupil_mask(15, 15)
+    assert np.array_equal(mask, mask[::-1]) and np.array_equal(mask, mask.T)
+    assert mask.sum() == pytest.approx(np.pi / 4 * 225, rel=0.1)
+
+
+def test_decode_inverts_the_forward_geometry(small_side):
+    sample = synthetic_microsphere_sample(small_side, (16, 16), centres_um=[(4.0, 3.0, -5.0)],
+                                          radii_um=3.0, seed=None, rotation_deg=0.4)
+    corrected = correct_raw(sample.raw, sample.dark, sample.white)
+    lf = decode_lightfield(corrected, sample.lenslet_grid, small_side)
+    truth = sample.lightfield.data * (corrected.max() / sample.lightfield.data.max())
+    inner = lf.aperture.copy()
+    # the outermost ring of directions is partly clipped by the pupil edge in the white image
+    inner[[0, -1], :] = inner[:, [0, -1]] = False
+    error = np.abs(lf.data - truth)[inner].mean() / truth[inner].mean()
+    assert error < 0.1
+
+
+def test_encode_conserves_light(small_side):
+    sample = synthetic_microsphere_sample(small_side, (8, 8), seed=None)
+    lf = sample.lightfield
+    raw = encode_raw(lf, sample.lenslet_grid, sample.raw.shape)
+    assert raw.sum() == pytest.approx(lf.data[lf.aperture].sum(), rel=1e-5)
+
+
+def test_decode_rejects_frame_of_other_shape(guv_lightfield):
+    with pytest.raises(ValueError, match="calibrated on a"):
+        decode_lightfield(np.zeros((100, 100)), guv_lightfield.lenslet_grid, guv_lightfield.side)
+
+
+def test_decode_rejects_nan(guv_lightfield):
+    grid = LensletGrid.regular(15.4, (100, 100))
+    image = np.zeros((100, 100))
+    image[3, 3] = np.inf
+    with pytest.raises(ValueError, match="NaN or inf"):
+        decode_lightfield(image, grid, guv_lightfield.side)

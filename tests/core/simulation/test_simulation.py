@@ -1,0 +1,188 @@
+import json
+
+import numpy as np
+import pytest
+
+from napari_vlfe.core.grid import VolumeGrid
+from napari_vlfe.core.optics.presets import paper_60x_setup
+from napari_vlfe.core.simulation import engine as sim
+from napari_vlfe.core.simulation.engine import simulate
+from napari_vlfe.core.simulation.samples import poisson_disk_points
+from napari_vlfe.core.simulation.scene import Effect, Scene, Sphere, load_scene, save_scene, scene_labels
+
+
+@pytest.fixture(scope="module")
+def setup():
+    return paper_60x_setup()
+
+
+@pytest.fixture
+def grid():
+    return VolumeGrid.centred(np.linspace(-30, 30, 13), 30, 36, 4.0, 4.0)
+
+
+def _scene(setup, grid, effects=(), objects=None, mask="S2"):
+    objects = objects or [Sphere((0, 0, 0), 9, "E", 0.6), Sphere((-20, 4, 0), 8, "N", 0.6),
+                          Sphere((15, -30, 40), 8, "N", 0.6)]
+    return Scene(grid, objects, setup.imaging, setup.illumination, mask, list(effects))
+
+
+def _forbid(monkeypatch, name):
+    def boom(*args, **kwargs):
+        raise AssertionError(f"{name} ran although the scene does not call for it")
+
+    monkeypatch.setattr(sim, name, boom)
+
+
+def test_geometric_scene_runs_no_other_effect(setup, grid, monkeypatch):
+    for name in ("_deposit_attenuated", "_blur_planes", "_rerecord"):
+        _forbid(monkeypatch, name)
+    result = simulate(_scene(setup, grid))
+    assert set(result.timings_s) == {"mask", "geometric"}
+    assert result.metrics["n_leakage_zero"]  # S2, geometric: N exactly dark
+
+
+def test_attenuation_scene_runs_no_blur(setup, grid, monkeypatch):
+    _forbid(monkeypatch, "_blur_planes")
+    _forbid(monkeypatch, "_deposit")
+    result = simulate(_scene(setup, grid, ["attenuation"]))
+    assert "attenuation" in result.timings_s and np.isfinite(result.illumination).all()
+
+
+@pytest.mark.parametrize("effect", [
+    Effect("attenuation"),
+    Effect("scattering", {"extinction_per_um": 0.0, "blur_um_per_um": 0.0}),
+    Effect("misalignment", {"shift_um": [0.0, 0.0], "scale": 1.0}),
+])
+def test_a_neutral_effect_equals_the_simpler_model(setup, grid, effect):
+    neutral_objects = [Sphere((0, 0, 0), 9, "E", 1.0), Sphere((-20, 4, 0), 8, "N", 1.0)]
+    plain = simulate(_scene(setup, grid, objects=neutral_objects))
+    with_effect = simulate(_scene(setup, grid, [effect], objects=neutral_objects))
+    assert np.allclose(with_effect.illumination, plain.illumination, rtol=1e-6)
+
+
+def test_attenuation_darkens_behind_objects_and_opaque_stops_light(setup, grid):
+    objects = [Sphere((10, 0, 0), 9, "E", 1.0), Sphere((-15, 0, 0), 9, "N", 0.0)]
+    s1 = simulate(_scene(setup, grid, objects=objects, mask="S1"))
+    opaque = simulate(_scene(setup, grid, ["attenuation"], objects=objects, mask="S1"))
+    assert opaque.metrics["mean_e"] < s1.metrics["mean_e"]
+    labels, _ = scene_labels(_scene(setup, grid, objects=objects))
+    assert np.isfinite(opaque.illumination).all() and opaque.illumination.min() >= 0
+    transparent = simulate(_scene(setup, grid, ["attenuation"], objects=[Sphere((10, 0, 0), 9, "E", 1.0),
+                                                                      Sphere((-15, 0, 0), 9, "N", 1.0)], mask="S1"))
+    assert transparent.metrics["mean_e"] == pytest.approx(s1.metrics["mean_e"])
+
+
+def test_diffraction_spreads_light_and_keeps_energy(setup, grid):
+    plain = simulate(_scene(setup, grid))
+    diffracted = simulate(_scene(setup, grid, ["diffraction"]))
+    assert diffracted.metrics["mean_n"] > 0  # finite beams leak onto N: S2's contrast is finite
+    inner = (slice(None), slice(6, -6), slice(6, -6))
+    assert diffracted.illumination[inner].sum() == pytest.approx(plain.illumination[inner].sum(), rel=0.05)
+
+
+def test_beamlet_follows_gaussian_beam_law(setup):
+    sigma = sim.beamlet_sigma_um(setup.illumination, 22, np.array([0.0, 1e6]))
+    na_b = 1.2 / 22
+    assert sigma[0] == pytest.approx(0.5 * 0.47 / (np.pi * na_b))
+    # far field: the half-angle of the beam is NA_b / n (w(z) / z -> lambda / (pi n w0))
+    assert 2 * sigma[1] / 1e6 == pytest.approx(na_b / 1.33, rel=1e-3)
+
+
+def test_camera_noise_only_on_rerecording(setup, grid):
+    scene = _scene(setup, grid, [Effect("camera_noise", {"photons_per_unit": 5.0, "read_noise": 1.0})])
+    result = simulate(scene, rerecord=True)
+    clean = simulate(_scene(setup, grid), rerecord=True)
+    assert result.raw.shape == clean.raw.shape and not np.array_equal(result.raw, clean.raw)
+    assert np.array_equal(result.illumination, clean.illumination)
+    assert result.fluorescence.max() > 0 and result.raw.min() >= 0
+
+
+def test_spheres_crossing_the_boundary_and_overlaps(setup, grid):
+    objects = [Sphere((0, 0, 0), 10, "E"), Sphere((0, 0, 5), 6, "N"), Sphere((29, 58, 70), 10, "N")]
+    labels, transmission = scene_labels(_scene(setup, grid, objects=objects))
+    centre = tuple(int(np.argmin(np.abs(grid.axis_um(a) - c))) for a, c in enumerate((0, 0, 5)))
+    assert labels[centre] == 2  # the later sphere wins where spheres overlap
+    assert labels[-1, -1, -1] == 2  # a sphere crossing the boundary keeps its inside part
+    assert np.all(transmission == 1.0)
+
+
+def test_no_e_and_extreme_transmissions(setup, grid):
+    with pytest.warns(UserWarning, match="no E"):
+        result = simulate(_scene(setup, grid, ["attenuation"], objects=[Sphere((0, 0, 0), 9, "N", 0.0)]))
+    assert result.illumination.max() == 0 and result.metrics["contrast"] == 0.0
+
+
+def test_bad_scenes(setup, grid):
+    with pytest.raises(ValueError, match="unknown effect 'fog'"):
+        _scene(setup, grid, ["fog"])
+    with pytest.raises(ValueError, match="does not take \\['sigma'\\]"):
+        _scene(setup, grid, [Effect("diffraction", {"sigma": 2})])
+    with pytest.raises(ValueError, match="listed twice"):
+        _scene(setup, grid, ["diffraction", "diffraction"])
+    with pytest.raises(ValueError, match="empty"):
+        _scene(setup, VolumeGrid((0, 4, 4), (1, 1, 1)))
+    with pytest.raises(ValueError, match="transmission"):
+        Sphere((0, 0, 0), 1, "E", 1.5)
+    with pytest.raises(ValueError, match="cls"):
+        Sphere((0, 0, 0), 1, "X")
+
+
+def test_scene_json_round_trip(tmp_path, setup, grid):
+    scene = _scene(setup, grid, ["attenuation", Effect("scattering", {"extinction_per_um": 0.02})])
+    path = save_scene(scene, tmp_path / "scene.json")
+    again = load_scene(path)
+    assert again.grid == scene.grid and again.objects == scene.objects and again.effects == scene.effects
+    data = json.loads(path.read_text())
+    data["effects"].append({"name": "gravity"})
+    (tmp_path / "bad.json").write_text(json.dumps(data))
+    with pytest.raises(ValueError, match="unknown effect"):
+        load_scene(tmp_path / "bad.json")
+
+
+def test_poisson_disk_minimum_distance():
+    points = poisson_disk_points((22.2, 263, 351), 5.1, n_points=400, seed=1)
+    assert points.shape[1] == 3 and 100 < len(points) <= 400
+    from scipy.spatial import cKDTree
+
+    distance, _ = cKDTree(points).query(points, k=2)
+    assert distance[:, 1].min() >= 5.1 * (1 - 1e-9)
+    assert np.all(points >= 0) and np.all(points <= [22.2, 263, 351])
+
+
+def test_fig6_laws_contrast_falls_and_s2_highest():
+    """The paper's Fig. 6 findings on a small volume of setting (a): 5.1 um points at 0.5e-3 um^-3."""
+    from napari_vlfe.core.optics.sampling import MicrolensArray, Objective, OpticalSide, PixelDevice
+
+    objective = Objective(40, 0.95, 1.0)
+    illumination = OpticalSide(objective, MicrolensArray(125, 2631), PixelDevice(13.7, 1024, 768, "dmd"), 470,
+                               name="illumination")
+    imaging = OpticalSide(objective, MicrolensArray(125, 2631), PixelDevice(7.4, 2048, 2048), 520)
+    d = 125 / 40
+    grid = VolumeGrid.centred(np.linspace(-11.1, 11.1, 8), 40, 40, d, d)
+    extent = (22.2, 40 * d, 40 * d)
+    points = poisson_disk_points(extent, 5.1, n_points=int(np.prod(extent) * 0.5e-3), seed=2)
+    centres = points - np.array(extent) / 2
+    curves = {}
+    for strategy in ("S1", "S2", "S3"):
+        curves[strategy] = []
+        for n_e in (1, 5, 20, 50):
+            objects = [Sphere(tuple(c), 2.55, "E" if i < n_e else "N") for i, c in enumerate(centres)]
+            scene = Scene(grid, objects, imaging, illumination, strategy, ["diffraction"])
+            curves[strategy].append(simulate(scene).metrics["contrast"])
+    for strategy, values in curves.items():
+        assert values[-1] < values[0], strategy  # contrast falls as |E| grows
+    for s1, s2, s3 in zip(curves["S1"], curves["S2"], curves["S3"]):
+        assert s2 >= s3 >= s1  # S2 highest, S1 lowest
+
+
+def test_beam_width_adds_aperture_angle_and_diffraction(setup):
+    side = setup.illumination
+    z = np.array([0.0, 50.0])
+    total = sim.beam_sigma_um(side, 22, z)
+    d = side.lateral_sample_spacing_um
+    diffraction = sim.beamlet_sigma_um(side, 22, z)
+    assert total[0] == pytest.approx(np.hypot(d / np.sqrt(12), diffraction[0]))
+    assert total[1] > total[0]  # the beam grows with the angular pixel width away from focus
+    # a nearest-voxel deposit on a grid of one lenslet already holds the aperture's spread
+    assert sim.beam_blur_sigma_um(side, 22, z, d)[0] == pytest.approx(diffraction[0])

@@ -6,7 +6,7 @@ PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed-stamp
 OUT ?= out
 
-.PHONY: demo test system-deps venv benchmarks screenshot clean
+.PHONY: demo test lint system-deps venv benchmarks screenshot clean
 
 system-deps:
 	@bash scripts/ensure-system-deps.sh all
@@ -23,7 +23,11 @@ venv: $(STAMP)
 demo: $(STAMP)
 	@$(VENV)/bin/napari-vlfe demo --out $(OUT)
 
-test: system-deps $(STAMP)
+# lint first: a lint failure fails `make test` and so CI
+lint: $(STAMP)
+	@$(VENV)/bin/ruff check src tests benchmarks scripts
+
+test: system-deps $(STAMP) lint
 	@$(PY) -m pytest -q
 
 benchmarks: $(STAMP)

@@ -1,11 +1,22 @@
 """Run every benchmark and reproduction; each writes its tables and plots to docs/."""
 
-from . import deconvolution_accuracy, dmd_encoding, fig3_fig7, fig4_fig5, imaging, masks, simulation, table1_sampling
+from . import (
+    deconvolution_accuracy,
+    dmd_encoding,
+    fig3_fig7,
+    fig4_fig5,
+    imaging,
+    masks,
+    simulation,
+    startup,
+    table1_sampling,
+)
 from ._common import DOCS
 
 
 def main() -> None:
     table1_sampling.main()
+    startup.main()
     imaging.main()
     deconvolution_accuracy.main()
     dmd_encoding.main()

@@ -47,6 +47,7 @@ def _stage_setup(ctx: DemoContext) -> None:
 def _stage_raw_nominal_grid(ctx: DemoContext) -> None:
     from napari_vlfe._figures import raw_with_grid
     from napari_vlfe.core.imaging.raw_io import read_raw_image
+    from napari_vlfe.core.optics.rays import lenslet_offsets
 
     guv = sample_data_dir() / "guv"
     raw = read_raw_image(guv / "Lightfield_GUVExperim1.tif").astype(np.float32)
@@ -55,8 +56,8 @@ def _stage_raw_nominal_grid(ctx: DemoContext) -> None:
     # The nominal grid: pitch m/p from the optics, no rotation, centred on the sensor.
     n_y, n_x = int(raw.shape[0] // pitch), int(raw.shape[1] // pitch)
     cy, cx = (raw.shape[0] - 1) / 2, (raw.shape[1] - 1) / 2
-    xs = cx + (np.arange(n_x) - (n_x - 1) / 2) * pitch
-    ys = cy + (np.arange(n_y) - (n_y - 1) / 2) * pitch
+    xs = cx + lenslet_offsets(n_x, pitch)
+    ys = cy + lenslet_offsets(n_y, pitch)
     centres = np.stack(np.meshgrid(xs, ys), axis=-1)
     path = raw_with_grid(raw, centres, pitch, f"GUV raw light field with the nominal lenslet grid (m/p = {pitch:.3f} px)",
                          ctx.out / "raw_nominal_grid.png")

@@ -3,7 +3,8 @@
 import numpy as np
 import pytest
 
-from napari_vlfe.core.optics.sampling import MicrolensArray, Objective, OpticalSide, PixelDevice, ray_direction_sines
+from napari_vlfe.core.optics.rays import ray_direction_sines
+from napari_vlfe.core.optics.sampling import MicrolensArray, Objective, OpticalSide, PixelDevice
 
 
 def test_paper_fig4_sampling_m125(paper_40x_side):

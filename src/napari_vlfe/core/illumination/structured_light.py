@@ -19,7 +19,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy import sparse
 
-from napari_vlfe.core.optics.rays import RayBundle
+from napari_vlfe.core.optics.rays import RayBundle, direction_index, lenslet_index
 
 __all__ = ["Misalignment", "gray_code_patterns", "simulate_mirror_transport", "capture_patterns",
            "decode_calibration", "imaging_to_illumination", "illumination_to_imaging", "fit_misalignment",
@@ -102,12 +102,9 @@ def simulate_mirror_transport(illumination: RayBundle, imaging: RayBundle,
     """The true transport of the mirror experiment: imaging rays x illumination rays (as recorded,
     directions reflected). Used to simulate a calibration run with a known misalignment."""
     v, u, t, s = np.meshgrid(*(np.arange(n) for n in illumination.shape), indexing="ij")
-    d_il = illumination.lenslet_spacing_um
-    x = (s - (illumination.n_s - 1) / 2) * d_il
-    y = (t - (illumination.n_t - 1) / 2) * d_il
-    na_n_il = illumination.side.objective.numerical_aperture / illumination.side.objective.immersion_index
-    sx = ((u + 0.5) / illumination.n_directions * 2 - 1) * na_n_il
-    sy = ((v + 0.5) / illumination.n_directions * 2 - 1) * na_n_il
+    x, y = illumination.lenslet_x_um()[s], illumination.lenslet_y_um()[t]
+    sines = illumination.sines()
+    sx, sy = sines[u], sines[v]
     theta = math.radians(misalignment.rotation_deg)
     c, si = math.cos(theta), math.sin(theta)
     xa = misalignment.scale * (c * x - si * y) + misalignment.shift_um[0]
@@ -115,12 +112,11 @@ def simulate_mirror_transport(illumination: RayBundle, imaging: RayBundle,
     sxa, sya = c * sx - si * sy, si * sx + c * sy
     # the mirror reverses the direction of travel: the camera sees the reflected ray
     sxa, sya = -sxa, -sya
-    d_im = imaging.lenslet_spacing_um
-    na_n_im = imaging.side.objective.numerical_aperture / imaging.side.objective.immersion_index
-    s_c = xa / d_im + (imaging.n_s - 1) / 2
-    t_c = ya / d_im + (imaging.n_t - 1) / 2
-    u_c = (sxa / na_n_im + 1) / 2 * imaging.n_directions - 0.5
-    v_c = (sya / na_n_im + 1) / 2 * imaging.n_directions - 0.5
+    objective = imaging.side.objective
+    s_c = lenslet_index(xa, imaging.n_s, imaging.lenslet_spacing_um)
+    t_c = lenslet_index(ya, imaging.n_t, imaging.lenslet_spacing_um)
+    u_c = direction_index(sxa, imaging.n_directions, objective.numerical_aperture, objective.immersion_index)
+    v_c = direction_index(sya, imaging.n_directions, objective.numerical_aperture, objective.immersion_index)
     sigma = misalignment.blur_lenslets
     rows, cols, vals = [], [], []
     j = np.arange(illumination.n_rays).reshape(illumination.shape)
@@ -238,10 +234,8 @@ def fit_misalignment(calibration: CalibrationResult) -> Misalignment:
     t_i = (i // img.n_s) % img.n_t
     s_j = j % ill.n_s
     t_j = (j // ill.n_s) % ill.n_t
-    x_img = (s_i - (img.n_s - 1) / 2) * img.lenslet_spacing_um
-    y_img = (t_i - (img.n_t - 1) / 2) * img.lenslet_spacing_um
-    x_il = (s_j - (ill.n_s - 1) / 2) * ill.lenslet_spacing_um
-    y_il = (t_j - (ill.n_t - 1) / 2) * ill.lenslet_spacing_um
+    x_img, y_img = img.lenslet_x_um()[s_i], img.lenslet_y_um()[t_i]
+    x_il, y_il = ill.lenslet_x_um()[s_j], ill.lenslet_y_um()[t_j]
     design = np.column_stack([x_il, y_il, np.ones_like(x_il)])
     coef_x, *_ = np.linalg.lstsq(design, x_img, rcond=None)
     coef_y, *_ = np.linalg.lstsq(design, y_img, rcond=None)

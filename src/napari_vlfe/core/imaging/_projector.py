@@ -11,6 +11,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from napari_vlfe.core.optics.rays import ray_positions
+
 
 def hat_weights(positions: np.ndarray, grid_axis: np.ndarray, width: float | None = None) -> np.ndarray:
     """Dense linear interpolation weights, shape ``positions.shape + (len(grid_axis),)``.
@@ -22,12 +24,6 @@ def hat_weights(positions: np.ndarray, grid_axis: np.ndarray, width: float | Non
         width = 1.0 if grid_axis.size == 1 else float(grid_axis[1] - grid_axis[0])
     distance = np.abs(positions[..., None] - grid_axis) / width
     return np.clip(1.0 - distance, 0.0, None)
-
-
-def ray_positions(n_lenslets: int, lenslet_spacing_um: float, tangents: np.ndarray, z_um: float) -> np.ndarray:
-    """Lateral position (um) of every (direction, lenslet) ray at depth z, shape (n_dirs, n_lenslets)."""
-    x0 = (np.arange(n_lenslets) - (n_lenslets - 1) / 2) * lenslet_spacing_um
-    return x0[None, :] + z_um * tangents[:, None]
 
 
 def axis_weights(n_lenslets, lenslet_spacing_um, tangents, z_um, grid_axis, width=None) -> np.ndarray:

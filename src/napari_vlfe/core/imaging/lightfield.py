@@ -14,6 +14,7 @@ from scipy import ndimage
 
 from napari_vlfe.core.grid import VolumeGrid
 from napari_vlfe.core.imaging.calibration import LensletGrid
+from napari_vlfe.core.optics.rays import pupil_coordinates
 from napari_vlfe.core.optics.sampling import OpticalSide
 
 __all__ = ["LightField", "decode_lightfield", "decode_rows", "rows_needed", "pupil_mask", "perspective_views", "encode_raw"]
@@ -21,8 +22,7 @@ __all__ = ["LightField", "decode_lightfield", "decode_rows", "rows_needed", "pup
 
 def pupil_mask(n_v: int, n_u: int) -> np.ndarray:
     """True where the sample centre lies inside the circular pupil (the NA), shape (n_v, n_u)."""
-    su = (np.arange(n_u) + 0.5) / n_u * 2 - 1
-    sv = (np.arange(n_v) + 0.5) / n_v * 2 - 1
+    su, sv = pupil_coordinates(n_u), pupil_coordinates(n_v)
     return (sv[:, None] ** 2 + su[None, :] ** 2) <= 1.0 + 1e-12
 
 
@@ -78,8 +78,8 @@ def _sample_positions(grid: LensletGrid, n_v: int, n_u: int, rows: slice = slice
     """Sensor (x, y) of every sample (v, u, t, s) of the lenslet rows ``rows``: lenslet centre plus
     the offset of (u, v) inside the lenslet."""
     centres = grid.centres_xy()[rows]  # (T, S, 2)
-    fu = (np.arange(n_u) + 0.5) / n_u - 0.5
-    fv = (np.arange(n_v) + 0.5) / n_v - 0.5
+    # offset of sample (u, v) from the lenslet centre, in lattice vectors: half the pupil coordinate
+    fu, fv = pupil_coordinates(n_u) / 2, pupil_coordinates(n_v) / 2
     step_s, step_t = np.asarray(grid.step_s_xy), np.asarray(grid.step_t_xy)
     offset = fv[:, None, None] * step_t + fu[None, :, None] * step_s  # (V, U, 2)
     pos = centres[None, None] + offset[:, :, None, None, :]  # (V, U, T, S, 2)

@@ -1,4 +1,4 @@
-"""The rays of a light field (imaging or illumination side) and where they cross a volume grid.
+"""The rays of a light field (imaging or illumination side): the one place their geometry is computed.
 
 Ray (v, u, t, s) crosses z = 0 at ``x = (s - (S-1)/2) d``, ``y = (t - (T-1)/2) d`` with
 d = m / M, and has ``sin(theta_x) = ((u + 0.5)/U * 2 - 1) NA / n`` (DESIGN.md). The geometry is
@@ -16,7 +16,62 @@ import numpy as np
 from napari_vlfe.core.grid import VolumeGrid
 from napari_vlfe.core.optics.sampling import OpticalSide
 
-__all__ = ["RayBundle"]
+__all__ = ["RayBundle", "pupil_coordinates", "ray_direction_sines", "direction_index", "lenslet_offsets",
+           "lenslet_index", "ray_positions"]
+
+
+def pupil_coordinates(n_directions: int) -> np.ndarray:
+    """Normalised pupil position of each of ``n`` angular samples across a lenslet, in (-1, 1):
+    ``(u + 0.5) / U * 2 - 1`` (sample centres; the lenslet's edge is the pupil's edge, the NA)."""
+    if isinstance(n_directions, bool) or int(n_directions) != n_directions or n_directions < 1:
+        raise ValueError(f"n_directions must be a positive integer, got {n_directions!r}")
+    return (np.arange(int(n_directions), dtype=np.float64) + 0.5) / n_directions * 2.0 - 1.0
+
+
+def ray_direction_sines(n_directions: int, numerical_aperture: float, immersion_index: float) -> np.ndarray:
+    """Direction sines of the angular samples of a lenslet.
+
+    Parameters
+    ----------
+    n_directions : int
+        Number of angular samples U (or V) across a lenslet.
+    numerical_aperture, immersion_index : float
+        NA and n of the objective.
+
+    Returns
+    -------
+    numpy.ndarray of float64, shape (n_directions,)
+        ``sin(theta_u) = ((u + 0.5) / U * 2 - 1) * NA / n`` (DESIGN.md, ray geometry): the sine
+        condition makes the pupil position linear in the direction sine.
+    """
+    if not 0 < numerical_aperture < immersion_index:
+        raise ValueError(
+            f"numerical_aperture must be in (0, immersion_index={immersion_index}), got {numerical_aperture}"
+        )
+    return pupil_coordinates(n_directions) * (numerical_aperture / immersion_index)
+
+
+def direction_index(sines, n_directions: int, numerical_aperture: float, immersion_index: float) -> np.ndarray:
+    """The (continuous) angular index of direction sines: the inverse of :func:`ray_direction_sines`."""
+    return (np.asarray(sines, dtype=np.float64) / (numerical_aperture / immersion_index) + 1.0) / 2.0 * n_directions - 0.5
+
+
+def lenslet_offsets(n_lenslets: int, spacing: float) -> np.ndarray:
+    """Centres of ``n`` lenslets on a lattice centred on the axis: ``(s - (S - 1) / 2) * spacing``
+    (um in the sample with spacing d = m / M, or pixels on a device)."""
+    return (np.arange(int(n_lenslets), dtype=np.float64) - (n_lenslets - 1) / 2.0) * spacing
+
+
+def lenslet_index(positions, n_lenslets: int, spacing: float) -> np.ndarray:
+    """The (continuous) lenslet index of lateral positions: the inverse of :func:`lenslet_offsets`."""
+    return np.asarray(positions, dtype=np.float64) / spacing + (n_lenslets - 1) / 2.0
+
+
+def ray_positions(n_lenslets: int, lenslet_spacing_um: float, tangents: np.ndarray, z_um) -> np.ndarray:
+    """Lateral position (um) of every (direction, lenslet) ray at depth z, shape ``z.shape + (n_dirs, n_lenslets)``:
+    the lenslet's centre plus ``z tan(theta)``."""
+    z = np.asarray(z_um, dtype=np.float64)
+    return lenslet_offsets(n_lenslets, lenslet_spacing_um) + z[..., None, None] * np.asarray(tangents)[:, None]
 
 
 @dataclass(frozen=True)
@@ -56,20 +111,30 @@ class RayBundle:
     def lenslet_spacing_um(self) -> float:
         return self.side.lateral_sample_spacing_um
 
+    def sines(self) -> np.ndarray:
+        """Direction sines of the U (= V) directions."""
+        return self.side.ray_direction_sines(self.n_directions)
+
     def tangents(self) -> np.ndarray:
         return self.side.ray_direction_tangents(self.n_directions)
+
+    def lenslet_x_um(self) -> np.ndarray:
+        """x of lenslet column s at z = 0 (um)."""
+        return lenslet_offsets(self.n_s, self.lenslet_spacing_um)
+
+    def lenslet_y_um(self) -> np.ndarray:
+        """y of lenslet row t at z = 0 (um)."""
+        return lenslet_offsets(self.n_t, self.lenslet_spacing_um)
 
     def index_tables(self, grid: VolumeGrid) -> tuple[np.ndarray, np.ndarray]:
         """Nearest-voxel tables ``iy`` (Z, V*T) and ``ix`` (Z, U*S), int32, -1 where outside the grid.
 
         One sample per grid plane, at the plane's depth: the step along a ray is dz / cos(theta).
         """
-        from napari_vlfe.core.imaging._projector import ray_positions
-
         n_z, n_y, n_x = grid.shape
         _, dy, dx = grid.spacing_um
         _, y0, x0 = grid.origin_um
-        z = grid.z_um[:, None, None]  # every plane at once: positions (Z, U, S) and (Z, V, T)
+        z = grid.z_um  # every plane at once: positions (Z, U, S) and (Z, V, T)
         tan, d = self.tangents(), self.lenslet_spacing_um
         jx = np.rint((ray_positions(self.n_s, d, tan, z) - x0) / dx).reshape(n_z, -1)
         jy = np.rint((ray_positions(self.n_t, d, tan, z) - y0) / dy).reshape(n_z, -1)

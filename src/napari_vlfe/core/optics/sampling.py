@@ -23,7 +23,6 @@ __all__ = [
     "OpticalSide",
     "OpticalSetup",
     "SideSampling",
-    "ray_direction_sines",
 ]
 
 # Sparrow's criterion: two points are just resolved at 0.47 lambda / NA (paper, Discussion).
@@ -291,38 +290,14 @@ class OpticalSide:
 
     def ray_direction_sines(self, n_directions: int) -> np.ndarray:
         """``sin(theta)`` of the ``n_directions`` ray directions across one lenslet (see DESIGN)."""
+        from napari_vlfe.core.optics.rays import ray_direction_sines
+
         return ray_direction_sines(n_directions, self.objective.numerical_aperture, self.objective.immersion_index)
 
     def ray_direction_tangents(self, n_directions: int) -> np.ndarray:
         """``tan(theta)``: the lateral shift per um of depth of each direction."""
         sin_theta = self.ray_direction_sines(n_directions)
         return sin_theta / np.sqrt(1.0 - sin_theta**2)
-
-
-def ray_direction_sines(n_directions: int, numerical_aperture: float, immersion_index: float) -> np.ndarray:
-    """Direction sines of the angular samples of a lenslet.
-
-    Parameters
-    ----------
-    n_directions : int
-        Number of angular samples U (or V) across a lenslet.
-    numerical_aperture, immersion_index : float
-        NA and n of the objective.
-
-    Returns
-    -------
-    numpy.ndarray of float64, shape (n_directions,)
-        ``sin(theta_u) = ((u + 0.5) / U * 2 - 1) * NA / n`` (DESIGN.md, ray geometry): the sample
-        centres span the pupil symmetrically; the outer edge of the lenslet is the NA.
-    """
-    if isinstance(n_directions, bool) or int(n_directions) != n_directions or n_directions < 1:
-        raise ValueError(f"n_directions must be a positive integer, got {n_directions!r}")
-    if not 0 < numerical_aperture < immersion_index:
-        raise ValueError(
-            f"numerical_aperture must be in (0, immersion_index={immersion_index}), got {numerical_aperture}"
-        )
-    u = np.arange(int(n_directions), dtype=np.float64)
-    return ((u + 0.5) / n_directions * 2.0 - 1.0) * (numerical_aperture / immersion_index)
 
 
 @dataclass(frozen=True)

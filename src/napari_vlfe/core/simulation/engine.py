@@ -45,7 +45,7 @@ from scipy import ndimage
 from napari_vlfe.core.grid import VolumeGrid
 from napari_vlfe.core.illumination.raycast import LABEL_E, LABEL_N, LABEL_O, raycast_masks
 from napari_vlfe.core.metrics import contrast_ratio
-from napari_vlfe.core.optics.rays import RayBundle
+from napari_vlfe.core.optics.rays import RayBundle, lenslet_index
 from napari_vlfe.core.optics.sampling import OpticalSide
 from napari_vlfe.core.progress import ProgressCallback, report
 from napari_vlfe.core.simulation.scene import Scene, scene_labels
@@ -263,8 +263,8 @@ def focus_mask(rays: RayBundle, point_um) -> np.ndarray:
     z, y, x = (float(v) for v in point_um)
     tangents = rays.tangents()
     d = rays.lenslet_spacing_um
-    s = np.rint((x - z * tangents) / d + (rays.n_s - 1) / 2).astype(int)  # per u
-    t = np.rint((y - z * tangents) / d + (rays.n_t - 1) / 2).astype(int)  # per v
+    s = np.rint(lenslet_index(x - z * tangents, rays.n_s, d)).astype(int)  # per u
+    t = np.rint(lenslet_index(y - z * tangents, rays.n_t, d)).astype(int)  # per v
     mask = np.zeros(rays.shape, np.float32)
     for v in range(rays.n_directions):
         for u in range(rays.n_directions):

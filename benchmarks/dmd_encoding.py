@@ -42,7 +42,12 @@ def main() -> None:
         cases[name] = mask_to_frame(mask, geometry)[None]
     rng = np.random.default_rng(0)
     cases["random pixels (worst case)"] = rng.random((1, 1080, 1920)) > 0.5
-    cases["24 S2 masks in one image (dense)"] = np.repeat(cases["S2 mask, dense scene (12.25 %)"], 24, axis=0)
+    # 24 different masks: S2 of 24 dense scenes drawn with different seeds (a repeated mask would
+    # compress unlike a real sequence)
+    index = geometry.pixel_rays()
+    cases["24 different S2 masks in one image (dense)"] = np.stack([
+        mask_to_frame(raycast_masks(random_sphere_labels(grid, 0.1225, seed=100 + k), grid, rays)["S2"], geometry, 0.5,
+                      index) for k in range(24)])
     rows = []
     for name, frames in cases.items():
         blob, seconds, _ = measure(lambda f=frames: p.splash_image(p.pack_patterns(f)), 5)
@@ -51,6 +56,7 @@ def main() -> None:
                      f"{100 * len(blob) / (1920 * 1080 * 3):.2f} %", f"{n_reports:,}",
                      f"{n_reports * REPORT_PERIOD_S:.2f}"])
     single = {r[0]: float(r[2]) for r in rows if r[1] == "1"}
+    per_chunk = -(-(4 + 2 + 2 + p.MAX_IMAGE_CHUNK) // p.REPORT_SIZE)
     verdict = "; ".join(f"{name}: {ms:.1f} ms, {'met' if ms <= 20 else 'not met'}" for name, ms in single.items())
     text = f"""# DMD pattern encoding
 
@@ -63,10 +69,10 @@ compressed with the DLPC900's enhanced run-length encoding (a two-pass numba ker
 {format_markdown_table(["frames", "patterns", "encode (ms)", "encoded bytes", "of raw 24-bit", "HID reports",
                         "upload at USB 1.1 HID (s)"], rows)}
 
-Target: <= 20 ms to encode a 1920 x 1080 binary pattern (Pycrafter6500 users report about 15 s per
-image): {verdict}. Reports: each 504-byte chunk travels as a 510-byte message in 8 reports of 64 bytes plus one
-reply report; full-speed HID moves one 64-byte report per millisecond, so the upload time is about
-the report count in milliseconds.
+Target: <= 20 ms to encode a 1920 x 1080 binary pattern: {verdict}. Reports: each
+{p.MAX_IMAGE_CHUNK}-byte chunk of image data travels as one message of {per_chunk} reports of {p.REPORT_SIZE}
+bytes plus one reply report; full-speed HID moves one report per {1e3 * REPORT_PERIOD_S:g} ms, which gives the
+upload column.
 """
     write_text_atomic(DOCS / "dmd_benchmark.md", text)
     print(text)

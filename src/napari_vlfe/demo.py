@@ -186,7 +186,7 @@ raw light field under S2 excitation, `simulated_rerecording_S2.tif` ({rerecorded
 def _stage_masks(ctx: DemoContext) -> None:
     from napari_vlfe._tables import format_markdown_table
     from napari_vlfe.core.illumination.metrics import METRIC_HEADER, mask_metrics
-    from napari_vlfe.core.illumination.raycast import STRATEGIES, raycast_masks
+    from napari_vlfe.core.illumination.raycast import STRATEGIES, raycast_mask, raycast_masks
     from napari_vlfe.core.illumination.segmentation import classify_objects, segment_objects
     from napari_vlfe.core.illumination.solvers import projected_fista, sart
     from napari_vlfe.core.illumination.structured_light import (
@@ -214,9 +214,14 @@ def _stage_masks(ctx: DemoContext) -> None:
     illumination = RayBundle.from_side(setup.illumination)
     alpha = 0.9
     rows, masks, timings = [], {}, {}
+    # the first call in this process loads (or compiles) the numba kernels: reported apart, cold
     start = time.perf_counter()
     masks.update(raycast_masks(labels, zstack.grid, illumination))
-    t_cast = time.perf_counter() - start
+    t_first_cast = time.perf_counter() - start
+    for strategy in STRATEGIES:  # then each strategy alone, warm, as a user asks for one mask
+        start = time.perf_counter()
+        raycast_mask(labels, zstack.grid, illumination, strategy)
+        timings[strategy] = time.perf_counter() - start
     start = time.perf_counter()
     B = transport_matrix(labels, zstack.grid, illumination, alpha)
     t_b = time.perf_counter() - start
@@ -230,7 +235,6 @@ def _stage_masks(ctx: DemoContext) -> None:
     t_fista = time.perf_counter() - start
     masks["SART50"] = solved.r.reshape(illumination.shape).astype(np.float32)
     masks["FISTA"] = fista.r.reshape(illumination.shape).astype(np.float32)
-    timings.update({s: t_cast / 3 for s in STRATEGIES})
     timings.update({"SART50": t_b + t_sart, "FISTA": t_b + t_fista})
     for name, mask in masks.items():
         write_tiff(ctx.out / f"mask_{name}.tif", mask, "QQYX")  # (V, U, T, S)
@@ -266,6 +270,9 @@ Segmented {n_objects} microspheres in the z-stack (Otsu threshold, connected com
 {illumination.n_directions} x {illumination.n_directions} rays ({illumination.n_rays:,} rays), alpha = {alpha}.
 
 {table}
+
+Times: S1, S2 and S3 each alone, warm; SART and FISTA include building B. The first ray cast in this
+process (all three strategies in one pass, with numba loading its compiled kernels) took {t_first_cast:.2f} s.
 
 Masks: `mask_S1.tif`, `mask_S2.tif`, `mask_S3.tif`, `mask_SART50.tif` (50 SART iterations warm-started
 from S2), `mask_FISTA.tif` (projected FISTA to the same residual), each (V, U, T, S); the table is also in

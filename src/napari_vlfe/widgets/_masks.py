@@ -55,7 +55,7 @@ class MaskWidget(StepWidget):
 
     def prepare(self):
         from napari_vlfe.core.illumination.metrics import mask_metrics
-        from napari_vlfe.core.illumination.raycast import raycast_masks
+        from napari_vlfe.core.illumination.raycast import STRATEGIES, raycast_mask, raycast_masks
         from napari_vlfe.core.illumination.solvers import projected_fista, sart
         from napari_vlfe.core.illumination.transport import transport_matrix
         from napari_vlfe.core.optics.rays import RayBundle
@@ -69,13 +69,16 @@ class MaskWidget(StepWidget):
 
         def job(progress):
             rays = RayBundle.from_side(side)
-            start = time.perf_counter()
             masks = raycast_masks(labels, grid, rays, progress=progress)
-            cast_time = (time.perf_counter() - start) / 3
+            cast_time = {}
+            for name in STRATEGIES:  # each strategy timed alone, as the plot compares them one by one
+                start = time.perf_counter()
+                raycast_mask(labels, grid, rays, name)
+                cast_time[name] = time.perf_counter() - start
             start = time.perf_counter()
             B = transport_matrix(labels, grid, rays, alpha, progress=progress)
             b_time = time.perf_counter() - start
-            curve = [(name, cast_time, mask_metrics(B, masks[name], masks["S1"])) for name in ("S1", "S2", "S3")]
+            curve = [(name, cast_time[name], mask_metrics(B, masks[name], masks["S1"])) for name in STRATEGIES]
             for k in (1, 10, 50):
                 start = time.perf_counter()
                 r = sart(B, n_iter=k, progress=progress).r

@@ -35,7 +35,7 @@ def _forbid(monkeypatch, name):
 
 
 def test_geometric_scene_runs_no_other_effect(setup, grid, monkeypatch):
-    for name in ("_deposit_attenuated", "_blur_planes", "_rerecord"):
+    for name in ("_log_transmission", "_blur_planes", "_rerecord"):
         _forbid(monkeypatch, name)
     result = simulate(_scene(setup, grid))
     assert set(result.timings_s) == {"mask", "geometric"}
@@ -44,7 +44,7 @@ def test_geometric_scene_runs_no_other_effect(setup, grid, monkeypatch):
 
 def test_attenuation_scene_runs_no_blur(setup, grid, monkeypatch):
     _forbid(monkeypatch, "_blur_planes")
-    _forbid(monkeypatch, "_deposit")
+    _forbid(monkeypatch, "_rerecord")
     result = simulate(_scene(setup, grid, ["attenuation"]))
     assert "attenuation" in result.timings_s and np.isfinite(result.illumination).all()
 

@@ -18,6 +18,7 @@ import numba
 import numpy as np
 
 from napari_vlfe.core.grid import VolumeGrid
+from napari_vlfe.core.illumination.traversal import STATES, walk_rays
 from napari_vlfe.core.optics.rays import RayBundle
 from napari_vlfe.core.progress import ProgressCallback, report
 
@@ -97,35 +98,6 @@ def _one_ray_per_column(ix: np.ndarray, n_u: int, n_s: int) -> bool:
     return bool(np.all(np.diff(sorted_cols, axis=2) != 0))
 
 
-@numba.njit(parallel=True, cache=True)
-def _states_kernel_dense(labels, iy, ix, planes, row_has_labels):
-    n_rows = iy.shape[1]
-    n_cols = ix.shape[1]
-    states = np.zeros((n_rows, n_cols), dtype=np.uint8)
-    for r in numba.prange(n_rows):
-        out = states[r]
-        for p in range(planes.shape[0]):
-            k = planes[p]
-            y = iy[k, r]
-            if y < 0 or not row_has_labels[k, y]:
-                continue
-            row = labels[k, y]
-            cols = ix[k]
-            for c in range(n_cols):
-                x = cols[c]
-                if x < 0:
-                    continue
-                label = row[x]
-                if label == 1:
-                    out[c] |= 1
-                elif label == 2:
-                    if out[c] & 1:
-                        out[c] |= 2
-                    else:
-                        out[c] |= 6
-    return states
-
-
 def _ray_states_2d(labels, grid: VolumeGrid, rays: RayBundle) -> np.ndarray:
     """States in the (V*T, U*S) layout of the kernels."""
     iy, ix = rays.index_tables(grid)
@@ -138,9 +110,13 @@ def _ray_states_2d(labels, grid: VolumeGrid, rays: RayBundle) -> np.ndarray:
         np.cumsum(np.bincount(kz, minlength=flat.shape[0]), out=row_start[1:])
         return _states_kernel(iy, _inverse_x(ix, n_u, n_s, labels.shape[2]), row_start, xs.astype(np.int32),
                               flat[kz, xs], n_u, n_s)
-    row_has = labels.any(axis=2)
-    planes = np.flatnonzero(row_has.any(axis=1)).astype(np.int64)
-    return _states_kernel_dense(labels, iy, ix, planes, row_has)
+    # the shared ray-driven traversal, every ray through every labelled plane
+    voxel_index = np.flatnonzero(labels.ravel())
+    row_of_voxel = np.full(labels.shape, -1, dtype=np.int32)
+    row_of_voxel.ravel()[voxel_index] = np.arange(voxel_index.size, dtype=np.int32)
+    planes = np.flatnonzero(labels.any(axis=(1, 2)))
+    return walk_rays(STATES, iy, ix, planes, row_of_voxel, np.zeros(voxel_index.size), n_u=n_u, n_t=rays.n_t,
+                     n_s=n_s, row_class=labels.ravel()[voxel_index])
 
 
 def ray_states(labels, grid: VolumeGrid, rays: RayBundle, progress: ProgressCallback = None) -> np.ndarray:

@@ -12,12 +12,12 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
-import numba
 import numpy as np
 from scipy import sparse
 
 from napari_vlfe.core.grid import VolumeGrid
 from napari_vlfe.core.illumination.raycast import LABEL_E, check_labels
+from napari_vlfe.core.illumination.traversal import COUNT, FILL, walk_rays
 from napari_vlfe.core.optics.rays import RayBundle
 from napari_vlfe.core.progress import ProgressCallback, report
 
@@ -47,56 +47,19 @@ def _check_alpha(name: str, value: float) -> float:
     return value
 
 
-@numba.njit(parallel=True, cache=True)
-def _walk_kernel(row_of_voxel, log_alpha, iy, ix, planes, n_u, n_t, n_s, fill, counts, indptr, indices, data):
-    """Walk every ray through the labelled planes. First pass (``fill`` False): count the E/N voxels
-    each ray reaches into ``counts``. Second pass: write their rows and transmissions into the CSC
-    slots from ``indptr``. One walk serves both, so the pattern and the values cannot disagree."""
-    n_rows = iy.shape[1]
-    n_cols = ix.shape[1]
-    for r in numba.prange(n_rows):
-        v = r // n_t
-        t = r % n_t
-        for c in range(n_cols):
-            u = c // n_s
-            s = c % n_s
-            j = ((v * n_u + u) * n_t + t) * n_s + s
-            slot = indptr[j] if fill else 0
-            log_t = 0.0
-            for p in range(planes.shape[0]):
-                k = planes[p]
-                y = iy[k, r]
-                x = ix[k, c]
-                if y < 0 or x < 0:
-                    continue
-                row = row_of_voxel[k, y, x]
-                if row < 0:
-                    continue
-                if log_t == -np.inf:
-                    break  # an opaque voxel stopped the ray
-                if fill:
-                    indices[slot] = row
-                    data[slot] = math.exp(log_t)  # transmission of everything before this voxel
-                slot += 1
-                log_t += log_alpha[row]
-            if not fill:
-                counts[j] = slot
-
-
 def _block(row_of_voxel, log_alpha, iy, ix, planes, rays, v0, v1, n_rows_total):
     """CSC columns of the rays with v in [v0, v1)."""
     n_t, n_s, n_u = rays.n_t, rays.n_s, rays.n_directions
     iy_block = np.ascontiguousarray(iy[:, v0 * n_t:v1 * n_t])
     n_cols = (v1 - v0) * n_u * n_t * n_s
     counts = np.zeros(n_cols, dtype=np.int64)
-    no_slots = np.zeros(1, dtype=np.int64)
-    _walk_kernel(row_of_voxel, log_alpha, iy_block, ix, planes, n_u, n_t, n_s, False, counts, no_slots,
-                 np.zeros(1, np.int32), np.zeros(1))
+    shape = {"n_u": n_u, "n_t": n_t, "n_s": n_s}
+    walk_rays(COUNT, iy_block, ix, planes, row_of_voxel, log_alpha, counts=counts, **shape)
     indptr = np.zeros(n_cols + 1, dtype=np.int64)
     np.cumsum(counts, out=indptr[1:])
     indices = np.empty(indptr[-1], dtype=np.int32)
     data = np.empty(indptr[-1], dtype=np.float64)
-    _walk_kernel(row_of_voxel, log_alpha, iy_block, ix, planes, n_u, n_t, n_s, True, counts, indptr, indices, data)
+    walk_rays(FILL, iy_block, ix, planes, row_of_voxel, log_alpha, indptr=indptr, indices=indices, data=data, **shape)
     return sparse.csc_matrix((data, indices, indptr), shape=(n_rows_total, n_cols))
 
 
@@ -132,9 +95,9 @@ def transport_matrix(
 
     Notes
     -----
-    ``beta_ij = prod_{k before i on ray j} alpha_k`` (paper Eq. 1), with the nearest-voxel sampling of
-    :func:`~.raycast.ray_states` (one sample per plane): B's pattern is exactly the voxels the ray
-    cast visits. Computed as ``exp(sum log alpha)`` in float64.
+    ``beta_ij = prod_{k before i on ray j} alpha_k`` (paper Eq. 1), by the shared traversal
+    (:mod:`~napari_vlfe.core.illumination.traversal`, one nearest-voxel sample per plane): B's pattern
+    is exactly the voxels the ray cast tests. Computed as ``exp(sum log alpha)`` in float64.
     """
     labels = check_labels(labels, grid)
     alpha_e = _check_alpha("alpha", alpha)

@@ -8,8 +8,8 @@ is not listed is never done.
 Effects (parameters in brackets):
 
 ``geometric`` (always)
-    Each illumination ray deposits its intensity in the voxel it crosses in every plane (nearest
-    voxel, one sample per plane, as the ray cast and B).
+    Each lit illumination ray deposits its intensity in the voxel it crosses in every plane, through
+    the traversal the ray cast and B share (:mod:`~napari_vlfe.core.illumination.traversal`).
 ``attenuation`` []
     Rays lose intensity through objects: after crossing a voxel of an object its intensity is
     multiplied by that object's transmission (accumulated in log space; 0 is opaque).
@@ -38,12 +38,12 @@ import math
 import time
 from dataclasses import dataclass
 
-import numba
 import numpy as np
 from scipy import ndimage
 
 from napari_vlfe.core.grid import VolumeGrid
 from napari_vlfe.core.illumination.raycast import LABEL_E, LABEL_N, LABEL_O, raycast_masks
+from napari_vlfe.core.illumination.traversal import DEPOSIT, walk_rays
 from napari_vlfe.core.metrics import contrast_ratio
 from napari_vlfe.core.optics.rays import RayBundle, lenslet_index
 from napari_vlfe.core.optics.sampling import OpticalSide
@@ -55,50 +55,21 @@ __all__ = ["SimulationResult", "simulate", "beam_sigma_um", "beamlet_sigma_um", 
 
 # --- effects ------------------------------------------------------------------------------------
 
-@numba.njit(parallel=True, cache=True)
-def _deposit(rays_2d, iy, ix, n_y, n_x):
-    """Geometric transport: every ray adds its intensity to the voxel it crosses in each plane."""
-    n_z = iy.shape[0]
-    out = np.zeros((n_z, n_y, n_x))
-    for k in numba.prange(n_z):
-        plane = out[k]
-        for r in range(iy.shape[1]):
-            y = iy[k, r]
-            if y < 0:
-                continue
-            row = rays_2d[r]
-            for c in range(ix.shape[1]):
-                x = ix[k, c]
-                if x >= 0 and row[c] != 0:
-                    plane[y, x] += row[c]
-    return out
+def _log_transmission(transmission: np.ndarray) -> np.ndarray:
+    """The attenuation effect's input to the traversal: log alpha per voxel (-inf where opaque)."""
+    with np.errstate(divide="ignore"):
+        return np.log(transmission).ravel()
 
 
-@numba.njit(cache=True)
-def _deposit_attenuated(rays_2d, iy, ix, log_transmission, n_y, n_x):
-    """Transport with attenuation: a ray deposits in a voxel, then loses that voxel's transmission.
-
-    Serial: rays of different rows meet in the same voxels, and each ray's planes must run in order.
-    """
-    n_z = iy.shape[0]
-    n_rows, n_cols = rays_2d.shape
-    out = np.zeros((n_z, n_y, n_x))
-    for r in range(n_rows):
-        for c in range(n_cols):
-            intensity = rays_2d[r, c]
-            if intensity == 0:
-                continue
-            log_t = 0.0
-            for k in range(n_z):
-                y = iy[k, r]
-                x = ix[k, c]
-                if y < 0 or x < 0:
-                    continue
-                if log_t == -np.inf:
-                    break
-                out[k, y, x] += intensity * math.exp(log_t)
-                log_t += log_transmission[k, y, x]
-    return out
+def _transport(rays_2d, iy, ix, grid: VolumeGrid, rays: RayBundle, log_alpha: np.ndarray | None) -> np.ndarray:
+    """Light per voxel from every lit ray through the shared traversal (every voxel seen; with
+    ``log_alpha``, attenuated by the voxels crossed before)."""
+    n_voxels = int(np.prod(grid.shape))
+    row_of_voxel = np.arange(n_voxels, dtype=np.int32).reshape(grid.shape)
+    light = walk_rays(DEPOSIT, iy, ix, np.arange(grid.shape[0]), row_of_voxel,
+                      np.zeros(n_voxels) if log_alpha is None else log_alpha, n_u=rays.n_directions, n_t=rays.n_t,
+                      n_s=rays.n_s, intensity=rays_2d, n_rows_out=n_voxels)
+    return light.reshape(grid.shape)
 
 
 def _tables(scene: Scene, rays: RayBundle):
@@ -186,12 +157,10 @@ def simulate(scene: Scene, *, rerecord: bool = False, n_lenslets_imaging: tuple[
     rays_2d = rays.from_lightfield_layout(mask).astype(np.float64)
     n_y, n_x = scene.grid.shape[1:]
     if scene.effect("attenuation") is not None:
-        with np.errstate(divide="ignore"):
-            log_t = np.log(transmission)
-        illumination = _deposit_attenuated(rays_2d, iy, ix, log_t, n_y, n_x)
+        illumination = _transport(rays_2d, iy, ix, scene.grid, rays, _log_transmission(transmission))
         timings["attenuation"] = time.perf_counter() - start
     else:
-        illumination = _deposit(rays_2d, iy, ix, n_y, n_x)
+        illumination = _transport(rays_2d, iy, ix, scene.grid, rays, None)
         timings["geometric"] = time.perf_counter() - start
     z_depth = scene.grid.z_um
     if scene.effect("diffraction") is not None:

@@ -67,3 +67,23 @@ def test_bad_masks(geometry):
         mask_to_bitplanes(np.full(geometry.rays.shape, 2.0), geometry)
     with pytest.raises(ValueError, match="pitch_px"):
         Mla2Geometry(geometry.rays, (10, 10), 0.0)
+
+
+def test_one_rule_from_mask_to_dmd_frames():
+    from napari_vlfe.device.frames import mask_to_dmd_frames
+
+    rays = RayBundle.from_side(paper_60x_setup().illumination)
+    binary = np.zeros(rays.shape, np.float32)
+    binary[:, :, 5, 7] = 1
+    frames, weights = mask_to_dmd_frames(binary, rays)
+    assert frames.shape == (1, 768, 1024) and list(weights) == [1.0]  # the set-up's DMD by default
+    grey = binary * 0.5
+    grey[0, 0, 5, 7] = 1.0
+    frames, weights = mask_to_dmd_frames(grey, rays, (1080, 1920), bit_depth=4)
+    assert frames.shape == (4, 1080, 1920)
+    # binary-weighted exposures: 1, 2, 4, 8 over 15 levels
+    assert np.allclose(weights, np.array([1, 2, 4, 8]) / 15)
+    with pytest.raises(ValueError, match=r"\[0, 1\]"):
+        mask_to_dmd_frames(binary * 2, rays)
+    with pytest.raises(ValueError, match="NaN"):
+        mask_to_dmd_frames(np.full(rays.shape, np.nan, np.float32), rays)

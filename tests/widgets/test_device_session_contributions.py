@@ -30,7 +30,16 @@ def test_dock_connects_uploads_and_runs_a_simulated_dmd(viewer, qtbot, wait_for,
     assert dock._command("start")
     assert dock.live.value == "running"
     shown = dock.virtual_device.displayed_sequence()
-    assert len(shown) == 1 and shown[0].sum() == dock.frames()[0].sum() > 0
+    assert len(shown) == 1
+    # what the mirrors show, against the MLA2 geometry worked out here: the mask lights every direction
+    # of lenslets t 10-19, s 10-29, so exactly the pixels whose centres lie in that block of lenslet
+    # cells (pitch m/p, the lenslet array centred on the 1920 x 1080 DMD) are on
+    rays = mask_layer.metadata[META]["rays"]
+    pitch = rays.side.lenslet_pitch_px
+    x = (np.arange(1920) - 959.5) / pitch + (rays.n_s - 1) / 2  # lenslet coordinate of each pixel column
+    y = (np.arange(1080) - 539.5) / pitch + (rays.n_t - 1) / 2
+    expected = ((y >= 9.5) & (y < 19.5))[:, None] & ((x >= 9.5) & (x < 29.5))[None, :]
+    assert np.array_equal(shown[0], expected)
     assert dock._command("stop") and dock.live.value == "stopped"
     dock.disconnect()
     assert dock.info.value == "not connected"

@@ -13,9 +13,25 @@ def scene(small_illumination):
     return small_illumination
 
 
+def _sample_voxel(rays, grid, v, u, t, s, k):
+    """The voxel ray (v, u, t, s) samples in plane k, from DESIGN.md's ray geometry written out here
+    (not the code's index tables): x = (s - (S-1)/2) m/M + z tan(theta_u), sin(theta_u) =
+    ((u + 0.5)/U * 2 - 1) NA/n, nearest voxel centre."""
+    o = rays.side.objective
+    n = rays.n_directions
+    d = rays.side.microlens_array.pitch_um / o.magnification
+    z = grid.origin_um[0] + k * grid.spacing_um[0]
+    sin_u = ((u + 0.5) / n * 2 - 1) * o.numerical_aperture / o.immersion_index
+    sin_v = ((v + 0.5) / n * 2 - 1) * o.numerical_aperture / o.immersion_index
+    x = (s - (rays.n_s - 1) / 2) * d + z * sin_u / np.sqrt(1 - sin_u**2)
+    y = (t - (rays.n_t - 1) / 2) * d + z * sin_v / np.sqrt(1 - sin_v**2)
+    i = int(np.rint((x - grid.origin_um[2]) / grid.spacing_um[2]))
+    j = int(np.rint((y - grid.origin_um[1]) / grid.spacing_um[1]))
+    return (j, i) if 0 <= i < grid.shape[2] and 0 <= j < grid.shape[1] else None
+
+
 def _reference_states(labels, grid, rays):
     """The definition, ray by ray, plane by plane."""
-    iy, ix = rays.index_tables(grid)
     n_u = rays.n_directions
     out = np.zeros(rays.shape, np.uint8)
     for v in range(n_u):
@@ -24,10 +40,10 @@ def _reference_states(labels, grid, rays):
                 for s in range(rays.n_s):
                     state = 0
                     for k in range(grid.shape[0]):
-                        y, x = iy[k, v * rays.n_t + t], ix[k, u * rays.n_s + s]
-                        if y < 0 or x < 0:
+                        voxel = _sample_voxel(rays, grid, v, u, t, s, k)
+                        if voxel is None:
                             continue
-                        lab = labels[k, y, x]
+                        lab = labels[k, voxel[0], voxel[1]]
                         if lab == 1:
                             state |= HIT_E
                         elif lab == 2:
@@ -85,7 +101,22 @@ def test_rays_that_hit_nothing_stay_dark(scene):
     labels = np.zeros(grid.shape, np.uint8)
     labels[7, 12, 13] = 1  # one voxel near the axis
     m = raycast_mask(labels, grid, rays, "S1")
-    assert 0 < m.sum() < 0.05 * m.size  # the rays through it, and no other
+    # exactly the rays whose plane-7 sample is that voxel, by the geometry written out in the test
+    expected = np.zeros(rays.shape, np.float32)
+    for v, u, t, s in np.ndindex(rays.shape):
+        expected[v, u, t, s] = _sample_voxel(rays, grid, v, u, t, s, 7) == (12, 13)
+    assert expected.sum() > 0
+    assert np.array_equal(m, expected)
+
+
+def test_voxel_driven_and_ray_driven_traversals_agree(scene, monkeypatch):
+    from napari_vlfe.core.illumination import raycast
+
+    side, rays, grid = scene
+    labels = random_sphere_labels(grid, 0.15, radius_range_um=(2, 5), seed=4)
+    fast = ray_states(labels, grid, rays)
+    monkeypatch.setattr(raycast, "_one_ray_per_column", lambda *args: False)  # force the shared walk
+    assert np.array_equal(ray_states(labels, grid, rays), fast)
 
 
 def test_e_voxels_no_ray_reaches(scene):

@@ -65,13 +65,18 @@ def test_recovers_a_known_misalignment(bundles):
 
 def test_masks_map_between_ray_spaces(bundles):
     ill, img = bundles
-    _, cal = _calibrate(ill, img, Misalignment(shift_um=(1.0, 0.0)))
+    true, cal = _calibrate(ill, img, Misalignment(shift_um=(1.0, 0.0)))
     ones = np.ones(img.shape, np.float32)
     mapped = imaging_to_illumination(ones, cal)
     seen = np.asarray(cal.matrix.sum(axis=0)).ravel().reshape(ill.shape) > 0
     assert np.allclose(mapped[seen], 1.0) and np.all(mapped[~seen] == 0)
     back = illumination_to_imaging(mapped, cal)
-    assert back.shape == img.shape and np.isfinite(back).all()
+    assert back.shape == img.shape and back.min() >= 0
+    # every imaging ray that decoded receives, through T, the light the true mirror transport gives it
+    # with the whole DMD on (computed from the simulated optics, not from T)
+    all_on = true @ np.ones(ill.n_rays)
+    assert back.sum() == pytest.approx(all_on[cal.decoded >= 0].sum(), rel=1e-9)
+    assert np.count_nonzero(back) == np.count_nonzero(cal.decoded >= 0)
     with pytest.raises(ValueError, match="rays"):
         imaging_to_illumination(np.ones(5), cal)
 

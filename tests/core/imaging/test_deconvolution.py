@@ -118,7 +118,8 @@ def test_float32_agrees_with_float64(point_stack):
     single = richardson_lucy(stack.data, psf, 20, precision="float32")
     double = richardson_lucy(stack.data, psf, 20, precision="float64")
     assert np.isfinite(single).all()
-    assert np.abs(single - double).max() <= 1e-3 * double.max()
+    # measured: 1.4e-7 of the maximum; float32 rounding over 20 iterations, with margin
+    assert np.abs(single - double).max() <= 2e-6 * double.max()
 
 
 def test_dask_float64_equals_in_memory_float64(point_stack):

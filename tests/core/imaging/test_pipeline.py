@@ -5,13 +5,47 @@ from napari_vlfe.core.imaging.pipeline import open_raw_lightfield, reconstruct
 from napari_vlfe.core.metrics import fwhm, scaled_relative_error
 from napari_vlfe.core.simulation.samples import microsphere_sample
 
+# The GUV ring's radius in napari-LF 0.1.7's own wave-optics reconstruction of this frame
+# (../shared/data/napari-lf-guv/reference/napari_lf_rl15_z10.tif, 0.417 um voxels), measured with
+# _ring_radius below on its maximum projection: an outside reference for the lateral scale in um.
+NAPARI_LF_RING_RADIUS_UM = 12.71
+
+
+def _ring_radius(projection, spacing_um):
+    """Radius (um) of the brightest ring around the intensity-weighted centre, and that centre."""
+    weights = np.clip(projection - np.median(projection), 0, None)
+    yy, xx = np.indices(projection.shape)
+    centre = ((weights * yy).sum() / weights.sum(), (weights * xx).sum() / weights.sum())
+    r = np.hypot(yy - centre[0], xx - centre[1]) * spacing_um
+    bins = np.arange(0, r.max(), spacing_um)
+    index = np.digitize(r.ravel(), bins)
+    profile = np.bincount(index, projection.ravel(), len(bins) + 1) / np.maximum(np.bincount(index, None, len(bins) + 1), 1)
+    k = int(np.argmax(profile[1:len(bins)])) + 1
+    return bins[k - 1] + spacing_um / 2, centre
+
 
 def test_guv_end_to_end(guv_dir):
     sample = open_raw_lightfield(guv_dir / "Lightfield_GUVExperim1.tif")
-    result = reconstruct(sample.raw, sample.setup.imaging, white=sample.white, dark=sample.dark)
-    assert result.zstack.data.shape == result.focal_stack.data.shape
-    assert np.isfinite(result.zstack.data).all() and result.zstack.data.min() >= 0
+    side = sample.setup.imaging
+    result = reconstruct(sample.raw, side, white=sample.white, dark=sample.dark)
     assert set(result.timings_s) == {"calibrate", "decode", "refocus", "deconvolve"}
+    # whole lenslets: the 436 px frame over the nominal pitch m/p = 100 / 6.5 px (metadata.txt)
+    expected = int(sample.raw.shape[1] // (100 / 6.5))
+    assert (result.lenslet_grid.n_s, result.lenslet_grid.n_t) == (expected, expected) == (28, 28)
+    zstack = np.asarray(result.zstack.data)
+    assert np.isfinite(zstack).all() and zstack.min() >= 0
+    spacing = result.zstack.grid.spacing_um[1]
+    assert spacing == pytest.approx(100 / 60)  # one lenslet, m / M, in um
+    radius, centre = _ring_radius(zstack.max(axis=0), spacing)
+    assert abs(radius - NAPARI_LF_RING_RADIUS_UM) <= 0.5 * spacing + 0.3
+    # the membrane is sharpest near focus, not in the outermost planes: ring over interior per plane
+    yy, xx = np.indices(zstack.shape[1:])
+    r = np.hypot(yy - centre[0], xx - centre[1]) * spacing
+    contrast = [plane[np.abs(r - radius) <= spacing].mean() / plane[r <= radius / 2].mean() for plane in zstack]
+    sharpest = int(np.argmax(contrast))
+    assert 0 < sharpest < len(contrast) - 1
+    assert abs(result.zstack.grid.z_um[sharpest]) <= side.depth_of_field_um()
+    assert max(contrast) > 1.5 * min(contrast[0], contrast[-1])
 
 
 def test_deconvolution_brings_microspheres_closer_to_the_truth():

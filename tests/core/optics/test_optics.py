@@ -105,3 +105,22 @@ def test_default_depths_span_focusable_range_at_spacing_s(paper_40x_side):
 def test_bad_optics_name_the_field(make, field):
     with pytest.raises(ValueError, match=field):
         make()
+
+
+def test_ray_geometry_primitives_and_their_inverses():
+    from napari_vlfe.core.optics.rays import (
+        direction_index,
+        lenslet_index,
+        lenslet_offsets,
+        pupil_coordinates,
+        ray_direction_sines,
+    )
+
+    # DESIGN.md: 4 directions span the pupil symmetrically at its sample centres
+    assert np.allclose(pupil_coordinates(4), [-0.75, -0.25, 0.25, 0.75])
+    assert np.allclose(ray_direction_sines(4, 1.2, 1.33), np.array([-0.75, -0.25, 0.25, 0.75]) * 1.2 / 1.33)
+    assert np.allclose(direction_index(ray_direction_sines(7, 0.95, 1.0), 7, 0.95, 1.0), np.arange(7))
+    assert np.allclose(lenslet_offsets(3, 2.5), [-2.5, 0.0, 2.5])
+    assert np.allclose(lenslet_index(lenslet_offsets(6, 1.7), 6, 1.7), np.arange(6))
+    with pytest.raises(ValueError, match="n_directions"):
+        pupil_coordinates(0)

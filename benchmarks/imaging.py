@@ -27,6 +27,12 @@ from napari_vlfe.core.optics.presets import paper_60x_setup
 
 from ._common import DOCS, machine, measure
 
+# the 2048 x 2048 case: the paper's camera, 61 planes over F, the default iterations
+N_PLANES, N_ITER, N_LENSLETS = 61, 30, (60, 60)
+# napari-LF 0.1.7, measured outside this project (quoted by the imaging issue): references, not results
+NAPARI_LF = {"guv": "7 s calibration, 10.8 s for 10 planes, 52-102 s for 15 RL iterations",
+             "frame": "204 s (2160 x 2592 frame)", "memory": "659 MB"}
+
 
 def stages(raw, white, dark, side, depths, n_iter, repeats):
     rows = []
@@ -63,18 +69,18 @@ def main() -> None:
     setup = paper_60x_setup()
     cam = setup.imaging
     half = cam.focusable_range_um() / 2
-    depths = np.linspace(-half, half, 61)
+    depths = np.linspace(-half, half, N_PLANES)
     rng = np.random.default_rng(0)
     n_spheres = 40
     centres = np.column_stack([rng.uniform(-0.8 * half, 0.8 * half, n_spheres), rng.uniform(-110, 110, n_spheres),
                                rng.uniform(-110, 110, n_spheres)])
-    frame = synthetic_microsphere_sample(cam, (60, 60), centres_um=centres, radii_um=rng.uniform(5, 10, n_spheres),
+    frame = synthetic_microsphere_sample(cam, N_LENSLETS, centres_um=centres, radii_um=rng.uniform(5, 10, n_spheres),
                                          depths_um=depths, image_shape=(2048, 2048))
-    rows, grid, lf, stack, zstack = stages(frame.raw, frame.white, frame.dark, cam, depths, 30, 3)
+    rows, grid, lf, stack, zstack = stages(frame.raw, frame.white, frame.dark, cam, depths, N_ITER, 3)
     big_total, big_mem = rows[-1][1], rows[-1][2]
     lines += ["## (b) Synthetic 2048 x 2048 frame (paper's camera: 60x/1.2 NA water, 250 um lenslets, 7.4 um pixels)", "",
-              f"60 x 60 lenslets of {grid.pitch_px:.2f} px, {lf.shape[0]} x {lf.shape[1]} directions, 61 planes over "
-              f"F = {cam.focusable_range_um():.1f} um, 30 iterations.", "",
+              f"{grid.n_s} x {grid.n_t} lenslets of {grid.pitch_px:.2f} px, {lf.shape[0]} x {lf.shape[1]} directions, "
+              f"{len(depths)} planes over F = {cam.focusable_range_um():.1f} um, {N_ITER} iterations.", "",
               format_markdown_table(["step", "median s", "peak MB"],
                                     [[n, f"{t:.3f}", f"{m:.1f}"] for n, t, m in rows]), ""]
     # (c) the chunked graph with a saved calibration, against the in-memory run with the same calibration
@@ -84,7 +90,7 @@ def main() -> None:
     stats = white_statistics(frame.white, frame.dark)  # saved with the calibration
     (focal_c, zstack_c), t_chunk, m_chunk = measure(
         lambda: reconstruct_chunked(frame.raw, cam, grid, white=frame.white, dark=frame.dark, depths_um=depths,
-                                    n_iter=30, lenslet_rows_per_chunk=2, white_stats=stats), 3)
+                                    n_iter=N_ITER, lenslet_rows_per_chunk=2, white_stats=stats), 3)
     diff = float(np.abs(zstack_c.data - in_memory.zstack.data).max() / in_memory.zstack.data.max())
     psf_shape = in_memory.psf.shape
     lines += ["## (c) The same frame as a chunked dask graph (saved calibration)", "",
@@ -94,22 +100,23 @@ def main() -> None:
                    f"{diff:.1e}"]]), "",
               f"Chunked peak / in-memory working set: **{m_chunk / m_mem:.2f}** (target <= 0.25), equal result "
               f"within {diff:.0e} of the maximum (float32 arithmetic in a different order).", "",
-              "**Why not a quarter.** The chunked graph decodes and refocuses bands of lenslet rows (a few MB each), "
-              "so the frame-sized buffers of the in-memory run are gone; what remains is the deconvolution. At 61 "
-              f"planes over F the focal-stack PSF is {psf_shape[1]} px wide, wider than the {grid.n_s}-lenslet plane, "
-              "so lateral tiles would need halos larger than the whole volume: the graph keeps the volume in one "
-              "tile, and its FFT buffers (the PSF's transform and two padded volumes) set the peak. The chunked path "
-              "pays off where the volume is large against its PSF (many lenslets, a shallower stack); for this "
-              "frame the quarter-memory target is **not met** (ratio above).", ""]
+              "**Why not a quarter.** The chunked graph decodes and refocuses bands of lenslet rows, so the "
+              "frame-sized buffers of the in-memory run are gone; what remains is the deconvolution. At "
+              f"{len(depths)} planes over F the focal-stack PSF is {psf_shape[1]} px wide"
+              f"{', wider than' if psf_shape[1] > grid.n_s else ', against'} the {grid.n_s}-lenslet plane, so lateral "
+              "tiles would need halos about the PSF's width: the graph keeps the volume in one tile, and its FFT "
+              "buffers (the PSF's transform and two padded volumes) set the peak. For this frame the quarter-memory "
+              f"target is **{'met' if m_chunk / m_mem <= 0.25 else 'not met'}** (ratio above).", ""]
     lines += ["## Against the targets and napari-LF", "",
               format_markdown_table(["measure", "napari-vlfe", "target", "napari-LF 0.1.7 (2 cores)"], [
-                  ["GUV, calibration to z-stack", f"{guv_total:.2f} s", "<= 1 s",
-                   "7 s calibration, 10.8 s for 10 planes, 52-102 s for 15 RL iterations"],
-                  ["2048 x 2048 frame, 61 planes, 30 iterations", f"{big_total:.2f} s", "<= 10 s", "204 s (2160 x 2592 frame)"],
-                  ["peak memory, 2048 x 2048 frame", f"{big_mem:.0f} MB", "<= 1500 MB", "659 MB"],
+                  ["GUV, calibration to z-stack", f"{guv_total:.2f} s", "<= 1 s", NAPARI_LF["guv"]],
+                  [f"2048 x 2048 frame, {len(depths)} planes, {N_ITER} iterations", f"{big_total:.2f} s", "<= 10 s",
+                   NAPARI_LF["frame"]],
+                  ["peak memory, 2048 x 2048 frame", f"{big_mem:.0f} MB", "<= 1500 MB", NAPARI_LF["memory"]],
                   ["chunked peak / working set", f"{m_chunk / m_mem:.2f}", "<= 0.25", "-"]]), "",
-              "The napari-LF figures are the anchors quoted in the issue (measured on a 2-core machine like "
-              "this one); napari-LF deconvolves the light field with its wave-optics PSF database, napari-vlfe "
+              "The napari-LF figures are not measured by this benchmark: they are the outside anchors the imaging "
+              "issue quotes (napari-LF 0.1.7 on a 2-core machine like this one; the GUV times also in "
+              "../shared/data/napari-lf-guv/reference/README.md); napari-LF deconvolves the light field with its wave-optics PSF database, napari-vlfe "
               "the focal stack with a ray-optics focal-stack PSF, so the comparison is of the step, not of "
               "identical arithmetic.", ""]
     path = write_text_atomic(DOCS / "imaging_benchmark.md", "\n".join(lines) + "\n")

@@ -7,27 +7,12 @@ from napari_vlfe.core.illumination.raycast import HIT_E, HIT_N, N_BEFORE_E, ray_
 from napari_vlfe.core.illumination.transport import transport_matrix
 from napari_vlfe.core.simulation.samples import random_sphere_labels, sphere_labels
 
+from .reference_geometry import sample_voxel as _sample_voxel
+
 
 @pytest.fixture(scope="module")
 def scene(small_illumination):
     return small_illumination
-
-
-def _sample_voxel(rays, grid, v, u, t, s, k):
-    """The voxel ray (v, u, t, s) samples in plane k, from DESIGN.md's ray geometry written out here
-    (not the code's index tables): x = (s - (S-1)/2) m/M + z tan(theta_u), sin(theta_u) =
-    ((u + 0.5)/U * 2 - 1) NA/n, nearest voxel centre."""
-    o = rays.side.objective
-    n = rays.n_directions
-    d = rays.side.microlens_array.pitch_um / o.magnification
-    z = grid.origin_um[0] + k * grid.spacing_um[0]
-    sin_u = ((u + 0.5) / n * 2 - 1) * o.numerical_aperture / o.immersion_index
-    sin_v = ((v + 0.5) / n * 2 - 1) * o.numerical_aperture / o.immersion_index
-    x = (s - (rays.n_s - 1) / 2) * d + z * sin_u / np.sqrt(1 - sin_u**2)
-    y = (t - (rays.n_t - 1) / 2) * d + z * sin_v / np.sqrt(1 - sin_v**2)
-    i = int(np.rint((x - grid.origin_um[2]) / grid.spacing_um[2]))
-    j = int(np.rint((y - grid.origin_um[1]) / grid.spacing_um[1]))
-    return (j, i) if 0 <= i < grid.shape[2] and 0 <= j < grid.shape[1] else None
 
 
 def _reference_states(labels, grid, rays):

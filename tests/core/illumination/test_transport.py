@@ -11,6 +11,8 @@ from napari_vlfe.core.optics.rays import RayBundle
 from napari_vlfe.core.optics.sampling import MicrolensArray, Objective, OpticalSide, PixelDevice
 from napari_vlfe.core.simulation.samples import random_sphere_labels
 
+from .reference_geometry import sample_voxel
+
 
 @pytest.fixture(scope="module")
 def scene(small_illumination):
@@ -55,6 +57,26 @@ def test_class_transmissions(scene):
     labels[:] = [[[1]], [[2]], [[1]], [[2]]]
     beta = transport_matrix(labels, grid, rays, alpha=0.5, alpha_n=0.25).matrix.toarray()[:, 0]
     assert np.allclose(beta, [1, 0.5, 0.125, 0.0625])
+
+
+def test_b_against_a_ray_by_ray_reference(small_illumination):
+    side, _, grid = small_illumination
+    rays = RayBundle(side, 5, 9, 10)  # few enough rays for a Python loop
+    labels = random_sphere_labels(grid, 0.2, radius_range_um=(2, 5), seed=7)
+    alpha_e, alpha_n = 0.8, 0.5
+    B = transport_matrix(labels, grid, rays, alpha_e, alpha_n)
+    row = {int(v): i for i, v in enumerate(B.voxel_index)}
+    expected = np.zeros(B.matrix.shape)
+    for j, (v, u, t, s) in enumerate(np.ndindex(rays.shape)):
+        transmission = 1.0
+        for k in range(grid.shape[0]):
+            voxel = sample_voxel(rays, grid, v, u, t, s, k)
+            if voxel is None or labels[k, voxel[0], voxel[1]] == 0:
+                continue
+            expected[row[int(np.ravel_multi_index((k, *voxel), grid.shape))], j] = transmission
+            transmission *= alpha_e if labels[k, voxel[0], voxel[1]] == 1 else alpha_n
+    assert np.count_nonzero(expected) > 100
+    assert np.allclose(B.matrix.toarray(), expected, rtol=1e-12, atol=0)
 
 
 def test_pattern_of_b_is_the_ray_cast(scene):

@@ -35,7 +35,7 @@ def _forbid(monkeypatch, name):
 
 
 def test_geometric_scene_runs_no_other_effect(setup, grid, monkeypatch):
-    for name in ("_log_transmission", "_blur_planes", "_rerecord"):
+    for name in ("_log_transmission", "_blur_planes", "_rerecord", "_camera_noise"):
         _forbid(monkeypatch, name)
     result = simulate(_scene(setup, grid))
     assert set(result.timings_s) == {"mask", "geometric"}

@@ -1,4 +1,4 @@
-"""The imaging pipeline as one dask graph, for frames and volumes larger than memory.
+"""The imaging pipeline as one dask graph, in bands of lenslet rows and lateral tiles.
 
 Every step works on bands of lenslet rows or lateral tiles:
 
@@ -8,8 +8,12 @@ Every step works on bands of lenslet rows or lateral tiles:
   dask tree reduction and normalised by the ray count, which needs no data;
 * **deconvolve**: :func:`~.deconvolution.richardson_lucy_dask` over lateral tiles.
 
-The live memory is a few bands and tiles, not the frame. The result equals
-:func:`~.pipeline.reconstruct` with the same lenslet grid (a test checks it).
+What this saves is the decoding's and refocusing's working set: a few bands, not the whole light
+field. It is not out of core: each band's contribution is a whole (Z, Y, X) stack, the focal stack
+is persisted whole, the raw frame enters the graph as one array, and the result is assembled in one
+process; the deconvolution's working set is the whole stack (``docs/imaging_benchmark.md`` measures
+the peak). The result equals :func:`~.pipeline.reconstruct` with the same lenslet grid (a test
+checks it).
 """
 
 from __future__ import annotations

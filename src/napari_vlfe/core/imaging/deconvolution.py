@@ -211,12 +211,15 @@ def richardson_lucy_dask(
     progress: ProgressCallback = None,
     client=None,
 ):
-    """Chunked Richardson-Lucy for stacks larger than memory; equal to :func:`richardson_lucy`.
+    """Richardson-Lucy over lateral tiles with dask (locally or on a ``distributed`` cluster); equal to
+    :func:`richardson_lucy`.
 
     The stack is split into lateral tiles (all planes in each); every convolution is a dask
     ``map_overlap`` whose halo is the PSF's half width (derived from the PSF, not guessed) with a
     zero boundary, which is exactly the linear convolution of the in-memory version. Each iteration
-    is persisted, so memory holds a few tiles' worth of work, not the graph of every iteration.
+    is persisted, so the graph does not grow with the iterations; but a persisted iteration holds the
+    whole estimate (all tiles) in memory, and the result is returned as numpy: the working set is the
+    whole stack, not a tile. A stack larger than memory does not run out of core here yet.
 
     Parameters
     ----------

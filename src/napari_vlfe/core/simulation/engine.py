@@ -192,8 +192,14 @@ def simulate(scene: Scene, *, rerecord: bool = False, n_lenslets_imaging: tuple[
     if rerecord:
         report(progress, 3, 4, "simulation: re-recording")
         start = time.perf_counter()
-        result.fluorescence, result.raw = _rerecord(scene, labels, illumination, n_lenslets_imaging, seed)
+        result.fluorescence, raw = _rerecord(scene, labels, illumination, n_lenslets_imaging, seed)
         timings["rerecord"] = time.perf_counter() - start
+        noise = scene.effect("camera_noise")
+        if noise is not None:
+            start = time.perf_counter()
+            raw = _camera_noise(raw, noise, seed)
+            timings["camera_noise"] = time.perf_counter() - start
+        result.raw = raw.astype(np.float32)
     report(progress, 4, 4, "simulation: done")
     return result
 
@@ -215,16 +221,18 @@ def _rerecord(scene: Scene, labels, illumination, n_lenslets, seed):
     pitch = side.lenslet_pitch_px
     shape = (int(math.ceil(n_lenslets[0] * pitch)) + 4, int(math.ceil(n_lenslets[1] * pitch)) + 4)
     raw = encode_raw(lf, LensletGrid.regular(pitch, shape, n_lenslets=n_lenslets), shape).astype(np.float64)
-    noise = scene.effect("camera_noise")
-    if noise is not None:
-        photons = float(noise.get("photons_per_unit"))
-        read = float(noise.get("read_noise"))
-        if photons <= 0 or read < 0:
-            raise ValueError(f"camera_noise needs photons_per_unit > 0 and read_noise >= 0, got {photons}, {read}")
-        rng = np.random.default_rng(seed)
-        raw = rng.poisson(np.clip(raw * photons, 0, None)).astype(np.float64) + rng.normal(0, read, raw.shape)
-        raw = np.clip(raw, 0, None)
-    return fluorescence, raw.astype(np.float32)
+    return fluorescence, raw
+
+
+def _camera_noise(raw: np.ndarray, noise, seed: int) -> np.ndarray:
+    """Poisson shot noise on ``photons_per_unit`` photons per unit of light, plus Gaussian read noise."""
+    photons = float(noise.get("photons_per_unit"))
+    read = float(noise.get("read_noise"))
+    if photons <= 0 or read < 0:
+        raise ValueError(f"camera_noise needs photons_per_unit > 0 and read_noise >= 0, got {photons}, {read}")
+    rng = np.random.default_rng(seed)
+    raw = rng.poisson(np.clip(raw * photons, 0, None)).astype(np.float64) + rng.normal(0, read, raw.shape)
+    return np.clip(raw, 0, None)
 
 
 def focus_mask(rays: RayBundle, point_um) -> np.ndarray:

@@ -35,11 +35,11 @@ def write_dmd_frames(path: str, data, meta: dict) -> list[str]:
     rays = info.get("rays")
     if rays is None:
         raise ValueError("the layer is not an illumination mask (no ray geometry in its metadata)")
-    frames, _ = mask_to_dmd_frames(np.asarray(data, dtype=np.float32), rays)
+    frames, exposures_us = mask_to_dmd_frames(np.asarray(data, dtype=np.float32), rays)
     target = Path(path)
     if target.suffix.lower() in (".tif", ".tiff"):
         from napari_vlfe.core.io.volume_io import write_tiff
 
         write_tiff(target, frames.astype(np.uint8) * 255, "QYX")
         return [str(target)]
-    return [str(p) for p in save_frames(frames, target.parent, prefix=target.stem)]
+    return [str(p) for p in save_frames(frames, target.parent, prefix=target.stem, exposures_us=exposures_us.tolist())]

@@ -293,35 +293,51 @@ def _stage_dmd(ctx: DemoContext) -> None:
     from napari_vlfe.core.io.atomic import atomic_path
     from napari_vlfe.device import DLPC900Driver, VirtualBackend, VirtualDLPC900
     from napari_vlfe.device import protocol as p
-    from napari_vlfe.device.frames import mask_to_dmd_frames, save_frames
+    from napari_vlfe.device.frames import Mla2Geometry, frame_to_mask, mask_to_dmd_frames, save_frames
 
     labels, grid, illumination, masks, B = ctx.state["masks"]
     dmd = ctx.out / "dmd"
-    dmd_shape = (1080, 1920)  # the DLP LightCrafter 6500 the virtual controller emulates
-    binary = np.concatenate([mask_to_dmd_frames(masks[name], illumination, dmd_shape)[0] for name in ("S1", "S2", "S3")])
-    save_frames(binary, dmd, prefix="binary", exposures_us=[10_000] * 3)
-    grey, weights = mask_to_dmd_frames(masks["SART50"], illumination, dmd_shape)
-    exposures = [int(round(10_000 * w / weights[-1])) for w in weights]  # 10 ms for the top bit plane, halving
-    save_frames(grey, dmd, prefix="sart_bitplane", exposures_us=exposures)
-    frames = np.concatenate([binary, grey])
+    device = VirtualDLPC900()  # a DLP LightCrafter 6500, as TI's guide describes its controller
+    with DLPC900Driver(backend=VirtualBackend(device)) as driver:
+        shape, minimum = driver.dmd_shape, driver.dmd.min_exposure_us
+        binary = [mask_to_dmd_frames(masks[name], illumination, shape, exposure_us=10_000, min_exposure_us=minimum)
+                  for name in ("S1", "S2", "S3")]
+        # the SART mask is continuous: 6 binary-weighted bit planes within one 12.6 ms exposure
+        grey, grey_exposures = mask_to_dmd_frames(masks["SART50"], illumination, shape, exposure_us=63 * 200,
+                                                  bit_depth=6, min_exposure_us=minimum)
+        frames = np.concatenate([f for f, _ in binary] + [grey])
+        exposures = [int(e) for _, ex in binary for e in ex] + [int(e) for e in grey_exposures]
+        save_frames(np.concatenate([f for f, _ in binary]), dmd, prefix="binary", exposures_us=exposures[:3])
+        save_frames(grey, dmd, prefix="sart_bitplane", exposures_us=grey_exposures.tolist())
+        report = driver.upload_sequence(frames, exposure_us=exposures)
+        driver.start()
+        running = driver.main_status()["running"]
+        lut = device.lut_entries()
+        shown = device.displayed_sequence()
     blob = p.splash_image(p.pack_patterns(frames))
     with atomic_path(dmd / "sequence_image0.splash") as tmp:
         tmp.write_bytes(blob)
-    # the whole upload, over real pyusb calls, into the virtual DLPC900
-    device = VirtualDLPC900()
-    with DLPC900Driver(backend=VirtualBackend(device)) as driver:
-        report = driver.upload_sequence(binary, exposure_us=10_000)
-        driver.start()
-        shown = device.displayed_sequence()
-    same = len(shown) == binary.shape[0] and all(np.array_equal(a, b) for a, b in zip(shown, binary))
+    same = len(shown) == frames.shape[0] and all(np.array_equal(a, b) for a, b in zip(shown, frames))
+    lut_exposures = [e.exposure_us for e in lut]
+    # what each mirror integrates over the six grey planes, read back from the controller's LUT,
+    # against the SART mask's grey levels
+    geometry = Mla2Geometry.nominal(illumination, shape)
+    on_dmd = frame_to_mask(shown[0], geometry)[1] > 0  # rays with mirrors behind them
+    dose = sum(frame_to_mask(frame, geometry)[0].astype(np.float64) * e for frame, e in zip(shown[3:], lut_exposures[3:]))
+    lsb = lut_exposures[3]
+    error_lsb = float(np.max(np.abs(dose / lsb - masks["SART50"].astype(np.float64) * 63)[on_dmd]))
     ctx.section("DMD frames (DLP LightCrafter 6500, 1920 x 1080)", f"""
 S1, S2 and S3 rendered through MLA2 ({illumination.side.lenslet_pitch_px:.2f} DMD pixels per lenslet, lenslets invert
-directions) as binary frames `dmd/binary_000.png`..`002.png`; the SART-50 mask as 6 bit planes with
-binary-weighted exposures {exposures} us (`dmd/sart_bitplane_*.png`); each folder has a
-`*_sequence.json`. All {frames.shape[0]} patterns packed in one 24-bit image and ERLE-compressed:
-`dmd/sequence_image0.splash`, {len(blob):,} bytes ({100 * len(blob) / (1920 * 1080 * 3):.2f} % of raw).
-Uploaded to the virtual DLPC900 over pyusb: {report.reports_sent:,} HID reports in {report.seconds:.2f} s;
-the mirror sequence it holds {"equals" if same else "DIFFERS FROM"} the masks sent.
+directions) as binary frames `dmd/binary_000.png`..`002.png` of {exposures[0]:,} us each; the continuous SART-50 mask
+as 6 bit planes (`dmd/sart_bitplane_*.png`); each folder has a `*_sequence.json` with the exposures.
+All {frames.shape[0]} patterns uploaded in one sequence to the virtual DLPC900 over pyusb in the documented order
+(LUT definitions, LUT configuration, images last-first): {report.reports_sent:,} HID reports in {report.seconds:.2f} s;
+the sequencer {"runs" if running else "does not run"}, and the mirror sequence it holds
+{"equals" if same else "DIFFERS FROM"} the frames sent. LUT exposures read back from the controller:
+{lut_exposures[:3]} us for S1-S3 and {lut_exposures[3:]} us for the bit planes (binary-weighted: each twice the one
+before); each mirror's light over the bit planes matches the SART grey level within {error_lsb:.2f} LSB.
+The same {frames.shape[0]} patterns packed in one 24-bit image and ERLE-compressed: `dmd/sequence_image0.splash`,
+{len(blob):,} bytes ({100 * len(blob) / (shape[0] * shape[1] * 3):.2f} % of raw).
 """)
 
 

@@ -75,15 +75,42 @@ def test_one_rule_from_mask_to_dmd_frames():
     rays = RayBundle.from_side(paper_60x_setup().illumination)
     binary = np.zeros(rays.shape, np.float32)
     binary[:, :, 5, 7] = 1
-    frames, weights = mask_to_dmd_frames(binary, rays)
-    assert frames.shape == (1, 768, 1024) and list(weights) == [1.0]  # the set-up's DMD by default
+    frames, exposures = mask_to_dmd_frames(binary, rays, exposure_us=2000)
+    assert frames.shape == (1, 768, 1024) and exposures.tolist() == [2000]  # the set-up's DMD by default
     grey = binary * 0.5
     grey[0, 0, 5, 7] = 1.0
-    frames, weights = mask_to_dmd_frames(grey, rays, (1080, 1920), bit_depth=4)
+    frames, exposures = mask_to_dmd_frames(grey, rays, (1080, 1920), exposure_us=15 * 200, bit_depth=4)
     assert frames.shape == (4, 1080, 1920)
-    # binary-weighted exposures: 1, 2, 4, 8 over 15 levels
-    assert np.allclose(weights, np.array([1, 2, 4, 8]) / 15)
+    assert exposures.tolist() == [200, 400, 800, 1600]  # binary-weighted, integer microseconds
+    with pytest.raises(ValueError, match="least significant bit plane of 66 us"):
+        mask_to_dmd_frames(grey, rays, exposure_us=1000, bit_depth=4)  # 1000 // 15 < 105 us
     with pytest.raises(ValueError, match=r"\[0, 1\]"):
         mask_to_dmd_frames(binary * 2, rays)
     with pytest.raises(ValueError, match="NaN"):
         mask_to_dmd_frames(np.full(rays.shape, np.nan, np.float32), rays)
+
+
+def test_grey_mask_on_the_virtual_dmd_integrates_to_its_grey_levels():
+    """The LUT read back from the controller carries exposures proportional to 2^k, and each mirror's
+    time-integrated light (summed over the frames the controller shows, weighted by the exposures it
+    holds) is the mask's value times the full exposure, within one least significant bit."""
+    from napari_vlfe.device import DLPC900Driver, VirtualBackend, VirtualDLPC900
+    from napari_vlfe.device.frames import mask_to_dmd_frames
+
+    rays = RayBundle.from_side(paper_60x_setup().illumination)
+    mask = np.random.default_rng(3).random(rays.shape).astype(np.float32)
+    device = VirtualDLPC900()
+    with DLPC900Driver(backend=VirtualBackend(device)) as driver:
+        full = 63 * 150
+        frames, exposures = mask_to_dmd_frames(mask, rays, driver.dmd_shape, exposure_us=full, bit_depth=6)
+        driver.upload_sequence(frames, exposure_us=exposures.tolist())
+        driver.start()
+        lut = [e.exposure_us for e in device.lut_entries()]
+        shown = device.displayed_sequence()
+    assert lut == [150 * 2**k for k in range(6)]
+    geometry = Mla2Geometry.nominal(rays, (1080, 1920))
+    light = sum(frame_to_mask(f, geometry)[0].astype(np.float64) * e for f, e in zip(shown, lut))
+    seen = frame_to_mask(shown[0], geometry)[1] > 0
+    lsb = lut[0]
+    assert seen.mean() > 0.5
+    assert np.max(np.abs(light[seen] - mask[seen] * 63 * lsb)) <= lsb

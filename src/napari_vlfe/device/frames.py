@@ -119,40 +119,57 @@ def mask_to_bitplanes(mask, geometry: Mla2Geometry, bit_depth: int = 8) -> tuple
     return frames, (2.0 ** np.arange(bit_depth)) / levels
 
 
-def mask_to_dmd_frames(mask, rays: RayBundle, dmd_shape: tuple[int, int] | None = None, *, bit_depth: int = 6,
-                       ) -> tuple[np.ndarray, np.ndarray]:
-    """The frames a DMD shows for a mask, and the relative exposure of each: the one rule used by the
-    writer, the DMD dock and the demo.
+def mask_to_dmd_frames(mask, rays: RayBundle, dmd_shape: tuple[int, int] | None = None, *, exposure_us: int = 10_000,
+                       bit_depth: int = 6, min_exposure_us: int = 105) -> tuple[np.ndarray, np.ndarray]:
+    """The frames a DMD shows for a mask and the exposure of each, in integer microseconds: the one
+    rule used by the writer, the DMD dock and the demo.
 
     Parameters
     ----------
     mask : (V, U, T, S) array in [0, 1]
+        The fraction of ``exposure_us`` each ray is to be on.
     rays : RayBundle
         The illumination rays of the mask.
     dmd_shape : (height, width), optional
         The DMD the frames are for (a connected controller's size); default the set-up's DMD. The
         lenslet block is centred on it at the nominal pitch m/p (:meth:`Mla2Geometry.nominal`).
+    exposure_us : int
+        The exposure of a mirror that is fully on.
     bit_depth : int
-        Bit planes for a continuous mask.
+        Bit planes for a continuous mask (its grey levels are ``round(r * (2^bit_depth - 1))``).
+    min_exposure_us : int
+        The controller's shortest 1-bit exposure (105 us on the DLP6500 and DLP9000, DLPU018).
 
     Returns
     -------
     frames : (K, H, W) bool
-        One frame for a binary mask; ``bit_depth`` bit planes for a continuous one, whose grey
-        levels are relative to the brightest ray (the absolute dose is set by the exposure).
-    weights : (K,) float64
-        Relative exposure of each frame: ``[1]`` for a binary mask, ``2^b / (2^bit_depth - 1)`` for
-        bit plane b, so exposures proportional to them give each mirror its grey level.
+        One frame for a binary mask; ``bit_depth`` bit planes, least significant first, for a
+        continuous one.
+    exposures_us : (K,) int64
+        ``[exposure_us]`` for a binary mask; ``lsb * 2^b`` for bit plane b, with
+        ``lsb = exposure_us // (2^bit_depth - 1)``, exactly binary-weighted, so each mirror's
+        time-integrated light is its grey level times ``lsb``.
     """
     mask = np.asarray(mask, dtype=np.float32)
     geometry = Mla2Geometry.nominal(rays, dmd_shape)
     _check_mask(mask, geometry)
     if mask.size and (mask.min() < 0 or mask.max() > 1):
         raise ValueError(f"mask values must lie in [0, 1], got [{mask.min():g}, {mask.max():g}]")
+    if isinstance(exposure_us, bool) or not isinstance(exposure_us, (int, np.integer)) or exposure_us < 1:
+        raise ValueError(f"exposure_us must be a positive whole number of microseconds, got {exposure_us!r}")
     if np.isin(mask, (0.0, 1.0)).all():
-        return mask_to_frame(mask, geometry)[None], np.ones(1)
-    peak = float(mask.max())
-    return mask_to_bitplanes(mask / peak, geometry, bit_depth)
+        if exposure_us < min_exposure_us:
+            raise ValueError(f"exposure_us must be at least {min_exposure_us} us, got {exposure_us}")
+        return mask_to_frame(mask, geometry)[None], np.array([int(exposure_us)], dtype=np.int64)
+    if isinstance(bit_depth, bool) or int(bit_depth) != bit_depth or not 1 <= bit_depth <= 8:
+        raise ValueError(f"bit_depth must be an integer in [1, 8], got {bit_depth!r}")
+    lsb = int(exposure_us) // ((1 << int(bit_depth)) - 1)
+    if lsb < min_exposure_us:
+        raise ValueError(f"exposure_us = {exposure_us} us gives a least significant bit plane of {lsb} us with "
+                         f"{bit_depth} bit planes; it must be at least {min_exposure_us} us: use exposure_us >= "
+                         f"{min_exposure_us * ((1 << int(bit_depth)) - 1)} or fewer bit planes")
+    frames, _ = mask_to_bitplanes(mask, geometry, int(bit_depth))
+    return frames, lsb * (np.int64(1) << np.arange(int(bit_depth), dtype=np.int64))
 
 
 def pattern_frames(patterns: np.ndarray, geometry: Mla2Geometry) -> np.ndarray:

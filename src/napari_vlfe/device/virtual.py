@@ -1,11 +1,13 @@
-"""A virtual DLPC900 behind a pyusb backend, emulated at the byte level.
+"""A virtual DLPC900 behind a pyusb backend, built from TI's Programmer's Guide (DLPU018) alone.
 
-:class:`VirtualDLPC900` decodes the HID reports the driver writes, keeps the controller's state
-(display mode, pattern LUT, 400-pattern memory, loaded images), answers with replies framed like
-the real controller (sequence echoed, error bit) and sets error codes for bad input. It can drop
-or delay replies and be unplugged, to test the driver's recovery. :class:`VirtualBackend`
-implements ``usb.backend.IBackend``, so ``usb.core.find(backend=VirtualBackend(device))`` and the
-real pyusb code path (descriptors, kernel driver, claim, interrupt transfers) drive it.
+:class:`VirtualDLPC900` decodes the HID reports the driver writes, keeps the controller's state as
+the guide describes it (display mode, the pattern LUT definitions and their activation by the LUT
+configuration, the image memory, the trigger settings, the error code of the last command) and
+answers with replies framed like the controller's (sequence echoed, error bit). Each behaviour
+cites the guide's section; nothing is invented: where the guide is silent, the device accepts.
+It can also drop or delay replies and be unplugged, to test the driver's recovery.
+:class:`VirtualBackend` implements ``usb.backend.IBackend``, so ``usb.core.find(backend=...)`` and
+the real pyusb code path (descriptors, kernel driver, claim, interrupt transfers) drive it.
 """
 
 from __future__ import annotations
@@ -24,58 +26,65 @@ from napari_vlfe.device import protocol as p
 
 __all__ = ["VirtualDLPC900", "VirtualBackend", "ERROR_CODES"]
 
-# Error codes as the driver reports them (the numbers follow DLPU018's error-code table).
-ERROR_CODES = {
-    0: "no error",
-    1: "batch file checksum error",
-    2: "device failure",
-    3: "invalid command number",
-    4: "incompatible controller / DMD",
-    5: "command not allowed in the current mode",
-    6: "invalid command parameter",
-    7: "item referred by the parameter is not present",
-    8: "out of resource (RAM / pattern memory full)",
-    9: "invalid BMP compression type",
-    10: "pixel count exceeds the limit",
-    11: "invalid image width or height",
-}
+ERROR_CODES = p.ERROR_CODES  # kept importable from here for callers of the first version
 
-MIN_EXPOSURE_1BIT_US = 105  # the LightCrafter 6500's shortest 1-bit exposure
+_PATTERN_MODES = (p.DISPLAY_MODES["pre-stored"], p.DISPLAY_MODES["pattern on the fly"])
 
 
 class VirtualDLPC900:
-    """State machine of the controller; ``write_report`` / ``read_report`` are its HID endpoints."""
+    """State machine of the controller; ``write_report`` / ``read_report`` are its HID endpoints.
 
-    def __init__(self, commands: p.CommandSet = p.DLPC900):
+    Parameters
+    ----------
+    dmd : DmdModel
+        The DMD behind the controller (DLP6500 by default; the DLP9000 has two controllers).
+    flash_images : dict, optional
+        Images stored in flash (index -> (H, W, 3) uint8 in wire byte order), for pre-stored
+        pattern mode.
+    """
+
+    def __init__(self, commands: p.CommandSet = p.DLPC900, dmd: p.DmdModel = p.DMD_MODELS[1],
+                 flash_images: dict | None = None):
         self.commands = commands
-        self.mode = 0
+        self.dmd = dmd
+        self.flash_images = dict(flash_images or {})
+        self.mode = p.DISPLAY_MODES["video"]
         self.running = False
-        self.lut: dict[int, p.PatternEntry] = {}
-        self.lut_size = 0
-        self.lut_repeat = 0
-        self.images: dict[int, np.ndarray] = {}
+        self.definitions: dict[int, p.PatternEntry] = {}  # sent by 0x1A34, not yet active
+        self.lut: dict[int, p.PatternEntry] = {}  # activated by 0x1A31
+        self.lut_config: p.LutConfiguration | None = None
+        self.images: dict[int, list] = {}  # index -> one image per controller (None until loaded)
         self.error = 0
-        self.trigger_in1 = (0, 0)
-        self.trigger_out1 = b""
+        self.trigger_in1 = (105, 0)  # delay reset value d105 us (DLPU018 2.4.3.1), rising edge
+        self.trigger_out1 = (0, 0, 0)
         self._incoming = bytearray()
         self._replies: deque[bytes] = deque()
-        self._load: tuple[int, int, bytearray] | None = None
+        self._loads: dict[int, tuple[int, int, bytearray]] = {}  # controller -> (image index, size, data)
         self.plugged = True
         self.drop_replies = 0  # the next N replies are lost
         self.late_replies = 0  # the next N replies arrive after the one that follows them
+        self.drop_reply_at: set[int] = set()  # drop the reply to the k-th message (0-based count)
+        self.late_reply_at: set[int] = set()  # the reply to the k-th message arrives after the next one
         self._held: deque[bytes] = deque()
         self.unplug_after_reports: int | None = None
         self.reports_received = 0
+        self.messages_received = 0
         self.log: list[tuple[int, int, int]] = []  # (command, flags, sequence) of each message
 
-    # -- the mirror sequence the controller holds -------------------------------------------
+    # -- what the mirrors show -----------------------------------------------------------------
+    def _full_image(self, index: int) -> np.ndarray:
+        if self.mode == p.DISPLAY_MODES["pre-stored"]:
+            return self.flash_images[index]
+        return np.concatenate(self.images[index], axis=1)  # primary left, secondary right (2.4.4.4.2)
+
     def displayed_sequence(self) -> list[np.ndarray]:
         """Binary frames in LUT order (what the mirrors show while running)."""
-        frames = []
-        for k in range(self.lut_size):
-            entry = self.lut[k]
-            frames.append(p.unpack_patterns(self.images[entry.image_index])[entry.bit_position])
-        return frames
+        return [p.unpack_patterns(self._full_image(entry.image_index))[entry.bit_position]
+                for _, entry in sorted(self.lut.items())]
+
+    def lut_entries(self) -> list[p.PatternEntry]:
+        """The active LUT, in display order."""
+        return [entry for _, entry in sorted(self.lut.items())]
 
     # -- HID endpoints ---------------------------------------------------------------------------
     def write_report(self, report: bytes) -> None:
@@ -91,13 +100,17 @@ class VirtualDLPC900:
         while len(self._incoming) >= 4:
             length = struct.unpack_from("<H", self._incoming, 2)[0]
             total = 4 + length
-            # a message occupies whole reports
-            reports_needed = -(-total // p.REPORT_SIZE)
+            reports_needed = -(-total // p.REPORT_SIZE)  # a message occupies whole reports
             if len(self._incoming) < reports_needed * p.REPORT_SIZE:
                 break
-            message = p.parse_message(bytes(self._incoming[:total]))
+            raw = bytes(self._incoming[:total])
             del self._incoming[:reports_needed * p.REPORT_SIZE]
+            message = p.parse_message(raw)
+            if total > p.MAX_MESSAGE_BYTES:  # the 512-byte buffer (DLPU018 1.2)
+                self._fail(message, 6)
+                continue
             self._handle(message)
+            self.messages_received += 1
 
     def read_report(self) -> bytes | None:
         if not self.plugged:
@@ -111,18 +124,24 @@ class VirtualDLPC900:
         self.running = False
         self._incoming.clear()
         self._replies.clear()
-        self._load = None
+        self._loads.clear()
 
     def replug(self) -> None:
-        """Power-cycle: the controller restarts stopped, its RAM (LUT, images) cleared."""
-        self.__init__(self.commands)
+        """Power-cycle: the controller restarts in its reset state, its RAM (LUT, images) cleared."""
+        self.__init__(self.commands, self.dmd, self.flash_images)
 
-    # -- command handling ----------------------------------------------------------------------
+    # -- replies ---------------------------------------------------------------------------------
     def _reply(self, message: p.Message, data: bytes = b"", failed: bool = False) -> None:
         if not message.flags & p.FLAG_REPLY:
             return
-        flags = (message.flags & p.FLAG_READ) | (p.FLAG_ERROR if failed else 0)
+        # the reply repeats the flags with the error bit added, and the sequence byte (DLPU018 1.2.2)
+        flags = (message.flags & (p.FLAG_READ | p.FLAG_REPLY)) | (p.FLAG_ERROR if failed else 0)
         report = (struct.pack("<BBH", flags, message.sequence, len(data)) + data).ljust(p.REPORT_SIZE, b"\0")
+        if self.messages_received in self.drop_reply_at:
+            return
+        if self.messages_received in self.late_reply_at:
+            self._held.append(report)
+            return
         if self.drop_replies > 0:
             self.drop_replies -= 1
             return
@@ -134,115 +153,201 @@ class VirtualDLPC900:
         while self._held:  # a delayed reply arrives after the next one
             self._replies.append(self._held.popleft())
 
+    def _ok(self, message: p.Message, data: bytes = b"") -> None:
+        self.error = 0
+        self._reply(message, data)
+
     def _fail(self, message: p.Message, code: int) -> None:
-        self.error = code
+        self.error = code  # the error code of the last executed command (2.1.6)
         self._reply(message, failed=True)
 
+    # -- commands ------------------------------------------------------------------------------
     def _handle(self, m: p.Message) -> None:
         c = self.commands
         self.log.append((m.command, m.flags, m.sequence))
         if m.is_read:
-            if m.command == c.error_code:
-                code, self.error = self.error, 0
-                return self._reply(m, bytes([code]))
-            if m.command == c.firmware_version:
-                return self._reply(m, struct.pack("<IIII", 0x0606_0000, 0x0001_0000, 0x0004_0000, 0x0001_0000))
-            if m.command == c.hardware_status:
-                return self._reply(m, bytes([0x01]))  # internal initialisation OK
-            if m.command == c.main_status:
-                return self._reply(m, bytes([0x01 | (0x08 if self.running else 0) | (0x04 if self.mode else 0)]))
-            if m.command == c.display_mode:
-                return self._reply(m, bytes([self.mode]))
-            return self._fail(m, 3)
+            return self._read(m)
+        handler = {
+            c.display_mode: self._display_mode, c.pattern_start_stop: self._start_stop, c.lut_config: self._lut_config,
+            c.pattern_entry: self._pattern_entry, c.image_load_init: self._image_load_init,
+            c.image_load: self._image_load, c.image_load_init_secondary: self._image_load_init,
+            c.image_load_secondary: self._image_load, c.trigger_in1: self._trigger_in1,
+            c.trigger_out1: self._trigger_out1,
+        }.get(m.command)
+        if handler is None:
+            return self._fail(m, 3)  # invalid command number
+        return handler(m)
+
+    def _read(self, m: p.Message) -> None:
+        c = self.commands
+        if m.command == c.error_code:  # 2.1.6: the code of the last executed command
+            return self._reply(m, bytes([self.error]))
+        if m.command == c.firmware_version:  # 2.1.4: application, API, software and sequencer revisions
+            return self._ok(m, struct.pack("<IIII", 0x0606_0000, 0x0001_0000, 0x0004_0000, 0x0001_0000))
+        if m.command == c.firmware_type:  # 2.1.5: DMD type, then the firmware tag (NUL terminated)
+            return self._ok(m, bytes([self.dmd.type_code]) + b"virtual DLPC900\0")
+        if m.command == c.hardware_status:  # 2.1.1: bit 0 init OK; bit 4 secondary controller present
+            return self._ok(m, bytes([0x01 | (0x10 if self.dmd.controllers == 2 else 0)]))
+        if m.command == c.main_status:  # 2.1.3: bit 1 sequencer running
+            return self._ok(m, bytes([0x02 if self.running else 0x00]))
         if m.command == c.display_mode:
-            if len(m.data) != 1 or m.data[0] > 3:
-                return self._fail(m, 6)
-            if self.running:
-                return self._fail(m, 5)  # the firmware refuses a mode change while a sequence runs
-            self.mode = m.data[0]
-            return self._reply(m)
-        if m.command == c.pattern_start_stop:
-            if len(m.data) != 1 or m.data[0] > 2:
-                return self._fail(m, 6)
-            if m.data[0] == 2:
-                if self.mode != 3:
-                    return self._fail(m, 5)
-                missing = [k for k in range(self.lut_size) if k not in self.lut
-                           or self.lut[k].image_index not in self.images]
-                if self.lut_size == 0 or missing:
-                    return self._fail(m, 7)
-                self.running = True
-            else:
-                self.running = False
-            return self._reply(m)
+            return self._ok(m, bytes([self.mode]))
+        if m.command == c.trigger_in1:
+            return self._ok(m, struct.pack("<HB", *self.trigger_in1))
         if m.command == c.lut_config:
-            if len(m.data) != 6:
+            config = self.lut_config or p.LutConfiguration(1, 0)
+            return self._ok(m, config.encode())
+        return self._fail(m, 3)
+
+    def _display_mode(self, m: p.Message) -> None:
+        # 2.4.1: 0 video, 1 pre-stored, 2 video pattern, 3 pattern on the fly; stop the sequence first
+        if len(m.data) != 1 or m.data[0] > 3:
+            return self._fail(m, 6)
+        if self.running:
+            return self._fail(m, 5)
+        self.mode = m.data[0]
+        return self._ok(m)
+
+    def _start_stop(self, m: p.Message) -> None:
+        # 2.4.4.3.1: 0 stop, 1 pause, 2 start
+        if len(m.data) != 1 or m.data[0] > 2:
+            return self._fail(m, 6)
+        if m.data[0] != p.START_STOP["start"]:
+            self.running = False
+            return self._ok(m)
+        if self.mode not in _PATTERN_MODES:
+            return self._fail(m, 5)
+        if self.lut_config is None or not self.lut:
+            return self._fail(m, 7)
+        for entry in self.lut.values():
+            if self.mode == p.DISPLAY_MODES["pre-stored"]:
+                if entry.image_index not in self.flash_images:
+                    return self._fail(m, 11)  # pattern BMP not present in flash
+            elif entry.image_index not in self.images or any(part is None for part in self.images[entry.image_index]):
+                return self._fail(m, 7)  # item referred by the parameter is not present
+        self.running = True
+        return self._ok(m)
+
+    def _pattern_entry(self, m: p.Message) -> None:
+        # 2.4.4.3.5: set the display mode before any LUT definition; stop the sequence first
+        if self.mode not in _PATTERN_MODES or self.running:
+            return self._fail(m, 5)
+        if len(m.data) != 12:
+            return self._fail(m, 6)
+        raw_image = struct.unpack_from("<H", m.data, 10)[0]
+        exposure = int.from_bytes(m.data[2:5], "little")
+        index = struct.unpack_from("<H", m.data)[0]
+        if index >= self.dmd.max_lut_entries:
+            return self._fail(m, 15)  # pattern number is out of range
+        if (raw_image >> 11) > 23:
+            return self._fail(m, 10)  # pattern bit number out of range
+        if (raw_image & 0x7FF) >= self.dmd.max_images and self.mode == p.DISPLAY_MODES["pattern on the fly"]:
+            return self._fail(m, 17)  # pattern image memory address out of range
+        bit_depth = ((m.data[5] >> 1) & 0x7) + 1
+        if bit_depth == 1 and exposure < self.dmd.min_exposure_us:
+            return self._fail(m, 14)  # shorter than the block-load minimum of the whole DMD
+        try:
+            entry = p.PatternEntry.decode(m.data)
+        except ValueError:
+            return self._fail(m, 16)  # invalid pattern definition
+        self.definitions[entry.index] = entry
+        return self._ok(m)
+
+    def _lut_config(self, m: p.Message) -> None:
+        # 2.4.4.3.4: issued after the definitions; it activates them (entries 0 .. NL-1)
+        if self.running:
+            return self._fail(m, 5)
+        if len(m.data) != 6:
+            return self._fail(m, 6)
+        config = p.LutConfiguration.decode(m.data)
+        if config.n_entries > self.dmd.max_lut_entries:
+            return self._fail(m, 15)
+        missing = [k for k in range(config.n_entries) if k not in self.definitions]
+        if missing:
+            return self._fail(m, 7)
+        self.lut = {k: self.definitions[k] for k in range(config.n_entries)}
+        self.lut_config = config
+        return self._ok(m)
+
+    def _controller(self, m: p.Message) -> int:
+        c = self.commands
+        return 1 if m.command in (c.image_load_init_secondary, c.image_load_secondary) else 0
+
+    def _image_load_init(self, m: p.Message) -> None:
+        # 2.4.4.3.7: image index (2 bytes) and the number of bytes to follow (4 bytes), header included
+        if self.mode != p.DISPLAY_MODES["pattern on the fly"] or self.running:
+            return self._fail(m, 5)
+        controller = self._controller(m)
+        if controller >= self.dmd.controllers:
+            return self._fail(m, 4)  # no secondary controller on this DMD
+        if len(m.data) != 6:
+            return self._fail(m, 6)
+        index, size = struct.unpack("<HI", m.data)
+        if index >= self.dmd.max_images:
+            return self._fail(m, 17)
+        if size < 48:
+            return self._fail(m, 6)
+        self._loads[controller] = (index, size, bytearray())  # a new init restarts that image's load
+        return self._ok(m)
+
+    def _image_load(self, m: p.Message) -> None:
+        # 2.4.4.3.8: 2-byte count then at most 504 bytes of image data
+        controller = self._controller(m)
+        load = self._loads.get(controller)
+        if load is None:
+            return self._fail(m, 7)  # no image load initialised
+        if len(m.data) < 2:
+            return self._fail(m, 6)
+        n = struct.unpack_from("<H", m.data)[0]
+        chunk = m.data[2:2 + n]
+        if n > p.MAX_IMAGE_CHUNK or len(chunk) != n:
+            return self._fail(m, 6)
+        index, size, buffer = load
+        buffer += chunk
+        if len(buffer) > size:
+            del self._loads[controller]
+            return self._fail(m, 6)  # more data than the init announced
+        if len(buffer) == size:
+            del self._loads[controller]
+            blob = bytes(buffer)
+            if blob[:4] != p.SPLASH_SIGNATURE:
                 return self._fail(m, 6)
-            size, repeat = struct.unpack("<HI", m.data)
-            if size > c.max_binary_patterns:
-                return self._fail(m, 8)
-            self.lut_size, self.lut_repeat = size, repeat
-            return self._reply(m)
-        if m.command == c.pattern_entry:
-            if self.running:
-                return self._fail(m, 5)
+            if blob[25] not in (p.COMPRESSION_NONE, p.COMPRESSION_RLE, p.COMPRESSION_ERLE):
+                return self._fail(m, 9)  # invalid BMP compression type
             try:
-                entry = p.PatternEntry.decode(m.data)
+                image = p.parse_splash(blob)
             except ValueError:
                 return self._fail(m, 6)
-            if entry.index >= c.max_binary_patterns:
-                return self._fail(m, 8)
-            if entry.bit_depth == 1 and entry.exposure_us < MIN_EXPOSURE_1BIT_US:
+            if image.shape[:2] != (self.dmd.height, self.dmd.image_width):
                 return self._fail(m, 6)
-            self.lut[entry.index] = entry
-            return self._reply(m)
-        if m.command == c.image_load_init:
-            if self.running:
-                return self._fail(m, 5)
-            if len(m.data) != 6:
-                return self._fail(m, 6)
-            index, size = struct.unpack("<HI", m.data)
-            if len(self.images) >= -(-c.max_binary_patterns // 24) and index not in self.images:
-                return self._fail(m, 8)
-            # firmware quirks: loading image i invalidates the images before it in memory, and the
-            # pattern LUT is cleared by an upload (so images go last-first and the LUT after them)
-            for earlier in [k for k in self.images if k < index]:
-                del self.images[earlier]
-            self.lut.clear()
-            self.lut_size = 0
-            self._load = (index, size, bytearray())
-            return self._reply(m)
-        if m.command == c.image_load:
-            if self._load is None or len(m.data) < 2:
-                return self._fail(m, 7)
-            n = struct.unpack_from("<H", m.data)[0]
-            chunk = m.data[2:2 + n]
-            if n > p.MAX_IMAGE_CHUNK or len(chunk) != n:
-                return self._fail(m, 6)
-            index, size, buffer = self._load
-            buffer += chunk
-            if len(buffer) > size:
-                self._load = None
-                return self._fail(m, 10)
-            if len(buffer) == size:
-                self._load = None
-                try:
-                    image = p.parse_splash(bytes(buffer))
-                except ValueError:
-                    return self._fail(m, 9)
-                if image.shape[:2] != (c.dmd_height, c.dmd_width):
-                    return self._fail(m, 11)
-                self.images[index] = image
-            return self._reply(m)
-        if m.command == c.trigger_in1:
-            if len(m.data) != 3:
-                return self._fail(m, 6)
-            self.trigger_in1 = struct.unpack("<HB", m.data)
-            return self._reply(m)
-        if m.command == c.trigger_out1:
-            self.trigger_out1 = m.data
-            return self._reply(m)
-        return self._fail(m, 3)
+            parts = self.images.get(index) or [None] * self.dmd.controllers
+            parts[controller] = image
+            self.images[index] = parts
+        return self._ok(m)
+
+    def _trigger_in1(self, m: p.Message) -> None:
+        # 2.4.3.1: delay (us, 2 bytes; the block-load minimum applies) and byte 2 bit 0
+        if self.running:
+            return self._fail(m, 5)
+        if len(m.data) != 3:
+            return self._fail(m, 6)
+        delay, edge = struct.unpack("<HB", m.data)
+        if delay < self.dmd.min_exposure_us:
+            return self._fail(m, 13)  # signal delay parameter is out of range
+        self.trigger_in1 = (delay, edge & 1)
+        return self._ok(m)
+
+    def _trigger_out1(self, m: p.Message) -> None:
+        # 2.4.2.1: polarity, rising and falling edge delays as int16 us in [-20, 20000]
+        if self.running:
+            return self._fail(m, 5)
+        if len(m.data) != 5:
+            return self._fail(m, 6)
+        invert, rising, falling = struct.unpack("<Bhh", m.data)
+        if not (-20 <= rising <= 20000 and -20 <= falling <= 20000):
+            return self._fail(m, 13)
+        self.trigger_out1 = (invert & 1, rising, falling)
+        return self._ok(m)
 
 
 def _descriptor(**fields):

@@ -25,7 +25,8 @@ class DeviceDock(StepWidget):
         self.disconnect_button = PushButton(text="Disconnect", enabled=False)
         self.info = Label(value="not connected")
         self.mask_layer = _LayerChoice(self, "mask", "mask")
-        self.exposure_us = SpinBox(label="exposure (us)", value=10_000, min=105, max=16_777_215, step=100)
+        self.exposure_us = SpinBox(label="exposure of a fully-on mirror (us)", value=10_000, min=105, max=16_777_215,
+                                   step=100)
         self.dark_us = SpinBox(label="dark time (us)", value=0, min=0, max=16_777_215, step=100)
         self.trigger = ComboBox(label="trigger", choices=["internal", "external (wait for trigger)"], value="internal")
         self.start_button = PushButton(text="Start", enabled=False)
@@ -62,8 +63,10 @@ class DeviceDock(StepWidget):
                 self.virtual_device = VirtualDLPC900()
                 backend = VirtualBackend(self.virtual_device)
             self.driver = DLPC900Driver(backend=backend).connect()
-            self.info.value = (f"{self.driver.commands.name}, firmware {self.driver.firmware_version()}, "
-                               f"hardware status {self.driver.hardware_status():#04x}")
+            hardware = self.driver.hardware_status()
+            self.info.value = (f"{self.driver.commands.name} with a {self.driver.dmd.name} "
+                               f"({self.driver.dmd.width} x {self.driver.dmd.height}), firmware "
+                               f"{self.driver.firmware_version()}, hardware status {hardware['raw']:#04x}")
         except (DeviceError, TimeoutError, OSError, ValueError) as exc:
             self.driver = None
             self.info.value = "not connected"
@@ -103,20 +106,20 @@ class DeviceDock(StepWidget):
         self.refresh_status()
         return True
 
-    def frames(self) -> np.ndarray:
+    def frames(self) -> tuple[np.ndarray, np.ndarray]:
+        """The mask's DMD frames and their exposures (binary-weighted bit planes for grey masks)."""
         from napari_vlfe.device.frames import mask_to_dmd_frames
 
         layer = self.mask_layer.value
         mask = self.layer_meta(layer, "mask", "an illumination mask")
-        c = self.driver.commands
-        frames, _ = mask_to_dmd_frames(mask, layer.metadata[META]["rays"], (c.dmd_height, c.dmd_width))
-        return frames
+        return mask_to_dmd_frames(mask, layer.metadata[META]["rays"], self.driver.dmd_shape,
+                                  exposure_us=int(self.exposure_us.value), min_exposure_us=self.driver.dmd.min_exposure_us)
 
     def prepare(self):
         if self.driver is None:
             raise ValueError("connect the DMD first")
-        frames = self.frames()
-        exposure, dark = int(self.exposure_us.value), int(self.dark_us.value)
+        frames, exposures = self.frames()
+        exposure, dark = [int(e) for e in exposures], int(self.dark_us.value)
         wait = self.trigger.value != "internal"
         driver = self.driver
 

@@ -7,6 +7,7 @@ from . import (
     fig4_fig5,
     imaging,
     masks,
+    reliability,
     simulation,
     startup,
     table1_sampling,
@@ -17,6 +18,7 @@ from ._common import DOCS
 def main() -> None:
     table1_sampling.main()
     startup.main()
+    reliability.main()
     imaging.main()
     deconvolution_accuracy.main()
     dmd_encoding.main()

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 from pathlib import Path
 
@@ -34,7 +35,7 @@ def _cmd_info(args) -> int:
     from napari_vlfe._tables import sampling_table_text
     from napari_vlfe.core.optics.setup_io import load_setup
 
-    setup = load_setup(args.setup)
+    setup = load_setup(_input_file(args.setup, "set-up"))
     if setup.description:
         print(setup.description)
         print()
@@ -45,9 +46,29 @@ def _cmd_info(args) -> int:
 def _cmd_demo(args) -> int:
     from napari_vlfe.demo import run_demo
 
-    report = run_demo(Path(args.out), progress=None if args.quiet else _tqdm_progress())
+    report = run_demo(_output_folder(args.out), progress=None if args.quiet else _tqdm_progress())
     print(f"demo written to {Path(args.out).resolve()} (report: {report})")
     return 0
+
+
+def _output_folder(path: str) -> Path:
+    """``--out``: a folder that exists or can be made, and is writable; never a file."""
+    out = Path(path)
+    if out.exists() and not out.is_dir():
+        raise NotADirectoryError(f"--out {out} exists and is not a folder")
+    out.mkdir(parents=True, exist_ok=True)
+    if not os.access(out, os.W_OK):
+        raise PermissionError(f"--out {out} is not writable")
+    return out
+
+
+def _input_file(path: str, what: str) -> Path:
+    source = Path(path)
+    if source.is_dir():
+        raise IsADirectoryError(f"{what} {source} is a folder, expected a file")
+    if not source.is_file():
+        raise FileNotFoundError(f"{what} not found: {source}")
+    return source
 
 
 def _cmd_simulate(args) -> int:
@@ -59,26 +80,27 @@ def _cmd_simulate(args) -> int:
     from napari_vlfe.core.io.volume_io import write_ome_tiff, write_tiff
     from napari_vlfe.core.metrics import format_contrast
     from napari_vlfe.core.simulation.engine import simulate
-    from napari_vlfe.core.simulation.scene import load_scene
+    from napari_vlfe.core.simulation.scene import load_scene, safe_stem
 
-    scene = load_scene(args.scene)
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
+    scene = load_scene(_input_file(args.scene, "scene"))
+    out = _output_folder(args.out)
+    stem = safe_stem(scene.name)  # a scene named "../x" or "/etc/x" still writes under --out
     result = simulate(scene, rerecord=args.rerecord, progress=None if args.quiet else _tqdm_progress())
     illumination = Volume(result.illumination, scene.grid, "illumination")
-    write_ome_tiff(illumination, out / f"{scene.name}_illumination.ome.tif", f"{scene.name}: illumination")
+    write_ome_tiff(illumination, out / f"{stem}_illumination.ome.tif", f"{scene.name}: illumination")
     labels = Volume(result.labels.astype("float32"), scene.grid, "labels")
-    volume_montage({"E (1) / N (2)": labels, "illumination": illumination}, out / f"{scene.name}_illumination.png",
+    volume_montage({"E (1) / N (2)": labels, "illumination": illumination}, out / f"{stem}_illumination.png",
                    title=f"{scene.name}: mask {scene.mask if isinstance(scene.mask, str) else 'array'}, effects "
                          f"{[e.name for e in scene.effects] or ['geometric']}")
-    metrics = {**result.metrics, "contrast": None if result.metrics["contrast"] == float("inf") else result.metrics["contrast"],
+    contrast = result.metrics["contrast"]
+    metrics = {**result.metrics, "contrast": None if contrast == float("inf") else contrast,
                "timings_s": result.timings_s, "effects": [e.name for e in scene.effects]}
-    write_text_atomic(out / f"{scene.name}_metrics.json", json.dumps(metrics, indent=2) + "\n")
+    # allow_nan=False: a NaN anywhere is a bug to report, not a file that is not JSON
+    write_text_atomic(out / f"{stem}_metrics.json", json.dumps(metrics, indent=2, allow_nan=False) + "\n")
     if result.raw is not None:
-        write_tiff(out / f"{scene.name}_rerecorded_raw.tif", result.raw, "YX")
-    contrast = format_contrast(result.metrics["contrast"])
+        write_tiff(out / f"{stem}_rerecorded_raw.tif", result.raw, "YX")
     print(f"{scene.name}: mean illumination E {result.metrics['mean_e']:.4g}, N {result.metrics['mean_n']:.4g}, "
-          f"contrast {contrast}; wrote {out}")
+          f"contrast {format_contrast(contrast)}; wrote {out}")
     return 0
 
 
@@ -103,10 +125,17 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
+    """Run a command; bad input and OS errors are one line on stderr and exit status 2, no traceback."""
     parser = build_parser()
     args = parser.parse_args(argv)
     try:
         return int(args.func(args) or 0)
-    except (ValueError, FileNotFoundError) as exc:
-        print(f"napari-vlfe {args.command}: error: {exc}", file=sys.stderr)
+    except (ValueError, TypeError, OSError, OverflowError, KeyError, MemoryError) as exc:
+        message = str(exc).replace("\n", "; ") or type(exc).__name__
+        if isinstance(exc, KeyError):
+            message = f"missing field {exc}"
+        print(f"napari-vlfe {args.command}: error: {message}", file=sys.stderr)
         return 2
+    except KeyboardInterrupt:
+        print(f"napari-vlfe {args.command}: interrupted", file=sys.stderr)
+        return 130

@@ -6,7 +6,21 @@ from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["VolumeGrid", "Volume"]
+__all__ = ["VolumeGrid", "Volume", "sphere_coverage", "check_allocation"]
+
+
+def check_allocation(n_bytes: float, what: str) -> None:
+    """Refuse, before allocating, an array larger than this machine's memory (a clear error instead
+    of a MemoryError or swapping half-way through a step)."""
+    import os
+
+    try:
+        total = os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
+    except (ValueError, OSError, AttributeError):
+        total = 16 * 2**30
+    if n_bytes > total:
+        raise ValueError(f"{what} would need {n_bytes / 2**30:,.1f} GiB, more than this machine's "
+                         f"{total / 2**30:,.1f} GiB of memory; use a smaller device, grid or field of view")
 
 
 @dataclass(frozen=True)

@@ -82,6 +82,8 @@ def _check_mask(mask, geometry: Mla2Geometry) -> np.ndarray:
 def mask_to_frame(mask, geometry: Mla2Geometry, threshold: float = 0.5, pixel_rays: np.ndarray | None = None) -> np.ndarray:
     """Binary DMD frame (H, W) bool of a mask: a pixel is on when its ray's value exceeds ``threshold``."""
     mask = _check_mask(mask, geometry)
+    if isinstance(threshold, bool) or not isinstance(threshold, (int, float, np.floating)) or not np.isfinite(threshold):
+        raise ValueError(f"threshold must be a finite number, got {threshold!r}")
     index = geometry.pixel_rays() if pixel_rays is None else pixel_rays
     flat = mask.ravel() > threshold
     return np.where(index >= 0, flat[np.maximum(index, 0)], False)

@@ -17,7 +17,7 @@ import warnings
 import numba
 import numpy as np
 
-from napari_vlfe.core.grid import VolumeGrid
+from napari_vlfe.core.grid import VolumeGrid, check_allocation
 from napari_vlfe.core.illumination.traversal import STATES, walk_rays
 from napari_vlfe.core.optics.rays import RayBundle
 from napari_vlfe.core.progress import ProgressCallback, report
@@ -168,6 +168,7 @@ def raycast_masks(labels, grid: VolumeGrid, rays: RayBundle, strategies=STRATEGI
     An empty E set gives all-dark masks and a warning; rays that hit nothing stay dark.
     """
     labels = check_labels(labels, grid)
+    check_allocation(5.0 * rays.n_rays, f"ray-casting {rays.n_rays:,} rays")  # states and float32 masks
     for strategy in strategies:
         if strategy not in STRATEGIES:
             raise ValueError(f"strategy must be one of {STRATEGIES}, got {strategy!r}")

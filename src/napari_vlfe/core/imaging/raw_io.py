@@ -7,6 +7,7 @@ correction.
 from __future__ import annotations
 
 import os
+import warnings
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -120,10 +121,19 @@ def correct_raw(
     dark_f = None
     if dark is not None:
         dark_f = _calibration_frame("dark", dark, out.shape)
+        brighter = float(np.mean(dark_f > out))
+        if brighter > 0.5:
+            warnings.warn(f"the dark frame is brighter than the raw frame on {100 * brighter:.1f} % of the pixels: is "
+                          "it the right dark frame (or the raw and dark swapped)?", stacklevel=2)
         out -= dark_f
         np.clip(out, 0.0, None, out=out)
     if white is not None:
         white_f = _calibration_frame("white", white, out.shape)
+        if dark_f is not None:
+            not_brighter = float(np.mean(dark_f >= white_f))
+            if not_brighter > 0.5:
+                warnings.warn(f"the dark frame is at least as bright as the white frame on {100 * not_brighter:.1f} % "
+                              "of the pixels: are the white and dark frames swapped?", stacklevel=2)
         threshold, scale = white_stats if white_stats is not None else white_statistics(white_f, dark_f, white_floor)
         if dark_f is not None:
             white_f -= dark_f
@@ -186,27 +196,64 @@ def read_lfc(path: str | os.PathLike, device_shape_px: tuple[int, int] | None = 
             problems.append("/geometry/reverseCoefficients: missing dataset")
         if problems:
             raise ValueError(f"{path.name}: " + "; ".join(problems))
-        reverse = np.array(h5["geometry/reverseCoefficients"], dtype=np.float64)
+        def integer(attrs, key, where, low=1):
+            value = attrs[key]
+            try:
+                number = float(np.asarray(value).item())
+            except (TypeError, ValueError):
+                raise ValueError(f"{path.name}: {where} attribute {key} must be a whole number >= {low}, "
+                                 f"got {value!r}") from None
+            if not number.is_integer() or number < low:
+                raise ValueError(f"{path.name}: {where} attribute {key} must be a whole number >= {low}, "
+                                 f"got {np.asarray(value).item()!r}")
+            return int(number)
+
+        def number(attrs, key, where, default=None):
+            value = attrs.get(key, default) if default is not None else attrs[key]
+            try:
+                result = float(np.asarray(value).item())
+            except (TypeError, ValueError):
+                raise ValueError(f"{path.name}: {where} attribute {key} must be a number, got {value!r}") from None
+            if not np.isfinite(result) or result <= 0:
+                raise ValueError(f"{path.name}: {where} attribute {key} must be a positive finite number, got {value!r}")
+            return result
+
+        n_s, n_t = integer(geo, "ns", "/geometry"), integer(geo, "nt", "/geometry")
+        n_u, n_v = integer(geo, "nu", "/geometry"), integer(geo, "nv", "/geometry")
+        reverse = np.asarray(h5["geometry/reverseCoefficients"])
+        if reverse.ndim != 2 or reverse.shape[0] != 2 or reverse.shape[1] < 3 or not np.issubdtype(reverse.dtype, np.number):
+            raise ValueError(f"{path.name}: /geometry/reverseCoefficients must be a (2, >= 3) array of numbers, "
+                             f"got shape {reverse.shape} and dtype {reverse.dtype}")
+        reverse = reverse.astype(np.float64)
+        if not np.all(np.isfinite(reverse)):
+            raise ValueError(f"{path.name}: /geometry/reverseCoefficients contains NaN or inf")
         dark = np.array(h5["radiometry/dark_frame"]) if "radiometry/dark_frame" in h5 else None
+        if dark is not None and (dark.ndim != 2 or not np.issubdtype(dark.dtype, np.number)):
+            raise ValueError(f"{path.name}: /radiometry/dark_frame must be a 2D image, got shape {dark.shape}")
         rs = h5["rayspread"].attrs if "rayspread" in h5 else {}
-        n_s, n_t = int(geo["ns"]), int(geo["nt"])
-        pixel = float(opt["pixel_size"])
+        pixel = number(opt, "pixel_size", "/optics")
         shape = device_shape_px or (dark.shape if dark is not None else (n_t * 16, n_s * 16))
-        side = OpticalSide(
-            objective=Objective(float(opt["objective_magnification"]), float(opt["objective_na"]),
-                                float(opt["medium_index"]), float(opt.get("tubelens_focal_length", 200.0))),
-            microlens_array=MicrolensArray(float(opt["ulens_pitch"]), float(opt["ulens_focal_length"])),
-            device=PixelDevice(pixel, int(shape[1]), int(shape[0]), "camera"),
-            wavelength_nm=float(opt["center_wavelength"]),
-            name="imaging",
-        )
+        try:
+            side = OpticalSide(
+                objective=Objective(number(opt, "objective_magnification", "/optics"), number(opt, "objective_na", "/optics"),
+                                    number(opt, "medium_index", "/optics"),
+                                    number(opt, "tubelens_focal_length", "/optics", default=200.0)),
+                microlens_array=MicrolensArray(number(opt, "ulens_pitch", "/optics"),
+                                               number(opt, "ulens_focal_length", "/optics")),
+                device=PixelDevice(pixel, int(shape[1]), int(shape[0]), "camera"),
+                wavelength_nm=number(opt, "center_wavelength", "/optics"),
+                name="imaging",
+            )
+        except ValueError as exc:
+            raise ValueError(f"{path.name}: {exc}") from None
         step_s = reverse[:, 1]  # d(pixel x, pixel y) / d s
         step_t = reverse[:, 2]
         rotation = np.degrees(0.5 * (np.arctan2(step_s[1], step_s[0]) + np.arctan2(-step_t[0], step_t[1])))
         return LfcCalibration(
             setup=OpticalSetup(imaging=side, description=f"from napari-LF calibration {path.name}"),
-            n_s=n_s, n_t=n_t, n_u=int(geo["nu"]), n_v=int(geo["nv"]),
+            n_s=n_s, n_t=n_t, n_u=n_u, n_v=n_v,
             pitch_x_px=float(np.hypot(*step_s)), pitch_y_px=float(np.hypot(*step_t)), rotation_deg=float(rotation),
             reverse_coefficients=reverse, dark_frame=dark,
-            num_z_slices=int(rs.get("num_z_slices", 0)), um_per_z_slice=float(rs.get("um_per_z_slice", 0.0)),
+            num_z_slices=integer(rs, "num_z_slices", "/rayspread", low=0) if "num_z_slices" in rs else 0,
+            um_per_z_slice=number(rs, "um_per_z_slice", "/rayspread") if "um_per_z_slice" in rs else 0.0,
         )

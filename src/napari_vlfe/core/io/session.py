@@ -1,13 +1,20 @@
 """A working session in one folder: set-up, lenslet calibration, E/N/O labels and masks.
 
-``session.json`` indexes the files; every file is written atomically (temporary file, then
-rename), ``session.json`` last, so an interrupted save leaves the previous session readable.
+Atomic as a set: a save writes every file into a fresh generation folder
+(``.generations/<id>/``), then makes it current by replacing ``session.json`` (the pointer) in one
+atomic rename. A save killed at any moment leaves the previous session whole: either the old
+pointer and the old generation, or the new pointer and the complete new generation. Generations
+no pointer names (the previous one, or one a killed save left behind) and stray temporary files
+are removed by the next save. Loading validates every file against the index and names the file
+and the field of any problem; pickles are never loaded.
 """
 
 from __future__ import annotations
 
 import json
 import os
+import shutil
+import uuid
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -20,9 +27,15 @@ from napari_vlfe.core.optics.rays import RayBundle
 from napari_vlfe.core.optics.sampling import OpticalSetup
 from napari_vlfe.core.optics.setup_io import load_setup, save_setup
 
-__all__ = ["Session", "save_session", "load_session", "is_session"]
+__all__ = ["Session", "SessionError", "save_session", "load_session", "is_session"]
 
 FORMAT = "napari-vlfe/session"
+VERSION = 2  # 1: files beside session.json (still read); 2: files in the generation session.json names
+GENERATIONS = ".generations"
+
+
+class SessionError(ValueError):
+    """A session folder or one of its files is invalid; the message names the file and the field."""
 
 
 @dataclass
@@ -39,60 +52,185 @@ def is_session(path: str | os.PathLike) -> bool:
     return path.is_dir() and (path / "session.json").is_file()
 
 
+def _checked_labels(labels, grid: VolumeGrid | None) -> np.ndarray:
+    labels = np.asarray(labels)
+    if grid is None:
+        raise SessionError("labels need the volume grid they were drawn on (Session.grid)")
+    if labels.shape != grid.shape:
+        raise SessionError(f"labels have shape {labels.shape}; the volume grid is {grid.shape}")
+    if not (np.issubdtype(labels.dtype, np.integer) or labels.dtype == bool):
+        raise SessionError(f"labels must be integers 0 (O), 1 (E), 2 (N); got dtype {labels.dtype}")
+    if labels.size and (labels.min() < 0 or labels.max() > 2):
+        bad = np.unique(labels[(labels < 0) | (labels > 2)])[:5].tolist()
+        raise SessionError(f"labels must be 0 (O), 1 (E) or 2 (N); found {bad} (they are never wrapped to fit)")
+    return labels.astype(np.uint8)
+
+
+def _checked_mask(name: str, mask, rays) -> np.ndarray:
+    if not isinstance(rays, RayBundle):
+        raise SessionError(f"mask {name!r}: its rays must be a RayBundle, got {type(rays).__name__}")
+    mask = np.asarray(mask)
+    if mask.shape != rays.shape:
+        raise SessionError(f"mask {name!r} has shape {mask.shape}; its rays are {rays.shape} (V, U, T, S)")
+    if not np.issubdtype(mask.dtype, np.number) or not np.all(np.isfinite(mask)):
+        raise SessionError(f"mask {name!r} must be finite numbers")
+    if mask.size and (mask.min() < 0 or mask.max() > 1):
+        raise SessionError(f"mask {name!r} must lie in [0, 1], got [{mask.min():g}, {mask.max():g}]")
+    return mask.astype(np.float32)
+
+
+def _stem(name: str) -> str:
+    return "".join(ch if ch.isalnum() or ch in "-_" else "_" for ch in name)[:80] or "mask"
+
+
+def _clean(folder: Path, keep: str | None) -> None:
+    """Remove generations no pointer names and temporary files of interrupted writes."""
+    generations = folder / GENERATIONS
+    if generations.is_dir():
+        for child in generations.iterdir():
+            if child.name != keep:
+                shutil.rmtree(child, ignore_errors=True)
+    for stale in folder.glob(".session-*.json"):
+        stale.unlink(missing_ok=True)
+
+
+def _current_generation(folder: Path) -> str | None:
+    try:
+        index = json.loads((folder / "session.json").read_text(encoding="utf-8"))
+    except (OSError, ValueError):
+        return None
+    return index.get("generation") if isinstance(index, dict) else None
+
+
 def save_session(session: Session, folder: str | os.PathLike) -> Path:
+    """Write a session into ``folder`` as one atomic set (see the module docstring); returns the
+    path of ``session.json``. Everything is validated before the first file is written."""
     folder = Path(folder)
+    if folder.exists() and not folder.is_dir():
+        raise SessionError(f"{folder} exists and is not a folder")
+    labels = None if session.labels is None else _checked_labels(session.labels, session.grid)
+    masks = {str(name): (_checked_mask(str(name), mask, rays), rays) for name, (mask, rays) in session.masks.items()}
+    stems = [_stem(name) for name in masks]
+    if len(set(stems)) != len(stems):
+        raise SessionError(f"mask names {sorted(masks)} give the same file name twice; rename one")
     folder.mkdir(parents=True, exist_ok=True)
-    index: dict = {"format": FORMAT, "version": 1, "masks": {}}
+    _clean(folder, keep=_current_generation(folder))  # what an interrupted save left behind
+    generation = uuid.uuid4().hex
+    target = folder / GENERATIONS / generation
+    target.mkdir(parents=True)
+    index: dict = {"format": FORMAT, "version": VERSION, "generation": generation, "masks": {}}
     if session.setup is not None:
-        save_setup(session.setup, folder / "setup.json")
+        save_setup(session.setup, target / "setup.json")
         index["setup"] = "setup.json"
     if session.lenslet_grid is not None:
-        save_lenslet_grid(session.lenslet_grid, folder / "lenslet_grid.json")
+        save_lenslet_grid(session.lenslet_grid, target / "lenslet_grid.json")
         index["lenslet_grid"] = "lenslet_grid.json"
-    if session.labels is not None:
-        if session.grid is None or tuple(session.labels.shape) != session.grid.shape:
-            raise ValueError("labels need the volume grid they were drawn on")
-        with atomic_path(folder / "labels.npy") as tmp:
-            np.save(tmp, np.asarray(session.labels, np.uint8))
+    if labels is not None:
+        with atomic_path(target / "labels.npy") as tmp:
+            np.save(tmp, labels)
         index["labels"] = "labels.npy"
-        index["grid"] = {"shape": session.grid.shape, "spacing_um": session.grid.spacing_um,
-                         "origin_um": session.grid.origin_um}
-    for name, (mask, rays) in session.masks.items():
-        safe = "".join(ch if ch.isalnum() or ch in "-_" else "_" for ch in name)
-        with atomic_path(folder / f"mask_{safe}.npy") as tmp:
-            np.save(tmp, np.asarray(mask, np.float32))
-        side_file = f"mask_{safe}_side.json"
-        save_setup(OpticalSetup(rays.side), folder / side_file)
-        index["masks"][name] = {"file": f"mask_{safe}.npy", "side": side_file,
+        g = session.grid
+        index["grid"] = {"shape": list(g.shape), "spacing_um": list(g.spacing_um), "origin_um": list(g.origin_um)}
+    for (name, (mask, rays)), stem in zip(masks.items(), stems):
+        with atomic_path(target / f"mask_{stem}.npy") as tmp:
+            np.save(tmp, mask)
+        save_setup(OpticalSetup(rays.side), target / f"mask_{stem}_side.json")
+        index["masks"][name] = {"file": f"mask_{stem}.npy", "side": f"mask_{stem}_side.json",
                                 "rays": [rays.n_directions, rays.n_t, rays.n_s]}
-    return write_text_atomic(folder / "session.json", json.dumps(index, indent=2) + "\n")
+    # the files of the generation are on disk before the pointer names it
+    for path in target.iterdir():
+        with open(path, "rb") as handle:
+            os.fsync(handle.fileno())
+    pointer = write_text_atomic(folder / "session.json", json.dumps(index, indent=2, allow_nan=False) + "\n")
+    _clean(folder, keep=generation)
+    return pointer
+
+
+def _field(index: dict, key: str, kind: type, source: Path):
+    value = index.get(key)
+    if not isinstance(value, kind):
+        raise SessionError(f"{source}: field {key!r} must be {kind.__name__}, got {type(value).__name__}")
+    return value
+
+
+def _load_array(path: Path) -> np.ndarray:
+    try:
+        return np.load(path, allow_pickle=False)
+    except FileNotFoundError:
+        raise SessionError(f"{path}: file missing") from None
+    except ValueError as exc:  # truncated, corrupt, or a pickled object array
+        raise SessionError(f"{path}: not a readable numpy array ({exc})") from None
+    except OSError as exc:
+        raise SessionError(f"{path}: cannot be read ({exc})") from None
 
 
 def load_session(folder: str | os.PathLike) -> Session:
+    """Read a session folder; every file is checked against the index (shapes, classes, rays)."""
     folder = Path(folder)
+    pointer = folder / "session.json"
     try:
-        index = json.loads((folder / "session.json").read_text(encoding="utf-8"))
+        index = json.loads(pointer.read_text(encoding="utf-8"))
     except FileNotFoundError:
         raise FileNotFoundError(f"no session.json in {folder}") from None
+    except UnicodeDecodeError:
+        raise SessionError(f"{pointer}: not UTF-8 text") from None
     except json.JSONDecodeError as exc:
-        raise ValueError(f"{folder / 'session.json'} is not valid JSON: {exc.msg}") from None
-    if index.get("format") != FORMAT:
-        raise ValueError(f"{folder}: expected a {FORMAT!r} session, got {index.get('format')!r}")
+        raise SessionError(f"{pointer} is not valid JSON: {exc.msg}") from None
+    if not isinstance(index, dict) or index.get("format") != FORMAT:
+        got = index.get("format") if isinstance(index, dict) else type(index).__name__
+        raise SessionError(f"{pointer}: expected a {FORMAT!r} session, got {got!r}")
+    version = index.get("version")
+    if version == 1:
+        base = folder
+    elif version == VERSION:
+        generation = _field(index, "generation", str, pointer)
+        if not generation.isalnum():
+            raise SessionError(f"{pointer}: field 'generation' must be a folder name, got {generation!r}")
+        base = folder / GENERATIONS / generation
+        if not base.is_dir():
+            raise SessionError(f"{pointer}: its generation folder {base} is missing")
+    else:
+        raise SessionError(f"{pointer}: field 'version' must be 1 or {VERSION}, got {version!r}")
+
+    def member(key: str, entry: dict = index) -> Path:
+        name = _field(entry, key, str, pointer)
+        path = base / name
+        if Path(name).name != name:
+            raise SessionError(f"{pointer}: field {key!r} must be a file name in the session, got {name!r}")
+        return path
+
     session = Session()
     if "setup" in index:
-        session.setup = load_setup(folder / index["setup"])
+        session.setup = load_setup(member("setup"))
     if "lenslet_grid" in index:
-        session.lenslet_grid = load_lenslet_grid(folder / index["lenslet_grid"])
+        session.lenslet_grid = load_lenslet_grid(member("lenslet_grid"))
     if "labels" in index:
-        session.labels = np.load(folder / index["labels"], allow_pickle=False)
-        g = index["grid"]
-        session.grid = VolumeGrid(tuple(g["shape"]), tuple(g["spacing_um"]), tuple(g["origin_um"]))
-    for name, entry in index.get("masks", {}).items():
-        side = load_setup(folder / entry["side"]).imaging
-        n, t, s = entry["rays"]
-        rays = RayBundle(side, n, t, s)
-        mask = np.load(folder / entry["file"], allow_pickle=False)
-        if mask.shape != rays.shape:
-            raise ValueError(f"mask {name!r} has shape {mask.shape}, its rays {rays.shape}")
-        session.masks[name] = (mask, rays)
+        g = _field(index, "grid", dict, pointer)
+        try:
+            grid = VolumeGrid(tuple(g["shape"]), tuple(g["spacing_um"]), tuple(g["origin_um"]))
+        except (KeyError, TypeError, ValueError) as exc:
+            raise SessionError(f"{pointer}: field 'grid' is invalid ({exc})") from None
+        path = member("labels")
+        try:
+            session.labels = _checked_labels(_load_array(path), grid)
+        except SessionError as exc:
+            raise SessionError(f"{path}: {exc}") from None
+        session.grid = grid
+    masks = index.get("masks", {})
+    if not isinstance(masks, dict):
+        raise SessionError(f"{pointer}: field 'masks' must be an object")
+    for name, entry in masks.items():
+        if not isinstance(entry, dict):
+            raise SessionError(f"{pointer}: mask {name!r} must be an object")
+        side = load_setup(member("side", entry)).imaging
+        shape = entry.get("rays")
+        if (not isinstance(shape, list) or len(shape) != 3
+                or not all(isinstance(v, int) and not isinstance(v, bool) and v > 0 for v in shape)):
+            raise SessionError(f"{pointer}: mask {name!r} field 'rays' must be three positive integers, got {shape!r}")
+        rays = RayBundle(side, *shape)
+        path = member("file", entry)
+        try:
+            session.masks[name] = (_checked_mask(name, _load_array(path), rays), rays)
+        except SessionError as exc:
+            raise SessionError(f"{path}: {exc}") from None
     return session

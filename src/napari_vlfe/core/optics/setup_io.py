@@ -71,7 +71,8 @@ class _Collector:
                     raise ValueError(f"expected a finite number, got {raw!r}")
                 return float(raw)
             if kind == "int":
-                if isinstance(raw, bool) or not isinstance(raw, (int, float)) or int(raw) != raw:
+                if (isinstance(raw, bool) or not isinstance(raw, (int, float)) or not math.isfinite(raw)
+                        or int(raw) != raw):
                     raise ValueError(f"expected a whole number, got {raw!r}")
                 return int(raw)
             if kind == "str":
@@ -101,7 +102,7 @@ class _Collector:
 def _parse_length_um(raw: Any, default_unit: str | None = None) -> float:
     """A length as ``{"value": v, "unit": u}``, ``"v u"`` or a bare number with ``default_unit``."""
     if isinstance(raw, dict):
-        if "value" not in raw or "unit" not in raw:
+        if "value" not in raw or "unit" not in raw or set(raw) - {"value", "unit"}:
             raise ValueError(f"expected {{'value': number, 'unit': one of {sorted(_LENGTH_TO_UM)}}}, got {raw!r}")
         value, unit = raw["value"], raw["unit"]
     elif isinstance(raw, str):
@@ -135,12 +136,37 @@ def _build(collector: _Collector, where: str, factory, **kwargs):
         return None
 
 
+_KNOWN = {
+    "": {"format", "version", "imaging", "illumination", "description"},
+    "side": {"objective", "microlens_array", "device", "wavelength"},
+    "objective": {"magnification", "numerical_aperture", "immersion_index", "tube_lens_focal_length"},
+    "microlens_array": {"pitch", "focal_length"},
+    "device": {"kind", "pixel_pitch", "width_px", "height_px"},
+}
+
+
+def _unknown_keys(c: _Collector, mapping, known: set, where: str) -> None:
+    """Misspelt optional keys would be ignored silently: name them, with the nearest known key."""
+    import difflib
+
+    if not isinstance(mapping, dict):
+        return
+    for key in mapping:
+        if key not in known:
+            near = difflib.get_close_matches(str(key), sorted(known), n=1)
+            hint = f" (did you mean {near[0]!r}?)" if near else f" (known: {sorted(known)})"
+            c.problems.append(f"{where + '.' if where else ''}{key}: unknown key{hint}")
+
+
 def _side_from_dict(c: _Collector, data: dict, where: str) -> OpticalSide | None:
+    _unknown_keys(c, data, _KNOWN["side"], where)
     obj = c.section(data, "objective", where)
     mla = c.section(data, "microlens_array", where)
     dev = c.section(data, "device", where)
     w = f"{where}.objective"
     objective = None
+    for section, key in ((obj, "objective"), (mla, "microlens_array"), (dev, "device")):
+        _unknown_keys(c, section, _KNOWN[key], f"{where}.{key}")
     if obj is not None:
         tube = c.get(obj, "tube_lens_focal_length", w, "length", required=False)
         objective = _build(
@@ -184,7 +210,7 @@ def _side_from_dict(c: _Collector, data: dict, where: str) -> OpticalSide | None
         objective=objective,
         microlens_array=microlens_array,
         device=device,
-        wavelength_nm=wavelength_um * 1e3,
+        wavelength_nm=round(wavelength_um * 1e3, 9),  # nm -> um -> nm without a last-bit drift
         name=where,
     )
 
@@ -200,6 +226,7 @@ def setup_from_dict(data: dict, source: str = "<dict>") -> OpticalSetup:
     version = data.get("version", VERSION)
     if version != VERSION:
         c.problems.append(f"version: expected {VERSION}, got {version!r}")
+    _unknown_keys(c, {k: v for k, v in data.items() if not str(k).startswith("x_")}, _KNOWN[""], "")
     imaging_data = c.section(data, "imaging", "")
     imaging = _side_from_dict(c, imaging_data, "imaging") if imaging_data is not None else None
     illumination = None
@@ -301,7 +328,7 @@ def read_napari_lf_metadata(
         side_px = max(1, math.ceil(pitch / pixel))
         device_shape_px = (side_px, side_px)
     objective = _build(c, "calibrate", Objective, magnification=mag, numerical_aperture=na, immersion_index=n,
-                       tube_lens_focal_length_mm=tube_mm or 200.0)
+                       tube_lens_focal_length_mm=200.0 if tube_mm is None else tube_mm)
     mla = _build(c, "calibrate", MicrolensArray, pitch_um=pitch, focal_length_um=focal)
     device = _build(c, "calibrate", PixelDevice, pixel_pitch_um=pixel, width_px=device_shape_px[1],
                     height_px=device_shape_px[0], kind="camera")

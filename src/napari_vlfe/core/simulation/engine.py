@@ -38,10 +38,11 @@ import math
 import time
 from dataclasses import dataclass
 
+import numba
 import numpy as np
 from scipy import ndimage
 
-from napari_vlfe.core.grid import VolumeGrid
+from napari_vlfe.core.grid import VolumeGrid, check_allocation
 from napari_vlfe.core.illumination.raycast import LABEL_E, LABEL_N, LABEL_O, raycast_masks
 from napari_vlfe.core.illumination.traversal import DEPOSIT, walk_rays
 from napari_vlfe.core.metrics import contrast_ratio
@@ -87,7 +88,19 @@ def _tables(scene: Scene, rays: RayBundle):
     return rays.index_tables(moved)
 
 
-def _blur_planes(volume: np.ndarray, sigma_um: np.ndarray, grid: VolumeGrid) -> np.ndarray:
+# a Gaussian wider than this many times the plane is refused: its kernel would cost more than the
+# whole simulation and spread nearly all the light out of the volume
+MAX_BLUR_PLANES = 4.0
+
+
+def _blur_planes(volume: np.ndarray, sigma_um: np.ndarray, grid: VolumeGrid, what: str = "blur") -> np.ndarray:
+    sigma_um = np.asarray(sigma_um, dtype=np.float64)
+    if not np.all(np.isfinite(sigma_um)) or np.any(sigma_um < 0):
+        raise ValueError(f"{what}: the blur widths must be finite and >= 0")
+    extent = MAX_BLUR_PLANES * max(grid.shape[1] * grid.spacing_um[1], grid.shape[2] * grid.spacing_um[2])
+    if sigma_um.size and sigma_um.max() > extent:
+        raise ValueError(f"{what}: a blur of sigma {sigma_um.max():.3g} um exceeds {MAX_BLUR_PLANES:g} times the "
+                         f"volume's width ({extent:.3g} um); the light would leave the volume")
     out = np.empty_like(volume)
     for k in range(volume.shape[0]):
         sigma_px = (sigma_um[k] / grid.spacing_um[1], sigma_um[k] / grid.spacing_um[2])
@@ -142,6 +155,10 @@ def simulate(scene: Scene, *, rerecord: bool = False, n_lenslets_imaging: tuple[
     """
     timings = {}
     rays = scene.rays()
+    n_voxels = float(np.prod(scene.grid.shape))
+    # a mask and its 2D copy per ray (float64), the illumination and a deposit buffer per thread per voxel
+    check_allocation(16.0 * rays.n_rays + 8.0 * (2 + numba.get_num_threads()) * n_voxels,
+                     f"simulating {rays.n_rays:,} rays in {int(n_voxels):,} voxels")
     start = time.perf_counter()
     labels, transmission = scene_labels(scene)
     if isinstance(scene.mask, str):
@@ -175,11 +192,11 @@ def simulate(scene: Scene, *, rerecord: bool = False, n_lenslets_imaging: tuple[
         start = time.perf_counter()
         mu = float(scattering.get("extinction_per_um"))
         b = float(scattering.get("blur_um_per_um"))
-        if mu < 0 or b < 0:
-            raise ValueError(f"scattering extinction_per_um and blur_um_per_um must be >= 0, got {mu}, {b}")
+        if not (math.isfinite(mu) and math.isfinite(b)) or mu < 0 or b < 0:
+            raise ValueError(f"scattering extinction_per_um and blur_um_per_um must be finite and >= 0, got {mu}, {b}")
         depth = z_depth - z_depth[0]
         ballistic = np.exp(-mu * depth)[:, None, None]
-        scattered = _blur_planes(illumination, b * depth, scene.grid)
+        scattered = _blur_planes(illumination, b * depth, scene.grid, "scattering blur_um_per_um")
         illumination = ballistic * illumination + (1.0 - ballistic) * scattered
         timings["scattering"] = time.perf_counter() - start
     illumination = np.clip(illumination, 0.0, None)

@@ -21,7 +21,7 @@ from napari_vlfe.core.io.atomic import write_text_atomic
 from napari_vlfe.core.optics.rays import RayBundle
 from napari_vlfe.core.optics.sampling import OpticalSide
 
-__all__ = ["EFFECTS", "CLASS_CODES", "Sphere", "Effect", "Scene", "scene_labels", "scene_from_dict", "scene_to_dict",
+__all__ = ["EFFECTS", "PARAMETER_RANGES", "safe_stem", "CLASS_CODES", "Sphere", "Effect", "Scene", "scene_labels", "scene_from_dict", "scene_to_dict",
            "load_scene", "save_scene"]
 
 # effect name -> the parameters it takes, with defaults
@@ -44,14 +44,43 @@ class Sphere:
     transmission: float = 1.0
 
     def __post_init__(self):
-        if len(self.centre_um) != 3 or not all(math.isfinite(v) for v in self.centre_um):
+        if (not isinstance(self.centre_um, (tuple, list)) or len(self.centre_um) != 3
+                or not all(isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+                           for v in self.centre_um)):
             raise ValueError(f"sphere centre_um must be three finite numbers (z, y, x), got {self.centre_um!r}")
-        if not (self.radius_um > 0 and math.isfinite(self.radius_um)):
+        if isinstance(self.radius_um, bool) or not isinstance(self.radius_um, (int, float)) or not (
+                self.radius_um > 0 and math.isfinite(self.radius_um)):
             raise ValueError(f"sphere radius_um must be positive, got {self.radius_um!r}")
         if self.cls not in CLASS_CODES:
             raise ValueError(f"sphere cls must be one of {sorted(CLASS_CODES)}, got {self.cls!r}")
-        if not 0.0 <= self.transmission <= 1.0:
+        if isinstance(self.transmission, bool) or not isinstance(self.transmission, (int, float)) or not (
+                0.0 <= self.transmission <= 1.0):
             raise ValueError(f"sphere transmission must be in [0, 1], got {self.transmission!r}")
+
+
+# the range each effect parameter must lie in (beyond being finite)
+PARAMETER_RANGES = {
+    ("scattering", "extinction_per_um"): (0.0, 10.0),  # 1/um; 10/um extinguishes everything within 0.5 um
+    ("scattering", "blur_um_per_um"): (0.0, 10.0),  # um of blur per um of depth
+    ("misalignment", "scale"): (0.5, 2.0),
+    ("misalignment", "shift_um"): (-1e4, 1e4),
+    ("camera_noise", "photons_per_unit"): (1e-6, 1e9),
+    ("camera_noise", "read_noise"): (0.0, 1e6),
+}
+
+
+def _check_parameter(effect: str, key: str, value, default) -> None:
+    """Finite numbers of the default's form (a number, or a list of two), within their range."""
+    where = f"effect {effect!r} parameter {key!r}"
+    values = value if isinstance(default, list) else [value]
+    if isinstance(default, list) and (not isinstance(value, (list, tuple)) or len(value) != len(default)):
+        raise ValueError(f"{where} must be a list of {len(default)} numbers, got {value!r}")
+    low, high = PARAMETER_RANGES.get((effect, key), (-math.inf, math.inf))
+    for v in values:
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
+            raise ValueError(f"{where} must be a finite number, got {v!r}")
+        if not low <= v <= high:
+            raise ValueError(f"{where} must lie in [{low:g}, {high:g}], got {v!r}")
 
 
 @dataclass(frozen=True)
@@ -60,12 +89,17 @@ class Effect:
     params: dict = field(default_factory=dict)
 
     def __post_init__(self):
-        if self.name not in EFFECTS:
+        if not isinstance(self.name, str) or self.name not in EFFECTS:
             raise ValueError(f"unknown effect {self.name!r}; the simulator knows {sorted(EFFECTS)}")
+        if not isinstance(self.params, dict):
+            raise ValueError(f"effect {self.name!r}: params must be an object of parameter values, got "
+                             f"{type(self.params).__name__}")
         unknown = set(self.params) - set(EFFECTS[self.name])
         if unknown:
             takes = sorted(EFFECTS[self.name]) or "no parameters"
             raise ValueError(f"effect {self.name!r} does not take {sorted(unknown)}; it takes {takes}")
+        for key, value in self.params.items():
+            _check_parameter(self.name, key, value, EFFECTS[self.name][key])
 
     def get(self, key):
         return self.params.get(key, EFFECTS[self.name][key])
@@ -94,8 +128,19 @@ class Scene:
             raise ValueError(f"an effect is listed twice: {names}")
         if min(self.grid.shape) < 1:
             raise ValueError(f"the scene's volume is empty: grid shape {self.grid.shape}")
-        if isinstance(self.mask, str) and self.mask not in STRATEGIES:
-            raise ValueError(f"mask must be one of {STRATEGIES} or an array, got {self.mask!r}")
+        if isinstance(self.mask, str):
+            if self.mask not in STRATEGIES:
+                raise ValueError(f"mask must be one of {STRATEGIES} or an array, got {self.mask!r}")
+        else:
+            mask = np.asarray(self.mask)
+            if not np.issubdtype(mask.dtype, np.number) or not np.all(np.isfinite(mask)):
+                bad = int(np.size(mask) - np.count_nonzero(np.isfinite(mask))) if np.issubdtype(mask.dtype, np.number) else -1
+                raise ValueError("the scene's mask must be finite numbers in [0, 1]"
+                                 + (f"; {bad} rays are NaN or inf" if bad > 0 else f", got dtype {mask.dtype}"))
+            if mask.size and (mask.min() < 0 or mask.max() > 1):
+                raise ValueError(f"the scene's mask must lie in [0, 1], got [{mask.min():g}, {mask.max():g}]")
+        if not isinstance(self.name, str) or not self.name.strip():
+            raise ValueError(f"scene name must be text, got {self.name!r}")
 
     def effect(self, name: str) -> Effect | None:
         return next((e for e in self.effects if e.name == name), None)
@@ -154,16 +199,55 @@ def scene_from_dict(data: dict, source: str = "<scene>") -> Scene:
     illumination = _side_from_dict(c, c.section(data, "illumination", ""), "illumination")
     if c.problems:
         raise SetupError(source, c.problems)
+    def need(mapping, key, kind, where):
+        if not isinstance(mapping, dict) or key not in mapping:
+            raise ValueError(f"{source}: missing field {where}{key!r}")
+        value = mapping[key]
+        if not isinstance(value, kind) or isinstance(value, bool):
+            names = kind.__name__ if isinstance(kind, type) else " or ".join(k.__name__ for k in kind)
+            raise ValueError(f"{source}: field {where}{key!r} must be {names}, got {type(value).__name__} {value!r}")
+        return value
+
+    g = need(data, "grid", dict, "")
     try:
-        g = data["grid"]
-        grid = VolumeGrid(tuple(g["shape"]), tuple(g["spacing_um"]), tuple(g.get("origin_um", (0, 0, 0))))
-        objects = [Sphere(tuple(o["centre_um"]), float(o["radius_um"]), o.get("class", "E"),
-                          float(o.get("transmission", 1.0))) for o in data.get("objects", [])]
-        effects = [Effect(e["name"], dict(e.get("params", {}))) if isinstance(e, dict) else Effect(e)
-                   for e in data.get("effects", [])]
-    except KeyError as exc:
-        raise ValueError(f"{source}: missing field {exc}") from None
-    return Scene(grid, objects, imaging, illumination, data.get("mask", "S2"), effects, data.get("name", "scene"))
+        grid = VolumeGrid(tuple(need(g, "shape", list, "grid.")), tuple(need(g, "spacing_um", list, "grid.")),
+                          tuple(g.get("origin_um", (0, 0, 0))))
+    except (TypeError, ValueError) as exc:
+        raise ValueError(f"{source}: field 'grid': {exc}") from None
+    objects = []
+    for k, o in enumerate(data.get("objects", []) if isinstance(data.get("objects", []), list) else [None]):
+        where = f"objects[{k}]."
+        if not isinstance(o, dict):
+            raise ValueError(f"{source}: field 'objects' must be a list of objects, item {k} is {type(o).__name__}")
+        centre, radius = need(o, "centre_um", list, where), need(o, "radius_um", (int, float), where)
+        try:
+            objects.append(Sphere(tuple(centre), radius, o.get("class", "E"), o.get("transmission", 1.0)))
+        except ValueError as exc:
+            raise ValueError(f"{source}: {where[:-1]}: {exc}") from None
+    raw_effects = data.get("effects", [])
+    if not isinstance(raw_effects, list):
+        raise ValueError(f"{source}: field 'effects' must be a list of effect names or objects, got "
+                         f"{type(raw_effects).__name__} {raw_effects!r}")
+    effects = []
+    for k, e in enumerate(raw_effects):
+        try:
+            effects.append(Effect(need(e, "name", str, f"effects[{k}]."), e.get("params", {}))
+                           if isinstance(e, dict) else Effect(e))
+        except ValueError as exc:
+            raise ValueError(f"{source}: effects[{k}]: {exc}") from None
+    try:
+        return Scene(grid, objects, imaging, illumination, data.get("mask", "S2"), effects, data.get("name", "scene"))
+    except ValueError as exc:
+        raise ValueError(f"{source}: {exc}") from None
+
+
+def safe_stem(name: str) -> str:
+    """A file stem from a scene name: letters, digits, '-', '_' and '.' only, no separators or '..',
+    never absolute, so outputs stay in the folder they are written to."""
+    stem = "".join(ch if ch.isalnum() or ch in "-_." else "_" for ch in str(name)).strip("._")
+    while ".." in stem:
+        stem = stem.replace("..", ".")
+    return stem[:100] or "scene"
 
 
 def load_scene(path: str | os.PathLike) -> Scene:

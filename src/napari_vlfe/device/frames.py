@@ -198,5 +198,5 @@ def save_frames(frames: np.ndarray, folder: str | os.PathLike, prefix: str = "fr
     index = {"frames": [p.name for p in paths], "shape": list(np.asarray(frames).shape[1:])}
     if exposures_us is not None:
         index["exposures_us"] = [int(e) for e in exposures_us]
-    write_text_atomic(folder / f"{prefix}_sequence.json", json.dumps(index, indent=2) + "\n")
+    write_text_atomic(folder / f"{prefix}_sequence.json", json.dumps(index, indent=2, allow_nan=False) + "\n")
     return paths

@@ -95,6 +95,8 @@ class LensletGrid:
     def to_dict(self) -> dict:
         d = asdict(self)
         d["pitch_x_px"], d["pitch_y_px"], d["rotation_deg"] = self.pitch_x_px, self.pitch_y_px, self.rotation_deg
+        if not math.isfinite(d["residual_px"]):
+            d["residual_px"] = None  # not measured: JSON has no NaN
         return d
 
     @classmethod
@@ -103,13 +105,21 @@ class LensletGrid:
         missing = [f for f in fields if f not in data]
         if missing:
             raise ValueError(f"lenslet grid is missing {', '.join(missing)}")
+        try:
+            vectors = {k: tuple(float(v) for v in data[k]) for k in ("origin_xy", "step_s_xy", "step_t_xy")}
+            counts = {k: int(data[k]) for k in ("n_s", "n_t")}
+            residual = data.get("residual_px")
+            residual = float("nan") if residual is None else float(residual)
+        except (TypeError, ValueError) as exc:
+            raise ValueError(f"lenslet grid fields must be numbers: {exc}") from None
+        if any(len(v) != 2 or not all(math.isfinite(x) for x in v) for v in vectors.values()):
+            raise ValueError("lenslet grid origin_xy, step_s_xy and step_t_xy must be two finite numbers each")
+        if any(n < 1 for n in counts.values()):
+            raise ValueError(f"lenslet grid n_s and n_t must be positive, got {counts}")
         return cls(
-            origin_xy=tuple(map(float, data["origin_xy"])),
-            step_s_xy=tuple(map(float, data["step_s_xy"])),
-            step_t_xy=tuple(map(float, data["step_t_xy"])),
-            n_s=int(data["n_s"]),
-            n_t=int(data["n_t"]),
-            residual_px=float(data.get("residual_px", float("nan"))),
+            **vectors,
+            **counts,
+            residual_px=residual,
             n_lenslets_fitted=int(data.get("n_lenslets_fitted", 0)),
             image_shape=tuple(int(v) for v in data.get("image_shape", (0, 0))),
         )
@@ -366,7 +376,7 @@ def _centroid_residual(image: np.ndarray, grid: LensletGrid) -> tuple[float, int
 def save_lenslet_grid(grid: LensletGrid, path: str | os.PathLike) -> Path:
     """Write the calibration as JSON (atomically) to keep with the data."""
     payload = {"format": "napari-vlfe/lenslet-grid", "version": 1, **grid.to_dict()}
-    return write_text_atomic(path, json.dumps(payload, indent=2) + "\n")
+    return write_text_atomic(path, json.dumps(payload, indent=2, allow_nan=False) + "\n")
 
 
 def load_lenslet_grid(path: str | os.PathLike) -> LensletGrid:

@@ -269,7 +269,7 @@ def setup_to_dict(setup: OpticalSetup) -> dict:
 
 def save_setup(setup: OpticalSetup, path: str | os.PathLike) -> Path:
     """Write a set-up as JSON, atomically."""
-    return write_text_atomic(path, json.dumps(setup_to_dict(setup), indent=2) + "\n")
+    return write_text_atomic(path, json.dumps(setup_to_dict(setup), indent=2, allow_nan=False) + "\n")
 
 
 def read_json(path: str | os.PathLike, what: str = "set-up") -> Any:

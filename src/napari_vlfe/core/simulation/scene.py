@@ -257,4 +257,4 @@ def load_scene(path: str | os.PathLike) -> Scene:
 
 
 def save_scene(scene: Scene, path: str | os.PathLike) -> Path:
-    return write_text_atomic(path, json.dumps(scene_to_dict(scene), indent=2) + "\n")
+    return write_text_atomic(path, json.dumps(scene_to_dict(scene), indent=2, allow_nan=False) + "\n")

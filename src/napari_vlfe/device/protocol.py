@@ -492,8 +492,18 @@ class _Canvas:
         self.image[self.y, self.x:self.x + n] = self.image[self.y - 1, self.x:self.x + n]
         self.x += n
 
-    def lines_complete(self) -> int:
-        return self.y + (1 if self.x == self.width else 0)
+    def literal(self, data: bytes, pos: int, n: int) -> int:
+        """n uncompressed pixels from ``data[pos]``; returns the position after them."""
+        if pos + 3 * n > len(data):
+            raise IndexError
+        self.put(np.frombuffer(data[pos:pos + 3 * n], dtype=np.uint8).reshape(n, 3), n)
+        return pos + 3 * n
+
+    def finish(self, complete: bool, codec: str) -> np.ndarray:
+        lines = self.y + (1 if self.x == self.width else 0)
+        if complete and lines != self.height:
+            raise ValueError(f"the {codec} stream fills {lines} of {self.height} lines")
+        return self.image
 
 
 def erle_decode(data: bytes, width: int, height: int, *, complete: bool = True) -> np.ndarray:
@@ -521,10 +531,7 @@ def erle_decode(data: bytes, width: int, height: int, *, complete: bool = True) 
                     canvas.copy_above(n)
                     continue
                 n, pos = _read_count(data, pos + 1)  # n uncompressed pixels
-                if pos + 3 * n > len(data):
-                    raise IndexError
-                canvas.put(np.frombuffer(data[pos:pos + 3 * n], dtype=np.uint8).reshape(n, 3), n)
-                pos += 3 * n
+                pos = canvas.literal(data, pos, n)
                 continue
             n, pos = _read_count(data, pos)
             if pos + 3 > len(data):
@@ -533,9 +540,7 @@ def erle_decode(data: bytes, width: int, height: int, *, complete: bool = True) 
             pos += 3
     except IndexError:
         raise ValueError("the ERLE stream ends before its end-of-image code") from None
-    if complete and canvas.lines_complete() != canvas.height:
-        raise ValueError(f"the ERLE stream fills {canvas.lines_complete()} of {canvas.height} lines")
-    return canvas.image
+    return canvas.finish(complete, "ERLE")
 
 
 def rle_decode(data: bytes, width: int, height: int, *, complete: bool = True) -> np.ndarray:
@@ -558,10 +563,7 @@ def rle_decode(data: bytes, width: int, height: int, *, complete: bool = True) -
                     continue
                 if code == 1:
                     break
-                if pos + 3 * code > len(data):
-                    raise IndexError
-                canvas.put(np.frombuffer(data[pos:pos + 3 * code], dtype=np.uint8).reshape(code, 3), code)
-                pos += 3 * code
+                pos = canvas.literal(data, pos, code)
                 continue
             if pos + 4 > len(data):
                 raise IndexError
@@ -569,9 +571,7 @@ def rle_decode(data: bytes, width: int, height: int, *, complete: bool = True) -
             pos += 4
     except IndexError:
         raise ValueError("the RLE stream ends before its end-of-image code") from None
-    if complete and canvas.lines_complete() != canvas.height:
-        raise ValueError(f"the RLE stream fills {canvas.lines_complete()} of {canvas.height} lines")
-    return canvas.image
+    return canvas.finish(complete, "RLE")
 
 
 SPLASH_SIGNATURE = bytes([0x53, 0x70, 0x6C, 0x64])  # "Spld", DLPU018 Table 2-109

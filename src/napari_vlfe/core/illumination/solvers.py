@@ -111,6 +111,15 @@ def _prepare(transport, target, x0):
     return sparse.csc_matrix(B), v, r
 
 
+# sums below float32's smallest normal number are zero for the float32 products: a division by a
+# denormal gives inf, and inf * 0 a NaN (seen with 1,075 voxels of alpha 0.5 on one path)
+_TINY = float(np.finfo(np.float32).tiny)
+
+
+def _safe_inverse(values: np.ndarray, scale: float = 1.0) -> np.ndarray:
+    return np.divide(scale, values, out=np.zeros_like(values), where=values > _TINY)
+
+
 def sart(
     transport,
     target=None,
@@ -119,6 +128,7 @@ def sart(
     relaxation: float = 1.0,
     x0=None,
     tol: float = 0.0,
+    monotone: bool = True,
     progress: ProgressCallback = None,
 ) -> SolverResult:
     """SART for v = B r with r clamped to [0, 1] (paper: 500 iterations).
@@ -135,13 +145,21 @@ def sart(
         Warm start (e.g. the S2 mask), flattened or (V, U, T, S).
     tol : float
         Stop when the relative change of the residual between iterations falls below ``tol``.
+    monotone : bool
+        Halve the step (down to 1/64 of ``relaxation``) while it would raise the plain residual
+        ``||B r - v||``, and stop when no step lowers it. SART's update descends a row-weighted
+        residual, not the plain one: on opaque paths and thick N layers in front of E the plain
+        residual rose (an outside review measured 9.9 -> 16.7 and 136.8 -> 289) and light went onto N.
+        ``False`` is the paper's plain SART.
 
     Notes
     -----
     ``r <- clip(r + lambda C^-1 B^T R^-1 (v - B r), 0, 1)`` with R and C the row and column sums of
-    B (Andersen & Kak 1984). Rows or columns summing to zero (voxels no ray reaches, rays that
-    reach nothing) get a zero weight instead of a division by zero; rays that reach no E or N voxel
-    are removed before iterating and stay at their start value (0 unless warm-started).
+    B (Andersen & Kak 1984). Rows or columns whose sum is below float32's smallest normal number
+    (voxels no ray reaches, rays that reach nothing, transmissions that underflow) get a zero
+    weight: never a division by zero or by a denormal. Rays that reach no E or N voxel are removed
+    before iterating and stay at their start value (0 unless warm-started). The result is finite
+    and in [0, 1] for every finite input.
     """
     if not 0 < relaxation < 2:
         raise ValueError(f"relaxation must be in (0, 2), got {relaxation}")
@@ -150,30 +168,38 @@ def sart(
     B, v, r_full = _prepare(transport, target, x0)
     Br, active = _reduced(B)
     r = r_full[active]
-    row_sums = np.asarray(Br.sum(axis=1)).ravel()
-    col_sums = np.asarray(Br.sum(axis=0)).ravel()
-    inv_row = np.divide(1.0, row_sums, out=np.zeros_like(row_sums), where=row_sums > 0)
-    inv_col = np.divide(relaxation, col_sums, out=np.zeros_like(col_sums), where=col_sums > 0)
+    inv_row = _safe_inverse(np.asarray(Br.sum(axis=1)).ravel())
+    inv_col = _safe_inverse(np.asarray(Br.sum(axis=0)).ravel(), relaxation)
     op = _Operator(Br)
     result = SolverResult(r_full, 0)
     start = time.perf_counter()
-    previous = None
+    residual = v - op.matvec(r)
+    norm = _norm(residual)
+    result.residuals.append(norm)
+    result.times_s.append(0.0)
     for k in range(int(n_iter)):
-        residual = v - op.matvec(r)
-        norm = _norm(residual)
+        step = inv_col * op.rmatvec(residual * inv_row)
+        scale = 1.0
+        while True:
+            r_next = np.clip(r + scale * step, 0.0, 1.0)
+            residual_next = v - op.matvec(r_next)
+            norm_next = _norm(residual_next)
+            if not monotone or norm_next <= norm or scale <= 1.0 / 64:
+                break
+            scale *= 0.5
+        if monotone and norm_next > norm:
+            result.converged = True  # no step lowers the residual: a stationary point of the box problem
+            break
+        change = abs(norm - norm_next)
+        r, residual, norm = r_next, residual_next, norm_next
+        result.iterations = k + 1
         result.residuals.append(norm)
         result.times_s.append(time.perf_counter() - start)
-        if previous is not None and tol > 0 and abs(previous - norm) <= tol * max(previous, 1e-300):
+        if tol > 0 and change <= tol * max(norm, 1e-300):
             result.converged = True
             break
-        previous = norm
-        r += inv_col * op.rmatvec(residual * inv_row)
-        np.clip(r, 0.0, 1.0, out=r)
-        result.iterations = k + 1
         if k % 10 == 0:
             report(progress, k, int(n_iter), "SART")
-    result.residuals.append(_norm(v - op.matvec(r)))
-    result.times_s.append(time.perf_counter() - start)
     r_full = r_full.copy()
     r_full[active] = r
     result.r = r_full
@@ -197,8 +223,10 @@ def projected_fista(
     With D = diag(column norms^2 of B) and the substitution r = D^-1/2 y, the box stays a box, so
     accelerated projected gradient (Beck & Teboulle 2009) on the scaled problem is valid; its step
     is 1/L with L = ||B D^-1/2||^2 from a power iteration. It minimises the plain residual that the
-    metrics report, where SART minimises a row-weighted one. Stops after ``n_iter``, or when the
-    residual reaches ``target_residual``, or when its relative change falls below ``tol``.
+    metrics report, where SART minimises a row-weighted one; the monotone variant (MFISTA) keeps the
+    residual non-increasing. Stops after ``n_iter``, or when the residual reaches
+    ``target_residual``, or when its relative change falls below ``tol``. The result is finite and in
+    [0, 1] for every finite input.
     """
     if isinstance(n_iter, bool) or int(n_iter) != n_iter or n_iter < 0:
         raise ValueError(f"n_iter must be a non-negative integer, got {n_iter!r}")
@@ -211,7 +239,7 @@ def projected_fista(
     only_n = np.setdiff1d(nonzero, active, assume_unique=True)
     op = _Operator(Br)
     col_sq = np.add.reduceat(Br.data**2, Br.indptr[:-1]) if Br.nnz else np.zeros(Br.shape[1])
-    precond = np.divide(1.0, col_sq, out=np.zeros_like(col_sq), where=col_sq > 0)
+    precond = _safe_inverse(col_sq)
     sqrt_p = np.sqrt(precond)
     # power iteration for L = ||B P^(1/2)||^2
     x = np.random.default_rng(0).random(Br.shape[1])
@@ -232,30 +260,36 @@ def projected_fista(
     momentum = 1.0
     result = SolverResult(r_full, 0)
     start = time.perf_counter()
-    previous = None
+    norm = _norm(Br_r - v)
     for k in range(int(n_iter)):
-        r_next = np.clip(z - step * op.rmatvec(Bz - v), 0.0, 1.0)
-        B_next = op.matvec(r_next)
+        # monotone FISTA (Beck & Teboulle 2009, MFISTA): the projected step from z is taken only if
+        # it lowers the residual; the momentum still uses it, and is dropped when it overshoots
+        # (adaptive restart, O'Donoghue & Candes 2015)
+        trial = np.clip(z - step * op.rmatvec(Bz - v), 0.0, 1.0)
+        B_trial = op.matvec(trial)
+        norm_trial = _norm(B_trial - v)
+        if norm_trial <= norm:
+            r_next, B_next, norm_next = trial, B_trial, norm_trial
+        else:
+            r_next, B_next, norm_next = r, Br_r, norm
         momentum_next = 0.5 * (1 + math.sqrt(1 + 4 * momentum * momentum))
-        beta = (momentum - 1) / momentum_next
-        # B is linear: B z follows from B r without another product
-        z = r_next + beta * (r_next - r)
-        Bz = B_next + beta * (B_next - Br_r)
-        r, Br_r, momentum = r_next, B_next, momentum_next
-        norm = _norm(Br_r - v)
-        if previous is not None and norm > previous:
-            # adaptive restart (O'Donoghue & Candes 2015): drop the momentum when it overshoots
-            z, Bz, momentum = r.copy(), Br_r.copy(), 1.0
+        # B is linear: B z follows from the products already made
+        a, b = momentum / momentum_next, (momentum - 1) / momentum_next
+        z = r_next + a * (trial - r_next) + b * (r_next - r)
+        Bz = B_next + a * (B_trial - B_next) + b * (B_next - Br_r)
+        if norm_trial > norm:
+            z, Bz, momentum_next = r_next.copy(), B_next.copy(), 1.0
+        previous = norm
+        r, Br_r, momentum, norm = r_next, B_next, momentum_next, norm_next
         result.residuals.append(norm)
         result.times_s.append(time.perf_counter() - start)
         result.iterations = k + 1
         if target_residual is not None and norm <= target_residual:
             result.converged = True
             break
-        if previous is not None and tol > 0 and abs(previous - norm) <= tol * max(previous, 1e-300):
+        if tol > 0 and norm_trial <= previous and abs(previous - norm) <= tol * max(previous, 1e-300):
             result.converged = True
             break
-        previous = norm
         if k % 10 == 0:
             report(progress, k, int(n_iter), "projected FISTA")
     r_full[active] = r

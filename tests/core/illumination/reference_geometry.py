@@ -18,3 +18,10 @@ def sample_voxel(rays, grid, v, u, t, s, k):
     i = int(np.rint((x - grid.origin_um[2]) / grid.spacing_um[2]))
     j = int(np.rint((y - grid.origin_um[1]) / grid.spacing_um[1]))
     return (j, i) if 0 <= i < grid.shape[2] and 0 <= j < grid.shape[1] else None
+
+
+def in_pupil(rays, v, u) -> bool:
+    """DESIGN.md: a direction carries light when its sample centre is inside the NA,
+    ((u + 0.5)/U * 2 - 1)^2 + ((v + 0.5)/V * 2 - 1)^2 <= 1."""
+    n = rays.n_directions
+    return ((u + 0.5) / n * 2 - 1) ** 2 + ((v + 0.5) / n * 2 - 1) ** 2 <= 1 + 1e-12

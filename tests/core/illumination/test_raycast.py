@@ -7,6 +7,7 @@ from napari_vlfe.core.illumination.raycast import HIT_E, HIT_N, N_BEFORE_E, ray_
 from napari_vlfe.core.illumination.transport import transport_matrix
 from napari_vlfe.core.simulation.samples import random_sphere_labels, sphere_labels
 
+from .reference_geometry import in_pupil
 from .reference_geometry import sample_voxel as _sample_voxel
 
 
@@ -21,6 +22,8 @@ def _reference_states(labels, grid, rays):
     out = np.zeros(rays.shape, np.uint8)
     for v in range(n_u):
         for u in range(n_u):
+            if not in_pupil(rays, v, u):
+                continue  # no light outside the NA
             for t in range(rays.n_t):
                 for s in range(rays.n_s):
                     state = 0
@@ -89,7 +92,7 @@ def test_rays_that_hit_nothing_stay_dark(scene):
     # exactly the rays whose plane-7 sample is that voxel, by the geometry written out in the test
     expected = np.zeros(rays.shape, np.float32)
     for v, u, t, s in np.ndindex(rays.shape):
-        expected[v, u, t, s] = _sample_voxel(rays, grid, v, u, t, s, 7) == (12, 13)
+        expected[v, u, t, s] = in_pupil(rays, v, u) and _sample_voxel(rays, grid, v, u, t, s, 7) == (12, 13)
     assert expected.sum() > 0
     assert np.array_equal(m, expected)
 
@@ -160,3 +163,21 @@ def test_sphere_labels_later_wins():
     grid = VolumeGrid((5, 5, 5), (1, 1, 1), (-2, -2, -2))
     labels = sphere_labels(grid, [(0, 0, 0), (0, 0, 0)], [2.0, 1.0], [1, 2])
     assert labels[2, 2, 2] == 2 and labels[2, 2, 0] == 1
+
+
+def test_no_ray_outside_the_na_is_ever_lit_or_a_column_of_b(scene):
+    """DESIGN.md: rays with kx^2 + ky^2 > (NA/n)^2 carry no light; an outside review counted 14.8 % of
+    the rays outside the pupil at U = 9 and 20.7 % at U = 22."""
+    from napari_vlfe.core.optics.rays import RayBundle
+
+    side, rays, grid = scene
+    for n, share in ((9, 0.148), (22, 0.207)):
+        bundle = RayBundle(side, n, 2, 2)
+        assert 1 - bundle.n_rays_in_pupil / bundle.n_rays == pytest.approx(share, abs=0.001)
+    labels = np.ones(grid.shape, np.uint8)  # every voxel E: S1 lights every ray that meets the volume
+    outside = ~rays.pupil()
+    s1 = raycast_masks(labels, grid, rays)["S1"]
+    assert s1[rays.pupil()].sum() > 0 and s1[outside].sum() == 0
+    B = transport_matrix(labels, grid, rays, 0.9)
+    columns = np.diff(B.matrix.indptr).reshape(rays.shape)
+    assert columns[outside].sum() == 0 and columns[rays.pupil()].sum() > 0

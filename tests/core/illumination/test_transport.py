@@ -11,7 +11,7 @@ from napari_vlfe.core.optics.rays import RayBundle
 from napari_vlfe.core.optics.sampling import MicrolensArray, Objective, OpticalSide, PixelDevice
 from napari_vlfe.core.simulation.samples import random_sphere_labels
 
-from .reference_geometry import sample_voxel
+from .reference_geometry import in_pupil, sample_voxel
 
 
 @pytest.fixture(scope="module")
@@ -68,6 +68,8 @@ def test_b_against_a_ray_by_ray_reference(small_illumination):
     row = {int(v): i for i, v in enumerate(B.voxel_index)}
     expected = np.zeros(B.matrix.shape)
     for j, (v, u, t, s) in enumerate(np.ndindex(rays.shape)):
+        if not in_pupil(rays, v, u):
+            continue  # no light outside the NA: an empty column
         transmission = 1.0
         for k in range(grid.shape[0]):
             voxel = sample_voxel(rays, grid, v, u, t, s, k)

@@ -3,8 +3,9 @@ import pytest
 
 from napari_vlfe.core.imaging.calibration import LensletGrid
 from napari_vlfe.core.imaging.forward import synthetic_microsphere_sample
-from napari_vlfe.core.imaging.lightfield import decode_lightfield, encode_raw, perspective_views, pupil_mask
+from napari_vlfe.core.imaging.lightfield import decode_lightfield, encode_raw, perspective_views
 from napari_vlfe.core.imaging.raw_io import correct_raw
+from napari_vlfe.core.optics.rays import pupil_mask
 
 
 def test_guv_decodes_to_expected_shape(guv_lightfield):

@@ -5,6 +5,7 @@ import pytest
 
 from napari_vlfe.core.grid import VolumeGrid
 from napari_vlfe.core.optics.presets import paper_60x_setup
+from napari_vlfe.core.optics.rays import RayBundle
 from napari_vlfe.core.simulation import engine as sim
 from napari_vlfe.core.simulation.engine import simulate
 from napari_vlfe.core.simulation.samples import poisson_disk_points
@@ -186,3 +187,14 @@ def test_beam_width_adds_aperture_angle_and_diffraction(setup):
     assert total[1] > total[0]  # the beam grows with the angular pixel width away from focus
     # a nearest-voxel deposit on a grid of one lenslet already holds the aperture's spread
     assert sim.beam_blur_sigma_um(side, 22, z, d)[0] == pytest.approx(diffraction[0])
+
+
+def test_rays_outside_the_na_deposit_nothing(setup, grid):
+    """DESIGN.md: a ray outside the pupil carries no light, whatever the mask says."""
+    rays = RayBundle.from_side(setup.illumination)
+    outside = np.broadcast_to(~rays.pupil()[:, :, None, None], rays.shape).astype(np.float32)
+    scene = Scene(grid, [], setup.imaging, setup.illumination, outside, [], labels=np.zeros(grid.shape, np.uint8))
+    assert simulate(scene).illumination.sum() == 0
+    inside = 1.0 - outside
+    scene = Scene(grid, [], setup.imaging, setup.illumination, inside, [], labels=np.zeros(grid.shape, np.uint8))
+    assert simulate(scene).illumination.sum() > 0

@@ -108,15 +108,18 @@ def _ray_states_2d(labels, grid: VolumeGrid, rays: RayBundle) -> np.ndarray:
         kz, xs = np.nonzero(flat)
         row_start = np.zeros(flat.shape[0] + 1, dtype=np.int64)
         np.cumsum(np.bincount(kz, minlength=flat.shape[0]), out=row_start[1:])
-        return _states_kernel(iy, _inverse_x(ix, n_u, n_s, labels.shape[2]), row_start, xs.astype(np.int32),
-                              flat[kz, xs], n_u, n_s)
+        states = _states_kernel(iy, _inverse_x(ix, n_u, n_s, labels.shape[2]), row_start, xs.astype(np.int32),
+                                flat[kz, xs], n_u, n_s)
+        # rays outside the NA carry no light: the walk skips them, the voxel-driven path clears them
+        states *= rays.from_lightfield_layout(np.broadcast_to(rays.pupil()[:, :, None, None], rays.shape)).astype(np.uint8)
+        return states
     # the shared ray-driven traversal, every ray through every labelled plane
     voxel_index = np.flatnonzero(labels.ravel())
     row_of_voxel = np.full(labels.shape, -1, dtype=np.int32)
     row_of_voxel.ravel()[voxel_index] = np.arange(voxel_index.size, dtype=np.int32)
     planes = np.flatnonzero(labels.any(axis=(1, 2)))
     return walk_rays(STATES, iy, ix, planes, row_of_voxel, np.zeros(voxel_index.size), n_u=n_u, n_t=rays.n_t,
-                     n_s=n_s, row_class=labels.ravel()[voxel_index])
+                     n_s=n_s, row_class=labels.ravel()[voxel_index], pupil=rays.pupil())
 
 
 def ray_states(labels, grid: VolumeGrid, rays: RayBundle, progress: ProgressCallback = None) -> np.ndarray:
@@ -165,7 +168,8 @@ def raycast_masks(labels, grid: VolumeGrid, rays: RayBundle, strategies=STRATEGI
                   progress: ProgressCallback = None) -> dict[str, np.ndarray]:
     """Binary masks (float32 (V, U, T, S) in {0, 1}) of several strategies from one ray-cast pass.
 
-    An empty E set gives all-dark masks and a warning; rays that hit nothing stay dark.
+    An empty E set gives all-dark masks and a warning; rays that hit nothing stay dark, and so do
+    rays whose direction lies outside the NA (they carry no light).
     """
     labels = check_labels(labels, grid)
     check_allocation(5.0 * rays.n_rays, f"ray-casting {rays.n_rays:,} rays")  # states and float32 masks

@@ -53,7 +53,7 @@ def _block(row_of_voxel, log_alpha, iy, ix, planes, rays, v0, v1, n_rows_total):
     iy_block = np.ascontiguousarray(iy[:, v0 * n_t:v1 * n_t])
     n_cols = (v1 - v0) * n_u * n_t * n_s
     counts = np.zeros(n_cols, dtype=np.int64)
-    shape = {"n_u": n_u, "n_t": n_t, "n_s": n_s}
+    shape = {"n_u": n_u, "n_t": n_t, "n_s": n_s, "pupil": rays.pupil()[v0:v1]}  # no column outside the NA
     walk_rays(COUNT, iy_block, ix, planes, row_of_voxel, log_alpha, counts=counts, **shape)
     indptr = np.zeros(n_cols + 1, dtype=np.int64)
     np.cumsum(counts, out=indptr[1:])
@@ -95,6 +95,8 @@ def transport_matrix(
 
     Notes
     -----
+    Rays outside the NA (``kx^2 + ky^2 > (NA/n)^2``) are empty columns: they carry no light.
+
     ``beta_ij = prod_{k before i on ray j} alpha_k`` (paper Eq. 1), by the shared traversal
     (:mod:`~napari_vlfe.core.illumination.traversal`, one nearest-voxel sample per plane): B's pattern
     is exactly the voxels the ray cast tests. Computed as ``exp(sum log alpha)`` in float64.

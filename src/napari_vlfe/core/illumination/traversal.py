@@ -14,6 +14,9 @@ the walk's ``mode``:
              dark rays are skipped, which is also what makes the geometric model cheap);
 ``STATES``   set the ray-cast bits: hit E, hit N, N before the first E.
 
+Rays whose direction lies outside the NA (``kx^2 + ky^2 > (NA/n)^2``, DESIGN.md) are not walked in
+any mode: they carry no light.
+
 One kernel serves all four, so the voxels B counts, the values it stores, the light the simulator
 deposits and the voxels the ray cast tests can never disagree. The ray cast also has a voxel-driven
 fast path for sparse labels (:mod:`~napari_vlfe.core.illumination.raycast`) that visits the same
@@ -33,7 +36,7 @@ COUNT, FILL, DEPOSIT, STATES = 0, 1, 2, 3
 
 
 @numba.njit(parallel=True, cache=True)
-def _walk(mode, iy, ix, planes, row_of_voxel, log_alpha, row_class, intensity, n_u, n_t, n_s, n_parts,
+def _walk(mode, iy, ix, planes, row_of_voxel, log_alpha, row_class, intensity, pupil, n_u, n_t, n_s, n_parts,
           counts, indptr, indices, data, deposit, states):
     n_rows = iy.shape[1]
     n_cols = ix.shape[1]
@@ -44,6 +47,8 @@ def _walk(mode, iy, ix, planes, row_of_voxel, log_alpha, row_class, intensity, n
             v = r // n_t
             t = r % n_t
             for c in range(n_cols):
+                if pupil[v, c // n_s] == 0:
+                    continue  # outside the NA: no light, no column of B, no state
                 weight = 1.0
                 if mode == DEPOSIT:
                     weight = intensity[r, c]
@@ -88,7 +93,7 @@ def _walk(mode, iy, ix, planes, row_of_voxel, log_alpha, row_class, intensity, n
 
 def walk_rays(mode: int, iy, ix, planes, row_of_voxel, log_alpha, *, n_u: int, n_t: int, n_s: int,
               row_class=None, intensity=None, counts=None, indptr=None, indices=None, data=None,
-              n_rows_out: int = 0):
+              n_rows_out: int = 0, pupil=None):
     """Walk every ray of the index tables ``iy`` (Z, V*T) and ``ix`` (Z, U*S) through ``planes``.
 
     Parameters
@@ -106,6 +111,8 @@ def walk_rays(mode: int, iy, ix, planes, row_of_voxel, log_alpha, *, n_u: int, n
         CSC arrays of B, written in place.
     n_rows_out : int, DEPOSIT only
         Number of rows; the deposit per row is returned.
+    pupil : bool (V, U), optional
+        Directions inside the NA (``RayBundle.pupil()``); the others are never walked. Default all.
 
     Returns
     -------
@@ -120,6 +127,7 @@ def walk_rays(mode: int, iy, ix, planes, row_of_voxel, log_alpha, *, n_u: int, n
           np.ascontiguousarray(log_alpha, dtype=np.float64),
           np.zeros(1, np.uint8) if row_class is None else np.ascontiguousarray(row_class, dtype=np.uint8),
           np.zeros((1, 1)) if intensity is None else np.ascontiguousarray(intensity, dtype=np.float64),
+          np.ones((n_rays_rows // n_t, n_u), np.uint8) if pupil is None else np.ascontiguousarray(pupil, dtype=np.uint8),
           n_u, n_t, n_s, n_parts, int_1 if counts is None else counts, int_1 if indptr is None else indptr,
           np.zeros(1, np.int32) if indices is None else indices, np.zeros(1) if data is None else data, deposit, states)
     if mode == DEPOSIT:

@@ -23,9 +23,10 @@ import numpy as np
 from napari_vlfe.core.grid import Volume
 from napari_vlfe.core.imaging.calibration import LensletGrid
 from napari_vlfe.core.imaging.deconvolution import focal_stack_psf, richardson_lucy_dask
-from napari_vlfe.core.imaging.lightfield import LightField, decode_rows, pupil_mask, rows_needed
+from napari_vlfe.core.imaging.lightfield import LightField, decode_rows, rows_needed
 from napari_vlfe.core.imaging.raw_io import correct_raw, white_statistics
 from napari_vlfe.core.imaging.refocus import check_depths, normalised_by_ray_count, refocus_weights
+from napari_vlfe.core.optics.rays import pupil_mask
 from napari_vlfe.core.optics.sampling import OpticalSide
 from napari_vlfe.core.progress import ProgressCallback
 

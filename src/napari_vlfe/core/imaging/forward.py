@@ -14,7 +14,8 @@ import numpy as np
 from napari_vlfe.core.grid import Volume, VolumeGrid, sphere_coverage
 from napari_vlfe.core.imaging._projector import axis_weights
 from napari_vlfe.core.imaging.calibration import LensletGrid
-from napari_vlfe.core.imaging.lightfield import LightField, encode_raw, pupil_mask
+from napari_vlfe.core.imaging.lightfield import LightField, encode_raw
+from napari_vlfe.core.optics.rays import pupil_mask
 from napari_vlfe.core.optics.sampling import OpticalSide
 from napari_vlfe.core.progress import ProgressCallback, report
 

@@ -14,16 +14,10 @@ from scipy import ndimage
 
 from napari_vlfe.core.grid import VolumeGrid
 from napari_vlfe.core.imaging.calibration import LensletGrid
-from napari_vlfe.core.optics.rays import pupil_coordinates
+from napari_vlfe.core.optics.rays import pupil_coordinates, pupil_mask
 from napari_vlfe.core.optics.sampling import OpticalSide
 
 __all__ = ["LightField", "decode_lightfield", "decode_rows", "rows_needed", "pupil_mask", "perspective_views", "encode_raw"]
-
-
-def pupil_mask(n_v: int, n_u: int) -> np.ndarray:
-    """True where the sample centre lies inside the circular pupil (the NA), shape (n_v, n_u)."""
-    su, sv = pupil_coordinates(n_u), pupil_coordinates(n_v)
-    return (sv[:, None] ** 2 + su[None, :] ** 2) <= 1.0 + 1e-12
 
 
 @dataclass

@@ -16,7 +16,7 @@ import numpy as np
 from napari_vlfe.core.grid import VolumeGrid
 from napari_vlfe.core.optics.sampling import OpticalSide
 
-__all__ = ["RayBundle", "pupil_coordinates", "ray_direction_sines", "direction_index", "lenslet_offsets",
+__all__ = ["RayBundle", "pupil_coordinates", "pupil_mask", "ray_direction_sines", "direction_index", "lenslet_offsets",
            "lenslet_index", "ray_positions"]
 
 
@@ -26,6 +26,14 @@ def pupil_coordinates(n_directions: int) -> np.ndarray:
     if isinstance(n_directions, bool) or int(n_directions) != n_directions or n_directions < 1:
         raise ValueError(f"n_directions must be a positive integer, got {n_directions!r}")
     return (np.arange(int(n_directions), dtype=np.float64) + 0.5) / n_directions * 2.0 - 1.0
+
+
+def pupil_mask(n_v: int, n_u: int) -> np.ndarray:
+    """True where a direction's sample centre lies inside the circular pupil, ``kx^2 + ky^2 <= (NA/n)^2``
+    (DESIGN.md), shape (n_v, n_u). Rays outside carry no light on either side: never lit in a mask,
+    never a column of B, never deposited."""
+    su, sv = pupil_coordinates(n_u), pupil_coordinates(n_v)
+    return (sv[:, None] ** 2 + su[None, :] ** 2) <= 1.0 + 1e-12
 
 
 def ray_direction_sines(n_directions: int, numerical_aperture: float, immersion_index: float) -> np.ndarray:
@@ -117,6 +125,14 @@ class RayBundle:
 
     def tangents(self) -> np.ndarray:
         return self.side.ray_direction_tangents(self.n_directions)
+
+    def pupil(self) -> np.ndarray:
+        """(V, U) bool: the directions inside the NA (see :func:`pupil_mask`)."""
+        return pupil_mask(self.n_directions, self.n_directions)
+
+    @property
+    def n_rays_in_pupil(self) -> int:
+        return int(self.pupil().sum()) * self.n_t * self.n_s
 
     def lenslet_x_um(self) -> np.ndarray:
         """x of lenslet column s at z = 0 (um)."""

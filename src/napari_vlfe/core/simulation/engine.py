@@ -69,7 +69,7 @@ def _transport(rays_2d, iy, ix, grid: VolumeGrid, rays: RayBundle, log_alpha: np
     row_of_voxel = np.arange(n_voxels, dtype=np.int32).reshape(grid.shape)
     light = walk_rays(DEPOSIT, iy, ix, np.arange(grid.shape[0]), row_of_voxel,
                       np.zeros(n_voxels) if log_alpha is None else log_alpha, n_u=rays.n_directions, n_t=rays.n_t,
-                      n_s=rays.n_s, intensity=rays_2d, n_rows_out=n_voxels)
+                      n_s=rays.n_s, intensity=rays_2d, n_rows_out=n_voxels, pupil=rays.pupil())
     return light.reshape(grid.shape)
 
 
@@ -253,16 +253,18 @@ def _camera_noise(raw: np.ndarray, noise, seed: int) -> np.ndarray:
 
 
 def focus_mask(rays: RayBundle, point_um) -> np.ndarray:
-    """The mask that focuses on one point (z, y, x): for each direction, the ray passing nearest it."""
+    """The mask that focuses on one point (z, y, x): for each direction inside the NA, the ray passing
+    nearest it."""
     z, y, x = (float(v) for v in point_um)
     tangents = rays.tangents()
     d = rays.lenslet_spacing_um
     s = np.rint(lenslet_index(x - z * tangents, rays.n_s, d)).astype(int)  # per u
     t = np.rint(lenslet_index(y - z * tangents, rays.n_t, d)).astype(int)  # per v
     mask = np.zeros(rays.shape, np.float32)
+    pupil = rays.pupil()
     for v in range(rays.n_directions):
         for u in range(rays.n_directions):
-            if 0 <= s[u] < rays.n_s and 0 <= t[v] < rays.n_t:
+            if pupil[v, u] and 0 <= s[u] < rays.n_s and 0 <= t[v] < rays.n_t:
                 mask[v, u, t[v], s[u]] = 1.0
     return mask
 

@@ -27,6 +27,7 @@ def test_dock_connects_uploads_and_runs_a_simulated_dmd(viewer, qtbot, wait_for,
     dock._start()
     wait_for(qtbot, dock)
     assert "uploaded 1 pattern" in dock.live.value
+    assert dock.status.value == "uploading to the DMD: done"  # not left at "uploading ..."
     assert dock._command("start")
     assert dock.live.value == "running"
     shown = dock.virtual_device.displayed_sequence()

@@ -106,6 +106,9 @@ class StepWidget(Container):
             except Exception as exc:  # a bad result must not crash the viewer
                 notify(f"{self.busy_text} failed: {exc}", error=True)
                 self.status.value = f"error: {exc}"
+                return
+            if self.status.value == self.busy_text:  # the step said nothing more: say it finished
+                self.status.value = f"{self.busy_text}: done"
 
         def errored(exc):
             running["yes"] = False

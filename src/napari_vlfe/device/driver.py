@@ -281,14 +281,7 @@ class DLPC900Driver:
         if not 1 <= n <= dmd.max_lut_entries:
             raise ValueError(f"between 1 and {dmd.max_lut_entries} binary patterns fit the pattern memory "
                              f"(DLPU018 2.4.4.3.4), got {n}")
-        exposures = _per_pattern("exposure_us", exposure_us, n)
-        darks = _per_pattern("dark_time_us", dark_time_us, n)
-        for k, (exposure, dark) in enumerate(zip(exposures, darks)):
-            if not dmd.min_exposure_us <= exposure <= 0xFFFFFF:
-                raise ValueError(f"exposure_us of pattern {k} must be in [{dmd.min_exposure_us}, {0xFFFFFF}] us for "
-                                 f"1-bit patterns on the {dmd.name} (DLPU018 2.4.4.3.5), got {exposure}")
-            if dark > 0xFFFFFF:
-                raise ValueError(f"dark_time_us of pattern {k} must be at most {0xFFFFFF} us, got {dark}")
+        exposures, darks = _timings(exposure_us, dark_time_us, n, dmd)
         entries = [p.PatternEntry(index=k, exposure_us=exposures[k], dark_time_us=darks[k], image_index=k // 24,
                                   bit_position=k % 24, wait_for_trigger=bool(wait_for_trigger)) for k in range(n)]
         config = p.LutConfiguration.repeating(n, repeats)
@@ -388,12 +381,7 @@ class DLPC900Driver:
         n = len(images_and_bits)
         if not 1 <= n <= self.dmd.max_lut_entries:
             raise ValueError(f"between 1 and {self.dmd.max_lut_entries} patterns, got {n}")
-        exposures = _per_pattern("exposure_us", exposure_us, n)
-        darks = _per_pattern("dark_time_us", dark_time_us, n)
-        for k, exposure in enumerate(exposures):
-            if not self.dmd.min_exposure_us <= exposure <= 0xFFFFFF:
-                raise ValueError(f"exposure_us of pattern {k} must be in [{self.dmd.min_exposure_us}, {0xFFFFFF}] us, "
-                                 f"got {exposure}")
+        exposures, darks = _timings(exposure_us, dark_time_us, n, self.dmd)
         entries = [p.PatternEntry(index=k, exposure_us=exposures[k], dark_time_us=darks[k], image_index=int(image),
                                   bit_position=int(bit), wait_for_trigger=bool(wait_for_trigger))
                    for k, (image, bit) in enumerate(images_and_bits)]
@@ -412,3 +400,17 @@ def _per_pattern(name: str, value, n: int) -> list[int]:
     if len(values) != n:
         raise ValueError(f"{name} must be one value or one per pattern ({n}), got {len(values)}")
     return [_as_microseconds(name, v) for v in values]
+
+
+def _timings(exposure_us, dark_time_us, n: int, dmd: p.DmdModel) -> tuple[list[int], list[int]]:
+    """Per-pattern exposures and dark times, checked against the LUT definition's ranges (DLPU018
+    2.4.4.3.5: 24-bit fields; 1-bit exposures at least the DMD's block-load minimum)."""
+    exposures = _per_pattern("exposure_us", exposure_us, n)
+    darks = _per_pattern("dark_time_us", dark_time_us, n)
+    for k, (exposure, dark) in enumerate(zip(exposures, darks)):
+        if not dmd.min_exposure_us <= exposure <= 0xFFFFFF:
+            raise ValueError(f"exposure_us of pattern {k} must be in [{dmd.min_exposure_us}, {0xFFFFFF}] us for "
+                             f"1-bit patterns on the {dmd.name} (DLPU018 2.4.4.3.5), got {exposure}")
+        if dark > 0xFFFFFF:
+            raise ValueError(f"dark_time_us of pattern {k} must be at most {0xFFFFFF} us, got {dark}")
+    return exposures, darks

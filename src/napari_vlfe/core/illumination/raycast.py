@@ -98,9 +98,10 @@ def _one_ray_per_column(ix: np.ndarray, n_u: int, n_s: int) -> bool:
     return bool(np.all(np.diff(sorted_cols, axis=2) != 0))
 
 
-def _ray_states_2d(labels, grid: VolumeGrid, rays: RayBundle) -> np.ndarray:
-    """States in the (V*T, U*S) layout of the kernels."""
-    iy, ix = rays.index_tables(grid)
+def _ray_states_2d(labels, grid: VolumeGrid, rays: RayBundle, tables=None) -> np.ndarray:
+    """States in the (V*T, U*S) layout of the kernels; ``tables``: ``rays.index_tables(grid)`` if
+    the caller has them already."""
+    iy, ix = rays.index_tables(grid) if tables is None else tables
     n_u, n_s = rays.n_directions, rays.n_s
     if _one_ray_per_column(ix, n_u, n_s):
         # sparse path: per voxel row, the list of its labelled voxels (CSR over rows (k, y))
@@ -141,9 +142,9 @@ def ray_states(labels, grid: VolumeGrid, rays: RayBundle, progress: ProgressCall
     return np.ascontiguousarray(rays.to_lightfield_layout(states))
 
 
-def check_overlap(grid: VolumeGrid, rays: RayBundle) -> None:
+def check_overlap(grid: VolumeGrid, rays: RayBundle, tables=None) -> None:
     """Raise if no ray crosses any voxel of the grid: the light field's optics do not match the volume."""
-    iy, ix = rays.index_tables(grid)
+    iy, ix = rays.index_tables(grid) if tables is None else tables
     if not np.any((iy >= 0).any(axis=1) & (ix >= 0).any(axis=1)):
         raise ValueError(
             "no ray of this light field crosses the volume grid: its optics (field of view, depth) do not match "
@@ -178,9 +179,10 @@ def raycast_masks(labels, grid: VolumeGrid, rays: RayBundle, strategies=STRATEGI
             raise ValueError(f"strategy must be one of {STRATEGIES}, got {strategy!r}")
     if not np.any(labels == LABEL_E):
         warnings.warn("no E (excite) voxels in the labels: the masks are all dark", stacklevel=2)
-    check_overlap(grid, rays)
+    tables = rays.index_tables(grid)  # once, for the overlap check and the cast
+    check_overlap(grid, rays, tables)
     report(progress, 0, 1, "ray cast: S1/S2/S3")
-    states = _ray_states_2d(labels, grid, rays)
+    states = _ray_states_2d(labels, grid, rays, tables)
     report(progress, 1, 1, "ray cast: S1/S2/S3")
     if np.any(labels == LABEL_E) and not np.any(states & HIT_E):
         warnings.warn("no ray reaches any E voxel: the masks are all dark", stacklevel=2)

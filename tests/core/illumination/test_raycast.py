@@ -3,12 +3,18 @@ import pytest
 
 from napari_vlfe.core.grid import VolumeGrid
 from napari_vlfe.core.illumination.metrics import mask_metrics
-from napari_vlfe.core.illumination.raycast import HIT_E, HIT_N, N_BEFORE_E, ray_states, raycast_mask, raycast_masks
+from napari_vlfe.core.illumination.raycast import ray_states, raycast_mask, raycast_masks
 from napari_vlfe.core.illumination.transport import transport_matrix
 from napari_vlfe.core.simulation.samples import random_sphere_labels, sphere_labels
 
-from .reference_geometry import in_pupil
-from .reference_geometry import sample_voxel as _sample_voxel
+from .reference_geometry import (
+    direction_slopes,
+    entered_cells,
+    in_pupil,
+    lenslet_centre,
+    reference_states,
+    sampled_cells,
+)
 
 
 @pytest.fixture(scope="module")
@@ -17,27 +23,7 @@ def scene(small_illumination):
 
 
 def _reference_states(labels, grid, rays):
-    """The definition, ray by ray, plane by plane."""
-    n_u = rays.n_directions
-    out = np.zeros(rays.shape, np.uint8)
-    for v in range(n_u):
-        for u in range(n_u):
-            if not in_pupil(rays, v, u):
-                continue  # no light outside the NA
-            for t in range(rays.n_t):
-                for s in range(rays.n_s):
-                    state = 0
-                    for k in range(grid.shape[0]):
-                        voxel = _sample_voxel(rays, grid, v, u, t, s, k)
-                        if voxel is None:
-                            continue
-                        lab = labels[k, voxel[0], voxel[1]]
-                        if lab == 1:
-                            state |= HIT_E
-                        elif lab == 2:
-                            state |= HIT_N | (0 if state & HIT_E else N_BEFORE_E)
-                    out[v, u, t, s] = state
-    return out
+    return reference_states(labels, grid, rays)
 
 
 @pytest.mark.parametrize("seed", [0, 1])
@@ -73,13 +59,16 @@ def test_laws_on_random_scenes(scene, seed):
 def test_e_entirely_behind_n(scene):
     side, rays, grid = scene
     labels = np.zeros(grid.shape, np.uint8)
-    labels[2] = 2  # an N layer covering the whole field near the objective
-    labels[10, 10:14, 10:14] = 1  # E behind it
+    # an N layer covering the whole field, and E just behind it: near enough that even the most
+    # oblique ray (slope 3.1 at 40x/0.95) reaching E crossed the layer inside the field (a ray may
+    # enter the grid through its side, where no labels are)
+    labels[6] = 2
+    labels[8, 10:14, 10:14] = 1
     m = raycast_masks(labels, grid, rays)
     assert m["S1"].sum() > 0
     assert m["S2"].sum() == 0 and m["S3"].sum() == 0
     # in front of the layer, S3 would light it again
-    labels[1, 10:14, 10:14] = 1
+    labels[4, 10:14, 10:14] = 1
     m = raycast_masks(labels, grid, rays)
     assert m["S3"].sum() > 0 and m["S2"].sum() == 0
 
@@ -89,22 +78,69 @@ def test_rays_that_hit_nothing_stay_dark(scene):
     labels = np.zeros(grid.shape, np.uint8)
     labels[7, 12, 13] = 1  # one voxel near the axis
     m = raycast_mask(labels, grid, rays, "S1")
-    # exactly the rays whose plane-7 sample is that voxel, by the geometry written out in the test
+    # exactly the rays that enter that voxel, by the geometry written out in the test
     expected = np.zeros(rays.shape, np.float32)
     for v, u, t, s in np.ndindex(rays.shape):
-        expected[v, u, t, s] = in_pupil(rays, v, u) and _sample_voxel(rays, grid, v, u, t, s, 7) == (12, 13)
+        if in_pupil(rays, v, u):
+            cells, _ = entered_cells(grid, *lenslet_centre(rays, t, s), *direction_slopes(rays, v, u), [(7, 12, 13)])
+            expected[v, u, t, s] = len(cells) > 0
     assert expected.sum() > 0
     assert np.array_equal(m, expected)
 
 
-def test_voxel_driven_and_ray_driven_traversals_agree(scene, monkeypatch):
-    from napari_vlfe.core.illumination import raycast
+@pytest.mark.parametrize("seed", [4, 5])
+def test_voxel_driven_and_ray_driven_traversals_agree(scene, seed):
+    side, rays, grid = scene
+    labels = random_sphere_labels(grid, 0.15, radius_range_um=(2, 5), seed=seed)
+    voxel = ray_states(labels, grid, rays, path="voxel")
+    assert voxel.any() and np.array_equal(ray_states(labels, grid, rays, path="ray"), voxel)
+
+
+def test_one_sample_per_plane_misses_voxels_the_exact_traversal_enters(scene):
+    """The outside review: S2 sampled once per plane lights rays that cross N (2.4 % of S2's rays at
+    U = 9) and S1 lights fewer rays. With every cell entered, no S2-lit ray crosses an N voxel."""
+    side, rays, grid = scene
+    labels = random_sphere_labels(grid, 0.15, radius_range_um=(2, 5), seed=2)
+    s2 = raycast_mask(labels, grid, rays, "S2")
+    lit = np.argwhere(s2 > 0)
+    n_cells = np.argwhere(labels == 2)
+    assert len(lit) > 100
+    for v, u, t, s in lit[:: max(1, len(lit) // 300)]:
+        cells, _ = entered_cells(grid, *lenslet_centre(rays, t, s), *direction_slopes(rays, v, u), n_cells)
+        assert len(cells) == 0
+    # one nearest-voxel sample per plane (the old rule, written out here) finds fewer E rays
+    n_old = 0
+    for v, u, t, s in np.ndindex(rays.shape):
+        if not in_pupil(rays, v, u):
+            continue
+        sy, sx = direction_slopes(rays, v, u)
+        y0, x0 = lenslet_centre(rays, t, s)
+        j = np.rint((y0 + sy * grid.z_um - grid.origin_um[1]) / grid.spacing_um[1]).astype(int)
+        i = np.rint((x0 + sx * grid.z_um - grid.origin_um[2]) / grid.spacing_um[2]).astype(int)
+        ok = (j >= 0) & (j < grid.shape[1]) & (i >= 0) & (i < grid.shape[2])
+        n_old += bool(np.any(labels[np.flatnonzero(ok), j[ok], i[ok]] == 1))
+    s1 = raycast_mask(labels, grid, rays, "S1")
+    assert s1.sum() > n_old
+
+
+def test_traversal_against_two_brute_forces(scene):
+    """Every cell of a ray, in order: the exact segment-box reference gives the same cells and
+    chords; dense point sampling finds no cell the traversal misses."""
+    from napari_vlfe.core.illumination.traversal import ray_cells
 
     side, rays, grid = scene
-    labels = random_sphere_labels(grid, 0.15, radius_range_um=(2, 5), seed=4)
-    fast = ray_states(labels, grid, rays)
-    monkeypatch.setattr(raycast, "_one_ray_per_column", lambda *args: False)  # force the shared walk
-    assert np.array_equal(ray_states(labels, grid, rays), fast)
+    rng = np.random.default_rng(0)
+    for _ in range(60):
+        v, u = rng.integers(0, rays.n_directions, 2)
+        if not in_pupil(rays, v, u):
+            continue
+        sy, sx = direction_slopes(rays, v, u)
+        y0, x0 = rng.uniform(-30, 30, 2)
+        cells, chords = ray_cells(grid, y0, x0, sy, sx)
+        ref_cells, ref_chords = entered_cells(grid, y0, x0, sy, sx)
+        assert np.array_equal(cells, ref_cells)
+        assert np.allclose(chords, ref_chords, rtol=1e-9, atol=1e-12)
+        assert sampled_cells(grid, y0, x0, sy, sx) <= {tuple(c) for c in cells}
 
 
 def test_e_voxels_no_ray_reaches(scene):

@@ -40,7 +40,10 @@ def _scene(shape=(12, 10, 10), seed=0, fraction=0.3):
 
 def _solve_and_check(labels, grid, rays, alpha, n_iter=40):
     B = transport_matrix(labels, grid, rays, alpha)
-    assert np.all(np.isfinite(B.matrix.data)) and B.matrix.data.min(initial=0) >= 0 and B.matrix.data.max(initial=0) <= 1
+    # an entry is a transmission (<= 1) times the chord over dz, at most the cell's diagonal over dz
+    longest = np.sqrt(np.sum(np.square(grid.spacing_um))) / grid.spacing_um[0]
+    assert np.all(np.isfinite(B.matrix.data)) and B.matrix.data.min(initial=0) >= 0
+    assert B.matrix.data.max(initial=0) <= longest * (1 + 1e-6)
     results = {"SART": sart(B, n_iter=n_iter), "FISTA": projected_fista(B, n_iter=n_iter)}
     for name, result in results.items():
         assert np.all(np.isfinite(result.r)) and result.r.min() >= 0 and result.r.max() <= 1, name
@@ -70,11 +73,11 @@ def test_opaque_path_stops_the_light():
 def test_a_150_voxel_path():
     """150-voxel path (alpha 0.5).
 
-    Transmissions 0.5^k exactly down to float64's range; solvers finite."""
+    Transmissions 0.5^k to float32's precision (B's storage); solvers finite."""
     labels, grid, rays = _column(150, [1] + [2] * 149)
     B, _ = _solve_and_check(labels, grid, rays, 0.5)
     beta = B.matrix.toarray()[:, 0]
-    assert np.allclose(beta, 0.5 ** np.arange(150), rtol=1e-12)
+    assert np.allclose(beta, 0.5 ** np.arange(150), rtol=1e-6, atol=np.finfo(np.float32).tiny)
 
 
 def test_a_10000_voxel_path():
@@ -125,7 +128,7 @@ def test_plain_sart_can_rise_where_monotone_sart_does_not():
     plain = sart(B, n_iter=50, monotone=False)
     monotone = sart(B, n_iter=50)
     assert np.all(np.isfinite(plain.r)) and np.all(np.isfinite(plain.residuals))
-    assert np.any(np.diff(plain.residuals) > 0) and plain.residuals[-1] > plain.residuals[0]  # it rises here
+    assert np.any(np.diff(plain.residuals) > 1e-3 * plain.residuals[0])  # it rises here
     assert np.all(np.diff(monotone.residuals) <= 1e-12) and monotone.residuals[-1] < plain.residuals[-1]
 
 

@@ -11,7 +11,7 @@ from napari_vlfe.core.optics.rays import RayBundle
 from napari_vlfe.core.optics.sampling import MicrolensArray, Objective, OpticalSide, PixelDevice
 from napari_vlfe.core.simulation.samples import random_sphere_labels
 
-from .reference_geometry import in_pupil, sample_voxel
+from .reference_geometry import direction_slopes, entered_cells, in_pupil, lenslet_centre
 
 
 @pytest.fixture(scope="module")
@@ -30,8 +30,9 @@ def _straight_ray(n_planes, labels_value=2):
 
 def test_beta_is_the_product_of_alphas_before_the_voxel():
     labels, grid, rays = _straight_ray(12)
-    B = transport_matrix(labels, grid, rays, alpha=0.7).matrix.toarray()[:, 0]
-    assert np.allclose(B, 0.7 ** np.arange(12), rtol=1e-12)
+    B = transport_matrix(labels, grid, rays, alpha=0.7).matrix
+    assert B.dtype == np.float32 and B.indices.dtype == np.int32
+    assert np.allclose(B.toarray()[:, 0], 0.7 ** np.arange(12), rtol=1e-6)
 
 
 def test_ten_thousand_voxels_no_garbage():
@@ -39,9 +40,11 @@ def test_ten_thousand_voxels_no_garbage():
     beta = transport_matrix(labels, grid, rays, alpha=0.9).matrix.toarray()[:, 0]
     assert np.isfinite(beta).all() and beta.min() >= 0
     assert np.all(np.diff(beta) <= 0)
-    representable = 0.9 ** np.arange(10_000) > 1e-300
-    assert np.allclose(beta[representable], np.exp(np.arange(10_000) * np.log(0.9))[representable], rtol=1e-9)
-    assert beta[-1] == 0.0  # 0.9^9999 = 1e-458 underflows to an exact zero, not to a denormal garbage value
+    exact = 0.9 ** np.arange(10_000)
+    representable = exact > np.finfo(np.float32).tiny
+    assert np.allclose(beta[representable], exact[representable], rtol=1e-5)
+    # below float32's smallest normal the light is an exact zero, never a denormal garbage value
+    assert np.all(beta[~representable] == 0.0) and (~representable).sum() > 9000
 
 
 def test_opaque_and_transparent_extremes():
@@ -60,25 +63,56 @@ def test_class_transmissions(scene):
 
 
 def test_b_against_a_ray_by_ray_reference(small_illumination):
+    """Every entry of B from the definition written out in the test: the cells each ray enters
+    (exact segment-box intersections), the transmission alpha^(l / dz) of each labelled cell before,
+    times the chord's weight l / dz."""
     side, _, grid = small_illumination
     rays = RayBundle(side, 5, 9, 10)  # few enough rays for a Python loop
     labels = random_sphere_labels(grid, 0.2, radius_range_um=(2, 5), seed=7)
     alpha_e, alpha_n = 0.8, 0.5
     B = transport_matrix(labels, grid, rays, alpha_e, alpha_n)
     row = {int(v): i for i, v in enumerate(B.voxel_index)}
+    labelled = np.argwhere(labels > 0)
+    dz = grid.spacing_um[0]
     expected = np.zeros(B.matrix.shape)
     for j, (v, u, t, s) in enumerate(np.ndindex(rays.shape)):
         if not in_pupil(rays, v, u):
             continue  # no light outside the NA: an empty column
+        cells, chords = entered_cells(grid, *lenslet_centre(rays, t, s), *direction_slopes(rays, v, u), labelled)
         transmission = 1.0
-        for k in range(grid.shape[0]):
-            voxel = sample_voxel(rays, grid, v, u, t, s, k)
-            if voxel is None or labels[k, voxel[0], voxel[1]] == 0:
-                continue
-            expected[row[int(np.ravel_multi_index((k, *voxel), grid.shape))], j] = transmission
-            transmission *= alpha_e if labels[k, voxel[0], voxel[1]] == 1 else alpha_n
+        for (k, y, x), chord in zip(cells, chords):
+            expected[row[int(np.ravel_multi_index((k, y, x), grid.shape))], j] = transmission * chord / dz
+            transmission *= (alpha_e if labels[k, y, x] == 1 else alpha_n) ** (chord / dz)
     assert np.count_nonzero(expected) > 100
-    assert np.allclose(B.matrix.toarray(), expected, rtol=1e-12, atol=0)
+    assert np.allclose(B.matrix.toarray(), expected, rtol=2e-6, atol=1e-7)
+
+
+def test_chords_through_a_sphere_and_beer_lambert():
+    """Analytic laws: the chords of the cells a ray enters in a voxelised sphere add up to the
+    sphere's chord 2 sqrt(R^2 - b^2) (within the voxelisation), and through a slab of thickness H
+    to the oblique path H sqrt(1 + sx^2 + sy^2)."""
+    from napari_vlfe.core.illumination.traversal import ray_cells
+
+    spacing = 0.25
+    grid = VolumeGrid((81, 81, 81), (spacing,) * 3, (-10.0, -10.0, -10.0))
+    z, y, x = np.meshgrid(grid.z_um, grid.y_um, grid.x_um, indexing="ij")
+    ball = z**2 + y**2 + x**2 <= 8.0**2
+    for b, (sy, sx) in ((0.0, (0.3, -0.2)), (3.0, (-0.5, 0.7)), (6.0, (1.1, 0.4))):
+        # a line through the point at distance b from the centre, perpendicular to its direction
+        direction = np.array([1.0, sy, sx]) / np.sqrt(1 + sy * sy + sx * sx)
+        offset = np.cross(direction, [0.0, 0.0, 1.0])
+        offset = b * offset / np.linalg.norm(offset)
+        y0 = offset[1] - offset[0] * sy  # where the line crosses z = 0
+        x0 = offset[2] - offset[0] * sx
+        cells, chords = ray_cells(grid, y0, x0, sy, sx)
+        inside = ball[tuple(cells.T)]
+        assert chords[inside].sum() == pytest.approx(2 * np.sqrt(64 - b * b), abs=4 * spacing)
+    # through a slab of 20 planes that fills the field, the chords add up to H sqrt(1 + sx^2 + sy^2):
+    # the path Beer-Lambert's alpha^(path / dz) of B's weights integrates over
+    slab = VolumeGrid((20, 30, 30), (0.5, 1.0, 1.0), (0.0, -14.5, -14.5))
+    cells, chords = ray_cells(slab, 0.0, 0.0, 0.4, -0.3)
+    assert chords.sum() == pytest.approx(20 * 0.5 * np.sqrt(1 + 0.4**2 + 0.3**2), rel=1e-12)
+    assert len(cells) > 20  # every plane, plus the cells where the ray steps sideways
 
 
 def test_pattern_of_b_is_the_ray_cast(scene):

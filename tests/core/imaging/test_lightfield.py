@@ -36,9 +36,10 @@ def test_decode_inverts_the_forward_geometry(small_side):
     corrected = correct_raw(sample.raw, sample.dark, sample.white)
     lf = decode_lightfield(corrected, sample.lenslet_grid, small_side)
     truth = sample.lightfield.data * (corrected.max() / sample.lightfield.data.max())
-    inner = lf.aperture.copy()
-    # the outermost ring of directions is partly clipped by the pupil edge in the white image
-    inner[[0, -1], :] = inner[:, [0, -1]] = False
+    # the directions on the pupil's rim are partly clipped by the pupil edge in the white image
+    from scipy.ndimage import binary_erosion
+
+    inner = binary_erosion(lf.aperture)
     error = np.abs(lf.data - truth)[inner].mean() / truth[inner].mean()
     assert error < 0.1
 

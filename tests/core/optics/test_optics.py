@@ -124,3 +124,23 @@ def test_ray_geometry_primitives_and_their_inverses():
     assert np.allclose(lenslet_index(lenslet_offsets(6, 1.7), 6, 1.7), np.arange(6))
     with pytest.raises(ValueError, match="n_directions"):
         pupil_coordinates(0)
+
+
+def test_ray_slopes_follow_the_2d_sine_condition():
+    """DESIGN.md: dx/dz = kx / sqrt(1 - kx^2 - ky^2). Written here from spherical angles: sin(theta)
+    is the length of (kx, ky), phi its azimuth, the lateral shift per um of depth tan(theta) along
+    phi. The per-axis form kx / sqrt(1 - kx^2) is far off inside the NA."""
+    from napari_vlfe.core.optics.rays import pupil_mask, ray_slopes
+
+    n, na, n_imm = 22, 1.2, 1.33
+    slope_y, slope_x = ray_slopes(n, n, na, n_imm)
+    k = ((np.arange(n) + 0.5) / n * 2 - 1) * na / n_imm
+    ky, kx = np.meshgrid(k, k, indexing="ij")
+    theta, phi = np.arcsin(np.hypot(kx, ky)), np.arctan2(ky, kx)
+    inside = pupil_mask(n, n)
+    assert np.allclose(slope_x[inside], (np.tan(theta) * np.cos(phi))[inside], rtol=1e-12)
+    assert np.allclose(slope_y[inside], (np.tan(theta) * np.sin(phi))[inside], rtol=1e-12)
+    assert np.all(slope_x[~inside] == 0) and np.all(slope_y[~inside] == 0)
+    per_axis = kx / np.sqrt(1 - kx**2)
+    error = np.abs(per_axis - slope_x)[inside & (kx != 0)] / np.abs(slope_x[inside & (kx != 0)])
+    assert np.median(error) > 0.05 and error.max() > 0.4  # 9.5 % median, 52 % at most at 60x/1.2 W, U = 22

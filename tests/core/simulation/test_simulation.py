@@ -36,7 +36,7 @@ def _forbid(monkeypatch, name):
 
 
 def test_geometric_scene_runs_no_other_effect(setup, grid, monkeypatch):
-    for name in ("_log_transmission", "_blur_planes", "_rerecord", "_camera_noise"):
+    for name in ("_log_transmission", "_blur_planes", "_beam_planes", "cell_slopes", "_rerecord", "_camera_noise"):
         _forbid(monkeypatch, name)
     result = simulate(_scene(setup, grid))
     assert set(result.timings_s) == {"mask", "geometric"}
@@ -75,19 +75,75 @@ def test_attenuation_darkens_behind_objects_and_opaque_stops_light(setup, grid):
 
 
 def test_diffraction_spreads_light_and_keeps_energy(setup, grid):
+    """The beam spreads light (S2's N is no longer dark) but keeps what enters the pupil: the
+    sub-directions of a rim pixel outside the NA carry nothing, so the light falls by the clipped
+    share, computed here from the pupil written out."""
     plain = simulate(_scene(setup, grid))
     diffracted = simulate(_scene(setup, grid, ["diffraction"]))
     assert diffracted.metrics["mean_n"] > 0  # finite beams leak onto N: S2's contrast is finite
+    side = setup.illumination
+    n = RayBundle.from_side(side).n_directions
+    k_max = side.objective.numerical_aperture / side.objective.immersion_index
+    q = 3
+    sigma_k = sim.aperture_diffraction_sigma(side)
+    # the sub-direction medians per axis, by sampling the box-Gaussian distribution independently
+    rng = np.random.default_rng(0)
+    draws = rng.uniform(-k_max / n, k_max / n, 400_000) + rng.normal(0, sigma_k, 400_000)
+    offsets = np.quantile(draws, (np.arange(q) + 0.5) / q)
+    centre = ((np.arange(n) + 0.5) / n * 2 - 1) * k_max
+    k = centre[:, None] + offsets[None, :]
+    kept = (k[:, None, :, None] ** 2 + k[None, :, None, :] ** 2 <= k_max**2).mean(axis=(2, 3))  # (V, U)
+    lit = diffracted.mask > 0
+    share = float((kept[:, :, None, None] * lit).sum() / lit.sum())
     inner = (slice(None), slice(6, -6), slice(6, -6))
-    assert diffracted.illumination[inner].sum() == pytest.approx(plain.illumination[inner].sum(), rel=0.05)
+    assert 0.8 < share < 1.0
+    assert diffracted.illumination[inner].sum() == pytest.approx(share * plain.illumination[inner].sum(), rel=0.03)
 
 
-def test_beamlet_follows_gaussian_beam_law(setup):
-    sigma = sim.beamlet_sigma_um(setup.illumination, 22, np.array([0.0, 1e6]))
-    na_b = 1.2 / 22
-    assert sigma[0] == pytest.approx(0.5 * 0.47 / (np.pi * na_b))
-    # far field: the half-angle of the beam is NA_b / n (w(z) / z -> lambda / (pi n w0))
-    assert 2 * sigma[1] / 1e6 == pytest.approx(na_b / 1.33, rel=1e-3)
+def test_beam_kernel_is_a_box_and_gaussian_integrated_over_cells():
+    """Against brute force: a fine box convolved with a fine Gaussian, summed over each cell."""
+    cell, box, sigma = 0.5, 3.125, 0.7
+    fine = 0.001
+    x = np.arange(-12, 12 + fine / 2, fine)
+    density = np.convolve((np.abs(x) <= box / 2).astype(float), np.exp(-0.5 * (x / sigma) ** 2), mode="same")
+    density /= density.sum()
+    kernel = sim.beam_kernel(cell, box, sigma)
+    half = kernel.size // 2
+    brute = [density[np.abs(x - o * cell) < cell / 2].sum() for o in range(-half, half + 1)]
+    assert kernel.sum() == pytest.approx(1.0)
+    assert np.allclose(kernel, brute, atol=2e-3)
+    # no Gaussian: the box's overlap with each cell, exactly
+    assert np.allclose(sim.beam_kernel(1.0, 2.0, 0.0), [0, 0.25, 0.5, 0.25, 0])
+
+
+def test_oblique_beams_widen_as_their_slope_cell():
+    """Outside review: under the sine condition a pixel's width in slope grows roughly as
+    1/cos^3(theta): 0.21 at the centre and 1.94 at the edge for U = 9 (40x/0.95). Simulated beams of
+    a central and an edge pixel widen with depth in that proportion."""
+    from napari_vlfe.core.optics.sampling import MicrolensArray, Objective, OpticalSide, PixelDevice
+
+    side = OpticalSide(Objective(40, 0.95, 1.0), MicrolensArray(125, 2631), PixelDevice(13.7, 10, 10, "dmd"), 470,
+                       name="illumination")
+    rays = RayBundle(side, 9, 1, 1)
+    k = ((np.arange(9) + 0.5) / 9 * 2 - 1) * 0.95
+    half_cell = 0.95 / 9
+    width = {u: abs(np.tan(np.arcsin(k[u] + half_cell)) - np.tan(np.arcsin(k[u] - half_cell))) for u in (4, 8)}
+    assert width[4] == pytest.approx(0.21, abs=0.005) and width[8] == pytest.approx(1.94, abs=0.01)
+    grid = VolumeGrid((2, 1, 1600), (10.0, 400.0, 0.05), (10.0, 0.0, -20.0))  # planes z = 10, 20
+    spreads = {}
+    for u in (4, 8):
+        mask = np.zeros(rays.shape, np.float32)
+        mask[4, u, 0, 0] = 1.0  # the central row: ky = 0
+        scene = Scene(grid, [], side, side, mask, [Effect("diffraction", {"directions_per_pixel": 8})],
+                      labels=np.zeros(grid.shape, np.uint8))
+        light = simulate(scene).illumination[:, 0, :].astype(np.float64)
+        x = grid.x_um
+        mean = (light * x).sum(axis=1) / light.sum(axis=1)
+        spreads[u] = np.sqrt((light * (x - mean[:, None]) ** 2).sum(axis=1) / light.sum(axis=1))
+    growth = {u: spreads[u][1] - spreads[u][0] for u in (4, 8)}  # per 10 um of depth
+    # the edge beam widens several times faster; the far-field spread of the aperture (the same
+    # for both in k, also stretched by 1/cos^3 at the edge) keeps the ratio near the cells' ratio
+    assert growth[4] > 0 and 0.6 < (growth[8] / growth[4]) / (width[8] / width[4]) < 1.4
 
 
 def test_camera_noise_only_on_rerecording(setup, grid):
@@ -175,18 +231,6 @@ def test_fig6_laws_contrast_falls_and_s2_highest():
         assert values[-1] < values[0], strategy  # contrast falls as |E| grows
     for s1, s2, s3 in zip(curves["S1"], curves["S2"], curves["S3"]):
         assert s2 >= s3 >= s1  # S2 highest, S1 lowest
-
-
-def test_beam_width_adds_aperture_angle_and_diffraction(setup):
-    side = setup.illumination
-    z = np.array([0.0, 50.0])
-    total = sim.beam_sigma_um(side, 22, z)
-    d = side.lateral_sample_spacing_um
-    diffraction = sim.beamlet_sigma_um(side, 22, z)
-    assert total[0] == pytest.approx(np.hypot(d / np.sqrt(12), diffraction[0]))
-    assert total[1] > total[0]  # the beam grows with the angular pixel width away from focus
-    # a nearest-voxel deposit on a grid of one lenslet already holds the aperture's spread
-    assert sim.beam_blur_sigma_um(side, 22, z, d)[0] == pytest.approx(diffraction[0])
 
 
 def test_rays_outside_the_na_deposit_nothing(setup, grid):

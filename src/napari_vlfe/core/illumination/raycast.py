@@ -12,13 +12,14 @@ One pass computes all three from a 3-bit state per ray (hit E, hit N, N before t
 
 from __future__ import annotations
 
+import math
 import warnings
 
 import numba
 import numpy as np
 
 from napari_vlfe.core.grid import VolumeGrid, check_allocation
-from napari_vlfe.core.illumination.traversal import STATES, walk_rays
+from napari_vlfe.core.illumination.traversal import STATES, _slab, grid_geometry, walk_rays
 from napari_vlfe.core.optics.rays import RayBundle
 from napari_vlfe.core.progress import ProgressCallback, report
 
@@ -43,109 +44,145 @@ def check_labels(labels, grid: VolumeGrid) -> np.ndarray:
 
 
 @numba.njit(parallel=True, cache=True)
-def _states_kernel(iy, inverse_x, row_start, label_x, label_value, n_u, n_s):
-    """For every ray row r = (v, t) and plane k, visit only the labelled voxels of voxel row
-    (k, iy[k, r]) and, through ``inverse_x[k, x, u]`` (the s whose ray (u, s) samples column x in
-    plane k, or -1), the rays that see them. Planes run in order, so "N before the first E" holds."""
-    n_z = iy.shape[0]
-    n_rows = iy.shape[1]
-    n_y = row_start.shape[0] // n_z
-    states = np.zeros((n_rows, n_u * n_s), dtype=np.uint8)
-    for r in numba.prange(n_rows):
-        out = states[r]
-        for k in range(n_z):
-            y = iy[k, r]
-            if y < 0:
+def _voxel_states(kz, ky, kx, value, lens_y, lens_x, d_t, d_s, slope_y, slope_x, pupil, geo, n_parts, first_e, first_n):
+    """Voxel-driven exact ray cast: for every direction inside the NA and every labelled voxel, the
+    lenslets whose ray can reach the voxel's box are tested with the traversal's slab rule (same
+    edges, same minimum chord); the depth where each ray first enters an E and an N voxel is kept."""
+    n_v, n_u = slope_y.shape
+    n_t = lens_y.shape[0]
+    n_s = lens_x.shape[0]
+    z_lo, y_lo, x_lo, dz, dy, dx = geo[0], geo[1], geo[2], geo[3], geo[4], geo[5]
+    min_chord = geo[9]
+    for part in numba.prange(n_parts):
+        for vu in range(part, n_v * n_u, n_parts):
+            v = vu // n_u
+            u = vu % n_u
+            if pupil[v, u] == 0:
                 continue
-            begin = row_start[k * n_y + y]
-            end = row_start[k * n_y + y + 1]
-            if begin == end:
-                continue
-            for q in range(begin, end):
-                inv = inverse_x[k, label_x[q]]
-                is_e = label_value[q] == 1
-                for u in range(n_u):
-                    s = inv[u]
-                    if s < 0:
+            sy = slope_y[v, u]
+            sx = slope_x[v, u]
+            norm = math.sqrt(1.0 + sx * sx + sy * sy)
+            for q in range(kz.shape[0]):
+                zl = z_lo + kz[q] * dz
+                zh = z_lo + (kz[q] + 1) * dz
+                yl = y_lo + ky[q] * dy
+                yh = y_lo + (ky[q] + 1) * dy
+                xl = x_lo + kx[q] * dx
+                xh = x_lo + (kx[q] + 1) * dx
+                # lenslets whose ray's lateral sweep over [zl, zh] can overlap the box
+                lo_x = xl - max(sx * zl, sx * zh)
+                hi_x = xh - min(sx * zl, sx * zh)
+                lo_y = yl - max(sy * zl, sy * zh)
+                hi_y = yh - min(sy * zl, sy * zh)
+                s0 = max(0, int(math.ceil((lo_x - lens_x[0]) / d_s)) - 1)
+                s1 = min(n_s - 1, int(math.floor((hi_x - lens_x[0]) / d_s)) + 1)
+                t0 = max(0, int(math.ceil((lo_y - lens_y[0]) / d_t)) - 1)
+                t1 = min(n_t - 1, int(math.floor((hi_y - lens_y[0]) / d_t)) + 1)
+                is_e = value[q] == 1
+                for t in range(t0, t1 + 1):
+                    a_y, b_y = _slab(lens_y[t], sy, yl, yh)
+                    za_y = max(zl, a_y)
+                    zb_y = min(zh, b_y)
+                    if not zb_y > za_y:
                         continue
-                    c = u * n_s + s
-                    if is_e:
-                        out[c] |= 1
-                    elif out[c] & 1:
-                        out[c] |= 2
-                    else:
-                        out[c] |= 6
-    return states
+                    for s in range(s0, s1 + 1):
+                        a_x, b_x = _slab(lens_x[s], sx, xl, xh)
+                        za = max(za_y, a_x)
+                        zb = min(zb_y, b_x)
+                        if (zb - za) * norm > min_chord:
+                            j = (vu * n_t + t) * n_s + s
+                            if is_e:
+                                if za < first_e[j]:
+                                    first_e[j] = za
+                            elif za < first_n[j]:
+                                first_n[j] = za
 
 
-def _inverse_x(ix: np.ndarray, n_u: int, n_s: int, n_x: int) -> np.ndarray:
-    """``inverse[k, x, u]``: the lenslet s whose ray of direction u samples column x in plane k.
-
-    Illumination lenslets are at least as wide as the volume's voxels in every use here, so each
-    (k, u, x) is sampled by at most one s; where several would be (a coarse voxel grid), the
-    forward tables are used instead (see :func:`ray_states`)."""
-    n_z = ix.shape[0]
-    inverse = np.full((n_z, n_x, n_u), -1, dtype=np.int32)
-    cols = ix.reshape(n_z, n_u, n_s)
-    kk, uu, ss = np.nonzero(cols >= 0)
-    inverse[kk, cols[kk, uu, ss], uu] = ss
-    return inverse
-
-
-def _one_ray_per_column(ix: np.ndarray, n_u: int, n_s: int) -> bool:
-    cols = ix.reshape(ix.shape[0], n_u, n_s)
-    sorted_cols = np.sort(np.where(cols >= 0, cols, -1 - np.arange(n_s)), axis=2)
-    return bool(np.all(np.diff(sorted_cols, axis=2) != 0))
+def _cost_estimates(labels, grid: VolumeGrid, rays: RayBundle, planes) -> tuple[float, float]:
+    """Rough work of the voxel-driven path (voxel x direction x candidate lenslets) and of the
+    ray-driven walk (rays x cells entered), to pick the cheaper; both give the same states."""
+    dz, dy, dx = grid.spacing_um
+    d = rays.lenslet_spacing_um
+    slope_y, slope_x = rays.slopes()
+    pupil = rays.pupil()
+    ay, ax = np.abs(slope_y[pupil]), np.abs(slope_x[pupil])
+    candidates = float(np.sum(((dx + dz * ax) / d + 2) * ((dy + dz * ay) / d + 2)))
+    voxel_work = np.count_nonzero(labels) * candidates
+    n_planes = planes[1] - planes[0] + 1
+    steps = n_planes * float((1.0 + dz * (ay / dy + ax / dx)).mean()) if ay.size else 0.0
+    ray_work = rays.n_rays_in_pupil * steps * 2.0  # a step costs about twice a slab test
+    return voxel_work, ray_work
 
 
-def _ray_states_2d(labels, grid: VolumeGrid, rays: RayBundle, tables=None) -> np.ndarray:
-    """States in the (V*T, U*S) layout of the kernels; ``tables``: ``rays.index_tables(grid)`` if
-    the caller has them already."""
-    iy, ix = rays.index_tables(grid) if tables is None else tables
-    n_u, n_s = rays.n_directions, rays.n_s
-    if _one_ray_per_column(ix, n_u, n_s):
-        # sparse path: per voxel row, the list of its labelled voxels (CSR over rows (k, y))
-        flat = labels.reshape(-1, labels.shape[2])
-        kz, xs = np.nonzero(flat)
-        row_start = np.zeros(flat.shape[0] + 1, dtype=np.int64)
-        np.cumsum(np.bincount(kz, minlength=flat.shape[0]), out=row_start[1:])
-        states = _states_kernel(iy, _inverse_x(ix, n_u, n_s, labels.shape[2]), row_start, xs.astype(np.int32),
-                                flat[kz, xs], n_u, n_s)
-        # rays outside the NA carry no light: the walk skips them, the voxel-driven path clears them
-        states *= rays.from_lightfield_layout(np.broadcast_to(rays.pupil()[:, :, None, None], rays.shape)).astype(np.uint8)
-        return states
-    # the shared ray-driven traversal, every ray through every labelled plane
+def _ray_states_flat(labels, grid: VolumeGrid, rays: RayBundle, path: str = "auto") -> np.ndarray:
+    """States of every ray, flat in (V, U, T, S) order (uint8). ``path``: "voxel", "ray" or "auto"."""
+    occupied = np.flatnonzero(labels.any(axis=(1, 2)))
+    if occupied.size == 0:
+        return np.zeros(rays.n_rays, np.uint8)
+    planes = (int(occupied[0]), int(occupied[-1]))
+    slope_y, slope_x = rays.slopes()
+    geo = grid_geometry(grid)
+    if path == "auto":
+        voxel_work, ray_work = _cost_estimates(labels, grid, rays, planes)
+        path = "voxel" if voxel_work <= ray_work else "ray"
+    if path == "voxel":
+        kz, ky, kx = (a.astype(np.int64) for a in np.nonzero(labels))
+        first_e = np.full(rays.n_rays, np.inf)
+        first_n = np.full(rays.n_rays, np.inf)
+        d = rays.lenslet_spacing_um
+        n_parts = max(1, min(numba.get_num_threads(), rays.n_directions**2))
+        _voxel_states(kz, ky, kx, labels[kz, ky, kx], rays.lenslet_y_um(), rays.lenslet_x_um(), d, d, slope_y,
+                      slope_x, rays.pupil().astype(np.uint8), geo, n_parts, first_e, first_n)
+        hit_e, hit_n = np.isfinite(first_e), np.isfinite(first_n)
+        return (hit_e * HIT_E | hit_n * HIT_N | (hit_n & (first_n < first_e)) * N_BEFORE_E).astype(np.uint8)
+    if path != "ray":
+        raise ValueError(f"path must be 'auto', 'voxel' or 'ray', got {path!r}")
     voxel_index = np.flatnonzero(labels.ravel())
     row_of_voxel = np.full(labels.shape, -1, dtype=np.int32)
     row_of_voxel.ravel()[voxel_index] = np.arange(voxel_index.size, dtype=np.int32)
-    planes = np.flatnonzero(labels.any(axis=(1, 2)))
-    return walk_rays(STATES, iy, ix, planes, row_of_voxel, np.zeros(voxel_index.size), n_u=n_u, n_t=rays.n_t,
-                     n_s=n_s, row_class=labels.ravel()[voxel_index], pupil=rays.pupil())
+    return walk_rays(STATES, grid, rays.lenslet_y_um(), rays.lenslet_x_um(), slope_y, slope_x, row_of_voxel,
+                     np.zeros(voxel_index.size), planes=planes, row_class=labels.ravel()[voxel_index],
+                     pupil=rays.pupil())
 
 
-def ray_states(labels, grid: VolumeGrid, rays: RayBundle, progress: ProgressCallback = None) -> np.ndarray:
+def ray_states(labels, grid: VolumeGrid, rays: RayBundle, progress: ProgressCallback = None, *,
+               path: str = "auto") -> np.ndarray:
     """The 3-bit state of every ray, uint8 (V, U, T, S): bit 0 hit E, bit 1 hit N, bit 2 N before the first E.
 
     Notes
     -----
-    Sampling: one nearest-voxel lookup per grid plane (step dz / cos(theta) along the ray), the same
-    sampling as the transport matrix B (:func:`~.transport.transport_matrix`). The work visits only
-    labelled voxels: for each voxel row crossed by a ray row (v, t), its labelled voxels are mapped
-    back to the rays (u, s) that sample them, so the cost grows with the number of E and N voxels,
-    not with rays x planes. Where voxels are wider than lenslets (several rays per voxel column), a
-    dense kernel over every ray and labelled plane gives the same states.
+    A ray "passes through" a voxel when it enters it (chord longer than
+    :data:`~.traversal.MIN_CHORD` of a spacing): the exact traversal of
+    :mod:`~napari_vlfe.core.illumination.traversal`, shared with B and the simulator. Two paths
+    give the same states: the ray-driven walk (every ray through the labelled planes; cost grows
+    with rays x planes) and a voxel-driven one (each labelled voxel against the few rays per
+    direction that can reach it; cost grows with the number of E and N voxels). ``path="auto"``
+    picks the cheaper from an estimate of both.
     """
     labels = check_labels(labels, grid)
     report(progress, 0, 1, "ray cast: S1/S2/S3")
-    states = _ray_states_2d(labels, grid, rays)
+    states = _ray_states_flat(labels, grid, rays, path)
     report(progress, 1, 1, "ray cast: S1/S2/S3")
-    return np.ascontiguousarray(rays.to_lightfield_layout(states))
+    return states.reshape(rays.shape)
 
 
-def check_overlap(grid: VolumeGrid, rays: RayBundle, tables=None) -> None:
+def check_overlap(grid: VolumeGrid, rays: RayBundle) -> None:
     """Raise if no ray crosses any voxel of the grid: the light field's optics do not match the volume."""
-    iy, ix = rays.index_tables(grid) if tables is None else tables
-    if not np.any((iy >= 0).any(axis=1) & (ix >= 0).any(axis=1)):
+    (dz, dy, dx), (z0, y0, x0) = grid.spacing_um, grid.origin_um
+    n_z, n_y, n_x = grid.shape
+    z_a, z_b = z0 - dz / 2, z0 + (n_z - 0.5) * dz
+    slope_y, slope_x = rays.slopes()
+    pupil = rays.pupil()
+    sy, sx = slope_y[pupil], slope_x[pupil]
+    # lateral reach of the whole bundle over the grid's depth: lenslets plus the most oblique shifts
+    def reach(lens, slopes, lo, hi):
+        low = lens.min() + min(0.0, (slopes * z_a).min(), (slopes * z_b).min())
+        high = lens.max() + max(0.0, (slopes * z_a).max(), (slopes * z_b).max())
+        return high >= lo and low <= hi
+
+    inside = sy.size > 0 and reach(rays.lenslet_y_um(), sy, y0 - dy / 2, y0 + (n_y - 0.5) * dy) and reach(
+        rays.lenslet_x_um(), sx, x0 - dx / 2, x0 + (n_x - 0.5) * dx)
+    if not inside:
         raise ValueError(
             "no ray of this light field crosses the volume grid: its optics (field of view, depth) do not match "
             f"the volume (origin {grid.origin_um} um, shape {grid.shape})"
@@ -179,14 +216,13 @@ def raycast_masks(labels, grid: VolumeGrid, rays: RayBundle, strategies=STRATEGI
             raise ValueError(f"strategy must be one of {STRATEGIES}, got {strategy!r}")
     if not np.any(labels == LABEL_E):
         warnings.warn("no E (excite) voxels in the labels: the masks are all dark", stacklevel=2)
-    tables = rays.index_tables(grid)  # once, for the overlap check and the cast
-    check_overlap(grid, rays, tables)
+    check_overlap(grid, rays)
     report(progress, 0, 1, "ray cast: S1/S2/S3")
-    states = _ray_states_2d(labels, grid, rays, tables)
+    states = _ray_states_flat(labels, grid, rays).reshape(rays.shape)
     report(progress, 1, 1, "ray cast: S1/S2/S3")
     if np.any(labels == LABEL_E) and not np.any(states & HIT_E):
         warnings.warn("no ray reaches any E voxel: the masks are all dark", stacklevel=2)
-    return {s: np.ascontiguousarray(rays.to_lightfield_layout(_mask_from_states(states, s))) for s in strategies}
+    return {s: _mask_from_states(states, s) for s in strategies}
 
 
 def raycast_mask(labels, grid: VolumeGrid, rays: RayBundle, strategy: str = "S2",

@@ -1,11 +1,12 @@
-"""The transport matrix B of Eq. 1 (v = B r) and bounded solvers for it (SART, projected FISTA).
+"""The transport matrix B of Eq. 1 (v = B r).
 
-``beta_ij`` is the transmission of ray j up to voxel i: the product of the transmissions alpha of
-the E and N voxels the ray crossed before i (O voxels, the carrier, are transparent), accumulated
-in log space so that thousands of factors neither underflow to garbage nor lose precision; an
-opaque voxel (alpha = 0) stops the ray. Rows are the E and N voxels only, columns all rays in the
-flattened (V, U, T, S) order of a mask, so ``B @ mask.ravel()`` is the light each voxel receives.
-"""
+``beta_ij`` is the light ray j delivers to voxel i: its transmission up to i (the product of the
+transmissions alpha of the E and N voxels it crossed before i, each raised to the chord over dz; O
+voxels, the carrier, are transparent) times its chord in i over dz, from the exact traversal. The
+products are accumulated in log space so that thousands of factors neither underflow to garbage
+nor lose precision; an opaque voxel (alpha = 0) stops the ray. Rows are the E and N voxels only,
+columns all rays in the flattened (V, U, T, S) order of a mask, so ``B @ mask.ravel()`` is the
+light each voxel receives."""
 
 from __future__ import annotations
 
@@ -47,20 +48,24 @@ def _check_alpha(name: str, value: float) -> float:
     return value
 
 
-def _block(row_of_voxel, log_alpha, iy, ix, planes, rays, v0, v1, n_rows_total):
+def _block(grid, row_of_voxel, log_alpha, planes, rays, v0, v1, n_rows_total):
     """CSC columns of the rays with v in [v0, v1)."""
-    n_t, n_s, n_u = rays.n_t, rays.n_s, rays.n_directions
-    iy_block = np.ascontiguousarray(iy[:, v0 * n_t:v1 * n_t])
-    n_cols = (v1 - v0) * n_u * n_t * n_s
+    slope_y, slope_x = rays.slopes()
+    n_cols = (v1 - v0) * rays.n_directions * rays.n_t * rays.n_s
     counts = np.zeros(n_cols, dtype=np.int64)
-    shape = {"n_u": n_u, "n_t": n_t, "n_s": n_s, "pupil": rays.pupil()[v0:v1]}  # no column outside the NA
-    walk_rays(COUNT, iy_block, ix, planes, row_of_voxel, log_alpha, counts=counts, **shape)
+    shape = {"planes": planes, "pupil": rays.pupil()[v0:v1]}  # no column outside the NA
+    geometry = (grid, rays.lenslet_y_um(), rays.lenslet_x_um(), slope_y[v0:v1], slope_x[v0:v1], row_of_voxel, log_alpha)
+    walk_rays(COUNT, *geometry, counts=counts, **shape)
     indptr = np.zeros(n_cols + 1, dtype=np.int64)
     np.cumsum(counts, out=indptr[1:])
     indices = np.empty(indptr[-1], dtype=np.int32)
     data = np.empty(indptr[-1], dtype=np.float64)
-    walk_rays(FILL, iy_block, ix, planes, row_of_voxel, log_alpha, indptr=indptr, indices=indices, data=data, **shape)
-    return sparse.csc_matrix((data, indices, indptr), shape=(n_rows_total, n_cols))
+    walk_rays(FILL, *geometry, indptr=indptr, indices=indices, data=data, **shape)
+    # float32 values: light below float32's smallest normal is stored as an exact 0 (the entry stays
+    # in the pattern), never as a denormal the solvers would divide by
+    data[data < np.finfo(np.float32).tiny] = 0.0
+    return sparse.csc_matrix((data.astype(np.float32), indices, indptr.astype(np.int32) if indptr[-1] < 2**31 else indptr),
+                             shape=(n_rows_total, n_cols))
 
 
 def transport_matrix(
@@ -97,9 +102,12 @@ def transport_matrix(
     -----
     Rays outside the NA (``kx^2 + ky^2 > (NA/n)^2``) are empty columns: they carry no light.
 
-    ``beta_ij = prod_{k before i on ray j} alpha_k`` (paper Eq. 1), by the shared traversal
-    (:mod:`~napari_vlfe.core.illumination.traversal`, one nearest-voxel sample per plane): B's pattern
-    is exactly the voxels the ray cast tests. Computed as ``exp(sum log alpha)`` in float64.
+    ``beta_ij = (l_ij / dz) prod_{k before i on ray j} alpha_k^(l_kj / dz)`` (paper Eq. 1 with the
+    exact traversal of :mod:`~napari_vlfe.core.illumination.traversal`): l is the chord of ray j in
+    a voxel, so a ray crossing a voxel along the axis has weight 1 there and is attenuated by alpha,
+    a longer oblique chord absorbs and receives more, a clipped corner less. B's pattern is exactly
+    the voxels the ray cast tests. The products are summed as logs in float64; B is stored as
+    float32 values with int32 indices.
     """
     labels = check_labels(labels, grid)
     alpha_e = _check_alpha("alpha", alpha)
@@ -111,19 +119,19 @@ def transport_matrix(
     row_of_voxel.ravel()[voxel_index] = np.arange(voxel_index.size, dtype=np.int32)
     with np.errstate(divide="ignore"):
         log_alpha = np.where(row_class == LABEL_E, np.log(alpha_e), np.log(alpha_n)).astype(np.float64)
-    iy, ix = rays.index_tables(grid)
-    planes = np.flatnonzero(labels.any(axis=(1, 2))).astype(np.int64)
+    occupied = np.flatnonzero(labels.any(axis=(1, 2)))
+    planes = (int(occupied[0]), int(occupied[-1])) if occupied.size else (1, 0)
     n_dirs = rays.n_directions
     report(progress, 0, 1, "transport matrix B")
     if chunk_directions is None and client is None:
-        matrix = _block(row_of_voxel, log_alpha, iy, ix, planes, rays, 0, n_dirs, voxel_index.size)
+        matrix = _block(grid, row_of_voxel, log_alpha, planes, rays, 0, n_dirs, voxel_index.size)
     else:
         import dask
 
         step = int(chunk_directions or 1)
         if step < 1:
             raise ValueError(f"chunk_directions must be a positive integer, got {chunk_directions!r}")
-        tasks = [dask.delayed(_block)(row_of_voxel, log_alpha, iy, ix, planes, rays, v0, min(n_dirs, v0 + step),
+        tasks = [dask.delayed(_block)(grid, row_of_voxel, log_alpha, planes, rays, v0, min(n_dirs, v0 + step),
                                       voxel_index.size) for v0 in range(0, n_dirs, step)]
         blocks = client.gather(client.compute(tasks)) if client is not None else dask.compute(*tasks)
         matrix = sparse.hstack(list(blocks), format="csc")

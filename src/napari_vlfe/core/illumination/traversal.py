@@ -1,17 +1,30 @@
-"""The one ray traversal shared by the ray cast, the transport matrix B and the simulator.
+"""The one exact ray traversal shared by the ray cast, the transport matrix B and the simulator.
 
-A ray (v, u, t, s) visits, plane by plane from the objective into the sample, the voxel its index
-tables give (:meth:`~napari_vlfe.core.optics.rays.RayBundle.index_tables`: nearest voxel, one sample
-per plane). Of those voxels it *sees* the ones that have a row in ``row_of_voxel`` (E and N voxels
-for the ray cast and B; every voxel for the simulator). Along the way it carries the log of the
-transmission of the voxels it has crossed, so thousands of factors neither underflow to garbage nor
-lose precision, and an opaque voxel (alpha = 0) stops it. What it does at each voxel it sees is
-the walk's ``mode``:
+A ray (v, u, t, s) starts at its lenslet, ``(y_t, x_s)`` at z = 0, and moves
+``(slope_y[v, u], slope_x[v, u])`` laterally per um of depth (the 2D sine condition,
+:func:`~napari_vlfe.core.optics.rays.ray_slopes`). It is followed through the volume grid by a 3D
+digital differential analyser (Amanatides & Woo 1987), parametrised by depth: from the depth where
+it enters the grid (or the first plane asked for) it steps to whichever cell boundary (x, y or z)
+comes next, so it visits **every cell it enters**, in order, each with the length of its chord.
+Cells touched only at an edge or corner (chord shorter than :data:`MIN_CHORD` of the smallest
+spacing) do not count: a ray grazing a boundary enters neither neighbour.
+
+Of the cells a ray enters it *sees* the ones with a row in ``row_of_voxel`` (E and N voxels for the
+ray cast and B; every voxel for the simulator). Along the way it carries the log of its
+transmission, accumulated in log space so thousands of factors neither underflow to garbage nor
+lose precision: a voxel of transmission alpha crossed along a chord of length l multiplies it by
+``alpha^(l / dz)`` (alpha is the transmission of one voxel crossed along the axis; Beer-Lambert
+makes a longer chord absorb more), and an opaque voxel (alpha = 0) stops it. What it does at each
+voxel it sees is the walk's ``mode``:
 
 ``COUNT``    count the voxels (the column lengths of B);
-``FILL``     write each voxel's row and the transmission up to it into B's CSC slots;
-``DEPOSIT``  add the ray's intensity times that transmission to the voxel (the simulator's light;
-             dark rays are skipped, which is also what makes the geometric model cheap);
+``FILL``     write each voxel's row and its weight into B's CSC slots: the transmission up to the
+             voxel times the chord's sampling weight ``l / dz`` (DESIGN.md: "times the sampling weight
+             of i on the ray"), so a ray clipping a corner delivers less than one crossing it;
+``DEPOSIT``  add the ray's intensity times the same weight to the voxel (the simulator's light;
+             dark rays are skipped, which is also what makes the geometric model cheap). A ray may
+             stand for ``Q`` sub-rays (the directions of its pixel's cell, for the beam model), each
+             walked with weight 1 / Q;
 ``STATES``   set the ray-cast bits: hit E, hit N, N before the first E.
 
 Rays whose direction lies outside the NA (``kx^2 + ky^2 > (NA/n)^2``, DESIGN.md) are not walked in
@@ -19,8 +32,9 @@ any mode: they carry no light.
 
 One kernel serves all four, so the voxels B counts, the values it stores, the light the simulator
 deposits and the voxels the ray cast tests can never disagree. The ray cast also has a voxel-driven
-fast path for sparse labels (:mod:`~napari_vlfe.core.illumination.raycast`) that visits the same
-(ray, voxel) pairs from the voxel side; a test holds the two equal.
+path for sparse labels (:mod:`~napari_vlfe.core.illumination.raycast`) that tests each labelled
+voxel's box against the rays that can reach it with the same chord rule; a test holds the two
+equal, and both against a brute-force reference written independently in the tests.
 """
 
 from __future__ import annotations
@@ -30,108 +44,247 @@ import math
 import numba
 import numpy as np
 
-__all__ = ["COUNT", "FILL", "DEPOSIT", "STATES", "walk_rays"]
+from napari_vlfe.core.grid import VolumeGrid
+
+__all__ = ["COUNT", "FILL", "DEPOSIT", "STATES", "MIN_CHORD", "walk_rays", "ray_cells", "grid_geometry"]
 
 COUNT, FILL, DEPOSIT, STATES = 0, 1, 2, 3
+# a chord shorter than this fraction of the smallest voxel spacing is a touch, not an entry
+MIN_CHORD = 1e-9
+
+
+def grid_geometry(grid: VolumeGrid) -> np.ndarray:
+    """The grid as the kernels take it: float64 [z_lo, y_lo, x_lo, dz, dy, dx, Z, Y, X, min chord],
+    with ``*_lo`` the outer boundary of the first cell (its centre minus half a spacing)."""
+    (dz, dy, dx), (z0, y0, x0) = grid.spacing_um, grid.origin_um
+    return np.array([z0 - dz / 2, y0 - dy / 2, x0 - dx / 2, dz, dy, dx, *grid.shape,
+                     MIN_CHORD * min(dz, dy, dx)], dtype=np.float64)
+
+
+@numba.njit(cache=True)
+def _slab(origin, slope, lo, hi):
+    """Depth interval where ``origin + slope z`` lies in [lo, hi] (empty: first > second). A ray
+    parallel to the axis lies in the half-open cell [lo, hi), so a ray exactly on a boundary plane
+    belongs to one cell, the one the traversal's floor picks."""
+    if slope == 0.0:
+        if lo <= origin < hi:
+            return -np.inf, np.inf
+        return np.inf, -np.inf
+    a = (lo - origin) / slope
+    b = (hi - origin) / slope
+    if a < b:
+        return a, b
+    return b, a
+
+
+@numba.njit(cache=True)
+def trace(y0, x0, sy, sx, geo, k_lo, k_hi, out_k, out_y, out_x, out_len):
+    """Cells entered by the ray ``(y0 + sy z, x0 + sx z)`` between the planes k_lo and k_hi
+    (inclusive), in order; writes cell indices and chord lengths (um) into the buffers and returns
+    how many. The buffers need ``Z + Y + X`` entries."""
+    z_lo, y_lo, x_lo, dz, dy, dx = geo[0], geo[1], geo[2], geo[3], geo[4], geo[5]
+    n_y, n_x = int(geo[7]), int(geo[8])
+    min_chord = geo[9]
+    za = z_lo + k_lo * dz
+    zb = z_lo + (k_hi + 1) * dz
+    a, b = _slab(x0, sx, x_lo, x_lo + n_x * dx)
+    za, zb = max(za, a), min(zb, b)
+    a, b = _slab(y0, sy, y_lo, y_lo + n_y * dy)
+    za, zb = max(za, a), min(zb, b)
+    n = 0
+    if not zb > za:
+        return n
+    norm = math.sqrt(1.0 + sx * sx + sy * sy)  # chord length per um of depth
+    # the cell holding the ray just after it enters (the midpoint of a tiny step, clamped to the grid)
+    zm = za + min(0.5 * (zb - za), min_chord)
+    k = min(max(int(math.floor((zm - z_lo) / dz)), k_lo), k_hi)
+    j = min(max(int(math.floor((y0 + sy * zm - y_lo) / dy)), 0), n_y - 1)
+    i = min(max(int(math.floor((x0 + sx * zm - x_lo) / dx)), 0), n_x - 1)
+    step_y = 1 if sy > 0 else -1
+    step_x = 1 if sx > 0 else -1
+    z = za
+    while True:
+        # depth of the next boundary along each axis, from the same edge formulas as the slab test
+        z_next_z = z_lo + (k + 1) * dz
+        z_next_y = np.inf
+        if sy != 0.0:
+            z_next_y = (y_lo + (j + (1 if sy > 0 else 0)) * dy - y0) / sy
+        z_next_x = np.inf
+        if sx != 0.0:
+            z_next_x = (x_lo + (i + (1 if sx > 0 else 0)) * dx - x0) / sx
+        z_next = min(z_next_z, z_next_y, z_next_x, zb)
+        length = (z_next - z) * norm
+        if length > min_chord:
+            out_k[n] = k
+            out_y[n] = j
+            out_x[n] = i
+            out_len[n] = length
+            n += 1
+        if z_next >= zb:
+            break
+        z = z_next
+        # step every axis whose boundary is at this depth (a corner steps two or three at once)
+        if z_next_z == z_next:
+            k += 1
+            if k > k_hi:
+                break
+        if z_next_y == z_next:
+            j += step_y
+            if j < 0 or j >= n_y:
+                break
+        if z_next_x == z_next:
+            i += step_x
+            if i < 0 or i >= n_x:
+                break
+    return n
 
 
 @numba.njit(parallel=True, cache=True)
-def _walk(mode, iy, ix, planes, row_of_voxel, log_alpha, row_class, intensity, pupil, n_u, n_t, n_s, n_parts,
-          counts, indptr, indices, data, deposit, states):
-    n_rows = iy.shape[1]
-    n_cols = ix.shape[1]
-    # rays are split into n_parts interleaved sets of ray rows; each part writes only its own
+def _walk(mode, lens_y, lens_x, slope_y, slope_x, sub_weight, pupil, geo, k_lo, k_hi, row_of_voxel, log_alpha,
+          row_class, intensity, n_parts, counts, indptr, indices, data, deposit, states):
+    n_v, n_u, n_q = slope_y.shape
+    n_t = lens_y.shape[0]
+    n_s = lens_x.shape[0]
+    dz = geo[3]
+    n_buffer = int(geo[6]) + int(geo[7]) + int(geo[8]) + 3
+    # directions are split into n_parts interleaved sets; each part writes only its own rays'
     # columns of B, its own states and its own deposit buffer, so parts never race
     for part in numba.prange(n_parts):
-        for r in range(part, n_rows, n_parts):
-            v = r // n_t
-            t = r % n_t
-            for c in range(n_cols):
-                if pupil[v, c // n_s] == 0:
-                    continue  # outside the NA: no light, no column of B, no state
-                weight = 1.0
-                if mode == DEPOSIT:
-                    weight = intensity[r, c]
-                    if weight == 0.0:
-                        continue
-                u = c // n_s
-                s = c % n_s
-                j = ((v * n_u + u) * n_t + t) * n_s + s
-                slot = indptr[j] if mode == FILL else 0
-                log_t = 0.0
-                state = 0
-                for p in range(planes.shape[0]):
-                    k = planes[p]
-                    y = iy[k, r]
-                    x = ix[k, c]
-                    if y < 0 or x < 0:
-                        continue
-                    row = row_of_voxel[k, y, x]
-                    if row < 0:
-                        continue
-                    if log_t == -np.inf:
-                        break  # an opaque voxel stopped the ray
-                    if mode == FILL:
-                        indices[slot] = row
-                        data[slot] = math.exp(log_t)  # transmission of everything before this voxel
-                    elif mode == DEPOSIT:
-                        deposit[part, row] += weight * math.exp(log_t)
+        out_k = np.empty(n_buffer, np.int64)
+        out_y = np.empty(n_buffer, np.int64)
+        out_x = np.empty(n_buffer, np.int64)
+        out_len = np.empty(n_buffer, np.float64)
+        for vu in range(part, n_v * n_u, n_parts):
+            v = vu // n_u
+            u = vu % n_u
+            if pupil[v, u] == 0:
+                continue  # outside the NA: no light, no column of B, no state
+            for t in range(n_t):
+                for s in range(n_s):
+                    j = (vu * n_t + t) * n_s + s
+                    weight = 1.0
+                    if mode == DEPOSIT:
+                        weight = intensity[j]
+                        if weight == 0.0:
+                            continue
+                    slot = indptr[j] if mode == FILL else 0
+                    state = 0
+                    for q in range(n_q):
+                        w_q = weight * sub_weight[v, u, q]
+                        if w_q == 0.0:
+                            continue
+                        n = trace(lens_y[t], lens_x[s], slope_y[v, u, q], slope_x[v, u, q], geo, k_lo, k_hi,
+                                  out_k, out_y, out_x, out_len)
+                        log_t = 0.0
+                        for e in range(n):
+                            row = row_of_voxel[out_k[e], out_y[e], out_x[e]]
+                            if row < 0:
+                                continue
+                            if log_t == -np.inf:
+                                break  # an opaque voxel stopped the ray
+                            w = out_len[e] / dz
+                            if mode == FILL:
+                                indices[slot] = row
+                                data[slot] = math.exp(log_t) * w
+                            elif mode == DEPOSIT:
+                                deposit[part, row] += w_q * w * math.exp(log_t)
+                            elif mode == STATES:
+                                if row_class[row] == 1:
+                                    state |= 1
+                                elif state & 1:
+                                    state |= 2
+                                else:
+                                    state |= 6
+                            slot += 1
+                            la = log_alpha[row]
+                            if la != 0.0:
+                                log_t += la * w  # alpha^(l/dz); -inf for an opaque voxel
+                    if mode == COUNT:
+                        counts[j] = slot
                     elif mode == STATES:
-                        if row_class[row] == 1:
-                            state |= 1
-                        elif state & 1:
-                            state |= 2
-                        else:
-                            state |= 6
-                    slot += 1
-                    log_t += log_alpha[row]
-                if mode == COUNT:
-                    counts[j] = slot
-                elif mode == STATES:
-                    states[r, c] = state
+                        states[j] = state
 
 
-def walk_rays(mode: int, iy, ix, planes, row_of_voxel, log_alpha, *, n_u: int, n_t: int, n_s: int,
-              row_class=None, intensity=None, counts=None, indptr=None, indices=None, data=None,
-              n_rows_out: int = 0, pupil=None):
-    """Walk every ray of the index tables ``iy`` (Z, V*T) and ``ix`` (Z, U*S) through ``planes``.
+def walk_rays(mode: int, grid: VolumeGrid, lens_y_um, lens_x_um, slope_y, slope_x, row_of_voxel, log_alpha, *,
+              planes=None, row_class=None, intensity=None, counts=None, indptr=None, indices=None, data=None,
+              n_rows_out: int = 0, pupil=None, sub_weight=None):
+    """Walk every ray (v, u, t, s) through the grid with the exact traversal.
 
     Parameters
     ----------
     mode : COUNT, FILL, DEPOSIT or STATES
+    grid : VolumeGrid
+    lens_y_um, lens_x_um : float64 (T,), (S,)
+        Where the rays of lenslet row t and column s cross z = 0.
+    slope_y, slope_x : float64 (V, U) or (V, U, Q)
+        Lateral shift per um of depth; (V, U, Q): Q sub-rays per ray (DEPOSIT only).
     row_of_voxel : int32 (Z, Y, X)
         The row of each voxel the rays see, -1 for voxels they pass without effect.
     log_alpha : float64 (rows,)
-        log transmission of each row's voxel (0 transparent, -inf opaque).
+        log transmission of each row's voxel per axial crossing (0 transparent, -inf opaque).
+    planes : (k_lo, k_hi), optional
+        Only the part of each ray between these planes (inclusive) is walked; default all.
     row_class : uint8 (rows,), STATES only
         1 for E, 2 for N.
-    intensity : float64 (V*T, U*S), DEPOSIT only
+    intensity : float64 (V*U*T*S,), DEPOSIT only
     counts : int64 (rays,), COUNT only (written)
     indptr, indices, data : FILL only
         CSC arrays of B, written in place.
     n_rows_out : int, DEPOSIT only
         Number of rows; the deposit per row is returned.
     pupil : bool (V, U), optional
-        Directions inside the NA (``RayBundle.pupil()``); the others are never walked. Default all.
+        Directions inside the NA; the others are never walked. Default all.
+    sub_weight : float64 (V, U, Q), optional
+        Share of the ray's intensity each sub-ray carries (DEPOSIT); default 1 / Q each.
 
     Returns
     -------
-    DEPOSIT: float64 (rows,) light per row; STATES: uint8 (V*T, U*S); COUNT and FILL: None.
+    DEPOSIT: float64 (rows,) light per row; STATES: uint8 (V*U*T*S,); COUNT and FILL: None.
     """
+    slope_y = np.asarray(slope_y, dtype=np.float64)
+    slope_x = np.asarray(slope_x, dtype=np.float64)
+    if slope_y.ndim == 2:
+        slope_y, slope_x = slope_y[:, :, None], slope_x[:, :, None]
+    slope_y, slope_x = np.ascontiguousarray(slope_y), np.ascontiguousarray(slope_x)
+    n_v, n_u, n_q = slope_y.shape
+    if mode != DEPOSIT and n_q != 1:
+        raise ValueError("sub-rays (slopes of shape (V, U, Q > 1)) are for the DEPOSIT mode only")
+    sub_weight = (np.full(slope_y.shape, 1.0 / n_q) if sub_weight is None
+                  else np.ascontiguousarray(sub_weight, dtype=np.float64))
+    lens_y = np.ascontiguousarray(lens_y_um, dtype=np.float64)
+    lens_x = np.ascontiguousarray(lens_x_um, dtype=np.float64)
+    n_rays = n_v * n_u * lens_y.size * lens_x.size
+    k_lo, k_hi = (0, grid.shape[0] - 1) if planes is None else (int(planes[0]), int(planes[1]))
     int_1 = np.zeros(1, np.int64)
-    n_rays_rows, n_cols = iy.shape[1], ix.shape[1]
-    n_parts = max(1, min(numba.get_num_threads(), n_rays_rows))
+    n_parts = max(1, min(numba.get_num_threads(), n_v * n_u))
     deposit = np.zeros((n_parts if mode == DEPOSIT else 1, max(1, n_rows_out)))
-    states = np.zeros((n_rays_rows, n_cols) if mode == STATES else (1, 1), np.uint8)
-    _walk(mode, iy, ix, np.ascontiguousarray(planes, dtype=np.int64), row_of_voxel,
-          np.ascontiguousarray(log_alpha, dtype=np.float64),
-          np.zeros(1, np.uint8) if row_class is None else np.ascontiguousarray(row_class, dtype=np.uint8),
-          np.zeros((1, 1)) if intensity is None else np.ascontiguousarray(intensity, dtype=np.float64),
-          np.ones((n_rays_rows // n_t, n_u), np.uint8) if pupil is None else np.ascontiguousarray(pupil, dtype=np.uint8),
-          n_u, n_t, n_s, n_parts, int_1 if counts is None else counts, int_1 if indptr is None else indptr,
-          np.zeros(1, np.int32) if indices is None else indices, np.zeros(1) if data is None else data, deposit, states)
+    states = np.zeros(n_rays if mode == STATES else 1, np.uint8)
+    if k_hi >= k_lo and min(grid.shape) > 0:
+        _walk(mode, lens_y, lens_x, slope_y, slope_x, sub_weight,
+              np.ones((n_v, n_u), np.uint8) if pupil is None else np.ascontiguousarray(pupil, dtype=np.uint8),
+              grid_geometry(grid), k_lo, k_hi, row_of_voxel, np.ascontiguousarray(log_alpha, dtype=np.float64),
+              np.zeros(1, np.uint8) if row_class is None else np.ascontiguousarray(row_class, dtype=np.uint8),
+              np.zeros(1) if intensity is None else np.ascontiguousarray(intensity, dtype=np.float64).ravel(),
+              n_parts, int_1 if counts is None else counts, int_1 if indptr is None else indptr,
+              np.zeros(1, np.int32) if indices is None else indices, np.zeros(1) if data is None else data, deposit,
+              states)
+    elif mode == COUNT and counts is not None:
+        counts[:] = 0
     if mode == DEPOSIT:
         return deposit.sum(axis=0)[:n_rows_out]
     if mode == STATES:
         return states
     return None
+
+
+def ray_cells(grid: VolumeGrid, y0_um: float, x0_um: float, slope_y: float, slope_x: float):
+    """The cells one ray enters, in order, and its chord in each: ``(k, j, i)`` int (N, 3) and
+    lengths (N,) um. The ray crosses z = 0 at (y0, x0) and moves (slope_y, slope_x) per um of depth."""
+    n_buffer = sum(grid.shape) + 3
+    out = [np.empty(n_buffer, np.int64) for _ in range(3)]
+    lengths = np.empty(n_buffer)
+    if min(grid.shape) == 0:
+        return np.zeros((0, 3), np.int64), np.zeros(0)
+    n = trace(float(y0_um), float(x0_um), float(slope_y), float(slope_x), grid_geometry(grid), 0, grid.shape[0] - 1,
+              out[0], out[1], out[2], lengths)
+    return np.stack([o[:n] for o in out], axis=1), lengths[:n]

@@ -1,17 +1,29 @@
 """Linear-interpolation projectors between light-field rays and a volume grid.
 
-Rays are separable (DESIGN.md): x depends only on (s, u) and y only on (t, v). At depth z, ray
-(u, s) crosses ``x = x0(s) + z tan(theta_u)``; its weight on grid column i is the linear hat
-``max(0, 1 - |x - x_i| / dx)``. Forward projection (volume -> light field) gathers with these
-weights, back-projection (light field -> plane) is its exact transpose, so refocusing and the
-forward model use one operator.
+At depth z, ray (v, u, t, s) crosses ``y = y_t + z slope_y[v, u]``, ``x = x_s + z slope_x[v, u]``
+(:func:`~napari_vlfe.core.optics.rays.ray_slopes`, the 2D sine condition). Its weight on grid
+node (j, i) is the product of two linear hats, ``max(0, 1 - |y - y_j| / w) max(0, 1 - |x - x_i| / w)``.
+
+* **Back-projection** (light field -> plane, refocusing) uses hats one lenslet wide (w = d): a ray
+  carries a whole lenslet's light, so a grid finer than the lenslets has no holes. Summing over
+  (t, s) with these hats is bilinear interpolation of each perspective view at the lenslet index
+  ``(y_j - z slope_y - y_0) / d``: a gather of four samples per view and output pixel.
+* **Forward projection** (plane -> light field) uses hats one grid spacing wide: bilinear
+  interpolation of the plane at each ray's crossing. With one pixel per lenslet (w = d on both)
+  the two are exact transposes.
+
+Both are numba kernels; the per-view shift makes the operator non-separable across (v, u), so it
+is not two matrix products any more, but each output sample costs four multiply-adds per view.
 """
 
 from __future__ import annotations
 
+import numba
 import numpy as np
 
-from napari_vlfe.core.optics.rays import ray_positions
+from napari_vlfe.core.optics.rays import lenslet_offsets
+
+__all__ = ["hat_weights", "back_project", "forward_project_plane"]
 
 
 def hat_weights(positions: np.ndarray, grid_axis: np.ndarray, width: float | None = None) -> np.ndarray:
@@ -26,11 +38,120 @@ def hat_weights(positions: np.ndarray, grid_axis: np.ndarray, width: float | Non
     return np.clip(1.0 - distance, 0.0, None)
 
 
-def axis_weights(n_lenslets, lenslet_spacing_um, tangents, z_um, grid_axis, width=None) -> np.ndarray:
-    """Weights W[dir, lenslet, grid index] of each ray on a lateral grid axis at depth z.
+def _taps(axis_um, slopes, z, first_um, spacing_um):
+    """Floor index and fraction of the continuous index ``(axis - z slope - first) / spacing``, (V, U, N)."""
+    position = (axis_um[None, None, :] - z * slopes[:, :, None] - first_um) / spacing_um
+    floor = np.floor(position)
+    return floor.astype(np.int64), (position - floor)
 
-    ``width``: the hat's half width (default the grid spacing). Refocusing passes the lenslet
-    spacing: a ray carries the light of a whole lenslet, so on a grid finer than the lenslets
-    (supersampling) it still covers one lenslet's width and the native plane has no holes.
-    """
-    return hat_weights(ray_positions(n_lenslets, lenslet_spacing_um, tangents, z_um), grid_axis, width)
+
+@numba.njit(parallel=True, cache=True)
+def _gather_views(lf, aperture, ty, fy, sx, fx, t_lo, n_t_total, plane, count, want_count):
+    n_v, n_u, n_tb, n_s = lf.shape
+    n_y = ty.shape[2]
+    n_x = sx.shape[2]
+    t_hi = t_lo + n_tb
+    for j in numba.prange(n_y):
+        for v in range(n_v):
+            for u in range(n_u):
+                if not aperture[v, u]:
+                    continue
+                t0 = ty[v, u, j]
+                f = fy[v, u, j]
+                w_t0 = 1.0 - f
+                w_t1 = f
+                # the ray count uses the whole lenslet array, the data only this band's rows
+                cy = 0.0
+                if want_count:
+                    if 0 <= t0 < n_t_total:
+                        cy += w_t0
+                    if 0 <= t0 + 1 < n_t_total:
+                        cy += w_t1
+                in0 = t_lo <= t0 < t_hi
+                in1 = t_lo <= t0 + 1 < t_hi
+                if not (in0 or in1 or cy > 0.0):
+                    continue
+                for i in range(n_x):
+                    s0 = sx[v, u, i]
+                    g = fx[v, u, i]
+                    total = 0.0
+                    if 0 <= s0 < n_s:
+                        if in0:
+                            total += w_t0 * (1.0 - g) * lf[v, u, t0 - t_lo, s0]
+                        if in1:
+                            total += w_t1 * (1.0 - g) * lf[v, u, t0 + 1 - t_lo, s0]
+                    if 0 <= s0 + 1 < n_s:
+                        if in0:
+                            total += w_t0 * g * lf[v, u, t0 - t_lo, s0 + 1]
+                        if in1:
+                            total += w_t1 * g * lf[v, u, t0 + 1 - t_lo, s0 + 1]
+                    plane[j, i] += total
+                    if want_count and cy > 0.0:
+                        cx = 0.0
+                        if 0 <= s0 < n_s:
+                            cx += 1.0 - g
+                        if 0 <= s0 + 1 < n_s:
+                            cx += g
+                        count[j, i] += cy * cx
+
+
+def back_project(lf, aperture, slope_y, slope_x, d_um, z_um, y_axis, x_axis, *, n_t_total=None, t_lo=0,
+                 want_count=True):
+    """Sum of the rays of ``lf`` (V, U, Tb, S; rows ``t_lo`` ... of a ``n_t_total``-row array) on
+    the plane z, with lenslet-wide hats; returns (plane, ray count), float64 (Y, X) each.
+
+    The count is the summed hat weight of every ray inside the NA of the *whole* array at each
+    pixel (what refocusing divides by); it needs no data."""
+    n_v, n_u, n_tb, n_s = lf.shape
+    n_t_total = n_tb if n_t_total is None else int(n_t_total)
+    ty, fy = _taps(np.asarray(y_axis, np.float64), slope_y, float(z_um), lenslet_offsets(n_t_total, d_um)[0], d_um)
+    sx, fx = _taps(np.asarray(x_axis, np.float64), slope_x, float(z_um), lenslet_offsets(n_s, d_um)[0], d_um)
+    plane = np.zeros((len(y_axis), len(x_axis)))
+    count = np.zeros((len(y_axis), len(x_axis)) if want_count else (1, 1))
+    _gather_views(lf, np.ascontiguousarray(aperture, dtype=np.bool_), ty, fy, sx, fx, int(t_lo), n_t_total, plane,
+                  count, bool(want_count))
+    return plane, count
+
+
+@numba.njit(parallel=True, cache=True)
+def _sample_plane(plane, aperture, jy, gy, ix, gx, out):
+    n_v, n_u, n_t = jy.shape
+    n_s = ix.shape[2]
+    n_y, n_x = plane.shape
+    for vu in numba.prange(n_v * n_u):
+        v = vu // n_u
+        u = vu % n_u
+        if not aperture[v, u]:
+            continue
+        for t in range(n_t):
+            j0 = jy[v, u, t]
+            f = gy[v, u, t]
+            for s in range(n_s):
+                i0 = ix[v, u, s]
+                g = gx[v, u, s]
+                total = 0.0
+                if 0 <= j0 < n_y:
+                    if 0 <= i0 < n_x:
+                        total += (1.0 - f) * (1.0 - g) * plane[j0, i0]
+                    if 0 <= i0 + 1 < n_x:
+                        total += (1.0 - f) * g * plane[j0, i0 + 1]
+                if 0 <= j0 + 1 < n_y:
+                    if 0 <= i0 < n_x:
+                        total += f * (1.0 - g) * plane[j0 + 1, i0]
+                    if 0 <= i0 + 1 < n_x:
+                        total += f * g * plane[j0 + 1, i0 + 1]
+                out[v, u, t, s] += total
+
+
+def forward_project_plane(plane, aperture, slope_y, slope_x, d_um, z_um, grid_y, grid_x, out):
+    """Add to ``out`` (V, U, T, S) float64 each ray's bilinear sample of ``plane`` (Y, X) at its
+    crossing of depth z (hats one grid spacing wide)."""
+    n_v, n_u, n_t, n_s = out.shape
+    dy = float(grid_y[1] - grid_y[0]) if len(grid_y) > 1 else 1.0
+    dx = float(grid_x[1] - grid_x[0]) if len(grid_x) > 1 else 1.0
+    # continuous grid index of each ray: (y_t + z slope - y_0) / dy
+    jy, gy = _taps(lenslet_offsets(n_t, d_um), -slope_y, float(z_um), float(grid_y[0]), dy)
+    ix, gx = _taps(lenslet_offsets(n_s, d_um), -slope_x, float(z_um), float(grid_x[0]), dx)
+    _sample_plane(np.ascontiguousarray(plane, dtype=np.float64), np.ascontiguousarray(aperture, dtype=np.bool_),
+                  jy, gy, ix, gx, out)
+    return out

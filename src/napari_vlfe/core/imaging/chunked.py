@@ -21,11 +21,12 @@ from __future__ import annotations
 import numpy as np
 
 from napari_vlfe.core.grid import Volume
+from napari_vlfe.core.imaging._projector import back_project
 from napari_vlfe.core.imaging.calibration import LensletGrid
 from napari_vlfe.core.imaging.deconvolution import focal_stack_psf, richardson_lucy_dask
 from napari_vlfe.core.imaging.lightfield import LightField, decode_rows, rows_needed
 from napari_vlfe.core.imaging.raw_io import correct_raw, white_statistics
-from napari_vlfe.core.imaging.refocus import check_depths, normalised_by_ray_count, refocus_weights
+from napari_vlfe.core.imaging.refocus import check_depths, normalised_by_ray_count
 from napari_vlfe.core.optics.rays import pupil_mask
 from napari_vlfe.core.optics.sampling import OpticalSide
 from napari_vlfe.core.progress import ProgressCallback
@@ -33,30 +34,27 @@ from napari_vlfe.core.progress import ProgressCallback
 __all__ = ["reconstruct_chunked"]
 
 
-def _band_partial(raw_rows, dark_rows, white_rows, white_stats, first_row, grid, n, t0, t1, tan_v, tan_u, n_s, n_t,
+def _band_partial(raw_rows, dark_rows, white_rows, white_stats, first_row, grid, n, t0, t1, slope_y, slope_x, n_s, n_t,
                   d, depths, y_axis, x_axis):
     """Decode one band of lenslet rows and return its unnormalised contribution to every plane."""
     corrected = correct_raw(raw_rows, dark_rows, white_rows, white_stats=white_stats)
     lf = decode_rows(corrected, first_row, grid, n, t0, t1)  # (V, U, tb, S)
     aperture = pupil_mask(n, n)
-    weighted = np.where(aperture[:, :, None, None], lf, 0.0).astype(np.float32)
-    tb = t1 - t0
-    weighted_2d = weighted.transpose(0, 2, 1, 3).reshape(n * tb, n * n_s)
+    weighted = np.ascontiguousarray(np.where(aperture[:, :, None, None], lf, 0.0), dtype=np.float32)
     out = np.empty((len(depths), y_axis.size, x_axis.size), dtype=np.float32)
     for k, z in enumerate(depths):
-        wy, wx = refocus_weights(tan_v, tan_u, n_t, n_s, d, z, y_axis, x_axis)
-        wx = wx.reshape(n * n_s, -1).astype(np.float32)
-        wy = wy[:, t0:t1].reshape(n * tb, -1).astype(np.float32)
-        out[k] = wy.T @ (weighted_2d @ wx)
+        out[k] = back_project(weighted, aperture, slope_y, slope_x, d, z, y_axis, x_axis, n_t_total=n_t, t_lo=t0,
+                              want_count=False)[0]
     return out
 
 
-def _normalise(total, aperture, tan_v, tan_u, n_t, n_s, d, depths, y_axis, x_axis):
+def _normalise(total, aperture, slope_y, slope_x, n_t, n_s, d, depths, y_axis, x_axis):
     """The summed band contributions divided by the ray count, plane by plane (as in refocus)."""
     out = np.empty(total.shape, dtype=np.float32)
+    geometry = np.zeros((aperture.shape[0], aperture.shape[1], n_t, n_s), np.float32)  # the count needs no data
     for k, z in enumerate(depths):
-        wy, wx = refocus_weights(tan_v, tan_u, n_t, n_s, d, z, y_axis, x_axis)
-        out[k] = normalised_by_ray_count(total[k], wy, wx, aperture)
+        count = back_project(geometry, aperture, slope_y, slope_x, d, z, y_axis, x_axis)[1]
+        out[k] = normalised_by_ray_count(total[k], count, aperture)
     return out
 
 
@@ -113,7 +111,7 @@ def reconstruct_chunked(
         white_stats = white_statistics(np.asarray(white), None if dark is None else np.asarray(dark))
     depths = check_depths(geometry, depths_um)
     grid = geometry.lateral_grid(depths)
-    tan_v, tan_u = geometry.tangents()
+    slope_y, slope_x = geometry.slopes()
     d = geometry.lenslet_spacing_um
     y_axis, x_axis = grid.y_um, grid.x_um
 
@@ -125,11 +123,11 @@ def reconstruct_chunked(
         def rows(frame, r0=r0, r1=r1):
             return None if frame is None else frame[r0:r1]
 
-        value = band(rows(raw), rows(dark), rows(white), white_stats, r0, lenslet_grid, n, t0, t1, tan_v, tan_u, n_s, n_t, d,
+        value = band(rows(raw), rows(dark), rows(white), white_stats, r0, lenslet_grid, n, t0, t1, slope_y, slope_x, n_s, n_t, d,
                      depths, y_axis, x_axis)
         partials.append(da.from_delayed(value, shape=grid.shape, dtype=np.float32))
     total = da.stack(partials).sum(axis=0, split_every=4)
-    stack = da.map_blocks(_normalise, total.rechunk(grid.shape), geometry.aperture, tan_v, tan_u, n_t, n_s, d,
+    stack = da.map_blocks(_normalise, total.rechunk(grid.shape), geometry.aperture, slope_y, slope_x, n_t, n_s, d,
                           depths, y_axis, x_axis, dtype=np.float32)
     stack = (client.persist(stack) if client is not None else stack.persist())
     psf = focal_stack_psf(geometry, grid)

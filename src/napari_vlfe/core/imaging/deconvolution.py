@@ -30,16 +30,17 @@ def focal_stack_psf(lightfield: LightField, grid: VolumeGrid, supersample: int =
     Notes
     -----
     A point on the axis lights exactly the central lenslet's rays (one per direction), so the focal
-    stack of its light field factorises per direction: plane dz is
-    ``P_y^T a P_x / sum(a)`` with ``P_x[u, x] = hat((dz tan(theta_u) - x) / dx)`` the refocusing
-    weights of the central lenslet and a the pupil mask. This equals projecting the point with
+    stack of its light field is a sum over directions: plane dz is
+    ``sum_{v,u} a_vu P_y[v, u, y] P_x[v, u, x] / sum(a)`` with
+    ``P_x[v, u, x] = hat((dz slope_x[v, u] - x) / d)`` the refocusing weights of the central
+    lenslet (the 2D sine condition: the x shift depends on v too) and a the pupil mask. This equals projecting the point with
     :func:`~.forward.project_volume` and refocusing it with :func:`~.refocus.focal_stack` (a test
     checks it) at a cost of O(Z U X) instead of O(Z U^2 S^2 X).
     """
     n_z = grid.shape[0]
     dz, _, dx = grid.spacing_um
-    tan_v, tan_u = lightfield.tangents()
-    tan_max = float(max(np.max(np.abs(tan_u)), np.max(np.abs(tan_v))))
+    slope_y, slope_x = lightfield.slopes()
+    tan_max = float(max(np.max(np.abs(slope_x)), np.max(np.abs(slope_y))))
     # the widest defocus shift, plus the refocusing hat (one lenslet = supersample pixels)
     radius_px = int(math.ceil((n_z - 1) * dz * tan_max / dx)) + supersample
     d = lightfield.lenslet_spacing_um
@@ -55,9 +56,9 @@ def focal_stack_psf(lightfield: LightField, grid: VolumeGrid, supersample: int =
     psf = np.empty((2 * n_z - 1, axis.size, axis.size), dtype=np.float32)
     for k, delta_z in enumerate((np.arange(2 * n_z - 1) - (n_z - 1)) * dz):
         # weights of the central lenslet's rays (x0 = 0) on the output axis
-        px = hat_weights(delta_z * tan_u, axis, width=d)  # (U, X), the refocusing hat of one lenslet
-        py = hat_weights(delta_z * tan_v, axis, width=d)  # (V, Y)
-        psf[k] = np.clip(py.T @ aperture @ px / count, 0, None)
+        px = hat_weights(delta_z * slope_x, axis, width=d)  # (V, U, X), the refocusing hat of one lenslet
+        py = hat_weights(delta_z * slope_y, axis, width=d)  # (V, U, Y)
+        psf[k] = np.clip(np.einsum("vu,vuy,vux->yx", aperture, py, px, optimize=True) / count, 0, None)
     psf /= np.float32(psf.sum(dtype=np.float64))
     return psf
 

@@ -12,7 +12,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from napari_vlfe.core.grid import Volume, VolumeGrid, sphere_coverage
-from napari_vlfe.core.imaging._projector import axis_weights
+from napari_vlfe.core.imaging._projector import forward_project_plane
 from napari_vlfe.core.imaging.calibration import LensletGrid
 from napari_vlfe.core.imaging.lightfield import LightField, encode_raw
 from napari_vlfe.core.optics.rays import pupil_mask
@@ -54,21 +54,18 @@ def project_volume(
     n = int(n_directions)
     if n_t < 1 or n_s < 1 or n < 1:
         raise ValueError(f"n_lenslets and n_directions must be positive, got {n_lenslets}, {n_directions}")
-    tangents = side.ray_direction_tangents(n)
+    slope_y, slope_x = side.ray_slopes(n, n)
+    aperture = pupil_mask(n, n)
     d = side.lateral_sample_spacing_um
     grid = volume.grid
-    lf_2d = np.zeros((n * n_t, n * n_s), dtype=np.float64)
+    lf = np.zeros((n, n, n_t, n_s), dtype=np.float64)
     for k, z in enumerate(grid.z_um):
         report(progress, k, grid.shape[0], "forward projection")
         plane = data[k]
         if not plane.any():
             continue
-        wx = axis_weights(n_s, d, tangents, z, grid.x_um).reshape(n * n_s, -1)  # (U*S, X)
-        wy = axis_weights(n_t, d, tangents, z, grid.y_um).reshape(n * n_t, -1)  # (V*T, Y)
-        lf_2d += wy @ (plane @ wx.T)
+        forward_project_plane(plane, aperture, slope_y, slope_x, d, z, grid.y_um, grid.x_um, lf)
     report(progress, grid.shape[0], grid.shape[0], "forward projection")
-    lf = lf_2d.reshape(n, n_t, n, n_s).transpose(0, 2, 1, 3)
-    aperture = pupil_mask(n, n)
     lf = np.where(aperture[:, :, None, None], lf, 0.0).astype(np.float32)
     return LightField(data=lf, side=side, aperture=aperture)
 

@@ -54,10 +54,11 @@ class LightField:
         """d = m / M: lenslet size in the sample."""
         return self.side.lateral_sample_spacing_um
 
-    def tangents(self) -> tuple[np.ndarray, np.ndarray]:
-        """tan(theta) of the v and u directions (DESIGN.md ray geometry)."""
+    def slopes(self) -> tuple[np.ndarray, np.ndarray]:
+        """(slope_y, slope_x), each (V, U): lateral shift per um of depth of each direction
+        (DESIGN.md, the 2D sine condition)."""
         n_v, n_u = self.data.shape[:2]
-        return self.side.ray_direction_tangents(n_v), self.side.ray_direction_tangents(n_u)
+        return self.side.ray_slopes(n_v, n_u)
 
     def lateral_grid(self, depths_um, supersample: int = 1) -> VolumeGrid:
         """Volume grid at the given depths with lateral spacing d / supersample, centred on the axis."""

@@ -1,8 +1,8 @@
 """Synthetic-aperture refocusing: a focal stack from a 4D light field (paper Fig. 2, step 2).
 
-The plane at depth z collects every ray where it crosses z; with the separable ray geometry this is
-two matrix products per plane (along s for every u, then along t for every v), normalised by the
-number of rays that reach each output pixel so that borders are not darkened.
+The plane at depth z collects every ray where it crosses z: each perspective view (v, u) shifted by
+``z (slope_y, slope_x)[v, u]`` (the 2D sine condition) and interpolated bilinearly, summed, and
+normalised by the number of rays that reach each output pixel so that borders are not darkened.
 """
 
 from __future__ import annotations
@@ -10,7 +10,7 @@ from __future__ import annotations
 import numpy as np
 
 from napari_vlfe.core.grid import Volume
-from napari_vlfe.core.imaging._projector import axis_weights
+from napari_vlfe.core.imaging._projector import back_project
 from napari_vlfe.core.imaging.lightfield import LightField
 from napari_vlfe.core.progress import ProgressCallback, report
 
@@ -36,33 +36,19 @@ def check_depths(lightfield: LightField, depths_um, allow_outside_range: bool = 
     return depths
 
 
-def refocus_weights(tan_v, tan_u, n_t, n_s, d, z, y_axis, x_axis) -> tuple[np.ndarray, np.ndarray]:
-    """The refocusing operator at depth z: weights ``wy`` (V, T, Y) and ``wx`` (U, S, X).
-
-    The hats are one lenslet wide (a ray carries a whole lenslet's light), so a grid finer than
-    the lenslets has no holes on the native plane.
-    """
-    return axis_weights(n_t, d, tan_v, z, y_axis, width=d), axis_weights(n_s, d, tan_u, z, x_axis, width=d)
-
-
-def normalised_by_ray_count(plane: np.ndarray, wy: np.ndarray, wx: np.ndarray, aperture: np.ndarray) -> np.ndarray:
+def normalised_by_ray_count(plane: np.ndarray, count: np.ndarray, aperture: np.ndarray) -> np.ndarray:
     """Divide a back-projected plane (Y, X) by the number of rays inside the NA landing on each
     pixel, so borders are not dark; pixels (almost) no ray reaches are 0, not a division by ~0."""
-    ap = aperture.astype(np.float64)
-    count = wy.sum(axis=1).T @ ap @ wx.sum(axis=1)  # (Y, V) (V, U) (U, X)
-    valid = count > 1e-6 * max(float(ap.sum()), 1.0)
+    valid = count > 1e-6 * max(float(np.sum(aperture)), 1.0)
     return np.where(valid, plane / np.where(valid, count, 1.0), 0.0)
 
 
-def _refocus_block(weighted_2d, aperture, tan_v, tan_u, n_t, n_s, d, z_values, y_axis, x_axis) -> np.ndarray:
+def _refocus_block(weighted, aperture, slope_y, slope_x, d, z_values, y_axis, x_axis) -> np.ndarray:
     """Refocused planes for the given depths on the (y_axis, x_axis) tile; float32 (nz, ny, nx)."""
-    n_v, n_u = aperture.shape
     out = np.empty((len(z_values), y_axis.size, x_axis.size), dtype=np.float32)
     for k, z in enumerate(z_values):
-        wy, wx = refocus_weights(tan_v, tan_u, n_t, n_s, d, z, y_axis, x_axis)
-        along_s = weighted_2d @ wx.reshape(n_u * n_s, -1).astype(np.float32)  # (V*T, X)
-        plane = wy.reshape(n_v * n_t, -1).T.astype(np.float32) @ along_s  # (Y, X)
-        out[k] = normalised_by_ray_count(plane, wy, wx, aperture)
+        plane, count = back_project(weighted, aperture, slope_y, slope_x, d, z, y_axis, x_axis)
+        out[k] = normalised_by_ray_count(plane, count, aperture)
     return out
 
 
@@ -70,12 +56,9 @@ def _prepare(lightfield: LightField):
     data = np.asarray(lightfield.data, dtype=np.float32)
     if not np.all(np.isfinite(data)):
         raise ValueError("light field contains NaN or inf samples; expected finite values")
-    n_v, n_u, n_t, n_s = data.shape
-    weighted = np.where(lightfield.aperture[:, :, None, None], data, 0.0).astype(np.float32)
-    # (V, U, T, S) -> (V*T, U*S): rows pair (v, t), columns pair (u, s)
-    weighted_2d = np.ascontiguousarray(weighted.transpose(0, 2, 1, 3).reshape(n_v * n_t, n_u * n_s))
-    tan_v, tan_u = lightfield.tangents()
-    return weighted_2d, tan_v, tan_u, n_t, n_s
+    weighted = np.ascontiguousarray(np.where(lightfield.aperture[:, :, None, None], data, 0.0), dtype=np.float32)
+    slope_y, slope_x = lightfield.slopes()
+    return weighted, slope_y, slope_x
 
 
 def focal_stack(
@@ -114,10 +97,12 @@ def focal_stack(
 
     Notes
     -----
-    Ray (v, u, t, s) crosses depth z at ``x = (s - (S-1)/2) d + z tan(theta_u)`` (and likewise y), so
-    plane z is ``I_z(y, x) = sum_{v,u,t,s} w_y w_x a_vu L[v,u,t,s] / sum w_y w_x a_vu`` with linear-hat
-    weights w and the pupil mask a: the synthetic-aperture rendering of Levoy et al. (2006) used in
-    the paper's Fig. 2, step 2. Each plane is two matrix products, O(V T U S X) operations.
+    Ray (v, u, t, s) crosses depth z at ``x = (s - (S-1)/2) d + z slope_x[v, u]`` and
+    ``y = (t - (T-1)/2) d + z slope_y[v, u]`` with ``slope = k / sqrt(1 - kx^2 - ky^2)`` (DESIGN.md),
+    so plane z is ``I_z(y, x) = sum_{v,u,t,s} w_y w_x a_vu L[v,u,t,s] / sum w_y w_x a_vu`` with
+    lenslet-wide linear-hat weights w and the pupil mask a: the synthetic-aperture rendering of Levoy
+    et al. (2006) used in the paper's Fig. 2, step 2. Each view is shifted by z times its slope and
+    interpolated bilinearly: O(V U Y X) operations per plane.
     """
     depths = check_depths(lightfield, depths_um, allow_outside_range)
     grid = lightfield.lateral_grid(depths, supersample)
@@ -129,12 +114,12 @@ def focal_stack(
         else:
             data = _compute_with_progress(stack.data, progress, "refocus")
         return Volume(np.asarray(data), grid, kind="focal stack")
-    weighted_2d, tan_v, tan_u, n_t, n_s = _prepare(lightfield)
+    weighted, slope_y, slope_x = _prepare(lightfield)
     out = np.empty(grid.shape, dtype=np.float32)
     d = lightfield.lenslet_spacing_um
     for k, z in enumerate(depths):
         report(progress, k, depths.size, f"refocus: plane {k + 1}/{depths.size} at z = {z:.2f} um")
-        out[k] = _refocus_block(weighted_2d, lightfield.aperture, tan_v, tan_u, n_t, n_s, d, [z], grid.y_um, grid.x_um)[0]
+        out[k] = _refocus_block(weighted, lightfield.aperture, slope_y, slope_x, d, [z], grid.y_um, grid.x_um)[0]
     report(progress, depths.size, depths.size, "refocus: done")
     return Volume(out, grid, kind="focal stack")
 
@@ -159,8 +144,8 @@ def focal_stack_dask(
     grid = lightfield.lateral_grid(depths, supersample)
     if len(chunks) != 3 or any(int(c) < 1 for c in chunks):
         raise ValueError(f"chunks must be three positive block sizes (nz, ny, nx), got {chunks!r}")
-    weighted_2d, tan_v, tan_u, n_t, n_s = _prepare(lightfield)
-    shared = dask.delayed(weighted_2d, pure=True)
+    weighted, slope_y, slope_x = _prepare(lightfield)
+    shared = dask.delayed(weighted, pure=True)
     d = lightfield.lenslet_spacing_um
     z_axis, y_axis, x_axis = grid.z_um, grid.y_um, grid.x_um
     block = dask.delayed(_refocus_block, pure=True)
@@ -173,7 +158,7 @@ def focal_stack_dask(
             tile_row = []
             for x0 in range(0, grid.shape[2], int(chunks[2])):
                 xs = x_axis[x0:x0 + int(chunks[2])]
-                value = block(shared, lightfield.aperture, tan_v, tan_u, n_t, n_s, d, zs, ys, xs)
+                value = block(shared, lightfield.aperture, slope_y, slope_x, d, zs, ys, xs)
                 tile_row.append(da.from_delayed(value, shape=(zs.size, ys.size, xs.size), dtype=np.float32))
             plane_row.append(tile_row)
         rows.append(plane_row)

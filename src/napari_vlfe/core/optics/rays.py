@@ -1,10 +1,11 @@
 """The rays of a light field (imaging or illumination side): the one place their geometry is computed.
 
 Ray (v, u, t, s) crosses z = 0 at ``x = (s - (S-1)/2) d``, ``y = (t - (T-1)/2) d`` with
-d = m / M, and has ``sin(theta_x) = ((u + 0.5)/U * 2 - 1) NA / n`` (DESIGN.md). The geometry is
-separable: x depends on (u, s) only and y on (v, t) only, so the voxel a ray visits in plane k is
-given by two small index tables, ``ix[k, u*S + s]`` and ``iy[k, v*T + t]``, instead of one entry
-per ray and plane.
+d = m / M. Its direction cosines are ``kx = ((u + 0.5)/U * 2 - 1) NA / n`` and ``ky`` likewise
+with v (the sine condition: the pupil position is linear in the direction cosine), and it moves
+``dx/dz = kx / sqrt(1 - kx^2 - ky^2)``, ``dy/dz = ky / sqrt(1 - kx^2 - ky^2)`` (DESIGN.md). The
+lateral shift per um of depth therefore depends on both angular indices: x on (v, u, s) and y on
+(v, u, t). Rays with ``kx^2 + ky^2 > (NA/n)^2`` lie outside the pupil and carry no light.
 """
 
 from __future__ import annotations
@@ -13,11 +14,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from napari_vlfe.core.grid import VolumeGrid
 from napari_vlfe.core.optics.sampling import OpticalSide
 
 __all__ = ["RayBundle", "pupil_coordinates", "pupil_mask", "ray_direction_sines", "direction_index", "lenslet_offsets",
-           "lenslet_index", "ray_positions"]
+           "lenslet_index", "ray_slopes", "slopes_of_cosines", "cell_slopes"]
 
 
 def pupil_coordinates(n_directions: int) -> np.ndarray:
@@ -75,11 +75,84 @@ def lenslet_index(positions, n_lenslets: int, spacing: float) -> np.ndarray:
     return np.asarray(positions, dtype=np.float64) / spacing + (n_lenslets - 1) / 2.0
 
 
-def ray_positions(n_lenslets: int, lenslet_spacing_um: float, tangents: np.ndarray, z_um) -> np.ndarray:
-    """Lateral position (um) of every (direction, lenslet) ray at depth z, shape ``z.shape + (n_dirs, n_lenslets)``:
-    the lenslet's centre plus ``z tan(theta)``."""
-    z = np.asarray(z_um, dtype=np.float64)
-    return lenslet_offsets(n_lenslets, lenslet_spacing_um) + z[..., None, None] * np.asarray(tangents)[:, None]
+def slopes_of_cosines(kx, ky) -> tuple[np.ndarray, np.ndarray]:
+    """Lateral shift per um of depth, ``(dx/dz, dy/dz) = (kx, ky) / sqrt(1 - kx^2 - ky^2)``.
+
+    Raises where ``kx^2 + ky^2 >= 1`` (no such propagating ray)."""
+    kx, ky = np.broadcast_arrays(np.asarray(kx, dtype=np.float64), np.asarray(ky, dtype=np.float64))
+    cos_z2 = 1.0 - kx * kx - ky * ky
+    if np.any(cos_z2 <= 0):
+        raise ValueError("direction cosines must satisfy kx^2 + ky^2 < 1 (a ray travelling into the sample)")
+    cos_z = np.sqrt(cos_z2)
+    return kx / cos_z, ky / cos_z
+
+
+def ray_slopes(n_v: int, n_u: int, numerical_aperture: float, immersion_index: float) -> tuple[np.ndarray, np.ndarray]:
+    """Lateral shift per um of depth of every direction (v, u): ``(slope_y, slope_x)``, each (V, U) float64.
+
+    Notes
+    -----
+    ``kx = ((u + 0.5)/U * 2 - 1) NA/n``, ``ky`` likewise with v, and
+    ``dx/dz = kx / sqrt(1 - kx^2 - ky^2)``, ``dy/dz = ky / sqrt(1 - kx^2 - ky^2)`` (the 2D sine
+    condition of DESIGN.md). Directions outside the pupil get slope 0: they carry no light and
+    every user of these slopes skips them (:func:`pupil_mask`).
+    """
+    ky = ray_direction_sines(n_v, numerical_aperture, immersion_index)[:, None]
+    kx = ray_direction_sines(n_u, numerical_aperture, immersion_index)[None, :]
+    inside = pupil_mask(n_v, n_u)
+    kx, ky = np.where(inside, kx, 0.0), np.where(inside, ky, 0.0)
+    slope_x, slope_y = slopes_of_cosines(kx, ky)
+    return slope_y, slope_x
+
+
+def _cell_offsets(width: float, sigma: float, q: int) -> np.ndarray:
+    """``q`` offsets that split a box of ``width`` convolved with a Gaussian of ``sigma`` into
+    ``q`` parts of equal probability, each at its part's median (midpoint quadrature of the
+    distribution): evenly spaced over the box when sigma = 0."""
+    if sigma <= 0:
+        return ((np.arange(q) + 0.5) / q - 0.5) * width
+    from scipy.special import ndtr
+
+    half = width / 2 + 8 * sigma
+    x = np.linspace(-half, half, 4001)
+    # CDF of box * Gaussian: the box-averaged Gaussian CDF, by differences of its integral
+    def ramp(y):
+        r = y / sigma
+        return y * ndtr(r) + sigma * np.exp(-0.5 * r * r) / np.sqrt(2 * np.pi)
+
+    cdf = (ramp(x + width / 2) - ramp(x - width / 2)) / width if width > 0 else ndtr(x / sigma)
+    return np.interp((np.arange(q) + 0.5) / q, cdf, x)
+
+
+def cell_slopes(n_directions: int, numerical_aperture: float, immersion_index: float, samples_per_axis: int,
+                diffraction_sigma: float = 0.0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Slopes of ``q x q`` sub-directions covering each pixel's cell of direction cosines (width
+    ``2 NA / (n U)`` per axis), and their weights: ``(slope_y, slope_x, weight)``, each (V, U, q*q).
+
+    These are the directions a pixel's beam covers. Under the sine condition the cell is square in
+    (kx, ky), so its width in slope grows towards the edge of the pupil (about 1 / cos^3(theta)).
+    With ``diffraction_sigma`` (in direction cosine) the cell is convolved with a Gaussian of that
+    width, the far-field spread of the lenslet aperture, and the sub-directions sit at the medians
+    of ``q`` equal-probability parts of the result per axis. The pupil clips the cells on its rim: a
+    sub-direction outside the NA has weight 0 (and slope 0), the others ``1 / q^2``, so a clipped
+    pixel sends less light. Cells of directions outside the pupil are all 0.
+    """
+    q = int(samples_per_axis)
+    if q < 1 or q != samples_per_axis:
+        raise ValueError(f"samples_per_axis must be a positive integer, got {samples_per_axis!r}")
+    if not (diffraction_sigma >= 0 and np.isfinite(diffraction_sigma)):
+        raise ValueError(f"diffraction_sigma must be finite and >= 0, got {diffraction_sigma!r}")
+    n = int(n_directions)
+    k_max = numerical_aperture / immersion_index
+    centre = ray_direction_sines(n, numerical_aperture, immersion_index)
+    offsets = _cell_offsets(2.0 * k_max / n, float(diffraction_sigma), q)
+    k = centre[:, None] + offsets[None, :]  # (U, q)
+    kx, ky = np.broadcast_arrays(k[None, :, None, :], k[:, None, :, None])  # (V, U, q, q)
+    inside = pupil_mask(n, n)[:, :, None, None] & (kx * kx + ky * ky <= k_max * k_max)
+    kx, ky = np.where(inside, kx, 0.0), np.where(inside, ky, 0.0)
+    slope_x, slope_y = slopes_of_cosines(kx, ky)
+    weight = inside / float(q * q)
+    return slope_y.reshape(n, n, q * q), slope_x.reshape(n, n, q * q), weight.reshape(n, n, q * q)
 
 
 @dataclass(frozen=True)
@@ -123,8 +196,9 @@ class RayBundle:
         """Direction sines of the U (= V) directions."""
         return self.side.ray_direction_sines(self.n_directions)
 
-    def tangents(self) -> np.ndarray:
-        return self.side.ray_direction_tangents(self.n_directions)
+    def slopes(self) -> tuple[np.ndarray, np.ndarray]:
+        """(slope_y, slope_x), each (V, U): lateral shift per um of depth (see :func:`ray_slopes`)."""
+        return self.side.ray_slopes(self.n_directions, self.n_directions)
 
     def pupil(self) -> np.ndarray:
         """(V, U) bool: the directions inside the NA (see :func:`pupil_mask`)."""
@@ -141,22 +215,6 @@ class RayBundle:
     def lenslet_y_um(self) -> np.ndarray:
         """y of lenslet row t at z = 0 (um)."""
         return lenslet_offsets(self.n_t, self.lenslet_spacing_um)
-
-    def index_tables(self, grid: VolumeGrid) -> tuple[np.ndarray, np.ndarray]:
-        """Nearest-voxel tables ``iy`` (Z, V*T) and ``ix`` (Z, U*S), int32, -1 where outside the grid.
-
-        One sample per grid plane, at the plane's depth: the step along a ray is dz / cos(theta).
-        """
-        n_z, n_y, n_x = grid.shape
-        _, dy, dx = grid.spacing_um
-        _, y0, x0 = grid.origin_um
-        z = grid.z_um  # every plane at once: positions (Z, U, S) and (Z, V, T)
-        tan, d = self.tangents(), self.lenslet_spacing_um
-        jx = np.rint((ray_positions(self.n_s, d, tan, z) - x0) / dx).reshape(n_z, -1)
-        jy = np.rint((ray_positions(self.n_t, d, tan, z) - y0) / dy).reshape(n_z, -1)
-        ix = np.where((jx >= 0) & (jx < n_x), jx, -1).astype(np.int32)
-        iy = np.where((jy >= 0) & (jy < n_y), jy, -1).astype(np.int32)
-        return iy, ix
 
     def to_lightfield_layout(self, per_ray_2d: np.ndarray) -> np.ndarray:
         """(V*T, U*S) -> (V, U, T, S)."""

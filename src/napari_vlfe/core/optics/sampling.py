@@ -294,10 +294,12 @@ class OpticalSide:
 
         return ray_direction_sines(n_directions, self.objective.numerical_aperture, self.objective.immersion_index)
 
-    def ray_direction_tangents(self, n_directions: int) -> np.ndarray:
-        """``tan(theta)``: the lateral shift per um of depth of each direction."""
-        sin_theta = self.ray_direction_sines(n_directions)
-        return sin_theta / np.sqrt(1.0 - sin_theta**2)
+    def ray_slopes(self, n_v: int, n_u: int) -> tuple[np.ndarray, np.ndarray]:
+        """(slope_y, slope_x) of the V x U directions: lateral shift per um of depth (DESIGN.md,
+        the 2D sine condition; 0 outside the pupil)."""
+        from napari_vlfe.core.optics.rays import ray_slopes
+
+        return ray_slopes(n_v, n_u, self.objective.numerical_aperture, self.objective.immersion_index)
 
 
 @dataclass(frozen=True)

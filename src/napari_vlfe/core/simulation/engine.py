@@ -8,20 +8,25 @@ is not listed is never done.
 Effects (parameters in brackets):
 
 ``geometric`` (always)
-    Each lit illumination ray deposits its intensity in the voxel it crosses in every plane, through
-    the traversal the ray cast and B share (:mod:`~napari_vlfe.core.illumination.traversal`).
+    Each lit illumination ray is a line from its lenslet's centre along its direction (the 2D sine
+    condition); it deposits its intensity times its chord over dz in every voxel it enters, through
+    the exact traversal the ray cast and B share (:mod:`~napari_vlfe.core.illumination.traversal`).
+    A voxel crossed along the axis receives the ray's intensity, an oblique chord more, a clipped
+    corner less: the line integrated over each cell.
 ``attenuation`` []
-    Rays lose intensity through objects: after crossing a voxel of an object its intensity is
-    multiplied by that object's transmission (accumulated in log space; 0 is opaque).
-``diffraction`` []
-    The finite beam of each illumination ray. Three widths add in quadrature (as variances):
-    the lenslet aperture (a box of width d = m/M in the sample: variance d^2/12), the angular
-    width of one DMD pixel (a box of width |z| dtan, dtan the tangent step between neighbouring
-    directions: variance (z dtan)^2/12), and the diffraction of the sub-aperture the pixel fills,
-    a Gaussian beamlet with NA_b = NA / U, waist ``w0 = lambda / (pi NA_b)``, Rayleigh range
-    ``z_R = pi n w0^2 / lambda`` and ``w(z) = w0 sqrt(1 + (z / z_R)^2)`` (sigma = w / 2). The
-    nearest-voxel deposit already spreads light over one voxel (variance dx^2/12); every plane is
-    blurred by a Gaussian with the remaining variance. No factor is fitted to the paper's figures.
+    Rays lose intensity through objects: a voxel of transmission alpha crossed along a chord l
+    multiplies it by ``alpha^(l / dz)`` (accumulated in log space; 0 is opaque).
+``diffraction`` [directions_per_pixel]
+    The beam of each illumination ray: the tube of light its DMD pixel sends through its lenslet,
+    widened by the lenslet aperture's diffraction. The pixel's cell of directions (a square of side
+    ``2 NA / (n U)`` in direction cosines, wider in slope towards the pupil's edge under the sine
+    condition) is convolved with the aperture's far-field spread (``sinc^2`` of a square of side
+    d = m / M, as a Gaussian of the same FWHM, ``sigma_k = 0.376 lambda / (n d)``) and covered by
+    ``q x q`` sub-rays at the medians of equal-probability parts (``directions_per_pixel`` = q),
+    each walked with the exact traversal and weight 1 / q^2 (sub-rays outside the NA carry
+    nothing). Every plane is then convolved with the lenslet aperture (a box of width d), integrated
+    exactly over each voxel: near z = 0 the beam is the aperture, far from it the angular spread.
+    No factor is fitted to the paper's figures.
 ``scattering`` [extinction_per_um, blur_um_per_um]
     Exponential extinction of the ballistic light, ``exp(-mu z)`` at depth z below the first plane,
     and the scattered remainder spread by a Gaussian of sigma ``b z``.
@@ -46,12 +51,12 @@ from napari_vlfe.core.grid import VolumeGrid, check_allocation
 from napari_vlfe.core.illumination.raycast import LABEL_E, LABEL_N, LABEL_O, raycast_masks
 from napari_vlfe.core.illumination.traversal import DEPOSIT, walk_rays
 from napari_vlfe.core.metrics import contrast_ratio
-from napari_vlfe.core.optics.rays import RayBundle, lenslet_index
+from napari_vlfe.core.optics.rays import RayBundle, cell_slopes, lenslet_index
 from napari_vlfe.core.optics.sampling import OpticalSide
 from napari_vlfe.core.progress import ProgressCallback, report
 from napari_vlfe.core.simulation.scene import Scene, scene_labels
 
-__all__ = ["SimulationResult", "simulate", "beam_sigma_um", "beamlet_sigma_um", "focus_mask", "light_field_focus_psf"]
+__all__ = ["SimulationResult", "simulate", "aperture_diffraction_sigma", "beam_kernel", "focus_mask", "light_field_focus_psf"]
 
 
 # --- effects ------------------------------------------------------------------------------------
@@ -62,30 +67,72 @@ def _log_transmission(transmission: np.ndarray) -> np.ndarray:
         return np.log(transmission).ravel()
 
 
-def _transport(rays_2d, iy, ix, grid: VolumeGrid, rays: RayBundle, log_alpha: np.ndarray | None) -> np.ndarray:
-    """Light per voxel from every lit ray through the shared traversal (every voxel seen; with
-    ``log_alpha``, attenuated by the voxels crossed before)."""
-    n_voxels = int(np.prod(grid.shape))
-    row_of_voxel = np.arange(n_voxels, dtype=np.int32).reshape(grid.shape)
-    light = walk_rays(DEPOSIT, iy, ix, np.arange(grid.shape[0]), row_of_voxel,
-                      np.zeros(n_voxels) if log_alpha is None else log_alpha, n_u=rays.n_directions, n_t=rays.n_t,
-                      n_s=rays.n_s, intensity=rays_2d, n_rows_out=n_voxels, pupil=rays.pupil())
-    return light.reshape(grid.shape)
+def _ray_geometry(scene: Scene, rays: RayBundle):
+    """Lenslet positions (y, x at z = 0) and slopes of the rays as they land in the sample.
 
-
-def _tables(scene: Scene, rays: RayBundle):
+    With ``misalignment`` the DMD's rays land shifted and scaled against the nominal geometry the
+    mask was computed for: position ``scale * x + shift``, slope ``scale * slope`` (a perturbed T)."""
+    lens_y, lens_x = rays.lenslet_y_um(), rays.lenslet_x_um()
     misalignment = scene.effect("misalignment")
     if misalignment is None:
-        return rays.index_tables(scene.grid)
-    # the DMD's rays land shifted and scaled against the nominal geometry (separable, exact tables)
+        return lens_y, lens_x, 1.0
     shift = misalignment.get("shift_um")
     scale = float(misalignment.get("scale"))
     if len(shift) != 2 or not scale > 0:
         raise ValueError(f"misalignment takes shift_um [dx, dy] and a positive scale, got {shift}, {scale}")
+    return scale * lens_y + float(shift[1]), scale * lens_x + float(shift[0]), scale
+
+
+def _transport(intensity, scene: Scene, rays: RayBundle, log_alpha: np.ndarray | None, slopes,
+               sub_weight=None) -> np.ndarray:
+    """Light per voxel from every lit ray through the shared exact traversal (every voxel seen;
+    with ``log_alpha``, attenuated by the voxels crossed before)."""
     grid = scene.grid
-    moved = VolumeGrid(grid.shape, (grid.spacing_um[0], grid.spacing_um[1] / scale, grid.spacing_um[2] / scale),
-                       (grid.origin_um[0], (grid.origin_um[1] - shift[1]) / scale, (grid.origin_um[2] - shift[0]) / scale))
-    return rays.index_tables(moved)
+    n_voxels = int(np.prod(grid.shape))
+    row_of_voxel = np.arange(n_voxels, dtype=np.int32).reshape(grid.shape)
+    lens_y, lens_x, scale = _ray_geometry(scene, rays)
+    slope_y, slope_x = slopes
+    light = walk_rays(DEPOSIT, grid, lens_y, lens_x, scale * slope_y, scale * slope_x, row_of_voxel,
+                      np.zeros(n_voxels) if log_alpha is None else log_alpha, intensity=intensity,
+                      n_rows_out=n_voxels, pupil=rays.pupil(), sub_weight=sub_weight)
+    return light.reshape(grid.shape)
+
+
+def _box_gauss_cdf(x, box_um, sigma_um):
+    """CDF of a box of width ``box_um`` convolved with a Gaussian of ``sigma_um`` (unit area)."""
+    def ramp(y):  # integral of the Gaussian's CDF: y Phi(y / sigma) + sigma phi(y / sigma)
+        if sigma_um <= 0:
+            return np.maximum(y, 0.0)
+        from scipy.special import ndtr
+
+        r = y / sigma_um
+        return y * ndtr(r) + sigma_um * np.exp(-0.5 * r * r) / math.sqrt(2 * math.pi)
+
+    if box_um <= 0:
+        from scipy.special import ndtr
+
+        return ndtr(x / sigma_um) if sigma_um > 0 else (x >= 0).astype(np.float64)
+    return (ramp(x + box_um / 2) - ramp(x - box_um / 2)) / box_um
+
+
+def beam_kernel(cell_um: float, box_um: float, sigma_um: float) -> np.ndarray:
+    """1D kernel of a box (width ``box_um``) convolved with a Gaussian (``sigma_um``), integrated
+    exactly over cells of width ``cell_um`` centred on offsets 0, +-1, ...: sums to 1."""
+    half = int(math.ceil((box_um / 2 + 5 * sigma_um) / cell_um)) + 1
+    offsets = np.arange(-half, half + 1) * cell_um
+    weights = _box_gauss_cdf(offsets + cell_um / 2, box_um, sigma_um) - _box_gauss_cdf(offsets - cell_um / 2, box_um,
+                                                                                      sigma_um)
+    return weights / weights.sum()
+
+
+def _beam_planes(volume: np.ndarray, grid: VolumeGrid, box_um: float, sigma_um: np.ndarray) -> np.ndarray:
+    """Each plane convolved laterally with the beam's box and Gaussian (zero outside the volume)."""
+    out = np.empty_like(volume)
+    _, dy, dx = grid.spacing_um
+    for k in range(volume.shape[0]):
+        plane = ndimage.convolve1d(volume[k], beam_kernel(dx, box_um, float(sigma_um[k])), axis=1, mode="constant")
+        out[k] = ndimage.convolve1d(plane, beam_kernel(dy, box_um, float(sigma_um[k])), axis=0, mode="constant")
+    return out
 
 
 # a Gaussian wider than this many times the plane is refused: its kernel would cost more than the
@@ -108,29 +155,17 @@ def _blur_planes(volume: np.ndarray, sigma_um: np.ndarray, grid: VolumeGrid, wha
     return out
 
 
-def beamlet_sigma_um(side: OpticalSide, n_directions: int, z_um: np.ndarray) -> np.ndarray:
-    """Gaussian-beamlet sigma (um) of one ray at depth z (see the module docstring, diffraction)."""
-    wavelength = side.wavelength_um
-    na_beam = side.objective.numerical_aperture / n_directions
-    w0 = wavelength / (math.pi * na_beam)
-    z_rayleigh = math.pi * side.objective.immersion_index * w0**2 / wavelength
-    return 0.5 * w0 * np.sqrt(1.0 + (np.asarray(z_um) / z_rayleigh) ** 2)
+# FWHM of sinc^2(pi x) is 0.8859; a Gaussian of the same FWHM has sigma = FWHM / 2.3548
+SINC2_SIGMA = 0.8859 / 2.3548
 
 
-def beam_sigma_um(side: OpticalSide, n_directions: int, z_um: np.ndarray) -> np.ndarray:
-    """Total lateral sigma (um) of one illumination ray's beam at depth z: lenslet aperture,
-    angular pixel width and sub-aperture diffraction, added as variances."""
-    z = np.asarray(z_um, dtype=np.float64)
-    d = side.lateral_sample_spacing_um
-    tangents = side.ray_direction_tangents(n_directions)
-    # the tangent step between neighbouring directions, at the centre of the pupil (the smallest)
-    d_tan = float(np.min(np.diff(tangents))) if n_directions > 1 else 2 * side.objective.numerical_aperture
-    return np.sqrt(d * d / 12.0 + (z * d_tan) ** 2 / 12.0 + beamlet_sigma_um(side, n_directions, z) ** 2)
+def aperture_diffraction_sigma(side: OpticalSide) -> float:
+    """Far-field spread of one lenslet's aperture in the sample, as a sigma in direction cosine.
 
-
-def beam_blur_sigma_um(side: OpticalSide, n_directions: int, z_um: np.ndarray, voxel_um: float) -> np.ndarray:
-    """The blur still to apply after a nearest-voxel deposit (which spreads by voxel^2 / 12)."""
-    return np.sqrt(np.maximum(beam_sigma_um(side, n_directions, z_um) ** 2 - voxel_um**2 / 12.0, 0.0))
+    A uniformly lit square aperture of side d = m / M in a medium of index n diffracts into
+    ``sinc^2(pi n d k / lambda)``, first zero at ``k = lambda / (n d)``; the Gaussian of the same
+    FWHM has ``sigma = 0.376 lambda / (n d)``."""
+    return SINC2_SIGMA * side.wavelength_um / (side.objective.immersion_index * side.lateral_sample_spacing_um)
 
 
 @dataclass
@@ -156,8 +191,8 @@ def simulate(scene: Scene, *, rerecord: bool = False, n_lenslets_imaging: tuple[
     timings = {}
     rays = scene.rays()
     n_voxels = float(np.prod(scene.grid.shape))
-    # a mask and its 2D copy per ray (float64), the illumination and a deposit buffer per thread per voxel
-    check_allocation(16.0 * rays.n_rays + 8.0 * (2 + numba.get_num_threads()) * n_voxels,
+    # the mask per ray (float64), the illumination and a deposit buffer per thread per voxel
+    check_allocation(8.0 * rays.n_rays + 8.0 * (2 + numba.get_num_threads()) * n_voxels,
                      f"simulating {rays.n_rays:,} rays in {int(n_voxels):,} voxels")
     start = time.perf_counter()
     labels, transmission = scene_labels(scene)
@@ -170,21 +205,28 @@ def simulate(scene: Scene, *, rerecord: bool = False, n_lenslets_imaging: tuple[
     timings["mask"] = time.perf_counter() - start
     report(progress, 0, 4, "simulation: transport")
     start = time.perf_counter()
-    iy, ix = _tables(scene, rays)
-    rays_2d = rays.from_lightfield_layout(mask).astype(np.float64)
-    n_y, n_x = scene.grid.shape[1:]
-    if scene.effect("attenuation") is not None:
-        illumination = _transport(rays_2d, iy, ix, scene.grid, rays, _log_transmission(transmission))
-        timings["attenuation"] = time.perf_counter() - start
+    intensity = np.asarray(mask, dtype=np.float64).ravel()
+    diffraction = scene.effect("diffraction")
+    sub_weight = None
+    if diffraction is None:
+        slopes = rays.slopes()  # one line per ray
     else:
-        illumination = _transport(rays_2d, iy, ix, scene.grid, rays, None)
-        timings["geometric"] = time.perf_counter() - start
+        q = diffraction.get("directions_per_pixel")
+        if int(q) != q:
+            raise ValueError(f"effect 'diffraction' parameter 'directions_per_pixel' must be an integer, got {q!r}")
+        side = scene.illumination
+        *slopes, sub_weight = cell_slopes(rays.n_directions, side.objective.numerical_aperture,
+                                          side.objective.immersion_index, int(q), aperture_diffraction_sigma(side))
+    log_alpha = _log_transmission(transmission) if scene.effect("attenuation") is not None else None
+    illumination = _transport(intensity, scene, rays, log_alpha, slopes, sub_weight)
+    timings["attenuation" if log_alpha is not None else "geometric"] = time.perf_counter() - start
     z_depth = scene.grid.z_um
-    if scene.effect("diffraction") is not None:
+    if diffraction is not None:
         report(progress, 1, 4, "simulation: diffraction")
         start = time.perf_counter()
-        illumination = _blur_planes(illumination, beam_blur_sigma_um(scene.illumination, rays.n_directions, z_depth,
-                                                                     scene.grid.spacing_um[2]), scene.grid)
+        _, _, scale = _ray_geometry(scene, rays)
+        # the lenslet aperture: every sub-ray stands for a box of one lenslet around its line
+        illumination = _beam_planes(illumination, scene.grid, scale * rays.lenslet_spacing_um, np.zeros(z_depth.size))
         timings["diffraction"] = time.perf_counter() - start
     scattering = scene.effect("scattering")
     if scattering is not None:
@@ -254,18 +296,15 @@ def _camera_noise(raw: np.ndarray, noise, seed: int) -> np.ndarray:
 
 def focus_mask(rays: RayBundle, point_um) -> np.ndarray:
     """The mask that focuses on one point (z, y, x): for each direction inside the NA, the ray passing
-    nearest it."""
+    nearest it (its lenslet is where the direction's line through the point crosses z = 0)."""
     z, y, x = (float(v) for v in point_um)
-    tangents = rays.tangents()
+    slope_y, slope_x = rays.slopes()
     d = rays.lenslet_spacing_um
-    s = np.rint(lenslet_index(x - z * tangents, rays.n_s, d)).astype(int)  # per u
-    t = np.rint(lenslet_index(y - z * tangents, rays.n_t, d)).astype(int)  # per v
+    s = np.rint(lenslet_index(x - z * slope_x, rays.n_s, d)).astype(int)  # (V, U)
+    t = np.rint(lenslet_index(y - z * slope_y, rays.n_t, d)).astype(int)
     mask = np.zeros(rays.shape, np.float32)
-    pupil = rays.pupil()
-    for v in range(rays.n_directions):
-        for u in range(rays.n_directions):
-            if pupil[v, u] and 0 <= s[u] < rays.n_s and 0 <= t[v] < rays.n_t:
-                mask[v, u, t[v], s[u]] = 1.0
+    v, u = np.nonzero(rays.pupil() & (s >= 0) & (s < rays.n_s) & (t >= 0) & (t < rays.n_t))
+    mask[v, u, t[v, u], s[v, u]] = 1.0
     return mask
 
 

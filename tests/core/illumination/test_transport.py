@@ -194,3 +194,15 @@ def test_bad_alpha_and_shapes(scene):
         sart(B, relaxation=2.5)
     with pytest.raises(ValueError, match="x0"):
         sart(B, x0=np.zeros(3))
+
+
+@pytest.mark.parametrize("alpha", [1.0, 0.6, 0.0])
+def test_voxel_driven_and_ray_driven_b_agree(scene, alpha):
+    """The two ways of finding B's (ray, voxel) pairs, from the voxels and along the rays, give the
+    same matrix (opaque: the light stops at the first voxel on both)."""
+    side, rays, grid, labels = scene
+    by_voxel = transport_matrix(labels, grid, rays, alpha, path="voxel").matrix
+    by_ray = transport_matrix(labels, grid, rays, alpha, path="ray").matrix
+    assert by_voxel.nnz > 1000 and by_voxel.nnz == by_ray.nnz
+    assert np.array_equal(by_voxel.indptr, by_ray.indptr) and np.array_equal(by_voxel.indices, by_ray.indices)
+    assert np.allclose(by_voxel.data, by_ray.data, rtol=1e-6, atol=0)

@@ -12,14 +12,12 @@ One pass computes all three from a 3-bit state per ray (hit E, hit N, N before t
 
 from __future__ import annotations
 
-import math
 import warnings
 
-import numba
 import numpy as np
 
 from napari_vlfe.core.grid import VolumeGrid, check_allocation
-from napari_vlfe.core.illumination.traversal import STATES, _slab, grid_geometry, walk_rays
+from napari_vlfe.core.illumination.traversal import STATES, walk_rays, walk_voxels
 from napari_vlfe.core.optics.rays import RayBundle
 from napari_vlfe.core.progress import ProgressCallback, report
 
@@ -43,71 +41,21 @@ def check_labels(labels, grid: VolumeGrid) -> np.ndarray:
     return np.ascontiguousarray(labels, dtype=np.uint8)
 
 
-@numba.njit(parallel=True, cache=True)
-def _voxel_states(kz, ky, kx, value, lens_y, lens_x, d_t, d_s, slope_y, slope_x, pupil, geo, n_parts, first_e, first_n):
-    """Voxel-driven exact ray cast: for every direction inside the NA and every labelled voxel, the
-    lenslets whose ray can reach the voxel's box are tested with the traversal's slab rule (same
-    edges, same minimum chord); the depth where each ray first enters an E and an N voxel is kept."""
-    n_v, n_u = slope_y.shape
-    n_t = lens_y.shape[0]
-    n_s = lens_x.shape[0]
-    z_lo, y_lo, x_lo, dz, dy, dx = geo[0], geo[1], geo[2], geo[3], geo[4], geo[5]
-    min_chord = geo[9]
-    for part in numba.prange(n_parts):
-        for vu in range(part, n_v * n_u, n_parts):
-            v = vu // n_u
-            u = vu % n_u
-            if pupil[v, u] == 0:
-                continue
-            sy = slope_y[v, u]
-            sx = slope_x[v, u]
-            norm = math.sqrt(1.0 + sx * sx + sy * sy)
-            for q in range(kz.shape[0]):
-                zl = z_lo + kz[q] * dz
-                zh = z_lo + (kz[q] + 1) * dz
-                yl = y_lo + ky[q] * dy
-                yh = y_lo + (ky[q] + 1) * dy
-                xl = x_lo + kx[q] * dx
-                xh = x_lo + (kx[q] + 1) * dx
-                # lenslets whose ray's lateral sweep over [zl, zh] can overlap the box
-                lo_x = xl - max(sx * zl, sx * zh)
-                hi_x = xh - min(sx * zl, sx * zh)
-                lo_y = yl - max(sy * zl, sy * zh)
-                hi_y = yh - min(sy * zl, sy * zh)
-                s0 = max(0, int(math.ceil((lo_x - lens_x[0]) / d_s)) - 1)
-                s1 = min(n_s - 1, int(math.floor((hi_x - lens_x[0]) / d_s)) + 1)
-                t0 = max(0, int(math.ceil((lo_y - lens_y[0]) / d_t)) - 1)
-                t1 = min(n_t - 1, int(math.floor((hi_y - lens_y[0]) / d_t)) + 1)
-                is_e = value[q] == 1
-                for t in range(t0, t1 + 1):
-                    a_y, b_y = _slab(lens_y[t], sy, yl, yh)
-                    za_y = max(zl, a_y)
-                    zb_y = min(zh, b_y)
-                    if not zb_y > za_y:
-                        continue
-                    for s in range(s0, s1 + 1):
-                        a_x, b_x = _slab(lens_x[s], sx, xl, xh)
-                        za = max(za_y, a_x)
-                        zb = min(zb_y, b_x)
-                        if (zb - za) * norm > min_chord:
-                            j = (vu * n_t + t) * n_s + s
-                            if is_e:
-                                if za < first_e[j]:
-                                    first_e[j] = za
-                            elif za < first_n[j]:
-                                first_n[j] = za
-
-
-def _cost_estimates(labels, grid: VolumeGrid, rays: RayBundle, planes) -> tuple[float, float]:
-    """Rough work of the voxel-driven path (voxel x direction x candidate lenslets) and of the
-    ray-driven walk (rays x cells entered), to pick the cheaper; both give the same states."""
+def cost_estimates(labels, grid: VolumeGrid, rays: RayBundle, planes) -> tuple[float, float]:
+    """Rough work of the voxel-driven path (runs of labelled voxels x directions x candidate
+    lenslets) and of the ray-driven walk (rays x cells entered), to pick the cheaper; both give the
+    same (ray, voxel) pairs."""
     dz, dy, dx = grid.spacing_um
     d = rays.lenslet_spacing_um
     slope_y, slope_x = rays.slopes()
     pupil = rays.pupil()
     ay, ax = np.abs(slope_y[pupil]), np.abs(slope_x[pupil])
-    candidates = float(np.sum(((dx + dz * ax) / d + 2) * ((dy + dz * ay) / d + 2)))
-    voxel_work = np.count_nonzero(labels) * candidates
+    flat = labels.reshape(-1, labels.shape[-1])
+    n_labelled = np.count_nonzero(flat)
+    n_runs = np.count_nonzero(flat[:, 0]) + np.count_nonzero((flat[:, 1:] != 0) & (flat[:, 1:] != flat[:, :-1]))
+    run_um = dx * n_labelled / max(n_runs, 1)
+    candidates = float(np.sum(((run_um + dz * ax) / d + 1) * ((dy + dz * ay) / d + 1)))
+    voxel_work = n_runs * candidates
     n_planes = planes[1] - planes[0] + 1
     steps = n_planes * float((1.0 + dz * (ay / dy + ax / dx)).mean()) if ay.size else 0.0
     ray_work = rays.n_rays_in_pupil * steps * 2.0  # a step costs about twice a slab test
@@ -121,20 +69,12 @@ def _ray_states_flat(labels, grid: VolumeGrid, rays: RayBundle, path: str = "aut
         return np.zeros(rays.n_rays, np.uint8)
     planes = (int(occupied[0]), int(occupied[-1]))
     slope_y, slope_x = rays.slopes()
-    geo = grid_geometry(grid)
     if path == "auto":
-        voxel_work, ray_work = _cost_estimates(labels, grid, rays, planes)
+        voxel_work, ray_work = cost_estimates(labels, grid, rays, planes)
         path = "voxel" if voxel_work <= ray_work else "ray"
     if path == "voxel":
-        kz, ky, kx = (a.astype(np.int64) for a in np.nonzero(labels))
-        first_e = np.full(rays.n_rays, np.inf)
-        first_n = np.full(rays.n_rays, np.inf)
-        d = rays.lenslet_spacing_um
-        n_parts = max(1, min(numba.get_num_threads(), rays.n_directions**2))
-        _voxel_states(kz, ky, kx, labels[kz, ky, kx], rays.lenslet_y_um(), rays.lenslet_x_um(), d, d, slope_y,
-                      slope_x, rays.pupil().astype(np.uint8), geo, n_parts, first_e, first_n)
-        hit_e, hit_n = np.isfinite(first_e), np.isfinite(first_n)
-        return (hit_e * HIT_E | hit_n * HIT_N | (hit_n & (first_n < first_e)) * N_BEFORE_E).astype(np.uint8)
+        return walk_voxels(STATES, grid, rays.lenslet_y_um(), rays.lenslet_x_um(), slope_y, slope_x, labels,
+                           pupil=rays.pupil())
     if path != "ray":
         raise ValueError(f"path must be 'auto', 'voxel' or 'ray', got {path!r}")
     voxel_index = np.flatnonzero(labels.ravel())

@@ -17,8 +17,8 @@ import numpy as np
 from scipy import sparse
 
 from napari_vlfe.core.grid import VolumeGrid
-from napari_vlfe.core.illumination.raycast import LABEL_E, check_labels
-from napari_vlfe.core.illumination.traversal import COUNT, FILL, walk_rays
+from napari_vlfe.core.illumination.raycast import LABEL_E, check_labels, cost_estimates
+from napari_vlfe.core.illumination.traversal import COUNT, FILL, walk_rays, walk_voxels
 from napari_vlfe.core.optics.rays import RayBundle
 from napari_vlfe.core.progress import ProgressCallback, report
 
@@ -48,24 +48,37 @@ def _check_alpha(name: str, value: float) -> float:
     return value
 
 
-def _block(grid, row_of_voxel, log_alpha, planes, rays, v0, v1, n_rows_total):
-    """CSC columns of the rays with v in [v0, v1)."""
+def _block(grid, labels, row_of_voxel, log_alpha, planes, rays, v0, v1, n_rows_total, path):
+    """CSC columns of the rays with v in [v0, v1), by the ray walk or its voxel-driven twin."""
     slope_y, slope_x = rays.slopes()
     n_cols = (v1 - v0) * rays.n_directions * rays.n_t * rays.n_s
     counts = np.zeros(n_cols, dtype=np.int64)
-    shape = {"planes": planes, "pupil": rays.pupil()[v0:v1]}  # no column outside the NA
-    geometry = (grid, rays.lenslet_y_um(), rays.lenslet_x_um(), slope_y[v0:v1], slope_x[v0:v1], row_of_voxel, log_alpha)
-    walk_rays(COUNT, *geometry, counts=counts, **shape)
+    pupil = rays.pupil()[v0:v1]  # no column outside the NA
+    lenses = (rays.lenslet_y_um(), rays.lenslet_x_um(), slope_y[v0:v1], slope_x[v0:v1])
+    if path == "voxel":
+        walk_voxels(COUNT, grid, *lenses, labels, counts=counts, pupil=pupil)
+    else:
+        walk_rays(COUNT, grid, *lenses, row_of_voxel, log_alpha, counts=counts, planes=planes, pupil=pupil)
     indptr = np.zeros(n_cols + 1, dtype=np.int64)
     np.cumsum(counts, out=indptr[1:])
     indices = np.empty(indptr[-1], dtype=np.int32)
-    data = np.empty(indptr[-1], dtype=np.float64)
-    walk_rays(FILL, *geometry, indptr=indptr, indices=indices, data=data, **shape)
-    # float32 values: light below float32's smallest normal is stored as an exact 0 (the entry stays
-    # in the pattern), never as a denormal the solvers would divide by
-    data[data < np.finfo(np.float32).tiny] = 0.0
-    return sparse.csc_matrix((data.astype(np.float32), indices, indptr.astype(np.int32) if indptr[-1] < 2**31 else indptr),
-                             shape=(n_rows_total, n_cols))
+    if path == "voxel":
+        # float32 values straight from the kernel; light below float32's smallest normal (and
+        # behind an opaque voxel) is written as an exact 0 and dropped, never kept as a denormal
+        data = np.empty(indptr[-1], dtype=np.float32)
+        walk_voxels(FILL, grid, *lenses, labels, log_alpha=log_alpha, indptr=indptr, indices=indices, data=data,
+                    pupil=pupil)
+    else:
+        data = np.empty(indptr[-1], dtype=np.float64)
+        walk_rays(FILL, grid, *lenses, row_of_voxel, log_alpha, indptr=indptr, indices=indices, data=data,
+                  planes=planes, pupil=pupil)
+        data[data < np.finfo(np.float32).tiny] = 0.0
+        data = data.astype(np.float32)
+    indptr = indptr.astype(np.int32) if indptr[-1] < 2**31 else indptr
+    matrix = sparse.csc_matrix((data, indices, indptr), shape=(n_rows_total, n_cols), copy=False)
+    if not data.all():
+        matrix.eliminate_zeros()
+    return matrix
 
 
 def transport_matrix(
@@ -77,6 +90,7 @@ def transport_matrix(
     *,
     chunk_directions: int | None = None,
     client=None,
+    path: str = "auto",
     progress: ProgressCallback = None,
 ) -> TransportMatrix:
     """Build B for a labelled volume.
@@ -93,6 +107,10 @@ def transport_matrix(
     chunk_directions : int, optional
         Build in blocks of this many v rows with dask (one task each); with ``client`` the blocks
         run on a dask.distributed cluster.
+    path : "auto", "voxel" or "ray"
+        Find the (ray, voxel) pairs from the labelled voxels' side (cost grows with E and N voxels)
+        or by walking every ray (cost grows with rays x planes); both give the same B, "auto"
+        takes the cheaper by an estimate.
 
     Returns
     -------
@@ -122,17 +140,22 @@ def transport_matrix(
     occupied = np.flatnonzero(labels.any(axis=(1, 2)))
     planes = (int(occupied[0]), int(occupied[-1])) if occupied.size else (1, 0)
     n_dirs = rays.n_directions
+    if path == "auto":
+        voxel_work, ray_work = cost_estimates(labels, grid, rays, planes) if occupied.size else (0.0, 1.0)
+        path = "voxel" if voxel_work <= ray_work else "ray"
+    elif path not in ("voxel", "ray"):
+        raise ValueError(f"path must be 'auto', 'voxel' or 'ray', got {path!r}")
     report(progress, 0, 1, "transport matrix B")
     if chunk_directions is None and client is None:
-        matrix = _block(grid, row_of_voxel, log_alpha, planes, rays, 0, n_dirs, voxel_index.size)
+        matrix = _block(grid, labels, row_of_voxel, log_alpha, planes, rays, 0, n_dirs, voxel_index.size, path)
     else:
         import dask
 
         step = int(chunk_directions or 1)
         if step < 1:
             raise ValueError(f"chunk_directions must be a positive integer, got {chunk_directions!r}")
-        tasks = [dask.delayed(_block)(grid, row_of_voxel, log_alpha, planes, rays, v0, min(n_dirs, v0 + step),
-                                      voxel_index.size) for v0 in range(0, n_dirs, step)]
+        tasks = [dask.delayed(_block)(grid, labels, row_of_voxel, log_alpha, planes, rays, v0, min(n_dirs, v0 + step),
+                                      voxel_index.size, path) for v0 in range(0, n_dirs, step)]
         blocks = client.gather(client.compute(tasks)) if client is not None else dask.compute(*tasks)
         matrix = sparse.hstack(list(blocks), format="csc")
     report(progress, 1, 1, "transport matrix B")

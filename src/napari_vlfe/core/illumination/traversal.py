@@ -46,7 +46,7 @@ import numpy as np
 
 from napari_vlfe.core.grid import VolumeGrid
 
-__all__ = ["COUNT", "FILL", "DEPOSIT", "STATES", "MIN_CHORD", "walk_rays", "ray_cells", "grid_geometry"]
+__all__ = ["COUNT", "FILL", "DEPOSIT", "STATES", "MIN_CHORD", "walk_rays", "walk_voxels", "ray_cells", "grid_geometry"]
 
 COUNT, FILL, DEPOSIT, STATES = 0, 1, 2, 3
 # a chord shorter than this fraction of the smallest voxel spacing is a touch, not an entry
@@ -62,19 +62,26 @@ def grid_geometry(grid: VolumeGrid) -> np.ndarray:
 
 
 @numba.njit(cache=True)
-def _slab(origin, slope, lo, hi):
+def _slab(origin, slope, inv_slope, lo, hi):
     """Depth interval where ``origin + slope z`` lies in [lo, hi] (empty: first > second). A ray
     parallel to the axis lies in the half-open cell [lo, hi), so a ray exactly on a boundary plane
-    belongs to one cell, the one the traversal's floor picks."""
+    belongs to one cell, the one the traversal's floor picks. Every depth of a boundary crossing,
+    here and in :func:`trace`, is ``(edge - origin) * inv_slope``: one formula, so the two paths
+    agree to the last bit."""
     if slope == 0.0:
         if lo <= origin < hi:
             return -np.inf, np.inf
         return np.inf, -np.inf
-    a = (lo - origin) / slope
-    b = (hi - origin) / slope
+    a = (lo - origin) * inv_slope
+    b = (hi - origin) * inv_slope
     if a < b:
         return a, b
     return b, a
+
+
+@numba.njit(cache=True)
+def _inverse(slope):
+    return 1.0 / slope if slope != 0.0 else 0.0
 
 
 @numba.njit(cache=True)
@@ -87,9 +94,10 @@ def trace(y0, x0, sy, sx, geo, k_lo, k_hi, out_k, out_y, out_x, out_len):
     min_chord = geo[9]
     za = z_lo + k_lo * dz
     zb = z_lo + (k_hi + 1) * dz
-    a, b = _slab(x0, sx, x_lo, x_lo + n_x * dx)
+    inv_x, inv_y = _inverse(sx), _inverse(sy)
+    a, b = _slab(x0, sx, inv_x, x_lo, x_lo + n_x * dx)
     za, zb = max(za, a), min(zb, b)
-    a, b = _slab(y0, sy, y_lo, y_lo + n_y * dy)
+    a, b = _slab(y0, sy, inv_y, y_lo, y_lo + n_y * dy)
     za, zb = max(za, a), min(zb, b)
     n = 0
     if not zb > za:
@@ -108,10 +116,10 @@ def trace(y0, x0, sy, sx, geo, k_lo, k_hi, out_k, out_y, out_x, out_len):
         z_next_z = z_lo + (k + 1) * dz
         z_next_y = np.inf
         if sy != 0.0:
-            z_next_y = (y_lo + (j + (1 if sy > 0 else 0)) * dy - y0) / sy
+            z_next_y = (y_lo + (j + (1 if sy > 0 else 0)) * dy - y0) * inv_y
         z_next_x = np.inf
         if sx != 0.0:
-            z_next_x = (x_lo + (i + (1 if sx > 0 else 0)) * dx - x0) / sx
+            z_next_x = (x_lo + (i + (1 if sx > 0 else 0)) * dx - x0) * inv_x
         z_next = min(z_next_z, z_next_y, z_next_x, zb)
         length = (z_next - z) * norm
         if length > min_chord:
@@ -288,3 +296,211 @@ def ray_cells(grid: VolumeGrid, y0_um: float, x0_um: float, slope_y: float, slop
     n = trace(float(y0_um), float(x0_um), float(slope_y), float(slope_x), grid_geometry(grid), 0, grid.shape[0] - 1,
               out[0], out[1], out[2], lengths)
     return np.stack([o[:n] for o in out], axis=1), lengths[:n]
+
+
+@numba.njit(parallel=True, cache=True)
+def _voxel_walk(mode, run_k, run_j, run_i0, run_i1, run_row0, run_class, box, log_alpha, lens_y, lens_x, d_t, d_s,
+                slope_y, slope_x, pupil, geo, n_parts, states, counts, indptr, indices, data, entry, chords):
+    n_v, n_u = slope_y.shape
+    inv_ds = 1.0 / d_s
+    inv_dt = 1.0 / d_t
+    n_t = lens_y.shape[0]
+    n_s = lens_x.shape[0]
+    n_ts = n_t * n_s
+    z_lo, y_lo, x_lo, dz, dy, dx = geo[0], geo[1], geo[2], geo[3], geo[4], geo[5]
+    min_chord = geo[9]
+    for part in numba.prange(n_parts):
+        first_e = np.empty(n_ts)
+        first_n = np.empty(n_ts)
+        cursor = np.zeros(n_ts, np.int64)
+        for vu in range(part, n_v * n_u, n_parts):
+            v = vu // n_u
+            u = vu % n_u
+            if pupil[v, u] == 0:
+                continue  # outside the NA: no light, no column of B, no state
+            base = vu * n_ts
+            if mode == STATES:
+                first_e[:] = np.inf
+                first_n[:] = np.inf
+            elif mode == FILL:
+                for r in range(n_ts):
+                    cursor[r] = indptr[base + r]
+            sy = slope_y[v, u]
+            sx = slope_x[v, u]
+            inv_x, inv_y = _inverse(sx), _inverse(sy)
+            norm = math.sqrt(1.0 + sx * sx + sy * sy)
+            # the lateral sweep of a ray over a box's depth [zl, zh] is [x + sx zl, x + sx zh]
+            # (sorted by the slope's sign, once per direction)
+            sx_lo, sx_hi = (sx, 0.0) if sx < 0 else (0.0, sx)
+            sy_lo, sy_hi = (sy, 0.0) if sy < 0 else (0.0, sy)
+            for q in range(run_k.shape[0]):
+                # a run of voxels of one class along x: the box [i0, i1] of row (k, j)
+                i0 = run_i0[q]
+                i1 = run_i1[q]
+                zl = box[q, 0]
+                zh = box[q, 1]
+                yl = box[q, 2]
+                yh = box[q, 3]
+                xl = box[q, 4]
+                xh = box[q, 5]
+                # the lenslets whose ray can reach the box: its lateral sweep over [zl, zh]
+                # overlaps the box (a hair wider, the slab test decides)
+                lo_x = (xl - (sx_hi * zh + sx_lo * zl) - lens_x[0]) * inv_ds
+                hi_x = (xh - (sx_hi * zl + sx_lo * zh) - lens_x[0]) * inv_ds
+                lo_y = (yl - (sy_hi * zh + sy_lo * zl) - lens_y[0]) * inv_dt
+                hi_y = (yh - (sy_hi * zl + sy_lo * zh) - lens_y[0]) * inv_dt
+                s0 = max(0, int(math.ceil(lo_x - 1e-9)))
+                s1 = min(n_s - 1, int(math.floor(hi_x + 1e-9)))
+                t0 = max(0, int(math.ceil(lo_y - 1e-9)))
+                t1 = min(n_t - 1, int(math.floor(hi_y + 1e-9)))
+                for t in range(t0, t1 + 1):
+                    a_y, b_y = _slab(lens_y[t], sy, inv_y, yl, yh)
+                    za_y = max(zl, a_y)
+                    zb_y = min(zh, b_y)
+                    if not zb_y > za_y:
+                        continue
+                    for s in range(s0, s1 + 1):
+                        x0 = lens_x[s]
+                        a_x, b_x = _slab(x0, sx, inv_x, xl, xh)
+                        za = max(za_y, a_x)
+                        zb = min(zb_y, b_x)
+                        if (zb - za) * norm <= min_chord:
+                            continue
+                        r = t * n_s + s
+                        if mode == STATES:
+                            # entering the run's box is entering its first cell on the ray
+                            if run_class[q] == 1:
+                                if za < first_e[r]:
+                                    first_e[r] = za
+                            elif za < first_n[r]:
+                                first_n[r] = za
+                            continue
+                        # the run's cells the ray passes, each with its own slab (same edges)
+                        if sx == 0.0:
+                            ia = ib = min(max(int(math.floor((x0 - x_lo) / dx)), i0), i1)
+                        else:
+                            ia = min(max(int(math.floor((x0 + sx * za - x_lo) / dx)), i0), i1)
+                            ib = min(max(int(math.floor((x0 + sx * zb - x_lo) / dx)), i0), i1)
+                            if ia > ib:
+                                ia, ib = ib, ia
+                            # a cell the rounding of floor could leave out would hold a chord of
+                            # ~1e-15 um, below the touch threshold anyway
+                        for i in range(ia, ib + 1):
+                            c_a, c_b = _slab(x0, sx, inv_x, x_lo + i * dx, x_lo + (i + 1) * dx)
+                            ca = max(za, c_a)
+                            chord = (min(zb, c_b) - ca) * norm
+                            if chord <= min_chord:
+                                continue
+                            if mode == COUNT:
+                                counts[base + r] += 1
+                            else:
+                                slot = cursor[r]
+                                indices[slot] = run_row0[q] + (i - i0)
+                                chords[slot] = chord  # float64: the weights' error adds up along the ray
+                                entry[slot] = ca
+                                cursor[r] = slot + 1
+            if mode == STATES:
+                for r in range(n_ts):
+                    state = 0
+                    if first_e[r] < np.inf:
+                        state |= 1
+                    if first_n[r] < np.inf:
+                        state |= 2
+                        if first_n[r] < first_e[r]:
+                            state |= 4
+                    states[base + r] = state
+            elif mode == FILL:
+                for r in range(n_ts):
+                    lo = indptr[base + r]
+                    hi = indptr[base + r + 1]
+                    # the ray's voxels in the order it enters them (insertion sort: columns are short)
+                    for a in range(lo + 1, hi):
+                        key_entry = entry[a]
+                        key_row = indices[a]
+                        key_chord = chords[a]
+                        b = a - 1
+                        while b >= lo and entry[b] > key_entry:
+                            entry[b + 1] = entry[b]
+                            indices[b + 1] = indices[b]
+                            chords[b + 1] = chords[b]
+                            b -= 1
+                        entry[b + 1] = key_entry
+                        indices[b + 1] = key_row
+                        chords[b + 1] = key_chord
+                    log_t = 0.0
+                    for a in range(lo, hi):
+                        w = chords[a] / dz
+                        if log_t == -np.inf:
+                            data[a] = 0.0  # behind an opaque voxel: no light (dropped from B)
+                            continue
+                        value = math.exp(log_t) * w
+                        # below float32's smallest normal: an exact 0 (dropped), never a denormal
+                        data[a] = value if value >= 1.1754943508222875e-38 else 0.0
+                        la = log_alpha[indices[a]]
+                        if la != 0.0:
+                            log_t += la * w
+
+
+def label_runs(labels) -> tuple[np.ndarray, ...]:
+    """Runs of equal non-zero labels along x: (k, j, i0, i1, first row, class) per run, int64 /
+    uint8; rows number the labelled voxels in C order (``np.flatnonzero``)."""
+    flat = np.asarray(labels).reshape(-1, labels.shape[2])
+    padded = np.zeros((flat.shape[0], flat.shape[1] + 2), np.int16)
+    padded[:, 1:-1] = flat
+    change = np.diff(padded, axis=1) != 0  # (rows, X + 1): a run starts or ends between columns
+    rows, cols = np.nonzero(change)
+    # a boundary at column c starts a run when labels[c] != 0, and ends the previous run when labels[c-1] != 0
+    starts_row, starts_col = rows[padded[rows, cols + 1] != 0], cols[padded[rows, cols + 1] != 0]
+    ends_row, ends_col = rows[padded[rows, cols] != 0], cols[padded[rows, cols] != 0] - 1
+    order_s = np.lexsort((starts_col, starts_row))
+    order_e = np.lexsort((ends_col, ends_row))
+    r, i0, i1 = starts_row[order_s], starts_col[order_s], ends_col[order_e]
+    counts = np.count_nonzero(flat, axis=1)
+    row_start = np.concatenate([[0], np.cumsum(counts)])[:-1]
+    # first row of each run: the labelled voxels before it in its (k, j) row
+    prefix = np.cumsum(flat != 0, axis=1) - (flat != 0)
+    first_row = row_start[r] + prefix[r, i0]
+    return (r // labels.shape[1]).astype(np.int64), (r % labels.shape[1]).astype(np.int64), i0.astype(np.int64), \
+        i1.astype(np.int64), first_row.astype(np.int64), flat[r, i0].astype(np.uint8)
+
+
+def walk_voxels(mode: int, grid: VolumeGrid, lens_y_um, lens_x_um, slope_y, slope_x, labels, *, log_alpha=None,
+                counts=None, indptr=None, indices=None, data=None, pupil=None):
+    """The voxel-driven twin of :func:`walk_rays` for STATES, COUNT and FILL.
+
+    Labelled voxels are grouped into runs of one class along x (boxes). For each direction inside
+    the NA and each run, the few lenslets whose ray can reach the box are tested with the same slab
+    rule, edges and minimum chord as the traversal; a ray that enters a box enters the run's cells
+    its x range covers, each tested with its own slab. So the (ray, voxel) pairs are those of the
+    ray walk; FILL then orders each ray's voxels by the depth it enters them and applies the same
+    transmissions. Rows are the labelled voxels in C order (``np.flatnonzero``). The cost grows with
+    the runs x directions and the pairs found, not with rays x planes.
+
+    Returns STATES: uint8 (V*U*T*S,); COUNT, FILL: None (arrays written in place; FILL's ``data``
+    may be float32, the chords and transmissions are computed in float64 all the same).
+    """
+    slope_y = np.ascontiguousarray(slope_y, dtype=np.float64)
+    slope_x = np.ascontiguousarray(slope_x, dtype=np.float64)
+    n_v, n_u = slope_y.shape
+    lens_y = np.ascontiguousarray(lens_y_um, dtype=np.float64)
+    lens_x = np.ascontiguousarray(lens_x_um, dtype=np.float64)
+    d_t = float(lens_y[1] - lens_y[0]) if lens_y.size > 1 else 1.0
+    d_s = float(lens_x[1] - lens_x[0]) if lens_x.size > 1 else 1.0
+    runs = label_runs(labels)
+    # each run's box [z, y, x lo/hi], from the same edge formulas as the traversal
+    z_lo, y_lo, x_lo = grid_geometry(grid)[:3]
+    dz, dy, dx = grid.spacing_um
+    box = np.stack([z_lo + runs[0] * dz, z_lo + (runs[0] + 1) * dz, y_lo + runs[1] * dy, y_lo + (runs[1] + 1) * dy,
+                    x_lo + runs[2] * dx, x_lo + (runs[3] + 1) * dx], axis=1)
+    n_rays = n_v * n_u * lens_y.size * lens_x.size
+    states = np.zeros(n_rays if mode == STATES else 1, np.uint8)
+    n_parts = max(1, min(numba.get_num_threads(), n_v * n_u))
+    int_1 = np.zeros(1, np.int64)
+    _voxel_walk(mode, *runs, box, np.zeros(1) if log_alpha is None else np.ascontiguousarray(log_alpha, np.float64),
+                lens_y, lens_x, d_t, d_s, slope_y, slope_x,
+                np.ones((n_v, n_u), np.uint8) if pupil is None else np.ascontiguousarray(pupil, dtype=np.uint8),
+                grid_geometry(grid), n_parts, states, int_1 if counts is None else counts,
+                int_1 if indptr is None else indptr, np.zeros(1, np.int32) if indices is None else indices,
+                np.zeros(1) if data is None else data, np.zeros(1) if data is None else np.empty(data.size),
+                np.zeros(1) if data is None else np.empty(data.size))
+    return states if mode == STATES else None

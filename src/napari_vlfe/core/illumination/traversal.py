@@ -307,7 +307,7 @@ def _voxel_walk(mode, run_k, run_j, run_i0, run_i1, run_row0, run_class, box, lo
     n_t = lens_y.shape[0]
     n_s = lens_x.shape[0]
     n_ts = n_t * n_s
-    z_lo, y_lo, x_lo, dz, dy, dx = geo[0], geo[1], geo[2], geo[3], geo[4], geo[5]
+    x_lo, dz, dx = geo[2], geo[3], geo[5]
     min_chord = geo[9]
     for part in numba.prange(n_parts):
         first_e = np.empty(n_ts)

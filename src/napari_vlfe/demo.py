@@ -173,7 +173,7 @@ def _stage_simulation(ctx: DemoContext) -> None:
 
     ctx.section("Simulated excitation of the demo masks", f"""
 The demo's masks applied to its labelled microspheres, effects: attenuation (transmission 0.9), diffraction
-(Gaussian beamlets), and, for the re-recording, camera noise. Predicted illumination (mean per voxel):
+(pixel beams: each pixel's cell of directions and the lenslet aperture), and, for the re-recording, camera noise. Predicted illumination (mean per voxel):
 
 {format_markdown_table(["mask", "mean at E", "mean at N", "predicted contrast E/N", "time (s)"], rows)}
 

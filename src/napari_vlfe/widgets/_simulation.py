@@ -25,7 +25,8 @@ class SimulationWidget(StepWidget):
         self.mask_layer = _LayerChoice(self, "mask", "mask")
         self.transmission = FloatSpinBox(label="object transmission", value=0.9, min=0.0, max=1.0, step=0.05)
         self.attenuation = CheckBox(label="attenuation (transmission < 1 along rays)", value=False)
-        self.diffraction = CheckBox(label="diffraction (Gaussian beamlets)", value=True)
+        self.diffraction = CheckBox(label="diffraction (pixel beams)", value=True)
+        self.wave_optics = CheckBox(label="wave optics (slow; replaces rays, attenuation, diffraction)", value=False)
         self.scattering = CheckBox(label="scattering", value=False)
         self.extinction = FloatSpinBox(label="  extinction (1/um)", value=0.01, min=0.0, max=10.0, step=0.005)
         self.blur = FloatSpinBox(label="  scattering blur (um/um)", value=0.1, min=0.0, max=10.0, step=0.05)
@@ -33,7 +34,7 @@ class SimulationWidget(StepWidget):
         self.camera_noise = CheckBox(label="camera noise", value=False)
         self.metrics = Label(value="")
         self.extend([self.labels_layer, self.mask_layer, self.transmission, self.attenuation, self.diffraction,
-                     self.scattering, self.extinction, self.blur, self.rerecord, self.camera_noise])
+                     self.wave_optics, self.scattering, self.extinction, self.blur, self.rerecord, self.camera_noise])
         self.finish_layout()
         self.append(self.metrics)
         for combo in (self.labels_layer, self.mask_layer):
@@ -43,10 +44,13 @@ class SimulationWidget(StepWidget):
         from napari_vlfe.core.simulation.scene import Effect
 
         chosen = []
-        if self.attenuation.value:
-            chosen.append(Effect("attenuation"))
-        if self.diffraction.value:
-            chosen.append(Effect("diffraction"))
+        if self.wave_optics.value:
+            chosen.append(Effect("wave_optics"))  # the scalar wave model replaces the ray model's effects
+        else:
+            if self.attenuation.value:
+                chosen.append(Effect("attenuation"))
+            if self.diffraction.value:
+                chosen.append(Effect("diffraction"))
         if self.scattering.value:
             chosen.append(Effect("scattering", {"extinction_per_um": self.extinction.value,
                                                 "blur_um_per_um": self.blur.value}))

@@ -136,8 +136,9 @@ def test_ray_slopes_follow_the_2d_sine_condition():
     slope_y, slope_x = ray_slopes(n, n, na, n_imm)
     k = ((np.arange(n) + 0.5) / n * 2 - 1) * na / n_imm
     ky, kx = np.meshgrid(k, k, indexing="ij")
-    theta, phi = np.arcsin(np.hypot(kx, ky)), np.arctan2(ky, kx)
     inside = pupil_mask(n, n)
+    theta = np.arcsin(np.where(inside, np.hypot(kx, ky), 0.0))  # corners outside the pupil exceed 1
+    phi = np.arctan2(ky, kx)
     assert np.allclose(slope_x[inside], (np.tan(theta) * np.cos(phi))[inside], rtol=1e-12)
     assert np.allclose(slope_y[inside], (np.tan(theta) * np.sin(phi))[inside], rtol=1e-12)
     assert np.all(slope_x[~inside] == 0) and np.all(slope_y[~inside] == 0)

@@ -242,3 +242,48 @@ def test_rays_outside_the_na_deposit_nothing(setup, grid):
     inside = 1.0 - outside
     scene = Scene(grid, [], setup.imaging, setup.illumination, inside, [], labels=np.zeros(grid.shape, np.uint8))
     assert simulate(scene).illumination.sum() > 0
+
+
+def test_wave_optics_against_the_analytic_aperture_and_the_ray_model():
+    """Scalar wave optics, checked against laws: at z = 0 a pixel's light is its lenslet's aperture
+    (a square of side d, blurred only by the pupil), a plane carries the share of the aperture's
+    spectrum the pupil passes, and far from focus the beam is the square's Fraunhofer pattern."""
+    from napari_vlfe.core.optics.sampling import MicrolensArray, Objective, OpticalSide, PixelDevice
+    from napari_vlfe.core.simulation.wave import wave_illumination
+
+    side = OpticalSide(Objective(40, 0.95, 1.0), MicrolensArray(125, 2631), PixelDevice(13.7, 10, 10, "dmd"), 470,
+                       name="illumination")
+    rays = RayBundle(side, 9, 1, 1)
+    d = rays.lenslet_spacing_um
+    mask = np.zeros(rays.shape, np.float32)
+    mask[4, 4, 0, 0] = 1.0  # the central pixel: kx = ky = 0
+    grid = VolumeGrid((2, 121, 121), (40.0, 0.25, 0.25), (0.0, -15.0, -15.0))  # z = 0 and 40 um
+    light = wave_illumination(grid, rays, mask, directions_per_pixel=1)
+    assert np.all(np.isfinite(light)) and light.min() >= 0
+    # z = 0: the square aperture, its edges softened by the pupil (cut-off NA / lambda)
+    profile = light[0, 60] / light[0, 60].max()
+    inside = np.abs(grid.x_um) < d / 2 - 0.6
+    outside = np.abs(grid.x_um) > d / 2 + 0.6
+    assert profile[inside].min() > 0.6 and profile[outside].max() < 0.1
+    # the central pixel's plane wave is on the axis; each plane carries the share of the square's
+    # spectrum d^2 sinc^2(d fx) sinc^2(d fy) inside the pupil |f| <= NA / lambda (integrated here)
+    f = np.linspace(-3, 3, 3001)
+    fx, fy = np.meshgrid(f, f)
+    density = (d * np.sinc(d * fx)) ** 2 * (d * np.sinc(d * fy)) ** 2 / d**2
+    passed = float((density * (fx**2 + fy**2 <= (0.95 / 0.47) ** 2)).sum() * (f[1] - f[0]) ** 2)
+    assert 0.9 < passed < 0.99
+    assert light[0].sum() == pytest.approx(passed, rel=0.01)
+    assert passed * 0.9 < light[1].sum() <= passed * 1.001  # at z = 40 um some tails leave the 30 um field
+    # z = 100 um (Fresnel number (d/2)^2 / (lambda z) = 0.05): the square's Fraunhofer pattern,
+    # sinc^2(d x / (lambda z)) in the main lobe
+    far_grid = VolumeGrid((1, 1, 501), (1.0, 0.24, 0.24), (100.0, 0.0, -60.0))
+    far = wave_illumination(far_grid, rays, mask, directions_per_pixel=1)[0, 0]
+    x = far_grid.x_um
+    expected = np.sinc(d * x / (0.47 * 100.0)) ** 2
+    lobe = np.abs(x) < 0.47 * 100.0 / d
+    assert np.abs(far / far.max() - expected)[lobe].max() < 0.06
+
+
+def test_wave_optics_cannot_be_mixed_with_the_ray_model(setup, grid):
+    with pytest.raises(ValueError, match="replaces the ray model"):
+        simulate(_scene(setup, grid, ["wave_optics", "diffraction"]))

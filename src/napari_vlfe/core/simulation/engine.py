@@ -27,6 +27,13 @@ Effects (parameters in brackets):
     nothing). Every plane is then convolved with the lenslet aperture (a box of width d), integrated
     exactly over each voxel: near z = 0 the beam is the aperture, far from it the angular spread.
     No factor is fitted to the paper's figures.
+``wave_optics`` [directions_per_pixel]
+    Scalar wave optics instead of rays (:mod:`~napari_vlfe.core.simulation.wave`): each lit pixel's
+    tilted plane wave through its lenslet's aperture, propagated by the angular spectrum through the
+    objective's pupil, incoherent over pixels and over ``q x q`` points across each pixel, the
+    intensity integrated over voxels. It replaces the geometric transport, so it cannot be combined
+    with ``diffraction``, ``attenuation`` or ``misalignment``; it costs one FFT per direction, point
+    and plane.
 ``scattering`` [extinction_per_um, blur_um_per_um]
     Exponential extinction of the ballistic light, ``exp(-mu z)`` at depth z below the first plane,
     and the scattered remainder spread by a Gaussian of sigma ``b z``.
@@ -55,6 +62,7 @@ from napari_vlfe.core.optics.rays import RayBundle, cell_slopes, lenslet_index
 from napari_vlfe.core.optics.sampling import OpticalSide
 from napari_vlfe.core.progress import ProgressCallback, report
 from napari_vlfe.core.simulation.scene import Scene, scene_labels
+from napari_vlfe.core.simulation.wave import wave_illumination
 
 __all__ = ["SimulationResult", "simulate", "aperture_diffraction_sigma", "beam_kernel", "focus_mask", "light_field_focus_psf"]
 
@@ -205,6 +213,17 @@ def simulate(scene: Scene, *, rerecord: bool = False, n_lenslets_imaging: tuple[
     timings["mask"] = time.perf_counter() - start
     report(progress, 0, 4, "simulation: transport")
     start = time.perf_counter()
+    wave = scene.effect("wave_optics")
+    if wave is not None:
+        clash = [name for name in ("diffraction", "attenuation", "misalignment") if scene.effect(name) is not None]
+        if clash:
+            raise ValueError(f"the wave_optics effect replaces the ray model; it cannot be combined with {clash}")
+        q = wave.get("directions_per_pixel")
+        if int(q) != q:
+            raise ValueError(f"effect 'wave_optics' parameter 'directions_per_pixel' must be an integer, got {q!r}")
+        illumination = wave_illumination(scene.grid, rays, mask, directions_per_pixel=int(q), progress=progress)
+        timings["wave_optics"] = time.perf_counter() - start
+        return _finish(scene, rays, labels, mask, illumination, timings, rerecord, n_lenslets_imaging, seed, progress)
     intensity = np.asarray(mask, dtype=np.float64).ravel()
     diffraction = scene.effect("diffraction")
     sub_weight = None
@@ -228,6 +247,12 @@ def simulate(scene: Scene, *, rerecord: bool = False, n_lenslets_imaging: tuple[
         # the lenslet aperture: every sub-ray stands for a box of one lenslet around its line
         illumination = _beam_planes(illumination, scene.grid, scale * rays.lenslet_spacing_um, np.zeros(z_depth.size))
         timings["diffraction"] = time.perf_counter() - start
+    return _finish(scene, rays, labels, mask, illumination, timings, rerecord, n_lenslets_imaging, seed, progress)
+
+
+def _finish(scene, rays, labels, mask, illumination, timings, rerecord, n_lenslets_imaging, seed, progress):
+    """The effects after transport (scattering), the metrics and the re-recording."""
+    z_depth = scene.grid.z_um
     scattering = scene.effect("scattering")
     if scattering is not None:
         report(progress, 2, 4, "simulation: scattering")
@@ -309,19 +334,25 @@ def focus_mask(rays: RayBundle, point_um) -> np.ndarray:
 
 
 def light_field_focus_psf(side: OpticalSide, z_focus_um: float, half_extent_um: float = 12.0,
-                          spacing_um: float = 0.5, imaging: OpticalSide | None = None):
-    """Illumination around a light-field focus at (z_focus, 0, 0) with the diffraction effect, and its
-    lateral and axial FWHM (um). Returns (illumination, grid, lateral_fwhm_um, axial_fwhm_um)."""
+                          spacing_um: float = 0.5, imaging: OpticalSide | None = None, model: str = "rays"):
+    """Illumination around a light-field focus at (z_focus, 0, 0) and its lateral and axial FWHM (um).
+
+    ``model``: "rays" (the ``diffraction`` effect: beams of the pixels' cells and the aperture's
+    spread) or "wave" (the ``wave_optics`` effect). Returns (illumination, grid, lateral_fwhm_um,
+    axial_fwhm_um); FWHM through the brightest voxel, lateral the mean of x and y.
+    """
     from napari_vlfe.core.metrics import fwhm
 
+    if model not in ("rays", "wave"):
+        raise ValueError(f"model must be 'rays' or 'wave', got {model!r}")
     n = int(round(half_extent_um / spacing_um))
     axis = (np.arange(2 * n + 1) - n) * spacing_um
     grid = VolumeGrid((axis.size, axis.size, axis.size), (spacing_um,) * 3, (z_focus_um - n * spacing_um,
                                                                             -n * spacing_um, -n * spacing_um))
     rays = RayBundle.from_side(side)
     mask = focus_mask(rays, (z_focus_um, 0.0, 0.0))
-    scene = Scene(grid, [], imaging or side, side, mask, ["diffraction"], name="focus",
-                  labels=np.zeros(grid.shape, np.uint8))
+    scene = Scene(grid, [], imaging or side, side, mask, ["diffraction" if model == "rays" else "wave_optics"],
+                  name="focus", labels=np.zeros(grid.shape, np.uint8))
     illumination = simulate(scene).illumination.astype(np.float64)
     k, j, i = np.unravel_index(np.argmax(illumination), illumination.shape)
     lateral = 0.5 * (fwhm(illumination[k, j, :], spacing_um) + fwhm(illumination[k, :, i], spacing_um))

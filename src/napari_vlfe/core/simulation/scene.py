@@ -29,6 +29,7 @@ EFFECTS = {
     "geometric": {},
     "attenuation": {},
     "diffraction": {"directions_per_pixel": 3},
+    "wave_optics": {"directions_per_pixel": 2},
     "scattering": {"extinction_per_um": 0.01, "blur_um_per_um": 0.1},
     "misalignment": {"shift_um": [0.0, 0.0], "scale": 1.0},
     "camera_noise": {"photons_per_unit": 100.0, "read_noise": 2.0},
@@ -63,6 +64,7 @@ PARAMETER_RANGES = {
     ("scattering", "extinction_per_um"): (0.0, 10.0),  # 1/um; 10/um extinguishes everything within 0.5 um
     ("scattering", "blur_um_per_um"): (0.0, 10.0),  # um of blur per um of depth
     ("diffraction", "directions_per_pixel"): (1, 8),  # sub-rays per axis over a pixel's cell of directions
+    ("wave_optics", "directions_per_pixel"): (1, 8),  # incoherent points per axis across a pixel
     ("misalignment", "scale"): (0.5, 2.0),
     ("misalignment", "shift_um"): (-1e4, 1e4),
     ("camera_noise", "photons_per_unit"): (1e-6, 1e9),

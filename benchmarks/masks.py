@@ -29,6 +29,8 @@ from napari_vlfe.core.optics.sampling import OpticalSide, PixelDevice
 from napari_vlfe.core.simulation.samples import paper_fig2_grid, random_sphere_labels
 
 SART_ITERATIONS = (1, 10, 50, 500)
+# the issue's speed targets for the exact traversal at the paper's Fig. 2 scale
+CAST_TARGET_SPARSE_S, CAST_TARGET_DENSE_S, B_TARGET_S, SOLVE_TARGET_S = 0.010, 0.020, 0.100, 1.0
 
 
 def _median_time(function, repeats=5):
@@ -181,7 +183,9 @@ def bench_masks(docs: Path = Path("docs"), quick: bool = False) -> Path:
         slowest = max(alone.values())
         perf.append([scene] + [f"{1e3 * alone[s]:.2f}" for s in STRATEGIES] + [
             f"{1e3 * t_cast:.2f}", f"{1e3 * t_b:.1f}", f"{sart_time:.2f}", f"{t_b + t_fista:.2f}",
-            ("met" if slowest <= 5e-3 else "not met") + " / " + ("met" if t_b + t_fista <= 1.0 else "not met")])
+            " / ".join("met" if ok else "not met" for ok in (
+                slowest <= (CAST_TARGET_SPARSE_S if scene.startswith("paper scale") else CAST_TARGET_DENSE_S),
+                t_b <= B_TARGET_S, t_b + t_fista <= SOLVE_TARGET_S))])
         notes.append(f"{scene}: B has {B.matrix.nnz:,} non-zeros; projected FISTA took {fista.iterations} iterations "
                      f"({t_fista:.2f} s) to reach SART-{max(sart_iterations)}'s residual, "
                      f"{'reaching' if fista.converged else 'not reaching'} it.")
@@ -195,6 +199,12 @@ Scene geometry: the paper's Fig. 2 scale, a {grid.shape[2]} x {grid.shape[1]} x 
 ({grid.spacing_um[2]:.2f} um lateral, {grid.spacing_um[0]:.2f} um axial) and the illumination light field of a
 1024 x 768 DMD behind 300 um lenslets: {rays.n_s} x {rays.n_t} lenslets of {rays.n_directions} x {rays.n_directions}
 rays = {rays.n_rays:,} rays (60x/1.2 NA water, 470 nm). Spheres of 10-20 um diameter, E and N alternating.
+
+The ray cast and B use the exact traversal (`core/illumination/traversal.py`): a ray counts every voxel
+it enters, with its chord, under the 2D sine condition; rays outside the NA carry no light. The (ray,
+voxel) pairs are found from the labelled voxels' side (runs of one class along x tested against the
+few rays per direction that can reach them) or by walking every ray, whichever an estimate says is
+cheaper; both give the same masks and the same B (tested). B holds float32 values, int32 indices.
 
 Times are warm medians (5 runs for ray casts, 3 for B and short solves, 1 for 50 and more iterations).
 Each strategy is timed alone (`raycast_mask(..., strategy)`, one call per mask), and the shared pass
@@ -213,7 +223,7 @@ small by design.
 
 ## Speed against the paper and the targets
 
-| scene | S1 alone (ms) | S2 alone (ms) | S3 alone (ms) | S1+S2+S3 pass (ms) | B (ms) | SART {n} (s) | B + FISTA to SART-{n} residual (s) | targets: each strategy <= 5 ms / B + solve <= 1 s |
+| scene | S1 alone (ms) | S2 alone (ms) | S3 alone (ms) | S1+S2+S3 pass (ms) | B (ms) | SART {n} (s) | B + FISTA to SART-{n} residual (s) | targets: each strategy <= {1e3 * CAST_TARGET_SPARSE_S:.0f} ms sparse, <= {1e3 * CAST_TARGET_DENSE_S:.0f} ms otherwise / B <= {1e3 * B_TARGET_S:.0f} ms / B + solve <= {SOLVE_TARGET_S:.0f} s |
 |---|---|---|---|---|---|---|---|---|
 """ + "\n".join("| " + " | ".join(r) + " |" for r in perf) + "\n\n" + "\n".join(f"- {note}" for note in notes) + f"""
 

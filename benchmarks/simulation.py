@@ -158,7 +158,9 @@ scene with that effect alone; a scene that does not list an effect does none of 
 Times: medians of {rounds} rounds in which every variant runs once, interleaved, after a warm-up
 round. "extra" is the variant's total minus the geometric model's; "stages" are the simulator's own
 timings of each step (mask: the ray cast; geometric / attenuation: the transport through the shared
-traversal, which skips dark rays in every variant). An effect can cost less than nothing in total only
+traversal, which skips dark rays in every variant). With `diffraction` the transport walks the q x q
+sub-rays of each lit pixel's beam, so most of that effect's cost is in its transport stage, and its own
+stage is the convolution with the lenslet aperture. An effect can cost less than nothing in total only
 by removing work, as misalignment does when it moves rays out of the volume.
 
 {format_markdown_table(["effects", "time (s)", "extra (s)", "stages (s)"], cost_rows)}

@@ -217,3 +217,19 @@ def test_no_ray_outside_the_na_is_ever_lit_or_a_column_of_b(scene):
     B = transport_matrix(labels, grid, rays, 0.9)
     columns = np.diff(B.matrix.indptr).reshape(rays.shape)
     assert columns[outside].sum() == 0 and columns[rays.pupil()].sum() > 0
+
+
+def test_a_ray_through_a_known_cell_sequence():
+    """Worked by hand: cells of 1 um, z in [0, 2), x in [0, 3); the ray x = 0.25 + z crosses x = 1 at
+    z = 0.75, z = 1 at x = 1.25 and x = 2 at z = 1.75: four cells, chords 0.75, 0.25, 0.75, 0.25 times
+    sqrt(2). A ray through a corner (x = z) skips the diagonal neighbours it only touches."""
+    from napari_vlfe.core.illumination.traversal import ray_cells
+
+    grid = VolumeGrid((2, 1, 3), (1.0, 1.0, 1.0), (0.5, 0.0, 0.5))
+    cells, chords = ray_cells(grid, 0.0, 0.25, 0.0, 1.0)
+    assert cells.tolist() == [[0, 0, 0], [0, 0, 1], [1, 0, 1], [1, 0, 2]]
+    assert np.allclose(chords, np.array([0.75, 0.25, 0.75, 0.25]) * np.sqrt(2), rtol=1e-12)
+    cells, chords = ray_cells(grid, 0.0, 0.0, 0.0, 1.0)  # through the corner (z, x) = (1, 1)
+    assert cells.tolist() == [[0, 0, 0], [1, 0, 1]] and np.allclose(chords, np.sqrt(2))
+    cells, _ = ray_cells(grid, 0.0, 5.0, 0.0, 0.0)  # beside the grid: nothing
+    assert cells.shape == (0, 3)

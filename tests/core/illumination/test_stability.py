@@ -57,7 +57,7 @@ def _solve_and_check(labels, grid, rays, alpha, n_iter=40):
 def test_transmission_extremes(alpha):
     """alpha 0 (opaque), 1 (transparent), 1e-12, 1 - 1e-12.
 
-    B in [0, 1] and finite; SART and FISTA finite, in [0, 1], residual never rising."""
+    B finite, >= 0 and at most a voxel's diagonal over dz; SART and FISTA finite, in [0, 1], residual never rising."""
     _solve_and_check(*_scene(seed=1), alpha)
 
 

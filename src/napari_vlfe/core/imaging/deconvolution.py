@@ -25,7 +25,7 @@ def focal_stack_psf(lightfield: LightField, grid: VolumeGrid, supersample: int =
     """Focal stack of a point source, normalised to unit sum, shape (2Z - 1, 2R + 1, 2R + 1).
 
     The point sits on the optical axis at the middle plane of a grid with the spacing of ``grid``;
-    R covers the widest defocus blur, ``(Z - 1) dz tan(theta_max) / dx`` pixels, plus one lenslet.
+    R covers the widest defocus blur, ``(Z - 1) dz max|slope| / dx`` pixels, plus one lenslet.
 
     Notes
     -----

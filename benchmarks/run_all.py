@@ -1,6 +1,7 @@
 """Run every benchmark and reproduction; each writes its tables and plots to docs/."""
 
 from . import (
+    calibration,
     deconvolution_accuracy,
     dmd_encoding,
     fig3_fig7,
@@ -19,6 +20,7 @@ def main() -> None:
     table1_sampling.main()
     startup.main()
     reliability.main()
+    calibration.main()
     imaging.main()
     deconvolution_accuracy.main()
     dmd_encoding.main()

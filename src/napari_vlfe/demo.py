@@ -79,7 +79,7 @@ def _stage_guv_imaging(ctx: DemoContext) -> None:
     save_lenslet_grid(grid, ctx.out / "guv_lenslet_grid.json")
     raw_with_grid(sample.white.astype(np.float32), grid.centres_xy(), grid.pitch_px,
                   f"GUV white image with the fitted grid: pitch {grid.pitch_x_px:.3f} x {grid.pitch_y_px:.3f} px, "
-                  f"rotation {grid.rotation_deg:+.3f} deg, residual {grid.residual_px:.3f} px",
+                  f"rotation {grid.rotation_deg:+.3f} deg, centroids within {grid.centroid_max_px:.2f} px",
                   ctx.out / "guv_calibration.png", rotation_deg=grid.rotation_deg)
     raw_with_grid(sample.raw.astype(np.float32), grid.centres_xy(), grid.pitch_px,
                   "GUV raw light field with the fitted lenslet grid", ctx.out / "guv_raw_grid.png",
@@ -98,8 +98,10 @@ def _stage_guv_imaging(ctx: DemoContext) -> None:
     t = result.timings_s
     ctx.section("GUV imaging pipeline (real data)", f"""
 Lenslet grid from the white image: pitch {grid.pitch_x_px:.3f} px (x) and {grid.pitch_y_px:.3f} px (y),
-rotation {grid.rotation_deg:+.3f} deg, {grid.n_s} x {grid.n_t} lenslets, centroid residual {grid.residual_px:.3f} px
-over {grid.n_lenslets_fitted} lenslets (napari-LF 0.1.7 on the same image: 15.40 px, -0.116 deg).
+rotation {grid.rotation_deg:+.3f} deg, {grid.n_s} x {grid.n_t} lenslets (napari-LF 0.1.7 on the same image:
+15.40 px, -0.116 deg), with a cubic warp and a local correction fitted to the lenslet centroids: over
+{grid.n_lenslets_fitted} whole, lit lenslets the centroids lie within {grid.centroid_max_px:.3f} px of the model
+(99th percentile {grid.centroid_p99_px:.3f} px).
 Light field {result.lightfield.shape} (V, U, T, S); focal stack {result.focal_stack.data.shape} at
 {result.focal_stack.grid.spacing_um[0]:.2f} um spacing (S) over the focusable range; z-stack by
 {DEFAULT_RL_ITERATIONS} Richardson-Lucy iterations.

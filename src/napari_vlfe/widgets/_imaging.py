@@ -132,7 +132,8 @@ class CalibrationWidget(StepWidget):
                                axis_labels=("v", "u", "t", "s"), units=("pixel", "pixel", "um", "um"),
                                metadata={META: {"lightfield": lf, "lenslet_grid": grid, "setup": setup}})
             self.status.value = (f"pitch {grid.pitch_x_px:.3f} x {grid.pitch_y_px:.3f} px, rotation "
-                                 f"{grid.rotation_deg:+.3f} deg, residual {grid.residual_px:.3f} px")
+                                 f"{grid.rotation_deg:+.3f} deg, lenslet centroids within "
+                                 f"{grid.centroid_max_px:.2f} px (99 %: {grid.centroid_p99_px:.2f} px)")
 
         return job, done
 

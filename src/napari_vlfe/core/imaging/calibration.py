@@ -13,8 +13,16 @@ gaps. Its lattice is found in three steps:
    Fourier coefficients give the lattice offset.
 
 The image is first flattened by dividing it by a wide Gaussian blur, so vignetting and dim edges do
-not bias the spectrum; a few dead lenslets only lower the peak a little. The fit residual is the RMS
-distance between intensity centroids of the individual lenslet images and the fitted lattice.
+not bias the spectrum; a few dead lenslets only lower the peak a little.
+
+Real arrays are not straight lattices: relay optics and the array itself bend the rows, so one lattice
+misses the corner lenslets of a large array by several pixels. Step 4, **distortion**, measures the
+intensity centroid of every lenslet image in a window that follows the current model (mean shift: a
+window off the true centre cuts the image unevenly and the next estimate moves towards it) and fits a
+smooth warp, a bivariate polynomial up to cubic in the lenslet indices, to the centroids' deviations
+from the lattice by iteratively reweighted least squares (outliers such as dead or dust-covered
+lenslets lose their weight). The fit is reported by the largest and the 99th-percentile deviation of
+the centroids of all whole, lit lenslets from the model, not by a trimmed mean.
 """
 
 from __future__ import annotations
@@ -22,7 +30,7 @@ from __future__ import annotations
 import json
 import math
 import os
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -30,7 +38,8 @@ from scipy import ndimage, optimize
 
 from napari_vlfe.core.io.atomic import write_text_atomic
 
-__all__ = ["LensletGrid", "calibrate_lenslet_grid", "load_lenslet_grid", "save_lenslet_grid"]
+__all__ = ["LensletGrid", "calibrate_lenslet_grid", "lenslet_centroids", "fit_lenslet_warp", "warp_terms",
+           "load_lenslet_grid", "save_lenslet_grid"]
 
 
 @dataclass(frozen=True)
@@ -49,9 +58,17 @@ class LensletGrid:
     n_s, n_t : int
         Number of whole lenslets along s and t.
     residual_px : float
-        RMS distance of measured lenslet centroids from the lattice (nan if not measured).
+        RMS distance of measured lenslet centroids from the model (nan if not measured).
     n_lenslets_fitted : int
-        Lenslets whose centroid entered the residual.
+        Lenslets whose centroid entered the fit and the statistics.
+    warp_degree, warp_x, warp_y
+        The distortion: the centre of lenslet (t, s) moves by ``sum_k c_k a^i b^j`` pixels in x (and
+        likewise y), over the monomials ``a^i b^j`` with ``i + j <= warp_degree`` in the order of
+        :func:`warp_terms`, where a and b are s and t scaled to [-1, 1] across the array. Degree 0
+        with no coefficients: a straight lattice.
+    centroid_p99_px, centroid_max_px : float
+        99th percentile and maximum of the distances between the measured centroids of all whole,
+        lit lenslets and the model's centres.
     """
 
     origin_xy: tuple[float, float]
@@ -62,6 +79,12 @@ class LensletGrid:
     residual_px: float = float("nan")
     n_lenslets_fitted: int = 0
     image_shape: tuple[int, int] = (0, 0)
+    warp_degree: int = 0
+    warp_x: tuple[float, ...] = ()
+    warp_y: tuple[float, ...] = ()
+    warp_map_xy: tuple[float, ...] = ()
+    centroid_p99_px: float = float("nan")
+    centroid_max_px: float = float("nan")
 
     @property
     def pitch_x_px(self) -> float:
@@ -85,18 +108,64 @@ class LensletGrid:
         tx, ty = self.step_t_xy
         return float(np.degrees(0.5 * (math.atan2(sy, sx) + math.atan2(-tx, ty))))
 
+    def lattice_xy(self, s, t) -> np.ndarray:
+        """The straight lattice's position of (fractional) lenslet indices, shape ``s.shape + (2,)``."""
+        s, t = np.asarray(s, dtype=np.float64), np.asarray(t, dtype=np.float64)
+        return (np.asarray(self.origin_xy) + s[..., None] * np.asarray(self.step_s_xy)
+                + t[..., None] * np.asarray(self.step_t_xy))
+
+    @property
+    def has_warp(self) -> bool:
+        return bool(self.warp_x) or bool(self.warp_map_xy)
+
+    def polynomial_warp_xy(self, s, t) -> np.ndarray:
+        """The polynomial part of the distortion at (fractional) lenslet indices, ``s.shape + (2,)``."""
+        s, t = np.asarray(s, dtype=np.float64), np.asarray(t, dtype=np.float64)
+        out = np.zeros(np.broadcast(s, t).shape + (2,))
+        if self.warp_degree and self.warp_x:
+            terms = warp_terms(*self._scaled(s, t), self.warp_degree)
+            out[..., 0] = terms @ np.asarray(self.warp_x)
+            out[..., 1] = terms @ np.asarray(self.warp_y)
+        return out
+
+    def warp_table(self) -> np.ndarray:
+        """The whole distortion at every lenslet, (n_t, n_s, 2) pixels."""
+        t, s = np.meshgrid(np.arange(self.n_t, dtype=np.float64), np.arange(self.n_s, dtype=np.float64), indexing="ij")
+        table = self.polynomial_warp_xy(s, t)
+        if self.warp_map_xy:
+            table = table + np.asarray(self.warp_map_xy, dtype=np.float64).reshape(self.n_t, self.n_s, 2)
+        return table
+
+    def warp_xy(self, s, t) -> np.ndarray:
+        """The distortion's displacement (x, y) in pixels at (fractional) lenslet indices: the
+        polynomial, plus the local correction interpolated bilinearly (held constant past the edges)."""
+        s, t = np.asarray(s, dtype=np.float64), np.asarray(t, dtype=np.float64)
+        out = self.polynomial_warp_xy(s, t)
+        if self.warp_map_xy:
+            table = np.asarray(self.warp_map_xy, dtype=np.float64).reshape(self.n_t, self.n_s, 2)
+            coords = np.broadcast_arrays(t, s)
+            for axis in range(2):
+                out[..., axis] += ndimage.map_coordinates(table[..., axis], [c.ravel() for c in coords], order=1,
+                                                          mode="nearest").reshape(out.shape[:-1])
+        return out
+
+    def _scaled(self, s, t):
+        return ((s - (self.n_s - 1) / 2) / max((self.n_s - 1) / 2, 1.0),
+                (t - (self.n_t - 1) / 2) / max((self.n_t - 1) / 2, 1.0))
+
     def centres_xy(self) -> np.ndarray:
-        """Centres of all whole lenslets, shape (n_t, n_s, 2) as (x, y)."""
-        s = np.arange(self.n_s, dtype=np.float64)
-        t = np.arange(self.n_t, dtype=np.float64)
-        origin = np.asarray(self.origin_xy)
-        return (origin + s[None, :, None] * np.asarray(self.step_s_xy) + t[:, None, None] * np.asarray(self.step_t_xy))
+        """Centres of all whole lenslets, shape (n_t, n_s, 2) as (x, y): the lattice plus the warp."""
+        t, s = np.meshgrid(np.arange(self.n_t, dtype=np.float64), np.arange(self.n_s, dtype=np.float64), indexing="ij")
+        return self.lattice_xy(s, t) + self.warp_xy(s, t)
 
     def to_dict(self) -> dict:
         d = asdict(self)
         d["pitch_x_px"], d["pitch_y_px"], d["rotation_deg"] = self.pitch_x_px, self.pitch_y_px, self.rotation_deg
-        if not math.isfinite(d["residual_px"]):
-            d["residual_px"] = None  # not measured: JSON has no NaN
+        for key in ("residual_px", "centroid_p99_px", "centroid_max_px"):
+            if not math.isfinite(d[key]):
+                d[key] = None  # not measured: JSON has no NaN
+        d["warp_x"], d["warp_y"] = list(self.warp_x), list(self.warp_y)
+        d["warp_map_xy"] = list(self.warp_map_xy)
         return d
 
     @classmethod
@@ -116,12 +185,30 @@ class LensletGrid:
             raise ValueError("lenslet grid origin_xy, step_s_xy and step_t_xy must be two finite numbers each")
         if any(n < 1 for n in counts.values()):
             raise ValueError(f"lenslet grid n_s and n_t must be positive, got {counts}")
+        try:
+            degree = int(data.get("warp_degree", 0))
+            warp_x = tuple(float(v) for v in data.get("warp_x", ()))
+            warp_y = tuple(float(v) for v in data.get("warp_y", ()))
+            warp_map = tuple(float(v) for v in data.get("warp_map_xy", ()))
+            stats = {k: float("nan") if data.get(k) is None else float(data[k])
+                     for k in ("centroid_p99_px", "centroid_max_px")}
+        except (TypeError, ValueError) as exc:
+            raise ValueError(f"lenslet grid warp fields must be numbers: {exc}") from None
+        n_terms = len(warp_terms(np.zeros(1), np.zeros(1), degree)[0]) if degree else 0
+        if degree < 0 or degree > MAX_WARP_DEGREE or len(warp_x) != len(warp_y) or (warp_x and len(warp_x) != n_terms) or not all(
+                math.isfinite(v) for v in warp_x + warp_y):
+            raise ValueError(f"lenslet grid warp: degree {degree} needs {n_terms} finite coefficients for x and for y, "
+                             f"got {len(warp_x)} and {len(warp_y)}")
+        if warp_map and (len(warp_map) != 2 * counts["n_s"] * counts["n_t"] or not all(map(math.isfinite, warp_map))):
+            raise ValueError(f"lenslet grid warp_map_xy must hold 2 x n_t x n_s = {2 * counts['n_s'] * counts['n_t']} finite "
+                             f"numbers, got {len(warp_map)}")
         return cls(
             **vectors,
             **counts,
             residual_px=residual,
             n_lenslets_fitted=int(data.get("n_lenslets_fitted", 0)),
             image_shape=tuple(int(v) for v in data.get("image_shape", (0, 0))),
+            warp_degree=degree, warp_x=warp_x, warp_y=warp_y, warp_map_xy=warp_map, **stats,
         )
 
     @classmethod
@@ -142,6 +229,15 @@ class LensletGrid:
             n_t, n_s = n_lenslets
             centre = centre - ((n_s - 1) / 2 % 1) * step_s - ((n_t - 1) / 2 % 1) * step_t
         return _whole_lattice(centre, step_s, step_t, image_shape)
+
+
+MAX_WARP_DEGREE = 8
+
+
+def warp_terms(a, b, degree: int) -> np.ndarray:
+    """Monomials ``a^i b^j`` with ``i + j <= degree`` (i outer, j inner), shape ``a.shape + (n_terms,)``."""
+    a, b = np.broadcast_arrays(np.asarray(a, dtype=np.float64), np.asarray(b, dtype=np.float64))
+    return np.stack([a**i * b**j for i in range(degree + 1) for j in range(degree + 1 - i)], axis=-1)
 
 
 def _whole_lattice(anchor_xy, step_s, step_t, image_shape, residual=float("nan"), n_fit=0) -> LensletGrid:
@@ -218,6 +314,8 @@ def calibrate_lenslet_grid(
     min_pitch_px: float = 4.0,
     max_pitch_px: float | None = None,
     dark: np.ndarray | None = None,
+    distortion_degree: int = 3,
+    local_sigma: float | None = 1.0,
 ) -> LensletGrid:
     """Fit the lenslet lattice (pitch in x and y, rotation, offset) to a white image.
 
@@ -230,11 +328,17 @@ def calibrate_lenslet_grid(
         between ``min_pitch_px`` and ``max_pitch_px`` (default a quarter of the image) are searched.
     dark : ndarray, optional
         Dark frame subtracted first (same shape).
+    distortion_degree : int
+        Degree of the polynomial warp fitted on top of the lattice (default 3, cubic, as napari-LF's).
+    local_sigma : float or None
+        Width in lenslets of the local correction on top of the polynomial (see
+        :func:`fit_lenslet_warp`); ``distortion_degree=0, local_sigma=None`` is a straight lattice.
 
     Returns
     -------
     LensletGrid
-        With ``residual_px``, the RMS deviation of lenslet centroids from the lattice.
+        With the warp and the deviations of the lenslet centroids from the model: largest, 99th
+        percentile and RMS (``centroid_max_px``, ``centroid_p99_px``, ``residual_px``).
 
     Raises
     ------
@@ -340,37 +444,150 @@ def calibrate_lenslet_grid(
     st = np.linalg.solve(np.column_stack([a, b]), centre - anchor)
     anchor = anchor + np.round(st[0]) * a + np.round(st[1]) * b
     grid = _whole_lattice(anchor, a, b, (h, w))
-    residual, n_fit = _centroid_residual(image, grid)
-    return LensletGrid(**{**asdict(grid), "residual_px": residual, "n_lenslets_fitted": n_fit})
+    # 4. distortion: the lattice plus a smooth warp fitted to the lenslet centroids
+    return fit_lenslet_warp(image, grid, distortion_degree, local_sigma=local_sigma)
 
 
-def _centroid_residual(image: np.ndarray, grid: LensletGrid) -> tuple[float, int]:
-    """RMS distance of lenslet-image centroids from the lattice; dim (dead) lenslets are skipped."""
-    centres = grid.centres_xy().reshape(-1, 2)
+def lenslet_centroids(image: np.ndarray, grid: LensletGrid, band_rows: int = 256):
+    """Intensity centroid of every lenslet image within the cell the model gives it.
+
+    Each pixel belongs to the lenslet whose model cell (the lattice cell moved by the warp) holds it;
+    its weight is its intensity above the level of the dark gaps (5th percentile). A cell off the true
+    centre cuts the lenslet's image unevenly, so the next model moves towards it. Rows are processed
+    in bands, so the working set is a few bands, not several copies of the frame.
+
+    Returns
+    -------
+    centroids : float64 (n_t, n_s, 2) as (x, y); NaN where a lenslet has no light
+    mass : float64 (n_t, n_s), the summed weights
+    whole : bool (n_t, n_s), lenslets whose model cell lies entirely on the sensor
+    """
+    image = np.asarray(image)
     h, w = image.shape
-    # lattice coordinates of every pixel: linear in x and y, so two outer sums instead of a solve
-    inverse = np.linalg.inv(np.column_stack([grid.step_s_xy, grid.step_t_xy]))
-    x = np.arange(w, dtype=np.float64) - grid.origin_xy[0]
-    y = np.arange(h, dtype=np.float64) - grid.origin_xy[1]
-    s_idx = np.rint(inverse[0, 0] * x[None, :] + inverse[0, 1] * y[:, None]).astype(np.int64)
-    t_idx = np.rint(inverse[1, 0] * x[None, :] + inverse[1, 1] * y[:, None]).astype(np.int64)
-    ok = (s_idx >= 0) & (s_idx < grid.n_s) & (t_idx >= 0) & (t_idx < grid.n_t)
-    labels = (t_idx * grid.n_s + s_idx)[ok]
     n = grid.n_s * grid.n_t
-    # weight only what is above the level of the dark gaps
-    weights = np.clip(image - np.percentile(image, 5), 0, None)[ok]
-    xx = np.broadcast_to(np.arange(w, dtype=np.float64)[None, :], (h, w))[ok]
-    yy = np.broadcast_to(np.arange(h, dtype=np.float64)[:, None], (h, w))[ok]
-    mass = np.bincount(labels, weights=weights, minlength=n)
-    cx = np.bincount(labels, weights=weights * xx, minlength=n) / np.maximum(mass, 1e-300)
-    cy = np.bincount(labels, weights=weights * yy, minlength=n) / np.maximum(mass, 1e-300)
-    if not np.any(mass > 0):
-        return float("nan"), 0
-    alive = mass > 0.3 * np.median(mass[mass > 0])
-    d = np.hypot(cx - centres[:, 0], cy - centres[:, 1])[alive]
-    # a robust RMS: lenslets clipped by a dead neighbour or an edge are outliers, not the fit
-    keep = d <= max(3 * np.median(d), 1e-9) if d.size > 4 else np.ones_like(d, bool)
-    return float(np.sqrt(np.mean(d[keep] ** 2))), int(keep.sum())
+    background = float(np.percentile(image, 5))
+    inverse = np.linalg.inv(np.column_stack([grid.step_s_xy, grid.step_t_xy]))
+    sums = np.zeros((3, n))
+    x = np.arange(w, dtype=np.float64)
+    table = grid.warp_table() if grid.has_warp else None
+    for y0 in range(0, h, int(band_rows)):
+        y = np.arange(y0, min(h, y0 + int(band_rows)), dtype=np.float64)
+        rel_x = np.broadcast_to(x[None, :] - grid.origin_xy[0], (y.size, w))
+        rel_y = np.broadcast_to(y[:, None] - grid.origin_xy[1], (y.size, w))
+        s_f = inverse[0, 0] * rel_x + inverse[0, 1] * rel_y
+        t_f = inverse[1, 0] * rel_x + inverse[1, 1] * rel_y
+        if grid.has_warp:
+            # undo the warp at the pixel's approximate lattice position (the warp is smooth, so the
+            # table of its values at the lenslets, interpolated, is exact enough and cheap)
+            shift = np.stack([ndimage.map_coordinates(table[..., axis], [t_f.ravel(), s_f.ravel()], order=1,
+                                                      mode="nearest").reshape(t_f.shape) for axis in range(2)], axis=-1)
+            s_f = s_f - (inverse[0, 0] * shift[..., 0] + inverse[0, 1] * shift[..., 1])
+            t_f = t_f - (inverse[1, 0] * shift[..., 0] + inverse[1, 1] * shift[..., 1])
+        s_i, t_i = np.rint(s_f).astype(np.int64), np.rint(t_f).astype(np.int64)
+        ok = (s_i >= 0) & (s_i < grid.n_s) & (t_i >= 0) & (t_i < grid.n_t)
+        labels = (t_i * grid.n_s + s_i)[ok]
+        weights = np.clip(np.asarray(image[y0:y0 + y.size], dtype=np.float64) - background, 0, None)[ok]
+        sums[0] += np.bincount(labels, weights=weights, minlength=n)
+        sums[1] += np.bincount(labels, weights=weights * np.broadcast_to(x[None, :], (y.size, w))[ok], minlength=n)
+        sums[2] += np.bincount(labels, weights=weights * np.broadcast_to(y[:, None], (y.size, w))[ok], minlength=n)
+    mass = sums[0]
+    with np.errstate(invalid="ignore", divide="ignore"):
+        centroids = np.stack([sums[1] / mass, sums[2] / mass], axis=1)
+    centroids[mass <= 0] = np.nan
+    centres = grid.centres_xy().reshape(-1, 2)
+    half = 0.5 * (np.abs(np.asarray(grid.step_s_xy)) + np.abs(np.asarray(grid.step_t_xy)))
+    whole = ((centres - half >= -0.5) & (centres + half <= np.array([w, h]) - 0.5)).all(axis=1)
+    shape = (grid.n_t, grid.n_s)
+    return centroids.reshape(*shape, 2), mass.reshape(shape), whole.reshape(shape)
+
+
+def _robust_fit(design: np.ndarray, target: np.ndarray, floor_px: float = 0.05, rounds: int = 8) -> np.ndarray:
+    """Least squares of (N, 2) targets on the design matrix, iteratively reweighted with Tukey's
+    biweight on the distance (scale: 1.4826 median absolute distance, at least ``floor_px``)."""
+    weights = np.ones(len(design))
+    coefficients = np.zeros((design.shape[1], 2))
+    for _ in range(rounds):
+        root = np.sqrt(weights)[:, None]
+        coefficients, *_ = np.linalg.lstsq(design * root, target * root, rcond=None)
+        distance = np.hypot(*(target - design @ coefficients).T)
+        scale = max(1.4826 * float(np.median(distance)), floor_px)
+        u = distance / (4.685 * scale)
+        weights = np.where(u < 1, (1 - u * u) ** 2, 0.0)
+    return coefficients
+
+
+def _smooth_field(values: np.ndarray, weights: np.ndarray, sigma: float) -> np.ndarray:
+    """Normalised Gaussian smoothing of a (T, S, 2) field with per-lenslet weights (0 = unknown)."""
+    norm = ndimage.gaussian_filter(weights, sigma, mode="nearest")
+    out = np.empty_like(values)
+    for axis in range(values.shape[-1]):
+        out[..., axis] = ndimage.gaussian_filter(values[..., axis] * weights, sigma, mode="nearest") / np.maximum(norm, 1e-12)
+    return out
+
+
+def fit_lenslet_warp(image: np.ndarray, grid: LensletGrid, degree: int = 3, iterations: int = 5,
+                     local_sigma: float | None = 1.0) -> LensletGrid:
+    """The lattice plus a warp fitted to the lenslet centroids, with the deviations that remain.
+
+    Degree 0 and no local correction keep the straight lattice and only measure how far the
+    centroids lie from it.
+
+    Parameters
+    ----------
+    degree : int
+        Degree of the polynomial warp (0-8).
+    local_sigma : float or None
+        Width, in lenslets, of the local correction: the centroids' residual from the polynomial,
+        robustly weighted and smoothed by a Gaussian of this sigma. None: the polynomial alone.
+
+    Notes
+    -----
+    Alternates (1) centroids in the cells of the current model and (2) a robust least-squares fit of
+    ``centroid - lattice = sum_k c_k a^i b^j`` (a, b the lenslet indices scaled to [-1, 1]; Tukey
+    weights), then the smoothed residual. Lenslets count when their cell lies on the sensor and their
+    light is at least half the median (dead or clipped ones do not); the reported deviations are over
+    those lenslets.
+    """
+    if int(degree) != degree or not 0 <= degree <= MAX_WARP_DEGREE:
+        raise ValueError(f"degree must be an integer in [0, {MAX_WARP_DEGREE}], got {degree!r}")
+    if local_sigma is not None and not (np.isfinite(local_sigma) and local_sigma > 0):
+        raise ValueError(f"local_sigma must be a positive number of lenslets or None, got {local_sigma!r}")
+    degree = int(degree)
+    t, s = np.meshgrid(np.arange(grid.n_t, dtype=np.float64), np.arange(grid.n_s, dtype=np.float64), indexing="ij")
+    lattice = grid.lattice_xy(s, t)
+    model = replace(grid, warp_degree=0, warp_x=(), warp_y=(), warp_map_xy=())
+    fits = degree > 0 or local_sigma is not None
+    terms = warp_terms(*model._scaled(s, t), max(degree, 0))
+    for _ in range(iterations if fits else 0):
+        centroids, mass, whole = lenslet_centroids(image, model)
+        lit = _lit(mass, whole)
+        if lit.sum() < 2 * terms.shape[-1]:
+            break  # too few lenslets for a warp: keep the lattice
+        coefficients = _robust_fit(terms[lit], centroids[lit] - lattice[lit])
+        polynomial = terms @ coefficients
+        warp_map = ()
+        if local_sigma is not None:
+            residual = np.where(lit[..., None], centroids - lattice - polynomial, 0.0)
+            distance = np.hypot(residual[..., 0], residual[..., 1])
+            scale = max(1.4826 * float(np.median(distance[lit])), 0.05)
+            u = distance / (4.685 * scale)
+            weights = np.where(lit & (u < 1), (1 - u * u) ** 2, 0.0)  # outliers do not bend the field
+            warp_map = tuple(map(float, _smooth_field(residual, weights, float(local_sigma)).ravel()))
+        model = replace(grid, warp_degree=degree, warp_x=tuple(map(float, coefficients[:, 0])),
+                        warp_y=tuple(map(float, coefficients[:, 1])), warp_map_xy=warp_map)
+    centroids, mass, whole = lenslet_centroids(image, model)
+    lit = _lit(mass, whole)
+    if not lit.any():
+        return replace(model, residual_px=float("nan"), n_lenslets_fitted=0)
+    distance = np.hypot(*(centroids[lit] - model.centres_xy()[lit]).T)
+    return replace(model, residual_px=float(np.sqrt(np.mean(distance**2))), n_lenslets_fitted=int(lit.sum()),
+                   centroid_p99_px=float(np.percentile(distance, 99)), centroid_max_px=float(distance.max()))
+
+
+def _lit(mass: np.ndarray, whole: np.ndarray) -> np.ndarray:
+    """Whole lenslets with at least half the median light (dead, dusty or clipped ones do not count)."""
+    good = whole & (mass > 0)
+    return good & (mass > 0.5 * np.median(mass[good])) if good.any() else good
 
 
 def save_lenslet_grid(grid: LensletGrid, path: str | os.PathLike) -> Path:

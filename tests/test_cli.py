@@ -1,6 +1,8 @@
 import subprocess
 import sys
 
+import pytest
+
 from napari_vlfe.cli import main
 
 
@@ -53,3 +55,86 @@ def test_simulate_rejects_a_bad_scene(tmp_path, capsys):
     (tmp_path / "bad.json").write_text('{"format": "napari-vlfe/scene", "grid": {}}')
     assert main(["simulate", str(tmp_path / "bad.json"), "--out", str(tmp_path)]) == 2
     assert "error" in capsys.readouterr().err
+
+
+def test_reconstruct_your_own_data_with_napari_lf_metadata(tmp_path, guv_dir):
+    """`napari-vlfe reconstruct RAW`: white and dark frames and the reconstruction napari-LF's
+    metadata.txt names (GUV: 15 slices 1 um apart around z = 0, supersampling 3) are the defaults;
+    OME-TIFF with physical sizes and a report."""
+    import tifffile
+
+    out = tmp_path / "rec"
+    assert main(["reconstruct", str(guv_dir / "Lightfield_GUVExperim1.tif"), "--out", str(out), "--quiet",
+                 "--iterations", "3"]) == 0
+    report = (out / "report.md").read_text()
+    assert "Radiometry_GUVExperim1.tif" in report and "DarkFrame_GUVExperim1.tif" in report
+    with tifffile.TiffFile(out / "zstack.ome.tif") as tif:
+        stack = tif.asarray()
+        ome = tif.ome_metadata
+    assert stack.shape[0] == 15 and "z from -7.00 to 7.00 um" in report and "supersampling 3" in report
+    d = 100 / 60 / 3  # lenslet pitch in the sample over the supersampling, um
+    import re
+
+    size_x = float(re.search(r'PhysicalSizeX="([0-9.eE+-]+)"', ome).group(1))
+    size_z = float(re.search(r'PhysicalSizeZ="([0-9.eE+-]+)"', ome).group(1))
+    assert size_x == pytest.approx(d, rel=1e-6) and size_z == pytest.approx(1.0)
+    for name in ("focal_stack.ome.tif", "lenslet_grid.json", "calibration.png", "zstack_montage.png"):
+        assert (out / name).stat().st_size > 300
+
+
+def test_reconstruct_the_distorted_sea_urchin(tmp_path):
+    from pathlib import Path
+
+    raw = Path(__file__).resolve().parent / "data" / "napari-lf-seaurchin" / "light_field.tif"
+    out = tmp_path / "urchin"
+    assert main(["reconstruct", str(raw), "--out", str(out), "--quiet", "--iterations", "1", "--depths=-5:5:5",
+                 "--supersample", "1"]) == 0
+    report = (out / "report.md").read_text()
+    assert "117 x 118 lenslets" in report and "99 %: 0.2" in report
+
+
+def test_reconstruct_says_what_it_looked_for(tmp_path, guv_dir, capsys):
+    import shutil
+
+    folder = tmp_path / "data"
+    folder.mkdir()
+    shutil.copy(guv_dir / "Lightfield_GUVExperim1.tif", folder / "Lightfield_GUVExperim1.tif")
+    shutil.copy(guv_dir / "metadata.txt", folder / "metadata.txt")
+    assert main(["reconstruct", str(folder / "Lightfield_GUVExperim1.tif"), "--out", str(tmp_path / "o"),
+                 "--quiet"]) == 2
+    err = capsys.readouterr().err
+    assert "no white frame" in err and "Radiometry_GUVExperim1.tif" in err and "radiometry" in err and "--white" in err
+
+
+def test_frames_found_by_metadata_names_whatever_their_extension(tmp_path, guv_dir):
+    """The dark frame metadata.txt names as .tif, stored as .png: found; a folder holding only the
+    frames and napari-LF's metadata reconstructs with metadata's depths."""
+    import shutil
+
+    import imageio.v3 as iio
+    import numpy as np
+    import tifffile
+
+    from napari_vlfe.core.imaging.pipeline import open_raw_lightfield
+
+    folder = tmp_path / "data"
+    folder.mkdir()
+    for name in ("Lightfield_GUVExperim1.tif", "Radiometry_GUVExperim1.tif", "metadata.txt"):
+        shutil.copy(guv_dir / name, folder / name)
+    dark = tifffile.imread(guv_dir / "DarkFrame_GUVExperim1.tif")
+    iio.imwrite(folder / "DarkFrame_GUVExperim1.png", dark)
+    sample = open_raw_lightfield(folder / "Lightfield_GUVExperim1.tif")
+    assert sample.dark_path.name == "DarkFrame_GUVExperim1.png" and np.array_equal(sample.dark, dark)
+    assert sample.white_path.name == "Radiometry_GUVExperim1.tif"
+    assert np.allclose(sample.depths_um, np.arange(-7, 8)) and sample.supersample == 3
+
+
+def test_info_finds_the_raw_frame_beside_napari_lf_metadata(capsys):
+    """The sea urchin's metadata.txt with its 2048 x 2048 frame beside it: the real field of view
+    (2048 px x 7.4 um / 20 = 757.8 um), not one lenslet's."""
+    from pathlib import Path
+
+    metadata = Path(__file__).resolve().parent / "data" / "napari-lf-seaurchin" / "metadata.txt"
+    assert main(["info", str(metadata)]) == 0
+    out = capsys.readouterr().out
+    assert "2048 x 2048 px" in out and "757.8 x 757.8 um" in out

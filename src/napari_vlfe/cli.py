@@ -33,13 +33,110 @@ def _tqdm_progress():
 
 def _cmd_info(args) -> int:
     from napari_vlfe._tables import sampling_table_text
+    from napari_vlfe.core.imaging.raw_io import RAW_SUFFIXES
     from napari_vlfe.core.optics.setup_io import load_setup
 
-    setup = load_setup(_input_file(args.setup, "set-up"))
+    source = _input_file(args.setup, "set-up or raw frame")
+    if source.suffix.lower() in RAW_SUFFIXES:
+        # a raw frame: its metadata beside it, with the sensor's real size
+        from napari_vlfe.core.imaging.pipeline import open_raw_lightfield
+
+        setup = open_raw_lightfield(source).setup
+        print(f"raw frame {source.name}: {setup.imaging.device.width_px} x {setup.imaging.device.height_px} px")
+    else:
+        from napari_vlfe.core.imaging.pipeline import find_raw_beside
+        from napari_vlfe.core.imaging.raw_io import read_raw_image
+
+        raw_path = find_raw_beside(source) if source.name != "setup.json" else None
+        shape = read_raw_image(raw_path).shape if raw_path is not None else None
+        setup = load_setup(source, device_shape_px=shape)
+        if raw_path is not None:
+            print(f"raw frame beside it: {raw_path.name} ({shape[1]} x {shape[0]} px)")
+        elif source.name != "setup.json":
+            print("no raw frame found beside it: the field of view below is one lenslet's (pass the raw frame)")
     if setup.description:
         print(setup.description)
         print()
     print(sampling_table_text(setup))
+    return 0
+
+
+def _parse_depths(text: str):
+    """``--depths``: ``start:stop:step`` (um, stop included when on the grid) or a comma list."""
+    import numpy as np
+
+    try:
+        if ":" in text:
+            start, stop, step = (float(v) for v in text.split(":"))
+            if step <= 0:
+                raise ValueError
+            return np.arange(start, stop + step / 2, step)
+        return np.array([float(v) for v in text.split(",")])
+    except ValueError:
+        raise ValueError(f"--depths {text!r}: expected start:stop:step in um (e.g. -10:10:2) or a comma list") from None
+
+
+def _cmd_reconstruct(args) -> int:
+    import numpy as np
+
+    from napari_vlfe._figures import raw_with_grid, volume_montage
+    from napari_vlfe.core.imaging.calibration import save_lenslet_grid
+    from napari_vlfe.core.imaging.pipeline import DEFAULT_RL_ITERATIONS, open_raw_lightfield, reconstruct
+    from napari_vlfe.core.io.atomic import write_text_atomic
+    from napari_vlfe.core.io.volume_io import write_ome_tiff
+
+    raw_path = _input_file(args.raw, "raw frame")
+    out = _output_folder(args.out)
+    sample = open_raw_lightfield(raw_path, white=args.white, dark=args.dark, setup=args.setup)
+    if sample.white is None:
+        raise FileNotFoundError(f"{sample.looked_for['white']}; pass --white")
+    notes = []
+    if sample.dark is None:
+        notes.append(f"No dark frame: {sample.looked_for['dark']}; reconstructed without dark subtraction.")
+    side = sample.setup.imaging
+    depths = _parse_depths(args.depths) if args.depths else sample.depths_um
+    supersample = args.supersample or sample.supersample or 1
+    half = side.focusable_range_um() / 2
+    if depths is not None and np.any(np.abs(depths) > half * (1 + 1e-9)):
+        notes.append(f"Depths reach {np.abs(depths).max():.1f} um, beyond the focusable range +/-{half:.1f} um: "
+                     "planes there are refocused from few rays.")
+    iterations = DEFAULT_RL_ITERATIONS if args.iterations is None else args.iterations
+    result = reconstruct(sample.raw, side, white=sample.white, dark=sample.dark, depths_um=depths,
+                         supersample=supersample, n_iter=iterations, allow_outside_range=True,
+                         progress=None if args.quiet else _tqdm_progress())
+    grid = result.lenslet_grid
+    save_lenslet_grid(grid, out / "lenslet_grid.json")
+    write_ome_tiff(result.focal_stack, out / "focal_stack.ome.tif", f"{raw_path.name}: focal stack")
+    write_ome_tiff(result.zstack, out / "zstack.ome.tif", f"{raw_path.name}: z-stack")
+    raw_with_grid(sample.white.astype(np.float32), grid.centres_xy(), grid.pitch_px,
+                  f"{sample.white_path.name} with the fitted lenslet grid", out / "calibration.png",
+                  rotation_deg=grid.rotation_deg)
+    volume_montage({"focal stack": result.focal_stack, "z-stack": result.zstack}, out / "zstack_montage.png",
+                   title=f"{raw_path.name}: focal stack and Richardson-Lucy z-stack")
+    z = result.zstack.grid
+    t = result.timings_s
+    lines = [
+        f"# Reconstruction of {raw_path.name}", "",
+        f"White frame {sample.white_path.name}" + (f", dark frame {sample.dark_path.name}" if sample.dark is not None
+                                                   else ", no dark frame") + f"; optics from {side.name} side of "
+        f"{'the given set-up' if args.setup else 'the metadata beside the frame'}.", "",
+        f"Lenslet grid: pitch {grid.pitch_x_px:.3f} x {grid.pitch_y_px:.3f} px, rotation {grid.rotation_deg:+.3f} deg, "
+        f"{grid.n_s} x {grid.n_t} lenslets; centroids of {grid.n_lenslets_fitted:,} lenslets within "
+        f"{grid.centroid_max_px:.3f} px of the model (99 %: {grid.centroid_p99_px:.3f} px).",
+        f"Light field {result.lightfield.shape} (V, U, T, S).",
+        f"z-stack {z.shape} (Z, Y, X), spacing {z.spacing_um[0]:.3f} x {z.spacing_um[1]:.3f} x {z.spacing_um[2]:.3f} um, "
+        f"z from {z.z_um[0]:.2f} to {z.z_um[-1]:.2f} um, supersampling {supersample}, {iterations} Richardson-Lucy "
+        "iterations.",
+        "Time: " + ", ".join(f"{k} {v:.2f} s" for k, v in t.items()) + ".", "",
+        "Files: `focal_stack.ome.tif`, `zstack.ome.tif` (OME-TIFF, physical sizes in um), `lenslet_grid.json`, "
+        "`calibration.png`, `zstack_montage.png`.",
+    ]
+    if notes:
+        lines += [""] + [f"- {n}" for n in notes]
+    report = write_text_atomic(out / "report.md", "\n".join(lines) + "\n")
+    for note in notes:
+        print(note, file=sys.stderr)
+    print(f"reconstruction written to {out.resolve()} (report: {report})")
     return 0
 
 
@@ -109,8 +206,22 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--version", action="version", version=f"napari-vlfe {__version__}")
     sub = parser.add_subparsers(dest="command", required=True)
     info = sub.add_parser("info", help="print the sampling of both sides of an optical set-up")
-    info.add_argument("setup", help="set-up JSON (napari-vlfe) or napari-LF metadata.txt")
+    info.add_argument("setup", help="set-up JSON (napari-vlfe), napari-LF metadata.txt, or a raw frame with its "
+                                    "metadata beside it")
+
+    rec = sub.add_parser("reconstruct", help="your own light field: calibrate, decode, refocus, deconvolve")
+    rec.add_argument("raw", help="raw light-field frame (TIFF or PNG) with setup.json, metadata.txt or .lfc beside it")
+    rec.add_argument("--white", help="white (radiometry) frame; default: found beside the raw frame")
+    rec.add_argument("--dark", help="dark frame; default: found beside the raw frame")
+    rec.add_argument("--setup", help="set-up JSON or napari-LF metadata.txt; default: the one beside the raw frame")
+    rec.add_argument("--depths", help="planes in um, start:stop:step or a comma list; default: metadata.txt's "
+                                      "slices, else spacing S over the focusable range")
+    rec.add_argument("--supersample", type=int, help="output pixels per lenslet; default: metadata.txt's, else 1")
+    rec.add_argument("--iterations", type=int, help="Richardson-Lucy iterations (default 30)")
+    rec.add_argument("--out", default="out/reconstruction", help="output folder (default: out/reconstruction)")
+    rec.add_argument("--quiet", action="store_true", help="no progress bars")
     info.set_defaults(func=_cmd_info)
+    rec.set_defaults(func=_cmd_reconstruct)
     demo = sub.add_parser("demo", help="run the headless pipeline on the shipped sample")
     demo.add_argument("--out", default="out", help="output folder (default: out)")
     demo.add_argument("--quiet", action="store_true", help="no progress bars")

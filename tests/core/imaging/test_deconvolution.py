@@ -127,3 +127,34 @@ def test_dask_float64_equals_in_memory_float64(point_stack):
     reference = richardson_lucy(stack.data, psf, 5, precision="float64")
     chunked = richardson_lucy_dask(stack.data, psf, 5, chunks=(8, 8), precision="float64")
     assert np.allclose(chunked, reference, rtol=1e-9, atol=1e-12 * reference.max())
+
+
+def test_no_bright_frame_on_a_uniform_background(point_stack):
+    """A background that fills the field of view and continues past it (uniform in x and y, in the
+    stack's depth range): its z-stack must not have a bright frame. Taking the object as zero beyond
+    the lateral faces (boundary="zero") misplaces the light from outside (faces off by more than
+    30 %); the laterally extended estimate normalised by H^T M (the default) keeps every plane's
+    faces between 0.9 and 1.05 of its centre. The focal stack of the scene is computed by brute force here (convolution of the whole
+    scene, cut to the field of view)."""
+    from scipy.signal import fftconvolve
+
+    _, stack, psf = point_stack
+    n_z, n_y, n_x = stack.data.shape
+    scene = np.zeros((n_z, n_y + psf.shape[1], n_x + psf.shape[2]))
+    scene[2:-2] = 1.0  # a uniform slab, laterally unbounded
+    full = fftconvolve(scene, psf, mode="same")
+    cy, cx = (full.shape[1] - n_y) // 2, (full.shape[2] - n_x) // 2
+    observed = full[:, cy:cy + n_y, cx:cx + n_x]
+    zero = richardson_lucy(observed, psf, 30, boundary="zero")
+    lateral = richardson_lucy(observed, psf, 30)
+
+    def rim_over_centre(z):
+        centre = z[:, n_y // 2 - 1:n_y // 2 + 2, n_x // 2 - 1:n_x // 2 + 2].mean(axis=(1, 2))
+        rim = np.concatenate([z[:, [0, -1], :].reshape(n_z, -1), z[:, :, [0, -1]].reshape(n_z, -1)], axis=1)
+        return rim / centre[:, None]
+
+    assert np.abs(rim_over_centre(zero) - 1).max() > 0.3  # the zero boundary's faces are off
+    ratio = rim_over_centre(lateral)[2:-2]  # the planes of the slab
+    assert ratio.max() <= 1.05 and ratio.min() >= 0.9  # no frame: faces as bright as the centre
+    on_dask = richardson_lucy_dask(observed, psf, 30, chunks=(8, 8))
+    assert np.allclose(on_dask, lateral, rtol=1e-4, atol=1e-5 * observed.max())

@@ -123,6 +123,20 @@ def _validate(stack: np.ndarray, psf: np.ndarray, n_iter: int) -> None:
         raise ValueError("psf must be finite, non-negative and not all zero")
 
 
+def boundary_padding(psf: np.ndarray, share: float = 0.995) -> tuple[int, int, int]:
+    """Per axis, the half width of the centred window that holds ``share`` of the PSF's light: how
+    far beyond the stack the extended estimate reaches (light from farther out is negligible)."""
+    psf = np.asarray(psf, dtype=np.float64)
+    total = psf.sum()
+    pad = []
+    for axis in range(3):
+        marginal = psf.sum(axis=tuple(a for a in range(3) if a != axis))
+        c = marginal.size // 2
+        held = np.array([marginal[c - r:c + r + 1].sum() for r in range(c + 1)])
+        pad.append(int(np.argmax(held >= share * total)) if total > 0 else 0)
+    return tuple(pad)
+
+
 def _rl_update(estimate, observed, blurred, convolve_mirrored, eps):
     # Richardson-Lucy: x <- x * H^T (y / H x); a ratio over a vanishing blur is set to 0, not inf.
     ratio = np.where(blurred > eps, observed / np.maximum(blurred, eps), 0.0)
@@ -138,6 +152,7 @@ def richardson_lucy(
     precision: str = "float32",
     progress: ProgressCallback = None,
     history: list | None = None,
+    boundary: str = "lateral",
 ):
     """Richardson-Lucy deconvolution of a focal stack with its focal-stack PSF.
 
@@ -158,6 +173,15 @@ def richardson_lucy(
         ``progress(done, total, message)`` after each iteration; raise ``Cancelled`` to stop.
     history : list, optional
         If given, the relative change ``||x_k - x_{k-1}|| / ||x_k||`` of each iteration is appended.
+    boundary : {"lateral", "extended", "zero"}
+        "lateral" (default): the estimate extends beyond the stack's lateral faces by the half width
+        that holds 99.5 % of the PSF's light (:func:`boundary_padding`), only the measured voxels are
+        compared, and the update is normalised by ``H^T M`` over them (Bertero & Boccacci 2005), so
+        light from a sample that continues past the field of view is not piled onto the volume's
+        sides (the bright frame). "extended": the same on the axial faces too, for a sample that
+        continues above and below the stack (on GUV it widens the ring by 1 um against napari-LF's
+        reconstruction: a stack of few planes does not hold the extension). "zero": the object is
+        taken as zero outside the stack.
 
     Returns
     -------
@@ -166,9 +190,9 @@ def richardson_lucy(
 
     Notes
     -----
-    ``x_{k+1} = x_k . H^T (y / (H x_k))`` (Richardson 1972; Lucy 1974) with H the 3D convolution by
-    the PSF and H^T the convolution by its mirror image. Multiplicative updates keep x >= 0; the
-    PSF's unit sum keeps total flux.
+    ``x_{k+1} = x_k . H^T (M y / (H x_k)) / H^T M`` (Richardson 1972; Lucy 1974) with H the 3D
+    convolution by the PSF, H^T the convolution by its mirror image and M the measured region (all
+    of it with ``boundary="zero"``, where ``H^T M = 1``). Multiplicative updates keep x >= 0.
     """
     if precision not in ("float32", "float64"):
         raise ValueError(f"precision must be 'float32' or 'float64', got {precision!r}")
@@ -179,24 +203,42 @@ def richardson_lucy(
     _validate(observed, psf, n_iter)
     if not np.isfinite(observed).all():
         raise ValueError("stack contains NaN or inf; expected finite values")
+    if boundary not in ("lateral", "extended", "zero"):
+        raise ValueError(f"boundary must be 'lateral', 'extended' or 'zero', got {boundary!r}")
     observed = np.clip(observed.astype(dtype), 0.0, None)
     convolve = FFTConvolver(psf, workers=workers, dtype=dtype)
     scale = float(observed.max()) if observed.size else 0.0
     # relative guard, well above float32's smallest normal number
     eps = max(scale, 1e-30) * (1e-7 if dtype == np.float32 else 1e-12)
     mean = float(observed.mean(dtype=np.float64)) if observed.size else 0.0
-    estimate = np.full(observed.shape, mean, dtype=dtype)
+    pad = {"extended": boundary_padding(psf), "lateral": (0,) + boundary_padding(psf)[1:]}.get(boundary, (0, 0, 0))
+    inner = tuple(slice(p, p + n) for p, n in zip(pad, observed.shape))
+    extended = tuple(n + 2 * p for n, p in zip(observed.shape, pad))
+    if boundary != "zero":
+        measured = np.zeros(extended, dtype=dtype)
+        measured[inner] = 1.0
+        # H^T M: how much of each voxel's light lands on measured voxels; voxels (almost) no
+        # measurement sees keep their value instead of a division by ~0
+        sensitivity = convolve(measured, mirrored=True)
+        sensitivity = np.where(sensitivity > 1e-3, sensitivity, np.inf).astype(dtype)
+    estimate = np.full(extended, mean, dtype=dtype)
+    ratio = np.zeros(extended, dtype=dtype)
     n_iter = int(n_iter)
     for k in range(n_iter):
         report(progress, k, n_iter, "deconvolve: Richardson-Lucy iterations")
-        blurred = convolve(estimate)
-        updated = _rl_update(estimate, observed, blurred, lambda r: convolve(r, mirrored=True), eps)
-        updated = np.clip(updated, 0.0, None).astype(dtype, copy=False)
+        blurred = convolve(estimate)[inner]
+        # a ratio over a vanishing blur is set to 0, not inf
+        ratio[inner] = np.where(blurred > eps, observed / np.maximum(blurred, eps), 0.0)
+        correction = convolve(ratio, mirrored=True)
+        if boundary != "zero":
+            correction = correction / sensitivity
+        updated = np.clip(estimate * correction, 0.0, None).astype(dtype, copy=False)
         if history is not None:
-            history.append(float(np.linalg.norm(updated - estimate) / max(np.linalg.norm(updated), 1e-300)))
+            history.append(float(np.linalg.norm(updated[inner] - estimate[inner])
+                                 / max(np.linalg.norm(updated[inner]), 1e-300)))
         estimate = updated
     report(progress, n_iter, n_iter, "deconvolve: Richardson-Lucy iterations")
-    result = estimate.astype(np.float32)
+    result = np.ascontiguousarray(estimate[inner], dtype=np.float32)
     if volume is not None:
         return Volume(result, volume.grid, kind="z-stack")
     return result
@@ -211,9 +253,10 @@ def richardson_lucy_dask(
     precision: str = "float32",
     progress: ProgressCallback = None,
     client=None,
+    boundary: str = "lateral",
 ):
     """Richardson-Lucy over lateral tiles with dask (locally or on a ``distributed`` cluster); equal to
-    :func:`richardson_lucy`.
+    :func:`richardson_lucy` (with the same ``boundary``).
 
     The stack is split into lateral tiles (all planes in each); every convolution is a dask
     ``map_overlap`` whose halo is the PSF's half width (derived from the PSF, not guessed) with a
@@ -261,6 +304,18 @@ def richardson_lucy_dask(
     scale = float(observed.max().compute()) if observed.size else 0.0
     eps = max(scale, 1e-30) * (1e-7 if dtype == np.float32 else 1e-12)
     mean = float(observed.mean(dtype=np.float64).compute()) if observed.size else 0.0
+    if boundary not in ("lateral", "extended", "zero"):
+        raise ValueError(f"boundary must be 'lateral', 'extended' or 'zero', got {boundary!r}")
+    shape = observed.shape
+    pad = {"extended": boundary_padding(psf), "lateral": (0,) + boundary_padding(psf)[1:]}.get(boundary, (0, 0, 0))
+    inner = tuple(slice(q, q + n) for q, n in zip(pad, shape))
+    if boundary != "zero":
+        # the estimate extends half a PSF beyond the stack; only measured voxels are compared
+        observed = da.pad(observed, [(q, q) for q in pad], mode="constant").rechunk(
+            (shape[0] + 2 * pad[0], ny, nx))
+        measured = da.pad(da.ones(shape, chunks=(shape[0], ny, nx), dtype=dtype), [(q, q) for q in pad],
+                          mode="constant").rechunk(observed.chunks)
+        observed = client.persist(observed) if client is not None else observed.persist()
     estimate = da.full(observed.shape, mean, chunks=observed.chunks, dtype=dtype)
     # A halo wider than the array holds only zeros beyond it: n - 1 is then already exact. Along an
     # axis held in one chunk no halo is needed at all: the FFT's own zero padding is the boundary.
@@ -276,15 +331,24 @@ def richardson_lucy_dask(
     def blur_mirrored(block):
         return convolve(block, mirrored=True)
 
+    if boundary != "zero":
+        sensitivity = measured.map_overlap(blur_mirrored, depth=depth, boundary=0, dtype=dtype)
+        sensitivity = da.where(sensitivity > 1e-3, sensitivity, np.inf).astype(dtype)
+        sensitivity = client.persist(sensitivity) if client is not None else sensitivity.persist()
     n_iter = int(n_iter)
     for k in range(n_iter):
         report(progress, k, n_iter, "deconvolve: Richardson-Lucy iterations (dask)")
         blurred = estimate.map_overlap(blur, depth=depth, boundary=0, dtype=dtype)
         ratio = da.where(blurred > eps, observed / da.maximum(blurred, eps), 0.0).astype(dtype)
+        if boundary != "zero":
+            ratio = ratio * measured  # outside the stack nothing was measured
         correction = ratio.map_overlap(blur_mirrored, depth=depth, boundary=0, dtype=dtype)
+        if boundary != "zero":
+            correction = correction / sensitivity
         estimate = da.clip(estimate * correction, 0.0, None).astype(dtype)
         estimate = client.persist(estimate) if client is not None else estimate.persist()
     report(progress, n_iter, n_iter, "deconvolve: Richardson-Lucy iterations (dask)")
+    estimate = estimate[inner]
     if client is not None:
         result = client.compute(estimate.astype(np.float32)).result()
     else:

@@ -23,7 +23,8 @@ from napari_vlfe.core.optics.sampling import OpticalSetup, OpticalSide
 from napari_vlfe.core.optics.setup_io import load_setup
 from napari_vlfe.core.progress import ProgressCallback, report
 
-__all__ = ["DEFAULT_RL_ITERATIONS", "ImagingResult", "RawLightField", "reconstruct", "open_raw_lightfield"]
+__all__ = ["DEFAULT_RL_ITERATIONS", "ImagingResult", "RawLightField", "reconstruct", "open_raw_lightfield",
+           "find_raw_beside"]
 
 # Chosen from docs/deconvolution_accuracy.md: on the synthetic microsphere sample the error against
 # the truth stops falling between 30 and 100 iterations, while the time grows linearly.
@@ -32,65 +33,134 @@ DEFAULT_RL_ITERATIONS = 30
 
 @dataclass
 class RawLightField:
-    """A raw frame with its optics and, where found, its white and dark frames."""
+    """A raw frame with its optics and, where found, its white and dark frames.
+
+    ``depths_um`` and ``supersample`` are the reconstruction napari-LF's metadata asks for (None
+    without it); ``looked_for`` says, for a white or dark frame not found, what was searched."""
 
     raw: np.ndarray
     setup: OpticalSetup
     white: np.ndarray | None = None
     dark: np.ndarray | None = None
     source: Path | None = None
+    white_path: Path | None = None
+    dark_path: Path | None = None
+    depths_um: np.ndarray | None = None
+    supersample: int | None = None
+    looked_for: dict = field(default_factory=dict)
 
 
 _WHITE_HINTS = ("radiometry", "white", "flat")
 _DARK_HINTS = ("dark",)
 
 
-def open_raw_lightfield(path: str | os.PathLike) -> RawLightField:
-    """Open a raw light-field frame with the metadata beside it.
+def _find_frame(folder: Path, raw_path: Path, named: str | None, hints: tuple[str, ...], what: str):
+    """The frame metadata names (any image extension), else the first image whose name holds a hint.
+    Returns (path or None, what was looked for)."""
+    from napari_vlfe.core.imaging.raw_io import RAW_SUFFIXES
 
-    Looks in the frame's folder for ``setup.json`` (napari-vlfe), then ``metadata.txt``
-    (napari-LF), then a ``.lfc`` file (napari-LF, HDF5), and for white (``*Radiometry*``,
-    ``*white*``, ``*flat*``) and dark (``*Dark*``) frames of the same type.
+    tried = []
+    if named:
+        stem = Path(named).stem
+        candidates = [folder / named] + [folder / (stem + suffix) for suffix in RAW_SUFFIXES]
+        for candidate in candidates:
+            if candidate.is_file() and candidate != raw_path:
+                return candidate, ""
+        tried.append(f"{named!r} (named in metadata.txt, any of {', '.join(RAW_SUFFIXES)})")
+    images = [f for f in sorted(folder.iterdir()) if f.is_file() and f.suffix.lower() in RAW_SUFFIXES and f != raw_path]
+    for other in images:
+        if any(h in other.name.lower() for h in hints):
+            return other, ""
+    tried.append(f"an image ({', '.join(RAW_SUFFIXES)}) whose name contains {' or '.join(repr(h) for h in hints)}")
+    return None, f"no {what} frame in {folder}: looked for " + "; then ".join(tried)
+
+
+def find_raw_beside(metadata_path: str | os.PathLike) -> Path | None:
+    """The raw frame napari-LF's metadata names (or a single non-white, non-dark image) beside it."""
+    from napari_vlfe.core.imaging.raw_io import RAW_SUFFIXES
+    from napari_vlfe.core.optics.setup_io import napari_lf_hints
+
+    metadata_path = Path(metadata_path)
+    folder = metadata_path.parent
+    named = napari_lf_hints(metadata_path).get("raw")
+    if named:
+        for candidate in [folder / named] + [folder / (Path(named).stem + s) for s in RAW_SUFFIXES]:
+            if candidate.is_file():
+                return candidate
+    images = [f for f in sorted(folder.iterdir()) if f.is_file() and f.suffix.lower() in RAW_SUFFIXES
+              and not any(h in f.name.lower() for h in _WHITE_HINTS + _DARK_HINTS)]
+    return images[0] if len(images) == 1 else None
+
+
+def open_raw_lightfield(path: str | os.PathLike, *, white=None, dark=None, setup=None) -> RawLightField:
+    """Open a raw light-field frame with the metadata and calibration frames beside it.
+
+    Parameters
+    ----------
+    path : path-like
+        The raw frame (TIFF or PNG).
+    white, dark : path-like, optional
+        The white (radiometry) and dark frames; by default found beside the raw frame: the names
+        napari-LF's ``metadata.txt`` gives (whatever their extension), else an image whose name
+        contains ``radiometry``, ``white`` or ``flat`` (white) or ``dark``.
+    setup : path-like, optional
+        ``setup.json`` or napari-LF ``metadata.txt``; by default the one beside the frame, then a
+        ``.lfc`` file there.
 
     Raises
     ------
     ValueError
         When no metadata is found, or the frames disagree in shape.
     """
+    from napari_vlfe.core.optics.setup_io import napari_lf_hints
+
     path = Path(path)
     raw = read_raw_image(path)
     folder = path.parent
-    setup = None
-    for candidate in ("setup.json", "metadata.txt"):
-        if (folder / candidate).is_file():
-            setup = load_setup(folder / candidate, device_shape_px=raw.shape)
-            break
-    if setup is None:
+    loaded = None
+    metadata = Path(setup) if setup is not None else None
+    if metadata is None:
+        for candidate in ("setup.json", "metadata.txt"):
+            if (folder / candidate).is_file():
+                metadata = folder / candidate
+                break
+    if metadata is not None:
+        loaded = load_setup(metadata, device_shape_px=raw.shape)
+    else:
         lfcs = sorted(folder.glob("*.lfc"))
         if lfcs:
-            setup = read_lfc(lfcs[0], device_shape_px=raw.shape).setup
-    if setup is None:
+            loaded = read_lfc(lfcs[0], device_shape_px=raw.shape).setup
+    if loaded is None:
         raise ValueError(
-            f"no optics metadata beside {path.name}: expected setup.json, metadata.txt or a .lfc file in {folder}"
+            f"no optics metadata beside {path.name}: expected setup.json, metadata.txt or a .lfc file in {folder} "
+            "(or pass one)"
         )
-    if (setup.imaging.device.height_px, setup.imaging.device.width_px) != raw.shape:
+    if (loaded.imaging.device.height_px, loaded.imaging.device.width_px) != raw.shape:
         raise ValueError(
             f"{path.name} is {raw.shape[1]} x {raw.shape[0]} px but the set-up's camera is "
-            f"{setup.imaging.device.width_px} x {setup.imaging.device.height_px} px: contradictory metadata"
+            f"{loaded.imaging.device.width_px} x {loaded.imaging.device.height_px} px: contradictory metadata"
         )
-
-    def find(hints):
-        for other in sorted(folder.iterdir()):
-            if other == path or other.suffix.lower() != path.suffix.lower():
-                continue
-            if any(h in other.name.lower() for h in hints):
-                frame = read_raw_image(other)
-                if frame.shape != raw.shape:
-                    raise ValueError(f"{other.name} has shape {frame.shape}; expected the raw frame's {raw.shape}")
-                return frame
-        return None
-
-    return RawLightField(raw=raw, setup=setup, white=find(_WHITE_HINTS), dark=find(_DARK_HINTS), source=path)
+    # napari-LF's metadata.txt also names the frames and the reconstruction, whichever file gave the optics
+    napari_lf = metadata if metadata is not None and metadata.name != "setup.json" else folder / "metadata.txt"
+    hints = napari_lf_hints(napari_lf) if napari_lf.is_file() else {}
+    result = RawLightField(raw=raw, setup=loaded, source=path, depths_um=hints.get("depths_um"),
+                           supersample=hints.get("supersample"))
+    for key, given, hint_names in (("white", white, _WHITE_HINTS), ("dark", dark, _DARK_HINTS)):
+        if given is not None:
+            frame_path, missing = Path(given), ""
+            if not frame_path.is_file():
+                raise FileNotFoundError(f"{key} frame not found: {frame_path}")
+        else:
+            frame_path, missing = _find_frame(folder, path, hints.get(key), hint_names, key)
+        if frame_path is None:
+            result.looked_for[key] = missing
+            continue
+        frame = read_raw_image(frame_path)
+        if frame.shape != raw.shape:
+            raise ValueError(f"{frame_path.name} has shape {frame.shape}; expected the raw frame's {raw.shape}")
+        setattr(result, key, frame)
+        setattr(result, f"{key}_path", frame_path)
+    return result
 
 
 @dataclass
@@ -114,6 +184,7 @@ def reconstruct(
     supersample: int = 1,
     n_iter: int = DEFAULT_RL_ITERATIONS,
     n_directions: int | None = None,
+    allow_outside_range: bool = False,
     progress: ProgressCallback = None,
 ) -> ImagingResult:
     """Calibrate (unless a grid is given), decode, refocus and deconvolve one raw frame.
@@ -131,6 +202,8 @@ def reconstruct(
         As in :func:`~.refocus.focal_stack` (default spacing S over the focusable range F).
     n_iter : int
         Richardson-Lucy iterations (``DEFAULT_RL_ITERATIONS``).
+    allow_outside_range : bool
+        Refocus beyond the focusable range F/2 without raising.
     """
     timings = {}
     steps = 4
@@ -148,7 +221,7 @@ def reconstruct(
     timings["decode"] = time.perf_counter() - start
     start = time.perf_counter()
     report(progress, 2, steps, "imaging: refocusing the focal stack")
-    stack = focal_stack(lightfield, depths_um, supersample=supersample)
+    stack = focal_stack(lightfield, depths_um, supersample=supersample, allow_outside_range=allow_outside_range)
     timings["refocus"] = time.perf_counter() - start
     start = time.perf_counter()
     report(progress, 3, steps, "imaging: deconvolving (Richardson-Lucy)")

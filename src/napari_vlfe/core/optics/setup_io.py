@@ -19,6 +19,8 @@ import re
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from napari_vlfe.core.io.atomic import write_text_atomic
 from napari_vlfe.core.optics.sampling import MicrolensArray, Objective, OpticalSetup, OpticalSide, PixelDevice
 
@@ -340,6 +342,42 @@ def read_napari_lf_metadata(
         raise SetupError(str(path), c.problems)
     comments = data.get("main", {}).get("comments", "") if isinstance(data.get("main"), dict) else ""
     return OpticalSetup(imaging=side, illumination=None, description=str(comments))
+
+
+def napari_lf_hints(path: str | os.PathLike) -> dict:
+    """What napari-LF's ``metadata.txt`` says beyond the optics: the file names of the raw, white
+    (radiometry) and dark frames, and the reconstruction's slices, spacing, z centre and
+    supersampling. Missing or malformed entries are left out; an unreadable file gives ``{}``."""
+    try:
+        data = read_json(Path(path))
+    except (OSError, ValueError):
+        return {}
+    if not isinstance(data, dict) or not isinstance(data.get("calibrate"), dict):
+        return {}
+    cal = data["calibrate"]
+    hints: dict = {}
+    for key, name in (("white", "radiometry_frame_file"), ("dark", "dark_frame_file")):
+        if isinstance(cal.get(name), str) and cal[name].strip():
+            hints[key] = cal[name].strip()
+    for section in ("deconvolve", "rectify"):
+        entry = data.get(section)
+        if isinstance(entry, dict) and isinstance(entry.get("input_file"), str) and entry["input_file"].strip():
+            hints.setdefault("raw", entry["input_file"].strip())
+    try:
+        n = int(cal["num_slices"])
+        spacing = float(cal["um_per_slice"])
+        centre = float(cal.get("z_center", 0.0))
+        if n >= 1 and spacing > 0 and math.isfinite(spacing) and math.isfinite(centre):
+            hints["depths_um"] = centre + (np.arange(n) - (n - 1) / 2) * spacing
+    except (KeyError, TypeError, ValueError):
+        pass
+    try:
+        supersample = int(cal["supersample"])
+        if supersample >= 1:
+            hints["supersample"] = supersample
+    except (KeyError, TypeError, ValueError):
+        pass
+    return hints
 
 
 def load_setup(path: str | os.PathLike, device_shape_px: tuple[int, int] | None = None) -> OpticalSetup:

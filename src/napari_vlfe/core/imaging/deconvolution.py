@@ -311,10 +311,12 @@ def richardson_lucy_dask(
     inner = tuple(slice(q, q + n) for q, n in zip(pad, shape))
     if boundary != "zero":
         # the estimate extends half a PSF beyond the stack; only measured voxels are compared
-        observed = da.pad(observed, [(q, q) for q in pad], mode="constant").rechunk(
-            (shape[0] + 2 * pad[0], ny, nx))
-        measured = da.pad(da.ones(shape, chunks=(shape[0], ny, nx), dtype=dtype), [(q, q) for q in pad],
-                          mode="constant").rechunk(observed.chunks)
+        # an axis held in one tile stays in one tile (no halo exchange), others keep the tile size
+        tiles = tuple(n + 2 * q if len(c) == 1 else t
+                      for n, q, c, t in zip(shape, pad, observed.chunks, (shape[0], ny, nx)))
+        observed = da.pad(observed, [(q, q) for q in pad], mode="constant").rechunk(tiles)
+        measured = da.pad(da.ones(shape, chunks=(shape[0], ny, nx), dtype=dtype),
+                          [(q, q) for q in pad], mode="constant").rechunk(observed.chunks)
         observed = client.persist(observed) if client is not None else observed.persist()
     estimate = da.full(observed.shape, mean, chunks=observed.chunks, dtype=dtype)
     # A halo wider than the array holds only zeros beyond it: n - 1 is then already exact. Along an

@@ -23,7 +23,7 @@ import numpy as np
 
 from napari_vlfe.core.optics.rays import lenslet_offsets
 
-__all__ = ["hat_weights", "back_project", "forward_project_plane"]
+__all__ = ["hat_weights", "back_project", "padded_views", "forward_project_plane"]
 
 
 def hat_weights(positions: np.ndarray, grid_axis: np.ndarray, width: float | None = None) -> np.ndarray:
@@ -45,71 +45,79 @@ def _taps(axis_um, slopes, z, first_um, spacing_um):
     return floor.astype(np.int64), (position - floor)
 
 
-@numba.njit(parallel=True, cache=True)
-def _gather_views(lf, aperture, ty, fy, sx, fx, t_lo, n_t_total, plane, count, want_count):
-    n_v, n_u, n_tb, n_s = lf.shape
-    n_y = ty.shape[2]
-    n_x = sx.shape[2]
-    t_hi = t_lo + n_tb
+@numba.njit(parallel=True, cache=True, fastmath=True)
+def _gather_views(padded, views, ty, wy0, wy1, sx, wx0, wx1, plane):
+    """plane[j, i] = sum over views of the bilinear sample of the zero-bordered view at (ty, sx):
+    indices are pre-clamped into the zero border and weights pre-zeroed, so the loop has no branch."""
+    n_views = views.shape[0]
+    n_y = ty.shape[1]
+    n_x = sx.shape[1]
     for j in numba.prange(n_y):
-        for v in range(n_v):
-            for u in range(n_u):
-                if not aperture[v, u]:
-                    continue
-                t0 = ty[v, u, j]
-                f = fy[v, u, j]
-                w_t0 = 1.0 - f
-                w_t1 = f
-                # the ray count uses the whole lenslet array, the data only this band's rows
-                cy = 0.0
-                if want_count:
-                    if 0 <= t0 < n_t_total:
-                        cy += w_t0
-                    if 0 <= t0 + 1 < n_t_total:
-                        cy += w_t1
-                in0 = t_lo <= t0 < t_hi
-                in1 = t_lo <= t0 + 1 < t_hi
-                if not (in0 or in1 or cy > 0.0):
-                    continue
-                for i in range(n_x):
-                    s0 = sx[v, u, i]
-                    g = fx[v, u, i]
-                    total = 0.0
-                    if 0 <= s0 < n_s:
-                        if in0:
-                            total += w_t0 * (1.0 - g) * lf[v, u, t0 - t_lo, s0]
-                        if in1:
-                            total += w_t1 * (1.0 - g) * lf[v, u, t0 + 1 - t_lo, s0]
-                    if 0 <= s0 + 1 < n_s:
-                        if in0:
-                            total += w_t0 * g * lf[v, u, t0 - t_lo, s0 + 1]
-                        if in1:
-                            total += w_t1 * g * lf[v, u, t0 + 1 - t_lo, s0 + 1]
-                    plane[j, i] += total
-                    if want_count and cy > 0.0:
-                        cx = 0.0
-                        if 0 <= s0 < n_s:
-                            cx += 1.0 - g
-                        if 0 <= s0 + 1 < n_s:
-                            cx += g
-                        count[j, i] += cy * cx
+        for q in range(n_views):
+            a0 = wy0[q, j]
+            a1 = wy1[q, j]
+            if a0 == 0.0 and a1 == 0.0:
+                continue
+            vq = views[q]
+            t0 = ty[q, j]
+            for i in range(n_x):
+                s0 = sx[q, i]
+                b0 = wx0[q, i]
+                b1 = wx1[q, i]
+                plane[j, i] += a0 * (b0 * padded[vq, t0, s0] + b1 * padded[vq, t0, s0 + 1]) + a1 * (
+                    b0 * padded[vq, t0 + 1, s0] + b1 * padded[vq, t0 + 1, s0 + 1])
+
+
+def _axis_taps(axis_um, slopes, z, first_um, spacing_um, n_valid, lo, hi):
+    """For every view q and output sample: the padded index of the lower tap (clamped into the zero
+    border), the two weights with taps outside [lo, hi) zeroed, and the ray-count weights of the
+    whole array [0, n_valid). Shapes (Q, N)."""
+    position = (axis_um[None, :] - z * slopes[:, None] - first_um) / spacing_um
+    floor = np.floor(position)
+    frac = position - floor
+    i0 = floor.astype(np.int64)
+    inside0 = (i0 >= lo) & (i0 < hi)
+    inside1 = (i0 + 1 >= lo) & (i0 + 1 < hi)
+    w0 = np.where(inside0, 1.0 - frac, 0.0)
+    w1 = np.where(inside1, frac, 0.0)
+    # padded index: row lo sits at 1; anything outside reads the zero borders 0 or hi - lo + 1
+    index = np.clip(i0 - lo + 1, 0, hi - lo)
+    count = np.where((i0 >= 0) & (i0 < n_valid), 1.0 - frac, 0.0) + np.where((i0 + 1 >= 0) & (i0 + 1 < n_valid), frac, 0.0)
+    return index, w0, w1, count
+
+
+def padded_views(lf) -> np.ndarray:
+    """The views of ``lf`` (V, U, T, S) as (V*U, T+2, S+2) float32 with a zero border (for :func:`back_project`)."""
+    n_v, n_u, n_t, n_s = lf.shape
+    padded = np.zeros((n_v * n_u, n_t + 2, n_s + 2), dtype=np.float32)
+    padded[:, 1:-1, 1:-1] = np.asarray(lf, dtype=np.float32).reshape(n_v * n_u, n_t, n_s)
+    return padded
 
 
 def back_project(lf, aperture, slope_y, slope_x, d_um, z_um, y_axis, x_axis, *, n_t_total=None, t_lo=0,
-                 want_count=True):
+                 want_count=True, padded=None):
     """Sum of the rays of ``lf`` (V, U, Tb, S; rows ``t_lo`` ... of a ``n_t_total``-row array) on
     the plane z, with lenslet-wide hats; returns (plane, ray count), float64 (Y, X) each.
 
     The count is the summed hat weight of every ray inside the NA of the *whole* array at each
-    pixel (what refocusing divides by); it needs no data."""
+    pixel (what refocusing divides by); it needs no data: a (Y, views) x (views, X) product.
+    ``padded``: :func:`padded_views` of ``lf`` when several planes are refocused from it."""
     n_v, n_u, n_tb, n_s = lf.shape
     n_t_total = n_tb if n_t_total is None else int(n_t_total)
-    ty, fy = _taps(np.asarray(y_axis, np.float64), slope_y, float(z_um), lenslet_offsets(n_t_total, d_um)[0], d_um)
-    sx, fx = _taps(np.asarray(x_axis, np.float64), slope_x, float(z_um), lenslet_offsets(n_s, d_um)[0], d_um)
+    v_idx, u_idx = np.nonzero(np.asarray(aperture, dtype=bool))
+    views = (v_idx * n_u + u_idx).astype(np.int64)
+    sy, sx_slopes = slope_y[v_idx, u_idx], slope_x[v_idx, u_idx]
+    z = float(z_um)
+    ty, wy0, wy1, cy = _axis_taps(np.asarray(y_axis, np.float64), sy, z, lenslet_offsets(n_t_total, d_um)[0], d_um,
+                                  n_t_total, int(t_lo), int(t_lo) + n_tb)
+    sx, wx0, wx1, cx = _axis_taps(np.asarray(x_axis, np.float64), sx_slopes, z, lenslet_offsets(n_s, d_um)[0], d_um,
+                                  n_s, 0, n_s)
+    if padded is None:
+        padded = padded_views(lf)
     plane = np.zeros((len(y_axis), len(x_axis)))
-    count = np.zeros((len(y_axis), len(x_axis)) if want_count else (1, 1))
-    _gather_views(lf, np.ascontiguousarray(aperture, dtype=np.bool_), ty, fy, sx, fx, int(t_lo), n_t_total, plane,
-                  count, bool(want_count))
+    if views.size:
+        _gather_views(padded, views, ty, wy0, wy1, sx, wx0, wx1, plane)
+    count = cy.T @ cx if want_count else np.zeros((1, 1))
     return plane, count
 
 

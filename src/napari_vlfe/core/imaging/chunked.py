@@ -21,7 +21,7 @@ from __future__ import annotations
 import numpy as np
 
 from napari_vlfe.core.grid import Volume
-from napari_vlfe.core.imaging._projector import back_project
+from napari_vlfe.core.imaging._projector import back_project, padded_views
 from napari_vlfe.core.imaging.calibration import LensletGrid
 from napari_vlfe.core.imaging.deconvolution import focal_stack_psf, richardson_lucy_dask
 from napari_vlfe.core.imaging.lightfield import LightField, decode_rows, rows_needed
@@ -42,18 +42,19 @@ def _band_partial(raw_rows, dark_rows, white_rows, white_stats, first_row, grid,
     aperture = pupil_mask(n, n)
     weighted = np.ascontiguousarray(np.where(aperture[:, :, None, None], lf, 0.0), dtype=np.float32)
     out = np.empty((len(depths), y_axis.size, x_axis.size), dtype=np.float32)
+    padded = padded_views(weighted)
     for k, z in enumerate(depths):
         out[k] = back_project(weighted, aperture, slope_y, slope_x, d, z, y_axis, x_axis, n_t_total=n_t, t_lo=t0,
-                              want_count=False)[0]
+                              want_count=False, padded=padded)[0]
     return out
 
 
 def _normalise(total, aperture, slope_y, slope_x, n_t, n_s, d, depths, y_axis, x_axis):
     """The summed band contributions divided by the ray count, plane by plane (as in refocus)."""
     out = np.empty(total.shape, dtype=np.float32)
-    geometry = np.zeros((aperture.shape[0], aperture.shape[1], n_t, n_s), np.float32)  # the count needs no data
+    geometry = np.zeros((aperture.shape[0], aperture.shape[1], 1, n_s), np.float32)  # the count needs no data
     for k, z in enumerate(depths):
-        count = back_project(geometry, aperture, slope_y, slope_x, d, z, y_axis, x_axis)[1]
+        count = back_project(geometry, aperture, slope_y, slope_x, d, z, y_axis, x_axis, n_t_total=n_t)[1]
         out[k] = normalised_by_ray_count(total[k], count, aperture)
     return out
 

@@ -10,7 +10,7 @@ from __future__ import annotations
 import numpy as np
 
 from napari_vlfe.core.grid import Volume
-from napari_vlfe.core.imaging._projector import back_project
+from napari_vlfe.core.imaging._projector import back_project, padded_views
 from napari_vlfe.core.imaging.lightfield import LightField
 from napari_vlfe.core.progress import ProgressCallback, report
 
@@ -46,8 +46,9 @@ def normalised_by_ray_count(plane: np.ndarray, count: np.ndarray, aperture: np.n
 def _refocus_block(weighted, aperture, slope_y, slope_x, d, z_values, y_axis, x_axis) -> np.ndarray:
     """Refocused planes for the given depths on the (y_axis, x_axis) tile; float32 (nz, ny, nx)."""
     out = np.empty((len(z_values), y_axis.size, x_axis.size), dtype=np.float32)
+    padded = padded_views(weighted)
     for k, z in enumerate(z_values):
-        plane, count = back_project(weighted, aperture, slope_y, slope_x, d, z, y_axis, x_axis)
+        plane, count = back_project(weighted, aperture, slope_y, slope_x, d, z, y_axis, x_axis, padded=padded)
         out[k] = normalised_by_ray_count(plane, count, aperture)
     return out
 
@@ -117,9 +118,12 @@ def focal_stack(
     weighted, slope_y, slope_x = _prepare(lightfield)
     out = np.empty(grid.shape, dtype=np.float32)
     d = lightfield.lenslet_spacing_um
+    padded = padded_views(weighted)
     for k, z in enumerate(depths):
         report(progress, k, depths.size, f"refocus: plane {k + 1}/{depths.size} at z = {z:.2f} um")
-        out[k] = _refocus_block(weighted, lightfield.aperture, slope_y, slope_x, d, [z], grid.y_um, grid.x_um)[0]
+        plane, count = back_project(weighted, lightfield.aperture, slope_y, slope_x, d, z, grid.y_um, grid.x_um,
+                                    padded=padded)
+        out[k] = normalised_by_ray_count(plane, count, lightfield.aperture)
     report(progress, depths.size, depths.size, "refocus: done")
     return Volume(out, grid, kind="focal stack")
 

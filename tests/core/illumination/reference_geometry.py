@@ -40,16 +40,19 @@ def lenslet_centre(rays, t, s):
 
 def cell_chords(grid, y0, x0, sy, sx, cells=None):
     """Entry depth and chord length of the line (y0 + sy z, x0 + sx z) in each cell (N, 3) of the
-    grid (default every cell): exact segment-box intersection, vectorised. Cells are half-open
-    [lo, hi) for a line parallel to an axis."""
+    grid (default every cell): exact segment-box intersection, vectorised. ``y0`` and ``x0`` may be
+    arrays of R lines of one direction: the results are then (R, N). Cells are half-open [lo, hi)
+    for a line parallel to an axis."""
     if cells is None:
         cells = np.stack(np.unravel_index(np.arange(int(np.prod(grid.shape))), grid.shape), axis=1)
     cells = np.asarray(cells)
     spacing = np.asarray(grid.spacing_um)
     lo = np.asarray(grid.origin_um) - spacing / 2 + cells * spacing
     hi = lo + spacing
-    enter, leave = lo[:, 0].copy(), hi[:, 0].copy()
+    shape = np.broadcast(np.asarray(y0)[..., None], lo[:, 0]).shape
+    enter, leave = np.broadcast_to(lo[:, 0], shape).copy(), np.broadcast_to(hi[:, 0], shape).copy()
     for axis, origin, slope in ((1, y0, sy), (2, x0, sx)):
+        origin = np.asarray(origin, dtype=np.float64)[..., None]
         if slope == 0:
             inside = (lo[:, axis] <= origin) & (origin < hi[:, axis])
             enter = np.where(inside, enter, np.inf)
@@ -88,29 +91,14 @@ def reference_states(labels, grid, rays):
     cell (exact segment-box intersections against every labelled cell, all rays of a direction at once)."""
     labelled = np.argwhere(labels > 0)
     is_e = labels[tuple(labelled.T)] == 1
-    spacing = np.asarray(grid.spacing_um)
-    lo = np.asarray(grid.origin_um) - spacing / 2 + labelled * spacing
-    hi = lo + spacing
     out = np.zeros(rays.shape, np.uint8)
     t, s = np.meshgrid(np.arange(rays.n_t), np.arange(rays.n_s), indexing="ij")
     y0, x0 = lenslet_centre(rays, t.ravel(), s.ravel())
     for v, u in np.ndindex(rays.n_directions, rays.n_directions):
         if not in_pupil(rays, v, u):
             continue  # no light outside the NA
-        sy, sx = direction_slopes(rays, v, u)
-        enter = np.broadcast_to(lo[:, 0], (y0.size, lo.shape[0])).copy()
-        leave = np.broadcast_to(hi[:, 0], enter.shape).copy()
-        for axis, origin, slope in ((1, y0, sy), (2, x0, sx)):
-            origin = origin[:, None]
-            if slope == 0:
-                inside = (lo[:, axis] <= origin) & (origin < hi[:, axis])
-                enter = np.where(inside, enter, np.inf)
-                continue
-            a = (lo[:, axis] - origin) / slope
-            b = (hi[:, axis] - origin) / slope
-            enter = np.maximum(enter, np.minimum(a, b))
-            leave = np.minimum(leave, np.maximum(a, b))
-        entered = (leave - enter) * np.sqrt(1 + sx * sx + sy * sy) > TOUCH * spacing.min()
+        enter, length = cell_chords(grid, y0, x0, *direction_slopes(rays, v, u), labelled)
+        entered = length > TOUCH * min(grid.spacing_um)
         first_e = np.where(entered & is_e, enter, np.inf).min(axis=1, initial=np.inf)
         first_n = np.where(entered & ~is_e, enter, np.inf).min(axis=1, initial=np.inf)
         hit_e, hit_n = np.isfinite(first_e), np.isfinite(first_n)

@@ -54,6 +54,17 @@ _WHITE_HINTS = ("radiometry", "white", "flat")
 _DARK_HINTS = ("dark",)
 
 
+def _named_frame(folder: Path, named: str, exclude: Path | None = None) -> Path | None:
+    """The file metadata names, or one with its stem and any raw-image extension, in ``folder``."""
+    from napari_vlfe.core.imaging.raw_io import RAW_SUFFIXES
+
+    stem = Path(named).stem
+    for candidate in [folder / named] + [folder / (stem + suffix) for suffix in RAW_SUFFIXES]:
+        if candidate.is_file() and candidate != exclude:
+            return candidate
+    return None
+
+
 def _find_frame(folder: Path, raw_path: Path, named: str | None, hints: tuple[str, ...], what: str):
     """The frame metadata names (any image extension), else the first image whose name holds a hint.
     Returns (path or None, what was looked for)."""
@@ -61,11 +72,9 @@ def _find_frame(folder: Path, raw_path: Path, named: str | None, hints: tuple[st
 
     tried = []
     if named:
-        stem = Path(named).stem
-        candidates = [folder / named] + [folder / (stem + suffix) for suffix in RAW_SUFFIXES]
-        for candidate in candidates:
-            if candidate.is_file() and candidate != raw_path:
-                return candidate, ""
+        found = _named_frame(folder, named, exclude=raw_path)
+        if found is not None:
+            return found, ""
         tried.append(f"{named!r} (named in metadata.txt, any of {', '.join(RAW_SUFFIXES)})")
     images = [f for f in sorted(folder.iterdir()) if f.is_file() and f.suffix.lower() in RAW_SUFFIXES and f != raw_path]
     for other in images:
@@ -83,10 +92,9 @@ def find_raw_beside(metadata_path: str | os.PathLike) -> Path | None:
     metadata_path = Path(metadata_path)
     folder = metadata_path.parent
     named = napari_lf_hints(metadata_path).get("raw")
-    if named:
-        for candidate in [folder / named] + [folder / (Path(named).stem + s) for s in RAW_SUFFIXES]:
-            if candidate.is_file():
-                return candidate
+    found = _named_frame(folder, named) if named else None
+    if found is not None:
+        return found
     images = [f for f in sorted(folder.iterdir()) if f.is_file() and f.suffix.lower() in RAW_SUFFIXES
               and not any(h in f.name.lower() for h in _WHITE_HINTS + _DARK_HINTS)]
     return images[0] if len(images) == 1 else None

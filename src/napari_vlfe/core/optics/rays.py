@@ -215,13 +215,3 @@ class RayBundle:
     def lenslet_y_um(self) -> np.ndarray:
         """y of lenslet row t at z = 0 (um)."""
         return lenslet_offsets(self.n_t, self.lenslet_spacing_um)
-
-    def to_lightfield_layout(self, per_ray_2d: np.ndarray) -> np.ndarray:
-        """(V*T, U*S) -> (V, U, T, S)."""
-        n, t, s = self.n_directions, self.n_t, self.n_s
-        return per_ray_2d.reshape(n, t, n, s).transpose(0, 2, 1, 3)
-
-    def from_lightfield_layout(self, lf: np.ndarray) -> np.ndarray:
-        """(V, U, T, S) -> (V*T, U*S)."""
-        n, t, s = self.n_directions, self.n_t, self.n_s
-        return np.ascontiguousarray(np.asarray(lf).transpose(0, 2, 1, 3).reshape(n * t, n * s))

@@ -133,14 +133,12 @@ def beam_kernel(cell_um: float, box_um: float, sigma_um: float) -> np.ndarray:
     return weights / weights.sum()
 
 
-def _beam_planes(volume: np.ndarray, grid: VolumeGrid, box_um: float, sigma_um: np.ndarray) -> np.ndarray:
-    """Each plane convolved laterally with the beam's box and Gaussian (zero outside the volume)."""
-    out = np.empty_like(volume)
+def _beam_planes(volume: np.ndarray, grid: VolumeGrid, box_um: float) -> np.ndarray:
+    """Each plane convolved laterally with the lenslet aperture's box, integrated over the cells
+    (zero outside the volume); the kernel is the same in every plane."""
     _, dy, dx = grid.spacing_um
-    for k in range(volume.shape[0]):
-        plane = ndimage.convolve1d(volume[k], beam_kernel(dx, box_um, float(sigma_um[k])), axis=1, mode="constant")
-        out[k] = ndimage.convolve1d(plane, beam_kernel(dy, box_um, float(sigma_um[k])), axis=0, mode="constant")
-    return out
+    along_x = ndimage.convolve1d(volume, beam_kernel(dx, box_um, 0.0), axis=2, mode="constant")
+    return ndimage.convolve1d(along_x, beam_kernel(dy, box_um, 0.0), axis=1, mode="constant")
 
 
 # a Gaussian wider than this many times the plane is refused: its kernel would cost more than the
@@ -239,13 +237,12 @@ def simulate(scene: Scene, *, rerecord: bool = False, n_lenslets_imaging: tuple[
     log_alpha = _log_transmission(transmission) if scene.effect("attenuation") is not None else None
     illumination = _transport(intensity, scene, rays, log_alpha, slopes, sub_weight)
     timings["attenuation" if log_alpha is not None else "geometric"] = time.perf_counter() - start
-    z_depth = scene.grid.z_um
     if diffraction is not None:
         report(progress, 1, 4, "simulation: diffraction")
         start = time.perf_counter()
         _, _, scale = _ray_geometry(scene, rays)
         # the lenslet aperture: every sub-ray stands for a box of one lenslet around its line
-        illumination = _beam_planes(illumination, scene.grid, scale * rays.lenslet_spacing_um, np.zeros(z_depth.size))
+        illumination = _beam_planes(illumination, scene.grid, scale * rays.lenslet_spacing_um)
         timings["diffraction"] = time.perf_counter() - start
     return _finish(scene, rays, labels, mask, illumination, timings, rerecord, n_lenslets_imaging, seed, progress)
 

@@ -7,7 +7,9 @@ from . import (
     fig3_fig7,
     fig4_fig5,
     imaging,
+    imaging_modes,
     masks,
+    refocus_speed,
     reliability,
     simulation,
     startup,
@@ -23,6 +25,8 @@ def main() -> None:
     calibration.main()
     imaging.main()
     deconvolution_accuracy.main()
+    imaging_modes.main()
+    refocus_speed.main()
     dmd_encoding.main()
     simulation.main()
     fig4_fig5.main()

@@ -93,6 +93,24 @@ def test_reconstruct_the_distorted_sea_urchin(tmp_path):
     assert "117 x 118 lenslets" in report and "99 %: 0.2" in report
 
 
+def test_reconstruct_in_wave_mode(tmp_path, guv_dir):
+    """`--mode wave`: the light field deconvolved with the wave-optics PSF; z-stack with physical
+    sizes, no focal stack (this mode makes none), the mode named in the report."""
+    import tifffile
+
+    out = tmp_path / "wave"
+    assert main(["reconstruct", str(guv_dir / "Lightfield_GUVExperim1.tif"), "--mode", "wave", "--out", str(out),
+                 "--quiet", "--iterations", "2", "--depths=-2:2:1"]) == 0
+    report = (out / "report.md").read_text()
+    assert "wave mode" in report and "Broxton" in report and "psf" in report
+    with tifffile.TiffFile(out / "zstack.ome.tif") as tif:
+        stack = tif.asarray()
+    # metadata.txt's supersampling 3 over 28 x 28 lenslets, the depths given
+    assert stack.shape == (5, 84, 84)
+    assert not (out / "focal_stack.ome.tif").exists()
+    assert "`focal_stack.ome.tif`" not in report
+
+
 def test_reconstruct_says_what_it_looked_for(tmp_path, guv_dir, capsys):
     import shutil
 

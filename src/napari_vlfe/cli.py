@@ -81,7 +81,7 @@ def _cmd_reconstruct(args) -> int:
 
     from napari_vlfe._figures import raw_with_grid, volume_montage
     from napari_vlfe.core.imaging.calibration import save_lenslet_grid
-    from napari_vlfe.core.imaging.pipeline import DEFAULT_RL_ITERATIONS, open_raw_lightfield, reconstruct
+    from napari_vlfe.core.imaging.pipeline import open_raw_lightfield, reconstruct
     from napari_vlfe.core.io.atomic import write_text_atomic
     from napari_vlfe.core.io.volume_io import write_ome_tiff
 
@@ -95,24 +95,29 @@ def _cmd_reconstruct(args) -> int:
         notes.append(f"No dark frame: {sample.looked_for['dark']}; reconstructed without dark subtraction.")
     side = sample.setup.imaging
     depths = _parse_depths(args.depths) if args.depths else sample.depths_um
-    supersample = args.supersample or sample.supersample or 1
+    supersample = args.supersample or sample.supersample  # None: the mode's default
     half = side.focusable_range_um() / 2
     if depths is not None and np.any(np.abs(depths) > half * (1 + 1e-9)):
         notes.append(f"Depths reach {np.abs(depths).max():.1f} um, beyond the focusable range +/-{half:.1f} um: "
                      "planes there are refocused from few rays.")
-    iterations = DEFAULT_RL_ITERATIONS if args.iterations is None else args.iterations
     result = reconstruct(sample.raw, side, white=sample.white, dark=sample.dark, depths_um=depths,
-                         supersample=supersample, n_iter=iterations, allow_outside_range=True,
+                         supersample=supersample, n_iter=args.iterations, mode=args.mode, allow_outside_range=True,
                          progress=None if args.quiet else _tqdm_progress())
+    supersample, iterations = result.supersample, result.n_iter
     grid = result.lenslet_grid
     save_lenslet_grid(grid, out / "lenslet_grid.json")
-    write_ome_tiff(result.focal_stack, out / "focal_stack.ome.tif", f"{raw_path.name}: focal stack")
-    write_ome_tiff(result.zstack, out / "zstack.ome.tif", f"{raw_path.name}: z-stack")
+    files = ["`zstack.ome.tif`"]
+    if result.focal_stack is not None:
+        write_ome_tiff(result.focal_stack, out / "focal_stack.ome.tif", f"{raw_path.name}: focal stack")
+        files.insert(0, "`focal_stack.ome.tif`")
+    write_ome_tiff(result.zstack, out / "zstack.ome.tif", f"{raw_path.name}: z-stack ({result.mode} mode)")
     raw_with_grid(sample.white.astype(np.float32), grid.centres_xy(), grid.pitch_px,
                   f"{sample.white_path.name} with the fitted lenslet grid", out / "calibration.png",
                   rotation_deg=grid.rotation_deg)
-    volume_montage({"focal stack": result.focal_stack, "z-stack": result.zstack}, out / "zstack_montage.png",
-                   title=f"{raw_path.name}: focal stack and Richardson-Lucy z-stack")
+    shown = {"z-stack": result.zstack} if result.focal_stack is None else {"focal stack": result.focal_stack,
+                                                                          "z-stack": result.zstack}
+    volume_montage(shown, out / "zstack_montage.png",
+                   title=f"{raw_path.name}: Richardson-Lucy z-stack ({result.mode} mode)")
     z = result.zstack.grid
     t = result.timings_s
     lines = [
@@ -126,9 +131,11 @@ def _cmd_reconstruct(args) -> int:
         f"Light field {result.lightfield.shape} (V, U, T, S).",
         f"z-stack {z.shape} (Z, Y, X), spacing {z.spacing_um[0]:.3f} x {z.spacing_um[1]:.3f} x {z.spacing_um[2]:.3f} um, "
         f"z from {z.z_um[0]:.2f} to {z.z_um[-1]:.2f} um, supersampling {supersample}, {iterations} Richardson-Lucy "
-        "iterations.",
+        f"iterations, {result.mode} mode ("
+        + ("focal stack deconvolved with the ray model's PSF" if result.mode == "fast"
+           else "light field deconvolved with the wave-optics PSF, Broxton et al. 2013") + ").",
         "Time: " + ", ".join(f"{k} {v:.2f} s" for k, v in t.items()) + ".", "",
-        "Files: `focal_stack.ome.tif`, `zstack.ome.tif` (OME-TIFF, physical sizes in um), `lenslet_grid.json`, "
+        "Files: " + ", ".join(files) + " (OME-TIFF, physical sizes in um), `lenslet_grid.json`, "
         "`calibration.png`, `zstack_montage.png`.",
     ]
     if notes:
@@ -216,7 +223,11 @@ def build_parser() -> argparse.ArgumentParser:
     rec.add_argument("--setup", help="set-up JSON or napari-LF metadata.txt; default: the one beside the raw frame")
     rec.add_argument("--depths", help="planes in um, start:stop:step or a comma list; default: metadata.txt's "
                                       "slices, else spacing S over the focusable range")
-    rec.add_argument("--supersample", type=int, help="output pixels per lenslet; default: metadata.txt's, else 1")
+    rec.add_argument("--mode", choices=("fast", "wave"), default="fast",
+                     help="fast: focal stack + 3D Richardson-Lucy with the ray PSF (the paper); wave: light-field "
+                          "deconvolution with the wave-optics PSF (Broxton et al. 2013), sharper (default: fast)")
+    rec.add_argument("--supersample", type=int, help="voxels per lenslet; default: metadata.txt's, else 1 (fast) "
+                                                     "or 3 (wave)")
     rec.add_argument("--iterations", type=int, help="Richardson-Lucy iterations (default 30)")
     rec.add_argument("--out", default="out/reconstruction", help="output folder (default: out/reconstruction)")
     rec.add_argument("--quiet", action="store_true", help="no progress bars")

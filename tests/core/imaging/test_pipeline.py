@@ -98,3 +98,82 @@ def test_corrupt_session_and_volume_files(tmp_path):
     tifffile.imwrite(tmp_path / "plain.tif", np.zeros((2, 3, 4), np.float32), photometric="minisblack")
     with pytest.raises(ValueError, match="OME"):
         read_ome_tiff(tmp_path / "plain.tif")
+
+
+NAPARI_LF_REFERENCE_VOXEL_UM = 100 / 60 / 4  # supersample 4 of d = m / M
+
+
+@pytest.fixture(scope="module")
+def napari_lf_reference():
+    from pathlib import Path
+
+    import tifffile
+
+    folder = Path(__file__).resolve().parents[2] / "data" / "napari-lf-guv-reference"
+    return tifffile.imread(folder / "napari_lf_rl15_z10.tif")
+
+
+@pytest.fixture(scope="module")
+def guv_wave(guv_dir):
+    sample = open_raw_lightfield(guv_dir / "Lightfield_GUVExperim1.tif")
+    # napari-LF's planes for its reference: 10 slices 1 um apart centred on the native plane
+    return reconstruct(sample.raw, sample.setup.imaging, white=sample.white, dark=sample.dark,
+                       depths_um=np.arange(-4.5, 5.0), mode="wave")
+
+
+def test_guv_wave_mode_is_as_sharp_as_napari_lf(guv_wave, napari_lf_reference):
+    """Wave mode on the GUV frame beside napari-LF 0.1.7's own wave-optics reconstruction, every
+    figure measured the same way on both volumes (core.metrics)."""
+    from napari_vlfe.core.metrics import (
+        axial_spot_length,
+        lattice_artefact,
+        membrane_fwhm,
+        projection_correlation,
+        ring_centre_radius,
+    )
+
+    volume, grid = np.asarray(guv_wave.zstack.data), guv_wave.zstack.grid
+    assert guv_wave.mode == "wave" and guv_wave.focal_stack is None
+    assert volume.shape == (10, 84, 84) and np.isfinite(volume).all() and volume.min() >= 0
+    dx = grid.spacing_um[1]
+    assert dx == pytest.approx(100 / 60 / 3)
+    centre, radius = ring_centre_radius(volume.max(axis=0), dx)
+    assert abs(radius - NAPARI_LF_RING_RADIUS_UM) <= 0.5 * dx + 0.3
+    thinnest = np.nanmin([membrane_fwhm(p, dx, centre, radius) for p in volume])
+    assert thinnest <= 1.3  # issue 13's target (napari-LF 1.23 by its measure)
+    assert axial_spot_length(volume, grid.spacing_um) <= 2.0
+    ref = napari_lf_reference
+    ref_dx = NAPARI_LF_REFERENCE_VOXEL_UM
+    ref_centre, ref_radius = ring_centre_radius(ref.max(axis=0), ref_dx)
+    ref_thinnest = np.nanmin([membrane_fwhm(p, ref_dx, ref_centre, ref_radius) for p in ref])
+    assert thinnest <= 1.1 * ref_thinnest
+    assert axial_spot_length(volume, grid.spacing_um) <= 1.1 * axial_spot_length(ref, (1.0, ref_dx, ref_dx))
+    # the lenslet lattice is no stronger than in napari-LF's volume, plane by plane at its worst
+    assert max(lattice_artefact(p, 3) for p in volume) <= max(lattice_artefact(p, 4) for p in ref)
+    assert projection_correlation(volume, dx, ref, ref_dx) > 0.9
+
+
+def test_guv_wave_mode_has_no_bright_frame(guv_wave):
+    """The volume's faces are not brighter than its interior (issue 13, item 4): mean of the outer
+    lenslet ring of voxels against the interior's background (median)."""
+    projection = np.asarray(guv_wave.zstack.data).sum(axis=0)
+    s = 3
+    border = np.concatenate([projection[:s].ravel(), projection[-s:].ravel(), projection[:, :s].ravel(),
+                             projection[:, -s:].ravel()])
+    assert np.median(border) <= 1.5 * np.median(projection[s:-s, s:-s])
+
+
+def test_wave_mode_is_sharper_than_fast_mode(guv_dir, guv_wave):
+    from napari_vlfe.core.metrics import membrane_fwhm, ring_centre_radius
+
+    sample = open_raw_lightfield(guv_dir / "Lightfield_GUVExperim1.tif")
+    fast = reconstruct(sample.raw, sample.setup.imaging, lenslet_grid=guv_wave.lenslet_grid, white=sample.white,
+                       dark=sample.dark, depths_um=np.arange(-4.5, 5.0), supersample=3, mode="fast")
+    widths = {}
+    for name, result in (("fast", fast), ("wave", guv_wave)):
+        v, dx = np.asarray(result.zstack.data), result.zstack.grid.spacing_um[1]
+        centre, radius = ring_centre_radius(v.max(axis=0), dx)
+        widths[name] = np.nanmin([membrane_fwhm(p, dx, centre, radius) for p in v])
+    assert widths["wave"] < 0.7 * widths["fast"]
+    with pytest.raises(ValueError, match="mode"):
+        reconstruct(sample.raw, sample.setup.imaging, white=sample.white, mode="sharp")

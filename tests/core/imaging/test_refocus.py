@@ -72,8 +72,12 @@ def test_runs_on_a_distributed_local_cluster(small_side):
     assert np.allclose(result.data, reference, atol=1e-5)
 
 
-def test_progress_and_cancel(small_side):
+def test_progress_and_cancel(small_side, monkeypatch):
+    from napari_vlfe.core.imaging import refocus
     from napari_vlfe.core.progress import Cancelled
+
+    # batches of one plane per thread (real light fields make batches of about 2e8 view samples)
+    monkeypatch.setattr(refocus, "BATCH_TAPS", 1)
 
     lf, _ = _decoded(small_side, (0.0, 0.0, 0.0))
     seen = []
@@ -83,6 +87,12 @@ def test_progress_and_cancel(small_side):
         if done >= 2:
             raise Cancelled()
 
+    import numba
+
+    n_planes = lf.side.default_depths_um().size
     with pytest.raises(Cancelled):
         focal_stack(lf, progress=stop_after_two)
-    assert seen == [0, 1, 2]
+    # reported between batches; stopped at the first report past plane 2
+    batch = numba.get_num_threads()
+    assert seen == list(range(0, seen[-1] + 1, batch)) and 2 <= seen[-1]
+    assert n_planes > batch  # so the stop came before the end

@@ -23,7 +23,7 @@ import numpy as np
 
 from napari_vlfe.core.optics.rays import lenslet_offsets
 
-__all__ = ["hat_weights", "back_project", "padded_views", "forward_project_plane"]
+__all__ = ["hat_weights", "back_project", "back_project_planes", "ray_counts", "padded_views", "forward_project_plane"]
 
 
 def hat_weights(positions: np.ndarray, grid_axis: np.ndarray, width: float | None = None) -> np.ndarray:
@@ -45,80 +45,190 @@ def _taps(axis_um, slopes, z, first_um, spacing_um):
     return floor.astype(np.int64), (position - floor)
 
 
+ROW_BLOCK = 8
+
+
 @numba.njit(parallel=True, cache=True, fastmath=True)
-def _gather_views(padded, views, ty, wy0, wy1, sx, wx0, wx1, plane):
-    """plane[j, i] = sum over views of the bilinear sample of the zero-bordered view at (ty, sx):
-    indices are pre-clamped into the zero border and weights pre-zeroed, so the loop has no branch."""
-    n_views = views.shape[0]
-    n_y = ty.shape[1]
-    n_x = sx.shape[1]
-    for j in numba.prange(n_y):
-        for q in range(n_views):
-            a0 = wy0[q, j]
-            a1 = wy1[q, j]
-            if a0 == 0.0 and a1 == 0.0:
-                continue
-            vq = views[q]
-            t0 = ty[q, j]
-            for i in range(n_x):
-                s0 = sx[q, i]
-                b0 = wx0[q, i]
-                b1 = wx1[q, i]
-                plane[j, i] += a0 * (b0 * padded[vq, t0, s0] + b1 * padded[vq, t0, s0 + 1]) + a1 * (
-                    b0 * padded[vq, t0 + 1, s0] + b1 * padded[vq, t0 + 1, s0 + 1])
+def _gather_planes(padded, p_y0, step_y, p_x0, step_x, out, count, with_count):
+    """``out[z, j, i] += sum_q`` the bilinear sample of zero-bordered view q at the band-local
+    lenslet index ``(p_y0[z, q] + j step_y, p_x0[z, q] + i step_x)``; with ``with_count`` also
+    ``count[z, j, i] +=`` the weight of the taps inside the array (the same sample of a view of ones,
+    as a product of a row and a column share).
+
+    The view's one-sample zero border makes the edges weigh nothing without a branch per tap;
+    indices beyond the border are skipped. Parallel over blocks of rows of every plane."""
+    n_q = padded.shape[0]
+    n_rows = padded.shape[1] - 2
+    n_cols = padded.shape[2] - 2
+    n_z, n_y, n_x = out.shape
+    # work items: (plane, block of ROW_BLOCK rows), so threads share planes of unequal cost evenly
+    # while the few view rows a block reads stay in cache across the views
+    n_blocks = (n_y + ROW_BLOCK - 1) // ROW_BLOCK
+    for item in numba.prange(n_z * n_blocks):
+        z = item // n_blocks
+        j_lo = (item - z * n_blocks) * ROW_BLOCK
+        j_hi = min(n_y, j_lo + ROW_BLOCK)
+        plane = out[z]
+        weight = count[z] if with_count else count[0]
+        # the count's runs of whole weight, as a difference array over each row (O(1) per view and row)
+        runs = np.zeros((ROW_BLOCK, n_x + 1))
+        for q in range(n_q):
+            view = padded[q]
+            x0 = p_x0[z, q]
+            for j in range(j_lo, j_hi):
+                py = p_y0[z, q] + j * step_y
+                fy = np.floor(py)
+                iy = int(fy)
+                if iy < -1 or iy >= n_rows:
+                    continue
+                ay = py - fy
+                r0 = iy + 1
+                # the share of the two row taps inside the array (the ray count's row factor)
+                row_weight = (1.0 - ay if iy >= 0 else 0.0) + (ay if iy + 1 < n_rows else 0.0)
+                if step_x == 1.0:
+                    # one output sample per lenslet: a constant fraction, the range of i in bounds found once
+                    fx = np.floor(x0)
+                    ix0 = int(fx)
+                    ax = x0 - fx
+                    w00 = (1.0 - ay) * (1.0 - ax)
+                    w01 = (1.0 - ay) * ax
+                    w10 = ay * (1.0 - ax)
+                    w11 = ay * ax
+                    top = view[r0]
+                    bottom = view[r0 + 1]
+                    i_lo = max(0, -1 - ix0)
+                    i_hi = min(n_x, n_cols - ix0)
+                    for i in range(i_lo, i_hi):
+                        c0 = ix0 + i + 1
+                        plane[j, i] += w00 * top[c0] + w01 * top[c0 + 1] + w10 * bottom[c0] + w11 * bottom[c0 + 1]
+                    if with_count and i_lo < i_hi:
+                        # both column taps inside for ix in [0, n_cols - 2]: weight row_weight; the ends share
+                        full_lo = max(i_lo, -ix0)
+                        full_hi = min(i_hi, n_cols - 1 - ix0)
+                        if full_lo < full_hi:
+                            runs[j - j_lo, full_lo] += row_weight
+                            runs[j - j_lo, full_hi] -= row_weight
+                        if ix0 + i_lo == -1:
+                            weight[j, i_lo] += row_weight * ax
+                        if ix0 + i_hi - 1 == n_cols - 1:
+                            weight[j, i_hi - 1] += row_weight * (1.0 - ax)
+                    continue
+                for i in range(n_x):
+                    px = x0 + i * step_x
+                    fx = np.floor(px)
+                    ix = int(fx)
+                    if ix < -1 or ix >= n_cols:
+                        continue
+                    ax = px - fx
+                    c0 = ix + 1
+                    top = (1.0 - ax) * view[r0, c0] + ax * view[r0, c0 + 1]
+                    bottom = (1.0 - ax) * view[r0 + 1, c0] + ax * view[r0 + 1, c0 + 1]
+                    plane[j, i] += (1.0 - ay) * top + ay * bottom
+                    if with_count:
+                        weight[j, i] += row_weight * ((1.0 - ax if ix >= 0 else 0.0) + (ax if ix + 1 < n_cols else 0.0))
+        if with_count:
+            for j in range(j_lo, j_hi):
+                total = 0.0
+                for i in range(n_x):
+                    total += runs[j - j_lo, i]
+                    weight[j, i] += total
 
 
-def _axis_taps(axis_um, slopes, z, first_um, spacing_um, n_valid, lo, hi):
-    """For every view q and output sample: the padded index of the lower tap (clamped into the zero
-    border), the two weights with taps outside [lo, hi) zeroed, and the ray-count weights of the
-    whole array [0, n_valid). Shapes (Q, N)."""
-    position = (axis_um[None, :] - z * slopes[:, None] - first_um) / spacing_um
-    floor = np.floor(position)
-    frac = position - floor
-    i0 = floor.astype(np.int64)
-    inside0 = (i0 >= lo) & (i0 < hi)
-    inside1 = (i0 + 1 >= lo) & (i0 + 1 < hi)
-    w0 = np.where(inside0, 1.0 - frac, 0.0)
-    w1 = np.where(inside1, frac, 0.0)
-    # padded index: row lo sits at 1; anything outside reads the zero borders 0 or hi - lo + 1
-    index = np.clip(i0 - lo + 1, 0, hi - lo)
-    count = np.where((i0 >= 0) & (i0 < n_valid), 1.0 - frac, 0.0) + np.where((i0 + 1 >= 0) & (i0 + 1 < n_valid), frac, 0.0)
-    return index, w0, w1, count
+def _positions(axis_um, slopes, depths, first_um, spacing_um):
+    """Continuous lenslet index of output sample 0 for every plane and view (Z, Q), and its step
+    per output sample: ``(axis - z slope - first) / spacing``."""
+    axis_um = np.asarray(axis_um, dtype=np.float64)
+    step = float(axis_um[1] - axis_um[0]) / spacing_um if axis_um.size > 1 else 0.0
+    # a grid of s samples per lenslet steps by exactly 1 / s (the kernel's fast path tests for 1)
+    if step > 0 and abs(1.0 / step - round(1.0 / step)) < 1e-9:
+        step = 1.0 / round(1.0 / step)
+    start = (axis_um[0] - depths[:, None] * slopes[None, :] - first_um) / spacing_um
+    return start, step
 
 
-def padded_views(lf) -> np.ndarray:
-    """The views of ``lf`` (V, U, T, S) as (V*U, T+2, S+2) float32 with a zero border (for :func:`back_project`)."""
+@numba.njit(parallel=True, cache=True)
+def _count_weights(start, step, n_out, n_valid):
+    """Summed hat weight (Z, N, Q) of the rays of the whole array [0, n_valid) at each output sample."""
+    n_z, n_q = start.shape
+    out = np.zeros((n_z, n_out, n_q))
+    for z in numba.prange(n_z):
+        for j in range(n_out):
+            for q in range(n_q):
+                position = start[z, q] + step * j
+                floor = np.floor(position)
+                frac = position - floor
+                i0 = int(floor)
+                weight = 0.0
+                if 0 <= i0 < n_valid:
+                    weight += 1.0 - frac
+                if 0 <= i0 + 1 < n_valid:
+                    weight += frac
+                out[z, j, q] = weight
+    return out
+
+
+def padded_views(lf, aperture=None) -> np.ndarray:
+    """The views of ``lf`` (V, U, T, S) as (Q, T+2, S+2) float32 with a zero border (for
+    :func:`back_project`): all V U views, or only those inside ``aperture`` (in row-major order)."""
     n_v, n_u, n_t, n_s = lf.shape
-    padded = np.zeros((n_v * n_u, n_t + 2, n_s + 2), dtype=np.float32)
-    padded[:, 1:-1, 1:-1] = np.asarray(lf, dtype=np.float32).reshape(n_v * n_u, n_t, n_s)
+    data = np.asarray(lf, dtype=np.float32).reshape(n_v * n_u, n_t, n_s)
+    if aperture is not None:
+        data = data[np.asarray(aperture, dtype=bool).ravel()]
+    padded = np.zeros((data.shape[0], n_t + 2, n_s + 2), dtype=np.float32)
+    padded[:, 1:-1, 1:-1] = data
     return padded
+
+
+def back_project_planes(lf, aperture, slope_y, slope_x, d_um, depths_um, y_axis, x_axis, *, n_t_total=None, t_lo=0,
+                        want_count=True, padded=None):
+    """Sum of the rays of ``lf`` (V, U, Tb, S; rows ``t_lo`` ... of a ``n_t_total``-row array) on
+    the planes ``depths_um``, with lenslet-wide hats; returns (planes, ray counts), float64 (Z, Y, X) each.
+
+    The count is the summed hat weight of every ray inside the NA of the *whole* array at each
+    pixel (what refocusing divides by); it needs no data: a (Y, views) x (views, X) product per plane.
+    ``padded``: :func:`padded_views` of ``lf`` and ``aperture`` made before (several calls)."""
+    n_v, n_u, n_tb, n_s = lf.shape
+    n_t_total = n_tb if n_t_total is None else int(n_t_total)
+    depths = np.atleast_1d(np.asarray(depths_um, dtype=np.float64))
+    inside = np.asarray(aperture, dtype=bool)
+    sy, sx = slope_y[inside], slope_x[inside]
+    y_start, y_step = _positions(y_axis, sy, depths, lenslet_offsets(n_t_total, d_um)[0], d_um)
+    x_start, x_step = _positions(x_axis, sx, depths, lenslet_offsets(n_s, d_um)[0], d_um)
+    planes = np.zeros((depths.size, len(y_axis), len(x_axis)))
+    # the whole array in hand: its ray count comes with the gather; a band needs the whole array's
+    whole = int(t_lo) == 0 and n_tb == n_t_total
+    counts = np.zeros_like(planes) if (want_count and whole) else np.zeros((1, 1, 1))
+    if sy.size:
+        if padded is None:
+            padded = padded_views(lf, inside)
+        if padded.shape[0] != sy.size:
+            raise ValueError(f"padded holds {padded.shape[0]} views; the aperture has {sy.size}")
+        # band-local row indices
+        _gather_planes(padded, y_start - int(t_lo), y_step, x_start, x_step, planes, counts, want_count and whole)
+    if want_count and not whole:
+        counts = ray_counts(aperture, slope_y, slope_x, d_um, depths, y_axis, x_axis, n_t_total, n_s)
+    return planes, counts
+
+
+def ray_counts(aperture, slope_y, slope_x, d_um, depths_um, y_axis, x_axis, n_t, n_s) -> np.ndarray:
+    """The summed lenslet-wide hat weight (Z, Y, X) float64 of every ray inside the NA of a T x S
+    array at each pixel of the planes: what refocusing divides by. It needs no data: per plane a
+    (Y, views) x (views, X) product of the per-axis weights."""
+    depths = np.atleast_1d(np.asarray(depths_um, dtype=np.float64))
+    inside = np.asarray(aperture, dtype=bool)
+    y_start, y_step = _positions(y_axis, slope_y[inside], depths, lenslet_offsets(n_t, d_um)[0], d_um)
+    x_start, x_step = _positions(x_axis, slope_x[inside], depths, lenslet_offsets(n_s, d_um)[0], d_um)
+    cy = _count_weights(y_start, y_step, len(y_axis), int(n_t))  # (Z, Y, Q)
+    cx = _count_weights(x_start, x_step, len(x_axis), int(n_s))  # (Z, X, Q)
+    return np.matmul(cy, cx.transpose(0, 2, 1))
 
 
 def back_project(lf, aperture, slope_y, slope_x, d_um, z_um, y_axis, x_axis, *, n_t_total=None, t_lo=0,
                  want_count=True, padded=None):
-    """Sum of the rays of ``lf`` (V, U, Tb, S; rows ``t_lo`` ... of a ``n_t_total``-row array) on
-    the plane z, with lenslet-wide hats; returns (plane, ray count), float64 (Y, X) each.
-
-    The count is the summed hat weight of every ray inside the NA of the *whole* array at each
-    pixel (what refocusing divides by); it needs no data: a (Y, views) x (views, X) product.
-    ``padded``: :func:`padded_views` of ``lf`` when several planes are refocused from it."""
-    n_v, n_u, n_tb, n_s = lf.shape
-    n_t_total = n_tb if n_t_total is None else int(n_t_total)
-    v_idx, u_idx = np.nonzero(np.asarray(aperture, dtype=bool))
-    views = (v_idx * n_u + u_idx).astype(np.int64)
-    sy, sx_slopes = slope_y[v_idx, u_idx], slope_x[v_idx, u_idx]
-    z = float(z_um)
-    ty, wy0, wy1, cy = _axis_taps(np.asarray(y_axis, np.float64), sy, z, lenslet_offsets(n_t_total, d_um)[0], d_um,
-                                  n_t_total, int(t_lo), int(t_lo) + n_tb)
-    sx, wx0, wx1, cx = _axis_taps(np.asarray(x_axis, np.float64), sx_slopes, z, lenslet_offsets(n_s, d_um)[0], d_um,
-                                  n_s, 0, n_s)
-    if padded is None:
-        padded = padded_views(lf)
-    plane = np.zeros((len(y_axis), len(x_axis)))
-    if views.size:
-        _gather_views(padded, views, ty, wy0, wy1, sx, wx0, wx1, plane)
-    count = cy.T @ cx if want_count else np.zeros((1, 1))
-    return plane, count
+    """:func:`back_project_planes` for one plane z: (plane, ray count), float64 (Y, X) each."""
+    planes, counts = back_project_planes(lf, aperture, slope_y, slope_x, d_um, [float(z_um)], y_axis, x_axis,
+                                         n_t_total=n_t_total, t_lo=t_lo, want_count=want_count, padded=padded)
+    return planes[0], counts[0]
 
 
 @numba.njit(parallel=True, cache=True)

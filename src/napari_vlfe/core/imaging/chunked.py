@@ -21,7 +21,7 @@ from __future__ import annotations
 import numpy as np
 
 from napari_vlfe.core.grid import Volume
-from napari_vlfe.core.imaging._projector import back_project, padded_views
+from napari_vlfe.core.imaging._projector import back_project, back_project_planes
 from napari_vlfe.core.imaging.calibration import LensletGrid
 from napari_vlfe.core.imaging.deconvolution import focal_stack_psf, richardson_lucy_dask
 from napari_vlfe.core.imaging.lightfield import LightField, decode_rows, rows_needed
@@ -41,12 +41,9 @@ def _band_partial(raw_rows, dark_rows, white_rows, white_stats, first_row, grid,
     lf = decode_rows(corrected, first_row, grid, n, t0, t1)  # (V, U, tb, S)
     aperture = pupil_mask(n, n)
     weighted = np.ascontiguousarray(np.where(aperture[:, :, None, None], lf, 0.0), dtype=np.float32)
-    out = np.empty((len(depths), y_axis.size, x_axis.size), dtype=np.float32)
-    padded = padded_views(weighted)
-    for k, z in enumerate(depths):
-        out[k] = back_project(weighted, aperture, slope_y, slope_x, d, z, y_axis, x_axis, n_t_total=n_t, t_lo=t0,
-                              want_count=False, padded=padded)[0]
-    return out
+    planes, _ = back_project_planes(weighted, aperture, slope_y, slope_x, d, depths, y_axis, x_axis, n_t_total=n_t,
+                                    t_lo=t0, want_count=False)
+    return planes.astype(np.float32)
 
 
 def _normalise(total, aperture, slope_y, slope_x, n_t, n_s, d, depths, y_axis, x_axis):

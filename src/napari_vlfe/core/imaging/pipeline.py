@@ -23,12 +23,18 @@ from napari_vlfe.core.optics.sampling import OpticalSetup, OpticalSide
 from napari_vlfe.core.optics.setup_io import load_setup
 from napari_vlfe.core.progress import ProgressCallback, report
 
-__all__ = ["DEFAULT_RL_ITERATIONS", "ImagingResult", "RawLightField", "reconstruct", "open_raw_lightfield",
+__all__ = ["DEFAULT_RL_ITERATIONS", "DEFAULT_WAVE_ITERATIONS", "MODES", "ImagingResult", "RawLightField", "reconstruct", "open_raw_lightfield",
            "find_raw_beside"]
 
 # Chosen from docs/deconvolution_accuracy.md: on the synthetic microsphere sample the error against
 # the truth stops falling between 30 and 100 iterations, while the time grows linearly.
 DEFAULT_RL_ITERATIONS = 30
+# Chosen from docs/imaging_modes.md: on GUV the membrane and the axial spot length reach napari-LF's
+# (15 iterations of its own) by 30 iterations; beyond, noise grows into bright specks.
+DEFAULT_WAVE_ITERATIONS = 30
+# voxels per lenslet and axis of each mode by default (wave: Broxton et al. use 3 to 5)
+DEFAULT_SUPERSAMPLE = {"fast": 1, "wave": 3}
+MODES = ("fast", "wave")
 
 
 @dataclass
@@ -173,12 +179,19 @@ def open_raw_lightfield(path: str | os.PathLike, *, white=None, dark=None, setup
 
 @dataclass
 class ImagingResult:
+    """What :func:`reconstruct` made. ``focal_stack`` is None in wave mode (it deconvolves the light
+    field itself), and ``psf`` is the focal-stack PSF (fast) or the :class:`~.wave_psf.LightFieldPSF` (wave)."""
+
     lenslet_grid: LensletGrid
     lightfield: LightField
-    focal_stack: Volume
-    psf: np.ndarray
+    focal_stack: Volume | None
+    psf: object
     zstack: Volume
     timings_s: dict = field(default_factory=dict)
+    mode: str = "fast"
+    n_iter: int = DEFAULT_RL_ITERATIONS
+    supersample: int = 1
+    observed: np.ndarray | None = None  # wave mode: the pixel positions under a lenslet that carry data
 
 
 def reconstruct(
@@ -189,13 +202,20 @@ def reconstruct(
     dark: np.ndarray | None = None,
     lenslet_grid: LensletGrid | None = None,
     depths_um=None,
-    supersample: int = 1,
-    n_iter: int = DEFAULT_RL_ITERATIONS,
+    supersample: int | None = None,
+    n_iter: int | None = None,
+    mode: str = "fast",
     n_directions: int | None = None,
     allow_outside_range: bool = False,
     progress: ProgressCallback = None,
 ) -> ImagingResult:
-    """Calibrate (unless a grid is given), decode, refocus and deconvolve one raw frame.
+    """Calibrate (unless a grid is given), decode, and reconstruct one raw frame, in one of two modes.
+
+    * ``"fast"`` (the paper's Fig. 2): refocus a focal stack, deconvolve it in 3D with the ray
+      model's shift-invariant focal-stack PSF;
+    * ``"wave"`` (Broxton et al. 2013): compute the light-field PSF by scalar diffraction and
+      deconvolve the light field itself (:mod:`.wave_deconvolution`); sharper, about as fast on
+      small frames, and its memory grows with depths x supersample^2 x pixels.
 
     Parameters
     ----------
@@ -206,13 +226,23 @@ def reconstruct(
         White frame (needed unless ``lenslet_grid`` is given) and dark frame.
     lenslet_grid : LensletGrid, optional
         A saved calibration; skips the calibration step.
-    depths_um, supersample
-        As in :func:`~.refocus.focal_stack` (default spacing S over the focusable range F).
-    n_iter : int
-        Richardson-Lucy iterations (``DEFAULT_RL_ITERATIONS``).
+    depths_um : array_like, optional
+        Planes (um); default spacing S over the focusable range F.
+    supersample : int, optional
+        Voxels per lenslet and axis; default 1 (fast) or 3 (wave).
+    n_iter : int, optional
+        Richardson-Lucy iterations; default ``DEFAULT_RL_ITERATIONS`` (fast) or
+        ``DEFAULT_WAVE_ITERATIONS`` (wave).
+    mode : {"fast", "wave"}
     allow_outside_range : bool
-        Refocus beyond the focusable range F/2 without raising.
+        Refocus beyond the focusable range F/2 without raising (fast mode).
     """
+    if mode not in MODES:
+        raise ValueError(f"mode must be one of {MODES}, got {mode!r}")
+    if supersample is None:
+        supersample = DEFAULT_SUPERSAMPLE[mode]
+    if n_iter is None:
+        n_iter = DEFAULT_RL_ITERATIONS if mode == "fast" else DEFAULT_WAVE_ITERATIONS
     timings = {}
     steps = 4
     start = time.perf_counter()
@@ -227,6 +257,9 @@ def reconstruct(
     corrected = correct_raw(raw, dark, white)
     lightfield = decode_lightfield(corrected, lenslet_grid, side, n_directions)
     timings["decode"] = time.perf_counter() - start
+    if mode == "wave":
+        return _reconstruct_wave(lightfield, lenslet_grid, side, white, dark, depths_um, supersample, n_iter,
+                                 timings, progress)
     start = time.perf_counter()
     report(progress, 2, steps, "imaging: refocusing the focal stack")
     stack = focal_stack(lightfield, depths_um, supersample=supersample, allow_outside_range=allow_outside_range)
@@ -237,4 +270,30 @@ def reconstruct(
     zstack = richardson_lucy(stack, psf, n_iter)
     timings["deconvolve"] = time.perf_counter() - start
     report(progress, steps, steps, "imaging: done")
-    return ImagingResult(lenslet_grid, lightfield, stack, psf, zstack, timings)
+    return ImagingResult(lenslet_grid, lightfield, stack, psf, zstack, timings, "fast", int(n_iter), int(supersample))
+
+
+def _reconstruct_wave(lightfield, lenslet_grid, side, white, dark, depths_um, supersample, n_iter, timings, progress):
+    from napari_vlfe.core.imaging.wave_deconvolution import WaveLightFieldModel, lit_pixels, wave_richardson_lucy
+    from napari_vlfe.core.imaging.wave_psf import wave_lightfield_psf
+
+    steps = 4
+    depths = side.default_depths_um() if depths_um is None else np.asarray(depths_um, dtype=np.float64)
+    n = lightfield.data.shape[0]
+    start = time.perf_counter()
+    report(progress, 2, steps, "imaging: wave-optics light-field PSF")
+    psf = wave_lightfield_psf(side, n, depths, supersample)
+    # pixels the white frame lights (the pupil's edge falls dark between lenslets)
+    observed = lightfield.aperture
+    if white is not None:
+        white_lf = decode_lightfield(correct_raw(white, dark), lenslet_grid, side, n)
+        observed = lit_pixels(white_lf)
+    model = WaveLightFieldModel(psf, lightfield.data.shape[2:], observed)
+    timings["psf"] = time.perf_counter() - start
+    start = time.perf_counter()
+    report(progress, 3, steps, "imaging: deconvolving the light field (Richardson-Lucy, wave PSF)")
+    zstack = wave_richardson_lucy(lightfield, psf, n_iter, observed=observed, model=model)
+    timings["deconvolve"] = time.perf_counter() - start
+    report(progress, steps, steps, "imaging: done")
+    return ImagingResult(lenslet_grid, lightfield, None, psf, zstack, timings, "wave", int(n_iter), int(supersample),
+                         observed)

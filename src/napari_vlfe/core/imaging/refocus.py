@@ -10,7 +10,7 @@ from __future__ import annotations
 import numpy as np
 
 from napari_vlfe.core.grid import Volume
-from napari_vlfe.core.imaging._projector import back_project, padded_views
+from napari_vlfe.core.imaging._projector import back_project_planes, padded_views
 from napari_vlfe.core.imaging.lightfield import LightField
 from napari_vlfe.core.progress import ProgressCallback, report
 
@@ -45,12 +45,12 @@ def normalised_by_ray_count(plane: np.ndarray, count: np.ndarray, aperture: np.n
 
 def _refocus_block(weighted, aperture, slope_y, slope_x, d, z_values, y_axis, x_axis) -> np.ndarray:
     """Refocused planes for the given depths on the (y_axis, x_axis) tile; float32 (nz, ny, nx)."""
-    out = np.empty((len(z_values), y_axis.size, x_axis.size), dtype=np.float32)
-    padded = padded_views(weighted)
-    for k, z in enumerate(z_values):
-        plane, count = back_project(weighted, aperture, slope_y, slope_x, d, z, y_axis, x_axis, padded=padded)
-        out[k] = normalised_by_ray_count(plane, count, aperture)
-    return out
+    planes, counts = back_project_planes(weighted, aperture, slope_y, slope_x, d, z_values, y_axis, x_axis)
+    return normalised_by_ray_count(planes, counts, aperture).astype(np.float32)
+
+
+# view samples gathered per kernel call of focal_stack (progress and cancel come between calls)
+BATCH_TAPS = 2 * 10**8
 
 
 def _prepare(lightfield: LightField):
@@ -115,15 +115,27 @@ def focal_stack(
         else:
             data = _compute_with_progress(stack.data, progress, "refocus")
         return Volume(np.asarray(data), grid, kind="focal stack")
-    weighted, slope_y, slope_x = _prepare(lightfield)
+    data = np.asarray(lightfield.data, dtype=np.float32)
+    if not np.all(np.isfinite(data)):
+        raise ValueError("light field contains NaN or inf samples; expected finite values")
+    slope_y, slope_x = lightfield.slopes()
     out = np.empty(grid.shape, dtype=np.float32)
     d = lightfield.lenslet_spacing_um
-    padded = padded_views(weighted)
-    for k, z in enumerate(depths):
-        report(progress, k, depths.size, f"refocus: plane {k + 1}/{depths.size} at z = {z:.2f} um")
-        plane, count = back_project(weighted, lightfield.aperture, slope_y, slope_x, d, z, grid.y_um, grid.x_um,
-                                    padded=padded)
-        out[k] = normalised_by_ray_count(plane, count, lightfield.aperture)
+    # the views inside the pupil, zero-bordered (the others carry no light and are not read)
+    padded = padded_views(data, lightfield.aperture)
+    # planes in batches of about BATCH_TAPS view samples (a tenth of a second or so): progress, and
+    # a chance to cancel, between batches; fewer, larger calls keep the kernel's threads busy
+    import numba
+
+    per_plane = max(1, padded.shape[0] * grid.shape[1] * grid.shape[2])
+    batch = max(numba.get_num_threads(), BATCH_TAPS // per_plane)
+    batch = max(1, min(batch, depths.size))
+    for k0 in range(0, depths.size, batch):
+        k1 = min(depths.size, k0 + batch)
+        report(progress, k0, depths.size, f"refocus: planes {k0 + 1}-{k1} of {depths.size}")
+        planes, counts = back_project_planes(data, lightfield.aperture, slope_y, slope_x, d, depths[k0:k1],
+                                             grid.y_um, grid.x_um, padded=padded)
+        out[k0:k1] = normalised_by_ray_count(planes, counts, lightfield.aperture)
     report(progress, depths.size, depths.size, "refocus: done")
     return Volume(out, grid, kind="focal stack")
 

@@ -1,0 +1,385 @@
+"""Light-field deconvolution with the wave-optics PSF (Broxton et al. 2013): the ``wave`` imaging mode.
+
+The light field is ``y = H x``: x the volume (Z planes, s x s voxels per lenslet), y the rectified
+sensor (N x N pixels per lenslet). The array is periodic, so voxel (z, lenslet t', offset a) lights
+pixel i of lenslet t with ``PSF[z, a][(t - t') N + i]`` (:mod:`.wave_psf`). Split both sides into
+their phases -- the volume into the s^2 sub-lattices of one offset each, the sensor into its N^2
+pixel positions, i.e. the light field's views ``L[v, u]`` -- and H becomes, for every pair, a 2D
+convolution on the lenslet lattice. In Fourier space over the lattice, H is one small matrix per
+spatial frequency f:
+
+``Y_ij(f) = sum_{z, a, b} H_{ij, zab}(f) X_zab(f)``
+
+so a forward projection is s^2 Z FFTs of the lattice, a batched matrix-vector product and N^2
+inverse FFTs; the transpose uses the conjugate matrices. Every product is exact (no wrap-around:
+the FFT length covers the volume, which extends ``K // 2`` lenslets beyond the field of view so
+light from outside it is explained there, not folded onto the edges).
+
+Richardson-Lucy (Broxton et al., Eq. 25) is ``x <- x H^T(y / H x) / H^T 1`` over the observed pixels
+(inside the pupil and lit by the white frame); float32 throughout, complex64 spectra.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+
+import numpy as np
+from scipy import fft, ndimage
+
+from napari_vlfe.core.grid import Volume, VolumeGrid
+from napari_vlfe.core.imaging.lightfield import LightField
+from napari_vlfe.core.imaging.wave_psf import LightFieldPSF
+from napari_vlfe.core.progress import ProgressCallback, report
+
+__all__ = ["WaveLightFieldModel", "wave_richardson_lucy_dask", "lit_pixels", "lateral_sampling_um", "wave_richardson_lucy", "white_response", "psf_memory_bytes"]
+
+
+def lit_pixels(white_lightfield: LightField, fraction: float = 0.1) -> np.ndarray:
+    """Pixel positions under a lenslet (N, N) inside the pupil whose median white light over the
+    lenslets is at least ``fraction`` of the brightest's: the ones that carry data."""
+    if not 0 < fraction < 1:
+        raise ValueError(f"fraction must be in (0, 1), got {fraction!r}")
+    median = np.median(np.asarray(white_lightfield.data, dtype=np.float32), axis=(2, 3))
+    lit = white_lightfield.aperture & (median >= fraction * median.max())
+    if not lit.any():
+        raise ValueError("the white light field lights no pixel: is it a white (radiometry) frame?")
+    return lit
+
+
+def lateral_sampling_um(side, n_pixels: int, depths_um) -> np.ndarray:
+    """Finest lateral detail the light field samples at each depth (um), the anti-aliasing scale.
+
+    At depth z the N views along an axis see the plane through the lenslet lattice (pitch d)
+    shifted by ``z slope`` each, so within one lenslet they sample about ``|z| (slope span) / d``
+    distinct positions (at most N): the plane is sampled every ``d / max(1, that)``, and never finer
+    than the diffraction limit ``lambda / (2 NA)``. Near the native plane all views sample the same
+    positions -- one per lenslet -- which is where the lattice shows in reconstructions (Broxton et
+    al. 2013, Sec. 5; Stefanoiu et al., Opt. Express 27, 31644, 2019, derive filters from the same
+    depth-dependent sampling).
+    """
+    slope_y, slope_x = side.ray_slopes(n_pixels, n_pixels)
+    row = slope_x[n_pixels // 2]
+    inside = row[np.abs(row) > 0] if np.any(row != 0) else row
+    span = float(inside.max() - inside.min()) if inside.size > 1 else 0.0
+    d = side.lateral_sample_spacing_um
+    z = np.abs(np.asarray(depths_um, dtype=np.float64))
+    positions = np.clip(z * span / d, 1.0, float(n_pixels))
+    diffraction = side.wavelength_um / (2.0 * side.objective.numerical_aperture)
+    return np.maximum(d / positions, diffraction)
+
+
+def white_response(psf: LightFieldPSF, observed: np.ndarray) -> np.ndarray:
+    """Relative response (N, N) of each pixel position to a uniform in-focus plane, mean 1 over ``observed``.
+
+    A white (radiometry) frame records how much light each pixel under a lenslet collects from
+    uniform light; dividing a frame by it (:func:`~.raw_io.correct_raw`) removes that pattern from
+    the data, so the model divides its PSF by the same pattern, computed from the PSF itself.
+    """
+    z0 = int(np.argmin(np.abs(psf.depths_um)))
+    n, k = psf.n_pixels, psf.n_lenslets
+    plane = psf.data[z0].astype(np.float64).sum(axis=(0, 1)) / psf.supersample**2  # (K N, K N)
+    per_pixel = plane.reshape(k, n, k, n).sum(axis=(0, 2))
+    mean = per_pixel[observed].mean()
+    out = np.where(observed, per_pixel / mean, 1.0)
+    return np.maximum(out, 1e-6)
+
+
+class WaveLightFieldModel:
+    """The operator ``H`` of one PSF on a light field of T x S lenslets, and its transpose.
+
+    Parameters
+    ----------
+    psf : LightFieldPSF
+    n_lenslets : (int, int)
+        (T, S) of the light field.
+    observed : ndarray of bool (N, N)
+        Pixel positions under a lenslet that carry data (the pupil, lit in the white frame).
+    extend : bool
+        Extend the volume ``K // 2`` lenslets beyond the field of view on every side (default).
+    white_corrected : bool
+        The data are white-normalised: divide the PSF by :func:`white_response`.
+
+    Attributes
+    ----------
+    volume_shape : (Z, T' s, S' s)
+        The (extended) volume the operator acts on; ``fov`` the slices of its field of view.
+    """
+
+    def __init__(self, psf: LightFieldPSF, n_lenslets, observed: np.ndarray, *, extend: bool = True,
+                 white_corrected: bool = True):
+        t, s_ = (int(v) for v in n_lenslets)
+        if t < 1 or s_ < 1:
+            raise ValueError(f"n_lenslets must be two positive integers, got {n_lenslets!r}")
+        n, k, ss = psf.n_pixels, psf.n_lenslets, psf.supersample
+        observed = np.asarray(observed, dtype=bool)
+        if observed.shape != (n, n):
+            raise ValueError(f"observed must have shape (N, N) = {(n, n)}, got {observed.shape}")
+        if not observed.any():
+            raise ValueError("observed has no pixel: nothing to deconvolve")
+        n_z = psf.data.shape[0]
+        self.psf = psf
+        self.observed = observed
+        self.margin = k // 2 if extend else 0
+        self.n_lenslets = (t, s_)
+        self.t_ext, self.s_ext = t + 2 * self.margin, s_ + 2 * self.margin
+        # no wrap-around into the field of view: a circular length of the extended lattice suffices
+        # when extended (every contribution to a seen lenslet comes from inside it); otherwise the
+        # kernel's reach is added
+        reach = 0 if extend else k - 1
+        self.fft_shape = (fft.next_fast_len(self.t_ext + reach), fft.next_fast_len(self.s_ext + reach))
+        p_t, p_s = self.fft_shape
+        weight = white_response(psf, observed) if white_corrected else np.ones((n, n))
+        self.white = weight
+        # polyphase kernels: (Z, a, b, K, N, K, N) -> lattice shift (K, K) x observed (i, j) x (z, a, b)
+        kernels = psf.data.reshape(n_z, ss, ss, k, n, k, n).transpose(3, 5, 4, 6, 0, 1, 2)[:, :, observed]
+        n_obs = kernels.shape[2]
+        kernels = kernels.reshape(k, k, n_obs, n_z * ss * ss)
+        kernels = kernels * (1.0 / weight[observed]).astype(np.float32)[None, None, :, None]
+        # the lattice shift m = (t - t') sits at index m mod P (the kernel's centre K // 2 at 0);
+        # the transform runs over the two leading axes, so the spectra come out as one
+        # (n_obs, Z s^2) matrix per spatial frequency, contiguous for the batched products
+        placed = np.zeros((p_t, p_s, n_obs, n_z * ss * ss), dtype=np.float32)
+        c = k // 2
+        for rows_from, rows_to in ((slice(c, k), slice(0, k - c)), (slice(0, c), slice(p_t - c, p_t))):
+            for cols_from, cols_to in ((slice(c, k), slice(0, k - c)), (slice(0, c), slice(p_s - c, p_s))):
+                placed[rows_to, cols_to] = kernels[rows_from, cols_from]
+        del kernels
+        spectra = fft.rfft2(placed, axes=(0, 1), workers=-1)  # complex64 (P_t, P_s//2+1, n_obs, Z s^2)
+        del placed
+        self.matrices = spectra.reshape(-1, n_obs, n_z * ss * ss)
+        self.volume_shape = (n_z, self.t_ext * ss, self.s_ext * ss)
+        m = self.margin
+        self.fov = (slice(None), slice(m * ss, (m + t) * ss), slice(m * ss, (m + s_) * ss))
+        self.n_obs = n_obs
+
+    def _phases(self, volume: np.ndarray) -> np.ndarray:
+        n_z, ss = self.volume_shape[0], self.psf.supersample
+        x = volume.reshape(n_z, self.t_ext, ss, self.s_ext, ss).transpose(0, 2, 4, 1, 3)
+        return x.reshape(n_z * ss * ss, self.t_ext, self.s_ext)
+
+    def forward(self, volume: np.ndarray) -> np.ndarray:
+        """``H x``: the observed light field (n_obs, T, S) float32 of a volume ``volume_shape``."""
+        volume = np.asarray(volume, dtype=np.float32)
+        if volume.shape != self.volume_shape:
+            raise ValueError(f"volume must have shape {self.volume_shape}, got {volume.shape}")
+        spectra = fft.rfft2(self._phases(volume), s=self.fft_shape, workers=-1)
+        n_f = spectra.shape[1] * spectra.shape[2]
+        columns = spectra.reshape(spectra.shape[0], n_f).T.astype(np.complex64)  # (F, Z s^2)
+        rows = np.matmul(self.matrices, columns[:, :, None])[:, :, 0]  # (F, n_obs)
+        out = fft.irfft2(rows.T.reshape(self.n_obs, *spectra.shape[1:]), s=self.fft_shape, workers=-1)
+        m, (t, s_) = self.margin, self.n_lenslets
+        return np.ascontiguousarray(out[:, m:m + t, m:m + s_], dtype=np.float32)
+
+    def adjoint(self, lightfield: np.ndarray) -> np.ndarray:
+        """``H^T y``: a volume ``volume_shape`` float32 from an observed light field (n_obs, T, S)."""
+        t, s_ = self.n_lenslets
+        lightfield = np.asarray(lightfield, dtype=np.float32)
+        if lightfield.shape != (self.n_obs, t, s_):
+            raise ValueError(f"lightfield must have shape {(self.n_obs, t, s_)}, got {lightfield.shape}")
+        m = self.margin
+        padded = np.zeros((self.n_obs, *self.fft_shape), dtype=np.float32)
+        padded[:, m:m + t, m:m + s_] = lightfield
+        spectra = fft.rfft2(padded, workers=-1)
+        n_f = spectra.shape[1] * spectra.shape[2]
+        rows = spectra.reshape(self.n_obs, n_f).T.astype(np.complex64)  # (F, n_obs)
+        # H^H y = conj(H^T conj(y)): no conjugated copy of the matrices
+        columns = np.conj(np.matmul(np.conj(rows)[:, None, :], self.matrices)[:, 0, :])  # (F, Z s^2)
+        out = fft.irfft2(columns.T.reshape(columns.shape[1], *spectra.shape[1:]), s=self.fft_shape, workers=-1)
+        out = out[:, :self.t_ext, :self.s_ext]
+        n_z, ss = self.volume_shape[0], self.psf.supersample
+        out = out.reshape(n_z, ss, ss, self.t_ext, self.s_ext).transpose(0, 3, 1, 4, 2)
+        return np.ascontiguousarray(out.reshape(self.volume_shape), dtype=np.float32)
+
+    def observe(self, lightfield: LightField) -> np.ndarray:
+        """The observed pixels of a light field, (n_obs, T, S) float32."""
+        data = np.asarray(lightfield.data, dtype=np.float32)
+        return np.ascontiguousarray(data[self.observed])
+
+    def grid(self) -> VolumeGrid:
+        """The field of view's voxel grid: T s x S s voxels of d / s, centred on the axis."""
+        t, s_ = self.n_lenslets
+        ss = self.psf.supersample
+        dx = self.psf.side.lateral_sample_spacing_um / ss
+        return VolumeGrid.centred(self.psf.depths_um, t * ss, s_ * ss, dx, dx)
+
+
+def wave_richardson_lucy(lightfield: LightField, psf: LightFieldPSF, n_iter: int = 15, *,
+                         observed: np.ndarray | None = None, extend: bool = True, white_corrected: bool = True,
+                         antialias: bool = True, model: WaveLightFieldModel | None = None,
+                         progress: ProgressCallback = None, cancel=None) -> Volume:
+    """Deconvolve a light field into a volume with the wave-optics PSF (Richardson-Lucy).
+
+    Parameters
+    ----------
+    lightfield : LightField
+        Decoded (and white-normalised) light field, U = V = ``psf.n_pixels``.
+    psf : LightFieldPSF
+        From :func:`~.wave_psf.wave_lightfield_psf` for the planes wanted.
+    n_iter : int
+        Richardson-Lucy iterations (napari-LF's default: 15).
+    observed : ndarray of bool (N, N), optional
+        Pixel positions with data; default the light field's pupil.
+    extend, white_corrected : bool
+        As in :class:`WaveLightFieldModel`.
+    antialias : bool
+        After each update, smooth every plane with a Gaussian whose FWHM makes up the difference
+        between the voxel and :func:`lateral_sampling_um` at its depth (no smoothing where the light
+        field samples finer than the voxels): detail the data cannot hold is not invented, which is
+        what shows as the lenslet lattice near the native plane.
+    model : WaveLightFieldModel, optional
+        A model built before (its spectra are the set-up cost).
+    cancel : callable, optional
+        Returns True to stop after the current iteration.
+
+    Returns
+    -------
+    Volume
+        (Z, T s, S s) float32 over the field of view, in the light field's units per voxel.
+
+    Notes
+    -----
+    ``x_{k+1} = x_k H^T(y / H x_k) / H^T 1`` (Broxton et al. 2013, Eq. 25; Richardson 1972, Lucy 1974),
+    with y and ``H x`` over the observed pixels only. Voxels no observed pixel sees (``H^T 1 = 0``)
+    stay 0.
+
+    References
+    ----------
+    .. [1] M. Broxton et al., Opt. Express 21, 25418 (2013).
+    """
+    if int(n_iter) != n_iter or n_iter < 0:
+        raise ValueError(f"n_iter must be a non-negative integer, got {n_iter!r}")
+    n_v, n_u, n_t, n_s = lightfield.data.shape
+    if n_v != psf.n_pixels or n_u != psf.n_pixels:
+        raise ValueError(f"the light field has {n_v} x {n_u} pixels per lenslet; the PSF was computed for "
+                         f"{psf.n_pixels} (pass n_pixels={n_v} to wave_lightfield_psf)")
+    if observed is None:
+        observed = lightfield.aperture
+    if model is None:
+        model = WaveLightFieldModel(psf, (n_t, n_s), observed, extend=extend, white_corrected=white_corrected)
+    elif model.n_lenslets != (n_t, n_s) or not np.array_equal(model.observed, np.asarray(observed, dtype=bool)):
+        raise ValueError("model was built for another light-field size or observed set")
+    y = np.clip(model.observe(lightfield), 0.0, None)
+    if not np.all(np.isfinite(y)):
+        raise ValueError("the light field holds NaN or inf samples")
+    sensitivity = model.adjoint(np.ones_like(y))
+    seen = sensitivity > sensitivity.max() * 1e-6
+    inverse_sensitivity = np.where(seen, 1.0 / np.where(seen, sensitivity, 1.0), 0.0).astype(np.float32)
+    # start from a uniform volume of the data's mean level: H x0 matches y's total
+    x = np.where(seen, 1.0, 0.0).astype(np.float32)
+    total = float(model.forward(x).sum(dtype=np.float64))
+    x *= np.float32(float(y.sum(dtype=np.float64)) / total) if total > 0 else np.float32(0)
+    floor = np.float32(max(float(y.max()), 1e-30) * 1e-6)
+    sigmas = []
+    if antialias:
+        dx = psf.side.lateral_sample_spacing_um / psf.supersample
+        detail = lateral_sampling_um(psf.side, psf.n_pixels, psf.depths_um)
+        # FWHM = sqrt(detail^2 - dx^2) on top of the voxel's own width; sigma = FWHM / 2.3548, in voxels
+        sigmas = [math.sqrt(max(w * w - dx * dx, 0.0)) / (2.3548 * dx) for w in detail]
+    start = time.perf_counter()
+    for it in range(int(n_iter)):
+        report(progress, it, int(n_iter), f"wave deconvolution: iteration {it + 1}/{n_iter}")
+        estimate = model.forward(x)
+        ratio = y / np.maximum(estimate, floor)
+        x *= model.adjoint(ratio) * inverse_sensitivity
+        for iz, sigma in enumerate(sigmas):
+            if sigma > 0.1:
+                x[iz] = ndimage.gaussian_filter(x[iz], sigma, mode="nearest")
+        if cancel is not None and cancel():
+            break
+    report(progress, int(n_iter), int(n_iter), f"wave deconvolution: done in {time.perf_counter() - start:.2f} s")
+    return Volume(np.ascontiguousarray(x[model.fov]), model.grid())
+
+
+def psf_memory_bytes(psf: LightFieldPSF, n_lenslets, observed_count: int, extend: bool = True) -> int:
+    """Bytes the model's spectra take (complex64), to size a run before building it."""
+    k = psf.n_lenslets
+    margin = k // 2 if extend else 0
+    reach = 0 if extend else k - 1
+    p_t = fft.next_fast_len(int(n_lenslets[0]) + 2 * margin + reach)
+    p_s = fft.next_fast_len(int(n_lenslets[1]) + 2 * margin + reach)
+    return int(8 * p_t * (p_s // 2 + 1) * observed_count * psf.data.shape[0] * psf.supersample**2)
+
+
+
+def _deconvolve_tile(data, model, psf, n_iter, observed, antialias, core):
+    """Richardson-Lucy of one tile (with its halo) of the lenslet lattice; its core voxels."""
+    lightfield = LightField(data=np.asarray(data, dtype=np.float32), side=psf.side, aperture=np.asarray(observed))
+    volume = wave_richardson_lucy(lightfield, psf, n_iter, observed=observed, model=model, antialias=antialias)
+    (t0, t1), (s0, s1) = core
+    ss = psf.supersample
+    return np.ascontiguousarray(volume.data[:, t0 * ss:t1 * ss, s0 * ss:s1 * ss])
+
+
+def wave_richardson_lucy_dask(lightfield: LightField, psf: LightFieldPSF, n_iter: int = 15, *,
+                              tile_lenslets=(32, 32), halo_lenslets: int | None = None,
+                              observed: np.ndarray | None = None, antialias: bool = True,
+                              white_corrected: bool = True) -> Volume:
+    """:func:`wave_richardson_lucy` over lateral tiles of the lenslet lattice, as a lazy dask graph.
+
+    Each tile takes its light field with a halo of ``halo_lenslets`` on every side (default the
+    PSF's half width K // 2 plus 2: the reach of a voxel's light, and room for its extension) and is
+    deconvolved on its own, every tile of one size with one model (built once per size, a task
+    of its own); the core of each is kept. Nothing but one tile's model, light field and volume is
+    in memory per task, so the frame's size is bounded by the disk, not by a worker's memory, and
+    the graph runs on the threaded scheduler or a ``dask.distributed`` cluster alike (call
+    ``.compute()`` there, or pass the data to ``client.compute``).
+
+    Parameters
+    ----------
+    lightfield : LightField
+        Its ``data`` may be numpy or a dask array (V, U, T, S).
+    tile_lenslets : (int, int)
+        Core tile size in lenslets (T, S).
+    halo_lenslets : int, optional
+    observed, antialias, white_corrected
+        As in :func:`wave_richardson_lucy`.
+
+    Returns
+    -------
+    Volume
+        Its ``data`` a dask array (Z, T s, S s) float32, chunked by tile. Away from tile seams it
+        equals the whole-frame result; at a seam the two differ by what light from beyond the halo
+        contributes (measured in the tests: a few per cent of the maximum at the default halo).
+    """
+    import dask
+    import dask.array as da
+
+    if int(n_iter) != n_iter or n_iter < 0:
+        raise ValueError(f"n_iter must be a non-negative integer, got {n_iter!r}")
+    tile = tuple(int(v) for v in np.broadcast_to(np.asarray(tile_lenslets), (2,)))
+    if min(tile) < 1:
+        raise ValueError(f"tile_lenslets must be positive, got {tile_lenslets!r}")
+    n_v, n_u, n_t, n_s = lightfield.data.shape
+    if n_v != psf.n_pixels or n_u != psf.n_pixels:
+        raise ValueError(f"the light field has {n_v} x {n_u} pixels per lenslet; the PSF was computed for {psf.n_pixels}")
+    halo = psf.n_lenslets // 2 + 2 if halo_lenslets is None else int(halo_lenslets)
+    if halo < 0:
+        raise ValueError(f"halo_lenslets must be >= 0, got {halo_lenslets!r}")
+    observed = lightfield.aperture if observed is None else np.asarray(observed, dtype=bool)
+    data = lightfield.data if isinstance(lightfield.data, da.Array) else da.from_array(lightfield.data,
+                                                                                         chunks=(n_v, n_u, -1, -1))
+    ss, n_z = psf.supersample, psf.data.shape[0]
+    psf_task = dask.delayed(psf, pure=True)
+    models = {}
+    rows = []
+    for t0 in range(0, n_t, tile[0]):
+        t1 = min(n_t, t0 + tile[0])
+        row = []
+        for s0 in range(0, n_s, tile[1]):
+            s1 = min(n_s, s0 + tile[1])
+            r_t0, r_t1 = max(0, t0 - halo), min(n_t, t1 + halo)
+            r_s0, r_s1 = max(0, s0 - halo), min(n_s, s1 + halo)
+            shape = (r_t1 - r_t0, r_s1 - r_s0)
+            if shape not in models:
+                models[shape] = dask.delayed(WaveLightFieldModel, pure=True)(
+                    psf_task, shape, observed, white_corrected=white_corrected)
+            core = ((t0 - r_t0, t1 - r_t0), (s0 - r_s0, s1 - r_s0))
+            block = data[:, :, r_t0:r_t1, r_s0:r_s1]
+            task = dask.delayed(_deconvolve_tile, pure=True)(block, models[shape], psf_task, int(n_iter), observed,
+                                                            antialias, core)
+            row.append(da.from_delayed(task, shape=(n_z, (t1 - t0) * ss, (s1 - s0) * ss), dtype=np.float32))
+        rows.append(row)
+    volume = da.block([[tile_ for tile_ in row] for row in rows])
+    dx = psf.side.lateral_sample_spacing_um / ss
+    return Volume(volume, VolumeGrid.centred(psf.depths_um, n_t * ss, n_s * ss, dx, dx))

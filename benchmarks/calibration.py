@@ -50,8 +50,50 @@ def deviation_map(white, dark, grid):
     return np.where(lit, distance, np.nan)
 
 
+def _edge_centre_x(image, x, y, pitch):
+    """x of a lenslet image's centre from its two half-maximum edges (median over 5 rows): an
+    estimate independent of the centroid, blind to light inside the disk."""
+    from scipy import ndimage
+
+    xs = np.arange(x - 0.7 * pitch, x + 0.7 * pitch + 1e-9, 0.05)
+    centres = []
+    for dy in (-2, -1, 0, 1, 2):
+        profile = ndimage.map_coordinates(image, [np.full_like(xs, y + dy), xs], order=1)
+        half = 0.5 * (profile.max() + profile.min())
+        lo = hi = xs.size // 2
+        while lo > 0 and profile[lo - 1] >= half:
+            lo -= 1
+        while hi < xs.size - 1 and profile[hi + 1] >= half:
+            hi += 1
+        centres.append(0.5 * (xs[lo] + xs[hi]))
+    return float(np.median(centres))
+
+
+def worst_lenslets(white, dark, grid, pitch, count=8):
+    """The lenslets farthest from the model: their centroid's and their edges' x offset, and the
+    median offset of their neighbours (a deviation the neighbours share is the model's; one they do
+    not share is the lenslet's own)."""
+    image = np.clip(white.astype(np.float64) - dark, 0, None)
+    centroids, mass, whole = lenslet_centroids(image, grid)
+    good = whole & (mass > 0)
+    lit = good & (mass > 0.5 * np.median(mass[good]))
+    model = grid.centres_xy()
+    offset = centroids - model
+    distance = np.where(lit, np.hypot(*offset.transpose(2, 0, 1)), -1.0)
+    rows = []
+    for k in np.argsort(distance.ravel())[::-1][:count]:
+        t, s = divmod(int(k), grid.n_s)
+        x, y = model[t, s]
+        around = offset[max(t - 1, 0):t + 2, max(s - 1, 0):s + 2, 0].ravel()
+        around = np.delete(around, np.flatnonzero((np.arange(around.size) == around.size // 2)
+                                                 & (around.size == 9)))
+        rows.append([f"({t}, {s})", f"{distance[t, s]:.2f}", f"{offset[t, s, 0]:+.2f}",
+                     f"{_edge_centre_x(image, x, y, pitch) - x:+.2f}", f"{np.nanmedian(around):+.2f}"])
+    return rows
+
+
 def main() -> None:
-    rows, maps = [], {}
+    rows, maps, worst = [], {}, []
     for name, (white, dark, pitch) in frames().items():
         for model, options in MODELS.items():
             grid, seconds, peak_mb = measure(lambda w=white, d=dark, p=pitch, o=options: calibrate_lenslet_grid(
@@ -63,6 +105,8 @@ def main() -> None:
                          f"{seconds:.2f}", f"{peak_mb:.0f}"])
             if name.startswith("sea urchin") and model != "lattice + cubic warp":
                 maps[model] = deviation_map(white, dark, grid)
+                if "default" in model:
+                    worst = worst_lenslets(white, dark, grid, pitch)
     plt = _pyplot()
     fig, axes = plt.subplots(1, 2, figsize=(10, 4.4))
     for ax, (model, values) in zip(axes, maps.items()):
@@ -90,8 +134,17 @@ one run.
 
 A straight lattice through the sea-urchin array misses its corner lenslets by pixels; the cubic warp
 (napari-LF's model) follows the bowl of the rows but leaves a smooth residual near the corners; the
-local correction (the robustly weighted residual smoothed over about one lenslet) follows it. What
-remains are single lenslets off their neighbourhood, and the 8-bit white frame's centroid noise.
+local correction (the residual smoothed over about one lenslet, lenslets off their own neighbours
+left out) follows it, to the array's edges. What remains are single lenslets off their neighbourhood:
+the sea urchin's farthest, with the x offset of their centroid, of their half-maximum edges (a
+second estimate, blind to light inside the disk) and the median of their neighbours' centroid offsets:
+
+{format_markdown_table(["lenslet (t, s)", "deviation (px)", "centroid x - model", "edges x - model", "neighbours x - model"], worst)}
+
+Where the two estimates agree in sign and size and the neighbours sit on the model, the lenslet's image
+itself is displaced against the array: a smooth model cannot follow it, and fitting each lenslet on
+its own centroid would make the deviation measured here an echo of the fit. The max target stays
+unmet for these few lenslets; the 99th percentile holds.
 Decoding, refocusing and the forward model read lenslet centres from the model (`LensletGrid.centres_xy`),
 so they use the warped centres. A synthetic frame bent by a known cubic warp of up to 3.5 px is
 recovered within 0.05 px at every lenslet (`tests/core/imaging/test_calibration.py`).

@@ -224,6 +224,11 @@ def main() -> None:
     save_figure(fig, DOCS / "imaging_modes.png")
     wave_default = next(r for r in guv if r["mode"] == "wave" and r["s"] == 3 and r["aa"]
                         and r["k"] == DEFAULT_WAVE_ITERATIONS)
+    plain = next(r for r in guv if r["mode"] == "wave" and r["s"] == 3 and not r["aa"]
+                 and r["k"] == DEFAULT_WAVE_ITERATIONS)
+    aa_error = by_key[("wave", 3, True, DEFAULT_WAVE_ITERATIONS)]["error"]
+    plain_error = by_key[("wave", 3, False, DEFAULT_WAVE_ITERATIONS)]["error"]
+    plain_lattice = plain["lattice"]
     targets = format_markdown_table(["target (issue 13)", "figure", "napari-LF, same measure", "met"], [
         ["membrane FWHM <= 1.3 um (thinnest plane)", f"{wave_default['fwhm']:.2f} um", f"{ref_fwhm:.2f} um",
          "yes" if wave_default["fwhm"] <= 1.3 else "no"],
@@ -277,7 +282,13 @@ Wave mode at its defaults (supersample 3, {DEFAULT_WAVE_ITERATIONS} iterations) 
 Lattice artefact: the share of the plane's varying power at the lenslet lattice's frequency and its
 harmonics (`core.metrics.lattice_artefact`), in the worst plane. Wave mode smooths each plane by what
 its depth's light-field sampling cannot hold (`lateral_sampling_um`: one sample per lenslet at the
-native plane, finer away from it), which keeps the lattice below napari-LF's.
+native plane, finer away from it), which keeps the lattice below napari-LF's. It has a price, and
+the synthetic column shows it: against the truth, the default's error is {aa_error:.3f} with the
+smoothing and {plain_error:.3f} without ({DEFAULT_WAVE_ITERATIONS} iterations, supersample 3), because
+small spheres near the native plane are smoothed with the lattice; without it the lattice on GUV is
+{plain_lattice:.4f}, {plain_lattice / ref_lattice:.1f}x napari-LF's. `antialias=False`
+(`wave_richardson_lucy`) gives the sharper, lattice-marked volume. Errors of different supersampling
+are on different grids (a coarser grid is an easier truth), so compare them within a row family.
 
 ## From the raw frame, and at 2048 x 2048
 

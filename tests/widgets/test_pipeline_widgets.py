@@ -79,6 +79,33 @@ def test_reconstruction_cancel_and_run(viewer, qtbot, microspheres, wait_for):
     assert [str(u) for u in zstack.units] == ["micrometer"] * 3
 
 
+def test_reconstruction_in_wave_mode(viewer, qtbot, guv_dir, wait_for):
+    """Step 2 in wave mode on the GUV frame: the mode's own defaults (supersample 3, its iterations),
+    a z-stack of T s x S s voxels of d / 3 in um, and no focal stack (the mode makes none)."""
+    from napari_vlfe.core.imaging.pipeline import DEFAULT_WAVE_ITERATIONS
+
+    widget = CalibrationWidget(viewer)
+    viewer.window.add_dock_widget(widget)
+    widget.raw_file.value = guv_dir / "Lightfield_GUVExperim1.tif"
+    widget.open_file()
+    widget._start()
+    wait_for(qtbot, widget)
+    step = _dock(viewer, ReconstructionWidget, lightfield_layer=viewer.layers["perspective views"])
+    step.mode.value = "wave"
+    assert step.supersample.value == 3 and step.n_iter.value == DEFAULT_WAVE_ITERATIONS
+    step.n_iter.value = 3
+    step.z_min.value, step.z_max.value, step.dz.value = -2.0, 2.0, 1.0
+    step._start()
+    wait_for(qtbot, step)
+    zstack = viewer.layers["z-stack"]
+    assert zstack.data.shape == (5, 84, 84)
+    assert tuple(zstack.scale) == pytest.approx((1.0, 100 / 60 / 3, 100 / 60 / 3))
+    assert "focal stack" not in viewer.layers
+    assert "wave mode" in step.status.value
+    step.mode.value = "fast"
+    assert step.supersample.value == 1
+
+
 def test_reconstruction_bad_depths(viewer, qtbot, microspheres, wait_for):
     _calibrate(viewer, qtbot, microspheres[0], wait_for)
     widget = _dock(viewer, ReconstructionWidget, lightfield_layer=viewer.layers["perspective views"])

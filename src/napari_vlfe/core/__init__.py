@@ -30,7 +30,8 @@ _EXPORTS = {
     "paper_60x_setup": "optics.presets",
     # shared
     "Volume": "grid", "VolumeGrid": "grid", "sphere_coverage": "grid", "fwhm": "metrics",
-    "scaled_relative_error": "metrics", "contrast_ratio": "metrics", "Cancelled": "progress",
+    "scaled_relative_error": "metrics", "contrast_ratio": "metrics", "membrane_fwhm": "metrics",
+    "axial_spot_length": "metrics", "lattice_artefact": "metrics", "Cancelled": "progress",
     # imaging
     "LensletGrid": "imaging.calibration", "calibrate_lenslet_grid": "imaging.calibration",
     "load_lenslet_grid": "imaging.calibration", "save_lenslet_grid": "imaging.calibration",
@@ -42,6 +43,9 @@ _EXPORTS = {
     "DEFAULT_RL_ITERATIONS": "imaging.pipeline", "open_raw_lightfield": "imaging.pipeline",
     "reconstruct": "imaging.pipeline", "correct_raw": "imaging.raw_io", "read_lfc": "imaging.raw_io",
     "read_raw_image": "imaging.raw_io", "focal_stack": "imaging.refocus", "focal_stack_dask": "imaging.refocus",
+    "LightFieldPSF": "imaging.wave_psf", "wave_lightfield_psf": "imaging.wave_psf", "debye_field": "imaging.wave_psf",
+    "WaveLightFieldModel": "imaging.wave_deconvolution", "wave_richardson_lucy": "imaging.wave_deconvolution",
+    "wave_richardson_lucy_dask": "imaging.wave_deconvolution",
     # illumination
     "ray_states": "illumination.raycast", "raycast_mask": "illumination.raycast",
     "raycast_masks": "illumination.raycast", "transport_matrix": "illumination.transport",

@@ -149,18 +149,30 @@ class ReconstructionWidget(StepWidget):
         from napari_vlfe.core.imaging.pipeline import DEFAULT_RL_ITERATIONS
 
         self.lightfield_layer = _LayerChoice(self, "lightfield", "light field")
+        self.mode = ComboBox(label="mode", value="fast", choices=[
+            ("fast: focal stack + 3D Richardson-Lucy (the paper)", "fast"),
+            ("wave: light-field PSF by diffraction (Broxton 2013), sharper", "wave")])
         self.z_min = FloatSpinBox(label="first depth (um)", value=0.0, min=-10000, max=10000, step=0.5)
         self.z_max = FloatSpinBox(label="last depth (um)", value=0.0, min=-10000, max=10000, step=0.5)
         self.dz = FloatSpinBox(label="spacing (um, 0: S)", value=0.0, min=0.0, max=1000, step=0.1)
         self.supersample = SpinBox(label="pixels per lenslet", value=1, min=1, max=8)
         self.n_iter = SpinBox(label="Richardson-Lucy iterations", value=DEFAULT_RL_ITERATIONS, min=0, max=1000)
         self.defaults_button = PushButton(text="Defaults from the optics (S over F)")
-        self.extend([self.lightfield_layer, self.defaults_button, self.z_min, self.z_max, self.dz, self.supersample,
-                     self.n_iter])
+        self.extend([self.lightfield_layer, self.mode, self.defaults_button, self.z_min, self.z_max, self.dz,
+                     self.supersample, self.n_iter])
         self.finish_layout()
+        self.mode.changed.connect(self.use_mode_defaults)
         self.defaults_button.changed.connect(self.use_defaults)
         self.lightfield_layer.changed.connect(self.use_defaults)
         viewer.layers.events.inserted.connect(lambda e: self.lightfield_layer.reset_choices())
+
+    def use_mode_defaults(self, *_):
+        """Each mode's own supersampling and iterations (docs/imaging_modes.md)."""
+        from napari_vlfe.core.imaging.pipeline import DEFAULT_RL_ITERATIONS, DEFAULT_SUPERSAMPLE, DEFAULT_WAVE_ITERATIONS
+
+        mode = self.mode.value
+        self.supersample.value = DEFAULT_SUPERSAMPLE[mode]
+        self.n_iter.value = DEFAULT_RL_ITERATIONS if mode == "fast" else DEFAULT_WAVE_ITERATIONS
 
     def use_defaults(self, *_):
         layer = self.lightfield_layer.value
@@ -187,9 +199,17 @@ class ReconstructionWidget(StepWidget):
         from napari_vlfe.core.imaging.refocus import focal_stack
 
         lf = self.layer_meta(self.lightfield_layer.value, "lightfield", "a decoded light field")
-        depths, supersample, n_iter = self.depths(), self.supersample.value, self.n_iter.value
+        depths, supersample, n_iter, mode = self.depths(), self.supersample.value, self.n_iter.value, self.mode.value
 
         def job(progress):
+            if mode == "wave":
+                from napari_vlfe.core.imaging.refocus import check_depths
+                from napari_vlfe.core.imaging.wave_deconvolution import wave_richardson_lucy
+                from napari_vlfe.core.imaging.wave_psf import wave_lightfield_psf
+
+                planes = check_depths(lf, depths, allow_outside_range=False)
+                psf = wave_lightfield_psf(lf.side, lf.data.shape[0], planes, supersample, progress=progress)
+                return None, wave_richardson_lucy(lf, psf, n_iter, progress=progress)
             stack = focal_stack(lf, depths, supersample=supersample, progress=progress)
             psf = focal_stack_psf(lf, stack.grid, supersample=supersample)
             return stack, richardson_lucy(stack, psf, n_iter, progress=progress)
@@ -197,8 +217,10 @@ class ReconstructionWidget(StepWidget):
         def done(result):
             stack, zstack = result
             for name, volume in (("focal stack", stack), ("z-stack", zstack)):
-                self.add_or_update(name, volume.data, "image", **volume.grid.napari_kwargs(),
-                                   metadata={META: {"grid": volume.grid, "volume": volume}})
-            self.status.value = f"z-stack {zstack.data.shape}, {zstack.grid.spacing_um[0]:.2f} um planes"
+                if volume is not None:
+                    self.add_or_update(name, volume.data, "image", **volume.grid.napari_kwargs(),
+                                       metadata={META: {"grid": volume.grid, "volume": volume}})
+            self.status.value = (f"z-stack {zstack.data.shape} ({mode} mode), {zstack.grid.spacing_um[0]:.2f} um planes, "
+                                 f"{zstack.grid.spacing_um[1]:.3f} um voxels")
 
         return job, done

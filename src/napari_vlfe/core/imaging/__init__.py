@@ -2,8 +2,10 @@
 
 raw_io (frames, dark/white correction, napari-LF ``.lfc``) -> calibration (lenslet grid from a white
 image) -> lightfield (decoding to L[v, u, t, s]) -> refocus (focal stack) -> deconvolution
-(focal-stack PSF, Richardson-Lucy) ; pipeline (all of it in one call), chunked (the same as one
-dask graph), forward (volume -> light field -> raw frame).
+(focal-stack PSF, Richardson-Lucy): the fast mode; wave_psf (the light-field PSF by scalar
+diffraction) -> wave_deconvolution (Richardson-Lucy on the light field, in memory or in dask tiles):
+the wave mode; pipeline (either, in one call), chunked (the fast mode as one dask graph), forward
+(volume -> light field -> raw frame).
 
 May import: ``core.grid``, ``core.progress``, ``core.metrics``, ``core.optics``, ``core.io``.
 """

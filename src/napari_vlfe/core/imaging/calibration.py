@@ -516,6 +516,21 @@ def _robust_fit(design: np.ndarray, target: np.ndarray, floor_px: float = 0.05, 
     return coefficients
 
 
+def _neighbour_median(values: np.ndarray, known: np.ndarray) -> np.ndarray:
+    """Per-lenslet median (T, S, 2) of the known values among its 3 x 3 neighbours, itself left out."""
+    padded = np.pad(np.where(known[..., None], values, np.nan), ((1, 1), (1, 1), (0, 0)), constant_values=np.nan)
+    n_t, n_s = known.shape
+    stack = [padded[1 + dt:1 + dt + n_t, 1 + ds:1 + ds + n_s] for dt in (-1, 0, 1) for ds in (-1, 0, 1)
+             if (dt, ds) != (0, 0)]
+    with np.errstate(all="ignore"):
+        import warnings
+
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)  # all-NaN neighbourhoods
+            median = np.nanmedian(np.stack(stack), axis=0)
+    return np.where(np.isfinite(median), median, values)
+
+
 def _smooth_field(values: np.ndarray, weights: np.ndarray, sigma: float) -> np.ndarray:
     """Normalised Gaussian smoothing of a (T, S, 2) field with per-lenslet weights (0 = unknown)."""
     norm = ndimage.gaussian_filter(weights, sigma, mode="nearest")
@@ -568,7 +583,10 @@ def fit_lenslet_warp(image: np.ndarray, grid: LensletGrid, degree: int = 3, iter
         warp_map = ()
         if local_sigma is not None:
             residual = np.where(lit[..., None], centroids - lattice - polynomial, 0.0)
-            distance = np.hypot(residual[..., 0], residual[..., 1])
+            # an outlier is a lenslet off its neighbours, not off the polynomial: a smooth deviation
+            # the polynomial misses (the array's edges bend most) is what the correction is for
+            local = _neighbour_median(residual, lit)
+            distance = np.hypot(*(residual - local).transpose(2, 0, 1))
             scale = max(1.4826 * float(np.median(distance[lit])), 0.05)
             u = distance / (4.685 * scale)
             weights = np.where(lit & (u < 1), (1 - u * u) ** 2, 0.0)  # outliers do not bend the field

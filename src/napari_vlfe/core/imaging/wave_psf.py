@@ -242,8 +242,8 @@ def wave_lightfield_psf(side: OpticalSide, n_pixels: int, depths_um, supersample
 
     Examples
     --------
-    >>> from napari_vlfe.core.optics.presets import prototype_setup
-    >>> psf = wave_lightfield_psf(prototype_setup().imaging, 7, [0.0], supersample=1)
+    >>> from napari_vlfe.core.optics.presets import paper_60x_setup
+    >>> psf = wave_lightfield_psf(paper_60x_setup().imaging, 7, [0.0], supersample=1)
     >>> psf.data.shape[:3]
     (1, 1, 1)
     """

@@ -168,7 +168,11 @@ class ReconstructionWidget(StepWidget):
 
     def use_mode_defaults(self, *_):
         """Each mode's own supersampling and iterations (docs/imaging_modes.md)."""
-        from napari_vlfe.core.imaging.pipeline import DEFAULT_RL_ITERATIONS, DEFAULT_SUPERSAMPLE, DEFAULT_WAVE_ITERATIONS
+        from napari_vlfe.core.imaging.pipeline import (
+            DEFAULT_RL_ITERATIONS,
+            DEFAULT_SUPERSAMPLE,
+            DEFAULT_WAVE_ITERATIONS,
+        )
 
         mode = self.mode.value
         self.supersample.value = DEFAULT_SUPERSAMPLE[mode]

@@ -156,3 +156,37 @@ def test_info_finds_the_raw_frame_beside_napari_lf_metadata(capsys):
     assert main(["info", str(metadata)]) == 0
     out = capsys.readouterr().out
     assert "2048 x 2048 px" in out and "757.8 x 757.8 um" in out
+
+
+def test_reconstruct_a_time_series_from_a_folder_and_a_stack(tmp_path, guv_dir):
+    """A folder of frames (white and dark beside them) and a multi-page TIFF: one calibration,
+    every frame, one (T, Z, Y, X) OME-Zarr store with physical sizes and the time between frames."""
+    import shutil
+
+    import numpy as np
+    import tifffile
+
+    from napari_vlfe.core.io.ome_zarr import read_ome_zarr
+
+    folder = tmp_path / "series"
+    folder.mkdir()
+    for name in ("Radiometry_GUVExperim1.tif", "DarkFrame_GUVExperim1.tif", "metadata.txt", "setup.json"):
+        shutil.copy(guv_dir / name, folder / name)
+    raw = tifffile.imread(guv_dir / "Lightfield_GUVExperim1.tif")
+    frames = np.stack([np.roll(raw, 15 * k, axis=1) for k in range(3)])
+    for k, frame in enumerate(frames):
+        tifffile.imwrite(folder / f"frame_{k:03d}.tif", frame)
+    out = tmp_path / "out"
+    assert main(["reconstruct", str(folder), "--out", str(out), "--quiet", "--iterations", "2",
+                 "--depths=-1:1:1", "--interval", "0.1"]) == 0
+    written = read_ome_zarr(out / "zstack.ome.zarr")
+    assert written.data.shape[:2] == (3, 3) and written.scale[0] == pytest.approx(0.1)
+    assert "series of 3 frames" in (out / "report.md").read_text()
+    stack = tmp_path / "stack" / "frames.tif"
+    stack.parent.mkdir()
+    for name in ("Radiometry_GUVExperim1.tif", "DarkFrame_GUVExperim1.tif", "setup.json"):
+        shutil.copy(guv_dir / name, stack.parent / name)
+    tifffile.imwrite(stack, frames, photometric="minisblack")
+    assert main(["reconstruct", str(stack), "--mode", "wave", "--out", str(tmp_path / "w"), "--quiet",
+                 "--iterations", "1", "--depths=-1:1:1"]) == 0
+    assert read_ome_zarr(tmp_path / "w" / "zstack.ome.zarr").data.shape == (3, 3, 84, 84)

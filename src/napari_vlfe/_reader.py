@@ -1,4 +1,5 @@
-"""npe2 reader: a raw light-field frame (TIFF/PNG) with its optics metadata beside it, or a saved session folder.
+"""npe2 reader: a raw light-field frame (TIFF/PNG) with its optics metadata beside it, a saved session
+folder, or a z-stack / time series napari-vlfe wrote as OME-Zarr (opened lazily, as a multiscale image).
 
 Returns the raw frame as an Image layer scaled to sample space (sensor pixel pitch / M, in um);
 the set-up, and the white and dark frames when found, travel in the layer's metadata so that the
@@ -28,6 +29,10 @@ def get_reader(path):
 
     if is_session(path):
         return read_session
+    from napari_vlfe.core.io.ome_zarr import is_ome_zarr
+
+    if is_ome_zarr(path) and _written_here(path):
+        return read_volume_zarr
     if path.suffix.lower() not in RAW_SUFFIXES or not path.is_file() or not _has_metadata(path):
         return None
     lowered = path.name.lower()
@@ -53,3 +58,35 @@ def read_session(path):
     if isinstance(path, list):
         path = path[0]
     return session_layers(path)
+
+
+def _written_here(path: Path) -> bool:
+    """OME-Zarr stores napari-vlfe wrote (they carry its attributes); others are left to their readers."""
+    import json
+
+    meta = path / "zarr.json"
+    try:
+        attributes = json.loads(meta.read_text()).get("attributes", {}) if meta.is_file() else {}
+    except (OSError, ValueError):
+        return False
+    return "napari_vlfe" in attributes
+
+
+def read_volume_zarr(path):
+    """The store's pyramid as one lazy multiscale Image layer, scaled in its units (um, s)."""
+    from napari_vlfe.core.io.ome_zarr import read_ome_zarr
+
+    if isinstance(path, list):
+        path = path[0]
+    volume = read_ome_zarr(path)
+    origin = volume.attributes.get("origin_um")
+    translate = None
+    if origin is not None and len(origin) == 3:
+        translate = ((0.0,) if len(volume.axes) == 4 else ()) + tuple(float(v) for v in origin)
+    kwargs = {"name": Path(path).name.split(".")[0], "scale": volume.scale, "axis_labels": volume.axes,
+              "units": tuple(u or "pixel" for u in volume.units), "multiscale": len(volume.levels) > 1,
+              "metadata": {"napari_vlfe": {"ome_zarr": str(path), **volume.attributes}}}
+    if translate is not None:
+        kwargs["translate"] = translate
+    data = volume.levels if len(volume.levels) > 1 else volume.levels[0]
+    return [(data, kwargs, "image")]

@@ -85,7 +85,21 @@ def _cmd_reconstruct(args) -> int:
     from napari_vlfe.core.io.atomic import write_text_atomic
     from napari_vlfe.core.io.volume_io import write_ome_tiff
 
-    raw_path = _input_file(args.raw, "raw frame")
+    source = Path(args.raw)
+    folder_frames = None
+    if source.is_dir():
+        # a folder of frames (a time series): the first image that is not a white or dark frame
+        # stands for the set; the white and dark frames beside it are found as for one frame
+        from napari_vlfe.core.imaging.pipeline import _DARK_HINTS, _WHITE_HINTS
+        from napari_vlfe.core.imaging.raw_io import RAW_SUFFIXES
+
+        folder_frames = [f for f in sorted(source.iterdir()) if f.is_file() and f.suffix.lower() in RAW_SUFFIXES
+                         and not any(h in f.name.lower() for h in _WHITE_HINTS + _DARK_HINTS)]
+        if not folder_frames:
+            raise FileNotFoundError(f"no frames in {source}: expected images other than the white and dark frames")
+        raw_path = folder_frames[0]
+    else:
+        raw_path = _input_file(args.raw, "raw frame")
     out = _output_folder(args.out)
     sample = open_raw_lightfield(raw_path, white=args.white, dark=args.dark, setup=args.setup)
     if sample.white is None:
@@ -100,6 +114,9 @@ def _cmd_reconstruct(args) -> int:
     if depths is not None and np.any(np.abs(depths) > half * (1 + 1e-9)):
         notes.append(f"Depths reach {np.abs(depths).max():.1f} um, beyond the focusable range +/-{half:.1f} um: "
                      "planes there are refocused from few rays.")
+    if folder_frames is not None or sample.n_frames > 1:
+        frames = folder_frames if folder_frames is not None else raw_path
+        return _reconstruct_series(args, sample, frames, depths, supersample, out, notes)
     result = reconstruct(sample.raw, side, white=sample.white, dark=sample.dark, depths_um=depths,
                          supersample=supersample, n_iter=args.iterations, mode=args.mode, allow_outside_range=True,
                          progress=None if args.quiet else _tqdm_progress())
@@ -144,6 +161,50 @@ def _cmd_reconstruct(args) -> int:
     for note in notes:
         print(note, file=sys.stderr)
     print(f"reconstruction written to {out.resolve()} (report: {report})")
+    return 0
+
+
+def _reconstruct_series(args, sample, frames, depths, supersample, out, notes) -> int:
+    """``reconstruct`` on a time series: one calibration, every frame into ``zstack.ome.zarr``."""
+    import time
+
+    from napari_vlfe.core.imaging.calibration import calibrate_lenslet_grid, save_lenslet_grid
+    from napari_vlfe.core.imaging.series import reconstruct_series
+    from napari_vlfe.core.io.atomic import write_text_atomic
+
+    side = sample.setup.imaging
+    start = time.perf_counter()
+    grid = calibrate_lenslet_grid(sample.white, side.lenslet_pitch_px, dark=sample.dark)
+    calibrate_s = time.perf_counter() - start
+    save_lenslet_grid(grid, out / "lenslet_grid.json")
+    start = time.perf_counter()
+    store, volume_grid = reconstruct_series(frames, side, grid, out / "zstack.ome.zarr", white=sample.white,
+                                            dark=sample.dark, depths_um=depths, supersample=supersample,
+                                            n_iter=args.iterations, mode=args.mode, time_interval_s=args.interval,
+                                            overwrite=True, progress=None if args.quiet else _tqdm_progress())
+    seconds = time.perf_counter() - start
+    from napari_vlfe.core.io.ome_zarr import read_ome_zarr
+
+    written = read_ome_zarr(store)
+    n_frames = written.data.shape[0]
+    z = volume_grid
+    lines = [
+        f"# Reconstruction of a series of {n_frames} frames ({Path(args.raw).name})", "",
+        f"White frame {sample.white_path.name}" + (f", dark frame {sample.dark_path.name}" if sample.dark is not None
+                                                   else ", no dark frame") + "; one calibration for every frame.", "",
+        f"Lenslet grid: pitch {grid.pitch_x_px:.3f} x {grid.pitch_y_px:.3f} px, {grid.n_s} x {grid.n_t} lenslets "
+        f"(calibration {calibrate_s:.2f} s).",
+        f"Series {tuple(written.data.shape)} (T, Z, Y, X), spacing {z.spacing_um[0]:.3f} x {z.spacing_um[1]:.3f} x "
+        f"{z.spacing_um[2]:.3f} um, {written.scale[0]:g} s between frames, {args.mode} mode, "
+        f"{written.attributes.get('iterations')} Richardson-Lucy iterations, supersampling "
+        f"{written.attributes.get('supersample')}.",
+        f"Time: {seconds:.2f} s for {n_frames} frames ({n_frames / max(seconds, 1e-9):.2f} frames per second).", "",
+        "Files: `zstack.ome.zarr` (OME-Zarr, axes t z y x with units; napari opens it lazily), `lenslet_grid.json`.",
+    ]
+    if notes:
+        lines += [""] + [f"- {n}" for n in notes]
+    report = write_text_atomic(out / "report.md", "\n".join(lines) + "\n")
+    print(f"series of {n_frames} frames written to {store.resolve()} (report: {report})")
     return 0
 
 
@@ -217,7 +278,8 @@ def build_parser() -> argparse.ArgumentParser:
                                     "metadata beside it")
 
     rec = sub.add_parser("reconstruct", help="your own light field: calibrate, decode, refocus, deconvolve")
-    rec.add_argument("raw", help="raw light-field frame (TIFF or PNG) with setup.json, metadata.txt or .lfc beside it")
+    rec.add_argument("raw", help="raw light-field frame (TIFF or PNG) with setup.json, metadata.txt or .lfc beside it; "
+                                 "a multi-page TIFF or a folder of frames is a time series (written to OME-Zarr)")
     rec.add_argument("--white", help="white (radiometry) frame; default: found beside the raw frame")
     rec.add_argument("--dark", help="dark frame; default: found beside the raw frame")
     rec.add_argument("--setup", help="set-up JSON or napari-LF metadata.txt; default: the one beside the raw frame")
@@ -229,6 +291,7 @@ def build_parser() -> argparse.ArgumentParser:
     rec.add_argument("--supersample", type=int, help="voxels per lenslet; default: metadata.txt's, else 1 (fast) "
                                                      "or 3 (wave)")
     rec.add_argument("--iterations", type=int, help="Richardson-Lucy iterations (default 30)")
+    rec.add_argument("--interval", type=float, help="seconds between frames of a series (default 1)")
     rec.add_argument("--out", default="out/reconstruction", help="output folder (default: out/reconstruction)")
     rec.add_argument("--quiet", action="store_true", help="no progress bars")
     info.set_defaults(func=_cmd_info)

@@ -60,7 +60,7 @@ contributions:
       display_name: Session
   readers:
     - command: napari-vlfe.get_reader
-      filename_patterns: ["*.tif", "*.tiff", "*.png", "*"]
+      filename_patterns: ["*.tif", "*.tiff", "*.png", "*.zarr", "*"]
       accepts_directories: true
   writers:
     - command: napari-vlfe.write_volume

@@ -45,7 +45,8 @@ _EXPORTS = {
     "read_raw_image": "imaging.raw_io", "focal_stack": "imaging.refocus", "focal_stack_dask": "imaging.refocus",
     "LightFieldPSF": "imaging.wave_psf", "wave_lightfield_psf": "imaging.wave_psf", "debye_field": "imaging.wave_psf",
     "WaveLightFieldModel": "imaging.wave_deconvolution", "wave_richardson_lucy": "imaging.wave_deconvolution",
-    "wave_richardson_lucy_dask": "imaging.wave_deconvolution",
+    "wave_richardson_lucy_dask": "imaging.wave_deconvolution", "reconstruct_series": "imaging.series",
+    "open_frames": "imaging.series",
     # illumination
     "ray_states": "illumination.raycast", "raycast_mask": "illumination.raycast",
     "raycast_masks": "illumination.raycast", "transport_matrix": "illumination.transport",
@@ -60,7 +61,7 @@ _EXPORTS = {
     "random_sphere_labels": "simulation.samples",
     # io
     "load_session": "io.session", "save_session": "io.session", "read_ome_tiff": "io.volume_io",
-    "write_ome_tiff": "io.volume_io",
+    "write_ome_tiff": "io.volume_io", "write_ome_zarr": "io.ome_zarr", "read_ome_zarr": "io.ome_zarr",
 }
 __all__ = sorted(_EXPORTS)
 __getattr__, __dir__ = lazy_exports(__name__, _EXPORTS)

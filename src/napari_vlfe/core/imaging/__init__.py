@@ -4,8 +4,8 @@ raw_io (frames, dark/white correction, napari-LF ``.lfc``) -> calibration (lensl
 image) -> lightfield (decoding to L[v, u, t, s]) -> refocus (focal stack) -> deconvolution
 (focal-stack PSF, Richardson-Lucy): the fast mode; wave_psf (the light-field PSF by scalar
 diffraction) -> wave_deconvolution (Richardson-Lucy on the light field, in memory or in dask tiles):
-the wave mode; pipeline (either, in one call), chunked (the fast mode as one dask graph), forward
-(volume -> light field -> raw frame).
+the wave mode; pipeline (either, in one call), chunked (the fast mode as one dask graph), series
+(every frame of a time series into one OME-Zarr store), forward (volume -> light field -> raw frame).
 
 May import: ``core.grid``, ``core.progress``, ``core.metrics``, ``core.optics``, ``core.io``.
 """

@@ -55,6 +55,7 @@ class RawLightField:
     depths_um: np.ndarray | None = None
     supersample: int | None = None
     looked_for: dict = field(default_factory=dict)
+    n_frames: int = 1  # a multi-page TIFF of a time series: ``raw`` is its first frame
 
 
 _WHITE_HINTS = ("radiometry", "white", "flat")
@@ -107,6 +108,21 @@ def find_raw_beside(metadata_path: str | os.PathLike) -> Path | None:
     return images[0] if len(images) == 1 else None
 
 
+def _stack_length(path: Path) -> int:
+    """Frames in a TIFF holding a (T, H, W) stack (1 for a single frame or another image type)."""
+    if path.suffix.lower() not in (".tif", ".tiff") or not path.is_file():
+        return 1
+    import tifffile
+
+    try:
+        with tifffile.TiffFile(path) as tif:
+            shape = tuple(tif.series[0].shape)
+    except Exception:  # unreadable: read_raw_image names the problem
+        return 1
+    # an RGB(A) frame is (H, W, 3|4), not a stack
+    return int(shape[0]) if len(shape) == 3 and shape[-1] not in (3, 4) else 1
+
+
 def open_raw_lightfield(path: str | os.PathLike, *, white=None, dark=None, setup=None) -> RawLightField:
     """Open a raw light-field frame with the metadata and calibration frames beside it.
 
@@ -130,7 +146,14 @@ def open_raw_lightfield(path: str | os.PathLike, *, white=None, dark=None, setup
     from napari_vlfe.core.optics.setup_io import napari_lf_hints
 
     path = Path(path)
-    raw = read_raw_image(path)
+    n_frames = _stack_length(path)
+    if n_frames > 1:
+        # a time series in one file: its first frame stands for the set (optics, white, dark)
+        from napari_vlfe.core.imaging.series import open_frames
+
+        raw = np.asarray(open_frames(path)[0][0].compute())
+    else:
+        raw = read_raw_image(path)
     folder = path.parent
     loaded = None
     metadata = Path(setup) if setup is not None else None
@@ -159,7 +182,7 @@ def open_raw_lightfield(path: str | os.PathLike, *, white=None, dark=None, setup
     napari_lf = metadata if metadata is not None and metadata.name != "setup.json" else folder / "metadata.txt"
     hints = napari_lf_hints(napari_lf) if napari_lf.is_file() else {}
     result = RawLightField(raw=raw, setup=loaded, source=path, depths_um=hints.get("depths_um"),
-                           supersample=hints.get("supersample"))
+                           supersample=hints.get("supersample"), n_frames=n_frames)
     for key, given, hint_names in (("white", white, _WHITE_HINTS), ("dark", dark, _DARK_HINTS)):
         if given is not None:
             frame_path, missing = Path(given), ""

@@ -1,0 +1,220 @@
+"""Time series: one calibration, every frame reconstructed, the (T, Z, Y, X) result written to OME-Zarr.
+
+Labs record light fields at 10-100 frames per second; a minute of 2048 x 2048 frames is gigabytes.
+Frames are read lazily (a multi-page TIFF through tifffile's zarr view, a folder file by file, or a
+dask array), each frame is one dask task that decodes and reconstructs it with the shared
+calibration (and, in wave mode, the shared PSF and its model, computed once), and the volumes go
+straight into the OME-Zarr store frame by frame (:func:`~napari_vlfe.core.io.ome_zarr.write_ome_zarr`):
+no process holds more than the frames it is working on, and the series runs on the local threads
+or on a ``dask.distributed`` cluster (local or remote, by its ``Client``) alike.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import numpy as np
+
+from napari_vlfe.core.imaging.calibration import LensletGrid
+from napari_vlfe.core.optics.sampling import OpticalSide
+from napari_vlfe.core.progress import ProgressCallback, report
+
+__all__ = ["open_frames", "reconstruct_series"]
+
+
+def _read_page(path: str, index: int) -> np.ndarray:
+    import tifffile
+
+    return tifffile.imread(path, key=int(index))
+
+
+def _read_file(path: str) -> np.ndarray:
+    from napari_vlfe.core.imaging.raw_io import read_raw_image
+
+    return read_raw_image(path)
+
+
+def open_frames(source, *, exclude=()) -> tuple:
+    """A lazy (T, H, W) dask array of raw frames, one chunk per frame, and their names.
+
+    Parameters
+    ----------
+    source : ndarray, dask array, path or list of paths
+        A (T, H, W) array; a multi-page TIFF (one frame per page); a folder (its images in name
+        order); or a list of image files.
+    exclude : iterable of paths
+        Files to leave out of a folder (its white and dark frames).
+    """
+    import dask
+    import dask.array as da
+
+    from napari_vlfe.core.imaging.raw_io import RAW_SUFFIXES
+
+    if isinstance(source, da.Array) or isinstance(source, np.ndarray):
+        frames = source if isinstance(source, da.Array) else da.from_array(source, chunks=(1, *source.shape[1:]))
+        if frames.ndim != 3:
+            raise ValueError(f"frames must be (T, H, W), got shape {frames.shape}")
+        return frames.rechunk((1, *frames.shape[1:])), [f"frame {t}" for t in range(frames.shape[0])]
+    if isinstance(source, (str, os.PathLike)) and Path(source).is_dir():
+        excluded = {Path(p).resolve() for p in exclude}
+        files = [f for f in sorted(Path(source).iterdir()) if f.is_file() and f.suffix.lower() in RAW_SUFFIXES
+                 and f.resolve() not in excluded]
+        if not files:
+            raise ValueError(f"no frames ({', '.join(RAW_SUFFIXES)}) in {source}")
+    elif isinstance(source, (str, os.PathLike)):
+        import tifffile
+
+        path = Path(source)
+        if not path.is_file():
+            raise FileNotFoundError(f"frames not found: {path}")
+        with tifffile.TiffFile(path) as tif:
+            shape, dtype = tuple(tif.series[0].shape), tif.series[0].dtype
+            pages = len(tif.pages)
+        if len(shape) == 2:
+            shape = (1, *shape)
+        if len(shape) != 3:
+            raise ValueError(f"{path.name}: expected a (T, H, W) stack of frames, got shape {shape}")
+        if pages == shape[0]:
+            # one page per frame: each task reads its own page
+            read = dask.delayed(_read_page, pure=True)
+            frames = da.stack([da.from_delayed(read(str(path), t), shape=shape[1:], dtype=dtype)
+                               for t in range(shape[0])])
+        else:
+            # frames stored in fewer pages (e.g. as samples of one page): read once, lazily
+            whole = dask.delayed(tifffile.imread, pure=True)(str(path))
+            frames = da.from_delayed(whole, shape=shape, dtype=dtype).rechunk((1, *shape[1:]))
+        return frames, [f"{path.name} frame {t}" for t in range(shape[0])]
+    else:
+        files = [Path(f) for f in source]
+        if not files:
+            raise ValueError("an empty list of frames")
+    first = _read_file(str(files[0]))
+    read = dask.delayed(_read_file, pure=True)
+    frames = da.stack([da.from_delayed(read(str(f)), shape=first.shape, dtype=first.dtype) for f in files])
+    return frames, [f.name for f in files]
+
+
+def _fast_frame(raw, side, grid, white, dark, depths, supersample, n_iter):
+    from napari_vlfe.core.imaging.pipeline import reconstruct
+
+    result = reconstruct(np.asarray(raw), side, lenslet_grid=grid, white=white, dark=dark, depths_um=depths,
+                         supersample=supersample, n_iter=n_iter, mode="fast", allow_outside_range=True)
+    return np.asarray(result.zstack.data, dtype=np.float32)
+
+
+def _wave_frame(raw, side, grid, white, dark, psf, model, observed, n_iter):
+    from napari_vlfe.core.imaging.lightfield import decode_lightfield
+    from napari_vlfe.core.imaging.raw_io import correct_raw
+    from napari_vlfe.core.imaging.wave_deconvolution import wave_richardson_lucy
+
+    lightfield = decode_lightfield(correct_raw(np.asarray(raw), dark, white), grid, side, psf.n_pixels)
+    volume = wave_richardson_lucy(lightfield, psf, n_iter, observed=observed, model=model)
+    return np.asarray(volume.data, dtype=np.float32)
+
+
+def _wave_setup(side, grid, white, dark, depths, supersample, n_directions):
+    from napari_vlfe.core.imaging.lightfield import decode_lightfield
+    from napari_vlfe.core.imaging.raw_io import correct_raw
+    from napari_vlfe.core.imaging.wave_deconvolution import WaveLightFieldModel, lit_pixels
+    from napari_vlfe.core.imaging.wave_psf import wave_lightfield_psf
+
+    n = int(n_directions or max(1, int(round(grid.pitch_px))))
+    psf = wave_lightfield_psf(side, n, depths, supersample)
+    observed = lit_pixels(decode_lightfield(correct_raw(white, dark), grid, side, n))
+    return psf, WaveLightFieldModel(psf, (grid.n_t, grid.n_s), observed), observed
+
+
+def reconstruct_series(frames, side: OpticalSide, lenslet_grid: LensletGrid, out, *, white: np.ndarray,
+                       dark: np.ndarray | None = None, depths_um=None, supersample: int | None = None,
+                       n_iter: int | None = None, mode: str = "fast", time_interval_s: float | None = None,
+                       n_directions: int | None = None, client=None, overwrite: bool = False,
+                       progress: ProgressCallback = None):
+    """Reconstruct every frame of a series with one calibration into a (T, Z, Y, X) OME-Zarr store.
+
+    Parameters
+    ----------
+    frames : (T, H, W) array, dask array, multi-page TIFF, folder or list of files
+        See :func:`open_frames`; read lazily, frame by frame.
+    side : OpticalSide
+    lenslet_grid : LensletGrid
+        The calibration, fitted once (on the white frame).
+    out : path-like
+        The OME-Zarr store to write (``*.ome.zarr``).
+    white, dark : ndarray (H, W)
+        The white (radiometry) and dark frames of the series.
+    depths_um, supersample, n_iter, mode
+        As in :func:`~.pipeline.reconstruct`.
+    time_interval_s : float, optional
+        Time between frames, written as the t axis's scale (1 s when not known).
+    client : distributed.Client, optional
+        Run on this cluster (the store must be on a file system its workers share).
+
+    Returns
+    -------
+    (Path, VolumeGrid)
+        The store and the grid of one frame's volume.
+
+    Notes
+    -----
+    Each frame is independent (its light field deconvolved alone), so the result equals
+    :func:`~.pipeline.reconstruct` frame by frame; the cost grows linearly with T.
+    """
+    import dask
+    import dask.array as da
+
+    from napari_vlfe.core.imaging.pipeline import (
+        DEFAULT_RL_ITERATIONS,
+        DEFAULT_SUPERSAMPLE,
+        DEFAULT_WAVE_ITERATIONS,
+        MODES,
+    )
+    from napari_vlfe.core.io.ome_zarr import write_ome_zarr
+
+    if mode not in MODES:
+        raise ValueError(f"mode must be one of {MODES}, got {mode!r}")
+    if white is None:
+        raise ValueError("white: the series' white (radiometry) frame is needed to normalise its frames")
+    supersample = DEFAULT_SUPERSAMPLE[mode] if supersample is None else int(supersample)
+    n_iter = (DEFAULT_RL_ITERATIONS if mode == "fast" else DEFAULT_WAVE_ITERATIONS) if n_iter is None else int(n_iter)
+    stack, names = open_frames(frames)
+    if tuple(stack.shape[1:]) != tuple(np.shape(white)):
+        raise ValueError(f"frames are {tuple(stack.shape[1:])} px but the white frame is {np.shape(white)}")
+    report(progress, 0, 3, f"series: {stack.shape[0]} frames, setting up the {mode} mode")
+    white = np.asarray(white)
+    dark = None if dark is None else np.asarray(dark)
+    # one frame's grid and shape, from the first frame (small, computed here)
+    if mode == "fast":
+        from napari_vlfe.core.imaging.lightfield import LightField
+        from napari_vlfe.core.imaging.refocus import check_depths
+        from napari_vlfe.core.optics.rays import pupil_mask
+
+        n = int(n_directions or max(1, int(round(lenslet_grid.pitch_px))))
+        geometry = LightField(np.broadcast_to(np.float32(0), (n, n, lenslet_grid.n_t, lenslet_grid.n_s)), side,
+                              pupil_mask(n, n))
+        depths = check_depths(geometry, depths_um, allow_outside_range=True)
+        grid = geometry.lateral_grid(depths, supersample)
+        shared = [dask.delayed(v) for v in (side, lenslet_grid, white, dark)]
+        task = dask.delayed(_fast_frame, pure=True)
+        volumes = [task(stack[t], *shared, depths, supersample, n_iter) for t in range(stack.shape[0])]
+    else:
+        depths = side.default_depths_um() if depths_um is None else np.asarray(depths_um, dtype=np.float64)
+        psf, model, observed = _wave_setup(side, lenslet_grid, white, dark, depths, supersample, n_directions)
+        grid = model.grid()
+        shared = [dask.delayed(v) for v in (side, lenslet_grid, white, dark, psf, model, observed)]
+        task = dask.delayed(_wave_frame, pure=True)
+        volumes = [task(stack[t], *shared, n_iter) for t in range(stack.shape[0])]
+    series = da.stack([da.from_delayed(v, shape=grid.shape, dtype=np.float32) for v in volumes])
+    report(progress, 1, 3, f"series: reconstructing {stack.shape[0]} frames into {Path(out).name}")
+    attributes = {"mode": mode, "iterations": n_iter, "supersample": supersample, "frames": names,
+                  "z_um": [float(z) for z in grid.z_um], "origin_um": [float(grid.z_um[0]), float(grid.y_um[0]),
+                                                                     float(grid.x_um[0])]}
+    kwargs = dict(time_interval_s=time_interval_s, attributes=attributes, overwrite=overwrite,
+                  name=f"{mode}-mode z-stacks")
+    if client is not None:
+        with client.as_current():
+            path = write_ome_zarr(out, series, grid.spacing_um, **kwargs)
+    else:
+        path = write_ome_zarr(out, series, grid.spacing_um, **kwargs)
+    report(progress, 3, 3, f"series: written to {path}")
+    return path, grid

@@ -1,0 +1,172 @@
+"""Volumes and time series of volumes as OME-Zarr (NGFF 0.5, through the ``ome-zarr`` package).
+
+A z-stack is written as axes (z, y, x), a series as (t, z, y, x), with each axis's unit (micrometer,
+second) and its physical scale in every level's ``coordinateTransformations``, and a pyramid that
+halves y and x (never z) per level, so a viewer opens the series lazily at the resolution it shows.
+Dask arrays are written block by block (the graph computes into the store; nothing is assembled in
+one process). The store is written beside its final name and renamed into place once complete:
+readers never see half a store.
+"""
+
+from __future__ import annotations
+
+import os
+import shutil
+import tempfile
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+__all__ = ["write_ome_zarr", "read_ome_zarr", "OmeZarrVolume", "is_ome_zarr"]
+
+SPATIAL_UNIT = "micrometer"
+TIME_UNIT = "second"
+
+
+@dataclass
+class OmeZarrVolume:
+    """What :func:`read_ome_zarr` returns: the pyramid (full resolution first, lazy dask arrays),
+    the axes, each axis's scale at full resolution and unit, and the store's napari-vlfe metadata."""
+
+    levels: list
+    axes: tuple[str, ...]
+    scale: tuple[float, ...]
+    units: tuple[str | None, ...]
+    attributes: dict
+
+    @property
+    def data(self):
+        return self.levels[0]
+
+
+def _pyramid_factors(shape_yx, levels: int, smallest: int = 64) -> list[int]:
+    """Factors 2, 4, ... while the coarsest level keeps at least ``smallest`` pixels a side."""
+    factors, factor = [], 2
+    while len(factors) < levels and min(shape_yx) // factor >= smallest:
+        factors.append(factor)
+        factor *= 2
+    return factors
+
+
+def write_ome_zarr(path, data, spacing_um, *, time_interval_s: float | None = None, chunks=None,
+                   pyramid_levels: int = 3, name: str = "z-stack", attributes: dict | None = None,
+                   overwrite: bool = False) -> Path:
+    """Write a (Z, Y, X) volume or a (T, Z, Y, X) series as an OME-Zarr store.
+
+    Parameters
+    ----------
+    path : path-like
+        The store (a folder, conventionally ``*.ome.zarr``).
+    data : ndarray or dask array, (Z, Y, X) or (T, Z, Y, X)
+        A dask array is computed block by block into the store (on the current dask scheduler, a
+        ``distributed.Client`` if one is active).
+    spacing_um : (dz, dy, dx)
+        Voxel size in micrometres.
+    time_interval_s : float, optional
+        Time between frames (series only); 1 s when not known.
+    chunks : tuple, optional
+        Chunk shape of the full-resolution level; default one frame's whole volume per chunk.
+    pyramid_levels : int
+        Extra levels, each halving y and x (stops before a side falls under 64 px).
+    attributes : dict, optional
+        JSON-serialisable metadata kept under the store's ``napari_vlfe`` attribute.
+    overwrite : bool
+        Replace an existing store (else an existing path is an error).
+
+    Returns
+    -------
+    Path
+        The store.
+    """
+    import dask.array as da
+    import zarr
+    from ome_zarr.writer import write_image
+
+    path = Path(path)
+    ndim = len(data.shape)
+    if ndim not in (3, 4):
+        raise ValueError(f"data must be (Z, Y, X) or (T, Z, Y, X), got shape {tuple(data.shape)}")
+    spacing = tuple(float(v) for v in spacing_um)
+    if len(spacing) != 3 or not all(np.isfinite(v) and v > 0 for v in spacing):
+        raise ValueError(f"spacing_um must be three positive numbers (dz, dy, dx), got {spacing_um!r}")
+    if path.exists() and not overwrite:
+        raise FileExistsError(f"{path} exists; pass overwrite=True to replace it")
+    axes = "tzyx" if ndim == 4 else "zyx"
+    scale = {"z": spacing[0], "y": spacing[1], "x": spacing[2]}
+    units = {"z": SPATIAL_UNIT, "y": SPATIAL_UNIT, "x": SPATIAL_UNIT}
+    if ndim == 4:
+        interval = 1.0 if time_interval_s is None else float(time_interval_s)
+        if not (np.isfinite(interval) and interval > 0):
+            raise ValueError(f"time_interval_s must be a positive number of seconds, got {time_interval_s!r}")
+        scale["t"] = interval
+        units["t"] = TIME_UNIT
+    if chunks is None:
+        chunks = ((1,) if ndim == 4 else ()) + tuple(int(n) for n in data.shape[-3:])
+    array = data if isinstance(data, da.Array) else da.from_array(np.asarray(data), chunks=chunks)
+    array = array.rechunk(chunks)
+    factors = _pyramid_factors(data.shape[-2:], int(pyramid_levels))
+    path.parent.mkdir(parents=True, exist_ok=True)
+    staging = Path(tempfile.mkdtemp(prefix=f".{path.name}.", dir=path.parent))
+    try:
+        group = zarr.open_group(str(staging), mode="w")
+        write_image(array, group, scale_factors=tuple(factors), axes=axes, scale=scale, axes_units=units,
+                    name=name, storage_options={"chunks": chunks})
+        group.attrs["napari_vlfe"] = dict(attributes or {})
+        if path.exists():
+            old = Path(tempfile.mkdtemp(prefix=f".{path.name}.old.", dir=path.parent))
+            os.replace(path, old / path.name)
+            os.replace(staging, path)
+            shutil.rmtree(old, ignore_errors=True)
+        else:
+            os.replace(staging, path)
+    except BaseException:
+        shutil.rmtree(staging, ignore_errors=True)
+        raise
+    return path
+
+
+def is_ome_zarr(path) -> bool:
+    """True for a folder holding an OME-Zarr image (``multiscales`` in its zarr attributes)."""
+    path = Path(path)
+    if not path.is_dir():
+        return False
+    for meta in ("zarr.json", ".zattrs"):
+        candidate = path / meta
+        if candidate.is_file():
+            try:
+                return "multiscales" in candidate.read_text() or "ome" in candidate.read_text()
+            except OSError:
+                return False
+    return False
+
+
+def read_ome_zarr(path) -> OmeZarrVolume:
+    """Open an OME-Zarr image lazily (``ome-zarr``'s reader): every pyramid level as a dask array.
+
+    Raises
+    ------
+    ValueError
+        When the path holds no OME-Zarr image.
+    """
+    from ome_zarr.io import parse_url
+    from ome_zarr.reader import Multiscales, Reader
+
+    path = Path(path)
+    location = parse_url(str(path), mode="r")
+    if location is None:
+        raise ValueError(f"{path} is not an OME-Zarr store")
+    nodes = [node for node in Reader(location)() if node.load(Multiscales) is not None]
+    if not nodes:
+        raise ValueError(f"{path} holds no OME-Zarr image (no multiscales)")
+    node = nodes[0]
+    meta = node.metadata
+    axes = tuple(a["name"] if isinstance(a, dict) else str(a) for a in meta.get("axes", []))
+    units = tuple(a.get("unit") if isinstance(a, dict) else None for a in meta.get("axes", []))
+    transforms = meta.get("coordinateTransformations", [[]])[0]
+    scale = next((tuple(float(v) for v in t["scale"]) for t in transforms if t.get("type") == "scale"),
+                 (1.0,) * len(axes))
+    import zarr
+
+    attributes = dict(zarr.open_group(str(path), mode="r").attrs.get("napari_vlfe", {}))
+    return OmeZarrVolume(list(node.data), axes, scale, units, attributes)

@@ -11,6 +11,7 @@ from . import (
     masks,
     refocus_speed,
     reliability,
+    series,
     simulation,
     startup,
     table1_sampling,
@@ -27,6 +28,7 @@ def main() -> None:
     deconvolution_accuracy.main()
     imaging_modes.main()
     refocus_speed.main()
+    series.main()
     dmd_encoding.main()
     simulation.main()
     fig4_fig5.main()

@@ -30,7 +30,7 @@ from napari_vlfe.core.io.atomic import write_text_atomic
 
 from ._common import DOCS, machine
 
-N_FRAMES, REPEATS = 24, 3
+N_FRAMES, REPEATS = 12, 3
 
 
 def _peak_rss_mb():
@@ -91,8 +91,9 @@ of {REPEATS} runs after a warm-up; peak memory is the largest worker process's p
 On a multi-node cluster the same call runs with `client=distributed.Client("tcp://scheduler:8786")`;
 the frames must be readable and the store writable by every worker (a shared file system or an
 object store zarr can reach). The memory-limited LocalCluster path is tested in
-`tests/core/imaging/test_series.py` (two worker processes with a 1.5 GiB limit, no worker lost,
-equal to frame-by-frame reconstruction).
+`tests/core/imaging/test_series.py` (two worker processes with a 1.5 GiB limit, both modes: no worker
+lost, no large graph, equal to frame-by-frame reconstruction within 1e-5 of the maximum). The wave
+mode's PSF and model are one task of the graph: built on one worker, sent once to the other.
 
 Not measured here yet (issue 14): a single 2048 x 2048 frame under a quarter of its in-memory
 working set, peak memory against frame size and depth, the cost exponent, and masks at scale.

@@ -61,23 +61,33 @@ def test_frames_from_a_folder_leave_out_its_white_and_dark(tmp_path, guv_series,
         open_frames(tmp_path / "empty" if (tmp_path / "empty").mkdir() is None else None)
 
 
-def test_series_on_a_memory_limited_cluster(tmp_path, guv_series, guv_frames):
+@pytest.mark.parametrize("mode", ["fast", "wave"])
+def test_series_on_a_memory_limited_cluster(tmp_path, guv_series, guv_frames, mode):
     """Two worker processes with a memory limit, frames as tasks: the series finishes, no worker is
-    lost, and the store equals frame-by-frame reconstruction."""
+    lost, nothing large is embedded in the graph (dask warns from 10 MB; the wave model is 100s of
+    MB and is built on the cluster), and the store equals frame-by-frame reconstruction."""
+    import warnings
+
     import distributed
 
     side, grid, frames = guv_series
-    series = np.concatenate([frames, frames[::-1]])  # 8 frames
+    series = np.concatenate([frames, frames[::-1]]) if mode == "fast" else frames  # 8 or 4 frames
     depths = np.arange(-2.0, 3.0)
     with distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True, memory_limit="1.5GiB",
                                   dashboard_address=None) as cluster:
         with distributed.Client(cluster) as client:
+            client.wait_for_workers(2)
             workers = set(client.scheduler_info()["workers"])
-            store, _ = reconstruct_series(series, side, grid, tmp_path / "c.ome.zarr", white=guv_frames["white"],
-                                          dark=guv_frames["dark"], depths_um=depths, n_iter=3, client=client)
+            with warnings.catch_warnings():
+                warnings.filterwarnings("error", message=".*large graph.*")
+                store, _ = reconstruct_series(series, side, grid, tmp_path / "c.ome.zarr", white=guv_frames["white"],
+                                              dark=guv_frames["dark"], depths_um=depths, n_iter=3, mode=mode,
+                                              client=client)
             assert set(client.scheduler_info()["workers"]) == workers  # none restarted
-    expected = _frame_by_frame(side, grid, series, guv_frames, depths_um=depths, n_iter=3)
-    np.testing.assert_allclose(np.asarray(read_ome_zarr(store).data), expected, rtol=1e-6, atol=1e-6 * expected.max())
+    expected = _frame_by_frame(side, grid, series, guv_frames, depths_um=depths, n_iter=3, mode=mode)
+    # issue 14's criterion: within 1e-5 of the maximum (one-thread workers sum float32 FFTs and products
+    # in another order than the two-thread test process)
+    np.testing.assert_allclose(np.asarray(read_ome_zarr(store).data), expected, rtol=0, atol=1e-5 * expected.max())
 
 
 def test_series_refusals(tmp_path, guv_series, guv_frames):

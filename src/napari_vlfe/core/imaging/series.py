@@ -103,11 +103,12 @@ def _fast_frame(raw, side, grid, white, dark, depths, supersample, n_iter):
     return np.asarray(result.zstack.data, dtype=np.float32)
 
 
-def _wave_frame(raw, side, grid, white, dark, psf, model, observed, n_iter):
+def _wave_frame(raw, side, grid, white, dark, setup, n_iter):
     from napari_vlfe.core.imaging.lightfield import decode_lightfield
     from napari_vlfe.core.imaging.raw_io import correct_raw
     from napari_vlfe.core.imaging.wave_deconvolution import wave_richardson_lucy
 
+    psf, model, observed = setup
     lightfield = decode_lightfield(correct_raw(np.asarray(raw), dark, white), grid, side, psf.n_pixels)
     volume = wave_richardson_lucy(lightfield, psf, n_iter, observed=observed, model=model)
     return np.asarray(volume.data, dtype=np.float32)
@@ -198,12 +199,17 @@ def reconstruct_series(frames, side: OpticalSide, lenslet_grid: LensletGrid, out
         task = dask.delayed(_fast_frame, pure=True)
         volumes = [task(stack[t], *shared, depths, supersample, n_iter) for t in range(stack.shape[0])]
     else:
+        from napari_vlfe.core.grid import VolumeGrid
+
         depths = side.default_depths_um() if depths_um is None else np.asarray(depths_um, dtype=np.float64)
-        psf, model, observed = _wave_setup(side, lenslet_grid, white, dark, depths, supersample, n_directions)
-        grid = model.grid()
-        shared = [dask.delayed(v) for v in (side, lenslet_grid, white, dark, psf, model, observed)]
+        dx = side.lateral_sample_spacing_um / supersample
+        grid = VolumeGrid.centred(depths, lenslet_grid.n_t * supersample, lenslet_grid.n_s * supersample, dx, dx)
+        shared = [dask.delayed(v) for v in (side, lenslet_grid, white, dark)]
+        # the PSF and its model (hundreds of MB) are a task of the graph, built once where it runs
+        # and handed to the frames' tasks, never data embedded in the graph
+        setup = dask.delayed(_wave_setup, pure=True)(*shared, depths, supersample, n_directions)
         task = dask.delayed(_wave_frame, pure=True)
-        volumes = [task(stack[t], *shared, n_iter) for t in range(stack.shape[0])]
+        volumes = [task(stack[t], *shared, setup, n_iter) for t in range(stack.shape[0])]
     series = da.stack([da.from_delayed(v, shape=grid.shape, dtype=np.float32) for v in volumes])
     report(progress, 1, 3, f"series: reconstructing {stack.shape[0]} frames into {Path(out).name}")
     attributes = {"mode": mode, "iterations": n_iter, "supersample": supersample, "frames": names,

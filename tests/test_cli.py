@@ -34,7 +34,8 @@ def test_demo_writes_outputs(tmp_path):
                  "mask_S1.tif", "mask_S2.tif", "mask_S3.tif", "mask_SART50.tif", "mask_accuracy_time.md",
                  "microspheres_labels.tif", "mask_S2_through_T.tif", "dmd/binary_001.png", "dmd/sequence_image0.splash",
                  "dmd/sart_bitplane_sequence.json", "simulated_illumination_S2.ome.tif", "simulated_rerecording_S2.tif",
-                 "guv_perspective_views.png", "microspheres_montage.png"):
+                 "guv_perspective_views.png", "microspheres_montage.png", "guv_zstack_wave.ome.tif",
+                 "guv_modes_montage.png", "guv_series.ome.zarr/zarr.json"):
         assert (tmp_path / name).stat().st_size > 300, name
 
 

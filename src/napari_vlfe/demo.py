@@ -113,6 +113,51 @@ Files: `guv_lenslet_grid.json`, `guv_calibration.png`, `guv_raw_grid.png`, `guv_
 """)
 
 
+def _stage_guv_wave(ctx: DemoContext) -> None:
+    from napari_vlfe._figures import volume_montage
+    from napari_vlfe.core.imaging.pipeline import open_raw_lightfield, reconstruct
+    from napari_vlfe.core.imaging.series import reconstruct_series
+    from napari_vlfe.core.io.volume_io import write_ome_tiff
+    from napari_vlfe.core.metrics import axial_spot_length, membrane_fwhm, ring_centre_radius
+
+    sample = open_raw_lightfield(sample_data_dir() / "guv" / "Lightfield_GUVExperim1.tif")
+    side = sample.setup.imaging
+    grid = ctx.state["guv"].lenslet_grid
+    # napari-LF's planes for its reference reconstruction of this frame: 10 slices 1 um apart
+    depths = np.arange(-4.5, 5.0, 1.0)
+    results = {mode: reconstruct(sample.raw, side, white=sample.white, dark=sample.dark, lenslet_grid=grid,
+                                 depths_um=depths, supersample=3, mode=mode) for mode in ("fast", "wave")}
+    write_ome_tiff(results["wave"].zstack, ctx.out / "guv_zstack_wave.ome.tif", "GUV z-stack, wave mode")
+    volume_montage({f"{mode} mode": r.zstack for mode, r in results.items()}, ctx.out / "guv_modes_montage.png",
+                   title="GUV: fast mode (focal stack + 3D RL) and wave mode (light-field PSF), 1 um planes")
+    rows = []
+    for mode, r in results.items():
+        volume, spacing = np.asarray(r.zstack.data), r.zstack.grid.spacing_um
+        centre, radius = ring_centre_radius(volume.max(axis=0), spacing[1])
+        thinnest = np.nanmin([membrane_fwhm(plane, spacing[1], centre, radius) for plane in volume])
+        seconds = sum(v for k, v in r.timings_s.items() if k != "calibrate")
+        rows.append(f"| {mode} | {thinnest:.2f} | {axial_spot_length(volume, spacing):.2f} | {seconds:.2f} |")
+    # a short series: the frame moved by a lenslet per frame, one calibration, one OME-Zarr store
+    frames = np.stack([np.roll(sample.raw, 15 * k, axis=1) for k in range(3)])
+    store, _ = reconstruct_series(frames, side, grid, ctx.out / "guv_series.ome.zarr", white=sample.white,
+                                  dark=sample.dark, depths_um=depths, mode="fast", time_interval_s=0.1,
+                                  overwrite=True)
+    ctx.section("GUV in both imaging modes, and a time series", """
+The same frame on napari-LF's planes (10 x 1 um), 3 voxels per lenslet, in the fast mode (the paper's
+focal stack and 3D Richardson-Lucy) and the wave mode (Broxton et al. 2013: the light-field PSF by
+scalar diffraction, Richardson-Lucy on the light field; `docs/imaging_modes.md` has the full table):
+
+| mode | membrane FWHM, thinnest plane (um) | axial spot length (um) | seconds (PSF included) |
+|---|---|---|---|
+""" + "\n".join(rows) + f"""
+
+A 3-frame series (the frame moved by one lenslet per frame) reconstructed with one calibration into
+one (T, Z, Y, X) OME-Zarr store, `{store.name}` (napari opens it lazily through the plugin).
+
+Files: `guv_zstack_wave.ome.tif`, `guv_modes_montage.png`, `guv_series.ome.zarr`.
+""")
+
+
 def _stage_synthetic_imaging(ctx: DemoContext) -> None:
     from napari_vlfe._figures import volume_montage
     from napari_vlfe.core.imaging.pipeline import reconstruct
@@ -347,6 +392,7 @@ STAGES = [
     ("optical set-up", _stage_setup),
     ("raw image and nominal grid", _stage_raw_nominal_grid),
     ("GUV imaging", _stage_guv_imaging),
+    ("GUV wave mode and series", _stage_guv_wave),
     ("synthetic microspheres", _stage_synthetic_imaging),
     ("illumination masks", _stage_masks),
     ("simulated excitation", _stage_simulation),

@@ -38,10 +38,9 @@ from napari_vlfe.core.io.atomic import write_text_atomic
 from napari_vlfe.core.metrics import (
     axial_spot_length,
     lattice_artefact,
-    membrane_fwhm,
     projection_correlation,
-    ring_centre_radius,
     scaled_relative_error,
+    thinnest_membrane_fwhm,
 )
 from napari_vlfe.core.optics.rays import pupil_mask
 
@@ -59,10 +58,7 @@ RENDER_SUPERSAMPLE = 6
 
 def resolution(volume: np.ndarray, spacing_um) -> tuple[float, float]:
     """(thinnest-plane membrane FWHM, axial spot length) in um, measured the same way on every volume."""
-    dx = float(spacing_um[1])
-    centre, radius = ring_centre_radius(volume.max(axis=0), dx)
-    widths = [membrane_fwhm(plane, dx, centre, radius) for plane in volume]
-    return float(np.nanmin(widths)), axial_spot_length(volume, spacing_um)
+    return thinnest_membrane_fwhm(volume, spacing_um), axial_spot_length(volume, spacing_um)
 
 
 def _label(mode, s, antialias):

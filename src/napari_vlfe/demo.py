@@ -118,7 +118,7 @@ def _stage_guv_wave(ctx: DemoContext) -> None:
     from napari_vlfe.core.imaging.pipeline import open_raw_lightfield, reconstruct
     from napari_vlfe.core.imaging.series import reconstruct_series
     from napari_vlfe.core.io.volume_io import write_ome_tiff
-    from napari_vlfe.core.metrics import axial_spot_length, membrane_fwhm, ring_centre_radius
+    from napari_vlfe.core.metrics import axial_spot_length, thinnest_membrane_fwhm
 
     sample = open_raw_lightfield(sample_data_dir() / "guv" / "Lightfield_GUVExperim1.tif")
     side = sample.setup.imaging
@@ -133,8 +133,7 @@ def _stage_guv_wave(ctx: DemoContext) -> None:
     rows = []
     for mode, r in results.items():
         volume, spacing = np.asarray(r.zstack.data), r.zstack.grid.spacing_um
-        centre, radius = ring_centre_radius(volume.max(axis=0), spacing[1])
-        thinnest = np.nanmin([membrane_fwhm(plane, spacing[1], centre, radius) for plane in volume])
+        thinnest = thinnest_membrane_fwhm(volume, spacing)
         seconds = sum(v for k, v in r.timings_s.items() if k != "calibrate")
         rows.append(f"| {mode} | {thinnest:.2f} | {axial_spot_length(volume, spacing):.2f} | {seconds:.2f} |")
     # a short series: the frame moved by a lenslet per frame, one calibration, one OME-Zarr store

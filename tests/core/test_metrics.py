@@ -78,3 +78,12 @@ def test_projection_correlation_registers_and_resamples():
     assert projection_correlation(ours, 0.6, reference, 0.4) > 0.9
     unrelated = ndimage.gaussian_filter(rng.random((4, 60, 64)), (0, 2, 2))
     assert abs(projection_correlation(unrelated, 0.6, reference, 0.4)) < 0.5
+
+
+def test_thinnest_membrane_of_a_volume():
+    from napari_vlfe.core.metrics import thinnest_membrane_fwhm
+
+    volume = np.stack([_ring_plane(10.0, w) for w in (3.0, 1.2, 2.0)])
+    assert thinnest_membrane_fwhm(volume, (1.0, 0.2, 0.2)) == pytest.approx(1.2, rel=0.05)
+    with pytest.raises(ValueError, match="volume"):
+        thinnest_membrane_fwhm(volume[0], (0.2, 0.2))

@@ -7,7 +7,7 @@ import math
 import numpy as np
 
 __all__ = ["scaled_relative_error", "fwhm", "contrast_ratio", "format_contrast", "ring_centre_radius", "membrane_fwhm",
-           "axial_spot_length", "lattice_artefact", "projection_correlation"]
+           "thinnest_membrane_fwhm", "axial_spot_length", "lattice_artefact", "projection_correlation"]
 
 
 def contrast_ratio(mean_e: float, mean_n: float) -> float:
@@ -138,6 +138,19 @@ def membrane_fwhm(plane, spacing_um: float, centre, radius_um: float, *, n_angle
             continue
         widths.append(fwhm(line, step))
     return float(np.median(widths)) if widths else float("nan")
+
+
+def thinnest_membrane_fwhm(volume, spacing_um) -> float:
+    """The membrane FWHM (um) of a ring-shaped object in its thinnest plane of a volume (Z, Y, X):
+    the ring found on the xy maximum projection (:func:`ring_centre_radius`), then
+    :func:`membrane_fwhm` in every plane, the smallest (NaN where no plane shows the membrane)."""
+    volume = np.asarray(volume, dtype=np.float64)
+    if volume.ndim != 3:
+        raise ValueError(f"volume must be (Z, Y, X), got shape {volume.shape}")
+    dx = float(spacing_um[1])
+    centre, radius = ring_centre_radius(volume.max(axis=0), dx)
+    widths = [membrane_fwhm(plane, dx, centre, radius) for plane in volume]
+    return float(np.nanmin(widths)) if np.any(np.isfinite(widths)) else float("nan")
 
 
 def axial_spot_length(volume, spacing_um, *, n_spots: int = 5, separation_um: float = 2.0,

@@ -127,9 +127,9 @@ def test_guv_wave_mode_is_as_sharp_as_napari_lf(guv_wave, napari_lf_reference):
     from napari_vlfe.core.metrics import (
         axial_spot_length,
         lattice_artefact,
-        membrane_fwhm,
         projection_correlation,
         ring_centre_radius,
+        thinnest_membrane_fwhm,
     )
 
     volume, grid = np.asarray(guv_wave.zstack.data), guv_wave.zstack.grid
@@ -137,15 +137,14 @@ def test_guv_wave_mode_is_as_sharp_as_napari_lf(guv_wave, napari_lf_reference):
     assert volume.shape == (10, 84, 84) and np.isfinite(volume).all() and volume.min() >= 0
     dx = grid.spacing_um[1]
     assert dx == pytest.approx(100 / 60 / 3)
-    centre, radius = ring_centre_radius(volume.max(axis=0), dx)
+    _, radius = ring_centre_radius(volume.max(axis=0), dx)
     assert abs(radius - NAPARI_LF_RING_RADIUS_UM) <= 0.5 * dx + 0.3
-    thinnest = np.nanmin([membrane_fwhm(p, dx, centre, radius) for p in volume])
+    thinnest = thinnest_membrane_fwhm(volume, grid.spacing_um)
     assert thinnest <= 1.3  # issue 13's target (napari-LF 1.23 by its measure)
     assert axial_spot_length(volume, grid.spacing_um) <= 2.0
     ref = napari_lf_reference
     ref_dx = NAPARI_LF_REFERENCE_VOXEL_UM
-    ref_centre, ref_radius = ring_centre_radius(ref.max(axis=0), ref_dx)
-    ref_thinnest = np.nanmin([membrane_fwhm(p, ref_dx, ref_centre, ref_radius) for p in ref])
+    ref_thinnest = thinnest_membrane_fwhm(ref, (1.0, ref_dx, ref_dx))
     assert thinnest <= 1.1 * ref_thinnest
     assert axial_spot_length(volume, grid.spacing_um) <= 1.1 * axial_spot_length(ref, (1.0, ref_dx, ref_dx))
     # the lenslet lattice is no stronger than in napari-LF's volume, plane by plane at its worst
@@ -164,16 +163,13 @@ def test_guv_wave_mode_has_no_bright_frame(guv_wave):
 
 
 def test_wave_mode_is_sharper_than_fast_mode(guv_dir, guv_wave):
-    from napari_vlfe.core.metrics import membrane_fwhm, ring_centre_radius
+    from napari_vlfe.core.metrics import thinnest_membrane_fwhm
 
     sample = open_raw_lightfield(guv_dir / "Lightfield_GUVExperim1.tif")
     fast = reconstruct(sample.raw, sample.setup.imaging, lenslet_grid=guv_wave.lenslet_grid, white=sample.white,
                        dark=sample.dark, depths_um=np.arange(-4.5, 5.0), supersample=3, mode="fast")
-    widths = {}
-    for name, result in (("fast", fast), ("wave", guv_wave)):
-        v, dx = np.asarray(result.zstack.data), result.zstack.grid.spacing_um[1]
-        centre, radius = ring_centre_radius(v.max(axis=0), dx)
-        widths[name] = np.nanmin([membrane_fwhm(p, dx, centre, radius) for p in v])
+    widths = {name: thinnest_membrane_fwhm(result.zstack.data, result.zstack.grid.spacing_um)
+              for name, result in (("fast", fast), ("wave", guv_wave))}
     assert widths["wave"] < 0.7 * widths["fast"]
     with pytest.raises(ValueError, match="mode"):
         reconstruct(sample.raw, sample.setup.imaging, white=sample.white, mode="sharp")

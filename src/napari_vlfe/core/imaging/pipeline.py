@@ -298,21 +298,14 @@ def reconstruct(
 
 
 def _reconstruct_wave(lightfield, lenslet_grid, side, white, dark, depths_um, supersample, n_iter, timings, progress):
-    from napari_vlfe.core.imaging.wave_deconvolution import WaveLightFieldModel, lit_pixels, wave_richardson_lucy
-    from napari_vlfe.core.imaging.wave_psf import wave_lightfield_psf
+    from napari_vlfe.core.imaging.wave_deconvolution import wave_model, wave_richardson_lucy
 
     steps = 4
     depths = side.default_depths_um() if depths_um is None else np.asarray(depths_um, dtype=np.float64)
-    n = lightfield.data.shape[0]
     start = time.perf_counter()
     report(progress, 2, steps, "imaging: wave-optics light-field PSF")
-    psf = wave_lightfield_psf(side, n, depths, supersample)
-    # pixels the white frame lights (the pupil's edge falls dark between lenslets)
-    observed = lightfield.aperture
-    if white is not None:
-        white_lf = decode_lightfield(correct_raw(white, dark), lenslet_grid, side, n)
-        observed = lit_pixels(white_lf)
-    model = WaveLightFieldModel(psf, lightfield.data.shape[2:], observed)
+    psf, model, observed = wave_model(side, lenslet_grid, depths, supersample, lightfield.data.shape[0], white=white,
+                                      dark=dark)
     timings["psf"] = time.perf_counter() - start
     start = time.perf_counter()
     report(progress, 3, steps, "imaging: deconvolving the light field (Richardson-Lucy, wave PSF)")

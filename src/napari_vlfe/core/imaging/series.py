@@ -115,15 +115,10 @@ def _wave_frame(raw, side, grid, white, dark, setup, n_iter):
 
 
 def _wave_setup(side, grid, white, dark, depths, supersample, n_directions):
-    from napari_vlfe.core.imaging.lightfield import decode_lightfield
-    from napari_vlfe.core.imaging.raw_io import correct_raw
-    from napari_vlfe.core.imaging.wave_deconvolution import WaveLightFieldModel, lit_pixels
-    from napari_vlfe.core.imaging.wave_psf import wave_lightfield_psf
+    from napari_vlfe.core.imaging.wave_deconvolution import wave_model
 
     n = int(n_directions or max(1, int(round(grid.pitch_px))))
-    psf = wave_lightfield_psf(side, n, depths, supersample)
-    observed = lit_pixels(decode_lightfield(correct_raw(white, dark), grid, side, n))
-    return psf, WaveLightFieldModel(psf, (grid.n_t, grid.n_s), observed), observed
+    return wave_model(side, grid, depths, supersample, n, white=white, dark=dark)
 
 
 def reconstruct_series(frames, side: OpticalSide, lenslet_grid: LensletGrid, out, *, white: np.ndarray,

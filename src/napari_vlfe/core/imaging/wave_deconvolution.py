@@ -32,7 +32,7 @@ from napari_vlfe.core.imaging.lightfield import LightField
 from napari_vlfe.core.imaging.wave_psf import LightFieldPSF
 from napari_vlfe.core.progress import ProgressCallback, report
 
-__all__ = ["WaveLightFieldModel", "wave_richardson_lucy_dask", "lit_pixels", "lateral_sampling_um", "wave_richardson_lucy", "white_response", "psf_memory_bytes"]
+__all__ = ["WaveLightFieldModel", "wave_richardson_lucy_dask", "lit_pixels", "lateral_sampling_um", "wave_richardson_lucy", "white_response", "wave_model"]
 
 
 def lit_pixels(white_lightfield: LightField, fraction: float = 0.1) -> np.ndarray:
@@ -291,15 +291,24 @@ def wave_richardson_lucy(lightfield: LightField, psf: LightFieldPSF, n_iter: int
     return Volume(np.ascontiguousarray(x[model.fov]), model.grid())
 
 
-def psf_memory_bytes(psf: LightFieldPSF, n_lenslets, observed_count: int, extend: bool = True) -> int:
-    """Bytes the model's spectra take (complex64), to size a run before building it."""
-    k = psf.n_lenslets
-    margin = k // 2 if extend else 0
-    reach = 0 if extend else k - 1
-    p_t = fft.next_fast_len(int(n_lenslets[0]) + 2 * margin + reach)
-    p_s = fft.next_fast_len(int(n_lenslets[1]) + 2 * margin + reach)
-    return int(8 * p_t * (p_s // 2 + 1) * observed_count * psf.data.shape[0] * psf.supersample**2)
+def wave_model(side, lenslet_grid, depths_um, supersample: int, n_pixels: int, *, white=None, dark=None,
+               progress: ProgressCallback = None):
+    """The wave mode's set-up for a calibrated array: (PSF, model, observed pixels).
 
+    The PSF of the planes (:func:`~.wave_psf.wave_lightfield_psf`), the pixel positions the white
+    frame lights (:func:`lit_pixels` of its decoded light field; the pupil without one) and the
+    operator on the array's T x S lenslets. Computed once per set-up and shared by every frame.
+    """
+    from napari_vlfe.core.imaging.lightfield import decode_lightfield, pupil_mask
+    from napari_vlfe.core.imaging.raw_io import correct_raw
+    from napari_vlfe.core.imaging.wave_psf import wave_lightfield_psf
+
+    psf = wave_lightfield_psf(side, n_pixels, depths_um, supersample, progress=progress)
+    if white is not None:
+        observed = lit_pixels(decode_lightfield(correct_raw(white, dark), lenslet_grid, side, n_pixels))
+    else:
+        observed = pupil_mask(n_pixels, n_pixels)
+    return psf, WaveLightFieldModel(psf, (lenslet_grid.n_t, lenslet_grid.n_s), observed), observed
 
 
 def _deconvolve_tile(data, model, psf, n_iter, observed, antialias, core):

@@ -98,3 +98,17 @@ def test_series_refusals(tmp_path, guv_series, guv_frames):
         reconstruct_series(frames, side, grid, tmp_path / "a.ome.zarr", white=guv_frames["white"], mode="best")
     with pytest.raises(ValueError, match="white frame"):
         reconstruct_series(frames[:, :100], side, grid, tmp_path / "a.ome.zarr", white=guv_frames["white"])
+
+
+def test_bad_frames_and_stores_are_named(tmp_path):
+    from napari_vlfe.core.io.ome_zarr import read_ome_zarr
+
+    with pytest.raises(ValueError, match=r"\(T, H, W\)"):
+        open_frames(np.ones((4, 4)))
+    with pytest.raises(FileNotFoundError, match="frames not found"):
+        open_frames(tmp_path / "missing.tif")
+    corrupt = tmp_path / "broken.ome.zarr"
+    corrupt.mkdir()
+    (corrupt / "zarr.json").write_text("{not json")
+    with pytest.raises(ValueError, match="broken.ome.zarr"):
+        read_ome_zarr(corrupt)

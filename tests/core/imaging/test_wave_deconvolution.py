@@ -170,3 +170,20 @@ def test_tiles_on_a_cluster_equal_the_whole_frame(guv_dir):
     assert tiled.grid.shape == whole.shape
     assert np.abs(result - whole).max() <= 0.02 * whole.max()
     assert np.abs(result - whole).mean() <= 0.01 * whole.mean()
+
+
+def test_tiles_and_lit_pixels_refuse_bad_parameters(small_psf):
+    from napari_vlfe.core.imaging.wave_deconvolution import lit_pixels, wave_richardson_lucy_dask
+
+    n = small_psf.n_pixels
+    model = WaveLightFieldModel(small_psf, (4, 4), pupil_mask(n, n))
+    lf = _lightfield(model, np.ones((model.n_obs, 4, 4), np.float32), small_psf.side)
+    with pytest.raises(ValueError, match="tile_lenslets"):
+        wave_richardson_lucy_dask(lf, small_psf, 2, tile_lenslets=(0, 4))
+    with pytest.raises(ValueError, match="halo_lenslets"):
+        wave_richardson_lucy_dask(lf, small_psf, 2, halo_lenslets=-1)
+    with pytest.raises(ValueError, match="fraction"):
+        lit_pixels(lf, fraction=1.5)
+    dark = LightField(np.zeros_like(lf.data), small_psf.side, lf.aperture)
+    with pytest.raises(ValueError, match="lights no pixel"):
+        lit_pixels(dark)

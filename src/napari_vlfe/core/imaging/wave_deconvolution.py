@@ -41,7 +41,7 @@ def lit_pixels(white_lightfield: LightField, fraction: float = 0.1) -> np.ndarra
     if not 0 < fraction < 1:
         raise ValueError(f"fraction must be in (0, 1), got {fraction!r}")
     median = np.median(np.asarray(white_lightfield.data, dtype=np.float32), axis=(2, 3))
-    lit = white_lightfield.aperture & (median >= fraction * median.max())
+    lit = white_lightfield.aperture & (median >= fraction * median.max()) & (median > 0)
     if not lit.any():
         raise ValueError("the white light field lights no pixel: is it a white (radiometry) frame?")
     return lit

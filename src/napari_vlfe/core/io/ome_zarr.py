@@ -153,10 +153,15 @@ def read_ome_zarr(path) -> OmeZarrVolume:
     from ome_zarr.reader import Multiscales, Reader
 
     path = Path(path)
-    location = parse_url(str(path), mode="r")
-    if location is None:
-        raise ValueError(f"{path} is not an OME-Zarr store")
-    nodes = [node for node in Reader(location)() if node.load(Multiscales) is not None]
+    try:
+        location = parse_url(str(path), mode="r")
+        if location is None:
+            raise ValueError(f"{path} is not an OME-Zarr store")
+        nodes = [node for node in Reader(location)() if node.load(Multiscales) is not None]
+    except ValueError:
+        raise
+    except Exception as exc:  # zarr and ome-zarr raise many types for unreadable metadata
+        raise ValueError(f"{path}: cannot read the OME-Zarr store (corrupt metadata?): {exc}") from None
     if not nodes:
         raise ValueError(f"{path} holds no OME-Zarr image (no multiscales)")
     node = nodes[0]

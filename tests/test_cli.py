@@ -97,6 +97,7 @@ def test_reconstruct_the_distorted_sea_urchin(tmp_path):
 def test_reconstruct_in_wave_mode(tmp_path, guv_dir):
     """`--mode wave`: the light field deconvolved with the wave-optics PSF; z-stack with physical
     sizes, no focal stack (this mode makes none), the mode named in the report."""
+    import numpy as np
     import tifffile
 
     out = tmp_path / "wave"
@@ -109,7 +110,15 @@ def test_reconstruct_in_wave_mode(tmp_path, guv_dir):
     # metadata.txt's supersampling 3 over 28 x 28 lenslets, the depths given
     assert stack.shape == (5, 84, 84)
     assert not (out / "focal_stack.ome.tif").exists()
-    assert "`focal_stack.ome.tif`" not in report
+    assert "`focal_stack.ome.tif`" not in report and "depth-dependent anti-aliasing" in report
+    plain = tmp_path / "plain"
+    assert main(["reconstruct", str(guv_dir / "Lightfield_GUVExperim1.tif"), "--mode", "wave", "--out", str(plain),
+                 "--quiet", "--iterations", "2", "--depths=-2:2:1", "--no-antialias"]) == 0
+    assert "no anti-aliasing" in (plain / "report.md").read_text()
+    with tifffile.TiffFile(plain / "zstack.ome.tif") as tif:
+        unsmoothed = tif.asarray()
+    assert unsmoothed.shape == stack.shape and unsmoothed.min() >= 0
+    assert not np.allclose(unsmoothed, stack, rtol=1e-3)  # the flag reaches the deconvolution
 
 
 def test_reconstruct_says_what_it_looked_for(tmp_path, guv_dir, capsys):

@@ -119,6 +119,7 @@ def _cmd_reconstruct(args) -> int:
         return _reconstruct_series(args, sample, frames, depths, supersample, out, notes)
     result = reconstruct(sample.raw, side, white=sample.white, dark=sample.dark, depths_um=depths,
                          supersample=supersample, n_iter=args.iterations, mode=args.mode, allow_outside_range=True,
+                         antialias=not args.no_antialias,
                          progress=None if args.quiet else _tqdm_progress())
     supersample, iterations = result.supersample, result.n_iter
     grid = result.lenslet_grid
@@ -150,7 +151,8 @@ def _cmd_reconstruct(args) -> int:
         f"z from {z.z_um[0]:.2f} to {z.z_um[-1]:.2f} um, supersampling {supersample}, {iterations} Richardson-Lucy "
         f"iterations, {result.mode} mode ("
         + ("focal stack deconvolved with the ray model's PSF" if result.mode == "fast"
-           else "light field deconvolved with the wave-optics PSF, Broxton et al. 2013") + ").",
+           else "light field deconvolved with the wave-optics PSF, Broxton et al. 2013"
+           + (", no anti-aliasing" if args.no_antialias else ", depth-dependent anti-aliasing")) + ").",
         "Time: " + ", ".join(f"{k} {v:.2f} s" for k, v in t.items()) + ".", "",
         "Files: " + ", ".join(files) + " (OME-TIFF, physical sizes in um), `lenslet_grid.json`, "
         "`calibration.png`, `zstack_montage.png`.",
@@ -292,6 +294,9 @@ def build_parser() -> argparse.ArgumentParser:
                                                      "or 3 (wave)")
     rec.add_argument("--iterations", type=int, help="Richardson-Lucy iterations (default 30)")
     rec.add_argument("--interval", type=float, help="seconds between frames of a series (default 1)")
+    rec.add_argument("--no-antialias", action="store_true",
+                     help="wave mode: no depth-dependent anti-aliasing (sharper, with the lenslet lattice near "
+                          "the native plane; docs/imaging_modes.md)")
     rec.add_argument("--out", default="out/reconstruction", help="output folder (default: out/reconstruction)")
     rec.add_argument("--quiet", action="store_true", help="no progress bars")
     info.set_defaults(func=_cmd_info)

@@ -231,6 +231,7 @@ def reconstruct(
     mode: str = "fast",
     n_directions: int | None = None,
     allow_outside_range: bool = False,
+    antialias: bool = True,
     progress: ProgressCallback = None,
 ) -> ImagingResult:
     """Calibrate (unless a grid is given), decode, and reconstruct one raw frame, in one of two modes.
@@ -260,6 +261,10 @@ def reconstruct(
     mode : {"fast", "wave"}
     allow_outside_range : bool
         Refocus beyond the focusable range F/2 without raising (fast mode).
+    antialias : bool
+        Wave mode: the depth-dependent anti-aliasing of
+        :func:`~.wave_deconvolution.wave_richardson_lucy` (off: sharper against the truth, with the
+        lenslet lattice near the native plane; docs/imaging_modes.md).
     """
     if mode not in MODES:
         raise ValueError(f"mode must be one of {MODES}, got {mode!r}")
@@ -283,7 +288,7 @@ def reconstruct(
     timings["decode"] = time.perf_counter() - start
     if mode == "wave":
         return _reconstruct_wave(lightfield, lenslet_grid, side, white, dark, depths_um, supersample, n_iter,
-                                 timings, progress)
+                                 timings, progress, antialias)
     start = time.perf_counter()
     report(progress, 2, steps, "imaging: refocusing the focal stack")
     stack = focal_stack(lightfield, depths_um, supersample=supersample, allow_outside_range=allow_outside_range)
@@ -297,7 +302,8 @@ def reconstruct(
     return ImagingResult(lenslet_grid, lightfield, stack, psf, zstack, timings, "fast", int(n_iter), int(supersample))
 
 
-def _reconstruct_wave(lightfield, lenslet_grid, side, white, dark, depths_um, supersample, n_iter, timings, progress):
+def _reconstruct_wave(lightfield, lenslet_grid, side, white, dark, depths_um, supersample, n_iter, timings, progress,
+                      antialias=True):
     from napari_vlfe.core.imaging.wave_deconvolution import wave_model, wave_richardson_lucy
 
     steps = 4
@@ -309,7 +315,7 @@ def _reconstruct_wave(lightfield, lenslet_grid, side, white, dark, depths_um, su
     timings["psf"] = time.perf_counter() - start
     start = time.perf_counter()
     report(progress, 3, steps, "imaging: deconvolving the light field (Richardson-Lucy, wave PSF)")
-    zstack = wave_richardson_lucy(lightfield, psf, n_iter, observed=observed, model=model)
+    zstack = wave_richardson_lucy(lightfield, psf, n_iter, observed=observed, model=model, antialias=antialias)
     timings["deconvolve"] = time.perf_counter() - start
     report(progress, steps, steps, "imaging: done")
     return ImagingResult(lenslet_grid, lightfield, None, psf, zstack, timings, "wave", int(n_iter), int(supersample),

@@ -62,14 +62,9 @@ def read_session(path):
 
 def _written_here(path: Path) -> bool:
     """OME-Zarr stores napari-vlfe wrote (they carry its attributes); others are left to their readers."""
-    import json
+    from napari_vlfe.core.io.ome_zarr import _attributes
 
-    meta = path / "zarr.json"
-    try:
-        attributes = json.loads(meta.read_text()).get("attributes", {}) if meta.is_file() else {}
-    except (OSError, ValueError):
-        return False
-    return "napari_vlfe" in attributes
+    return "napari_vlfe" in _attributes(path)
 
 
 def read_volume_zarr(path):

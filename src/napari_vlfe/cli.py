@@ -90,11 +90,9 @@ def _cmd_reconstruct(args) -> int:
     if source.is_dir():
         # a folder of frames (a time series): the first image that is not a white or dark frame
         # stands for the set; the white and dark frames beside it are found as for one frame
-        from napari_vlfe.core.imaging.pipeline import _DARK_HINTS, _WHITE_HINTS
-        from napari_vlfe.core.imaging.raw_io import RAW_SUFFIXES
+        from napari_vlfe.core.imaging.pipeline import frames_in_folder
 
-        folder_frames = [f for f in sorted(source.iterdir()) if f.is_file() and f.suffix.lower() in RAW_SUFFIXES
-                         and not any(h in f.name.lower() for h in _WHITE_HINTS + _DARK_HINTS)]
+        folder_frames = frames_in_folder(source)
         if not folder_frames:
             raise FileNotFoundError(f"no frames in {source}: expected images other than the white and dark frames")
         raw_path = folder_frames[0]

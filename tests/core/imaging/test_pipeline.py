@@ -2,26 +2,13 @@ import numpy as np
 import pytest
 
 from napari_vlfe.core.imaging.pipeline import open_raw_lightfield, reconstruct
-from napari_vlfe.core.metrics import fwhm, scaled_relative_error
+from napari_vlfe.core.metrics import fwhm, ring_centre_radius, scaled_relative_error
 from napari_vlfe.core.simulation.samples import microsphere_sample
 
 # The GUV ring's radius in napari-LF 0.1.7's own wave-optics reconstruction of this frame
 # (../shared/data/napari-lf-guv/reference/napari_lf_rl15_z10.tif, 0.417 um voxels), measured with
-# _ring_radius below on its maximum projection: an outside reference for the lateral scale in um.
+# core.metrics.ring_centre_radius on its maximum projection: an outside reference for the lateral scale in um.
 NAPARI_LF_RING_RADIUS_UM = 12.71
-
-
-def _ring_radius(projection, spacing_um):
-    """Radius (um) of the brightest ring around the intensity-weighted centre, and that centre."""
-    weights = np.clip(projection - np.median(projection), 0, None)
-    yy, xx = np.indices(projection.shape)
-    centre = ((weights * yy).sum() / weights.sum(), (weights * xx).sum() / weights.sum())
-    r = np.hypot(yy - centre[0], xx - centre[1]) * spacing_um
-    bins = np.arange(0, r.max(), spacing_um)
-    index = np.digitize(r.ravel(), bins)
-    profile = np.bincount(index, projection.ravel(), len(bins) + 1) / np.maximum(np.bincount(index, None, len(bins) + 1), 1)
-    k = int(np.argmax(profile[1:len(bins)])) + 1
-    return bins[k - 1] + spacing_um / 2, centre
 
 
 def test_guv_end_to_end(guv_dir):
@@ -36,7 +23,7 @@ def test_guv_end_to_end(guv_dir):
     assert np.isfinite(zstack).all() and zstack.min() >= 0
     spacing = result.zstack.grid.spacing_um[1]
     assert spacing == pytest.approx(100 / 60)  # one lenslet, m / M, in um
-    radius, centre = _ring_radius(zstack.max(axis=0), spacing)
+    centre, radius = ring_centre_radius(zstack.max(axis=0), spacing)
     assert abs(radius - NAPARI_LF_RING_RADIUS_UM) <= 0.5 * spacing + 0.3
     # the membrane is sharpest near focus, not in the outermost planes: ring over interior per plane
     yy, xx = np.indices(zstack.shape[1:])
@@ -128,7 +115,6 @@ def test_guv_wave_mode_is_as_sharp_as_napari_lf(guv_wave, napari_lf_reference):
         axial_spot_length,
         lattice_artefact,
         projection_correlation,
-        ring_centre_radius,
         thinnest_membrane_fwhm,
     )
 

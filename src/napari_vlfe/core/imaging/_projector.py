@@ -23,7 +23,7 @@ import numpy as np
 
 from napari_vlfe.core.optics.rays import lenslet_offsets
 
-__all__ = ["hat_weights", "back_project", "back_project_planes", "ray_counts", "padded_views", "forward_project_plane"]
+__all__ = ["hat_weights", "back_project_planes", "ray_counts", "padded_views", "forward_project_plane"]
 
 
 def hat_weights(positions: np.ndarray, grid_axis: np.ndarray, width: float | None = None) -> np.ndarray:
@@ -169,7 +169,7 @@ def _count_weights(start, step, n_out, n_valid):
 
 def padded_views(lf, aperture=None) -> np.ndarray:
     """The views of ``lf`` (V, U, T, S) as (Q, T+2, S+2) float32 with a zero border (for
-    :func:`back_project`): all V U views, or only those inside ``aperture`` (in row-major order)."""
+    :func:`back_project_planes`): all V U views, or only those inside ``aperture`` (in row-major order)."""
     n_v, n_u, n_t, n_s = lf.shape
     data = np.asarray(lf, dtype=np.float32).reshape(n_v * n_u, n_t, n_s)
     if aperture is not None:
@@ -221,14 +221,6 @@ def ray_counts(aperture, slope_y, slope_x, d_um, depths_um, y_axis, x_axis, n_t,
     cy = _count_weights(y_start, y_step, len(y_axis), int(n_t))  # (Z, Y, Q)
     cx = _count_weights(x_start, x_step, len(x_axis), int(n_s))  # (Z, X, Q)
     return np.matmul(cy, cx.transpose(0, 2, 1))
-
-
-def back_project(lf, aperture, slope_y, slope_x, d_um, z_um, y_axis, x_axis, *, n_t_total=None, t_lo=0,
-                 want_count=True, padded=None):
-    """:func:`back_project_planes` for one plane z: (plane, ray count), float64 (Y, X) each."""
-    planes, counts = back_project_planes(lf, aperture, slope_y, slope_x, d_um, [float(z_um)], y_axis, x_axis,
-                                         n_t_total=n_t_total, t_lo=t_lo, want_count=want_count, padded=padded)
-    return planes[0], counts[0]
 
 
 @numba.njit(parallel=True, cache=True)

@@ -21,10 +21,10 @@ from __future__ import annotations
 import numpy as np
 
 from napari_vlfe.core.grid import Volume
-from napari_vlfe.core.imaging._projector import back_project, back_project_planes
+from napari_vlfe.core.imaging._projector import back_project_planes, ray_counts
 from napari_vlfe.core.imaging.calibration import LensletGrid
 from napari_vlfe.core.imaging.deconvolution import focal_stack_psf, richardson_lucy_dask
-from napari_vlfe.core.imaging.lightfield import LightField, decode_rows, rows_needed
+from napari_vlfe.core.imaging.lightfield import LightField, decode_rows, directions_per_lenslet, rows_needed
 from napari_vlfe.core.imaging.raw_io import correct_raw, white_statistics
 from napari_vlfe.core.imaging.refocus import check_depths, normalised_by_ray_count
 from napari_vlfe.core.optics.rays import pupil_mask
@@ -39,21 +39,15 @@ def _band_partial(raw_rows, dark_rows, white_rows, white_stats, first_row, grid,
     """Decode one band of lenslet rows and return its unnormalised contribution to every plane."""
     corrected = correct_raw(raw_rows, dark_rows, white_rows, white_stats=white_stats)
     lf = decode_rows(corrected, first_row, grid, n, t0, t1)  # (V, U, tb, S)
-    aperture = pupil_mask(n, n)
-    weighted = np.ascontiguousarray(np.where(aperture[:, :, None, None], lf, 0.0), dtype=np.float32)
-    planes, _ = back_project_planes(weighted, aperture, slope_y, slope_x, d, depths, y_axis, x_axis, n_t_total=n_t,
+    planes, _ = back_project_planes(lf, pupil_mask(n, n), slope_y, slope_x, d, depths, y_axis, x_axis, n_t_total=n_t,
                                     t_lo=t0, want_count=False)
     return planes.astype(np.float32)
 
 
 def _normalise(total, aperture, slope_y, slope_x, n_t, n_s, d, depths, y_axis, x_axis):
     """The summed band contributions divided by the ray count, plane by plane (as in refocus)."""
-    out = np.empty(total.shape, dtype=np.float32)
-    geometry = np.zeros((aperture.shape[0], aperture.shape[1], 1, n_s), np.float32)  # the count needs no data
-    for k, z in enumerate(depths):
-        count = back_project(geometry, aperture, slope_y, slope_x, d, z, y_axis, x_axis, n_t_total=n_t)[1]
-        out[k] = normalised_by_ray_count(total[k], count, aperture)
-    return out
+    counts = ray_counts(aperture, slope_y, slope_x, d, depths, y_axis, x_axis, n_t, n_s)  # needs no data
+    return normalised_by_ray_count(total, counts, aperture).astype(np.float32)
 
 
 def reconstruct_chunked(
@@ -100,7 +94,7 @@ def reconstruct_chunked(
         raise ValueError(f"the lenslet grid was calibrated on a {lenslet_grid.image_shape} image; the frame is {raw.shape}")
     if int(lenslet_rows_per_chunk) < 1:
         raise ValueError(f"lenslet_rows_per_chunk must be a positive integer, got {lenslet_rows_per_chunk!r}")
-    n = int(n_directions or max(1, int(round(lenslet_grid.pitch_px))))
+    n = directions_per_lenslet(lenslet_grid, n_directions)
     n_t, n_s = lenslet_grid.n_t, lenslet_grid.n_s
     # the geometry of the light field without its samples (a zero-stride view holds no memory)
     geometry = LightField(np.broadcast_to(np.float32(0), (n, n, n_t, n_s)), side, pupil_mask(n, n))

@@ -17,7 +17,7 @@ from napari_vlfe.core.imaging.calibration import LensletGrid
 from napari_vlfe.core.optics.rays import pupil_coordinates, pupil_mask
 from napari_vlfe.core.optics.sampling import OpticalSide
 
-__all__ = ["LightField", "decode_lightfield", "decode_rows", "rows_needed", "pupil_mask", "perspective_views", "encode_raw"]
+__all__ = ["LightField", "decode_lightfield", "directions_per_lenslet", "decode_rows", "rows_needed", "pupil_mask", "perspective_views", "encode_raw"]
 
 
 @dataclass
@@ -102,6 +102,16 @@ def rows_needed(lenslet_grid: LensletGrid, n_directions: int, t_start: int, t_st
     return max(0, int(np.floor(y.min())) - 1), min(height, int(np.ceil(y.max())) + 2)
 
 
+def directions_per_lenslet(lenslet_grid: LensletGrid, n_directions: int | None = None) -> int:
+    """Angular samples per lenslet and axis: ``n_directions`` checked, or by default the fitted
+    pitch rounded (one sample per sensor pixel)."""
+    if n_directions is None:
+        return max(1, int(round(lenslet_grid.pitch_px)))
+    if isinstance(n_directions, bool) or int(n_directions) != n_directions or n_directions < 1:
+        raise ValueError(f"n_directions must be a positive integer, got {n_directions!r}")
+    return int(n_directions)
+
+
 def decode_lightfield(
     image: np.ndarray,
     lenslet_grid: LensletGrid,
@@ -138,11 +148,7 @@ def decode_lightfield(
     image = image.astype(np.float32, copy=False)
     if not np.all(np.isfinite(image)):
         raise ValueError("image contains NaN or inf pixels; expected finite values")
-    if n_directions is None:
-        n_directions = max(1, int(round(lenslet_grid.pitch_px)))
-    if int(n_directions) != n_directions or n_directions < 1:
-        raise ValueError(f"n_directions must be a positive integer, got {n_directions!r}")
-    n = int(n_directions)
+    n = directions_per_lenslet(lenslet_grid, n_directions)
     # lenslet rows in bands: the sample-position arrays of a band, not of the whole frame, are live
     data = np.empty((n, n, lenslet_grid.n_t, lenslet_grid.n_s), dtype=np.float32)
     band = max(1, 2**20 // max(1, n * n * lenslet_grid.n_s))

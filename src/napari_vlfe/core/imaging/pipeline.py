@@ -23,7 +23,7 @@ from napari_vlfe.core.optics.sampling import OpticalSetup, OpticalSide
 from napari_vlfe.core.optics.setup_io import load_setup
 from napari_vlfe.core.progress import ProgressCallback, report
 
-__all__ = ["DEFAULT_RL_ITERATIONS", "DEFAULT_WAVE_ITERATIONS", "MODES", "ImagingResult", "RawLightField", "reconstruct", "open_raw_lightfield",
+__all__ = ["DEFAULT_RL_ITERATIONS", "DEFAULT_WAVE_ITERATIONS", "MODES", "ImagingResult", "frames_in_folder", "RawLightField", "reconstruct", "open_raw_lightfield",
            "find_raw_beside"]
 
 # Chosen from docs/deconvolution_accuracy.md: on the synthetic microsphere sample the error against
@@ -94,7 +94,6 @@ def _find_frame(folder: Path, raw_path: Path, named: str | None, hints: tuple[st
 
 def find_raw_beside(metadata_path: str | os.PathLike) -> Path | None:
     """The raw frame napari-LF's metadata names (or a single non-white, non-dark image) beside it."""
-    from napari_vlfe.core.imaging.raw_io import RAW_SUFFIXES
     from napari_vlfe.core.optics.setup_io import napari_lf_hints
 
     metadata_path = Path(metadata_path)
@@ -103,9 +102,17 @@ def find_raw_beside(metadata_path: str | os.PathLike) -> Path | None:
     found = _named_frame(folder, named) if named else None
     if found is not None:
         return found
-    images = [f for f in sorted(folder.iterdir()) if f.is_file() and f.suffix.lower() in RAW_SUFFIXES
-              and not any(h in f.name.lower() for h in _WHITE_HINTS + _DARK_HINTS)]
+    images = frames_in_folder(folder)
     return images[0] if len(images) == 1 else None
+
+
+def frames_in_folder(folder: str | os.PathLike) -> list[Path]:
+    """The light-field frames of a folder, in name order: its images that are not white or dark frames
+    by name (``*radiometry*``, ``*white*``, ``*flat*``, ``*dark*``)."""
+    from napari_vlfe.core.imaging.raw_io import RAW_SUFFIXES
+
+    return [f for f in sorted(Path(folder).iterdir()) if f.is_file() and f.suffix.lower() in RAW_SUFFIXES
+            and not any(h in f.name.lower() for h in _WHITE_HINTS + _DARK_HINTS)]
 
 
 def _stack_length(path: Path) -> int:

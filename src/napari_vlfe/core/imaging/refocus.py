@@ -7,6 +7,7 @@ normalised by the number of rays that reach each output pixel so that borders ar
 
 from __future__ import annotations
 
+import numba
 import numpy as np
 
 from napari_vlfe.core.grid import Volume
@@ -43,9 +44,9 @@ def normalised_by_ray_count(plane: np.ndarray, count: np.ndarray, aperture: np.n
     return np.where(valid, plane / np.where(valid, count, 1.0), 0.0)
 
 
-def _refocus_block(weighted, aperture, slope_y, slope_x, d, z_values, y_axis, x_axis) -> np.ndarray:
+def _refocus_block(data, aperture, slope_y, slope_x, d, z_values, y_axis, x_axis) -> np.ndarray:
     """Refocused planes for the given depths on the (y_axis, x_axis) tile; float32 (nz, ny, nx)."""
-    planes, counts = back_project_planes(weighted, aperture, slope_y, slope_x, d, z_values, y_axis, x_axis)
+    planes, counts = back_project_planes(data, aperture, slope_y, slope_x, d, z_values, y_axis, x_axis)
     return normalised_by_ray_count(planes, counts, aperture).astype(np.float32)
 
 
@@ -54,12 +55,13 @@ BATCH_TAPS = 2 * 10**8
 
 
 def _prepare(lightfield: LightField):
+    """The light field's samples (float32, checked finite) and slopes. Views outside the pupil need
+    no zeroing: the projector reads only the views inside it."""
     data = np.asarray(lightfield.data, dtype=np.float32)
     if not np.all(np.isfinite(data)):
         raise ValueError("light field contains NaN or inf samples; expected finite values")
-    weighted = np.ascontiguousarray(np.where(lightfield.aperture[:, :, None, None], data, 0.0), dtype=np.float32)
     slope_y, slope_x = lightfield.slopes()
-    return weighted, slope_y, slope_x
+    return data, slope_y, slope_x
 
 
 def focal_stack(
@@ -115,18 +117,13 @@ def focal_stack(
         else:
             data = _compute_with_progress(stack.data, progress, "refocus")
         return Volume(np.asarray(data), grid, kind="focal stack")
-    data = np.asarray(lightfield.data, dtype=np.float32)
-    if not np.all(np.isfinite(data)):
-        raise ValueError("light field contains NaN or inf samples; expected finite values")
-    slope_y, slope_x = lightfield.slopes()
+    data, slope_y, slope_x = _prepare(lightfield)
     out = np.empty(grid.shape, dtype=np.float32)
     d = lightfield.lenslet_spacing_um
     # the views inside the pupil, zero-bordered (the others carry no light and are not read)
     padded = padded_views(data, lightfield.aperture)
     # planes in batches of about BATCH_TAPS view samples (a tenth of a second or so): progress, and
     # a chance to cancel, between batches; fewer, larger calls keep the kernel's threads busy
-    import numba
-
     per_plane = max(1, padded.shape[0] * grid.shape[1] * grid.shape[2])
     batch = max(numba.get_num_threads(), BATCH_TAPS // per_plane)
     batch = max(1, min(batch, depths.size))
@@ -160,8 +157,8 @@ def focal_stack_dask(
     grid = lightfield.lateral_grid(depths, supersample)
     if len(chunks) != 3 or any(int(c) < 1 for c in chunks):
         raise ValueError(f"chunks must be three positive block sizes (nz, ny, nx), got {chunks!r}")
-    weighted, slope_y, slope_x = _prepare(lightfield)
-    shared = dask.delayed(weighted, pure=True)
+    data, slope_y, slope_x = _prepare(lightfield)
+    shared = dask.delayed(data, pure=True)
     d = lightfield.lenslet_spacing_um
     z_axis, y_axis, x_axis = grid.z_um, grid.y_um, grid.x_um
     block = dask.delayed(_refocus_block, pure=True)

@@ -17,6 +17,7 @@ from pathlib import Path
 import numpy as np
 
 from napari_vlfe.core.imaging.calibration import LensletGrid
+from napari_vlfe.core.imaging.lightfield import directions_per_lenslet
 from napari_vlfe.core.optics.sampling import OpticalSide
 from napari_vlfe.core.progress import ProgressCallback, report
 
@@ -114,13 +115,6 @@ def _wave_frame(raw, side, grid, white, dark, setup, n_iter):
     return np.asarray(volume.data, dtype=np.float32)
 
 
-def _wave_setup(side, grid, white, dark, depths, supersample, n_directions):
-    from napari_vlfe.core.imaging.wave_deconvolution import wave_model
-
-    n = int(n_directions or max(1, int(round(grid.pitch_px))))
-    return wave_model(side, grid, depths, supersample, n, white=white, dark=dark)
-
-
 def reconstruct_series(frames, side: OpticalSide, lenslet_grid: LensletGrid, out, *, white: np.ndarray,
                        dark: np.ndarray | None = None, depths_um=None, supersample: int | None = None,
                        n_iter: int | None = None, mode: str = "fast", time_interval_s: float | None = None,
@@ -179,13 +173,13 @@ def reconstruct_series(frames, side: OpticalSide, lenslet_grid: LensletGrid, out
     report(progress, 0, 3, f"series: {stack.shape[0]} frames, setting up the {mode} mode")
     white = np.asarray(white)
     dark = None if dark is None else np.asarray(dark)
-    # one frame's grid and shape, from the first frame (small, computed here)
+    n = directions_per_lenslet(lenslet_grid, n_directions)
+    # one frame's volume grid follows from the calibration and the mode, before any frame is read
     if mode == "fast":
         from napari_vlfe.core.imaging.lightfield import LightField
         from napari_vlfe.core.imaging.refocus import check_depths
         from napari_vlfe.core.optics.rays import pupil_mask
 
-        n = int(n_directions or max(1, int(round(lenslet_grid.pitch_px))))
         geometry = LightField(np.broadcast_to(np.float32(0), (n, n, lenslet_grid.n_t, lenslet_grid.n_s)), side,
                               pupil_mask(n, n))
         depths = check_depths(geometry, depths_um, allow_outside_range=True)
@@ -194,15 +188,15 @@ def reconstruct_series(frames, side: OpticalSide, lenslet_grid: LensletGrid, out
         task = dask.delayed(_fast_frame, pure=True)
         volumes = [task(stack[t], *shared, depths, supersample, n_iter) for t in range(stack.shape[0])]
     else:
-        from napari_vlfe.core.grid import VolumeGrid
+        from napari_vlfe.core.imaging.wave_deconvolution import wave_model, wave_volume_grid
 
         depths = side.default_depths_um() if depths_um is None else np.asarray(depths_um, dtype=np.float64)
-        dx = side.lateral_sample_spacing_um / supersample
-        grid = VolumeGrid.centred(depths, lenslet_grid.n_t * supersample, lenslet_grid.n_s * supersample, dx, dx)
+        grid = wave_volume_grid(side, (lenslet_grid.n_t, lenslet_grid.n_s), depths, supersample)
         shared = [dask.delayed(v) for v in (side, lenslet_grid, white, dark)]
         # the PSF and its model (hundreds of MB) are a task of the graph, built once where it runs
         # and handed to the frames' tasks, never data embedded in the graph
-        setup = dask.delayed(_wave_setup, pure=True)(*shared, depths, supersample, n_directions)
+        side_d, grid_d, white_d, dark_d = shared
+        setup = dask.delayed(wave_model, pure=True)(side_d, grid_d, depths, supersample, n, white=white_d, dark=dark_d)
         task = dask.delayed(_wave_frame, pure=True)
         volumes = [task(stack[t], *shared, setup, n_iter) for t in range(stack.shape[0])]
     series = da.stack([da.from_delayed(v, shape=grid.shape, dtype=np.float32) for v in volumes])

@@ -32,7 +32,8 @@ from napari_vlfe.core.imaging.lightfield import LightField
 from napari_vlfe.core.imaging.wave_psf import LightFieldPSF
 from napari_vlfe.core.progress import ProgressCallback, report
 
-__all__ = ["WaveLightFieldModel", "wave_richardson_lucy_dask", "lit_pixels", "lateral_sampling_um", "wave_richardson_lucy", "white_response", "wave_model"]
+__all__ = ["WaveLightFieldModel", "wave_richardson_lucy", "wave_richardson_lucy_dask", "wave_model", "lit_pixels",
+           "lateral_sampling_um", "white_response", "wave_volume_grid"]
 
 
 def lit_pixels(white_lightfield: LightField, fraction: float = 0.1) -> np.ndarray:
@@ -58,15 +59,22 @@ def lateral_sampling_um(side, n_pixels: int, depths_um) -> np.ndarray:
     al. 2013, Sec. 5; Stefanoiu et al., Opt. Express 27, 31644, 2019, derive filters from the same
     depth-dependent sampling).
     """
-    slope_y, slope_x = side.ray_slopes(n_pixels, n_pixels)
-    row = slope_x[n_pixels // 2]
-    inside = row[np.abs(row) > 0] if np.any(row != 0) else row
-    span = float(inside.max() - inside.min()) if inside.size > 1 else 0.0
+    # the slopes across the pupil's middle row (directions outside it have slope 0, inside both signs)
+    row = side.ray_slopes(n_pixels, n_pixels)[1][n_pixels // 2]
+    span = float(row.max() - row.min())
     d = side.lateral_sample_spacing_um
     z = np.abs(np.asarray(depths_um, dtype=np.float64))
     positions = np.clip(z * span / d, 1.0, float(n_pixels))
     diffraction = side.wavelength_um / (2.0 * side.objective.numerical_aperture)
     return np.maximum(d / positions, diffraction)
+
+
+def wave_volume_grid(side, n_lenslets, depths_um, supersample: int) -> VolumeGrid:
+    """The wave mode's voxel grid over T x S lenslets: T s x S s voxels of d / s, centred on the axis
+    (each lenslet's s voxels at offsets ``(a - (s - 1) / 2) / s`` of it, as in :mod:`.wave_psf`)."""
+    n_t, n_s = (int(v) for v in n_lenslets)
+    dx = side.lateral_sample_spacing_um / supersample
+    return VolumeGrid.centred(depths_um, n_t * supersample, n_s * supersample, dx, dx)
 
 
 def white_response(psf: LightFieldPSF, observed: np.ndarray) -> np.ndarray:
@@ -130,7 +138,6 @@ class WaveLightFieldModel:
         self.fft_shape = (fft.next_fast_len(self.t_ext + reach), fft.next_fast_len(self.s_ext + reach))
         p_t, p_s = self.fft_shape
         weight = white_response(psf, observed) if white_corrected else np.ones((n, n))
-        self.white = weight
         # polyphase kernels: (Z, a, b, K, N, K, N) -> lattice shift (K, K) x observed (i, j) x (z, a, b)
         kernels = psf.data.reshape(n_z, ss, ss, k, n, k, n).transpose(3, 5, 4, 6, 0, 1, 2)[:, :, observed]
         n_obs = kernels.shape[2]
@@ -197,11 +204,8 @@ class WaveLightFieldModel:
         return np.ascontiguousarray(data[self.observed])
 
     def grid(self) -> VolumeGrid:
-        """The field of view's voxel grid: T s x S s voxels of d / s, centred on the axis."""
-        t, s_ = self.n_lenslets
-        ss = self.psf.supersample
-        dx = self.psf.side.lateral_sample_spacing_um / ss
-        return VolumeGrid.centred(self.psf.depths_um, t * ss, s_ * ss, dx, dx)
+        """The field of view's voxel grid (:func:`wave_volume_grid`)."""
+        return wave_volume_grid(self.psf.side, self.n_lenslets, self.psf.depths_um, self.psf.supersample)
 
 
 def wave_richardson_lucy(lightfield: LightField, psf: LightFieldPSF, n_iter: int = 15, *,
@@ -390,5 +394,4 @@ def wave_richardson_lucy_dask(lightfield: LightField, psf: LightFieldPSF, n_iter
             row.append(da.from_delayed(task, shape=(n_z, (t1 - t0) * ss, (s1 - s0) * ss), dtype=np.float32))
         rows.append(row)
     volume = da.block([[tile_ for tile_ in row] for row in rows])
-    dx = psf.side.lateral_sample_spacing_um / ss
-    return Volume(volume, VolumeGrid.centred(psf.depths_um, n_t * ss, n_s * ss, dx, dx))
+    return Volume(volume, wave_volume_grid(psf.side, (n_t, n_s), psf.depths_um, ss))

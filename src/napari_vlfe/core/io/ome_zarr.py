@@ -128,17 +128,27 @@ def write_ome_zarr(path, data, spacing_um, *, time_interval_s: float | None = No
 
 def is_ome_zarr(path) -> bool:
     """True for a folder holding an OME-Zarr image (``multiscales`` in its zarr attributes)."""
+    attributes = _attributes(path)
+    # NGFF 0.5 keeps the image metadata under "ome", 0.4 at the top
+    return "multiscales" in attributes.get("ome", {}) or "multiscales" in attributes
+
+
+def _attributes(path) -> dict:
+    """A zarr group's attributes from its metadata file (zarr 3 ``zarr.json`` or zarr 2 ``.zattrs``),
+    without opening the store; {} where there is none or it cannot be read."""
+    import json
+
     path = Path(path)
-    if not path.is_dir():
-        return False
-    for meta in ("zarr.json", ".zattrs"):
-        candidate = path / meta
+    for name, key in (("zarr.json", "attributes"), (".zattrs", None)):
+        candidate = path / name
         if candidate.is_file():
             try:
-                return "multiscales" in candidate.read_text() or "ome" in candidate.read_text()
-            except OSError:
-                return False
-    return False
+                meta = json.loads(candidate.read_text())
+            except (OSError, ValueError):
+                return {}
+            found = meta.get(key, {}) if key else meta
+            return found if isinstance(found, dict) else {}
+    return {}
 
 
 def read_ome_zarr(path) -> OmeZarrVolume:

@@ -35,3 +35,49 @@ def test_chunked_reads_dask_frames(spheres):
 def test_chunked_rejects_other_frame(spheres):
     with pytest.raises(ValueError, match="calibrated on a"):
         reconstruct_chunked(np.zeros((50, 50)), spheres.side, spheres.lenslet_grid)
+
+
+@pytest.fixture(scope="module")
+def guv_wave(guv_dir, guv_frames):
+    """GUV (28 x 28 lenslets of 15 px) in wave mode at three planes, and its in-memory z-stack."""
+    from napari_vlfe.core.imaging.calibration import calibrate_lenslet_grid
+    from napari_vlfe.core.optics.setup_io import load_setup
+
+    side = load_setup(guv_dir / "setup.json").imaging
+    grid = calibrate_lenslet_grid(guv_frames["white"], side.lenslet_pitch_px, dark=guv_frames["dark"])
+    options = dict(white=guv_frames["white"], dark=guv_frames["dark"], mode="wave", supersample=2, n_iter=6,
+                   depths_um=[-2.0, 0.0, 2.0])
+    reference = reconstruct(guv_frames["raw"], side, lenslet_grid=grid, **options).zstack
+    return side, grid, options, reference
+
+
+def test_chunked_wave_mode_equals_in_memory_and_writes_ome_zarr(tmp_path, guv_frames, guv_wave):
+    from napari_vlfe.core.io.ome_zarr import read_ome_zarr
+
+    side, grid, options, reference = guv_wave
+    focal, zstack = reconstruct_chunked(guv_frames["raw"], side, grid, lenslet_rows_per_chunk=3, tile=(10, 10),
+                                        out=tmp_path / "z.ome.zarr", **options)
+    assert focal is None  # wave mode makes no focal stack
+    stored = read_ome_zarr(tmp_path / "z.ome.zarr")
+    assert stored.data.chunks[1][0] < stored.data.shape[1]  # written in tiles, not assembled
+    assert stored.scale == pytest.approx(reference.grid.spacing_um)
+    assert stored.attributes["mode"] == "wave" and zstack.grid == reference.grid
+    np.testing.assert_allclose(np.asarray(zstack.data), reference.data, rtol=0, atol=1e-5 * reference.data.max())
+
+
+def test_chunked_wave_mode_on_a_cluster_embeds_no_frame(guv_frames, guv_wave):
+    """Frames scattered, not embedded: dask warns of a large graph (from 10 MB); here any graph
+    over 1 MB fails the test (a raw frame is 0.4 MB, the three frames 1.1 MB)."""
+    import warnings
+
+    import dask
+    import distributed
+
+    side, grid, options, reference = guv_wave
+    with distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None) as cluster:
+        with distributed.Client(cluster) as client, \
+                dask.config.set({"distributed.admin.large-graph-warning-threshold": "1MB"}):
+            with warnings.catch_warnings():
+                warnings.filterwarnings("error", message=".*large graph.*")
+                _, zstack = reconstruct_chunked(guv_frames["raw"], side, grid, tile=(10, 10), client=client, **options)
+    np.testing.assert_allclose(zstack.data, reference.data, rtol=0, atol=1e-5 * reference.data.max())

@@ -147,8 +147,8 @@ def test_empty_and_degenerate_inputs(small_psf):
 
 
 def test_tiles_on_a_cluster_equal_the_whole_frame(guv_dir):
-    """Tiles with the default halo against the whole frame, on a real dask.distributed cluster
-    (processes, so the PSF, models and tiles travel between processes)."""
+    """Tiles exchanging their halos every iteration against the whole frame, on a real
+    dask.distributed cluster (processes, so the PSF, models and tiles travel between processes)."""
     import distributed
 
     from napari_vlfe.core.imaging.wave_deconvolution import wave_richardson_lucy_dask
@@ -162,14 +162,16 @@ def test_tiles_on_a_cluster_equal_the_whole_frame(guv_dir):
     truth[rng.integers(0, 3, 60), rng.integers(0, model.volume_shape[1], 60), rng.integers(0, model.volume_shape[2], 60)] = 1
     lf = _lightfield(model, model.forward(truth), side)
     whole = wave_richardson_lucy(lf, psf, 12).data
-    tiled = wave_richardson_lucy_dask(lf, psf, 12, tile_lenslets=(8, 8))
-    assert tiled.data.chunks[1] == (16, 16, 16)
+    threaded = wave_richardson_lucy_dask(lf, psf, 12, tile_lenslets=(8, 8))
+    # the lattice extended by K // 2 = 4 lenslets each side (32) in tiles of 8; the field of view cut from it
+    assert threaded.data.chunks[1] == (8, 16, 16, 8)
+    assert np.abs(threaded.data.compute() - whole).max() <= 1e-5 * whole.max()
     with distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None) as cluster:
         with distributed.Client(cluster) as client:
+            tiled = wave_richardson_lucy_dask(lf, psf, 12, tile_lenslets=(8, 8), client=client)
             result = client.compute(tiled.data).result()
     assert tiled.grid.shape == whole.shape
-    assert np.abs(result - whole).max() <= 0.02 * whole.max()
-    assert np.abs(result - whole).mean() <= 0.01 * whole.mean()
+    assert np.abs(result - whole).max() <= 1e-5 * whole.max()
 
 
 def test_tiles_and_lit_pixels_refuse_bad_parameters(small_psf):
@@ -180,8 +182,8 @@ def test_tiles_and_lit_pixels_refuse_bad_parameters(small_psf):
     lf = _lightfield(model, np.ones((model.n_obs, 4, 4), np.float32), small_psf.side)
     with pytest.raises(ValueError, match="tile_lenslets"):
         wave_richardson_lucy_dask(lf, small_psf, 2, tile_lenslets=(0, 4))
-    with pytest.raises(ValueError, match="halo_lenslets"):
-        wave_richardson_lucy_dask(lf, small_psf, 2, halo_lenslets=-1)
+    with pytest.raises(ValueError, match="observed"):
+        wave_richardson_lucy_dask(lf, small_psf, 2, observed=np.zeros((n, n), bool))
     with pytest.raises(ValueError, match="fraction"):
         lit_pixels(lf, fraction=1.5)
     dark = LightField(np.zeros_like(lf.data), small_psf.side, lf.aperture)

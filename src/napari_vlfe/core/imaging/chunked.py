@@ -4,16 +4,23 @@ Every step works on bands of lenslet rows or lateral tiles:
 
 * **decode**: each band of lenslet rows reads only the sensor rows under it (dark and white
   correction are per pixel, so they run on the same band);
-* **refocus**: each band contributes its rays to every plane; the contributions are summed by a
-  dask tree reduction and normalised by the ray count, which needs no data;
-* **deconvolve**: :func:`~.deconvolution.richardson_lucy_dask` over lateral tiles.
+* **fast mode**: each band contributes its rays to every plane; the contributions are summed by a
+  dask tree reduction and normalised by the ray count, which needs no data; the focal stack is
+  deconvolved by :func:`~.deconvolution.richardson_lucy_dask`;
+* **wave mode**: the decoded bands form the light field as a dask array, deconvolved by
+  :func:`~.wave_deconvolution.wave_richardson_lucy_dask` in lateral tiles that exchange halos
+  every iteration: a worker holds a few tiles and one tile's model, never the whole frame's.
 
-What this saves is the decoding's and refocusing's working set: a few bands, not the whole light
-field. It is not out of core: each band's contribution is a whole (Z, Y, X) stack, the focal stack
-is persisted whole, the raw frame enters the graph as one array, and the result is assembled in one
-process; the deconvolution's working set is the whole stack (``docs/imaging_benchmark.md`` measures
-the peak). The result equals :func:`~.pipeline.reconstruct` with the same lenslet grid (a test
-checks it).
+Frames given as numpy arrays are scattered to the cluster (or wrapped) once, never embedded in the
+graph; with ``out`` the z-stack is written to OME-Zarr block by block from the workers.
+
+Where it is out of core: in wave mode, whose working set (the model: depths x supersample^2 x
+pixels x lenslets) grows with the frame, the memory a worker needs grows with the tile instead
+(``docs/scaling.md``). The fast mode's volume has one voxel per lenslet and its focal-stack PSF is
+as wide as the whole depth range (wider than a 60-lenslet plane at 61 planes), so its
+deconvolution stays one FFT problem of the whole (small) stack; what the bands save there is the
+decoding's and refocusing's frame-sized buffers. Both equal :func:`~.pipeline.reconstruct` with the
+same lenslet grid (tests check it).
 """
 
 from __future__ import annotations
@@ -50,6 +57,32 @@ def _normalise(total, aperture, slope_y, slope_x, n_t, n_s, d, depths, y_axis, x
     return normalised_by_ray_count(total, counts, aperture).astype(np.float32)
 
 
+def _decode_band(raw_rows, dark_rows, white_rows, white_stats, first_row, grid, n, t0, t1):
+    """Decode one band of lenslet rows (V, U, t1 - t0, S), white- and dark-corrected."""
+    return decode_rows(correct_raw(raw_rows, dark_rows, white_rows, white_stats=white_stats), first_row, grid, n, t0, t1)
+
+
+def _lit_pixels(white, dark, grid, side, n):
+    from napari_vlfe.core.imaging.lightfield import decode_lightfield
+    from napari_vlfe.core.imaging.wave_deconvolution import lit_pixels
+
+    white = np.asarray(white)
+    return lit_pixels(decode_lightfield(correct_raw(white, None if dark is None else np.asarray(dark)), grid, side, n))
+
+
+def _as_dask(frame, client):
+    """A frame as a dask array without embedding numpy data in the graph: scattered to the cluster,
+    or one wrapped chunk (the threaded scheduler shares this process's memory)."""
+    import dask.array as da
+
+    if frame is None or isinstance(frame, da.Array):
+        return frame
+    frame = np.asarray(frame)
+    if client is not None:
+        return da.from_delayed(client.scatter(frame, direct=True), shape=frame.shape, dtype=frame.dtype)
+    return da.from_array(frame, chunks=-1)
+
+
 def reconstruct_chunked(
     raw,
     side: OpticalSide,
@@ -58,14 +91,18 @@ def reconstruct_chunked(
     white=None,
     dark=None,
     depths_um=None,
-    n_iter: int = 30,
+    mode: str = "fast",
+    n_iter: int | None = None,
+    supersample: int | None = None,
     n_directions: int | None = None,
     lenslet_rows_per_chunk: int = 2,
     tile: tuple[int, int] | None = None,
     white_stats: tuple[float, float] | None = None,
+    antialias: bool = True,
+    out=None,
     client=None,
     progress: ProgressCallback = None,
-) -> tuple[Volume, Volume]:
+) -> tuple[Volume | None, Volume]:
     """Decode, refocus and deconvolve a frame in bands and tiles; returns (focal stack, z-stack).
 
     Parameters
@@ -74,50 +111,112 @@ def reconstruct_chunked(
         The frames; a dask array (e.g. from a memory-mapped TIFF) is read band by band.
     lenslet_grid : LensletGrid
         A saved calibration (calibration runs once per set-up, on the white image).
+    mode : {"fast", "wave"}
+        As in :func:`~.pipeline.reconstruct`; ``n_iter`` and ``supersample`` default per mode.
     lenslet_rows_per_chunk : int
-        Lenslet rows decoded and refocused per task.
+        Lenslet rows decoded (and, in fast mode, refocused) per task.
     tile : (ny, nx), optional
-        Lateral tile of the deconvolution. Default: the whole plane when the PSF's half width is at
-        least half the plane (tiles would then carry halos larger than the volume), else 128 x 128.
+        Lateral tile of the deconvolution: voxels in fast mode (default the whole plane when the
+        PSF's half width is at least half the plane, else 128 x 128), lenslets in wave mode
+        (default 32 x 32).
     white_stats : (threshold, scale), optional
         :func:`~.raw_io.white_statistics` of the white frame, saved with the calibration; computed
         from ``white`` when not given (which reads the white frame once, whole).
+    antialias : bool
+        Wave mode, as in :func:`~.pipeline.reconstruct`.
+    out : path-like, optional
+        Write the z-stack to this OME-Zarr store, block by block where the blocks are (the
+        workers, with ``client``); the returned z-stack then reads the store lazily.
     client : dask.distributed.Client, optional
         Run the graph on this cluster.
+
+    Returns
+    -------
+    (Volume or None, Volume)
+        The focal stack (fast mode; None in wave mode, which makes none) and the z-stack.
     """
     import dask
     import dask.array as da
 
+    from napari_vlfe.core.imaging.pipeline import (
+        DEFAULT_RL_ITERATIONS,
+        DEFAULT_SUPERSAMPLE,
+        DEFAULT_WAVE_ITERATIONS,
+        MODES,
+    )
+
+    if mode not in MODES:
+        raise ValueError(f"mode must be one of {MODES}, got {mode!r}")
     if raw.ndim != 2:
         raise ValueError(f"raw must be a 2D frame (H, W), got shape {raw.shape}")
     if lenslet_grid.image_shape not in ((0, 0), tuple(raw.shape)):
         raise ValueError(f"the lenslet grid was calibrated on a {lenslet_grid.image_shape} image; the frame is {raw.shape}")
     if int(lenslet_rows_per_chunk) < 1:
         raise ValueError(f"lenslet_rows_per_chunk must be a positive integer, got {lenslet_rows_per_chunk!r}")
+    if mode == "wave" and white is None:
+        raise ValueError("white: wave mode needs the white frame (its lit pixels and normalisation)")
+    n_iter = (DEFAULT_RL_ITERATIONS if mode == "fast" else DEFAULT_WAVE_ITERATIONS) if n_iter is None else int(n_iter)
+    supersample = DEFAULT_SUPERSAMPLE[mode] if supersample is None else int(supersample)
     n = directions_per_lenslet(lenslet_grid, n_directions)
-    n_t, n_s = lenslet_grid.n_t, lenslet_grid.n_s
-    # the geometry of the light field without its samples (a zero-stride view holds no memory)
-    geometry = LightField(np.broadcast_to(np.float32(0), (n, n, n_t, n_s)), side, pupil_mask(n, n))
+    n_t = lenslet_grid.n_t
     if white is not None and white_stats is None:
         # the frame-wide white statistics (calibration data, read once) so every band agrees
         white_stats = white_statistics(np.asarray(white), None if dark is None else np.asarray(dark))
+    frames = [_as_dask(f, client) for f in (raw, dark, white)]
+
+    def bands(function, *extra):
+        """One task per band of lenslet rows, reading the sensor rows under it."""
+        for t0 in range(0, n_t, int(lenslet_rows_per_chunk)):
+            t1 = min(n_t, t0 + int(lenslet_rows_per_chunk))
+            r0, r1 = rows_needed(lenslet_grid, n, t0, t1, raw.shape[0])
+            rows = [None if f is None else f[r0:r1] for f in frames]
+            yield t0, t1, dask.delayed(function, pure=True)(*rows, white_stats, r0, lenslet_grid, n, t0, t1, *extra)
+
+    if mode == "wave":
+        zstack = _wave_chunked(bands, side, lenslet_grid, frames, depths_um, supersample, n_iter, n, tile, antialias,
+                               client, progress)
+        focal = None
+    else:
+        focal, zstack = _fast_chunked(bands, side, lenslet_grid, depths_um, supersample, n_iter, n, tile, client,
+                                      progress)
+    if out is not None:
+        from napari_vlfe.core.io.ome_zarr import read_ome_zarr, write_ome_zarr
+
+        grid = zstack.grid
+        attributes = {"mode": mode, "iterations": n_iter, "supersample": supersample,
+                      "z_um": [float(z) for z in grid.z_um],
+                      "origin_um": [float(grid.z_um[0]), float(grid.y_um[0]), float(grid.x_um[0])]}
+        data = da.asarray(zstack.data)
+        chunks = (data.shape[0], max(data.chunks[1]), max(data.chunks[2]))
+        if client is not None:
+            with client.as_current():
+                write_ome_zarr(out, data, grid.spacing_um, chunks=chunks, attributes=attributes, overwrite=True,
+                               name=f"{mode}-mode z-stack")
+        else:
+            write_ome_zarr(out, data, grid.spacing_um, chunks=chunks, attributes=attributes, overwrite=True,
+                           name=f"{mode}-mode z-stack")
+        zstack = Volume(read_ome_zarr(out).data, grid, kind="z-stack")
+    elif isinstance(zstack.data, da.Array):
+        data = client.compute(zstack.data).result() if client is not None else zstack.data.compute()
+        zstack = Volume(np.asarray(data), zstack.grid, kind="z-stack")
+    return focal, zstack
+
+
+def _fast_chunked(bands, side, lenslet_grid, depths_um, supersample, n_iter, n, tile, client, progress):
+    import dask.array as da
+
+    if supersample != 1:
+        raise ValueError("supersample: the chunked fast mode refocuses one voxel per lenslet (supersample=1)")
+    n_t, n_s = lenslet_grid.n_t, lenslet_grid.n_s
+    # the geometry of the light field without its samples (a zero-stride view holds no memory)
+    geometry = LightField(np.broadcast_to(np.float32(0), (n, n, n_t, n_s)), side, pupil_mask(n, n))
     depths = check_depths(geometry, depths_um)
     grid = geometry.lateral_grid(depths)
     slope_y, slope_x = geometry.slopes()
     d = geometry.lenslet_spacing_um
     y_axis, x_axis = grid.y_um, grid.x_um
-
-    partials = []
-    band = dask.delayed(_band_partial, pure=True)
-    for t0 in range(0, n_t, int(lenslet_rows_per_chunk)):
-        t1 = min(n_t, t0 + int(lenslet_rows_per_chunk))
-        r0, r1 = rows_needed(lenslet_grid, n, t0, t1, raw.shape[0])
-        def rows(frame, r0=r0, r1=r1):
-            return None if frame is None else frame[r0:r1]
-
-        value = band(rows(raw), rows(dark), rows(white), white_stats, r0, lenslet_grid, n, t0, t1, slope_y, slope_x, n_s, n_t, d,
-                     depths, y_axis, x_axis)
-        partials.append(da.from_delayed(value, shape=grid.shape, dtype=np.float32))
+    partials = [da.from_delayed(task, shape=grid.shape, dtype=np.float32)
+                for _, _, task in bands(_band_partial, slope_y, slope_x, n_s, n_t, d, depths, y_axis, x_axis)]
     total = da.stack(partials).sum(axis=0, split_every=4)
     stack = da.map_blocks(_normalise, total.rechunk(grid.shape), geometry.aperture, slope_y, slope_x, n_t, n_s, d,
                           depths, y_axis, x_axis, dtype=np.float32)
@@ -129,3 +228,25 @@ def reconstruct_chunked(
     zstack = richardson_lucy_dask(stack, psf, n_iter, chunks=tile, client=client, progress=progress)
     focal_np = client.compute(stack).result() if client is not None else stack.compute()
     return Volume(np.asarray(focal_np), grid, kind="focal stack"), Volume(zstack, grid, kind="z-stack")
+
+
+def _wave_chunked(bands, side, lenslet_grid, frames, depths_um, supersample, n_iter, n, tile, antialias, client,
+                  progress):
+    import dask
+    import dask.array as da
+
+    from napari_vlfe.core.imaging.wave_deconvolution import wave_richardson_lucy_dask
+    from napari_vlfe.core.imaging.wave_psf import wave_lightfield_psf
+
+    n_s = lenslet_grid.n_s
+    depths = side.default_depths_um() if depths_um is None else np.asarray(depths_um, dtype=np.float64)
+    _, dark, white = frames
+    # calibration data, once per set-up: the PSF (here) and the pixels the white frame lights (a task)
+    lit = dask.delayed(_lit_pixels, pure=True)(white, dark, lenslet_grid, side, n)
+    observed = np.asarray(client.compute(lit).result() if client is not None else lit.compute())
+    psf = wave_lightfield_psf(side, n, depths, supersample)
+    blocks = [da.from_delayed(task, shape=(n, n, t1 - t0, n_s), dtype=np.float32)
+              for t0, t1, task in bands(_decode_band)]
+    lightfield = LightField(da.concatenate(blocks, axis=2), side, pupil_mask(n, n))
+    return wave_richardson_lucy_dask(lightfield, psf, n_iter, tile_lenslets=tile or (32, 32), observed=observed,
+                                     antialias=antialias, client=client, progress=progress)

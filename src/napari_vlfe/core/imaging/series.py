@@ -174,6 +174,14 @@ def reconstruct_series(frames, side: OpticalSide, lenslet_grid: LensletGrid, out
     white = np.asarray(white)
     dark = None if dark is None else np.asarray(dark)
     n = directions_per_lenslet(lenslet_grid, n_directions)
+
+    def share(*values):
+        # the calibration every frame uses: sent to the cluster once (not embedded in the graph,
+        # which would copy the white and dark frames into every submission)
+        if client is not None:
+            return [client.scatter(v, broadcast=True) if v is not None else None for v in values]
+        return [dask.delayed(v) for v in values]
+
     # one frame's volume grid follows from the calibration and the mode, before any frame is read
     if mode == "fast":
         from napari_vlfe.core.imaging.lightfield import LightField
@@ -184,7 +192,7 @@ def reconstruct_series(frames, side: OpticalSide, lenslet_grid: LensletGrid, out
                               pupil_mask(n, n))
         depths = check_depths(geometry, depths_um, allow_outside_range=True)
         grid = geometry.lateral_grid(depths, supersample)
-        shared = [dask.delayed(v) for v in (side, lenslet_grid, white, dark)]
+        shared = share(side, lenslet_grid, white, dark)
         task = dask.delayed(_fast_frame, pure=True)
         volumes = [task(stack[t], *shared, depths, supersample, n_iter) for t in range(stack.shape[0])]
     else:
@@ -192,7 +200,7 @@ def reconstruct_series(frames, side: OpticalSide, lenslet_grid: LensletGrid, out
 
         depths = side.default_depths_um() if depths_um is None else np.asarray(depths_um, dtype=np.float64)
         grid = wave_volume_grid(side, (lenslet_grid.n_t, lenslet_grid.n_s), depths, supersample)
-        shared = [dask.delayed(v) for v in (side, lenslet_grid, white, dark)]
+        shared = share(side, lenslet_grid, white, dark)
         # the PSF and its model (hundreds of MB) are a task of the graph, built once where it runs
         # and handed to the frames' tasks, never data embedded in the graph
         side_d, grid_d, white_d, dark_d = shared

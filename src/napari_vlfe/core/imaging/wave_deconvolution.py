@@ -22,6 +22,7 @@ Richardson-Lucy (Broxton et al., Eq. 25) is ``x <- x H^T(y / H x) / H^T 1`` over
 from __future__ import annotations
 
 import math
+import threading
 import time
 
 import numpy as np
@@ -198,6 +199,32 @@ class WaveLightFieldModel:
         out = out.reshape(n_z, ss, ss, self.t_ext, self.s_ext).transpose(0, 3, 1, 4, 2)
         return np.ascontiguousarray(out.reshape(self.volume_shape), dtype=np.float32)
 
+    def adjoint_core(self, lightfield: np.ndarray) -> np.ndarray:
+        """``H^T y`` for the field of view's voxels from a light field over the extended lattice.
+
+        ``lightfield`` is (n_obs, T + 2m, S + 2m): the observed pixels of every lenslet within the
+        PSF's reach of the field of view (m = K // 2, the margin). Returns the volume (Z, T s, S s)
+        of the field of view. With :meth:`forward` (extended volume -> the field of view's light
+        field) it makes the two halves of a Richardson-Lucy step on a tile whose neighbours supply
+        the margin, so tiles with halos reproduce the whole frame exactly. Needs ``extend=True``.
+        """
+        m, (t, s_) = self.margin, self.n_lenslets
+        shape = (self.n_obs, self.t_ext, self.s_ext)
+        lightfield = np.asarray(lightfield, dtype=np.float32)
+        if lightfield.shape != shape:
+            raise ValueError(f"lightfield must have shape {shape} (the extended lattice), got {lightfield.shape}")
+        # every voxel of the field of view gathers from lenslets within m of it, all inside the
+        # extended lattice, and the FFT length covers that lattice: no wrap-around
+        spectra = fft.rfft2(lightfield, s=self.fft_shape, workers=-1)
+        n_f = spectra.shape[1] * spectra.shape[2]
+        rows = spectra.reshape(self.n_obs, n_f).T.astype(np.complex64)
+        columns = np.conj(np.matmul(np.conj(rows)[:, None, :], self.matrices)[:, 0, :])
+        out = fft.irfft2(columns.T.reshape(columns.shape[1], *spectra.shape[1:]), s=self.fft_shape, workers=-1)
+        out = out[:, m:m + t, m:m + s_]
+        n_z, ss = self.volume_shape[0], self.psf.supersample
+        out = out.reshape(n_z, ss, ss, t, s_).transpose(0, 3, 1, 4, 2)
+        return np.ascontiguousarray(out.reshape(n_z, t * ss, s_ * ss), dtype=np.float32)
+
     def observe(self, lightfield: LightField) -> np.ndarray:
         """The observed pixels of a light field, (n_obs, T, S) float32."""
         data = np.asarray(lightfield.data, dtype=np.float32)
@@ -315,45 +342,103 @@ def wave_model(side, lenslet_grid, depths_um, supersample: int, n_pixels: int, *
     return psf, WaveLightFieldModel(psf, (lenslet_grid.n_t, lenslet_grid.n_s), observed), observed
 
 
-def _deconvolve_tile(data, model, psf, n_iter, observed, antialias, core):
-    """Richardson-Lucy of one tile (with its halo) of the lenslet lattice; its core voxels."""
-    lightfield = LightField(data=np.asarray(data, dtype=np.float32), side=psf.side, aperture=np.asarray(observed))
-    volume = wave_richardson_lucy(lightfield, psf, n_iter, observed=observed, model=model, antialias=antialias)
-    (t0, t1), (s0, s1) = core
-    ss = psf.supersample
-    return np.ascontiguousarray(volume.data[:, t0 * ss:t1 * ss, s0 * ss:s1 * ss])
+
+
+# Per process (each dask worker): the tile model of the set-up in use. A model is the costly part of
+# a tile (hundreds of MB at 2048 x 2048), so each worker builds it once from the PSF, which
+# travels once per worker, instead of receiving it with every task.
+_TILE_MODELS: dict = {}
+_TILE_LOCK = threading.Lock()
+
+
+def _tile_model(psf, tile, observed, white_corrected, token):
+    key = (token, tile, observed.tobytes(), bool(white_corrected))
+    with _TILE_LOCK:
+        model = _TILE_MODELS.get(key)
+        if model is None:
+            _TILE_MODELS.clear()  # one set-up at a time
+            model = WaveLightFieldModel(psf, tile, observed, white_corrected=white_corrected)
+            _TILE_MODELS[key] = model
+    return model
+
+
+def _forward_block(block, psf, observed, tile, white_corrected, token):
+    """``H x`` of one tile: its volume with a halo of m lenslets -> the light field of its lenslets."""
+    model = _tile_model(psf, tile, observed, white_corrected, token)
+    ss, m = psf.supersample, model.margin
+    core = (block.shape[1] // ss - 2 * m, block.shape[2] // ss - 2 * m)
+    padded = np.zeros(model.volume_shape, dtype=np.float32)  # a smaller last tile: zeros beyond it
+    padded[:, :block.shape[1], :block.shape[2]] = block
+    return model.forward(padded)[:, :core[0], :core[1]]
+
+
+def _adjoint_block(block, psf, observed, tile, white_corrected, token):
+    """``H^T r`` of one tile: the ratio over its lenslets with a halo of m -> its volume."""
+    model = _tile_model(psf, tile, observed, white_corrected, token)
+    ss, m = psf.supersample, model.margin
+    core = (block.shape[1] - 2 * m, block.shape[2] - 2 * m)
+    padded = np.zeros((model.n_obs, model.t_ext, model.s_ext), dtype=np.float32)
+    padded[:, :block.shape[1], :block.shape[2]] = block
+    return model.adjoint_core(padded)[:, :core[0] * ss, :core[1] * ss]
+
+
+def _smooth_block(block, sigmas):
+    out = np.array(block, dtype=np.float32)
+    for iz, sigma in enumerate(sigmas):
+        if sigma > 0.1:
+            out[iz] = ndimage.gaussian_filter(out[iz], sigma, mode="nearest")
+    return out
+
+
+def _even_chunks(n: int, most: int) -> tuple[int, ...]:
+    """``n`` split into the fewest near-equal parts of at most ``most``."""
+    parts = -(-n // most)
+    base, extra = divmod(n, parts)
+    return tuple(base + 1 if k < extra else base for k in range(parts))
 
 
 def wave_richardson_lucy_dask(lightfield: LightField, psf: LightFieldPSF, n_iter: int = 15, *,
-                              tile_lenslets=(32, 32), halo_lenslets: int | None = None,
-                              observed: np.ndarray | None = None, antialias: bool = True,
-                              white_corrected: bool = True) -> Volume:
-    """:func:`wave_richardson_lucy` over lateral tiles of the lenslet lattice, as a lazy dask graph.
+                              tile_lenslets=(32, 32), observed: np.ndarray | None = None, antialias: bool = True,
+                              white_corrected: bool = True, client=None, progress: ProgressCallback = None,
+                              cancel=None) -> Volume:
+    """:func:`wave_richardson_lucy` over lateral tiles of the lenslet lattice with dask: the same result.
 
-    Each tile takes its light field with a halo of ``halo_lenslets`` on every side (default the
-    PSF's half width K // 2 plus 2: the reach of a voxel's light, and room for its extension) and is
-    deconvolved on its own, every tile of one size with one model (built once per size, a task
-    of its own); the core of each is kept. Nothing but one tile's model, light field and volume is
-    in memory per task, so the frame's size is bounded by the disk, not by a worker's memory, and
-    the graph runs on the threaded scheduler or a ``dask.distributed`` cluster alike (call
-    ``.compute()`` there, or pass the data to ``client.compute``).
+    Every iteration is one forward and one transposed projection per tile, each reading a halo of
+    m = K // 2 lenslets (the reach of the PSF) from its neighbours, so the tiles together compute
+    exactly the whole frame's operator: the result equals :func:`wave_richardson_lucy` up to float32
+    rounding (tested within 1e-5 of the maximum). A worker holds its tiles, the PSF and one model
+    of one tile's size (built once per worker process), never the whole frame's model: memory per
+    worker grows with the tile, not with the frame (``docs/scaling.md``). Each iteration is
+    persisted, on ``client``'s workers when given (each keeps its own tiles), else in this process.
 
     Parameters
     ----------
     lightfield : LightField
-        Its ``data`` may be numpy or a dask array (V, U, T, S).
+        Its ``data`` numpy or a dask array (V, U, T, S); with ``client``, numpy data are scattered
+        to the cluster once, not embedded in the graph.
     tile_lenslets : (int, int)
-        Core tile size in lenslets (T, S).
-    halo_lenslets : int, optional
+        Largest tile in lenslets (the lattice, extended by m on each side, is split into near-equal
+        tiles of at most this size; at least 2 m, so a halo never spans more than one neighbour).
     observed, antialias, white_corrected
+        As in :func:`wave_richardson_lucy`.
+    client : distributed.Client, optional
+    progress, cancel
         As in :func:`wave_richardson_lucy`.
 
     Returns
     -------
     Volume
-        Its ``data`` a dask array (Z, T s, S s) float32, chunked by tile. Away from tile seams it
-        equals the whole-frame result; at a seam the two differ by what light from beyond the halo
-        contributes (measured in the tests: a few per cent of the maximum at the default halo).
+        Its ``data`` a persisted dask array (Z, T s, S s) float32, chunked by tile: write it with
+        :func:`~napari_vlfe.core.io.ome_zarr.write_ome_zarr` (block by block, on the workers) or
+        ``.compute()`` it.
+
+    Notes
+    -----
+    Per iteration, with ``B_t`` a tile and ``B_t^+`` it with its halo:
+    ``(H x)_{B_t} = H_tile x_{B_t^+}`` and ``(H^T r)_{B_t} = H_tile^T r_{B_t^+}`` (the light field is
+    zero outside the field of view), then ``x <- x H^T(y / H x) / H^T 1`` and the per-plane
+    anti-aliasing (a Gaussian, halo 4 sigma, the frame's edge replicated as in the whole-frame
+    version).
     """
     import dask
     import dask.array as da
@@ -366,32 +451,78 @@ def wave_richardson_lucy_dask(lightfield: LightField, psf: LightFieldPSF, n_iter
     n_v, n_u, n_t, n_s = lightfield.data.shape
     if n_v != psf.n_pixels or n_u != psf.n_pixels:
         raise ValueError(f"the light field has {n_v} x {n_u} pixels per lenslet; the PSF was computed for {psf.n_pixels}")
-    halo = psf.n_lenslets // 2 + 2 if halo_lenslets is None else int(halo_lenslets)
-    if halo < 0:
-        raise ValueError(f"halo_lenslets must be >= 0, got {halo_lenslets!r}")
     observed = lightfield.aperture if observed is None else np.asarray(observed, dtype=bool)
-    data = lightfield.data if isinstance(lightfield.data, da.Array) else da.from_array(lightfield.data,
-                                                                                         chunks=(n_v, n_u, -1, -1))
-    ss, n_z = psf.supersample, psf.data.shape[0]
-    psf_task = dask.delayed(psf, pure=True)
-    models = {}
-    rows = []
-    for t0 in range(0, n_t, tile[0]):
-        t1 = min(n_t, t0 + tile[0])
-        row = []
-        for s0 in range(0, n_s, tile[1]):
-            s1 = min(n_s, s0 + tile[1])
-            r_t0, r_t1 = max(0, t0 - halo), min(n_t, t1 + halo)
-            r_s0, r_s1 = max(0, s0 - halo), min(n_s, s1 + halo)
-            shape = (r_t1 - r_t0, r_s1 - r_s0)
-            if shape not in models:
-                models[shape] = dask.delayed(WaveLightFieldModel, pure=True)(
-                    psf_task, shape, observed, white_corrected=white_corrected)
-            core = ((t0 - r_t0, t1 - r_t0), (s0 - r_s0, s1 - r_s0))
-            block = data[:, :, r_t0:r_t1, r_s0:r_s1]
-            task = dask.delayed(_deconvolve_tile, pure=True)(block, models[shape], psf_task, int(n_iter), observed,
-                                                            antialias, core)
-            row.append(da.from_delayed(task, shape=(n_z, (t1 - t0) * ss, (s1 - s0) * ss), dtype=np.float32))
-        rows.append(row)
-    volume = da.block([[tile_ for tile_ in row] for row in rows])
-    return Volume(volume, wave_volume_grid(psf.side, (n_t, n_s), psf.depths_um, ss))
+    if observed.shape != (n_v, n_u) or not observed.any():
+        raise ValueError(f"observed must be a (N, N) = {(n_v, n_u)} mask with at least one pixel")
+    m, ss, n_z = psf.n_lenslets // 2, psf.supersample, psf.data.shape[0]
+    tile = tuple(max(v, 2 * m, 1) for v in tile)
+    ext = (n_t + 2 * m, n_s + 2 * m)
+    lattice_chunks = (_even_chunks(ext[0], tile[0]), _even_chunks(ext[1], tile[1]))
+    tile = (max(lattice_chunks[0]), max(lattice_chunks[1]))  # the one model size every tile fits
+    n_obs = int(observed.sum())
+
+    def persist(array):
+        return client.persist(array) if client is not None else array.persist()
+
+    def compute(value):
+        return float(client.compute(value).result() if client is not None else value.compute())
+
+    data = lightfield.data
+    if not isinstance(data, da.Array):
+        data = np.asarray(data, dtype=np.float32)
+        if client is not None:
+            future = client.scatter(data, direct=True)
+            data = da.from_delayed(future, shape=data.shape, dtype=np.float32)
+        else:
+            data = da.from_array(data, chunks=(n_v, n_u, -1, -1))
+    pixels = np.flatnonzero(observed.ravel())
+    y = da.clip(data.reshape(n_v * n_u, n_t, n_s)[pixels].astype(np.float32), 0.0, None)
+    margin = ((0, 0), (m, m), (m, m))
+    lf_chunks = ((n_obs,),) + lattice_chunks
+    y = persist(da.pad(y, margin, mode="constant").rechunk(lf_chunks))
+    measured = da.pad(da.ones((n_obs, n_t, n_s), dtype=np.float32, chunks=(n_obs, -1, -1)), margin,
+                      mode="constant").rechunk(lf_chunks)
+    volume_chunks = ((n_z,), tuple(c * ss for c in lattice_chunks[0]), tuple(c * ss for c in lattice_chunks[1]))
+    token = dask.base.tokenize(psf.data, psf.depths_um, psf.supersample)
+    psf_arg = client.scatter(psf, broadcast=True) if client is not None else dask.delayed(psf, pure=True)
+    common = (psf_arg, observed, tile, white_corrected, token)
+
+    def forward(volume):
+        halo = da.overlap.overlap(volume, depth={0: 0, 1: m * ss, 2: m * ss}, boundary={0: 0, 1: 0, 2: 0})
+        return da.map_blocks(_forward_block, halo, *common, chunks=lf_chunks, dtype=np.float32)
+
+    def adjoint(ratio):
+        halo = da.overlap.overlap(ratio, depth={0: 0, 1: m, 2: m}, boundary={0: 0, 1: 0, 2: 0})
+        return da.map_blocks(_adjoint_block, halo, *common, chunks=volume_chunks, dtype=np.float32)
+
+    sensitivity = persist(adjoint(measured))
+    threshold = compute(sensitivity.max()) * 1e-6
+    seen = sensitivity > threshold
+    inverse_sensitivity = persist(da.where(seen, 1.0 / da.where(seen, sensitivity, 1.0), 0.0).astype(np.float32))
+    x = da.where(seen, np.float32(1), np.float32(0))
+    total = compute((forward(x) * measured).sum(dtype=np.float64))
+    level = compute(y.sum(dtype=np.float64)) / total if total > 0 else 0.0
+    x = persist((x * np.float32(level)).astype(np.float32))
+    floor = np.float32(max(compute(y.max()), 1e-30) * 1e-6)
+    sigmas = []
+    if antialias:
+        dx = psf.side.lateral_sample_spacing_um / ss
+        detail = lateral_sampling_um(psf.side, psf.n_pixels, psf.depths_um)
+        sigmas = [math.sqrt(max(w * w - dx * dx, 0.0)) / (2.3548 * dx) for w in detail]
+    # scipy's Gaussian reaches int(4 sigma + 0.5) voxels: that halo makes each tile's smoothing exact
+    reach = max([int(4.0 * sg + 0.5) for sg in sigmas if sg > 0.1], default=0)
+    start = time.perf_counter()
+    for it in range(int(n_iter)):
+        report(progress, it, int(n_iter), f"wave deconvolution (tiles): iteration {it + 1}/{n_iter}")
+        estimate = forward(x)
+        ratio = da.where(measured > 0, y / da.maximum(estimate, floor), np.float32(0)).astype(np.float32)
+        x = (x * adjoint(ratio) * inverse_sensitivity).astype(np.float32)
+        if reach:
+            x = x.map_overlap(_smooth_block, depth={0: 0, 1: reach, 2: reach}, boundary="nearest", sigmas=sigmas,
+                              dtype=np.float32)
+        x = persist(x)
+        if cancel is not None and cancel():
+            break
+    report(progress, int(n_iter), int(n_iter), f"wave deconvolution (tiles): done in {time.perf_counter() - start:.2f} s")
+    fov = x[:, m * ss:(m + n_t) * ss, m * ss:(m + n_s) * ss]
+    return Volume(persist(fov), wave_volume_grid(psf.side, (n_t, n_s), psf.depths_um, ss))

@@ -1,0 +1,73 @@
+"""Memory of this process and of a ``dask.distributed`` cluster's workers, for limits and reports.
+
+A worker's ``memory_limit`` counts its whole resident set, interpreter and libraries included, so
+what a computation needs is measured above the process's resident set at rest: the working set.
+"""
+
+from __future__ import annotations
+
+import resource
+import sys
+
+__all__ = ["process_memory_mib", "reset_peak_memory", "worker_memory_mib", "worker_spilled_mib"]
+
+_MIB = 2.0**20
+
+
+def _proc_status() -> dict[str, float]:
+    values = {}
+    with open("/proc/self/status") as status:
+        for line in status:
+            key, _, rest = line.partition(":")
+            if key in ("VmRSS", "VmHWM"):
+                values[key] = float(rest.split()[0]) / 1024.0  # kB
+    return values
+
+
+def process_memory_mib() -> tuple[float, float]:
+    """(resident set now, peak resident set), MiB.
+
+    On Linux the peak is the kernel's high-water mark of this process's memory (``VmHWM``): reset
+    by :func:`reset_peak_memory`, and not inherited from the process that started this one (as
+    ``getrusage``'s ``ru_maxrss`` is, across fork and exec: a dask worker would report its nanny's
+    parent).
+    """
+    try:
+        status = _proc_status()
+        return status["VmRSS"], status["VmHWM"]
+    except (OSError, KeyError):
+        import psutil
+
+        peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+        peak = peak / _MIB if sys.platform == "darwin" else peak / 1024.0  # bytes on macOS, KiB elsewhere
+        return float(psutil.Process().memory_info().rss / _MIB), float(peak)
+
+
+def reset_peak_memory() -> bool:
+    """Reset the peak resident set to the current one (Linux, ``/proc/self/clear_refs``); False where
+    the system does not allow it."""
+    try:
+        with open("/proc/self/clear_refs", "w") as refs:
+            refs.write("5")
+        return True
+    except OSError:
+        return False
+
+
+def worker_memory_mib(client) -> dict[str, tuple[float, float]]:
+    """Per worker address: (resident set now, peak resident set), MiB."""
+    return client.run(process_memory_mib)
+
+
+def _written(dask_worker=None) -> float:
+    metrics = getattr(getattr(dask_worker, "data", None), "cumulative_metrics", None)  # a dict: spilling off
+    return float(metrics.get(("disk-write", "bytes"), 0.0)) / _MIB if metrics is not None else 0.0
+
+
+def worker_spilled_mib(client) -> dict[str, float]:
+    """Per worker address: what it has written to disk so far by spilling, MiB (0 with spilling off).
+
+    A spilling storm -- the same blocks written again and again because the worker's resident set
+    stays above its spill threshold -- shows as far more written than the data the graph holds.
+    """
+    return client.run(_written)

@@ -1,0 +1,181 @@
+"""Out of core: the tiled wave deconvolution equals the whole frame on a cluster whose workers may
+hold only a quarter of the whole frame's working set above their resident set at rest."""
+
+import numpy as np
+import pytest
+
+from napari_vlfe.core.cluster import process_memory_mib, reset_peak_memory, worker_spilled_mib
+from napari_vlfe.core.imaging.lightfield import LightField
+from napari_vlfe.core.imaging.wave_deconvolution import (
+    WaveLightFieldModel,
+    wave_richardson_lucy,
+    wave_richardson_lucy_dask,
+)
+from napari_vlfe.core.imaging.wave_psf import wave_lightfield_psf
+from napari_vlfe.core.optics.rays import pupil_mask
+from napari_vlfe.core.optics.setup_io import load_setup
+
+
+def _warm_up(psf):
+    """Load the code paths a tile runs (imports, FFT plans), then report the resident set at rest."""
+    n = psf.n_pixels
+    model = WaveLightFieldModel(psf, (2 * (psf.n_lenslets // 2),) * 2, pupil_mask(n, n))
+    model.adjoint(model.forward(np.ones(model.volume_shape, np.float32)))
+    del model
+    import gc
+
+    gc.collect()
+    return process_memory_mib()[0]
+
+
+def _in_memory(lightfield, psf, n_iter):
+    """The whole frame in one process: (result, its working set above the resident set before it, MiB)."""
+    reset_peak_memory()
+    rest, _ = process_memory_mib()
+    volume = wave_richardson_lucy(lightfield, psf, n_iter)
+    return volume.data, process_memory_mib()[1] - rest
+
+
+@pytest.fixture(scope="module")
+def large_frame(guv_dir):
+    """A 96 x 96-lenslet frame (1440 x 1440 px) of points at 7 depths, supersample 3: the whole
+    frame's model is about half a GB, a 16-lenslet tile's a twentieth of it."""
+    side = load_setup(guv_dir / "setup.json").imaging
+    n = 15
+    psf = wave_lightfield_psf(side, n, np.linspace(-3.0, 3.0, 7), supersample=3)
+    n_lenslets = 96
+    m = psf.n_lenslets // 2
+    rng = np.random.default_rng(11)
+    # points in the field of view and beyond it (light from outside must be explained, not folded in)
+    shape = (7, (n_lenslets + 2 * m) * 3, (n_lenslets + 2 * m) * 3)
+    truth = np.zeros(shape, np.float32)
+    truth[rng.integers(0, 7, 400), rng.integers(0, shape[1], 400), rng.integers(0, shape[2], 400)] = 1.0
+    model = WaveLightFieldModel(psf, (n_lenslets, n_lenslets), pupil_mask(n, n))
+    data = np.zeros((n, n, n_lenslets, n_lenslets), np.float32)
+    data[model.observed] = model.forward(truth) + 1e-3
+    del model
+    return psf, LightField(data, side, pupil_mask(n, n))
+
+
+# The tiles bound what a worker holds by design, so the workers neither spill nor pause; with
+# distributed's defaults (spill from 70 % of the limit, which here is barely above the interpreter's
+# own resident set) every block is spilled as it arrives: 2.5 GB written for 16 MB held, measured.
+BOUNDED = {"distributed.worker.memory.target": False, "distributed.worker.memory.spill": False,
+           "distributed.worker.memory.pause": False}
+
+
+def test_tiles_under_a_quarter_of_the_working_set(large_frame):
+    import dask
+    import distributed
+
+    psf, lightfield = large_frame
+    n_iter = 8
+    # 1. the whole frame in a fresh worker process: its working set above the process at rest
+    with distributed.LocalCluster(n_workers=1, threads_per_worker=1, processes=True, memory_limit=0,
+                                  dashboard_address=None) as cluster, distributed.Client(cluster) as client:
+        rest = client.submit(_warm_up, psf).result()
+        whole, working_set = client.submit(_in_memory, client.scatter(lightfield), client.scatter(psf), n_iter).result()
+    assert working_set > 300  # MiB: large beside the interpreter, or the limit below would test nothing
+    # 2. two workers, each allowed its resident set at rest plus a quarter of that working set
+    limit_mib = rest + working_set / 4
+    with dask.config.set(BOUNDED), distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True,
+                                  memory_limit=f"{limit_mib}MiB", dashboard_address=None) as cluster, \
+            distributed.Client(cluster) as client:
+        client.wait_for_workers(2)
+        before = set(client.scheduler_info()["workers"])
+        client.run(_warm_up, psf)
+        client.run(reset_peak_memory)
+        volume = wave_richardson_lucy_dask(lightfield, psf, n_iter, tile_lenslets=(16, 16), client=client)
+        tiled = client.compute(volume.data).result()
+        peaks = {address: memory[1] for address, memory in client.run(process_memory_mib).items()}
+        after = set(client.scheduler_info()["workers"])
+        written = worker_spilled_mib(client)
+    print(f"rest {rest:.0f} MiB, whole-frame working set {working_set:.0f} MiB, limit {limit_mib:.0f} MiB, "
+          f"tiled peaks {peaks}")
+    assert before == after  # no worker killed and replaced
+    assert max(peaks.values()) <= 0.95 * limit_mib  # the nanny terminates a worker at 95 %
+    assert sum(written.values()) == 0
+    assert tiled.shape == whole.shape
+    assert np.abs(tiled - whole).max() <= 1e-5 * whole.max()
+
+
+def _in_memory_series(path, side, grid, white, dark, options):
+    """The series the way one process would: every frame read, every volume kept."""
+    import tifffile
+
+    from napari_vlfe.core.imaging.pipeline import reconstruct
+
+    reset_peak_memory()
+    rest, _ = process_memory_mib()
+    frames = tifffile.imread(path)
+    volumes = np.stack([reconstruct(f, side, lenslet_grid=grid, white=white, dark=dark, **options).zstack.data
+                        for f in frames])
+    return volumes, process_memory_mib()[1] - rest
+
+
+def _warm_up_fast(side, grid, white, dark, options):
+    from napari_vlfe.core.imaging.pipeline import reconstruct
+
+    reconstruct(white, side, lenslet_grid=grid, white=white, dark=dark, **options)
+    import gc
+
+    gc.collect()
+    return process_memory_mib()[0]
+
+
+def test_a_120_frame_series_under_a_quarter_of_the_working_set(tmp_path, guv_dir):
+    """120 frames of 80 x 80 lenslets (1235 x 1235 px, 3 MB each) in fast mode: one process holding
+    the series needs the frames and volumes at once; a worker allowed a quarter of that above its
+    resident set at rest reconstructs frame after frame into the store. (One frame's pipeline
+    needs about 80 MiB above rest: with 100 frames a quarter is 89 MiB, too close to the 95 % at
+    which a nanny terminates its worker for a test that must not flake.)"""
+    import dask
+    import distributed
+    import tifffile
+
+    from napari_vlfe.core.imaging.forward import synthetic_microsphere_sample
+    from napari_vlfe.core.imaging.series import reconstruct_series
+    from napari_vlfe.core.io.ome_zarr import read_ome_zarr
+
+    side = load_setup(guv_dir / "setup.json").imaging
+    depths = [-2.0, 0.0, 2.0]
+    rng = np.random.default_rng(2)
+    sample = synthetic_microsphere_sample(side, (80, 80), centres_um=rng.uniform(-150, 150, (30, 3)) * [0.01, 1, 1],
+                                          radii_um=4.0, depths_um=depths, n_directions=15, seed=None)
+    # a dimming, noisy series (Poisson noise drawn per frame)
+    signal = sample.raw.astype(np.float32) - 100.0
+    frames = np.stack([np.clip(rng.poisson(np.clip(signal * (1 - 0.004 * t), 0, None)) + 100, 0, 65535)
+                       for t in range(120)]).astype(np.uint16)
+    path = tmp_path / "series.tif"
+    tifffile.imwrite(path, frames, photometric="minisblack")
+    del frames
+    options = dict(depths_um=depths, n_iter=4, mode="fast")
+    calibration = (side, sample.lenslet_grid, sample.white, sample.dark)
+    with distributed.LocalCluster(n_workers=1, threads_per_worker=1, processes=True, memory_limit=0,
+                                  dashboard_address=None) as cluster, distributed.Client(cluster) as client:
+        shared = [client.scatter(v) for v in calibration]
+        rest = client.submit(_warm_up_fast, *shared, options).result()
+        expected, working_set = client.submit(_in_memory_series, str(path), *shared, options).result()
+    assert working_set > 250  # MiB
+    limit_mib = rest + working_set / 4
+    with dask.config.set(BOUNDED), distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True,
+                                                            memory_limit=f"{limit_mib}MiB",
+                                                            dashboard_address=None) as cluster, \
+            distributed.Client(cluster) as client:
+        client.wait_for_workers(2)
+        before = set(client.scheduler_info()["workers"])
+        client.run(_warm_up_fast, *calibration, options)
+        client.run(reset_peak_memory)
+        store, _ = reconstruct_series(path, *calibration[:2], tmp_path / "series.ome.zarr", white=sample.white,
+                                      dark=sample.dark, client=client, time_interval_s=0.01, **options)
+        peaks = {address: memory[1] for address, memory in client.run(process_memory_mib).items()}
+        after = set(client.scheduler_info()["workers"])
+        written = worker_spilled_mib(client)
+    print(f"rest {rest:.0f} MiB, in-memory series working set {working_set:.0f} MiB, limit {limit_mib:.0f} MiB, "
+          f"peaks {peaks}")
+    assert before == after
+    assert max(peaks.values()) <= 0.95 * limit_mib
+    assert sum(written.values()) == 0
+    stored = read_ome_zarr(store)
+    assert stored.data.shape[0] == 120 and stored.data.chunks[0][0] == 1  # frame by frame
+    np.testing.assert_allclose(np.asarray(stored.data), expected, rtol=0, atol=1e-5 * expected.max())

@@ -94,7 +94,12 @@ def _reduced(B: sparse.csc_matrix, rows_that_count: np.ndarray | None = None):
 
 
 def _prepare(transport, target, x0):
-    B = transport.matrix if isinstance(transport, TransportMatrix) else sparse.csc_matrix(transport)
+    from napari_vlfe.core.illumination.blocked import BlockedTransport
+
+    if isinstance(transport, BlockedTransport):
+        B = transport
+    else:
+        B = sparse.csc_matrix(transport.matrix if isinstance(transport, TransportMatrix) else transport)
     v = transport.target if target is None else np.asarray(target, dtype=np.float64)
     if v.shape != (B.shape[0],):
         raise ValueError(f"target must have one value per row of B ({B.shape[0]}), got shape {v.shape}")
@@ -108,7 +113,49 @@ def _prepare(transport, target, x0):
         if not np.all(np.isfinite(x0)):
             raise ValueError("x0 must be finite")
         r = np.clip(x0, 0.0, 1.0)
-    return sparse.csc_matrix(B), v, r
+    return B, v, r
+
+
+@dataclass
+class _Problem:
+    """B restricted to the rays that can change the residual, as products and column/row sums."""
+
+    op: object  # matvec over the kept rays, rmatvec onto them
+    active: np.ndarray  # the kept rays (columns of B)
+    nonzero: np.ndarray  # every ray that reaches an E or N voxel
+    row_sums: np.ndarray
+    col_sums: np.ndarray
+    col_sq: np.ndarray
+
+
+def _problem(B, rows_that_count: np.ndarray | None = None) -> _Problem:
+    """In memory: B's kept columns copied into a CSR operator. Blocked (:mod:`.blocked`): the same
+    figures reduced over the blocks, and the products run where the blocks are."""
+    from napari_vlfe.core.illumination.blocked import BlockedTransport
+
+    if isinstance(B, BlockedTransport):
+        stats = B.column_statistics(rows_that_count)
+        nonzero = np.flatnonzero(stats["entries"] > 0)
+        active = nonzero if rows_that_count is None else np.flatnonzero(stats["reach"] > 0)
+        op = B.restricted(active)
+        return _Problem(op, active, nonzero, B.row_sums(), stats["sums"][active], stats["squares"][active])
+    Br, active = _reduced(B, rows_that_count)
+    nonzero = np.flatnonzero(np.diff(B.indptr) > 0)
+    op = _Operator(Br)
+    # float64 sums of the float32 coefficients (scipy's sum of a float32 matrix accumulates in float32)
+    column = op.adjoint[2].astype(np.float64)
+    return _Problem(op, active, nonzero, segment_sums(op.forward[0], op.forward[2].astype(np.float64)),
+                    segment_sums(op.adjoint[0], column), segment_sums(op.adjoint[0], column * column))
+
+
+def segment_sums(indptr: np.ndarray, values: np.ndarray) -> np.ndarray:
+    """Sum of ``values[indptr[k]:indptr[k + 1]]`` for every k (rows of CSR, columns of CSC), 0 where empty."""
+    if values.size == 0:
+        return np.zeros(indptr.size - 1)
+    # one zero appended so that reduceat never indexes past the end at empty trailing segments
+    out = np.add.reduceat(np.append(values, 0.0), indptr[:-1])
+    out[np.diff(indptr) == 0] = 0.0  # reduceat gives the next value at an empty segment
+    return out
 
 
 # sums below float32's smallest normal number are zero for the float32 products: a division by a
@@ -166,11 +213,11 @@ def sart(
     if isinstance(n_iter, bool) or int(n_iter) != n_iter or n_iter < 0:
         raise ValueError(f"n_iter must be a non-negative integer, got {n_iter!r}")
     B, v, r_full = _prepare(transport, target, x0)
-    Br, active = _reduced(B)
+    problem = _problem(B)
+    active, op = problem.active, problem.op
     r = r_full[active]
-    inv_row = _safe_inverse(np.asarray(Br.sum(axis=1)).ravel())
-    inv_col = _safe_inverse(np.asarray(Br.sum(axis=0)).ravel(), relaxation)
-    op = _Operator(Br)
+    inv_row = _safe_inverse(problem.row_sums)
+    inv_col = _safe_inverse(problem.col_sums, relaxation)
     result = SolverResult(r_full, 0)
     start = time.perf_counter()
     residual = v - op.matvec(r)
@@ -234,15 +281,13 @@ def projected_fista(
     # A ray that reaches only N voxels has a non-negative gradient wherever r >= 0 (it only adds
     # light where the target is 0), so the bounded optimum holds it at 0: drop it with the rays
     # that reach nothing.
-    Br, active = _reduced(B, v > 0)
-    nonzero = np.flatnonzero(np.diff(B.indptr) > 0)
-    only_n = np.setdiff1d(nonzero, active, assume_unique=True)
-    op = _Operator(Br)
-    col_sq = np.add.reduceat(Br.data**2, Br.indptr[:-1]) if Br.nnz else np.zeros(Br.shape[1])
-    precond = _safe_inverse(col_sq)
+    problem = _problem(B, v > 0)
+    active, op = problem.active, problem.op
+    only_n = np.setdiff1d(problem.nonzero, active, assume_unique=True)
+    precond = _safe_inverse(problem.col_sq)
     sqrt_p = np.sqrt(precond)
     # power iteration for L = ||B P^(1/2)||^2
-    x = np.random.default_rng(0).random(Br.shape[1])
+    x = np.random.default_rng(0).random(active.size)
     lipschitz = 0.0
     for _ in range(8):
         y = op.rmatvec(op.matvec(sqrt_p * x)) * sqrt_p

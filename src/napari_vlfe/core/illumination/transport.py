@@ -22,7 +22,7 @@ from napari_vlfe.core.illumination.traversal import COUNT, FILL, walk_rays, walk
 from napari_vlfe.core.optics.rays import RayBundle
 from napari_vlfe.core.progress import ProgressCallback, report
 
-__all__ = ["TransportMatrix", "transport_matrix"]
+__all__ = ["TransportMatrix", "transport_matrix", "transport_setup"]
 
 
 @dataclass
@@ -81,6 +81,30 @@ def _block(grid, labels, row_of_voxel, log_alpha, planes, rays, v0, v1, n_rows_t
     return matrix
 
 
+def transport_setup(labels, grid: VolumeGrid, rays: RayBundle, alpha: float, alpha_n: float | None,
+                    path: str = "auto") -> dict:
+    """What every block of B shares: the rows (E and N voxels, flat order, their class and row of
+    each voxel), each row's log transmission, the occupied planes and the traversal path."""
+    alpha_e = _check_alpha("alpha", alpha)
+    alpha_n = alpha_e if alpha_n is None else _check_alpha("alpha_n", alpha_n)
+    flat = labels.ravel()
+    voxel_index = np.flatnonzero(flat).astype(np.int64)
+    row_class = flat[voxel_index]
+    row_of_voxel = np.full(labels.shape, -1, dtype=np.int32)
+    row_of_voxel.ravel()[voxel_index] = np.arange(voxel_index.size, dtype=np.int32)
+    with np.errstate(divide="ignore"):
+        log_alpha = np.where(row_class == LABEL_E, np.log(alpha_e), np.log(alpha_n)).astype(np.float64)
+    occupied = np.flatnonzero(labels.any(axis=(1, 2)))
+    planes = (int(occupied[0]), int(occupied[-1])) if occupied.size else (1, 0)
+    if path == "auto":
+        voxel_work, ray_work = cost_estimates(labels, grid, rays, planes) if occupied.size else (0.0, 1.0)
+        path = "voxel" if voxel_work <= ray_work else "ray"
+    elif path not in ("voxel", "ray"):
+        raise ValueError(f"path must be 'auto', 'voxel' or 'ray', got {path!r}")
+    return {"voxel_index": voxel_index, "row_class": row_class, "row_of_voxel": row_of_voxel, "log_alpha": log_alpha,
+            "planes": planes, "path": path}
+
+
 def transport_matrix(
     labels,
     grid: VolumeGrid,
@@ -128,23 +152,10 @@ def transport_matrix(
     float32 values with int32 indices.
     """
     labels = check_labels(labels, grid)
-    alpha_e = _check_alpha("alpha", alpha)
-    alpha_n = alpha_e if alpha_n is None else _check_alpha("alpha_n", alpha_n)
-    flat = labels.ravel()
-    voxel_index = np.flatnonzero(flat).astype(np.int64)
-    row_class = flat[voxel_index]
-    row_of_voxel = np.full(labels.shape, -1, dtype=np.int32)
-    row_of_voxel.ravel()[voxel_index] = np.arange(voxel_index.size, dtype=np.int32)
-    with np.errstate(divide="ignore"):
-        log_alpha = np.where(row_class == LABEL_E, np.log(alpha_e), np.log(alpha_n)).astype(np.float64)
-    occupied = np.flatnonzero(labels.any(axis=(1, 2)))
-    planes = (int(occupied[0]), int(occupied[-1])) if occupied.size else (1, 0)
+    setup = transport_setup(labels, grid, rays, alpha, alpha_n, path)
+    voxel_index, row_class, row_of_voxel = setup["voxel_index"], setup["row_class"], setup["row_of_voxel"]
+    log_alpha, planes, path = setup["log_alpha"], setup["planes"], setup["path"]
     n_dirs = rays.n_directions
-    if path == "auto":
-        voxel_work, ray_work = cost_estimates(labels, grid, rays, planes) if occupied.size else (0.0, 1.0)
-        path = "voxel" if voxel_work <= ray_work else "ray"
-    elif path not in ("voxel", "ray"):
-        raise ValueError(f"path must be 'auto', 'voxel' or 'ray', got {path!r}")
     report(progress, 0, 1, "transport matrix B")
     if chunk_directions is None and client is None:
         matrix = _block(grid, labels, row_of_voxel, log_alpha, planes, rays, 0, n_dirs, voxel_index.size, path)

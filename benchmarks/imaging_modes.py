@@ -168,7 +168,7 @@ def end_to_end_rows():
             difference = float(np.abs(volume - result.zstack.data).max() / result.zstack.data.max())
             rows.append([name, "wave, dask tiles of 40 x 40 lenslets (threads)", f"{z.shape[0]} planes", result.supersample,
                          result.n_iter, f"{seconds:.1f}", f"{peak_mb:.0f}",
-                         f"deconvolution only; max difference from whole frame {difference:.4f} of the maximum"])
+                         f"deconvolution only; max difference from whole frame {difference:.1e} of the maximum"])
             print(rows[-1], flush=True)
     return format_markdown_table(["frame", "mode", "planes", "supersample", "iterations", "seconds (median)",
                                   "peak traced MB", "stages (s)"], rows), wave_seconds
@@ -290,8 +290,10 @@ are on different grids (a coarser grid is an easier truth), so compare them with
 
 `reconstruct(mode=...)` with calibration, on each data set's own metadata.txt planes and supersampling
 (wave) or the fast mode's default (1); napari-LF's GUV and sea-urchin frames. The dask row runs
-`wave_richardson_lucy_dask` on the sea urchin's decoded light field with tiles of 40 x 40 lenslets
-(halo K/2 + 2) on the threaded scheduler: what a worker holds is one tile's model and volume.
+`wave_richardson_lucy_dask` on the sea urchin's decoded light field with tiles of 40 x 40 lenslets on
+the threaded scheduler: the tiles exchange halos of K // 2 lenslets every iteration, so they compute
+the whole frame's operator, and what a task holds is one tile's model and volume (memory per worker
+against frame size and depth on a cluster: `docs/scaling.md`).
 
 {end_to_end}
 """

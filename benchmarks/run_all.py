@@ -11,7 +11,7 @@ from . import (
     masks,
     refocus_speed,
     reliability,
-    series,
+    scaling,
     simulation,
     startup,
     table1_sampling,
@@ -28,7 +28,7 @@ def main() -> None:
     deconvolution_accuracy.main()
     imaging_modes.main()
     refocus_speed.main()
-    series.main()
+    scaling.main()
     dmd_encoding.main()
     simulation.main()
     fig4_fig5.main()

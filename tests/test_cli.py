@@ -121,6 +121,29 @@ def test_reconstruct_in_wave_mode(tmp_path, guv_dir):
     assert not np.allclose(unsmoothed, stack, rtol=1e-3)  # the flag reaches the deconvolution
 
 
+def test_reconstruct_out_of_core_on_local_workers(tmp_path, guv_dir):
+    """`--workers 2 --tiles 10`: one frame in bands and tiles on two worker processes, written to
+    OME-Zarr in tiles, equal to the in-memory `reconstruct` of the same frame within 1e-5 of the max."""
+    import numpy as np
+    import tifffile
+
+    from napari_vlfe.core.io.ome_zarr import read_ome_zarr
+
+    raw = guv_dir / "Lightfield_GUVExperim1.tif"
+    common = ["--mode", "wave", "--quiet", "--iterations", "3", "--depths=-2:2:2", "--supersample", "2"]
+    assert main(["reconstruct", str(raw), "--out", str(tmp_path / "whole"), *common]) == 0
+    out = tmp_path / "tiles"
+    assert main(["reconstruct", str(raw), "--out", str(out), "--workers", "2", "--tiles", "10", *common]) == 0
+    report = (out / "report.md").read_text()
+    assert "out of core" in report and "2 worker processes" in report and "10 x 10" in report
+    stored = read_ome_zarr(out / "zstack.ome.zarr")
+    assert stored.data.chunks[1][0] < stored.data.shape[1]
+    with tifffile.TiffFile(tmp_path / "whole" / "zstack.ome.tif") as tif:
+        whole = tif.asarray()
+    np.testing.assert_allclose(np.asarray(stored.data), whole, rtol=0, atol=1e-5 * whole.max())
+    assert main(["reconstruct", str(raw), "--out", str(out), "--workers", "2", "--scheduler", "tcp://x:1"]) != 0
+
+
 def test_reconstruct_says_what_it_looked_for(tmp_path, guv_dir, capsys):
     import shutil
 

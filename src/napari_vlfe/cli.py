@@ -112,9 +112,12 @@ def _cmd_reconstruct(args) -> int:
     if depths is not None and np.any(np.abs(depths) > half * (1 + 1e-9)):
         notes.append(f"Depths reach {np.abs(depths).max():.1f} um, beyond the focusable range +/-{half:.1f} um: "
                      "planes there are refocused from few rays.")
-    if folder_frames is not None or sample.n_frames > 1:
-        frames = folder_frames if folder_frames is not None else raw_path
-        return _reconstruct_series(args, sample, frames, depths, supersample, out, notes)
+    with _cluster(args) as client:
+        if folder_frames is not None or sample.n_frames > 1:
+            frames = folder_frames if folder_frames is not None else raw_path
+            return _reconstruct_series(args, sample, frames, depths, supersample, out, notes, client)
+        if client is not None or args.tiles:
+            return _reconstruct_out_of_core(args, sample, raw_path, depths, supersample, out, notes, client)
     result = reconstruct(sample.raw, side, white=sample.white, dark=sample.dark, depths_um=depths,
                          supersample=supersample, n_iter=args.iterations, mode=args.mode, allow_outside_range=True,
                          antialias=not args.no_antialias,
@@ -164,7 +167,86 @@ def _cmd_reconstruct(args) -> int:
     return 0
 
 
-def _reconstruct_series(args, sample, frames, depths, supersample, out, notes) -> int:
+class _cluster:
+    """The dask.distributed client ``--scheduler`` or ``--workers`` asks for (None without either)."""
+
+    def __init__(self, args):
+        self.args, self.cluster, self.client = args, None, None
+
+    def __enter__(self):
+        args = self.args
+        if not (args.scheduler or args.workers):
+            return None
+        try:
+            import distributed
+        except ImportError:
+            raise ValueError("--scheduler and --workers need dask.distributed: pip install 'napari-vlfe[all]'") from None
+        if args.scheduler and args.workers:
+            raise ValueError("give --scheduler (an existing cluster) or --workers (a local one), not both")
+        if args.scheduler:
+            self.client = distributed.Client(args.scheduler)
+        else:
+            if args.workers < 1:
+                raise ValueError(f"--workers must be a positive number of worker processes, got {args.workers}")
+            self.cluster = distributed.LocalCluster(n_workers=args.workers, threads_per_worker=1, processes=True,
+                                                    memory_limit=args.memory_limit or "auto", dashboard_address=None)
+            self.client = distributed.Client(self.cluster)
+        return self.client
+
+    def __exit__(self, *exc):
+        if self.client is not None:
+            self.client.close()
+        if self.cluster is not None:
+            self.cluster.close()
+        return False
+
+
+def _reconstruct_out_of_core(args, sample, raw_path, depths, supersample, out, notes, client) -> int:
+    """One frame in bands and tiles (``reconstruct_chunked``), the z-stack written to OME-Zarr."""
+    import time
+
+    from napari_vlfe.core.imaging.calibration import calibrate_lenslet_grid, save_lenslet_grid
+    from napari_vlfe.core.imaging.chunked import reconstruct_chunked
+    from napari_vlfe.core.io.atomic import write_text_atomic
+
+    side = sample.setup.imaging
+    start = time.perf_counter()
+    grid = calibrate_lenslet_grid(sample.white, side.lenslet_pitch_px, dark=sample.dark)
+    calibrate_s = time.perf_counter() - start
+    save_lenslet_grid(grid, out / "lenslet_grid.json")
+    tile = (args.tiles, args.tiles) if args.tiles else None
+    start = time.perf_counter()
+    _, zstack = reconstruct_chunked(sample.raw, side, grid, white=sample.white, dark=sample.dark, depths_um=depths,
+                                    mode=args.mode, n_iter=args.iterations, supersample=supersample, tile=tile,
+                                    antialias=not args.no_antialias, out=out / "zstack.ome.zarr", client=client,
+                                    progress=None if args.quiet else _tqdm_progress())
+    seconds = time.perf_counter() - start
+    z = zstack.grid
+    where = (f"the cluster at {args.scheduler}" if args.scheduler else
+             f"a local cluster of {args.workers} worker processes" if args.workers else "local threads")
+    lines = [
+        f"# Reconstruction of {raw_path.name} out of core", "",
+        f"White frame {sample.white_path.name}" + (f", dark frame {sample.dark_path.name}" if sample.dark is not None
+                                                   else ", no dark frame") + ".", "",
+        f"Lenslet grid: pitch {grid.pitch_x_px:.3f} x {grid.pitch_y_px:.3f} px, {grid.n_s} x {grid.n_t} lenslets "
+        f"(calibration {calibrate_s:.2f} s).",
+        f"z-stack {z.shape} (Z, Y, X), spacing {z.spacing_um[0]:.3f} x {z.spacing_um[1]:.3f} x {z.spacing_um[2]:.3f} um, "
+        f"{args.mode} mode, decoded in bands of lenslet rows and deconvolved in lateral tiles"
+        + (f" of {args.tiles} x {args.tiles}" if args.tiles else "") + f" on {where}.",
+        f"Time: {seconds:.2f} s from the calibrated frame to the stored z-stack.", "",
+        "Files: `zstack.ome.zarr` (OME-Zarr written block by block, physical sizes in um; napari opens it "
+        "lazily), `lenslet_grid.json`.",
+    ]
+    if notes:
+        lines += [""] + [f"- {n}" for n in notes]
+    report = write_text_atomic(out / "report.md", "\n".join(lines) + "\n")
+    for note in notes:
+        print(note, file=sys.stderr)
+    print(f"reconstruction written to {out.resolve()} (report: {report})")
+    return 0
+
+
+def _reconstruct_series(args, sample, frames, depths, supersample, out, notes, client=None) -> int:
     """``reconstruct`` on a time series: one calibration, every frame into ``zstack.ome.zarr``."""
     import time
 
@@ -181,7 +263,8 @@ def _reconstruct_series(args, sample, frames, depths, supersample, out, notes) -
     store, volume_grid = reconstruct_series(frames, side, grid, out / "zstack.ome.zarr", white=sample.white,
                                             dark=sample.dark, depths_um=depths, supersample=supersample,
                                             n_iter=args.iterations, mode=args.mode, time_interval_s=args.interval,
-                                            overwrite=True, progress=None if args.quiet else _tqdm_progress())
+                                            overwrite=True, client=client,
+                                            progress=None if args.quiet else _tqdm_progress())
     seconds = time.perf_counter() - start
     from napari_vlfe.core.io.ome_zarr import read_ome_zarr
 
@@ -295,6 +378,14 @@ def build_parser() -> argparse.ArgumentParser:
     rec.add_argument("--no-antialias", action="store_true",
                      help="wave mode: no depth-dependent anti-aliasing (sharper, with the lenslet lattice near "
                           "the native plane; docs/imaging_modes.md)")
+    rec.add_argument("--tiles", type=int, help="reconstruct one frame out of core: decode in bands, deconvolve in "
+                                               "lateral tiles of this many lenslets (wave) or voxels (fast), write "
+                                               "zstack.ome.zarr (docs/scaling.md)")
+    rec.add_argument("--workers", type=int, help="run on a local dask.distributed cluster of this many worker "
+                                                 "processes (out of core, to OME-Zarr)")
+    rec.add_argument("--memory-limit", help="memory limit per local worker, e.g. 2GiB (default: dask's share of RAM)")
+    rec.add_argument("--scheduler", help="run on an existing dask.distributed cluster, e.g. tcp://host:8786 (frames "
+                                         "and output folder on a file system its workers share)")
     rec.add_argument("--out", default="out/reconstruction", help="output folder (default: out/reconstruction)")
     rec.add_argument("--quiet", action="store_true", help="no progress bars")
     info.set_defaults(func=_cmd_info)

@@ -25,11 +25,13 @@ def test_chunked_reads_dask_frames(spheres):
     import dask.array as da
 
     raw = da.from_array(spheres.raw, chunks=(64, -1))
-    focal, _ = reconstruct_chunked(raw, spheres.side, spheres.lenslet_grid, white=spheres.white, dark=spheres.dark,
-                                   n_iter=1)
+    focal, zstack = reconstruct_chunked(raw, spheres.side, spheres.lenslet_grid, white=spheres.white,
+                                        dark=spheres.dark, n_iter=3)
     reference = reconstruct(spheres.raw, spheres.side, white=spheres.white, dark=spheres.dark,
-                            lenslet_grid=spheres.lenslet_grid, n_iter=1)
+                            lenslet_grid=spheres.lenslet_grid, n_iter=3)
     assert np.allclose(focal.data, reference.focal_stack.data, rtol=1e-4, atol=1e-4 * focal.data.max())
+    # the PSF is wider than the 14 x 12-lenslet plane: deconvolved in chunks of planes
+    np.testing.assert_allclose(zstack.data, reference.zstack.data, rtol=0, atol=1e-5 * reference.zstack.data.max())
 
 
 def test_chunked_rejects_other_frame(spheres):

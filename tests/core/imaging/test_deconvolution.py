@@ -74,6 +74,20 @@ def test_dask_on_local_cluster(point_stack):
     assert np.allclose(result, reference, rtol=1e-4, atol=1e-6 * reference.max())
 
 
+@pytest.mark.parametrize("boundary", ["lateral", "extended", "zero"])
+def test_planes_as_chunks_equal_in_memory(point_stack, boundary):
+    """The z direction summed plane by plane (lateral FFTs), in chunks of 3 planes, against the 3D
+    FFT convolution of the in-memory version; an asymmetric PSF checks the mirrored kernel."""
+    from napari_vlfe.core.imaging.deconvolution import richardson_lucy_planes_dask
+
+    _, stack, psf = point_stack
+    skewed = psf * np.linspace(0.5, 1.5, psf.shape[2])[None, None, :]
+    for kernel in (psf, skewed):
+        reference = richardson_lucy(stack, kernel, 8, boundary=boundary).data
+        planes = richardson_lucy_planes_dask(stack, kernel, 8, planes_per_chunk=3, boundary=boundary).data
+        np.testing.assert_allclose(planes, reference, rtol=0, atol=1e-5 * reference.max())
+
+
 def test_zero_and_tiny_inputs_stay_finite():
     psf = np.ones((3, 3, 3)) / 27
     assert np.all(richardson_lucy(np.zeros((4, 5, 5)), psf, 5) == 0)

@@ -6,7 +6,8 @@ Every step works on bands of lenslet rows or lateral tiles:
   correction are per pixel, so they run on the same band);
 * **fast mode**: each band contributes its rays to every plane; the contributions are summed by a
   dask tree reduction and normalised by the ray count, which needs no data; the focal stack is
-  deconvolved by :func:`~.deconvolution.richardson_lucy_dask`;
+  deconvolved in lateral tiles (:func:`~.deconvolution.richardson_lucy_dask`) or, when the PSF is
+  as wide as the plane, in chunks of planes (:func:`~.deconvolution.richardson_lucy_planes_dask`);
 * **wave mode**: the decoded bands form the light field as a dask array, deconvolved by
   :func:`~.wave_deconvolution.wave_richardson_lucy_dask` in lateral tiles that exchange halos
   every iteration: a worker holds a few tiles and one tile's model, never the whole frame's.
@@ -16,10 +17,10 @@ graph; with ``out`` the z-stack is written to OME-Zarr block by block from the w
 
 Where it is out of core: in wave mode, whose working set (the model: depths x supersample^2 x
 pixels x lenslets) grows with the frame, the memory a worker needs grows with the tile instead
-(``docs/scaling.md``). The fast mode's volume has one voxel per lenslet and its focal-stack PSF is
-as wide as the whole depth range (wider than a 60-lenslet plane at 61 planes), so its
-deconvolution stays one FFT problem of the whole (small) stack; what the bands save there is the
-decoding's and refocusing's frame-sized buffers. Both equal :func:`~.pipeline.reconstruct` with the
+(``docs/scaling.md``). The fast mode's volume has one voxel per lenslet and its focal-stack PSF spans
+the whole depth range (wider than a 60-lenslet plane at 61 planes), so its deconvolution is split
+by planes: a task holds the small stack and plane spectra, not the padded 3D transforms; the bands
+save the decoding's and refocusing's frame-sized buffers. Both equal :func:`~.pipeline.reconstruct` with the
 same lenslet grid (tests check it).
 """
 
@@ -30,7 +31,11 @@ import numpy as np
 from napari_vlfe.core.grid import Volume
 from napari_vlfe.core.imaging._projector import back_project_planes, ray_counts
 from napari_vlfe.core.imaging.calibration import LensletGrid
-from napari_vlfe.core.imaging.deconvolution import focal_stack_psf, richardson_lucy_dask
+from napari_vlfe.core.imaging.deconvolution import (
+    focal_stack_psf,
+    richardson_lucy_dask,
+    richardson_lucy_planes_dask,
+)
 from napari_vlfe.core.imaging.lightfield import LightField, decode_rows, directions_per_lenslet, rows_needed
 from napari_vlfe.core.imaging.raw_io import correct_raw, white_statistics
 from napari_vlfe.core.imaging.refocus import check_depths, normalised_by_ray_count
@@ -39,6 +44,9 @@ from napari_vlfe.core.optics.sampling import OpticalSide
 from napari_vlfe.core.progress import ProgressCallback
 
 __all__ = ["reconstruct_chunked"]
+
+# output planes per deconvolution task when the fast mode's PSF is as wide as the plane
+PLANES_PER_CHUNK = 8
 
 
 def _band_partial(raw_rows, dark_rows, white_rows, white_stats, first_row, grid, n, t0, t1, slope_y, slope_x, n_s, n_t,
@@ -70,16 +78,20 @@ def _lit_pixels(white, dark, grid, side, n):
     return lit_pixels(decode_lightfield(correct_raw(white, None if dark is None else np.asarray(dark)), grid, side, n))
 
 
-def _as_dask(frame, client):
-    """A frame as a dask array without embedding numpy data in the graph: scattered to the cluster,
-    or one wrapped chunk (the threaded scheduler shares this process's memory)."""
+def _as_dask(frame, client, keep: list):
+    """A frame as a dask array without embedding numpy data in the graph: scattered to the cluster
+    (the future kept in ``keep`` until the graph that reads it is done: a graph names a scattered
+    future by key only, and a future the client drops is released on the cluster), or one wrapped
+    chunk (the threaded scheduler shares this process's memory)."""
     import dask.array as da
 
     if frame is None or isinstance(frame, da.Array):
         return frame
     frame = np.asarray(frame)
     if client is not None:
-        return da.from_delayed(client.scatter(frame, direct=True), shape=frame.shape, dtype=frame.dtype)
+        future = client.scatter(frame, direct=True)
+        keep.append(future)
+        return da.from_delayed(future, shape=frame.shape, dtype=frame.dtype)
     return da.from_array(frame, chunks=-1)
 
 
@@ -116,8 +128,8 @@ def reconstruct_chunked(
     lenslet_rows_per_chunk : int
         Lenslet rows decoded (and, in fast mode, refocused) per task.
     tile : (ny, nx), optional
-        Lateral tile of the deconvolution: voxels in fast mode (default the whole plane when the
-        PSF's half width is at least half the plane, else 128 x 128), lenslets in wave mode
+        Lateral tile of the deconvolution: voxels in fast mode (default 128 x 128, or chunks of
+        planes when the PSF's half width is at least half the plane), lenslets in wave mode
         (default 32 x 32).
     white_stats : (threshold, scale), optional
         :func:`~.raw_io.white_statistics` of the white frame, saved with the calibration; computed
@@ -162,7 +174,8 @@ def reconstruct_chunked(
     if white is not None and white_stats is None:
         # the frame-wide white statistics (calibration data, read once) so every band agrees
         white_stats = white_statistics(np.asarray(white), None if dark is None else np.asarray(dark))
-    frames = [_as_dask(f, client) for f in (raw, dark, white)]
+    scattered: list = []  # held until the z-stack is computed or stored
+    frames = [_as_dask(f, client, scattered) for f in (raw, dark, white)]
 
     def bands(function, *extra):
         """One task per band of lenslet rows, reading the sensor rows under it."""
@@ -222,10 +235,14 @@ def _fast_chunked(bands, side, lenslet_grid, depths_um, supersample, n_iter, n, 
                           depths, y_axis, x_axis, dtype=np.float32)
     stack = (client.persist(stack) if client is not None else stack.persist())
     psf = focal_stack_psf(geometry, grid)
-    if tile is None:
-        half = psf.shape[1] // 2
-        tile = (grid.shape[1], grid.shape[2]) if 2 * half >= min(grid.shape[1:]) else (128, 128)
-    zstack = richardson_lucy_dask(stack, psf, n_iter, chunks=tile, client=client, progress=progress)
+    half = psf.shape[1] // 2
+    if tile is None and 2 * half >= min(grid.shape[1:]):
+        # lateral tiles would carry halos as wide as the plane: split by planes instead
+        zstack = richardson_lucy_planes_dask(stack, psf, n_iter, planes_per_chunk=PLANES_PER_CHUNK, client=client,
+                                             progress=progress)
+    else:
+        zstack = richardson_lucy_dask(stack, psf, n_iter, chunks=tile or (128, 128), client=client,
+                                      progress=progress)
     focal_np = client.compute(stack).result() if client is not None else stack.compute()
     return Volume(np.asarray(focal_np), grid, kind="focal stack"), Volume(zstack, grid, kind="z-stack")
 

@@ -18,7 +18,7 @@ from napari_vlfe.core.imaging._projector import hat_weights
 from napari_vlfe.core.imaging.lightfield import LightField
 from napari_vlfe.core.progress import ProgressCallback, report
 
-__all__ = ["focal_stack_psf", "richardson_lucy", "richardson_lucy_dask", "FFTConvolver"]
+__all__ = ["focal_stack_psf", "richardson_lucy", "richardson_lucy_dask", "richardson_lucy_planes_dask", "FFTConvolver"]
 
 
 def focal_stack_psf(lightfield: LightField, grid: VolumeGrid, supersample: int = 1) -> np.ndarray:
@@ -358,3 +358,134 @@ def richardson_lucy_dask(
     if volume is not None:
         return Volume(np.asarray(result), volume.grid, kind="z-stack")
     return np.asarray(result)
+
+
+def _plane_spectra(volume: np.ndarray, shape) -> np.ndarray:
+    """Lateral 2D spectra of every plane (complex64 for float32 input)."""
+    return sp_fft.rfft2(np.asarray(volume, dtype=np.float32), s=shape, axes=(1, 2), workers=1)
+
+
+def _convolve_planes(volume, kernel_spectra, z0, z1, shape, half, out_shape):
+    """Planes ``z0:z1`` of the linear 3D 'same' convolution of ``volume`` with a kernel given as its
+    planes' lateral spectra: every output plane sums, over the input planes, one product of spectra."""
+    n_z, k_z = volume.shape[0], kernel_spectra.shape[0]
+    spectra = _plane_spectra(volume, shape)
+    out = np.empty((z1 - z0, *spectra.shape[1:]), dtype=np.complex64)
+    for z in range(z0, z1):
+        k = z - np.arange(n_z) + half[0]  # kernel plane meeting each input plane
+        valid = (k >= 0) & (k < k_z)
+        out[z - z0] = np.einsum("kyx,kyx->yx", kernel_spectra[k[valid]], spectra[valid])
+    planes = sp_fft.irfft2(out, s=shape, axes=(1, 2), workers=1)
+    return np.ascontiguousarray(planes[:, half[1]:half[1] + out_shape[1], half[2]:half[2] + out_shape[2]],
+                                dtype=np.float32)
+
+
+def richardson_lucy_planes_dask(stack, psf: np.ndarray, n_iter: int = 30, *, planes_per_chunk: int = 8,
+                                client=None, boundary: str = "lateral", progress: ProgressCallback = None):
+    """:func:`richardson_lucy` with the planes as chunks: for a PSF as wide as the stack's planes.
+
+    Lateral tiles need halos of the PSF's half width; when that is as large as the plane (the fast
+    mode's PSF spans every defocus of the depth range) they cannot split the work, so this splits
+    it by planes instead. Each task makes one chunk of output planes from the whole (small, one
+    voxel per lenslet) stack: the lateral 2D spectra of its planes and, per output plane, the sum
+    over input planes of their product with the PSF's plane spectra (the z direction summed
+    directly, the lateral plane by FFT). A worker holds the stack, its planes' spectra and the
+    PSF's, never the padded 3D transforms of the in-memory version; the cost is Z^2 plane products
+    per convolution instead of one 3D FFT, so it is slower on one machine.
+
+    Parameters
+    ----------
+    stack : Volume, ndarray or dask array (Z, Y, X)
+    psf : ndarray
+        As in :func:`richardson_lucy` (float32 arithmetic).
+    planes_per_chunk : int
+        Output planes per task.
+    client : distributed.Client, optional
+    boundary : {"lateral", "extended", "zero"}
+        As in :func:`richardson_lucy`.
+
+    Returns
+    -------
+    Volume or ndarray
+        float32, equal to :func:`richardson_lucy` within float32 rounding (tested).
+
+    Notes
+    -----
+    ``(h * x)[z] = sum_{z'} F^-1( F(h[z - z']) F(x[z']) )`` with F the lateral 2D transform, then the
+    Richardson-Lucy update of :func:`richardson_lucy`.
+    """
+    import dask
+    import dask.array as da
+
+    volume = stack if isinstance(stack, Volume) else None
+    data = volume.data if volume is not None else stack
+    psf = np.asarray(psf)
+    _validate(data if hasattr(data, "ndim") else np.asarray(data), psf, n_iter)
+    if isinstance(planes_per_chunk, bool) or int(planes_per_chunk) != planes_per_chunk or planes_per_chunk < 1:
+        raise ValueError(f"planes_per_chunk must be a positive integer, got {planes_per_chunk!r}")
+    if boundary not in ("lateral", "extended", "zero"):
+        raise ValueError(f"boundary must be 'lateral', 'extended' or 'zero', got {boundary!r}")
+    convolver = FFTConvolver(psf, workers=1, dtype=np.float32)  # normalised and checked for symmetry
+    half = convolver.half
+    observed = np.clip(np.asarray(client.compute(da.asarray(data)).result() if client is not None and
+                                  isinstance(data, da.Array) else np.asarray(data), dtype=np.float32), 0.0, None)
+    if not np.isfinite(observed).all():
+        raise ValueError("stack contains NaN or inf; expected finite values")
+    scale = float(observed.max()) if observed.size else 0.0
+    eps = max(scale, 1e-30) * 1e-7
+    mean = float(observed.mean(dtype=np.float64)) if observed.size else 0.0
+    pad = {"extended": boundary_padding(psf), "lateral": (0,) + boundary_padding(psf)[1:]}.get(boundary, (0, 0, 0))
+    inner = tuple(slice(p, p + n) for p, n in zip(pad, observed.shape))
+    extended = tuple(n + 2 * p for n, p in zip(observed.shape, pad))
+    shape = tuple(sp_fft.next_fast_len(s + p // 2, real=True) for s, p in zip(extended[1:], psf.shape[1:]))
+    spectra = sp_fft.rfft2(convolver.psf, s=shape, axes=(1, 2), workers=-1).astype(np.complex64)
+    mirror = spectra if convolver.symmetric else sp_fft.rfft2(convolver.mirror, s=shape, axes=(1, 2),
+                                                               workers=-1).astype(np.complex64)
+
+    def share(value):
+        # the PSF's spectra go to every worker once, as one future each task names
+        return client.scatter(value, broadcast=True, hash=False) if client is not None else dask.delayed(value)
+
+    kernel = share(spectra)
+    kernel_mirror = kernel if mirror is spectra else share(mirror)
+    bounds = [(z0, min(extended[0], z0 + int(planes_per_chunk))) for z0 in range(0, extended[0], int(planes_per_chunk))]
+    task = dask.delayed(_convolve_planes, pure=True)
+
+    def convolve(whole, mirrored=False):
+        parts = [da.from_delayed(task(whole, kernel_mirror if mirrored else kernel, z0, z1, shape, half, extended),
+                                 shape=(z1 - z0, *extended[1:]), dtype=np.float32) for z0, z1 in bounds]
+        return da.concatenate(parts)
+
+    def persist(array):
+        return client.persist(array) if client is not None else array.persist()
+
+    def one_chunk(array):
+        # the whole (small) stack as one block: every output task reads all planes
+        return persist(array.rechunk(extended))
+
+    observed_ext = np.zeros(extended, dtype=np.float32)
+    observed_ext[inner] = observed
+    measured_np = np.zeros(extended, dtype=np.float32)
+    measured_np[inner] = 1.0
+    # the focal stack is the size of one plane's spectra: persisted once as blocks of planes
+    obs = persist(da.from_array(observed_ext, chunks=(int(planes_per_chunk), *extended[1:])))
+    measured = persist(da.from_array(measured_np, chunks=(int(planes_per_chunk), *extended[1:])))
+    if boundary != "zero":
+        sensitivity = convolve(measured, mirrored=True)
+        sensitivity = persist(da.where(sensitivity > 1e-3, sensitivity, np.inf).astype(np.float32))
+    estimate = one_chunk(da.full(extended, mean, dtype=np.float32, chunks=extended))
+    n_iter = int(n_iter)
+    for k in range(n_iter):
+        report(progress, k, n_iter, "deconvolve: Richardson-Lucy iterations (planes as chunks)")
+        blurred = convolve(estimate)
+        ratio = da.where((blurred > eps) & (measured > 0), obs / da.maximum(blurred, eps), np.float32(0))
+        correction = convolve(one_chunk(ratio.astype(np.float32)), mirrored=True)
+        if boundary != "zero":
+            correction = correction / sensitivity
+        estimate = one_chunk(da.clip(estimate * correction, 0.0, None).astype(np.float32))
+    report(progress, n_iter, n_iter, "deconvolve: Richardson-Lucy iterations (planes as chunks)")
+    result = estimate[inner]
+    result = np.asarray(client.compute(result).result() if client is not None else result.compute(), dtype=np.float32)
+    if volume is not None:
+        return Volume(result, volume.grid, kind="z-stack")
+    return result

@@ -22,7 +22,6 @@ Richardson-Lucy (Broxton et al., Eq. 25) is ``x <- x H^T(y / H x) / H^T 1`` over
 from __future__ import annotations
 
 import math
-import threading
 import time
 
 import numpy as np
@@ -128,6 +127,8 @@ class WaveLightFieldModel:
             raise ValueError("observed has no pixel: nothing to deconvolve")
         n_z = psf.data.shape[0]
         self.psf = psf
+        # what the products need after the build; the PSF itself does not travel with a pickled model
+        self.supersample, self.side, self.depths_um = ss, psf.side, np.asarray(psf.depths_um)
         self.observed = observed
         self.margin = k // 2 if extend else 0
         self.n_lenslets = (t, s_)
@@ -143,26 +144,38 @@ class WaveLightFieldModel:
         kernels = psf.data.reshape(n_z, ss, ss, k, n, k, n).transpose(3, 5, 4, 6, 0, 1, 2)[:, :, observed]
         n_obs = kernels.shape[2]
         kernels = kernels.reshape(k, k, n_obs, n_z * ss * ss)
-        kernels = kernels * (1.0 / weight[observed]).astype(np.float32)[None, None, :, None]
+        kernels *= (1.0 / weight[observed]).astype(np.float32)[None, None, :, None]  # a copy already: in place
         # the lattice shift m = (t - t') sits at index m mod P (the kernel's centre K // 2 at 0);
         # the transform runs over the two leading axes, so the spectra come out as one
         # (n_obs, Z s^2) matrix per spatial frequency, contiguous for the batched products
-        placed = np.zeros((p_t, p_s, n_obs, n_z * ss * ss), dtype=np.float32)
+        n_cols = n_z * ss * ss
+        spectra = np.empty((p_t, p_s // 2 + 1, n_obs, n_cols), dtype=np.complex64)
         c = k // 2
-        for rows_from, rows_to in ((slice(c, k), slice(0, k - c)), (slice(0, c), slice(p_t - c, p_t))):
-            for cols_from, cols_to in ((slice(c, k), slice(0, k - c)), (slice(0, c), slice(p_s - c, p_s))):
-                placed[rows_to, cols_to] = kernels[rows_from, cols_from]
-        del kernels
-        spectra = fft.rfft2(placed, axes=(0, 1), workers=-1)  # complex64 (P_t, P_s//2+1, n_obs, Z s^2)
-        del placed
-        self.matrices = spectra.reshape(-1, n_obs, n_z * ss * ss)
+        # a few columns at a time: the placed kernels (float32, P^2 per column) never exist whole
+        # beside the spectra, which would double the model's peak memory
+        step = max(1, int(2**25 // max(1, p_t * p_s * n_obs * 4)))
+        for c0 in range(0, n_cols, step):
+            c1 = min(n_cols, c0 + step)
+            placed = np.zeros((p_t, p_s, n_obs, c1 - c0), dtype=np.float32)
+            for rows_from, rows_to in ((slice(c, k), slice(0, k - c)), (slice(0, c), slice(p_t - c, p_t))):
+                for cols_from, cols_to in ((slice(c, k), slice(0, k - c)), (slice(0, c), slice(p_s - c, p_s))):
+                    placed[rows_to, cols_to] = kernels[rows_from, cols_from, :, c0:c1]
+            spectra[..., c0:c1] = fft.rfft2(placed, axes=(0, 1), workers=-1)  # complex64
+        del kernels, placed
+        self.matrices = spectra.reshape(-1, n_obs, n_cols)
         self.volume_shape = (n_z, self.t_ext * ss, self.s_ext * ss)
         m = self.margin
         self.fov = (slice(None), slice(m * ss, (m + t) * ss), slice(m * ss, (m + s_) * ss))
         self.n_obs = n_obs
 
+    def __getstate__(self):
+        # a model sent to a worker carries its spectra, not the PSF they came from (as large again)
+        state = dict(self.__dict__)
+        state["psf"] = None
+        return state
+
     def _phases(self, volume: np.ndarray) -> np.ndarray:
-        n_z, ss = self.volume_shape[0], self.psf.supersample
+        n_z, ss = self.volume_shape[0], self.supersample
         x = volume.reshape(n_z, self.t_ext, ss, self.s_ext, ss).transpose(0, 2, 4, 1, 3)
         return x.reshape(n_z * ss * ss, self.t_ext, self.s_ext)
 
@@ -195,7 +208,7 @@ class WaveLightFieldModel:
         columns = np.conj(np.matmul(np.conj(rows)[:, None, :], self.matrices)[:, 0, :])  # (F, Z s^2)
         out = fft.irfft2(columns.T.reshape(columns.shape[1], *spectra.shape[1:]), s=self.fft_shape, workers=-1)
         out = out[:, :self.t_ext, :self.s_ext]
-        n_z, ss = self.volume_shape[0], self.psf.supersample
+        n_z, ss = self.volume_shape[0], self.supersample
         out = out.reshape(n_z, ss, ss, self.t_ext, self.s_ext).transpose(0, 3, 1, 4, 2)
         return np.ascontiguousarray(out.reshape(self.volume_shape), dtype=np.float32)
 
@@ -221,7 +234,7 @@ class WaveLightFieldModel:
         columns = np.conj(np.matmul(np.conj(rows)[:, None, :], self.matrices)[:, 0, :])
         out = fft.irfft2(columns.T.reshape(columns.shape[1], *spectra.shape[1:]), s=self.fft_shape, workers=-1)
         out = out[:, m:m + t, m:m + s_]
-        n_z, ss = self.volume_shape[0], self.psf.supersample
+        n_z, ss = self.volume_shape[0], self.supersample
         out = out.reshape(n_z, ss, ss, t, s_).transpose(0, 3, 1, 4, 2)
         return np.ascontiguousarray(out.reshape(n_z, t * ss, s_ * ss), dtype=np.float32)
 
@@ -232,7 +245,7 @@ class WaveLightFieldModel:
 
     def grid(self) -> VolumeGrid:
         """The field of view's voxel grid (:func:`wave_volume_grid`)."""
-        return wave_volume_grid(self.psf.side, self.n_lenslets, self.psf.depths_um, self.psf.supersample)
+        return wave_volume_grid(self.side, self.n_lenslets, self.depths_um, self.supersample)
 
 
 def wave_richardson_lucy(lightfield: LightField, psf: LightFieldPSF, n_iter: int = 15, *,
@@ -344,38 +357,18 @@ def wave_model(side, lenslet_grid, depths_um, supersample: int, n_pixels: int, *
 
 
 
-# Per process (each dask worker): the tile model of the set-up in use. A model is the costly part of
-# a tile (hundreds of MB at 2048 x 2048), so each worker builds it once from the PSF, which
-# travels once per worker, instead of receiving it with every task.
-_TILE_MODELS: dict = {}
-_TILE_LOCK = threading.Lock()
-
-
-def _tile_model(psf, tile, observed, white_corrected, token):
-    key = (token, tile, observed.tobytes(), bool(white_corrected))
-    with _TILE_LOCK:
-        model = _TILE_MODELS.get(key)
-        if model is None:
-            _TILE_MODELS.clear()  # one set-up at a time
-            model = WaveLightFieldModel(psf, tile, observed, white_corrected=white_corrected)
-            _TILE_MODELS[key] = model
-    return model
-
-
-def _forward_block(block, psf, observed, tile, white_corrected, token):
+def _forward_block(block, model):
     """``H x`` of one tile: its volume with a halo of m lenslets -> the light field of its lenslets."""
-    model = _tile_model(psf, tile, observed, white_corrected, token)
-    ss, m = psf.supersample, model.margin
+    ss, m = model.supersample, model.margin
     core = (block.shape[1] // ss - 2 * m, block.shape[2] // ss - 2 * m)
     padded = np.zeros(model.volume_shape, dtype=np.float32)  # a smaller last tile: zeros beyond it
     padded[:, :block.shape[1], :block.shape[2]] = block
     return model.forward(padded)[:, :core[0], :core[1]]
 
 
-def _adjoint_block(block, psf, observed, tile, white_corrected, token):
+def _adjoint_block(block, model):
     """``H^T r`` of one tile: the ratio over its lenslets with a halo of m -> its volume."""
-    model = _tile_model(psf, tile, observed, white_corrected, token)
-    ss, m = psf.supersample, model.margin
+    ss, m = model.supersample, model.margin
     core = (block.shape[1] - 2 * m, block.shape[2] - 2 * m)
     padded = np.zeros((model.n_obs, model.t_ext, model.s_ext), dtype=np.float32)
     padded[:, :block.shape[1], :block.shape[2]] = block
@@ -407,8 +400,8 @@ def wave_richardson_lucy_dask(lightfield: LightField, psf: LightFieldPSF, n_iter
     m = K // 2 lenslets (the reach of the PSF) from its neighbours, so the tiles together compute
     exactly the whole frame's operator: the result equals :func:`wave_richardson_lucy` up to float32
     rounding (tested within 1e-5 of the maximum). A worker holds its tiles, the PSF and one model
-    of one tile's size (built once per worker process), never the whole frame's model: memory per
-    worker grows with the tile, not with the frame (``docs/scaling.md``). Each iteration is
+    of one tile's size (built in this process, sent once to each worker), never the whole frame's
+    model: memory per worker grows with the tile, not with the frame (``docs/scaling.md``). Each iteration is
     persisted, on ``client``'s workers when given (each keeps its own tiles), else in this process.
 
     Parameters
@@ -471,8 +464,8 @@ def wave_richardson_lucy_dask(lightfield: LightField, psf: LightFieldPSF, n_iter
     if not isinstance(data, da.Array):
         data = np.asarray(data, dtype=np.float32)
         if client is not None:
-            future = client.scatter(data, direct=True)
-            data = da.from_delayed(future, shape=data.shape, dtype=np.float32)
+            scattered = client.scatter(data, direct=True)  # held (this name) until the result is done
+            data = da.from_delayed(scattered, shape=data.shape, dtype=np.float32)
         else:
             data = da.from_array(data, chunks=(n_v, n_u, -1, -1))
     pixels = np.flatnonzero(observed.ravel())
@@ -483,9 +476,11 @@ def wave_richardson_lucy_dask(lightfield: LightField, psf: LightFieldPSF, n_iter
     measured = da.pad(da.ones((n_obs, n_t, n_s), dtype=np.float32, chunks=(n_obs, -1, -1)), margin,
                       mode="constant").rechunk(lf_chunks)
     volume_chunks = ((n_z,), tuple(c * ss for c in lattice_chunks[0]), tuple(c * ss for c in lattice_chunks[1]))
-    token = dask.base.tokenize(psf.data, psf.depths_um, psf.supersample)
-    psf_arg = client.scatter(psf, broadcast=True) if client is not None else dask.delayed(psf, pure=True)
-    common = (psf_arg, observed, tile, white_corrected, token)
+    # one model of one tile's size, built here and sent once to each worker: a worker holds its
+    # spectra and its tiles, not the PSF (as large again) nor the model's build buffers
+    model = WaveLightFieldModel(psf, tile, observed, white_corrected=white_corrected)
+    model_arg = client.scatter(model, broadcast=True, hash=False) if client is not None else dask.delayed(model)
+    common = (model_arg,)
 
     def forward(volume):
         halo = da.overlap.overlap(volume, depth={0: 0, 1: m * ss, 2: m * ss}, boundary={0: 0, 1: 0, 2: 0})
@@ -524,5 +519,10 @@ def wave_richardson_lucy_dask(lightfield: LightField, psf: LightFieldPSF, n_iter
         if cancel is not None and cancel():
             break
     report(progress, int(n_iter), int(n_iter), f"wave deconvolution (tiles): done in {time.perf_counter() - start:.2f} s")
-    fov = x[:, m * ss:(m + n_t) * ss, m * ss:(m + n_s) * ss]
-    return Volume(persist(fov), wave_volume_grid(psf.side, (n_t, n_s), psf.depths_um, ss))
+    fov = persist(x[:, m * ss:(m + n_t) * ss, m * ss:(m + n_s) * ss])
+    if client is not None:
+        from distributed import wait
+
+        # the scattered light field and model are named by key in the graph: held until it is done
+        wait(fov)
+    return Volume(fov, wave_volume_grid(psf.side, (n_t, n_s), psf.depths_um, ss))

@@ -137,9 +137,8 @@ def synthetic_rows(side):
 
 def end_to_end_rows():
     """``reconstruct(mode=...)`` from the raw frame (calibration included) on the GUV frame with
-    metadata.txt's planes, and on the 2048 x 2048 sea-urchin frame, whole and in dask tiles."""
+    metadata.txt's planes, and on the 2048 x 2048 sea-urchin frame."""
     from napari_vlfe.core.imaging.pipeline import reconstruct
-    from napari_vlfe.core.imaging.wave_deconvolution import wave_richardson_lucy_dask
 
     rows, wave_seconds = [], {}
     guv = open_raw_lightfield(sample_data_dir() / "guv" / "Lightfield_GUVExperim1.tif")
@@ -160,16 +159,6 @@ def end_to_end_rows():
                      f"{seconds:.1f}", f"{peak_mb:.0f}",
                      ", ".join(f"{k} {v:.1f}" for k, v in result.timings_s.items())])
         print(rows[-1], flush=True)
-        if name.startswith("sea") and mode == "wave":
-            def tiled(lightfield=result.lightfield, psf=result.psf, n_iter=result.n_iter, observed=result.observed):
-                return wave_richardson_lucy_dask(lightfield, psf, n_iter, tile_lenslets=(40, 40),
-                                                 observed=observed).data.compute(scheduler="threads")
-            volume, seconds, peak_mb = measure(tiled, 1)
-            difference = float(np.abs(volume - result.zstack.data).max() / result.zstack.data.max())
-            rows.append([name, "wave, dask tiles of 40 x 40 lenslets (threads)", f"{z.shape[0]} planes", result.supersample,
-                         result.n_iter, f"{seconds:.1f}", f"{peak_mb:.0f}",
-                         f"deconvolution only; max difference from whole frame {difference:.1e} of the maximum"])
-            print(rows[-1], flush=True)
     return format_markdown_table(["frame", "mode", "planes", "supersample", "iterations", "seconds (median)",
                                   "peak traced MB", "stages (s)"], rows), wave_seconds
 
@@ -289,11 +278,10 @@ are on different grids (a coarser grid is an easier truth), so compare them with
 ## From the raw frame, and at 2048 x 2048
 
 `reconstruct(mode=...)` with calibration, on each data set's own metadata.txt planes and supersampling
-(wave) or the fast mode's default (1); napari-LF's GUV and sea-urchin frames. The dask row runs
-`wave_richardson_lucy_dask` on the sea urchin's decoded light field with tiles of 40 x 40 lenslets on
-the threaded scheduler: the tiles exchange halos of K // 2 lenslets every iteration, so they compute
-the whole frame's operator, and what a task holds is one tile's model and volume (memory per worker
-against frame size and depth on a cluster: `docs/scaling.md`).
+(wave) or the fast mode's default (1); napari-LF's GUV and sea-urchin frames. The wave mode in
+lateral tiles that exchange halos every iteration (`wave_richardson_lucy_dask`, equal to the whole
+frame), its memory per worker against frame size and depth, and runs under memory limits are in
+`docs/scaling.md`.
 
 {end_to_end}
 """

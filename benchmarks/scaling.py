@@ -165,7 +165,15 @@ def _fast_whole(frame, depths):
 
 
 def _warm(kind):
-    """Load what a run needs (imports, kernels) in a worker before its rest is measured."""
+    """Load what a run needs (imports, kernels) in a worker before its rest is measured (on the
+    threaded scheduler: inside a task dask's default would be the worker's own cluster)."""
+    import dask
+
+    with dask.config.set(scheduler="threads"):
+        return _warm_here(kind)
+
+
+def _warm_here(kind):
     if kind == "wave":
         lightfield, psf = _wave_problem(200, 3)
         _wave_whole(lightfield, psf)
@@ -252,7 +260,12 @@ def out_of_core_rows():
         whole_fits = kind == "fast" or (pixels, planes) != (4096, 31)
         if whole_fits:
             whole, record["whole_s"], record["whole_mib"] = _in_fresh_worker(kind, problem)
-        split, record["split_s"], record["split_mib"], rest, _ = _on_two_workers(kind, problem)
+        split, record["split_s"], record["split_mib"], rest, failure = _on_two_workers(kind, problem)
+        if split is None:  # said, and tried once more on a fresh cluster
+            print(f"{kind} {pixels} {planes}: two workers failed: {failure}; again", flush=True)
+            split, record["split_s"], record["split_mib"], rest, failure = _on_two_workers(kind, problem)
+            if split is None:
+                raise RuntimeError(f"{kind} {pixels}^2 {planes} planes on two workers: {failure}")
         if whole_fits:
             record["difference"] = float(np.abs(np.asarray(split) - whole).max() / max(float(whole.max()), 1e-30))
         if (pixels, planes) in LIMITED.get(kind, ()):
@@ -291,16 +304,32 @@ def _plot(records, path):
     for ax in axes:
         ax.set_ylabel("peak memory above rest (MiB)")
         ax.grid(True, which="both", alpha=0.3)
-        ax.legend(fontsize=7)
+        ax.legend(fontsize=7, loc="best")
     axes[0].set_title("memory against frame size")
     axes[1].set_title("memory against depth")
     fig.tight_layout()
     save_figure(fig, path)
 
 
+def _model_mib(pixels: int, n_lenslets_psf: int, n_obs: int, n_columns: int) -> float:
+    """The whole-frame wave model's spectra (MiB): one complex64 (n_obs x Z s^2) matrix per frequency
+    of the lattice extended by K // 2 each side (:class:`WaveLightFieldModel`)."""
+    from scipy import fft
+
+    from napari_vlfe.core.imaging.wave_deconvolution import WaveLightFieldModel  # noqa: F401  (the layout)
+
+    side = _guv_side()
+    lattice = int(pixels // side.lenslet_pitch_px) + 2 * (n_lenslets_psf // 2)
+    p = fft.next_fast_len(lattice)
+    return p * (p // 2 + 1) * n_obs * n_columns * 8 / 2**20
+
+
 def main() -> None:
-    series = series_rows()
-    records = out_of_core_rows()
+    render(series_rows(), out_of_core_rows())
+
+
+def render(series, records) -> None:
+    """Write docs/scaling.md and scaling.png from the measured rows."""
     series_table = format_markdown_table(["mode", "scheduler", "frames per second", f"seconds for {N_FRAMES} frames",
                                           "peak memory per process above rest (MiB)"], series)
     rows = []
@@ -318,7 +347,10 @@ def main() -> None:
     for r in records:
         if "limited" in r:
             q = r["limited"]
-            outcome = "finished" if not q["failure"] else f"failed ({q['failure']})"
+            # one line: the exception and its reason (a worker over its limit is terminated, and what
+            # only it held is then lost or forgotten)
+            reason = " ".join(q["failure"].split())
+            outcome = "finished" if not q["failure"] else f"failed: {reason[:160]}"
             limited_rows.append([r["kind"], f"{r['pixels']} x {r['pixels']}", r["planes"], f"{r['whole_mib']:.0f}",
                                  f"{q['rest_mib']:.0f}", f"{q['limit_mib']:.0f}", outcome,
                                  "-" if q["failure"] else f"{q['rest_mib'] + q['peak_mib']:.0f}",
@@ -343,8 +375,31 @@ def main() -> None:
     wave = [r for r in records if r["kind"] == "wave" and r["planes"] == 31 and "whole_mib" in r]
     slope = _fit([r["pixels"] ** 2 for r in wave], [r["whole_mib"] for r in wave])
     anchor = wave[-1]
-    limit_pixels = anchor["pixels"] ** 2 * (MACHINE_MIB / anchor["whole_mib"]) ** (1 / slope)
-    predicted_4096 = anchor["whole_mib"] * (4096**2 / anchor["pixels"] ** 2) ** slope
+    # beyond the measured sizes: the measured working set scaled by the model's own size law (its
+    # spectra grow with the extended lattice's frequencies; a power fit of two sizes would bend early)
+    lightfield, psf = _wave_problem(256, 31)
+    layout = (psf.n_lenslets, int(lightfield.aperture.sum()), psf.data.shape[0] * psf.supersample ** 2)
+    per_model = anchor["whole_mib"] / _model_mib(anchor["pixels"], *layout)
+    predicted_4096 = per_model * _model_mib(4096, *layout)
+    limit_pixels = next(px for px in range(anchor["pixels"], 65536, 64)
+                        if per_model * _model_mib(px, *layout) > MACHINE_MIB) ** 2
+    # in time: the first frame size at which two workers beat the whole frame in one process
+    timed = sorted((r for r in records if r["kind"] == "wave" and r["planes"] == 31 and "whole_s" in r),
+                   key=lambda r: r["pixels"])
+    faster = [r for r in timed if r["split_s"] < r["whole_s"]]
+    if faster:
+        first = faster[0]
+        crossover = (f"two workers beat the whole frame in one process from {first['pixels']} x {first['pixels']} "
+                     f"({first['split_s']:.1f} s against {first['whole_s']:.1f} s): below it the tiles' halo work "
+                     "and the scheduler's round trips per iteration cost more than the two processes gain; above "
+                     "it the whole frame's products over the full lattice dominate.")
+    else:
+        crossover = ("the whole frame in one process stays faster at every size it fits (the tiles redo the halo's "
+                     "work, and the scheduler's round trips cost per iteration): out of core wins where the whole "
+                     "frame no longer fits a worker, or where more workers than one machine's cores join.")
+    fast_2048 = next(r for r in records if r["kind"] == "fast" and r["pixels"] == 2048 and r["planes"] == 61)
+    fast_whole = f"{fast_2048['whole_mib']:.0f}"
+    fast_ratio = f"{fast_2048['split_mib'] / fast_2048['whole_mib']:.2f}"
     _plot(records, DOCS / "scaling.png")
     text = f"""# Scaling: series on workers, and memory in and out of core
 
@@ -380,17 +435,17 @@ Fitted exponents (memory or time ~ pixels^a, ~ planes^b):
 
 {fit_table}
 
-**Where out of core wins.** The wave mode's whole-frame working set grows as pixels^{slope:.2f}: on
-this {MACHINE_MIB // 1024} GiB machine it stops fitting at about {limit_pixels / 1e6:.0f} megapixels
-({np.sqrt(limit_pixels):.0f} x {np.sqrt(limit_pixels):.0f}) at 31 planes; 4096 x 4096 would need about
-{predicted_4096 / 1024:.1f} GiB (predicted from the fit, not run), while a worker needs what one tile
-needs at any frame size. Below that, on one machine of two cores, the whole frame is faster (the time
-ratio above: tiles redo the halo's work, and the scheduler's round trips cost per iteration), so out of
-core becomes the faster way exactly where the whole frame no longer fits a worker, or where more
-workers than one machine's cores join. The fast mode's volume has one voxel per lenslet, so its whole
-frame stays small (its deconvolution is one FFT problem of the stack, as wide as the PSF, so the bands
-do not make it smaller); out of core it buys the decoding's frame-sized buffers and a bound on the
-series' memory.
+**Where out of core wins.** The wave mode's whole-frame working set grows as pixels^{slope:.2f} between
+the two sizes measured (the PSF and build buffers are fixed costs) and as the model's spectra beyond:
+scaling the 2048 x 2048 working set by the model's size (its frequencies of the lattice extended by
+K // 2), 4096 x 4096 would need about {predicted_4096 / 1024:.1f} GiB (not run), and the whole frame stops
+fitting this {MACHINE_MIB // 1024} GiB machine at about {np.sqrt(limit_pixels):.0f} x {np.sqrt(limit_pixels):.0f}
+pixels at 31 planes, while a worker needs what one tile needs at any frame size (its exponent above). In time, {crossover} The fast mode's volume has one voxel per lenslet, so its
+whole frame stays small ({fast_whole} MiB above rest at 2048 x 2048, 61 planes, less than one worker's
+interpreter); split over workers, what each holds is dominated by parts that do not shrink with the
+frame's share (the frames a worker is sent, the stack and PSF spectra every deconvolution task reads,
+the bands' buffers), so its memory per worker stays {fast_ratio} of the whole frame's: out of core it
+bounds a long series' memory, not one fast-mode frame's.
 
 **Under a quarter of the working set, at full size**: two worker processes, each limited to its
 resident set at rest plus a quarter of the whole frame's working set (above), spilling and pausing off:

@@ -9,7 +9,7 @@ from __future__ import annotations
 import resource
 import sys
 
-__all__ = ["process_memory_mib", "reset_peak_memory", "worker_memory_mib", "worker_spilled_mib"]
+__all__ = ["current_client", "persist_and_wait", "process_memory_mib", "reset_peak_memory", "worker_memory_mib", "worker_spilled_mib"]
 
 _MIB = 2.0**20
 
@@ -71,3 +71,36 @@ def worker_spilled_mib(client) -> dict[str, float]:
     stays above its spill threshold -- shows as far more written than the data the graph holds.
     """
     return client.run(_written)
+
+
+def current_client(client=None):
+    """``client``, else the ``dask.distributed`` client this process made current (dask's default
+    scheduler then), else None (the threaded scheduler). Graphs that scatter data and persist
+    iterations are built for the client they run on, so an active client is named, not guessed."""
+    if client is not None:
+        return client
+    try:
+        from distributed import default_client
+    except ImportError:
+        return None
+    try:
+        return default_client()
+    except ValueError:  # no client in this process
+        return None
+
+
+def persist_and_wait(collection, client=None):
+    """Persist ``collection`` (on ``client`` if given) and, on a cluster, wait until it is computed.
+
+    Iterations rebind a persisted collection to the next one, which names the previous one's keys.
+    The client drops the previous futures at once, while it may still be sending the graph that
+    reads them, and a key the scheduler releases before that graph arrives is lost ("lost
+    dependencies", seen intermittently here). Waiting first keeps them until nothing needs them.
+    """
+    if client is None:
+        return collection.persist()
+    from distributed import wait
+
+    result = client.persist(collection)
+    wait(result)
+    return result

@@ -83,3 +83,15 @@ def test_chunked_wave_mode_on_a_cluster_embeds_no_frame(guv_frames, guv_wave):
                 warnings.filterwarnings("error", message=".*large graph.*")
                 _, zstack = reconstruct_chunked(guv_frames["raw"], side, grid, tile=(10, 10), client=client, **options)
     np.testing.assert_allclose(zstack.data, reference.data, rtol=0, atol=1e-5 * reference.data.max())
+
+
+def test_chunked_runs_on_the_current_client_without_naming_it(guv_frames, guv_wave):
+    """A user's session with a distributed Client made current: the graph runs on it (dask's default
+    scheduler) with its scattered frames held, and still equals the in-memory z-stack."""
+    import distributed
+
+    side, grid, options, reference = guv_wave
+    with distributed.LocalCluster(n_workers=1, threads_per_worker=2, processes=False, dashboard_address=None) as cluster:
+        with distributed.Client(cluster):
+            _, zstack = reconstruct_chunked(guv_frames["raw"], side, grid, tile=(10, 10), **options)
+    np.testing.assert_allclose(zstack.data, reference.data, rtol=0, atol=1e-5 * reference.data.max())

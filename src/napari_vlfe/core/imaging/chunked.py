@@ -6,8 +6,9 @@ Every step works on bands of lenslet rows or lateral tiles:
   correction are per pixel, so they run on the same band);
 * **fast mode**: each band contributes its rays to every plane; the contributions are summed by a
   dask tree reduction and normalised by the ray count, which needs no data; the focal stack is
-  deconvolved in lateral tiles (:func:`~.deconvolution.richardson_lucy_dask`) or, when the PSF is
-  as wide as the plane, in chunks of planes (:func:`~.deconvolution.richardson_lucy_planes_dask`);
+  deconvolved in chunks of planes (:func:`~.deconvolution.richardson_lucy_planes_dask`: its PSF
+  spans the depth range, so lateral tiles would need halos as wide as the plane), or in lateral
+  tiles given ``tile`` (:func:`~.deconvolution.richardson_lucy_dask`);
 * **wave mode**: the decoded bands form the light field as a dask array, deconvolved by
   :func:`~.wave_deconvolution.wave_richardson_lucy_dask` in lateral tiles that exchange halos
   every iteration: a worker holds a few tiles and one tile's model, never the whole frame's.
@@ -28,6 +29,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from napari_vlfe.core.cluster import persist_and_wait
 from napari_vlfe.core.grid import Volume
 from napari_vlfe.core.imaging._projector import back_project_planes, ray_counts
 from napari_vlfe.core.imaging.calibration import LensletGrid
@@ -89,7 +91,7 @@ def _as_dask(frame, client, keep: list):
         return frame
     frame = np.asarray(frame)
     if client is not None:
-        future = client.scatter(frame, direct=True)
+        future = client.scatter(frame, direct=True, hash=False)
         keep.append(future)
         return da.from_delayed(future, shape=frame.shape, dtype=frame.dtype)
     return da.from_array(frame, chunks=-1)
@@ -128,9 +130,8 @@ def reconstruct_chunked(
     lenslet_rows_per_chunk : int
         Lenslet rows decoded (and, in fast mode, refocused) per task.
     tile : (ny, nx), optional
-        Lateral tile of the deconvolution: voxels in fast mode (default 128 x 128, or chunks of
-        planes when the PSF's half width is at least half the plane), lenslets in wave mode
-        (default 32 x 32).
+        Lateral tile of the deconvolution: voxels in fast mode (default: no lateral tiles, chunks
+        of planes instead), lenslets in wave mode (default 32 x 32).
     white_stats : (threshold, scale), optional
         :func:`~.raw_io.white_statistics` of the white frame, saved with the calibration; computed
         from ``white`` when not given (which reads the white frame once, whole).
@@ -140,7 +141,8 @@ def reconstruct_chunked(
         Write the z-stack to this OME-Zarr store, block by block where the blocks are (the
         workers, with ``client``); the returned z-stack then reads the store lazily.
     client : dask.distributed.Client, optional
-        Run the graph on this cluster.
+        Run the graph on this cluster (default: the client this process made current, if any;
+        else the threaded scheduler).
 
     Returns
     -------
@@ -150,6 +152,7 @@ def reconstruct_chunked(
     import dask
     import dask.array as da
 
+    from napari_vlfe.core.cluster import current_client
     from napari_vlfe.core.imaging.pipeline import (
         DEFAULT_RL_ITERATIONS,
         DEFAULT_SUPERSAMPLE,
@@ -157,6 +160,7 @@ def reconstruct_chunked(
         MODES,
     )
 
+    client = current_client(client)
     if mode not in MODES:
         raise ValueError(f"mode must be one of {MODES}, got {mode!r}")
     if raw.ndim != 2:
@@ -233,16 +237,16 @@ def _fast_chunked(bands, side, lenslet_grid, depths_um, supersample, n_iter, n, 
     total = da.stack(partials).sum(axis=0, split_every=4)
     stack = da.map_blocks(_normalise, total.rechunk(grid.shape), geometry.aperture, slope_y, slope_x, n_t, n_s, d,
                           depths, y_axis, x_axis, dtype=np.float32)
-    stack = (client.persist(stack) if client is not None else stack.persist())
+    stack = persist_and_wait(stack, client)
     psf = focal_stack_psf(geometry, grid)
-    half = psf.shape[1] // 2
-    if tile is None and 2 * half >= min(grid.shape[1:]):
-        # lateral tiles would carry halos as wide as the plane: split by planes instead
+    if tile is None:
+        # The PSF spans every defocus of the depth range: lateral tiles would carry halos about as
+        # wide as the plane (measured at 4096 x 4096, 61 planes: 128-voxel tiles held more per
+        # worker than the whole frame), so the planes are the chunks
         zstack = richardson_lucy_planes_dask(stack, psf, n_iter, planes_per_chunk=PLANES_PER_CHUNK, client=client,
                                              progress=progress)
     else:
-        zstack = richardson_lucy_dask(stack, psf, n_iter, chunks=tile or (128, 128), client=client,
-                                      progress=progress)
+        zstack = richardson_lucy_dask(stack, psf, n_iter, chunks=tile, client=client, progress=progress)
     focal_np = client.compute(stack).result() if client is not None else stack.compute()
     return Volume(np.asarray(focal_np), grid, kind="focal stack"), Volume(zstack, grid, kind="z-stack")
 

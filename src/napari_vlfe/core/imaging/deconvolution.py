@@ -13,6 +13,7 @@ import math
 import numpy as np
 from scipy import fft as sp_fft
 
+from napari_vlfe.core.cluster import persist_and_wait
 from napari_vlfe.core.grid import Volume, VolumeGrid
 from napari_vlfe.core.imaging._projector import hat_weights
 from napari_vlfe.core.imaging.lightfield import LightField
@@ -296,10 +297,7 @@ def richardson_lucy_dask(
     # dask widens tiles smaller than the halo (the PSF half width) itself
     observed = da.asarray(data).astype(dtype).rechunk((data.shape[0], ny, nx))
     observed = da.clip(observed, 0.0, None)
-    if client is not None:
-        observed = client.persist(observed)
-    else:
-        observed = observed.persist()
+    observed = persist_and_wait(observed, client)
     convolve = FFTConvolver(psf, workers=1, dtype=dtype)
     scale = float(observed.max().compute()) if observed.size else 0.0
     eps = max(scale, 1e-30) * (1e-7 if dtype == np.float32 else 1e-12)
@@ -317,7 +315,7 @@ def richardson_lucy_dask(
         observed = da.pad(observed, [(q, q) for q in pad], mode="constant").rechunk(tiles)
         measured = da.pad(da.ones(shape, chunks=(shape[0], ny, nx), dtype=dtype),
                           [(q, q) for q in pad], mode="constant").rechunk(observed.chunks)
-        observed = client.persist(observed) if client is not None else observed.persist()
+        observed = persist_and_wait(observed, client)
     estimate = da.full(observed.shape, mean, chunks=observed.chunks, dtype=dtype)
     # A halo wider than the array holds only zeros beyond it: n - 1 is then already exact. Along an
     # axis held in one chunk no halo is needed at all: the FFT's own zero padding is the boundary.
@@ -336,7 +334,7 @@ def richardson_lucy_dask(
     if boundary != "zero":
         sensitivity = measured.map_overlap(blur_mirrored, depth=depth, boundary=0, dtype=dtype)
         sensitivity = da.where(sensitivity > 1e-3, sensitivity, np.inf).astype(dtype)
-        sensitivity = client.persist(sensitivity) if client is not None else sensitivity.persist()
+        sensitivity = persist_and_wait(sensitivity, client)
     n_iter = int(n_iter)
     for k in range(n_iter):
         report(progress, k, n_iter, "deconvolve: Richardson-Lucy iterations (dask)")
@@ -348,7 +346,7 @@ def richardson_lucy_dask(
         if boundary != "zero":
             correction = correction / sensitivity
         estimate = da.clip(estimate * correction, 0.0, None).astype(dtype)
-        estimate = client.persist(estimate) if client is not None else estimate.persist()
+        estimate = persist_and_wait(estimate, client)
     report(progress, n_iter, n_iter, "deconvolve: Richardson-Lucy iterations (dask)")
     estimate = estimate[inner]
     if client is not None:
@@ -401,6 +399,7 @@ def richardson_lucy_planes_dask(stack, psf: np.ndarray, n_iter: int = 30, *, pla
     planes_per_chunk : int
         Output planes per task.
     client : distributed.Client, optional
+        Default: the client this process made current, if any; else the threaded scheduler.
     boundary : {"lateral", "extended", "zero"}
         As in :func:`richardson_lucy`.
 
@@ -417,6 +416,9 @@ def richardson_lucy_planes_dask(stack, psf: np.ndarray, n_iter: int = 30, *, pla
     import dask
     import dask.array as da
 
+    from napari_vlfe.core.cluster import current_client
+
+    client = current_client(client)
     volume = stack if isinstance(stack, Volume) else None
     data = volume.data if volume is not None else stack
     psf = np.asarray(psf)
@@ -457,7 +459,7 @@ def richardson_lucy_planes_dask(stack, psf: np.ndarray, n_iter: int = 30, *, pla
         return da.concatenate(parts)
 
     def persist(array):
-        return client.persist(array) if client is not None else array.persist()
+        return persist_and_wait(array, client)
 
     def one_chunk(array):
         # the whole (small) stack as one block: every output task reads all planes
@@ -478,8 +480,11 @@ def richardson_lucy_planes_dask(stack, psf: np.ndarray, n_iter: int = 30, *, pla
     for k in range(n_iter):
         report(progress, k, n_iter, "deconvolve: Richardson-Lucy iterations (planes as chunks)")
         blurred = convolve(estimate)
-        ratio = da.where((blurred > eps) & (measured > 0), obs / da.maximum(blurred, eps), np.float32(0))
-        correction = convolve(one_chunk(ratio.astype(np.float32)), mirrored=True)
+        # persisted and held by name until the estimate that reads it is computed: a graph names
+        # persisted futures by key only, and a dropped future is released (lost dependencies)
+        ratio = one_chunk(da.where((blurred > eps) & (measured > 0), obs / da.maximum(blurred, eps),
+                                   np.float32(0)).astype(np.float32))
+        correction = convolve(ratio, mirrored=True)
         if boundary != "zero":
             correction = correction / sensitivity
         estimate = one_chunk(da.clip(estimate * correction, 0.0, None).astype(np.float32))

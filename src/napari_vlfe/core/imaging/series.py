@@ -177,9 +177,11 @@ def reconstruct_series(frames, side: OpticalSide, lenslet_grid: LensletGrid, out
 
     def share(*values):
         # the calibration every frame uses: sent to the cluster once (not embedded in the graph,
-        # which would copy the white and dark frames into every submission)
+        # which would copy the white and dark frames into every submission). Not content-hashed:
+        # a second series with the same frames would name the same keys while the first's release
+        # them (measured: "lost dependencies" on the second of repeated runs)
         if client is not None:
-            return [client.scatter(v, broadcast=True) if v is not None else None for v in values]
+            return [client.scatter(v, broadcast=True, hash=False) if v is not None else None for v in values]
         return [dask.delayed(v) for v in values]
 
     # one frame's volume grid follows from the calibration and the mode, before any frame is read

@@ -415,6 +415,7 @@ def wave_richardson_lucy_dask(lightfield: LightField, psf: LightFieldPSF, n_iter
     observed, antialias, white_corrected
         As in :func:`wave_richardson_lucy`.
     client : distributed.Client, optional
+        Default: the client this process made current, if any; else the threaded scheduler.
     progress, cancel
         As in :func:`wave_richardson_lucy`.
 
@@ -436,6 +437,9 @@ def wave_richardson_lucy_dask(lightfield: LightField, psf: LightFieldPSF, n_iter
     import dask
     import dask.array as da
 
+    from napari_vlfe.core.cluster import current_client, persist_and_wait
+
+    client = current_client(client)
     if int(n_iter) != n_iter or n_iter < 0:
         raise ValueError(f"n_iter must be a non-negative integer, got {n_iter!r}")
     tile = tuple(int(v) for v in np.broadcast_to(np.asarray(tile_lenslets), (2,)))
@@ -455,7 +459,7 @@ def wave_richardson_lucy_dask(lightfield: LightField, psf: LightFieldPSF, n_iter
     n_obs = int(observed.sum())
 
     def persist(array):
-        return client.persist(array) if client is not None else array.persist()
+        return persist_and_wait(array, client)
 
     def compute(value):
         return float(client.compute(value).result() if client is not None else value.compute())
@@ -464,7 +468,7 @@ def wave_richardson_lucy_dask(lightfield: LightField, psf: LightFieldPSF, n_iter
     if not isinstance(data, da.Array):
         data = np.asarray(data, dtype=np.float32)
         if client is not None:
-            scattered = client.scatter(data, direct=True)  # held (this name) until the result is done
+            scattered = client.scatter(data, direct=True, hash=False)  # held (this name) until the result is done
             data = da.from_delayed(scattered, shape=data.shape, dtype=np.float32)
         else:
             data = da.from_array(data, chunks=(n_v, n_u, -1, -1))
@@ -519,10 +523,6 @@ def wave_richardson_lucy_dask(lightfield: LightField, psf: LightFieldPSF, n_iter
         if cancel is not None and cancel():
             break
     report(progress, int(n_iter), int(n_iter), f"wave deconvolution (tiles): done in {time.perf_counter() - start:.2f} s")
+    # computed before returning: the scattered light field and model are held until then
     fov = persist(x[:, m * ss:(m + n_t) * ss, m * ss:(m + n_s) * ss])
-    if client is not None:
-        from distributed import wait
-
-        # the scattered light field and model are named by key in the graph: held until it is done
-        wait(fov)
     return Volume(fov, wave_volume_grid(psf.side, (n_t, n_s), psf.depths_um, ss))

@@ -141,7 +141,8 @@ def test_reconstruct_out_of_core_on_local_workers(tmp_path, guv_dir):
     with tifffile.TiffFile(tmp_path / "whole" / "zstack.ome.tif") as tif:
         whole = tif.asarray()
     np.testing.assert_allclose(np.asarray(stored.data), whole, rtol=0, atol=1e-5 * whole.max())
-    assert main(["reconstruct", str(raw), "--out", str(out), "--workers", "2", "--scheduler", "tcp://x:1"]) != 0
+    assert main(["reconstruct", str(raw), "--out", str(out), "--workers", "2", "--scheduler", "tcp://x:1"]) == 2
+    assert main(["reconstruct", str(raw), "--out", str(out), "--workers", "0"]) == 2
 
 
 def test_reconstruct_says_what_it_looked_for(tmp_path, guv_dir, capsys):

@@ -175,6 +175,8 @@ class _cluster:
 
     def __enter__(self):
         args = self.args
+        if args.workers is not None and args.workers < 1:
+            raise ValueError(f"--workers must be a positive number of worker processes, got {args.workers}")
         if not (args.scheduler or args.workers):
             return None
         try:
@@ -186,8 +188,6 @@ class _cluster:
         if args.scheduler:
             self.client = distributed.Client(args.scheduler)
         else:
-            if args.workers < 1:
-                raise ValueError(f"--workers must be a positive number of worker processes, got {args.workers}")
             self.cluster = distributed.LocalCluster(n_workers=args.workers, threads_per_worker=1, processes=True,
                                                     memory_limit=args.memory_limit or "auto", dashboard_address=None)
             self.client = distributed.Client(self.cluster)

@@ -37,6 +37,14 @@ def test_chunked_reads_dask_frames(spheres):
 def test_chunked_rejects_other_frame(spheres):
     with pytest.raises(ValueError, match="calibrated on a"):
         reconstruct_chunked(np.zeros((50, 50)), spheres.side, spheres.lenslet_grid)
+    with pytest.raises(ValueError, match="mode"):
+        reconstruct_chunked(spheres.raw, spheres.side, spheres.lenslet_grid, white=spheres.white, mode="best")
+    with pytest.raises(ValueError, match="white"):
+        reconstruct_chunked(spheres.raw, spheres.side, spheres.lenslet_grid, mode="wave")
+    with pytest.raises(ValueError, match="supersample"):
+        reconstruct_chunked(spheres.raw, spheres.side, spheres.lenslet_grid, white=spheres.white, supersample=2)
+    with pytest.raises(ValueError, match="lenslet_rows_per_chunk"):
+        reconstruct_chunked(spheres.raw, spheres.side, spheres.lenslet_grid, lenslet_rows_per_chunk=0)
 
 
 @pytest.fixture(scope="module")

@@ -88,6 +88,22 @@ def test_planes_as_chunks_equal_in_memory(point_stack, boundary):
         np.testing.assert_allclose(planes, reference, rtol=0, atol=1e-5 * reference.max())
 
 
+def test_planes_as_chunks_refuse_bad_parameters(point_stack):
+    from napari_vlfe.core.imaging.deconvolution import richardson_lucy_planes_dask
+
+    _, stack, psf = point_stack
+    with pytest.raises(ValueError, match="planes_per_chunk"):
+        richardson_lucy_planes_dask(stack, psf, 2, planes_per_chunk=0)
+    with pytest.raises(ValueError, match="boundary"):
+        richardson_lucy_planes_dask(stack, psf, 2, boundary="periodic")
+    with pytest.raises(ValueError, match="n_iter"):
+        richardson_lucy_planes_dask(stack, psf, -1)
+    bad = stack.data.copy()
+    bad[0, 0, 0] = np.nan
+    with pytest.raises(ValueError, match="NaN"):
+        richardson_lucy_planes_dask(bad, psf, 2)
+
+
 def test_zero_and_tiny_inputs_stay_finite():
     psf = np.ones((3, 3, 3)) / 27
     assert np.all(richardson_lucy(np.zeros((4, 5, 5)), psf, 5) == 0)

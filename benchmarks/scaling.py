@@ -30,7 +30,7 @@ import numpy as np
 from napari_vlfe import sample_data_dir
 from napari_vlfe._figures import _pyplot, save_figure
 from napari_vlfe._tables import format_markdown_table
-from napari_vlfe.core.cluster import process_memory_mib, reset_peak_memory
+from napari_vlfe.core.cluster import process_memory_mib, reset_peak_memory, worker_memory_mib
 from napari_vlfe.core.imaging.calibration import calibrate_lenslet_grid
 from napari_vlfe.core.imaging.pipeline import open_raw_lightfield
 from napari_vlfe.core.imaging.series import reconstruct_series
@@ -97,7 +97,7 @@ def series_rows():
                             rests = client.run(_rest)
                             seconds = statistics.median(run(client) for _ in range(REPEATS))
                             peak = max(memory[1] - rests[address]
-                                       for address, memory in client.run(process_memory_mib).items())
+                                       for address, memory in worker_memory_mib(client).items())
                     label = f"LocalCluster, {setting} worker process{'es' if setting > 1 else ''} x 1 thread"
                 rows.append([mode, label, f"{N_FRAMES / seconds:.2f}", f"{seconds:.2f}", f"{peak:.0f}"])
                 print(rows[-1], flush=True)
@@ -227,7 +227,7 @@ def _on_two_workers(kind, problem, limit_mib=None):
         seconds = time.perf_counter() - start
         lost = workers - set(client.scheduler_info()["workers"])
         peak = max(memory[1] - rests.get(address, memory[0])
-                   for address, memory in client.run(process_memory_mib).items())
+                   for address, memory in worker_memory_mib(client).items())
     return result, seconds, peak, max(rests.values()), f"{len(lost)} worker(s) lost" if lost else ""
 
 

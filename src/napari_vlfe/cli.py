@@ -82,7 +82,6 @@ def _cmd_reconstruct(args) -> int:
     from napari_vlfe._figures import raw_with_grid, volume_montage
     from napari_vlfe.core.imaging.calibration import save_lenslet_grid
     from napari_vlfe.core.imaging.pipeline import open_raw_lightfield, reconstruct
-    from napari_vlfe.core.io.atomic import write_text_atomic
     from napari_vlfe.core.io.volume_io import write_ome_tiff
 
     source = Path(args.raw)
@@ -158,13 +157,33 @@ def _cmd_reconstruct(args) -> int:
         "Files: " + ", ".join(files) + " (OME-TIFF, physical sizes in um), `lenslet_grid.json`, "
         "`calibration.png`, `zstack_montage.png`.",
     ]
-    if notes:
-        lines += [""] + [f"- {n}" for n in notes]
-    report = write_text_atomic(out / "report.md", "\n".join(lines) + "\n")
+    report = _write_report(out, lines, notes)
     for note in notes:
         print(note, file=sys.stderr)
     print(f"reconstruction written to {out.resolve()} (report: {report})")
     return 0
+
+
+def _calibrated(sample, out) -> tuple:
+    """The lenslet grid fitted on the white frame and saved beside the outputs, and the seconds it took."""
+    import time
+
+    from napari_vlfe.core.imaging.calibration import calibrate_lenslet_grid, save_lenslet_grid
+
+    start = time.perf_counter()
+    grid = calibrate_lenslet_grid(sample.white, sample.setup.imaging.lenslet_pitch_px, dark=sample.dark)
+    seconds = time.perf_counter() - start
+    save_lenslet_grid(grid, out / "lenslet_grid.json")
+    return grid, seconds
+
+
+def _write_report(out, lines, notes) -> Path:
+    """``report.md``: the lines, then the notes as a list."""
+    from napari_vlfe.core.io.atomic import write_text_atomic
+
+    if notes:
+        lines = lines + [""] + [f"- {n}" for n in notes]
+    return write_text_atomic(out / "report.md", "\n".join(lines) + "\n")
 
 
 class _cluster:
@@ -205,15 +224,10 @@ def _reconstruct_out_of_core(args, sample, raw_path, depths, supersample, out, n
     """One frame in bands and tiles (``reconstruct_chunked``), the z-stack written to OME-Zarr."""
     import time
 
-    from napari_vlfe.core.imaging.calibration import calibrate_lenslet_grid, save_lenslet_grid
     from napari_vlfe.core.imaging.chunked import reconstruct_chunked
-    from napari_vlfe.core.io.atomic import write_text_atomic
 
     side = sample.setup.imaging
-    start = time.perf_counter()
-    grid = calibrate_lenslet_grid(sample.white, side.lenslet_pitch_px, dark=sample.dark)
-    calibrate_s = time.perf_counter() - start
-    save_lenslet_grid(grid, out / "lenslet_grid.json")
+    grid, calibrate_s = _calibrated(sample, out)
     tile = (args.tiles, args.tiles) if args.tiles else None
     start = time.perf_counter()
     _, zstack = reconstruct_chunked(sample.raw, side, grid, white=sample.white, dark=sample.dark, depths_um=depths,
@@ -237,9 +251,7 @@ def _reconstruct_out_of_core(args, sample, raw_path, depths, supersample, out, n
         "Files: `zstack.ome.zarr` (OME-Zarr written block by block, physical sizes in um; napari opens it "
         "lazily), `lenslet_grid.json`.",
     ]
-    if notes:
-        lines += [""] + [f"- {n}" for n in notes]
-    report = write_text_atomic(out / "report.md", "\n".join(lines) + "\n")
+    report = _write_report(out, lines, notes)
     for note in notes:
         print(note, file=sys.stderr)
     print(f"reconstruction written to {out.resolve()} (report: {report})")
@@ -250,15 +262,10 @@ def _reconstruct_series(args, sample, frames, depths, supersample, out, notes, c
     """``reconstruct`` on a time series: one calibration, every frame into ``zstack.ome.zarr``."""
     import time
 
-    from napari_vlfe.core.imaging.calibration import calibrate_lenslet_grid, save_lenslet_grid
     from napari_vlfe.core.imaging.series import reconstruct_series
-    from napari_vlfe.core.io.atomic import write_text_atomic
 
     side = sample.setup.imaging
-    start = time.perf_counter()
-    grid = calibrate_lenslet_grid(sample.white, side.lenslet_pitch_px, dark=sample.dark)
-    calibrate_s = time.perf_counter() - start
-    save_lenslet_grid(grid, out / "lenslet_grid.json")
+    grid, calibrate_s = _calibrated(sample, out)
     start = time.perf_counter()
     store, volume_grid = reconstruct_series(frames, side, grid, out / "zstack.ome.zarr", white=sample.white,
                                             dark=sample.dark, depths_um=depths, supersample=supersample,
@@ -284,9 +291,7 @@ def _reconstruct_series(args, sample, frames, depths, supersample, out, notes, c
         f"Time: {seconds:.2f} s for {n_frames} frames ({n_frames / max(seconds, 1e-9):.2f} frames per second).", "",
         "Files: `zstack.ome.zarr` (OME-Zarr, axes t z y x with units; napari opens it lazily), `lenslet_grid.json`.",
     ]
-    if notes:
-        lines += [""] + [f"- {n}" for n in notes]
-    report = write_text_atomic(out / "report.md", "\n".join(lines) + "\n")
+    report = _write_report(out, lines, notes)
     print(f"series of {n_frames} frames written to {store.resolve()} (report: {report})")
     return 0
 

@@ -37,6 +37,7 @@ _EXPORTS = {
     "load_lenslet_grid": "imaging.calibration", "save_lenslet_grid": "imaging.calibration",
     "reconstruct_chunked": "imaging.chunked", "focal_stack_psf": "imaging.deconvolution",
     "richardson_lucy": "imaging.deconvolution", "richardson_lucy_dask": "imaging.deconvolution",
+    "richardson_lucy_planes_dask": "imaging.deconvolution",
     "microsphere_volume": "imaging.forward", "project_volume": "imaging.forward",
     "synthetic_microsphere_sample": "imaging.forward", "LightField": "imaging.lightfield",
     "decode_lightfield": "imaging.lightfield", "perspective_views": "imaging.lightfield",
@@ -50,6 +51,7 @@ _EXPORTS = {
     # illumination
     "ray_states": "illumination.raycast", "raycast_mask": "illumination.raycast",
     "raycast_masks": "illumination.raycast", "transport_matrix": "illumination.transport",
+    "blocked_transport_matrix": "illumination.blocked",
     "sart": "illumination.solvers", "projected_fista": "illumination.solvers", "mask_metrics": "illumination.metrics",
     "decode_calibration": "illumination.structured_light", "gray_code_patterns": "illumination.structured_light",
     "imaging_to_illumination": "illumination.structured_light", "classify_objects": "illumination.segmentation",

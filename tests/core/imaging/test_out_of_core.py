@@ -4,7 +4,7 @@ hold only a quarter of the whole frame's working set above their resident set at
 import numpy as np
 import pytest
 
-from napari_vlfe.core.cluster import process_memory_mib, reset_peak_memory, worker_spilled_mib
+from napari_vlfe.core.cluster import process_memory_mib, reset_peak_memory, worker_memory_mib, worker_spilled_mib
 from napari_vlfe.core.imaging.lightfield import LightField
 from napari_vlfe.core.imaging.wave_deconvolution import (
     WaveLightFieldModel,
@@ -87,7 +87,7 @@ def test_tiles_under_a_quarter_of_the_working_set(large_frame):
         client.run(reset_peak_memory)
         volume = wave_richardson_lucy_dask(lightfield, psf, n_iter, tile_lenslets=(16, 16), client=client)
         tiled = client.compute(volume.data).result()
-        peaks = {address: memory[1] for address, memory in client.run(process_memory_mib).items()}
+        peaks = {address: memory[1] for address, memory in worker_memory_mib(client).items()}
         after = set(client.scheduler_info()["workers"])
         written = worker_spilled_mib(client)
     print(f"rest {rest:.0f} MiB, whole-frame working set {working_set:.0f} MiB, limit {limit_mib:.0f} MiB, "
@@ -168,7 +168,7 @@ def test_a_120_frame_series_under_a_quarter_of_the_working_set(tmp_path, guv_dir
         client.run(reset_peak_memory)
         store, _ = reconstruct_series(path, *calibration[:2], tmp_path / "series.ome.zarr", white=sample.white,
                                       dark=sample.dark, client=client, time_interval_s=0.01, **options)
-        peaks = {address: memory[1] for address, memory in client.run(process_memory_mib).items()}
+        peaks = {address: memory[1] for address, memory in worker_memory_mib(client).items()}
         after = set(client.scheduler_info()["workers"])
         written = worker_spilled_mib(client)
     print(f"rest {rest:.0f} MiB, in-memory series working set {working_set:.0f} MiB, limit {limit_mib:.0f} MiB, "

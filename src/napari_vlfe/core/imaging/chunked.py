@@ -72,14 +72,6 @@ def _decode_band(raw_rows, dark_rows, white_rows, white_stats, first_row, grid, 
     return decode_rows(correct_raw(raw_rows, dark_rows, white_rows, white_stats=white_stats), first_row, grid, n, t0, t1)
 
 
-def _lit_pixels(white, dark, grid, side, n):
-    from napari_vlfe.core.imaging.lightfield import decode_lightfield
-    from napari_vlfe.core.imaging.wave_deconvolution import lit_pixels
-
-    white = np.asarray(white)
-    return lit_pixels(decode_lightfield(correct_raw(white, None if dark is None else np.asarray(dark)), grid, side, n))
-
-
 def _as_dask(frame, client, keep: list):
     """A frame as a dask array without embedding numpy data in the graph: scattered to the cluster
     (the future kept in ``keep`` until the graph that reads it is done: a graph names a scattered
@@ -256,14 +248,14 @@ def _wave_chunked(bands, side, lenslet_grid, frames, depths_um, supersample, n_i
     import dask
     import dask.array as da
 
-    from napari_vlfe.core.imaging.wave_deconvolution import wave_richardson_lucy_dask
+    from napari_vlfe.core.imaging.wave_deconvolution import observed_pixels, wave_richardson_lucy_dask
     from napari_vlfe.core.imaging.wave_psf import wave_lightfield_psf
 
     n_s = lenslet_grid.n_s
     depths = side.default_depths_um() if depths_um is None else np.asarray(depths_um, dtype=np.float64)
     _, dark, white = frames
     # calibration data, once per set-up: the PSF (here) and the pixels the white frame lights (a task)
-    lit = dask.delayed(_lit_pixels, pure=True)(white, dark, lenslet_grid, side, n)
+    lit = dask.delayed(observed_pixels, pure=True)(side, lenslet_grid, n, white=white, dark=dark)
     observed = np.asarray(client.compute(lit).result() if client is not None else lit.compute())
     psf = wave_lightfield_psf(side, n, depths, supersample)
     blocks = [da.from_delayed(task, shape=(n, n, t1 - t0, n_s), dtype=np.float32)

@@ -138,10 +138,12 @@ def boundary_padding(psf: np.ndarray, share: float = 0.995) -> tuple[int, int, i
     return tuple(pad)
 
 
-def _rl_update(estimate, observed, blurred, convolve_mirrored, eps):
-    # Richardson-Lucy: x <- x * H^T (y / H x); a ratio over a vanishing blur is set to 0, not inf.
-    ratio = np.where(blurred > eps, observed / np.maximum(blurred, eps), 0.0)
-    return estimate * convolve_mirrored(ratio)
+def _extension(shape, psf: np.ndarray, boundary: str):
+    """How far the estimate extends beyond the stack per axis under ``boundary`` (see
+    :func:`richardson_lucy`), the stack's slices inside the extended estimate, and its shape."""
+    pad = {"extended": boundary_padding(psf), "lateral": (0,) + boundary_padding(psf)[1:]}.get(boundary, (0, 0, 0))
+    inner = tuple(slice(p, p + n) for p, n in zip(pad, shape))
+    return pad, inner, tuple(n + 2 * p for n, p in zip(shape, pad))
 
 
 def richardson_lucy(
@@ -212,9 +214,7 @@ def richardson_lucy(
     # relative guard, well above float32's smallest normal number
     eps = max(scale, 1e-30) * (1e-7 if dtype == np.float32 else 1e-12)
     mean = float(observed.mean(dtype=np.float64)) if observed.size else 0.0
-    pad = {"extended": boundary_padding(psf), "lateral": (0,) + boundary_padding(psf)[1:]}.get(boundary, (0, 0, 0))
-    inner = tuple(slice(p, p + n) for p, n in zip(pad, observed.shape))
-    extended = tuple(n + 2 * p for n, p in zip(observed.shape, pad))
+    pad, inner, extended = _extension(observed.shape, psf, boundary)
     if boundary != "zero":
         measured = np.zeros(extended, dtype=dtype)
         measured[inner] = 1.0
@@ -305,8 +305,7 @@ def richardson_lucy_dask(
     if boundary not in ("lateral", "extended", "zero"):
         raise ValueError(f"boundary must be 'lateral', 'extended' or 'zero', got {boundary!r}")
     shape = observed.shape
-    pad = {"extended": boundary_padding(psf), "lateral": (0,) + boundary_padding(psf)[1:]}.get(boundary, (0, 0, 0))
-    inner = tuple(slice(q, q + n) for q, n in zip(pad, shape))
+    pad, inner, _ = _extension(shape, psf, boundary)
     if boundary != "zero":
         # the estimate extends half a PSF beyond the stack; only measured voxels are compared
         # an axis held in one tile stays in one tile (no halo exchange), others keep the tile size
@@ -436,9 +435,7 @@ def richardson_lucy_planes_dask(stack, psf: np.ndarray, n_iter: int = 30, *, pla
     scale = float(observed.max()) if observed.size else 0.0
     eps = max(scale, 1e-30) * 1e-7
     mean = float(observed.mean(dtype=np.float64)) if observed.size else 0.0
-    pad = {"extended": boundary_padding(psf), "lateral": (0,) + boundary_padding(psf)[1:]}.get(boundary, (0, 0, 0))
-    inner = tuple(slice(p, p + n) for p, n in zip(pad, observed.shape))
-    extended = tuple(n + 2 * p for n, p in zip(observed.shape, pad))
+    pad, inner, extended = _extension(observed.shape, psf, boundary)
     shape = tuple(sp_fft.next_fast_len(s + p // 2, real=True) for s, p in zip(extended[1:], psf.shape[1:]))
     spectra = sp_fft.rfft2(convolver.psf, s=shape, axes=(1, 2), workers=-1).astype(np.complex64)
     mirror = spectra if convolver.symmetric else sp_fft.rfft2(convolver.mirror, s=shape, axes=(1, 2),

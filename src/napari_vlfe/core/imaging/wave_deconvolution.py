@@ -33,7 +33,7 @@ from napari_vlfe.core.imaging.wave_psf import LightFieldPSF
 from napari_vlfe.core.progress import ProgressCallback, report
 
 __all__ = ["WaveLightFieldModel", "wave_richardson_lucy", "wave_richardson_lucy_dask", "wave_model", "lit_pixels",
-           "lateral_sampling_um", "white_response", "wave_volume_grid"]
+           "observed_pixels", "lateral_sampling_um", "white_response", "wave_volume_grid"]
 
 
 def lit_pixels(white_lightfield: LightField, fraction: float = 0.1) -> np.ndarray:
@@ -343,18 +343,22 @@ def wave_model(side, lenslet_grid, depths_um, supersample: int, n_pixels: int, *
     frame lights (:func:`lit_pixels` of its decoded light field; the pupil without one) and the
     operator on the array's T x S lenslets. Computed once per set-up and shared by every frame.
     """
-    from napari_vlfe.core.imaging.lightfield import decode_lightfield, pupil_mask
-    from napari_vlfe.core.imaging.raw_io import correct_raw
     from napari_vlfe.core.imaging.wave_psf import wave_lightfield_psf
 
     psf = wave_lightfield_psf(side, n_pixels, depths_um, supersample, progress=progress)
-    if white is not None:
-        observed = lit_pixels(decode_lightfield(correct_raw(white, dark), lenslet_grid, side, n_pixels))
-    else:
-        observed = pupil_mask(n_pixels, n_pixels)
+    observed = observed_pixels(side, lenslet_grid, n_pixels, white=white, dark=dark)
     return psf, WaveLightFieldModel(psf, (lenslet_grid.n_t, lenslet_grid.n_s), observed), observed
 
 
+def observed_pixels(side, lenslet_grid, n_pixels: int, *, white=None, dark=None) -> np.ndarray:
+    """The pixel positions under a lenslet that carry data: :func:`lit_pixels` of the white frame's
+    decoded light field, or the pupil without a white frame."""
+    from napari_vlfe.core.imaging.lightfield import decode_lightfield, pupil_mask
+    from napari_vlfe.core.imaging.raw_io import correct_raw
+
+    if white is None:
+        return pupil_mask(n_pixels, n_pixels)
+    return lit_pixels(decode_lightfield(correct_raw(white, dark), lenslet_grid, side, n_pixels))
 
 
 def _forward_block(block, model):

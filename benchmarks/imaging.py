@@ -10,6 +10,8 @@ Run: ``.venv/bin/python -m benchmarks.imaging`` (writes docs/imaging_benchmark.m
 
 from __future__ import annotations
 
+import inspect
+
 import numpy as np
 
 from napari_vlfe._paths import sample_data_dir
@@ -90,13 +92,15 @@ def main() -> None:
     stats = white_statistics(frame.white, frame.dark)  # saved with the calibration
     (focal_c, zstack_c), t_chunk, m_chunk = measure(
         lambda: reconstruct_chunked(frame.raw, cam, grid, white=frame.white, dark=frame.dark, depths_um=depths,
-                                    n_iter=N_ITER, lenslet_rows_per_chunk=2, white_stats=stats), 3)
+                                    n_iter=N_ITER, white_stats=stats), 3)
+    band_rows = inspect.signature(reconstruct_chunked).parameters["lenslet_rows_per_chunk"].default
     diff = float(np.abs(zstack_c.data - in_memory.zstack.data).max() / in_memory.zstack.data.max())
     psf_shape = in_memory.psf.shape
     lines += ["## (c) The same frame as a chunked dask graph (saved calibration)", "",
               format_markdown_table(["run", "median s", "peak MB", "max abs. difference / max"], [
                   ["in memory (`reconstruct`)", f"{t_mem:.3f}", f"{m_mem:.1f}", "-"],
-                  ["chunked (`reconstruct_chunked`, bands of 2 lenslet rows)", f"{t_chunk:.3f}", f"{m_chunk:.1f}",
+                  [f"chunked (`reconstruct_chunked`, bands of {band_rows} lenslet rows)", f"{t_chunk:.3f}",
+                   f"{m_chunk:.1f}",
                    f"{diff:.1e}"]]), "",
               f"Chunked peak / in-memory working set: **{m_chunk / m_mem:.2f}** (target <= 0.25), equal result "
               f"within {diff:.0e} of the maximum (float32 arithmetic in a different order).", "",

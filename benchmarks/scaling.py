@@ -13,7 +13,8 @@ is each process's peak resident set above its resident set at rest (Linux ``VmHW
 warm-up): the working set a ``memory_limit`` must hold on top of the interpreter. The exponents are
 least-squares fits of log memory and log time against log pixels and log planes.
 
-Writes docs/scaling.md and docs/scaling.png. Run: ``.venv/bin/python -m benchmarks.scaling``.
+Writes docs/scaling.md and docs/scaling.png, and the measurements to docs/scaling.json. Run:
+``.venv/bin/python -m benchmarks.scaling`` (``--render``: the doc again from docs/scaling.json).
 """
 
 from __future__ import annotations
@@ -26,12 +27,14 @@ import time
 from pathlib import Path
 
 import numpy as np
+import tifffile
 
 from napari_vlfe import sample_data_dir
 from napari_vlfe._figures import _pyplot, save_figure
 from napari_vlfe._tables import format_markdown_table
 from napari_vlfe.core.cluster import process_memory_mib, reset_peak_memory, worker_memory_mib
 from napari_vlfe.core.imaging.calibration import calibrate_lenslet_grid
+from napari_vlfe.core.imaging.chunked import PLANES_PER_CHUNK
 from napari_vlfe.core.imaging.pipeline import open_raw_lightfield
 from napari_vlfe.core.imaging.series import reconstruct_series
 from napari_vlfe.core.io.atomic import write_text_atomic
@@ -42,7 +45,7 @@ N_FRAMES, REPEATS = 12, 3
 WAVE_ITERATIONS, FAST_ITERATIONS = 2, 10
 TILE = (32, 32)
 # the cases also run with each worker limited to its rest plus a quarter of the whole frame's working set
-LIMITED = {"wave": [(2048, 31)], "fast": [(2048, 61)]}
+LIMITED = {"wave": [(2048, 31)], "fast": [(2048, 61), (4096, 61)]}
 MACHINE_MIB = 24 * 1024
 
 
@@ -154,10 +157,16 @@ def _fast_problem(pixels: int, n_planes: int):
     centres = np.column_stack([rng.uniform(depths[0], depths[-1], 12), rng.uniform(-half, half, (12, 2))])
     frame = synthetic_microsphere_sample(cam, (n_lenslets, n_lenslets), centres_um=centres, radii_um=6.0,
                                          depths_um=depths, image_shape=(pixels, pixels), seed=0)
-    return frame, depths
+    # the frames as a camera leaves them, in TIFF files: the bands read their rows from the files
+    folder = Path(tempfile.mkdtemp(prefix="vlfe-fast-frames-"))
+    files = {}
+    for name in ("raw", "white", "dark"):
+        files[name] = str(folder / f"{name}.tif")
+        tifffile.imwrite(files[name], getattr(frame, name))
+    return frame, depths, files
 
 
-def _fast_whole(frame, depths):
+def _fast_whole(frame, depths, files=None):
     from napari_vlfe.core.imaging.pipeline import reconstruct
 
     return reconstruct(frame.raw, frame.side, white=frame.white, dark=frame.dark, lenslet_grid=frame.lenslet_grid,
@@ -179,12 +188,15 @@ def _warm_here(kind):
         _wave_whole(lightfield, psf)
     else:
         from napari_vlfe.core.imaging.chunked import reconstruct_chunked
+        from napari_vlfe.core.imaging.raw_io import lazy_raw_image
 
-        frame, depths = _fast_problem(300, 5)
+        frame, depths, files = _fast_problem(300, 5)
         _fast_whole(frame, depths)
-        # the band kernels compile (numba) on first use: not part of any run's working set
-        reconstruct_chunked(frame.raw, frame.side, frame.lenslet_grid, white=frame.white, dark=frame.dark,
-                            depths_um=depths, n_iter=1)
+        # the band kernels compile (numba) on first use, the file readers import: not part of any
+        # run's working set
+        raw, white, dark = (lazy_raw_image(files[name]) for name in ("raw", "white", "dark"))
+        reconstruct_chunked(raw, frame.side, frame.lenslet_grid, white=white, dark=dark, depths_um=depths, n_iter=1)
+        shutil.rmtree(Path(files["raw"]).parent, ignore_errors=True)
     return _rest()
 
 
@@ -233,15 +245,19 @@ def _on_two_workers(kind, problem, limit_mib=None):
 
 def _split_run(kind, problem, client):
     from napari_vlfe.core.imaging.chunked import reconstruct_chunked
+    from napari_vlfe.core.imaging.raw_io import lazy_raw_image, white_statistics
     from napari_vlfe.core.imaging.wave_deconvolution import wave_richardson_lucy_dask
 
     if kind == "wave":
         lightfield, psf = problem
         volume = wave_richardson_lucy_dask(lightfield, psf, WAVE_ITERATIONS, tile_lenslets=TILE, client=client)
         return client.compute(volume.data).result()
-    frame, depths = problem
-    _, zstack = reconstruct_chunked(frame.raw, frame.side, frame.lenslet_grid, white=frame.white, dark=frame.dark,
-                                    depths_um=depths, n_iter=FAST_ITERATIONS, client=client)
+    frame, depths, files = problem
+    raw, white, dark = (lazy_raw_image(files[name]) for name in ("raw", "white", "dark"))
+    # the white frame's statistics are calibration data, saved with the lenslet grid
+    _, zstack = reconstruct_chunked(raw, frame.side, frame.lenslet_grid, white=white, dark=dark, depths_um=depths,
+                                    n_iter=FAST_ITERATIONS, white_stats=white_statistics(frame.white, frame.dark),
+                                    client=client)
     return zstack.data
 
 
@@ -277,6 +293,8 @@ def out_of_core_rows():
                                  "failure": failure, "equal": same}
         records.append(record)
         print(record, flush=True)
+        if kind == "fast":
+            shutil.rmtree(Path(problem[2]["raw"]).parent, ignore_errors=True)
         del problem
         gc.collect()
     return records
@@ -324,8 +342,21 @@ def _model_mib(pixels: int, n_lenslets_psf: int, n_obs: int, n_columns: int) -> 
     return p * (p // 2 + 1) * n_obs * n_columns * 8 / 2**20
 
 
+RECORDS = DOCS / "scaling.json"
+
+
 def main() -> None:
-    render(series_rows(), out_of_core_rows())
+    """Measure, keep the measurements (``docs/scaling.json``) and write the doc; ``--render``
+    rewrites the doc from the kept measurements (after a change of its text)."""
+    import json
+    import sys
+
+    if "--render" in sys.argv[1:]:
+        kept = json.loads(RECORDS.read_text())
+    else:
+        kept = {"series": series_rows(), "records": out_of_core_rows()}
+        write_text_atomic(RECORDS, json.dumps(kept, indent=1) + "\n")
+    render(kept["series"], kept["records"])
 
 
 def render(series, records) -> None:
@@ -400,6 +431,9 @@ def render(series, records) -> None:
     fast_2048 = next(r for r in records if r["kind"] == "fast" and r["pixels"] == 2048 and r["planes"] == 61)
     fast_whole = f"{fast_2048['whole_mib']:.0f}"
     fast_ratio = f"{fast_2048['split_mib'] / fast_2048['whole_mib']:.2f}"
+    fast_sizes = [r for r in records if r["kind"] == "fast" and r["planes"] == 61]
+    fast_time = (f"{min(r['split_s'] / r['whole_s'] for r in fast_sizes):.1f} to "
+                 f"{max(r['split_s'] / r['whole_s'] for r in fast_sizes):.1f}")
     _plot(records, DOCS / "scaling.png")
     text = f"""# Scaling: series on workers, and memory in and out of core
 
@@ -421,7 +455,8 @@ interpreter, which is about 120-220 MiB per worker process here (Python, numpy, 
 Each case whole in one fresh worker process (2 threads), and split over two worker processes (one
 thread each): the wave mode's deconvolution in tiles of {TILE[0]} x {TILE[1]} lenslets that exchange
 their halos every iteration (`wave_richardson_lucy_dask`), the fast mode's pipeline in bands of
-lenslet rows (`reconstruct_chunked`). Wave: synthetic light fields with GUV optics (15 x 15 pixels
+lenslet rows read from the frames' TIFF files (`lazy_raw_image`) and its deconvolution in blocks of
+{PLANES_PER_CHUNK} planes (`reconstruct_chunked`). Wave: synthetic light fields with GUV optics (15 x 15 pixels
 per lenslet), planes over +-15 um, supersample 2, {WAVE_ITERATIONS} iterations (an iteration's memory
 does not grow with the iterations; its time does, linearly). Fast: synthetic frames of the paper's
 camera (33.8 px lenslets), planes over F, {FAST_ITERATIONS} iterations. MiB above rest as above; the
@@ -442,10 +477,13 @@ K // 2), 4096 x 4096 would need about {predicted_4096 / 1024:.1f} GiB (not run),
 fitting this {MACHINE_MIB // 1024} GiB machine at about {np.sqrt(limit_pixels):.0f} x {np.sqrt(limit_pixels):.0f}
 pixels at 31 planes, while a worker needs what one tile needs at any frame size (its exponent above). In time, {crossover} The fast mode's volume has one voxel per lenslet, so its
 whole frame stays small ({fast_whole} MiB above rest at 2048 x 2048, 61 planes, less than one worker's
-interpreter); split over workers, what each holds is dominated by parts that do not shrink with the
-frame's share (the frames a worker is sent, the stack and PSF spectra every deconvolution task reads,
-the bands' buffers), so its memory per worker stays {fast_ratio} of the whole frame's: out of core it
-bounds a long series' memory, not one fast-mode frame's.
+interpreter); split over workers, with the frames read from their TIFF files band by band and the focal
+stack deconvolved in blocks of planes, a worker holds {fast_ratio} of it (what stays is the interpreter's
+own growth during a run, a band's rows and buffers, the estimate's blocks a task reads). In time the
+fast mode's blocks lose: two workers take {fast_time} times the whole frame's time, because a block
+convolves plane by plane (Z^2 lateral products per convolution) where the whole frame makes one 3D
+FFT, and each iteration waits for the cluster twice. Out of core, the fast mode buys memory with
+time; a long series gains from workers frame by frame (above), not from splitting a frame.
 
 **Under a quarter of the working set, at full size**: two worker processes, each limited to its
 resident set at rest plus a quarter of the whole frame's working set (above), spilling and pausing off:
@@ -455,7 +493,9 @@ resident set at rest plus a quarter of the whole frame's working set (above), sp
 **Memory-limited runs** (tests, `tests/core/imaging/test_out_of_core.py`, two worker processes):
 each worker limited to its resident set at rest plus a quarter of the whole frame's working set,
 measured in the same test: a wave-mode frame of 96 x 96 lenslets (tiled: peak well under the limit,
-equal to the whole frame within 1e-5 of the maximum) and a 120-frame series of 1235 x 1235 frames
+equal to the whole frame within 1e-5 of the maximum), a fast-mode frame of 3072 x 3072 pixels at 61
+planes (read from TIFF files band by band, equal within 1e-5; at 2048 x 2048, above, the peak sits too
+near the nanny's 95 % for a test that must not flake) and a 120-frame series of 1235 x 1235 frames
 (frame by frame into OME-Zarr, equal within 1e-5); no worker lost, nothing spilled. Spilling and
 pausing are off there: distributed spills from 70 % of the limit, which at such limits is barely above
 the interpreter, and then wrote 2.5 GB for 16 MB of blocks (measured) - the storm the tiles avoid.
@@ -464,8 +504,8 @@ the interpreter, and then wrote 2.5 GB for 16 MB of blocks (measured) - the stor
 `reconstruct_series(..., client=)`, `reconstruct_chunked(..., client=, out=)`,
 `wave_richardson_lucy_dask(..., client=)` and `blocked_transport_matrix(..., client=)` (B in blocks of
 voxel rows, masks by map-reduce products). Frames must be readable and stores writable by every
-worker (a shared file system or an object store zarr reaches); numpy frames are scattered once, never
-embedded in the graph. The tests run these paths on LocalClusters of worker processes, which talk to
+worker (a shared file system or an object store zarr reaches); numpy frames are scattered in blocks of
+rows, never embedded in the graph. The tests run these paths on LocalClusters of worker processes, which talk to
 their scheduler over TCP exactly as remote workers do.
 """
     write_text_atomic(DOCS / "scaling.md", text)

@@ -225,12 +225,21 @@ def _reconstruct_out_of_core(args, sample, raw_path, depths, supersample, out, n
     import time
 
     from napari_vlfe.core.imaging.chunked import reconstruct_chunked
+    from napari_vlfe.core.imaging.raw_io import lazy_raw_image, white_statistics
 
     side = sample.setup.imaging
     grid, calibrate_s = _calibrated(sample, out)
     tile = (args.tiles, args.tiles) if args.tiles else None
+
+    def frame(path, array):
+        # a TIFF is read by each band from the file (the workers never hold a whole frame); other
+        # images are sent to the workers in blocks of rows
+        return lazy_raw_image(path) if path is not None and path.suffix.lower() in (".tif", ".tiff") else array
+
     start = time.perf_counter()
-    _, zstack = reconstruct_chunked(sample.raw, side, grid, white=sample.white, dark=sample.dark, depths_um=depths,
+    _, zstack = reconstruct_chunked(frame(raw_path, sample.raw), side, grid, white=frame(sample.white_path, sample.white),
+                                    dark=None if sample.dark is None else frame(sample.dark_path, sample.dark),
+                                    white_stats=white_statistics(sample.white, sample.dark), depths_um=depths,
                                     mode=args.mode, n_iter=args.iterations, supersample=supersample, tile=tile,
                                     antialias=not args.no_antialias, out=out / "zstack.ome.zarr", client=client,
                                     progress=None if args.quiet else _tqdm_progress())

@@ -43,7 +43,7 @@ _EXPORTS = {
     "decode_lightfield": "imaging.lightfield", "perspective_views": "imaging.lightfield",
     "DEFAULT_RL_ITERATIONS": "imaging.pipeline", "open_raw_lightfield": "imaging.pipeline",
     "reconstruct": "imaging.pipeline", "correct_raw": "imaging.raw_io", "read_lfc": "imaging.raw_io",
-    "read_raw_image": "imaging.raw_io", "focal_stack": "imaging.refocus", "focal_stack_dask": "imaging.refocus",
+    "read_raw_image": "imaging.raw_io", "lazy_raw_image": "imaging.raw_io", "focal_stack": "imaging.refocus", "focal_stack_dask": "imaging.refocus",
     "LightFieldPSF": "imaging.wave_psf", "wave_lightfield_psf": "imaging.wave_psf", "debye_field": "imaging.wave_psf",
     "WaveLightFieldModel": "imaging.wave_deconvolution", "wave_richardson_lucy": "imaging.wave_deconvolution",
     "wave_richardson_lucy_dask": "imaging.wave_deconvolution", "reconstruct_series": "imaging.series",

@@ -9,7 +9,7 @@ from __future__ import annotations
 import resource
 import sys
 
-__all__ = ["current_client", "persist_and_wait", "process_memory_mib", "reset_peak_memory", "worker_memory_mib", "worker_spilled_mib"]
+__all__ = ["current_client", "persist_and_wait", "scattered_array", "process_memory_mib", "reset_peak_memory", "worker_memory_mib", "worker_spilled_mib"]
 
 _MIB = 2.0**20
 
@@ -104,3 +104,32 @@ def persist_and_wait(collection, client=None):
     result = client.persist(collection)
     wait(result)
     return result
+
+
+def scattered_array(array, client=None, keep: list | None = None, row_starts=None):
+    """``array`` as a dask array that does not embed numpy data in its graph.
+
+    A dask array is returned as it is. On a cluster a numpy array is scattered (without content
+    hashing: equal frames are still separate data), whole or, given ``row_starts`` (increasing, the
+    first 0), in blocks of rows ``row_starts[i]:row_starts[i + 1]`` spread over the workers, and the
+    futures are appended to ``keep``: a graph names a scattered future by key only, so the caller
+    holds them until what reads them is computed. On the threaded scheduler (one process, shared
+    memory) the array is wrapped as one chunk.
+    """
+    import dask.array as da
+    import numpy as np
+
+    if array is None or isinstance(array, da.Array):
+        return array
+    array = np.asarray(array)
+    if client is None:
+        return da.from_array(array, chunks=-1)
+    starts = [0] if row_starts is None else [int(r) for r in row_starts]
+    if starts[0] != 0 or any(b <= a for a, b in zip(starts, starts[1:])) or starts[-1] >= max(array.shape[0], 1):
+        raise ValueError(f"row_starts must increase from 0 within the {array.shape[0]} rows, got {row_starts!r}")
+    bounds = [*starts, array.shape[0]]
+    pieces = [np.ascontiguousarray(array[a:b]) for a, b in zip(bounds[:-1], bounds[1:])]
+    futures = client.scatter(pieces, direct=True, hash=False)
+    if keep is not None:
+        keep.extend(futures)
+    return da.concatenate([da.from_delayed(f, shape=p.shape, dtype=p.dtype) for f, p in zip(futures, pieces)])

@@ -179,3 +179,108 @@ def test_a_120_frame_series_under_a_quarter_of_the_working_set(tmp_path, guv_dir
     stored = read_ome_zarr(store)
     assert stored.data.shape[0] == 120 and stored.data.chunks[0][0] == 1  # frame by frame
     np.testing.assert_allclose(np.asarray(stored.data), expected, rtol=0, atol=1e-5 * expected.max())
+
+
+def _fast_frame(pixels: int, n_planes: int):
+    """A frame of the paper's camera (60x / 1.2 NA, 33.8 px lenslets) showing 12 spheres between
+    ``n_planes`` planes over its focusable range, with its white and dark frames."""
+    from napari_vlfe.core.imaging.forward import synthetic_microsphere_sample
+    from napari_vlfe.core.optics.presets import paper_60x_setup
+
+    camera = paper_60x_setup((pixels, pixels)).imaging
+    n_lenslets = int((pixels - 8) // camera.lenslet_pitch_px)
+    depths = np.linspace(-camera.focusable_range_um() / 2, camera.focusable_range_um() / 2, n_planes)
+    rng = np.random.default_rng(1)
+    half = n_lenslets * camera.lateral_sample_spacing_um / 2
+    centres = np.column_stack([rng.uniform(depths[0], depths[-1], 12), rng.uniform(-half, half, (12, 2))])
+    frame = synthetic_microsphere_sample(camera, (n_lenslets, n_lenslets), centres_um=centres, radii_um=6.0,
+                                         depths_um=depths, image_shape=(pixels, pixels), seed=0)
+    return frame, depths
+
+
+def _whole_fast_frame(frame, depths, n_iter):
+    """The frame's pipeline in one process: (z-stack, working set above the resident set before it, MiB)."""
+    from napari_vlfe.core.imaging.pipeline import reconstruct
+
+    reset_peak_memory()
+    rest, _ = process_memory_mib()
+    zstack = reconstruct(frame.raw, frame.side, white=frame.white, dark=frame.dark, lenslet_grid=frame.lenslet_grid,
+                         depths_um=depths, n_iter=n_iter).zstack.data
+    return zstack, process_memory_mib()[1] - rest
+
+
+def _warm_up_bands(folder):
+    """Run the whole and the banded pipelines once on a small frame (imports, numba kernels, FFT
+    plans) on this worker's threads, then report its resident set at rest."""
+    import gc
+
+    import dask
+    import tifffile
+
+    from napari_vlfe.core.imaging.chunked import reconstruct_chunked
+    from napari_vlfe.core.imaging.raw_io import lazy_raw_image
+
+    frame, depths = _fast_frame(300, 5)
+    _whole_fast_frame(frame, depths, 1)
+    files = []
+    for name in ("raw", "white", "dark"):
+        files.append(f"{folder}/warm-{name}.tif")
+        tifffile.imwrite(files[-1], getattr(frame, name))
+    raw, white, dark = (lazy_raw_image(f) for f in files)
+    with dask.config.set(scheduler="threads"):  # inside a task the default would be this cluster
+        reconstruct_chunked(raw, frame.side, frame.lenslet_grid, white=white, dark=dark, depths_um=depths, n_iter=1)
+    del frame, raw, white, dark
+    gc.collect()
+    return process_memory_mib()[0]
+
+
+def test_a_fast_mode_frame_under_a_quarter_of_the_working_set(tmp_path):
+    """A 3072 x 3072 frame of the paper's camera at 61 planes in fast mode, its frames read from
+    TIFF files band by band: a worker allowed a quarter of the whole frame's working set above its
+    resident set at rest decodes and refocuses bands of lenslet rows and deconvolves blocks of
+    planes (the focal-stack PSF is as wide as the plane). At 2048 x 2048 (docs/scaling.md) the
+    per-worker peak sits within a few MiB of the 95 % at which a nanny terminates its worker,
+    too close for a test that must not flake; the margin grows with the frame."""
+    import dask
+    import distributed
+    import tifffile
+
+    from napari_vlfe.core.imaging.chunked import reconstruct_chunked
+    from napari_vlfe.core.imaging.raw_io import lazy_raw_image, white_statistics
+
+    frame, depths = _fast_frame(3072, 61)
+    n_iter = 3
+    files = {}
+    for name in ("raw", "white", "dark"):
+        files[name] = tmp_path / f"{name}.tif"
+        tifffile.imwrite(files[name], getattr(frame, name))
+    # 1. the whole frame in a fresh worker process: its working set above the process at rest
+    with distributed.LocalCluster(n_workers=1, threads_per_worker=1, processes=True, memory_limit=0,
+                                  dashboard_address=None) as cluster, distributed.Client(cluster) as client:
+        rest = client.submit(_warm_up_bands, str(tmp_path)).result()
+        whole, working_set = client.submit(_whole_fast_frame, client.scatter(frame), depths, n_iter).result()
+    assert working_set > 150  # MiB: large beside the interpreter, or the limit below would test nothing
+    # 2. two workers, each allowed its resident set at rest plus a quarter of that working set
+    limit_mib = rest + working_set / 4
+    with dask.config.set(BOUNDED), distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True,
+                                                            memory_limit=f"{limit_mib}MiB",
+                                                            dashboard_address=None) as cluster, \
+            distributed.Client(cluster) as client:
+        client.wait_for_workers(2)
+        before = set(client.scheduler_info()["workers"])
+        client.run(_warm_up_bands, str(tmp_path))
+        client.run(reset_peak_memory)
+        raw, white, dark = (lazy_raw_image(files[name]) for name in ("raw", "white", "dark"))
+        _, zstack = reconstruct_chunked(raw, frame.side, frame.lenslet_grid, white=white, dark=dark, depths_um=depths,
+                                        n_iter=n_iter, white_stats=white_statistics(frame.white, frame.dark),
+                                        client=client)
+        peaks = {address: memory[1] for address, memory in worker_memory_mib(client).items()}
+        after = set(client.scheduler_info()["workers"])
+        written = worker_spilled_mib(client)
+    print(f"rest {rest:.0f} MiB, whole-frame working set {working_set:.0f} MiB, limit {limit_mib:.0f} MiB, "
+          f"peaks {peaks}")
+    assert before == after  # no worker killed and replaced
+    assert max(peaks.values()) <= 0.95 * limit_mib
+    assert sum(written.values()) == 0
+    assert zstack.data.shape == whole.shape
+    assert np.abs(np.asarray(zstack.data) - whole).max() <= 1e-5 * whole.max()

@@ -110,3 +110,44 @@ def test_lfc_corrupt_or_incomplete(tmp_path):
         h5.create_group("geometry").attrs["ns"] = 3
     with pytest.raises(ValueError, match="/optics: missing group"):
         read_lfc(tmp_path / "partial.lfc")
+
+
+@pytest.mark.parametrize("layout", [{}, {"compression": "zlib", "rowsperstrip": 16}, {"tile": (32, 32)}])
+def test_lazy_frames_read_by_rows_equal_the_file(tmp_path, layout):
+    """Uncompressed (memory-mapped), compressed strips and tiles (tifffile's zarr view): any band
+    of rows equals what tifffile reads of the whole file, and the file is left as it was."""
+    from napari_vlfe.core.imaging.raw_io import lazy_raw_image
+
+    image = (np.arange(300 * 200).reshape(300, 200) * 7 % 4093).astype(np.uint16)
+    path = tmp_path / "frame.tif"
+    tifffile.imwrite(path, image, **layout)
+    before = _digest(path)
+    frame = lazy_raw_image(path, rows_per_chunk=50)
+    assert frame.shape == (300, 200) and frame.dtype == np.uint16 and frame.chunks[0] == (50,) * 6
+    reference = tifffile.imread(path)
+    for first, stop in ((0, 300), (37, 151), (299, 300), (120, 121)):
+        assert np.array_equal(frame[first:stop].compute(), reference[first:stop])
+    assert _digest(path) == before
+
+
+def test_lazy_guv_frame_equals_the_eager_reader(guv_dir):
+    from napari_vlfe.core.imaging.raw_io import lazy_raw_image
+
+    path = guv_dir / "Lightfield_GUVExperim1.tif"
+    assert np.array_equal(lazy_raw_image(path, rows_per_chunk=64).compute(), read_raw_image(path))
+
+
+def test_lazy_frames_refuse_what_is_not_one_frame(tmp_path):
+    from napari_vlfe.core.imaging.raw_io import lazy_raw_image
+
+    tifffile.imwrite(tmp_path / "stack.tif", np.zeros((3, 20, 20), np.uint16))
+    with pytest.raises(ValueError, match="one page"):
+        lazy_raw_image(tmp_path / "stack.tif")
+    with pytest.raises(FileNotFoundError):
+        lazy_raw_image(tmp_path / "missing.tif")
+    tifffile.imwrite(tmp_path / "frame.tif", np.zeros((20, 20), np.uint16))
+    with pytest.raises(ValueError, match="rows_per_chunk"):
+        lazy_raw_image(tmp_path / "frame.tif", rows_per_chunk=0)
+    (tmp_path / "broken.tif").write_bytes(b"II*\x00garbage")
+    with pytest.raises(ValueError, match="cannot read"):
+        lazy_raw_image(tmp_path / "broken.tif")

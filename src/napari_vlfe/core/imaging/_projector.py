@@ -180,13 +180,15 @@ def padded_views(lf, aperture=None) -> np.ndarray:
 
 
 def back_project_planes(lf, aperture, slope_y, slope_x, d_um, depths_um, y_axis, x_axis, *, n_t_total=None, t_lo=0,
-                        want_count=True, padded=None):
+                        want_count=True, padded=None, out=None):
     """Sum of the rays of ``lf`` (V, U, Tb, S; rows ``t_lo`` ... of a ``n_t_total``-row array) on
     the planes ``depths_um``, with lenslet-wide hats; returns (planes, ray counts), float64 (Z, Y, X) each.
 
     The count is the summed hat weight of every ray inside the NA of the *whole* array at each
     pixel (what refocusing divides by); it needs no data: a (Y, views) x (views, X) product per plane.
-    ``padded``: :func:`padded_views` of ``lf`` and ``aperture`` made before (several calls)."""
+    ``padded``: :func:`padded_views` of ``lf`` and ``aperture`` made before (several calls).
+    ``out``: a float64 (Z, Y, X) array the planes are added to (and returned), e.g. one sum over
+    the bands of a frame."""
     n_v, n_u, n_tb, n_s = lf.shape
     n_t_total = n_tb if n_t_total is None else int(n_t_total)
     depths = np.atleast_1d(np.asarray(depths_um, dtype=np.float64))
@@ -194,7 +196,13 @@ def back_project_planes(lf, aperture, slope_y, slope_x, d_um, depths_um, y_axis,
     sy, sx = slope_y[inside], slope_x[inside]
     y_start, y_step = _positions(y_axis, sy, depths, lenslet_offsets(n_t_total, d_um)[0], d_um)
     x_start, x_step = _positions(x_axis, sx, depths, lenslet_offsets(n_s, d_um)[0], d_um)
-    planes = np.zeros((depths.size, len(y_axis), len(x_axis)))
+    if out is None:
+        planes = np.zeros((depths.size, len(y_axis), len(x_axis)))
+    elif out.shape != (depths.size, len(y_axis), len(x_axis)) or out.dtype != np.float64:
+        raise ValueError(f"out must be float64 of shape {(depths.size, len(y_axis), len(x_axis))}, got {out.dtype} "
+                         f"{out.shape}")
+    else:
+        planes = out
     # the whole array in hand: its ray count comes with the gather; a band needs the whole array's
     whole = int(t_lo) == 0 and n_tb == n_t_total
     counts = np.zeros_like(planes) if (want_count and whole) else np.zeros((1, 1, 1))
@@ -218,9 +226,16 @@ def ray_counts(aperture, slope_y, slope_x, d_um, depths_um, y_axis, x_axis, n_t,
     inside = np.asarray(aperture, dtype=bool)
     y_start, y_step = _positions(y_axis, slope_y[inside], depths, lenslet_offsets(n_t, d_um)[0], d_um)
     x_start, x_step = _positions(x_axis, slope_x[inside], depths, lenslet_offsets(n_s, d_um)[0], d_um)
-    cy = _count_weights(y_start, y_step, len(y_axis), int(n_t))  # (Z, Y, Q)
-    cx = _count_weights(x_start, x_step, len(x_axis), int(n_s))  # (Z, X, Q)
-    return np.matmul(cy, cx.transpose(0, 2, 1))
+    counts = np.empty((depths.size, len(y_axis), len(x_axis)))
+    # the per-axis weights of every view are (Y + X) x views per plane (0.8 MB at 60 lenslets and
+    # 850 views): a plane or a few at a time keep them to ~1 MB, whatever the depth count
+    group = max(1, int(2**20 // max(8 * (len(y_axis) + len(x_axis)) * y_start.shape[1], 1)))
+    for z0 in range(0, depths.size, group):
+        z1 = min(depths.size, z0 + group)
+        cy = _count_weights(y_start[z0:z1], y_step, len(y_axis), int(n_t))  # (z, Y, Q)
+        cx = _count_weights(x_start[z0:z1], x_step, len(x_axis), int(n_s))  # (z, X, Q)
+        np.matmul(cy, cx.transpose(0, 2, 1), out=counts[z0:z1])
+    return counts
 
 
 @numba.njit(parallel=True, cache=True)

@@ -4,32 +4,35 @@ Every step works on bands of lenslet rows or lateral tiles:
 
 * **decode**: each band of lenslet rows reads only the sensor rows under it (dark and white
   correction are per pixel, so they run on the same band);
-* **fast mode**: each band contributes its rays to every plane; the contributions are summed by a
-  dask tree reduction and normalised by the ray count, which needs no data; the focal stack is
-  deconvolved in chunks of planes (:func:`~.deconvolution.richardson_lucy_planes_dask`: its PSF
-  spans the depth range, so lateral tiles would need halos as wide as the plane), or in lateral
-  tiles given ``tile`` (:func:`~.deconvolution.richardson_lucy_dask`);
+* **fast mode**: each band contributes its rays to every plane (decoded and back-projected a
+  few lenslet rows at a time into one sum per band); the contributions are summed by a dask tree
+  reduction and normalised by the ray count, which needs no data; the focal stack is deconvolved
+  in blocks of planes (:func:`~.deconvolution.richardson_lucy_planes_dask`: its PSF spans the
+  depth range, so lateral tiles would need halos as wide as the plane), or in lateral tiles given
+  ``tile`` (:func:`~.deconvolution.richardson_lucy_dask`);
 * **wave mode**: the decoded bands form the light field as a dask array, deconvolved by
   :func:`~.wave_deconvolution.wave_richardson_lucy_dask` in lateral tiles that exchange halos
   every iteration: a worker holds a few tiles and one tile's model, never the whole frame's.
 
-Frames given as numpy arrays are scattered to the cluster (or wrapped) once, never embedded in the
-graph; with ``out`` the z-stack is written to OME-Zarr block by block from the workers.
+Frames given as dask arrays (:func:`~.raw_io.lazy_raw_image`: a TIFF read by rows) are read band
+by band where the bands run; numpy frames are scattered to the cluster in blocks of rows, one per
+band, spread over the workers (or wrapped, on threads), never embedded in the graph. In fast mode
+the frames are released once the focal stack is made. With ``out`` the z-stack is written to
+OME-Zarr block by block from the workers.
 
 Where it is out of core: in wave mode, whose working set (the model: depths x supersample^2 x
-pixels x lenslets) grows with the frame, the memory a worker needs grows with the tile instead
-(``docs/scaling.md``). The fast mode's volume has one voxel per lenslet and its focal-stack PSF spans
-the whole depth range (wider than a 60-lenslet plane at 61 planes), so its deconvolution is split
-by planes: a task holds the small stack and plane spectra, not the padded 3D transforms; the bands
-save the decoding's and refocusing's frame-sized buffers. Both equal :func:`~.pipeline.reconstruct` with the
-same lenslet grid (tests check it).
+pixels x lenslets) grows with the frame, the memory a worker needs grows with the tile instead.
+In fast mode a worker holds a band's rows and buffers, its share of the focal stack's blocks and
+one block's spectra: well under a quarter of the whole frame's working set at 2048 x 2048 and 61
+planes (``docs/scaling.md``). Both equal :func:`~.pipeline.reconstruct` with the same lenslet grid
+(tests check it).
 """
 
 from __future__ import annotations
 
 import numpy as np
 
-from napari_vlfe.core.cluster import persist_and_wait
+from napari_vlfe.core.cluster import persist_and_wait, scattered_array
 from napari_vlfe.core.grid import Volume
 from napari_vlfe.core.imaging._projector import back_project_planes, ray_counts
 from napari_vlfe.core.imaging.calibration import LensletGrid
@@ -49,15 +52,29 @@ __all__ = ["reconstruct_chunked"]
 
 # output planes per deconvolution task when the fast mode's PSF is as wide as the plane
 PLANES_PER_CHUNK = 8
+# lenslet rows decoded and back-projected at once inside a band task (its buffers' size)
+ROWS_PER_PASS = 2
 
 
 def _band_partial(raw_rows, dark_rows, white_rows, white_stats, first_row, grid, n, t0, t1, slope_y, slope_x, n_s, n_t,
                   d, depths, y_axis, x_axis):
-    """Decode one band of lenslet rows and return its unnormalised contribution to every plane."""
-    corrected = correct_raw(raw_rows, dark_rows, white_rows, white_stats=white_stats)
-    lf = decode_rows(corrected, first_row, grid, n, t0, t1)  # (V, U, tb, S)
-    planes, _ = back_project_planes(lf, pupil_mask(n, n), slope_y, slope_x, d, depths, y_axis, x_axis, n_t_total=n_t,
-                                    t_lo=t0, want_count=False)
+    """Decode one band of lenslet rows and return its unnormalised contribution to every plane.
+
+    The band is decoded and back-projected ``ROWS_PER_PASS`` lenslet rows at a time into one sum:
+    a task's buffers stay those of a few rows, while its output (a whole stack, since defocus
+    spreads every row over most of each plane) is one per task, not one per few rows, so the
+    stacks waiting to be summed stay few."""
+    planes = np.zeros((len(depths), len(y_axis), len(x_axis)))
+    aperture = pupil_mask(n, n)
+    height = raw_rows.shape[0]
+    for a in range(t0, t1, ROWS_PER_PASS):
+        b = min(t1, a + ROWS_PER_PASS)
+        r0, r1 = (r - first_row for r in rows_needed(grid, n, a, b, first_row + height))
+        rows = [None if f is None else f[r0:r1] for f in (raw_rows, dark_rows, white_rows)]
+        corrected = correct_raw(rows[0], rows[1], rows[2], white_stats=white_stats)
+        lf = decode_rows(corrected, first_row + r0, grid, n, a, b)  # (V, U, b - a, S)
+        back_project_planes(lf, aperture, slope_y, slope_x, d, depths, y_axis, x_axis, n_t_total=n_t, t_lo=a,
+                            want_count=False, out=planes)
     return planes.astype(np.float32)
 
 
@@ -72,23 +89,6 @@ def _decode_band(raw_rows, dark_rows, white_rows, white_stats, first_row, grid, 
     return decode_rows(correct_raw(raw_rows, dark_rows, white_rows, white_stats=white_stats), first_row, grid, n, t0, t1)
 
 
-def _as_dask(frame, client, keep: list):
-    """A frame as a dask array without embedding numpy data in the graph: scattered to the cluster
-    (the future kept in ``keep`` until the graph that reads it is done: a graph names a scattered
-    future by key only, and a future the client drops is released on the cluster), or one wrapped
-    chunk (the threaded scheduler shares this process's memory)."""
-    import dask.array as da
-
-    if frame is None or isinstance(frame, da.Array):
-        return frame
-    frame = np.asarray(frame)
-    if client is not None:
-        future = client.scatter(frame, direct=True, hash=False)
-        keep.append(future)
-        return da.from_delayed(future, shape=frame.shape, dtype=frame.dtype)
-    return da.from_array(frame, chunks=-1)
-
-
 def reconstruct_chunked(
     raw,
     side: OpticalSide,
@@ -101,7 +101,7 @@ def reconstruct_chunked(
     n_iter: int | None = None,
     supersample: int | None = None,
     n_directions: int | None = None,
-    lenslet_rows_per_chunk: int = 2,
+    lenslet_rows_per_chunk: int = 8,
     tile: tuple[int, int] | None = None,
     white_stats: tuple[float, float] | None = None,
     antialias: bool = True,
@@ -170,16 +170,27 @@ def reconstruct_chunked(
     if white is not None and white_stats is None:
         # the frame-wide white statistics (calibration data, read once) so every band agrees
         white_stats = white_statistics(np.asarray(white), None if dark is None else np.asarray(dark))
-    scattered: list = []  # held until the z-stack is computed or stored
-    frames = [_as_dask(f, client, scattered) for f in (raw, dark, white)]
+    band_rows = []  # (first lenslet row, last + 1, first sensor row, last + 1) per task
+    for t0 in range(0, n_t, int(lenslet_rows_per_chunk)):
+        t1 = min(n_t, t0 + int(lenslet_rows_per_chunk))
+        band_rows.append((t0, t1, *rows_needed(lenslet_grid, n, t0, t1, raw.shape[0])))
+    # numpy frames go to the cluster in blocks of rows, one per band, spread over the workers (a
+    # band reads its block and the few rows of the next one its lenslets reach): no worker is sent
+    # a whole frame
+    starts = sorted({0, *(r0 for _, _, r0, _ in band_rows[1:])})
+    scattered: list = []  # held until the frames are read
+    frames = [scattered_array(f, client, scattered, row_starts=starts) for f in (raw, dark, white)]
 
     def bands(function, *extra):
         """One task per band of lenslet rows, reading the sensor rows under it."""
-        for t0 in range(0, n_t, int(lenslet_rows_per_chunk)):
-            t1 = min(n_t, t0 + int(lenslet_rows_per_chunk))
-            r0, r1 = rows_needed(lenslet_grid, n, t0, t1, raw.shape[0])
+        for t0, t1, r0, r1 in band_rows:
             rows = [None if f is None else f[r0:r1] for f in frames]
             yield t0, t1, dask.delayed(function, pure=True)(*rows, white_stats, r0, lenslet_grid, n, t0, t1, *extra)
+
+    def release_frames():
+        # once the bands are computed nothing reads the frames: their blocks leave the workers
+        frames.clear()
+        scattered.clear()
 
     if mode == "wave":
         zstack = _wave_chunked(bands, side, lenslet_grid, frames, depths_um, supersample, n_iter, n, tile, antialias,
@@ -187,7 +198,7 @@ def reconstruct_chunked(
         focal = None
     else:
         focal, zstack = _fast_chunked(bands, side, lenslet_grid, depths_um, supersample, n_iter, n, tile, client,
-                                      progress)
+                                      progress, release_frames)
     if out is not None:
         from napari_vlfe.core.io.ome_zarr import read_ome_zarr, write_ome_zarr
 
@@ -211,7 +222,8 @@ def reconstruct_chunked(
     return focal, zstack
 
 
-def _fast_chunked(bands, side, lenslet_grid, depths_um, supersample, n_iter, n, tile, client, progress):
+def _fast_chunked(bands, side, lenslet_grid, depths_um, supersample, n_iter, n, tile, client, progress,
+                  release_frames):
     import dask.array as da
 
     if supersample != 1:
@@ -230,6 +242,8 @@ def _fast_chunked(bands, side, lenslet_grid, depths_um, supersample, n_iter, n, 
     stack = da.map_blocks(_normalise, total.rechunk(grid.shape), geometry.aperture, slope_y, slope_x, n_t, n_s, d,
                           depths, y_axis, x_axis, dtype=np.float32)
     stack = persist_and_wait(stack, client)
+    del partials, total
+    release_frames()
     psf = focal_stack_psf(geometry, grid)
     if tile is None:
         # The PSF spans every defocus of the depth range: lateral tiles would carry halos about as

@@ -357,24 +357,123 @@ def richardson_lucy_dask(
     return np.asarray(result)
 
 
-def _plane_spectra(volume: np.ndarray, shape) -> np.ndarray:
-    """Lateral 2D spectra of every plane (complex64 for float32 input)."""
-    return sp_fft.rfft2(np.asarray(volume, dtype=np.float32), s=shape, axes=(1, 2), workers=1)
+def _cropped_planes(psf: np.ndarray) -> list:
+    """Each plane of a PSF cut to the box around its non-zero values: ``(row, column, values)`` with
+    the box's first row and column in the plane, or None for an empty plane. The focal-stack PSF's
+    planes widen with defocus, so the boxes hold about a third of its samples (what every worker
+    is sent)."""
+    planes = []
+    for plane in psf:
+        rows, columns = np.nonzero(plane)
+        if rows.size == 0:
+            planes.append(None)
+            continue
+        y0, y1, x0, x1 = rows.min(), rows.max() + 1, columns.min(), columns.max() + 1
+        planes.append((int(y0), int(x0), np.ascontiguousarray(plane[y0:y1, x0:x1], dtype=np.float32)))
+    return planes
 
 
-def _convolve_planes(volume, kernel_spectra, z0, z1, shape, half, out_shape):
-    """Planes ``z0:z1`` of the linear 3D 'same' convolution of ``volume`` with a kernel given as its
-    planes' lateral spectra: every output plane sums, over the input planes, one product of spectra."""
-    n_z, k_z = volume.shape[0], kernel_spectra.shape[0]
-    spectra = _plane_spectra(volume, shape)
-    out = np.empty((z1 - z0, *spectra.shape[1:]), dtype=np.complex64)
-    for z in range(z0, z1):
-        k = z - np.arange(n_z) + half[0]  # kernel plane meeting each input plane
-        valid = (k >= 0) & (k < k_z)
-        out[z - z0] = np.einsum("kyx,kyx->yx", kernel_spectra[k[valid]], spectra[valid])
-    planes = sp_fft.irfft2(out, s=shape, axes=(1, 2), workers=1)
-    return np.ascontiguousarray(planes[:, half[1]:half[1] + out_shape[1], half[2]:half[2] + out_shape[2]],
-                                dtype=np.float32)
+def _kernel_spectrum(plane, shape) -> np.ndarray | None:
+    """The lateral spectrum of one cut PSF plane at FFT size ``shape``: what ``rfft2(plane, s=shape)``
+    of the whole plane gives (the box placed where it was, samples beyond ``shape`` dropped as
+    rfft2 drops them)."""
+    if plane is None:
+        return None
+    y0, x0, values = plane
+    if y0 >= shape[0] or x0 >= shape[1]:
+        return None
+    padded = np.zeros(shape, dtype=np.float32)
+    h, w = min(values.shape[0], shape[0] - y0), min(values.shape[1], shape[1] - x0)
+    padded[y0:y0 + h, x0:x0 + w] = values[:h, :w]
+    return sp_fft.rfft2(padded, workers=1)
+
+
+def _plane_sums(kernel_planes, z0, z1, shape, half, placed_at, blocks, with_support=False):
+    """The lateral spectra of planes ``z0:z1`` of the linear 3D convolution of a volume with a
+    kernel, and (``with_support``) of the kernel summed over the volume's planes.
+
+    The volume is given as blocks of planes that sit in a larger zero volume at ``placed_at``
+    (z, y, x: where the first block's first plane and first sample sit), the kernel as its cut
+    planes (:func:`_cropped_planes`). Output plane z sums, over the input planes z', the product
+    of the lateral spectra of input plane z' and kernel plane ``z - z' + half``. The input planes
+    are visited in order, each transformed once; the kernel planes they meet slide by one per
+    input plane, so each kernel spectrum is made once and dropped when no later input plane needs
+    it. A task holds its output planes' spectra and ``z1 - z0`` kernel spectra, never all planes'
+    spectra at once. The support, ``sum_{z'} F(h[z - z' + half])``, times the spectrum of a plane
+    of ones over the volume's lateral extent, is the convolution of the volume's region (every
+    plane the same): what Richardson-Lucy's sensitivity ``H^T M`` needs, without a pass of its own.
+    """
+    k_z = len(kernel_planes)
+    accumulated = np.zeros((z1 - z0, shape[0], shape[1] // 2 + 1), dtype=np.complex64)
+    support = np.zeros_like(accumulated) if with_support else None
+    kernels: dict[int, np.ndarray | None] = {}
+    placed = np.zeros(shape, dtype=np.float32)
+    z_in, y_in, x_in = placed_at
+    for block in blocks:
+        for plane in block:
+            meets = [(z - z0, z - z_in + half[0]) for z in range(z0, z1) if 0 <= z - z_in + half[0] < k_z]
+            # a plane of zeros (a ratio's planes where the blur vanished) adds nothing but support
+            nonzero = bool(plane.any())
+            if meets and (nonzero or with_support):
+                if nonzero:
+                    placed[y_in:y_in + plane.shape[0], x_in:x_in + plane.shape[1]] = plane
+                    spectrum = sp_fft.rfft2(placed, workers=1)
+                for i, k in meets:
+                    if k not in kernels:
+                        kernels[k] = _kernel_spectrum(kernel_planes[k], shape)
+                    if kernels[k] is None:
+                        continue
+                    if nonzero:
+                        accumulated[i] += kernels[k] * spectrum
+                    if with_support:
+                        support[i] += kernels[k]
+            z_in += 1
+            # the next input plane meets kernel planes up to z1 - 1 - z_in + half: drop the others
+            for k in [k for k in kernels if k > z1 - 1 - z_in + half[0]]:
+                del kernels[k]
+    return accumulated, support
+
+
+def _cut(spectrum, shape, half, window) -> np.ndarray:
+    """One plane from its lateral spectrum, the 'same' window's samples ``window`` (y, x, ny, nx)."""
+    plane = sp_fft.irfft2(spectrum, s=shape, workers=1)
+    y, x, n_y, n_x = window
+    return plane[half[1] + y:half[1] + y + n_y, half[2] + x:half[2] + x + n_x].astype(np.float32)
+
+
+def _blurred_planes(kernel, z0, z1, shape, half, placed_at, window, *blocks):
+    """Planes ``z0:z1`` of the linear 3D 'same' convolution of a volume (blocks of planes placed at
+    ``placed_at``) with a kernel (its cut planes in a 1-tuple: the object every worker is sent
+    once), the samples ``window`` (y, x, ny, nx) of each plane kept (:func:`_plane_sums`)."""
+    (kernel_planes,) = kernel
+    spectra, _ = _plane_sums(kernel_planes, z0, z1, shape, half, placed_at, blocks)
+    # plane by plane: no second stack of full-size planes beside the spectra
+    return np.stack([_cut(spectrum, shape, half, window) for spectrum in spectra])
+
+
+def _updated_planes(kernel, z0, z1, shape, half, placed_at, measured_window, estimate, *blocks):
+    """The Richardson-Lucy update of the estimate's planes ``z0:z1``: ``estimate`` times the
+    ratio's blocks convolved with the mirrored kernel, divided by the sensitivity ``H^T M`` (the
+    mirrored kernel's support times the measured region ``measured_window`` (y, x, ny, nx) of
+    every plane; None: no division, ``boundary="zero"``), clipped at 0."""
+    (kernel_planes,) = kernel
+    everywhere = (0, 0, estimate.shape[1], estimate.shape[2])
+    spectra, support = _plane_sums(kernel_planes, z0, z1, shape, half, placed_at, blocks,
+                                   with_support=measured_window is not None)
+    if measured_window is not None:
+        y, x, n_y, n_x = measured_window
+        measured = np.zeros(shape, dtype=np.float32)
+        measured[y:y + n_y, x:x + n_x] = 1.0
+        measured_spectrum = sp_fft.rfft2(measured, workers=1)
+    updated = np.empty(estimate.shape, dtype=np.float32)
+    for i in range(z1 - z0):  # plane by plane: the temporaries stay one plane's
+        correction = _cut(spectra[i], shape, half, everywhere)
+        if measured_window is not None:
+            sensitivity = _cut(support[i] * measured_spectrum, shape, half, everywhere)
+            # voxels (almost) no measurement sees keep no light instead of a division by ~0
+            correction /= np.where(sensitivity > 1e-3, sensitivity, np.float32(np.inf))
+        np.clip(np.asarray(estimate[i], dtype=np.float32) * correction, 0.0, None, out=updated[i])
+    return updated
 
 
 def richardson_lucy_planes_dask(stack, psf: np.ndarray, n_iter: int = 30, *, planes_per_chunk: int = 8,
@@ -383,12 +482,18 @@ def richardson_lucy_planes_dask(stack, psf: np.ndarray, n_iter: int = 30, *, pla
 
     Lateral tiles need halos of the PSF's half width; when that is as large as the plane (the fast
     mode's PSF spans every defocus of the depth range) they cannot split the work, so this splits
-    it by planes instead. Each task makes one chunk of output planes from the whole (small, one
-    voxel per lenslet) stack: the lateral 2D spectra of its planes and, per output plane, the sum
-    over input planes of their product with the PSF's plane spectra (the z direction summed
-    directly, the lateral plane by FFT). A worker holds the stack, its planes' spectra and the
-    PSF's, never the padded 3D transforms of the in-memory version; the cost is Z^2 plane products
-    per convolution instead of one 3D FFT, so it is slower on one machine.
+    it by planes instead. The estimate (on the extended volume), the stack and the ratio (on the
+    stack's voxels only: the ratio is 0 where nothing was measured, 1/5 of the extended volume for
+    the fast mode's 2048 x 2048 frames) are held as blocks of ``planes_per_chunk`` planes spread
+    over the workers. An iteration is two kinds of task per block of output planes: the blur,
+    which reads the estimate's blocks plane by plane and sums, per output plane, the products of
+    lateral spectra with the PSF's planes (the z direction summed directly, the lateral plane by
+    FFT); and the update, which convolves the ratio's blocks with the mirrored PSF the same way,
+    makes the sensitivity ``H^T M`` from the PSF planes it meets (no stored volume) and returns the
+    updated estimate's block. Each worker is sent the PSF once, its planes cut to their support. A
+    worker holds its share of the blocks, the blocks a task reads and one block's spectra, never a
+    whole padded 3D transform; the cost is Z^2 plane products per convolution instead of one 3D
+    FFT, so it is slower on one machine (``docs/scaling.md``).
 
     Parameters
     ----------
@@ -396,7 +501,7 @@ def richardson_lucy_planes_dask(stack, psf: np.ndarray, n_iter: int = 30, *, pla
     psf : ndarray
         As in :func:`richardson_lucy` (float32 arithmetic).
     planes_per_chunk : int
-        Output planes per task.
+        Planes per block (and output planes per convolution task).
     client : distributed.Client, optional
         Default: the client this process made current, if any; else the threaded scheduler.
     boundary : {"lateral", "extended", "zero"}
@@ -410,12 +515,13 @@ def richardson_lucy_planes_dask(stack, psf: np.ndarray, n_iter: int = 30, *, pla
     Notes
     -----
     ``(h * x)[z] = sum_{z'} F^-1( F(h[z - z']) F(x[z']) )`` with F the lateral 2D transform, then the
-    Richardson-Lucy update of :func:`richardson_lucy`.
+    Richardson-Lucy update of :func:`richardson_lucy`. Every measured plane is the same region M, so
+    ``(H^T M)[z] = F^-1( F(M) sum_{z' measured} F(h^T[z - z']) )``.
     """
     import dask
     import dask.array as da
 
-    from napari_vlfe.core.cluster import current_client
+    from napari_vlfe.core.cluster import current_client, scattered_array
 
     client = current_client(client)
     volume = stack if isinstance(stack, Volume) else None
@@ -426,65 +532,67 @@ def richardson_lucy_planes_dask(stack, psf: np.ndarray, n_iter: int = 30, *, pla
         raise ValueError(f"planes_per_chunk must be a positive integer, got {planes_per_chunk!r}")
     if boundary not in ("lateral", "extended", "zero"):
         raise ValueError(f"boundary must be 'lateral', 'extended' or 'zero', got {boundary!r}")
+    per_chunk = int(planes_per_chunk)
     convolver = FFTConvolver(psf, workers=1, dtype=np.float32)  # normalised and checked for symmetry
     half = convolver.half
-    observed = np.clip(np.asarray(client.compute(da.asarray(data)).result() if client is not None and
-                                  isinstance(data, da.Array) else np.asarray(data), dtype=np.float32), 0.0, None)
-    if not np.isfinite(observed).all():
+    keep: list = []  # scattered inputs, held until the result is computed
+    data = scattered_array(data, client, keep)
+    finite, scale, mean = dask.compute(da.isfinite(data).all(), da.clip(data, 0, None).max(),
+                                       da.clip(data, 0, None).astype(np.float64).mean(),
+                                       **({"scheduler": client} if client is not None else {}))
+    if not bool(finite):
         raise ValueError("stack contains NaN or inf; expected finite values")
-    scale = float(observed.max()) if observed.size else 0.0
+    scale, mean = (float(scale), float(mean)) if data.size else (0.0, 0.0)
     eps = max(scale, 1e-30) * 1e-7
-    mean = float(observed.mean(dtype=np.float64)) if observed.size else 0.0
-    pad, inner, extended = _extension(observed.shape, psf, boundary)
+    pad, inner, extended = _extension(data.shape, psf, boundary)
     shape = tuple(sp_fft.next_fast_len(s + p // 2, real=True) for s, p in zip(extended[1:], psf.shape[1:]))
-    spectra = sp_fft.rfft2(convolver.psf, s=shape, axes=(1, 2), workers=-1).astype(np.complex64)
-    mirror = spectra if convolver.symmetric else sp_fft.rfft2(convolver.mirror, s=shape, axes=(1, 2),
-                                                               workers=-1).astype(np.complex64)
+    blocks = (per_chunk, extended[1], extended[2])
 
     def share(value):
-        # the PSF's spectra go to every worker once, as one future each task names
+        # the PSF's cut planes go to every worker once, as one future each task names
         return client.scatter(value, broadcast=True, hash=False) if client is not None else dask.delayed(value)
 
-    kernel = share(spectra)
-    kernel_mirror = kernel if mirror is spectra else share(mirror)
-    bounds = [(z0, min(extended[0], z0 + int(planes_per_chunk))) for z0 in range(0, extended[0], int(planes_per_chunk))]
-    task = dask.delayed(_convolve_planes, pure=True)
-
-    def convolve(whole, mirrored=False):
-        parts = [da.from_delayed(task(whole, kernel_mirror if mirrored else kernel, z0, z1, shape, half, extended),
-                                 shape=(z1 - z0, *extended[1:]), dtype=np.float32) for z0, z1 in bounds]
-        return da.concatenate(parts)
+    # one object (a scattered list would be one future per plane)
+    kernel = share((_cropped_planes(convolver.psf),))
+    kernel_mirror = kernel if convolver.symmetric else share((_cropped_planes(convolver.mirror),))
+    keep += [kernel, kernel_mirror]
+    stack_at = tuple(sl.start for sl in inner)
+    inside = (inner[1].start, inner[2].start, data.shape[1], data.shape[2])  # the stack's lateral window
+    blurred_task = dask.delayed(_blurred_planes, pure=True)
+    updated_task = dask.delayed(_updated_planes, pure=True)
 
     def persist(array):
         return persist_and_wait(array, client)
 
-    def one_chunk(array):
-        # the whole (small) stack as one block: every output task reads all planes
-        return persist(array.rechunk(extended))
-
-    observed_ext = np.zeros(extended, dtype=np.float32)
-    observed_ext[inner] = observed
-    measured_np = np.zeros(extended, dtype=np.float32)
-    measured_np[inner] = 1.0
-    # the focal stack is the size of one plane's spectra: persisted once as blocks of planes
-    obs = persist(da.from_array(observed_ext, chunks=(int(planes_per_chunk), *extended[1:])))
-    measured = persist(da.from_array(measured_np, chunks=(int(planes_per_chunk), *extended[1:])))
-    if boundary != "zero":
-        sensitivity = convolve(measured, mirrored=True)
-        sensitivity = persist(da.where(sensitivity > 1e-3, sensitivity, np.inf).astype(np.float32))
-    estimate = one_chunk(da.full(extended, mean, dtype=np.float32, chunks=extended))
+    # The stack, the blur over its voxels and the ratio live only on the stack's voxels (the ratio
+    # is 0 beyond them, where nothing was measured); the estimate on the extended volume. A task
+    # makes one block of output planes from all of its input's blocks.
+    observed = persist(da.clip(data.astype(np.float32), 0.0, None).rechunk((per_chunk, -1, -1), method="tasks"))
+    estimate = persist(da.full(extended, mean, dtype=np.float32, chunks=blocks))
+    z_blocks = np.cumsum((0,) + estimate.chunks[0])
     n_iter = int(n_iter)
     for k in range(n_iter):
         report(progress, k, n_iter, "deconvolve: Richardson-Lucy iterations (planes as chunks)")
-        blurred = convolve(estimate)
-        # persisted and held by name until the estimate that reads it is computed: a graph names
-        # persisted futures by key only, and a dropped future is released (lost dependencies)
-        ratio = one_chunk(da.where((blurred > eps) & (measured > 0), obs / da.maximum(blurred, eps),
-                                   np.float32(0)).astype(np.float32))
-        correction = convolve(ratio, mirrored=True)
-        if boundary != "zero":
-            correction = correction / sensitivity
-        estimate = one_chunk(da.clip(estimate * correction, 0.0, None).astype(np.float32))
+        parts = list(estimate.to_delayed().ravel())
+        blurred = da.concatenate([
+            da.from_delayed(blurred_task(kernel, z0, min(z0 + per_chunk, inner[0].stop), shape, half, (0, 0, 0),
+                                         inside, *parts),
+                            shape=(min(z0 + per_chunk, inner[0].stop) - z0, *data.shape[1:]), dtype=np.float32)
+            for z0 in range(inner[0].start, inner[0].stop, per_chunk)])
+        # a ratio over a vanishing blur is set to 0, not inf
+        ratio = da.where(blurred > eps, observed / da.maximum(blurred, eps), np.float32(0)).astype(np.float32)
+        ratio_parts = list(ratio.to_delayed().ravel())
+        estimate_parts = list(estimate.to_delayed().ravel())
+        updated = da.concatenate([
+            da.from_delayed(updated_task(kernel_mirror, int(z0), int(z1), shape, half, stack_at,
+                                         None if boundary == "zero" else inside, own, *ratio_parts),
+                            shape=(int(z1 - z0), *extended[1:]), dtype=np.float32)
+            for z0, z1, own in zip(z_blocks[:-1], z_blocks[1:], estimate_parts)])
+        # persisted and held by name until the next estimate is computed: a graph names persisted
+        # futures by key only, and a dropped future is released (lost dependencies)
+        estimate = persist(updated)
+        # the iteration's graphs name the previous estimate's futures: dropped, so is it
+        del parts, blurred, ratio, ratio_parts, estimate_parts, updated
     report(progress, n_iter, n_iter, "deconvolve: Richardson-Lucy iterations (planes as chunks)")
     result = estimate[inner]
     result = np.asarray(client.compute(result).result() if client is not None else result.compute(), dtype=np.float32)

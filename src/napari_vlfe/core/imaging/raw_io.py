@@ -15,7 +15,7 @@ import numpy as np
 
 from napari_vlfe.core.optics.sampling import MicrolensArray, Objective, OpticalSetup, OpticalSide, PixelDevice
 
-__all__ = ["read_raw_image", "correct_raw", "white_statistics", "read_lfc", "LfcCalibration", "RAW_SUFFIXES"]
+__all__ = ["read_raw_image", "lazy_raw_image", "correct_raw", "white_statistics", "read_lfc", "LfcCalibration", "RAW_SUFFIXES"]
 
 RAW_SUFFIXES = (".tif", ".tiff", ".png")
 
@@ -59,6 +59,67 @@ def read_raw_image(path: str | os.PathLike) -> np.ndarray:
     if not (np.issubdtype(image.dtype, np.integer) or np.issubdtype(image.dtype, np.floating)):
         raise ValueError(f"{path.name}: unsupported pixel type {image.dtype}")
     return image
+
+
+def _read_rows(path: str, first: int, stop: int) -> np.ndarray:
+    """Sensor rows ``first:stop`` of a one-frame TIFF, reading (near) only those rows: through a
+    memory map when the pixels are stored uncompressed and contiguous, else through tifffile's
+    zarr view of the file's strips or tiles."""
+    import tifffile
+
+    try:
+        mapped = tifffile.memmap(path, mode="r")
+    except ValueError:  # compressed or not contiguous
+        import zarr
+
+        with tifffile.imread(path, aszarr=True) as store:
+            return np.asarray(zarr.open(store, mode="r")[first:stop])
+    rows = np.array(mapped[first:stop])
+    del mapped
+    return rows
+
+
+def lazy_raw_image(path: str | os.PathLike, rows_per_chunk: int = 64):
+    """A raw sensor frame as a lazy dask array (H, W) whose chunks are blocks of rows: a task that
+    needs a band of the frame reads that band from the file, not the frame.
+
+    TIFF frames are read by rows (:func:`read_raw_image`'s checks are made on the file's header);
+    a PNG, which cannot be read in parts, is read whole by the first task that needs it.
+
+    Parameters
+    ----------
+    path : path-like
+        A one-frame TIFF or PNG.
+    rows_per_chunk : int
+        Sensor rows per chunk.
+    """
+    import dask
+    import dask.array as da
+
+    path = Path(path)
+    if isinstance(rows_per_chunk, bool) or int(rows_per_chunk) != rows_per_chunk or rows_per_chunk < 1:
+        raise ValueError(f"rows_per_chunk must be a positive integer, got {rows_per_chunk!r}")
+    if not path.is_file():
+        raise FileNotFoundError(f"raw light-field file not found: {path}")
+    if path.suffix.lower() not in (".tif", ".tiff"):
+        image = read_raw_image(path)  # validates; read once here
+        return da.from_array(image, chunks=(int(rows_per_chunk), -1))
+    import tifffile
+
+    try:
+        with tifffile.TiffFile(path) as tif:
+            series = tif.series[0]
+            shape, dtype, pages = tuple(series.shape), series.dtype, len(tif.pages)
+    except Exception as exc:  # tifffile raises many types for truncated or corrupt files
+        raise ValueError(f"{path.name}: cannot read the image (truncated or corrupt file?): {exc}") from None
+    if len(shape) != 2 or pages != 1:
+        raise ValueError(f"{path.name}: expected a 2D sensor frame in one page, got shape {shape} in {pages} pages")
+    if not (np.issubdtype(dtype, np.integer) or np.issubdtype(dtype, np.floating)):
+        raise ValueError(f"{path.name}: unsupported pixel type {dtype}")
+    read = dask.delayed(_read_rows, pure=True)
+    bounds = list(range(0, shape[0], int(rows_per_chunk))) + [shape[0]]
+    return da.concatenate([da.from_delayed(read(str(path), a, b), shape=(b - a, shape[1]), dtype=dtype)
+                           for a, b in zip(bounds[:-1], bounds[1:])])
 
 
 def _calibration_frame(name: str, frame, shape) -> np.ndarray:

@@ -1,6 +1,8 @@
 """Out of core: the tiled wave deconvolution equals the whole frame on a cluster whose workers may
 hold only a quarter of the whole frame's working set above their resident set at rest."""
 
+import contextlib
+
 import numpy as np
 import pytest
 
@@ -64,8 +66,35 @@ BOUNDED = {"distributed.worker.memory.target": False, "distributed.worker.memory
            "distributed.worker.memory.pause": False}
 
 
-def test_tiles_under_a_quarter_of_the_working_set(large_frame):
+@contextlib.contextmanager
+def _limited_workers(limit_mib, warm_up, *args):
+    """Two worker processes (one thread each) limited to ``limit_mib`` each, spilling and pausing
+    off, warmed up by ``warm_up(*args)`` and their peaks reset. Yields ``(client, check)``;
+    ``check()`` asserts that no worker was killed and replaced, that every peak stayed under the
+    95 % at which a nanny terminates its worker, that nothing was spilled, and returns the peaks."""
     import dask
+    import distributed
+
+    with dask.config.set(BOUNDED), distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True,
+                                                            memory_limit=f"{limit_mib}MiB",
+                                                            dashboard_address=None) as cluster, \
+            distributed.Client(cluster) as client:
+        client.wait_for_workers(2)
+        before = set(client.scheduler_info()["workers"])
+        client.run(warm_up, *args)
+        client.run(reset_peak_memory)
+
+        def check():
+            peaks = {address: memory[1] for address, memory in worker_memory_mib(client).items()}
+            assert set(client.scheduler_info()["workers"]) == before, peaks  # no worker killed and replaced
+            assert max(peaks.values()) <= 0.95 * limit_mib, peaks
+            assert sum(worker_spilled_mib(client).values()) == 0
+            return peaks
+
+        yield client, check
+
+
+def test_tiles_under_a_quarter_of_the_working_set(large_frame):
     import distributed
 
     psf, lightfield = large_frame
@@ -78,23 +107,12 @@ def test_tiles_under_a_quarter_of_the_working_set(large_frame):
     assert working_set > 300  # MiB: large beside the interpreter, or the limit below would test nothing
     # 2. two workers, each allowed its resident set at rest plus a quarter of that working set
     limit_mib = rest + working_set / 4
-    with dask.config.set(BOUNDED), distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True,
-                                  memory_limit=f"{limit_mib}MiB", dashboard_address=None) as cluster, \
-            distributed.Client(cluster) as client:
-        client.wait_for_workers(2)
-        before = set(client.scheduler_info()["workers"])
-        client.run(_warm_up, psf)
-        client.run(reset_peak_memory)
+    with _limited_workers(limit_mib, _warm_up, psf) as (client, check):
         volume = wave_richardson_lucy_dask(lightfield, psf, n_iter, tile_lenslets=(16, 16), client=client)
         tiled = client.compute(volume.data).result()
-        peaks = {address: memory[1] for address, memory in worker_memory_mib(client).items()}
-        after = set(client.scheduler_info()["workers"])
-        written = worker_spilled_mib(client)
+        peaks = check()
     print(f"rest {rest:.0f} MiB, whole-frame working set {working_set:.0f} MiB, limit {limit_mib:.0f} MiB, "
           f"tiled peaks {peaks}")
-    assert before == after  # no worker killed and replaced
-    assert max(peaks.values()) <= 0.95 * limit_mib  # the nanny terminates a worker at 95 %
-    assert sum(written.values()) == 0
     assert tiled.shape == whole.shape
     assert np.abs(tiled - whole).max() <= 1e-5 * whole.max()
 
@@ -129,7 +147,6 @@ def test_a_120_frame_series_under_a_quarter_of_the_working_set(tmp_path, guv_dir
     resident set at rest reconstructs frame after frame into the store. (One frame's pipeline
     needs about 80 MiB above rest: with 100 frames a quarter is 89 MiB, too close to the 95 % at
     which a nanny terminates its worker for a test that must not flake.)"""
-    import dask
     import distributed
     import tifffile
 
@@ -158,24 +175,12 @@ def test_a_120_frame_series_under_a_quarter_of_the_working_set(tmp_path, guv_dir
         expected, working_set = client.submit(_in_memory_series, str(path), *shared, options).result()
     assert working_set > 250  # MiB
     limit_mib = rest + working_set / 4
-    with dask.config.set(BOUNDED), distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True,
-                                                            memory_limit=f"{limit_mib}MiB",
-                                                            dashboard_address=None) as cluster, \
-            distributed.Client(cluster) as client:
-        client.wait_for_workers(2)
-        before = set(client.scheduler_info()["workers"])
-        client.run(_warm_up_fast, *calibration, options)
-        client.run(reset_peak_memory)
+    with _limited_workers(limit_mib, _warm_up_fast, *calibration, options) as (client, check):
         store, _ = reconstruct_series(path, *calibration[:2], tmp_path / "series.ome.zarr", white=sample.white,
                                       dark=sample.dark, client=client, time_interval_s=0.01, **options)
-        peaks = {address: memory[1] for address, memory in worker_memory_mib(client).items()}
-        after = set(client.scheduler_info()["workers"])
-        written = worker_spilled_mib(client)
+        peaks = check()
     print(f"rest {rest:.0f} MiB, in-memory series working set {working_set:.0f} MiB, limit {limit_mib:.0f} MiB, "
           f"peaks {peaks}")
-    assert before == after
-    assert max(peaks.values()) <= 0.95 * limit_mib
-    assert sum(written.values()) == 0
     stored = read_ome_zarr(store)
     assert stored.data.shape[0] == 120 and stored.data.chunks[0][0] == 1  # frame by frame
     np.testing.assert_allclose(np.asarray(stored.data), expected, rtol=0, atol=1e-5 * expected.max())
@@ -241,7 +246,6 @@ def test_a_fast_mode_frame_under_a_quarter_of_the_working_set(tmp_path):
     planes (the focal-stack PSF is as wide as the plane). At 2048 x 2048 (docs/scaling.md) the
     per-worker peak sits within a few MiB of the 95 % at which a nanny terminates its worker,
     too close for a test that must not flake; the margin grows with the frame."""
-    import dask
     import distributed
     import tifffile
 
@@ -262,25 +266,13 @@ def test_a_fast_mode_frame_under_a_quarter_of_the_working_set(tmp_path):
     assert working_set > 150  # MiB: large beside the interpreter, or the limit below would test nothing
     # 2. two workers, each allowed its resident set at rest plus a quarter of that working set
     limit_mib = rest + working_set / 4
-    with dask.config.set(BOUNDED), distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True,
-                                                            memory_limit=f"{limit_mib}MiB",
-                                                            dashboard_address=None) as cluster, \
-            distributed.Client(cluster) as client:
-        client.wait_for_workers(2)
-        before = set(client.scheduler_info()["workers"])
-        client.run(_warm_up_bands, str(tmp_path))
-        client.run(reset_peak_memory)
+    with _limited_workers(limit_mib, _warm_up_bands, str(tmp_path)) as (client, check):
         raw, white, dark = (lazy_raw_image(files[name]) for name in ("raw", "white", "dark"))
         _, zstack = reconstruct_chunked(raw, frame.side, frame.lenslet_grid, white=white, dark=dark, depths_um=depths,
                                         n_iter=n_iter, white_stats=white_statistics(frame.white, frame.dark),
                                         client=client)
-        peaks = {address: memory[1] for address, memory in worker_memory_mib(client).items()}
-        after = set(client.scheduler_info()["workers"])
-        written = worker_spilled_mib(client)
+        peaks = check()
     print(f"rest {rest:.0f} MiB, whole-frame working set {working_set:.0f} MiB, limit {limit_mib:.0f} MiB, "
           f"peaks {peaks}")
-    assert before == after  # no worker killed and replaced
-    assert max(peaks.values()) <= 0.95 * limit_mib
-    assert sum(written.values()) == 0
     assert zstack.data.shape == whole.shape
     assert np.abs(np.asarray(zstack.data) - whole).max() <= 1e-5 * whole.max()

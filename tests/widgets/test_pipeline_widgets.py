@@ -215,3 +215,44 @@ def test_calibration_with_explicit_frames_and_bad_shapes(viewer, qtbot, guv_dir,
     widget.white_file.value = tmp_path / "small.tif"
     assert widget._start() is None
     assert "the white frame is (50, 50)" in widget.status.value
+
+
+def test_file_fields_name_the_field_and_refuse_folders(viewer, guv_dir, tmp_path):
+    """A folder in a file field, a missing file or an empty required field: the message names the
+    field the user filled, not the frame the reader was reading (issue 15)."""
+    widget = CalibrationWidget(viewer)
+    viewer.window.add_dock_widget(widget)
+    assert widget.open_file() is None
+    assert "raw light field: empty" in widget.status.value
+    widget.raw_file.value = guv_dir / "Lightfield_GUVExperim1.tif"
+    widget.open_file()
+    widget.white_file.value = tmp_path
+    assert widget._start() is None
+    assert "white frame:" in widget.status.value and "is a folder" in widget.status.value
+    widget.white_file.line_edit.value = ""  # cleared as a user clears it: the frame beside the raw again
+    widget.dark_file.value = tmp_path / "missing.tif"
+    assert widget._start() is None
+    assert "dark frame:" in widget.status.value and "does not exist" in widget.status.value
+
+
+def test_mask_without_e_voxels_says_so_before_computing(viewer, qtbot, microspheres, wait_for):
+    annotation = _dock(viewer, AnnotationWidget, volume_layer=microspheres[1])
+    annotation._start()
+    wait_for(qtbot, annotation)
+    annotation.assign(1, "N")
+    masks = _dock(viewer, MaskWidget, labels_layer=viewer.layers["E/N/O labels"])
+    assert masks._start() is None  # no worker started
+    assert "no E (excite) voxels" in masks.status.value
+    assert not any(layer.name.startswith("mask ") for layer in viewer.layers)
+
+
+def test_session_with_an_empty_folder_field_saves_nothing(viewer, tmp_path, monkeypatch):
+    from napari_vlfe.widgets._session import SessionWidget
+
+    monkeypatch.chdir(tmp_path)  # where an empty field used to save
+    widget = SessionWidget(viewer)
+    assert widget.save() is None
+    assert "session folder: empty" in widget.status.value
+    assert list(tmp_path.iterdir()) == []
+    assert widget.open() == []
+    assert "session folder: empty" in widget.status.value

@@ -38,6 +38,32 @@ def notify(message: str, error: bool = False) -> None:
     (show_error if error else show_info)(message)
 
 
+def checked_path(edit, field: str, *, folder: bool = False, required: bool = False, must_exist: bool = True):
+    """The path a file or folder field holds, or None when its text is empty (a cleared field's value
+    reads ".", the working directory, which must not stand for "nothing chosen").
+
+    Errors name the field: an empty field that is ``required``, a folder where a file is asked for
+    (or a file where a folder is), a path that does not exist (unless ``must_exist`` is False: a
+    folder to be made). The reader's own message would name the frame it was reading, not the field.
+    """
+    from pathlib import Path
+
+    text = getattr(getattr(edit, "line_edit", None), "value", None)
+    value = edit.value
+    if value is None or str(value) in ("", ".") or (isinstance(text, str) and not text.strip()):
+        if required:
+            raise ValueError(f"{field}: empty; choose a {'folder' if folder else 'file'}")
+        return None
+    path = Path(value)
+    if folder and path.is_file():
+        raise ValueError(f"{field}: {path} is a file; expected a folder")
+    if not folder and path.is_dir():
+        raise ValueError(f"{field}: {path} is a folder; expected a file")
+    if must_exist and not path.exists():
+        raise FileNotFoundError(f"{field}: {path} does not exist")
+    return path
+
+
 class StepWidget(Container):
     """A pipeline step: subclasses add their parameters, then call :meth:`run` with one core call."""
 

@@ -1,12 +1,11 @@
 """Light-field import and calibration; focal stack and deconvolution."""
 
-from pathlib import Path
 from typing import TYPE_CHECKING
 
 import numpy as np
 from magicgui.widgets import ComboBox, FileEdit, FloatSpinBox, Label, PushButton, SpinBox
 
-from napari_vlfe.widgets._common import META, StepWidget, notify
+from napari_vlfe.widgets._common import META, StepWidget, checked_path, notify
 
 if TYPE_CHECKING:
     import napari
@@ -54,11 +53,6 @@ class CalibrationWidget(StepWidget):
         self.raw_layer.changed.connect(self.show_optics)
         viewer.layers.events.inserted.connect(lambda e: self.raw_layer.reset_choices())
 
-    @staticmethod
-    def _given(file_edit) -> Path | None:
-        value = file_edit.value
-        return None if value is None or str(value) in ("", ".") else Path(value)
-
     def show_optics(self, *_):
         """One line of the optics the layer's metadata (or the chosen set-up file) prefills."""
         layer = self.raw_layer.value
@@ -75,7 +69,7 @@ class CalibrationWidget(StepWidget):
         from napari_vlfe._reader import read_raw_lightfield
 
         try:
-            [(data, kwargs, _)] = read_raw_lightfield(str(self.raw_file.value))
+            [(data, kwargs, _)] = read_raw_lightfield(str(checked_path(self.raw_file, "raw light field", required=True)))
         except (ValueError, FileNotFoundError, OSError) as exc:
             notify(str(exc), error=True)
             self.status.value = f"error: {exc}"
@@ -95,12 +89,15 @@ class CalibrationWidget(StepWidget):
         meta = layer.metadata.get(META, {}) if layer is not None else {}
         setup = self.layer_meta(layer, "setup", "light-field optics (open a raw frame with its metadata)")
         white, dark = meta.get("white"), meta.get("dark")
-        if self._given(self.white_file):
-            white = read_raw_image(self._given(self.white_file))
-        if self._given(self.dark_file):
-            dark = read_raw_image(self._given(self.dark_file))
-        if self._given(self.setup_file):
-            setup = load_setup(self._given(self.setup_file), device_shape_px=layer.data.shape)
+        white_path = checked_path(self.white_file, "white frame")
+        dark_path = checked_path(self.dark_file, "dark frame")
+        setup_path = checked_path(self.setup_file, "set-up")
+        if white_path is not None:
+            white = read_raw_image(white_path)
+        if dark_path is not None:
+            dark = read_raw_image(dark_path)
+        if setup_path is not None:
+            setup = load_setup(setup_path, device_shape_px=layer.data.shape)
         for name, frame in (("white", white), ("dark", dark)):
             if frame is not None and frame.shape != layer.data.shape:
                 raise ValueError(f"the {name} frame is {frame.shape}; the raw frame is {layer.data.shape}")

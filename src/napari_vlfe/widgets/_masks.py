@@ -7,7 +7,7 @@ import numpy as np
 from magicgui.widgets import ComboBox, FileEdit, FloatSpinBox, Label, SpinBox
 
 from napari_vlfe.core.metrics import format_contrast
-from napari_vlfe.widgets._common import META, StepWidget
+from napari_vlfe.widgets._common import META, StepWidget, checked_path
 from napari_vlfe.widgets._imaging import _LayerChoice
 
 if TYPE_CHECKING:
@@ -55,7 +55,7 @@ class MaskWidget(StepWidget):
 
     def prepare(self):
         from napari_vlfe.core.illumination.metrics import mask_metrics
-        from napari_vlfe.core.illumination.raycast import STRATEGIES, raycast_mask, raycast_masks
+        from napari_vlfe.core.illumination.raycast import LABEL_E, STRATEGIES, raycast_mask, raycast_masks
         from napari_vlfe.core.illumination.solvers import projected_fista, sart
         from napari_vlfe.core.illumination.transport import transport_matrix
         from napari_vlfe.core.optics.rays import RayBundle
@@ -63,7 +63,11 @@ class MaskWidget(StepWidget):
         layer = self.labels_layer.value
         grid = self.layer_meta(layer, "grid", "a volume grid")
         labels = np.asarray(layer.data)
-        setup_file = str(self.setup_file.value) if self.setup_file.value and str(self.setup_file.value) not in ("", ".") else None
+        if not np.any(labels == LABEL_E):
+            # every mask would be dark and its contrast meaningless: say so before computing
+            raise ValueError(f"'{layer.name}' has no E (excite) voxels: assign E to the targets first (step 3)")
+        setup_path = checked_path(self.setup_file, "illumination set-up")
+        setup_file = None if setup_path is None else str(setup_path)
         side = _illumination_side(self._viewer, setup_file)
         strategy, alpha, n_iter = self.strategy.value, self.alpha.value, self.n_iter.value
 

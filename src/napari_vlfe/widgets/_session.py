@@ -5,7 +5,7 @@ from typing import TYPE_CHECKING
 from magicgui.widgets import Container, FileEdit, Label, PushButton
 
 from napari_vlfe._layers import META, session_layers
-from napari_vlfe.widgets._common import notify
+from napari_vlfe.widgets._common import checked_path, notify
 
 if TYPE_CHECKING:
     import napari
@@ -44,7 +44,9 @@ class SessionWidget(Container):
         from napari_vlfe.core.io.session import save_session
 
         try:
-            path = save_session(session_from_viewer(self._viewer), self.folder.value)
+            # an empty field would save into the working directory
+            folder = checked_path(self.folder, "session folder", folder=True, required=True, must_exist=False)
+            path = save_session(session_from_viewer(self._viewer), folder)
         except (ValueError, OSError) as exc:
             notify(str(exc), error=True)
             self.status.value = f"error: {exc}"
@@ -56,7 +58,7 @@ class SessionWidget(Container):
         from napari_vlfe.widgets._annotation import make_class_layer
 
         try:
-            layers = session_layers(self.folder.value)
+            layers = session_layers(checked_path(self.folder, "session folder", folder=True, required=True))
         except (ValueError, OSError) as exc:
             notify(str(exc), error=True)
             self.status.value = f"error: {exc}"

@@ -121,6 +121,30 @@ def test_reconstruct_in_wave_mode(tmp_path, guv_dir):
     assert not np.allclose(unsmoothed, stack, rtol=1e-3)  # the flag reaches the deconvolution
 
 
+def test_fast_mode_out_of_core_on_the_guv_sample(tmp_path, guv_dir):
+    """The default (fast) mode with `--workers 2` on napari-LF's GUV frame, whose metadata asks for
+    supersampling 3: the chunked fast mode refocuses one voxel per lenslet, says so in the report and
+    equals the in-memory reconstruction at supersampling 1 within 1e-5 of the maximum."""
+    import numpy as np
+    import tifffile
+
+    from napari_vlfe.core.io.ome_zarr import read_ome_zarr
+
+    raw = guv_dir / "Lightfield_GUVExperim1.tif"
+    common = ["--quiet", "--iterations", "4"]
+    assert main(["reconstruct", str(raw), "--out", str(tmp_path / "whole"), "--supersample", "1", *common]) == 0
+    out = tmp_path / "workers"
+    assert main(["reconstruct", str(raw), "--out", str(out), "--workers", "2", *common]) == 0
+    report = (out / "report.md").read_text()
+    assert "supersampling 3 is not used" in report and "deconvolved in blocks of planes" in report
+    with tifffile.TiffFile(tmp_path / "whole" / "zstack.ome.tif") as tif:
+        whole = tif.asarray()
+    stored = np.asarray(read_ome_zarr(out / "zstack.ome.zarr").data)
+    np.testing.assert_allclose(stored, whole, rtol=0, atol=1e-5 * whole.max())
+    # the user's own choice is refused, not overridden
+    assert main(["reconstruct", str(raw), "--out", str(out), "--workers", "2", "--supersample", "2", *common]) == 2
+
+
 def test_reconstruct_out_of_core_on_local_workers(tmp_path, guv_dir):
     """`--workers 2 --tiles 10`: one frame in bands and tiles on two worker processes, written to
     OME-Zarr in tiles, equal to the in-memory `reconstruct` of the same frame within 1e-5 of the max."""

@@ -224,10 +224,16 @@ def _reconstruct_out_of_core(args, sample, raw_path, depths, supersample, out, n
     """One frame in bands and tiles (``reconstruct_chunked``), the z-stack written to OME-Zarr."""
     import time
 
-    from napari_vlfe.core.imaging.chunked import reconstruct_chunked
+    from napari_vlfe.core.imaging.chunked import WAVE_TILE_LENSLETS, reconstruct_chunked
     from napari_vlfe.core.imaging.raw_io import lazy_raw_image, white_statistics
 
     side = sample.setup.imaging
+    if args.mode == "fast" and args.supersample is None and supersample not in (None, 1):
+        # a hint of the metadata (napari-LF's), not the user's choice: the chunked fast mode refocuses
+        # one voxel per lenslet, so it is not used rather than refused
+        notes.append(f"The metadata's supersampling {supersample} is not used: the chunked fast mode refocuses one "
+                     "voxel per lenslet (supersampling 1).")
+        supersample = 1
     grid, calibrate_s = _calibrated(sample, out)
     tile = (args.tiles, args.tiles) if args.tiles else None
 
@@ -254,8 +260,10 @@ def _reconstruct_out_of_core(args, sample, raw_path, depths, supersample, out, n
         f"Lenslet grid: pitch {grid.pitch_x_px:.3f} x {grid.pitch_y_px:.3f} px, {grid.n_s} x {grid.n_t} lenslets "
         f"(calibration {calibrate_s:.2f} s).",
         f"z-stack {z.shape} (Z, Y, X), spacing {z.spacing_um[0]:.3f} x {z.spacing_um[1]:.3f} x {z.spacing_um[2]:.3f} um, "
-        f"{args.mode} mode, decoded in bands of lenslet rows and deconvolved in lateral tiles"
-        + (f" of {args.tiles} x {args.tiles}" if args.tiles else "") + f" on {where}.",
+        f"{args.mode} mode, decoded in bands of lenslet rows and deconvolved "
+        + (f"in lateral tiles of {args.tiles} x {args.tiles} {'lenslets' if args.mode == 'wave' else 'voxels'}"
+           if args.tiles else "in lateral tiles of {} x {} lenslets".format(*WAVE_TILE_LENSLETS) if args.mode == "wave" else
+           "in blocks of planes") + f" on {where}.",
         f"Time: {seconds:.2f} s from the calibrated frame to the stored z-stack.", "",
         "Files: `zstack.ome.zarr` (OME-Zarr written block by block, physical sizes in um; napari opens it "
         "lazily), `lenslet_grid.json`.",

@@ -54,6 +54,8 @@ __all__ = ["reconstruct_chunked"]
 PLANES_PER_CHUNK = 8
 # lenslet rows decoded and back-projected at once inside a band task (its buffers' size)
 ROWS_PER_PASS = 2
+# the wave mode's lateral tile (lenslets) when none is given
+WAVE_TILE_LENSLETS = (32, 32)
 
 
 def _band_partial(raw_rows, dark_rows, white_rows, white_stats, first_row, grid, n, t0, t1, slope_y, slope_x, n_s, n_t,
@@ -275,5 +277,5 @@ def _wave_chunked(bands, side, lenslet_grid, frames, depths_um, supersample, n_i
     blocks = [da.from_delayed(task, shape=(n, n, t1 - t0, n_s), dtype=np.float32)
               for t0, t1, task in bands(_decode_band)]
     lightfield = LightField(da.concatenate(blocks, axis=2), side, pupil_mask(n, n))
-    return wave_richardson_lucy_dask(lightfield, psf, n_iter, tile_lenslets=tile or (32, 32), observed=observed,
+    return wave_richardson_lucy_dask(lightfield, psf, n_iter, tile_lenslets=tile or WAVE_TILE_LENSLETS, observed=observed,
                                      antialias=antialias, client=client, progress=progress)

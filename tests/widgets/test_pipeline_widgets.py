@@ -256,3 +256,27 @@ def test_session_with_an_empty_folder_field_saves_nothing(viewer, tmp_path, monk
     assert list(tmp_path.iterdir()) == []
     assert widget.open() == []
     assert "session folder: empty" in widget.status.value
+
+
+def test_depth_fields_show_the_optics_defaults(viewer, qtbot, microspheres, wait_for):
+    """Step 2 opened after step 1, or before it: the depth fields show the light field's default
+    planes (over F, spaced by the depth of field), not 0 / 0 / 0; equal first and last depths (what
+    an edit of the spacing alone gave from 0 / 0 / 0) are refused with a message (issue 15)."""
+    early = ReconstructionWidget(viewer)  # before the light field exists
+    viewer.window.add_dock_widget(early)
+    _calibrate(viewer, qtbot, microspheres[0], wait_for)
+    side = viewer.layers["perspective views"].metadata[META]["lightfield"].side
+    depths = side.default_depths_um()
+    late = ReconstructionWidget(viewer)  # after it
+    viewer.window.add_dock_widget(late)
+    for widget in (early, late):
+        # shown to the fields' two decimals; the planes are the optics' own (rounding would drop one)
+        assert widget.z_min.value == pytest.approx(depths[0], abs=0.005)
+        assert widget.z_max.value == pytest.approx(depths[-1], abs=0.005)
+        assert widget.dz.value == pytest.approx(side.depth_of_field_um(), abs=0.005)
+        np.testing.assert_array_equal(widget.depths(), depths)
+    late.dz.value = 2.0  # an edit of one field keeps the range
+    assert late.depths()[0] == pytest.approx(late.z_min.value) and len(late.depths()) > 1
+    late.z_min.value = late.z_max.value = 3.0
+    assert late._start() is None
+    assert "first and last depth are equal" in late.status.value

@@ -161,7 +161,18 @@ class ReconstructionWidget(StepWidget):
         self.mode.changed.connect(self.use_mode_defaults)
         self.defaults_button.changed.connect(self.use_defaults)
         self.lightfield_layer.changed.connect(self.use_defaults)
-        viewer.layers.events.inserted.connect(lambda e: self.lightfield_layer.reset_choices())
+        viewer.layers.events.inserted.connect(self._layer_inserted)
+        self._defaults_if_unset()  # a light field already in the viewer: its depths, not 0 / 0 / 0
+
+    def _layer_inserted(self, *_):
+        self.lightfield_layer.reset_choices()
+        self._defaults_if_unset()
+
+    def _defaults_if_unset(self):
+        # the fields still at 0 / 0 / 0 ("the defaults") show the chosen light field's real ones, so an
+        # edit of one field keeps the others' range
+        if self.z_min.value == self.z_max.value == 0 and self.dz.value == 0:
+            self.use_defaults()
 
     def use_mode_defaults(self, *_):
         """Each mode's own supersampling and iterations (docs/imaging_modes.md)."""
@@ -183,15 +194,26 @@ class ReconstructionWidget(StepWidget):
         depths = side.default_depths_um()
         self.z_min.value, self.z_max.value, self.dz.value = float(depths[0]), float(depths[-1]), float(
             side.depth_of_field_um())
+        # the fields round to their decimals, which can drop the last plane: while they show these
+        # defaults, the defaults themselves are used
+        self._defaults = ((self.z_min.value, self.z_max.value, self.dz.value), depths)
 
     def depths(self) -> np.ndarray | None:
         if self.z_min.value == self.z_max.value == 0 and self.dz.value == 0:
             return None
+        shown, exact = getattr(self, "_defaults", (None, None))
+        if shown == (self.z_min.value, self.z_max.value, self.dz.value):
+            return exact
         spacing = self.dz.value
         if spacing <= 0:
             raise ValueError("spacing must be positive (or all three depth fields 0 for the defaults)")
         if self.z_max.value < self.z_min.value:
             raise ValueError("the last depth must not be above the first")
+        if self.z_max.value == self.z_min.value:
+            # one plane: a 3D deconvolution of it means nothing, and it is what an edit of the spacing
+            # alone used to give from 0 / 0 / 0
+            raise ValueError("the first and last depth are equal (one plane): set a range of depths, or all three "
+                             "fields 0 for the optics' defaults")
         n = int(np.floor((self.z_max.value - self.z_min.value) / spacing + 1e-9)) + 1
         return self.z_min.value + np.arange(n) * spacing
 

@@ -158,6 +158,8 @@ class ReconstructionWidget(StepWidget):
         self.extend([self.lightfield_layer, self.mode, self.defaults_button, self.z_min, self.z_max, self.dz,
                      self.supersample, self.n_iter])
         self.finish_layout()
+        # (fields as use_defaults rounded them, the exact default planes) of the light field last shown
+        self._defaults = (None, None)
         self.mode.changed.connect(self.use_mode_defaults)
         self.defaults_button.changed.connect(self.use_defaults)
         self.lightfield_layer.changed.connect(self.use_defaults)
@@ -201,7 +203,7 @@ class ReconstructionWidget(StepWidget):
     def depths(self) -> np.ndarray | None:
         if self.z_min.value == self.z_max.value == 0 and self.dz.value == 0:
             return None
-        shown, exact = getattr(self, "_defaults", (None, None))
+        shown, exact = self._defaults
         if shown == (self.z_min.value, self.z_max.value, self.dz.value):
             return exact
         spacing = self.dz.value

@@ -544,7 +544,7 @@ def richardson_lucy_planes_dask(stack, psf: np.ndarray, n_iter: int = 30, *, pla
         raise ValueError("stack contains NaN or inf; expected finite values")
     scale, mean = (float(scale), float(mean)) if data.size else (0.0, 0.0)
     eps = max(scale, 1e-30) * 1e-7
-    pad, inner, extended = _extension(data.shape, psf, boundary)
+    _, inner, extended = _extension(data.shape, psf, boundary)
     shape = tuple(sp_fft.next_fast_len(s + p // 2, real=True) for s, p in zip(extended[1:], psf.shape[1:]))
     blocks = (per_chunk, extended[1], extended[2])
 
@@ -582,17 +582,16 @@ def richardson_lucy_planes_dask(stack, psf: np.ndarray, n_iter: int = 30, *, pla
         # a ratio over a vanishing blur is set to 0, not inf
         ratio = da.where(blurred > eps, observed / da.maximum(blurred, eps), np.float32(0)).astype(np.float32)
         ratio_parts = list(ratio.to_delayed().ravel())
-        estimate_parts = list(estimate.to_delayed().ravel())
         updated = da.concatenate([
             da.from_delayed(updated_task(kernel_mirror, int(z0), int(z1), shape, half, stack_at,
                                          None if boundary == "zero" else inside, own, *ratio_parts),
                             shape=(int(z1 - z0), *extended[1:]), dtype=np.float32)
-            for z0, z1, own in zip(z_blocks[:-1], z_blocks[1:], estimate_parts)])
+            for z0, z1, own in zip(z_blocks[:-1], z_blocks[1:], parts)])
         # persisted and held by name until the next estimate is computed: a graph names persisted
         # futures by key only, and a dropped future is released (lost dependencies)
         estimate = persist(updated)
         # the iteration's graphs name the previous estimate's futures: dropped, so is it
-        del parts, blurred, ratio, ratio_parts, estimate_parts, updated
+        del parts, blurred, ratio, ratio_parts, updated
     report(progress, n_iter, n_iter, "deconvolve: Richardson-Lucy iterations (planes as chunks)")
     result = estimate[inner]
     result = np.asarray(client.compute(result).result() if client is not None else result.compute(), dtype=np.float32)

@@ -34,7 +34,7 @@ benchmarks: $(STAMP)
 	@$(PY) -m benchmarks.run_all
 
 screenshot: system-deps $(STAMP)
-	@$(PY) scripts/screenshot.py docs/images/napari-vlfe-window.png
+	@NAPARI_VLFE_SCREENSHOTS=docs/images $(PY) -m pytest -q -p no:cacheprovider tests/widgets/test_workspace.py -k guv_end_to_end
 
 clean:
 	rm -rf $(OUT) .pytest_cache

@@ -15,6 +15,7 @@ from . import (
     simulation,
     startup,
     table1_sampling,
+    ui_responsiveness,
 )
 from ._common import DOCS
 
@@ -34,6 +35,7 @@ def main() -> None:
     fig4_fig5.main()
     fig3_fig7.main()
     print(masks.bench_masks(DOCS))
+    ui_responsiveness.main()
 
 
 if __name__ == "__main__":

@@ -20,7 +20,12 @@ def test_declines_files_without_metadata_and_calibration_frames(tmp_path, guv_di
     tifffile.imwrite(tmp_path / "plain.tif", np.zeros((8, 8), np.uint16))
     assert get_reader(str(tmp_path / "plain.tif")) is None
     assert get_reader(str(guv_dir / "DarkFrame_GUVExperim1.tif")) is None
-    assert get_reader(str(guv_dir / "setup.json")) is None
+    # the metadata beside raw frames opens those frames (napari offers it to napari-vlfe alone)
+    [(data, kwargs, _)] = get_reader(str(guv_dir / "setup.json"))(str(guv_dir / "setup.json"))
+    assert kwargs["name"] == "Lightfield_GUVExperim1" and data.shape == (436, 436)
+    (tmp_path / "alone").mkdir()
+    (tmp_path / "alone" / "setup.json").write_text("{}")
+    assert get_reader(str(tmp_path / "alone" / "setup.json")) is None  # no frame beside it
 
 
 def test_contradictory_metadata(tmp_path, guv_dir):
@@ -35,7 +40,7 @@ def test_contradictory_metadata(tmp_path, guv_dir):
 
 def test_napari_opens_it_through_the_plugin(make_napari_viewer, guv_dir):
     viewer = make_napari_viewer()
-    layers = viewer.open(str(guv_dir / "Lightfield_GUVExperim1.tif"), plugin="napari-vlfe")
+    layers = viewer.open(str(guv_dir / "metadata.txt"), plugin="napari-vlfe")
     assert layers[0].data.shape == (436, 436)
     assert tuple(layers[0].scale) == pytest.approx((6.5 / 60, 6.5 / 60))
 

@@ -35,19 +35,90 @@ def class_labels_kwargs(grid, name: str = "E/N/O labels", **meta) -> dict:
             "metadata": {META: {"grid": grid, "classes": True, **meta}}}
 
 
+def contrast_range(data) -> tuple[float, float]:
+    """Contrast limits of an image (finite minimum and maximum), computed where the data is made
+    (a worker thread), so napari does not scan a large volume on the main thread."""
+    values = np.asarray(data)
+    finite = values[np.isfinite(values)] if values.dtype.kind == "f" else values
+    if finite.size == 0:
+        return (0.0, 1.0)
+    low, high = float(finite.min()), float(finite.max())
+    return (low, high) if high > low else (low, low + 1.0)
+
+
+def pixel_size_um(side) -> float:
+    """The size of a camera pixel in the sample: pixel pitch / M (of an optical side)."""
+    return side.device.pixel_pitch_um / side.objective.magnification
+
+
+def centred_2d(shape, pixel_um: float) -> dict:
+    """``scale`` and ``translate`` of a 2D frame centred on the optical axis, where the volume grids
+    (:meth:`VolumeGrid.centred`) put their centre: before a calibration fixes where the lenslets are,
+    the frame's centre is the best guess of the axis."""
+    h, w = shape[-2:]
+    return {"scale": (pixel_um, pixel_um), "translate": (-(h - 1) / 2 * pixel_um, -(w - 1) / 2 * pixel_um)}
+
+
 def raw_layer(raw, setup, name: str, **meta) -> LayerData:
-    """A raw light-field frame as an Image layer in sample micrometres (sensor pixel pitch / M)."""
-    side = setup.imaging
-    pixel_um = side.device.pixel_pitch_um / side.objective.magnification
-    return (raw, {"name": name, "scale": (pixel_um, pixel_um), "units": ("um", "um"), "colormap": "gray",
-                  "metadata": {META: {"kind": "raw light field", "setup": setup, **meta}}}, "image")
+    """A raw light-field frame as an Image layer in sample micrometres (sensor pixel pitch / M),
+    centred on the axis like the volumes; a calibration replaces this by the lenslets' own map."""
+    return (raw, {"name": name, **centred_2d(np.shape(raw), pixel_size_um(setup.imaging)), "units": ("um", "um"),
+                  "axis_labels": ("y", "x"), "colormap": "gray",
+                  "metadata": {META: {"kind": "raw light field", "setup": setup, "source": name, **meta}}}, "image")
+
+
+def raw_affine_kwargs(lenslet_grid, lenslet_spacing_um: float) -> dict:
+    """``affine`` (with unit scale, no translate) that puts a calibrated raw frame under its z-stack."""
+    from napari_vlfe.core.imaging.lightfield import raw_to_sample_affine
+
+    return {"scale": (1.0, 1.0), "translate": (0.0, 0.0),
+            "affine": raw_to_sample_affine(lenslet_grid, lenslet_spacing_um)}
+
+
+def dmd_image(mask, rays) -> tuple[np.ndarray, dict]:
+    """The image the DMD's mirrors show for a mask, time-averaged over its bit planes (what
+    :func:`mask_to_dmd_frames` sends), cropped to the lenslet block, and its ``scale`` and
+    ``translate`` in the sample plane: a DMD pixel is d / (m / p) um there, the block centred on the
+    axis (the nominal MLA2 geometry, before the calibration T)."""
+    from napari_vlfe.device.frames import Mla2Geometry, mask_to_dmd_frames
+
+    mask = np.clip(np.asarray(mask, dtype=np.float32), 0.0, 1.0)
+    frames, exposures = mask_to_dmd_frames(mask, rays)
+    binary = len(exposures) == 1
+    image = np.tensordot(exposures.astype(np.float64), frames, axes=1) / float(exposures[0] if binary else exposures.sum())
+    geometry = Mla2Geometry.nominal(rays)
+    inside = geometry.pixel_rays() >= 0
+    rows, cols = np.flatnonzero(inside.any(axis=1)), np.flatnonzero(inside.any(axis=0))
+    if rows.size == 0:
+        raise ValueError("no DMD pixel lies behind a lenslet of the mask's rays")
+    image = image[rows[0]:rows[-1] + 1, cols[0]:cols[-1] + 1].astype(np.float32)
+    pixel_um = rays.lenslet_spacing_um / geometry.pitch_px
+    h, w = geometry.dmd_shape
+    translate = ((rows[0] - (h - 1) / 2) * pixel_um, (cols[0] - (w - 1) / 2) * pixel_um)
+    return image, {"scale": (pixel_um, pixel_um), "translate": translate}
 
 
 def mask_layer(mask, rays, name: str, **meta) -> LayerData:
-    """An illumination mask (V, U, T, S) with its ray bundle; spatial axes in um (lenslet spacing)."""
-    d = rays.lenslet_spacing_um
-    return (np.asarray(mask), {"name": name, "scale": (1, 1, d, d),
-                               "metadata": {META: {"mask": np.asarray(mask), "rays": rays, **meta}}}, "image")
+    """An illumination mask shown as the DMD image its mirrors show (2D, in sample um); the 4D mask
+    (V, U, T, S) and its rays travel in the metadata for the steps after it."""
+    image, placement = dmd_image(mask, rays)
+    return (image, {"name": name, **placement, "units": ("um", "um"), "axis_labels": ("y", "x"), "colormap": "gray",
+                    "contrast_limits": (0.0, 1.0), "blending": "additive",
+                    "metadata": {META: {"mask": np.asarray(mask), "rays": rays, "kind": "DMD image", **meta}}}, "image")
+
+
+def layer_grid(layer):
+    """The volume grid of a 3D layer: the one napari-vlfe attached, else the layer's own scale and
+    translate (a user's image or labels from any source), or None for a layer of another rank."""
+    from napari_vlfe.core.grid import VolumeGrid
+
+    grid = layer.metadata.get(META, {}).get("grid")
+    if grid is not None:
+        return grid
+    if layer.ndim != 3 or np.any(np.asarray(layer.affine.linear_matrix) != np.eye(3)):
+        return None
+    return VolumeGrid(tuple(layer.data.shape), tuple(float(v) for v in layer.scale),
+                      tuple(float(v) for v in layer.translate))
 
 
 def session_layers(folder) -> list[LayerData]:

@@ -23,5 +23,6 @@ def microsphere_lightfield():
     setup = OpticalSetup(setup.imaging, setup.illumination, "synthetic microspheres (ground truth attached)")
     raw = raw_layer(sample.raw, setup, "microspheres raw light field", white=sample.white, dark=sample.dark)
     truth = (sample.truth.data, {"name": "microspheres ground truth", "visible": False, **sample.truth.grid.napari_kwargs(),
-                                 "metadata": {META: {"grid": sample.truth.grid}}}, "image")
+                                 "metadata": {META: {"grid": sample.truth.grid, "kind": "ground truth",
+                                                       "source": "microspheres raw light field"}}}, "image")
     return [raw, truth]

@@ -28,14 +28,16 @@ def write_volume(path: str, data, meta: dict) -> list[str]:
 
 
 def write_dmd_frames(path: str, data, meta: dict) -> list[str]:
-    """A mask layer (V, U, T, S) -> DMD frames through MLA2 (PNG: one file per frame; TIFF: a stack)."""
+    """A mask layer (its 4D mask (V, U, T, S)) -> DMD frames through MLA2 (PNG: one file per frame; TIFF: a stack)."""
     from napari_vlfe.device.frames import mask_to_dmd_frames, save_frames
 
     info = meta.get("metadata", {}).get(META, {})
     rays = info.get("rays")
     if rays is None:
         raise ValueError("the layer is not an illumination mask (no ray geometry in its metadata)")
-    frames, exposures_us = mask_to_dmd_frames(np.asarray(data, dtype=np.float32), rays)
+    # a mask layer shows the DMD image; the 4D mask it stands for is in its metadata
+    mask = info.get("mask", data)
+    frames, exposures_us = mask_to_dmd_frames(np.asarray(mask, dtype=np.float32), rays)
     target = Path(path)
     if target.suffix.lower() in (".tif", ".tiff"):
         from napari_vlfe.core.io.volume_io import write_tiff

@@ -2,30 +2,15 @@ name: napari-vlfe
 display_name: Volumetric light-field excitation
 contributions:
   commands:
-    - id: napari-vlfe.setup_widget
-      python_name: napari_vlfe.widgets._setup_widget:OpticalSetupWidget
-      title: Optical set-up and sampling
-    - id: napari-vlfe.calibration_widget
-      python_name: napari_vlfe.widgets._imaging:CalibrationWidget
-      title: Light-field import and calibration
-    - id: napari-vlfe.reconstruction_widget
-      python_name: napari_vlfe.widgets._imaging:ReconstructionWidget
-      title: Focal stack and deconvolution
-    - id: napari-vlfe.annotation_widget
-      python_name: napari_vlfe.widgets._annotation:AnnotationWidget
-      title: E/N/O annotation
-    - id: napari-vlfe.mask_widget
-      python_name: napari_vlfe.widgets._masks:MaskWidget
-      title: Illumination mask
-    - id: napari-vlfe.simulation_widget
-      python_name: napari_vlfe.widgets._simulation:SimulationWidget
-      title: Simulated excitation
-    - id: napari-vlfe.device_dock
-      python_name: napari_vlfe.widgets._device:DeviceDock
-      title: DMD device
-    - id: napari-vlfe.session_widget
-      python_name: napari_vlfe.widgets._session:SessionWidget
-      title: Save / open a session
+    - id: napari-vlfe.workspace
+      python_name: napari_vlfe.widgets._workspace:Workspace
+      title: Volumetric light-field excitation workspace
+    - id: napari-vlfe.open_annotation
+      python_name: napari_vlfe.widgets._workspace:open_annotation
+      title: E/N/O annotation (napari-vlfe workspace, step 3)
+    - id: napari-vlfe.open_reconstruction
+      python_name: napari_vlfe.widgets._workspace:open_reconstruction
+      title: Light-field focal stack and deconvolution (napari-vlfe workspace, step 2)
     - id: napari-vlfe.get_reader
       python_name: napari_vlfe._reader:get_reader
       title: Open a raw light-field frame or a session
@@ -42,25 +27,11 @@ contributions:
       python_name: napari_vlfe._sample_data:microsphere_lightfield
       title: Synthetic microsphere light field
   widgets:
-    - command: napari-vlfe.setup_widget
-      display_name: Optical set-up
-    - command: napari-vlfe.calibration_widget
-      display_name: 1 Light-field import and calibration
-    - command: napari-vlfe.reconstruction_widget
-      display_name: 2 Focal stack and deconvolution
-    - command: napari-vlfe.annotation_widget
-      display_name: 3 E/N/O annotation
-    - command: napari-vlfe.mask_widget
-      display_name: 4 Illumination mask
-    - command: napari-vlfe.simulation_widget
-      display_name: 5 Simulated excitation
-    - command: napari-vlfe.device_dock
-      display_name: 6 DMD device
-    - command: napari-vlfe.session_widget
-      display_name: Session
+    - command: napari-vlfe.workspace
+      display_name: Workspace
   readers:
     - command: napari-vlfe.get_reader
-      filename_patterns: ["*.tif", "*.tiff", "*.png", "*.zarr", "*"]
+      filename_patterns: ["setup.json", "metadata.txt", "*.lfc", "session.json"]
       accepts_directories: true
   writers:
     - command: napari-vlfe.write_volume
@@ -80,6 +51,6 @@ contributions:
       display_name: Synthetic microsphere light field
   menus:
     napari/layers/segment:
-      - command: napari-vlfe.annotation_widget
+      - command: napari-vlfe.open_annotation
     napari/layers/filters:
-      - command: napari-vlfe.reconstruction_widget
+      - command: napari-vlfe.open_reconstruction

@@ -10,10 +10,32 @@ from napari_vlfe.widgets._session import SessionWidget
 
 @pytest.fixture
 def mask_layer(viewer):
+    from napari_vlfe._layers import mask_layer as dmd_layer
+
     rays = RayBundle.from_side(paper_60x_setup().illumination)
     mask = np.zeros(rays.shape, np.float32)
     mask[:, :, 10:20, 10:30] = 1
-    return viewer.add_image(mask, name="mask S2", metadata={META: {"mask": mask, "rays": rays}})
+    data, kwargs, _ = dmd_layer(mask, rays, "mask S2")
+    return viewer.add_image(data, **kwargs)
+
+
+def test_the_mask_is_shown_as_the_dmd_image_where_its_lenslets_sit(viewer, mask_layer):
+    """The mask layer is the DMD image in sample um (issue 15): with every ray of lenslets t in
+    [10, 20), s in [10, 30) on, the lit mirrors are those behind these lenslets, which the sample
+    plane has at ((t - (T - 1) / 2) d, (s - (S - 1) / 2) d), the lenslet's square +- d / 2."""
+    rays = mask_layer.metadata[META]["rays"]
+    d = rays.lenslet_spacing_um
+    assert mask_layer.ndim == 2 and [str(u) for u in mask_layer.units] == ["micrometer"] * 2
+    lit = np.argwhere(mask_layer.data > 0.5)
+    world = np.array([mask_layer.data_to_world(p) for p in lit[:: max(1, len(lit) // 2000)]])
+    pixel_um = float(mask_layer.scale[0])
+    y_low, y_high = (10 - 0.5 - (rays.n_t - 1) / 2) * d, (19 + 0.5 - (rays.n_t - 1) / 2) * d
+    x_low, x_high = (10 - 0.5 - (rays.n_s - 1) / 2) * d, (29 + 0.5 - (rays.n_s - 1) / 2) * d
+    assert world[:, 0].min() >= y_low - pixel_um and world[:, 0].max() <= y_high + pixel_um
+    assert world[:, 1].min() >= x_low - pixel_um and world[:, 1].max() <= x_high + pixel_um
+    # the lit area is the 10 x 20 lenslets' squares, to a pixel row around the block
+    area = len(lit) * pixel_um**2
+    assert area == pytest.approx(200 * d**2, rel=2 * pixel_um / d + 0.02)
 
 
 def test_dock_connects_uploads_and_runs_a_simulated_dmd(viewer, qtbot, wait_for, mask_layer):
@@ -67,8 +89,7 @@ def test_dock_upload_can_be_cancelled(viewer, qtbot, wait_for, mask_layer):
     viewer.window.add_dock_widget(dock)
     dock.connect()
     dock.mask_layer.reset_choices()
-    grey = np.random.default_rng(0).random(mask_layer.data.shape).astype(np.float32)
-    mask_layer.data = grey
+    grey = np.random.default_rng(0).random(mask_layer.metadata[META]["mask"].shape).astype(np.float32)
     mask_layer.metadata[META]["mask"] = grey
     dock.mask_layer.value = mask_layer
     job, _ = dock.prepare()  # 6 bit planes of a grey mask
@@ -100,7 +121,8 @@ def test_session_save_and_reopen(viewer, tmp_path, mask_layer, microspheres):
     layers = reopened.open()
     assert {layer.name for layer in layers} == {"E/N/O labels", "mask S2"}
     assert np.array_equal(viewer.layers["E/N/O labels"].data, data)
-    assert viewer.layers["mask S2"].data.shape == mask_layer.data.shape
+    assert viewer.layers["mask S2"].data.shape == mask_layer.data.shape  # the DMD image again
+    assert viewer.layers["mask S2"].metadata[META]["mask"].shape == mask_layer.metadata[META]["mask"].shape
     # napari can open the folder through the plugin's reader too
     opened = viewer.open(str(tmp_path / "session"), plugin="napari-vlfe")
     assert len(opened) == 2

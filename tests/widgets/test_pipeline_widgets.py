@@ -10,6 +10,18 @@ from napari_vlfe.widgets._imaging import CalibrationWidget, ReconstructionWidget
 from napari_vlfe.widgets._masks import MaskWidget
 
 
+def _newest(viewer, prefix):
+    """The newest layer whose name starts with ``prefix`` (names carry their source: ``z-stack [raw]``)."""
+    found = [layer for layer in viewer.layers if layer.name.startswith(prefix)]
+    assert found, f"no layer {prefix}... among {[layer.name for layer in viewer.layers]}"
+    return found[-1]
+
+
+def _decoded(viewer):
+    """The raw frame a calibration decoded: it carries the 4D light field."""
+    return next(layer for layer in viewer.layers if "lightfield" in layer.metadata.get(META, {}))
+
+
 def _dock(viewer, widget_class, **layers):
     """Dock a step widget and choose its input layers (combo name -> layer)."""
     widget = widget_class(viewer)
@@ -33,13 +45,21 @@ def test_calibration_on_guv_file(viewer, qtbot, guv_dir, wait_for):
     widget.raw_file.value = guv_dir / "Lightfield_GUVExperim1.tif"
     raw = widget.open_file()
     assert tuple(raw.scale) == pytest.approx((6.5 / 60, 6.5 / 60))
+    assert np.asarray(raw.translate) == pytest.approx(-(np.array(raw.data.shape) - 1) / 2 * 6.5 / 60)  # centred
     widget._start()
     wait_for(qtbot, widget)
-    views = viewer.layers["perspective views"]
-    assert views.data.shape == (15, 15, 28, 28)
-    assert tuple(views.scale[2:]) == pytest.approx((100 / 60, 100 / 60))
+    lightfield = raw.metadata[META]["lightfield"]
+    assert lightfield.data.shape == (15, 15, 28, 28)
+    assert lightfield.lenslet_spacing_um == pytest.approx(100 / 60)
     assert "pitch 15.3" in widget.status.value or "pitch 15.4" in widget.status.value
-    assert viewer.layers["lenslet centres"].data.shape[1] == 2
+    assert _newest(viewer, "lenslet centres").data.shape[1] == 2
+    # the perspective views open in a viewer of their own, on the centre view
+    views = widget.open_views()
+    try:
+        [layer] = views.layers
+        assert layer.data.shape == (15, 15, 28, 28) and views.dims.point[:2] == (7, 7)
+    finally:
+        views.close()
 
 
 def test_calibration_without_metadata_is_a_message(viewer, qtbot, wait_for):
@@ -52,7 +72,7 @@ def test_calibration_without_metadata_is_a_message(viewer, qtbot, wait_for):
 
 def test_reconstruction_cancel_and_run(viewer, qtbot, microspheres, wait_for):
     _calibrate(viewer, qtbot, microspheres[0], wait_for)
-    widget = _dock(viewer, ReconstructionWidget, lightfield_layer=viewer.layers["perspective views"])
+    widget = _dock(viewer, ReconstructionWidget, lightfield_layer=_decoded(viewer))
     # a long run, cancelled: the viewer keeps processing events meanwhile and no layer appears
     widget.n_iter.value = 1000
     ticks = []
@@ -68,11 +88,11 @@ def test_reconstruction_cancel_and_run(viewer, qtbot, microspheres, wait_for):
     timer.stop()
     assert widget.status.value == "cancelled"
     assert len(ticks) >= 3  # the event loop ran while the worker computed
-    assert "z-stack" not in viewer.layers
+    assert not any(layer.name.startswith("z-stack") for layer in viewer.layers)
     widget.n_iter.value = 10
     widget._start()
     wait_for(qtbot, widget)
-    zstack = viewer.layers["z-stack"]
+    zstack = _newest(viewer, "z-stack")
     grid = zstack.metadata[META]["grid"]
     assert zstack.data.shape == grid.shape
     assert tuple(zstack.scale) == pytest.approx(grid.spacing_um)
@@ -90,17 +110,17 @@ def test_reconstruction_in_wave_mode(viewer, qtbot, guv_dir, wait_for):
     widget.open_file()
     widget._start()
     wait_for(qtbot, widget)
-    step = _dock(viewer, ReconstructionWidget, lightfield_layer=viewer.layers["perspective views"])
+    step = _dock(viewer, ReconstructionWidget, lightfield_layer=_decoded(viewer))
     step.mode.value = "wave"
     assert step.supersample.value == 3 and step.n_iter.value == DEFAULT_WAVE_ITERATIONS
     step.n_iter.value = 3
     step.z_min.value, step.z_max.value, step.dz.value = -2.0, 2.0, 1.0
     step._start()
     wait_for(qtbot, step)
-    zstack = viewer.layers["z-stack"]
+    zstack = _newest(viewer, "z-stack")
     assert zstack.data.shape == (5, 84, 84)
     assert tuple(zstack.scale) == pytest.approx((1.0, 100 / 60 / 3, 100 / 60 / 3))
-    assert "focal stack" not in viewer.layers
+    assert not any(layer.name.startswith("focal stack") for layer in viewer.layers)
     assert "wave mode" in step.status.value
     step.mode.value = "fast"
     assert step.supersample.value == 1
@@ -108,7 +128,7 @@ def test_reconstruction_in_wave_mode(viewer, qtbot, guv_dir, wait_for):
 
 def test_reconstruction_bad_depths(viewer, qtbot, microspheres, wait_for):
     _calibrate(viewer, qtbot, microspheres[0], wait_for)
-    widget = _dock(viewer, ReconstructionWidget, lightfield_layer=viewer.layers["perspective views"])
+    widget = _dock(viewer, ReconstructionWidget, lightfield_layer=_decoded(viewer))
     widget.z_min.value, widget.z_max.value, widget.dz.value = -500.0, 500.0, 5.0
     widget._start()
     wait_for(qtbot, widget)
@@ -120,9 +140,9 @@ def test_annotation_mask_and_illumination(viewer, qtbot, microspheres, wait_for)
     annotation = _dock(viewer, AnnotationWidget, volume_layer=truth)
     annotation._start()
     wait_for(qtbot, annotation)
-    objects = viewer.layers["objects"]
+    objects = _newest(viewer, "objects")
     assert objects.data.max() >= 4
-    classes = viewer.layers["E/N/O labels"]
+    classes = _newest(viewer, "E/N/O labels")
     assert classes.n_edit_dimensions == 3 and tuple(classes.scale) == pytest.approx(truth.scale)
     assert annotation.assign(1, "E") > 0 and annotation.assign(2, "N") > 0
     assert set(np.unique(classes.data)) == {0, 1, 2}
@@ -144,14 +164,19 @@ def test_annotation_mask_and_illumination(viewer, qtbot, microspheres, wait_for)
     masks.strategy.value = "S2"
     masks._start()
     wait_for(qtbot, masks)
-    mask = viewer.layers["mask S2"]
-    rays = mask.metadata[META]["rays"]
-    assert mask.data.shape == rays.shape and set(np.unique(mask.data)) <= {0.0, 1.0}
-    illumination = viewer.layers["illumination S2"]
+    dmd = _newest(viewer, "DMD image S2")
+    rays, mask = dmd.metadata[META]["rays"], dmd.metadata[META]["mask"]
+    assert mask.shape == rays.shape and set(np.unique(mask)) <= {0.0, 1.0}
+    assert dmd.ndim == 2 and set(np.unique(dmd.data)) <= {0.0, 1.0}  # a binary mask's mirrors: on or off
+    illumination = _newest(viewer, "illumination S2")
     assert illumination.data.shape == truth.data.shape
     assert np.all(illumination.data[classes.data == 2] == 0)  # S2 leaves N dark
     assert "inf (N dark)" in masks.metrics.value
-    assert masks._canvas is not None
+    assert masks._canvas is None  # the comparison plot is opt-in
+    masks.compare.value = True
+    masks._start()
+    wait_for(qtbot, masks)
+    assert masks._canvas is not None and masks._canvas.height() >= 240
 
 
 def test_mask_without_labels_is_a_message(viewer, qtbot, wait_for):
@@ -186,13 +211,13 @@ def test_simulation_widget_runs_the_chosen_effects(viewer, qtbot, microspheres, 
     for combo in (widget.labels_layer, widget.mask_layer):
         combo.reset_choices()
     widget.labels_layer.value = labels
-    widget.mask_layer.value = viewer.layers["mask S2"]
+    widget.mask_layer.value = _newest(viewer, "DMD image S2")
     widget.attenuation.value = True
     widget._start()
     wait_for(qtbot, widget)
-    illumination = viewer.layers["simulated illumination"]
+    illumination = _newest(viewer, "simulated illumination")
     assert illumination.data.shape == grid.shape and tuple(illumination.scale) == pytest.approx(grid.spacing_um)
-    assert "re-recorded light field" in viewer.layers
+    assert _newest(viewer, "re-recorded light field").ndim == 2
     assert "attenuation" in widget.metrics.value and "diffraction" in widget.metrics.value
     assert "geometric" not in widget.metrics.value  # attenuation replaces the plain transport
 
@@ -210,7 +235,7 @@ def test_calibration_with_explicit_frames_and_bad_shapes(viewer, qtbot, guv_dir,
     widget.setup_file.value = guv_dir / "metadata.txt"
     widget._start()
     wait_for(qtbot, widget)
-    assert viewer.layers["perspective views"].data.shape[2:] == (28, 28)
+    assert _decoded(viewer).metadata[META]["lightfield"].data.shape[2:] == (28, 28)
     tifffile.imwrite(tmp_path / "small.tif", np.ones((50, 50), np.uint16))
     widget.white_file.value = tmp_path / "small.tif"
     assert widget._start() is None
@@ -223,7 +248,7 @@ def test_file_fields_name_the_field_and_refuse_folders(viewer, guv_dir, tmp_path
     widget = CalibrationWidget(viewer)
     viewer.window.add_dock_widget(widget)
     assert widget.open_file() is None
-    assert "raw light field: empty" in widget.status.value
+    assert "raw frame: empty" in widget.status.value
     widget.raw_file.value = guv_dir / "Lightfield_GUVExperim1.tif"
     widget.open_file()
     widget.white_file.value = tmp_path
@@ -240,10 +265,10 @@ def test_mask_without_e_voxels_says_so_before_computing(viewer, qtbot, microsphe
     annotation._start()
     wait_for(qtbot, annotation)
     annotation.assign(1, "N")
-    masks = _dock(viewer, MaskWidget, labels_layer=viewer.layers["E/N/O labels"])
+    masks = _dock(viewer, MaskWidget, labels_layer=_newest(viewer, "E/N/O labels"))
     assert masks._start() is None  # no worker started
     assert "no E (excite) voxels" in masks.status.value
-    assert not any(layer.name.startswith("mask ") for layer in viewer.layers)
+    assert not any(layer.name.startswith("DMD image") for layer in viewer.layers)
 
 
 def test_session_with_an_empty_folder_field_saves_nothing(viewer, tmp_path, monkeypatch):
@@ -265,7 +290,7 @@ def test_depth_fields_show_the_optics_defaults(viewer, qtbot, microspheres, wait
     early = ReconstructionWidget(viewer)  # before the light field exists
     viewer.window.add_dock_widget(early)
     _calibrate(viewer, qtbot, microspheres[0], wait_for)
-    side = viewer.layers["perspective views"].metadata[META]["lightfield"].side
+    side = _decoded(viewer).metadata[META]["lightfield"].side
     depths = side.default_depths_um()
     late = ReconstructionWidget(viewer)  # after it
     viewer.window.add_dock_widget(late)

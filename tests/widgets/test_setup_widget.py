@@ -21,6 +21,8 @@ def test_widget_reports_bad_form_without_raising(make_napari_viewer):
 
 
 def test_plugin_widget_docks_through_napari(make_napari_viewer):
+    from napari_vlfe.widgets._workspace import Workspace
+
     viewer = make_napari_viewer()
-    dock, widget = viewer.window.add_plugin_dock_widget("napari-vlfe", "Optical set-up")
-    assert isinstance(widget, OpticalSetupWidget)
+    dock, widget = viewer.window.add_plugin_dock_widget("napari-vlfe", "Workspace")
+    assert isinstance(widget, Workspace) and isinstance(widget.steps["setup"], OpticalSetupWidget)

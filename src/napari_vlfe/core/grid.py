@@ -83,8 +83,9 @@ class VolumeGrid:
         )
 
     def napari_kwargs(self) -> dict:
-        """``scale``, ``translate`` and ``units`` for a napari layer on this grid."""
-        return {"scale": self.spacing_um, "translate": self.origin_um, "units": ("um", "um", "um")}
+        """``scale``, ``translate``, ``units`` and ``axis_labels`` for a napari layer on this grid."""
+        return {"scale": self.spacing_um, "translate": self.origin_um, "units": ("um", "um", "um"),
+                "axis_labels": ("z", "y", "x")}
 
 
 @dataclass

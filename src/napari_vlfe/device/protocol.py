@@ -306,7 +306,7 @@ def pack_patterns(patterns) -> np.ndarray:
     return image
 
 
-@numba.njit(parallel=True, cache=True)
+@numba.njit(parallel=True, cache=True, nogil=True)
 def _pack_kernel(bits, image):
     n, height, width = bits.shape
     for y in numba.prange(height):
@@ -326,7 +326,7 @@ def unpack_patterns(image: np.ndarray, count: int = 24) -> np.ndarray:
     return np.stack([((value >> k) & 1).astype(bool) for k in range(count)])
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def _put_count(out, pos, n):
     """An ERLE count: one byte below 128, else two: ``(n & 0x7F) | 0x80, n >> 7`` (Table 2-112)."""
     if n < 128:
@@ -337,7 +337,7 @@ def _put_count(out, pos, n):
     return pos + 2
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def _put_literal(out, pos, image, y, start, stop):
     n = stop - start
     if n == 1:  # a single pixel is a repeat of one (0x00 0x01 would be a copy)
@@ -353,7 +353,7 @@ def _put_literal(out, pos, image, y, start, stop):
     return pos
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def _encode_line(packed, image, y, out, pos):
     """One line's codes from ``out[pos]`` on; returns the position after them.
 
@@ -399,7 +399,7 @@ def _encode_line(packed, image, y, out, pos):
     return pos
 
 
-@numba.njit(parallel=True, cache=True)
+@numba.njit(parallel=True, cache=True, nogil=True)
 def _encode_lines(packed, image, scratch, lengths):
     """Every line into its own slot of ``scratch`` (4 bytes per pixel bounds any line), in parallel:
     a line's codes depend only on it and the line above, both read-only here."""
@@ -409,7 +409,7 @@ def _encode_lines(packed, image, scratch, lengths):
         lengths[y] = _encode_line(packed, image, y, scratch, y * slot) - y * slot
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def _compact(scratch, lengths, slot, out):
     pos = 0
     for y in range(lengths.shape[0]):

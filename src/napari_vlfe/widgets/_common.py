@@ -4,13 +4,105 @@ reporting failures as notifications, and finding the pipeline objects that layer
 import threading
 from collections.abc import Callable
 
-from magicgui.widgets import Container, Label, PushButton
+from magicgui.widgets import ComboBox, Container, Label, ProgressBar, PushButton
 from qtpy.QtCore import QObject, Signal, Slot
 
-from napari_vlfe._layers import META
+from napari_vlfe._layers import META, layer_grid
 from napari_vlfe.core.progress import Cancelled
 
-__all__ = ["META", "StepWidget", "notify"]
+__all__ = ["META", "StepWidget", "notify", "LayerChoice", "describe", "show_layer", "source_name", "layer_grid"]
+
+
+def describe(widget, text: str, unit: str = ""):
+    """Give a control its tooltip: what it sets, in which unit, and (for a number) its range."""
+    tip = text
+    low, high = getattr(widget, "min", None), getattr(widget, "max", None)
+    if low is not None and high is not None and not isinstance(widget, ComboBox):
+        tip += f" Range {low:g} to {high:g}{(' ' + unit) if unit else ''}."
+    elif unit:
+        tip += f" In {unit}."
+    widget.tooltip = tip
+    return widget
+
+
+def source_name(layer) -> str:
+    """The name of the raw frame (or other source) a layer came from: it keeps the layers of two
+    samples apart (``z-stack [GUV]`` beside ``z-stack [microspheres]``)."""
+    if layer is None:
+        return ""
+    return layer.metadata.get(META, {}).get("source") or layer.name
+
+
+def show_layer(viewer, layer) -> None:
+    """Make a new layer visible where the user looks: every slider that is not displayed is moved
+    into the layer's extent (to its middle) when it lies outside, and the camera frames the layer."""
+    import numpy as np
+
+    extent = np.asarray(layer.extent.world, dtype=float)  # (2, layer.ndim), world order
+    offset = viewer.dims.ndim - layer.ndim
+    displayed = set(viewer.dims.displayed)
+    for axis in range(layer.ndim):
+        world_axis = offset + axis
+        low, high = extent[0, axis], extent[1, axis]
+        if world_axis not in displayed and not (low <= viewer.dims.point[world_axis] <= high):
+            viewer.dims.set_point(world_axis, 0.5 * (low + high))
+    others = [other for other in viewer.layers if other.ndim == viewer.dims.ndim]
+    if layer.ndim < viewer.dims.ndim and others:
+        # napari 0.9's fit_to_view indexes the given layers' extent by the displayed world axes, which
+        # a lower-dimensional layer alone does not have: frame it together with the smallest layer of
+        # full rank (a 2D frame under a z-stack: the frame's extent, and the z-stack's depth)
+        size = [np.prod(np.ptp(np.asarray(other.extent.world, float), axis=0)[-2:]) for other in others]
+        viewer.fit_to_view(layers=[layer, others[int(np.argmin(size))]])
+    else:
+        viewer.fit_to_view(layers=[layer])
+
+
+def _let_the_window_breathe() -> None:
+    """Handle pending events (paints, timers, clicks) between two layers a step adds: each new layer
+    costs napari 0.15-0.25 s of main-thread work on a slow machine; in one go a step's three layers
+    froze the window for their sum (docs/ui_responsiveness.md)."""
+    from qtpy.QtWidgets import QApplication
+
+    app = QApplication.instance()
+    if app is not None:
+        app.processEvents()
+
+
+class LayerChoice(ComboBox):
+    """A combo box of the viewer's layers that a step can use.
+
+    ``accepts(layer)`` decides what is offered (any compatible layer, from napari-vlfe or another
+    tool); ``preferred(layer)`` what may become the default: the newest preferred layer is chosen
+    whenever one is added, so the default follows the work (the previous step's newest output).
+    """
+
+    def __init__(self, owner, label: str, accepts, preferred=None, tooltip: str = ""):
+        self._owner, self._accepts = owner, accepts
+        self._preferred = preferred or accepts
+        super().__init__(label=label, choices=self._choices, tooltip=tooltip or None)
+        layers = owner._viewer.layers
+        layers.events.inserted.connect(self._inserted)
+        layers.events.removed.connect(lambda e: self.reset_choices())
+        for layer in reversed(list(layers)):  # opened after the data: the newest preferred layer
+            if self._safe(self._preferred, layer):
+                self.value = layer
+                break
+
+    @staticmethod
+    def _safe(test, layer) -> bool:
+        try:
+            return bool(test(layer))
+        except Exception:  # a layer of unexpected form is not offered, not an error
+            return False
+
+    def _choices(self, *_):
+        return [(layer.name, layer) for layer in self._owner._viewer.layers if self._safe(self._accepts, layer)]
+
+    def _inserted(self, event):
+        self.reset_choices()
+        layer = event.value
+        if self._safe(self._accepts, layer) and self._safe(self._preferred, layer):
+            self.value = layer
 
 
 class _Relay(QObject):
@@ -74,16 +166,24 @@ class StepWidget(Container):
         self._viewer = viewer
         self._cancel = threading.Event()
         self.worker = None
+        #: called with the step's result after it was shown (the workspace links the steps with them)
+        self.finished_callbacks = []
         self.run_button = PushButton(text=self.run_label)
         self.cancel_button = PushButton(text="Cancel", enabled=False)
+        self.progress_bar = ProgressBar(value=0, min=0, max=1, visible=False, label="")
         self.status = Label(value="")
+        self.status.native.setWordWrap(True)
+        self.run_button.tooltip = "Run this step in the background (the viewer stays usable; Cancel stops it)."
+        self.cancel_button.tooltip = "Stop the running step at its next chunk; nothing of it is added."
+        self.status.tooltip = "What the step did last, with its figures."
+        self.progress_bar.tooltip = "How far the running step is."
         self.run_button.changed.connect(self._start)
         self.cancel_button.changed.connect(self.cancel)
 
     run_label = "Run"
 
     def finish_layout(self) -> None:
-        self.extend([self.run_button, self.cancel_button, self.status])
+        self.extend([self.run_button, self.cancel_button, self.progress_bar, self.status])
 
     # subclasses implement: prepare() -> (callable taking a progress callback, result handler)
     def prepare(self):
@@ -122,6 +222,9 @@ class StepWidget(Container):
             bar.n = done
             bar.set_description(message)
             bar.refresh()
+            self.progress_bar.max = max(total, 1)  # the dock's own bar: napari's sits in a collapsed dock
+            self.progress_bar.value = min(done, max(total, 1))
+            self.progress_bar.label = message
 
         relay = _Relay(show)
 
@@ -133,8 +236,11 @@ class StepWidget(Container):
                 notify(f"{self.busy_text} failed: {exc}", error=True)
                 self.status.value = f"error: {exc}"
                 return
-            if self.status.value == self.busy_text:  # the step said nothing more: say it finished
-                self.status.value = f"{self.busy_text}: done"
+            for callback in self.finished_callbacks:
+                callback(result)
+            # the step's figures, then "done": the status line never keeps saying "computing"
+            said = self.status.value
+            self.status.value = f"{self.busy_text}: done" if said == self.busy_text else f"{said} - done"
 
         def errored(exc):
             running["yes"] = False
@@ -147,6 +253,7 @@ class StepWidget(Container):
 
         def finished():
             bar.close()
+            self.progress_bar.visible = False
             self.run_button.enabled = True
             self.cancel_button.enabled = False
             self._relay = None
@@ -159,6 +266,8 @@ class StepWidget(Container):
         self.run_button.enabled = False
         self.cancel_button.enabled = True
         self.status.value = self.busy_text
+        self.progress_bar.value, self.progress_bar.max = 0, 1
+        self.progress_bar.visible = True
         worker.start()
         return worker
 
@@ -176,13 +285,19 @@ class StepWidget(Container):
         return value
 
     def add_or_update(self, name: str, data, kind: str = "image", **kwargs):
+        """Add a step's output layer, or replace the one of the same name (the same step on the same
+        source); the layer is then shown where the user looks (:func:`show_layer`)."""
         if name in self._viewer.layers:
             layer = self._viewer.layers[name]
             if layer.data.shape == getattr(data, "shape", None) and type(layer).__name__.lower() == kind:
                 layer.data = data
-                for key in ("scale", "translate", "metadata"):
+                for key in ("scale", "translate", "metadata", "contrast_limits"):
                     if key in kwargs:
                         setattr(layer, key, kwargs[key])
+                show_layer(self._viewer, layer)
                 return layer
             self._viewer.layers.remove(name)
-        return getattr(self._viewer, f"add_{kind}")(data, name=name, **kwargs)
+        layer = getattr(self._viewer, f"add_{kind}")(data, name=name, **kwargs)
+        show_layer(self._viewer, layer)
+        _let_the_window_breathe()
+        return layer

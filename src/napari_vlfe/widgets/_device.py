@@ -2,11 +2,9 @@
 
 from typing import TYPE_CHECKING
 
-import numpy as np
 from magicgui.widgets import CheckBox, ComboBox, Label, PushButton, SpinBox
 
-from napari_vlfe.widgets._common import META, StepWidget, notify
-from napari_vlfe.widgets._imaging import _LayerChoice
+from napari_vlfe.widgets._common import META, LayerChoice, StepWidget, describe, notify
 
 if TYPE_CHECKING:
     import napari
@@ -20,18 +18,27 @@ class DeviceDock(StepWidget):
 
     def __init__(self, viewer: "napari.viewer.Viewer"):
         super().__init__(viewer)
-        self.simulated = CheckBox(label="simulated DLPC900 (no hardware)", value=True)
-        self.connect_button = PushButton(text="Connect")
-        self.disconnect_button = PushButton(text="Disconnect", enabled=False)
+        self.simulated = describe(CheckBox(label="simulated DLPC900", value=True),
+                                  "Talk to a virtual DLPC900 over the same USB HID protocol (no hardware needed).")
+        self.connect_button = describe(PushButton(text="Connect"), "Open the DLPC900 controller over USB HID.")
+        self.disconnect_button = describe(PushButton(text="Disconnect", enabled=False), "Close the controller.")
         self.info = Label(value="not connected")
-        self.mask_layer = _LayerChoice(self, "mask", "mask")
-        self.exposure_us = SpinBox(label="exposure of a fully-on mirror (us)", value=10_000, min=105, max=16_777_215,
-                                   step=100)
-        self.dark_us = SpinBox(label="dark time (us)", value=0, min=0, max=16_777_215, step=100)
-        self.trigger = ComboBox(label="trigger", choices=["internal", "external (wait for trigger)"], value="internal")
-        self.start_button = PushButton(text="Start", enabled=False)
-        self.stop_button = PushButton(text="Stop", enabled=False)
+        self.info.native.setWordWrap(True)
+        self.info.tooltip = "The connected controller, its DMD, firmware and hardware status."
+        self.mask_layer = LayerChoice(self, "mask", lambda layer: "mask" in layer.metadata.get(META, {}),
+                                      tooltip="A mask of step 4 (its DMD image layer).")
+        self.exposure_us = describe(SpinBox(label="exposure", value=10_000, min=105, max=16_777_215, step=100),
+                                    "Exposure of a fully-on mirror; grey masks are split into binary-weighted bit "
+                                    "planes.", "us")
+        self.dark_us = describe(SpinBox(label="dark time", value=0, min=0, max=16_777_215, step=100),
+                                "Dark time after each pattern.", "us")
+        self.trigger = describe(ComboBox(label="trigger", choices=["internal", "external (wait for trigger)"],
+                                         value="internal"), "Start each pattern on the controller's clock or on a "
+                                                            "trigger input.")
+        self.start_button = describe(PushButton(text="Start", enabled=False), "Start the uploaded sequence.")
+        self.stop_button = describe(PushButton(text="Stop", enabled=False), "Stop the sequence.")
         self.live = Label(value="")
+        self.live.tooltip = "The controller's sequencer state, polled every second."
         self.extend([self.simulated, self.connect_button, self.disconnect_button, self.info, self.mask_layer,
                      self.exposure_us, self.dark_us, self.trigger])
         self.finish_layout()
@@ -42,7 +49,6 @@ class DeviceDock(StepWidget):
         self.disconnect_button.changed.connect(self.disconnect)
         self.start_button.changed.connect(lambda *_: self._command("start"))
         self.stop_button.changed.connect(lambda *_: self._command("stop"))
-        viewer.layers.events.inserted.connect(lambda e: self.mask_layer.reset_choices())
         from qtpy.QtCore import QTimer
 
         # parented to the dock's widget, so it stops and dies with the dock
@@ -106,26 +112,24 @@ class DeviceDock(StepWidget):
         self.refresh_status()
         return True
 
-    def frames(self) -> tuple[np.ndarray, np.ndarray]:
-        """The mask's DMD frames and their exposures (binary-weighted bit planes for grey masks)."""
+    def prepare(self):
         from napari_vlfe.device.frames import mask_to_dmd_frames
 
-        layer = self.mask_layer.value
-        mask = self.layer_meta(layer, "mask", "an illumination mask")
-        return mask_to_dmd_frames(mask, layer.metadata[META]["rays"], self.driver.dmd_shape,
-                                  exposure_us=int(self.exposure_us.value), min_exposure_us=self.driver.dmd.min_exposure_us)
-
-    def prepare(self):
         if self.driver is None:
             raise ValueError("connect the DMD first")
-        frames, exposures = self.frames()
-        exposure, dark = [int(e) for e in exposures], int(self.dark_us.value)
+        layer = self.mask_layer.value
+        mask = self.layer_meta(layer, "mask", "an illumination mask")
+        rays = layer.metadata[META]["rays"]
+        dark, exposure_us = int(self.dark_us.value), int(self.exposure_us.value)
         wait = self.trigger.value != "internal"
         driver = self.driver
 
         def job(progress):
-            return driver.upload_sequence(frames, exposure_us=exposure, dark_time_us=dark, wait_for_trigger=wait,
-                                          progress=progress)
+            # the frames are made here, in the worker: for a grey mask six DMD-sized bit planes
+            frames, exposures = mask_to_dmd_frames(mask, rays, driver.dmd_shape, exposure_us=exposure_us,
+                                                   min_exposure_us=driver.dmd.min_exposure_us)
+            return driver.upload_sequence(frames, exposure_us=[int(e) for e in exposures], dark_time_us=dark,
+                                          wait_for_trigger=wait, progress=progress)
 
         def done(report):
             self.live.value = (f"uploaded {report.n_patterns} pattern(s): {report.encoded_bytes:,} bytes in "

@@ -3,30 +3,52 @@
 from typing import TYPE_CHECKING
 
 import numpy as np
-from magicgui.widgets import ComboBox, FileEdit, FloatSpinBox, Label, PushButton, SpinBox
+from magicgui.widgets import CheckBox, ComboBox, FileEdit, FloatSpinBox, Label, PushButton, SpinBox
 
-from napari_vlfe.widgets._common import META, StepWidget, checked_path, notify
+from napari_vlfe._layers import contrast_range, raw_affine_kwargs
+from napari_vlfe.widgets._common import (
+    META,
+    LayerChoice,
+    StepWidget,
+    checked_path,
+    describe,
+    notify,
+    show_layer,
+    source_name,
+)
 
 if TYPE_CHECKING:
     import napari
 
 
-def _image_layers(widget):
-    viewer = widget._viewer
-    return [layer for layer in viewer.layers if type(layer).__name__ == "Image"]
+def _is_2d_image(layer) -> bool:
+    return type(layer).__name__ == "Image" and layer.ndim == 2 and not layer.rgb
 
 
-class _LayerChoice(ComboBox):
-    """A combo box of the viewer's layers that carry a given pipeline key."""
+def _is_raw_frame(layer) -> bool:
+    return _is_2d_image(layer) and layer.metadata.get(META, {}).get("kind") == "raw light field"
 
-    def __init__(self, owner, key: str, label: str, kinds=("Image",)):
-        self._owner, self._key, self._kinds = owner, key, kinds
-        super().__init__(label=label, choices=self._choices)
 
-    def _choices(self, *_):
-        viewer = self._owner._viewer
-        return [(layer.name, layer) for layer in viewer.layers
-                if type(layer).__name__ in self._kinds and self._key in layer.metadata.get(META, {})]
+def _has(key: str):
+    return lambda layer: key in layer.metadata.get(META, {})
+
+
+def open_views_window(lightfield, title: str):
+    """The perspective views L[v, u, t, s] in a viewer of their own, opened on the centre view:
+    their (v, u) sliders never mix with the volumes' (z, y, x) ones."""
+    import napari
+
+    from napari_vlfe.core.imaging.lightfield import perspective_views
+
+    views = perspective_views(lightfield)
+    d = lightfield.lenslet_spacing_um
+    window = napari.Viewer(title=title)
+    window.add_image(views, name="perspective views", scale=(1, 1, d, d), axis_labels=("v", "u", "t", "s"),
+                     units=("pixel", "pixel", "um", "um"), contrast_limits=contrast_range(views), colormap="gray")
+    n_v, n_u = views.shape[:2]
+    window.dims.set_point(0, n_v // 2)
+    window.dims.set_point(1, n_u // 2)
+    return window
 
 
 class CalibrationWidget(StepWidget):
@@ -37,47 +59,82 @@ class CalibrationWidget(StepWidget):
 
     def __init__(self, viewer: "napari.viewer.Viewer"):
         super().__init__(viewer)
-        self.raw_file = FileEdit(label="raw light field", filter="*.tif *.tiff *.png", mode="r")
-        self.open_button = PushButton(text="Open with its metadata")
-        self.raw_layer = _LayerChoice(self, "setup", "raw layer")
-        self.white_file = FileEdit(label="white frame (optional: else found beside the raw)", filter="*.tif *.tiff *.png",
-                                   mode="r")
-        self.dark_file = FileEdit(label="dark frame (optional)", filter="*.tif *.tiff *.png", mode="r")
-        self.setup_file = FileEdit(label="set-up (optional: else the metadata)", filter="*.json *.txt", mode="r")
+        #: the set-up shown in the Set-up tab, for a frame that carries none (the workspace sets it)
+        self.setup_provider = None
+        self.raw_file = describe(FileEdit(label="raw frame", filter="*.tif *.tiff *.png", mode="r"),
+                                 "A raw light-field frame (TIFF or PNG); its set-up (setup.json, napari-LF's "
+                                 "metadata.txt or an .lfc) and white/dark frames are found beside it.")
+        self.open_button = describe(PushButton(text="Open with its metadata"),
+                                    "Open the raw frame above as a layer in sample um, with what is beside it.")
+        self.raw_layer = LayerChoice(self, "raw layer", _is_2d_image, _is_raw_frame,
+                                     tooltip="The raw frame to calibrate: any 2D image layer (a frame napari opened "
+                                             "itself uses the set-up of the Set-up tab).")
+        self.white_file = describe(FileEdit(label="white frame", filter="*.tif *.tiff *.png", mode="r"),
+                                   "Optional: the white (radiometry) frame; empty: the one found beside the raw frame.")
+        self.dark_file = describe(FileEdit(label="dark frame", filter="*.tif *.tiff *.png", mode="r"),
+                                  "Optional: the dark frame, subtracted before calibrating and decoding.")
+        self.setup_file = describe(FileEdit(label="set-up file", filter="*.json *.txt", mode="r"),
+                                   "Optional: a set-up (setup.json or metadata.txt) that replaces the frame's own.")
         self.optics = Label(value="")
-        self.n_directions = SpinBox(label="directions per lenslet (0: auto)", value=0, min=0, max=64)
+        self.optics.native.setWordWrap(True)
+        self.optics.tooltip = "The optics the calibration uses (edit them in the Set-up tab)."
+        self.n_directions = describe(SpinBox(label="directions (0: auto)", value=0, min=0, max=64),
+                                     "Directions per lenslet and axis decoded (0: the lenslet pitch in pixels).",
+                                     "pixels")
+        self.views_button = describe(PushButton(text="Views in a new window", enabled=False),
+                                     "Open the decoded 4D light field's views L[v, u] in their own viewer, on the "
+                                     "centre view.")
         self.extend([self.raw_file, self.open_button, self.raw_layer, self.white_file, self.dark_file,
                      self.setup_file, self.optics, self.n_directions])
         self.finish_layout()
+        self.append(self.views_button)
+        self.views_window = None
         self.open_button.changed.connect(self.open_file)
         self.raw_layer.changed.connect(self.show_optics)
-        viewer.layers.events.inserted.connect(lambda e: self.raw_layer.reset_choices())
+        self.views_button.changed.connect(self.open_views)
+        self.show_optics()
+
+    def chosen_setup(self):
+        """The set-up of the chosen frame, else the Set-up tab's, else None."""
+        layer = self.raw_layer.value
+        setup = None if layer is None else layer.metadata.get(META, {}).get("setup")
+        if setup is None and self.setup_provider is not None:
+            setup = self.setup_provider()
+        return setup
 
     def show_optics(self, *_):
-        """One line of the optics the layer's metadata (or the chosen set-up file) prefills."""
+        """One line of the optics the layer's metadata (or the Set-up tab) gives."""
         layer = self.raw_layer.value
-        if layer is None:
-            self.optics.value = ""
+        setup = self.chosen_setup()
+        self.views_button.enabled = layer is not None and "lightfield" in layer.metadata.get(META, {})
+        if layer is None or setup is None:
+            self.optics.value = "" if layer is None else "no set-up: load one in the Set-up tab"
             return
-        side = layer.metadata.get(META, {}).get("setup").imaging
+        side = setup.imaging
         o = side.objective
         self.optics.value = (f"{o.magnification:g}x/{o.numerical_aperture:g} NA, n = {o.immersion_index:g}, "
                              f"lenslets {side.microlens_array.pitch_um:g} um, pixels {side.device.pixel_pitch_um:g} um, "
-                             f"{side.wavelength_nm:g} nm (edit in the Optical set-up widget)")
+                             f"{side.wavelength_nm:g} nm (edit in the Set-up tab)")
 
     def open_file(self, *_):
         from napari_vlfe._reader import read_raw_lightfield
 
         try:
-            [(data, kwargs, _)] = read_raw_lightfield(str(checked_path(self.raw_file, "raw light field", required=True)))
+            [(data, kwargs, _)] = read_raw_lightfield(str(checked_path(self.raw_file, "raw frame", required=True)))
         except (ValueError, FileNotFoundError, OSError) as exc:
             notify(str(exc), error=True)
             self.status.value = f"error: {exc}"
             return None
         layer = self._viewer.add_image(data, **kwargs)
-        self.raw_layer.reset_choices()
+        show_layer(self._viewer, layer)
         self.raw_layer.value = layer
         return layer
+
+    def open_views(self, *_):
+        layer = self.raw_layer.value
+        lightfield = self.layer_meta(layer, "lightfield", "a decoded light field")
+        self.views_window = open_views_window(lightfield, f"perspective views of {layer.name}")
+        return self.views_window
 
     def prepare(self):
         from napari_vlfe.core.imaging.calibration import calibrate_lenslet_grid
@@ -86,18 +143,23 @@ class CalibrationWidget(StepWidget):
         from napari_vlfe.core.optics.setup_io import load_setup
 
         layer = self.raw_layer.value
-        meta = layer.metadata.get(META, {}) if layer is not None else {}
-        setup = self.layer_meta(layer, "setup", "light-field optics (open a raw frame with its metadata)")
+        if layer is None:
+            raise ValueError("choose a layer with a raw light-field frame (or open one)")
+        meta = layer.metadata.get(META, {})
+        setup = self.chosen_setup()
         white, dark = meta.get("white"), meta.get("dark")
         white_path = checked_path(self.white_file, "white frame")
         dark_path = checked_path(self.dark_file, "dark frame")
-        setup_path = checked_path(self.setup_file, "set-up")
+        setup_path = checked_path(self.setup_file, "set-up file")
         if white_path is not None:
             white = read_raw_image(white_path)
         if dark_path is not None:
             dark = read_raw_image(dark_path)
         if setup_path is not None:
             setup = load_setup(setup_path, device_shape_px=layer.data.shape)
+        if setup is None:
+            raise ValueError(f"layer '{layer.name}' carries no light-field optics: load a set-up in the Set-up tab "
+                             "or choose a set-up file")
         for name, frame in (("white", white), ("dark", dark)):
             if frame is not None and frame.shape != layer.data.shape:
                 raise ValueError(f"the {name} frame is {frame.shape}; the raw frame is {layer.data.shape}")
@@ -113,24 +175,31 @@ class CalibrationWidget(StepWidget):
             progress(1, 2, "decoding the 4D light field")
             lf = decode_lightfield(correct_raw(raw, dark, white), grid, side, n_directions)
             progress(2, 2, "decoded")
-            return grid, lf
+            placement = raw_affine_kwargs(grid, lf.lenslet_spacing_um)
+            centres_px = grid.centres_xy().reshape(-1, 2)[:, ::-1]  # (row, column)
+            affine = placement["affine"]
+            centres_um = centres_px @ affine[:2, :2].T + affine[:2, 2]
+            return grid, lf, placement, centres_um
 
         def done(result):
-            from napari_vlfe.core.imaging.lightfield import perspective_views
-
-            grid, lf = result
-            pixel_um = side.device.pixel_pitch_um / side.objective.magnification
-            centres = grid.centres_xy().reshape(-1, 2)[:, ::-1] * pixel_um  # (y, x) in um
-            self.add_or_update("lenslet centres", centres, "points", size=pixel_um * 2, face_color="cyan",
-                               units=("um", "um"), metadata={META: {"lenslet_grid": grid}})
+            grid, lf, placement, centres_um = result
+            source = source_name(layer)
+            # the raw frame moves under its z-stack: the lenslets' own map replaces the centred guess
+            layer.affine = placement["affine"]
+            layer.scale, layer.translate = placement["scale"], placement["translate"]
+            layer.metadata = {**layer.metadata, META: {**meta, "setup": setup, "lightfield": lf, "lenslet_grid": grid,
+                                                       "source": source, "kind": "raw light field"}}
             d = lf.lenslet_spacing_um
-            views = perspective_views(lf)
-            self.add_or_update("perspective views", views, "image", scale=(1, 1, d, d),
-                               axis_labels=("v", "u", "t", "s"), units=("pixel", "pixel", "um", "um"),
-                               metadata={META: {"lightfield": lf, "lenslet_grid": grid, "setup": setup}})
+            self.add_or_update(f"lenslet centres [{source}]", centres_um, "points", size=d / 6, face_color="cyan",
+                               border_width=0, units=("um", "um"), axis_labels=("y", "x"),
+                               metadata={META: {"lenslet_grid": grid, "source": source}})
+            self._viewer.layers.selection.active = layer
+            self.show_optics()
             self.status.value = (f"pitch {grid.pitch_x_px:.3f} x {grid.pitch_y_px:.3f} px, rotation "
                                  f"{grid.rotation_deg:+.3f} deg, lenslet centroids within "
-                                 f"{grid.centroid_max_px:.2f} px (99 %: {grid.centroid_p99_px:.2f} px)")
+                                 f"{grid.centroid_max_px:.2f} px (99 %: {grid.centroid_p99_px:.2f} px); "
+                                 f"light field {lf.data.shape[0]} x {lf.data.shape[1]} directions, "
+                                 f"{lf.data.shape[2]} x {lf.data.shape[3]} lenslets")
 
         return job, done
 
@@ -145,18 +214,28 @@ class ReconstructionWidget(StepWidget):
         super().__init__(viewer)
         from napari_vlfe.core.imaging.pipeline import DEFAULT_RL_ITERATIONS
 
-        self.lightfield_layer = _LayerChoice(self, "lightfield", "light field")
-        self.mode = ComboBox(label="mode", value="fast", choices=[
-            ("fast: focal stack + 3D Richardson-Lucy (the paper)", "fast"),
-            ("wave: light-field PSF by diffraction (Broxton 2013), sharper", "wave")])
-        self.z_min = FloatSpinBox(label="first depth (um)", value=0.0, min=-10000, max=10000, step=0.5)
-        self.z_max = FloatSpinBox(label="last depth (um)", value=0.0, min=-10000, max=10000, step=0.5)
-        self.dz = FloatSpinBox(label="spacing (um, 0: S)", value=0.0, min=0.0, max=1000, step=0.1)
-        self.supersample = SpinBox(label="pixels per lenslet", value=1, min=1, max=8)
-        self.n_iter = SpinBox(label="Richardson-Lucy iterations", value=DEFAULT_RL_ITERATIONS, min=0, max=1000)
-        self.defaults_button = PushButton(text="Defaults from the optics (S over F)")
+        self.lightfield_layer = LayerChoice(self, "light field", _has("lightfield"),
+                                            tooltip="A raw frame decoded in step 1 (its 4D light field).")
+        self.mode = describe(ComboBox(label="mode", value="fast", choices=[
+            ("fast: focal stack + 3D RL", "fast"), ("wave: diffraction PSF, sharper", "wave")]),
+            "fast: synthetic-aperture focal stack deconvolved by 3D Richardson-Lucy (the paper); wave: the "
+            "light-field PSF by scalar diffraction (Broxton 2013), sharper and slower.")
+        self.z_min = describe(FloatSpinBox(label="first depth", value=0.0, min=-10000, max=10000, step=0.5),
+                              "Depth of the first plane from the focal plane (+z into the sample).", "um")
+        self.z_max = describe(FloatSpinBox(label="last depth", value=0.0, min=-10000, max=10000, step=0.5),
+                              "Depth of the last plane.", "um")
+        self.dz = describe(FloatSpinBox(label="spacing", value=0.0, min=0.0, max=1000, step=0.1),
+                           "Distance between planes (the optics' default: the depth of field S).", "um")
+        self.supersample = describe(SpinBox(label="voxels per lenslet", value=1, min=1, max=8),
+                                    "Lateral voxels per lenslet and axis (wave mode resolves finer than a lenslet).")
+        self.n_iter = describe(SpinBox(label="RL iterations", value=DEFAULT_RL_ITERATIONS, min=0, max=1000),
+                               "Richardson-Lucy iterations (0: the focal stack alone).")
+        self.defaults_button = describe(PushButton(text="Depths from the optics"),
+                                        "Planes spaced by the depth of field S over the focusable range F.")
+        self.show_focal_stack = describe(CheckBox(label="show the focal stack", value=False),
+                                         "Add the focal stack (the deconvolution's input) as a layer too.")
         self.extend([self.lightfield_layer, self.mode, self.defaults_button, self.z_min, self.z_max, self.dz,
-                     self.supersample, self.n_iter])
+                     self.supersample, self.n_iter, self.show_focal_stack])
         self.finish_layout()
         # (fields as use_defaults rounded them, the exact default planes) of the light field last shown
         self._defaults = (None, None)
@@ -167,7 +246,15 @@ class ReconstructionWidget(StepWidget):
         self._defaults_if_unset()  # a light field already in the viewer: its depths, not 0 / 0 / 0
 
     def _layer_inserted(self, *_):
+        self._defaults_if_unset()
+
+    def light_field_ready(self):
+        """A light field was decoded on a layer already in the list: offer it, as the new default."""
         self.lightfield_layer.reset_choices()
+        for layer in reversed(list(self._viewer.layers)):
+            if "lightfield" in layer.metadata.get(META, {}):
+                self.lightfield_layer.value = layer
+                break
         self._defaults_if_unset()
 
     def _defaults_if_unset(self):
@@ -223,8 +310,11 @@ class ReconstructionWidget(StepWidget):
         from napari_vlfe.core.imaging.deconvolution import focal_stack_psf, richardson_lucy
         from napari_vlfe.core.imaging.refocus import focal_stack
 
-        lf = self.layer_meta(self.lightfield_layer.value, "lightfield", "a decoded light field")
+        source_layer = self.lightfield_layer.value
+        lf = self.layer_meta(source_layer, "lightfield", "a decoded light field")
+        source = source_name(source_layer)
         depths, supersample, n_iter, mode = self.depths(), self.supersample.value, self.n_iter.value, self.mode.value
+        show_stack = self.show_focal_stack.value
 
         def job(progress):
             if mode == "wave":
@@ -234,17 +324,22 @@ class ReconstructionWidget(StepWidget):
 
                 planes = check_depths(lf, depths, allow_outside_range=False)
                 psf = wave_lightfield_psf(lf.side, lf.data.shape[0], planes, supersample, progress=progress)
-                return None, wave_richardson_lucy(lf, psf, n_iter, progress=progress)
-            stack = focal_stack(lf, depths, supersample=supersample, progress=progress)
-            psf = focal_stack_psf(lf, stack.grid, supersample=supersample)
-            return stack, richardson_lucy(stack, psf, n_iter, progress=progress)
+                stack, zstack = None, wave_richardson_lucy(lf, psf, n_iter, progress=progress)
+            else:
+                stack = focal_stack(lf, depths, supersample=supersample, progress=progress)
+                psf = focal_stack_psf(lf, stack.grid, supersample=supersample)
+                zstack = richardson_lucy(stack, psf, n_iter, progress=progress)
+            # contrast limits here, in the worker: napari would scan the volumes on the main thread
+            return [(kind, volume, contrast_range(volume.data)) for kind, volume in
+                    (("focal stack", stack if show_stack else None), ("z-stack", zstack)) if volume is not None]
 
         def done(result):
-            stack, zstack = result
-            for name, volume in (("focal stack", stack), ("z-stack", zstack)):
-                if volume is not None:
-                    self.add_or_update(name, volume.data, "image", **volume.grid.napari_kwargs(),
-                                       metadata={META: {"grid": volume.grid, "volume": volume}})
+            for kind, volume, limits in result:
+                self.add_or_update(f"{kind} [{source}]", volume.data, "image", **volume.grid.napari_kwargs(),
+                                   contrast_limits=limits,
+                                   metadata={META: {"grid": volume.grid, "volume": volume, "kind": kind,
+                                                    "source": source}})
+            zstack = result[-1][1]
             self.status.value = (f"z-stack {zstack.data.shape} ({mode} mode), {zstack.grid.spacing_um[0]:.2f} um planes, "
                                  f"{zstack.grid.spacing_um[1]:.3f} um voxels")
 

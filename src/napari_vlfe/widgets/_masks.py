@@ -4,16 +4,57 @@ import time
 from typing import TYPE_CHECKING
 
 import numpy as np
-from magicgui.widgets import ComboBox, FileEdit, FloatSpinBox, Label, SpinBox
+from magicgui.widgets import CheckBox, ComboBox, FileEdit, FloatSpinBox, Label, PushButton, SpinBox
 
+from napari_vlfe._layers import contrast_range, mask_layer
 from napari_vlfe.core.metrics import format_contrast
-from napari_vlfe.widgets._common import META, StepWidget, checked_path
-from napari_vlfe.widgets._imaging import _LayerChoice
+from napari_vlfe.widgets._common import (
+    META,
+    LayerChoice,
+    StepWidget,
+    checked_path,
+    describe,
+    layer_grid,
+    source_name,
+)
 
 if TYPE_CHECKING:
     import napari
 
 STRATEGY_CHOICES = ["S1", "S2", "S3", "SART", "FISTA"]
+
+
+def is_class_labels(layer) -> bool:
+    """A 3D Labels layer on a grid (napari-vlfe's E/N/O layer, or a user's own with 1 = E, 2 = N)."""
+    return type(layer).__name__ == "Labels" and layer.ndim == 3 and layer_grid(layer) is not None
+
+
+def _is_classes(layer) -> bool:
+    return is_class_labels(layer) and bool(layer.metadata.get(META, {}).get("classes"))
+
+
+def check_class_values(labels, name: str) -> None:
+    """E/N/O labels hold 0 (O), 1 (E) and 2 (N) only: instance labels (objects) are for step 3."""
+    from napari_vlfe.core.illumination.raycast import LABEL_E, LABEL_N, LABEL_O
+
+    values = np.unique(labels)
+    extra = np.setdiff1d(values, [LABEL_O, LABEL_E, LABEL_N])
+    if extra.size:
+        raise ValueError(f"'{name}' holds values {extra[:5].tolist()} besides 0 (O), 1 (E), 2 (N): it looks like "
+                         "objects; assign them E or N in step 3 first")
+
+
+def open_mask_window(mask, rays, title: str):
+    """The 4D mask (V, U, T, S) in a viewer of its own (opt-in): its sliders stay out of the volumes'."""
+    import napari
+
+    d = rays.lenslet_spacing_um
+    window = napari.Viewer(title=title)
+    window.add_image(np.asarray(mask), name="mask (V, U, T, S)", scale=(1, 1, d, d), axis_labels=("v", "u", "t", "s"),
+                     units=("pixel", "pixel", "um", "um"), contrast_limits=(0.0, 1.0), colormap="gray")
+    window.dims.set_point(0, rays.n_directions // 2)
+    window.dims.set_point(1, rays.n_directions // 2)
+    return window
 
 
 def _illumination_side(viewer, setup_file):
@@ -41,17 +82,41 @@ class MaskWidget(StepWidget):
 
     def __init__(self, viewer: "napari.viewer.Viewer"):
         super().__init__(viewer)
-        self.labels_layer = _LayerChoice(self, "classes", "E/N/O labels", kinds=("Labels",))
-        self.setup_file = FileEdit(label="illumination set-up (optional)", filter="*.json", mode="r")
-        self.strategy = ComboBox(label="strategy", choices=STRATEGY_CHOICES, value="S2")
-        self.alpha = FloatSpinBox(label="transmission alpha", value=0.9, min=0.0, max=1.0, step=0.05)
-        self.n_iter = SpinBox(label="iterations (SART / FISTA)", value=50, min=1, max=5000)
+        self.labels_layer = LayerChoice(self, "E/N/O labels", is_class_labels, _is_classes,
+                                        tooltip="The targets: a 3D Labels layer with 1 = E (excite), 2 = N (keep "
+                                                "dark), 0 = O (ignore); step 3's, or painted with any tool.")
+        self.setup_file = describe(FileEdit(label="illumination set-up", filter="*.json", mode="r"),
+                                   "Optional: a set-up file whose illumination side (DMD, MLA2, objective) is used; "
+                                   "else the frame's set-up, else the paper's 60x path.")
+        self.strategy = describe(ComboBox(label="strategy", choices=STRATEGY_CHOICES, value="S2"),
+                                 "S1: every ray through E; S2: and through no N; S3: rays through N dimmed by the "
+                                 "transmission; SART / FISTA: least squares on v = B r.")
+        self.alpha = describe(FloatSpinBox(label="transmission alpha", value=0.9, min=0.0, max=1.0, step=0.05),
+                              "Fraction of light a labelled voxel lets through (Eq. 3).")
+        self.n_iter = describe(SpinBox(label="iterations", value=50, min=1, max=5000),
+                               "SART or FISTA iterations.")
+        self.compare = describe(CheckBox(label="compare strategies", value=False),
+                                "Also run S1-S3 and SART at 1 / 10 / 50 iterations and plot contrast against time "
+                                "(several seconds more).")
+        self.window_button = describe(PushButton(text="4D mask in a new window", enabled=False),
+                                      "Open the last mask as a 4D light field (v, u, t, s) in its own viewer.")
         self.metrics = Label(value="")
-        self.extend([self.labels_layer, self.setup_file, self.strategy, self.alpha, self.n_iter])
+        self.metrics.native.setWordWrap(True)
+        self.metrics.tooltip = "Contrast E/N, E coverage against S1, residual and lit rays of the last mask."
+        self.extend([self.labels_layer, self.setup_file, self.strategy, self.alpha, self.n_iter, self.compare])
         self.finish_layout()
-        self.append(self.metrics)
+        self.extend([self.metrics, self.window_button])
         self._canvas = None
-        viewer.layers.events.inserted.connect(lambda e: self.labels_layer.reset_choices())
+        self._last = None
+        self.mask_window = None
+        self.window_button.changed.connect(self.open_window)
+
+    def open_window(self, *_):
+        if self._last is None:
+            raise ValueError("compute a mask first")
+        mask, rays, name = self._last
+        self.mask_window = open_mask_window(mask, rays, name)
+        return self.mask_window
 
     def prepare(self):
         from napari_vlfe.core.illumination.metrics import mask_metrics
@@ -61,32 +126,41 @@ class MaskWidget(StepWidget):
         from napari_vlfe.core.optics.rays import RayBundle
 
         layer = self.labels_layer.value
-        grid = self.layer_meta(layer, "grid", "a volume grid")
+        if layer is None:
+            raise ValueError("choose a layer with E/N/O labels (step 3, or a 3D Labels layer)")
+        grid = layer_grid(layer)
         labels = np.asarray(layer.data)
+        check_class_values(labels, layer.name)
         if not np.any(labels == LABEL_E):
             # every mask would be dark and its contrast meaningless: say so before computing
             raise ValueError(f"'{layer.name}' has no E (excite) voxels: assign E to the targets first (step 3)")
         setup_path = checked_path(self.setup_file, "illumination set-up")
         setup_file = None if setup_path is None else str(setup_path)
         side = _illumination_side(self._viewer, setup_file)
-        strategy, alpha, n_iter = self.strategy.value, self.alpha.value, self.n_iter.value
+        strategy, alpha, n_iter, compare = self.strategy.value, self.alpha.value, self.n_iter.value, self.compare.value
+        source = source_name(layer)
 
         def job(progress):
             rays = RayBundle.from_side(side)
-            masks = raycast_masks(labels, grid, rays, progress=progress)
-            cast_time = {}
-            for name in STRATEGIES:  # each strategy timed alone, as the plot compares them one by one
-                start = time.perf_counter()
-                raycast_mask(labels, grid, rays, name)
-                cast_time[name] = time.perf_counter() - start
             start = time.perf_counter()
             B = transport_matrix(labels, grid, rays, alpha, progress=progress)
             b_time = time.perf_counter() - start
-            curve = [(name, cast_time[name], mask_metrics(B, masks[name], masks["S1"])) for name in STRATEGIES]
-            for k in (1, 10, 50):
-                start = time.perf_counter()
-                r = sart(B, n_iter=k, progress=progress).r
-                curve.append((f"SART {k}", b_time + time.perf_counter() - start, mask_metrics(B, r, masks["S1"])))
+            # S1 is the coverage reference of every strategy's metrics
+            masks = {"S1": raycast_mask(labels, grid, rays, "S1")}
+            if strategy in STRATEGIES:
+                masks[strategy] = raycast_mask(labels, grid, rays, strategy)
+            curve = None
+            if compare:  # only when asked: S1-S3 and SART at 1 / 10 / 50 iterations, each timed alone
+                masks = raycast_masks(labels, grid, rays, progress=progress)
+                curve = []
+                for name in STRATEGIES:
+                    start = time.perf_counter()
+                    raycast_mask(labels, grid, rays, name)
+                    curve.append((name, time.perf_counter() - start, mask_metrics(B, masks[name], masks["S1"])))
+                for k in (1, 10, 50):
+                    start = time.perf_counter()
+                    r = sart(B, n_iter=k, progress=progress).r
+                    curve.append((f"SART {k}", b_time + time.perf_counter() - start, mask_metrics(B, r, masks["S1"])))
             if strategy in masks:
                 mask = masks[strategy]
             elif strategy == "SART":
@@ -96,21 +170,26 @@ class MaskWidget(StepWidget):
             metrics = mask_metrics(B, mask, masks["S1"])
             illumination = np.zeros(grid.shape, np.float32)
             illumination.ravel()[B.voxel_index] = B.matrix @ mask.ravel().astype(np.float64)
-            return rays, mask, metrics, illumination, curve
+            # the DMD image and the contrast limits here, in the worker, not on the main thread
+            dmd = mask_layer(mask, rays, f"DMD image {strategy} [{source}]", strategy=strategy, source=source)
+            return rays, mask, metrics, illumination, contrast_range(illumination), dmd, curve
 
         def done(result):
-            rays, mask, metrics, illumination, curve = result
-            d = rays.lenslet_spacing_um
-            self.add_or_update(f"mask {strategy}", mask, "image", scale=(1, 1, d, d), colormap="gray",
-                               axis_labels=("v", "u", "t", "s"), units=("pixel", "pixel", "um", "um"),
-                               metadata={META: {"mask": mask, "rays": rays, "strategy": strategy}})
-            self.add_or_update(f"illumination {strategy}", illumination, "image", **grid.napari_kwargs(),
-                               colormap="inferno", blending="additive",
-                               metadata={META: {"grid": grid, "illumination": True}})
+            rays, mask, metrics, illumination, limits, (image, kwargs, _), curve = result
+            # the DMD image (the whole lenslet block of the DMD, larger than the camera's field) first,
+            # then the illumination in the volume, which the camera frames
+            self.add_or_update(kwargs.pop("name"), image, "image", **kwargs)
+            self.add_or_update(f"illumination {strategy} [{source}]", illumination, "image", **grid.napari_kwargs(),
+                               colormap="inferno", blending="additive", contrast_limits=limits,
+                               metadata={META: {"grid": grid, "illumination": True, "source": source}})
+            self._last = (mask, rays, f"4D mask {strategy} of {source}")
+            self.window_button.enabled = True
             contrast = format_contrast(metrics.contrast)
             self.metrics.value = (f"{strategy}: contrast E/N {contrast}, E coverage vs S1 {metrics.coverage_vs_s1:.3f}, "
                                   f"residual {metrics.residual:.3g}, rays lit {100 * metrics.fraction_lit:.2f} %")
-            self._plot(curve)
+            self.status.value = f"{strategy} mask: contrast E/N {contrast}, {100 * metrics.fraction_lit:.2f} % of rays lit"
+            if curve is not None:
+                self._plot(curve)
 
         return job, done
 
@@ -119,7 +198,9 @@ class MaskWidget(StepWidget):
         from matplotlib.figure import Figure
 
         if self._canvas is None:
-            self._canvas = FigureCanvasQTAgg(Figure(figsize=(3.5, 2.4)))
+            # a fixed height: in a scrolling tab the plot keeps its size instead of being squeezed
+            self._canvas = FigureCanvasQTAgg(Figure(figsize=(3.2, 2.6), layout="constrained"))
+            self._canvas.setMinimumHeight(240)
             self.native.layout().addWidget(self._canvas)
         figure = self._canvas.figure
         figure.clear()
@@ -133,5 +214,4 @@ class MaskWidget(StepWidget):
         ax.set_xlabel("time (s)", fontsize=7)
         ax.set_ylabel("contrast E/N", fontsize=7)
         ax.tick_params(labelsize=6)
-        figure.tight_layout()
         self._canvas.draw_idle()

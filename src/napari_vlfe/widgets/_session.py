@@ -23,8 +23,8 @@ def session_from_viewer(viewer):
             session.lenslet_grid = meta["lenslet_grid"]
         if meta.get("classes"):
             session.labels, session.grid = layer.data, meta["grid"]
-        if "mask" in meta:
-            session.masks[layer.name] = (layer.data, meta["rays"])
+        if "mask" in meta:  # the layer shows the DMD image; the 4D mask is in its metadata
+            session.masks[layer.name] = (meta["mask"], meta["rays"])
     return session
 
 
@@ -32,10 +32,13 @@ class SessionWidget(Container):
     def __init__(self, viewer: "napari.viewer.Viewer"):
         super().__init__(labels=True)
         self._viewer = viewer
-        self.folder = FileEdit(label="session folder", mode="d")
-        self.save_button = PushButton(text="Save session")
-        self.open_button = PushButton(text="Open session")
+        self.folder = FileEdit(label="session folder", mode="d",
+                               tooltip="The folder a session is saved to (made when missing) or opened from.")
+        self.save_button = PushButton(text="Save session",
+                                      tooltip="Save the set-up, lenslet calibration, E/N/O labels and masks.")
+        self.open_button = PushButton(text="Open session", tooltip="Open a saved session's labels and masks.")
         self.status = Label(value="")
+        self.status.tooltip = "What was saved or opened last."
         self.extend([self.folder, self.save_button, self.open_button, self.status])
         self.save_button.changed.connect(self.save)
         self.open_button.changed.connect(self.open)
@@ -69,7 +72,7 @@ class SessionWidget(Container):
                 meta = dict(kwargs["metadata"][META])
                 layer = make_class_layer(self._viewer, meta.pop("grid"), data=data, **{k: v for k, v in meta.items() if k != "classes"})
             else:
-                layer = self._viewer.add_image(data, **kwargs)
+                layer = getattr(self._viewer, f"add_{kind}")(data, **kwargs)
             added.append(layer)
         self.status.value = f"opened {len(added)} layers"
         return added

@@ -9,6 +9,7 @@ from magicgui.widgets import Container, FileEdit, FloatSpinBox, Label, PushButto
 from napari_vlfe._tables import sampling_table_text
 from napari_vlfe.core.optics.sampling import MicrolensArray, Objective, OpticalSetup, OpticalSide, PixelDevice
 from napari_vlfe.core.optics.setup_io import load_setup, save_setup
+from napari_vlfe.widgets._common import describe
 
 if TYPE_CHECKING:
     import napari
@@ -33,18 +34,47 @@ class OpticalSetupWidget(Container):
         self.height_px = SpinBox(label="height (px)", value=2048, min=1, max=100000)
         self.wavelength_nm = FloatSpinBox(label="wavelength (nm)", value=593, min=100, max=20000)
         self.update_button = PushButton(text="Update sampling")
+        self.apply_button = PushButton(text="Use for step 1's frame", enabled=False)
         self.save_button = PushButton(text="Save set-up as JSON…")
         self.save_path = FileEdit(label="save to", filter="*.json", mode="w")
         self.status = Label(value="")
+        self.status.native.setWordWrap(True)
         self.table = TextEdit(value="", label="sampling")
         self.table.native.setReadOnly(True)
+        self.table.native.setMinimumHeight(180)
+        #: called with the form's set-up by "Use for the chosen raw frame" (the workspace links it to step 1)
+        self.apply_callback = None
+        self.shown_from = ""
         self.extend([
             self.path, self.load_button, self.magnification, self.numerical_aperture, self.immersion_index,
             self.pitch_um, self.focal_length_um, self.pixel_pitch_um, self.width_px, self.height_px,
-            self.wavelength_nm, self.update_button, self.table, self.save_path, self.save_button, self.status,
+            self.wavelength_nm, self.update_button, self.apply_button, self.table, self.save_path, self.save_button,
+            self.status,
         ])
+        for widget, text, unit in (
+                (self.path, "A set-up file (setup.json, napari-LF's metadata.txt) to load into the form.", ""),
+                (self.load_button, "Load the file above into the form.", ""),
+                (self.magnification, "Objective magnification M.", ""),
+                (self.numerical_aperture, "Objective numerical aperture.", ""),
+                (self.immersion_index, "Refractive index of the immersion medium.", ""),
+                (self.pitch_um, "Lenslet pitch m of the microlens array.", "um"),
+                (self.focal_length_um, "Lenslet focal length.", "um"),
+                (self.pixel_pitch_um, "Camera pixel pitch p.", "um"),
+                (self.width_px, "Camera width.", "pixels"),
+                (self.height_px, "Camera height.", "pixels"),
+                (self.wavelength_nm, "Emission wavelength.", "nm"),
+                (self.update_button, "Recompute the sampling table from the form.", ""),
+                (self.apply_button, "The calibration (step 1) and every later step use the form's optics for the "
+                                    "raw frame chosen in step 1.", ""),
+                (self.table, "Sampling of each side (Eqs. 1-3 of the paper): lenslets, directions, focusable "
+                             "range F, depth of field S.", ""),
+                (self.save_path, "Where to save the form as JSON.", ""),
+                (self.save_button, "Save the form's set-up (the illumination side is kept).", ""),
+                (self.status, "What the form did last.", "")):
+            describe(widget, text, unit)
         self.load_button.changed.connect(self.load)
         self.update_button.changed.connect(self.update_sampling)
+        self.apply_button.changed.connect(self.apply)
         self.save_button.changed.connect(self.save)
 
     # -- thin shell: the form <-> OpticalSetup, the physics lives in core.optics ----------------
@@ -53,6 +83,28 @@ class OpticalSetupWidget(Container):
 
         self.status.value = message
         (show_error if error else show_info)(message)
+
+    def show_setup(self, setup: OpticalSetup | None, source: str) -> None:
+        """Show the set-up of a frame the user chose (step 1): the form is what the steps use."""
+        self.apply_button.enabled = setup is not None and self.apply_callback is not None
+        if setup is None:
+            return
+        self.set_setup(setup)
+        self.shown_from = source
+        self.status.value = f"the set-up of {source}"
+
+    def apply(self, *_):
+        """Hand the form's set-up to the steps (step 1's chosen frame)."""
+        try:
+            setup = self.setup_from_form()
+        except ValueError as exc:
+            self._notify(str(exc), error=True)
+            return None
+        self._setup = setup
+        self.table.value = sampling_table_text(setup)
+        target = self.apply_callback(setup) if self.apply_callback is not None else None
+        self.status.value = f"used for {target}" if target else "no raw frame chosen in step 1"
+        return target
 
     def set_setup(self, setup: OpticalSetup) -> None:
         side = setup.imaging

@@ -62,3 +62,32 @@ def test_decode_rejects_nan(guv_lightfield):
     image[3, 3] = np.inf
     with pytest.raises(ValueError, match="NaN or inf"):
         decode_lightfield(image, grid, guv_lightfield.side)
+
+
+def test_raw_to_sample_affine_is_pixel_size_times_the_lattice_rotation():
+    """A straight lattice of pitch p = m / pixel pitch pixels, rotated by theta: a pixel is d / p um in
+    the sample (pixel pitch / M) and the map turns back by the lattice's angle; lenslet (t, s) lands on
+    ((t - (T - 1) / 2) d, (s - (S - 1) / 2) d), the centre of the volume grid's voxel (t, s)."""
+    import math
+
+    from napari_vlfe.core.imaging.calibration import LensletGrid
+    from napari_vlfe.core.imaging.lightfield import raw_to_sample_affine
+
+    pixel_pitch_um, magnification, pitch_um = 6.5, 60.0, 100.0
+    p = pitch_um / pixel_pitch_um
+    d = pitch_um / magnification
+    theta = 1.5
+    grid = LensletGrid.regular(p, (400, 380), rotation_deg=theta)
+    affine = raw_to_sample_affine(grid, d)
+    rad = math.radians(theta)
+    # a step along a lenslet row moves (row, column) by p (sin, cos) and must move the sample by (0, d);
+    # a step down a column moves it by p (cos, -sin) and must give (d, 0): the map undoes the lattice's turn
+    rotation = np.array([[math.cos(rad), -math.sin(rad)], [math.sin(rad), math.cos(rad)]])
+    np.testing.assert_allclose(affine[:2, :2], pixel_pitch_um / magnification * rotation, rtol=1e-9, atol=1e-12)
+    centres = grid.centres_xy()[..., ::-1].reshape(-1, 2)
+    mapped = centres @ affine[:2, :2].T + affine[:2, 2]
+    t, s = np.meshgrid(np.arange(grid.n_t), np.arange(grid.n_s), indexing="ij")
+    expected = np.stack([(t - (grid.n_t - 1) / 2) * d, (s - (grid.n_s - 1) / 2) * d], -1).reshape(-1, 2)
+    np.testing.assert_allclose(mapped, expected, atol=1e-9)
+    with pytest.raises(ValueError, match="lenslet_spacing_um"):
+        raw_to_sample_affine(grid, 0.0)

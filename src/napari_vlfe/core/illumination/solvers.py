@@ -32,7 +32,7 @@ class SolverResult:
     converged: bool = False
 
 
-@numba.njit(parallel=True, cache=True)
+@numba.njit(parallel=True, cache=True, nogil=True)
 def _csr_matvec(indptr, indices, data, x, out):
     # float32 coefficients halve the memory traffic; each row still accumulates in float64
     for i in numba.prange(out.shape[0]):

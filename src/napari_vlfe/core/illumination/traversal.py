@@ -61,7 +61,7 @@ def grid_geometry(grid: VolumeGrid) -> np.ndarray:
                      MIN_CHORD * min(dz, dy, dx)], dtype=np.float64)
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def _slab(origin, slope, inv_slope, lo, hi):
     """Depth interval where ``origin + slope z`` lies in [lo, hi] (empty: first > second). A ray
     parallel to the axis lies in the half-open cell [lo, hi), so a ray exactly on a boundary plane
@@ -79,12 +79,12 @@ def _slab(origin, slope, inv_slope, lo, hi):
     return b, a
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def _inverse(slope):
     return 1.0 / slope if slope != 0.0 else 0.0
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def trace(y0, x0, sy, sx, geo, k_lo, k_hi, out_k, out_y, out_x, out_len):
     """Cells entered by the ray ``(y0 + sy z, x0 + sx z)`` between the planes k_lo and k_hi
     (inclusive), in order; writes cell indices and chord lengths (um) into the buffers and returns
@@ -147,7 +147,7 @@ def trace(y0, x0, sy, sx, geo, k_lo, k_hi, out_k, out_y, out_x, out_len):
     return n
 
 
-@numba.njit(parallel=True, cache=True)
+@numba.njit(parallel=True, cache=True, nogil=True)
 def _walk(mode, lens_y, lens_x, slope_y, slope_x, sub_weight, pupil, geo, k_lo, k_hi, row_of_voxel, log_alpha,
           row_class, intensity, n_parts, counts, indptr, indices, data, deposit, states):
     n_v, n_u, n_q = slope_y.shape
@@ -298,7 +298,7 @@ def ray_cells(grid: VolumeGrid, y0_um: float, x0_um: float, slope_y: float, slop
     return np.stack([o[:n] for o in out], axis=1), lengths[:n]
 
 
-@numba.njit(parallel=True, cache=True)
+@numba.njit(parallel=True, cache=True, nogil=True)
 def _voxel_walk(mode, run_k, run_j, run_i0, run_i1, run_row0, run_class, box, log_alpha, lens_y, lens_x, d_t, d_s,
                 slope_y, slope_x, pupil, geo, n_parts, states, counts, indptr, indices, data, entry, chords):
     n_v, n_u = slope_y.shape

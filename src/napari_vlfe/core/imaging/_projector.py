@@ -48,7 +48,7 @@ def _taps(axis_um, slopes, z, first_um, spacing_um):
 ROW_BLOCK = 8
 
 
-@numba.njit(parallel=True, cache=True, fastmath=True)
+@numba.njit(parallel=True, cache=True, fastmath=True, nogil=True)
 def _gather_planes(padded, p_y0, step_y, p_x0, step_x, out, count, with_count):
     """``out[z, j, i] += sum_q`` the bilinear sample of zero-bordered view q at the band-local
     lenslet index ``(p_y0[z, q] + j step_y, p_x0[z, q] + i step_x)``; with ``with_count`` also
@@ -146,7 +146,7 @@ def _positions(axis_um, slopes, depths, first_um, spacing_um):
     return start, step
 
 
-@numba.njit(parallel=True, cache=True)
+@numba.njit(parallel=True, cache=True, nogil=True)
 def _count_weights(start, step, n_out, n_valid):
     """Summed hat weight (Z, N, Q) of the rays of the whole array [0, n_valid) at each output sample."""
     n_z, n_q = start.shape
@@ -238,7 +238,7 @@ def ray_counts(aperture, slope_y, slope_x, d_um, depths_um, y_axis, x_axis, n_t,
     return counts
 
 
-@numba.njit(parallel=True, cache=True)
+@numba.njit(parallel=True, cache=True, nogil=True)
 def _sample_plane(plane, aperture, jy, gy, ix, gx, out):
     n_v, n_u, n_t = jy.shape
     n_s = ix.shape[2]

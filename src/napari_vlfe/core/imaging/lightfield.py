@@ -17,7 +17,8 @@ from napari_vlfe.core.imaging.calibration import LensletGrid
 from napari_vlfe.core.optics.rays import pupil_coordinates, pupil_mask
 from napari_vlfe.core.optics.sampling import OpticalSide
 
-__all__ = ["LightField", "decode_lightfield", "directions_per_lenslet", "decode_rows", "rows_needed", "pupil_mask", "perspective_views", "encode_raw"]
+__all__ = ["LightField", "decode_lightfield", "directions_per_lenslet", "decode_rows", "rows_needed", "pupil_mask", "perspective_views", "encode_raw",
+           "raw_to_sample_affine"]
 
 
 @dataclass
@@ -185,3 +186,46 @@ def perspective_views(lightfield: LightField) -> np.ndarray:
     views = lightfield.data.astype(np.float32, copy=True)
     views[~lightfield.aperture] = np.nan
     return views
+
+
+def raw_to_sample_affine(lenslet_grid: LensletGrid, lenslet_spacing_um: float) -> np.ndarray:
+    """The affine map from raw-frame pixels (row, column) to the sample plane (y, x) in um.
+
+    Lenslet (t, s) images the native-plane point its decoded samples stand for: the volume grid of
+    the light field (:meth:`LightField.lateral_grid`) puts it at ``((t - (T - 1) / 2) d,
+    (s - (S - 1) / 2) d)``. This is the least-squares affine map of every lenslet centre the
+    calibration found (lattice and distortion) onto those positions, so a raw frame drawn through
+    it sits under its z-stack; the residual of a distorted array is the distortion the straight
+    map cannot follow.
+
+    Parameters
+    ----------
+    lenslet_grid : LensletGrid
+        The calibrated lenslets of the frame.
+    lenslet_spacing_um : float
+        d = m / M, the lenslet size in the sample.
+
+    Returns
+    -------
+    (3, 3) ndarray
+        Homogeneous matrix ``A`` with ``(y_um, x_um, 1) = A @ (row, column, 1)``.
+
+    Notes
+    -----
+    For a straight lattice of pitch p pixels along both axes the linear part is d / p times a
+    rotation that undoes the lattice angle: a pixel is d / p = pixel pitch / M um in the sample when p = m /
+    pixel pitch (the paper's sampling, Eq. 1).
+    """
+    if not (np.isfinite(lenslet_spacing_um) and lenslet_spacing_um > 0):
+        raise ValueError(f"lenslet_spacing_um must be a positive length in um, got {lenslet_spacing_um!r}")
+    n_t, n_s = lenslet_grid.n_t, lenslet_grid.n_s
+    if n_t < 2 or n_s < 2:
+        raise ValueError(f"lenslet_grid must have at least 2 x 2 lenslets to fix a map, got {n_t} x {n_s}")
+    centres = lenslet_grid.centres_xy().reshape(-1, 2)  # (x, y) pixels
+    t, s = np.meshgrid(np.arange(n_t, dtype=np.float64), np.arange(n_s, dtype=np.float64), indexing="ij")
+    target = np.stack([(t.ravel() - (n_t - 1) / 2), (s.ravel() - (n_s - 1) / 2)], axis=1) * lenslet_spacing_um
+    design = np.column_stack([centres[:, 1], centres[:, 0], np.ones(len(centres))])  # (row, column, 1)
+    solution, *_ = np.linalg.lstsq(design, target, rcond=None)
+    affine = np.eye(3)
+    affine[:2, :] = solution.T
+    return affine

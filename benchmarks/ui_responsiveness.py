@@ -1,0 +1,239 @@
+"""``python -m benchmarks.ui_responsiveness``: how long napari's main thread stalls while the workspace's
+steps run, and right after they finish, on the GUV and the microsphere samples.
+
+A QTimer fires every 5 ms on the main thread and records when it ran; the longest gap between two
+ticks during a step (from the button click until 1 s after its result is shown) is the longest
+time the window could not repaint or answer a click. The steps are driven through the workspace's
+buttons in a shown 1600 x 1000 window (under a virtual X display when none is set). Target: no
+stall longer than 0.25 s. Writes docs/ui_responsiveness.md and docs/ui_responsiveness.png.
+"""
+
+from __future__ import annotations
+
+import os
+import time
+from pathlib import Path
+
+import numpy as np
+
+from benchmarks._common import DOCS, machine
+from napari_vlfe._tables import format_markdown_table
+from napari_vlfe.core.io.atomic import atomic_path, write_text_atomic
+
+TARGET_S = 0.25
+PROBE_MS = 5
+AFTER_S = 1.0
+
+
+class Probe:
+    """Main-thread tick times of a fast QTimer; the gaps between ticks are the stalls.
+
+    With ``trace``, a watchdog thread prints every thread's stack when the main thread has not
+    ticked for 0.15 s (where a stall comes from: the main thread's own work, or a worker holding
+    the GIL)."""
+
+    def __init__(self, trace: bool = False):
+        import threading
+
+        from qtpy.QtCore import QTimer
+
+        self.ticks: list[float] = [time.perf_counter()]
+        self.timer = QTimer()
+        self.timer.setInterval(PROBE_MS)
+        self.timer.timeout.connect(lambda: self.ticks.append(time.perf_counter()))
+        self.timer.start()
+        self.phase = ""
+        if trace:
+            self._main = threading.main_thread().ident
+            threading.Thread(target=self._watch, daemon=True).start()
+
+    def _watch(self):
+        import sys
+        import traceback
+
+        reported = None
+        while True:
+            time.sleep(0.02)
+            last = self.ticks[-1]
+            if time.perf_counter() - last > 0.15 and reported != last:
+                reported = last
+                lines = [f"--- stall in {self.phase!r}"]
+                for ident, frame in sys._current_frames().items():
+                    stack = traceback.extract_stack(frame)[-7:]
+                    where = " < ".join(f"{Path(f.filename).name}:{f.lineno} {f.name}" for f in reversed(stack))
+                    lines.append(f"  {'MAIN' if ident == self._main else ident}: {where}")
+                print("\n".join(lines), flush=True)
+
+    def longest_gap(self, start: float, stop: float) -> float:
+        times = np.array([start] + [t for t in self.ticks if start <= t <= stop] + [stop])
+        return float(np.diff(times).max())
+
+
+def _run_until(condition, timeout_s: float = 600.0) -> None:
+    """Run the Qt event loop (not a sleeping wait, which would itself stall) until ``condition()``,
+    then AFTER_S more: the layers a step adds are drawn in that second."""
+    from qtpy.QtCore import QEventLoop, QTimer
+
+    loop = QEventLoop()
+    deadline = time.perf_counter() + timeout_s
+    checker = QTimer()
+    checker.setInterval(10)
+
+    def check():
+        if condition() or time.perf_counter() > deadline:
+            checker.stop()
+            QTimer.singleShot(int(AFTER_S * 1000), loop.quit)
+
+    checker.timeout.connect(check)
+    checker.start()
+    loop.exec()
+
+
+def _phase(probe, rows, sample, name, action, step=None):
+    probe.phase = f"{sample}: {name}"
+    start = time.perf_counter()
+    action()
+    if step is not None:
+        _run_until(lambda: not step.cancel_button.enabled)
+    else:
+        _run_until(lambda: True)
+    stop = time.perf_counter()
+    gap = probe.longest_gap(start, stop)
+    status = "" if step is None else step.status.value
+    if step is not None and not status.endswith("done"):
+        raise RuntimeError(f"{sample} {name}: {status}")
+    rows.append({"sample": sample, "step": name, "seconds": stop - start - AFTER_S, "stall": gap})
+
+
+def _drive(sample: str, rows: list, trace: bool = False) -> None:
+    import napari
+
+    from napari_vlfe._paths import sample_data_dir
+    from napari_vlfe.widgets._workspace import open_workspace
+
+    viewer = napari.Viewer(show=True)
+    viewer.window._qt_window.resize(1600, 1000)
+    _run_until(lambda: True)  # the window drawn
+    probe = Probe(trace)
+    opened = []
+    # opening the dock pays napari's first-use costs of the layer kinds (Workspace.warm_up)
+    _phase(probe, rows, sample, "open the workspace", lambda: opened.append(open_workspace(viewer)))
+    workspace = opened[0]
+    steps = workspace.steps
+    calibration = workspace.show_step("calibration")
+    if sample == "GUV":
+        calibration.raw_file.value = sample_data_dir() / "guv" / "Lightfield_GUVExperim1.tif"
+        _phase(probe, rows, sample, "open the raw frame", calibration.open_button.native.click)
+    else:
+        _phase(probe, rows, sample, "open the sample", lambda: viewer.open_sample("napari-vlfe", "microspheres"))
+    for key, name in (("calibration", "1 calibrate and decode"), ("reconstruction", "2 focal stack + RL"),
+                      ("annotation", "3 auto-seed objects")):
+        step = workspace.show_step(key)
+        _phase(probe, rows, sample, name, step.run_button.native.click, step)
+    annotation = steps["annotation"]
+    objects = annotation.objects_layer.value
+    n_objects = int(np.asarray(objects.data).max())
+
+    def classify():
+        annotation.assign(1, "E")
+        if n_objects > 1:
+            annotation.assign(2, "N")
+
+    _phase(probe, rows, sample, "3 assign E / N", classify)
+    mask = workspace.show_step("mask")
+    for strategy in ("S2", "SART"):
+        mask.strategy.value = strategy
+        _phase(probe, rows, sample, f"4 mask {strategy}", mask.run_button.native.click, mask)
+    simulation = workspace.show_step("simulation")
+    _phase(probe, rows, sample, "5 simulate (re-record)", simulation.run_button.native.click, simulation)
+    device = workspace.show_step("device")
+    _phase(probe, rows, sample, "6 connect (simulated DMD)", device.connect_button.native.click)
+    _phase(probe, rows, sample, "6 upload the mask", device.run_button.native.click, device)
+    device.disconnect()
+    # napari's own cost of a new layer in this window, nothing of napari-vlfe around it: the floor
+    # under every step that adds one
+    shape = workspace.steps["annotation"].volume_layer.value.data.shape
+    rng = np.random.default_rng(0)
+    _phase(probe, rows, sample, "napari alone: add_image", lambda: viewer.add_image(
+        rng.random(shape, np.float32), contrast_limits=(0, 1), name="floor image"))
+    _phase(probe, rows, sample, "napari alone: add_labels", lambda: viewer.add_labels(
+        np.zeros(shape, np.uint8), name="floor labels"))
+    probe.timer.stop()
+    viewer.close()
+
+
+def _plot(rows, path):
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    samples = list(dict.fromkeys(r["sample"] for r in rows))
+    fig, axes = plt.subplots(1, len(samples), figsize=(5.5 * len(samples), 3.8), layout="constrained")
+    for ax, sample in zip(np.atleast_1d(axes), samples):
+        mine = [r for r in rows if r["sample"] == sample]
+        ax.barh([r["step"] for r in mine], [r["stall"] for r in mine], color="tab:blue")
+        ax.axvline(TARGET_S, color="tab:red", linestyle="--", label=f"target {TARGET_S} s")
+        ax.invert_yaxis()
+        ax.set_xlabel("longest main-thread stall (s)")
+        ax.set_title(sample)
+        ax.legend(loc="lower right", fontsize=7)
+    with atomic_path(path) as target:
+        fig.savefig(target, dpi=110, format="png")
+    plt.close(fig)
+
+
+def main(trace: bool = False) -> None:
+    display = None
+    if not os.environ.get("DISPLAY"):
+        from pyvirtualdisplay import Display
+
+        display = Display(visible=False, size=(1600, 1000), color_depth=24)
+        display.start()
+    try:
+        rows: list[dict] = []
+        for sample in ("GUV", "microspheres"):
+            _drive(sample, rows, trace)
+    finally:
+        if display is not None:
+            display.stop()
+    table = [[r["sample"], r["step"], f"{r['seconds']:.2f}", f"{r['stall']:.3f}",
+              "met" if r["stall"] <= TARGET_S else "not met"] for r in rows]
+    steps = [r for r in rows if not r["step"].startswith(("napari alone", "open the workspace"))]
+    worst = max(r["stall"] for r in steps)
+    n_met = sum(r["stall"] <= TARGET_S for r in steps)
+    _plot(rows, DOCS / "ui_responsiveness.png")
+    text = f"""# UI responsiveness
+
+Generated by `python -m benchmarks.ui_responsiveness` on {machine()}, napari in a shown 1600 x 1000
+window (Xvfb, Mesa llvmpipe). A QTimer on the main thread ticks every {PROBE_MS} ms; a step's
+*longest stall* is the longest gap between ticks from its button click until {AFTER_S:g} s after its
+result is shown (the layers it adds are drawn then). "Duration" is click to result. One run per
+step, in the order a user works; the steps are driven through the workspace's buttons.
+
+Target: no stall longer than {TARGET_S} s. Longest of all steps: {worst:.3f} s
+({"met" if worst <= TARGET_S else "not met"}); steps within the target: {n_met} of {len(steps)}. The last
+two rows of each sample are napari alone adding one layer of the z-stack's shape in the same
+window: the floor under every step that adds a layer. "Open the workspace" pays napari's
+first-use costs of the four layer kinds the steps add (`Workspace.warm_up`), so that no step does.
+
+{format_markdown_table(["sample", "step", "duration (s)", "longest stall (s)", f"<= {TARGET_S} s"], table)}
+
+![longest stall per step](ui_responsiveness.png)
+
+What keeps the main thread free: every step computes in a worker thread (napari's
+`thread_worker`), and what it hands back is ready to show: contrast limits are computed in the
+worker (napari would otherwise scan each new volume on the main thread), the DMD image of a mask
+and the DMD frames of an upload too; the numba kernels release the GIL (`nogil=True`); a step that
+adds several layers lets the window handle its events between two of them; step 2 adds the focal
+stack only when asked. What remains (`--trace` prints the main thread's stack at each stall): napari
+building a new layer's controls and visuals, 0.15-0.5 s per layer on this machine, and the
+microsphere sample's synthetic frame, which napari's sample-data menu makes on the main thread.
+"""
+    print(write_text_atomic(DOCS / "ui_responsiveness.md", text))
+
+
+if __name__ == "__main__":
+    import sys
+
+    main(trace="--trace" in sys.argv)

@@ -1,0 +1,203 @@
+"""The napari-vlfe workspace: every step in one dock, as tabs that scroll, linked to each other.
+
+One dock keeps the canvas large (separate docks for eight steps left it a fifth of the window);
+each tab scrolls instead of stretching the window; the steps hand their outputs on (a decoded
+light field becomes step 2's default, the Set-up tab shows and edits the optics step 1 uses).
+"""
+
+from __future__ import annotations
+
+from typing import TYPE_CHECKING
+
+from qtpy.QtCore import Qt
+from qtpy.QtWidgets import QScrollArea, QTabWidget, QVBoxLayout, QWidget
+
+from napari_vlfe.widgets._annotation import AnnotationWidget
+from napari_vlfe.widgets._common import META, source_name
+from napari_vlfe.widgets._device import DeviceDock
+from napari_vlfe.widgets._imaging import CalibrationWidget, ReconstructionWidget
+from napari_vlfe.widgets._masks import MaskWidget
+from napari_vlfe.widgets._session import SessionWidget
+from napari_vlfe.widgets._setup_widget import OpticalSetupWidget
+from napari_vlfe.widgets._simulation import SimulationWidget
+
+if TYPE_CHECKING:
+    import napari
+
+__all__ = ["Workspace", "TABS"]
+
+#: (key, tab title, tooltip, widget class), in the order of the work
+TABS = (
+    ("calibration", "1 Import", "Open a raw light field, calibrate its lenslets, decode it to 4D", CalibrationWidget),
+    ("reconstruction", "2 Volume", "Focal stack and 3D deconvolution: the z-stack", ReconstructionWidget),
+    ("annotation", "3 Label", "E/N/O labels: objects to excite (E) and to keep dark (N)", AnnotationWidget),
+    ("mask", "4 Mask", "The illumination mask: S1-S3 ray casts or SART / FISTA on v = B r", MaskWidget),
+    ("simulation", "5 Simulate", "What the mask does in the sample, with the effects chosen", SimulationWidget),
+    ("device", "6 DMD", "Upload the mask's frames to a DLPC900 and run them", DeviceDock),
+    ("setup", "Set-up", "The optics of the chosen raw frame, and their sampling", OpticalSetupWidget),
+    ("session", "Session", "Save or reopen the work", SessionWidget),
+)
+
+#: the widest the workspace gets: the width of napari's layer controls, whose column it joins
+DOCK_WIDTH_PX = 330
+
+
+class Workspace(QWidget):
+    """All napari-vlfe steps in one tabbed, scrolling dock."""
+
+    def __init__(self, viewer: napari.viewer.Viewer):
+        super().__init__()
+        self._viewer = viewer
+        self.tabs = QTabWidget()
+        self.tabs.setUsesScrollButtons(True)
+        self.tabs.setElideMode(Qt.TextElideMode.ElideNone)
+        self.steps = {}
+        for key, title, tip, widget_class in TABS:
+            step = widget_class(viewer)
+            self.steps[key] = step
+            scroll = QScrollArea()
+            scroll.setWidgetResizable(True)
+            scroll.setHorizontalScrollBarPolicy(Qt.ScrollBarPolicy.ScrollBarAlwaysOff)
+            scroll.setFrameShape(QScrollArea.Shape.NoFrame)
+            _narrow(step)
+            scroll.setWidget(step.native)
+            index = self.tabs.addTab(scroll, title)
+            self.tabs.setTabToolTip(index, tip)
+        layout = QVBoxLayout(self)
+        layout.setContentsMargins(0, 0, 0, 0)
+        layout.addWidget(self.tabs)
+        self.setMaximumWidth(DOCK_WIDTH_PX)
+        self._placed = False
+        self._link()
+
+    def showEvent(self, event):  # noqa: N802 (Qt's name)
+        super().showEvent(event)
+        if not self._placed:
+            self._placed = True
+            from qtpy.QtCore import QTimer
+
+            QTimer.singleShot(0, self.join_layer_column)
+            QTimer.singleShot(50, self.warm_up)
+
+    def warm_up(self) -> None:
+        """Pay napari's first-use costs of the layer kinds the steps add (imports, controls, shaders:
+        0.4-1 s each on a slow machine) once, when the dock opens, instead of inside the first step
+        that adds such a layer (docs/ui_responsiveness.md)."""
+        import numpy as np
+
+        from napari_vlfe.widgets._common import _let_the_window_breathe
+
+        layers = self._viewer.layers
+        for add, data in (("add_image", np.zeros((2, 2), np.float32)), ("add_points", np.zeros((1, 2))),
+                          ("add_image", np.zeros((2, 2, 2), np.float32)), ("add_labels", np.zeros((2, 2, 2), np.uint8))):
+            if any(type(layer).__name__.lower() == add[4:] and layer.ndim == data.ndim for layer in layers):
+                continue  # the user's own layers paid for it already
+            layer = getattr(self._viewer, add)(data, name=f"napari-vlfe warm-up {add[4:]}")
+            _let_the_window_breathe()
+            layers.remove(layer)
+            _let_the_window_breathe()
+
+    def join_layer_column(self) -> bool:
+        """Move the workspace's dock under napari's layer list, once, when first shown.
+
+        napari docks a plugin's widget on the right; beside the layer controls' column (320 px at
+        least) that leaves the canvas about half of a 1600 x 1000 window. Under the layer list, in
+        the column that is there anyway, the canvas keeps about three quarters; the tabs scroll, and
+        the user can still drag the dock anywhere."""
+        from qtpy.QtWidgets import QDockWidget, QMainWindow
+
+        dock = self.parentWidget()
+        while dock is not None and not isinstance(dock, QDockWidget):
+            dock = dock.parentWidget()
+        window = dock.parentWidget() if dock is not None else None
+        if not isinstance(window, QMainWindow) or dock.isFloating():
+            return False
+        columns = {d.windowTitle(): d for d in window.findChildren(QDockWidget) if d.isVisible() and d is not dock}
+        layer_list, controls = columns.get("layer list"), columns.get("layer controls")
+        if layer_list is None or window.dockWidgetArea(layer_list) != Qt.DockWidgetArea.LeftDockWidgetArea:
+            return False
+        window.splitDockWidget(layer_list, dock, Qt.Orientation.Vertical)
+        docks = [d for d in (controls, layer_list) if d is not None] + [dock]
+        height = max(window.height(), 600)
+        shares = {3: (0.32, 0.26, 0.42), 2: (0.4, 0.6)}[len(docks)]
+        window.resizeDocks(docks, [int(height * f) for f in shares], Qt.Orientation.Vertical)
+        return True
+
+    def _link(self):
+        calibration, setup = self.steps["calibration"], self.steps["setup"]
+        calibration.setup_provider = lambda: setup._setup
+        setup.apply_callback = self._use_setup
+        calibration.raw_layer.changed.connect(self._show_chosen_setup)
+        calibration.finished_callbacks.append(lambda _: self.steps["reconstruction"].light_field_ready())
+        self._show_chosen_setup()
+
+    def _show_chosen_setup(self, *_):
+        layer = self.steps["calibration"].raw_layer.value
+        meta = {} if layer is None else layer.metadata.get(META, {})
+        self.steps["setup"].show_setup(meta.get("setup"), source_name(layer))
+
+    def _use_setup(self, setup):
+        """The Set-up tab's edits reach the steps: the chosen raw frame carries the new optics (its
+        illumination side kept when the form has none)."""
+        calibration = self.steps["calibration"]
+        layer = calibration.raw_layer.value
+        if layer is None:
+            return None
+        meta = dict(layer.metadata.get(META, {}))
+        previous = meta.get("setup")
+        if setup.illumination is None and previous is not None and previous.illumination is not None:
+            from napari_vlfe.core.optics.sampling import OpticalSetup
+
+            setup = OpticalSetup(setup.imaging, previous.illumination, setup.description)
+        meta["setup"] = setup
+        meta.setdefault("source", layer.name)
+        meta.setdefault("kind", "raw light field")
+        layer.metadata = {**layer.metadata, META: meta}
+        calibration.show_optics()
+        return layer.name
+
+    def show_step(self, key: str) -> QWidget:
+        """Bring a step's tab to the front."""
+        keys = [k for k, *_ in TABS]
+        self.tabs.setCurrentIndex(keys.index(key))
+        return self.steps[key]
+
+
+def _narrow(container) -> None:
+    """Let a step's fields shrink to the column (a path field's text scrolls; its button stays)."""
+    from magicgui.widgets import ComboBox, FileEdit, Label
+    from qtpy.QtWidgets import QSizePolicy
+
+    for widget in container:
+        if isinstance(widget, Label):
+            # a status line wraps at the column's width instead of widening the tab past it
+            widget.native.setSizePolicy(QSizePolicy.Policy.Ignored, QSizePolicy.Policy.Preferred)
+            widget.native.setMinimumWidth(1)
+        elif isinstance(widget, FileEdit):
+            widget.line_edit.native.setMinimumWidth(40)
+        elif isinstance(widget, ComboBox):
+            from qtpy.QtWidgets import QComboBox
+
+            widget.native.setSizeAdjustPolicy(QComboBox.SizeAdjustPolicy.AdjustToMinimumContentsLengthWithIcon)
+            widget.native.setMinimumContentsLength(8)
+
+
+WORKSPACE_NAME = "Workspace"
+
+
+def open_workspace(viewer, key: str | None = None) -> Workspace:
+    """Open (or find) the one workspace dock of a viewer, with the given step's tab in front."""
+    _, workspace = viewer.window.add_plugin_dock_widget("napari-vlfe", WORKSPACE_NAME)
+    if key is not None:
+        workspace.show_step(key)
+    return workspace
+
+
+def open_annotation(viewer: napari.viewer.Viewer) -> None:
+    """Layers > Segment: the workspace at step 3."""
+    open_workspace(viewer, "annotation")
+
+
+def open_reconstruction(viewer: napari.viewer.Viewer) -> None:
+    """Layers > Filters: the workspace at step 2."""
+    open_workspace(viewer, "reconstruction")

@@ -168,6 +168,11 @@ def test_annotation_mask_and_illumination(viewer, qtbot, microspheres, wait_for)
     rays, mask = dmd.metadata[META]["rays"], dmd.metadata[META]["mask"]
     assert mask.shape == rays.shape and set(np.unique(mask)) <= {0.0, 1.0}
     assert dmd.ndim == 2 and set(np.unique(dmd.data)) <= {0.0, 1.0}  # a binary mask's mirrors: on or off
+    window = masks.open_window()  # the opt-in 4D view, in a viewer of its own
+    try:
+        assert window.layers[0].data.shape == rays.shape and window.dims.axis_labels == ("v", "u", "t", "s")
+    finally:
+        window.close()
     illumination = _newest(viewer, "illumination S2")
     assert illumination.data.shape == truth.data.shape
     assert np.all(illumination.data[classes.data == 2] == 0)  # S2 leaves N dark

@@ -10,7 +10,8 @@ from qtpy.QtCore import QObject, Signal, Slot
 from napari_vlfe._layers import META, layer_grid
 from napari_vlfe.core.progress import Cancelled
 
-__all__ = ["META", "StepWidget", "notify", "LayerChoice", "describe", "show_layer", "source_name", "layer_grid"]
+__all__ = ["META", "StepWidget", "notify", "LayerChoice", "describe", "show_layer", "source_name", "layer_grid",
+           "open_4d_window"]
 
 
 def describe(widget, text: str, unit: str = ""):
@@ -55,6 +56,21 @@ def show_layer(viewer, layer) -> None:
         viewer.fit_to_view(layers=[layer, others[int(np.argmin(size))]])
     else:
         viewer.fit_to_view(layers=[layer])
+
+
+def open_4d_window(data, lenslet_spacing_um: float, title: str, name: str, contrast_limits):
+    """A 4D light field (V, U, T, S) in a napari viewer of its own, on the centre direction: its
+    (v, u) sliders never mix with the main viewer's (z, y, x) ones."""
+    import napari
+
+    d = lenslet_spacing_um
+    window = napari.Viewer(title=title)
+    window.add_image(data, name=name, scale=(1, 1, d, d), axis_labels=("v", "u", "t", "s"),
+                     units=("pixel", "pixel", "um", "um"), contrast_limits=contrast_limits, colormap="gray")
+    n_v, n_u = data.shape[:2]
+    window.dims.set_point(0, n_v // 2)
+    window.dims.set_point(1, n_u // 2)
+    return window
 
 
 def _let_the_window_breathe() -> None:

@@ -13,6 +13,7 @@ from napari_vlfe.widgets._common import (
     checked_path,
     describe,
     notify,
+    open_4d_window,
     show_layer,
     source_name,
 )
@@ -31,24 +32,6 @@ def _is_raw_frame(layer) -> bool:
 
 def _has(key: str):
     return lambda layer: key in layer.metadata.get(META, {})
-
-
-def open_views_window(lightfield, title: str):
-    """The perspective views L[v, u, t, s] in a viewer of their own, opened on the centre view:
-    their (v, u) sliders never mix with the volumes' (z, y, x) ones."""
-    import napari
-
-    from napari_vlfe.core.imaging.lightfield import perspective_views
-
-    views = perspective_views(lightfield)
-    d = lightfield.lenslet_spacing_um
-    window = napari.Viewer(title=title)
-    window.add_image(views, name="perspective views", scale=(1, 1, d, d), axis_labels=("v", "u", "t", "s"),
-                     units=("pixel", "pixel", "um", "um"), contrast_limits=contrast_range(views), colormap="gray")
-    n_v, n_u = views.shape[:2]
-    window.dims.set_point(0, n_v // 2)
-    window.dims.set_point(1, n_u // 2)
-    return window
 
 
 class CalibrationWidget(StepWidget):
@@ -131,9 +114,14 @@ class CalibrationWidget(StepWidget):
         return layer
 
     def open_views(self, *_):
+        """The perspective views L[v, u, t, s] in a viewer of their own, opened on the centre view."""
+        from napari_vlfe.core.imaging.lightfield import perspective_views
+
         layer = self.raw_layer.value
         lightfield = self.layer_meta(layer, "lightfield", "a decoded light field")
-        self.views_window = open_views_window(lightfield, f"perspective views of {layer.name}")
+        views = perspective_views(lightfield)
+        self.views_window = open_4d_window(views, lightfield.lenslet_spacing_um, f"perspective views of {layer.name}",
+                                           "perspective views", contrast_range(views))
         return self.views_window
 
     def prepare(self):

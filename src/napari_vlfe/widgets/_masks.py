@@ -15,6 +15,7 @@ from napari_vlfe.widgets._common import (
     checked_path,
     describe,
     layer_grid,
+    open_4d_window,
     source_name,
 )
 
@@ -42,19 +43,6 @@ def check_class_values(labels, name: str) -> None:
     if extra.size:
         raise ValueError(f"'{name}' holds values {extra[:5].tolist()} besides 0 (O), 1 (E), 2 (N): it looks like "
                          "objects; assign them E or N in step 3 first")
-
-
-def open_mask_window(mask, rays, title: str):
-    """The 4D mask (V, U, T, S) in a viewer of its own (opt-in): its sliders stay out of the volumes'."""
-    import napari
-
-    d = rays.lenslet_spacing_um
-    window = napari.Viewer(title=title)
-    window.add_image(np.asarray(mask), name="mask (V, U, T, S)", scale=(1, 1, d, d), axis_labels=("v", "u", "t", "s"),
-                     units=("pixel", "pixel", "um", "um"), contrast_limits=(0.0, 1.0), colormap="gray")
-    window.dims.set_point(0, rays.n_directions // 2)
-    window.dims.set_point(1, rays.n_directions // 2)
-    return window
 
 
 def _illumination_side(viewer, setup_file):
@@ -115,7 +103,8 @@ class MaskWidget(StepWidget):
         if self._last is None:
             raise ValueError("compute a mask first")
         mask, rays, name = self._last
-        self.mask_window = open_mask_window(mask, rays, name)
+        self.mask_window = open_4d_window(np.asarray(mask), rays.lenslet_spacing_um, name, "mask (V, U, T, S)",
+                                          (0.0, 1.0))
         return self.mask_window
 
     def prepare(self):

@@ -122,17 +122,21 @@ def layer_grid(layer):
 
 
 def session_layers(folder) -> list[LayerData]:
-    """The layers of a saved session folder: the E/N/O labels (coloured, with the set-up and lenslet
-    grid) and every mask."""
+    """The layers of a saved session folder: the z-stack, the E/N/O labels (coloured, with the set-up
+    and lenslet grid) and every mask."""
     from napari_vlfe.core.io.session import load_session
 
     session = load_session(folder)
     layers = []
+    if session.zstack is not None:
+        layers.append((session.zstack, {"name": "z-stack", **session.grid.napari_kwargs(),
+                                        "contrast_limits": contrast_range(session.zstack),
+                                        "metadata": {META: {"grid": session.grid, "kind": "z-stack"}}}, "image"))
     if session.labels is not None:
         layers.append((session.labels, class_labels_kwargs(session.grid, setup=session.setup,
                                                            lenslet_grid=session.lenslet_grid), "labels"))
     for name, (mask, rays) in session.masks.items():
         layers.append(mask_layer(mask, rays, name))
     if not layers and session.setup is not None:
-        raise ValueError(f"the session in {Path(folder)} holds a set-up only, no labels or masks to show")
+        raise ValueError(f"the session in {Path(folder)} holds a set-up only, no volume, labels or masks to show")
     return layers

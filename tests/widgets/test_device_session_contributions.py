@@ -108,7 +108,10 @@ def test_session_save_and_reopen(viewer, tmp_path, mask_layer, microspheres):
     from napari_vlfe.widgets._annotation import make_class_layer
 
     grid = microspheres[1].metadata[META]["grid"]
-    labels = make_class_layer(viewer, grid)
+    volume = np.random.default_rng(1).random(grid.shape).astype(np.float32)
+    viewer.add_image(volume, name="z-stack [x]", **grid.napari_kwargs(),
+                     metadata={META: {"grid": grid, "kind": "z-stack", "source": "x"}})
+    labels = make_class_layer(viewer, grid, source="x")
     data = np.array(labels.data)
     data[2:4, 5:8, 5:8] = 1
     labels.data = data
@@ -119,13 +122,16 @@ def test_session_save_and_reopen(viewer, tmp_path, mask_layer, microspheres):
     reopened.folder.value = tmp_path / "session"
     viewer.layers.clear()
     layers = reopened.open()
-    assert {layer.name for layer in layers} == {"E/N/O labels", "mask S2"}
+    assert {layer.name for layer in layers} == {"z-stack", "E/N/O labels", "mask S2"}
     assert np.array_equal(viewer.layers["E/N/O labels"].data, data)
+    assert np.array_equal(viewer.layers["z-stack"].data, volume)  # the labels' volume comes back too
+    assert tuple(viewer.layers["z-stack"].scale) == pytest.approx(grid.spacing_um)
     assert viewer.layers["mask S2"].data.shape == mask_layer.data.shape  # the DMD image again
     assert viewer.layers["mask S2"].metadata[META]["mask"].shape == mask_layer.metadata[META]["mask"].shape
     # napari can open the folder through the plugin's reader too
     opened = viewer.open(str(tmp_path / "session"), plugin="napari-vlfe")
-    assert len(opened) == 2
+    assert len(opened) == 3
+    assert len(viewer.open(str(tmp_path / "session" / "session.json"), plugin=None)) == 3  # File > Open
 
 
 def test_sample_data_and_writers(viewer, tmp_path, mask_layer):

@@ -1,7 +1,8 @@
-"""Save the working session (set-up, calibration, labels, masks) to a folder, and reopen it."""
+"""Save the working session (set-up, calibration, z-stack, labels, masks) to a folder, and reopen it."""
 
 from typing import TYPE_CHECKING
 
+import numpy as np
 from magicgui.widgets import Container, FileEdit, Label, PushButton
 
 from napari_vlfe._layers import META, session_layers
@@ -15,6 +16,7 @@ def session_from_viewer(viewer):
     from napari_vlfe.core.io.session import Session
 
     session = Session()
+    source = None
     for layer in viewer.layers:
         meta = layer.metadata.get(META, {})
         if "setup" in meta and session.setup is None:
@@ -23,8 +25,16 @@ def session_from_viewer(viewer):
             session.lenslet_grid = meta["lenslet_grid"]
         if meta.get("classes"):
             session.labels, session.grid = layer.data, meta["grid"]
+            source = meta.get("source")
         if "mask" in meta:  # the layer shows the DMD image; the 4D mask is in its metadata
             session.masks[layer.name] = (meta["mask"], meta["rays"])
+    # the z-stack the labels were drawn on: on their grid, of their source when there are several
+    if session.grid is not None:
+        stacks = [layer for layer in viewer.layers if layer.metadata.get(META, {}).get("kind") == "z-stack"
+                  and layer.metadata[META].get("grid") == session.grid]
+        same = [layer for layer in stacks if layer.metadata[META].get("source") == source]
+        if same or stacks:
+            session.zstack = np.asarray((same or stacks)[-1].data)
     return session
 
 
@@ -35,8 +45,8 @@ class SessionWidget(Container):
         self.folder = FileEdit(label="session folder", mode="d",
                                tooltip="The folder a session is saved to (made when missing) or opened from.")
         self.save_button = PushButton(text="Save session",
-                                      tooltip="Save the set-up, lenslet calibration, E/N/O labels and masks.")
-        self.open_button = PushButton(text="Open session", tooltip="Open a saved session's labels and masks.")
+                                      tooltip="Save the set-up, lenslet calibration, z-stack, E/N/O labels and masks.")
+        self.open_button = PushButton(text="Open session", tooltip="Open a saved session's z-stack, labels and masks.")
         self.status = Label(value="")
         self.status.tooltip = "What was saved or opened last."
         self.extend([self.folder, self.save_button, self.open_button, self.status])

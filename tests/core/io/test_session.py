@@ -24,13 +24,15 @@ def _session(value: float, n_masks: int = 3) -> Session:
     labels[: int(value * 10)] = 1
     rays = RayBundle(setup.illumination, 16, 30, 40)
     masks = {f"mask {k}": (np.full(rays.shape, value, np.float32), rays) for k in range(n_masks)}
-    return Session(setup=setup, grid=grid, labels=labels, masks=masks)
+    zstack = np.full(grid.shape, value, np.float32)
+    return Session(setup=setup, grid=grid, labels=labels, masks=masks, zstack=zstack)
 
 
 def _which(session: Session) -> set:
     """The 'value' of each part of a loaded session."""
     values = {float(np.count_nonzero(session.labels[:, 0, 0])) / 10}
     values |= {float(mask.flat[0]) for mask, _ in session.masks.values()}
+    values |= {float(session.zstack.flat[0])}
     values |= {len(session.masks) / 10 + 0.5}  # old and new differ in the number of masks too
     return values
 
@@ -92,6 +94,7 @@ def test_round_trip_and_old_sessions_still_load(tmp_path):
     again = load_session(tmp_path / "s")
     assert np.array_equal(again.labels, session.labels) and again.grid == session.grid
     assert again.setup == session.setup and set(again.masks) == set(session.masks)
+    assert np.array_equal(again.zstack, session.zstack) and again.zstack.dtype == np.float32
     # a version-1 session (files beside session.json) is read as before
     v1 = tmp_path / "v1"
     v1.mkdir()
@@ -112,6 +115,8 @@ def test_round_trip_and_old_sessions_still_load(tmp_path):
     (lambda s: setattr(s, "labels", np.full(s.grid.shape, 258, np.int32)), r"found \[258\]"),
     (lambda s: setattr(s, "labels", np.zeros(s.grid.shape, np.float32)), "dtype"),
     (lambda s: setattr(s, "grid", None), "volume grid"),
+    (lambda s: setattr(s, "zstack", np.zeros((2, 2, 2), np.float32)), "z-stack has shape"),
+    (lambda s: setattr(s, "zstack", np.full(s.grid.shape, np.inf, np.float32)), "z-stack must be finite"),
     (lambda s: s.masks.update(bad=(np.zeros((2, 2, 2, 2), np.float32), next(iter(s.masks.values()))[1])), "mask 'bad' has shape"),
     (lambda s: s.masks.update(bad=(np.full(next(iter(s.masks.values()))[0].shape, np.nan, np.float32),
                                    next(iter(s.masks.values()))[1])), "finite"),
@@ -139,6 +144,8 @@ def _saved(tmp_path):
     (lambda f, i, g: np.save(g / "labels.npy", np.zeros((3, 3, 3), np.uint8)), r"labels\.npy: labels have shape"),
     (lambda f, i, g: np.save(g / "labels.npy", np.full((30, 40, 50), 7, np.uint8)), r"labels\.npy: .*found \[7\]"),
     (lambda f, i, g: np.save(g / "labels.npy", np.array([{"a": 1}], dtype=object)), r"labels\.npy: not a readable"),
+    (lambda f, i, g: np.save(g / "zstack.npy", np.zeros((3, 3, 3), np.float32)), r"zstack\.npy: the z-stack has shape"),
+    (lambda f, i, g: (g / "zstack.npy").unlink(), r"zstack\.npy: file missing"),
     (lambda f, i, g: np.save(g / "mask_mask_0.npy", np.zeros((1, 2, 3, 4), np.float32)), r"mask_mask_0\.npy: mask 'mask 0' has shape"),
     (lambda f, i, g: (f / "session.json").write_text(json.dumps({k: v for k, v in i.items() if k != "grid"})), "field 'grid'"),
     (lambda f, i, g: (f / "session.json").write_text(json.dumps(i | {"generation": "../x"})), "folder name"),

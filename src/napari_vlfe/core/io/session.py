@@ -1,4 +1,4 @@
-"""A working session in one folder: set-up, lenslet calibration, E/N/O labels and masks.
+"""A working session in one folder: set-up, lenslet calibration, z-stack, E/N/O labels and masks.
 
 Atomic as a set: a save writes every file into a fresh generation folder
 (``.generations/<id>/``), then makes it current by replacing ``session.json`` (the pointer) in one
@@ -45,6 +45,7 @@ class Session:
     labels: np.ndarray | None = None
     grid: VolumeGrid | None = None
     masks: dict = field(default_factory=dict)  # name -> (mask (V, U, T, S), RayBundle)
+    zstack: np.ndarray | None = None  # the volume the labels were drawn on, on ``grid``
 
 
 def is_session(path: str | os.PathLike) -> bool:
@@ -64,6 +65,17 @@ def _checked_labels(labels, grid: VolumeGrid | None) -> np.ndarray:
         bad = np.unique(labels[(labels < 0) | (labels > 2)])[:5].tolist()
         raise SessionError(f"labels must be 0 (O), 1 (E) or 2 (N); found {bad} (they are never wrapped to fit)")
     return labels.astype(np.uint8)
+
+
+def _checked_zstack(zstack, grid: VolumeGrid | None) -> np.ndarray:
+    zstack = np.asarray(zstack)
+    if grid is None:
+        raise SessionError("a z-stack needs its volume grid (Session.grid)")
+    if zstack.shape != grid.shape:
+        raise SessionError(f"the z-stack has shape {zstack.shape}; the volume grid is {grid.shape}")
+    if not np.issubdtype(zstack.dtype, np.number) or not np.all(np.isfinite(zstack)):
+        raise SessionError("the z-stack must be finite numbers")
+    return zstack.astype(np.float32)
 
 
 def _checked_mask(name: str, mask, rays) -> np.ndarray:
@@ -109,6 +121,7 @@ def save_session(session: Session, folder: str | os.PathLike) -> Path:
     if folder.exists() and not folder.is_dir():
         raise SessionError(f"{folder} exists and is not a folder")
     labels = None if session.labels is None else _checked_labels(session.labels, session.grid)
+    zstack = None if session.zstack is None else _checked_zstack(session.zstack, session.grid)
     masks = {str(name): (_checked_mask(str(name), mask, rays), rays) for name, (mask, rays) in session.masks.items()}
     stems = [_stem(name) for name in masks]
     if len(set(stems)) != len(stems):
@@ -125,12 +138,13 @@ def save_session(session: Session, folder: str | os.PathLike) -> Path:
     if session.lenslet_grid is not None:
         save_lenslet_grid(session.lenslet_grid, target / "lenslet_grid.json")
         index["lenslet_grid"] = "lenslet_grid.json"
-    if labels is not None:
-        with atomic_path(target / "labels.npy") as tmp:
-            np.save(tmp, labels)
-        index["labels"] = "labels.npy"
-        g = session.grid
-        index["grid"] = {"shape": list(g.shape), "spacing_um": list(g.spacing_um), "origin_um": list(g.origin_um)}
+    for key, volume in (("labels", labels), ("zstack", zstack)):
+        if volume is not None:
+            with atomic_path(target / f"{key}.npy") as tmp:
+                np.save(tmp, volume)
+            index[key] = f"{key}.npy"
+            g = session.grid
+            index["grid"] = {"shape": list(g.shape), "spacing_um": list(g.spacing_um), "origin_um": list(g.origin_um)}
     for (name, (mask, rays)), stem in zip(masks.items(), stems):
         with atomic_path(target / f"mask_{stem}.npy") as tmp:
             np.save(tmp, mask)
@@ -204,17 +218,19 @@ def load_session(folder: str | os.PathLike) -> Session:
         session.setup = load_setup(member("setup"))
     if "lenslet_grid" in index:
         session.lenslet_grid = load_lenslet_grid(member("lenslet_grid"))
-    if "labels" in index:
+    if "labels" in index or "zstack" in index:
         g = _field(index, "grid", dict, pointer)
         try:
             grid = VolumeGrid(tuple(g["shape"]), tuple(g["spacing_um"]), tuple(g["origin_um"]))
         except (KeyError, TypeError, ValueError) as exc:
             raise SessionError(f"{pointer}: field 'grid' is invalid ({exc})") from None
-        path = member("labels")
-        try:
-            session.labels = _checked_labels(_load_array(path), grid)
-        except SessionError as exc:
-            raise SessionError(f"{path}: {exc}") from None
+        for key, check in (("labels", _checked_labels), ("zstack", _checked_zstack)):
+            if key in index:
+                path = member(key)
+                try:
+                    setattr(session, key, check(_load_array(path), grid))
+                except SessionError as exc:
+                    raise SessionError(f"{path}: {exc}") from None
         session.grid = grid
     masks = index.get("masks", {})
     if not isinstance(masks, dict):

@@ -11,19 +11,24 @@ from napari_vlfe._layers import META, layer_grid
 from napari_vlfe.core.progress import Cancelled
 
 __all__ = ["META", "StepWidget", "notify", "LayerChoice", "describe", "show_layer", "source_name", "layer_grid",
-           "open_4d_window"]
+           "open_4d_window", "carries"]
 
 
 def describe(widget, text: str, unit: str = ""):
     """Give a control its tooltip: what it sets, in which unit, and (for a number) its range."""
     tip = text
     low, high = getattr(widget, "min", None), getattr(widget, "max", None)
-    if low is not None and high is not None and not isinstance(widget, ComboBox):
+    if low is not None and high is not None:
         tip += f" Range {low:g} to {high:g}{(' ' + unit) if unit else ''}."
     elif unit:
         tip += f" In {unit}."
     widget.tooltip = tip
     return widget
+
+
+def carries(key: str):
+    """A layer test: does the layer carry the pipeline object ``key`` (``"mask"``, ``"lightfield"``)?"""
+    return lambda layer: key in layer.metadata.get(META, {})
 
 
 def source_name(layer) -> str:

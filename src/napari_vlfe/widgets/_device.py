@@ -4,7 +4,7 @@ from typing import TYPE_CHECKING
 
 from magicgui.widgets import CheckBox, ComboBox, Label, PushButton, SpinBox
 
-from napari_vlfe.widgets._common import META, LayerChoice, StepWidget, describe, notify
+from napari_vlfe.widgets._common import META, LayerChoice, StepWidget, carries, describe, notify
 
 if TYPE_CHECKING:
     import napari
@@ -25,7 +25,7 @@ class DeviceDock(StepWidget):
         self.info = Label(value="not connected")
         self.info.native.setWordWrap(True)
         self.info.tooltip = "The connected controller, its DMD, firmware and hardware status."
-        self.mask_layer = LayerChoice(self, "mask", lambda layer: "mask" in layer.metadata.get(META, {}),
+        self.mask_layer = LayerChoice(self, "mask", carries("mask"),
                                       tooltip="A mask of step 4 (its DMD image layer).")
         self.exposure_us = describe(SpinBox(label="exposure", value=10_000, min=105, max=16_777_215, step=100),
                                     "Exposure of a fully-on mirror; grey masks are split into binary-weighted bit "

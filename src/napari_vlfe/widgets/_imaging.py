@@ -10,6 +10,7 @@ from napari_vlfe.widgets._common import (
     META,
     LayerChoice,
     StepWidget,
+    carries,
     checked_path,
     describe,
     notify,
@@ -28,10 +29,6 @@ def _is_2d_image(layer) -> bool:
 
 def _is_raw_frame(layer) -> bool:
     return _is_2d_image(layer) and layer.metadata.get(META, {}).get("kind") == "raw light field"
-
-
-def _has(key: str):
-    return lambda layer: key in layer.metadata.get(META, {})
 
 
 class CalibrationWidget(StepWidget):
@@ -202,7 +199,7 @@ class ReconstructionWidget(StepWidget):
         super().__init__(viewer)
         from napari_vlfe.core.imaging.pipeline import DEFAULT_RL_ITERATIONS
 
-        self.lightfield_layer = LayerChoice(self, "light field", _has("lightfield"),
+        self.lightfield_layer = LayerChoice(self, "light field", carries("lightfield"),
                                             tooltip="A raw frame decoded in step 1 (its 4D light field).")
         self.mode = describe(ComboBox(label="mode", value="fast", choices=[
             ("fast: focal stack + 3D RL", "fast"), ("wave: diffraction PSF, sharper", "wave")]),

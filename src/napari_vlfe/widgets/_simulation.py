@@ -7,7 +7,7 @@ from magicgui.widgets import CheckBox, FloatSpinBox, Label
 
 from napari_vlfe._layers import centred_2d, contrast_range, pixel_size_um, raw_affine_kwargs
 from napari_vlfe.core.metrics import format_contrast
-from napari_vlfe.widgets._common import META, LayerChoice, StepWidget, describe, layer_grid, source_name
+from napari_vlfe.widgets._common import META, LayerChoice, StepWidget, carries, describe, layer_grid, source_name
 from napari_vlfe.widgets._masks import _is_classes, check_class_values, is_class_labels
 
 if TYPE_CHECKING:
@@ -24,7 +24,7 @@ class SimulationWidget(StepWidget):
         super().__init__(viewer)
         self.labels_layer = LayerChoice(self, "E/N/O labels", is_class_labels, _is_classes,
                                         tooltip="The labelled sample: E and N voxels are the scene's objects.")
-        self.mask_layer = LayerChoice(self, "mask", lambda layer: "mask" in layer.metadata.get(META, {}),
+        self.mask_layer = LayerChoice(self, "mask", carries("mask"),
                                       tooltip="A mask of step 4 (its DMD image layer carries the 4D mask).")
         self.transmission = describe(FloatSpinBox(label="object transmission", value=0.9, min=0.0, max=1.0, step=0.05),
                                      "Fraction of light an E or N voxel lets through.")

@@ -53,12 +53,19 @@ def is_session(path: str | os.PathLike) -> bool:
     return path.is_dir() and (path / "session.json").is_file()
 
 
-def _checked_labels(labels, grid: VolumeGrid | None) -> np.ndarray:
-    labels = np.asarray(labels)
+def _on_grid(volume, grid: VolumeGrid | None, no_grid: str, subject: str) -> np.ndarray:
+    """``volume`` as an array on ``grid`` (the labels and the z-stack share the session's grid);
+    ``no_grid`` is the message without a grid, ``subject`` starts the one of a wrong shape."""
+    volume = np.asarray(volume)
     if grid is None:
-        raise SessionError("labels need the volume grid they were drawn on (Session.grid)")
-    if labels.shape != grid.shape:
-        raise SessionError(f"labels have shape {labels.shape}; the volume grid is {grid.shape}")
+        raise SessionError(f"{no_grid} (Session.grid)")
+    if volume.shape != grid.shape:
+        raise SessionError(f"{subject} shape {volume.shape}; the volume grid is {grid.shape}")
+    return volume
+
+
+def _checked_labels(labels, grid: VolumeGrid | None) -> np.ndarray:
+    labels = _on_grid(labels, grid, "labels need the volume grid they were drawn on", "labels have")
     if not (np.issubdtype(labels.dtype, np.integer) or labels.dtype == bool):
         raise SessionError(f"labels must be integers 0 (O), 1 (E), 2 (N); got dtype {labels.dtype}")
     if labels.size and (labels.min() < 0 or labels.max() > 2):
@@ -68,11 +75,7 @@ def _checked_labels(labels, grid: VolumeGrid | None) -> np.ndarray:
 
 
 def _checked_zstack(zstack, grid: VolumeGrid | None) -> np.ndarray:
-    zstack = np.asarray(zstack)
-    if grid is None:
-        raise SessionError("a z-stack needs its volume grid (Session.grid)")
-    if zstack.shape != grid.shape:
-        raise SessionError(f"the z-stack has shape {zstack.shape}; the volume grid is {grid.shape}")
+    zstack = _on_grid(zstack, grid, "a z-stack needs its volume grid", "the z-stack has")
     if not np.issubdtype(zstack.dtype, np.number) or not np.all(np.isfinite(zstack)):
         raise SessionError("the z-stack must be finite numbers")
     return zstack.astype(np.float32)

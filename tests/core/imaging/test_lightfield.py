@@ -91,3 +91,8 @@ def test_raw_to_sample_affine_is_pixel_size_times_the_lattice_rotation():
     np.testing.assert_allclose(mapped, expected, atol=1e-9)
     with pytest.raises(ValueError, match="lenslet_spacing_um"):
         raw_to_sample_affine(grid, 0.0)
+    with pytest.raises(ValueError, match="lenslet_spacing_um"):
+        raw_to_sample_affine(grid, float("nan"))
+    one = LensletGrid.regular(p, (20, 20), n_lenslets=(1, 1))
+    with pytest.raises(ValueError, match="at least 2 x 2 lenslets"):
+        raw_to_sample_affine(one, d)

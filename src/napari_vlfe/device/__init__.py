@@ -7,6 +7,7 @@ from napari_vlfe.device.frames import (
     frame_to_mask,
     mask_to_bitplanes,
     mask_to_dmd_frames,
+    mask_to_equal_frames,
     mask_to_frame,
     pattern_frames,
     save_frames,
@@ -15,6 +16,6 @@ from napari_vlfe.device.virtual import VirtualBackend, VirtualDLPC900
 
 __all__ = [
     "DeviceDisconnected", "DeviceError", "DeviceNotFound", "DLPC900Driver", "Microseconds", "Mla2Geometry",
-    "frame_to_mask", "mask_to_bitplanes", "mask_to_dmd_frames", "mask_to_frame", "pattern_frames", "save_frames", "VirtualBackend",
+    "frame_to_mask", "mask_to_bitplanes", "mask_to_dmd_frames", "mask_to_equal_frames", "mask_to_frame", "pattern_frames", "save_frames", "VirtualBackend",
     "VirtualDLPC900",
 ]

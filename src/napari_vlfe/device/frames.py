@@ -20,8 +20,8 @@ import numpy as np
 from napari_vlfe.core.io.atomic import atomic_path, write_text_atomic
 from napari_vlfe.core.optics.rays import RayBundle
 
-__all__ = ["Mla2Geometry", "mask_to_frame", "frame_to_mask", "mask_to_bitplanes", "mask_to_dmd_frames", "save_frames",
-           "pattern_frames"]
+__all__ = ["Mla2Geometry", "ROUNDINGS", "mask_to_frame", "frame_to_mask", "mask_to_bitplanes", "mask_to_equal_frames",
+           "mask_to_dmd_frames", "quantise", "save_frames", "pattern_frames"]
 
 
 @dataclass(frozen=True)
@@ -103,11 +103,26 @@ def frame_to_mask(frame, geometry: Mla2Geometry, pixel_rays: np.ndarray | None =
     return mask.astype(np.float32).reshape(geometry.rays.shape), counts.reshape(geometry.rays.shape)
 
 
-def mask_to_bitplanes(mask, geometry: Mla2Geometry, bit_depth: int = 8) -> tuple[np.ndarray, np.ndarray]:
+ROUNDINGS = ("nearest", "down")
+
+
+def quantise(mask, levels: int, rounding: str = "nearest") -> np.ndarray:
+    """Grey levels 0..``levels`` of a mask in [0, 1]: to the nearest level, or down, so that no ray
+    gets more light than asked (with B >= 0, no voxel's dose rises: every N budget still holds)."""
+    if rounding not in ROUNDINGS:
+        raise ValueError(f"rounding must be one of {ROUNDINGS}, got {rounding!r}")
+    scaled = np.asarray(mask, dtype=np.float64) * levels
+    # a value that is a level up to rounding (0.5 * 2 = 0.99999...) stays that level when rounding down
+    return (np.rint(scaled) if rounding == "nearest" else np.floor(scaled + 1e-9)).astype(np.int64)
+
+
+def mask_to_bitplanes(mask, geometry: Mla2Geometry, bit_depth: int = 8,
+                      rounding: str = "nearest") -> tuple[np.ndarray, np.ndarray]:
     """A continuous mask in [0, 1] as ``bit_depth`` binary frames and their relative exposures 2^b.
 
     Shown in sequence with exposures proportional to the weights, the time-averaged intensity of
-    each ray is its value quantised to 2^bit_depth - 1 levels (how a DMD makes grey).
+    each ray is its value quantised to 2^bit_depth - 1 levels (how a DMD makes grey), to the
+    nearest level or down (:func:`quantise`).
     """
     if isinstance(bit_depth, bool) or int(bit_depth) != bit_depth or not 1 <= bit_depth <= 8:
         raise ValueError(f"bit_depth must be an integer in [1, 8], got {bit_depth!r}")
@@ -115,14 +130,15 @@ def mask_to_bitplanes(mask, geometry: Mla2Geometry, bit_depth: int = 8) -> tuple
     if mask.min() < 0 or mask.max() > 1:
         raise ValueError("mask values must lie in [0, 1]")
     levels = (1 << bit_depth) - 1
-    quantised = np.rint(mask * levels).astype(np.int64)
+    quantised = quantise(mask, levels, rounding)
     index = geometry.pixel_rays()
     frames = np.stack([mask_to_frame((quantised >> b) & 1, geometry, 0.5, index) for b in range(bit_depth)])
     return frames, (2.0 ** np.arange(bit_depth)) / levels
 
 
 def mask_to_dmd_frames(mask, rays: RayBundle, dmd_shape: tuple[int, int] | None = None, *, exposure_us: int = 10_000,
-                       bit_depth: int = 6, min_exposure_us: int = 105) -> tuple[np.ndarray, np.ndarray]:
+                       bit_depth: int = 6, min_exposure_us: int = 105,
+                       rounding: str = "nearest") -> tuple[np.ndarray, np.ndarray]:
     """The frames a DMD shows for a mask and the exposure of each, in integer microseconds: the one
     rule used by the writer, the DMD dock and the demo.
 
@@ -141,6 +157,9 @@ def mask_to_dmd_frames(mask, rays: RayBundle, dmd_shape: tuple[int, int] | None 
         Bit planes for a continuous mask (its grey levels are ``round(r * (2^bit_depth - 1))``).
     min_exposure_us : int
         The controller's shortest 1-bit exposure (105 us on the DLP6500 and DLP9000, DLPU018).
+    rounding : "nearest" or "down"
+        How a continuous mask is quantised to grey levels; "down" never gives a ray more than its
+        value, so a dose mask keeps every N budget on the mirrors (:func:`quantise`).
 
     Returns
     -------
@@ -170,8 +189,34 @@ def mask_to_dmd_frames(mask, rays: RayBundle, dmd_shape: tuple[int, int] | None 
         raise ValueError(f"exposure_us = {exposure_us} us gives a least significant bit plane of {lsb} us with "
                          f"{bit_depth} bit planes; it must be at least {min_exposure_us} us: use exposure_us >= "
                          f"{min_exposure_us * ((1 << int(bit_depth)) - 1)} or fewer bit planes")
-    frames, _ = mask_to_bitplanes(mask, geometry, int(bit_depth))
+    frames, _ = mask_to_bitplanes(mask, geometry, int(bit_depth), rounding)
     return frames, lsb * (np.int64(1) << np.arange(int(bit_depth), dtype=np.int64))
+
+
+def mask_to_equal_frames(mask, geometry: Mla2Geometry, n_frames: int, rounding: str = "nearest") -> np.ndarray:
+    """A continuous mask in [0, 1] as ``n_frames`` binary frames of equal exposure (temporal dither).
+
+    A ray of value r is on in n = r * n_frames frames (quantised, :func:`quantise`), spread evenly
+    over the sequence (frame k is on when floor((k + 1) n / K) > floor(k n / K)), so its time
+    average is n / K. K frames give K + 1 grey levels where K bit planes give 2^K; they need no
+    exposure shorter than exposure / K (bit planes need exposure / (2^K - 1) for the least
+    significant plane).
+
+    Returns
+    -------
+    (K, H, W) bool
+    """
+    if isinstance(n_frames, bool) or int(n_frames) != n_frames or not 1 <= n_frames <= 400:
+        raise ValueError(f"n_frames must be an integer in [1, 400], got {n_frames!r}")
+    mask = _check_mask(mask, geometry)
+    if mask.size and (mask.min() < 0 or mask.max() > 1):
+        raise ValueError("mask values must lie in [0, 1]")
+    k_frames = int(n_frames)
+    on = quantise(mask, k_frames, rounding)
+    index = geometry.pixel_rays()
+    frames = [mask_to_frame((((k + 1) * on) // k_frames - (k * on) // k_frames), geometry, 0.5, index)
+              for k in range(k_frames)]
+    return np.stack(frames)
 
 
 def pattern_frames(patterns: np.ndarray, geometry: Mla2Geometry) -> np.ndarray:

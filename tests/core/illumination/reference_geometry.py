@@ -105,3 +105,23 @@ def reference_states(labels, grid, rays):
         state = hit_e * 1 | hit_n * 2 | (hit_n & (first_n < first_e)) * 4
         out[v, u] = state.reshape(rays.n_t, rays.n_s)
     return out
+
+
+def reference_transport(labels, grid, rays, alpha_e, alpha_n):
+    """B (dense, rows = labelled voxels in flat order, columns = rays) from its definition: the
+    cells each ray enters (exact segment-box intersections), the transmission alpha^(l / dz) of
+    each labelled cell before, times the chord's weight l / dz. A Python loop: keep the rays few."""
+    labelled = np.argwhere(labels > 0)
+    flat = np.flatnonzero(labels.ravel())
+    row = {int(v): i for i, v in enumerate(flat)}
+    dz = grid.spacing_um[0]
+    out = np.zeros((flat.size, int(np.prod(rays.shape))))
+    for j, (v, u, t, s) in enumerate(np.ndindex(rays.shape)):
+        if not in_pupil(rays, v, u):
+            continue  # no light outside the NA: an empty column
+        cells, chords = entered_cells(grid, *lenslet_centre(rays, t, s), *direction_slopes(rays, v, u), labelled)
+        transmission = 1.0
+        for (k, y, x), chord in zip(cells, chords):
+            out[row[int(np.ravel_multi_index((k, y, x), grid.shape))], j] = transmission * chord / dz
+            transmission *= (alpha_e if labels[k, y, x] == 1 else alpha_n) ** (chord / dz)
+    return out

@@ -11,7 +11,7 @@ from napari_vlfe.core.optics.rays import RayBundle
 from napari_vlfe.core.optics.sampling import MicrolensArray, Objective, OpticalSide, PixelDevice
 from napari_vlfe.core.simulation.samples import random_sphere_labels
 
-from .reference_geometry import direction_slopes, entered_cells, in_pupil, lenslet_centre
+from .reference_geometry import reference_transport
 
 
 @pytest.fixture(scope="module")
@@ -71,18 +71,8 @@ def test_b_against_a_ray_by_ray_reference(small_illumination):
     labels = random_sphere_labels(grid, 0.2, radius_range_um=(2, 5), seed=7)
     alpha_e, alpha_n = 0.8, 0.5
     B = transport_matrix(labels, grid, rays, alpha_e, alpha_n)
-    row = {int(v): i for i, v in enumerate(B.voxel_index)}
-    labelled = np.argwhere(labels > 0)
-    dz = grid.spacing_um[0]
-    expected = np.zeros(B.matrix.shape)
-    for j, (v, u, t, s) in enumerate(np.ndindex(rays.shape)):
-        if not in_pupil(rays, v, u):
-            continue  # no light outside the NA: an empty column
-        cells, chords = entered_cells(grid, *lenslet_centre(rays, t, s), *direction_slopes(rays, v, u), labelled)
-        transmission = 1.0
-        for (k, y, x), chord in zip(cells, chords):
-            expected[row[int(np.ravel_multi_index((k, y, x), grid.shape))], j] = transmission * chord / dz
-            transmission *= (alpha_e if labels[k, y, x] == 1 else alpha_n) ** (chord / dz)
+    assert np.array_equal(B.voxel_index, np.flatnonzero(labels.ravel()))
+    expected = reference_transport(labels, grid, rays, alpha_e, alpha_n)
     assert np.count_nonzero(expected) > 100
     assert np.allclose(B.matrix.toarray(), expected, rtol=2e-6, atol=1e-7)
 

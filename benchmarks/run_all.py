@@ -4,6 +4,7 @@ from . import (
     calibration,
     deconvolution_accuracy,
     dmd_encoding,
+    dose_masks,
     fig3_fig7,
     fig4_fig5,
     imaging,
@@ -35,6 +36,7 @@ def main() -> None:
     fig4_fig5.main()
     fig3_fig7.main()
     print(masks.bench_masks(DOCS))
+    print(dose_masks.bench_dose_masks(DOCS))
     ui_responsiveness.main()
 
 

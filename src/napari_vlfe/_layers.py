@@ -75,7 +75,7 @@ def raw_affine_kwargs(lenslet_grid, lenslet_spacing_um: float) -> dict:
             "affine": raw_to_sample_affine(lenslet_grid, lenslet_spacing_um)}
 
 
-def dmd_image(mask, rays) -> tuple[np.ndarray, dict]:
+def dmd_image(mask, rays, rounding: str = "nearest") -> tuple[np.ndarray, dict]:
     """The image the DMD's mirrors show for a mask, time-averaged over its bit planes (what
     :func:`mask_to_dmd_frames` sends), cropped to the lenslet block, and its ``scale`` and
     ``translate`` in the sample plane: a DMD pixel is d / (m / p) um there, the block centred on the
@@ -83,7 +83,7 @@ def dmd_image(mask, rays) -> tuple[np.ndarray, dict]:
     from napari_vlfe.device.frames import Mla2Geometry, mask_to_dmd_frames
 
     mask = np.clip(np.asarray(mask, dtype=np.float32), 0.0, 1.0)
-    frames, exposures = mask_to_dmd_frames(mask, rays)
+    frames, exposures = mask_to_dmd_frames(mask, rays, rounding=rounding)
     binary = len(exposures) == 1
     image = np.tensordot(exposures.astype(np.float64), frames, axes=1) / float(exposures[0] if binary else exposures.sum())
     geometry = Mla2Geometry.nominal(rays)
@@ -100,8 +100,9 @@ def dmd_image(mask, rays) -> tuple[np.ndarray, dict]:
 
 def mask_layer(mask, rays, name: str, **meta) -> LayerData:
     """An illumination mask shown as the DMD image its mirrors show (2D, in sample um); the 4D mask
-    (V, U, T, S) and its rays travel in the metadata for the steps after it."""
-    image, placement = dmd_image(mask, rays)
+    (V, U, T, S) and its rays travel in the metadata for the steps after it; ``rounding`` (metadata
+    too) is how its grey levels are quantised on the mirrors ("down" keeps a dose mask's budgets)."""
+    image, placement = dmd_image(mask, rays, meta.get("rounding", "nearest"))
     return (image, {"name": name, **placement, "units": ("um", "um"), "axis_labels": ("y", "x"), "colormap": "gray",
                     "contrast_limits": (0.0, 1.0), "blending": "additive",
                     "metadata": {META: {"mask": np.asarray(mask), "rays": rays, "kind": "DMD image", **meta}}}, "image")

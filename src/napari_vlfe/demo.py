@@ -335,6 +335,62 @@ imaging space, S2 there, puts {mask_metrics(B_imaging, imaging_masks["S2"]).mean
 """)
 
 
+def _stage_dose_masks(ctx: DemoContext) -> None:
+    from napari_vlfe._tables import format_markdown_table
+    from napari_vlfe.core.illumination.dose import (
+        DOSE_METRIC_HEADER,
+        TARGET_HEADER,
+        dose_mask,
+        dose_metrics,
+        open_field_dose,
+        scale_to_budgets,
+        target_feasibility,
+    )
+    from napari_vlfe.core.io.atomic import write_text_atomic
+    from napari_vlfe.device.frames import Mla2Geometry, frame_to_mask, mask_to_bitplanes
+
+    labels, grid, illumination, masks, B = ctx.state["masks"]
+    dose, budget = 0.1, 0.02  # fractions of the open-field dose F
+    rows = []
+    for name in ("S1", "S2", "SART50"):
+        rows.append([f"{name}, dimmed to the budgets", "-"]
+                    + dose_metrics(B, scale_to_budgets(B, masks[name], budget), dose, budget).as_row())
+    results = {}
+    for objective in ("light", "weakest"):
+        results[objective] = result = dose_mask(B, dose, budget, objective=objective)
+        rows.append([f"dose, {objective} ({result.method})", f"{result.time_s:.3f}"] + result.metrics.as_row())
+    mask = results["light"].mask.astype(np.float32)
+    write_tiff(ctx.out / "mask_dose.tif", mask, "QQYX")
+    # on the mirrors: six bit planes, rounded down so that no ray gets more than its share
+    geometry = Mla2Geometry.nominal(illumination)
+    planes, weights = mask_to_bitplanes(mask, geometry, 6, "down")
+    index = geometry.pixel_rays()
+    shown = sum(w * frame_to_mask(p, geometry, index)[0] for p, w in zip(planes, weights))
+    on_mirrors = dose_metrics(B, shown, dose, budget)
+    rows.append(["dose, light, as 6 bit planes (rounded down)", "-"] + on_mirrors.as_row())
+    table = format_markdown_table(["mask", "time (s)"] + DOSE_METRIC_HEADER, rows)
+    targets = target_feasibility(B, dose, budget, s2_mask=masks["S2"])
+    target_table = format_markdown_table(TARGET_HEADER, [row.as_row() for row in targets])
+    write_text_atomic(ctx.out / "dose_targets.md", "# Dose masks of the demo scene\n\n" + table + "\n\n## Per target\n\n"
+                      + target_table + "\n")
+    unit = open_field_dose(grid, illumination)
+    ctx.section("Dose-constrained masks (demo microspheres)", f"""
+Every E voxel asks for {dose} F and every N voxel allows at most {budget} F, F = {unit:.1f} being the open-field dose (what
+a voxel of a transparent sample receives with every mirror on). "light" meets every dose with the least total light,
+"weakest" gives the weakest E voxel as much as the budgets allow; S1, S2 and SART are dimmed by the one factor that puts
+their brightest N voxel at the budget. Every figure is B r computed afresh.
+
+{table}
+
+Per E object alone (`dose_targets.md`): the share of its dose reachable within the budgets, the N budget its whole dose
+needs, and what S2 gives it.
+
+{target_table}
+
+The "light" mask is `mask_dose.tif` (V, U, T, S).
+""")
+
+
 def _stage_dmd(ctx: DemoContext) -> None:
     from napari_vlfe.core.io.atomic import atomic_path
     from napari_vlfe.device import DLPC900Driver, VirtualBackend, VirtualDLPC900
@@ -394,6 +450,7 @@ STAGES = [
     ("GUV wave mode and series", _stage_guv_wave),
     ("synthetic microspheres", _stage_synthetic_imaging),
     ("illumination masks", _stage_masks),
+    ("dose-constrained masks", _stage_dose_masks),
     ("simulated excitation", _stage_simulation),
     ("DMD frames", _stage_dmd),
 ]

@@ -310,3 +310,48 @@ def test_depth_fields_show_the_optics_defaults(viewer, qtbot, microspheres, wait
     late.z_min.value = late.z_max.value = 3.0
     assert late._start() is None
     assert "first and last depth are equal" in late.status.value
+
+
+def test_dose_strategy_reads_the_features_table_and_lists_every_target(viewer, qtbot, microspheres, wait_for):
+    """A user writes dose and budget into the labels layer's features table (as another tool
+    would), picks 'dose', and sees every budget kept (checked here with B r afresh), the DMD image
+    quantised down, and one row per E object in the target table."""
+    import pandas as pd
+
+    from napari_vlfe.core.illumination.dose import open_field_dose
+    from napari_vlfe.core.illumination.transport import transport_matrix
+    from napari_vlfe.widgets._annotation import make_class_layer
+
+    truth = microspheres[1]
+    grid = truth.metadata[META]["grid"]
+    labels = make_class_layer(viewer, grid)
+    data = np.zeros(grid.shape, np.uint8)
+    data[truth.data > 0.5 * truth.data.max()] = 1
+    data[:, :3] = 2
+    labels.data = data
+    labels.features = pd.DataFrame({"index": [1, 2], "dose": [0.05, np.nan], "budget": [np.nan, 0.01]})
+    masks = _dock(viewer, MaskWidget, labels_layer=labels)
+    assert masks.dose.native.isHidden()  # dose controls only for the dose strategy
+    masks.strategy.value = "dose"
+    assert not masks.dose.native.isHidden() and not masks.budget.native.isHidden() and masks.n_iter.native.isHidden()
+    assert (masks.dose.value, masks.budget.value) == (0.05, 0.01)  # read from the features table
+    masks.budget.value = 0.008
+    assert float(labels.features.loc[labels.features["index"] == 2, "budget"].iloc[0]) == 0.008
+    # an edit in the features table itself (napari's features table widget) counts at the next run
+    features = labels.features.copy()
+    features.loc[features["index"] == 2, "budget"] = 0.006
+    labels.features = features
+    masks._start()
+    wait_for(qtbot, masks)
+    dmd = _newest(viewer, "DMD image dose")
+    meta = dmd.metadata[META]
+    assert meta["rounding"] == "down"
+    B = transport_matrix(data, grid, meta["rays"], masks.alpha.value)
+    v = B.matrix @ np.asarray(meta["mask"], np.float64).ravel() / open_field_dose(grid, meta["rays"])
+    assert masks.budget.value == 0.006
+    assert v[B.row_class == 2].max() <= 0.006 * (1 + 1e-6)
+    assert "budgets kept" in masks.metrics.value
+    from scipy import ndimage
+
+    assert not masks.targets.isHidden() and masks.targets.rowCount() == ndimage.label(data == 1)[1]
+    assert "dose mask:" in masks.status.value and masks.status.value.endswith("done")

@@ -120,6 +120,7 @@ class DeviceDock(StepWidget):
         layer = self.mask_layer.value
         mask = self.layer_meta(layer, "mask", "an illumination mask")
         rays = layer.metadata[META]["rays"]
+        rounding = layer.metadata[META].get("rounding", "nearest")  # "down" for a dose mask: budgets kept
         dark, exposure_us = int(self.dark_us.value), int(self.exposure_us.value)
         wait = self.trigger.value != "internal"
         driver = self.driver
@@ -127,7 +128,7 @@ class DeviceDock(StepWidget):
         def job(progress):
             # the frames are made here, in the worker: for a grey mask six DMD-sized bit planes
             frames, exposures = mask_to_dmd_frames(mask, rays, driver.dmd_shape, exposure_us=exposure_us,
-                                                   min_exposure_us=driver.dmd.min_exposure_us)
+                                                   min_exposure_us=driver.dmd.min_exposure_us, rounding=rounding)
             return driver.upload_sequence(frames, exposure_us=[int(e) for e in exposures], dark_time_us=dark,
                                           wait_for_trigger=wait, progress=progress)
 

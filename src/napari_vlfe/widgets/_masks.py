@@ -22,7 +22,8 @@ from napari_vlfe.widgets._common import (
 if TYPE_CHECKING:
     import napari
 
-STRATEGY_CHOICES = ["S1", "S2", "S3", "SART", "FISTA"]
+STRATEGY_CHOICES = ["S1", "S2", "S3", "SART", "FISTA", "dose"]
+DOSE_CLASSES = {1: "E", 2: "N"}  # rows of the labels layer's features table that hold dose and budget
 
 
 def is_class_labels(layer) -> bool:
@@ -78,11 +79,22 @@ class MaskWidget(StepWidget):
                                    "else the frame's set-up, else the paper's 60x path.")
         self.strategy = describe(ComboBox(label="strategy", choices=STRATEGY_CHOICES, value="S2"),
                                  "S1: every ray through E; S2: and through no N; S3: rays through N dimmed by the "
-                                 "transmission; SART / FISTA: least squares on v = B r.")
+                                 "transmission; SART / FISTA: least squares on v = B r; dose: every E voxel at least "
+                                 "its dose, every N voxel within its budget (a linear programme in B).")
         self.alpha = describe(FloatSpinBox(label="transmission alpha", value=0.9, min=0.0, max=1.0, step=0.05),
                               "Fraction of light a labelled voxel lets through (Eq. 3).")
         self.n_iter = describe(SpinBox(label="iterations", value=50, min=1, max=5000),
                                "SART or FISTA iterations.")
+        self.objective = describe(ComboBox(label="dose objective", choices=["light", "weakest"], value="light"),
+                                  "dose: 'light' meets every dose with the least total light; 'weakest' gives the "
+                                  "weakest E voxel as much as the N budgets allow.")
+        self.dose = describe(FloatSpinBox(label="dose at E", value=0.1, min=0.0, max=10.0, step=0.01),
+                             "Light every E voxel must receive, as a fraction of the open-field dose F (what a "
+                             "voxel of a transparent sample gets with every mirror on); kept in the labels "
+                             "layer's features table (row 1 = E, column 'dose').", "F")
+        self.budget = describe(FloatSpinBox(label="budget at N", value=0.02, min=0.0, max=10.0, step=0.005),
+                               "Most light any N voxel may receive, fraction of F; kept in the labels layer's "
+                               "features table (row 2 = N, column 'budget').", "F")
         self.compare = describe(CheckBox(label="compare strategies", value=False),
                                 "Also run S1-S3 and SART at 1 / 10 / 50 iterations and plot contrast against time "
                                 "(several seconds more).")
@@ -91,13 +103,87 @@ class MaskWidget(StepWidget):
         self.metrics = Label(value="")
         self.metrics.native.setWordWrap(True)
         self.metrics.tooltip = "Contrast E/N, E coverage against S1, residual and lit rays of the last mask."
-        self.extend([self.labels_layer, self.setup_file, self.strategy, self.alpha, self.n_iter, self.compare])
+        self.extend([self.labels_layer, self.setup_file, self.strategy, self.alpha, self.n_iter, self.objective,
+                      self.dose, self.budget, self.compare])
         self.finish_layout()
         self.extend([self.metrics, self.window_button])
+        self.targets = self._target_table()
+        self.native.layout().addWidget(self.targets)
+        self.labels_layer.changed.connect(self._read_features)
+        self.dose.changed.connect(self._write_features)
+        self.budget.changed.connect(self._write_features)
+        self.strategy.changed.connect(self._show_dose_controls)
+        self._read_features()
+        self._show_dose_controls()
         self._canvas = None
         self._last = None
         self.mask_window = None
         self.window_button.changed.connect(self.open_window)
+
+    def _target_table(self):
+        from qtpy.QtWidgets import QAbstractItemView, QTableWidget
+
+        from napari_vlfe.core.illumination.dose import TARGET_HEADER
+
+        table = QTableWidget(0, len(TARGET_HEADER))
+        table.setHorizontalHeaderLabels(TARGET_HEADER)
+        table.setEditTriggers(QAbstractItemView.EditTrigger.NoEditTriggers)
+        table.setToolTip("Each E object (connected E voxels) alone: the share of its dose the N budgets allow, the "
+                         "N budget its whole dose needs, and what S2 gives it ('dropped': S2 leaves a voxel dark).")
+        table.setMinimumHeight(160)
+        table.setVisible(False)
+        return table
+
+    def _show_dose_controls(self, *_):
+        dose = self.strategy.value == "dose"
+        for widget in (self.objective, self.dose, self.budget):
+            widget.visible = dose
+        self.n_iter.visible = self.strategy.value in ("SART", "FISTA")
+
+    def _read_features(self, *_):
+        """Dose and budget from the labels layer's features table, where a user (or another tool)
+        may have put them: rows with index 1 (E) and 2 (N), columns 'dose' and 'budget'."""
+        layer = self.labels_layer.value
+        features = getattr(layer, "features", None)
+        if features is None or "index" not in features:
+            self._write_features()
+            return
+        for widget, cls, column in ((self.dose, 1, "dose"), (self.budget, 2, "budget")):
+            rows = features[features["index"] == cls]
+            if column in features and len(rows) and np.isfinite(rows[column].iloc[0]):
+                with widget.changed.blocked():
+                    widget.value = float(rows[column].iloc[0])
+        self._write_features()
+
+    def _write_features(self, *_):
+        import pandas as pd
+
+        layer = self.labels_layer.value
+        if layer is None:
+            return
+        features = pd.DataFrame(layer.features).copy() if len(getattr(layer, "features", [])) else pd.DataFrame()
+        if "index" not in features:
+            features = pd.DataFrame({"index": [0, 1, 2]})
+        for cls in (1, 2):
+            if not (features["index"] == cls).any():
+                features = pd.concat([features, pd.DataFrame({"index": [cls]})], ignore_index=True)
+        features["class"] = features["index"].map({0: "O", **DOSE_CLASSES})
+        for column in ("dose", "budget"):
+            if column not in features:
+                features[column] = np.nan
+        features.loc[features["index"] == 1, "dose"] = float(self.dose.value)
+        features.loc[features["index"] == 2, "budget"] = float(self.budget.value)
+        layer.features = features
+
+    def _fill_targets(self, table):
+        from qtpy.QtWidgets import QTableWidgetItem
+
+        self.targets.setRowCount(len(table))
+        for i, row in enumerate(table):
+            for j, text in enumerate(row.as_row()):
+                self.targets.setItem(i, j, QTableWidgetItem(text))
+        self.targets.resizeColumnsToContents()
+        self.targets.setVisible(bool(table))
 
     def open_window(self, *_):
         if self._last is None:
@@ -127,6 +213,11 @@ class MaskWidget(StepWidget):
         setup_file = None if setup_path is None else str(setup_path)
         side = _illumination_side(self._viewer, setup_file)
         strategy, alpha, n_iter, compare = self.strategy.value, self.alpha.value, self.n_iter.value, self.compare.value
+        if strategy == "dose":
+            # the features table is where the dose and budget live: an edit there (napari's own features
+            # table widget, another tool) counts over the spin boxes
+            self._read_features()
+        objective, dose, budget = self.objective.value, float(self.dose.value), float(self.budget.value)
         source = source_name(layer)
 
         def job(progress):
@@ -150,8 +241,18 @@ class MaskWidget(StepWidget):
                     start = time.perf_counter()
                     r = sart(B, n_iter=k, progress=progress).r
                     curve.append((f"SART {k}", b_time + time.perf_counter() - start, mask_metrics(B, r, masks["S1"])))
+            dose_result = targets = None
             if strategy in masks:
                 mask = masks[strategy]
+            elif strategy == "dose":
+                from napari_vlfe.core.illumination.dose import dose_mask, target_feasibility
+
+                dose_result = dose_mask(B, dose, budget, objective=objective, progress=progress)
+                mask = dose_result.mask.astype(np.float32)
+                s2 = masks.get("S2")
+                if s2 is None:
+                    s2 = raycast_mask(labels, grid, rays, "S2")
+                targets = target_feasibility(B, dose, budget, s2_mask=s2, progress=progress)
             elif strategy == "SART":
                 mask = sart(B, n_iter=n_iter, progress=progress).r.reshape(rays.shape).astype(np.float32)
             else:
@@ -160,11 +261,13 @@ class MaskWidget(StepWidget):
             illumination = np.zeros(grid.shape, np.float32)
             illumination.ravel()[B.voxel_index] = B.matrix @ mask.ravel().astype(np.float64)
             # the DMD image and the contrast limits here, in the worker, not on the main thread
-            dmd = mask_layer(mask, rays, f"DMD image {strategy} [{source}]", strategy=strategy, source=source)
-            return rays, mask, metrics, illumination, contrast_range(illumination), dmd, curve
+            # a dose mask is rounded down on the mirrors: no ray gets more light, every budget holds
+            dmd = mask_layer(mask, rays, f"DMD image {strategy} [{source}]", strategy=strategy, source=source,
+                             rounding="down" if strategy == "dose" else "nearest")
+            return rays, mask, metrics, illumination, contrast_range(illumination), dmd, curve, dose_result, targets
 
         def done(result):
-            rays, mask, metrics, illumination, limits, (image, kwargs, _), curve = result
+            rays, mask, metrics, illumination, limits, (image, kwargs, _), curve, dose_result, targets = result
             # the DMD image (the whole lenslet block of the DMD, larger than the camera's field) first,
             # then the illumination in the volume, which the camera frames
             self.add_or_update(kwargs.pop("name"), image, "image", **kwargs)
@@ -177,6 +280,21 @@ class MaskWidget(StepWidget):
             self.metrics.value = (f"{strategy}: contrast E/N {contrast}, E coverage vs S1 {metrics.coverage_vs_s1:.3f}, "
                                   f"residual {metrics.residual:.3g}, rays lit {100 * metrics.fraction_lit:.2f} %")
             self.status.value = f"{strategy} mask: contrast E/N {contrast}, {100 * metrics.fraction_lit:.2f} % of rays lit"
+            if dose_result is not None:
+                m = dose_result.metrics
+                dropped = sum(1 for row in targets if row.s2_fraction == 0)
+                short = sum(1 for row in targets if not row.reachable)
+                self.metrics.value = (
+                    f"dose ({objective}, {dose_result.method}): E dose min {m.min_dose_e:.3f} / mean {m.mean_dose_e:.3f}"
+                    f" F (CV {m.cv_dose_e:.2f}), {m.doses_met} of {m.n_e} E voxels at their dose; N max "
+                    f"{m.max_dose_n:.4f} F, budgets {'kept' if m.budgets_met else 'EXCEEDED'}; total light "
+                    f"{m.total_light:.1f}; {len(targets)} objects, {short} short of their dose within the budgets, "
+                    f"{dropped} left dark by S2")
+                self.status.value = (f"dose mask: {m.doses_met} of {m.n_e} E voxels at {dose:g} F, N within "
+                                     f"{budget:g} F, in {dose_result.time_s:.2f} s")
+                self._fill_targets(targets)
+            else:
+                self._fill_targets([])
             if curve is not None:
                 self._plot(curve)
 

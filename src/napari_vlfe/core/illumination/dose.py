@@ -36,7 +36,9 @@ __all__ = ["DOSE_OBJECTIVES", "DOSE_METHODS", "DoseMetrics", "DoseResult", "Targ
            "dose_mask", "dose_metrics", "scale_to_budgets", "repair_budgets", "target_feasibility", "row_values"]
 
 DOSE_OBJECTIVES = ("light", "weakest")
-DOSE_METHODS = ("pdhg", "exact")
+DOSE_METHODS = ("auto", "pdhg", "exact")
+# "auto" solves exactly up to this many non-zeros of the LP (HiGHS: 0.1 s at 18k, 15 s at 4.8M here)
+EXACT_NNZ_LIMIT = 1_000_000
 # a dose counts as met within this relative tolerance (float32 coefficients of B, solver tolerance)
 DOSE_TOLERANCE = 1e-6
 
@@ -353,12 +355,14 @@ def _build_lp(transport: TransportMatrix, d_abs: np.ndarray, b_abs: np.ndarray, 
                priority if objective == "light" else 1.0)
 
 
-def _solve_exact(lp: _LP) -> tuple[np.ndarray, dict]:
+def _solve_exact(lp: _LP, time_limit_s: float | None = None) -> tuple[np.ndarray, dict]:
     K = lp.matrix().astype(np.float64)
+    options = {} if time_limit_s is None else {"time_limit": float(time_limit_s)}
     result = optimize.linprog(lp.c, A_ub=-K, b_ub=-lp.q, bounds=np.column_stack([lp.lower, lp.upper]),
-                              method="highs")
+                              method="highs", options=options)
     if result.status != 0 or result.x is None:
-        raise RuntimeError(f"HiGHS did not solve the dose LP: {result.message}")
+        raise RuntimeError(f"HiGHS did not solve the dose LP ({lp.shape[0]:,} rows, {lp.shape[1]:,} columns, "
+                           f"{lp.nnz:,} non-zeros): {result.message}")
     return result.x, {"iterations": int(getattr(result, "nit", 0)), "converged": True, "objective": float(result.fun)}
 
 
@@ -543,7 +547,7 @@ def dose_mask(
     budget=0.05,
     *,
     objective: str = "light",
-    method: str = "pdhg",
+    method: str = "auto",
     tol: float = 1e-3,
     max_iter: int = 4000,
     time_limit_s: float | None = None,
@@ -567,12 +571,13 @@ def dose_mask(
         met within the budgets is met as far as it can, and the shortfall reported.
         ``"weakest"``: maximise the smallest ratio dose / required dose over E within the budgets
         (using all the light the budgets allow).
-    method : "pdhg" or "exact"
-        First-order primal-dual (large scenes) or HiGHS's LP solver (the reference).
+    method : "auto", "pdhg" or "exact"
+        First-order primal-dual (large scenes) or HiGHS's LP solver (the reference); "auto" is
+        exact up to ``EXACT_NNZ_LIMIT`` non-zeros of the LP, PDHG above.
     tol : float
         Relative KKT tolerance of PDHG (primal infeasibility, dual infeasibility, duality gap).
     max_iter, time_limit_s
-        Limits of PDHG.
+        Limits of PDHG; ``time_limit_s`` also bounds HiGHS, which then raises RuntimeError.
     dose_priority : float, optional
         ``"light"`` only: the light one whole missing dose of one E voxel is worth; default the
         number of rays that reach E (all of them on), so a dose is met wherever it can be.
@@ -616,11 +621,14 @@ def dose_mask(
     unit = open_field_dose(transport.grid, transport.rays)
     start = time.perf_counter()
     lp = _build_lp(transport, d * unit, b * unit, objective, dose_priority)
+    if method == "auto":
+        method = "exact" if lp.nnz <= EXACT_NNZ_LIMIT else "pdhg"
     report(progress, 0, 1, f"dose mask ({method})")
     r = np.zeros(transport.matrix.shape[1])
     info = {"iterations": 0, "converged": True}
     if lp.n_rays and lp.shape[0]:
-        x, info = _solve_exact(lp) if method == "exact" else _pdhg(lp, tol, max_iter, time_limit_s, progress)
+        x, info = (_solve_exact(lp, time_limit_s) if method == "exact"
+                   else _pdhg(lp, tol, max_iter, time_limit_s, progress))
         r[lp.active] = np.clip(x[:lp.n_rays], 0.0, 1.0)
         B_n = sparse.csr_matrix(transport.matrix)[lp.rows_n]
         r = repair_budgets(B_n, r, _budget_of_rows(transport, b, lp.rows_n) * unit)

@@ -78,12 +78,12 @@ def _rows(B, labels, grid, rays, quick: bool):
         start = time.perf_counter()
         try:
             result = dose_mask(B, DOSE, BUDGET, objective=objective, method="exact", time_limit_s=EXACT_LIMIT_S)
-        except RuntimeError:
-            result = None  # HiGHS ran past its limit: PDHG's certified gap is the only bound then
+        except RuntimeError as exc:
+            result, failure = None, str(exc)  # PDHG's certified gap is the only bound then
         t = time.perf_counter() - start
         exact[objective] = (result, t)
         if result is None:
-            rows.append((f"dose, {objective}, exact", t, None, f"HiGHS stopped at its {EXACT_LIMIT_S:.0f} s limit"))
+            rows.append((f"dose, {objective}, exact", t, None, f"no solution: {failure.split(': ', 1)[-1]}"))
         else:
             rows.append((f"dose, {objective}, exact", t, result.metrics,
                          f"HiGHS; objective {result.objective_value:.6g}"))

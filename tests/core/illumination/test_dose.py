@@ -173,6 +173,13 @@ def test_hard_cases_stay_finite(small_illumination):
     # no budget: every dose that the rays can give is met
     free = dose_mask(B, 0.05, np.inf, method="exact")
     assert free.metrics.feasible
+    # opaque: voxels behind the first labelled one receive nothing; HiGHS still solves (their
+    # missing dose is exactly 1, not a violation by float32 rounding) and reports them short
+    opaque = transport_matrix(labels, grid, rays, alpha=0.0)
+    result = dose_mask(opaque, 0.05, 0.01, method="exact")
+    reached = np.diff(sparse.csr_matrix(opaque.matrix).indptr) > 0
+    assert result.metrics.budgets_met and (~reached[opaque.row_class == LABEL_E]).any()
+    assert result.metrics.doses_met <= np.count_nonzero(reached[opaque.row_class == LABEL_E])
     # dose 0: the empty mask
     assert not dose_mask(B, 0.0, 0.05).mask.any()
     # a float32 mask gives float64 metrics equal to the float64 mask's
@@ -225,3 +232,19 @@ def test_dose_mask_on_the_mirrors(shelled, rounding):
     planes, weights = mask_to_bitplanes(result.mask, geometry, 4, rounding)
     shown = sum(w * frame_to_mask(p, geometry)[0] for p, w in zip(planes, weights))
     assert np.abs(shown - result.mask).max() <= (1 / 15 if rounding == "down" else 1 / 30) + 1e-6
+
+
+def test_every_dose_missing_is_a_feasible_point_of_the_light_lp(small_illumination):
+    """r = 0 with every dose missing (s = 1) meets every row of the "light" LP exactly, in the
+    float32 values K holds: otherwise a voxel no ray reaches makes HiGHS call the LP infeasible (it
+    did on the opaque benchmark scene, by 5.6e-7)."""
+    from napari_vlfe.core.illumination.dose import _build_lp
+
+    _, rays, grid = small_illumination
+    labels = random_sphere_labels(grid, 0.12, radius_range_um=(2, 5), seed=0)
+    B = transport_matrix(labels, grid, rays, alpha=0.0)
+    n_e, n_n = np.count_nonzero(B.row_class == LABEL_E), np.count_nonzero(B.row_class == LABEL_N)
+    doses = np.random.default_rng(1).uniform(10, 1000, n_e)  # values float32 cannot hold exactly
+    lp = _build_lp(B, doses, np.full(n_n, 3.0), "light", None)
+    x = np.r_[np.zeros(lp.n_rays), np.ones(lp.m_e)]
+    assert np.all(lp.matrix().astype(np.float64) @ x - lp.q >= 0)

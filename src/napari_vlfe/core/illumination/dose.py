@@ -296,7 +296,9 @@ def _build_lp(transport: TransportMatrix, d_abs: np.ndarray, b_abs: np.ndarray, 
     n_all = np.flatnonzero(transport.row_class == LABEL_N)
     rows_e = e_all[d_abs > 0]
     rows_n = n_all[np.isfinite(b_abs)]
-    d = d_abs[d_abs > 0]
+    # K stores float32 values: the doses in q are rounded alike, or a voxel no ray reaches (s = 1
+    # exactly) misses its row by the rounding, and HiGHS calls the LP infeasible (opaque scenes)
+    d = d_abs[d_abs > 0].astype(np.float32).astype(np.float64)
     b = b_abs[np.isfinite(b_abs)]
     m_e, m_n = rows_e.size, rows_n.size
     # K's row of each row of B (E rows first, then N rows), -1 for rows that impose nothing

@@ -125,7 +125,16 @@ def _quantisation(B, rays, mask):
     index = geometry.pixel_rays()
     unit = open_field_dose(B.grid, B.rays)
     is_e, is_n = B.row_class == LABEL_E, B.row_class == LABEL_N
-    v = B.matrix @ mask.ravel()
+    # rays behind no DMD pixel (22 directions per lenslet on 21.9 pixels: some lenslets have one column
+    # fewer) cannot be shown at any K: that floor is measured apart, and the quantisation error against
+    # what the mirrors can show
+    _, pixels = frame_to_mask(np.zeros(geometry.dmd_shape, bool), geometry, index)
+    showable = mask.ravel() * (pixels.ravel() > 0)
+    v_full = B.matrix @ mask.ravel()
+    v = B.matrix @ showable
+    floor = {"light share": float(1 - showable.sum() / max(mask.sum(), 1e-300)),
+             "max E error": float(np.abs(v - v_full)[is_e].max() / unit / DOSE) if is_e.any() else 0.0,
+             "rays": int(np.count_nonzero(pixels == 0)), "of": int(pixels.size)}
     rows = []
     for scheme, counts in (("equal frames", FRAME_COUNTS), ("bit planes", BIT_DEPTHS)):
         for k in counts:
@@ -141,7 +150,7 @@ def _quantisation(B, rays, mask):
                 worst_n = v_q[is_n].max() / unit / BUDGET if is_n.any() else 0.0
                 m = dose_metrics(B, shown, DOSE, BUDGET)
                 rows.append((scheme, k, rounding, error_e, m.weakest_fraction, worst_n, m.budgets_met))
-    return rows
+    return rows, floor
 
 
 def _pareto(all_rows: dict, path: Path) -> Path:
@@ -231,20 +240,30 @@ def bench_dose_masks(docs: Path = Path("docs"), quick: bool = False) -> Path:
                                    f"{t_exact:.2f}" if solved else f"> {EXACT_LIMIT_S:.0f}",
                                    "met" if t <= TARGET_S and close else "not met"])
         if scene == "E behind N" or (quick and scene.startswith("paper scale")):
-            quantisation = (scene, _quantisation(B, rays, (exact["light"][0] or first_order["light"][0]).mask))
+            quantisation = (scene, *_quantisation(B, rays, (exact["light"][0] or first_order["light"][0]).mask))
         if scene == "E behind N" or (quick and feasibility is None):
             table = target_feasibility(B, DOSE, BUDGET, s2_mask=masks["S2"])
             feasibility = (scene, table)
     _pareto(all_rows, docs / "dose_pareto.png")
     quantisation_text = ""
     if quantisation is not None:
-        quantisation_scene, quantisation = quantisation
+        quantisation_scene, quantisation, floor = quantisation
         _quantisation_plot(quantisation, docs / "dose_quantisation.png")
         quantisation_text = format_markdown_table(
-            ["scheme", "K", "rounding", "max dose error at E / dose", "weakest E: dose / required",
+            ["scheme", "K", "rounding", "max dose error at E / dose (against the showable mask)",
+             "weakest E: dose / required",
              "brightest N / budget", "budgets kept"],
             [[s, str(k), rnd, f"{e:.4f}", f"{w:.4f}", f"{n:.4f}", "yes" if ok else "no"]
              for s, k, rnd, e, w, n, ok in quantisation])
+    floor_text = ""
+    if quantisation is not None:
+        pitch = Mla2Geometry.nominal(rays).pitch_px
+        floor_text = (
+            f"Apart from quantisation, the nominal MLA2 geometry cannot show every ray: {floor['rays']:,} of the "
+            f"{floor['of']:,} rays have no DMD pixel (a lenslet spans {pitch:.3f} pixels for {rays.n_directions} "
+            f"directions), carrying {100 * floor['light share']:.2f} % of this mask's light; that alone changes an E "
+            f"voxel's dose by up to {floor['max E error']:.4f} of its dose at any K. The error column is measured "
+            "against the mask the mirrors can show (those rays off), so it is the quantisation error alone.")
     scene_name, table = feasibility
     ordered = sorted(table, key=lambda row: row.reachable_fraction)
     dropped = sum(1 for row in table if row.s2_fraction == 0)
@@ -305,7 +324,9 @@ The "light" dose mask of the {quantisation_scene if quantisation is not None els
 binary-weighted bit planes (2^K levels; the least significant plane lasts exposure / (2^K - 1), at least
 105 us on the DLPC900, so K <= 6 at a 10 ms exposure). Each ray's time average is read back from the
 frames through the MLA2 geometry (`frame_to_mask`), then B r again. Rounding down never adds light to
-a ray, so every budget holds; rounding to nearest halves the error but can exceed a budget.
+a ray, so every budget holds; rounding to nearest can exceed a budget (the column "brightest N / budget").
+
+{floor_text}
 
 ![dose error against K](dose_quantisation.png)
 

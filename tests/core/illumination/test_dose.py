@@ -56,7 +56,8 @@ def _hand_made_transport():
     M = np.array([[0.5, 0.0, 0.0, 0.0],
                   [0.0, 0.4, 0.4, 0.0],
                   [0.0, 0.5, 0.25, 1.0]])
-    B = TransportMatrix(sparse.csc_matrix(M * unit), np.arange(3), np.array([LABEL_E, LABEL_E, LABEL_N]), rays, grid)
+    # float32 values, as transport_matrix stores B
+    B = TransportMatrix(sparse.csc_matrix((M * unit).astype(np.float32)), np.arange(3), np.array([LABEL_E, LABEL_E, LABEL_N]), rays, grid)
     return B, M
 
 

@@ -33,7 +33,7 @@ from napari_vlfe.core.optics.rays import RayBundle
 from napari_vlfe.core.progress import ProgressCallback, report
 
 __all__ = ["DOSE_OBJECTIVES", "DOSE_METHODS", "DoseMetrics", "DoseResult", "TargetFeasibility", "open_field_dose",
-           "dose_mask", "dose_metrics", "scale_to_budgets", "repair_budgets", "target_feasibility", "row_values"]
+           "dose_mask", "dose_metrics", "scale_to_budgets", "target_feasibility", "row_values"]
 
 DOSE_OBJECTIVES = ("light", "weakest")
 DOSE_METHODS = ("auto", "pdhg", "exact")
@@ -195,28 +195,6 @@ def scale_to_budgets(transport: TransportMatrix, mask, budget) -> np.ndarray:
     return (r * factor).reshape(np.shape(mask))
 
 
-def repair_budgets(B_n: sparse.spmatrix, r: np.ndarray, budget_abs: np.ndarray) -> np.ndarray:
-    """Dim the rays through over-budget N voxels until every budget holds (r >= 0, B >= 0).
-
-    Each ray through a voxel i over its budget is scaled by the smallest b_i / (B r)_i among the
-    voxels it crosses; then every voxel i receives at most b_i (each of its rays was scaled by at
-    most b_i / (B r)_i) and no other dose rises. Exact in arithmetic; repeated (up to 4 times) with
-    a margin of 1e-9 against rounding."""
-    B_n = sparse.csr_matrix(B_n)
-    r = np.array(r, dtype=np.float64)
-    for _ in range(4):
-        v = B_n @ r
-        over = np.flatnonzero(v > budget_abs)
-        if over.size == 0:
-            break
-        factor = budget_abs[over] / v[over] * (1 - 1e-9)
-        sub = B_n[over].tocoo()
-        ray_factor = np.ones(r.size)
-        np.minimum.at(ray_factor, sub.col, factor[sub.row])
-        r *= ray_factor
-    return r
-
-
 # ----------------------------------------------------------------------------------------------
 # the linear programme
 
@@ -255,8 +233,13 @@ class _LP:
 
     def feasible_objective(self, r: np.ndarray) -> tuple[np.ndarray, float]:
         """The budget-repaired r (over the active rays) and its objective in the LP's sense (min):
-        a point every budget allows, so its value bounds the optimum from above. The repair is
-        :func:`repair_budgets` with the LP's own parallel kernels."""
+        a point every budget allows, so its value bounds the optimum from above.
+
+        The repair dims the rays through over-budget N voxels: each ray through a voxel i over its
+        budget is scaled by the smallest b_i / (B r)_i among the voxels it crosses. Then every voxel
+        i receives at most b_i (each of its rays was scaled by at most b_i / (B r)_i) and no other
+        dose rises (r >= 0, B >= 0). Exact in arithmetic; repeated (up to 4 times) with a margin of
+        1e-9 against rounding."""
         r = np.clip(r, 0.0, 1.0)
         Kx = self.doses(r)
         for _ in range(4):
@@ -587,9 +570,9 @@ def dose_mask(
     Returns
     -------
     DoseResult
-        Every budget holds in the returned mask (checked with a float64 product after the solve,
-        over-budget rays dimmed by :func:`repair_budgets`), whichever method and however early PDHG
-        stopped; ``metrics`` say how far each dose is met.
+        Every budget holds in the returned mask (over-budget rays dimmed after the solve, then
+        checked with scipy's float64 product in ``metrics``), whichever method and however early
+        PDHG stopped; ``metrics`` say how far each dose is met.
 
     Notes
     -----
@@ -631,12 +614,11 @@ def dose_mask(
     if lp.n_rays and lp.shape[0]:
         x, info = (_solve_exact(lp, time_limit_s) if method == "exact"
                    else _pdhg(lp, tol, max_iter, time_limit_s, progress))
-        r[lp.active] = np.clip(x[:lp.n_rays], 0.0, 1.0)
-        B_n = sparse.csr_matrix(transport.matrix)[lp.rows_n]
-        r = repair_budgets(B_n, r, _budget_of_rows(transport, b, lp.rows_n) * unit)
+        # HiGHS meets the budgets to its tolerance, PDHG's point is repaired already: one pass for both
+        r[lp.active], _ = lp.feasible_objective(x[:lp.n_rays])
     elapsed = time.perf_counter() - start
     report(progress, 1, 1, f"dose mask ({method})")
-    metrics = dose_metrics(transport, r, d_full(transport, d), b_full(transport, b))
+    metrics = dose_metrics(transport, r, _d_full(transport, d), _b_full(transport, b))
     value = (metrics.total_light + lp.priority * metrics.missing_dose if objective == "light"
              else metrics.weakest_fraction)
     info = dict(info, n_active_rays=int(lp.n_rays), lp_shape=lp.shape, lp_nonzeros=lp.nnz, dose_priority=lp.priority)
@@ -644,20 +626,13 @@ def dose_mask(
                       int(info.get("iterations", 0)), bool(info.get("converged", False)), info)
 
 
-def _budget_of_rows(transport: TransportMatrix, b_n: np.ndarray, rows: np.ndarray) -> np.ndarray:
-    """Budgets (one per N row) of the given rows of B."""
-    position = np.full(transport.matrix.shape[0], -1)
-    position[transport.row_class == LABEL_N] = np.arange(b_n.size)
-    return b_n[position[rows]]
-
-
-def d_full(transport: TransportMatrix, d_e: np.ndarray) -> np.ndarray:
+def _d_full(transport: TransportMatrix, d_e: np.ndarray) -> np.ndarray:
     out = np.zeros(transport.matrix.shape[0])
     out[transport.row_class == LABEL_E] = d_e
     return out
 
 
-def b_full(transport: TransportMatrix, b_n: np.ndarray) -> np.ndarray:
+def _b_full(transport: TransportMatrix, b_n: np.ndarray) -> np.ndarray:
     out = np.zeros(transport.matrix.shape[0])
     out[transport.row_class == LABEL_N] = b_n
     return out

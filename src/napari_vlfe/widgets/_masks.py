@@ -128,6 +128,7 @@ class MaskWidget(StepWidget):
         table = QTableWidget(0, len(TARGET_HEADER))
         table.setHorizontalHeaderLabels(TARGET_HEADER)
         table.setEditTriggers(QAbstractItemView.EditTrigger.NoEditTriggers)
+        table.verticalHeader().setVisible(False)  # the first column names the object already
         table.setToolTip("Each E object (connected E voxels) alone: the share of its dose the N budgets allow, the "
                          "N budget its whole dose needs, and what S2 gives it ('dropped': S2 leaves a voxel dark).")
         table.setMinimumHeight(160)

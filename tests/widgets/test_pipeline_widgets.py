@@ -32,6 +32,19 @@ def _dock(viewer, widget_class, **layers):
     return widget
 
 
+def _spheres_e_edge_n(viewer, truth):
+    """E/N/O labels on the ground truth's grid: its bright spheres E, the first three rows N."""
+    from napari_vlfe.widgets._annotation import make_class_layer
+
+    grid = truth.metadata[META]["grid"]
+    labels = make_class_layer(viewer, grid)
+    data = np.zeros(grid.shape, np.uint8)
+    data[truth.data > 0.5 * truth.data.max()] = 1
+    data[:, :3] = 2
+    labels.data = data
+    return labels, grid, data
+
+
 def _calibrate(viewer, qtbot, layer, wait_for):
     widget = _dock(viewer, CalibrationWidget, raw_layer=layer)
     widget._start()
@@ -198,16 +211,9 @@ def test_annotation_assign_needs_objects(viewer, microspheres):
 
 
 def test_simulation_widget_runs_the_chosen_effects(viewer, qtbot, microspheres, wait_for):
-    from napari_vlfe.widgets._annotation import make_class_layer
     from napari_vlfe.widgets._simulation import SimulationWidget
 
-    truth = microspheres[1]
-    grid = truth.metadata[META]["grid"]
-    labels = make_class_layer(viewer, grid)
-    data = np.zeros(grid.shape, np.uint8)
-    data[truth.data > 0.5 * truth.data.max()] = 1
-    data[:, :3] = 2
-    labels.data = data
+    labels, grid, data = _spheres_e_edge_n(viewer, microspheres[1])
     masks = _dock(viewer, MaskWidget, labels_layer=labels)
     masks._start()
     wait_for(qtbot, masks)
@@ -320,15 +326,8 @@ def test_dose_strategy_reads_the_features_table_and_lists_every_target(viewer, q
 
     from napari_vlfe.core.illumination.dose import open_field_dose
     from napari_vlfe.core.illumination.transport import transport_matrix
-    from napari_vlfe.widgets._annotation import make_class_layer
 
-    truth = microspheres[1]
-    grid = truth.metadata[META]["grid"]
-    labels = make_class_layer(viewer, grid)
-    data = np.zeros(grid.shape, np.uint8)
-    data[truth.data > 0.5 * truth.data.max()] = 1
-    data[:, :3] = 2
-    labels.data = data
+    labels, grid, data = _spheres_e_edge_n(viewer, microspheres[1])
     labels.features = pd.DataFrame({"index": [1, 2], "dose": [0.05, np.nan], "budget": [np.nan, 0.01]})
     masks = _dock(viewer, MaskWidget, labels_layer=labels)
     assert masks.dose.native.isHidden()  # dose controls only for the dose strategy

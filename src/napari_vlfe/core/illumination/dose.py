@@ -26,6 +26,7 @@ import numpy as np
 from scipy import ndimage, optimize, sparse
 
 from napari_vlfe.core.grid import VolumeGrid
+from napari_vlfe.core.illumination.metrics import mask_rays
 from napari_vlfe.core.illumination.raycast import LABEL_E, LABEL_N
 from napari_vlfe.core.illumination.solvers import _csr_matvec, _norm
 from napari_vlfe.core.illumination.transport import TransportMatrix
@@ -149,12 +150,8 @@ def dose_metrics(transport: TransportMatrix, mask, dose, budget) -> DoseMetrics:
     """Doses v = B r at E and N in fractions of F, against the required doses and the budgets.
 
     ``v`` is computed with scipy's own sparse product in float64, not the solvers' kernels."""
-    r = np.asarray(mask, dtype=np.float64).ravel()
+    r = mask_rays(transport, mask)
     B = transport.matrix
-    if r.shape != (B.shape[1],):
-        raise ValueError(f"mask has {r.size} rays; B has {B.shape[1]} columns")
-    if not np.all(np.isfinite(r)):
-        raise ValueError("mask must be finite")
     d = _per_row("dose", dose, transport, LABEL_E, allow_inf=False)
     b = _per_row("budget", budget, transport, LABEL_N, allow_inf=True)
     unit = open_field_dose(transport.grid, transport.rays)

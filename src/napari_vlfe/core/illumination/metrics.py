@@ -12,7 +12,7 @@ from napari_vlfe.core.illumination.solvers import _norm
 from napari_vlfe.core.illumination.transport import TransportMatrix
 from napari_vlfe.core.metrics import contrast_ratio, format_contrast
 
-__all__ = ["MaskMetrics", "METRIC_HEADER", "mask_metrics"]
+__all__ = ["MaskMetrics", "METRIC_HEADER", "mask_metrics", "mask_rays"]
 
 
 @dataclass
@@ -34,18 +34,24 @@ METRIC_HEADER = ["mean v at E", "mean v at N", "contrast E/N", "E coverage vs S1
                  "rays lit"]
 
 
+def mask_rays(transport: TransportMatrix, mask) -> np.ndarray:
+    """A mask as float64 rays, one per column of B, checked (count and finite values)."""
+    r = np.asarray(mask, dtype=np.float64).ravel()
+    if r.shape != (transport.matrix.shape[1],):
+        raise ValueError(f"mask has {r.size} rays; B has {transport.matrix.shape[1]} columns")
+    if not np.all(np.isfinite(r)):
+        raise ValueError("mask must be finite")
+    return r
+
+
 def mask_metrics(transport: TransportMatrix, mask, s1_mask=None) -> MaskMetrics:
     """Illumination v = B r at E and N, contrast (paper Fig. 6), leakage, coverage and residual.
 
     Contrast is mean(v at E) / mean(v at N) by :func:`~napari_vlfe.core.metrics.contrast_ratio` (infinite
     when E is lit and N dark, 0 when E is dark); ``n_leakage_zero`` says that no N voxel receives light.
     """
-    r = np.asarray(mask, dtype=np.float64).ravel()
+    r = mask_rays(transport, mask)
     B = transport.matrix
-    if r.shape != (B.shape[1],):
-        raise ValueError(f"mask has {r.size} rays; B has {B.shape[1]} columns")
-    if not np.all(np.isfinite(r)):
-        raise ValueError("mask must be finite")
     v = B @ r
     is_e = transport.row_class == LABEL_E
     is_n = transport.row_class == LABEL_N

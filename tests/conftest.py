@@ -64,3 +64,59 @@ def guv_lightfield(guv_dir, guv_frames):
     grid = calibrate_lenslet_grid(guv_frames["white"], side.lenslet_pitch_px, dark=guv_frames["dark"])
     corrected = correct_raw(guv_frames["raw"], guv_frames["dark"], guv_frames["white"])
     return decode_lightfield(corrected, grid, side)
+
+
+# -- the closed loop against Micro-Manager devices (pymmcore-plus UniMMCore) ----------------------
+# One simulated microscope at the GUV recording's scale (28 x 28 lenslets of 15 x 15 pixels, the
+# paper's 60x DMD path), its calibration through the devices and one ten-iteration loop, shared by
+# the device, loop, record and CLI tests (the calibration takes ~10 s, the loop ~20 s).
+LOOP_MISALIGNMENT = dict(shift_um=(1.2, -0.8), scale=1.01, blur_lenslets=0.5, noise=0.01)
+LOOP_DRIFT_UM_PER_FRAME = (0.0, 0.3, -0.2)
+
+
+@pytest.fixture(scope="session")
+def guv_setup(guv_dir):
+    from napari_vlfe.core.optics.setup_io import load_setup
+
+    return load_setup(guv_dir / "setup.json")
+
+
+@pytest.fixture(scope="session")
+def loop_world(guv_setup):
+    import logging
+
+    from napari_vlfe.core.illumination.structured_light import Misalignment
+    from napari_vlfe.core.simulation.microscope import drifting_vesicles
+
+    logging.getLogger("pymmcore-plus").setLevel(logging.CRITICAL)  # "no Micro-Manager installation": none needed
+    return drifting_vesicles(guv_setup.imaging, guv_setup.illumination, dmd_shape=(1080, 1920),
+                             misalignment=Misalignment(**LOOP_MISALIGNMENT), drift_um_per_frame=LOOP_DRIFT_UM_PER_FRAME)
+
+
+@pytest.fixture(scope="session")
+def loop_calibration(loop_world, guv_setup):
+    """(lenslet grid, white frame, DeviceCalibration) measured through a UniMMCore's SLM and camera."""
+    from napari_vlfe.core.closed_loop import calibrate_through_devices
+    from napari_vlfe.core.imaging.calibration import calibrate_lenslet_grid
+    from napari_vlfe.device.mm import CAMERA_LABEL, simulated_core
+
+    core, _, _ = simulated_core(loop_world)
+    white = loop_world.white()
+    grid = calibrate_lenslet_grid(white, guv_setup.imaging.lenslet_pitch_px)
+    core.setProperty(CAMERA_LABEL, "sample", "mirror")
+    calibration = calibrate_through_devices(core, guv_setup.imaging, guv_setup.illumination, grid, white=white)
+    core.unloadAllDevices()
+    return grid, white, calibration
+
+
+@pytest.fixture(scope="session")
+def loop_run(loop_world, loop_calibration, guv_setup):
+    """Ten iterations of the loop (strategy S1) on a fresh core: (core, slm, camera, LoopResult)."""
+    from napari_vlfe.core.closed_loop import LoopSetup, run_closed_loop
+    from napari_vlfe.device.mm import simulated_core
+
+    grid, white, calibration = loop_calibration
+    core, slm, camera = simulated_core(loop_world)
+    setup = LoopSetup(guv_setup.imaging, guv_setup.illumination, grid, calibration.calibration, white=white,
+                      strategy="S1")
+    return core, slm, camera, run_closed_loop(core, setup, 10)

@@ -248,3 +248,21 @@ def test_reconstruct_a_time_series_from_a_folder_and_a_stack(tmp_path, guv_dir):
     assert main(["reconstruct", str(stack), "--mode", "wave", "--out", str(tmp_path / "w"), "--quiet",
                  "--iterations", "1", "--depths=-1:1:1"]) == 0
     assert read_ome_zarr(tmp_path / "w" / "zstack.ome.zarr").data.shape == (3, 3, 84, 84)
+
+
+def test_cli_calibrates_and_runs_the_closed_loop_on_the_simulated_pair(tmp_path, capsys):
+    from pynwb import NWBHDF5IO
+
+    from napari_vlfe.cli import main
+
+    assert main(["calibrate-devices", "--out", str(tmp_path / "T"), "--quiet"]) == 0
+    printed = capsys.readouterr().out
+    assert "45 patterns" in printed and "truth:" in printed
+    assert main(["closed-loop", "--calibration", str(tmp_path / "T"), "--iterations", "2", "--out",
+                 str(tmp_path / "loop"), "--quiet"]) == 0
+    assert "measured E/N" in capsys.readouterr().out
+    with NWBHDF5IO(str(tmp_path / "loop" / "session.nwb"), "r") as io:
+        assert len(io.read().intervals["photostimulation"]) == 2
+    # a real-hardware run needs its set-up, white frame and calibration, and says which is missing
+    assert main(["closed-loop", "--config", str(tmp_path / "none.cfg")]) == 2
+    assert "--setup" in capsys.readouterr().err

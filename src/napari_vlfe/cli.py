@@ -422,7 +422,143 @@ def build_parser() -> argparse.ArgumentParser:
     simulate.add_argument("--rerecord", action="store_true", help="also render the re-recorded raw light field")
     simulate.add_argument("--quiet", action="store_true", help="no progress bars")
     simulate.set_defaults(func=_cmd_simulate)
+    for name, helptext in (("calibrate-devices", "measure the calibration T through Micro-Manager devices (structured "
+                                                 "light on a mirror)"),
+                           ("closed-loop", "record, reconstruct, select, project, re-record, through Micro-Manager "
+                                           "devices; writes a session and its NWB file")):
+        p = sub.add_parser(name, help=helptext + " (default: the simulated camera and a virtual DLPC900)")
+        p.add_argument("--config", help="Micro-Manager configuration with the real camera (the DLPC900 is added "
+                                        "on USB); default: the simulated pair")
+        p.add_argument("--setup", help="set-up JSON with both sides (with --config)")
+        p.add_argument("--white", help="the camera's white frame (with --config)")
+        p.add_argument("--dark", help="the camera's dark frame (with --config, optional)")
+        p.add_argument("--exposure", type=float, default=10.0, help="camera and DMD exposure, ms (default 10)")
+        p.add_argument("--seed", type=int, default=0, help="the simulated sample's seed (default 0)")
+        p.add_argument("--quiet", action="store_true", help="no progress bars")
+        if name == "closed-loop":
+            p.add_argument("--calibration", help="a folder from calibrate-devices (default with the simulated pair: "
+                                                 "calibrate first)")
+            p.add_argument("--iterations", type=int, default=10, help="time points (default 10)")
+            p.add_argument("--interval", type=float, default=0.0, help="seconds between time points (default 0)")
+            p.add_argument("--strategy", choices=("S1", "S2", "S3"), default="S2", help="mask strategy (default S2)")
+            p.add_argument("--out", default="out/closed_loop", help="output folder (default out/closed_loop)")
+            p.set_defaults(func=_cmd_closed_loop)
+        else:
+            p.add_argument("--out", default="out/calibration_T", help="output folder (default out/calibration_T)")
+            p.set_defaults(func=_cmd_calibrate_devices)
+    export = sub.add_parser("export-nwb", help="write a saved closed-loop session as an NWB file")
+    export.add_argument("session", help="a session folder written by closed-loop (loop.json inside)")
+    export.add_argument("-o", "--output", help="NWB file (default: SESSION.nwb)")
+    export.add_argument("--laser-power-mw", type=float, default=1.0,
+                        help="laser power at the sample with every mirror on, mW (default 1, nominal)")
+    export.set_defaults(func=_cmd_export_nwb)
     return parser
+
+
+def _loop_devices(args):
+    """(core, setup, white, dark, simulated microscope or None): a Micro-Manager configuration with
+    a real camera and the DLPC900 on USB, or the simulated pair at the GUV recording's scale."""
+    import logging
+
+    import numpy as np
+
+    from napari_vlfe.device import mm
+
+    if args.config is None:
+        logging.getLogger("pymmcore-plus").setLevel(logging.CRITICAL)  # no Micro-Manager installation is needed
+        setup, world = mm.guv_scale_microscope(seed=args.seed)
+        core, _, _ = mm.simulated_core(world)
+        return core, setup, world.white(), None, world
+    from pymmcore_plus.experimental.unicore import UniMMCore
+
+    from napari_vlfe.core.imaging.raw_io import read_raw_image
+    from napari_vlfe.core.optics.setup_io import load_setup
+
+    if not args.setup or not args.white:
+        raise ValueError("with --config, give --setup (both optical sides) and --white (the camera's white frame)")
+    core = UniMMCore()
+    core.loadSystemConfiguration(args.config)
+    if not core.getCameraDevice():
+        raise ValueError(f"{args.config} sets no camera device (Core-Camera)")
+    mm.load_dlpc900(core)  # the DLPC900 on USB through libusb
+    dark = read_raw_image(args.dark).astype(np.float32) if args.dark else None
+    return core, load_setup(args.setup), read_raw_image(args.white).astype(np.float32), dark, None
+
+
+def _cmd_calibrate_devices(args) -> int:
+    from napari_vlfe.core.io.loop_records import save_device_calibration
+    from napari_vlfe.device import mm
+
+    core, setup, white, dark, world = _loop_devices(args)
+    if world is not None:
+        core.setProperty(mm.CAMERA_LABEL, "sample", "mirror")
+    else:
+        input("Put the front-surface mirror in the focal plane, then press Enter ")
+    grid, measured = mm.calibrate_core(core, setup, white, dark=dark, exposure_ms=args.exposure,
+                                       progress=None if args.quiet else _tqdm_progress())
+    folder = save_device_calibration(measured, grid, setup, args.out)
+    print(_calibration_summary(measured, world))
+    print(f"wrote {folder}")
+    return 0
+
+
+def _calibration_summary(measured, world) -> str:
+    from napari_vlfe.core.illumination.structured_light import fit_misalignment
+
+    fit = fit_misalignment(measured.calibration)
+    lines = [f"{measured.n_patterns} patterns: upload {measured.upload_s:.2f} s, capture {measured.capture_s:.2f} s "
+             f"(camera-bound {measured.camera_bound_s:.2f} s), decode {measured.decode_s:.2f} s; "
+             f"{100 * measured.calibration.fraction_mapped:.1f} % of imaging rays mapped",
+             f"fitted: shift ({fit.shift_um[0]:.3f}, {fit.shift_um[1]:.3f}) um, rotation {fit.rotation_deg:.3f} deg, "
+             f"scale {fit.scale:.4f}"]
+    if world is not None:
+        m = world.misalignment
+        lines.append(f"truth:  shift ({m.shift_um[0]:.3f}, {m.shift_um[1]:.3f}) um, rotation {m.rotation_deg:.3f} deg, "
+                     f"scale {m.scale:.4f} (the simulated microscope's)")
+    return "\n".join(lines)
+
+
+def _cmd_closed_loop(args) -> int:
+    import useq
+
+    from napari_vlfe._tables import format_text_table
+    from napari_vlfe.core.closed_loop import LoopSetup, run_closed_loop
+    from napari_vlfe.core.io.loop_records import export_nwb, load_device_calibration, save_loop_session
+    from napari_vlfe.device import mm
+
+    core, setup, white, dark, world = _loop_devices(args)
+    out = Path(args.out)
+    if args.calibration:
+        grid, calibration = load_device_calibration(args.calibration)
+    elif world is not None:
+        core.setProperty(mm.CAMERA_LABEL, "sample", "mirror")
+        grid, measured = mm.calibrate_core(core, setup, white, exposure_ms=args.exposure,
+                                           progress=None if args.quiet else _tqdm_progress())
+        print(_calibration_summary(measured, world))
+        calibration = measured.calibration
+        core.setProperty(mm.CAMERA_LABEL, "sample", "sample")
+    else:
+        raise ValueError("with --config, give --calibration (a folder written by napari-vlfe calibrate-devices)")
+    loop_setup = LoopSetup(setup.imaging, setup.illumination, grid, calibration, white=white, dark=dark,
+                           strategy=args.strategy, exposure_ms=args.exposure)
+    sequence = useq.MDASequence(time_plan={"interval": args.interval, "loops": args.iterations})
+    result = run_closed_loop(core, loop_setup, sequence, progress=None if args.quiet else _tqdm_progress())
+    header, rows = result.table()
+    print(format_text_table(header[:6], [r[:6] for r in rows]))
+    folder = save_loop_session(result, out / "session", description=f"napari-vlfe closed-loop, {args.iterations} "
+                               f"iterations, {'simulated pair' if world is not None else args.config}")
+    nwb = export_nwb(folder, out / "session.nwb")
+    print(f"wrote {folder} and {nwb}")
+    return 0
+
+
+def _cmd_export_nwb(args) -> int:
+    from napari_vlfe.core.io.loop_records import export_nwb
+
+    session = Path(args.session)
+    path = export_nwb(session, args.output or session.with_suffix(".nwb"), laser_power_mw=args.laser_power_mw)
+    print(f"wrote {path}")
+    return 0
 
 
 def main(argv: list[str] | None = None) -> int:

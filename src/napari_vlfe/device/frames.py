@@ -21,7 +21,7 @@ from napari_vlfe.core.io.atomic import atomic_path, write_text_atomic
 from napari_vlfe.core.optics.rays import RayBundle
 
 __all__ = ["Mla2Geometry", "ROUNDINGS", "mask_to_frame", "frame_to_mask", "mask_to_bitplanes", "mask_to_equal_frames",
-           "mask_to_dmd_frames", "quantise", "save_frames", "pattern_frames"]
+           "mask_to_dmd_frames", "quantise", "save_frames", "pattern_frames", "image_to_bitplanes"]
 
 
 @dataclass(frozen=True)
@@ -217,6 +217,36 @@ def mask_to_equal_frames(mask, geometry: Mla2Geometry, n_frames: int, rounding: 
     frames = [mask_to_frame((((k + 1) * on) // k_frames - (k * on) // k_frames), geometry, 0.5, index)
               for k in range(k_frames)]
     return np.stack(frames)
+
+
+def image_to_bitplanes(image, exposure_us: int, min_exposure_us: int = 105) -> tuple[np.ndarray, np.ndarray]:
+    """An 8-bit grey DMD image as binary bit planes and their exposures (integer us).
+
+    An image of only 0 and 255 is one frame of ``exposure_us``. A grey image is cut to the
+    most bits whose least significant plane still lasts ``min_exposure_us`` (the controller's
+    shortest 1-bit exposure, DLPU018): with k planes each pixel shows level
+    ``floor(g (2^k - 1) / 255)`` of ``2^k - 1`` (rounded down, so no mirror is brighter than
+    asked), plane b lasting ``lsb * 2^b`` with ``lsb = exposure_us // (2^k - 1)``.
+
+    Returns
+    -------
+    frames : (K, H, W) bool, least significant first
+    exposures_us : (K,) int64
+    """
+    image = np.asarray(image)
+    if image.ndim != 2 or image.dtype != np.uint8:
+        raise ValueError(f"image must be a 2D uint8 DMD image, got {image.dtype} of shape {image.shape}")
+    if isinstance(exposure_us, bool) or not isinstance(exposure_us, (int, np.integer)) or exposure_us < min_exposure_us:
+        raise ValueError(f"exposure_us must be a whole number of microseconds >= {min_exposure_us}, got {exposure_us!r}")
+    if set(np.unique(image).tolist()) <= {0, 255}:  # a binary image: one frame
+        return (image > 0)[None], np.array([int(exposure_us)], dtype=np.int64)
+    bits = 8
+    while bits > 1 and int(exposure_us) // ((1 << bits) - 1) < min_exposure_us:
+        bits -= 1
+    lsb = int(exposure_us) // ((1 << bits) - 1)
+    levels = (image.astype(np.int64) * ((1 << bits) - 1)) // 255
+    frames = np.stack([((levels >> b) & 1).astype(bool) for b in range(bits)])
+    return frames, lsb * (np.int64(1) << np.arange(bits, dtype=np.int64))
 
 
 def pattern_frames(patterns: np.ndarray, geometry: Mla2Geometry) -> np.ndarray:

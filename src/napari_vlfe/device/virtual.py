@@ -50,6 +50,8 @@ class VirtualDLPC900:
         self.flash_images = dict(flash_images or {})
         self.mode = p.DISPLAY_MODES["video"]
         self.running = False
+        self.position = 0  # the LUT entry shown while running (advanced by trigger_in)
+        self._unpacked: dict[int, np.ndarray] = {}  # image index -> its 24 bit planes (what showing reads)
         self.definitions: dict[int, p.PatternEntry] = {}  # sent by 0x1A34, not yet active
         self.lut: dict[int, p.PatternEntry] = {}  # activated by 0x1A31
         self.lut_config: p.LutConfiguration | None = None
@@ -85,6 +87,35 @@ class VirtualDLPC900:
     def lut_entries(self) -> list[p.PatternEntry]:
         """The active LUT, in display order."""
         return [entry for _, entry in sorted(self.lut.items())]
+
+    def showing(self) -> np.ndarray | None:
+        """What a camera exposure sees of the mirrors, float (H, W) in [0, 1]; None while stopped.
+
+        A sequence whose entries wait for a trigger shows one pattern at a time (the entry at
+        :attr:`position`); a free-running one is seen as its exposure-weighted mean over a cycle
+        (bit planes of 2^b exposures make grey this way)."""
+        if not self.running:
+            return None
+        entries = self.lut_entries()
+        if any(entry.wait_for_trigger for entry in entries):
+            return self._plane(entries[self.position % len(entries)]).astype(np.float64)
+        weights = np.array([entry.exposure_us for entry in entries], dtype=np.float64)
+        total = np.zeros((self.dmd.height, self.dmd.width), np.float64)
+        for entry, w in zip(entries, weights):
+            total += w * self._plane(entry)
+        return total / weights.sum()
+
+    def _plane(self, entry: p.PatternEntry) -> np.ndarray:
+        if self.mode == p.DISPLAY_MODES["pre-stored"]:
+            return p.unpack_patterns(self._full_image(entry.image_index))[entry.bit_position]
+        if entry.image_index not in self._unpacked:
+            self._unpacked[entry.image_index] = p.unpack_patterns(self._full_image(entry.image_index))
+        return self._unpacked[entry.image_index][entry.bit_position]
+
+    def trigger_in(self) -> None:
+        """A rising edge on TRIG_IN_1 (e.g. a camera's exposure-out): the next LUT entry."""
+        if self.running and self.lut:
+            self.position = (self.position + 1) % len(self.lut)
 
     # -- HID endpoints ---------------------------------------------------------------------------
     def write_report(self, report: bytes) -> None:
@@ -226,6 +257,7 @@ class VirtualDLPC900:
             elif entry.image_index not in self.images or any(part is None for part in self.images[entry.image_index]):
                 return self._fail(m, 7)  # item referred by the parameter is not present
         self.running = True
+        self.position = 0
         return self._ok(m)
 
     def _pattern_entry(self, m: p.Message) -> None:
@@ -323,6 +355,7 @@ class VirtualDLPC900:
             parts = self.images.get(index) or [None] * self.dmd.controllers
             parts[controller] = image
             self.images[index] = parts
+            self._unpacked.pop(index, None)
         return self._ok(m)
 
     def _trigger_in1(self, m: p.Message) -> None:

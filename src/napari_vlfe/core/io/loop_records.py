@@ -1,0 +1,336 @@
+"""Records of a closed-loop session: every projected pattern with its time, exposure, targets and
+set-up, as a session folder (OME-Zarr arrays + JSON) and as an NWB file.
+
+A loop session folder (``save_loop_session``), written as one set: the folder is built beside its
+target and renamed onto it, so a reader sees the old session or the new one, never a mix::
+
+    loop.json                  format, records (one per pattern), set-up, grid, calibration fit
+    setup.json                 both optical sides (napari-vlfe/setup)
+    lenslet_grid.json          MLA1 on the camera
+    calibration_T.npz          T (imaging rays x illumination rays, scipy.sparse)
+    patterns.ome.zarr          (t, 1, H, W) uint8, the DMD images as projected
+    raw_widefield.ome.zarr     (t, 1, H, W) camera frames under wide-field light
+    raw_masked.ome.zarr        (t, 1, H, W) camera frames under each pattern
+    zstack_widefield.ome.zarr  (t, z, y, x) reconstructions, um
+    zstack_masked.ome.zarr
+    labels.ome.zarr            (t, z, y, x) uint8 E/N/O as the loop followed them
+
+NWB (``export_nwb``), from NWB core types only (the decision and its evidence are in
+docs/closed_loop.md): the DMD and the camera as ``Device``; one ``OptogeneticStimulusSite``
+(excitation wavelength, the light-field illumination path); the patterns as an ``ImageSeries`` in
+``stimulus`` (one frame per pattern, timestamped at its display); an ``OptogeneticSeries`` of the
+power of each pattern (nominal laser power times the share of the lenslet block's mirrors that are
+on); a ``photostimulation`` ``TimeIntervals`` table with one row per pattern (start, stop, pattern
+index, exposure, targeted and spared object ids, predicted and measured contrast); and the camera
+frames as ``ImageSeries`` in ``acquisition``.
+"""
+
+from __future__ import annotations
+
+import datetime as dt
+import json
+import os
+import shutil
+import uuid
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+
+from napari_vlfe.core.grid import VolumeGrid
+
+__all__ = ["save_loop_session", "load_loop_session", "LoopSession", "export_nwb", "is_loop_session", "FORMAT",
+           "save_device_calibration", "load_device_calibration"]
+
+FORMAT = "napari-vlfe/closed-loop"
+VERSION = 1
+_ARRAYS = ("patterns", "raw_widefield", "raw_masked", "zstack_widefield", "zstack_masked", "labels")
+
+
+def is_loop_session(path) -> bool:
+    index = Path(path) / "loop.json"
+    if not index.is_file():
+        return False
+    try:
+        return json.loads(index.read_text(encoding="utf-8")).get("format") == FORMAT
+    except (OSError, ValueError):
+        return False
+
+
+def save_loop_session(result, folder, *, started_at: dt.datetime | None = None, description: str = "") -> Path:
+    """Write a :class:`~napari_vlfe.core.closed_loop.LoopResult` as a loop session folder; returns it."""
+    from scipy import sparse
+
+    from napari_vlfe.core.imaging.calibration import save_lenslet_grid
+    from napari_vlfe.core.io.ome_zarr import write_ome_zarr
+    from napari_vlfe.core.optics.sampling import OpticalSetup
+    from napari_vlfe.core.optics.setup_io import save_setup
+
+    folder = Path(folder)
+    if folder.exists() and not (folder.is_dir() and (is_loop_session(folder) or not any(folder.iterdir()))):
+        raise ValueError(f"{folder} exists and is not a loop session (or an empty folder): not overwriting it")
+    if not result.records:
+        raise ValueError("the loop result holds no iteration")
+    started_at = started_at or dt.datetime.now(dt.timezone.utc)
+    if started_at.tzinfo is None:
+        raise ValueError("started_at must carry a time zone (NWB needs one)")
+    setup = result.setup
+    grid = result.grid
+    staging = folder.parent / f".{folder.name}-{uuid.uuid4().hex[:8]}"
+    staging.mkdir(parents=True)
+    try:
+        save_setup(OpticalSetup(setup.imaging, setup.illumination), staging / "setup.json")
+        save_lenslet_grid(setup.lenslet_grid, staging / "lenslet_grid.json")
+        sparse.save_npz(staging / "calibration_T.npz", setup.calibration.matrix.tocsr())
+        imaging_pixel_um = setup.imaging.device.pixel_pitch_um / setup.imaging.objective.magnification
+        dmd_pixel_um = setup.illumination.device.pixel_pitch_um / setup.illumination.objective.magnification
+        interval = float(np.median(np.diff([r.start_s for r in result.records]))) if len(result.records) > 1 else 1.0
+        spacing = {"patterns": (1.0, dmd_pixel_um, dmd_pixel_um), "raw_widefield": (1.0, imaging_pixel_um, imaging_pixel_um),
+                   "raw_masked": (1.0, imaging_pixel_um, imaging_pixel_um)}
+        for name in _ARRAYS:
+            data = np.asarray(getattr(result, name))
+            if name in spacing:
+                data = data[:, None]  # (t, 1, y, x): a plane per time point
+            write_ome_zarr(staging / f"{name}.ome.zarr", data, spacing.get(name, grid.spacing_um),
+                           time_interval_s=max(interval, 1e-6), pyramid_levels=1, name=name)
+        index = {
+            "format": FORMAT, "version": VERSION, "started_at": started_at.isoformat(), "description": description,
+            "grid": {"shape": list(grid.shape), "spacing_um": list(grid.spacing_um), "origin_um": list(grid.origin_um)},
+            "info": _jsonable(result.info),
+            "strategy": setup.strategy, "n_iter": int(setup.n_iter), "measure_n_iter": int(setup.measure_n_iter),
+            "effects": [e if isinstance(e, str) else e.name for e in setup.effects],
+            "records": [_jsonable(asdict(r)) for r in result.records],
+        }
+        (staging / "loop.json").write_text(json.dumps(index, indent=2, allow_nan=True) + "\n", encoding="utf-8")
+        for path in staging.rglob("*"):
+            if path.is_file():
+                with open(path, "rb") as handle:
+                    os.fsync(handle.fileno())
+        _swap_in(staging, folder)
+    except BaseException:
+        shutil.rmtree(staging, ignore_errors=True)
+        raise
+    return folder
+
+
+def _swap_in(staging: Path, folder: Path) -> None:
+    """Rename the finished folder onto the target; an old one is moved aside first, then removed."""
+    old = None
+    if folder.exists():
+        old = folder.parent / f".{folder.name}-old-{uuid.uuid4().hex[:8]}"
+        os.replace(folder, old)
+    try:
+        os.replace(staging, folder)
+    except BaseException:
+        if old is not None:
+            os.replace(old, folder)
+        raise
+    if old is not None:
+        shutil.rmtree(old, ignore_errors=True)
+
+
+def _jsonable(value):
+    if isinstance(value, dict):
+        return {str(k): _jsonable(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_jsonable(v) for v in value]
+    if isinstance(value, np.generic):
+        return value.item()
+    return value
+
+
+@dataclass
+class LoopSession:
+    """A saved loop session: its index (records, set-up) and its arrays (lazy dask arrays)."""
+
+    folder: Path
+    index: dict
+    setup: object
+    grid: VolumeGrid
+
+    @property
+    def records(self) -> list[dict]:
+        return self.index["records"]
+
+    def array(self, name: str):
+        """One of the session's arrays at full resolution (a dask array)."""
+        from napari_vlfe.core.io.ome_zarr import read_ome_zarr
+
+        if name not in _ARRAYS:
+            raise ValueError(f"name must be one of {_ARRAYS}, got {name!r}")
+        data = read_ome_zarr(self.folder / f"{name}.ome.zarr").data
+        return data[:, 0] if name in ("patterns", "raw_widefield", "raw_masked") else data
+
+
+def load_loop_session(folder) -> LoopSession:
+    """Open a loop session folder (read only)."""
+    from napari_vlfe.core.optics.setup_io import load_setup
+
+    folder = Path(folder)
+    if not is_loop_session(folder):
+        raise ValueError(f"{folder} is not a napari-vlfe loop session (no loop.json of format {FORMAT!r})")
+    index = json.loads((folder / "loop.json").read_text(encoding="utf-8"))
+    if index.get("version") != VERSION:
+        raise ValueError(f"{folder}: loop session version {index.get('version')!r}; this napari-vlfe reads {VERSION}")
+    g = index["grid"]
+    grid = VolumeGrid(tuple(g["shape"]), tuple(g["spacing_um"]), tuple(g["origin_um"]))
+    return LoopSession(folder, index, load_setup(folder / "setup.json"), grid)
+
+
+def export_nwb(session, path, *, laser_power_mw: float = 1.0, subject_description: str | None = None) -> Path:
+    """Write a loop session (a folder or a :class:`LoopSession`) as an NWB file, atomically.
+
+    ``laser_power_mw``: the laser power at the sample with every mirror on; the power of a pattern
+    is that times the share of the lenslet block's mirrors it turns on (give the measured power;
+    the default 1 mW is nominal and says so in the file).
+    """
+    from pynwb import NWBHDF5IO, NWBFile
+    from pynwb.epoch import TimeIntervals
+    from pynwb.image import ImageSeries
+    from pynwb.ogen import OptogeneticSeries, OptogeneticStimulusSite
+
+    from napari_vlfe.core.io.atomic import atomic_path
+
+    if not (isinstance(laser_power_mw, (int, float)) and np.isfinite(laser_power_mw) and laser_power_mw >= 0):
+        raise ValueError(f"laser_power_mw must be a finite power >= 0 mW, got {laser_power_mw!r}")
+    session = session if isinstance(session, LoopSession) else load_loop_session(session)
+    index, setup = session.index, session.setup
+    records = session.records
+    started_at = dt.datetime.fromisoformat(index["started_at"])
+    nwb = NWBFile(
+        session_description=index.get("description") or "napari-vlfe closed loop: volumetric light-field excitation",
+        identifier=str(uuid.uuid4()), session_start_time=started_at,
+        experiment_description=(f"Closed loop (record, reconstruct, select, project, re-record), strategy "
+                                f"{index['strategy']}, {len(records)} patterns; {setup.description or ''}").strip(),
+        source_script="napari-vlfe export-nwb", source_script_file_name="napari_vlfe/core/io/loop_records.py")
+    dmd_shape = index["info"].get("dmd_shape")
+    ill, img = setup.illumination, setup.imaging
+    dmd = nwb.create_device(name="DMD", description=(
+        f"DLPC900-driven DMD {dmd_shape[1]} x {dmd_shape[0]} mirrors behind MLA2 (pitch {ill.microlens_array.pitch_um:g} um, "
+        f"f {ill.microlens_array.focal_length_um:g} um), {ill.objective.magnification:g}x/{ill.objective.numerical_aperture:g} "
+        f"objective; controller: Texas Instruments DLPC900"))
+    camera = nwb.create_device(name="LightFieldCamera", description=(
+        f"camera behind MLA1 (pitch {img.microlens_array.pitch_um:g} um, f {img.microlens_array.focal_length_um:g} um), pixel "
+        f"{img.device.pixel_pitch_um:g} um"))
+    site = OptogeneticStimulusSite(
+        name="light_field_excitation", device=dmd, excitation_lambda=float(ill.wavelength_nm),
+        description=("4D illumination light field (DMD behind a microlens array) focused into the sample volume; "
+                     "patterns computed from E/N/O labels by ray casting through the calibration T"),
+        location="sample volume (3D targets, see the photostimulation table)")
+    nwb.add_ogen_site(site)
+    starts = np.array([r["start_s"] for r in records], dtype=np.float64)
+    exposures_s = np.array([r["exposure_ms"] for r in records], dtype=np.float64) / 1000.0
+    patterns = np.asarray(session.array("patterns"))
+    widefield = max(int(index["info"]["widefield_mirrors"]), 1)  # every mirror behind a lenslet
+    power_w = laser_power_mw / 1000.0 * np.array([r["mirrors_on"] for r in records], np.float64) / widefield
+    # power on at each display, off at the end of its exposure: two samples per pattern
+    times = np.ravel(np.column_stack([starts, starts + exposures_s]))
+    data = np.ravel(np.column_stack([power_w, np.zeros_like(power_w)]))
+    nwb.add_stimulus(OptogeneticSeries(
+        name="excitation_power", data=data, site=site, timestamps=times,
+        description=(f"power at the sample: {laser_power_mw:g} mW (with every mirror on"
+                     f"{', nominal: not measured' if laser_power_mw == 1.0 else ''}) times each pattern's share of "
+                     "the mirrors on; 0 after its exposure")))
+    nwb.add_stimulus(ImageSeries(
+        name="dmd_patterns", data=patterns, unit="mirror state (0 off, 255 on)", timestamps=starts, device=dmd,
+        description="the DMD image of each projected pattern, as displayed", comments="one frame per pattern"))
+    for name, description in (("raw_widefield", "light field recorded under wide-field light before the pattern"),
+                              ("raw_masked", "light field re-recorded under the pattern")):
+        frames = np.asarray(session.array(name))
+        nwb.add_acquisition(ImageSeries(
+            name=name, data=np.clip(np.rint(frames), 0, 65535).astype(np.uint16), unit="camera counts",
+            timestamps=starts if name == "raw_masked" else np.maximum(starts - exposures_s, 0.0), device=camera,
+            description=description))
+    table = TimeIntervals(name="photostimulation", description="one row per projected pattern")
+    for column, text in (("pattern_index", "frame of stimulus/dmd_patterns"),
+                         ("exposure_ms", "how long the pattern was shown"),
+                         ("targeted", "object ids lit (E)"), ("spared", "object ids kept dark (N)"),
+                         ("mirrors_on", "mirrors on in the pattern"),
+                         ("predicted_contrast", "mean excitation E / N predicted by the simulator"),
+                         ("measured_contrast", "E / N from the re-recorded light field"),
+                         ("measured_e", "excitation of E, fraction of wide-field"),
+                         ("measured_n", "excitation of N, fraction of wide-field"),
+                         ("shift_um", "accumulated (z, y, x) motion of the targets, um")):
+        table.add_column(name=column, description=text, index=column in ("targeted", "spared"))
+    for k, r in enumerate(records):
+        table.add_row(start_time=float(starts[k]), stop_time=float(starts[k] + exposures_s[k]), pattern_index=k,
+                      exposure_ms=float(r["exposure_ms"]), targeted=[int(i) for i in r["targeted"]],
+                      spared=[int(i) for i in r["spared"]], mirrors_on=int(r["mirrors_on"]),
+                      predicted_contrast=float(r["predicted_contrast"]), measured_contrast=float(r["measured_contrast"]),
+                      measured_e=float(r["measured_e"]), measured_n=float(r["measured_n"]),
+                      shift_um=[float(v) for v in r["shift_um"]])
+    nwb.add_time_intervals(table)
+    if subject_description:
+        from pynwb.file import Subject
+
+        nwb.subject = Subject(subject_id="sample", description=subject_description)
+    path = Path(path)
+    with atomic_path(path) as tmp, NWBHDF5IO(str(tmp), "w") as io:
+        io.write(nwb)
+    return path
+
+
+
+CALIBRATION_FORMAT = "napari-vlfe/calibration-T"
+
+
+def save_device_calibration(measured, lenslet_grid, setup, folder) -> Path:
+    """Write a calibration T measured through the devices (a
+    :class:`~napari_vlfe.core.closed_loop.DeviceCalibration`) as one set: T, the decoded ray of each
+    imaging ray, MLA1's lenslet grid, the set-up, the fitted misalignment and the timings."""
+    from scipy import sparse
+
+    from napari_vlfe.core.illumination.structured_light import fit_misalignment
+    from napari_vlfe.core.imaging.calibration import save_lenslet_grid
+    from napari_vlfe.core.optics.setup_io import save_setup
+
+    folder = Path(folder)
+    if folder.exists() and not (folder.is_dir() and ((folder / "calibration.json").is_file() or not any(folder.iterdir()))):
+        raise ValueError(f"{folder} exists and is not a calibration folder (or an empty one): not overwriting it")
+    calibration = measured.calibration
+    staging = folder.parent / f".{folder.name}-{uuid.uuid4().hex[:8]}"
+    staging.mkdir(parents=True)
+    try:
+        sparse.save_npz(staging / "calibration_T.npz", calibration.matrix.tocsr())
+        np.save(staging / "decoded.npy", calibration.decoded)
+        save_lenslet_grid(lenslet_grid, staging / "lenslet_grid.json")
+        save_setup(setup, staging / "setup.json")
+        index = {"format": CALIBRATION_FORMAT, "version": 1,
+                 "imaging_rays": [calibration.imaging.n_directions, calibration.imaging.n_t, calibration.imaging.n_s],
+                 "illumination_rays": [calibration.illumination.n_directions, calibration.illumination.n_t,
+                                       calibration.illumination.n_s],
+                 "fraction_mapped": calibration.fraction_mapped, "fitted_misalignment": _jsonable(asdict(fit_misalignment(calibration))),
+                 "n_patterns": measured.n_patterns, "upload_s": measured.upload_s, "capture_s": measured.capture_s,
+                 "decode_s": measured.decode_s, "camera_bound_s": measured.camera_bound_s}
+        (staging / "calibration.json").write_text(json.dumps(index, indent=2) + "\n", encoding="utf-8")
+        _swap_in(staging, folder)
+    except BaseException:
+        shutil.rmtree(staging, ignore_errors=True)
+        raise
+    return folder
+
+
+def load_device_calibration(folder):
+    """(lenslet_grid, CalibrationResult) of a folder written by :func:`save_device_calibration`."""
+    from scipy import sparse
+
+    from napari_vlfe.core.illumination.structured_light import CalibrationResult
+    from napari_vlfe.core.imaging.calibration import load_lenslet_grid
+    from napari_vlfe.core.optics.rays import RayBundle
+    from napari_vlfe.core.optics.setup_io import load_setup
+
+    folder = Path(folder)
+    index_path = folder / "calibration.json"
+    if not index_path.is_file():
+        raise ValueError(f"{folder} holds no calibration.json (write one with napari-vlfe calibrate-devices)")
+    index = json.loads(index_path.read_text(encoding="utf-8"))
+    if index.get("format") != CALIBRATION_FORMAT:
+        raise ValueError(f"{index_path} is not a napari-vlfe calibration (format {index.get('format')!r})")
+    setup = load_setup(folder / "setup.json")
+    imaging = RayBundle(setup.imaging, *index["imaging_rays"])
+    illumination = RayBundle(setup.illumination, *index["illumination_rays"])
+    matrix = sparse.load_npz(folder / "calibration_T.npz").tocsr()
+    if matrix.shape != (imaging.n_rays, illumination.n_rays):
+        raise ValueError(f"{folder}: T is {matrix.shape}; the rays it names are {imaging.n_rays} x {illumination.n_rays}")
+    return load_lenslet_grid(folder / "lenslet_grid.json"), CalibrationResult(
+        matrix, np.load(folder / "decoded.npy"), illumination, imaging)

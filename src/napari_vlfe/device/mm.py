@@ -1,0 +1,282 @@
+"""Micro-Manager devices for pymmcore-plus's ``UniMMCore`` (the ``micromanager`` extra).
+
+* :class:`DLPC900SLM`: the DLPC900 as a Micro-Manager SLM, on the project's own USB driver
+  (:class:`~napari_vlfe.device.driver.DLPC900Driver`): ``setSLMImage`` / ``displaySLMImage`` upload
+  an 8-bit image as a pattern-on-the-fly sequence (binary: one pattern; grey: bit planes of
+  binary-weighted exposures), ``setSLMExposure`` sets how long the image lasts, and
+  ``loadSLMSequence`` / ``startSLMSequence`` put binary images in the pattern LUT, each waiting
+  for a trigger (a camera's exposure-out on TRIG_IN_1 steps through them).
+* :class:`SimulatedLightFieldCamera`: a camera behind MLA1 that renders what a
+  :class:`~napari_vlfe.core.simulation.microscope.SimulatedMicroscope` records under the image
+  the SLM shows at that moment, as the DMD's own mirrors show it (the virtual controller's decoded
+  pattern memory, not the image that was asked for).
+
+:func:`simulated_core` loads both into a ``UniMMCore`` with no Micro-Manager installation;
+:func:`load_dlpc900` adds the SLM to a core that already holds a real camera (from a Micro-Manager
+configuration file), which is the real-hardware path of the closed loop.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Mapping, Sequence
+
+import numpy as np
+from pymmcore_plus.experimental.unicore import SimpleCameraDevice, SLMDevice, UniMMCore, pymm_property
+
+from napari_vlfe.device.driver import DLPC900Driver
+from napari_vlfe.device.frames import image_to_bitplanes
+from napari_vlfe.device.virtual import VirtualBackend
+
+__all__ = ["DLPC900SLM", "SimulatedLightFieldCamera", "simulated_core", "load_dlpc900", "SLM_LABEL", "CAMERA_LABEL"]
+
+SLM_LABEL = "DLPC900"
+CAMERA_LABEL = "LightFieldCamera"
+
+
+class DLPC900SLM(SLMDevice):
+    """A DLPC900 (DLP6500 or DLP9000) as a Micro-Manager SLM device.
+
+    Parameters
+    ----------
+    backend : usb.backend.IBackend, optional
+        pyusb backend; default libusb (a real controller). Tests pass
+        :class:`~napari_vlfe.device.virtual.VirtualBackend`.
+    driver : DLPC900Driver, optional
+        An existing driver (it is connected on ``initialize`` if it is not).
+    """
+
+    def __init__(self, backend=None, driver: DLPC900Driver | None = None) -> None:
+        super().__init__()
+        self.driver = driver if driver is not None else DLPC900Driver(backend=backend)
+        self._image: np.ndarray | None = None
+        self._exposure_ms = 10.0
+        self._bit_planes = 0
+        self._upload_s = 0.0
+        self._usb_reports = 0
+        self._triggered = False
+
+    # -- lifecycle -------------------------------------------------------------------------------
+    def initialize(self) -> None:
+        if not self.driver.connected:
+            self.driver.connect()
+        self._image = np.zeros(self.shape(), np.uint8)
+
+    def shutdown(self) -> None:
+        if self.driver.connected:
+            try:
+                self.driver.stop()
+            finally:
+                self.driver.close()
+
+    # -- image -----------------------------------------------------------------------------------
+    def shape(self) -> tuple[int, int]:
+        return self.driver.dmd_shape  # (height, width): numpy order, as UniMMCore's checks expect
+
+    def dtype(self):
+        return np.uint8
+
+    def set_image(self, pixels: np.ndarray) -> None:
+        pixels = np.asarray(pixels)
+        if pixels.shape != self.shape() or pixels.dtype != np.uint8:
+            raise ValueError(f"an SLM image must be uint8 {self.shape()}, got {pixels.dtype} {pixels.shape}")
+        self._image = pixels.copy()
+
+    def get_image(self) -> np.ndarray:
+        return np.zeros(self.shape(), np.uint8) if self._image is None else self._image.copy()
+
+    def display_image(self) -> None:
+        """Upload the loaded image as a free-running sequence (bit planes for grey) and start it."""
+        image = self.get_image()
+        frames, exposures = image_to_bitplanes(image, int(round(self._exposure_ms * 1000)),
+                                               self.driver.dmd.min_exposure_us)
+        self._upload(frames, [int(e) for e in exposures], wait_for_trigger=False)
+
+    def _upload(self, frames, exposures, wait_for_trigger: bool) -> None:
+        report = self.driver.upload_sequence(frames, exposures, wait_for_trigger=wait_for_trigger, repeats=None)
+        self.driver.start()
+        self._bit_planes = int(len(frames))
+        self._upload_s = float(report.seconds)
+        self._usb_reports = int(report.reports_sent)
+        self._triggered = bool(wait_for_trigger)
+
+    def set_exposure(self, interval_ms: float) -> None:
+        interval_ms = float(interval_ms)
+        minimum = self.driver.dmd.min_exposure_us / 1000 if self.driver.dmd is not None else 0.105
+        if not minimum <= interval_ms <= 0xFFFFFF / 1000:
+            raise ValueError(f"SLM exposure must be in [{minimum}, {0xFFFFFF / 1000}] ms (a 24-bit us field), "
+                             f"got {interval_ms}")
+        self._exposure_ms = interval_ms
+
+    def get_exposure(self) -> float:
+        return self._exposure_ms
+
+    # -- sequences (the pattern LUT) -------------------------------------------------------------
+    def get_sequence_max_length(self) -> int:
+        return int(self.driver.dmd.max_lut_entries) if self.driver.dmd is not None else 400
+
+    def send_sequence(self, sequence: Sequence[np.ndarray]) -> None:
+        frames = np.stack([np.asarray(image) for image in sequence])
+        if not set(np.unique(frames).tolist()) <= {0, 255}:
+            raise ValueError("an SLM sequence holds binary images (0 and 255 only); show grey with setSLMImage")
+        exposure = int(round(self._exposure_ms * 1000))
+        self.driver.stop()
+        self._pending = (frames > 0, [exposure] * len(frames))
+
+    def start_sequence(self) -> None:
+        pending = getattr(self, "_pending", None)
+        if pending is None:
+            raise RuntimeError("no sequence loaded: call loadSLMSequence first")
+        self._upload(*pending, wait_for_trigger=True)
+
+    def stop_sequence(self) -> None:
+        self.driver.stop()
+        self._triggered = False
+
+    # -- what the mirrors do ---------------------------------------------------------------------
+    def showing(self) -> np.ndarray | None:
+        """What a camera exposure sees of the mirrors now, float (H, W) in [0, 1], None while dark.
+
+        Read from the virtual controller's pattern memory (what it decoded from the USB traffic);
+        a real controller cannot be read back, so this is None there."""
+        backend = self.driver.backend
+        if isinstance(backend, VirtualBackend):
+            return backend.device.showing()
+        return None
+
+    def trigger(self) -> None:
+        """A pulse on TRIG_IN_1 (the virtual controller's line; a real one is wired to the camera)."""
+        backend = self.driver.backend
+        if self._triggered and isinstance(backend, VirtualBackend):
+            backend.device.trigger_in()
+
+    @pymm_property(is_read_only=True)
+    def bit_planes(self) -> int:
+        """Binary patterns of the image shown last (1 for a binary image)."""
+        return self._bit_planes
+
+    @pymm_property(is_read_only=True)
+    def upload_seconds(self) -> float:
+        """Wall time of the last pattern upload over USB."""
+        return self._upload_s
+
+    @pymm_property(is_read_only=True)
+    def usb_reports(self) -> int:
+        """64-byte HID reports of the last upload (a full-speed HID link sends at most one per ms)."""
+        return self._usb_reports
+
+
+class SimulatedLightFieldCamera(SimpleCameraDevice):
+    """A light-field camera that renders a simulated microscope under the SLM's current image.
+
+    Parameters
+    ----------
+    microscope : SimulatedMicroscope
+    slm : DLPC900SLM
+        The SLM whose mirrors light the sample; after each frame the camera pulses its trigger
+        line (exposure-out to TRIG_IN_1), which steps a triggered sequence to its next pattern.
+    """
+
+    def __init__(self, microscope, slm: DLPC900SLM) -> None:
+        super().__init__()
+        self.microscope = microscope
+        self.slm = slm
+        self._exposure_ms = 10.0
+        self._sample = "sample"
+        self.frames_taken = 0
+        self.sample_frames = 0
+
+    def sensor_shape(self) -> tuple[int, int]:
+        return tuple(self.microscope.sensor_shape)
+
+    def dtype(self):
+        return np.uint16
+
+    def get_exposure(self) -> float:
+        return self._exposure_ms
+
+    def set_exposure(self, exposure: float) -> None:
+        exposure = float(exposure)
+        if not 0 < exposure <= 10_000:
+            raise ValueError(f"camera exposure must be in (0, 10000] ms, got {exposure}")
+        self._exposure_ms = exposure
+
+    @pymm_property(allowed_values=["sample", "mirror"])
+    def sample(self) -> str:
+        """What lies under the objective: the fluorescent sample, or the calibration mirror."""
+        return self._sample
+
+    @sample.setter
+    def sample(self, value: str) -> None:
+        self._sample = str(value)
+
+    def snap(self, buffer: np.ndarray) -> Mapping:
+        start = time.perf_counter()
+        shown = self.slm.showing()
+        dark = shown is None
+        if dark:
+            shown = np.zeros(self.slm.shape(), np.float64)
+        # the sample drifts from one of its frames to the next; the calibration mirror does not count
+        frame = self.sample_frames if self._sample == "sample" else self.frames_taken
+        raw = self.microscope.render(shown, frame, self._exposure_ms, self._sample)
+        buffer[:] = np.clip(np.rint(raw), 0, np.iinfo(np.uint16).max).astype(np.uint16)
+        self.frames_taken += 1
+        self.sample_frames += self._sample == "sample"
+        self.slm.trigger()
+        return {"napari_vlfe_frame": str(frame), "napari_vlfe_sample": self._sample,
+                "napari_vlfe_slm_dark": str(dark), "napari_vlfe_render_s": f"{time.perf_counter() - start:.4f}"}
+
+
+def load_dlpc900(core: UniMMCore, backend=None, label: str = SLM_LABEL) -> DLPC900SLM:
+    """Load a DLPC900 SLM device into ``core`` (initialised, and made the core's SLM)."""
+    slm = DLPC900SLM(backend=backend)
+    core.loadPyDevice(label, slm)
+    core.initializeDevice(label)
+    core.setSLMDevice(label)
+    return slm
+
+
+def simulated_core(microscope, core: UniMMCore | None = None, backend: VirtualBackend | None = None
+                   ) -> tuple[UniMMCore, DLPC900SLM, SimulatedLightFieldCamera]:
+    """A ``UniMMCore`` holding a virtual DLPC900 (over pyusb) and a simulated light-field camera.
+
+    The DMD is the virtual controller's (a DLP6500, 1080 x 1920): ``microscope.dmd_shape`` must
+    match it."""
+    core = core if core is not None else UniMMCore()
+    backend = backend if backend is not None else VirtualBackend()
+    slm = load_dlpc900(core, backend)
+    if tuple(microscope.geometry.dmd_shape) != tuple(slm.shape()):
+        raise ValueError(f"the microscope's DMD is {microscope.geometry.dmd_shape}; the controller drives "
+                         f"{slm.shape()}: build the microscope with dmd_shape={slm.shape()}")
+    camera = SimulatedLightFieldCamera(microscope, slm)
+    core.loadPyDevice(CAMERA_LABEL, camera)
+    core.initializeDevice(CAMERA_LABEL)
+    core.setCameraDevice(CAMERA_LABEL)
+    return core, slm, camera
+
+
+def guv_scale_microscope(seed: int = 0, **kwargs):
+    """The shipped GUV set-up's optics (camera side as recorded, the paper's 60x DMD path) with
+    drifting vesicles under a misaligned DMD path: the simulated pair's default microscope."""
+    from napari_vlfe._paths import sample_data_dir
+    from napari_vlfe.core.illumination.structured_light import Misalignment
+    from napari_vlfe.core.optics.setup_io import load_setup
+    from napari_vlfe.core.simulation.microscope import drifting_vesicles
+
+    setup = load_setup(sample_data_dir() / "guv" / "setup.json")
+    kwargs.setdefault("misalignment", Misalignment(shift_um=(1.2, -0.8), scale=1.01, blur_lenslets=0.5, noise=0.01))
+    kwargs.setdefault("dmd_shape", (1080, 1920))  # the virtual DLPC900's DLP6500
+    return setup, drifting_vesicles(setup.imaging, setup.illumination, seed=seed, **kwargs)
+
+
+def calibrate_core(core: UniMMCore, setup, white, *, dark=None, exposure_ms: float = 10.0, progress=None):
+    """MLA1's lenslet grid from the white frame, then T through the core's SLM and camera (a mirror
+    in the focal plane). Returns (lenslet_grid, DeviceCalibration)."""
+    from napari_vlfe.core.closed_loop import calibrate_through_devices
+    from napari_vlfe.core.imaging.calibration import calibrate_lenslet_grid
+
+    if setup.illumination is None:
+        raise ValueError("the set-up has no illumination side (MLA2 + DMD): the calibration T needs one")
+    grid = calibrate_lenslet_grid(np.asarray(white, np.float32), setup.imaging.lenslet_pitch_px, dark=dark)
+    return grid, calibrate_through_devices(core, setup.imaging, setup.illumination, grid, white=white, dark=dark,
+                                           exposure_ms=exposure_ms, progress=progress)

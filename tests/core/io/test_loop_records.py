@@ -1,0 +1,96 @@
+"""Loop sessions on disk (OME-Zarr read back by ome-zarr's reader) and as NWB (read back by pynwb)."""
+
+import json
+
+import numpy as np
+import pytest
+
+from napari_vlfe.core.io.loop_records import export_nwb, is_loop_session, load_loop_session, save_loop_session
+
+
+@pytest.fixture(scope="module")
+def saved(loop_run, tmp_path_factory):
+    result = loop_run[3]
+    folder = tmp_path_factory.mktemp("loop") / "session"
+    save_loop_session(result, folder, description="ten iterations on the simulated pair")
+    return result, folder
+
+
+def test_session_reads_back(saved):
+    result, folder = saved
+    assert is_loop_session(folder)
+    session = load_loop_session(folder)
+    assert len(session.records) == 10
+    for name in ("patterns", "labels"):
+        np.testing.assert_array_equal(np.asarray(session.array(name)), getattr(result, name))
+    np.testing.assert_allclose(np.asarray(session.array("zstack_masked")), result.zstack_masked, rtol=1e-6)
+    np.testing.assert_allclose(np.asarray(session.array("raw_widefield")), result.raw_widefield)
+    assert session.grid == result.grid
+    assert session.records[3]["targeted"] == result.records[3].targeted
+    from napari_vlfe.core.io.ome_zarr import read_ome_zarr
+
+    zstacks = read_ome_zarr(folder / "zstack_widefield.ome.zarr")
+    assert zstacks.axes == ("t", "z", "y", "x") and zstacks.scale[1:] == pytest.approx(result.grid.spacing_um)
+    assert zstacks.units[1:] == ("micrometer",) * 3
+
+
+def test_saving_again_replaces_the_whole_set(saved, tmp_path):
+    result, _ = saved
+    folder = tmp_path / "s"
+    save_loop_session(result, folder)
+    first = json.loads((folder / "loop.json").read_text())["started_at"]
+    save_loop_session(result, folder)
+    assert json.loads((folder / "loop.json").read_text())["started_at"] != first
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["s"]  # no staging or old folder left
+    other = tmp_path / "not-a-session"
+    other.mkdir()
+    (other / "keep.txt").write_text("mine")
+    with pytest.raises(ValueError, match="not overwriting"):
+        save_loop_session(result, other)
+
+
+def test_nwb_holds_one_stimulation_per_pattern(saved, tmp_path):
+    from pynwb import NWBHDF5IO
+
+    result, folder = saved
+    path = export_nwb(folder, tmp_path / "loop.nwb", laser_power_mw=2.0)
+    with NWBHDF5IO(str(path), "r") as io:
+        nwb = io.read()
+        table = nwb.intervals["photostimulation"].to_dataframe()
+        assert len(table) == 10
+        starts = np.array([r.start_s for r in result.records])
+        np.testing.assert_allclose(table["start_time"], starts)
+        np.testing.assert_allclose(table["stop_time"] - table["start_time"], [r.exposure_ms / 1000 for r in result.records])
+        assert [list(v) for v in table["targeted"]] == [r.targeted for r in result.records]
+        assert [list(v) for v in table["spared"]] == [r.spared for r in result.records]
+        np.testing.assert_allclose(table["measured_contrast"], [r.measured_contrast for r in result.records])
+        patterns = nwb.stimulus["dmd_patterns"]
+        assert patterns.data.shape == (10, 1080, 1920)
+        np.testing.assert_array_equal(patterns.data[4], result.patterns[4])
+        np.testing.assert_allclose(patterns.timestamps[:], starts)
+        power = nwb.stimulus["excitation_power"]
+        assert power.unit == "watts" and power.data.shape == (20,)
+        wide = result.info["widefield_mirrors"]
+        np.testing.assert_allclose(power.data[0::2], 2e-3 * np.array([r.mirrors_on for r in result.records]) / wide)
+        assert np.all(power.data[1::2] == 0)
+        site = nwb.ogen_sites["light_field_excitation"]
+        assert site.excitation_lambda == 470.0 and site.device.name == "DMD"
+        assert nwb.acquisition["raw_masked"].data.shape == (10, *result.raw_masked.shape[1:])
+    assert not list(tmp_path.glob(".loop-*"))  # written atomically
+
+
+def test_export_refuses_what_is_not_a_session(tmp_path):
+    with pytest.raises(ValueError, match="not a napari-vlfe loop session"):
+        export_nwb(tmp_path, tmp_path / "x.nwb")
+
+
+def test_cli_export_nwb(saved, tmp_path):
+    from pynwb import NWBHDF5IO
+
+    from napari_vlfe.cli import main
+
+    _, folder = saved
+    out = tmp_path / "cli.nwb"
+    assert main(["export-nwb", str(folder), "-o", str(out)]) == 0
+    with NWBHDF5IO(str(out), "r") as io:
+        assert len(io.read().intervals["photostimulation"]) == 10

@@ -16,6 +16,7 @@ from napari_vlfe.widgets._annotation import AnnotationWidget
 from napari_vlfe.widgets._common import META, source_name
 from napari_vlfe.widgets._device import DeviceDock
 from napari_vlfe.widgets._imaging import CalibrationWidget, ReconstructionWidget
+from napari_vlfe.widgets._loop import LoopDock
 from napari_vlfe.widgets._masks import MaskWidget
 from napari_vlfe.widgets._session import SessionWidget
 from napari_vlfe.widgets._setup_widget import OpticalSetupWidget
@@ -34,6 +35,8 @@ TABS = (
     ("mask", "4 Mask", "The illumination mask: S1-S3 ray casts or SART / FISTA on v = B r", MaskWidget),
     ("simulation", "5 Simulate", "What the mask does in the sample, with the effects chosen", SimulationWidget),
     ("device", "6 DMD", "Upload the mask's frames to a DLPC900 and run them", DeviceDock),
+    ("loop", "7 Loop", "The closed loop through Micro-Manager devices: calibrate T, record, mask, project, "
+                       "re-record, compare with the prediction", LoopDock),
     ("setup", "Set-up", "The optics of the chosen raw frame, and their sampling", OpticalSetupWidget),
     ("session", "Session", "Save or reopen the work", SessionWidget),
 )

@@ -1,0 +1,193 @@
+"""Closed-loop dock: calibrate T through Micro-Manager devices, run the loop, save the session + NWB.
+
+The devices are a pymmcore-plus ``UniMMCore`` holding the simulated pair: a virtual DLPC900 over
+pyusb and the simulated light-field camera. A real camera and DMD run the same loop from the
+command line (``napari-vlfe closed-loop --config``), whose set-up and white frame come from files.
+Every core call runs in a worker.
+"""
+
+from __future__ import annotations
+
+from typing import TYPE_CHECKING
+
+from magicgui.widgets import ComboBox, FileEdit, FloatSpinBox, Label, PushButton, SpinBox
+
+from napari_vlfe.widgets._common import StepWidget, describe, notify
+
+if TYPE_CHECKING:
+    import napari
+
+
+
+def _micromanager_missing() -> str | None:
+    try:
+        import pymmcore_plus  # noqa: F401
+        import useq  # noqa: F401
+    except ImportError as exc:
+        return f"needs the micromanager extra: pip install 'napari-vlfe[micromanager]' ({exc.name} is missing)"
+    return None
+
+
+class LoopDock(StepWidget):
+    """The paper's loop against real Micro-Manager calls: record, reconstruct, follow, mask, project, re-record."""
+
+    run_label = "Run loop"
+    busy_text = "running the closed loop"
+
+    def __init__(self, viewer: napari.viewer.Viewer):
+        super().__init__(viewer)
+        self.devices = Label(value="virtual DLPC900 + simulated camera")
+        self.devices.native.setWordWrap(True)
+        self.devices.tooltip = ("A UniMMCore holding a virtual DLPC900 (over pyusb) and a simulated light-field camera "
+                                "(drifting vesicles at the GUV recording's scale). Real devices: napari-vlfe "
+                                "closed-loop --config.")
+        self.calibrate_button = describe(PushButton(text="Calibrate T"),
+                                         "Structured light on a mirror: the Gray codes shown on the SLM, recorded by "
+                                         "the camera, decoded into T (the simulated camera switches to its mirror).")
+        self.calibration_info = Label(value="T: not measured")
+        self.calibration_info.native.setWordWrap(True)
+        self.iterations = describe(SpinBox(label="iterations", value=10, min=1, max=10_000),
+                                   "Time points of the loop (a useq-schema time plan).")
+        self.interval = describe(FloatSpinBox(label="interval", value=0.0, min=0.0, max=3600.0, step=0.5),
+                                 "Least time between the starts of two iterations.", "s")
+        self.exposure = describe(FloatSpinBox(label="exposure", value=10.0, min=0.2, max=10_000.0, step=1.0),
+                                 "Camera and DMD exposure of each record.", "ms")
+        self.strategy = describe(ComboBox(label="strategy", choices=["S1", "S2", "S3"], value="S2"),
+                                 "The ray cast that makes each mask from the followed labels.")
+        self.session_folder = describe(FileEdit(label="session", mode="d", value="out/closed_loop/session"),
+                                       "Where Save writes the session (OME-Zarr + JSON) and its NWB file beside it.")
+        self.save_button = describe(PushButton(text="Save session + NWB", enabled=False),
+                                    "Write the last loop's patterns, frames, volumes and records.")
+        self.extend([self.devices, self.calibrate_button, self.calibration_info, self.iterations, self.interval,
+                     self.exposure, self.strategy])
+        self.finish_layout()
+        self.extend([self.session_folder, self.save_button])
+        self.core = None
+        self.setup = None
+        self.white = None
+        self.world = None
+        self.grid = None
+        self.calibration = None
+        self.last = None
+        missing = _micromanager_missing()
+        if missing:
+            for button in (self.calibrate_button, self.run_button):
+                button.enabled = False
+            self.status.value = missing
+        self.calibrate_button.changed.connect(self.calibrate)
+        self.save_button.changed.connect(self.save)
+
+    def _open_devices(self):
+        """The core, its set-up and white frame (made in the GUI thread: they are cheap)."""
+        if self.core is not None:
+            return
+        import logging
+
+        from napari_vlfe.device import mm
+
+        logging.getLogger("pymmcore-plus").setLevel(logging.CRITICAL)  # no Micro-Manager installation is needed
+        self.setup, self.world = mm.guv_scale_microscope()
+        self.core, _, _ = mm.simulated_core(self.world)
+        self.white = self.world.white()
+
+    def calibrate(self, *_):
+        from napari_vlfe.device import mm
+
+        try:
+            self._open_devices()
+        except (ValueError, OSError, RuntimeError) as exc:
+            self.status.value = f"error: {exc}"
+            notify(str(exc), error=True)
+            return None
+        core, setup, white, world = self.core, self.setup, self.white, self.world
+        exposure = float(self.exposure.value)
+
+        def job(progress):
+            if world is not None:
+                core.setProperty(mm.CAMERA_LABEL, "sample", "mirror")
+            try:
+                return mm.calibrate_core(core, setup, white, exposure_ms=exposure, progress=progress)
+            finally:
+                if world is not None:
+                    core.setProperty(mm.CAMERA_LABEL, "sample", "sample")
+
+        def done(result):
+            from napari_vlfe.core.illumination.structured_light import fit_misalignment
+
+            self.grid, measured = result
+            self.calibration = measured.calibration
+            fit = fit_misalignment(measured.calibration)
+            self.calibration_info.value = (
+                f"T: {measured.n_patterns} patterns, {measured.total_s:.1f} s; shift ({fit.shift_um[0]:.2f}, "
+                f"{fit.shift_um[1]:.2f}) um, {fit.rotation_deg:.2f} deg, x{fit.scale:.3f}")
+            self.calibration_info.tooltip = (
+                f"{measured.n_patterns} Gray-code patterns and inverses: upload {measured.upload_s:.2f} s, capture "
+                f"{measured.capture_s:.2f} s (camera-bound {measured.camera_bound_s:.2f} s), decode "
+                f"{measured.decode_s:.2f} s; {100 * measured.calibration.fraction_mapped:.1f} % of imaging rays mapped")
+            self.status.value = "T measured"
+
+        self.busy_text = "calibrating T"
+        try:
+            return self.run(job, done)
+        finally:
+            self.busy_text = LoopDock.busy_text
+
+    def prepare(self):
+        import useq
+
+        from napari_vlfe.core.closed_loop import LoopSetup, run_closed_loop
+
+        if self.core is None or self.calibration is None:
+            raise ValueError("calibrate T first (Calibrate T)")
+        setup = LoopSetup(self.setup.imaging, self.setup.illumination, self.grid, self.calibration, white=self.white,
+                          strategy=self.strategy.value, exposure_ms=float(self.exposure.value))
+        sequence = useq.MDASequence(time_plan={"interval": float(self.interval.value),
+                                               "loops": int(self.iterations.value)})
+        core = self.core
+        total = int(self.iterations.value)
+
+        def job(progress):
+            def said(record):
+                progress(record.index + 1, total, f"closed loop: iteration {record.index + 1}: E/N measured "
+                         f"{record.measured_contrast:.3g}, predicted {record.predicted_contrast:.3g}")
+
+            return run_closed_loop(core, setup, sequence, progress=progress, on_iteration=said)
+
+        return job, self.show_result
+
+    def show_result(self, result):
+        import numpy as np
+
+        from napari_vlfe._layers import CLASS_COLOURS
+
+        self.last = result
+        g = result.grid
+        scale, translate = (1.0, *g.spacing_um), (0.0, *g.origin_um)
+        self.add_or_update("loop: z-stack under the masks", result.zstack_masked, scale=scale, translate=translate,
+                           units=("s", "um", "um", "um"), colormap="magma", blending="additive")
+        self.add_or_update("loop: E/N/O followed", result.labels, kind="labels", scale=scale, translate=translate,
+                           units=("s", "um", "um", "um"), colormap=dict(CLASS_COLOURS), opacity=0.5)
+        measured = np.array([r.measured_contrast for r in result.records])
+        predicted = np.array([r.predicted_contrast for r in result.records])
+        compute = np.array([r.compute_s for r in result.records]) * 1000
+        self.status.value = (f"{len(result.records)} patterns; E/N measured {np.median(measured):.3g}, predicted "
+                             f"{np.median(predicted):.3g}; {np.median(compute):.0f} ms compute (medians)")
+        self.save_button.enabled = True
+
+    def save(self, *_):
+        from pathlib import Path
+
+        from napari_vlfe.core.io.loop_records import export_nwb, save_loop_session
+
+        if self.last is None:
+            return None
+        folder = Path(self.session_folder.value)
+        try:
+            save_loop_session(self.last, folder, description="napari-vlfe closed loop (napari dock)")
+            nwb = export_nwb(folder, folder.with_suffix(".nwb"))
+        except (ValueError, OSError) as exc:
+            self.status.value = f"error: {exc}"
+            notify(str(exc), error=True)
+            return None
+        self.status.value = f"saved {folder} and {nwb.name}"
+        return nwb

@@ -1,0 +1,69 @@
+"""The closed-loop tab in a real napari window, and pymmcore-widgets docked against the same kind of core."""
+
+import numpy as np
+
+
+def test_loop_tab_calibrates_runs_and_saves(make_napari_viewer, qtbot, wait_for, tmp_path):
+    from pynwb import NWBHDF5IO
+
+    from napari_vlfe.widgets._workspace import open_workspace
+
+    viewer = make_napari_viewer(show=True)
+    workspace = open_workspace(viewer, "loop")
+    dock = workspace.steps["loop"]
+    dock.run_button.clicked.emit()  # before T: a message, no worker
+    assert "calibrate T first" in dock.status.value
+    dock.calibrate_button.clicked.emit()
+    wait_for(qtbot, dock, timeout=120_000)
+    assert dock.calibration is not None and dock.calibration_info.value.startswith("T: 45 patterns")
+    assert "camera-bound" in dock.calibration_info.tooltip
+    dock.iterations.value = 3
+    dock.strategy.value = "S1"
+    dock.run_button.clicked.emit()
+    wait_for(qtbot, dock, timeout=120_000)
+    assert dock.status.value.startswith("3 patterns; E/N measured") and "ms compute" in dock.status.value
+    zstacks = viewer.layers["loop: z-stack under the masks"]
+    labels = viewer.layers["loop: E/N/O followed"]
+    grid = dock.last.grid
+    assert zstacks.data.shape == (3, *grid.shape) and labels.data.shape == zstacks.data.shape
+    np.testing.assert_allclose(zstacks.scale[1:], grid.spacing_um)
+    np.testing.assert_allclose(labels.translate[1:], grid.origin_um)
+    assert tuple(str(u) for u in zstacks.units[1:]) == ("micrometer",) * 3
+    # the labels line up with the volume in the window's world coordinates: same extent on every axis
+    np.testing.assert_allclose(zstacks.extent.world, labels.extent.world)
+    dock.session_folder.value = tmp_path / "session"
+    dock.save_button.clicked.emit()
+    assert (tmp_path / "session" / "loop.json").is_file()
+    with NWBHDF5IO(str(tmp_path / "session.nwb"), "r") as io:
+        assert len(io.read().intervals["photostimulation"]) == 3
+    screenshot = viewer.screenshot(canvas_only=False)
+    assert screenshot.shape[0] > 100
+
+
+def test_pymmcore_widgets_dock_against_the_simulated_core(make_napari_viewer, qtbot, loop_world):
+    """pymmcore-widgets (the widgets napari-micromanager is built from) drive the simulated camera
+    and DMD's core from a napari dock: exposure set, a frame snapped and previewed."""
+    from pymmcore_widgets import ExposureWidget, ImagePreview, SnapButton
+    from qtpy.QtWidgets import QVBoxLayout, QWidget
+
+    from napari_vlfe.device.mm import simulated_core
+
+    core, slm, camera = simulated_core(loop_world)
+    viewer = make_napari_viewer(show=True)
+    panel = QWidget()
+    layout = QVBoxLayout(panel)
+    exposure, snap, preview = ExposureWidget(mmcore=core), SnapButton(mmcore=core), ImagePreview(mmcore=core)
+    for widget in (exposure, snap, preview):
+        layout.addWidget(widget)
+    viewer.window.add_dock_widget(panel, name="Micro-Manager (pymmcore-widgets)")
+    core.setSLMImage(np.full((1080, 1920), 255, np.uint8))
+    core.displaySLMImage()
+    exposure.spinBox.setValue(20.0)
+    qtbot.waitUntil(lambda: core.getExposure() == 20.0, timeout=5000)
+    assert camera.get_exposure() == 20.0
+    with qtbot.waitSignal(core.events.imageSnapped, timeout=30_000):
+        snap.click()
+    qtbot.waitUntil(lambda: camera.sample_frames == 1, timeout=30_000)
+    image = core.getImage()
+    assert image.shape == camera.sensor_shape() and image.max() > 0
+    core.unloadAllDevices()

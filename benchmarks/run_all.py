@@ -2,6 +2,7 @@
 
 from . import (
     calibration,
+    closed_loop,
     deconvolution_accuracy,
     dmd_encoding,
     dose_masks,
@@ -38,6 +39,7 @@ def main() -> None:
     print(masks.bench_masks(DOCS))
     print(dose_masks.bench_dose_masks(DOCS))
     ui_responsiveness.main()
+    closed_loop.main()
 
 
 if __name__ == "__main__":

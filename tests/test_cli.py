@@ -35,7 +35,8 @@ def test_demo_writes_outputs(tmp_path):
                  "microspheres_labels.tif", "mask_S2_through_T.tif", "dmd/binary_001.png", "dmd/sequence_image0.splash",
                  "dmd/sart_bitplane_sequence.json", "simulated_illumination_S2.ome.tif", "simulated_rerecording_S2.tif",
                  "guv_perspective_views.png", "microspheres_montage.png", "guv_zstack_wave.ome.tif",
-                 "guv_modes_montage.png", "guv_series.ome.zarr/zarr.json"):
+                 "guv_modes_montage.png", "guv_series.ome.zarr/zarr.json", "closed_loop/session.nwb",
+                 "closed_loop/session/loop.json", "closed_loop/calibration_T/calibration.json"):
         assert (tmp_path / name).stat().st_size > 300, name
 
 

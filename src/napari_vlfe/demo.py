@@ -443,6 +443,59 @@ The same {frames.shape[0]} patterns packed in one 24-bit image and ERLE-compress
 """)
 
 
+def _stage_closed_loop(ctx: DemoContext) -> None:
+    import importlib.util
+    import logging
+
+    missing = [name for name in ("pymmcore_plus", "useq", "pynwb") if importlib.util.find_spec(name) is None]
+    if missing:  # the micromanager extra is optional; make demo installs it
+        ctx.section("Closed loop through Micro-Manager devices", f"Not run: it needs the micromanager extra "
+                    f"(`pip install 'napari-vlfe[micromanager]'`; missing: {', '.join(missing)}).")
+        return
+
+    from napari_vlfe._tables import format_markdown_table
+    from napari_vlfe.core.closed_loop import LoopSetup, run_closed_loop
+    from napari_vlfe.core.illumination.structured_light import fit_misalignment
+    from napari_vlfe.core.io.loop_records import export_nwb, save_device_calibration, save_loop_session
+    from napari_vlfe.device import mm
+
+    logging.getLogger("pymmcore-plus").setLevel(logging.CRITICAL)  # no Micro-Manager installation is needed
+    out = ctx.out / "closed_loop"
+    setup, world = mm.guv_scale_microscope()
+    core, slm, camera = mm.simulated_core(world)
+    white = world.white()
+    core.setProperty(mm.CAMERA_LABEL, "sample", "mirror")
+    grid, measured = mm.calibrate_core(core, setup, white, progress=ctx.progress)
+    save_device_calibration(measured, grid, setup, out / "calibration_T")
+    core.setProperty(mm.CAMERA_LABEL, "sample", "sample")
+    loop_setup = LoopSetup(setup.imaging, setup.illumination, grid, measured.calibration, white=white, strategy="S2")
+    result = run_closed_loop(core, loop_setup, 6, progress=ctx.progress)
+    core.unloadAllDevices()
+    folder = save_loop_session(result, out / "session", description="napari-vlfe demo: the closed loop on the "
+                               "simulated pair (virtual DLPC900, simulated light-field camera)")
+    nwb = export_nwb(folder, out / "session.nwb")
+    header, rows = result.table()
+    fit = fit_misalignment(measured.calibration)
+    truth = world.misalignment
+    compute = [1000 * r.compute_s for r in result.records[1:]]
+    ctx.section("Closed loop through Micro-Manager devices (simulated pair)", f"""
+A pymmcore-plus UniMMCore holds the DLPC900 SLM device (the virtual controller over pyusb) and the simulated
+light-field camera (six vesicles drifting {np.linalg.norm(world.drift_um_per_frame):.2f} um per frame at the GUV
+recording's scale). The calibration T: {measured.n_patterns} Gray-code patterns through the SLM's pattern LUT in
+{measured.total_s:.1f} s; fitted shift ({fit.shift_um[0]:.2f}, {fit.shift_um[1]:.2f}) um and scale {fit.scale:.4f}
+against the microscope's true ({truth.shift_um[0]:g}, {truth.shift_um[1]:g}) um and {truth.scale:g}
+(`closed_loop/calibration_T/`). Then {len(result.records)} iterations of record, reconstruct, follow, mask (S2)
+through T, project, re-record; computation before each projection {np.median(compute):.1f} ms (median of iterations
+2 on):
+
+{format_markdown_table(header[:6], [r[:6] for r in rows])}
+
+Files: `closed_loop/session/` (patterns, camera frames, z-stacks and labels as OME-Zarr; `loop.json`) and
+`closed_loop/{nwb.name}` (NWB: one photostimulation row and one pattern frame per projection). docs/closed_loop.md
+compares measured with predicted and true contrast over ten iterations.
+""")
+
+
 STAGES = [
     ("optical set-up", _stage_setup),
     ("raw image and nominal grid", _stage_raw_nominal_grid),
@@ -453,6 +506,7 @@ STAGES = [
     ("dose-constrained masks", _stage_dose_masks),
     ("simulated excitation", _stage_simulation),
     ("DMD frames", _stage_dmd),
+    ("closed loop", _stage_closed_loop),
 ]
 
 

@@ -196,7 +196,8 @@ The stated tolerance of `tests/core/test_closed_loop.py` (S1, ten iterations): m
 30 % of the prediction and E's excitation within 0.06 of it, every iteration. With S2, N gets well under 1 %
 of its wide-field light, and the measured contrast, a ratio over that faint N signal, reads higher than
 predicted and true: the reconstruction does not resolve light that faint on N (it is near the camera
-noise), so S2's measured contrast is a lower bound on N's darkness, not an estimate of it.
+noise), so S2's measured contrast overstates how dark N is; at that level the prediction is the
+closer estimate of N (the truth columns show by how much).
 
 ## Time per stage (S2; median of iterations 2 to {iterations}, and the first, cold)
 

@@ -46,6 +46,8 @@ class LoopDock(StepWidget):
                                          "the camera, decoded into T (the simulated camera switches to its mirror).")
         self.calibration_info = Label(value="T: not measured")
         self.calibration_info.native.setWordWrap(True)
+        self.calibration_info.tooltip = ("The calibration T in use: patterns shown, imaging rays mapped, and the "
+                                         "fitted shift, rotation and scale of the DMD path against the camera's.")
         self.iterations = describe(SpinBox(label="iterations", value=10, min=1, max=10_000),
                                    "Time points of the loop (a useq-schema time plan).")
         self.interval = describe(FloatSpinBox(label="interval", value=0.0, min=0.0, max=3600.0, step=0.5),

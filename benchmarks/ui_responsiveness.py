@@ -59,7 +59,7 @@ class Probe:
                 reported = last
                 lines = [f"--- stall in {self.phase!r}"]
                 for ident, frame in sys._current_frames().items():
-                    stack = traceback.extract_stack(frame)[-7:]
+                    stack = traceback.extract_stack(frame)[-int(os.environ.get("VLFE_TRACE_DEPTH", 7)):]
                     where = " < ".join(f"{Path(f.filename).name}:{f.lineno} {f.name}" for f in reversed(stack))
                     lines.append(f"  {'MAIN' if ident == self._main else ident}: {where}")
                 print("\n".join(lines), flush=True)
@@ -89,20 +89,22 @@ def _run_until(condition, timeout_s: float = 600.0) -> None:
     loop.exec()
 
 
-def _phase(probe, rows, sample, name, action, step=None):
+def _phase(probe, rows, sample, name, action, step=None, viewer=None, until=None):
     probe.phase = f"{sample}: {name}"
+    before = {id(layer) for layer in viewer.layers} if viewer is not None else set()
     start = time.perf_counter()
     action()
     if step is not None:
         _run_until(lambda: not step.cancel_button.enabled)
     else:
-        _run_until(lambda: True)
+        _run_until(until or (lambda: True))
     stop = time.perf_counter()
     gap = probe.longest_gap(start, stop)
     status = "" if step is None else step.status.value
     if step is not None and not status.endswith("done"):
         raise RuntimeError(f"{sample} {name}: {status}")
-    rows.append({"sample": sample, "step": name, "seconds": stop - start - AFTER_S, "stall": gap})
+    added = sum(id(layer) not in before for layer in viewer.layers) if viewer is not None else 0
+    rows.append({"sample": sample, "step": name, "seconds": stop - start - AFTER_S, "stall": gap, "added": added})
 
 
 def _drive(sample: str, rows: list, trace: bool = False) -> None:
@@ -115,21 +117,26 @@ def _drive(sample: str, rows: list, trace: bool = False) -> None:
     viewer.window._qt_window.resize(1600, 1000)
     _run_until(lambda: True)  # the window drawn
     probe = Probe(trace)
+
+    def phase(name, action, step=None, until=None):
+        _phase(probe, rows, sample, name, action, step, viewer, until)
+
     opened = []
     # opening the dock pays napari's first-use costs of the layer kinds (Workspace.warm_up)
-    _phase(probe, rows, sample, "open the workspace", lambda: opened.append(open_workspace(viewer)))
+    phase("open the workspace", lambda: opened.append(open_workspace(viewer)),
+          until=lambda: bool(opened) and opened[0].warmed_up)
     workspace = opened[0]
     steps = workspace.steps
     calibration = workspace.show_step("calibration")
     if sample == "GUV":
         calibration.raw_file.value = sample_data_dir() / "guv" / "Lightfield_GUVExperim1.tif"
-        _phase(probe, rows, sample, "open the raw frame", calibration.open_button.native.click)
+        phase("open the raw frame", calibration.open_button.native.click)
     else:
-        _phase(probe, rows, sample, "open the sample", lambda: viewer.open_sample("napari-vlfe", "microspheres"))
+        phase("open the sample", lambda: viewer.open_sample("napari-vlfe", "microspheres"))
     for key, name in (("calibration", "1 calibrate and decode"), ("reconstruction", "2 focal stack + RL"),
                       ("annotation", "3 auto-seed objects")):
         step = workspace.show_step(key)
-        _phase(probe, rows, sample, name, step.run_button.native.click, step)
+        phase(name, step.run_button.native.click, step)
     annotation = steps["annotation"]
     objects = annotation.objects_layer.value
     n_objects = int(np.asarray(objects.data).max())
@@ -139,25 +146,30 @@ def _drive(sample: str, rows: list, trace: bool = False) -> None:
         if n_objects > 1:
             annotation.assign(2, "N")
 
-    _phase(probe, rows, sample, "3 assign E / N", classify)
+    phase("3 assign E / N", classify)
     mask = workspace.show_step("mask")
     for strategy in ("S2", "SART"):
         mask.strategy.value = strategy
-        _phase(probe, rows, sample, f"4 mask {strategy}", mask.run_button.native.click, mask)
+        phase(f"4 mask {strategy}", mask.run_button.native.click, mask)
     simulation = workspace.show_step("simulation")
-    _phase(probe, rows, sample, "5 simulate (re-record)", simulation.run_button.native.click, simulation)
+    phase("5 simulate (re-record)", simulation.run_button.native.click, simulation)
     device = workspace.show_step("device")
-    _phase(probe, rows, sample, "6 connect (simulated DMD)", device.connect_button.native.click)
-    _phase(probe, rows, sample, "6 upload the mask", device.run_button.native.click, device)
+    phase("6 connect (simulated DMD)", device.connect_button.native.click)
+    phase("6 upload the mask", device.run_button.native.click, device)
     device.disconnect()
     # napari's own cost of a new layer in this window, nothing of napari-vlfe around it: the floor
     # under every step that adds one
-    shape = workspace.steps["annotation"].volume_layer.value.data.shape
+    volume = workspace.steps["annotation"].volume_layer.value
+    shape = volume.data.shape
+    # in the z-stack's world (scale, origin, um): a layer without units would raise napari's
+    # "Inconsistent units" toast, a cost no step of the workspace pays
+    world = {"scale": volume.scale, "translate": volume.translate, "units": volume.units,
+             "axis_labels": volume.axis_labels}
     rng = np.random.default_rng(0)
-    _phase(probe, rows, sample, "napari alone: add_image", lambda: viewer.add_image(
-        rng.random(shape, np.float32), contrast_limits=(0, 1), name="floor image"))
-    _phase(probe, rows, sample, "napari alone: add_labels", lambda: viewer.add_labels(
-        np.zeros(shape, np.uint8), name="floor labels"))
+    phase("napari alone: add_image", lambda: viewer.add_image(
+        rng.random(shape, np.float32), contrast_limits=(0, 1), name="floor image", **world))
+    phase("napari alone: add_labels", lambda: viewer.add_labels(
+        np.zeros(shape, np.uint8), name="floor labels", **world))
     probe.timer.stop()
     viewer.close()
 
@@ -169,21 +181,42 @@ def _plot(rows, path):
     import matplotlib.pyplot as plt
 
     samples = list(dict.fromkeys(r["sample"] for r in rows))
-    fig, axes = plt.subplots(1, len(samples), figsize=(5.5 * len(samples), 3.8), layout="constrained")
+    right = 1.1 * max(max(r["worst"] for r in rows), TARGET_S)
+    fig, axes = plt.subplots(1, len(samples), figsize=(5.5 * len(samples), 4.2), layout="constrained", sharex=True)
     for ax, sample in zip(np.atleast_1d(axes), samples):
         mine = [r for r in rows if r["sample"] == sample]
-        ax.barh([r["step"] for r in mine], [r["stall"] for r in mine], color="tab:blue")
+        ax.barh([r["step"] for r in mine], [r["stall"] for r in mine], color="tab:blue", label="median")
+        ax.scatter([r["worst"] for r in mine], [r["step"] for r in mine], color="black", marker="|", s=80,
+                   label="worst run", zorder=3)
         ax.axvline(TARGET_S, color="tab:red", linestyle="--", label=f"target {TARGET_S} s")
         ax.invert_yaxis()
+        ax.set_xlim(0, right)
         ax.set_xlabel("longest main-thread stall (s)")
         ax.set_title(sample)
-        ax.legend(loc="lower right", fontsize=7)
+    handles, labels = np.atleast_1d(axes)[0].get_legend_handles_labels()
+    fig.legend(handles, labels, loc="outside lower center", ncols=3, fontsize=8)
     with atomic_path(path) as target:
         fig.savefig(target, dpi=110, format="png")
     plt.close(fig)
 
 
-def main(trace: bool = False) -> None:
+def _summarise(rows: list[dict]) -> list[dict]:
+    """One row per (sample, step) over the runs: median duration, median and worst longest stall."""
+    import statistics
+
+    summary = {}
+    for r in rows:
+        summary.setdefault((r["sample"], r["step"]), []).append(r)
+    out = []
+    for (sample, step), runs in summary.items():
+        stalls = [r["stall"] for r in runs]
+        out.append({"sample": sample, "step": step, "runs": len(runs), "added": max(r["added"] for r in runs),
+                    "seconds": statistics.median(r["seconds"] for r in runs),
+                    "stall": statistics.median(stalls), "worst": max(stalls)})
+    return out
+
+
+def main(trace: bool = False, runs: int = 3) -> None:
     display = None
     if not os.environ.get("DISPLAY"):
         from pyvirtualdisplay import Display
@@ -192,32 +225,47 @@ def main(trace: bool = False) -> None:
         display.start()
     try:
         rows: list[dict] = []
-        for sample in ("GUV", "microspheres"):
-            _drive(sample, rows, trace)
+        for _ in range(runs):  # a fresh viewer each run: the machine is shared and a single run is noisy
+            for sample in ("GUV", "microspheres"):
+                _drive(sample, rows, trace)
     finally:
         if display is not None:
             display.stop()
-    table = [[r["sample"], r["step"], f"{r['seconds']:.2f}", f"{r['stall']:.3f}",
-              "met" if r["stall"] <= TARGET_S else "not met"] for r in rows]
-    steps = [r for r in rows if not r["step"].startswith(("napari alone", "open the workspace"))]
-    worst = max(r["stall"] for r in steps)
-    n_met = sum(r["stall"] <= TARGET_S for r in steps)
-    _plot(rows, DOCS / "ui_responsiveness.png")
+    summary = _summarise(rows)
+    table = [[r["sample"], r["step"], str(r["added"]), f"{r['seconds']:.2f}", f"{r['stall']:.3f}", f"{r['worst']:.3f}",
+              "met" if r["worst"] <= TARGET_S else "median only" if r["stall"] <= TARGET_S else "not met"]
+             for r in summary]
+    steps = [r for r in summary if not r["step"].startswith(("napari alone", "open the workspace"))]
+    floors = {r["sample"]: r for r in summary if r["step"] == "napari alone: add_labels"}
+    images = {r["sample"]: r for r in summary if r["step"] == "napari alone: add_image"}
+    worst = max(r["worst"] for r in steps)
+    n_met = sum(r["worst"] <= TARGET_S for r in steps)
+    n_median = sum(r["stall"] <= TARGET_S for r in steps)
+    adding = [r for r in steps if r["added"] > 0]
+    within_floor = sum(r["stall"] <= max(floors[r["sample"]]["stall"], images[r["sample"]]["stall"]) for r in adding)
+    floor_text = ", ".join(f"{s}: image {images[s]['stall']:.3f} s, labels {floors[s]['stall']:.3f} s" for s in floors)
+    _plot(summary, DOCS / "ui_responsiveness.png")
     text = f"""# UI responsiveness
 
 Generated by `python -m benchmarks.ui_responsiveness` on {machine()}, napari in a shown 1600 x 1000
 window (Xvfb, Mesa llvmpipe). A QTimer on the main thread ticks every {PROBE_MS} ms; a step's
 *longest stall* is the longest gap between ticks from its button click until {AFTER_S:g} s after its
-result is shown (the layers it adds are drawn then). "Duration" is click to result. One run per
-step, in the order a user works; the steps are driven through the workspace's buttons.
+result is shown (the layers it adds are drawn then). "Duration" is click to result. {runs} runs, each
+in a fresh viewer, every step once per run in the order a user works, driven through the
+workspace's buttons; the table gives the median over the runs and the worst.
 
-Target: no stall longer than {TARGET_S} s. Longest of all steps: {worst:.3f} s
-({"met" if worst <= TARGET_S else "not met"}); steps within the target: {n_met} of {len(steps)}. The last
-two rows of each sample are napari alone adding one layer of the z-stack's shape in the same
-window: the floor under every step that adds a layer. "Open the workspace" pays napari's
-first-use costs of the four layer kinds the steps add (`Workspace.warm_up`), so that no step does.
+Target: no stall longer than {TARGET_S} s. Worst of all steps in all runs: {worst:.3f} s
+({"met" if worst <= TARGET_S else "not met"}); steps within the target in every run: {n_met} of
+{len(steps)}, by their median: {n_median} of {len(steps)}. The last two rows of each sample are napari
+alone adding one layer of the z-stack's shape, in its world and units, in the same window: the floor
+under every step that adds a layer (median {floor_text}). Of the {len(adding)} steps that add layers,
+{within_floor} stall no longer (median) than that floor. "Open the workspace" pays the first-use costs
+of the layer kinds the steps add: imports and napari's unit registry in a worker thread, then one
+layer of each kind (`Workspace.warm_up`: 2D and 3D images, points, int32 object labels, E/N/O labels
+with their colours), so that no step pays them.
 
-{format_markdown_table(["sample", "step", "duration (s)", "longest stall (s)", f"<= {TARGET_S} s"], table)}
+{format_markdown_table(["sample", "step", "layers added", "duration (s)", "longest stall, median (s)",
+                        "worst (s)", f"<= {TARGET_S} s"], table)}
 
 ![longest stall per step](ui_responsiveness.png)
 
@@ -225,10 +273,12 @@ What keeps the main thread free: every step computes in a worker thread (napari'
 `thread_worker`), and what it hands back is ready to show: contrast limits are computed in the
 worker (napari would otherwise scan each new volume on the main thread), the DMD image of a mask
 and the DMD frames of an upload too; the numba kernels release the GIL (`nogil=True`); a step that
-adds several layers lets the window handle its events between two of them; step 2 adds the focal
-stack only when asked. What remains (`--trace` prints the main thread's stack at each stall): napari
-building a new layer's controls and visuals, 0.15-0.5 s per layer on this machine, and the
-microsphere sample's synthetic frame, which napari's sample-data menu makes on the main thread.
+adds several layers lets the window handle its events between two of them; progress reports that
+pile up are shown newest-first instead of one inside another (napari's progress bar handles pending
+events while it updates); step 2 adds the focal stack only when asked. What remains (`--trace` prints
+the main thread's stack at each stall): napari building a new layer's controls, visuals and overlays
+and drawing it, which grows with the layers already in the viewer, and the microsphere sample's
+synthetic frame, which napari's sample-data menu makes on the main thread.
 """
     print(write_text_atomic(DOCS / "ui_responsiveness.md", text))
 
@@ -236,4 +286,5 @@ microsphere sample's synthetic frame, which napari's sample-data menu makes on t
 if __name__ == "__main__":
     import sys
 
-    main(trace="--trace" in sys.argv)
+    runs = int(sys.argv[sys.argv.index("--runs") + 1]) if "--runs" in sys.argv else 3
+    main(trace="--trace" in sys.argv, runs=runs)

@@ -354,3 +354,43 @@ def test_dose_strategy_reads_the_features_table_and_lists_every_target(viewer, q
 
     assert not masks.targets.isHidden() and masks.targets.rowCount() == ndimage.label(data == 1)[1]
     assert "dose mask:" in masks.status.value and masks.status.value.endswith("done")
+
+
+def test_a_flood_of_progress_reports_shows_the_newest_without_nesting(viewer, qtbot, wait_for):
+    """A step that reports 300 times at once: napari's progress bar handles pending events while it
+    updates, so each queued report used to arrive inside the previous one's update (300 levels deep).
+    The dock's bar must end on the newest report, its updates never nested."""
+    import threading
+    import traceback
+
+    from napari_vlfe.widgets._common import StepWidget
+
+    class Flood(StepWidget):
+        run_label = "Flood"
+
+        def __init__(self, viewer):
+            super().__init__(viewer)
+            self.finish_layout()
+
+        def prepare(self):
+            gate = threading.Event()
+            self.gate = gate
+
+            def job(progress):
+                for k in range(300):
+                    progress(k + 1, 300, f"report {k + 1}")
+                gate.wait(30)  # the reports sit queued while the job lives
+                return None
+
+            return job, lambda result: None
+
+    widget = Flood(viewer)
+    viewer.window.add_dock_widget(widget)
+    depths = []
+    widget.progress_bar.changed.connect(lambda *_: depths.append(len(traceback.extract_stack())))
+    widget._start()
+    qtbot.waitUntil(lambda: widget.progress_bar.label == "report 300", timeout=30_000)
+    assert widget.progress_bar.value == 300
+    widget.gate.set()
+    wait_for(qtbot, widget)
+    assert depths and max(depths) - min(depths) < 20, (min(depths), max(depths))

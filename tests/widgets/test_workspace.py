@@ -341,3 +341,25 @@ def test_painting_in_3d_changes_the_labels(shown_viewer, qtbot, microspheres):
     # the brush (a sphere of brush_size around the first labelled voxel on the ray) stays near the block
     near = np.argwhere(painted)
     assert near[:, 1].min() >= 8 - 5 and near[:, 1].max() <= 15 + 5 and near[:, 2].min() >= 8 - 5
+
+
+def test_warm_up_pays_first_use_and_leaves_nothing_behind(shown_viewer, qtbot):
+    """Opening the dock makes and drops a layer of every kind the steps add (objects as int32 labels,
+    E/N/O with the class colours): nothing stays in the layer list, no units warning, and a user's
+    own layers in pixels are met in pixels."""
+    from napari.utils.notifications import notification_manager
+
+    own = shown_viewer.add_image(np.zeros((4, 4), np.float32), name="user frame", units="pixel")
+    start = len(notification_manager.records)
+    added = []
+    shown_viewer.layers.events.inserted.connect(lambda e: added.append((e.value.name, e.value.units)))
+    workspace = _workspace(shown_viewer, qtbot)
+    qtbot.waitUntil(lambda: workspace.warmed_up, timeout=30_000)
+    qtbot.wait(100)
+    assert list(shown_viewer.layers) == [own]
+    names = [n for n, _ in added]
+    # the user's 2D float image paid for that kind already
+    assert sorted(names) == sorted(["napari-vlfe warm-up points", "napari-vlfe warm-up image",
+                                    "napari-vlfe warm-up labels", "napari-vlfe warm-up classes"])
+    assert all(str(u) == "pixel" for _, units in added for u in units)
+    assert _warnings(notification_manager.records, start) == []

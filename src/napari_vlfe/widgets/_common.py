@@ -233,19 +233,33 @@ class StepWidget(Container):
             relay.progressed.emit(done, total, message)
 
         running = {"yes": True}
+        newest = {"report": None, "showing": False}
 
         def show(done: int, total: int, message: str) -> None:
             # progress goes to napari's progress bar; the status line keeps "working" and then the
             # result, whatever order the queued signals arrive in
             if not running["yes"]:
                 return
-            bar.total = max(total, 1)
-            bar.n = done
-            bar.set_description(message)
-            bar.refresh()
-            self.progress_bar.max = max(total, 1)  # the dock's own bar: napari's sits in a collapsed dock
-            self.progress_bar.value = min(done, max(total, 1))
-            self.progress_bar.label = message
+            newest["report"] = (done, total, message)
+            if newest["showing"]:
+                # napari's bar handles pending events while it updates, which delivers the next
+                # queued report inside this one: keep only the newest, shown by the outer call
+                # (reports piled up would otherwise nest one update in another, one level each)
+                return
+            newest["showing"] = True
+            try:
+                while newest["report"] is not None and running["yes"]:
+                    done, total, message = newest["report"]
+                    newest["report"] = None
+                    bar.total = max(total, 1)
+                    bar.n = done
+                    bar.set_description(message)
+                    bar.refresh()
+                    self.progress_bar.max = max(total, 1)  # the dock's own bar: napari's sits in a collapsed dock
+                    self.progress_bar.value = min(done, max(total, 1))
+                    self.progress_bar.label = message
+            finally:
+                newest["showing"] = False
 
         relay = _Relay(show)
 

@@ -71,6 +71,7 @@ class Workspace(QWidget):
         layout.addWidget(self.tabs)
         self.setMaximumWidth(DOCK_WIDTH_PX)
         self._placed = False
+        self.warmed_up = False
         self._link()
 
     def showEvent(self, event):  # noqa: N802 (Qt's name)
@@ -80,7 +81,24 @@ class Workspace(QWidget):
             from qtpy.QtCore import QTimer
 
             QTimer.singleShot(0, self.join_layer_column)
-            QTimer.singleShot(50, self.warm_up)
+            QTimer.singleShot(50, self._start_warm_up)
+
+    def _start_warm_up(self) -> None:
+        """The first-use costs that need no window (imports, the unit registry, layer models) in a
+        worker thread; then, back in the GUI thread, those that do (:meth:`warm_up`)."""
+        from napari.qt.threading import create_worker
+
+        worker = create_worker(_warm_up_models, _start_thread=False)
+        worker.finished.connect(self._warm_up_if_open)
+        self._warm_up_worker = worker  # held: a worker nobody holds may be collected mid-run
+        worker.start()
+
+    def _warm_up_if_open(self) -> None:
+        try:
+            if self._viewer.window is not None and self.isVisible():
+                self.warm_up()
+        except RuntimeError:  # the dock or the viewer closed while the worker ran
+            pass
 
     def warm_up(self) -> None:
         """Pay napari's first-use costs of the layer kinds the steps add (imports, controls, shaders:
@@ -88,17 +106,35 @@ class Workspace(QWidget):
         that adds such a layer (docs/ui_responsiveness.md)."""
         import numpy as np
 
+        from napari_vlfe._layers import class_labels_kwargs
+        from napari_vlfe.core.grid import VolumeGrid
         from napari_vlfe.widgets._common import _let_the_window_breathe
 
         layers = self._viewer.layers
-        for add, data in (("add_image", np.zeros((2, 2), np.float32)), ("add_points", np.zeros((1, 2))),
-                          ("add_image", np.zeros((2, 2, 2), np.float32)), ("add_labels", np.zeros((2, 2, 2), np.uint8))):
-            if any(type(layer).__name__.lower() == add[4:] and layer.ndim == data.ndim for layer in layers):
+        unit = str(layers[-1].units[-1]) if len(layers) else "um"
+        # objects are int32 labels, E/N/O uint8 labels with the class colours: napari converts each
+        # (dtype, colormap) kind to a texture with its own numba kernel, compiled or loaded on first use
+        objects = np.zeros((2, 2, 2), np.int32)
+        objects[0, 0, 0] = 1
+        classes = class_labels_kwargs(VolumeGrid.centred([0.0, 1.0], 2, 2, 1.0, 1.0), "napari-vlfe warm-up classes")
+        for add, data, kwargs in (("add_image", np.zeros((2, 2), np.float32), {}),
+                                  ("add_points", np.zeros((1, 2)), {}),
+                                  ("add_image", np.zeros((2, 2, 2), np.float32), {}),
+                                  ("add_labels", objects, {}),
+                                  ("add_labels", np.ones((2, 2, 2), np.uint8), classes)):
+            kind = add[4:]
+            if not kwargs and any(type(layer).__name__.lower() == kind and layer.ndim == data.ndim
+                                  and getattr(layer.data, "dtype", None) == data.dtype for layer in layers):
                 continue  # the user's own layers paid for it already
-            layer = getattr(self._viewer, add)(data, name=f"napari-vlfe warm-up {add[4:]}")
+            ndim = data.shape[1] if kind == "points" else data.ndim
+            # in the units of the layers there (um, as the steps' layers, in an empty viewer):
+            # napari warns when a viewer mixes units
+            kwargs = {"name": f"napari-vlfe warm-up {kind}", **kwargs, "units": (unit,) * ndim}
+            layer = getattr(self._viewer, add)(data, **kwargs)
             _let_the_window_breathe()
             layers.remove(layer)
             _let_the_window_breathe()
+        self.warmed_up = True
 
     def join_layer_column(self) -> bool:
         """Move the workspace's dock under napari's layer list, once, when first shown.
@@ -164,6 +200,19 @@ class Workspace(QWidget):
         keys = [k for k, *_ in TABS]
         self.tabs.setCurrentIndex(keys.index(key))
         return self.steps[key]
+
+
+def _warm_up_models() -> None:
+    """Layer models of the kinds the steps add, made and dropped in a worker thread: their first use
+    imports pandas (features), scikit-image's colour module (label colours) and scipy.linalg, and
+    builds pint's unit registry, 1-1.5 s that would otherwise stall the window when the first layer
+    is added. Models hold no Qt objects, so a worker may make them."""
+    import numpy as np
+    from napari.layers import Image, Labels, Points
+
+    Image(np.zeros((2, 2, 2), np.float32), units="um")
+    Labels(np.zeros((2, 2, 2), np.int32), units="um", features={"index": [0], "class": ["O"]})
+    Points(np.zeros((1, 2)), units="um")
 
 
 def _narrow(container) -> None:

@@ -51,6 +51,36 @@ def test_encode_conserves_light(small_side):
     assert raw.sum() == pytest.approx(lf.data[lf.aperture].sum(), rel=1e-5)
 
 
+def test_encode_is_the_adjoint_of_scipys_bilinear_sampling(small_side):
+    """Splatting is the transpose of bilinear sampling: <encode(L), I> = <L, sample(I)>, with the
+    sampling done by scipy's map_coordinates (order 1), not by this package. The sensor is cropped so
+    that the last lenslets hang over its edges; the image is zero on a two-pixel rim, where scipy's
+    edge rule and a dropped splat cannot differ."""
+    from scipy import ndimage
+
+    sample = synthetic_microsphere_sample(small_side, (6, 6), seed=None, rotation_deg=0.7)
+    lf, grid = sample.lightfield, sample.lenslet_grid
+    height, width = sample.raw.shape[0] - 5, sample.raw.shape[1] - 7
+    rng = np.random.default_rng(3)
+    values = rng.random(lf.data.shape) * lf.aperture[:, :, None, None]
+    probe = rng.random((height, width))
+    probe[:2], probe[-2:], probe[:, :2], probe[:, -2:] = 0, 0, 0, 0
+    encoded = encode_raw(type(lf)(values.astype(np.float32), lf.side, lf.aperture), grid, (height, width))
+    # every sample's sensor position: lenslet centre plus its pupil offset along the lattice vectors
+    n_v, n_u = values.shape[:2]
+    fu = (np.arange(n_u) - (n_u - 1) / 2) / n_u
+    fv = (np.arange(n_v) - (n_v - 1) / 2) / n_v
+    centres = grid.centres_xy()
+    pos = (centres[None, None] + fv[:, None, None, None, None] * np.asarray(grid.step_t_xy)
+           + fu[None, :, None, None, None] * np.asarray(grid.step_s_xy))
+    sampled = ndimage.map_coordinates(probe, [pos[..., 1].ravel(), pos[..., 0].ravel()], order=1,
+                                      mode="constant", cval=0.0).reshape(values.shape)
+    assert (pos[..., 0].max() > width) and (pos[..., 1].max() > height)  # lenslets over the edges
+    lhs = float((encoded.astype(np.float64) * probe).sum())
+    rhs = float((values.astype(np.float32).astype(np.float64) * sampled).sum())
+    assert lhs == pytest.approx(rhs, rel=1e-5)
+
+
 def test_decode_rejects_frame_of_other_shape(guv_lightfield):
     with pytest.raises(ValueError, match="calibrated on a"):
         decode_lightfield(np.zeros((100, 100)), guv_lightfield.lenslet_grid, guv_lightfield.side)

@@ -171,14 +171,18 @@ def encode_raw(lightfield: LightField, lenslet_grid: LensletGrid, image_shape: t
     values = np.where(lightfield.aperture[:, :, None, None], lightfield.data, 0.0).ravel().astype(np.float64)
     x, y = x.ravel(), y.ravel()
     x0, y0 = np.floor(x).astype(np.int64), np.floor(y).astype(np.int64)
-    fx, fy = x - x0, y - y0
-    out = np.zeros(h * w, dtype=np.float64)
-    for dy, wy in ((0, 1 - fy), (1, fy)):
-        for dx, wx in ((0, 1 - fx), (1, fx)):
-            xi, yi = x0 + dx, y0 + dy
-            ok = (xi >= 0) & (xi < w) & (yi >= 0) & (yi < h)
-            out += np.bincount((yi * w + xi)[ok], weights=(values * wx * wy)[ok], minlength=h * w)
-    return out.reshape(h, w).astype(np.float32)
+    # on a sensor padded by one pixel all round, the four pixels around every sample that touches the
+    # sensor are inside: one bincount of the four corners (half the time of four), the pad dropped after
+    ok = (x0 >= -1) & (x0 < w) & (y0 >= -1) & (y0 < h)
+    x0, y0, values = x0[ok], y0[ok], values[ok]
+    fx, fy = x[ok] - x0, y[ok] - y0
+    padded_w = w + 2
+    corner = (y0 + 1) * padded_w + (x0 + 1)
+    index = np.concatenate([corner, corner + 1, corner + padded_w, corner + padded_w + 1])
+    weights = np.concatenate([values * (1 - fx) * (1 - fy), values * fx * (1 - fy),
+                              values * (1 - fx) * fy, values * fx * fy])
+    out = np.bincount(index, weights=weights, minlength=(h + 2) * padded_w).reshape(h + 2, padded_w)
+    return out[1:-1, 1:-1].astype(np.float32)
 
 
 def perspective_views(lightfield: LightField) -> np.ndarray:

@@ -126,10 +126,9 @@ class Workspace(QWidget):
             if not kwargs and any(type(layer).__name__.lower() == kind and layer.ndim == data.ndim
                                   and getattr(layer.data, "dtype", None) == data.dtype for layer in layers):
                 continue  # the user's own layers paid for it already
-            ndim = data.shape[1] if kind == "points" else data.ndim
             # in the units of the layers there (um, as the steps' layers, in an empty viewer):
             # napari warns when a viewer mixes units
-            kwargs = {"name": f"napari-vlfe warm-up {kind}", **kwargs, "units": (unit,) * ndim}
+            kwargs = {"name": f"napari-vlfe warm-up {kind}", **kwargs, "units": (unit,) * data.ndim}
             layer = getattr(self._viewer, add)(data, **kwargs)
             _let_the_window_breathe()
             layers.remove(layer)

@@ -244,8 +244,8 @@ pattern index, exposure, targeted and spared object ids, predicted and measured 
 pymmcore-plus is what runs the devices, so numpy 2 stays; the extension's containers
 (`PatternedOptogeneticStimulusSite`, `OptogeneticStimulusTarget`, `PhotostimulationTable`) map onto
 the core types above one for one (site, target ids in the table, one row per stimulus), so a
-conversion is possible once the extension admits numpy 2. `make test` installs pymmcore-plus, pynwb and
-pymmcore-widgets in one environment, and the tests read back every NWB file they write with pynwb.
+conversion is possible once the extension admits numpy 2. `make test` installs pymmcore-plus, pynwb,
+pymmcore-widgets and napari-micromanager in one environment, and the tests read back every NWB file they write with pynwb.
 """
     write_text_atomic(docs / "closed_loop.md", text)
     return text

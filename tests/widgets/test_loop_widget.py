@@ -67,3 +67,36 @@ def test_pymmcore_widgets_dock_against_the_simulated_core(make_napari_viewer, qt
     image = core.getImage()
     assert image.shape == camera.sensor_shape() and image.max() > 0
     core.unloadAllDevices()
+
+
+def test_napari_micromanager_window_drives_the_simulated_core(make_napari_viewer, qtbot, loop_world, monkeypatch):
+    """napari-micromanager's own main window, given the UniMMCore holding the DLPC900 SLM and the
+    simulated light-field camera: a snap through the core reaches napari as its "preview" layer, the
+    camera's frame under the pattern the SLM shows, and the window leaves the devices to their owner."""
+    from napari_micromanager.main_window import MainWindow
+
+    from napari_vlfe.device.mm import simulated_core
+
+    # napari's test fixture stands a bare QWidget in for the console, which napari-micromanager would
+    # push its names into; without napari-console installed (as here) a real viewer has no console
+    monkeypatch.setattr("napari._qt.qt_viewer.QtViewer._get_console", lambda self: None)
+    core, slm, camera = simulated_core(loop_world)
+    viewer = make_napari_viewer(show=True)
+    window = MainWindow(viewer, mmcore=core)
+    viewer.window.add_dock_widget(window, name="Micro-Manager", area="top")
+    assert window.core is core
+    dark = np.zeros((1080, 1920), np.uint8)
+    core.setSLMImage(dark)
+    core.displaySLMImage()
+    core.snap()
+    qtbot.waitUntil(lambda: "preview" in viewer.layers, timeout=30_000)
+    under_dark = np.asarray(viewer.layers["preview"].data, float)
+    assert under_dark.shape == camera.sensor_shape()
+    core.setSLMImage(np.full((1080, 1920), 255, np.uint8))
+    core.displaySLMImage()
+    core.snap()
+    qtbot.waitUntil(lambda: np.asarray(viewer.layers["preview"].data, float).mean() > under_dark.mean() + 1,
+                    timeout=30_000)
+    window._cleanup()
+    assert core.getSLMDevice() and core.getCameraDevice()  # not unloaded: the window does not own the core
+    core.unloadAllDevices()

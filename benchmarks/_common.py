@@ -37,3 +37,21 @@ def measure(function, repeats: int = 3):
 
 def machine() -> str:
     return f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores, Python {platform.python_version()}"
+
+
+def bench_main(bench, description: str, quick_help: str, argv=None) -> None:
+    """The command line of a benchmark that writes one doc: ``--docs``, ``--quick`` (``quick_help``
+    says what it keeps) and ``--numba-threads``; ``bench(docs_path, quick=...)`` returns the path
+    it wrote."""
+    import argparse
+
+    import numba
+
+    parser = argparse.ArgumentParser(description=description)
+    parser.add_argument("--docs", default="docs", help="output folder (default: docs)")
+    parser.add_argument("--quick", action="store_true", help=quick_help)
+    parser.add_argument("--numba-threads", type=int, default=0, help="numba threads (default: all cores)")
+    args = parser.parse_args(argv)
+    if args.numba_threads:
+        numba.set_num_threads(args.numba_threads)
+    print(f"wrote {bench(Path(args.docs), quick=args.quick)}")

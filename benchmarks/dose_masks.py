@@ -15,6 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
+from benchmarks._common import bench_main
 from napari_vlfe._figures import _pyplot, save_figure
 from napari_vlfe._tables import format_markdown_table
 from napari_vlfe.core.illumination.dose import (
@@ -339,18 +340,7 @@ a ray, so every budget holds; rounding to nearest can exceed a budget (the colum
 
 
 def main(argv=None) -> None:
-    import argparse
-
-    import numba
-
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--docs", default="docs", help="output folder (default: docs)")
-    parser.add_argument("--quick", action="store_true", help="two scenes and one tolerance (a smoke run)")
-    parser.add_argument("--numba-threads", type=int, default=0, help="numba threads (default: all cores)")
-    args = parser.parse_args(argv)
-    if args.numba_threads:
-        numba.set_num_threads(args.numba_threads)
-    print(f"wrote {bench_dose_masks(Path(args.docs), quick=args.quick)}")
+    bench_main(bench_dose_masks, __doc__.splitlines()[0], "two scenes and one tolerance (a smoke run)", argv)
 
 
 if __name__ == "__main__":

@@ -1,13 +1,16 @@
 """Atomic file writing: a temporary file in the target folder, then ``os.replace``.
 
-An interrupted write leaves the previous file (or none) in place, never half a file.
+An interrupted write leaves the previous file (or none) in place, never half a file. A folder is
+written the same way: staged beside its target, then swapped in (:func:`swap_in_folder`).
 """
 
 from __future__ import annotations
 
 import contextlib
 import os
+import shutil
 import tempfile
+import uuid
 from collections.abc import Callable, Iterator
 from pathlib import Path
 
@@ -47,3 +50,22 @@ def write_atomic(path: str | os.PathLike, writer: Callable[[Path], object]) -> P
 
 def write_text_atomic(path: str | os.PathLike, text: str) -> Path:
     return write_atomic(path, lambda tmp: tmp.write_text(text, encoding="utf-8"))
+
+
+def swap_in_folder(staging: str | os.PathLike, target: str | os.PathLike) -> Path:
+    """Rename the finished folder ``staging`` onto ``target`` (same parent folder); an old
+    ``target`` is moved aside first and removed after, or put back if the rename fails."""
+    staging, target = Path(staging), Path(target)
+    old = None
+    if target.exists():
+        old = target.parent / f".{target.name}-old-{uuid.uuid4().hex[:8]}"
+        os.replace(target, old)
+    try:
+        os.replace(staging, target)
+    except BaseException:
+        if old is not None:
+            os.replace(old, target)
+        raise
+    if old is not None:
+        shutil.rmtree(old, ignore_errors=True)
+    return target

@@ -38,6 +38,7 @@ from pathlib import Path
 import numpy as np
 
 from napari_vlfe.core.grid import VolumeGrid
+from napari_vlfe.core.io.atomic import swap_in_folder
 
 __all__ = ["save_loop_session", "load_loop_session", "LoopSession", "export_nwb", "is_loop_session", "FORMAT",
            "save_device_calibration", "load_device_calibration"]
@@ -106,27 +107,11 @@ def save_loop_session(result, folder, *, started_at: dt.datetime | None = None, 
             if path.is_file():
                 with open(path, "rb") as handle:
                     os.fsync(handle.fileno())
-        _swap_in(staging, folder)
+        swap_in_folder(staging, folder)
     except BaseException:
         shutil.rmtree(staging, ignore_errors=True)
         raise
     return folder
-
-
-def _swap_in(staging: Path, folder: Path) -> None:
-    """Rename the finished folder onto the target; an old one is moved aside first, then removed."""
-    old = None
-    if folder.exists():
-        old = folder.parent / f".{folder.name}-old-{uuid.uuid4().hex[:8]}"
-        os.replace(folder, old)
-    try:
-        os.replace(staging, folder)
-    except BaseException:
-        if old is not None:
-            os.replace(old, folder)
-        raise
-    if old is not None:
-        shutil.rmtree(old, ignore_errors=True)
 
 
 def _jsonable(value):
@@ -303,7 +288,7 @@ def save_device_calibration(measured, lenslet_grid, setup, folder) -> Path:
                  "n_patterns": measured.n_patterns, "upload_s": measured.upload_s, "capture_s": measured.capture_s,
                  "decode_s": measured.decode_s, "camera_bound_s": measured.camera_bound_s}
         (staging / "calibration.json").write_text(json.dumps(index, indent=2) + "\n", encoding="utf-8")
-        _swap_in(staging, folder)
+        swap_in_folder(staging, folder)
     except BaseException:
         shutil.rmtree(staging, ignore_errors=True)
         raise

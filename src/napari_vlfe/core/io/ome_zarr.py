@@ -10,13 +10,14 @@ readers never see half a store.
 
 from __future__ import annotations
 
-import os
 import shutil
 import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+
+from napari_vlfe.core.io.atomic import swap_in_folder
 
 __all__ = ["write_ome_zarr", "read_ome_zarr", "OmeZarrVolume", "is_ome_zarr"]
 
@@ -113,13 +114,7 @@ def write_ome_zarr(path, data, spacing_um, *, time_interval_s: float | None = No
         write_image(array, group, scale_factors=tuple(factors), axes=axes, scale=scale, axes_units=units,
                     name=name, storage_options={"chunks": chunks})
         group.attrs["napari_vlfe"] = dict(attributes or {})
-        if path.exists():
-            old = Path(tempfile.mkdtemp(prefix=f".{path.name}.old.", dir=path.parent))
-            os.replace(path, old / path.name)
-            os.replace(staging, path)
-            shutil.rmtree(old, ignore_errors=True)
-        else:
-            os.replace(staging, path)
+        swap_in_folder(staging, path)
     except BaseException:
         shutil.rmtree(staging, ignore_errors=True)
         raise

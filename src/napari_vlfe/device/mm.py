@@ -55,6 +55,7 @@ class DLPC900SLM(SLMDevice):
         self._upload_s = 0.0
         self._usb_reports = 0
         self._triggered = False
+        self._pending = None  # a sequence loaded by send_sequence, uploaded by start_sequence
 
     # -- lifecycle -------------------------------------------------------------------------------
     def initialize(self) -> None:
@@ -124,10 +125,9 @@ class DLPC900SLM(SLMDevice):
         self._pending = (frames > 0, [exposure] * len(frames))
 
     def start_sequence(self) -> None:
-        pending = getattr(self, "_pending", None)
-        if pending is None:
+        if self._pending is None:
             raise RuntimeError("no sequence loaded: call loadSLMSequence first")
-        self._upload(*pending, wait_for_trigger=True)
+        self._upload(*self._pending, wait_for_trigger=True)
 
     def stop_sequence(self) -> None:
         self.driver.stop()

@@ -11,13 +11,13 @@ from pathlib import Path
 import numpy as np
 
 from napari_vlfe._tables import format_markdown_table
-from napari_vlfe.core.illumination.raycast import raycast_masks
+from napari_vlfe.core.illumination.masks import compute_mask
 from napari_vlfe.core.io.atomic import write_text_atomic
+from napari_vlfe.core.optics.mla2 import Mla2Geometry, mask_to_frame
 from napari_vlfe.core.optics.presets import paper_60x_setup
 from napari_vlfe.core.optics.rays import RayBundle
 from napari_vlfe.core.simulation.samples import paper_fig2_grid, random_sphere_labels
 from napari_vlfe.device import protocol as p
-from napari_vlfe.device.frames import Mla2Geometry, mask_to_frame
 
 from ._common import DOCS, machine, measure
 
@@ -59,12 +59,13 @@ def main() -> None:
     index = geometry.pixel_rays()
     cases = {}
     for name, fraction in (("S2 mask, sparse scene (0.16 %)", 0.0016), ("S2 mask, dense scene (12.25 %)", 0.1225)):
-        mask = raycast_masks(random_sphere_labels(grid, fraction, seed=1), grid, rays)["S2"]
+        mask = compute_mask(random_sphere_labels(grid, fraction, seed=1), grid, rays, "S2", predict=False).mask
         cases[name] = (mask_to_frame(mask, geometry, 0.5, index)[None], TARGET_MS["mask"])
     cases["random pixels (worst case)"] = (np.random.default_rng(0).random((1, 1080, 1920)) > 0.5, TARGET_MS["random"])
     # 24 different masks: S2 of 24 dense scenes drawn with different seeds
     cases["24 different S2 masks in one image (dense)"] = (np.stack([
-        mask_to_frame(raycast_masks(random_sphere_labels(grid, 0.1225, seed=100 + k), grid, rays)["S2"], geometry, 0.5,
+        mask_to_frame(compute_mask(random_sphere_labels(grid, 0.1225, seed=100 + k), grid, rays, "S2",
+                                   predict=False).mask, geometry, 0.5,
                       index) for k in range(24)]), TARGET_MS["24 masks"])
     stored = np.load(GOLDEN / "twentyfour_patterns_1920x1080_patterns.npz")
     golden_patterns = np.unpackbits(stored["patterns"], axis=-1, count=int(stored["shape"][-1])).astype(bool)

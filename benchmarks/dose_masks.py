@@ -21,20 +21,21 @@ from napari_vlfe._tables import format_markdown_table
 from napari_vlfe.core.illumination.dose import (
     DOSE_METRIC_HEADER,
     TARGET_HEADER,
-    dose_mask,
     dose_metrics,
     open_field_dose,
     scale_to_budgets,
     target_feasibility,
 )
-from napari_vlfe.core.illumination.raycast import LABEL_E, LABEL_N, STRATEGIES, raycast_masks
-from napari_vlfe.core.illumination.solvers import projected_fista, sart
+from napari_vlfe.core.illumination.masks import compute_mask
+from napari_vlfe.core.illumination.raycast import STRATEGIES, raycast_masks
 from napari_vlfe.core.illumination.transport import transport_matrix
 from napari_vlfe.core.io.atomic import write_text_atomic
+from napari_vlfe.core.labels import LABEL_E, LABEL_N
+from napari_vlfe.core.optics.mla2 import Mla2Geometry, frame_to_mask
 from napari_vlfe.core.optics.presets import paper_60x_setup
 from napari_vlfe.core.optics.rays import RayBundle
 from napari_vlfe.core.simulation.samples import paper_fig2_grid, random_sphere_labels
-from napari_vlfe.device.frames import Mla2Geometry, frame_to_mask, mask_to_bitplanes, mask_to_equal_frames
+from napari_vlfe.device.frames import mask_to_bitplanes, mask_to_equal_frames
 
 from .masks import scenes as mask_scenes
 
@@ -60,6 +61,12 @@ def scenes(grid) -> dict:
     return out
 
 
+def _dose(B, labels, grid, rays, **options):
+    """compute_mask's dose strategy on B, predicting nothing beyond its own dose metrics."""
+    return compute_mask(labels, grid, rays, "dose", dose=DOSE, budget=BUDGET, transport=B, predict=False,
+                        **options).solver
+
+
 def _rows(B, labels, grid, rays, quick: bool):
     """(method, time s, DoseMetrics, note) for every method on one scene."""
     rows = []
@@ -69,16 +76,17 @@ def _rows(B, labels, grid, rays, quick: bool):
                      "binary ray cast (one shared pass), dimmed to the budgets"))
     # the least-squares solvers aimed at the dose itself: v = d F at E and 0 at N
     target = np.where(B.row_class == LABEL_E, DOSE * open_field_dose(grid, rays), 0.0)
-    for label, solve in (("SART 50", lambda: sart(B, target, n_iter=50).r),
-                         ("FISTA 100", lambda: projected_fista(B, target, n_iter=100).r)):
-        r, t = _timed(solve, 1)
-        rows.append((label, t, dose_metrics(B, scale_to_budgets(B, r, BUDGET), DOSE, BUDGET),
+    for label, strategy, n_iter in (("SART 50", "SART", 50), ("FISTA 100", "FISTA", 100)):
+        solved = compute_mask(labels, grid, rays, strategy, n_iter=n_iter, target=target, transport=B, predict=False)
+        rows.append((label, solved.timings.mask_s,
+                     dose_metrics(B, scale_to_budgets(B, solved.mask, BUDGET), DOSE, BUDGET),
                      "least squares v = dose at E, 0 at N, dimmed to the budgets"))
     exact, first_order = {}, {}
     for objective in ("light", "weakest"):
         start = time.perf_counter()
         try:
-            result = dose_mask(B, DOSE, BUDGET, objective=objective, method="exact", time_limit_s=EXACT_LIMIT_S)
+            result = _dose(B, labels, grid, rays, objective=objective,
+                           solver_options={"method": "exact", "time_limit_s": EXACT_LIMIT_S})
         except RuntimeError as exc:
             result, failure = None, str(exc)  # PDHG's certified gap is the only bound then
         t = time.perf_counter() - start
@@ -89,9 +97,9 @@ def _rows(B, labels, grid, rays, quick: bool):
             rows.append((f"dose, {objective}, exact", t, result.metrics,
                          f"HiGHS; objective {result.objective_value:.6g}"))
         for tol in ((TARGET_GAP,) if quick else (TARGET_GAP, 0.001)):
-            pdhg, t = _timed(lambda objective=objective, tol=tol: dose_mask(
-                B, DOSE, BUDGET, objective=objective, method="pdhg", tol=tol, max_iter=3000,
-                time_limit_s=PDHG_LIMIT_S), 1)
+            pdhg, t = _timed(lambda objective=objective, tol=tol: _dose(
+                B, labels, grid, rays, objective=objective, solver_options={
+                    "method": "pdhg", "tol": tol, "max_iter": 3000, "time_limit_s": PDHG_LIMIT_S}), 1)
             if tol == TARGET_GAP:
                 first_order[objective] = (pdhg, t)
             off = "" if result is None else f"; off the exact optimum by {_off(pdhg, result):.2%}"
@@ -105,16 +113,16 @@ def _off(result, reference) -> float:
     return abs(result.objective_value - reference.objective_value) / max(abs(reference.objective_value), 1e-300)
 
 
-def _speed(B, exact: dict, first_order: dict, repeats: int):
+def _speed(B, labels, grid, rays, exact: dict, first_order: dict, repeats: int):
     """PDHG stopped at a certified gap of 2 %: its time (median of ``repeats``; the run of the table
     when 1), and how far it is from the exact optimum."""
     out = []
     for objective, (reference, t_exact) in exact.items():
         result, t = first_order[objective]
         if repeats > 1:
-            result, t = _timed(lambda objective=objective: dose_mask(
-                B, DOSE, BUDGET, objective=objective, method="pdhg", tol=TARGET_GAP, max_iter=3000,
-                time_limit_s=PDHG_LIMIT_S), repeats)
+            result, t = _timed(lambda objective=objective: _dose(
+                B, labels, grid, rays, objective=objective, solver_options={
+                    "method": "pdhg", "tol": TARGET_GAP, "max_iter": 3000, "time_limit_s": PDHG_LIMIT_S}), repeats)
         out.append((objective, t, None if reference is None else _off(result, reference), result, t_exact,
                     reference is not None))
     return out
@@ -211,9 +219,10 @@ def bench_dose_masks(docs: Path = Path("docs"), quick: bool = False) -> Path:
     rays = RayBundle.from_side(setup.illumination)
     unit = open_field_dose(grid, rays)
     # the first calls: numba compiles the PDHG kernels or loads them from its cache
-    probe = transport_matrix(random_sphere_labels(grid, 0.01, seed=5), grid, rays, 0.9)
+    probe_labels = random_sphere_labels(grid, 0.01, seed=5)
+    probe = transport_matrix(probe_labels, grid, rays, 0.9)
     start = time.perf_counter()
-    dose_mask(probe, DOSE, BUDGET, max_iter=16)
+    _dose(probe, probe_labels, grid, rays, solver_options={"max_iter": 16})
     first = time.perf_counter() - start
     chosen = scenes(grid)
     if quick:
@@ -231,7 +240,7 @@ def bench_dose_masks(docs: Path = Path("docs"), quick: bool = False) -> Path:
                                         DOSE_METRIC_HEADER)) + [note] for name, t, m, note in rows]))
         if scene.startswith(("paper scale", "dense")):
             repeats = 1 if quick or scene.startswith("dense") else 3
-            for objective, t, off, result, t_exact, solved in _speed(B, exact, first_order, repeats):
+            for objective, t, off, result, t_exact, solved in _speed(B, labels, grid, rays, exact, first_order, repeats):
                 # within 2 % of the optimum: measured against HiGHS's optimum, or, where HiGHS did not
                 # finish, certified by PDHG's own dual bound
                 gap = result.info["certified_gap"]
@@ -243,8 +252,8 @@ def bench_dose_masks(docs: Path = Path("docs"), quick: bool = False) -> Path:
         if scene == "E behind N" or (quick and scene.startswith("paper scale")):
             quantisation = (scene, *_quantisation(B, rays, (exact["light"][0] or first_order["light"][0]).mask))
         if scene == "E behind N" or (quick and feasibility is None):
-            table = target_feasibility(B, DOSE, BUDGET, s2_mask=masks["S2"])
-            feasibility = (scene, table)
+            # each E object's own LPs (no joint mask needed): target_feasibility alone
+            feasibility = (scene, target_feasibility(B, DOSE, BUDGET, s2_mask=masks["S2"]))
     _pareto(all_rows, docs / "dose_pareto.png")
     quantisation_text = ""
     if quantisation is not None:

@@ -13,8 +13,8 @@ import numpy as np
 from napari_vlfe._figures import _pyplot, save_figure
 from napari_vlfe._paths import sample_data_dir
 from napari_vlfe._tables import format_markdown_table
-from napari_vlfe.core.illumination.raycast import LABEL_E, LABEL_N
 from napari_vlfe.core.io.atomic import write_text_atomic
+from napari_vlfe.core.labels import LABEL_E, LABEL_N
 from napari_vlfe.core.metrics import format_contrast
 from napari_vlfe.core.simulation.engine import simulate
 from napari_vlfe.core.simulation.scene import load_scene

@@ -19,11 +19,12 @@ from benchmarks._common import bench_main
 from napari_vlfe._figures import _pyplot, save_figure
 from napari_vlfe._tables import format_markdown_table
 from napari_vlfe.core.grid import VolumeGrid
+from napari_vlfe.core.illumination.masks import compute_mask
 from napari_vlfe.core.illumination.metrics import METRIC_HEADER, mask_metrics
-from napari_vlfe.core.illumination.raycast import LABEL_E, LABEL_N, STRATEGIES, raycast_mask, raycast_masks
-from napari_vlfe.core.illumination.solvers import projected_fista, sart
+from napari_vlfe.core.illumination.raycast import STRATEGIES, raycast_masks
 from napari_vlfe.core.illumination.transport import transport_matrix
 from napari_vlfe.core.io.atomic import write_text_atomic
+from napari_vlfe.core.labels import LABEL_E, LABEL_N
 from napari_vlfe.core.optics.presets import paper_60x_setup
 from napari_vlfe.core.optics.rays import RayBundle
 from napari_vlfe.core.optics.sampling import OpticalSide, PixelDevice
@@ -64,16 +65,25 @@ def scenes(grid: VolumeGrid) -> dict:
     }
 
 
+def _median_mask(labels, grid, rays, strategy, repeats=5, **options):
+    """compute_mask's result and the median of its own time for the mask (the cast or the solve, not
+    the validation around it), over ``repeats`` calls."""
+    results = [compute_mask(labels, grid, rays, strategy, predict=False, **options) for _ in range(repeats)]
+    return results[-1], statistics.median(r.timings.mask_s for r in results)
+
+
 def _evaluate(labels, grid, rays, alpha, sart_iterations):
     rows = []
-    # each strategy alone (its own call, as a user asks for one mask), and the shared pass that
-    # computes all three states at once (what the demo and the widget run)
-    alone = {name: _median_time(lambda name=name: raycast_mask(labels, grid, rays, name))[1] for name in STRATEGIES}
-    masks, t_cast = _median_time(lambda: raycast_masks(labels, grid, rays))
     B, t_b = _median_time(lambda: transport_matrix(labels, grid, rays, alpha), 3)
+    # each strategy alone (its own call, as a user asks for one mask), and the shared pass that
+    # computes all three states at once
+    masks, alone = {}, {}
     for name in STRATEGIES:
-        m = mask_metrics(B, masks[name], masks["S1"])
-        rows.append((name, alone[name], m, "ray cast of this strategy alone"))
+        result, alone[name] = _median_mask(labels, grid, rays, name)
+        masks[name] = result.mask
+    _, t_cast = _median_time(lambda: raycast_masks(labels, grid, rays))
+    for name in STRATEGIES:
+        rows.append((name, alone[name], mask_metrics(B, masks[name], masks["S1"]), "ray cast of this strategy alone"))
     rows.append(("S1+S2+S3 shared pass", t_cast, mask_metrics(B, masks["S2"], masks["S1"]),
                  "one ray-cast pass for all three masks (metrics of S2)"))
     s2 = masks["S2"]
@@ -81,18 +91,22 @@ def _evaluate(labels, grid, rays, alpha, sart_iterations):
     warm = s2 / scale if scale > 0 else None
     sart500 = None
     for k in sart_iterations:
-        result, t = _median_time(lambda k=k: sart(B, n_iter=k), 1 if k >= 50 else 3)
-        rows.append((f"SART {k}", t, mask_metrics(B, result.r, masks["S1"]), "cold start"))
+        repeats = 1 if k >= 50 else 3
+        result, t = _median_mask(labels, grid, rays, "SART", repeats, n_iter=k, transport=B)
+        rows.append((f"SART {k}", t, mask_metrics(B, result.mask, masks["S1"]), "cold start"))
         if k == max(sart_iterations):
-            sart500 = result
+            sart500 = result.solver
         if warm is not None:
-            result, t = _median_time(lambda k=k: sart(B, n_iter=k, x0=warm), 1 if k >= 50 else 3)
-            rows.append((f"SART {k} warm", t, mask_metrics(B, result.r, masks["S1"]), "warm start from S2"))
+            result, t = _median_mask(labels, grid, rays, "SART", repeats, n_iter=k, x0=warm, transport=B)
+            rows.append((f"SART {k} warm", t, mask_metrics(B, result.mask, masks["S1"]), "warm start from S2"))
     # "the residual of 500 SART iterations", to 0.1 %: where SART has reached the optimum exactly
     # (opaque scenes), FISTA only approaches it asymptotically
     target = sart500.residuals[-1] * 1.001
-    fista, t_fista = _median_time(lambda: projected_fista(B, n_iter=2000, target_residual=target), 1)
-    rows.append((f"FISTA to SART-{max(sart_iterations)} residual", t_fista, mask_metrics(B, fista.r, masks["S1"]),
+    fista_result, t_fista = _median_mask(labels, grid, rays, "FISTA", 1, n_iter=2000, transport=B,
+                                         solver_options={"target_residual": target})
+    fista = fista_result.solver
+    rows.append((f"FISTA to SART-{max(sart_iterations)} residual", t_fista,
+                 mask_metrics(B, fista_result.mask, masks["S1"]),
                  f"{fista.iterations} iterations, {'reached' if fista.converged else 'did not reach'} the target"))
     return rows, alone, t_cast, t_b, B, fista, t_fista
 
@@ -142,7 +156,7 @@ def _scaling(setup, grid, labels, alpha):
     for name, rays, g, lab in (("1x rays, 1x voxels", rays_1, grid, labels), ("4x rays, 1x voxels", rays_4, grid, labels),
                                ("1x rays, 4x voxels", rays_1, fine, labels_fine)):
         raycast_masks(lab, g, rays)
-        _, t_s2 = _median_time(lambda lab=lab, g=g, rays=rays: raycast_mask(lab, g, rays, "S2"))
+        _, t_s2 = _median_mask(lab, g, rays, "S2")
         _, t_cast = _median_time(lambda lab=lab, g=g, rays=rays: raycast_masks(lab, g, rays))
         B, t_b = _median_time(lambda lab=lab, g=g, rays=rays: transport_matrix(lab, g, rays, alpha), 3)
         rows.append([name, f"{rays.n_rays:,}", f"{int(np.count_nonzero(lab)):,}", f"{1e3 * t_s2:.2f}",
@@ -166,9 +180,7 @@ def bench_masks(docs: Path = Path("docs"), quick: bool = False) -> Path:
     start = time.perf_counter()
     probe_b = transport_matrix(probe, grid, rays, 0.9)
     first_b = time.perf_counter() - start
-    start = time.perf_counter()
-    sart(probe_b, n_iter=1)
-    first_solve = time.perf_counter() - start
+    first_solve = compute_mask(probe, grid, rays, "SART", n_iter=1, transport=probe_b, predict=False).timings.mask_s
     sart_iterations = (1, 10) if quick else SART_ITERATIONS
     all_rows, tables, perf, notes = {}, [], [], []
     chosen = dict(list(scenes(grid).items())[:2]) if quick else scenes(grid)
@@ -208,7 +220,8 @@ few rays per direction that can reach them) or by walking every ray, whichever a
 cheaper; both give the same masks and the same B (tested). B holds float32 values, int32 indices.
 
 Times are warm medians (5 runs for ray casts, 3 for B and short solves, 1 for 50 and more iterations).
-Each strategy is timed alone (`raycast_mask(..., strategy)`, one call per mask), and the shared pass
+Each strategy is timed alone (`compute_mask(..., strategy)`, one call per mask, its own time for the
+mask), and the shared pass
 that computes all three (`raycast_masks`) is timed apart: it is not divided among them. Cold start, in
 this process, before the warm runs (numba compiles the kernels or loads them from its cache): ray cast
 {first_cast:.2f} s, B {first_b:.2f} s, first solver call {first_solve:.2f} s.

@@ -267,3 +267,86 @@ def test_cli_calibrates_and_runs_the_closed_loop_on_the_simulated_pair(tmp_path,
     # a real-hardware run needs its set-up, white frame and calibration, and says which is missing
     assert main(["closed-loop", "--config", str(tmp_path / "none.cfg")]) == 2
     assert "--setup" in capsys.readouterr().err
+
+
+@pytest.fixture(scope="module")
+def labelled_session(tmp_path_factory):
+    """A session folder with E/N/O labels on a small grid and the paper's 60x set-up: E spheres deep,
+    N spheres in front of them, as a user saves it from napari."""
+    import numpy as np
+
+    from napari_vlfe.core.grid import VolumeGrid
+    from napari_vlfe.core.io.session import Session, save_session
+    from napari_vlfe.core.optics.presets import paper_60x_setup
+
+    setup = paper_60x_setup()
+    grid = VolumeGrid.centred(np.linspace(-12, 12, 9), 24, 24, 2.5, 2.5)
+    labels = np.zeros(grid.shape, np.uint8)
+    labels[6, 8:12, 8:12] = 1
+    labels[2, 8:12, 8:12] = 2
+    labels[6, 14:17, 14:17] = 1
+    folder = tmp_path_factory.mktemp("session") / "targets"
+    save_session(Session(setup=setup, grid=grid, labels=labels), folder)
+    return folder, labels, grid
+
+
+def test_mask_from_a_session_puts_no_light_on_n(labelled_session, tmp_path, capsys):
+    """``napari-vlfe mask``: S2 lights no ray through N (the paper's definition), so the predicted light
+    read back by tifffile from the OME-TIFF is 0 on every N voxel, with the grid's physical sizes, and
+    the DMD frame read back as a PNG by imageio has its mirrors on."""
+    import json
+
+    import imageio.v3 as iio
+    import numpy as np
+    import tifffile
+
+    folder, labels, grid = labelled_session
+    assert main(["mask", str(folder), "--strategy", "S2", "--out", str(tmp_path), "--quiet"]) == 0
+    assert "S2 mask: contrast E/N inf" in capsys.readouterr().out
+    with tifffile.TiffFile(tmp_path / "illumination_S2.ome.tif") as tif:
+        light = tif.asarray()
+        pixels = tif.ome_metadata
+    assert light.shape == labels.shape
+    assert np.all(light[labels == 2] == 0) and light[labels == 1].max() > 0 and np.all(light[labels == 0] == 0)
+    assert f'PhysicalSizeZ="{grid.spacing_um[0]}"' in pixels and f'PhysicalSizeX="{grid.spacing_um[2]}"' in pixels
+    mask = tifffile.imread(tmp_path / "mask_S2.tif")
+    assert mask.shape == (22, 22, 35, 46) and set(np.unique(mask)) <= {0.0, 1.0}
+    record = json.loads((tmp_path / "mask_S2.json").read_text())
+    assert record["contrast"] is None and record["n_leakage_zero"] and record["dmd_frames"] == 1
+    assert record["illumination_side"] == "the session's set-up"
+    frame = iio.imread(tmp_path / "dmd_S2" / "frame_000.png")
+    assert frame.shape == (768, 1024) and 0 < np.count_nonzero(frame) < frame.size
+
+
+def test_mask_from_an_ome_tiff_with_a_dose_and_a_comparison(labelled_session, tmp_path, guv_dir):
+    import json
+
+    import numpy as np
+
+    from napari_vlfe.core.grid import Volume
+    from napari_vlfe.core.io.volume_io import write_ome_tiff
+
+    _, labels, grid = labelled_session
+    source = write_ome_tiff(Volume(labels, grid, "labels"), tmp_path / "labels.ome.tif")
+    out = tmp_path / "out"
+    assert main(["mask", str(source), "--setup", str(guv_dir / "setup.json"), "--strategy", "dose", "--dose", "0.1",
+                 "--budget", "0.02", "--compare", "--out", str(out), "--quiet"]) == 0
+    record = json.loads((out / "mask_dose.json").read_text())
+    assert record["dose"]["budgets_met"] and record["dmd_rounding"] == "down"
+    assert record["dmd_frames"] == 6 and record["dose"]["targets"]  # grey levels: six bit planes
+    assert [c["strategy"] for c in record["compare"]] == ["S1", "S2", "S3", "SART 1", "SART 10", "SART 50"]
+    assert np.isfinite([c["time_s"] for c in record["compare"]]).all()
+
+
+def test_mask_refuses_objects_and_a_missing_file(labelled_session, tmp_path, capsys):
+    import numpy as np
+
+    from napari_vlfe.core.grid import Volume
+    from napari_vlfe.core.io.volume_io import write_ome_tiff
+
+    _, labels, grid = labelled_session
+    objects = write_ome_tiff(Volume((labels * 3).astype(np.uint8), grid, "objects"), tmp_path / "objects.ome.tif")
+    assert main(["mask", str(objects), "--out", str(tmp_path / "o")]) == 2
+    assert "labels must be 0 (O), 1 (E) or 2 (N)" in capsys.readouterr().err
+    assert main(["mask", str(tmp_path / "missing.ome.tif"), "--out", str(tmp_path / "o")]) == 2
+    assert "labels not found" in capsys.readouterr().err

@@ -15,7 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
-from napari_vlfe.core.illumination.raycast import LABEL_E, LABEL_N, LABEL_O
+from napari_vlfe.core.labels import LABEL_E, LABEL_N, LABEL_O
 
 META = "napari_vlfe"
 
@@ -80,7 +80,8 @@ def dmd_image(mask, rays, rounding: str = "nearest") -> tuple[np.ndarray, dict]:
     :func:`mask_to_dmd_frames` sends), cropped to the lenslet block, and its ``scale`` and
     ``translate`` in the sample plane: a DMD pixel is d / (m / p) um there, the block centred on the
     axis (the nominal MLA2 geometry, before the calibration T)."""
-    from napari_vlfe.device.frames import Mla2Geometry, mask_to_dmd_frames
+    from napari_vlfe.core.optics.mla2 import Mla2Geometry
+    from napari_vlfe.device.frames import mask_to_dmd_frames
 
     mask = np.clip(np.asarray(mask, dtype=np.float32), 0.0, 1.0)
     frames, exposures = mask_to_dmd_frames(mask, rays, rounding=rounding)

@@ -374,6 +374,90 @@ def _cmd_simulate(args) -> int:
     return 0
 
 
+def _labels_and_side(args):
+    """(labels, grid, illumination side, where the side came from) of ``napari-vlfe mask``: labels from
+    a session folder or an OME-TIFF volume; the side from --setup, else the session's, else the paper's."""
+    from napari_vlfe.core.io.session import is_session, load_session
+    from napari_vlfe.core.io.volume_io import read_ome_tiff
+    from napari_vlfe.core.optics.presets import paper_60x_setup
+    from napari_vlfe.core.optics.setup_io import load_setup
+
+    source = Path(args.labels)
+    session_setup = None
+    if is_session(source):
+        session = load_session(source)
+        if session.labels is None:
+            raise ValueError(f"the session in {source} holds no E/N/O labels")
+        labels, grid, session_setup = session.labels, session.grid, session.setup
+    else:
+        volume = read_ome_tiff(_input_file(args.labels, "labels"))
+        labels, grid = volume.data, volume.grid
+    if args.setup:
+        setup, where = load_setup(_input_file(args.setup, "--setup")), args.setup
+    elif session_setup is not None and session_setup.illumination is not None:
+        setup, where = session_setup, "the session's set-up"
+    else:
+        setup, where = paper_60x_setup(), "the paper's 60x DMD path (no --setup given)"
+    if setup.illumination is None:
+        raise ValueError(f"{where} has no illumination side (DMD, MLA2, objective)")
+    return labels, grid, setup.illumination, where
+
+
+def _cmd_mask(args) -> int:
+    import json
+
+    from napari_vlfe.core.grid import Volume
+    from napari_vlfe.core.illumination.masks import compare_strategies, compute_mask
+    from napari_vlfe.core.io.atomic import write_text_atomic
+    from napari_vlfe.core.io.volume_io import write_ome_tiff, write_tiff
+    from napari_vlfe.core.metrics import format_contrast
+    from napari_vlfe.core.optics.rays import RayBundle
+    from napari_vlfe.device.frames import mask_to_dmd_frames, save_frames
+
+    labels, grid, side, where = _labels_and_side(args)
+    out = _output_folder(args.out)
+    rays = RayBundle.from_side(side)
+    progress = None if args.quiet else _tqdm_progress()
+    result = compute_mask(labels, grid, rays, args.strategy, alpha=args.alpha, n_iter=args.iterations, dose=args.dose,
+                          budget=args.budget, objective=args.objective, feasibility=args.strategy == "dose",
+                          progress=progress)
+    name = args.strategy
+    write_tiff(out / f"mask_{name}.tif", result.mask, "QQYX")  # (V, U, T, S)
+    write_ome_tiff(Volume(result.illumination, grid, "illumination"), out / f"illumination_{name}.ome.tif",
+                   f"predicted illumination v = B r, {name}")
+    frames, exposures = mask_to_dmd_frames(result.mask, rays, exposure_us=args.exposure, rounding=result.rounding)
+    save_frames(frames, out / f"dmd_{name}", exposures_us=exposures.tolist())
+    m = result.metrics
+
+    def finite(value: float):
+        return None if value == float("inf") else value
+
+    record = {"strategy": name, "alpha": args.alpha, "illumination_side": where, "rays": list(rays.shape),
+              "mean_e": m.mean_e, "mean_n": m.mean_n, "contrast": finite(m.contrast), "n_leakage_zero": m.n_leakage_zero,
+              "coverage_vs_s1": m.coverage_vs_s1, "residual": m.residual, "fraction_lit": m.fraction_lit,
+              "timings_s": {"transport": result.timings.transport_s, "mask": result.timings.mask_s},
+              "dmd_frames": len(frames), "dmd_exposures_us": exposures.tolist(), "dmd_rounding": result.rounding}
+    if args.strategy in ("SART", "FISTA"):
+        record["iterations"] = result.solver.iterations
+    if args.strategy == "dose":
+        d = result.solver.metrics
+        record["dose"] = {"dose_F": args.dose, "budget_F": args.budget, "objective": args.objective,
+                          "method": result.solver.method, "doses_met": d.doses_met, "n_e": d.n_e,
+                          "min_dose_e_F": d.min_dose_e, "max_dose_n_F": d.max_dose_n, "budgets_met": d.budgets_met,
+                          "targets": [row.as_row() for row in result.targets]}
+    if args.compare:
+        points = compare_strategies(labels, grid, rays, alpha=args.alpha, transport=result.transport,
+                                    transport_s=result.timings.transport_s, progress=progress)
+        record["compare"] = [{"strategy": p.name, "time_s": p.time_s, "contrast": finite(p.metrics.contrast),
+                              "coverage_vs_s1": p.metrics.coverage_vs_s1, "residual": p.metrics.residual}
+                             for p in points]
+    # allow_nan=False: a NaN anywhere is a bug to report, not a file that is not JSON
+    write_text_atomic(out / f"mask_{name}.json", json.dumps(record, indent=2, allow_nan=False) + "\n")
+    print(f"{name} mask: contrast E/N {format_contrast(m.contrast)}, mean v at E {m.mean_e:.4g}, at N {m.mean_n:.4g}, "
+          f"{100 * m.fraction_lit:.2f} % of {rays.n_rays:,} rays lit, {len(frames)} DMD frame(s); wrote {out}")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="napari-vlfe", description="Volumetric light-field excitation tools.")
     parser.add_argument("--version", action="version", version=f"napari-vlfe {__version__}")
@@ -422,6 +506,29 @@ def build_parser() -> argparse.ArgumentParser:
     simulate.add_argument("--rerecord", action="store_true", help="also render the re-recorded raw light field")
     simulate.add_argument("--quiet", action="store_true", help="no progress bars")
     simulate.set_defaults(func=_cmd_simulate)
+    from napari_vlfe.core.illumination.masks import MASK_STRATEGIES  # the list only: no kernels load
+
+    mask = sub.add_parser("mask", help="the illumination mask of E/N/O labels: 4D mask, predicted light, DMD frames")
+    mask.add_argument("labels", help="a session folder (session.json: labels, grid, set-up) or an OME-TIFF label "
+                                     "volume (0 = O, 1 = E, 2 = N; its grid from the physical sizes)")
+    mask.add_argument("--setup", help="set-up JSON with the illumination side (DMD, MLA2, objective); default: the "
+                                      "session's, else the paper's 60x DMD path")
+    mask.add_argument("--strategy", choices=MASK_STRATEGIES, default="S2",
+                      help="S1/S2/S3 ray cast, SART/FISTA least squares on v = B r, dose LP (default S2)")
+    mask.add_argument("--alpha", type=float, default=0.9, help="transmission of a labelled voxel, 0-1 (default 0.9)")
+    mask.add_argument("--iterations", type=int, default=50, help="SART or FISTA iterations (default 50)")
+    mask.add_argument("--dose", type=float, default=0.1, help="dose: light every E voxel needs, fraction of the "
+                                                              "open-field dose F (default 0.1)")
+    mask.add_argument("--budget", type=float, default=0.02, help="dose: most light any N voxel may get, fraction "
+                                                                 "of F (default 0.02)")
+    mask.add_argument("--objective", choices=("light", "weakest"), default="light",
+                      help="dose: least total light, or the strongest weakest E voxel (default light)")
+    mask.add_argument("--exposure", type=int, default=10_000, help="DMD exposure of a fully-on mirror, us "
+                                                                   "(default 10000)")
+    mask.add_argument("--compare", action="store_true", help="also time S1-S3 and SART 1/10/50 alone, with metrics")
+    mask.add_argument("--out", default="out/mask", help="output folder (default: out/mask)")
+    mask.add_argument("--quiet", action="store_true", help="no progress bars")
+    mask.set_defaults(func=_cmd_mask)
     for name, helptext in (("calibrate-devices", "measure the calibration T through Micro-Manager devices (structured "
                                                  "light on a mirror)"),
                            ("closed-loop", "record, reconstruct, select, project, re-record, through Micro-Manager "

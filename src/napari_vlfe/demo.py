@@ -231,10 +231,10 @@ raw light field under S2 excitation, `simulated_rerecording_S2.tif` ({rerecorded
 
 def _stage_masks(ctx: DemoContext) -> None:
     from napari_vlfe._tables import format_markdown_table
+    from napari_vlfe.core.illumination.masks import compute_mask
     from napari_vlfe.core.illumination.metrics import METRIC_HEADER, mask_metrics
-    from napari_vlfe.core.illumination.raycast import STRATEGIES, raycast_mask, raycast_masks
+    from napari_vlfe.core.illumination.raycast import STRATEGIES, raycast_masks
     from napari_vlfe.core.illumination.segmentation import classify_objects, segment_objects
-    from napari_vlfe.core.illumination.solvers import projected_fista, sart
     from napari_vlfe.core.illumination.structured_light import (
         Misalignment,
         capture_patterns,
@@ -244,7 +244,6 @@ def _stage_masks(ctx: DemoContext) -> None:
         imaging_to_illumination,
         simulate_mirror_transport,
     )
-    from napari_vlfe.core.illumination.transport import transport_matrix
     from napari_vlfe.core.optics.presets import paper_60x_setup
     from napari_vlfe.core.optics.rays import RayBundle
 
@@ -262,29 +261,26 @@ def _stage_masks(ctx: DemoContext) -> None:
     rows, masks, timings = [], {}, {}
     # the first call in this process loads (or compiles) the numba kernels: reported apart, cold
     start = time.perf_counter()
-    masks.update(raycast_masks(labels, zstack.grid, illumination))
+    raycast_masks(labels, zstack.grid, illumination)
     t_first_cast = time.perf_counter() - start
-    for strategy in STRATEGIES:  # then each strategy alone, warm, as a user asks for one mask
-        start = time.perf_counter()
-        raycast_mask(labels, zstack.grid, illumination, strategy)
-        timings[strategy] = time.perf_counter() - start
-    start = time.perf_counter()
-    B = transport_matrix(labels, zstack.grid, illumination, alpha)
-    t_b = time.perf_counter() - start
-    s2 = masks["S2"]
-    scale = mask_metrics(B, s2).mean_e or 1.0
-    start = time.perf_counter()
-    solved = sart(B, n_iter=50, x0=s2 / scale)
-    t_sart = time.perf_counter() - start
-    start = time.perf_counter()
-    fista = projected_fista(B, n_iter=500, target_residual=solved.residuals[-1])
-    t_fista = time.perf_counter() - start
-    masks["SART50"] = solved.r.reshape(illumination.shape).astype(np.float32)
-    masks["FISTA"] = fista.r.reshape(illumination.shape).astype(np.float32)
-    timings.update({"SART50": t_b + t_sart, "FISTA": t_b + t_fista})
-    for name, mask in masks.items():
-        write_tiff(ctx.out / f"mask_{name}.tif", mask, "QQYX")  # (V, U, T, S)
-        rows.append([name, f"{timings[name]:.4f}"] + mask_metrics(B, mask, masks["S1"]).as_row())
+    # then each strategy alone, warm, as a user asks for one mask; B is built once, with S1
+    results = {"S1": compute_mask(labels, zstack.grid, illumination, "S1", alpha=alpha)}
+    B = results["S1"].transport
+    t_b = results["S1"].timings.transport_s
+    for strategy in STRATEGIES[1:]:
+        results[strategy] = compute_mask(labels, zstack.grid, illumination, strategy, alpha=alpha, transport=B)
+    s2 = results["S2"].mask
+    scale = results["S2"].metrics.mean_e or 1.0
+    results["SART50"] = compute_mask(labels, zstack.grid, illumination, "SART", alpha=alpha, n_iter=50, x0=s2 / scale,
+                                     transport=B)
+    results["FISTA"] = compute_mask(labels, zstack.grid, illumination, "FISTA", alpha=alpha, n_iter=500, transport=B,
+                                    solver_options={"target_residual": results["SART50"].solver.residuals[-1]})
+    for name, computed in results.items():
+        masks[name] = computed.mask
+        # SART and FISTA include building B: what a user waits for when asking for them
+        timings[name] = computed.timings.mask_s + (t_b if name in ("SART50", "FISTA") else 0.0)
+        write_tiff(ctx.out / f"mask_{name}.tif", computed.mask, "QQYX")  # (V, U, T, S)
+        rows.append([name, f"{timings[name]:.4f}"] + computed.metrics.as_row())
     table = format_markdown_table(["mask", "time (s)"] + METRIC_HEADER, rows)
     from napari_vlfe.core.io.atomic import write_text_atomic
 
@@ -301,14 +297,14 @@ def _stage_masks(ctx: DemoContext) -> None:
     calibration = decode_calibration(captured, order, illumination, imaging)
     found = fit_misalignment(calibration)
     t_cal = time.perf_counter() - start
-    imaging_masks = raycast_masks(labels, zstack.grid, imaging)
-    B_imaging = transport_matrix(labels, zstack.grid, imaging, alpha)
-    mapped = imaging_to_illumination(imaging_masks["S2"], calibration)
+    imaging_s2 = compute_mask(labels, zstack.grid, imaging, "S2", alpha=alpha)
+    B_imaging = imaging_s2.transport
+    mapped = imaging_to_illumination(imaging_s2.mask, calibration)
     write_tiff(ctx.out / "mask_S2_through_T.tif", mapped, "QQYX")
     # the imaging-space light field the mapped mask produces, T r', relative to a fully lit ray
     light = calibration.matrix @ mapped.ravel().astype(np.float64)
     light /= max(float(calibration.matrix.max()), 1e-300)
-    through_t = mask_metrics(B_imaging, light, imaging_masks["S1"])
+    through_t = mask_metrics(B_imaging, light)
     ctx.section("Illumination masks (demo microspheres)", f"""
 Segmented {n_objects} microspheres in the z-stack (Otsu threshold, connected components); objects
 {excite} are E and {spare} are N (`microspheres_labels.tif`). Illumination light field: the paper's
@@ -331,7 +327,7 @@ scale {found.scale:.4f}; {100 * calibration.fraction_mapped:.1f} % of the imagin
 S2 computed in imaging ray space and mapped through T (`mask_S2_through_T.tif`) puts
 mean v = {through_t.mean_e:.2f} on E and {through_t.mean_n:.3f} on N (v = B T r', B on imaging rays; the N light
 comes from the misalignment's blur and the multi-mappings of two lenslet pitches). The same mask cast directly in
-imaging space, S2 there, puts {mask_metrics(B_imaging, imaging_masks["S2"]).mean_e:.2f} on E and exactly 0 on N.
+imaging space, S2 there, puts {imaging_s2.metrics.mean_e:.2f} on E and exactly 0 on N.
 """)
 
 
@@ -340,14 +336,14 @@ def _stage_dose_masks(ctx: DemoContext) -> None:
     from napari_vlfe.core.illumination.dose import (
         DOSE_METRIC_HEADER,
         TARGET_HEADER,
-        dose_mask,
         dose_metrics,
         open_field_dose,
         scale_to_budgets,
-        target_feasibility,
     )
+    from napari_vlfe.core.illumination.masks import compute_mask
     from napari_vlfe.core.io.atomic import write_text_atomic
-    from napari_vlfe.device.frames import Mla2Geometry, frame_to_mask, mask_to_bitplanes
+    from napari_vlfe.core.optics.mla2 import Mla2Geometry, frame_to_mask
+    from napari_vlfe.device.frames import mask_to_bitplanes
 
     labels, grid, illumination, masks, B = ctx.state["masks"]
     dose, budget = 0.1, 0.02  # fractions of the open-field dose F
@@ -357,9 +353,11 @@ def _stage_dose_masks(ctx: DemoContext) -> None:
                     + dose_metrics(B, scale_to_budgets(B, masks[name], budget), dose, budget).as_row())
     results = {}
     for objective in ("light", "weakest"):
-        results[objective] = result = dose_mask(B, dose, budget, objective=objective)
-        rows.append([f"dose, {objective} ({result.method})", f"{result.time_s:.3f}"] + result.metrics.as_row())
-    mask = results["light"].mask.astype(np.float32)
+        results[objective] = compute_mask(labels, grid, illumination, "dose", dose=dose, budget=budget,
+                                          objective=objective, feasibility=objective == "light", transport=B)
+        solved = results[objective].solver
+        rows.append([f"dose, {objective} ({solved.method})", f"{solved.time_s:.3f}"] + solved.metrics.as_row())
+    mask = results["light"].mask
     write_tiff(ctx.out / "mask_dose.tif", mask, "QQYX")
     # on the mirrors: six bit planes, rounded down so that no ray gets more than its share
     geometry = Mla2Geometry.nominal(illumination)
@@ -369,8 +367,7 @@ def _stage_dose_masks(ctx: DemoContext) -> None:
     on_mirrors = dose_metrics(B, shown, dose, budget)
     rows.append(["dose, light, as 6 bit planes (rounded down)", "-"] + on_mirrors.as_row())
     table = format_markdown_table(["mask", "time (s)"] + DOSE_METRIC_HEADER, rows)
-    targets = target_feasibility(B, dose, budget, s2_mask=masks["S2"])
-    target_table = format_markdown_table(TARGET_HEADER, [row.as_row() for row in targets])
+    target_table = format_markdown_table(TARGET_HEADER, [row.as_row() for row in results["light"].targets])
     write_text_atomic(ctx.out / "dose_targets.md", "# Dose masks of the demo scene\n\n" + table + "\n\n## Per target\n\n"
                       + target_table + "\n")
     unit = open_field_dose(grid, illumination)
@@ -393,9 +390,10 @@ The "light" mask is `mask_dose.tif` (V, U, T, S).
 
 def _stage_dmd(ctx: DemoContext) -> None:
     from napari_vlfe.core.io.atomic import atomic_path
+    from napari_vlfe.core.optics.mla2 import Mla2Geometry, frame_to_mask
     from napari_vlfe.device import DLPC900Driver, VirtualBackend, VirtualDLPC900
     from napari_vlfe.device import protocol as p
-    from napari_vlfe.device.frames import Mla2Geometry, frame_to_mask, mask_to_dmd_frames, save_frames
+    from napari_vlfe.device.frames import mask_to_dmd_frames, save_frames
 
     labels, grid, illumination, masks, B = ctx.state["masks"]
     dmd = ctx.out / "dmd"

@@ -147,7 +147,10 @@ def test_loop_runs_an_mda_sequence(loop_world, loop_calibration, guv_setup):
     assert all(r.exposure_ms == 8 for r in result.records)
     assert core.getExposure() == 8
     starts = np.array([r.start_s for r in result.records])
-    assert np.all(np.diff(starts) >= 1.5 - 0.05)  # the plan's minimum start times
+    # the plan's minimum start times count from the sequence's start (useq's min_start_time): time
+    # point k begins no earlier than 1.5 k s and shows its pattern after that, however slow the
+    # machine (a busy one delays an iteration; the next then waits less, never more)
+    assert np.all(starts >= 1.5 * np.arange(3))
     # S2 (the default) keeps N darker than S1 does, in prediction and in measurement
     assert all(r.predicted_n < 0.01 and r.measured_n < 0.01 for r in result.records)
     core.unloadAllDevices()

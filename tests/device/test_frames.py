@@ -2,9 +2,10 @@ import numpy as np
 import pytest
 
 from napari_vlfe.core.illumination.structured_light import gray_code_patterns
+from napari_vlfe.core.optics.mla2 import Mla2Geometry, frame_to_mask, mask_to_frame, pattern_frames
 from napari_vlfe.core.optics.presets import paper_60x_setup
 from napari_vlfe.core.optics.rays import RayBundle
-from napari_vlfe.device.frames import Mla2Geometry, frame_to_mask, mask_to_bitplanes, mask_to_frame, pattern_frames
+from napari_vlfe.device.frames import mask_to_bitplanes
 
 
 @pytest.fixture(scope="module")

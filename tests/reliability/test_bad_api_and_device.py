@@ -10,10 +10,11 @@ from napari_vlfe.core.illumination.raycast import raycast_masks
 from napari_vlfe.core.illumination.solvers import projected_fista, sart
 from napari_vlfe.core.illumination.transport import transport_matrix
 from napari_vlfe.core.metrics import contrast_ratio
+from napari_vlfe.core.optics.mla2 import Mla2Geometry, mask_to_frame
 from napari_vlfe.core.optics.presets import paper_60x_setup
 from napari_vlfe.core.optics.rays import RayBundle
 from napari_vlfe.device import DLPC900Driver, VirtualBackend, VirtualDLPC900
-from napari_vlfe.device.frames import Mla2Geometry, mask_to_dmd_frames, mask_to_frame
+from napari_vlfe.device.frames import mask_to_dmd_frames
 
 SETUP = paper_60x_setup()
 RAYS = RayBundle(SETUP.illumination, 6, 8, 8)

@@ -52,6 +52,7 @@ _EXPORTS = {
     "ray_states": "illumination.raycast", "raycast_mask": "illumination.raycast",
     "raycast_masks": "illumination.raycast", "transport_matrix": "illumination.transport",
     "blocked_transport_matrix": "illumination.blocked",
+    "compute_mask": "illumination.masks", "compare_strategies": "illumination.masks", "MaskResult": "illumination.masks",
     "sart": "illumination.solvers", "projected_fista": "illumination.solvers", "mask_metrics": "illumination.metrics",
     "decode_calibration": "illumination.structured_light", "gray_code_patterns": "illumination.structured_light",
     "imaging_to_illumination": "illumination.structured_light", "classify_objects": "illumination.segmentation",

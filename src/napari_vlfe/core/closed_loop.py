@@ -32,7 +32,7 @@ from dataclasses import asdict, dataclass, field
 import numpy as np
 
 from napari_vlfe.core.grid import VolumeGrid
-from napari_vlfe.core.illumination.raycast import LABEL_E, LABEL_N, STRATEGIES, raycast_mask
+from napari_vlfe.core.illumination.raycast import STRATEGIES, raycast_mask
 from napari_vlfe.core.illumination.structured_light import (
     CalibrationResult,
     decode_calibration,
@@ -40,6 +40,7 @@ from napari_vlfe.core.illumination.structured_light import (
     gray_code_patterns,
     imaging_to_illumination,
 )
+from napari_vlfe.core.labels import LABEL_E, LABEL_N
 from napari_vlfe.core.metrics import contrast_ratio
 from napari_vlfe.core.optics.rays import RayBundle
 from napari_vlfe.core.optics.sampling import OpticalSide
@@ -263,9 +264,9 @@ def run_closed_loop(core, setup: LoopSetup, sequence=10, *, objects: np.ndarray 
     from skimage.registration import phase_cross_correlation
 
     from napari_vlfe.core.illumination.segmentation import classify_objects, segment_objects
+    from napari_vlfe.core.optics.mla2 import Mla2Geometry, frame_to_mask, mask_to_frame
     from napari_vlfe.core.simulation.engine import simulate
     from napari_vlfe.core.simulation.scene import Effect, Scene
-    from napari_vlfe.device.frames import Mla2Geometry, frame_to_mask, mask_to_frame
 
     events = _events(sequence)
     dmd_shape = (int(core.getSLMHeight()), int(core.getSLMWidth()))
@@ -431,7 +432,7 @@ def calibrate_through_devices(core, imaging: OpticalSide, illumination: OpticalS
     """
     from napari_vlfe.core.imaging.lightfield import decode_lightfield
     from napari_vlfe.core.imaging.raw_io import correct_raw
-    from napari_vlfe.device.frames import Mla2Geometry, pattern_frames
+    from napari_vlfe.core.optics.mla2 import Mla2Geometry, pattern_frames
 
     if not (math.isfinite(exposure_ms) and exposure_ms > 0):
         raise ValueError(f"exposure_ms must be positive, got {exposure_ms!r}")

@@ -1,106 +1,24 @@
-"""Illumination light field (V, U, T, S) <-> DMD frames through the MLA2 geometry.
+"""DMD frames of an illumination mask: grey levels as binary-weighted bit planes or equal exposures, the
+exposures a DLPC900 pattern sequence gives them, and frames written as image files.
 
-Every DMD pixel lies behind one lenslet (t, s) at an offset from its centre; the lenslet sends the
-pixel's light into the direction opposite to that offset (a lens inverts), so a pixel right of
-the centre lights direction index ``U - 1 - u``. This lenslet inversion is optics of MLA2 itself,
-not the mirror inversion of the calibration T (which lives in T alone). The map from pixels to
-rays is computed once; a frame is a gather through it and the inverse a mean over each ray's
-pixels, exact on the lenslet grid.
+Where a mask's rays fall on the mirrors (the MLA2 geometry, mask <-> binary frame) is optics and
+lives in :mod:`napari_vlfe.core.optics.mla2`; this module adds what the mirrors can show: levels,
+bit planes and exposures.
 """
 
 from __future__ import annotations
 
-import math
 import os
-from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
 from napari_vlfe.core.io.atomic import atomic_path, write_text_atomic
+from napari_vlfe.core.optics.mla2 import Mla2Geometry, check_mask, mask_to_frame
 from napari_vlfe.core.optics.rays import RayBundle
 
-__all__ = ["Mla2Geometry", "ROUNDINGS", "mask_to_frame", "frame_to_mask", "mask_to_bitplanes", "mask_to_equal_frames",
-           "mask_to_dmd_frames", "quantise", "save_frames", "pattern_frames", "image_to_bitplanes"]
-
-
-@dataclass(frozen=True)
-class Mla2Geometry:
-    """Where the illumination lenslets sit on the DMD (pixels; x = column, y = row)."""
-
-    rays: RayBundle
-    dmd_shape: tuple[int, int]
-    pitch_px: float
-    centre_xy: tuple[float, float] | None = None
-    rotation_deg: float = 0.0
-
-    def __post_init__(self):
-        if not (self.pitch_px > 0 and math.isfinite(self.pitch_px)):
-            raise ValueError(f"pitch_px must be a positive number of DMD pixels, got {self.pitch_px!r}")
-        h, w = self.dmd_shape
-        if h < 1 or w < 1:
-            raise ValueError(f"dmd_shape must be positive (height, width), got {self.dmd_shape}")
-
-    @classmethod
-    def nominal(cls, rays: RayBundle, dmd_shape: tuple[int, int] | None = None) -> Mla2Geometry:
-        """Pitch m/p, no rotation, the lenslet block centred on the DMD."""
-        side = rays.side
-        shape = dmd_shape or (side.device.height_px, side.device.width_px)
-        return cls(rays, tuple(int(v) for v in shape), side.lenslet_pitch_px)
-
-    def pixel_rays(self) -> np.ndarray:
-        """Flat ray index (V, U, T, S order) of every DMD pixel, int64 (H, W); -1 behind no lenslet."""
-        h, w = self.dmd_shape
-        r = self.rays
-        centre = np.array([(w - 1) / 2, (h - 1) / 2]) if self.centre_xy is None else np.asarray(self.centre_xy, float)
-        theta = math.radians(self.rotation_deg)
-        cos, sin = math.cos(theta), math.sin(theta)
-        x = np.arange(w, dtype=np.float64)[None, :] - centre[0]
-        y = np.arange(h, dtype=np.float64)[:, None] - centre[1]
-        # lattice coordinates (in lenslets) of each pixel centre; lenslet s = 0 is the leftmost
-        fs = (cos * x + sin * y) / self.pitch_px + (r.n_s - 1) / 2
-        ft = (-sin * x + cos * y) / self.pitch_px + (r.n_t - 1) / 2
-        s, t = np.rint(fs).astype(np.int64), np.rint(ft).astype(np.int64)
-        n = r.n_directions
-        u = np.clip(np.floor((fs - s + 0.5) * n).astype(np.int64), 0, n - 1)
-        v = np.clip(np.floor((ft - t + 0.5) * n).astype(np.int64), 0, n - 1)
-        u, v = n - 1 - u, n - 1 - v  # the lenslet inverts: offset +x lights direction -x
-        inside = (s >= 0) & (s < r.n_s) & (t >= 0) & (t < r.n_t)
-        index = ((v * n + u) * r.n_t + t) * r.n_s + s
-        return np.where(inside, index, -1)
-
-
-def _check_mask(mask, geometry: Mla2Geometry) -> np.ndarray:
-    mask = np.asarray(mask)
-    if mask.shape != geometry.rays.shape:
-        raise ValueError(f"mask has shape {mask.shape}; the illumination light field is {geometry.rays.shape} (V, U, T, S)")
-    if not np.all(np.isfinite(mask)):
-        raise ValueError("mask contains NaN or inf")
-    return mask
-
-
-def mask_to_frame(mask, geometry: Mla2Geometry, threshold: float = 0.5, pixel_rays: np.ndarray | None = None) -> np.ndarray:
-    """Binary DMD frame (H, W) bool of a mask: a pixel is on when its ray's value exceeds ``threshold``."""
-    mask = _check_mask(mask, geometry)
-    if isinstance(threshold, bool) or not isinstance(threshold, (int, float, np.floating)) or not np.isfinite(threshold):
-        raise ValueError(f"threshold must be a finite number, got {threshold!r}")
-    index = geometry.pixel_rays() if pixel_rays is None else pixel_rays
-    flat = mask.ravel() > threshold
-    return np.where(index >= 0, flat[np.maximum(index, 0)], False)
-
-
-def frame_to_mask(frame, geometry: Mla2Geometry, pixel_rays: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
-    """The mask a frame shows: each ray's mean over its pixels (float32 (V, U, T, S)), and the pixel count per ray."""
-    frame = np.asarray(frame)
-    if frame.shape != tuple(geometry.dmd_shape):
-        raise ValueError(f"frame has shape {frame.shape}; the DMD is {geometry.dmd_shape}")
-    index = geometry.pixel_rays() if pixel_rays is None else pixel_rays
-    inside = index >= 0
-    n = geometry.rays.n_rays
-    counts = np.bincount(index[inside], minlength=n)
-    sums = np.bincount(index[inside], weights=frame[inside].astype(np.float64), minlength=n)
-    mask = np.divide(sums, counts, out=np.zeros(n), where=counts > 0)
-    return mask.astype(np.float32).reshape(geometry.rays.shape), counts.reshape(geometry.rays.shape)
+__all__ = ["ROUNDINGS", "mask_to_bitplanes", "mask_to_equal_frames", "mask_to_dmd_frames", "quantise", "save_frames",
+           "image_to_bitplanes"]
 
 
 ROUNDINGS = ("nearest", "down")
@@ -126,7 +44,7 @@ def mask_to_bitplanes(mask, geometry: Mla2Geometry, bit_depth: int = 8,
     """
     if isinstance(bit_depth, bool) or int(bit_depth) != bit_depth or not 1 <= bit_depth <= 8:
         raise ValueError(f"bit_depth must be an integer in [1, 8], got {bit_depth!r}")
-    mask = _check_mask(mask, geometry)
+    mask = check_mask(mask, geometry)
     if mask.min() < 0 or mask.max() > 1:
         raise ValueError("mask values must lie in [0, 1]")
     levels = (1 << bit_depth) - 1
@@ -173,7 +91,7 @@ def mask_to_dmd_frames(mask, rays: RayBundle, dmd_shape: tuple[int, int] | None 
     """
     mask = np.asarray(mask, dtype=np.float32)
     geometry = Mla2Geometry.nominal(rays, dmd_shape)
-    _check_mask(mask, geometry)
+    check_mask(mask, geometry)
     if mask.size and (mask.min() < 0 or mask.max() > 1):
         raise ValueError(f"mask values must lie in [0, 1], got [{mask.min():g}, {mask.max():g}]")
     if isinstance(exposure_us, bool) or not isinstance(exposure_us, (int, np.integer)) or exposure_us < 1:
@@ -208,7 +126,7 @@ def mask_to_equal_frames(mask, geometry: Mla2Geometry, n_frames: int, rounding: 
     """
     if isinstance(n_frames, bool) or int(n_frames) != n_frames or not 1 <= n_frames <= 400:
         raise ValueError(f"n_frames must be an integer in [1, 400], got {n_frames!r}")
-    mask = _check_mask(mask, geometry)
+    mask = check_mask(mask, geometry)
     if mask.size and (mask.min() < 0 or mask.max() > 1):
         raise ValueError("mask values must lie in [0, 1]")
     k_frames = int(n_frames)
@@ -247,12 +165,6 @@ def image_to_bitplanes(image, exposure_us: int, min_exposure_us: int = 105) -> t
     levels = (image.astype(np.int64) * ((1 << bits) - 1)) // 255
     frames = np.stack([((levels >> b) & 1).astype(bool) for b in range(bits)])
     return frames, lsb * (np.int64(1) << np.arange(bits, dtype=np.int64))
-
-
-def pattern_frames(patterns: np.ndarray, geometry: Mla2Geometry) -> np.ndarray:
-    """Structured-light patterns over the rays (P, V, U, T, S) as DMD frames (P, H, W)."""
-    index = geometry.pixel_rays()
-    return np.stack([mask_to_frame(pattern, geometry, 0.5, index) for pattern in patterns])
 
 
 def save_frames(frames: np.ndarray, folder: str | os.PathLike, prefix: str = "frame",

@@ -6,7 +6,7 @@ import numpy as np
 from magicgui.widgets import ComboBox, FloatSpinBox, PushButton, SpinBox
 
 from napari_vlfe._layers import META, class_labels_kwargs
-from napari_vlfe.core.illumination.raycast import LABEL_E, LABEL_N, LABEL_O
+from napari_vlfe.core.labels import LABEL_E, LABEL_N, LABEL_O
 from napari_vlfe.widgets._common import (
     LayerChoice,
     StepWidget,

@@ -1,12 +1,13 @@
 """Mask computation: S1/S2/S3 ray casts or SART/FISTA on v = B r, with metrics and accuracy-time plot."""
 
-import time
 from typing import TYPE_CHECKING
 
 import numpy as np
 from magicgui.widgets import CheckBox, ComboBox, FileEdit, FloatSpinBox, Label, PushButton, SpinBox
 
 from napari_vlfe._layers import contrast_range, mask_layer
+from napari_vlfe.core.illumination.masks import MASK_STRATEGIES
+from napari_vlfe.core.labels import LABEL_E, LABEL_N, LABEL_O
 from napari_vlfe.core.metrics import format_contrast
 from napari_vlfe.widgets._common import (
     META,
@@ -22,7 +23,7 @@ from napari_vlfe.widgets._common import (
 if TYPE_CHECKING:
     import napari
 
-STRATEGY_CHOICES = ["S1", "S2", "S3", "SART", "FISTA", "dose"]
+STRATEGY_CHOICES = list(MASK_STRATEGIES)
 DOSE_CLASSES = {1: "E", 2: "N"}  # rows of the labels layer's features table that hold dose and budget
 
 
@@ -37,8 +38,6 @@ def _is_classes(layer) -> bool:
 
 def check_class_values(labels, name: str) -> None:
     """E/N/O labels hold 0 (O), 1 (E) and 2 (N) only: instance labels (objects) are for step 3."""
-    from napari_vlfe.core.illumination.raycast import LABEL_E, LABEL_N, LABEL_O
-
     values = np.unique(labels)
     extra = np.setdiff1d(values, [LABEL_O, LABEL_E, LABEL_N])
     if extra.size:
@@ -195,10 +194,7 @@ class MaskWidget(StepWidget):
         return self.mask_window
 
     def prepare(self):
-        from napari_vlfe.core.illumination.metrics import mask_metrics
-        from napari_vlfe.core.illumination.raycast import LABEL_E, STRATEGIES, raycast_mask, raycast_masks
-        from napari_vlfe.core.illumination.solvers import projected_fista, sart
-        from napari_vlfe.core.illumination.transport import transport_matrix
+        from napari_vlfe.core.illumination.masks import compare_strategies, compute_mask
         from napari_vlfe.core.optics.rays import RayBundle
 
         layer = self.labels_layer.value
@@ -223,65 +219,34 @@ class MaskWidget(StepWidget):
 
         def job(progress):
             rays = RayBundle.from_side(side)
-            start = time.perf_counter()
-            B = transport_matrix(labels, grid, rays, alpha, progress=progress)
-            b_time = time.perf_counter() - start
-            # S1 is the coverage reference of every strategy's metrics
-            masks = {"S1": raycast_mask(labels, grid, rays, "S1")}
-            if strategy in STRATEGIES:
-                masks[strategy] = raycast_mask(labels, grid, rays, strategy)
+            result = compute_mask(labels, grid, rays, strategy, alpha=alpha, n_iter=n_iter, dose=dose, budget=budget,
+                                  objective=objective, feasibility=True, progress=progress)
             curve = None
             if compare:  # only when asked: S1-S3 and SART at 1 / 10 / 50 iterations, each timed alone
-                masks = raycast_masks(labels, grid, rays, progress=progress)
-                curve = []
-                for name in STRATEGIES:
-                    start = time.perf_counter()
-                    raycast_mask(labels, grid, rays, name)
-                    curve.append((name, time.perf_counter() - start, mask_metrics(B, masks[name], masks["S1"])))
-                for k in (1, 10, 50):
-                    start = time.perf_counter()
-                    r = sart(B, n_iter=k, progress=progress).r
-                    curve.append((f"SART {k}", b_time + time.perf_counter() - start, mask_metrics(B, r, masks["S1"])))
-            dose_result = targets = None
-            if strategy in masks:
-                mask = masks[strategy]
-            elif strategy == "dose":
-                from napari_vlfe.core.illumination.dose import dose_mask, target_feasibility
-
-                dose_result = dose_mask(B, dose, budget, objective=objective, progress=progress)
-                mask = dose_result.mask.astype(np.float32)
-                s2 = masks.get("S2")
-                if s2 is None:
-                    s2 = raycast_mask(labels, grid, rays, "S2")
-                targets = target_feasibility(B, dose, budget, s2_mask=s2, progress=progress)
-            elif strategy == "SART":
-                mask = sart(B, n_iter=n_iter, progress=progress).r.reshape(rays.shape).astype(np.float32)
-            else:
-                mask = projected_fista(B, n_iter=n_iter, progress=progress).r.reshape(rays.shape).astype(np.float32)
-            metrics = mask_metrics(B, mask, masks["S1"])
-            illumination = np.zeros(grid.shape, np.float32)
-            illumination.ravel()[B.voxel_index] = B.matrix @ mask.ravel().astype(np.float64)
+                curve = compare_strategies(labels, grid, rays, alpha=alpha, transport=result.transport,
+                                           transport_s=result.timings.transport_s, progress=progress)
             # the DMD image and the contrast limits here, in the worker, not on the main thread
-            # a dose mask is rounded down on the mirrors: no ray gets more light, every budget holds
-            dmd = mask_layer(mask, rays, f"DMD image {strategy} [{source}]", strategy=strategy, source=source,
-                             rounding="down" if strategy == "dose" else "nearest")
-            return rays, mask, metrics, illumination, contrast_range(illumination), dmd, curve, dose_result, targets
+            dmd = mask_layer(result.mask, rays, f"DMD image {strategy} [{source}]", strategy=strategy, source=source,
+                             rounding=result.rounding)
+            return result, contrast_range(result.illumination), dmd, curve
 
-        def done(result):
-            rays, mask, metrics, illumination, limits, (image, kwargs, _), curve, dose_result, targets = result
+        def done(outcome):
+            result, limits, (image, kwargs, _), curve = outcome
             # the DMD image (the whole lenslet block of the DMD, larger than the camera's field) first,
             # then the illumination in the volume, which the camera frames
             self.add_or_update(kwargs.pop("name"), image, "image", **kwargs)
-            self.add_or_update(f"illumination {strategy} [{source}]", illumination, "image", **grid.napari_kwargs(),
-                               colormap="inferno", blending="additive", contrast_limits=limits,
+            self.add_or_update(f"illumination {strategy} [{source}]", result.illumination, "image",
+                               **grid.napari_kwargs(), colormap="inferno", blending="additive", contrast_limits=limits,
                                metadata={META: {"grid": grid, "illumination": True, "source": source}})
-            self._last = (mask, rays, f"4D mask {strategy} of {source}")
+            self._last = (result.mask, result.rays, f"4D mask {strategy} of {source}")
             self.window_button.enabled = True
+            metrics = result.metrics
             contrast = format_contrast(metrics.contrast)
             self.metrics.value = (f"{strategy}: contrast E/N {contrast}, E coverage vs S1 {metrics.coverage_vs_s1:.3f}, "
                                   f"residual {metrics.residual:.3g}, rays lit {100 * metrics.fraction_lit:.2f} %")
             self.status.value = f"{strategy} mask: contrast E/N {contrast}, {100 * metrics.fraction_lit:.2f} % of rays lit"
-            if dose_result is not None:
+            if strategy == "dose":
+                dose_result, targets = result.solver, result.targets
                 m = dose_result.metrics
                 dropped = sum(1 for row in targets if row.s2_fraction == 0)
                 short = sum(1 for row in targets if not row.reachable)

@@ -15,12 +15,14 @@ from napari_vlfe.core.illumination.dose import (
     scale_to_budgets,
     target_feasibility,
 )
-from napari_vlfe.core.illumination.raycast import LABEL_E, LABEL_N, raycast_masks
+from napari_vlfe.core.illumination.raycast import raycast_masks
 from napari_vlfe.core.illumination.transport import TransportMatrix, transport_matrix
+from napari_vlfe.core.labels import LABEL_E, LABEL_N
+from napari_vlfe.core.optics.mla2 import Mla2Geometry, frame_to_mask
 from napari_vlfe.core.optics.rays import RayBundle
 from napari_vlfe.core.optics.sampling import MicrolensArray, Objective, OpticalSide, PixelDevice
 from napari_vlfe.core.simulation.samples import random_sphere_labels
-from napari_vlfe.device.frames import Mla2Geometry, frame_to_mask, mask_to_bitplanes, mask_to_equal_frames
+from napari_vlfe.device.frames import mask_to_bitplanes, mask_to_equal_frames
 
 from .reference_geometry import direction_slopes, in_pupil, reference_transport
 

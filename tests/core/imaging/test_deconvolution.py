@@ -1,3 +1,4 @@
+import dask.array as da
 import numpy as np
 import pytest
 
@@ -71,6 +72,9 @@ def test_dask_on_local_cluster(point_stack):
     with distributed.LocalCluster(n_workers=1, threads_per_worker=2, processes=False, dashboard_address=None) as cluster:
         with distributed.Client(cluster) as client:
             result = richardson_lucy_dask(stack.data, psf, 3, chunks=(10, 10), client=client)
+            # a dask array persisted on the cluster: read while the cluster holds it
+            assert isinstance(result, da.Array)
+            result = np.asarray(result)
     assert np.allclose(result, reference, rtol=1e-4, atol=1e-6 * reference.max())
 
 

@@ -23,7 +23,7 @@ import numpy as np
 from scipy import sparse
 
 from napari_vlfe.core.grid import VolumeGrid
-from napari_vlfe.core.illumination.raycast import LABEL_E, check_labels
+from napari_vlfe.core.labels import LABEL_E, check_labels
 from napari_vlfe.core.optics.rays import RayBundle
 
 __all__ = ["BlockedTransport", "blocked_transport_matrix"]

@@ -27,9 +27,9 @@ from scipy import ndimage, optimize, sparse
 
 from napari_vlfe.core.grid import VolumeGrid
 from napari_vlfe.core.illumination.metrics import mask_rays
-from napari_vlfe.core.illumination.raycast import LABEL_E, LABEL_N
 from napari_vlfe.core.illumination.solvers import _csr_matvec, _norm
 from napari_vlfe.core.illumination.transport import TransportMatrix
+from napari_vlfe.core.labels import LABEL_E, LABEL_N
 from napari_vlfe.core.optics.rays import RayBundle
 from napari_vlfe.core.progress import ProgressCallback, report
 

@@ -7,9 +7,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from napari_vlfe.core.illumination.raycast import LABEL_E, LABEL_N
 from napari_vlfe.core.illumination.solvers import _norm
 from napari_vlfe.core.illumination.transport import TransportMatrix
+from napari_vlfe.core.labels import LABEL_E, LABEL_N
 from napari_vlfe.core.metrics import contrast_ratio, format_contrast
 
 __all__ = ["MaskMetrics", "METRIC_HEADER", "mask_metrics", "mask_rays"]

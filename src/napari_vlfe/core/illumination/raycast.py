@@ -18,27 +18,14 @@ import numpy as np
 
 from napari_vlfe.core.grid import VolumeGrid, check_allocation
 from napari_vlfe.core.illumination.traversal import STATES, walk_rays, walk_voxels
+from napari_vlfe.core.labels import LABEL_E, check_labels
 from napari_vlfe.core.optics.rays import RayBundle
 from napari_vlfe.core.progress import ProgressCallback, report
 
-__all__ = ["LABEL_O", "LABEL_E", "LABEL_N", "STRATEGIES", "check_labels", "ray_states", "raycast_mask", "raycast_masks"]
+__all__ = ["STRATEGIES", "ray_states", "raycast_mask", "raycast_masks"]
 
-LABEL_O, LABEL_E, LABEL_N = 0, 1, 2
 STRATEGIES = ("S1", "S2", "S3")
 HIT_E, HIT_N, N_BEFORE_E = 1, 2, 4
-
-
-def check_labels(labels, grid: VolumeGrid) -> np.ndarray:
-    """Validate a label volume against its grid; returns it as a C-contiguous uint8 array."""
-    labels = np.asarray(labels)
-    if labels.shape != grid.shape:
-        raise ValueError(f"labels have shape {labels.shape}; expected the volume grid's shape {grid.shape}")
-    if not (np.issubdtype(labels.dtype, np.integer) or labels.dtype == bool):
-        raise ValueError(f"labels must be integers 0 (O), 1 (E), 2 (N); got dtype {labels.dtype}")
-    if labels.size and (labels.min() < 0 or labels.max() > 2):
-        bad = np.unique(labels[(labels < 0) | (labels > 2)])[:5]
-        raise ValueError(f"labels must be 0 (O), 1 (E) or 2 (N); found {bad.tolist()}")
-    return np.ascontiguousarray(labels, dtype=np.uint8)
 
 
 def cost_estimates(labels, grid: VolumeGrid, rays: RayBundle, planes) -> tuple[float, float]:

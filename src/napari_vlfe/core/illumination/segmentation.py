@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from napari_vlfe.core.illumination.raycast import LABEL_E, LABEL_N, LABEL_O
+from napari_vlfe.core.labels import LABEL_E, LABEL_N, LABEL_O
 
 __all__ = ["segment_objects", "classify_objects"]
 

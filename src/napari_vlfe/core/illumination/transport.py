@@ -17,8 +17,9 @@ import numpy as np
 from scipy import sparse
 
 from napari_vlfe.core.grid import VolumeGrid
-from napari_vlfe.core.illumination.raycast import LABEL_E, check_labels, cost_estimates
+from napari_vlfe.core.illumination.raycast import cost_estimates
 from napari_vlfe.core.illumination.traversal import COUNT, FILL, walk_rays, walk_voxels
+from napari_vlfe.core.labels import LABEL_E, check_labels
 from napari_vlfe.core.optics.rays import RayBundle
 from napari_vlfe.core.progress import ProgressCallback, report
 

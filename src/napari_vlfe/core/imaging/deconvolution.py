@@ -17,7 +17,8 @@ from napari_vlfe.core.cluster import persist_and_wait
 from napari_vlfe.core.grid import Volume, VolumeGrid
 from napari_vlfe.core.imaging._projector import hat_weights
 from napari_vlfe.core.imaging.lightfield import LightField
-from napari_vlfe.core.progress import ProgressCallback, report
+from napari_vlfe.core.imaging.rl import inverse_sensitivity, ratio_floor, richardson_lucy_loop, rl_update
+from napari_vlfe.core.progress import ProgressCallback
 
 __all__ = ["focal_stack_psf", "richardson_lucy", "richardson_lucy_dask", "richardson_lucy_planes_dask", "FFTConvolver"]
 
@@ -113,7 +114,8 @@ class FFTConvolver:
         return out[c[0]:c[0] + shape[0], c[1]:c[1] + shape[1], c[2]:c[2] + shape[2]]
 
 
-def _validate(stack: np.ndarray, psf: np.ndarray, n_iter: int) -> None:
+def _validate(stack, psf: np.ndarray, n_iter: int, precision: str, boundary: str) -> np.dtype:
+    """Every deconvolution's arguments, checked at the top; returns the arithmetic's dtype."""
     if stack.ndim != 3:
         raise ValueError(f"stack must be 3D (Z, Y, X), got shape {stack.shape}")
     if psf.ndim != 3:
@@ -122,6 +124,14 @@ def _validate(stack: np.ndarray, psf: np.ndarray, n_iter: int) -> None:
         raise ValueError(f"n_iter must be a non-negative integer, got {n_iter!r}")
     if not np.issubdtype(psf.dtype, np.number) or not np.isfinite(psf).all() or psf.min() < 0 or psf.sum() <= 0:
         raise ValueError("psf must be finite, non-negative and not all zero")
+    if precision not in ("float32", "float64"):
+        raise ValueError(f"precision must be 'float32' or 'float64', got {precision!r}")
+    if boundary not in BOUNDARIES:
+        raise ValueError(f"boundary must be 'lateral', 'extended' or 'zero', got {boundary!r}")
+    return np.dtype(precision)
+
+
+BOUNDARIES = ("lateral", "extended", "zero")
 
 
 def boundary_padding(psf: np.ndarray, share: float = 0.995) -> tuple[int, int, int]:
@@ -146,6 +156,13 @@ def _extension(shape, psf: np.ndarray, boundary: str):
     return pad, inner, tuple(n + 2 * p for n, p in zip(shape, pad))
 
 
+def _in_stack_form(stack, result):
+    """The result in the form the stack came in: a Volume (the stack's grid) or a bare array."""
+    if isinstance(stack, Volume):
+        return Volume(result, stack.grid, kind="z-stack")
+    return result
+
+
 def richardson_lucy(
     stack,
     psf: np.ndarray,
@@ -153,9 +170,8 @@ def richardson_lucy(
     *,
     workers: int | None = None,
     precision: str = "float32",
-    progress: ProgressCallback = None,
-    history: list | None = None,
     boundary: str = "lateral",
+    progress: ProgressCallback = None,
 ):
     """Richardson-Lucy deconvolution of a focal stack with its focal-stack PSF.
 
@@ -166,16 +182,12 @@ def richardson_lucy(
     psf : ndarray
         From :func:`focal_stack_psf` (odd sizes, centred), normalised to unit sum.
     n_iter : int
-        Iterations (0 returns the flat start estimate's first blur-consistent form: the input mean).
+        Iterations (0 returns the flat start estimate: the input mean).
     workers : int, optional
         Threads for scipy.fft (default: all cores).
     precision : {"float32", "float64"}
         Arithmetic of the FFTs and updates; float32 is about twice as fast and agrees with float64
         to ~1e-4 relative (tested). Flux sums are always float64.
-    progress : callable, optional
-        ``progress(done, total, message)`` after each iteration; raise ``Cancelled`` to stop.
-    history : list, optional
-        If given, the relative change ``||x_k - x_{k-1}|| / ||x_k||`` of each iteration is appended.
     boundary : {"lateral", "extended", "zero"}
         "lateral" (default): the estimate extends beyond the stack's lateral faces by the half width
         that holds 99.5 % of the PSF's light (:func:`boundary_padding`), only the measured voxels are
@@ -185,6 +197,8 @@ def richardson_lucy(
         continues above and below the stack (on GUV it widens the ring by 1 um against napari-LF's
         reconstruction: a stack of few planes does not hold the extension). "zero": the object is
         taken as zero outside the stack.
+    progress : callable, optional
+        ``progress(done, total, message)`` before each iteration; raise ``Cancelled`` to stop.
 
     Returns
     -------
@@ -195,54 +209,59 @@ def richardson_lucy(
     -----
     ``x_{k+1} = x_k . H^T (M y / (H x_k)) / H^T M`` (Richardson 1972; Lucy 1974) with H the 3D
     convolution by the PSF, H^T the convolution by its mirror image and M the measured region (all
-    of it with ``boundary="zero"``, where ``H^T M = 1``). Multiplicative updates keep x >= 0.
+    of it with ``boundary="zero"``, where ``H^T M`` is taken as 1). Multiplicative updates keep
+    x >= 0; the loop, its guards and the rule for voxels no measurement sees are
+    :mod:`~napari_vlfe.core.imaging.rl`'s, shared with every other deconvolution here.
+
+    References
+    ----------
+    .. [1] W. H. Richardson, J. Opt. Soc. Am. 62, 55-59 (1972); L. B. Lucy, Astron. J. 79, 745 (1974).
+    .. [2] M. Bertero and P. Boccacci, Astron. Astrophys. 437, 369-374 (2005).
+
+    Examples
+    --------
+    A point blurred by a Gaussian PSF comes back sharper:
+
+    >>> import numpy as np
+    >>> from scipy.ndimage import gaussian_filter
+    >>> psf = np.zeros((5, 9, 9)); psf[2, 4, 4] = 1
+    >>> psf = gaussian_filter(psf, 1.2)
+    >>> truth = np.zeros((9, 21, 21)); truth[4, 10, 10] = 1
+    >>> blurred = gaussian_filter(truth, 1.2)
+    >>> sharp = richardson_lucy(blurred, psf, 30, boundary="zero")
+    >>> bool(sharp[4, 10, 10] > 2 * blurred[4, 10, 10])
+    True
     """
-    if precision not in ("float32", "float64"):
-        raise ValueError(f"precision must be 'float32' or 'float64', got {precision!r}")
-    dtype = np.dtype(precision)
-    volume = stack if isinstance(stack, Volume) else None
-    observed = np.asarray(volume.data if volume is not None else stack)
+    observed = np.asarray(stack.data if isinstance(stack, Volume) else stack)
     psf = np.asarray(psf)
-    _validate(observed, psf, n_iter)
+    dtype = _validate(observed, psf, n_iter, precision, boundary)
     if not np.isfinite(observed).all():
         raise ValueError("stack contains NaN or inf; expected finite values")
-    if boundary not in ("lateral", "extended", "zero"):
-        raise ValueError(f"boundary must be 'lateral', 'extended' or 'zero', got {boundary!r}")
     observed = np.clip(observed.astype(dtype), 0.0, None)
     convolve = FFTConvolver(psf, workers=workers, dtype=dtype)
-    scale = float(observed.max()) if observed.size else 0.0
-    # relative guard, well above float32's smallest normal number
-    eps = max(scale, 1e-30) * (1e-7 if dtype == np.float32 else 1e-12)
+    floor = ratio_floor(observed.max() if observed.size else 0.0, dtype)
     mean = float(observed.mean(dtype=np.float64)) if observed.size else 0.0
-    pad, inner, extended = _extension(observed.shape, psf, boundary)
+    _, inner, extended = _extension(observed.shape, psf, boundary)
+    inv_sensitivity = dtype.type(1)
     if boundary != "zero":
         measured = np.zeros(extended, dtype=dtype)
         measured[inner] = 1.0
-        # H^T M: how much of each voxel's light lands on measured voxels; voxels (almost) no
-        # measurement sees keep their value instead of a division by ~0
-        sensitivity = convolve(measured, mirrored=True)
-        sensitivity = np.where(sensitivity > 1e-3, sensitivity, np.inf).astype(dtype)
-    estimate = np.full(extended, mean, dtype=dtype)
+        # H^T M: the share of each voxel's light that lands on measured voxels (1 for a fully seen one)
+        inv_sensitivity = inverse_sensitivity(convolve(measured, mirrored=True).astype(dtype))
+        del measured
     ratio = np.zeros(extended, dtype=dtype)
-    n_iter = int(n_iter)
-    for k in range(n_iter):
-        report(progress, k, n_iter, "deconvolve: Richardson-Lucy iterations")
-        blurred = convolve(estimate)[inner]
-        # a ratio over a vanishing blur is set to 0, not inf
-        ratio[inner] = np.where(blurred > eps, observed / np.maximum(blurred, eps), 0.0)
-        correction = convolve(ratio, mirrored=True)
-        if boundary != "zero":
-            correction = correction / sensitivity
-        updated = np.clip(estimate * correction, 0.0, None).astype(dtype, copy=False)
-        if history is not None:
-            history.append(float(np.linalg.norm(updated[inner] - estimate[inner])
-                                 / max(np.linalg.norm(updated[inner]), 1e-300)))
-        estimate = updated
-    report(progress, n_iter, n_iter, "deconvolve: Richardson-Lucy iterations")
-    result = np.ascontiguousarray(estimate[inner], dtype=np.float32)
-    if volume is not None:
-        return Volume(result, volume.grid, kind="z-stack")
-    return result
+
+    def blur(estimate):
+        return convolve(estimate)[inner]
+
+    def update(estimate, ratio_inner):
+        ratio[inner] = ratio_inner  # 0 beyond the stack: nothing was measured there
+        return rl_update(estimate, convolve(ratio, mirrored=True), inv_sensitivity).astype(dtype, copy=False)
+
+    estimate = richardson_lucy_loop(np.full(extended, mean, dtype=dtype), observed, int(n_iter), blur=blur,
+                                    update=update, floor=floor, progress=progress,
+                                    message="deconvolve: Richardson-Lucy")
+    return _in_stack_form(stack, np.ascontiguousarray(estimate[inner], dtype=np.float32))
 
 
 def richardson_lucy_dask(
@@ -250,72 +269,68 @@ def richardson_lucy_dask(
     psf: np.ndarray,
     n_iter: int = 30,
     *,
-    chunks: tuple[int, int] = (128, 128),
+    workers: int | None = None,
     precision: str = "float32",
-    progress: ProgressCallback = None,
-    client=None,
     boundary: str = "lateral",
+    progress: ProgressCallback = None,
+    chunks: tuple[int, int] = (128, 128),
+    client=None,
 ):
-    """Richardson-Lucy over lateral tiles with dask (locally or on a ``distributed`` cluster); equal to
-    :func:`richardson_lucy` (with the same ``boundary``).
+    """:func:`richardson_lucy` over lateral tiles with dask (locally or on a ``distributed`` cluster):
+    the same keywords and the same result, as a dask array.
 
     The stack is split into lateral tiles (all planes in each); every convolution is a dask
     ``map_overlap`` whose halo is the PSF's half width (derived from the PSF, not guessed) with a
     zero boundary, which is exactly the linear convolution of the in-memory version. Each iteration
-    is persisted, so the graph does not grow with the iterations; but a persisted iteration holds the
-    whole estimate (all tiles) in memory, and the result is returned as numpy: the working set is the
-    whole stack, not a tile. A stack larger than memory does not run out of core here yet.
+    is persisted, so the graph does not grow with the iterations; a persisted iteration holds the
+    whole estimate (all tiles, spread over the workers). For a PSF as wide as the planes (the fast
+    mode's), the halos are the planes: :func:`richardson_lucy_planes_dask` splits by planes instead.
 
     Parameters
     ----------
     stack : Volume, ndarray or dask array (Z, Y, X)
+    psf, n_iter, precision, boundary, progress
+        As in :func:`richardson_lucy`.
+    workers : int, optional
+        scipy.fft threads per tile task (default 1: the tasks are the parallelism).
     chunks : (ny, nx)
         Lateral tile size; tiles smaller than the PSF half width are widened by dask.
-    precision : {"float32", "float64"}
-        As in :func:`richardson_lucy`.
     client : dask.distributed.Client, optional
         Persist and compute on this cluster.
 
     Returns
     -------
-    Volume or ndarray
-        float32; a numpy array (or Volume) computed from the chunked graph.
+    Volume or dask array
+        Same type as ``stack`` (a Volume's data is the dask array): float32, persisted, equal to
+        :func:`richardson_lucy`'s within float rounding (tested). ``np.asarray`` or ``.compute()``
+        it, or write it block by block (``write_ome_zarr``).
     """
     import dask.array as da
 
-    volume = stack if isinstance(stack, Volume) else None
-    data = volume.data if volume is not None else stack
+    data = stack.data if isinstance(stack, Volume) else stack
     psf = np.asarray(psf)
-    _validate(data if hasattr(data, "ndim") else np.asarray(data), psf, n_iter)
-    if precision not in ("float32", "float64"):
-        raise ValueError(f"precision must be 'float32' or 'float64', got {precision!r}")
-    dtype = np.dtype(precision)
-    half = tuple(n // 2 for n in psf.shape)
+    dtype = _validate(data if hasattr(data, "ndim") else np.asarray(data), psf, n_iter, precision, boundary)
     ny, nx = (int(c) for c in chunks)
     if ny < 1 or nx < 1:
         raise ValueError(f"chunks must be two positive tile sizes (ny, nx), got {chunks!r}")
+    half = tuple(n // 2 for n in psf.shape)
     # dask widens tiles smaller than the halo (the PSF half width) itself
-    observed = da.asarray(data).astype(dtype).rechunk((data.shape[0], ny, nx))
-    observed = da.clip(observed, 0.0, None)
-    observed = persist_and_wait(observed, client)
-    convolve = FFTConvolver(psf, workers=1, dtype=dtype)
-    scale = float(observed.max().compute()) if observed.size else 0.0
-    eps = max(scale, 1e-30) * (1e-7 if dtype == np.float32 else 1e-12)
+    observed = persist_and_wait(da.clip(da.asarray(data).astype(dtype).rechunk((data.shape[0], ny, nx)), 0.0, None),
+                                client)
+    convolve = FFTConvolver(psf, workers=1 if workers is None else workers, dtype=dtype)
+    floor = ratio_floor(float(observed.max().compute()) if observed.size else 0.0, dtype)
     mean = float(observed.mean(dtype=np.float64).compute()) if observed.size else 0.0
-    if boundary not in ("lateral", "extended", "zero"):
-        raise ValueError(f"boundary must be 'lateral', 'extended' or 'zero', got {boundary!r}")
     shape = observed.shape
     pad, inner, _ = _extension(shape, psf, boundary)
+    measured = None
     if boundary != "zero":
         # the estimate extends half a PSF beyond the stack; only measured voxels are compared
         # an axis held in one tile stays in one tile (no halo exchange), others keep the tile size
         tiles = tuple(n + 2 * q if len(c) == 1 else t
                       for n, q, c, t in zip(shape, pad, observed.chunks, (shape[0], ny, nx)))
-        observed = da.pad(observed, [(q, q) for q in pad], mode="constant").rechunk(tiles)
+        observed = persist_and_wait(da.pad(observed, [(q, q) for q in pad], mode="constant").rechunk(tiles), client)
         measured = da.pad(da.ones(shape, chunks=(shape[0], ny, nx), dtype=dtype),
                           [(q, q) for q in pad], mode="constant").rechunk(observed.chunks)
-        observed = persist_and_wait(observed, client)
-    estimate = da.full(observed.shape, mean, chunks=observed.chunks, dtype=dtype)
     # A halo wider than the array holds only zeros beyond it: n - 1 is then already exact. Along an
     # axis held in one chunk no halo is needed at all: the FFT's own zero padding is the boundary.
     depth = {0: 0}
@@ -323,45 +338,34 @@ def richardson_lucy_dask(
         single = len(observed.chunks[axis]) == 1
         depth[axis] = 0 if single else min(half[axis], max(observed.shape[axis] - 1, 0))
 
-    def blur(block):
+    def blur(estimate):
         # the axis-0 PSF extent is handled inside the block (all planes present, zero boundary)
-        return convolve(block)
+        return estimate.map_overlap(convolve, depth=depth, boundary=0, dtype=dtype)
 
-    def blur_mirrored(block):
-        return convolve(block, mirrored=True)
+    def back_project(ratio):
+        return ratio.map_overlap(lambda block: convolve(block, mirrored=True), depth=depth, boundary=0, dtype=dtype)
 
-    if boundary != "zero":
-        sensitivity = measured.map_overlap(blur_mirrored, depth=depth, boundary=0, dtype=dtype)
-        sensitivity = da.where(sensitivity > 1e-3, sensitivity, np.inf).astype(dtype)
-        sensitivity = persist_and_wait(sensitivity, client)
-    n_iter = int(n_iter)
-    for k in range(n_iter):
-        report(progress, k, n_iter, "deconvolve: Richardson-Lucy iterations (dask)")
-        blurred = estimate.map_overlap(blur, depth=depth, boundary=0, dtype=dtype)
-        ratio = da.where(blurred > eps, observed / da.maximum(blurred, eps), 0.0).astype(dtype)
-        if boundary != "zero":
+    inv_sensitivity = dtype.type(1)
+    if measured is not None:
+        inv_sensitivity = persist_and_wait(inverse_sensitivity(back_project(measured)).astype(dtype), client)
+
+    def update(estimate, ratio):
+        if measured is not None:
             ratio = ratio * measured  # outside the stack nothing was measured
-        correction = ratio.map_overlap(blur_mirrored, depth=depth, boundary=0, dtype=dtype)
-        if boundary != "zero":
-            correction = correction / sensitivity
-        estimate = da.clip(estimate * correction, 0.0, None).astype(dtype)
-        estimate = persist_and_wait(estimate, client)
-    report(progress, n_iter, n_iter, "deconvolve: Richardson-Lucy iterations (dask)")
-    estimate = estimate[inner]
-    if client is not None:
-        result = client.compute(estimate.astype(np.float32)).result()
-    else:
-        result = estimate.astype(np.float32).compute()
-    if volume is not None:
-        return Volume(np.asarray(result), volume.grid, kind="z-stack")
-    return np.asarray(result)
+        return rl_update(estimate, back_project(ratio), inv_sensitivity).astype(dtype)
+
+    estimate = richardson_lucy_loop(da.full(observed.shape, mean, chunks=observed.chunks, dtype=dtype), observed,
+                                    int(n_iter), blur=blur, update=update, floor=floor,
+                                    persist=lambda array: persist_and_wait(array, client), progress=progress,
+                                    message="deconvolve: Richardson-Lucy (dask tiles)")
+    return _in_stack_form(stack, persist_and_wait(estimate[inner].astype(np.float32), client))
 
 
 def _cropped_planes(psf: np.ndarray) -> list:
     """Each plane of a PSF cut to the box around its non-zero values: ``(row, column, values)`` with
     the box's first row and column in the plane, or None for an empty plane. The focal-stack PSF's
     planes widen with defocus, so the boxes hold about a third of its samples (what every worker
-    is sent)."""
+    is sent). The values keep the PSF's dtype (the arithmetic's)."""
     planes = []
     for plane in psf:
         rows, columns = np.nonzero(plane)
@@ -369,7 +373,7 @@ def _cropped_planes(psf: np.ndarray) -> list:
             planes.append(None)
             continue
         y0, y1, x0, x1 = rows.min(), rows.max() + 1, columns.min(), columns.max() + 1
-        planes.append((int(y0), int(x0), np.ascontiguousarray(plane[y0:y1, x0:x1], dtype=np.float32)))
+        planes.append((int(y0), int(x0), np.ascontiguousarray(plane[y0:y1, x0:x1])))
     return planes
 
 
@@ -382,7 +386,7 @@ def _kernel_spectrum(plane, shape) -> np.ndarray | None:
     y0, x0, values = plane
     if y0 >= shape[0] or x0 >= shape[1]:
         return None
-    padded = np.zeros(shape, dtype=np.float32)
+    padded = np.zeros(shape, dtype=values.dtype)
     h, w = min(values.shape[0], shape[0] - y0), min(values.shape[1], shape[1] - x0)
     padded[y0:y0 + h, x0:x0 + w] = values[:h, :w]
     return sp_fft.rfft2(padded, workers=1)
@@ -394,20 +398,22 @@ def _plane_sums(kernel_planes, z0, z1, shape, half, placed_at, blocks, with_supp
 
     The volume is given as blocks of planes that sit in a larger zero volume at ``placed_at``
     (z, y, x: where the first block's first plane and first sample sit), the kernel as its cut
-    planes (:func:`_cropped_planes`). Output plane z sums, over the input planes z', the product
-    of the lateral spectra of input plane z' and kernel plane ``z - z' + half``. The input planes
-    are visited in order, each transformed once; the kernel planes they meet slide by one per
-    input plane, so each kernel spectrum is made once and dropped when no later input plane needs
-    it. A task holds its output planes' spectra and ``z1 - z0`` kernel spectra, never all planes'
-    spectra at once. The support, ``sum_{z'} F(h[z - z' + half])``, times the spectrum of a plane
-    of ones over the volume's lateral extent, is the convolution of the volume's region (every
-    plane the same): what Richardson-Lucy's sensitivity ``H^T M`` needs, without a pass of its own.
+    planes (:func:`_cropped_planes`, whose dtype is the arithmetic's). Output plane z sums, over the
+    input planes z', the product of the lateral spectra of input plane z' and kernel plane
+    ``z - z' + half``. The input planes are visited in order, each transformed once; the kernel
+    planes they meet slide by one per input plane, so each kernel spectrum is made once and dropped
+    when no later input plane needs it. A task holds its output planes' spectra and ``z1 - z0``
+    kernel spectra, never all planes' spectra at once. The support, ``sum_{z'} F(h[z - z' + half])``,
+    times the spectrum of a plane of ones over the volume's lateral extent, is the convolution of the
+    volume's region (every plane the same): what Richardson-Lucy's sensitivity ``H^T M`` needs,
+    without a pass of its own.
     """
     k_z = len(kernel_planes)
-    accumulated = np.zeros((z1 - z0, shape[0], shape[1] // 2 + 1), dtype=np.complex64)
+    real = next(plane[2].dtype for plane in kernel_planes if plane is not None)
+    accumulated = np.zeros((z1 - z0, shape[0], shape[1] // 2 + 1), dtype=np.result_type(real, np.complex64))
     support = np.zeros_like(accumulated) if with_support else None
     kernels: dict[int, np.ndarray | None] = {}
-    placed = np.zeros(shape, dtype=np.float32)
+    placed = np.zeros(shape, dtype=real)
     z_in, y_in, x_in = placed_at
     for block in blocks:
         for plane in block:
@@ -434,11 +440,11 @@ def _plane_sums(kernel_planes, z0, z1, shape, half, placed_at, blocks, with_supp
     return accumulated, support
 
 
-def _cut(spectrum, shape, half, window) -> np.ndarray:
+def _cut(spectrum, shape, half, window, dtype) -> np.ndarray:
     """One plane from its lateral spectrum, the 'same' window's samples ``window`` (y, x, ny, nx)."""
     plane = sp_fft.irfft2(spectrum, s=shape, workers=1)
     y, x, n_y, n_x = window
-    return plane[half[1] + y:half[1] + y + n_y, half[2] + x:half[2] + x + n_x].astype(np.float32)
+    return plane[half[1] + y:half[1] + y + n_y, half[2] + x:half[2] + x + n_x].astype(dtype)
 
 
 def _blurred_planes(kernel, z0, z1, shape, half, placed_at, window, *blocks):
@@ -447,38 +453,42 @@ def _blurred_planes(kernel, z0, z1, shape, half, placed_at, window, *blocks):
     once), the samples ``window`` (y, x, ny, nx) of each plane kept (:func:`_plane_sums`)."""
     (kernel_planes,) = kernel
     spectra, _ = _plane_sums(kernel_planes, z0, z1, shape, half, placed_at, blocks)
+    dtype = blocks[0].dtype
     # plane by plane: no second stack of full-size planes beside the spectra
-    return np.stack([_cut(spectrum, shape, half, window) for spectrum in spectra])
+    return np.stack([_cut(spectrum, shape, half, window, dtype) for spectrum in spectra])
 
 
 def _updated_planes(kernel, z0, z1, shape, half, placed_at, measured_window, estimate, *blocks):
-    """The Richardson-Lucy update of the estimate's planes ``z0:z1``: ``estimate`` times the
-    ratio's blocks convolved with the mirrored kernel, divided by the sensitivity ``H^T M`` (the
-    mirrored kernel's support times the measured region ``measured_window`` (y, x, ny, nx) of
-    every plane; None: no division, ``boundary="zero"``), clipped at 0."""
+    """The Richardson-Lucy update (:func:`~napari_vlfe.core.imaging.rl.rl_update`) of the estimate's
+    planes ``z0:z1``: ``estimate`` times the ratio's blocks convolved with the mirrored kernel, times
+    the inverse sensitivity ``H^T M`` (the mirrored kernel's support times the measured region
+    ``measured_window`` (y, x, ny, nx) of every plane; None: 1, ``boundary="zero"``), plane by plane
+    so the temporaries stay one plane's."""
     (kernel_planes,) = kernel
+    dtype = estimate.dtype
     everywhere = (0, 0, estimate.shape[1], estimate.shape[2])
     spectra, support = _plane_sums(kernel_planes, z0, z1, shape, half, placed_at, blocks,
                                    with_support=measured_window is not None)
     if measured_window is not None:
         y, x, n_y, n_x = measured_window
-        measured = np.zeros(shape, dtype=np.float32)
+        measured = np.zeros(shape, dtype=dtype)
         measured[y:y + n_y, x:x + n_x] = 1.0
         measured_spectrum = sp_fft.rfft2(measured, workers=1)
-    updated = np.empty(estimate.shape, dtype=np.float32)
-    for i in range(z1 - z0):  # plane by plane: the temporaries stay one plane's
-        correction = _cut(spectra[i], shape, half, everywhere)
+    updated = np.empty(estimate.shape, dtype=dtype)
+    for i in range(z1 - z0):
+        correction = _cut(spectra[i], shape, half, everywhere, dtype)
+        inv_sensitivity = dtype.type(1)
         if measured_window is not None:
-            sensitivity = _cut(support[i] * measured_spectrum, shape, half, everywhere)
-            # voxels (almost) no measurement sees keep no light instead of a division by ~0
-            correction /= np.where(sensitivity > 1e-3, sensitivity, np.float32(np.inf))
-        np.clip(np.asarray(estimate[i], dtype=np.float32) * correction, 0.0, None, out=updated[i])
+            inv_sensitivity = inverse_sensitivity(_cut(support[i] * measured_spectrum, shape, half, everywhere, dtype))
+        updated[i] = rl_update(np.asarray(estimate[i], dtype=dtype), correction, inv_sensitivity)
     return updated
 
 
-def richardson_lucy_planes_dask(stack, psf: np.ndarray, n_iter: int = 30, *, planes_per_chunk: int = 8,
-                                client=None, boundary: str = "lateral", progress: ProgressCallback = None):
-    """:func:`richardson_lucy` with the planes as chunks: for a PSF as wide as the stack's planes.
+def richardson_lucy_planes_dask(stack, psf: np.ndarray, n_iter: int = 30, *, workers: int | None = None,
+                                precision: str = "float32", boundary: str = "lateral",
+                                progress: ProgressCallback = None, planes_per_chunk: int = 8, client=None):
+    """:func:`richardson_lucy` with the planes as chunks, for a PSF as wide as the stack's planes: the
+    same keywords and the same result, as a dask array.
 
     Lateral tiles need halos of the PSF's half width; when that is as large as the plane (the fast
     mode's PSF spans every defocus of the depth range) they cannot split the work, so this splits
@@ -498,19 +508,21 @@ def richardson_lucy_planes_dask(stack, psf: np.ndarray, n_iter: int = 30, *, pla
     Parameters
     ----------
     stack : Volume, ndarray or dask array (Z, Y, X)
-    psf : ndarray
-        As in :func:`richardson_lucy` (float32 arithmetic).
+    psf, n_iter, precision, boundary, progress
+        As in :func:`richardson_lucy`.
+    workers : int, optional
+        Accepted for the same keywords as :func:`richardson_lucy`; each task transforms one plane at
+        a time on one thread (the tasks are the parallelism).
     planes_per_chunk : int
         Planes per block (and output planes per convolution task).
     client : distributed.Client, optional
         Default: the client this process made current, if any; else the threaded scheduler.
-    boundary : {"lateral", "extended", "zero"}
-        As in :func:`richardson_lucy`.
 
     Returns
     -------
-    Volume or ndarray
-        float32, equal to :func:`richardson_lucy` within float32 rounding (tested).
+    Volume or dask array
+        Same type as ``stack`` (a Volume's data is the dask array): float32, persisted, equal to
+        :func:`richardson_lucy` within float rounding (tested).
 
     Notes
     -----
@@ -524,16 +536,13 @@ def richardson_lucy_planes_dask(stack, psf: np.ndarray, n_iter: int = 30, *, pla
     from napari_vlfe.core.cluster import current_client, scattered_array
 
     client = current_client(client)
-    volume = stack if isinstance(stack, Volume) else None
-    data = volume.data if volume is not None else stack
+    data = stack.data if isinstance(stack, Volume) else stack
     psf = np.asarray(psf)
-    _validate(data if hasattr(data, "ndim") else np.asarray(data), psf, n_iter)
+    dtype = _validate(data if hasattr(data, "ndim") else np.asarray(data), psf, n_iter, precision, boundary)
     if isinstance(planes_per_chunk, bool) or int(planes_per_chunk) != planes_per_chunk or planes_per_chunk < 1:
         raise ValueError(f"planes_per_chunk must be a positive integer, got {planes_per_chunk!r}")
-    if boundary not in ("lateral", "extended", "zero"):
-        raise ValueError(f"boundary must be 'lateral', 'extended' or 'zero', got {boundary!r}")
     per_chunk = int(planes_per_chunk)
-    convolver = FFTConvolver(psf, workers=1, dtype=np.float32)  # normalised and checked for symmetry
+    convolver = FFTConvolver(psf, workers=1, dtype=dtype)  # normalised and checked for symmetry
     half = convolver.half
     keep: list = []  # scattered inputs, held until the result is computed
     data = scattered_array(data, client, keep)
@@ -543,7 +552,6 @@ def richardson_lucy_planes_dask(stack, psf: np.ndarray, n_iter: int = 30, *, pla
     if not bool(finite):
         raise ValueError("stack contains NaN or inf; expected finite values")
     scale, mean = (float(scale), float(mean)) if data.size else (0.0, 0.0)
-    eps = max(scale, 1e-30) * 1e-7
     _, inner, extended = _extension(data.shape, psf, boundary)
     shape = tuple(sp_fft.next_fast_len(s + p // 2, real=True) for s, p in zip(extended[1:], psf.shape[1:]))
     blocks = (per_chunk, extended[1], extended[2])
@@ -567,34 +575,33 @@ def richardson_lucy_planes_dask(stack, psf: np.ndarray, n_iter: int = 30, *, pla
     # The stack, the blur over its voxels and the ratio live only on the stack's voxels (the ratio
     # is 0 beyond them, where nothing was measured); the estimate on the extended volume. A task
     # makes one block of output planes from all of its input's blocks.
-    observed = persist(da.clip(data.astype(np.float32), 0.0, None).rechunk((per_chunk, -1, -1), method="tasks"))
-    estimate = persist(da.full(extended, mean, dtype=np.float32, chunks=blocks))
+    observed = persist(da.clip(data.astype(dtype), 0.0, None).rechunk((per_chunk, -1, -1), method="tasks"))
+    estimate = persist(da.full(extended, mean, dtype=dtype, chunks=blocks))
     z_blocks = np.cumsum((0,) + estimate.chunks[0])
-    n_iter = int(n_iter)
-    for k in range(n_iter):
-        report(progress, k, n_iter, "deconvolve: Richardson-Lucy iterations (planes as chunks)")
+
+    def blur(estimate):
         parts = list(estimate.to_delayed().ravel())
-        blurred = da.concatenate([
+        return da.concatenate([
             da.from_delayed(blurred_task(kernel, z0, min(z0 + per_chunk, inner[0].stop), shape, half, (0, 0, 0),
                                          inside, *parts),
-                            shape=(min(z0 + per_chunk, inner[0].stop) - z0, *data.shape[1:]), dtype=np.float32)
+                            shape=(min(z0 + per_chunk, inner[0].stop) - z0, *data.shape[1:]), dtype=dtype)
             for z0 in range(inner[0].start, inner[0].stop, per_chunk)])
-        # a ratio over a vanishing blur is set to 0, not inf
-        ratio = da.where(blurred > eps, observed / da.maximum(blurred, eps), np.float32(0)).astype(np.float32)
-        ratio_parts = list(ratio.to_delayed().ravel())
-        updated = da.concatenate([
+
+    def update(estimate, ratio):
+        parts = list(estimate.to_delayed().ravel())
+        ratio_parts = list(ratio.astype(dtype).to_delayed().ravel())
+        return da.concatenate([
             da.from_delayed(updated_task(kernel_mirror, int(z0), int(z1), shape, half, stack_at,
                                          None if boundary == "zero" else inside, own, *ratio_parts),
-                            shape=(int(z1 - z0), *extended[1:]), dtype=np.float32)
+                            shape=(int(z1 - z0), *extended[1:]), dtype=dtype)
             for z0, z1, own in zip(z_blocks[:-1], z_blocks[1:], parts)])
-        # persisted and held by name until the next estimate is computed: a graph names persisted
-        # futures by key only, and a dropped future is released (lost dependencies)
-        estimate = persist(updated)
-        # the iteration's graphs name the previous estimate's futures: dropped, so is it
-        del parts, blurred, ratio, ratio_parts, updated
-    report(progress, n_iter, n_iter, "deconvolve: Richardson-Lucy iterations (planes as chunks)")
-    result = estimate[inner]
-    result = np.asarray(client.compute(result).result() if client is not None else result.compute(), dtype=np.float32)
-    if volume is not None:
-        return Volume(result, volume.grid, kind="z-stack")
-    return result
+
+    # each estimate is persisted and held by name until the next is computed: a graph names
+    # persisted futures by key only, and a dropped future is released (lost dependencies)
+    estimate = richardson_lucy_loop(estimate, observed, int(n_iter), blur=blur, update=update,
+                                    floor=ratio_floor(scale, dtype), persist=persist, progress=progress,
+                                    message="deconvolve: Richardson-Lucy (planes as chunks)")
+    # computed before returning: the scattered stack and PSF are held (``keep``) until then
+    result = persist(estimate[inner].astype(np.float32))
+    del keep
+    return _in_stack_form(stack, result)

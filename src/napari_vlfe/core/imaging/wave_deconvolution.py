@@ -29,11 +29,12 @@ from scipy import fft, ndimage
 
 from napari_vlfe.core.grid import Volume, VolumeGrid
 from napari_vlfe.core.imaging.lightfield import LightField
+from napari_vlfe.core.imaging.rl import inverse_sensitivity, ratio_floor, richardson_lucy_loop, rl_update
 from napari_vlfe.core.imaging.wave_psf import LightFieldPSF
 from napari_vlfe.core.progress import ProgressCallback, report
 
 __all__ = ["WaveLightFieldModel", "wave_richardson_lucy", "wave_richardson_lucy_dask", "wave_model", "lit_pixels",
-           "observed_pixels", "lateral_sampling_um", "white_response", "wave_volume_grid"]
+           "observed_pixels", "lateral_sampling_um", "white_response", "wave_volume_grid", "antialias_sigmas"]
 
 
 def lit_pixels(white_lightfield: LightField, fraction: float = 0.1) -> np.ndarray:
@@ -248,10 +249,27 @@ class WaveLightFieldModel:
         return wave_volume_grid(self.side, self.n_lenslets, self.depths_um, self.supersample)
 
 
+def antialias_sigmas(psf: LightFieldPSF) -> list[float]:
+    """Per plane, the Gaussian sigma (voxels) of the wave mode's anti-aliasing: its FWHM makes up the
+    difference between the voxel and :func:`lateral_sampling_um` at that depth, ``sqrt(w^2 - dx^2)``
+    (0 where the light field samples finer than the voxels)."""
+    dx = psf.side.lateral_sample_spacing_um / psf.supersample
+    detail = lateral_sampling_um(psf.side, psf.n_pixels, psf.depths_um)
+    return [math.sqrt(max(w * w - dx * dx, 0.0)) / (2.3548 * dx) for w in detail]
+
+
+def _smooth_planes(volume: np.ndarray, sigmas) -> np.ndarray:
+    """Each plane smoothed by its sigma (:func:`antialias_sigmas`; none below 0.1 voxel), in place."""
+    for iz, sigma in enumerate(sigmas):
+        if sigma > 0.1:
+            volume[iz] = ndimage.gaussian_filter(volume[iz], sigma, mode="nearest")
+    return volume
+
+
 def wave_richardson_lucy(lightfield: LightField, psf: LightFieldPSF, n_iter: int = 15, *,
                          observed: np.ndarray | None = None, extend: bool = True, white_corrected: bool = True,
                          antialias: bool = True, model: WaveLightFieldModel | None = None,
-                         progress: ProgressCallback = None, cancel=None) -> Volume:
+                         progress: ProgressCallback = None) -> Volume:
     """Deconvolve a light field into a volume with the wave-optics PSF (Richardson-Lucy).
 
     Parameters
@@ -273,8 +291,8 @@ def wave_richardson_lucy(lightfield: LightField, psf: LightFieldPSF, n_iter: int
         what shows as the lenslet lattice near the native plane.
     model : WaveLightFieldModel, optional
         A model built before (its spectra are the set-up cost).
-    cancel : callable, optional
-        Returns True to stop after the current iteration.
+    progress : callable, optional
+        ``progress(done, total, message)`` before each iteration; raise ``Cancelled`` to stop.
 
     Returns
     -------
@@ -284,14 +302,16 @@ def wave_richardson_lucy(lightfield: LightField, psf: LightFieldPSF, n_iter: int
     Notes
     -----
     ``x_{k+1} = x_k H^T(y / H x_k) / H^T 1`` (Broxton et al. 2013, Eq. 25; Richardson 1972, Lucy 1974),
-    with y and ``H x`` over the observed pixels only. Voxels no observed pixel sees (``H^T 1 = 0``)
-    stay 0.
+    with y and ``H x`` over the observed pixels only, by :mod:`~napari_vlfe.core.imaging.rl`'s loop:
+    voxels whose sensitivity ``H^T 1`` is below its ``SENSITIVITY_FLOOR`` of the largest are unseen
+    and stay 0.
 
     References
     ----------
-    .. [1] M. Broxton et al., Opt. Express 21, 25418 (2013).
+    .. [1] M. Broxton et al., "Wave optics theory and 3-D deconvolution for the light field
+       microscope", Opt. Express 21, 25418 (2013).
     """
-    if int(n_iter) != n_iter or n_iter < 0:
+    if isinstance(n_iter, bool) or int(n_iter) != n_iter or n_iter < 0:
         raise ValueError(f"n_iter must be a non-negative integer, got {n_iter!r}")
     n_v, n_u, n_t, n_s = lightfield.data.shape
     if n_v != psf.n_pixels or n_u != psf.n_pixels:
@@ -307,30 +327,18 @@ def wave_richardson_lucy(lightfield: LightField, psf: LightFieldPSF, n_iter: int
     if not np.all(np.isfinite(y)):
         raise ValueError("the light field holds NaN or inf samples")
     sensitivity = model.adjoint(np.ones_like(y))
-    seen = sensitivity > sensitivity.max() * 1e-6
-    inverse_sensitivity = np.where(seen, 1.0 / np.where(seen, sensitivity, 1.0), 0.0).astype(np.float32)
+    inv_sensitivity = inverse_sensitivity(sensitivity, full=float(sensitivity.max()))
     # start from a uniform volume of the data's mean level: H x0 matches y's total
-    x = np.where(seen, 1.0, 0.0).astype(np.float32)
+    x = (inv_sensitivity > 0).astype(np.float32)
     total = float(model.forward(x).sum(dtype=np.float64))
     x *= np.float32(float(y.sum(dtype=np.float64)) / total) if total > 0 else np.float32(0)
-    floor = np.float32(max(float(y.max()), 1e-30) * 1e-6)
-    sigmas = []
-    if antialias:
-        dx = psf.side.lateral_sample_spacing_um / psf.supersample
-        detail = lateral_sampling_um(psf.side, psf.n_pixels, psf.depths_um)
-        # FWHM = sqrt(detail^2 - dx^2) on top of the voxel's own width; sigma = FWHM / 2.3548, in voxels
-        sigmas = [math.sqrt(max(w * w - dx * dx, 0.0)) / (2.3548 * dx) for w in detail]
+    sigmas = antialias_sigmas(psf) if antialias else []
     start = time.perf_counter()
-    for it in range(int(n_iter)):
-        report(progress, it, int(n_iter), f"wave deconvolution: iteration {it + 1}/{n_iter}")
-        estimate = model.forward(x)
-        ratio = y / np.maximum(estimate, floor)
-        x *= model.adjoint(ratio) * inverse_sensitivity
-        for iz, sigma in enumerate(sigmas):
-            if sigma > 0.1:
-                x[iz] = ndimage.gaussian_filter(x[iz], sigma, mode="nearest")
-        if cancel is not None and cancel():
-            break
+    x = richardson_lucy_loop(x, y, int(n_iter), blur=model.forward,
+                             update=lambda x, ratio: rl_update(x, model.adjoint(ratio), inv_sensitivity),
+                             floor=ratio_floor(y.max() if y.size else 0.0, np.float32),
+                             after_update=(lambda x: _smooth_planes(x, sigmas)) if sigmas else None,
+                             progress=progress, message="wave deconvolution")
     report(progress, int(n_iter), int(n_iter), f"wave deconvolution: done in {time.perf_counter() - start:.2f} s")
     return Volume(np.ascontiguousarray(x[model.fov]), model.grid())
 
@@ -380,11 +388,7 @@ def _adjoint_block(block, model):
 
 
 def _smooth_block(block, sigmas):
-    out = np.array(block, dtype=np.float32)
-    for iz, sigma in enumerate(sigmas):
-        if sigma > 0.1:
-            out[iz] = ndimage.gaussian_filter(out[iz], sigma, mode="nearest")
-    return out
+    return _smooth_planes(np.array(block, dtype=np.float32), sigmas)
 
 
 def _even_chunks(n: int, most: int) -> tuple[int, ...]:
@@ -395,10 +399,11 @@ def _even_chunks(n: int, most: int) -> tuple[int, ...]:
 
 
 def wave_richardson_lucy_dask(lightfield: LightField, psf: LightFieldPSF, n_iter: int = 15, *,
-                              tile_lenslets=(32, 32), observed: np.ndarray | None = None, antialias: bool = True,
-                              white_corrected: bool = True, client=None, progress: ProgressCallback = None,
-                              cancel=None) -> Volume:
-    """:func:`wave_richardson_lucy` over lateral tiles of the lenslet lattice with dask: the same result.
+                              observed: np.ndarray | None = None, extend: bool = True, white_corrected: bool = True,
+                              antialias: bool = True, progress: ProgressCallback = None, tile_lenslets=(32, 32),
+                              client=None) -> Volume:
+    """:func:`wave_richardson_lucy` over lateral tiles of the lenslet lattice with dask: the same
+    keywords (but ``model``, a whole frame's operator, which tiles do not use) and the same result.
 
     Every iteration is one forward and one transposed projection per tile, each reading a halo of
     m = K // 2 lenslets (the reach of the PSF) from its neighbours, so the tiles together compute
@@ -413,15 +418,14 @@ def wave_richardson_lucy_dask(lightfield: LightField, psf: LightFieldPSF, n_iter
     lightfield : LightField
         Its ``data`` numpy or a dask array (V, U, T, S); with ``client``, numpy data are scattered
         to the cluster once, not embedded in the graph.
+    observed, extend, white_corrected, antialias, progress
+        As in :func:`wave_richardson_lucy`. ``extend=False`` keeps the volume beyond the field of view
+        at 0 (the whole-frame model's unextended volume).
     tile_lenslets : (int, int)
         Largest tile in lenslets (the lattice, extended by m on each side, is split into near-equal
         tiles of at most this size; at least 2 m, so a halo never spans more than one neighbour).
-    observed, antialias, white_corrected
-        As in :func:`wave_richardson_lucy`.
     client : distributed.Client, optional
         Default: the client this process made current, if any; else the threaded scheduler.
-    progress, cancel
-        As in :func:`wave_richardson_lucy`.
 
     Returns
     -------
@@ -434,9 +438,9 @@ def wave_richardson_lucy_dask(lightfield: LightField, psf: LightFieldPSF, n_iter
     -----
     Per iteration, with ``B_t`` a tile and ``B_t^+`` it with its halo:
     ``(H x)_{B_t} = H_tile x_{B_t^+}`` and ``(H^T r)_{B_t} = H_tile^T r_{B_t^+}`` (the light field is
-    zero outside the field of view), then ``x <- x H^T(y / H x) / H^T 1`` and the per-plane
-    anti-aliasing (a Gaussian, halo 4 sigma, the frame's edge replicated as in the whole-frame
-    version).
+    zero outside the field of view), then :mod:`~napari_vlfe.core.imaging.rl`'s update and the
+    per-plane anti-aliasing (a Gaussian, halo 4 sigma, the frame's edge replicated as in the
+    whole-frame version).
     """
     import dask
     import dask.array as da
@@ -444,7 +448,7 @@ def wave_richardson_lucy_dask(lightfield: LightField, psf: LightFieldPSF, n_iter
     from napari_vlfe.core.cluster import current_client, persist_and_wait
 
     client = current_client(client)
-    if int(n_iter) != n_iter or n_iter < 0:
+    if isinstance(n_iter, bool) or int(n_iter) != n_iter or n_iter < 0:
         raise ValueError(f"n_iter must be a non-negative integer, got {n_iter!r}")
     tile = tuple(int(v) for v in np.broadcast_to(np.asarray(tile_lenslets), (2,)))
     if min(tile) < 1:
@@ -488,44 +492,43 @@ def wave_richardson_lucy_dask(lightfield: LightField, psf: LightFieldPSF, n_iter
     # spectra and its tiles, not the PSF (as large again) nor the model's build buffers
     model = WaveLightFieldModel(psf, tile, observed, white_corrected=white_corrected)
     model_arg = client.scatter(model, broadcast=True, hash=False) if client is not None else dask.delayed(model)
-    common = (model_arg,)
 
     def forward(volume):
         halo = da.overlap.overlap(volume, depth={0: 0, 1: m * ss, 2: m * ss}, boundary={0: 0, 1: 0, 2: 0})
-        return da.map_blocks(_forward_block, halo, *common, chunks=lf_chunks, dtype=np.float32)
+        return da.map_blocks(_forward_block, halo, model_arg, chunks=lf_chunks, dtype=np.float32)
 
     def adjoint(ratio):
         halo = da.overlap.overlap(ratio, depth={0: 0, 1: m, 2: m}, boundary={0: 0, 1: 0, 2: 0})
-        return da.map_blocks(_adjoint_block, halo, *common, chunks=volume_chunks, dtype=np.float32)
+        return da.map_blocks(_adjoint_block, halo, model_arg, chunks=volume_chunks, dtype=np.float32)
 
     sensitivity = persist(adjoint(measured))
-    threshold = compute(sensitivity.max()) * 1e-6
-    seen = sensitivity > threshold
-    inverse_sensitivity = persist(da.where(seen, 1.0 / da.where(seen, sensitivity, 1.0), 0.0).astype(np.float32))
-    x = da.where(seen, np.float32(1), np.float32(0))
+    inv_sensitivity = persist(inverse_sensitivity(sensitivity, full=compute(sensitivity.max())).astype(np.float32))
+    x = (inv_sensitivity > 0).astype(np.float32)
+    if not extend:
+        # no volume beyond the field of view: the margin starts (and, multiplied, stays) at 0
+        inside = np.zeros((1, ext[0] * ss, ext[1] * ss), np.float32)
+        inside[:, m * ss:(m + n_t) * ss, m * ss:(m + n_s) * ss] = 1
+        x = x * da.from_array(inside, chunks=((1,),) + volume_chunks[1:])
     total = compute((forward(x) * measured).sum(dtype=np.float64))
     level = compute(y.sum(dtype=np.float64)) / total if total > 0 else 0.0
     x = persist((x * np.float32(level)).astype(np.float32))
-    floor = np.float32(max(compute(y.max()), 1e-30) * 1e-6)
-    sigmas = []
-    if antialias:
-        dx = psf.side.lateral_sample_spacing_um / ss
-        detail = lateral_sampling_um(psf.side, psf.n_pixels, psf.depths_um)
-        sigmas = [math.sqrt(max(w * w - dx * dx, 0.0)) / (2.3548 * dx) for w in detail]
+    sigmas = antialias_sigmas(psf) if antialias else []
     # scipy's Gaussian reaches int(4 sigma + 0.5) voxels: that halo makes each tile's smoothing exact
     reach = max([int(4.0 * sg + 0.5) for sg in sigmas if sg > 0.1], default=0)
+
+    def smooth(volume):
+        return volume.map_overlap(_smooth_block, depth={0: 0, 1: reach, 2: reach}, boundary="nearest",
+                                  sigmas=sigmas, dtype=np.float32)
+
+    def update(volume, ratio):
+        ratio = np.where(measured > 0, ratio, np.float32(0))  # the margin's pixels were never measured
+        return rl_update(volume, adjoint(ratio.astype(np.float32)), inv_sensitivity).astype(np.float32)
+
     start = time.perf_counter()
-    for it in range(int(n_iter)):
-        report(progress, it, int(n_iter), f"wave deconvolution (tiles): iteration {it + 1}/{n_iter}")
-        estimate = forward(x)
-        ratio = da.where(measured > 0, y / da.maximum(estimate, floor), np.float32(0)).astype(np.float32)
-        x = (x * adjoint(ratio) * inverse_sensitivity).astype(np.float32)
-        if reach:
-            x = x.map_overlap(_smooth_block, depth={0: 0, 1: reach, 2: reach}, boundary="nearest", sigmas=sigmas,
-                              dtype=np.float32)
-        x = persist(x)
-        if cancel is not None and cancel():
-            break
+    x = richardson_lucy_loop(x, y, int(n_iter), blur=forward, update=update,
+                             floor=ratio_floor(compute(y.max()), np.float32),
+                             after_update=smooth if reach else None, persist=persist, progress=progress,
+                             message="wave deconvolution (tiles)")
     report(progress, int(n_iter), int(n_iter), f"wave deconvolution (tiles): done in {time.perf_counter() - start:.2f} s")
     # computed before returning: the scattered light field and model are held until then
     fov = persist(x[:, m * ss:(m + n_t) * ss, m * ss:(m + n_s) * ss])

@@ -29,8 +29,6 @@ from __future__ import annotations
 
 import datetime as dt
 import json
-import os
-import shutil
 import uuid
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -38,7 +36,7 @@ from pathlib import Path
 import numpy as np
 
 from napari_vlfe.core.grid import VolumeGrid
-from napari_vlfe.core.io.atomic import swap_in_folder
+from napari_vlfe.core.io.atomic import staged_folder
 
 __all__ = ["save_loop_session", "load_loop_session", "LoopSession", "export_nwb", "is_loop_session", "FORMAT",
            "save_device_calibration", "load_device_calibration"]
@@ -77,9 +75,7 @@ def save_loop_session(result, folder, *, started_at: dt.datetime | None = None, 
         raise ValueError("started_at must carry a time zone (NWB needs one)")
     setup = result.setup
     grid = result.grid
-    staging = folder.parent / f".{folder.name}-{uuid.uuid4().hex[:8]}"
-    staging.mkdir(parents=True)
-    try:
+    with staged_folder(folder) as staging:
         save_setup(OpticalSetup(setup.imaging, setup.illumination), staging / "setup.json")
         save_lenslet_grid(setup.lenslet_grid, staging / "lenslet_grid.json")
         sparse.save_npz(staging / "calibration_T.npz", setup.calibration.matrix.tocsr())
@@ -103,14 +99,6 @@ def save_loop_session(result, folder, *, started_at: dt.datetime | None = None, 
             "records": [_jsonable(asdict(r)) for r in result.records],
         }
         (staging / "loop.json").write_text(json.dumps(index, indent=2, allow_nan=True) + "\n", encoding="utf-8")
-        for path in staging.rglob("*"):
-            if path.is_file():
-                with open(path, "rb") as handle:
-                    os.fsync(handle.fileno())
-        swap_in_folder(staging, folder)
-    except BaseException:
-        shutil.rmtree(staging, ignore_errors=True)
-        raise
     return folder
 
 
@@ -273,9 +261,7 @@ def save_device_calibration(measured, lenslet_grid, setup, folder) -> Path:
     if folder.exists() and not (folder.is_dir() and ((folder / "calibration.json").is_file() or not any(folder.iterdir()))):
         raise ValueError(f"{folder} exists and is not a calibration folder (or an empty one): not overwriting it")
     calibration = measured.calibration
-    staging = folder.parent / f".{folder.name}-{uuid.uuid4().hex[:8]}"
-    staging.mkdir(parents=True)
-    try:
+    with staged_folder(folder) as staging:
         sparse.save_npz(staging / "calibration_T.npz", calibration.matrix.tocsr())
         np.save(staging / "decoded.npy", calibration.decoded)
         save_lenslet_grid(lenslet_grid, staging / "lenslet_grid.json")
@@ -288,10 +274,6 @@ def save_device_calibration(measured, lenslet_grid, setup, folder) -> Path:
                  "n_patterns": measured.n_patterns, "upload_s": measured.upload_s, "capture_s": measured.capture_s,
                  "decode_s": measured.decode_s, "camera_bound_s": measured.camera_bound_s}
         (staging / "calibration.json").write_text(json.dumps(index, indent=2) + "\n", encoding="utf-8")
-        swap_in_folder(staging, folder)
-    except BaseException:
-        shutil.rmtree(staging, ignore_errors=True)
-        raise
     return folder
 
 

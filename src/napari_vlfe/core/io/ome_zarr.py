@@ -10,14 +10,12 @@ readers never see half a store.
 
 from __future__ import annotations
 
-import shutil
-import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
-from napari_vlfe.core.io.atomic import swap_in_folder
+from napari_vlfe.core.io.atomic import staged_folder
 
 __all__ = ["write_ome_zarr", "read_ome_zarr", "OmeZarrVolume", "is_ome_zarr"]
 
@@ -107,17 +105,11 @@ def write_ome_zarr(path, data, spacing_um, *, time_interval_s: float | None = No
     array = data if isinstance(data, da.Array) else da.from_array(np.asarray(data), chunks=chunks)
     array = array.rechunk(chunks)
     factors = _pyramid_factors(data.shape[-2:], int(pyramid_levels))
-    path.parent.mkdir(parents=True, exist_ok=True)
-    staging = Path(tempfile.mkdtemp(prefix=f".{path.name}.", dir=path.parent))
-    try:
+    with staged_folder(path) as staging:
         group = zarr.open_group(str(staging), mode="w")
         write_image(array, group, scale_factors=tuple(factors), axes=axes, scale=scale, axes_units=units,
                     name=name, storage_options={"chunks": chunks})
         group.attrs["napari_vlfe"] = dict(attributes or {})
-        swap_in_folder(staging, path)
-    except BaseException:
-        shutil.rmtree(staging, ignore_errors=True)
-        raise
     return path
 
 

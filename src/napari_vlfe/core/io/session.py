@@ -1,8 +1,8 @@
 """A working session in one folder: set-up, lenslet calibration, z-stack, E/N/O labels and masks.
 
 Atomic as a set: a save writes every file into a fresh generation folder
-(``.generations/<id>/``), then makes it current by replacing ``session.json`` (the pointer) in one
-atomic rename. A save killed at any moment leaves the previous session whole: either the old
+(``.generations/<id>/``, staged and swapped in whole by :func:`~napari_vlfe.core.io.atomic.staged_folder`),
+then makes it current by replacing ``session.json`` (the pointer) in one atomic rename. A save killed at any moment leaves the previous session whole: either the old
 pointer and the old generation, or the new pointer and the complete new generation. Generations
 no pointer names (the previous one, or one a killed save left behind) and stray temporary files
 are removed by the next save. Loading validates every file against the index and names the file
@@ -22,7 +22,7 @@ import numpy as np
 
 from napari_vlfe.core.grid import VolumeGrid
 from napari_vlfe.core.imaging.calibration import LensletGrid, load_lenslet_grid, save_lenslet_grid
-from napari_vlfe.core.io.atomic import atomic_path, write_text_atomic
+from napari_vlfe.core.io.atomic import staged_folder, write_text_atomic
 from napari_vlfe.core.optics.rays import RayBundle
 from napari_vlfe.core.optics.sampling import OpticalSetup
 from napari_vlfe.core.optics.setup_io import load_setup, save_setup
@@ -132,32 +132,28 @@ def save_session(session: Session, folder: str | os.PathLike) -> Path:
     folder.mkdir(parents=True, exist_ok=True)
     _clean(folder, keep=_current_generation(folder))  # what an interrupted save left behind
     generation = uuid.uuid4().hex
-    target = folder / GENERATIONS / generation
-    target.mkdir(parents=True)
     index: dict = {"format": FORMAT, "version": VERSION, "generation": generation, "masks": {}}
-    if session.setup is not None:
-        save_setup(session.setup, target / "setup.json")
-        index["setup"] = "setup.json"
-    if session.lenslet_grid is not None:
-        save_lenslet_grid(session.lenslet_grid, target / "lenslet_grid.json")
-        index["lenslet_grid"] = "lenslet_grid.json"
-    for key, volume in (("labels", labels), ("zstack", zstack)):
-        if volume is not None:
-            with atomic_path(target / f"{key}.npy") as tmp:
-                np.save(tmp, volume)
-            index[key] = f"{key}.npy"
-            g = session.grid
-            index["grid"] = {"shape": list(g.shape), "spacing_um": list(g.spacing_um), "origin_um": list(g.origin_um)}
-    for (name, (mask, rays)), stem in zip(masks.items(), stems):
-        with atomic_path(target / f"mask_{stem}.npy") as tmp:
-            np.save(tmp, mask)
-        save_setup(OpticalSetup(rays.side), target / f"mask_{stem}_side.json")
-        index["masks"][name] = {"file": f"mask_{stem}.npy", "side": f"mask_{stem}_side.json",
-                                "rays": [rays.n_directions, rays.n_t, rays.n_s]}
-    # the files of the generation are on disk before the pointer names it
-    for path in target.iterdir():
-        with open(path, "rb") as handle:
-            os.fsync(handle.fileno())
+    # the generation is one staged folder (the project's one folder scheme); the pointer, written
+    # after it is whole and on disk, makes it current
+    with staged_folder(folder / GENERATIONS / generation) as target:
+        if session.setup is not None:
+            save_setup(session.setup, target / "setup.json")
+            index["setup"] = "setup.json"
+        if session.lenslet_grid is not None:
+            save_lenslet_grid(session.lenslet_grid, target / "lenslet_grid.json")
+            index["lenslet_grid"] = "lenslet_grid.json"
+        for key, volume in (("labels", labels), ("zstack", zstack)):
+            if volume is not None:
+                np.save(target / f"{key}.npy", volume)
+                index[key] = f"{key}.npy"
+                g = session.grid
+                index["grid"] = {"shape": list(g.shape), "spacing_um": list(g.spacing_um),
+                                 "origin_um": list(g.origin_um)}
+        for (name, (mask, rays)), stem in zip(masks.items(), stems):
+            np.save(target / f"mask_{stem}.npy", mask)
+            save_setup(OpticalSetup(rays.side), target / f"mask_{stem}_side.json")
+            index["masks"][name] = {"file": f"mask_{stem}.npy", "side": f"mask_{stem}_side.json",
+                                    "rays": [rays.n_directions, rays.n_t, rays.n_s]}
     pointer = write_text_atomic(folder / "session.json", json.dumps(index, indent=2, allow_nan=False) + "\n")
     _clean(folder, keep=generation)
     return pointer

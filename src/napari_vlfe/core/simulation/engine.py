@@ -55,8 +55,9 @@ import numpy as np
 from scipy import ndimage
 
 from napari_vlfe.core.grid import VolumeGrid, check_allocation
-from napari_vlfe.core.illumination.raycast import LABEL_E, LABEL_N, LABEL_O, raycast_masks
+from napari_vlfe.core.illumination.raycast import raycast_masks
 from napari_vlfe.core.illumination.traversal import DEPOSIT, walk_rays
+from napari_vlfe.core.labels import LABEL_E, LABEL_N, LABEL_O
 from napari_vlfe.core.metrics import contrast_ratio
 from napari_vlfe.core.optics.rays import RayBundle, cell_slopes, lenslet_index
 from napari_vlfe.core.optics.sampling import OpticalSide

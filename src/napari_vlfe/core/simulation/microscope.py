@@ -21,8 +21,8 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from napari_vlfe.core.grid import VolumeGrid
-from napari_vlfe.core.illumination.raycast import LABEL_E
 from napari_vlfe.core.illumination.structured_light import Misalignment, simulate_mirror_transport
+from napari_vlfe.core.labels import LABEL_E
 from napari_vlfe.core.optics.rays import RayBundle, pupil_mask
 from napari_vlfe.core.optics.sampling import OpticalSide
 
@@ -76,7 +76,7 @@ class SimulatedMicroscope:
     seed: int = 0
 
     def __post_init__(self):
-        from napari_vlfe.device.frames import Mla2Geometry
+        from napari_vlfe.core.optics.mla2 import Mla2Geometry
 
         self.centres_um = np.atleast_2d(np.asarray(self.centres_um, dtype=np.float64))
         self.radii_um = np.broadcast_to(np.asarray(self.radii_um, dtype=np.float64), (len(self.centres_um),)).copy()
@@ -118,7 +118,7 @@ class SimulatedMicroscope:
     def dmd_mask(self, dmd_image) -> np.ndarray:
         """The illumination light field (V', U', T', S') a DMD image in [0, 1] shows: each ray's mean
         over its mirrors (:func:`~napari_vlfe.device.frames.frame_to_mask`)."""
-        from napari_vlfe.device.frames import frame_to_mask
+        from napari_vlfe.core.optics.mla2 import frame_to_mask
 
         image = np.asarray(dmd_image, dtype=np.float64)
         if image.shape != tuple(self.geometry.dmd_shape):

@@ -6,8 +6,8 @@ from __future__ import annotations
 import numpy as np
 
 from napari_vlfe.core.grid import VolumeGrid, sphere_coverage
-from napari_vlfe.core.illumination.raycast import LABEL_E, LABEL_N
 from napari_vlfe.core.imaging.forward import SyntheticSample, synthetic_microsphere_sample
+from napari_vlfe.core.labels import LABEL_E, LABEL_N
 from napari_vlfe.core.optics.presets import paper_60x_setup
 from napari_vlfe.core.optics.sampling import OpticalSetup, OpticalSide
 

@@ -16,8 +16,9 @@ from pathlib import Path
 import numpy as np
 
 from napari_vlfe.core.grid import VolumeGrid, sphere_coverage
-from napari_vlfe.core.illumination.raycast import LABEL_E, LABEL_N, LABEL_O, STRATEGIES
+from napari_vlfe.core.illumination.raycast import STRATEGIES
 from napari_vlfe.core.io.atomic import write_text_atomic
+from napari_vlfe.core.labels import LABEL_E, LABEL_N, LABEL_O
 from napari_vlfe.core.optics.rays import RayBundle
 from napari_vlfe.core.optics.sampling import OpticalSide
 

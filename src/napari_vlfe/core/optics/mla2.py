@@ -1,0 +1,107 @@
+"""MLA2 on the DMD: where the illumination lenslets sit on the mirrors, and the illumination light
+field (V, U, T, S) <-> binary mirror frames through that geometry.
+
+Every DMD pixel lies behind one lenslet (t, s) at an offset from its centre; the lenslet sends the
+pixel's light into the direction opposite to that offset (a lens inverts), so a pixel right of
+the centre lights direction index ``U - 1 - u``. This lenslet inversion is optics of MLA2 itself,
+not the mirror inversion of the calibration T (which lives in T alone). The map from pixels to
+rays is computed once; a frame is a gather through it and the inverse a mean over each ray's
+pixels, exact on the lenslet grid. How frames become grey levels and exposures on a DLPC900 is the
+device's business (:mod:`napari_vlfe.device.frames`).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from napari_vlfe.core.optics.rays import RayBundle
+
+__all__ = ["Mla2Geometry", "mask_to_frame", "frame_to_mask", "pattern_frames"]
+
+
+@dataclass(frozen=True)
+class Mla2Geometry:
+    """Where the illumination lenslets sit on the DMD (pixels; x = column, y = row)."""
+
+    rays: RayBundle
+    dmd_shape: tuple[int, int]
+    pitch_px: float
+    centre_xy: tuple[float, float] | None = None
+    rotation_deg: float = 0.0
+
+    def __post_init__(self):
+        if not (self.pitch_px > 0 and math.isfinite(self.pitch_px)):
+            raise ValueError(f"pitch_px must be a positive number of DMD pixels, got {self.pitch_px!r}")
+        h, w = self.dmd_shape
+        if h < 1 or w < 1:
+            raise ValueError(f"dmd_shape must be positive (height, width), got {self.dmd_shape}")
+
+    @classmethod
+    def nominal(cls, rays: RayBundle, dmd_shape: tuple[int, int] | None = None) -> Mla2Geometry:
+        """Pitch m/p, no rotation, the lenslet block centred on the DMD."""
+        side = rays.side
+        shape = dmd_shape or (side.device.height_px, side.device.width_px)
+        return cls(rays, tuple(int(v) for v in shape), side.lenslet_pitch_px)
+
+    def pixel_rays(self) -> np.ndarray:
+        """Flat ray index (V, U, T, S order) of every DMD pixel, int64 (H, W); -1 behind no lenslet."""
+        h, w = self.dmd_shape
+        r = self.rays
+        centre = np.array([(w - 1) / 2, (h - 1) / 2]) if self.centre_xy is None else np.asarray(self.centre_xy, float)
+        theta = math.radians(self.rotation_deg)
+        cos, sin = math.cos(theta), math.sin(theta)
+        x = np.arange(w, dtype=np.float64)[None, :] - centre[0]
+        y = np.arange(h, dtype=np.float64)[:, None] - centre[1]
+        # lattice coordinates (in lenslets) of each pixel centre; lenslet s = 0 is the leftmost
+        fs = (cos * x + sin * y) / self.pitch_px + (r.n_s - 1) / 2
+        ft = (-sin * x + cos * y) / self.pitch_px + (r.n_t - 1) / 2
+        s, t = np.rint(fs).astype(np.int64), np.rint(ft).astype(np.int64)
+        n = r.n_directions
+        u = np.clip(np.floor((fs - s + 0.5) * n).astype(np.int64), 0, n - 1)
+        v = np.clip(np.floor((ft - t + 0.5) * n).astype(np.int64), 0, n - 1)
+        u, v = n - 1 - u, n - 1 - v  # the lenslet inverts: offset +x lights direction -x
+        inside = (s >= 0) & (s < r.n_s) & (t >= 0) & (t < r.n_t)
+        index = ((v * n + u) * r.n_t + t) * r.n_s + s
+        return np.where(inside, index, -1)
+
+
+def check_mask(mask, geometry: Mla2Geometry) -> np.ndarray:
+    mask = np.asarray(mask)
+    if mask.shape != geometry.rays.shape:
+        raise ValueError(f"mask has shape {mask.shape}; the illumination light field is {geometry.rays.shape} (V, U, T, S)")
+    if not np.all(np.isfinite(mask)):
+        raise ValueError("mask contains NaN or inf")
+    return mask
+
+
+def mask_to_frame(mask, geometry: Mla2Geometry, threshold: float = 0.5, pixel_rays: np.ndarray | None = None) -> np.ndarray:
+    """Binary DMD frame (H, W) bool of a mask: a pixel is on when its ray's value exceeds ``threshold``."""
+    mask = check_mask(mask, geometry)
+    if isinstance(threshold, bool) or not isinstance(threshold, (int, float, np.floating)) or not np.isfinite(threshold):
+        raise ValueError(f"threshold must be a finite number, got {threshold!r}")
+    index = geometry.pixel_rays() if pixel_rays is None else pixel_rays
+    flat = mask.ravel() > threshold
+    return np.where(index >= 0, flat[np.maximum(index, 0)], False)
+
+
+def frame_to_mask(frame, geometry: Mla2Geometry, pixel_rays: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """The mask a frame shows: each ray's mean over its pixels (float32 (V, U, T, S)), and the pixel count per ray."""
+    frame = np.asarray(frame)
+    if frame.shape != tuple(geometry.dmd_shape):
+        raise ValueError(f"frame has shape {frame.shape}; the DMD is {geometry.dmd_shape}")
+    index = geometry.pixel_rays() if pixel_rays is None else pixel_rays
+    inside = index >= 0
+    n = geometry.rays.n_rays
+    counts = np.bincount(index[inside], minlength=n)
+    sums = np.bincount(index[inside], weights=frame[inside].astype(np.float64), minlength=n)
+    mask = np.divide(sums, counts, out=np.zeros(n), where=counts > 0)
+    return mask.astype(np.float32).reshape(geometry.rays.shape), counts.reshape(geometry.rays.shape)
+
+
+def pattern_frames(patterns: np.ndarray, geometry: Mla2Geometry) -> np.ndarray:
+    """Structured-light patterns over the rays (P, V, U, T, S) as DMD frames (P, H, W)."""
+    index = geometry.pixel_rays()
+    return np.stack([mask_to_frame(pattern, geometry, 0.5, index) for pattern in patterns])

@@ -17,7 +17,7 @@ import numpy as np
 from napari_vlfe.core.optics.sampling import OpticalSide
 
 __all__ = ["RayBundle", "pupil_coordinates", "pupil_mask", "ray_direction_sines", "direction_index", "lenslet_offsets",
-           "lenslet_index", "ray_slopes", "slopes_of_cosines", "cell_slopes"]
+           "lenslet_index", "ray_slopes", "slopes_of_cosines", "cell_slopes", "cell_directions"]
 
 
 def pupil_coordinates(n_directions: int) -> np.ndarray:
@@ -124,18 +124,18 @@ def _cell_offsets(width: float, sigma: float, q: int) -> np.ndarray:
     return np.interp((np.arange(q) + 0.5) / q, cdf, x)
 
 
-def cell_slopes(n_directions: int, numerical_aperture: float, immersion_index: float, samples_per_axis: int,
-                diffraction_sigma: float = 0.0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Slopes of ``q x q`` sub-directions covering each pixel's cell of direction cosines (width
-    ``2 NA / (n U)`` per axis), and their weights: ``(slope_y, slope_x, weight)``, each (V, U, q*q).
+def cell_directions(n_directions: int, numerical_aperture: float, immersion_index: float, samples_per_axis: int,
+                    diffraction_sigma: float = 0.0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Direction cosines of ``q x q`` sub-directions covering each pixel's cell (width
+    ``2 NA / (n U)`` per axis), and their weights: ``(ky, kx, weight)``, each (V, U, q*q), the
+    sub-directions in row order (ky outer, kx inner).
 
-    These are the directions a pixel's beam covers. Under the sine condition the cell is square in
-    (kx, ky), so its width in slope grows towards the edge of the pupil (about 1 / cos^3(theta)).
-    With ``diffraction_sigma`` (in direction cosine) the cell is convolved with a Gaussian of that
-    width, the far-field spread of the lenslet aperture, and the sub-directions sit at the medians
-    of ``q`` equal-probability parts of the result per axis. The pupil clips the cells on its rim: a
-    sub-direction outside the NA has weight 0 (and slope 0), the others ``1 / q^2``, so a clipped
-    pixel sends less light. Cells of directions outside the pupil are all 0.
+    These are the directions a pixel's beam covers; under the sine condition the cell is square in
+    (kx, ky). With ``diffraction_sigma`` (in direction cosine) the cell is convolved with a Gaussian
+    of that width, the far-field spread of the lenslet aperture, and the sub-directions sit at the
+    medians of ``q`` equal-probability parts of the result per axis. The pupil clips the cells on
+    its rim: a sub-direction outside the NA has weight 0 (and cosines 0), the others ``1 / q^2``, so
+    a clipped pixel sends less light. Cells of directions outside the pupil are all 0.
     """
     q = int(samples_per_axis)
     if q < 1 or q != samples_per_axis:
@@ -150,9 +150,20 @@ def cell_slopes(n_directions: int, numerical_aperture: float, immersion_index: f
     kx, ky = np.broadcast_arrays(k[None, :, None, :], k[:, None, :, None])  # (V, U, q, q)
     inside = pupil_mask(n, n)[:, :, None, None] & (kx * kx + ky * ky <= k_max * k_max)
     kx, ky = np.where(inside, kx, 0.0), np.where(inside, ky, 0.0)
-    slope_x, slope_y = slopes_of_cosines(kx, ky)
     weight = inside / float(q * q)
-    return slope_y.reshape(n, n, q * q), slope_x.reshape(n, n, q * q), weight.reshape(n, n, q * q)
+    return ky.reshape(n, n, q * q), kx.reshape(n, n, q * q), weight.reshape(n, n, q * q)
+
+
+def cell_slopes(n_directions: int, numerical_aperture: float, immersion_index: float, samples_per_axis: int,
+                diffraction_sigma: float = 0.0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Slopes of the sub-directions of :func:`cell_directions`, and their weights:
+    ``(slope_y, slope_x, weight)``, each (V, U, q*q). Under the sine condition the cell's width in
+    slope grows towards the edge of the pupil (about 1 / cos^3(theta)); a sub-direction outside the
+    NA has slope 0 and weight 0."""
+    ky, kx, weight = cell_directions(n_directions, numerical_aperture, immersion_index, samples_per_axis,
+                                     diffraction_sigma)
+    slope_x, slope_y = slopes_of_cosines(kx, ky)
+    return slope_y, slope_x, weight
 
 
 @dataclass(frozen=True)

@@ -35,7 +35,7 @@ import numpy as np
 from scipy import fft
 
 from napari_vlfe.core.grid import VolumeGrid
-from napari_vlfe.core.optics.rays import RayBundle, ray_direction_sines, slopes_of_cosines
+from napari_vlfe.core.optics.rays import RayBundle, cell_directions, slopes_of_cosines
 from napari_vlfe.core.progress import ProgressCallback, report
 
 __all__ = ["wave_illumination", "WINDOW_ZEROS"]
@@ -95,10 +95,8 @@ def wave_illumination(grid: VolumeGrid, rays: RayBundle, mask, *, directions_per
     fy, fx = (max(1, int(math.ceil(step / (wavelength / (2 * na))))) for step in (dy, dx))
     hy, hx = dy / fy, dx / fx
     k_max = na / n_medium
-    n_dir = rays.n_directions
-    cell = 2 * k_max / n_dir
-    centres = ray_direction_sines(n_dir, na, n_medium)
-    offsets = ((np.arange(q) + 0.5) / q - 0.5) * cell
+    # each pixel's cell of directions, q x q sub-directions (the pupil clips them: weight 0 outside)
+    cell_ky, cell_kx, cell_weight = cell_directions(rays.n_directions, na, n_medium, q)
     pupil = rays.pupil()
     lit_directions = [(v, u) for v, u in zip(*np.nonzero(pupil & mask.any(axis=(2, 3))))]
     out = np.zeros((n_z, n_y * fy, n_x * fx))  # the fine grid, summed into voxels at the end
@@ -112,49 +110,48 @@ def wave_illumination(grid: VolumeGrid, rays: RayBundle, mask, *, directions_per
     for v, u in lit_directions:
         t_lit, s_lit = np.nonzero(mask[v, u])
         weights = mask[v, u, t_lit, s_lit]
-        for ky in centres[v] + offsets:
-            for kx in centres[u] + offsets:
-                report(progress, done, total, "wave optics")
-                done += 1
-                if kx * kx + ky * ky > k_max * k_max:
-                    continue  # this part of the pixel lies outside the pupil
-                slope_x, slope_y = (float(a) for a in slopes_of_cosines(kx, ky))
-                cos_theta = math.sqrt(1.0 - kx * kx - ky * ky)
-                # the slopes the aperture's diffraction can reach inside the pupil, out to its
-                # WINDOW_ZEROS-th zero: the window is a period of the sampled spectrum, so the field's
-                # tails beyond it fold back; at the n-th zero the sinc's amplitude is 1 / (pi n)
-                reach_x = _slope_range(kx, ky, WINDOW_ZEROS * spread_k, k_max)
-                reach_y = _slope_range(ky, kx, WINDOW_ZEROS * spread_k, k_max)
-                for k, z in enumerate(grid.z_um):
-                    ny_w = _window_size(d + abs(z) * reach_y + 2 * margin, hy)
-                    nx_w = _window_size(d + abs(z) * reach_x + 2 * margin, hx)
-                    f_y = fft.fftfreq(ny_w, hy)[:, None]
-                    f_x = fft.fftfreq(nx_w, hx)[None, :]
-                    # the aperture's field at z = 0, centred on the window, carrying the tilt
-                    carrier_x, carrier_y = n_medium * kx / wavelength, n_medium * ky / wavelength
-                    spectrum = (d * np.sinc(d * (f_x - carrier_x))) * (d * np.sinc(d * (f_y - carrier_y)))
-                    f2 = f_x**2 + f_y**2
-                    passed = f2 <= (na / wavelength) ** 2
-                    kz = np.sqrt(np.maximum((n_medium / wavelength) ** 2 - f2, 0.0))
-                    # propagate by z and move the beam's centre (z * slope) to the window's centre
-                    centre_y, centre_x = z * slope_y, z * slope_x
-                    phase = 2 * np.pi * (z * kz + f_x * centre_x + f_y * centre_y)
-                    # the window's sample i sits at (i - n/2) h from its centre: shift by n/2 samples
-                    phase -= 2 * np.pi * (f_x * (nx_w // 2) * hx + f_y * (ny_w // 2) * hy)
-                    field = fft.ifft2(np.where(passed, spectrum * np.exp(1j * phase), 0.0), workers=-1)
-                    # samples are 1/(h_y h_x) times the field's spectrum density: intensity per area
-                    intensity = np.abs(field) ** 2 / (hx * hy) ** 2
-                    # a pixel of intensity 1 puts 1/cos(theta) through the plane (before the pupil)
-                    intensity *= (hx * hy) / (d * d * cos_theta) / (q * q)
-                    # place the window at each lit lenslet, at the nearest fine sample
-                    j0 = np.rint((lens_y[t_lit] + centre_y - (ny_w // 2) * hy - fine_y0) / hy).astype(int)
-                    i0 = np.rint((lens_x[s_lit] + centre_x - (nx_w // 2) * hx - fine_x0) / hx).astype(int)
-                    plane = out[k]
-                    for jj, ii, w in zip(j0, i0, weights):
-                        ya, yb = max(jj, 0), min(jj + ny_w, plane.shape[0])
-                        xa, xb = max(ii, 0), min(ii + nx_w, plane.shape[1])
-                        if ya < yb and xa < xb:
-                            plane[ya:yb, xa:xb] += w * intensity[ya - jj:yb - jj, xa - ii:xb - ii]
+        for ky, kx, share in zip(cell_ky[v, u], cell_kx[v, u], cell_weight[v, u]):
+            report(progress, done, total, "wave optics")
+            done += 1
+            if share == 0:
+                continue  # this part of the pixel lies outside the pupil
+            slope_x, slope_y = (float(a) for a in slopes_of_cosines(kx, ky))
+            cos_theta = math.sqrt(1.0 - kx * kx - ky * ky)
+            # the slopes the aperture's diffraction can reach inside the pupil, out to its
+            # WINDOW_ZEROS-th zero: the window is a period of the sampled spectrum, so the field's
+            # tails beyond it fold back; at the n-th zero the sinc's amplitude is 1 / (pi n)
+            reach_x = _slope_range(kx, ky, WINDOW_ZEROS * spread_k, k_max)
+            reach_y = _slope_range(ky, kx, WINDOW_ZEROS * spread_k, k_max)
+            for k, z in enumerate(grid.z_um):
+                ny_w = _window_size(d + abs(z) * reach_y + 2 * margin, hy)
+                nx_w = _window_size(d + abs(z) * reach_x + 2 * margin, hx)
+                f_y = fft.fftfreq(ny_w, hy)[:, None]
+                f_x = fft.fftfreq(nx_w, hx)[None, :]
+                # the aperture's field at z = 0, centred on the window, carrying the tilt
+                carrier_x, carrier_y = n_medium * kx / wavelength, n_medium * ky / wavelength
+                spectrum = (d * np.sinc(d * (f_x - carrier_x))) * (d * np.sinc(d * (f_y - carrier_y)))
+                f2 = f_x**2 + f_y**2
+                passed = f2 <= (na / wavelength) ** 2
+                kz = np.sqrt(np.maximum((n_medium / wavelength) ** 2 - f2, 0.0))
+                # propagate by z and move the beam's centre (z * slope) to the window's centre
+                centre_y, centre_x = z * slope_y, z * slope_x
+                phase = 2 * np.pi * (z * kz + f_x * centre_x + f_y * centre_y)
+                # the window's sample i sits at (i - n/2) h from its centre: shift by n/2 samples
+                phase -= 2 * np.pi * (f_x * (nx_w // 2) * hx + f_y * (ny_w // 2) * hy)
+                field = fft.ifft2(np.where(passed, spectrum * np.exp(1j * phase), 0.0), workers=-1)
+                # samples are 1/(h_y h_x) times the field's spectrum density: intensity per area
+                intensity = np.abs(field) ** 2 / (hx * hy) ** 2
+                # a pixel of intensity 1 puts 1/cos(theta) through the plane (before the pupil)
+                intensity *= (hx * hy) / (d * d * cos_theta) * share  # share: 1 / q^2 of the pixel
+                # place the window at each lit lenslet, at the nearest fine sample
+                j0 = np.rint((lens_y[t_lit] + centre_y - (ny_w // 2) * hy - fine_y0) / hy).astype(int)
+                i0 = np.rint((lens_x[s_lit] + centre_x - (nx_w // 2) * hx - fine_x0) / hx).astype(int)
+                plane = out[k]
+                for jj, ii, w in zip(j0, i0, weights):
+                    ya, yb = max(jj, 0), min(jj + ny_w, plane.shape[0])
+                    xa, xb = max(ii, 0), min(ii + nx_w, plane.shape[1])
+                    if ya < yb and xa < xb:
+                        plane[ya:yb, xa:xb] += w * intensity[ya - jj:yb - jj, xa - ii:xb - ii]
     report(progress, total, total, "wave optics")
     # the light a voxel receives: the intensity integrated over it (fine samples summed)
     return out.reshape(n_z, n_y, fy, n_x, fx).sum(axis=(2, 4))

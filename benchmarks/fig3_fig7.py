@@ -38,13 +38,13 @@ def main() -> None:
         ax.contour(grid.x_um, grid.z_um, labels == LABEL_E, levels=[0.5], colors="white", linewidths=0.8)
         ax.contour(grid.x_um, grid.z_um, labels == LABEL_N, levels=[0.5], colors="cyan", linewidths=0.8)
         m = result.metrics
-        contrast = format_contrast(m["contrast"])
+        contrast = format_contrast(m.contrast)
         ax.set_title(f"{strategy}: contrast {contrast}",
                      fontsize=9)
         ax.set_xlabel("x (um)")
         ax.set_ylabel("z (um), objective at the top")
-        rows.append([strategy, f"{m['mean_e']:.2f}", f"{m['mean_n']:.3f}",
-                     format_contrast(m["contrast"])])
+        rows.append([strategy, f"{m.mean_e:.2f}", f"{m.mean_n:.3f}",
+                     format_contrast(m.contrast)])
     fig.suptitle("Fig. 3g-i reproduced: axial slice, 8 E (white) and 8 N (cyan) regions, attenuation 0.7 and diffraction",
                  fontsize=10)
     fig.tight_layout()
@@ -96,7 +96,7 @@ dark, while N regions behind E still receive light.
 ![Fig. 7](fig7_s2.png)
 
 Setting of Fig. 6a / 7a ({setting}), {n_e} points excited with S2 and diffraction: mean light at E
-{m['mean_e']:.3g}, at N {m['mean_n']:.3g}.
+{m.mean_e:.3g}, at N {m.mean_n:.3g}.
 """
     write_text_atomic(DOCS / "fig3_fig7.md", text)
     print(text)

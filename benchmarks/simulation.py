@@ -94,7 +94,7 @@ def fig6(settings, counts):
                     break
                 objects = [Sphere(tuple(c), diameter / 2, "E" if i < n_e else "N") for i, c in enumerate(centres)]
                 scene = Scene(grid, objects, imaging, illumination, strategy, ["diffraction"])
-                values.append((n_e, simulate(scene).metrics["contrast"]))
+                values.append((n_e, simulate(scene).metrics.contrast))
             curves[(label, strategy)] = values
         curves[(label, "points")] = len(centres)
     return curves

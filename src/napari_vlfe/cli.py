@@ -362,14 +362,14 @@ def _cmd_simulate(args) -> int:
     volume_montage({"E (1) / N (2)": labels, "illumination": illumination}, out / f"{stem}_illumination.png",
                    title=f"{scene.name}: mask {scene.mask if isinstance(scene.mask, str) else 'array'}, effects "
                          f"{[e.name for e in scene.effects] or ['geometric']}")
-    contrast = result.metrics["contrast"]
-    metrics = {**result.metrics, "contrast": None if contrast == float("inf") else contrast,
+    contrast = result.metrics.contrast
+    metrics = {**result.metrics._asdict(), "contrast": None if contrast == float("inf") else contrast,
                "timings_s": result.timings_s, "effects": [e.name for e in scene.effects]}
     # allow_nan=False: a NaN anywhere is a bug to report, not a file that is not JSON
     write_text_atomic(out / f"{stem}_metrics.json", json.dumps(metrics, indent=2, allow_nan=False) + "\n")
     if result.raw is not None:
         write_tiff(out / f"{stem}_rerecorded_raw.tif", result.raw, "YX")
-    print(f"{scene.name}: mean illumination E {result.metrics['mean_e']:.4g}, N {result.metrics['mean_n']:.4g}, "
+    print(f"{scene.name}: mean illumination E {result.metrics.mean_e:.4g}, N {result.metrics.mean_n:.4g}, "
           f"contrast {format_contrast(contrast)}; wrote {out}")
     return 0
 

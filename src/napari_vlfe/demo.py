@@ -204,8 +204,8 @@ def _stage_simulation(ctx: DemoContext) -> None:
                       name=f"demo_{name}", labels=labels, label_transmission=0.9)
         simulated = simulate(scene, rerecord=name == "S2")
         m = simulated.metrics
-        contrast = format_contrast(m["contrast"])
-        rows.append([name, f"{m['mean_e']:.4g}", f"{m['mean_n']:.4g}", contrast,
+        contrast = format_contrast(m.contrast)
+        rows.append([name, f"{m.mean_e:.4g}", f"{m.mean_n:.4g}", contrast,
                      f"{sum(simulated.timings_s.values()):.2f}"])
         volume = Volume(simulated.illumination, grid, "illumination")
         write_ome_tiff(volume, ctx.out / f"simulated_illumination_{name}.ome.tif", f"simulated illumination {name}")

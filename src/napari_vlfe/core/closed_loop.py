@@ -49,10 +49,11 @@ from napari_vlfe.core.progress import ProgressCallback, report
 __all__ = ["LoopSetup", "IterationRecord", "LoopResult", "run_closed_loop", "calibrate_through_devices",
            "DeviceCalibration", "COMPUTE_STAGES", "DEVICE_STAGES", "ANALYSIS_STAGES"]
 
-# what delays the projection (the loop's computation budget), what the devices take, and what
-# follows the projection (measurement and prediction, overlapping the next exposure)
+#: the stages that delay the projection (the loop's computation budget)
 COMPUTE_STAGES = ("reconstruct", "register", "mask", "frame")
+#: what the devices take: the wide-field record, the projection and the re-recording
 DEVICE_STAGES = ("record", "project", "rerecord")
+#: what follows the projection (measurement and prediction, overlapping the next exposure)
 ANALYSIS_STAGES = ("reconstruct_measure", "measure", "predict")
 
 
@@ -137,6 +138,11 @@ class IterationRecord:
 
 @dataclass
 class LoopResult:
+    """What :func:`run_closed_loop` did: one :class:`IterationRecord` per time point, and per time point
+    the projected pattern, both raw frames, both z-stacks and the E/N/O labels as followed, on ``grid``;
+    ``objects`` are the object ids on the first z-stack, ``info`` the loop's settings and the
+    calibration's fitted misalignment."""
+
     records: list
     grid: VolumeGrid
     objects: np.ndarray  # object ids on the first z-stack

@@ -6,7 +6,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["VolumeGrid", "Volume", "sphere_coverage", "check_allocation"]
+__all__ = ["VolumeGrid", "Volume", "sphere_coverage"]
 
 
 def check_allocation(n_bytes: float, what: str) -> None:

@@ -6,11 +6,14 @@ layers, the session files, the widgets) can name the classes without loading the
 
 import numpy as np
 
-__all__ = ["LABEL_O", "LABEL_E", "LABEL_N", "CLASSES", "check_labels"]
+__all__ = ["LABEL_O", "LABEL_E", "LABEL_N", "CLASSES", "CLASS_CODES", "check_labels"]
 
+#: the label values of O (ignore), E (excite) and N (do not excite)
 LABEL_O, LABEL_E, LABEL_N = 0, 1, 2
 #: the one-letter name of each class value
 CLASSES = {LABEL_O: "O", LABEL_E: "E", LABEL_N: "N"}
+#: the value of each class letter (scene files name classes by letter)
+CLASS_CODES = {name: value for value, name in CLASSES.items()}
 
 
 def check_labels(labels, grid) -> np.ndarray:

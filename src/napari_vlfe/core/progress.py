@@ -11,6 +11,9 @@ from __future__ import annotations
 from collections.abc import Callable
 from typing import Optional
 
+__all__ = ["ProgressCallback", "Cancelled", "report"]
+
+#: ``progress(done, total, message)``, or None for no reports
 ProgressCallback = Optional[Callable[[int, int, str], None]]
 
 

@@ -116,7 +116,7 @@ class SimulationWidget(StepWidget):
                                    units=("um", "um"), axis_labels=("y", "x"), colormap="gray",
                                    contrast_limits=limits[1], metadata={META: {"source": source}})
             m = result.metrics
-            contrast = format_contrast(m["contrast"])
+            contrast = format_contrast(m.contrast)
             costs = ", ".join(f"{k} {v:.3f} s" for k, v in result.timings_s.items())
             self.metrics.value = f"contrast E/N {contrast}; {costs}"
 

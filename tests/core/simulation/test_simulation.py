@@ -40,7 +40,7 @@ def test_geometric_scene_runs_no_other_effect(setup, grid, monkeypatch):
         _forbid(monkeypatch, name)
     result = simulate(_scene(setup, grid))
     assert set(result.timings_s) == {"mask", "geometric"}
-    assert result.metrics["n_leakage_zero"]  # S2, geometric: N exactly dark
+    assert result.metrics.n_leakage_zero  # S2, geometric: N exactly dark
 
 
 def test_attenuation_scene_runs_no_blur(setup, grid, monkeypatch):
@@ -66,12 +66,12 @@ def test_attenuation_darkens_behind_objects_and_opaque_stops_light(setup, grid):
     objects = [Sphere((10, 0, 0), 9, "E", 1.0), Sphere((-15, 0, 0), 9, "N", 0.0)]
     s1 = simulate(_scene(setup, grid, objects=objects, mask="S1"))
     opaque = simulate(_scene(setup, grid, ["attenuation"], objects=objects, mask="S1"))
-    assert opaque.metrics["mean_e"] < s1.metrics["mean_e"]
+    assert opaque.metrics.mean_e < s1.metrics.mean_e
     labels, _ = scene_labels(_scene(setup, grid, objects=objects))
     assert np.isfinite(opaque.illumination).all() and opaque.illumination.min() >= 0
     transparent = simulate(_scene(setup, grid, ["attenuation"], objects=[Sphere((10, 0, 0), 9, "E", 1.0),
                                                                       Sphere((-15, 0, 0), 9, "N", 1.0)], mask="S1"))
-    assert transparent.metrics["mean_e"] == pytest.approx(s1.metrics["mean_e"])
+    assert transparent.metrics.mean_e == pytest.approx(s1.metrics.mean_e)
 
 
 def test_diffraction_spreads_light_and_keeps_energy(setup, grid):
@@ -80,7 +80,7 @@ def test_diffraction_spreads_light_and_keeps_energy(setup, grid):
     share, computed here from the pupil written out."""
     plain = simulate(_scene(setup, grid))
     diffracted = simulate(_scene(setup, grid, ["diffraction"]))
-    assert diffracted.metrics["mean_n"] > 0  # finite beams leak onto N: S2's contrast is finite
+    assert diffracted.metrics.mean_n > 0  # finite beams leak onto N: S2's contrast is finite
     side = setup.illumination
     n = RayBundle.from_side(side).n_directions
     k_max = side.objective.numerical_aperture / side.objective.immersion_index
@@ -167,7 +167,7 @@ def test_spheres_crossing_the_boundary_and_overlaps(setup, grid):
 def test_no_e_and_extreme_transmissions(setup, grid):
     with pytest.warns(UserWarning, match="no E"):
         result = simulate(_scene(setup, grid, ["attenuation"], objects=[Sphere((0, 0, 0), 9, "N", 0.0)]))
-    assert result.illumination.max() == 0 and result.metrics["contrast"] == 0.0
+    assert result.illumination.max() == 0 and result.metrics.contrast == 0.0
 
 
 def test_bad_scenes(setup, grid):
@@ -226,7 +226,7 @@ def test_fig6_laws_contrast_falls_and_s2_highest():
         for n_e in (1, 5, 20, 50):
             objects = [Sphere(tuple(c), 2.55, "E" if i < n_e else "N") for i, c in enumerate(centres)]
             scene = Scene(grid, objects, imaging, illumination, strategy, ["diffraction"])
-            curves[strategy].append(simulate(scene).metrics["contrast"])
+            curves[strategy].append(simulate(scene).metrics.contrast)
     for strategy, values in curves.items():
         assert values[-1] < values[0], strategy  # contrast falls as |E| grows
     for s1, s2, s3 in zip(curves["S1"], curves["S2"], curves["S3"]):

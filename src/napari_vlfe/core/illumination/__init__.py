@@ -5,5 +5,9 @@ rays through the volume (traversal) -> ray-cast masks S1/S2/S3 (raycast) or the 
 structured-light calibration T between imaging and illumination rays (structured_light); E/N seeds
 from a z-stack (segmentation).
 
-May import: ``core.grid``, ``core.progress``, ``core.metrics``, ``core.optics``.
+May import: ``core.optics``, ``core.io.ome_zarr``, ``core.io.volume_io``, ``core.grid``, ``core.labels``, ``core.metrics``, ``core.progress``, ``core.cluster``, ``core.io.atomic``.
 """
+
+from napari_vlfe._lazy import lazy_exports
+
+__getattr__, __dir__ = lazy_exports(__name__, __file__)

@@ -36,7 +36,9 @@ from napari_vlfe.core.progress import ProgressCallback, report
 __all__ = ["DOSE_OBJECTIVES", "DOSE_METHODS", "DoseMetrics", "DoseResult", "TargetFeasibility", "open_field_dose",
            "dose_mask", "dose_metrics", "scale_to_budgets", "target_feasibility", "row_values"]
 
+#: "light": the least total light with every dose met; "weakest": the strongest weakest E voxel
 DOSE_OBJECTIVES = ("light", "weakest")
+#: "exact": HiGHS; "pdhg": restarted PDHG with a certified gap; "auto": exact up to EXACT_NNZ_LIMIT
 DOSE_METHODS = ("auto", "pdhg", "exact")
 # "auto" solves exactly up to this many non-zeros of the LP (HiGHS: 0.1 s at 18k, 15 s at 4.8M here)
 EXACT_NNZ_LIMIT = 1_000_000

@@ -12,11 +12,15 @@ from napari_vlfe.core.illumination.transport import TransportMatrix
 from napari_vlfe.core.labels import LABEL_E, LABEL_N
 from napari_vlfe.core.metrics import contrast_ratio, format_contrast
 
-__all__ = ["MaskMetrics", "METRIC_HEADER", "mask_metrics", "mask_rays"]
+__all__ = ["MaskMetrics", "METRIC_HEADER", "mask_metrics"]
 
 
 @dataclass
 class MaskMetrics:
+    """What a mask r does (:func:`mask_metrics`): mean v = B r at E and N, their contrast (infinite
+    when N receives exactly no light), whether N is dark, the mean at E relative to S1's, the residual
+    ``||B r - v||`` against v = 1 at E and 0 at N, and the share of rays lit."""
+
     mean_e: float
     mean_n: float
     contrast: float
@@ -30,6 +34,7 @@ class MaskMetrics:
                 f"{self.residual:.3f}", f"{self.fraction_lit:.4f}"]
 
 
+#: the column names of :meth:`MaskMetrics.as_row`
 METRIC_HEADER = ["mean v at E", "mean v at N", "contrast E/N", "E coverage vs S1", "residual ||Br - v||",
                  "rays lit"]
 

@@ -24,6 +24,7 @@ from napari_vlfe.core.progress import ProgressCallback, report
 
 __all__ = ["STRATEGIES", "ray_states", "raycast_mask", "raycast_masks"]
 
+#: the paper's ray casts: every ray through E; and through no N; and no N before its first E
 STRATEGIES = ("S1", "S2", "S3")
 HIT_E, HIT_N, N_BEFORE_E = 1, 2, 4
 

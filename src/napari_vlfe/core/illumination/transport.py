@@ -23,7 +23,7 @@ from napari_vlfe.core.labels import LABEL_E, check_labels
 from napari_vlfe.core.optics.rays import RayBundle
 from napari_vlfe.core.progress import ProgressCallback, report
 
-__all__ = ["TransportMatrix", "transport_matrix", "transport_setup"]
+__all__ = ["TransportMatrix", "transport_matrix"]
 
 
 @dataclass

@@ -46,10 +46,10 @@ import numpy as np
 
 from napari_vlfe.core.grid import VolumeGrid
 
-__all__ = ["COUNT", "FILL", "DEPOSIT", "STATES", "MIN_CHORD", "walk_rays", "walk_voxels", "ray_cells", "grid_geometry"]
+__all__ = ["ray_cells", "MIN_CHORD"]
 
 COUNT, FILL, DEPOSIT, STATES = 0, 1, 2, 3
-# a chord shorter than this fraction of the smallest voxel spacing is a touch, not an entry
+#: a chord shorter than this fraction of the smallest voxel spacing is a touch, not an entry
 MIN_CHORD = 1e-9
 
 

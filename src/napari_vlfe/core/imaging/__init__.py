@@ -7,5 +7,9 @@ diffraction) -> wave_deconvolution (Richardson-Lucy on the light field, in memor
 the wave mode; pipeline (either, in one call), chunked (the fast mode as one dask graph), series
 (every frame of a time series into one OME-Zarr store), forward (volume -> light field -> raw frame).
 
-May import: ``core.grid``, ``core.progress``, ``core.metrics``, ``core.optics``, ``core.io``.
+May import: ``core.optics``, ``core.io.ome_zarr``, ``core.io.volume_io``, ``core.grid``, ``core.labels``, ``core.metrics``, ``core.progress``, ``core.cluster``, ``core.io.atomic``.
 """
+
+from napari_vlfe._lazy import lazy_exports
+
+__getattr__, __dir__ = lazy_exports(__name__, __file__)

@@ -38,8 +38,7 @@ from scipy import ndimage, optimize
 
 from napari_vlfe.core.io.atomic import write_text_atomic
 
-__all__ = ["LensletGrid", "calibrate_lenslet_grid", "lenslet_centroids", "fit_lenslet_warp", "warp_terms",
-           "load_lenslet_grid", "save_lenslet_grid"]
+__all__ = ["LensletGrid", "calibrate_lenslet_grid", "lenslet_centroids", "load_lenslet_grid", "save_lenslet_grid"]
 
 
 @dataclass(frozen=True)

@@ -20,7 +20,8 @@ from napari_vlfe.core.imaging.lightfield import LightField
 from napari_vlfe.core.imaging.rl import inverse_sensitivity, ratio_floor, richardson_lucy_loop, rl_update
 from napari_vlfe.core.progress import ProgressCallback
 
-__all__ = ["focal_stack_psf", "richardson_lucy", "richardson_lucy_dask", "richardson_lucy_planes_dask", "FFTConvolver"]
+__all__ = ["focal_stack_psf", "richardson_lucy", "richardson_lucy_dask", "richardson_lucy_planes_dask",
+           "boundary_padding", "BOUNDARIES"]
 
 
 def focal_stack_psf(lightfield: LightField, grid: VolumeGrid, supersample: int = 1) -> np.ndarray:
@@ -131,6 +132,7 @@ def _validate(stack, psf: np.ndarray, n_iter: int, precision: str, boundary: str
     return np.dtype(precision)
 
 
+#: how the estimate meets the stack's faces (:func:`richardson_lucy`'s ``boundary``)
 BOUNDARIES = ("lateral", "extended", "zero")
 
 

@@ -17,7 +17,7 @@ from napari_vlfe.core.imaging.calibration import LensletGrid
 from napari_vlfe.core.optics.rays import pupil_coordinates, pupil_mask
 from napari_vlfe.core.optics.sampling import OpticalSide
 
-__all__ = ["LightField", "decode_lightfield", "directions_per_lenslet", "decode_rows", "rows_needed", "pupil_mask", "perspective_views", "encode_raw",
+__all__ = ["LightField", "decode_lightfield", "directions_per_lenslet", "perspective_views", "encode_raw",
            "raw_to_sample_affine"]
 
 

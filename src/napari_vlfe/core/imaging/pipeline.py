@@ -26,15 +26,16 @@ from napari_vlfe.core.progress import ProgressCallback, report
 __all__ = ["DEFAULT_RL_ITERATIONS", "DEFAULT_WAVE_ITERATIONS", "MODES", "ImagingResult", "frames_in_folder", "RawLightField", "reconstruct", "open_raw_lightfield",
            "find_raw_beside"]
 
-# Chosen from docs/deconvolution_accuracy.md: on the synthetic microsphere sample the error against
+#: Chosen from docs/deconvolution_accuracy.md: on the synthetic microsphere sample the error against
 # the truth stops falling between 30 and 100 iterations, while the time grows linearly.
 DEFAULT_RL_ITERATIONS = 30
-# Chosen from docs/imaging_modes.md: on GUV the membrane FWHM reaches napari-LF's (15 iterations of
+#: Chosen from docs/imaging_modes.md: on GUV the membrane FWHM reaches napari-LF's (15 iterations of
 # its own) by 30 iterations; beyond, the lattice artefact passes napari-LF's and the correlation
 # with its volume falls (noise grows into specks).
 DEFAULT_WAVE_ITERATIONS = 30
 # voxels per lenslet and axis of each mode by default (wave: Broxton et al. use 3 to 5)
 DEFAULT_SUPERSAMPLE = {"fast": 1, "wave": 3}
+#: "fast": focal stack and 3D Richardson-Lucy (the paper); "wave": wave-optics light-field deconvolution
 MODES = ("fast", "wave")
 
 

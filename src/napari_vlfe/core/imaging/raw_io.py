@@ -17,6 +17,7 @@ from napari_vlfe.core.optics.sampling import MicrolensArray, Objective, OpticalS
 
 __all__ = ["read_raw_image", "lazy_raw_image", "correct_raw", "white_statistics", "read_lfc", "LfcCalibration", "RAW_SUFFIXES"]
 
+#: the file types a raw light-field frame is read from
 RAW_SUFFIXES = (".tif", ".tiff", ".png")
 
 

@@ -15,7 +15,7 @@ from napari_vlfe.core.imaging._projector import back_project_planes, padded_view
 from napari_vlfe.core.imaging.lightfield import LightField
 from napari_vlfe.core.progress import ProgressCallback, report
 
-__all__ = ["focal_stack", "focal_stack_dask", "check_depths"]
+__all__ = ["focal_stack", "focal_stack_dask"]
 
 
 def check_depths(lightfield: LightField, depths_um, allow_outside_range: bool = False) -> np.ndarray:

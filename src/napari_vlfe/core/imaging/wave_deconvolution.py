@@ -34,7 +34,7 @@ from napari_vlfe.core.imaging.wave_psf import LightFieldPSF
 from napari_vlfe.core.progress import ProgressCallback, report
 
 __all__ = ["WaveLightFieldModel", "wave_richardson_lucy", "wave_richardson_lucy_dask", "wave_model", "lit_pixels",
-           "observed_pixels", "lateral_sampling_um", "white_response", "wave_volume_grid", "antialias_sigmas"]
+           "observed_pixels", "lateral_sampling_um"]
 
 
 def lit_pixels(white_lightfield: LightField, fraction: float = 0.1) -> np.ndarray:

@@ -41,7 +41,7 @@ from napari_vlfe.core.progress import ProgressCallback, report
 
 __all__ = ["debye_field", "debye_power", "LightFieldPSF", "wave_lightfield_psf", "psf_extent_lenslets", "MARGIN_LENSLETS"]
 
-# lenslets beyond the geometric blur that a window keeps on each side: the diffraction tails
+#: lenslets beyond the geometric blur that a window keeps on each side: the diffraction tails
 # of the lenslet aperture and of the objective's focus (a few lambda / NA) fit well inside one
 MARGIN_LENSLETS = 1.5
 

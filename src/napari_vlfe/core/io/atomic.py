@@ -22,6 +22,8 @@ import uuid
 from collections.abc import Callable, Iterator
 from pathlib import Path
 
+__all__ = ["atomic_path", "write_atomic", "write_text_atomic", "staged_folder", "recover_folder", "swap_in_folder"]
+
 
 @contextlib.contextmanager
 def atomic_path(path: str | os.PathLike) -> Iterator[Path]:
@@ -57,6 +59,7 @@ def write_atomic(path: str | os.PathLike, writer: Callable[[Path], object]) -> P
 
 
 def write_text_atomic(path: str | os.PathLike, text: str) -> Path:
+    """Write ``text`` (UTF-8) to ``path`` atomically."""
     return write_atomic(path, lambda tmp: tmp.write_text(text, encoding="utf-8"))
 
 

@@ -38,7 +38,7 @@ import numpy as np
 from napari_vlfe.core.grid import VolumeGrid
 from napari_vlfe.core.io.atomic import staged_folder
 
-__all__ = ["save_loop_session", "load_loop_session", "LoopSession", "export_nwb", "is_loop_session", "FORMAT",
+__all__ = ["save_loop_session", "load_loop_session", "LoopSession", "export_nwb", "is_loop_session",
            "save_device_calibration", "load_device_calibration"]
 
 FORMAT = "napari-vlfe/closed-loop"
@@ -47,6 +47,7 @@ _ARRAYS = ("patterns", "raw_widefield", "raw_masked", "zstack_widefield", "zstac
 
 
 def is_loop_session(path) -> bool:
+    """Whether ``path`` is a closed-loop session folder (its ``loop.json`` names the format)."""
     index = Path(path) / "loop.json"
     if not index.is_file():
         return False

@@ -40,6 +40,9 @@ class SessionError(ValueError):
 
 @dataclass
 class Session:
+    """What a session folder holds: the set-up, the lenslet calibration, the E/N/O labels and the
+    z-stack they were drawn on (both on ``grid``), and masks by name (each with its rays)."""
+
     setup: OpticalSetup | None = None
     lenslet_grid: LensletGrid | None = None
     labels: np.ndarray | None = None
@@ -49,6 +52,7 @@ class Session:
 
 
 def is_session(path: str | os.PathLike) -> bool:
+    """Whether ``path`` is a session folder (a folder with ``session.json``)."""
     path = Path(path)
     return path.is_dir() and (path / "session.json").is_file()
 

@@ -4,5 +4,10 @@ scene (spheres or drawn labels, both sides, the mask, the effects; JSON files) -
 through the shared traversal, attenuation, diffraction, scattering, misalignment, re-recording
 through the imaging forward model, camera noise) ; samples (synthetic samples with a known answer).
 
-May import: every other core subpackage.
+May import: ``core.imaging``, ``core.illumination``, ``core.io.session``, ``core.io.loop_records``,
+``core.optics``, ``core.io.ome_zarr``, ``core.io.volume_io``, ``core.grid``, ``core.labels``, ``core.metrics``, ``core.progress``, ``core.cluster``, ``core.io.atomic``.
 """
+
+from napari_vlfe._lazy import lazy_exports
+
+__getattr__, __dir__ = lazy_exports(__name__, __file__)

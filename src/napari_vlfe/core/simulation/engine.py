@@ -49,6 +49,7 @@ from __future__ import annotations
 import math
 import time
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import numba
 import numpy as np
@@ -65,7 +66,7 @@ from napari_vlfe.core.progress import ProgressCallback, report
 from napari_vlfe.core.simulation.scene import Scene, scene_labels
 from napari_vlfe.core.simulation.wave import wave_illumination
 
-__all__ = ["SimulationResult", "simulate", "aperture_diffraction_sigma", "beam_kernel", "focus_mask", "light_field_focus_psf"]
+__all__ = ["IlluminationMetrics", "SimulationResult", "simulate", "aperture_diffraction_sigma", "beam_kernel", "focus_mask", "light_field_focus_psf"]
 
 
 # --- effects ------------------------------------------------------------------------------------
@@ -175,12 +176,26 @@ def aperture_diffraction_sigma(side: OpticalSide) -> float:
     return SINC2_SIGMA * side.wavelength_um / (side.objective.immersion_index * side.lateral_sample_spacing_um)
 
 
+class IlluminationMetrics(NamedTuple):
+    """The simulated light at E and N: means per voxel, whether N is exactly dark, their contrast
+    (:func:`~napari_vlfe.core.metrics.contrast_ratio`: infinite when N is dark and E lit)."""
+
+    mean_e: float
+    mean_n: float
+    n_leakage_zero: bool
+    contrast: float
+
+
 @dataclass
 class SimulationResult:
+    """What :func:`simulate` computed: the light per voxel (Z, Y, X), the labels and the mask it used,
+    the metrics, each effect's time (s, by effect name), and with ``rerecord`` the fluorescence and
+    the re-recorded raw frame."""
+
     illumination: np.ndarray  # (Z, Y, X) light per voxel
     labels: np.ndarray
     mask: np.ndarray
-    metrics: dict
+    metrics: IlluminationMetrics
     timings_s: dict
     fluorescence: np.ndarray | None = None
     raw: np.ndarray | None = None
@@ -268,8 +283,7 @@ def _finish(scene, rays, labels, mask, illumination, timings, rerecord, n_lensle
     is_e, is_n = labels == LABEL_E, labels == LABEL_N
     mean_e = float(illumination[is_e].mean()) if is_e.any() else 0.0
     mean_n = float(illumination[is_n].mean()) if is_n.any() else 0.0
-    metrics = {"mean_e": mean_e, "mean_n": mean_n, "n_leakage_zero": bool(not is_n.any() or mean_n == 0.0),
-               "contrast": contrast_ratio(mean_e, mean_n)}
+    metrics = IlluminationMetrics(mean_e, mean_n, bool(not is_n.any() or mean_n == 0.0), contrast_ratio(mean_e, mean_n))
     result = SimulationResult(illumination.astype(np.float32), labels, mask.astype(np.float32), metrics, timings)
     if rerecord:
         report(progress, 3, 4, "simulation: re-recording")

@@ -28,6 +28,7 @@ from napari_vlfe.core.optics.sampling import OpticalSide
 
 __all__ = ["SimulatedMicroscope", "SAMPLES", "drifting_vesicles"]
 
+#: what the simulated camera looks at: the drifting sample, or the calibration mirror
 SAMPLES = ("sample", "mirror")
 
 

@@ -18,14 +18,14 @@ import numpy as np
 from napari_vlfe.core.grid import VolumeGrid, sphere_coverage
 from napari_vlfe.core.illumination.raycast import STRATEGIES
 from napari_vlfe.core.io.atomic import write_text_atomic
-from napari_vlfe.core.labels import LABEL_E, LABEL_N, LABEL_O
+from napari_vlfe.core.labels import CLASS_CODES
 from napari_vlfe.core.optics.rays import RayBundle
 from napari_vlfe.core.optics.sampling import OpticalSide
 
-__all__ = ["EFFECTS", "PARAMETER_RANGES", "safe_stem", "CLASS_CODES", "Sphere", "Effect", "Scene", "scene_labels", "scene_from_dict", "scene_to_dict",
-           "load_scene", "save_scene"]
+__all__ = ["EFFECTS", "PARAMETER_RANGES", "Sphere", "Effect", "Scene", "scene_labels", "scene_from_dict",
+           "scene_to_dict", "load_scene", "save_scene"]
 
-# effect name -> the parameters it takes, with defaults
+#: effect name -> the parameters it takes, with defaults
 EFFECTS = {
     "geometric": {},
     "attenuation": {},
@@ -35,11 +35,12 @@ EFFECTS = {
     "misalignment": {"shift_um": [0.0, 0.0], "scale": 1.0},
     "camera_noise": {"photons_per_unit": 100.0, "read_noise": 2.0},
 }
-CLASS_CODES = {"O": LABEL_O, "E": LABEL_E, "N": LABEL_N}
 
 
 @dataclass(frozen=True)
 class Sphere:
+    """A labelled sphere of a scene: its centre (z, y, x) and radius in um, its class "E", "N" or "O"."""
+
     centre_um: tuple[float, float, float]  # (z, y, x)
     radius_um: float
     cls: str = "E"
@@ -60,7 +61,7 @@ class Sphere:
             raise ValueError(f"sphere transmission must be in [0, 1], got {self.transmission!r}")
 
 
-# the range each effect parameter must lie in (beyond being finite)
+#: the range each effect parameter must lie in (beyond being finite)
 PARAMETER_RANGES = {
     ("scattering", "extinction_per_um"): (0.0, 10.0),  # 1/um; 10/um extinguishes everything within 0.5 um
     ("scattering", "blur_um_per_um"): (0.0, 10.0),  # um of blur per um of depth
@@ -89,6 +90,9 @@ def _check_parameter(effect: str, key: str, value, default) -> None:
 
 @dataclass(frozen=True)
 class Effect:
+    """An optical effect a scene declares (one of :data:`EFFECTS`) and its parameters; the simulator
+    does the work of the declared effects alone."""
+
     name: str
     params: dict = field(default_factory=dict)
 
@@ -180,6 +184,7 @@ def scene_labels(scene: Scene) -> tuple[np.ndarray, np.ndarray]:
 
 
 def scene_to_dict(scene: Scene) -> dict:
+    """A scene as the JSON object of a ``napari-vlfe/scene`` file (a mask named by its strategy)."""
     from napari_vlfe.core.optics.setup_io import _side_to_dict
 
     if not isinstance(scene.mask, str):
@@ -194,6 +199,7 @@ def scene_to_dict(scene: Scene) -> dict:
 
 
 def scene_from_dict(data: dict, source: str = "<scene>") -> Scene:
+    """A scene from the JSON object of a ``napari-vlfe/scene`` file; errors name ``source`` and the field."""
     from napari_vlfe.core.optics.setup_io import SetupError, _Collector, _side_from_dict
 
     if not isinstance(data, dict) or data.get("format") != "napari-vlfe/scene":
@@ -255,10 +261,12 @@ def safe_stem(name: str) -> str:
 
 
 def load_scene(path: str | os.PathLike) -> Scene:
+    """Read a ``napari-vlfe/scene`` JSON file (every field checked)."""
     from napari_vlfe.core.optics.setup_io import read_json
 
     return scene_from_dict(read_json(path, "scene"), str(path))
 
 
 def save_scene(scene: Scene, path: str | os.PathLike) -> Path:
+    """Write a scene as a ``napari-vlfe/scene`` JSON file, atomically."""
     return write_text_atomic(path, json.dumps(scene_to_dict(scene), indent=2, allow_nan=False) + "\n")

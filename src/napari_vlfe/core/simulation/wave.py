@@ -40,7 +40,7 @@ from napari_vlfe.core.progress import ProgressCallback, report
 
 __all__ = ["wave_illumination", "WINDOW_ZEROS"]
 
-# how many zeros of the aperture's far field each window spans on either side of a beam, and the
+#: how many zeros of the aperture's far field each window spans on either side of a beam, and the
 # most samples a window may have per axis (a 2048 x 2048 complex field is 64 MiB)
 WINDOW_ZEROS = 8
 MAX_WINDOW = 2048

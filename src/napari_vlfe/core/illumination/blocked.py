@@ -200,23 +200,21 @@ def blocked_transport_matrix(labels, grid: VolumeGrid, rays: RayBundle, alpha: f
     """
     import dask
 
-    from napari_vlfe.core.illumination.transport import _block, transport_setup
+    from napari_vlfe.core.illumination.transport import _block, transport_rows
 
     labels = check_labels(labels, grid)
     if isinstance(n_row_blocks, bool) or int(n_row_blocks) != n_row_blocks or n_row_blocks < 1:
         raise ValueError(f"n_row_blocks must be a positive integer, got {n_row_blocks!r}")
     if isinstance(chunk_directions, bool) or int(chunk_directions) != chunk_directions or chunk_directions < 1:
         raise ValueError(f"chunk_directions must be a positive integer, got {chunk_directions!r}")
-    setup = transport_setup(labels, grid, rays, alpha, alpha_n, path)
-    n_rows = setup["voxel_index"].size
+    rows = transport_rows(labels, grid, rays, alpha, alpha_n, path)
+    n_rows = rows.voxel_index.size
     edges = np.linspace(0, n_rows, int(n_row_blocks) + 1).round().astype(int)
     bounds = [(int(lo), int(hi)) for lo, hi in zip(edges[:-1], edges[1:])]
     n_dirs, step = rays.n_directions, int(chunk_directions)
     pieces = []
     for v0 in range(0, n_dirs, step):
-        column_block = dask.delayed(_block, pure=True)(grid, labels, setup["row_of_voxel"], setup["log_alpha"],
-                                                       setup["planes"], rays, v0, min(n_dirs, v0 + step), n_rows,
-                                                       setup["path"])
+        column_block = dask.delayed(_block, pure=True)(grid, labels, rows, rays, v0, min(n_dirs, v0 + step))
         pieces.append(dask.delayed(_split_rows, nout=len(bounds), pure=True)(column_block, bounds))
     joined = [dask.delayed(_join, pure=True)([p[i] for p in pieces]) for i in range(len(bounds))]
     if client is not None:
@@ -228,4 +226,4 @@ def blocked_transport_matrix(labels, grid: VolumeGrid, rays: RayBundle, alpha: f
     else:
         blocks = list(dask.compute(*joined))
     n_rays = n_dirs * rays.n_directions * rays.n_t * rays.n_s
-    return BlockedTransport(blocks, bounds, n_rays, setup["voxel_index"], setup["row_class"], rays, grid, client)
+    return BlockedTransport(blocks, bounds, n_rays, rows.voxel_index, rows.row_class, rays, grid, client)

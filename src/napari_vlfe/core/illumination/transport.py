@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 from scipy import sparse
@@ -49,8 +50,23 @@ def _check_alpha(name: str, value: float) -> float:
     return value
 
 
-def _block(grid, labels, row_of_voxel, log_alpha, planes, rays, v0, v1, n_rows_total, path):
+class TransportRows(NamedTuple):
+    """What every block of B shares (:func:`transport_rows`): the rows (E and N voxels in flat
+    order: each row's voxel and class, and each voxel's row, -1 for O), each row's log transmission
+    per axial crossing, the occupied planes (first, last) and the traversal path ("voxel" or "ray")."""
+
+    voxel_index: np.ndarray
+    row_class: np.ndarray
+    row_of_voxel: np.ndarray
+    log_alpha: np.ndarray
+    planes: tuple[int, int]
+    path: str
+
+
+def _block(grid, labels, rows: TransportRows, rays, v0, v1):
     """CSC columns of the rays with v in [v0, v1), by the ray walk or its voxel-driven twin."""
+    row_of_voxel, log_alpha, planes, path = rows.row_of_voxel, rows.log_alpha, rows.planes, rows.path
+    n_rows_total = rows.voxel_index.size
     slope_y, slope_x = rays.slopes()
     n_cols = (v1 - v0) * rays.n_directions * rays.n_t * rays.n_s
     counts = np.zeros(n_cols, dtype=np.int64)
@@ -82,10 +98,9 @@ def _block(grid, labels, row_of_voxel, log_alpha, planes, rays, v0, v1, n_rows_t
     return matrix
 
 
-def transport_setup(labels, grid: VolumeGrid, rays: RayBundle, alpha: float, alpha_n: float | None,
-                    path: str = "auto") -> dict:
-    """What every block of B shares: the rows (E and N voxels, flat order, their class and row of
-    each voxel), each row's log transmission, the occupied planes and the traversal path."""
+def transport_rows(labels, grid: VolumeGrid, rays: RayBundle, alpha: float, alpha_n: float | None,
+                   path: str = "auto") -> TransportRows:
+    """What every block of B shares (:class:`TransportRows`), for checked labels."""
     alpha_e = _check_alpha("alpha", alpha)
     alpha_n = alpha_e if alpha_n is None else _check_alpha("alpha_n", alpha_n)
     flat = labels.ravel()
@@ -102,8 +117,7 @@ def transport_setup(labels, grid: VolumeGrid, rays: RayBundle, alpha: float, alp
         path = "voxel" if voxel_work <= ray_work else "ray"
     elif path not in ("voxel", "ray"):
         raise ValueError(f"path must be 'auto', 'voxel' or 'ray', got {path!r}")
-    return {"voxel_index": voxel_index, "row_class": row_class, "row_of_voxel": row_of_voxel, "log_alpha": log_alpha,
-            "planes": planes, "path": path}
+    return TransportRows(voxel_index, row_class, row_of_voxel, log_alpha, planes, path)
 
 
 def transport_matrix(
@@ -153,22 +167,20 @@ def transport_matrix(
     float32 values with int32 indices.
     """
     labels = check_labels(labels, grid)
-    setup = transport_setup(labels, grid, rays, alpha, alpha_n, path)
-    voxel_index, row_class, row_of_voxel = setup["voxel_index"], setup["row_class"], setup["row_of_voxel"]
-    log_alpha, planes, path = setup["log_alpha"], setup["planes"], setup["path"]
+    rows = transport_rows(labels, grid, rays, alpha, alpha_n, path)
     n_dirs = rays.n_directions
     report(progress, 0, 1, "transport matrix B")
     if chunk_directions is None and client is None:
-        matrix = _block(grid, labels, row_of_voxel, log_alpha, planes, rays, 0, n_dirs, voxel_index.size, path)
+        matrix = _block(grid, labels, rows, rays, 0, n_dirs)
     else:
         import dask
 
         step = int(chunk_directions or 1)
         if step < 1:
             raise ValueError(f"chunk_directions must be a positive integer, got {chunk_directions!r}")
-        tasks = [dask.delayed(_block)(grid, labels, row_of_voxel, log_alpha, planes, rays, v0, min(n_dirs, v0 + step),
-                                      voxel_index.size, path) for v0 in range(0, n_dirs, step)]
+        tasks = [dask.delayed(_block)(grid, labels, rows, rays, v0, min(n_dirs, v0 + step))
+                 for v0 in range(0, n_dirs, step)]
         blocks = client.gather(client.compute(tasks)) if client is not None else dask.compute(*tasks)
         matrix = sparse.hstack(list(blocks), format="csc")
     report(progress, 1, 1, "transport matrix B")
-    return TransportMatrix(matrix.tocsc(), voxel_index, row_class, rays, grid)
+    return TransportMatrix(matrix.tocsc(), rows.voxel_index, rows.row_class, rays, grid)

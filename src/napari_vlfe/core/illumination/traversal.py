@@ -40,6 +40,7 @@ equal, and both against a brute-force reference written independently in the tes
 from __future__ import annotations
 
 import math
+from typing import NamedTuple
 
 import numba
 import numpy as np
@@ -53,12 +54,77 @@ COUNT, FILL, DEPOSIT, STATES = 0, 1, 2, 3
 MIN_CHORD = 1e-9
 
 
-def grid_geometry(grid: VolumeGrid) -> np.ndarray:
-    """The grid as the kernels take it: float64 [z_lo, y_lo, x_lo, dz, dy, dx, Z, Y, X, min chord],
-    with ``*_lo`` the outer boundary of the first cell (its centre minus half a spacing)."""
+class GridGeometry(NamedTuple):
+    """The volume grid as the kernels read it (um): the outer boundary of the first cell (its centre
+    minus half a spacing), the spacings, the shape, and the shortest chord that is an entry."""
+
+    z_lo: float
+    y_lo: float
+    x_lo: float
+    dz: float
+    dy: float
+    dx: float
+    n_z: int
+    n_y: int
+    n_x: int
+    min_chord: float
+
+
+class RayArrays(NamedTuple):
+    """The rays as the kernels read them: where each lenslet row / column crosses z = 0 (T,), (S,),
+    the slopes per direction ((V, U), or (V, U, Q) for Q sub-rays), each sub-ray's share of its
+    ray's light (V, U, Q) and the pupil (V, U) uint8: directions outside it are never walked."""
+
+    lens_y: np.ndarray
+    lens_x: np.ndarray
+    slope_y: np.ndarray
+    slope_x: np.ndarray
+    sub_weight: np.ndarray
+    pupil: np.ndarray
+
+
+class Rows(NamedTuple):
+    """The voxels the rays see: the row of each voxel (Z, Y, X) int32 (-1: passed without effect),
+    each row's log transmission per axial crossing (0 transparent, -inf opaque) and its class (1 E, 2 N)."""
+
+    row_of_voxel: np.ndarray
+    log_alpha: np.ndarray
+    row_class: np.ndarray
+
+
+class Outputs(NamedTuple):
+    """What a walk writes: column lengths (COUNT), B's CSC arrays (FILL), light per part and row
+    (DEPOSIT), ray states (STATES); the arrays a mode does not use are placeholders of size 1."""
+
+    counts: np.ndarray
+    indptr: np.ndarray
+    indices: np.ndarray
+    data: np.ndarray
+    deposit: np.ndarray
+    states: np.ndarray
+
+
+class Runs(NamedTuple):
+    """Runs of voxels of one class along x (:func:`label_runs`): first and last column, the row of
+    the first voxel, the class, and the run's box [z lo, z hi, y lo, y hi, x lo, x hi] (um)."""
+
+    i0: np.ndarray
+    i1: np.ndarray
+    row0: np.ndarray
+    cls: np.ndarray
+    box: np.ndarray
+
+
+def grid_geometry(grid: VolumeGrid) -> GridGeometry:
+    """The grid as the kernels take it (:class:`GridGeometry`)."""
     (dz, dy, dx), (z0, y0, x0) = grid.spacing_um, grid.origin_um
-    return np.array([z0 - dz / 2, y0 - dy / 2, x0 - dx / 2, dz, dy, dx, *grid.shape,
-                     MIN_CHORD * min(dz, dy, dx)], dtype=np.float64)
+    n_z, n_y, n_x = (int(n) for n in grid.shape)
+    return GridGeometry(float(z0 - dz / 2), float(y0 - dy / 2), float(x0 - dx / 2), float(dz), float(dy), float(dx),
+                        n_z, n_y, n_x, float(MIN_CHORD * min(dz, dy, dx)))
+
+
+def _placeholder(dtype=np.float64) -> np.ndarray:
+    return np.zeros(1, dtype)
 
 
 @numba.njit(cache=True, nogil=True)
@@ -85,44 +151,42 @@ def _inverse(slope):
 
 
 @numba.njit(cache=True, nogil=True)
-def trace(y0, x0, sy, sx, geo, k_lo, k_hi, out_k, out_y, out_x, out_len):
+def trace(y0, x0, sy, sx, geo, k_lo, k_hi, cells):
     """Cells entered by the ray ``(y0 + sy z, x0 + sx z)`` between the planes k_lo and k_hi
-    (inclusive), in order; writes cell indices and chord lengths (um) into the buffers and returns
-    how many. The buffers need ``Z + Y + X`` entries."""
-    z_lo, y_lo, x_lo, dz, dy, dx = geo[0], geo[1], geo[2], geo[3], geo[4], geo[5]
-    n_y, n_x = int(geo[7]), int(geo[8])
-    min_chord = geo[9]
-    za = z_lo + k_lo * dz
-    zb = z_lo + (k_hi + 1) * dz
+    (inclusive), in order; writes cell indices and chord lengths (um) into the buffers ``cells``
+    (k, y, x, length; ``Z + Y + X`` entries each) and returns how many."""
+    out_k, out_y, out_x, out_len = cells
+    za = geo.z_lo + k_lo * geo.dz
+    zb = geo.z_lo + (k_hi + 1) * geo.dz
     inv_x, inv_y = _inverse(sx), _inverse(sy)
-    a, b = _slab(x0, sx, inv_x, x_lo, x_lo + n_x * dx)
+    a, b = _slab(x0, sx, inv_x, geo.x_lo, geo.x_lo + geo.n_x * geo.dx)
     za, zb = max(za, a), min(zb, b)
-    a, b = _slab(y0, sy, inv_y, y_lo, y_lo + n_y * dy)
+    a, b = _slab(y0, sy, inv_y, geo.y_lo, geo.y_lo + geo.n_y * geo.dy)
     za, zb = max(za, a), min(zb, b)
     n = 0
     if not zb > za:
         return n
     norm = math.sqrt(1.0 + sx * sx + sy * sy)  # chord length per um of depth
     # the cell holding the ray just after it enters (the midpoint of a tiny step, clamped to the grid)
-    zm = za + min(0.5 * (zb - za), min_chord)
-    k = min(max(int(math.floor((zm - z_lo) / dz)), k_lo), k_hi)
-    j = min(max(int(math.floor((y0 + sy * zm - y_lo) / dy)), 0), n_y - 1)
-    i = min(max(int(math.floor((x0 + sx * zm - x_lo) / dx)), 0), n_x - 1)
+    zm = za + min(0.5 * (zb - za), geo.min_chord)
+    k = min(max(int(math.floor((zm - geo.z_lo) / geo.dz)), k_lo), k_hi)
+    j = min(max(int(math.floor((y0 + sy * zm - geo.y_lo) / geo.dy)), 0), geo.n_y - 1)
+    i = min(max(int(math.floor((x0 + sx * zm - geo.x_lo) / geo.dx)), 0), geo.n_x - 1)
     step_y = 1 if sy > 0 else -1
     step_x = 1 if sx > 0 else -1
     z = za
     while True:
         # depth of the next boundary along each axis, from the same edge formulas as the slab test
-        z_next_z = z_lo + (k + 1) * dz
+        z_next_z = geo.z_lo + (k + 1) * geo.dz
         z_next_y = np.inf
         if sy != 0.0:
-            z_next_y = (y_lo + (j + (1 if sy > 0 else 0)) * dy - y0) * inv_y
+            z_next_y = (geo.y_lo + (j + (1 if sy > 0 else 0)) * geo.dy - y0) * inv_y
         z_next_x = np.inf
         if sx != 0.0:
-            z_next_x = (x_lo + (i + (1 if sx > 0 else 0)) * dx - x0) * inv_x
+            z_next_x = (geo.x_lo + (i + (1 if sx > 0 else 0)) * geo.dx - x0) * inv_x
         z_next = min(z_next_z, z_next_y, z_next_x, zb)
         length = (z_next - z) * norm
-        if length > min_chord:
+        if length > geo.min_chord:
             out_k[n] = k
             out_y[n] = j
             out_x[n] = i
@@ -138,30 +202,38 @@ def trace(y0, x0, sy, sx, geo, k_lo, k_hi, out_k, out_y, out_x, out_len):
                 break
         if z_next_y == z_next:
             j += step_y
-            if j < 0 or j >= n_y:
+            if j < 0 or j >= geo.n_y:
                 break
         if z_next_x == z_next:
             i += step_x
-            if i < 0 or i >= n_x:
+            if i < 0 or i >= geo.n_x:
                 break
     return n
 
 
+@numba.njit(cache=True, nogil=True)
+def _cell_buffers(geo):
+    n_buffer = geo.n_z + geo.n_y + geo.n_x + 3
+    return (np.empty(n_buffer, np.int64), np.empty(n_buffer, np.int64), np.empty(n_buffer, np.int64),
+            np.empty(n_buffer, np.float64))
+
+
 @numba.njit(parallel=True, cache=True, nogil=True)
-def _walk(mode, lens_y, lens_x, slope_y, slope_x, sub_weight, pupil, geo, k_lo, k_hi, row_of_voxel, log_alpha,
-          row_class, intensity, n_parts, counts, indptr, indices, data, deposit, states):
+def _walk(mode, rays, geo, k_lo, k_hi, rows, intensity, n_parts, out):
+    # the arrays are named before the parallel loop: numba's parfors do not write through an
+    # array read from a tuple inside the loop (measured: every count stayed 0)
+    lens_y, lens_x, slope_y, slope_x, sub_weight, pupil = rays
+    counts, indptr, indices, data, deposit, states = out
+    row_of_voxel, log_alpha, row_class = rows
+    dz = geo.dz
     n_v, n_u, n_q = slope_y.shape
     n_t = lens_y.shape[0]
     n_s = lens_x.shape[0]
-    dz = geo[3]
-    n_buffer = int(geo[6]) + int(geo[7]) + int(geo[8]) + 3
     # directions are split into n_parts interleaved sets; each part writes only its own rays'
     # columns of B, its own states and its own deposit buffer, so parts never race
     for part in numba.prange(n_parts):
-        out_k = np.empty(n_buffer, np.int64)
-        out_y = np.empty(n_buffer, np.int64)
-        out_x = np.empty(n_buffer, np.int64)
-        out_len = np.empty(n_buffer, np.float64)
+        cells = _cell_buffers(geo)
+        out_k, out_y, out_x, out_len = cells
         for vu in range(part, n_v * n_u, n_parts):
             v = vu // n_u
             u = vu % n_u
@@ -181,8 +253,9 @@ def _walk(mode, lens_y, lens_x, slope_y, slope_x, sub_weight, pupil, geo, k_lo, 
                         w_q = weight * sub_weight[v, u, q]
                         if w_q == 0.0:
                             continue
-                        n = trace(lens_y[t], lens_x[s], slope_y[v, u, q], slope_x[v, u, q], geo, k_lo, k_hi,
-                                  out_k, out_y, out_x, out_len)
+                        n = trace(lens_y[t], lens_x[s], slope_y[v, u, q], slope_x[v, u, q], geo, k_lo, k_hi, cells)
+                        # the cells in order: what the mode does at each voxel the ray sees, with the
+                        # log transmission accumulated before it
                         log_t = 0.0
                         for e in range(n):
                             row = row_of_voxel[out_k[e], out_y[e], out_x[e]]
@@ -257,58 +330,123 @@ def walk_rays(mode: int, grid: VolumeGrid, lens_y_um, lens_x_um, slope_y, slope_
     n_v, n_u, n_q = slope_y.shape
     if mode != DEPOSIT and n_q != 1:
         raise ValueError("sub-rays (slopes of shape (V, U, Q > 1)) are for the DEPOSIT mode only")
-    sub_weight = (np.full(slope_y.shape, 1.0 / n_q) if sub_weight is None
-                  else np.ascontiguousarray(sub_weight, dtype=np.float64))
-    lens_y = np.ascontiguousarray(lens_y_um, dtype=np.float64)
-    lens_x = np.ascontiguousarray(lens_x_um, dtype=np.float64)
-    n_rays = n_v * n_u * lens_y.size * lens_x.size
+    rays = RayArrays(np.ascontiguousarray(lens_y_um, dtype=np.float64), np.ascontiguousarray(lens_x_um, dtype=np.float64),
+                     slope_y, slope_x,
+                     np.full(slope_y.shape, 1.0 / n_q) if sub_weight is None
+                     else np.ascontiguousarray(sub_weight, dtype=np.float64),
+                     np.ones((n_v, n_u), np.uint8) if pupil is None else np.ascontiguousarray(pupil, dtype=np.uint8))
+    n_rays = n_v * n_u * rays.lens_y.size * rays.lens_x.size
     k_lo, k_hi = (0, grid.shape[0] - 1) if planes is None else (int(planes[0]), int(planes[1]))
-    int_1 = np.zeros(1, np.int64)
     n_parts = max(1, min(numba.get_num_threads(), n_v * n_u))
-    deposit = np.zeros((n_parts if mode == DEPOSIT else 1, max(1, n_rows_out)))
-    states = np.zeros(n_rays if mode == STATES else 1, np.uint8)
+    out = Outputs(_placeholder(np.int64) if counts is None else counts,
+                  _placeholder(np.int64) if indptr is None else indptr,
+                  _placeholder(np.int32) if indices is None else indices,
+                  _placeholder() if data is None else data,
+                  np.zeros((n_parts if mode == DEPOSIT else 1, max(1, n_rows_out))),
+                  np.zeros(n_rays if mode == STATES else 1, np.uint8))
+    rows = Rows(row_of_voxel, np.ascontiguousarray(log_alpha, dtype=np.float64),
+                _placeholder(np.uint8) if row_class is None else np.ascontiguousarray(row_class, dtype=np.uint8))
     if k_hi >= k_lo and min(grid.shape) > 0:
-        _walk(mode, lens_y, lens_x, slope_y, slope_x, sub_weight,
-              np.ones((n_v, n_u), np.uint8) if pupil is None else np.ascontiguousarray(pupil, dtype=np.uint8),
-              grid_geometry(grid), k_lo, k_hi, row_of_voxel, np.ascontiguousarray(log_alpha, dtype=np.float64),
-              np.zeros(1, np.uint8) if row_class is None else np.ascontiguousarray(row_class, dtype=np.uint8),
-              np.zeros(1) if intensity is None else np.ascontiguousarray(intensity, dtype=np.float64).ravel(),
-              n_parts, int_1 if counts is None else counts, int_1 if indptr is None else indptr,
-              np.zeros(1, np.int32) if indices is None else indices, np.zeros(1) if data is None else data, deposit,
-              states)
+        _walk(mode, rays, grid_geometry(grid), k_lo, k_hi, rows,
+              _placeholder() if intensity is None else np.ascontiguousarray(intensity, dtype=np.float64).ravel(),
+              n_parts, out)
     elif mode == COUNT and counts is not None:
         counts[:] = 0
     if mode == DEPOSIT:
-        return deposit.sum(axis=0)[:n_rows_out]
+        return out.deposit.sum(axis=0)[:n_rows_out]
     if mode == STATES:
-        return states
+        return out.states
     return None
 
 
 def ray_cells(grid: VolumeGrid, y0_um: float, x0_um: float, slope_y: float, slope_x: float):
     """The cells one ray enters, in order, and its chord in each: ``(k, j, i)`` int (N, 3) and
     lengths (N,) um. The ray crosses z = 0 at (y0, x0) and moves (slope_y, slope_x) per um of depth."""
-    n_buffer = sum(grid.shape) + 3
-    out = [np.empty(n_buffer, np.int64) for _ in range(3)]
-    lengths = np.empty(n_buffer)
     if min(grid.shape) == 0:
         return np.zeros((0, 3), np.int64), np.zeros(0)
-    n = trace(float(y0_um), float(x0_um), float(slope_y), float(slope_x), grid_geometry(grid), 0, grid.shape[0] - 1,
-              out[0], out[1], out[2], lengths)
-    return np.stack([o[:n] for o in out], axis=1), lengths[:n]
+    geo = grid_geometry(grid)
+    cells = _cell_buffers(geo)
+    n = trace(float(y0_um), float(x0_um), float(slope_y), float(slope_x), geo, 0, grid.shape[0] - 1, cells)
+    return np.stack([c[:n] for c in cells[:3]], axis=1), cells[3][:n]
+
+
+@numba.njit(cache=True, nogil=True)
+def _reachable_lenslets(box, sy, sx, lens_y, lens_x, inv_dt, inv_ds):
+    """The lenslets (t0..t1, s0..s1) whose ray of slope (sy, sx) can reach ``box``: its lateral sweep
+    over the box's depth [zl, zh], ``[x + sx zl, x + sx zh]`` sorted by the slope's sign, overlaps
+    the box (a hair wider: the slab test decides)."""
+    zl, zh, yl, yh, xl, xh = box[0], box[1], box[2], box[3], box[4], box[5]
+    sx_lo, sx_hi = (sx, 0.0) if sx < 0 else (0.0, sx)
+    sy_lo, sy_hi = (sy, 0.0) if sy < 0 else (0.0, sy)
+    lo_x = (xl - (sx_hi * zh + sx_lo * zl) - lens_x[0]) * inv_ds
+    hi_x = (xh - (sx_hi * zl + sx_lo * zh) - lens_x[0]) * inv_ds
+    lo_y = (yl - (sy_hi * zh + sy_lo * zl) - lens_y[0]) * inv_dt
+    hi_y = (yh - (sy_hi * zl + sy_lo * zh) - lens_y[0]) * inv_dt
+    s0 = max(0, int(math.ceil(lo_x - 1e-9)))
+    s1 = min(lens_x.shape[0] - 1, int(math.floor(hi_x + 1e-9)))
+    t0 = max(0, int(math.ceil(lo_y - 1e-9)))
+    t1 = min(lens_y.shape[0] - 1, int(math.floor(hi_y + 1e-9)))
+    return t0, t1, s0, s1
+
+
+@numba.njit(cache=True, nogil=True)
+def _store_states(first_e, first_n, states, base):
+    """Each ray's state from the depths where it first enters E and N (inf: never)."""
+    for r in range(first_e.shape[0]):
+        state = 0
+        if first_e[r] < np.inf:
+            state |= 1
+        if first_n[r] < np.inf:
+            state |= 2
+            if first_n[r] < first_e[r]:
+                state |= 4
+        states[base + r] = state
+
+
+@numba.njit(cache=True, nogil=True)
+def _fill_column(lo, hi, indices, data, entry, chords, log_alpha, dz):
+    """One column of B: its voxels ordered by the depth the ray enters them (insertion sort:
+    columns are short), then each voxel's transmission up to it times its chord's weight."""
+    for a in range(lo + 1, hi):
+        key_entry = entry[a]
+        key_row = indices[a]
+        key_chord = chords[a]
+        b = a - 1
+        while b >= lo and entry[b] > key_entry:
+            entry[b + 1] = entry[b]
+            indices[b + 1] = indices[b]
+            chords[b + 1] = chords[b]
+            b -= 1
+        entry[b + 1] = key_entry
+        indices[b + 1] = key_row
+        chords[b + 1] = key_chord
+    log_t = 0.0
+    for a in range(lo, hi):
+        w = chords[a] / dz
+        if log_t == -np.inf:
+            data[a] = 0.0  # behind an opaque voxel: no light (dropped from B)
+            continue
+        value = math.exp(log_t) * w
+        # below float32's smallest normal: an exact 0 (dropped), never a denormal
+        data[a] = value if value >= 1.1754943508222875e-38 else 0.0
+        la = log_alpha[indices[a]]
+        if la != 0.0:
+            log_t += la * w
 
 
 @numba.njit(parallel=True, cache=True, nogil=True)
-def _voxel_walk(mode, run_k, run_j, run_i0, run_i1, run_row0, run_class, box, log_alpha, lens_y, lens_x, d_t, d_s,
-                slope_y, slope_x, pupil, geo, n_parts, states, counts, indptr, indices, data, entry, chords):
+def _voxel_walk(mode, runs, log_alpha, rays, geo, n_parts, out, scratch):
+    # the arrays are named before the parallel loop (see _walk)
+    counts, indptr, indices, data, _, states = out
+    entry, chords = scratch
+    run_i0, run_i1, run_row0, run_class, boxes = runs
+    lens_y, lens_x, slope_y, slope_x, _, pupil = rays
     n_v, n_u = slope_y.shape
-    inv_ds = 1.0 / d_s
-    inv_dt = 1.0 / d_t
     n_t = lens_y.shape[0]
     n_s = lens_x.shape[0]
+    inv_dt = 1.0 / (lens_y[1] - lens_y[0]) if n_t > 1 else 1.0
+    inv_ds = 1.0 / (lens_x[1] - lens_x[0]) if n_s > 1 else 1.0
     n_ts = n_t * n_s
-    x_lo, dz, dx = geo[2], geo[3], geo[5]
-    min_chord = geo[9]
     for part in numba.prange(n_parts):
         first_e = np.empty(n_ts)
         first_n = np.empty(n_ts)
@@ -329,42 +467,21 @@ def _voxel_walk(mode, run_k, run_j, run_i0, run_i1, run_row0, run_class, box, lo
             sx = slope_x[v, u]
             inv_x, inv_y = _inverse(sx), _inverse(sy)
             norm = math.sqrt(1.0 + sx * sx + sy * sy)
-            # the lateral sweep of a ray over a box's depth [zl, zh] is [x + sx zl, x + sx zh]
-            # (sorted by the slope's sign, once per direction)
-            sx_lo, sx_hi = (sx, 0.0) if sx < 0 else (0.0, sx)
-            sy_lo, sy_hi = (sy, 0.0) if sy < 0 else (0.0, sy)
-            for q in range(run_k.shape[0]):
-                # a run of voxels of one class along x: the box [i0, i1] of row (k, j)
-                i0 = run_i0[q]
-                i1 = run_i1[q]
-                zl = box[q, 0]
-                zh = box[q, 1]
-                yl = box[q, 2]
-                yh = box[q, 3]
-                xl = box[q, 4]
-                xh = box[q, 5]
-                # the lenslets whose ray can reach the box: its lateral sweep over [zl, zh]
-                # overlaps the box (a hair wider, the slab test decides)
-                lo_x = (xl - (sx_hi * zh + sx_lo * zl) - lens_x[0]) * inv_ds
-                hi_x = (xh - (sx_hi * zl + sx_lo * zh) - lens_x[0]) * inv_ds
-                lo_y = (yl - (sy_hi * zh + sy_lo * zl) - lens_y[0]) * inv_dt
-                hi_y = (yh - (sy_hi * zl + sy_lo * zh) - lens_y[0]) * inv_dt
-                s0 = max(0, int(math.ceil(lo_x - 1e-9)))
-                s1 = min(n_s - 1, int(math.floor(hi_x + 1e-9)))
-                t0 = max(0, int(math.ceil(lo_y - 1e-9)))
-                t1 = min(n_t - 1, int(math.floor(hi_y + 1e-9)))
+            for q in range(boxes.shape[0]):
+                box = boxes[q]
+                t0, t1, s0, s1 = _reachable_lenslets(box, sy, sx, lens_y, lens_x, inv_dt, inv_ds)
                 for t in range(t0, t1 + 1):
-                    a_y, b_y = _slab(lens_y[t], sy, inv_y, yl, yh)
-                    za_y = max(zl, a_y)
-                    zb_y = min(zh, b_y)
+                    a_y, b_y = _slab(lens_y[t], sy, inv_y, box[2], box[3])
+                    za_y = max(box[0], a_y)
+                    zb_y = min(box[1], b_y)
                     if not zb_y > za_y:
                         continue
                     for s in range(s0, s1 + 1):
                         x0 = lens_x[s]
-                        a_x, b_x = _slab(x0, sx, inv_x, xl, xh)
+                        a_x, b_x = _slab(x0, sx, inv_x, box[4], box[5])
                         za = max(za_y, a_x)
                         zb = min(zb_y, b_x)
-                        if (zb - za) * norm <= min_chord:
+                        if (zb - za) * norm <= geo.min_chord:
                             continue
                         r = t * n_s + s
                         if mode == STATES:
@@ -376,20 +493,21 @@ def _voxel_walk(mode, run_k, run_j, run_i0, run_i1, run_row0, run_class, box, lo
                                 first_n[r] = za
                             continue
                         # the run's cells the ray passes, each with its own slab (same edges)
+                        i0, i1 = run_i0[q], run_i1[q]
                         if sx == 0.0:
-                            ia = ib = min(max(int(math.floor((x0 - x_lo) / dx)), i0), i1)
+                            ia = ib = min(max(int(math.floor((x0 - geo.x_lo) / geo.dx)), i0), i1)
                         else:
-                            ia = min(max(int(math.floor((x0 + sx * za - x_lo) / dx)), i0), i1)
-                            ib = min(max(int(math.floor((x0 + sx * zb - x_lo) / dx)), i0), i1)
+                            ia = min(max(int(math.floor((x0 + sx * za - geo.x_lo) / geo.dx)), i0), i1)
+                            ib = min(max(int(math.floor((x0 + sx * zb - geo.x_lo) / geo.dx)), i0), i1)
                             if ia > ib:
                                 ia, ib = ib, ia
                             # a cell the rounding of floor could leave out would hold a chord of
                             # ~1e-15 um, below the touch threshold anyway
                         for i in range(ia, ib + 1):
-                            c_a, c_b = _slab(x0, sx, inv_x, x_lo + i * dx, x_lo + (i + 1) * dx)
+                            c_a, c_b = _slab(x0, sx, inv_x, geo.x_lo + i * geo.dx, geo.x_lo + (i + 1) * geo.dx)
                             ca = max(za, c_a)
                             chord = (min(zb, c_b) - ca) * norm
-                            if chord <= min_chord:
+                            if chord <= geo.min_chord:
                                 continue
                             if mode == COUNT:
                                 counts[base + r] += 1
@@ -400,48 +518,15 @@ def _voxel_walk(mode, run_k, run_j, run_i0, run_i1, run_row0, run_class, box, lo
                                 entry[slot] = ca
                                 cursor[r] = slot + 1
             if mode == STATES:
-                for r in range(n_ts):
-                    state = 0
-                    if first_e[r] < np.inf:
-                        state |= 1
-                    if first_n[r] < np.inf:
-                        state |= 2
-                        if first_n[r] < first_e[r]:
-                            state |= 4
-                    states[base + r] = state
+                _store_states(first_e, first_n, states, base)
             elif mode == FILL:
                 for r in range(n_ts):
-                    lo = indptr[base + r]
-                    hi = indptr[base + r + 1]
-                    # the ray's voxels in the order it enters them (insertion sort: columns are short)
-                    for a in range(lo + 1, hi):
-                        key_entry = entry[a]
-                        key_row = indices[a]
-                        key_chord = chords[a]
-                        b = a - 1
-                        while b >= lo and entry[b] > key_entry:
-                            entry[b + 1] = entry[b]
-                            indices[b + 1] = indices[b]
-                            chords[b + 1] = chords[b]
-                            b -= 1
-                        entry[b + 1] = key_entry
-                        indices[b + 1] = key_row
-                        chords[b + 1] = key_chord
-                    log_t = 0.0
-                    for a in range(lo, hi):
-                        w = chords[a] / dz
-                        if log_t == -np.inf:
-                            data[a] = 0.0  # behind an opaque voxel: no light (dropped from B)
-                            continue
-                        value = math.exp(log_t) * w
-                        # below float32's smallest normal: an exact 0 (dropped), never a denormal
-                        data[a] = value if value >= 1.1754943508222875e-38 else 0.0
-                        la = log_alpha[indices[a]]
-                        if la != 0.0:
-                            log_t += la * w
+                    _fill_column(indptr[base + r], indptr[base + r + 1], indices, data, entry, chords, log_alpha,
+                                 geo.dz)
 
 
 def label_runs(labels) -> tuple[np.ndarray, ...]:
+
     """Runs of equal non-zero labels along x: (k, j, i0, i1, first row, class) per run, int64 /
     uint8; rows number the labelled voxels in C order (``np.flatnonzero``)."""
     flat = np.asarray(labels).reshape(-1, labels.shape[2])
@@ -482,25 +567,22 @@ def walk_voxels(mode: int, grid: VolumeGrid, lens_y_um, lens_x_um, slope_y, slop
     slope_y = np.ascontiguousarray(slope_y, dtype=np.float64)
     slope_x = np.ascontiguousarray(slope_x, dtype=np.float64)
     n_v, n_u = slope_y.shape
-    lens_y = np.ascontiguousarray(lens_y_um, dtype=np.float64)
-    lens_x = np.ascontiguousarray(lens_x_um, dtype=np.float64)
-    d_t = float(lens_y[1] - lens_y[0]) if lens_y.size > 1 else 1.0
-    d_s = float(lens_x[1] - lens_x[0]) if lens_x.size > 1 else 1.0
-    runs = label_runs(labels)
+    rays = RayArrays(np.ascontiguousarray(lens_y_um, dtype=np.float64), np.ascontiguousarray(lens_x_um, dtype=np.float64),
+                     slope_y, slope_x, _placeholder(),
+                     np.ones((n_v, n_u), np.uint8) if pupil is None else np.ascontiguousarray(pupil, dtype=np.uint8))
+    k, j, i0, i1, row0, cls = label_runs(labels)
     # each run's box [z, y, x lo/hi], from the same edge formulas as the traversal
-    z_lo, y_lo, x_lo = grid_geometry(grid)[:3]
-    dz, dy, dx = grid.spacing_um
-    box = np.stack([z_lo + runs[0] * dz, z_lo + (runs[0] + 1) * dz, y_lo + runs[1] * dy, y_lo + (runs[1] + 1) * dy,
-                    x_lo + runs[2] * dx, x_lo + (runs[3] + 1) * dx], axis=1)
-    n_rays = n_v * n_u * lens_y.size * lens_x.size
-    states = np.zeros(n_rays if mode == STATES else 1, np.uint8)
-    n_parts = max(1, min(numba.get_num_threads(), n_v * n_u))
-    int_1 = np.zeros(1, np.int64)
-    _voxel_walk(mode, *runs, box, np.zeros(1) if log_alpha is None else np.ascontiguousarray(log_alpha, np.float64),
-                lens_y, lens_x, d_t, d_s, slope_y, slope_x,
-                np.ones((n_v, n_u), np.uint8) if pupil is None else np.ascontiguousarray(pupil, dtype=np.uint8),
-                grid_geometry(grid), n_parts, states, int_1 if counts is None else counts,
-                int_1 if indptr is None else indptr, np.zeros(1, np.int32) if indices is None else indices,
-                np.zeros(1) if data is None else data, np.zeros(1) if data is None else np.empty(data.size),
-                np.zeros(1) if data is None else np.empty(data.size))
-    return states if mode == STATES else None
+    geo = grid_geometry(grid)
+    box = np.stack([geo.z_lo + k * geo.dz, geo.z_lo + (k + 1) * geo.dz, geo.y_lo + j * geo.dy,
+                    geo.y_lo + (j + 1) * geo.dy, geo.x_lo + i0 * geo.dx, geo.x_lo + (i1 + 1) * geo.dx], axis=1)
+    n_rays = n_v * n_u * rays.lens_y.size * rays.lens_x.size
+    out = Outputs(_placeholder(np.int64) if counts is None else counts,
+                  _placeholder(np.int64) if indptr is None else indptr,
+                  _placeholder(np.int32) if indices is None else indices,
+                  _placeholder() if data is None else data, np.zeros((1, 1)),
+                  np.zeros(n_rays if mode == STATES else 1, np.uint8))
+    scratch = (np.empty(data.size), np.empty(data.size)) if data is not None else (_placeholder(), _placeholder())
+    _voxel_walk(mode, Runs(i0, i1, row0, cls, box), _placeholder() if log_alpha is None
+                else np.ascontiguousarray(log_alpha, np.float64), rays, geo,
+                max(1, min(numba.get_num_threads(), n_v * n_u)), out, scratch)
+    return out.states if mode == STATES else None

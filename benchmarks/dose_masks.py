@@ -18,14 +18,8 @@ import numpy as np
 from benchmarks._common import bench_main
 from napari_vlfe._figures import _pyplot, save_figure
 from napari_vlfe._tables import format_markdown_table
-from napari_vlfe.core.illumination.dose import (
-    DOSE_METRIC_HEADER,
-    TARGET_HEADER,
-    dose_metrics,
-    open_field_dose,
-    scale_to_budgets,
-    target_feasibility,
-)
+from napari_vlfe.core.illumination.dose import DOSE_METRIC_HEADER, dose_metrics, open_field_dose, scale_to_budgets
+from napari_vlfe.core.illumination.feasibility import TARGET_HEADER, target_feasibility
 from napari_vlfe.core.illumination.masks import compute_mask
 from napari_vlfe.core.illumination.raycast import STRATEGIES, raycast_masks
 from napari_vlfe.core.illumination.transport import transport_matrix

@@ -333,13 +333,8 @@ imaging space, S2 there, puts {imaging_s2.metrics.mean_e:.2f} on E and exactly 0
 
 def _stage_dose_masks(ctx: DemoContext) -> None:
     from napari_vlfe._tables import format_markdown_table
-    from napari_vlfe.core.illumination.dose import (
-        DOSE_METRIC_HEADER,
-        TARGET_HEADER,
-        dose_metrics,
-        open_field_dose,
-        scale_to_budgets,
-    )
+    from napari_vlfe.core.illumination.dose import DOSE_METRIC_HEADER, dose_metrics, open_field_dose, scale_to_budgets
+    from napari_vlfe.core.illumination.feasibility import TARGET_HEADER
     from napari_vlfe.core.illumination.masks import compute_mask
     from napari_vlfe.core.io.atomic import write_text_atomic
     from napari_vlfe.core.optics.mla2 import Mla2Geometry, frame_to_mask

@@ -232,6 +232,132 @@ def _class_excitation(masked: np.ndarray, widefield: np.ndarray, where: np.ndarr
     return float(np.clip(masked[where], 0, None).sum(dtype=np.float64)) / denominator if denominator > 0 else 0.0
 
 
+class _Targets:
+    """The targets of a loop: the objects drawn (or found) on the first z-stack, which of them are E
+    and which N, and the motion that follows them onto each later z-stack (phase correlation)."""
+
+    def __init__(self, objects, excite, spare):
+        self.given, self.excite_arg, self.spare_arg = objects, excite, spare
+        self.first = None
+        self.excite: list[int] = []
+        self.spare: list[int] = []
+        self.motion = np.zeros(3)
+        self.previous = None
+
+    def _start(self, zstack: np.ndarray) -> np.ndarray:
+        from napari_vlfe.core.illumination.segmentation import segment_objects
+
+        if self.given is None:
+            first = segment_objects(zstack)
+        else:
+            first = np.asarray(self.given)
+            if first.shape != zstack.shape:
+                raise ValueError(f"objects has shape {first.shape}; the z-stack is {zstack.shape}")
+        ids = [int(i) for i in np.unique(first) if i > 0]
+        if not ids:
+            raise ValueError("no objects to target: the first z-stack shows none, and none were given")
+        self.excite = list(ids[0::2]) if self.excite_arg is None else [int(i) for i in self.excite_arg]
+        self.spare = [i for i in ids if i not in self.excite] if self.spare_arg is None else [int(i) for i in self.spare_arg]
+        self.first = first
+        return first
+
+    def follow(self, zstack: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The object ids and the E/N/O labels on this z-stack: the first z-stack's, moved by the
+        motion accumulated since (each new z-stack registered onto the last)."""
+        from scipy import ndimage
+        from skimage.registration import phase_cross_correlation
+
+        from napari_vlfe.core.illumination.segmentation import classify_objects
+
+        if self.previous is None:
+            current = self._start(zstack)
+        else:
+            shift, _, _ = phase_cross_correlation(self.previous, zstack, upsample_factor=10, normalization=None)
+            self.motion = self.motion - np.asarray(shift, dtype=np.float64)  # the shift registers the new onto the last
+            current = ndimage.shift(self.first, self.motion, order=0, mode="constant", cval=0)
+        self.previous = zstack
+        if not np.any(current > 0):
+            return current, np.zeros(current.shape, np.uint8)
+        return current, classify_objects(current, self.excite, [i for i in self.spare if np.any(current == i)])
+
+
+class _Projection:
+    """The loop's DMD side: the mirror geometry, the wide-field image, the mask through T onto the
+    mirrors, and the prediction of what a shown frame does (the simulator with the loop's effects
+    and the calibration's fitted misalignment)."""
+
+    def __init__(self, setup: LoopSetup, dmd_shape: tuple[int, int]):
+        from napari_vlfe.core.optics.mla2 import Mla2Geometry
+        from napari_vlfe.core.simulation.scene import Effect
+
+        self.setup = setup
+        self.geometry = Mla2Geometry.nominal(setup.calibration.illumination, dmd_shape)
+        self.pixel_rays = self.geometry.pixel_rays()
+        self.widefield_image = np.where(self.pixel_rays >= 0, 255, 0).astype(np.uint8)
+        self.fitted = fit_misalignment(setup.calibration)
+        effects = [Effect(e) if isinstance(e, str) else e for e in setup.effects
+                   if (e if isinstance(e, str) else e.name) not in ("misalignment", "camera_noise")]
+        effects.append(Effect("misalignment", {"shift_um": [float(self.fitted.shift_um[0]), float(self.fitted.shift_um[1])],
+                                               "scale": float(self.fitted.scale)}))
+        self.effects = effects
+        self._predicted_wide = None
+
+    def mask_frame(self, labels: np.ndarray, grid: VolumeGrid) -> tuple[np.ndarray, dict]:
+        """The strategy's mask on the imaging rays, through T, as a binary mirror frame; and the
+        time of each part (``mask``, ``frame``)."""
+        from napari_vlfe.core.optics.mla2 import mask_to_frame
+
+        start = time.perf_counter()
+        imaging_rays = self.setup.calibration.imaging
+        if np.any(labels == LABEL_E):
+            mask_imaging = raycast_mask(labels, grid, imaging_rays, self.setup.strategy)
+        else:
+            mask_imaging = np.zeros(imaging_rays.shape, np.float32)
+        mask_illumination = imaging_to_illumination(mask_imaging, self.setup.calibration)
+        mask_s = time.perf_counter() - start
+        start = time.perf_counter()
+        frame = mask_to_frame(mask_illumination, self.geometry, 0.5, self.pixel_rays)
+        return frame, {"mask": mask_s, "frame": time.perf_counter() - start}
+
+    def _simulated(self, frame, labels, grid, name: str) -> np.ndarray:
+        from napari_vlfe.core.optics.mla2 import frame_to_mask
+        from napari_vlfe.core.simulation.engine import simulate
+        from napari_vlfe.core.simulation.scene import Scene
+
+        shown = frame_to_mask(frame, self.geometry, self.pixel_rays)[0]
+        scene = Scene(grid, [], self.setup.imaging, self.setup.illumination, shown, self.effects, name=name,
+                      labels=labels)
+        return np.asarray(simulate(scene).illumination, np.float64)
+
+    def predict(self, frame, labels, grid) -> tuple[float, float]:
+        """Predicted excitation of E and N under ``frame``, relative to the wide-field light."""
+        predicted = self._simulated(frame, labels, grid, "loop prediction")
+        if self._predicted_wide is None:
+            self._predicted_wide = self._simulated(self.widefield_image > 0, labels, grid, "loop prediction, wide field")
+        return (_class_excitation(predicted, self._predicted_wide, labels == LABEL_E),
+                _class_excitation(predicted, self._predicted_wide, labels == LABEL_N))
+
+
+def _snap_under(core, image: np.ndarray) -> np.ndarray:
+    """A camera frame with ``image`` on the SLM."""
+    _show(core, image)
+    return _snap(core)
+
+
+def _measured(masked: np.ndarray, widefield: np.ndarray, labels: np.ndarray) -> tuple[float, float]:
+    """Measured excitation of E and N: fluorescence under the mask over that under wide-field light."""
+    return (_class_excitation(masked, widefield, labels == LABEL_E),
+            _class_excitation(masked, widefield, labels == LABEL_N))
+
+
+def _timed(timings: dict, stage: str, function, *args):
+    """``function(*args)``, its time stored under ``stage``."""
+    start = time.perf_counter()
+    value = function(*args)
+    timings[stage] = time.perf_counter() - start
+    return value
+
+
 def run_closed_loop(core, setup: LoopSetup, sequence=10, *, objects: np.ndarray | None = None, excite=None,
                     spare=None, progress: ProgressCallback = None, on_iteration=None) -> LoopResult:
     """Run the closed loop for every time point of ``sequence`` against the devices of ``core``.
@@ -266,32 +392,12 @@ def run_closed_loop(core, setup: LoopSetup, sequence=10, *, objects: np.ndarray 
     (the emitter density cancels), predicted as ``mean I_mask / mean I_wide`` of the simulated
     illumination; contrast is E over N (:func:`~napari_vlfe.core.metrics.contrast_ratio`).
     """
-    from scipy import ndimage
-    from skimage.registration import phase_cross_correlation
-
-    from napari_vlfe.core.illumination.segmentation import classify_objects, segment_objects
-    from napari_vlfe.core.optics.mla2 import Mla2Geometry, frame_to_mask, mask_to_frame
-    from napari_vlfe.core.simulation.engine import simulate
-    from napari_vlfe.core.simulation.scene import Effect, Scene
-
     events = _events(sequence)
     dmd_shape = (int(core.getSLMHeight()), int(core.getSLMWidth()))
-    illumination_rays = setup.calibration.illumination
-    imaging_rays = setup.calibration.imaging
-    geometry = Mla2Geometry.nominal(illumination_rays, dmd_shape)
-    pixel_rays = geometry.pixel_rays()
-    widefield_image = np.where(pixel_rays >= 0, 255, 0).astype(np.uint8)
-    fitted = fit_misalignment(setup.calibration)
-    effects = [Effect(e) if isinstance(e, str) else e for e in setup.effects if (e if isinstance(e, str) else e.name)
-               not in ("misalignment", "camera_noise")]
-    effects.append(Effect("misalignment", {"shift_um": [float(fitted.shift_um[0]), float(fitted.shift_um[1])],
-                                           "scale": float(fitted.scale)}))
+    projection = _Projection(setup, dmd_shape)
+    targets = _Targets(objects, excite, spare)
     reconstruct = _Reconstructor(setup)
     records, patterns, raws_w, raws_m, zs_w, zs_m, labels_t = [], [], [], [], [], [], []
-    excite_ids = spare_ids = None
-    motion = np.zeros(3)
-    previous = None
-    predicted_wide = None
     loop_start = time.perf_counter()
     for n, (_, min_start, exposure) in enumerate(events):
         report(progress, n, len(events), f"closed loop: iteration {n + 1} of {len(events)}")
@@ -301,109 +407,50 @@ def run_closed_loop(core, setup: LoopSetup, sequence=10, *, objects: np.ndarray 
                 time.sleep(wait)
         exposure_ms = float(exposure) if exposure else float(setup.exposure_ms)
         core.setExposure(exposure_ms)
-        timings = {}
-        # 1. record under wide-field light
-        start = time.perf_counter()
-        _show(core, widefield_image)
-        raw_w = _snap(core)
-        timings["record"] = time.perf_counter() - start
-        # 2. reconstruct
-        start = time.perf_counter()
-        z_w = reconstruct(raw_w, setup.n_iter)
-        timings["reconstruct"] = time.perf_counter() - start
+        timings: dict = {}
+        # 1. record under wide-field light, 2. reconstruct, 3. follow the targets
+        raw_w = _timed(timings, "record", _snap_under, core, projection.widefield_image)
+        z_w = _timed(timings, "reconstruct", reconstruct, raw_w, setup.n_iter)
         grid = reconstruct.grid
-        # 3. targets: drawn (or found) on the first z-stack, then followed
-        start = time.perf_counter()
-        if previous is None:
-            if objects is None:
-                first_objects = segment_objects(z_w)
-            else:
-                first_objects = np.asarray(objects)
-                if first_objects.shape != z_w.shape:
-                    raise ValueError(f"objects has shape {first_objects.shape}; the z-stack is {z_w.shape}")
-            ids = [int(i) for i in np.unique(first_objects) if i > 0]
-            if not ids:
-                raise ValueError("no objects to target: the first z-stack shows none, and none were given")
-            excite_ids = list(ids[0::2]) if excite is None else [int(i) for i in excite]
-            spare_ids = [i for i in ids if i not in excite_ids] if spare is None else [int(i) for i in spare]
-            current = first_objects
-        else:
-            shift, _, _ = phase_cross_correlation(previous, z_w, upsample_factor=10, normalization=None)
-            motion = motion - np.asarray(shift, dtype=np.float64)  # the shift registers the new onto the last
-            current = ndimage.shift(first_objects, motion, order=0, mode="constant", cval=0)
-        labels = classify_objects(current, excite_ids, [i for i in spare_ids if np.any(current == i)]
-                                  ) if np.any(current > 0) else np.zeros(current.shape, np.uint8)
-        previous = z_w
-        timings["register"] = time.perf_counter() - start
+        current, labels = _timed(timings, "register", targets.follow, z_w)
         # 4. mask on the imaging rays, through T, onto the mirrors
-        start = time.perf_counter()
-        if np.any(labels == LABEL_E):
-            mask_imaging = raycast_mask(labels, grid, imaging_rays, setup.strategy)
-        else:
-            mask_imaging = np.zeros(imaging_rays.shape, np.float32)
-        mask_illumination = imaging_to_illumination(mask_imaging, setup.calibration)
-        timings["mask"] = time.perf_counter() - start
-        start = time.perf_counter()
-        frame = mask_to_frame(mask_illumination, geometry, 0.5, pixel_rays)
+        frame, mask_times = projection.mask_frame(labels, grid)
+        timings.update(mask_times)
         image = frame.astype(np.uint8) * 255
-        timings["frame"] = time.perf_counter() - start
-        # 5. project, 6. re-record
-        start = time.perf_counter()
-        _show(core, image)
+        # 5. project, 6. re-record and reconstruct at the measuring iterations
+        _timed(timings, "project", _show, core, image)
         shown_at = time.perf_counter() - loop_start
-        timings["project"] = time.perf_counter() - start
-        start = time.perf_counter()
-        raw_m = _snap(core)
-        timings["rerecord"] = time.perf_counter() - start
+        raw_m = _timed(timings, "rerecord", _snap, core)
         start = time.perf_counter()
         z_m = reconstruct(raw_m, setup.measure_n_iter)
         # the wide-field record at the same iterations: a class's sums compare like with like
         z_w_measure = z_w if setup.measure_n_iter == setup.n_iter else reconstruct(raw_w, setup.measure_n_iter)
         timings["reconstruct_measure"] = time.perf_counter() - start
         # 7. measure and predict
-        start = time.perf_counter()
-        is_e, is_n = labels == LABEL_E, labels == LABEL_N
-        measured_e = _class_excitation(z_m, z_w_measure, is_e)
-        measured_n = _class_excitation(z_m, z_w_measure, is_n)
-        timings["measure"] = time.perf_counter() - start
-        start = time.perf_counter()
-        shown_mask = frame_to_mask(frame, geometry, pixel_rays)[0]
-        scene = Scene(grid, [], setup.imaging, setup.illumination, shown_mask, effects, name="loop prediction",
-                      labels=labels)
-        predicted = simulate(scene).illumination.astype(np.float64)
-        if predicted_wide is None:
-            wide_mask = frame_to_mask(widefield_image > 0, geometry, pixel_rays)[0]
-            predicted_wide = simulate(Scene(grid, [], setup.imaging, setup.illumination, wide_mask, effects,
-                                            name="loop prediction, wide field", labels=labels)).illumination
-            predicted_wide = np.asarray(predicted_wide, np.float64)
-        predicted_e = _class_excitation(predicted, predicted_wide, is_e)
-        predicted_n = _class_excitation(predicted, predicted_wide, is_n)
-        timings["predict"] = time.perf_counter() - start
+        measured_e, measured_n = _timed(timings, "measure", _measured, z_m, z_w_measure, labels)
+        predicted_e, predicted_n = _timed(timings, "predict", projection.predict, frame, labels, grid)
         record = IterationRecord(
             index=n, start_s=float(shown_at), exposure_ms=exposure_ms,
-            targeted=[i for i in excite_ids if np.any(current == i)],
-            spared=[i for i in spare_ids if np.any(current == i)],
-            shift_um=[float(m * s) for m, s in zip(motion, grid.spacing_um)], mirrors_on=int(frame.sum()),
+            targeted=[i for i in targets.excite if np.any(current == i)],
+            spared=[i for i in targets.spare if np.any(current == i)],
+            shift_um=[float(m * s) for m, s in zip(targets.motion, grid.spacing_um)], mirrors_on=int(frame.sum()),
             predicted_e=predicted_e, predicted_n=predicted_n,
             predicted_contrast=contrast_ratio(predicted_e, predicted_n),
             measured_e=measured_e, measured_n=measured_n, measured_contrast=contrast_ratio(measured_e, measured_n),
             timings_s=timings)
         records.append(record)
-        patterns.append(image)
-        raws_w.append(raw_w)
-        raws_m.append(raw_m)
-        zs_w.append(z_w_measure)
-        zs_m.append(z_m)
-        labels_t.append(labels)
+        for stored, value in zip((patterns, raws_w, raws_m, zs_w, zs_m, labels_t),
+                                 (image, raw_w, raw_m, z_w_measure, z_m, labels)):
+            stored.append(value)
         if on_iteration is not None:
             on_iteration(record)
     report(progress, len(events), len(events), "closed loop: done")
-    info = {"strategy": setup.strategy, "n_iter": int(setup.n_iter), "measure_n_iter": int(setup.measure_n_iter), "effects": [e.name for e in effects],
-            "fitted_misalignment": asdict(fitted), "dmd_shape": list(dmd_shape),
-            "widefield_mirrors": int(np.count_nonzero(widefield_image)),
-            "illumination_rays": list(illumination_rays.shape), "imaging_rays": list(imaging_rays.shape),
-            "excite": excite_ids, "spare": spare_ids}
-    return LoopResult(records, reconstruct.grid, first_objects, np.stack(patterns), np.stack(raws_w), np.stack(raws_m),
+    info = {"strategy": setup.strategy, "n_iter": int(setup.n_iter), "measure_n_iter": int(setup.measure_n_iter),
+            "effects": [e.name for e in projection.effects], "fitted_misalignment": asdict(projection.fitted),
+            "dmd_shape": list(dmd_shape), "widefield_mirrors": int(np.count_nonzero(projection.widefield_image)),
+            "illumination_rays": list(setup.calibration.illumination.shape),
+            "imaging_rays": list(setup.calibration.imaging.shape), "excite": targets.excite, "spare": targets.spare}
+    return LoopResult(records, reconstruct.grid, targets.first, np.stack(patterns), np.stack(raws_w), np.stack(raws_m),
                       np.stack(zs_w), np.stack(zs_m), np.stack(labels_t), setup, info)
 
 

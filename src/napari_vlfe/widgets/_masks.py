@@ -122,7 +122,7 @@ class MaskWidget(StepWidget):
     def _target_table(self):
         from qtpy.QtWidgets import QAbstractItemView, QTableWidget
 
-        from napari_vlfe.core.illumination.dose import TARGET_HEADER
+        from napari_vlfe.core.illumination.feasibility import TARGET_HEADER
 
         table = QTableWidget(0, len(TARGET_HEADER))
         table.setHorizontalHeaderLabels(TARGET_HEADER)

@@ -7,14 +7,8 @@ import pytest
 from scipy import sparse
 
 from napari_vlfe.core.grid import VolumeGrid
-from napari_vlfe.core.illumination.dose import (
-    dose_mask,
-    dose_metrics,
-    open_field_dose,
-    row_values,
-    scale_to_budgets,
-    target_feasibility,
-)
+from napari_vlfe.core.illumination.dose import dose_mask, dose_metrics, open_field_dose, row_values, scale_to_budgets
+from napari_vlfe.core.illumination.feasibility import target_feasibility
 from napari_vlfe.core.illumination.raycast import raycast_masks
 from napari_vlfe.core.illumination.transport import TransportMatrix, transport_matrix
 from napari_vlfe.core.labels import LABEL_E, LABEL_N

@@ -251,7 +251,7 @@ def compute_mask(
     mask_s = time.perf_counter() - start
     mask = np.asarray(mask, dtype=np.float32)
     if strategy == "dose" and feasibility:
-        from napari_vlfe.core.illumination.dose import target_feasibility
+        from napari_vlfe.core.illumination.feasibility import target_feasibility
 
         s2 = raycast_mask(labels, grid, rays, "S2")
         targets = target_feasibility(transport, dose, budget, s2_mask=s2, progress=progress)

@@ -350,6 +350,37 @@ def calibrate_lenslet_grid(
     satisfy k_i . a_j = 2 pi delta_ij, so ``[a b] = 2 pi inv([k1 k2]^T)``. Lenslet centres x_c are
     where the fundamentals are in phase: ``k_i . x_c + arg F(k_i) = 0 (mod 2 pi)``.
     """
+    image, (min_pitch_px, max_pitch_px) = _checked_white(white, dark, nominal_pitch_px, min_pitch_px, max_pitch_px)
+    h, w = image.shape
+    flat = _flatten(image, nominal_pitch_px or math.sqrt(min_pitch_px * max_pitch_px))
+    weighted = flat * np.outer(np.hanning(h), np.hanning(w))
+    # 1. coarse: the two fundamentals among the spectral peaks; 2. fine: the DTFT's maxima near them
+    k1, k2 = (_refined_peak(weighted, k) for k in _coarse_fundamentals(weighted, min_pitch_px, max_pitch_px))
+    basis = 2 * np.pi * np.linalg.inv(np.vstack([k1, k2]))  # columns: direct vectors a (for k1), b (for k2)
+    a, b = basis[:, 0], basis[:, 1]
+    # name them: s runs along x (the vector with the larger |x| component), pointing to +x; t to +y
+    if abs(a[0]) < abs(b[0]):
+        a, b, k1, k2 = b, a, k2, k1
+    if a[0] < 0:
+        a, k1 = -a, -k1
+    if b[1] < 0:
+        b, k2 = -b, -k2
+    # 3. offset from the phases: k_i . x_c = -arg F(k_i)
+    ex, ey = np.arange(w, dtype=np.float64), np.arange(h, dtype=np.float64)
+    phases = np.array([np.angle(_dtft(flat, ex, ey, k)) for k in (k1, k2)])
+    anchor = np.linalg.solve(np.vstack([k1, k2]), -phases)
+    # move the anchor near the image centre so rounding in _whole_lattice is symmetric
+    centre = np.array([(w - 1) / 2, (h - 1) / 2])
+    st = np.linalg.solve(np.column_stack([a, b]), centre - anchor)
+    anchor = anchor + np.round(st[0]) * a + np.round(st[1]) * b
+    grid = _whole_lattice(anchor, a, b, (h, w))
+    # 4. distortion: the lattice plus a smooth warp fitted to the lenslet centroids
+    return fit_lenslet_warp(image, grid, distortion_degree, local_sigma=local_sigma)
+
+
+def _checked_white(white, dark, nominal_pitch_px, min_pitch_px, max_pitch_px):
+    """The white image, dark-subtracted, as float64, and the pitch band to search (px); refuses an
+    image that cannot hold a lenslet lattice, naming what is wrong."""
     white = np.asarray(white)
     if white.ndim != 2:
         raise ValueError(f"white must be a 2D image (H, W), got shape {white.shape}")
@@ -375,12 +406,13 @@ def calibrate_lenslet_grid(
         if not (np.isfinite(nominal_pitch_px) and nominal_pitch_px > 0):
             raise ValueError(f"nominal_pitch_px must be a positive number, got {nominal_pitch_px!r}")
         min_pitch_px, max_pitch_px = 0.7 * nominal_pitch_px, 1.4 * nominal_pitch_px
-    guess_pitch = nominal_pitch_px or math.sqrt(min_pitch_px * max_pitch_px)
-    flat = _flatten(image, guess_pitch)
-    window = np.outer(np.hanning(h), np.hanning(w))
-    weighted = flat * window
+    return image, (min_pitch_px, max_pitch_px)
 
-    # 1. coarse: spectral peaks within the allowed pitch band (half spectrum: +k and -k are one peak)
+
+def _coarse_fundamentals(weighted: np.ndarray, min_pitch_px: float, max_pitch_px: float):
+    """The lattice's two fundamentals (rad/px) as the strongest spectral peak in the pitch band and
+    the strongest roughly perpendicular one of similar length (half spectrum: +k and -k are one peak)."""
+    h, w = weighted.shape
     spectrum = np.abs(np.fft.rfft2(weighted)).astype(np.float32) ** 2
     fy = np.fft.fftfreq(h).astype(np.float32)[:, None]
     fx = np.fft.rfftfreq(w).astype(np.float32)[None, :]
@@ -397,54 +429,29 @@ def calibrate_lenslet_grid(
         )
     i1 = np.unravel_index(np.argmax(masked), masked.shape)
     k1 = 2 * np.pi * np.array([fx[0, i1[1]], fy[i1[0], 0]], dtype=np.float64)
-    # the second fundamental: strongest peak roughly perpendicular to the first and of similar length
     angle = np.arctan2(fy, fx) - math.atan2(k1[1], k1[0])
     perpendicular = np.abs(np.cos(angle)) < 0.35
     length_ok = np.abs(radius / np.hypot(*k1) * 2 * np.pi - 1) < 0.25
     masked2 = np.where(band & perpendicular & length_ok, spectrum, 0.0)
-    del masked, angle, radius
     if masked2.max() <= 0:
         raise ValueError("no second lattice direction found in the white image; expected a square lenslet lattice")
     i2 = np.unravel_index(np.argmax(masked2), masked2.shape)
-    k2 = 2 * np.pi * np.array([fx[0, i2[1]], fy[i2[0], 0]], dtype=np.float64)
-    del masked2, spectrum
+    return k1, 2 * np.pi * np.array([fx[0, i2[1]], fy[i2[0], 0]], dtype=np.float64)
 
-    # 2. fine: maximise the DTFT magnitude around each coarse peak
-    ex = np.arange(w, dtype=np.float64)
-    ey = np.arange(h, dtype=np.float64)
+
+def _refined_peak(weighted: np.ndarray, k0: np.ndarray) -> np.ndarray:
+    """The wave vector near ``k0`` that maximises the image's DTFT magnitude (Nelder-Mead). The
+    magnitude is relative, so that the tolerance means the same on any image; 1e-7 rad/px in k is
+    far below 1e-3 px of pitch for any pitch up to hundreds of pixels."""
+    h, w = weighted.shape
+    ex, ey = np.arange(w, dtype=np.float64), np.arange(h, dtype=np.float64)
     bin_width = 2 * np.pi / min(h, w)
-
-    def refine(k0):
-        # relative magnitude, so that the tolerance means the same on any image; 1e-7 rad/px in k is
-        # far below 1e-3 px of pitch for any pitch up to hundreds of pixels
-        scale = abs(_dtft(weighted, ex, ey, k0)) or 1.0
-        cost = lambda k: -abs(_dtft(weighted, ex, ey, k)) / scale  # noqa: E731
-        result = optimize.minimize(cost, k0, method="Nelder-Mead",
-                                   options={"xatol": 1e-7, "fatol": 1e-12, "initial_simplex": [
-                                       k0, k0 + [bin_width / 2, 0], k0 + [0, bin_width / 2]]})
-        return result.x
-
-    k1, k2 = refine(k1), refine(k2)
-    basis = 2 * np.pi * np.linalg.inv(np.vstack([k1, k2]))  # columns: direct vectors a (for k1), b (for k2)
-    a, b = basis[:, 0], basis[:, 1]
-    # name them: s runs along x (the vector with the larger |x| component), pointing to +x; t to +y
-    if abs(a[0]) < abs(b[0]):
-        a, b, k1, k2 = b, a, k2, k1
-    if a[0] < 0:
-        a, k1 = -a, -k1
-    if b[1] < 0:
-        b, k2 = -b, -k2
-
-    # 3. offset from the phases: k_i . x_c = -arg F(k_i)
-    phases = np.array([np.angle(_dtft(flat, ex, ey, k)) for k in (k1, k2)])
-    anchor = np.linalg.solve(np.vstack([k1, k2]), -phases)
-    # move the anchor near the image centre so rounding in _whole_lattice is symmetric
-    centre = np.array([(w - 1) / 2, (h - 1) / 2])
-    st = np.linalg.solve(np.column_stack([a, b]), centre - anchor)
-    anchor = anchor + np.round(st[0]) * a + np.round(st[1]) * b
-    grid = _whole_lattice(anchor, a, b, (h, w))
-    # 4. distortion: the lattice plus a smooth warp fitted to the lenslet centroids
-    return fit_lenslet_warp(image, grid, distortion_degree, local_sigma=local_sigma)
+    scale = abs(_dtft(weighted, ex, ey, k0)) or 1.0
+    cost = lambda k: -abs(_dtft(weighted, ex, ey, k)) / scale  # noqa: E731
+    result = optimize.minimize(cost, k0, method="Nelder-Mead",
+                               options={"xatol": 1e-7, "fatol": 1e-12, "initial_simplex": [
+                                   k0, k0 + [bin_width / 2, 0], k0 + [0, bin_width / 2]]})
+    return result.x
 
 
 def lenslet_centroids(image: np.ndarray, grid: LensletGrid, band_rows: int = 256):

@@ -263,6 +263,7 @@ def test_setup_tab_edits_reach_step_one(shown_viewer, qtbot, guv_dir):
     raw = calibration.raw_layer.value
     assert raw.metadata[META]["setup"].imaging.objective.numerical_aperture == pytest.approx(1.0)
     assert "60x/1 NA" in calibration.optics.value
+    assert setup.status.value == f"used for {raw.name}"  # step 1 said where the set-up went
     # the illumination side the frame had is kept
     assert raw.metadata[META]["setup"].illumination is not None
 

@@ -5,6 +5,7 @@ import threading
 from collections.abc import Callable
 
 from magicgui.widgets import ComboBox, Container, Label, ProgressBar, PushButton
+from psygnal import Signal as Event
 from qtpy.QtCore import QObject, Signal, Slot
 
 from napari_vlfe._layers import META, layer_grid
@@ -181,14 +182,14 @@ class StepWidget(Container):
     """A pipeline step: subclasses add their parameters, then call :meth:`run` with one core call."""
 
     busy_text = "working…"
+    #: emitted with the step's result after it was shown (the workspace links the steps with it)
+    finished = Event(object)
 
     def __init__(self, viewer, **kwargs):
         super().__init__(labels=True, **kwargs)
         self._viewer = viewer
         self._cancel = threading.Event()
         self.worker = None
-        #: called with the step's result after it was shown (the workspace links the steps with them)
-        self.finished_callbacks = []
         self.run_button = PushButton(text=self.run_label)
         self.cancel_button = PushButton(text="Cancel", enabled=False)
         self.progress_bar = ProgressBar(value=0, min=0, max=1, visible=False, label="")
@@ -271,8 +272,7 @@ class StepWidget(Container):
                 notify(f"{self.busy_text} failed: {exc}", error=True)
                 self.status.value = f"error: {exc}"
                 return
-            for callback in self.finished_callbacks:
-                callback(result)
+            self.finished.emit(result)
             # the step's figures, then "done": the status line never keeps saying "computing"
             said = self.status.value
             self.status.value = f"{self.busy_text}: done" if said == self.busy_text else f"{said} - done"

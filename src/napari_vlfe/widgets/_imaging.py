@@ -39,8 +39,8 @@ class CalibrationWidget(StepWidget):
 
     def __init__(self, viewer: "napari.viewer.Viewer"):
         super().__init__(viewer)
-        #: the set-up shown in the Set-up tab, for a frame that carries none (the workspace sets it)
-        self.setup_provider = None
+        #: the Set-up tab's set-up, for a frame that carries none (:meth:`use_default_setup`)
+        self._default_setup = None
         self.raw_file = describe(FileEdit(label="raw frame", filter="*.tif *.tiff *.png", mode="r"),
                                  "A raw light-field frame (TIFF or PNG); its set-up (setup.json, napari-LF's "
                                  "metadata.txt or an .lfc) and white/dark frames are found beside it.")
@@ -78,9 +78,11 @@ class CalibrationWidget(StepWidget):
         """The set-up of the chosen frame, else the Set-up tab's, else None."""
         layer = self.raw_layer.value
         setup = None if layer is None else layer.metadata.get(META, {}).get("setup")
-        if setup is None and self.setup_provider is not None:
-            setup = self.setup_provider()
-        return setup
+        return self._default_setup if setup is None else setup
+
+    def use_default_setup(self, setup) -> None:
+        """The set-up for a frame that carries none (the workspace connects the Set-up tab's)."""
+        self._default_setup = setup
 
     def show_optics(self, *_):
         """One line of the optics the layer's metadata (or the Set-up tab) gives."""

@@ -5,6 +5,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING
 
 from magicgui.widgets import Container, FileEdit, FloatSpinBox, Label, PushButton, SpinBox, TextEdit
+from psygnal import Signal
 
 from napari_vlfe._tables import sampling_table_text
 from napari_vlfe.core.optics.sampling import MicrolensArray, Objective, OpticalSetup, OpticalSide, PixelDevice
@@ -16,7 +17,14 @@ if TYPE_CHECKING:
 
 
 class OpticalSetupWidget(Container):
-    """Imaging-side optics form, prefilled from a set-up file, with the derived sampling table."""
+    """Imaging-side optics form, prefilled from a set-up file, with the derived sampling table.
+
+    It tells, never reaches into, the other steps: ``setup_changed`` carries every set-up the form
+    takes (loaded, shown, updated), ``applied`` the one "Use for step 1's frame" hands to the steps.
+    """
+
+    setup_changed = Signal(object)
+    applied = Signal(object)
 
     def __init__(self, viewer: "napari.viewer.Viewer"):
         super().__init__(labels=True)
@@ -42,8 +50,6 @@ class OpticalSetupWidget(Container):
         self.table = TextEdit(value="", label="sampling")
         self.table.native.setReadOnly(True)
         self.table.native.setMinimumHeight(180)
-        #: called with the form's set-up by "Use for the chosen raw frame" (the workspace links it to step 1)
-        self.apply_callback = None
         self.shown_from = ""
         self.extend([
             self.path, self.load_button, self.magnification, self.numerical_aperture, self.immersion_index,
@@ -86,7 +92,8 @@ class OpticalSetupWidget(Container):
 
     def show_setup(self, setup: OpticalSetup | None, source: str) -> None:
         """Show the set-up of a frame the user chose (step 1): the form is what the steps use."""
-        self.apply_button.enabled = setup is not None and self.apply_callback is not None
+        # something must listen: the workspace connects step 1 to ``applied``
+        self.apply_button.enabled = setup is not None and len(self.applied) > 0
         if setup is None:
             return
         self.set_setup(setup)
@@ -100,15 +107,28 @@ class OpticalSetupWidget(Container):
         except ValueError as exc:
             self._notify(str(exc), error=True)
             return None
+        self._keep(setup)
+        self.status.value = "no raw frame chosen in step 1"
+        self.applied.emit(setup)  # the listener reports where it went (:meth:`report_applied`)
+        return setup
+
+    def report_applied(self, target: str | None) -> None:
+        """Say where the last applied set-up went (the raw frame's name), or that none was chosen."""
+        self.status.value = f"used for {target}" if target else "no raw frame chosen in step 1"
+
+    @property
+    def setup(self) -> OpticalSetup | None:
+        """The set-up the form holds (loaded, shown or last updated)."""
+        return self._setup
+
+    def _keep(self, setup: OpticalSetup) -> None:
         self._setup = setup
         self.table.value = sampling_table_text(setup)
-        target = self.apply_callback(setup) if self.apply_callback is not None else None
-        self.status.value = f"used for {target}" if target else "no raw frame chosen in step 1"
-        return target
+        self.setup_changed.emit(setup)
 
     def set_setup(self, setup: OpticalSetup) -> None:
+        """Fill the form from a set-up (its imaging side; the illumination side is kept)."""
         side = setup.imaging
-        self._setup = setup
         self.magnification.value = side.objective.magnification
         self.numerical_aperture.value = side.objective.numerical_aperture
         self.immersion_index.value = side.objective.immersion_index
@@ -118,7 +138,7 @@ class OpticalSetupWidget(Container):
         self.width_px.value = side.device.width_px
         self.height_px.value = side.device.height_px
         self.wavelength_nm.value = side.wavelength_nm
-        self.table.value = sampling_table_text(setup)
+        self._keep(setup)
 
     def setup_from_form(self) -> OpticalSetup:
         imaging = OpticalSide(
@@ -150,8 +170,7 @@ class OpticalSetupWidget(Container):
         except ValueError as exc:
             self._notify(str(exc), error=True)
             return
-        self._setup = setup
-        self.table.value = sampling_table_text(setup)
+        self._keep(setup)
         self.status.value = "sampling updated"
 
     def save(self, *_):

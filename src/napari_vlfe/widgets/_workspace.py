@@ -162,11 +162,12 @@ class Workspace(QWidget):
         return True
 
     def _link(self):
+        """The steps hand on what they make through their signals and public methods."""
         calibration, setup = self.steps["calibration"], self.steps["setup"]
-        calibration.setup_provider = lambda: setup._setup
-        setup.apply_callback = self._use_setup
+        setup.setup_changed.connect(calibration.use_default_setup)
+        setup.applied.connect(self._use_setup)
         calibration.raw_layer.changed.connect(self._show_chosen_setup)
-        calibration.finished_callbacks.append(lambda _: self.steps["reconstruction"].light_field_ready())
+        calibration.finished.connect(lambda _: self.steps["reconstruction"].light_field_ready())
         self._show_chosen_setup()
 
     def _show_chosen_setup(self, *_):
@@ -180,6 +181,7 @@ class Workspace(QWidget):
         calibration = self.steps["calibration"]
         layer = calibration.raw_layer.value
         if layer is None:
+            self.steps["setup"].report_applied(None)
             return None
         meta = dict(layer.metadata.get(META, {}))
         previous = meta.get("setup")
@@ -192,6 +194,7 @@ class Workspace(QWidget):
         meta.setdefault("kind", "raw light field")
         layer.metadata = {**layer.metadata, META: meta}
         calibration.show_optics()
+        self.steps["setup"].report_applied(layer.name)
         return layer.name
 
     def show_step(self, key: str) -> QWidget:

@@ -70,11 +70,15 @@ def test_bad_frames(tmp_path):
 def test_truncated_and_unknown_files(tmp_path, guv_dir):
     data = (guv_dir / "Lightfield_GUVExperim1.tif").read_bytes()
     (tmp_path / "cut.tif").write_bytes(data[: len(data) // 3])
-    with pytest.raises(ValueError, match="truncated or corrupt"):
+    with pytest.raises(ValueError, match="truncated or corrupt") as caught:
         read_raw_image(tmp_path / "cut.tif")
+    # the reader's own error stays attached as the cause: the one line names the file, the
+    # traceback still shows what tifffile found
+    assert "failed to read" in str(caught.value.__cause__)
     (tmp_path / "junk.png").write_bytes(b"not a png at all")
-    with pytest.raises(ValueError, match="truncated or corrupt"):
+    with pytest.raises(ValueError, match="truncated or corrupt") as caught:
         read_raw_image(tmp_path / "junk.png")
+    assert caught.value.__cause__ is not None
     (tmp_path / "x.bmp").write_bytes(b"BM")
     with pytest.raises(ValueError, match="unknown raw image type"):
         read_raw_image(tmp_path / "x.bmp")

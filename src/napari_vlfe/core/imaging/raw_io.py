@@ -47,8 +47,10 @@ def read_raw_image(path: str | os.PathLike) -> np.ndarray:
             import imageio.v3 as iio
 
             image = iio.imread(path, plugin="pillow")
+    except MemoryError:
+        raise  # too large for this machine, not corrupt
     except Exception as exc:  # tifffile/imageio raise many types for truncated or corrupt files
-        raise ValueError(f"{path.name}: cannot read the image (truncated or corrupt file?): {exc}") from None
+        raise ValueError(f"{path.name}: cannot read the image (truncated or corrupt file?): {exc}") from exc
     image = np.asarray(image)
     if image.ndim == 3 and image.shape[-1] in (3, 4):
         rgb = image[..., :3]
@@ -111,8 +113,10 @@ def lazy_raw_image(path: str | os.PathLike, rows_per_chunk: int = 64):
         with tifffile.TiffFile(path) as tif:
             series = tif.series[0]
             shape, dtype, pages = tuple(series.shape), series.dtype, len(tif.pages)
+    except MemoryError:
+        raise  # too large for this machine, not corrupt
     except Exception as exc:  # tifffile raises many types for truncated or corrupt files
-        raise ValueError(f"{path.name}: cannot read the image (truncated or corrupt file?): {exc}") from None
+        raise ValueError(f"{path.name}: cannot read the image (truncated or corrupt file?): {exc}") from exc
     if len(shape) != 2 or pages != 1:
         raise ValueError(f"{path.name}: expected a 2D sensor frame in one page, got shape {shape} in {pages} pages")
     if not (np.issubdtype(dtype, np.integer) or np.issubdtype(dtype, np.floating)):

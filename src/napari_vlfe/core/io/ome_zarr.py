@@ -157,8 +157,10 @@ def read_ome_zarr(path) -> OmeZarrVolume:
         nodes = [node for node in Reader(location)() if node.load(Multiscales) is not None]
     except ValueError:
         raise
+    except MemoryError:
+        raise  # too large for this machine, not corrupt
     except Exception as exc:  # zarr and ome-zarr raise many types for unreadable metadata
-        raise ValueError(f"{path}: cannot read the OME-Zarr store (corrupt metadata?): {exc}") from None
+        raise ValueError(f"{path}: cannot read the OME-Zarr store (corrupt metadata?): {exc}") from exc
     if not nodes:
         raise ValueError(f"{path} holds no OME-Zarr image (no multiscales)")
     node = nodes[0]

@@ -62,8 +62,10 @@ def read_ome_tiff(path: str | os.PathLike) -> Volume:
         with tifffile.TiffFile(path) as tif:
             data = tif.asarray()
             ome = tif.ome_metadata
+    except MemoryError:
+        raise  # too large for this machine, not corrupt
     except Exception as exc:
-        raise ValueError(f"{path.name}: cannot read OME-TIFF (truncated or corrupt?): {exc}") from None
+        raise ValueError(f"{path.name}: cannot read OME-TIFF (truncated or corrupt?): {exc}") from exc
     if data.ndim != 3:
         raise ValueError(f"{path.name}: expected a (Z, Y, X) volume, got shape {data.shape}")
     if not ome:

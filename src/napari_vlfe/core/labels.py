@@ -26,5 +26,5 @@ def check_labels(labels, grid) -> np.ndarray:
         raise ValueError(f"labels must be integers 0 (O), 1 (E), 2 (N); got dtype {labels.dtype}")
     if labels.size and (labels.min() < 0 or labels.max() > 2):
         bad = np.unique(labels[(labels < 0) | (labels > 2)])[:5]
-        raise ValueError(f"labels must be 0 (O), 1 (E) or 2 (N); found {bad.tolist()}")
+        raise ValueError(f"labels must be 0 (O), 1 (E) or 2 (N); found {bad.tolist()} (they are never wrapped to fit)")
     return np.ascontiguousarray(labels, dtype=np.uint8)

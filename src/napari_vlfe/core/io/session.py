@@ -23,6 +23,7 @@ import numpy as np
 from napari_vlfe.core.grid import VolumeGrid
 from napari_vlfe.core.imaging.calibration import LensletGrid, load_lenslet_grid, save_lenslet_grid
 from napari_vlfe.core.io.atomic import staged_folder, write_text_atomic
+from napari_vlfe.core.labels import check_labels
 from napari_vlfe.core.optics.rays import RayBundle
 from napari_vlfe.core.optics.sampling import OpticalSetup
 from napari_vlfe.core.optics.setup_io import load_setup, save_setup
@@ -70,12 +71,10 @@ def _on_grid(volume, grid: VolumeGrid | None, no_grid: str, subject: str) -> np.
 
 def _checked_labels(labels, grid: VolumeGrid | None) -> np.ndarray:
     labels = _on_grid(labels, grid, "labels need the volume grid they were drawn on", "labels have")
-    if not (np.issubdtype(labels.dtype, np.integer) or labels.dtype == bool):
-        raise SessionError(f"labels must be integers 0 (O), 1 (E), 2 (N); got dtype {labels.dtype}")
-    if labels.size and (labels.min() < 0 or labels.max() > 2):
-        bad = np.unique(labels[(labels < 0) | (labels > 2)])[:5].tolist()
-        raise SessionError(f"labels must be 0 (O), 1 (E) or 2 (N); found {bad} (they are never wrapped to fit)")
-    return labels.astype(np.uint8)
+    try:
+        return check_labels(labels, grid)
+    except ValueError as exc:
+        raise SessionError(str(exc)) from exc
 
 
 def _checked_zstack(zstack, grid: VolumeGrid | None) -> np.ndarray:

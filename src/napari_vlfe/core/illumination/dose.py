@@ -62,6 +62,26 @@ def open_field_dose(grid: VolumeGrid, rays: RayBundle) -> float:
 
     A voxel away from the light field's lateral edges receives F on average (tested against the row
     sums of B).
+
+    References
+    ----------
+    .. [1] D. C. Schedl and O. Bimber, "Volumetric Light-Field Excitation", Sci. Rep. 6, 29193 (2016), Eq. 1 (the light a voxel receives from the rays that cross it).
+
+    Examples
+    --------
+    A voxel of a transparent sample, away from the edges, receives F with every mirror on (the row
+    sums of B at alpha = 1):
+
+    >>> import numpy as np
+    >>> from napari_vlfe.core import RayBundle, VolumeGrid, paper_60x_setup, transport_matrix
+    >>> rays = RayBundle.from_side(paper_60x_setup().illumination)
+    >>> d = rays.lenslet_spacing_um
+    >>> grid = VolumeGrid.centred([0.0], 5, 5, d, d)
+    >>> labels = np.zeros(grid.shape, np.uint8)
+    >>> labels[0, 2, 2] = 1
+    >>> B = transport_matrix(labels, grid, rays, alpha=1.0)
+    >>> bool(np.isclose(B.matrix.sum(), open_field_dose(grid, rays), rtol=1e-4))
+    True
     """
     _, dy, dx = grid.spacing_um
     slope_y, slope_x = rays.slopes()
@@ -277,6 +297,28 @@ def dose_mask(
     Pock-Chambolle (so ||K|| <= 1 and tau = sigma = 0.99 / omega and 0.99 omega), restarted from
     the better of the last and the averaged iterate when its KKT error falls by 0.2 (or by 0.8 and
     stops falling), with the primal weight omega updated at each restart (Applegate et al. 2021).
+
+    References
+    ----------
+    .. [1] D. Applegate et al., "Practical large-scale linear programming using primal-dual hybrid
+       gradient", NeurIPS 2021 (PDLP).
+    .. [2] Q. Huangfu and J. A. J. Hall, "Parallelizing the dual revised simplex method", Math. Prog.
+       Comp. 10, 119-142 (2018) (HiGHS).
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> from napari_vlfe.core import RayBundle, VolumeGrid, paper_60x_setup
+    >>> rays = RayBundle.from_side(paper_60x_setup().illumination)
+    >>> grid = VolumeGrid.centred(np.linspace(-10, 10, 5), 12, 12, 6.0, 6.0)
+    >>> labels = np.zeros(grid.shape, np.uint8)
+    >>> labels[3, 5:7, 5:7] = 1   # E deep in the sample
+    >>> labels[1, 5:7, 5:7] = 2   # N in front of it
+    >>> from napari_vlfe.core import transport_matrix
+    >>> B = transport_matrix(labels, grid, rays, alpha=0.5)
+    >>> result = dose_mask(B, dose=0.1, budget=0.02)
+    >>> result.metrics.budgets_met, result.metrics.doses_met == result.metrics.n_e
+    (True, True)
     """
     if not isinstance(transport, TransportMatrix):
         raise ValueError(f"transport must be a TransportMatrix (from transport_matrix), got {type(transport).__name__}")

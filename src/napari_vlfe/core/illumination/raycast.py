@@ -136,6 +136,25 @@ def raycast_masks(labels, grid: VolumeGrid, rays: RayBundle, strategies=STRATEGI
 
     An empty E set gives all-dark masks and a warning; rays that hit nothing stay dark, and so do
     rays whose direction lies outside the NA (they carry no light).
+
+    References
+    ----------
+    .. [1] D. C. Schedl and O. Bimber, "Volumetric Light-Field Excitation", Sci. Rep. 6, 29193 (2016), Masked Light-Field Illumination (S1, S2, S3).
+
+    Examples
+    --------
+    S2 keeps the rays of S1 that miss N; here N shadows part of E, so S2 lights fewer rays than S1:
+
+    >>> import numpy as np
+    >>> from napari_vlfe.core import RayBundle, VolumeGrid, paper_60x_setup
+    >>> rays = RayBundle.from_side(paper_60x_setup().illumination)
+    >>> grid = VolumeGrid.centred(np.linspace(-10, 10, 5), 12, 12, 6.0, 6.0)
+    >>> labels = np.zeros(grid.shape, np.uint8)
+    >>> labels[3, 5:7, 5:7] = 1   # E deep in the sample
+    >>> labels[1, 5:7, 5:7] = 2   # N in front of it
+    >>> masks = raycast_masks(labels, grid, rays)
+    >>> bool(0 < masks["S2"].sum() < masks["S1"].sum()), bool(np.all(masks["S2"] <= masks["S1"]))
+    (True, True)
     """
     labels = check_labels(labels, grid)
     check_allocation(5.0 * rays.n_rays, f"ray-casting {rays.n_rays:,} rays")  # states and float32 masks

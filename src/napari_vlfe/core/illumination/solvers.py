@@ -207,6 +207,27 @@ def sart(
     weight: never a division by zero or by a denormal. Rays that reach no E or N voxel are removed
     before iterating and stay at their start value (0 unless warm-started). The result is finite
     and in [0, 1] for every finite input.
+
+    References
+    ----------
+    .. [1] D. C. Schedl and O. Bimber, "Volumetric Light-Field Excitation", Sci. Rep. 6, 29193 (2016) (500 SART iterations).
+    .. [2] A. H. Andersen and A. C. Kak, "Simultaneous algebraic reconstruction technique (SART)",
+       Ultrason. Imaging 6, 81-94 (1984).
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> from napari_vlfe.core import RayBundle, VolumeGrid, paper_60x_setup
+    >>> rays = RayBundle.from_side(paper_60x_setup().illumination)
+    >>> grid = VolumeGrid.centred(np.linspace(-10, 10, 5), 12, 12, 6.0, 6.0)
+    >>> labels = np.zeros(grid.shape, np.uint8)
+    >>> labels[3, 5:7, 5:7] = 1   # E deep in the sample
+    >>> labels[1, 5:7, 5:7] = 2   # N in front of it
+    >>> from napari_vlfe.core import transport_matrix
+    >>> B = transport_matrix(labels, grid, rays, alpha=0.5)
+    >>> result = sart(B, n_iter=50)
+    >>> bool(result.residuals[-1] < 0.1 * result.residuals[0]), bool(0 <= result.r.min() <= result.r.max() <= 1)
+    (True, True)
     """
     if not 0 < relaxation < 2:
         raise ValueError(f"relaxation must be in (0, 2), got {relaxation}")
@@ -274,6 +295,29 @@ def projected_fista(
     residual non-increasing. Stops after ``n_iter``, or when the residual reaches
     ``target_residual``, or when its relative change falls below ``tol``. The result is finite and in
     [0, 1] for every finite input.
+
+    References
+    ----------
+    .. [1] A. Beck and M. Teboulle, "A fast iterative shrinkage-thresholding algorithm for linear inverse
+       problems", SIAM J. Imaging Sci. 2, 183-202 (2009).
+    .. [2] B. O'Donoghue and E. Candes, "Adaptive restart for accelerated gradient schemes", Found.
+       Comput. Math. 15, 715-732 (2015).
+
+    Examples
+    --------
+    FISTA minimises the plain residual ``||B r - v||``, so it ends below SART's at the same iterations:
+
+    >>> import numpy as np
+    >>> from napari_vlfe.core import RayBundle, VolumeGrid, paper_60x_setup
+    >>> rays = RayBundle.from_side(paper_60x_setup().illumination)
+    >>> grid = VolumeGrid.centred(np.linspace(-10, 10, 5), 12, 12, 6.0, 6.0)
+    >>> labels = np.zeros(grid.shape, np.uint8)
+    >>> labels[3, 5:7, 5:7] = 1   # E deep in the sample
+    >>> labels[1, 5:7, 5:7] = 2   # N in front of it
+    >>> from napari_vlfe.core import sart, transport_matrix
+    >>> B = transport_matrix(labels, grid, rays, alpha=0.5)
+    >>> bool(projected_fista(B, n_iter=100).residuals[-1] <= sart(B, n_iter=100).residuals[-1])
+    True
     """
     if isinstance(n_iter, bool) or int(n_iter) != n_iter or n_iter < 0:
         raise ValueError(f"n_iter must be a non-negative integer, got {n_iter!r}")

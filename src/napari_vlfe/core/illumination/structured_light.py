@@ -48,6 +48,24 @@ def gray_code_patterns(rays: RayBundle) -> tuple[np.ndarray, list[tuple[str, int
 
     Pattern 0 is all on; then, for each axis (s, t, u, v) and bit b of the axis' Gray code, the
     pattern and its inverse. Returns the patterns and a list of (axis, bit) for each pattern pair.
+
+    References
+    ----------
+    .. [1] J. Salvi, J. Pages and J. Batlle, "Pattern codification strategies in structured light
+       systems", Pattern Recognit. 37, 827-849 (2004).
+    .. [2] D. C. Schedl and O. Bimber, "Volumetric Light-Field Excitation", Sci. Rep. 6, 29193 (2016), Methods (the imaging-to-illumination calibration T).
+
+    Examples
+    --------
+    One all-on pattern, then a pattern and its inverse per bit of each axis' Gray code:
+
+    >>> import math
+    >>> from napari_vlfe.core import RayBundle, paper_60x_setup
+    >>> rays = RayBundle.from_side(paper_60x_setup().illumination)
+    >>> patterns, order = gray_code_patterns(rays)
+    >>> bits = sum(math.ceil(math.log2(n)) for n in (rays.n_s, rays.n_t, rays.n_directions, rays.n_directions))
+    >>> len(patterns) == 1 + 2 * bits == 1 + 2 * len(order)
+    True
     """
     n_v = n_u = rays.n_directions
     coords = np.meshgrid(np.arange(n_v), np.arange(n_u), np.arange(rays.n_t), np.arange(rays.n_s), indexing="ij")

@@ -165,6 +165,24 @@ def transport_matrix(
     a longer oblique chord absorbs and receives more, a clipped corner less. B's pattern is exactly
     the voxels the ray cast tests. The products are summed as logs in float64; B is stored as
     float32 values with int32 indices.
+
+    References
+    ----------
+    .. [1] D. C. Schedl and O. Bimber, "Volumetric Light-Field Excitation", Sci. Rep. 6, 29193 (2016), Eq. 1 (v = B r, beta_ij the product of the transmissions before voxel i).
+    .. [2] J. Amanatides and A. Woo, "A fast voxel traversal algorithm for ray tracing", Eurographics 1987.
+
+    Examples
+    --------
+    One ray along the axis through four N voxels of transmission 1/2: Beer-Lambert, alpha^k:
+
+    >>> import numpy as np
+    >>> from napari_vlfe.core import MicrolensArray, Objective, OpticalSide, PixelDevice, RayBundle, VolumeGrid
+    >>> side = OpticalSide(Objective(40, 0.95, 1.0), MicrolensArray(125, 2631), PixelDevice(13.7, 10, 10, "dmd"), 470)
+    >>> one_ray = RayBundle(side, 1, 1, 1)
+    >>> column = VolumeGrid((4, 1, 1), (1.0, 1.0, 1.0), (0.0, 0.0, 0.0))
+    >>> B = transport_matrix(np.full((4, 1, 1), 2, np.uint8), column, one_ray, alpha=0.5)
+    >>> B.matrix.toarray().ravel().tolist()
+    [1.0, 0.5, 0.25, 0.125]
     """
     labels = check_labels(labels, grid)
     rows = transport_rows(labels, grid, rays, alpha, alpha_n, path)

@@ -349,6 +349,22 @@ def calibrate_lenslet_grid(
     For a lattice with direct vectors a (along s) and b (along t), the reciprocal vectors k1, k2
     satisfy k_i . a_j = 2 pi delta_ij, so ``[a b] = 2 pi inv([k1 k2]^T)``. Lenslet centres x_c are
     where the fundamentals are in phase: ``k_i . x_c + arg F(k_i) = 0 (mod 2 pi)``.
+
+    References
+    ----------
+    .. [1] M. Levoy et al., "Light field microscopy", ACM Trans. Graph. 25, 924-934 (2006).
+    .. [2] D. C. Schedl and O. Bimber, "Volumetric Light-Field Excitation", Sci. Rep. 6, 29193 (2016).
+
+    Examples
+    --------
+    The lattice a synthetic white frame was rendered with (pitch m/p = 33.78 px) comes back:
+
+    >>> from napari_vlfe.core import paper_60x_setup, synthetic_microsphere_sample
+    >>> side = paper_60x_setup().imaging
+    >>> sample = synthetic_microsphere_sample(side, (16, 16), seed=None)  # a sphere on the axis, z = 0
+    >>> grid = calibrate_lenslet_grid(sample.white, side.lenslet_pitch_px, dark=sample.dark)
+    >>> round(grid.pitch_x_px, 2), round(sample.lenslet_grid.pitch_x_px, 2), (grid.n_t, grid.n_s)
+    (33.78, 33.78, (16, 16))
     """
     image, (min_pitch_px, max_pitch_px) = _checked_white(white, dark, nominal_pitch_px, min_pitch_px, max_pitch_px)
     h, w = image.shape

@@ -39,6 +39,23 @@ def focal_stack_psf(lightfield: LightField, grid: VolumeGrid, supersample: int =
     lenslet (the 2D sine condition: the x shift depends on v too) and a the pupil mask. This equals projecting the point with
     :func:`~.forward.project_volume` and refocusing it with :func:`~.refocus.focal_stack` (a test
     checks it) at a cost of O(Z U X) instead of O(Z U^2 S^2 X).
+
+    References
+    ----------
+    .. [1] M. Broxton et al., "Wave optics theory and 3-D deconvolution for the light field microscope",
+       Opt. Express 21, 25418 (2013) (the ray model's PSF as its geometric limit).
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> from napari_vlfe.core import focal_stack, paper_60x_setup, synthetic_microsphere_sample
+    >>> sample = synthetic_microsphere_sample(paper_60x_setup().imaging, (16, 16), seed=None)
+    >>> grid = focal_stack(sample.lightfield, np.linspace(-10, 10, 5)).grid
+    >>> psf = focal_stack_psf(sample.lightfield, grid)
+    >>> psf.shape[0], round(float(psf.sum()), 6)  # 2Z - 1 planes, unit sum
+    (9, 1.0)
+    >>> bool(np.allclose(psf, psf[::-1, ::-1, ::-1], atol=1e-7))  # point-symmetric
+    True
     """
     n_z = grid.shape[0]
     dz, _, dx = grid.spacing_um

@@ -46,6 +46,26 @@ def project_volume(
     Each ray integrates the emission it meets plane by plane (linear interpolation laterally, one
     sample per grid plane), the exact transpose of the refocusing operator of
     :func:`~.refocus.focal_stack` before its normalisation. Rays outside the NA carry nothing.
+
+    References
+    ----------
+    .. [1] M. Levoy et al., "Light field microscopy", ACM Trans. Graph. 25, 924-934 (2006).
+
+    Examples
+    --------
+    A point on the axis at the native plane lights the central lenslet alone, in every direction:
+
+    >>> import numpy as np
+    >>> from napari_vlfe.core import Volume, VolumeGrid, paper_60x_setup
+    >>> side = paper_60x_setup().imaging
+    >>> d = side.lateral_sample_spacing_um
+    >>> grid = VolumeGrid.centred([0.0], 5, 5, d, d)
+    >>> point = np.zeros(grid.shape, np.float32)
+    >>> point[0, 2, 2] = 1
+    >>> lightfield = project_volume(Volume(point, grid), side, (5, 5), 9)
+    >>> per_lenslet = lightfield.data.sum(axis=(0, 1))
+    >>> bool(per_lenslet[2, 2] > 0 and per_lenslet.sum() == per_lenslet[2, 2])
+    True
     """
     data = np.asarray(volume.data, dtype=np.float32)
     if not np.all(np.isfinite(data)):

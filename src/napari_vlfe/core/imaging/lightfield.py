@@ -138,6 +138,21 @@ def decode_lightfield(
         ``data[v, u, t, s]`` by bilinear interpolation at ``centre(t, s) + ((u + 0.5)/U - 1/2) a_s +
         ((v + 0.5)/V - 1/2) a_t`` (a_s, a_t the lattice vectors); samples outside the NA are 0
         and False in ``aperture``.
+
+    References
+    ----------
+    .. [1] M. Levoy et al., "Light field microscopy", ACM Trans. Graph. 25, 924-934 (2006).
+
+    Examples
+    --------
+    >>> from napari_vlfe.core import paper_60x_setup, synthetic_microsphere_sample
+    >>> side = paper_60x_setup().imaging
+    >>> sample = synthetic_microsphere_sample(side, (16, 16), seed=None)  # a sphere on the axis, z = 0
+    >>> from napari_vlfe.core import calibrate_lenslet_grid, correct_raw
+    >>> grid = calibrate_lenslet_grid(sample.white, side.lenslet_pitch_px, dark=sample.dark)
+    >>> lightfield = decode_lightfield(correct_raw(sample.raw, sample.dark, sample.white), grid, side)
+    >>> lightfield.shape  # (V, U, T, S): 34 x 34 directions under each of 16 x 16 lenslets
+    (34, 34, 16, 16)
     """
     image = np.asarray(image)
     if image.ndim != 2:

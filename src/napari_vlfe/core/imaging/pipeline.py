@@ -273,6 +273,24 @@ def reconstruct(
         Wave mode: the depth-dependent anti-aliasing of
         :func:`~.wave_deconvolution.wave_richardson_lucy` (off: sharper against the truth, with the
         lenslet lattice near the native plane; docs/imaging_modes.md).
+
+    References
+    ----------
+    .. [1] D. C. Schedl and O. Bimber, "Volumetric Light-Field Excitation", Sci. Rep. 6, 29193 (2016), Fig. 2.
+
+    Examples
+    --------
+    The z-stack of a synthetic frame holds its sphere where it was put, on the axis at z = 0:
+
+    >>> import numpy as np
+    >>> from napari_vlfe.core import paper_60x_setup, synthetic_microsphere_sample
+    >>> side = paper_60x_setup().imaging
+    >>> sample = synthetic_microsphere_sample(side, (16, 16), seed=None)  # a sphere on the axis, z = 0
+    >>> result = reconstruct(sample.raw, side, white=sample.white, dark=sample.dark, depths_um=np.linspace(-10, 10, 5),
+    ...                      n_iter=10)
+    >>> z = result.zstack.data
+    >>> int(np.unravel_index(z.argmax(), z.shape)[0])  # the middle of the 5 planes: z = 0
+    2
     """
     if mode not in MODES:
         raise ValueError(f"mode must be one of {MODES}, got {mode!r}")

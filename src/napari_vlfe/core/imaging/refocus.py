@@ -106,6 +106,22 @@ def focal_stack(
     lenslet-wide linear-hat weights w and the pupil mask a: the synthetic-aperture rendering of Levoy
     et al. (2006) used in the paper's Fig. 2, step 2. Each view is shifted by z times its slope and
     interpolated bilinearly: O(V U Y X) operations per plane.
+
+    References
+    ----------
+    .. [1] M. Levoy et al., "Light field microscopy", ACM Trans. Graph. 25, 924-934 (2006).
+    .. [2] R. Ng et al., "Light field photography with a hand-held plenoptic camera", Stanford CSTR 2005-02.
+
+    Examples
+    --------
+    A sphere at z = 0 is in focus on the plane z = 0 only:
+
+    >>> from napari_vlfe.core import paper_60x_setup, synthetic_microsphere_sample
+    >>> sample = synthetic_microsphere_sample(paper_60x_setup().imaging, (16, 16), seed=None)
+    >>> stack = focal_stack(sample.lightfield, [-10.0, 0.0, 10.0])
+    >>> peaks = stack.data.max(axis=(1, 2))
+    >>> bool(peaks[1] > 3 * max(peaks[0], peaks[2]))
+    True
     """
     depths = check_depths(lightfield, depths_um, allow_outside_range)
     grid = lightfield.lateral_grid(depths, supersample)

@@ -106,6 +106,11 @@ def richardson_lucy_loop(estimate, observed, n_iter: int, *, blur: Callable, upd
     -----
     ``x_{k+1} = x_k H^T(y / max(H x_k, floor)) / H^T M`` (module docstring).
 
+    References
+    ----------
+    .. [1] W. H. Richardson, J. Opt. Soc. Am. 62, 55-59 (1972); L. B. Lucy, Astron. J. 79, 745 (1974).
+    .. [2] M. Bertero and P. Boccacci, Astron. Astrophys. 437, 369-374 (2005) (the measured region M).
+
     Examples
     --------
     One iteration on a 1D blur by [1/4, 1/2, 1/4] keeps the flux of a flat start and moves light

@@ -240,6 +240,11 @@ def wave_lightfield_psf(side: OpticalSide, n_pixels: int, depths_um, supersample
     computed; the others follow by the lenslet's mirror and diagonal symmetries, which the
     rectified sensor grid shares.
 
+    References
+    ----------
+    .. [1] M. Broxton et al., "Wave optics theory and 3-D deconvolution for the light field
+       microscope", Opt. Express 21, 25418 (2013), Eqs. 3-8.
+
     Examples
     --------
     >>> from napari_vlfe.core.optics.presets import paper_60x_setup

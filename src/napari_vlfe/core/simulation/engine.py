@@ -209,6 +209,28 @@ def simulate(scene: Scene, *, rerecord: bool = False, n_lenslets_imaging: tuple[
     light field the imaging side would record of it (the paper's Fig. 2 "orange" row).
 
     Metrics: mean illumination at E and at N voxels and their ratio (the paper's contrast).
+
+    References
+    ----------
+    .. [1] D. C. Schedl and O. Bimber, "Volumetric Light-Field Excitation", Sci. Rep. 6, 29193 (2016), Fig. 2 (the illumination and the re-recorded light field) and Fig. 6 (contrast).
+
+    Examples
+    --------
+    S2 through attenuating labels, geometric rays: N gets exactly no light.
+
+    >>> import numpy as np
+    >>> from napari_vlfe.core import RayBundle, VolumeGrid, paper_60x_setup
+    >>> rays = RayBundle.from_side(paper_60x_setup().illumination)
+    >>> grid = VolumeGrid.centred(np.linspace(-10, 10, 5), 12, 12, 6.0, 6.0)
+    >>> labels = np.zeros(grid.shape, np.uint8)
+    >>> labels[3, 5:7, 5:7] = 1   # E deep in the sample
+    >>> labels[1, 5:7, 5:7] = 2   # N in front of it
+    >>> from napari_vlfe.core import Effect, Scene
+    >>> side = paper_60x_setup().illumination
+    >>> scene = Scene(grid, [], side, side, "S2", [Effect("attenuation")], labels=labels, label_transmission=0.5)
+    >>> result = simulate(scene)
+    >>> result.metrics.n_leakage_zero, bool(result.metrics.mean_e > 0)
+    (True, True)
     """
     timings = {}
     rays = scene.rays()

@@ -6,7 +6,7 @@ PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed-stamp
 OUT ?= out
 
-.PHONY: demo test lint system-deps venv benchmarks screenshot clean
+.PHONY: demo test test-fast lint mypy-baseline system-deps venv benchmarks screenshot clean
 
 system-deps:
 	@bash scripts/ensure-system-deps.sh all
@@ -23,12 +23,26 @@ venv: $(STAMP)
 demo: $(STAMP)
 	@$(VENV)/bin/napari-vlfe demo --out $(OUT)
 
-# lint first: a lint failure fails `make test` and so CI
+# lint first: a lint failure fails `make test` and so CI. The import rules: import-linter's contracts
+# (pyproject.toml) over every import, and what modules load when imported (tests/test_import_rules.py);
+# mypy's errors checked against mypy-baseline.txt, which may only shrink.
 lint: $(STAMP)
 	@$(VENV)/bin/ruff check src tests benchmarks scripts
+	@$(VENV)/bin/lint-imports --no-cache > .lint-imports.log || { cat .lint-imports.log; exit 1; }
+	@$(PY) -m pytest -q -p no:cacheprovider --no-header tests/test_import_rules.py
+	@$(VENV)/bin/mypy --no-error-summary | $(VENV)/bin/mypy-baseline filter --no-colors || { echo "mypy: a new error" \
+		"above, or a fixed one still listed in mypy-baseline.txt: fix it, or run 'make mypy-baseline' to record a fix"; exit 1; }
 
+# after fixing mypy errors: record the smaller baseline
+mypy-baseline: $(STAMP)
+	@$(VENV)/bin/mypy --no-error-summary | $(VENV)/bin/mypy-baseline sync
+
+# the whole suite (what CI runs); test-fast: all but the slow and cluster tests, for development
 test: system-deps $(STAMP) lint
 	@$(PY) -m pytest -q
+
+test-fast: system-deps $(STAMP)
+	@$(PY) -m pytest -q -m "not slow and not cluster"
 
 benchmarks: $(STAMP)
 	@$(PY) -m benchmarks.run_all

@@ -1,4 +1,13 @@
+import os
+import subprocess
+import sys
+import sysconfig
+import venv
+from pathlib import Path
+
 import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
 
 
 @pytest.fixture(autouse=True, scope="session")
@@ -120,3 +129,64 @@ def loop_run(loop_world, loop_calibration, guv_setup):
     setup = LoopSetup(guv_setup.imaging, guv_setup.illumination, grid, calibration.calibration, white=white,
                       strategy="S1")
     return core, slm, camera, run_closed_loop(core, setup, 10)
+
+
+# -- the wheel, and the demo run once for the whole suite, from the wheel ---------------------------
+
+@pytest.fixture(scope="session")
+def wheel(tmp_path_factory) -> Path:
+    """The wheel a user installs, built from this tree."""
+    out = tmp_path_factory.mktemp("wheel")
+    subprocess.run([sys.executable, "-m", "pip", "wheel", "--no-deps", "--no-build-isolation", "-q", "-w", str(out),
+                    str(ROOT)], check=True, capture_output=True, text=True)
+    (path,) = out.glob("napari_vlfe-*.whl")
+    return path
+
+
+@pytest.fixture(scope="session")
+def wheel_demo(wheel, tmp_path_factory):
+    """``python -m napari_vlfe demo`` of the wheel in a fresh virtual environment, from a folder
+    outside the checkout: (output folder, where napari_vlfe was imported from, the environment's
+    site-packages). The CLI's and the packaging tests both read this one run."""
+    base = tmp_path_factory.mktemp("fresh")
+    env_dir = base / "venv"
+    venv.EnvBuilder(with_pip=False).create(env_dir)
+    python = env_dir / "bin" / "python"
+    fresh_site = subprocess.run([str(python), "-c", "import sysconfig; print(sysconfig.get_paths()['purelib'])"],
+                                check=True, capture_output=True, text=True).stdout.strip()
+    # the wheel goes into the fresh environment's own site-packages; its dependencies (numpy, numba,
+    # ...) come from this test environment's site-packages through a .pth path, which Python adds
+    # after the fresh site-packages and without running the editable-install hooks it holds, so the
+    # checkout's src/ can never be what gets imported
+    subprocess.run([sys.executable, "-m", "pip", "install", "--no-deps", "-q", "--target", fresh_site, str(wheel)],
+                   check=True, capture_output=True, text=True)
+    Path(fresh_site, "test-deps.pth").write_text(sysconfig.get_paths()["purelib"] + "\n")
+    env = {k: v for k, v in os.environ.items() if k not in ("PYTHONPATH", "NAPARI_VLFE_SAMPLE_DATA")}
+    where = subprocess.run([str(python), "-c", "import napari_vlfe; print(napari_vlfe.__file__)"], cwd=base,
+                           env=env, check=True, capture_output=True, text=True).stdout.strip()
+    out = base / "demo"
+    run = subprocess.run([str(python), "-m", "napari_vlfe", "demo", "--quiet", "--out", str(out)], cwd=base,
+                         env=env, capture_output=True, text=True)
+    assert run.returncode == 0, run.stdout[-2000:] + run.stderr[-4000:]
+    return out, where, fresh_site
+
+
+# -- one dask.distributed cluster for the tests that only need "a real cluster" --------------------
+
+@pytest.fixture(scope="session")
+def dask_cluster():
+    """Two worker processes of one thread each, started once for the session (a worker process
+    costs seconds to start); tests that need memory limits or other settings start their own."""
+    distributed = pytest.importorskip("distributed")
+    with distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True,
+                                  dashboard_address=None) as cluster:
+        yield cluster
+
+
+@pytest.fixture
+def dask_client(dask_cluster):
+    """A client of the session cluster, its own for each test (closed after, releasing its data)."""
+    import distributed
+
+    with distributed.Client(dask_cluster) as client:
+        yield client

@@ -26,8 +26,10 @@ def test_module_entry_point(guv_dir):
     assert "imaging" in result.stdout
 
 
-def test_demo_writes_outputs(tmp_path):
-    assert main(["demo", "--out", str(tmp_path), "--quiet"]) == 0
+@pytest.mark.slow
+def test_demo_writes_outputs(wheel_demo):
+    """``napari-vlfe demo`` (run once for the suite, from the installed wheel: ``wheel_demo``)."""
+    tmp_path, _, _ = wheel_demo
     assert (tmp_path / "report.md").is_file()
     assert (tmp_path / "raw_nominal_grid.png").stat().st_size > 10_000
     for name in ("guv_calibration.png", "guv_zstack.ome.tif", "guv_lenslet_grid.json", "microspheres_zstack.ome.tif",
@@ -84,6 +86,7 @@ def test_reconstruct_your_own_data_with_napari_lf_metadata(tmp_path, guv_dir):
         assert (out / name).stat().st_size > 300
 
 
+@pytest.mark.slow
 def test_reconstruct_the_distorted_sea_urchin(tmp_path):
     from pathlib import Path
 
@@ -122,6 +125,8 @@ def test_reconstruct_in_wave_mode(tmp_path, guv_dir):
     assert not np.allclose(unsmoothed, stack, rtol=1e-3)  # the flag reaches the deconvolution
 
 
+@pytest.mark.cluster
+@pytest.mark.slow
 def test_fast_mode_out_of_core_on_the_guv_sample(tmp_path, guv_dir):
     """The default (fast) mode with `--workers 2` on napari-LF's GUV frame, whose metadata asks for
     supersampling 3: the chunked fast mode refocuses one voxel per lenslet, says so in the report and
@@ -146,6 +151,8 @@ def test_fast_mode_out_of_core_on_the_guv_sample(tmp_path, guv_dir):
     assert main(["reconstruct", str(raw), "--out", str(out), "--workers", "2", "--supersample", "2", *common]) == 2
 
 
+@pytest.mark.cluster
+@pytest.mark.slow
 def test_reconstruct_out_of_core_on_local_workers(tmp_path, guv_dir):
     """`--workers 2 --tiles 10`: one frame in bands and tiles on two worker processes, written to
     OME-Zarr in tiles, equal to the in-memory `reconstruct` of the same frame within 1e-5 of the max."""
@@ -251,6 +258,7 @@ def test_reconstruct_a_time_series_from_a_folder_and_a_stack(tmp_path, guv_dir):
     assert read_ome_zarr(tmp_path / "w" / "zstack.ome.zarr").data.shape == (3, 3, 84, 84)
 
 
+@pytest.mark.slow
 def test_cli_calibrates_and_runs_the_closed_loop_on_the_simulated_pair(tmp_path, capsys):
     from pynwb import NWBHDF5IO
 

@@ -38,6 +38,7 @@ def test_contradictory_metadata(tmp_path, guv_dir):
         reader(str(tmp_path / "lf.tif"))
 
 
+@pytest.mark.gui
 def test_napari_opens_it_through_the_plugin(make_napari_viewer, guv_dir):
     viewer = make_napari_viewer()
     layers = viewer.open(str(guv_dir / "metadata.txt"), plugin="napari-vlfe")
@@ -75,6 +76,7 @@ def test_reads_its_own_ome_zarr_lazily_and_declines_others(tmp_path):
     assert get_reader(str(tmp_path / "other.ome.zarr")) is None
 
 
+@pytest.mark.gui
 def test_napari_opens_a_series_without_loading_it(make_napari_viewer, tmp_path):
     store = _series_store(tmp_path)
     viewer = make_napari_viewer()

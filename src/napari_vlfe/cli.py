@@ -407,7 +407,9 @@ def _cmd_mask(args) -> int:
     import json
 
     from napari_vlfe.core.grid import Volume
+    from napari_vlfe.core.illumination.dose import DoseResult
     from napari_vlfe.core.illumination.masks import compare_strategies, compute_mask
+    from napari_vlfe.core.illumination.solvers import SolverResult
     from napari_vlfe.core.io.atomic import write_text_atomic
     from napari_vlfe.core.io.volume_io import write_ome_tiff, write_tiff
     from napari_vlfe.core.metrics import format_contrast
@@ -428,6 +430,7 @@ def _cmd_mask(args) -> int:
     frames, exposures = mask_to_dmd_frames(result.mask, rays, exposure_us=args.exposure, rounding=result.rounding)
     save_frames(frames, out / f"dmd_{name}", exposures_us=exposures.tolist())
     m = result.metrics
+    assert m is not None  # compute_mask predicts unless told not to
 
     def finite(value: float):
         return None if value == float("inf") else value
@@ -437,14 +440,15 @@ def _cmd_mask(args) -> int:
               "coverage_vs_s1": m.coverage_vs_s1, "residual": m.residual, "fraction_lit": m.fraction_lit,
               "timings_s": {"transport": result.timings.transport_s, "mask": result.timings.mask_s},
               "dmd_frames": len(frames), "dmd_exposures_us": exposures.tolist(), "dmd_rounding": result.rounding}
-    if args.strategy in ("SART", "FISTA"):
-        record["iterations"] = result.solver.iterations
-    if args.strategy == "dose":
-        d = result.solver.metrics
+    solver = result.solver
+    if isinstance(solver, SolverResult):
+        record["iterations"] = solver.iterations
+    if isinstance(solver, DoseResult):
+        d = solver.metrics
         record["dose"] = {"dose_F": args.dose, "budget_F": args.budget, "objective": args.objective,
-                          "method": result.solver.method, "doses_met": d.doses_met, "n_e": d.n_e,
+                          "method": solver.method, "doses_met": d.doses_met, "n_e": d.n_e,
                           "min_dose_e_F": d.min_dose_e, "max_dose_n_F": d.max_dose_n, "budgets_met": d.budgets_met,
-                          "targets": [row.as_row() for row in result.targets]}
+                          "targets": [row.as_row() for row in result.targets or []]}
     if args.compare:
         points = compare_strategies(labels, grid, rays, alpha=args.alpha, transport=result.transport,
                                     transport_s=result.timings.transport_s, progress=progress)

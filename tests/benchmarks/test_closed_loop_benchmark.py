@@ -1,8 +1,11 @@
 """The closed-loop benchmark runs end to end (three iterations) and writes what its doc promises."""
 
+import pytest
+
 from benchmarks.closed_loop import bench_closed_loop
 
 
+@pytest.mark.slow
 def test_closed_loop_benchmark_writes_its_tables_and_plot(tmp_path):
     text = bench_closed_loop(tmp_path, iterations=3, pip_dry_run=False)
     assert (tmp_path / "closed_loop.md").read_text() == text

@@ -1,8 +1,11 @@
 """The dose-mask benchmark runs end to end (quick mode) and writes what its doc promises."""
 
+import pytest
+
 from benchmarks.dose_masks import bench_dose_masks
 
 
+@pytest.mark.slow
 def test_quick_dose_benchmark_writes_tables_and_plots(tmp_path):
     path = bench_dose_masks(tmp_path, quick=True)
     text = path.read_text()

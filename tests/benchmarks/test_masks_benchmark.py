@@ -2,9 +2,12 @@
 
 import re
 
+import pytest
+
 from benchmarks.masks import bench_masks
 
 
+@pytest.mark.slow
 def test_quick_mask_benchmark_writes_table_and_plot(tmp_path):
     path = bench_masks(tmp_path, quick=True)
     text = path.read_text()

@@ -97,6 +97,7 @@ def test_calibration_through_the_devices(loop_calibration, loop_world):
     assert measured.camera_bound_s == pytest.approx(45 * 10e-3)
 
 
+@pytest.mark.slow
 def test_calibration_recovers_rotation_and_the_true_mapping(guv_setup):
     """A rotated, blurred, noisy path (its own microscope; the mirror takes every part of the
     misalignment): the fit finds it, and each decoded imaging ray sees the illumination ray that

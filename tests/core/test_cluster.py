@@ -6,22 +6,20 @@ import pytest
 from napari_vlfe.core.cluster import scattered_array
 
 
-def test_blocks_of_rows_are_spread_over_the_workers():
-    import distributed
+@pytest.mark.cluster
+def test_blocks_of_rows_are_spread_over_the_workers(dask_client):
 
     frame = np.arange(120 * 30, dtype=np.uint16).reshape(120, 30)
-    with distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=False,
-                                  dashboard_address=None) as cluster, distributed.Client(cluster) as client:
-        keep = []
-        array = scattered_array(frame, client, keep, row_starts=[0, 40, 70, 100])
-        assert array.chunks[0] == (40, 30, 30, 20)
-        assert len(keep) == 4
-        holders = {worker for workers in client.who_has(keep).values() for worker in workers}
-        assert len(holders) == 2  # no worker is sent the whole frame
-        assert np.array_equal(client.compute(array[35:75]).result(), frame[35:75])
-        # the graph names the scattered blocks; it holds no array data of its own
-        graph = dict(array.__dask_graph__())
-        assert not any(isinstance(v, np.ndarray) for v in graph.values())
+    keep = []
+    array = scattered_array(frame, dask_client, keep, row_starts=[0, 40, 70, 100])
+    assert array.chunks[0] == (40, 30, 30, 20)
+    assert len(keep) == 4
+    holders = {worker for workers in dask_client.who_has(keep).values() for worker in workers}
+    assert len(holders) == 2  # no worker is sent the whole frame
+    assert np.array_equal(dask_client.compute(array[35:75]).result(), frame[35:75])
+    # the graph names the scattered blocks; it holds no array data of its own
+    graph = dict(array.__dask_graph__())
+    assert not any(isinstance(v, np.ndarray) for v in graph.values())
 
 
 def test_threads_get_one_chunk_and_dask_arrays_pass_through():
@@ -34,11 +32,8 @@ def test_threads_get_one_chunk_and_dask_arrays_pass_through():
     assert scattered_array(None) is None
 
 
-def test_row_starts_are_checked():
-    import distributed
-
-    with distributed.LocalCluster(n_workers=1, threads_per_worker=1, processes=False,
-                                  dashboard_address=None) as cluster, distributed.Client(cluster) as client:
-        for starts in ([5, 10], [0, 10, 10], [0, 200]):
-            with pytest.raises(ValueError, match="row_starts"):
-                scattered_array(np.zeros((100, 3)), client, [], row_starts=starts)
+@pytest.mark.cluster
+def test_row_starts_are_checked(dask_client):
+    for starts in ([5, 10], [0, 10, 10], [0, 200]):
+        with pytest.raises(ValueError, match="row_starts"):
+            scattered_array(np.zeros((100, 3)), dask_client, [], row_starts=starts)

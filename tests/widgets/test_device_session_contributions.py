@@ -7,6 +7,8 @@ from napari_vlfe.widgets._common import META
 from napari_vlfe.widgets._device import DeviceDock
 from napari_vlfe.widgets._session import SessionWidget
 
+pytestmark = pytest.mark.gui
+
 
 @pytest.fixture
 def mask_layer(viewer):
@@ -104,6 +106,7 @@ def test_dock_upload_can_be_cancelled(viewer, qtbot, wait_for, mask_layer):
     dock.disconnect()
 
 
+@pytest.mark.slow
 def test_session_save_and_reopen(viewer, tmp_path, mask_layer, microspheres):
     from napari_vlfe.widgets._annotation import make_class_layer
 

@@ -1,8 +1,12 @@
 """The closed-loop tab in a real napari window, and pymmcore-widgets docked against the same kind of core."""
 
 import numpy as np
+import pytest
+
+pytestmark = pytest.mark.gui
 
 
+@pytest.mark.slow
 def test_loop_tab_calibrates_runs_and_saves(make_napari_viewer, qtbot, wait_for, tmp_path):
     from pynwb import NWBHDF5IO
 

@@ -9,6 +9,8 @@ from napari_vlfe.widgets._common import META
 from napari_vlfe.widgets._imaging import CalibrationWidget, ReconstructionWidget
 from napari_vlfe.widgets._masks import MaskWidget
 
+pytestmark = pytest.mark.gui
+
 
 def _newest(viewer, prefix):
     """The newest layer whose name starts with ``prefix`` (names carry their source: ``z-stack [raw]``)."""

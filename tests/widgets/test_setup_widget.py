@@ -1,4 +1,8 @@
+import pytest
+
 from napari_vlfe.widgets._setup_widget import OpticalSetupWidget
+
+pytestmark = pytest.mark.gui
 
 
 def test_widget_docks_and_loads_guv(make_napari_viewer, guv_dir):

@@ -13,6 +13,8 @@ from qtpy.QtCore import QPoint, Qt
 from napari_vlfe.widgets._common import META
 from napari_vlfe.widgets._workspace import TABS, Workspace, open_workspace
 
+pytestmark = pytest.mark.gui
+
 WINDOW = (1600, 1000)
 
 
@@ -172,6 +174,7 @@ def _end_to_end(viewer, qtbot, tmp_path, open_sample, in_focus: bool):
     return workspace, raw, zstack, classes
 
 
+@pytest.mark.slow
 def test_guv_end_to_end_as_a_user(shown_viewer, qtbot, tmp_path, guv_dir):
     viewer = shown_viewer
 
@@ -197,6 +200,7 @@ def test_guv_end_to_end_as_a_user(shown_viewer, qtbot, tmp_path, guv_dir):
     _screenshot(viewer, "workspace_dmd.png", tmp_path)
 
 
+@pytest.mark.slow
 def test_microspheres_end_to_end_as_a_user(shown_viewer, qtbot, tmp_path):
     viewer = shown_viewer
 
@@ -250,6 +254,7 @@ def test_every_control_has_a_tooltip_with_its_unit_or_range(shown_viewer, qtbot)
     assert missing == [] and no_range == []
 
 
+@pytest.mark.slow
 def test_setup_tab_edits_reach_step_one(shown_viewer, qtbot, guv_dir):
     viewer = shown_viewer
     workspace = _workspace(viewer, qtbot)
@@ -344,6 +349,7 @@ def test_painting_in_3d_changes_the_labels(shown_viewer, qtbot, microspheres):
     assert near[:, 1].min() >= 8 - 5 and near[:, 1].max() <= 15 + 5 and near[:, 2].min() >= 8 - 5
 
 
+@pytest.mark.slow
 def test_warm_up_pays_first_use_and_leaves_nothing_behind(shown_viewer, qtbot):
     """Opening the dock makes and drops a layer of every kind the steps add (objects as int32 labels,
     E/N/O with the class colours): nothing stays in the layer list, no units warning, and a user's

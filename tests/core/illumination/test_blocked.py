@@ -49,17 +49,16 @@ def test_blocks_in_this_process_equal_the_whole_matrix(scene):
     _checks(blocked_transport_matrix(labels, grid, rays, 0.7, n_row_blocks=5, chunk_directions=2), direct)
 
 
-def test_blocks_on_a_cluster_equal_the_whole_matrix(scene):
-    import distributed
+@pytest.mark.cluster
+@pytest.mark.slow
+def test_blocks_on_a_cluster_equal_the_whole_matrix(scene, dask_client):
 
     rays, grid, labels, direct = scene
-    with distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None) as cluster:
-        with distributed.Client(cluster) as client:
-            blocked = blocked_transport_matrix(labels, grid, rays, 0.7, n_row_blocks=4, chunk_directions=3,
-                                               client=client)
-            held = client.who_has(blocked.blocks)
-            assert len({w for workers in held.values() for w in workers}) == 2  # spread over both workers
-            _checks(blocked, direct, client)
+    blocked = blocked_transport_matrix(labels, grid, rays, 0.7, n_row_blocks=4, chunk_directions=3,
+                                       client=dask_client)
+    held = dask_client.who_has(blocked.blocks)
+    assert len({w for workers in held.values() for w in workers}) == 2  # spread over both workers
+    _checks(blocked, direct, dask_client)
 
 
 def test_blocked_refusals(scene):

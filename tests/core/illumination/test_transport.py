@@ -113,15 +113,13 @@ def test_pattern_of_b_is_the_ray_cast(scene):
     assert np.array_equal(reaches_e, s1 > 0)
 
 
-def test_dask_blocks_and_local_cluster_equal_direct(scene):
-    distributed = pytest.importorskip("distributed")
+@pytest.mark.cluster
+def test_dask_blocks_and_local_cluster_equal_direct(scene, dask_client):
     side, rays, grid, labels = scene
     direct = transport_matrix(labels, grid, rays, 0.8).matrix
     blocked = transport_matrix(labels, grid, rays, 0.8, chunk_directions=3).matrix
     assert (direct != blocked).nnz == 0
-    with distributed.LocalCluster(n_workers=1, threads_per_worker=1, processes=False, dashboard_address=None) as c:
-        with distributed.Client(c) as client:
-            on_cluster = transport_matrix(labels, grid, rays, 0.8, chunk_directions=4, client=client).matrix
+    on_cluster = transport_matrix(labels, grid, rays, 0.8, chunk_directions=4, client=dask_client).matrix
     assert (direct != on_cluster).nnz == 0
 
 

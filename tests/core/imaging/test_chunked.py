@@ -11,6 +11,7 @@ def spheres():
     return microsphere_sample(n_lenslets=(14, 12), n_spheres=3)
 
 
+@pytest.mark.slow
 def test_chunked_pipeline_equals_in_memory(spheres):
     reference = reconstruct(spheres.raw, spheres.side, white=spheres.white, dark=spheres.dark,
                             lenslet_grid=spheres.lenslet_grid, n_iter=10)
@@ -75,31 +76,29 @@ def test_chunked_wave_mode_equals_in_memory_and_writes_ome_zarr(tmp_path, guv_fr
     np.testing.assert_allclose(np.asarray(zstack.data), reference.data, rtol=0, atol=1e-5 * reference.data.max())
 
 
-def test_chunked_wave_mode_on_a_cluster_embeds_no_frame(guv_frames, guv_wave):
+@pytest.mark.cluster
+@pytest.mark.slow
+def test_chunked_wave_mode_on_a_cluster_embeds_no_frame(guv_frames, guv_wave, dask_client):
     """Frames scattered, not embedded: dask warns of a large graph (from 10 MB); here any graph
     over 1 MB fails the test (a raw frame is 0.4 MB, the three frames 1.1 MB)."""
     import warnings
 
     import dask
-    import distributed
 
     side, grid, options, reference = guv_wave
-    with distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None) as cluster:
-        with distributed.Client(cluster) as client, \
-                dask.config.set({"distributed.admin.large-graph-warning-threshold": "1MB"}):
-            with warnings.catch_warnings():
-                warnings.filterwarnings("error", message=".*large graph.*")
-                _, zstack = reconstruct_chunked(guv_frames["raw"], side, grid, tile=(10, 10), client=client, **options)
+    with dask.config.set({"distributed.admin.large-graph-warning-threshold": "1MB"}):
+        with warnings.catch_warnings():
+            warnings.filterwarnings("error", message=".*large graph.*")
+            _, zstack = reconstruct_chunked(guv_frames["raw"], side, grid, tile=(10, 10), client=dask_client, **options)
     np.testing.assert_allclose(zstack.data, reference.data, rtol=0, atol=1e-5 * reference.data.max())
 
 
-def test_chunked_runs_on_the_current_client_without_naming_it(guv_frames, guv_wave):
+@pytest.mark.cluster
+@pytest.mark.slow
+def test_chunked_runs_on_the_current_client_without_naming_it(guv_frames, guv_wave, dask_client):
     """A user's session with a distributed Client made current: the graph runs on it (dask's default
     scheduler) with its scattered frames held, and still equals the in-memory z-stack."""
-    import distributed
 
     side, grid, options, reference = guv_wave
-    with distributed.LocalCluster(n_workers=1, threads_per_worker=2, processes=False, dashboard_address=None) as cluster:
-        with distributed.Client(cluster):
-            _, zstack = reconstruct_chunked(guv_frames["raw"], side, grid, tile=(10, 10), **options)
+    _, zstack = reconstruct_chunked(guv_frames["raw"], side, grid, tile=(10, 10), **options)
     np.testing.assert_allclose(zstack.data, reference.data, rtol=0, atol=1e-5 * reference.data.max())

@@ -65,16 +65,14 @@ def test_dask_map_overlap_equals_in_memory(point_stack):
     assert np.allclose(chunked, reference, rtol=1e-4, atol=1e-6 * reference.max())
 
 
-def test_dask_on_local_cluster(point_stack):
-    distributed = pytest.importorskip("distributed")
+@pytest.mark.cluster
+def test_dask_on_local_cluster(point_stack, dask_client):
     _, stack, psf = point_stack
     reference = richardson_lucy(stack.data, psf, 3)
-    with distributed.LocalCluster(n_workers=1, threads_per_worker=2, processes=False, dashboard_address=None) as cluster:
-        with distributed.Client(cluster) as client:
-            result = richardson_lucy_dask(stack.data, psf, 3, chunks=(10, 10), client=client)
-            # a dask array persisted on the cluster: read while the cluster holds it
-            assert isinstance(result, da.Array)
-            result = np.asarray(result)
+    result = richardson_lucy_dask(stack.data, psf, 3, chunks=(10, 10), client=dask_client)
+    # a dask array persisted on the cluster: read while the cluster holds it
+    assert isinstance(result, da.Array)
+    result = np.asarray(result)
     assert np.allclose(result, reference, rtol=1e-4, atol=1e-6 * reference.max())
 
 
@@ -163,6 +161,7 @@ def test_dask_float64_equals_in_memory_float64(point_stack):
     assert np.allclose(chunked, reference, rtol=1e-9, atol=1e-12 * reference.max())
 
 
+@pytest.mark.slow
 def test_no_bright_frame_on_a_uniform_background(point_stack):
     """A background that fills the field of view and continues past it (uniform in x and y, in the
     stack's depth range): its z-stack must not have a bright frame. Taking the object as zero beyond

@@ -94,6 +94,8 @@ def _limited_workers(limit_mib, warm_up, *args):
         yield client, check
 
 
+@pytest.mark.cluster
+@pytest.mark.slow
 def test_tiles_under_a_quarter_of_the_working_set(large_frame):
     import distributed
 
@@ -141,6 +143,8 @@ def _warm_up_fast(side, grid, white, dark, options):
     return process_memory_mib()[0]
 
 
+@pytest.mark.cluster
+@pytest.mark.slow
 def test_a_120_frame_series_under_a_quarter_of_the_working_set(tmp_path, guv_dir):
     """120 frames of 80 x 80 lenslets (1235 x 1235 px, 3 MB each) in fast mode: one process holding
     the series needs the frames and volumes at once; a worker allowed a quarter of that above its
@@ -239,6 +243,8 @@ def _warm_up_bands(folder):
     return process_memory_mib()[0]
 
 
+@pytest.mark.cluster
+@pytest.mark.slow
 def test_a_fast_mode_frame_under_a_quarter_of_the_working_set(tmp_path):
     """A 3072 x 3072 frame of the paper's camera at 61 planes in fast mode, its frames read from
     TIFF files band by band: a worker allowed a quarter of the whole frame's working set above its

@@ -62,13 +62,11 @@ def test_dask_chunks_equal_in_memory(small_side):
     assert np.allclose(focal_stack(lf, chunks=(2, 20, 20)).data, reference, atol=1e-5)
 
 
-def test_runs_on_a_distributed_local_cluster(small_side):
-    distributed = pytest.importorskip("distributed")
+@pytest.mark.cluster
+def test_runs_on_a_distributed_local_cluster(small_side, dask_client):
     lf, _ = _decoded(small_side, (0.0, 0.0, 0.0))
     reference = focal_stack(lf).data
-    with distributed.LocalCluster(n_workers=1, threads_per_worker=1, processes=False, dashboard_address=None) as cluster:
-        with distributed.Client(cluster) as client:
-            result = focal_stack(lf, client=client, chunks=(4, 8, 8))
+    result = focal_stack(lf, client=dask_client, chunks=(4, 8, 8))
     assert np.allclose(result.data, reference, atol=1e-5)
 
 

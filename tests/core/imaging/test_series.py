@@ -61,6 +61,7 @@ def test_frames_from_a_folder_leave_out_its_white_and_dark(tmp_path, guv_series,
         open_frames(tmp_path / "empty" if (tmp_path / "empty").mkdir() is None else None)
 
 
+@pytest.mark.cluster
 @pytest.mark.parametrize("mode", ["fast", "wave"])
 def test_series_on_a_memory_limited_cluster(tmp_path, guv_series, guv_frames, mode):
     """Two worker processes with a memory limit, frames as tasks: the series finishes, no worker is

@@ -146,10 +146,11 @@ def test_empty_and_degenerate_inputs(small_psf):
         wave_richardson_lucy(zero, small_psf, -1)
 
 
-def test_tiles_on_a_cluster_equal_the_whole_frame(guv_dir):
+@pytest.mark.cluster
+@pytest.mark.slow
+def test_tiles_on_a_cluster_equal_the_whole_frame(guv_dir, dask_client):
     """Tiles exchanging their halos every iteration against the whole frame, on a real
     dask.distributed cluster (processes, so the PSF, models and tiles travel between processes)."""
-    import distributed
 
     from napari_vlfe.core.imaging.wave_deconvolution import wave_richardson_lucy_dask
 
@@ -166,10 +167,8 @@ def test_tiles_on_a_cluster_equal_the_whole_frame(guv_dir):
     # the lattice extended by K // 2 = 4 lenslets each side (32) in tiles of 8; the field of view cut from it
     assert threaded.data.chunks[1] == (8, 16, 16, 8)
     assert np.abs(threaded.data.compute() - whole).max() <= 1e-5 * whole.max()
-    with distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None) as cluster:
-        with distributed.Client(cluster) as client:
-            tiled = wave_richardson_lucy_dask(lf, psf, 12, tile_lenslets=(8, 8), client=client)
-            result = client.compute(tiled.data).result()
+    tiled = wave_richardson_lucy_dask(lf, psf, 12, tile_lenslets=(8, 8), client=dask_client)
+    result = dask_client.compute(tiled.data).result()
     assert tiled.grid.shape == whole.shape
     assert np.abs(result - whole).max() <= 1e-5 * whole.max()
 

@@ -16,6 +16,7 @@ def saved(loop_run, tmp_path_factory):
     return result, folder
 
 
+@pytest.mark.slow
 def test_session_reads_back(saved):
     result, folder = saved
     assert is_loop_session(folder)
@@ -34,6 +35,7 @@ def test_session_reads_back(saved):
     assert zstacks.units[1:] == ("micrometer",) * 3
 
 
+@pytest.mark.slow
 def test_saving_again_replaces_the_whole_set(saved, tmp_path):
     result, _ = saved
     folder = tmp_path / "s"

@@ -50,6 +50,7 @@ def _save_new(folder, started, took=None):
     os._exit(0)
 
 
+@pytest.mark.slow
 def test_a_save_killed_at_any_moment_leaves_the_old_or_the_new_session_whole(tmp_path):
     old_parts = {0.2, OLD, 0.8}  # labels count 2 planes -> 0.2; masks 0.25; 3 masks -> 0.8
     new_parts = {0.7, NEW, 0.9}

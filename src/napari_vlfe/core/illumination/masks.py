@@ -21,7 +21,10 @@ from napari_vlfe.core.optics.rays import RayBundle
 from napari_vlfe.core.progress import ProgressCallback
 
 if TYPE_CHECKING:  # the kernels' modules load when a mask is computed, not when the names are read
+    from napari_vlfe.core.illumination.dose import DoseResult
+    from napari_vlfe.core.illumination.feasibility import TargetFeasibility
     from napari_vlfe.core.illumination.metrics import MaskMetrics
+    from napari_vlfe.core.illumination.solvers import SolverResult
     from napari_vlfe.core.illumination.transport import TransportMatrix
 
 __all__ = ["MASK_STRATEGIES", "MaskTimings", "MaskResult", "StrategyPoint", "compute_mask", "compare_strategies",
@@ -85,8 +88,8 @@ class MaskResult:
     transport: TransportMatrix | None
     metrics: MaskMetrics | None
     illumination: np.ndarray | None
-    solver: object
-    targets: list | None
+    solver: SolverResult | DoseResult | None
+    targets: list[TargetFeasibility] | None
     timings: MaskTimings
 
 
@@ -229,34 +232,39 @@ def compute_mask(
         start = time.perf_counter()
         transport = transport_matrix(labels, grid, rays, alpha, progress=progress)
         transport_s = time.perf_counter() - start
-    solver = targets = None
+    solver: SolverResult | DoseResult | None = None
+    targets = None
     start = time.perf_counter()
     if strategy in _CAST:
         mask = raycast_mask(labels, grid, rays, strategy, progress=progress)
-    elif strategy == "SART":
-        from napari_vlfe.core.illumination.solvers import sart
-
-        solver = sart(transport, target, n_iter=int(n_iter), x0=x0, progress=progress, **options)
-        mask = solver.r.reshape(rays.shape)
-    elif strategy == "FISTA":
-        from napari_vlfe.core.illumination.solvers import projected_fista
-
-        solver = projected_fista(transport, target, n_iter=int(n_iter), x0=x0, progress=progress, **options)
-        mask = solver.r.reshape(rays.shape)
     else:
-        from napari_vlfe.core.illumination.dose import dose_mask
+        assert transport is not None  # built above: every solver needs B
+        if strategy == "SART":
+            from napari_vlfe.core.illumination.solvers import sart
 
-        solver = dose_mask(transport, dose, budget, objective=objective, progress=progress, **options)
-        mask = solver.mask
+            solver = sart(transport, target, n_iter=int(n_iter), x0=x0, progress=progress, **options)
+            mask = solver.r.reshape(rays.shape)
+        elif strategy == "FISTA":
+            from napari_vlfe.core.illumination.solvers import projected_fista
+
+            solver = projected_fista(transport, target, n_iter=int(n_iter), x0=x0, progress=progress, **options)
+            mask = solver.r.reshape(rays.shape)
+        else:
+            from napari_vlfe.core.illumination.dose import dose_mask
+
+            dose_result = dose_mask(transport, dose, budget, objective=objective, progress=progress, **options)
+            solver, mask = dose_result, dose_result.mask
     mask_s = time.perf_counter() - start
     mask = np.asarray(mask, dtype=np.float32)
     if strategy == "dose" and feasibility:
         from napari_vlfe.core.illumination.feasibility import target_feasibility
 
+        assert transport is not None
         s2 = raycast_mask(labels, grid, rays, "S2")
         targets = target_feasibility(transport, dose, budget, s2_mask=s2, progress=progress)
     metrics = illumination = None
     if predict:
+        assert transport is not None  # built above when predicting
         s1 = mask if strategy == "S1" else raycast_mask(labels, grid, rays, "S1")
         metrics = mask_metrics(transport, mask, s1)
         illumination = predicted_light(transport, mask)
@@ -293,7 +301,7 @@ def compare_strategies(labels, grid: VolumeGrid, rays: RayBundle, *, alpha: floa
         start = time.perf_counter()
         transport = transport_matrix(labels, grid, rays, alpha, progress=progress)
         transport_s = time.perf_counter() - start
-    runs = [(name, {}) for name in _CAST] + [("SART", {"n_iter": int(k)}) for k in sart_iterations]
+    runs: list[tuple[str, dict]] = [(name, {}) for name in _CAST] + [("SART", {"n_iter": int(k)}) for k in sart_iterations]
     masks = {}
     points = []
     for name, options in runs:

@@ -1,7 +1,9 @@
 """What every step widget shares: running one core call in a worker with progress and cancel,
 reporting failures as notifications, and finding the pipeline objects that layers carry."""
 
+import contextlib
 import threading
+import time
 from collections.abc import Callable
 
 from magicgui.widgets import ComboBox, Container, Label, ProgressBar, PushButton
@@ -178,18 +180,46 @@ def checked_path(edit, field: str, *, folder: bool = False, required: bool = Fal
     return path
 
 
+class _CloseWatch(QObject):
+    """Calls ``on_close`` when the watched window is about to close (its Close event), before napari
+    tears the window and the docks in it down."""
+
+    def __init__(self, on_close):
+        super().__init__()
+        self._on_close = on_close
+
+    def eventFilter(self, watched, event):  # noqa: N802 (Qt's name)
+        from qtpy.QtCore import QEvent
+
+        if event.type() == QEvent.Type.Close:
+            self._on_close()
+        return False
+
+
 class StepWidget(Container):
-    """A pipeline step: subclasses add their parameters, then call :meth:`run` with one core call."""
+    """A pipeline step: subclasses add their parameters, then call :meth:`run` with one core call.
+
+    Workers never outlive the step: when the window holding it closes, or the step's Qt widget is
+    deleted, :meth:`shutdown` cancels the running core call and waits for its thread, and every
+    callback still queued for the GUI thread (progress, result, error) finds the step closed and
+    does nothing (it would otherwise touch deleted Qt objects, which aborts the process).
+    """
 
     busy_text = "working…"
     #: emitted with the step's result after it was shown (the workspace links the steps with it)
     finished = Event(object)
+    #: how long :meth:`shutdown` waits for a cancelled core call to stop (s): the steps report
+    #: between planes, iterations and patterns, each well under this on the slowest machine measured
+    shutdown_timeout_s = 30.0
 
     def __init__(self, viewer, **kwargs):
         super().__init__(labels=True, **kwargs)
         self._viewer = viewer
         self._cancel = threading.Event()
         self.worker = None
+        self._running: list[threading.Event] = []  # one "done" event per core call not yet returned
+        self._closed = {"yes": False}  # a dict: the destroyed handler must not hold the widget
+        self._watch = None
         self.run_button = PushButton(text=self.run_label)
         self.cancel_button = PushButton(text="Cancel", enabled=False)
         self.progress_bar = ProgressBar(value=0, min=0, max=1, visible=False, label="")
@@ -201,8 +231,21 @@ class StepWidget(Container):
         self.progress_bar.tooltip = "How far the running step is."
         self.run_button.changed.connect(self._start)
         self.cancel_button.changed.connect(self.cancel)
+        closed, cancel = self._closed, self._cancel
+
+        def on_destroyed(*_):
+            # the Qt widget is gone: nothing may touch it; the core call stops at its next report
+            closed["yes"] = True
+            cancel.set()
+
+        self.native.destroyed.connect(on_destroyed)
 
     run_label = "Run"
+
+    @property
+    def closed(self) -> bool:
+        """Whether the step was shut down (its window closed or its widget deleted)."""
+        return self._closed["yes"]
 
     def finish_layout(self) -> None:
         self.extend([self.run_button, self.cancel_button, self.progress_bar, self.status])
@@ -220,28 +263,75 @@ class StepWidget(Container):
             return None
         return self.run(job, on_result)
 
+    def shutdown(self, timeout_s: float | None = None) -> bool:
+        """Cancel the running core calls, wait for their threads (up to ``timeout_s``, default
+        :attr:`shutdown_timeout_s`) and drop every callback still to come; True when none is left
+        running. Called when the step's window closes; safe to call more than once."""
+        self._closed["yes"] = True
+        self._cancel.set()
+        deadline = time.monotonic() + (self.shutdown_timeout_s if timeout_s is None else timeout_s)
+        for done in list(self._running):
+            done.wait(max(0.0, deadline - time.monotonic()))
+        return not any(not done.is_set() for done in self._running)
+
+    def _watch_window(self) -> None:
+        """Shut down when the top-level window holding the step closes (napari's main window)."""
+        window = self.native.window()
+        if self._watch is None and window is not None and window is not self.native:
+            self._watch = _CloseWatch(self.shutdown)
+            window.installEventFilter(self._watch)
+
     def run(self, job: Callable, on_result: Callable):
         from napari.qt.threading import create_worker
         from napari.utils import progress
 
+        if self.closed:
+            return None
         self._cancel.clear()
+        self._watch_window()
         bar = progress(total=0, desc=self.busy_text)
-        cancel = self._cancel
+        cancel, closed = self._cancel, self._closed
+        done = threading.Event()
+        self._running.append(done)
 
-        def report(done: int, total: int, message: str) -> None:
+        def work(progress_callback):
+            try:
+                return job(progress_callback)
+            finally:
+                done.set()  # the core call returned or raised: shutdown() may stop waiting
+
+        def report(done_: int, total: int, message: str) -> None:
             if cancel.is_set():
                 raise Cancelled()
-            relay.progressed.emit(done, total, message)
+            relay.progressed.emit(done_, total, message)
 
         running = {"yes": True}
         newest = {"report": None, "showing": False}
 
-        def show(done: int, total: int, message: str) -> None:
+        def alive(callback):
+            """A GUI-thread callback that does nothing once the step closed, and never lets a
+            deleted Qt object's RuntimeError reach Qt (which aborts the process)."""
+
+            def guarded(*args):
+                if closed["yes"]:
+                    return None
+                try:
+                    return callback(*args)
+                except RuntimeError as exc:
+                    if "deleted" not in str(exc):
+                        raise
+                    closed["yes"] = True  # its widgets are gone: the step is closed
+                    return None
+
+            return guarded
+
+        @alive
+        def show(done_: int, total: int, message: str) -> None:
             # progress goes to napari's progress bar; the status line keeps "working" and then the
             # result, whatever order the queued signals arrive in
             if not running["yes"]:
                 return
-            newest["report"] = (done, total, message)
+            newest["report"] = (done_, total, message)
             if newest["showing"]:
                 # napari's bar handles pending events while it updates, which delivers the next
                 # queued report inside this one: keep only the newest, shown by the outer call
@@ -249,21 +339,22 @@ class StepWidget(Container):
                 return
             newest["showing"] = True
             try:
-                while newest["report"] is not None and running["yes"]:
-                    done, total, message = newest["report"]
+                while newest["report"] is not None and running["yes"] and not closed["yes"]:
+                    done_, total, message = newest["report"]
                     newest["report"] = None
                     bar.total = max(total, 1)
-                    bar.n = done
+                    bar.n = done_
                     bar.set_description(message)
                     bar.refresh()
                     self.progress_bar.max = max(total, 1)  # the dock's own bar: napari's sits in a collapsed dock
-                    self.progress_bar.value = min(done, max(total, 1))
+                    self.progress_bar.value = min(done_, max(total, 1))
                     self.progress_bar.label = message
             finally:
                 newest["showing"] = False
 
         relay = _Relay(show)
 
+        @alive
         def returned(result):
             running["yes"] = False
             try:
@@ -277,6 +368,7 @@ class StepWidget(Container):
             said = self.status.value
             self.status.value = f"{self.busy_text}: done" if said == self.busy_text else f"{said} - done"
 
+        @alive
         def errored(exc):
             running["yes"] = False
             if isinstance(exc, Cancelled):
@@ -287,14 +379,15 @@ class StepWidget(Container):
                 notify(f"{self.busy_text} failed: {exc}", error=True)
 
         def finished():
-            bar.close()
-            self.progress_bar.visible = False
-            self.run_button.enabled = True
-            self.cancel_button.enabled = False
+            if done in self._running:
+                self._running.remove(done)
+            with contextlib.suppress(RuntimeError):  # napari's bar, whose dock may be gone with its window
+                bar.close()
             self._relay = None
+            alive(self._idle)()
 
         # our own "errored" handler: failures become notifications, not re-raised tracebacks
-        worker = create_worker(job, report, _start_thread=False,
+        worker = create_worker(work, report, _start_thread=False,
                                _connect={"returned": returned, "errored": errored, "finished": finished})
         self._relay = relay  # keep the relay alive as long as the worker
         self.worker = worker
@@ -305,6 +398,11 @@ class StepWidget(Container):
         self.progress_bar.visible = True
         worker.start()
         return worker
+
+    def _idle(self) -> None:
+        self.progress_bar.visible = False
+        self.run_button.enabled = True
+        self.cancel_button.enabled = False
 
     def cancel(self, *_):
         """Ask the running core call to stop at its next chunk boundary."""

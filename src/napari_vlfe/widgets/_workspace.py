@@ -74,6 +74,23 @@ class Workspace(QWidget):
         self.warmed_up = False
         self._link()
 
+    def event(self, event):
+        """Taken out of its dock (the dock closed: napari re-parents the widget to nothing, then
+        deletes the dock): every step's running core call is cancelled and joined first."""
+        from qtpy.QtCore import QEvent
+
+        if event.type() == QEvent.Type.ParentChange and self.parent() is None:
+            self.shutdown()
+        return super().event(event)
+
+    def shutdown(self) -> bool:
+        """Cancel and join every step's running core call (:meth:`StepWidget.shutdown`); True when
+        none is left running."""
+        from napari_vlfe.widgets._common import StepWidget
+
+        results = [step.shutdown() for step in self.steps.values() if isinstance(step, StepWidget)]
+        return all(results)
+
     def showEvent(self, event):  # noqa: N802 (Qt's name)
         super().showEvent(event)
         if not self._placed:

@@ -84,3 +84,21 @@ def test_each_subpackage_lists_its_names(package):
     names = [n for m, _, ns in _module_names() if m.startswith(sub.__name__ + ".") for n in ns]
     assert sorted(names) == sub.__all__
     assert set(names) <= set(dir(sub))
+
+
+@pytest.mark.parametrize("in_memory, twin, except_", [
+    ("richardson_lucy", "richardson_lucy_dask", set()),
+    ("richardson_lucy", "richardson_lucy_planes_dask", set()),
+    ("wave_richardson_lucy", "wave_richardson_lucy_dask", {"model"}),  # a whole frame's operator
+    ("focal_stack", "focal_stack_dask", set()),
+])
+def test_dask_twins_take_the_in_memory_keywords(in_memory, twin, except_):
+    """A dask twin is a drop-in: every parameter of the in-memory function, with the same default."""
+    ours = inspect.signature(getattr(napari_vlfe.core, in_memory)).parameters
+    theirs = inspect.signature(getattr(napari_vlfe.core, twin)).parameters
+    for name, parameter in ours.items():
+        if name in except_:
+            continue
+        assert name in theirs, f"{twin} lacks {name}"
+        if name != "chunks":  # the twin's own block size
+            assert theirs[name].default == parameter.default, f"{twin}({name}=...) differs from {in_memory}"

@@ -307,14 +307,8 @@ def dose_mask(
 
     Examples
     --------
-    >>> import numpy as np
-    >>> from napari_vlfe.core import RayBundle, VolumeGrid, paper_60x_setup
-    >>> rays = RayBundle.from_side(paper_60x_setup().illumination)
-    >>> grid = VolumeGrid.centred(np.linspace(-10, 10, 5), 12, 12, 6.0, 6.0)
-    >>> labels = np.zeros(grid.shape, np.uint8)
-    >>> labels[3, 5:7, 5:7] = 1   # E deep in the sample
-    >>> labels[1, 5:7, 5:7] = 2   # N in front of it
-    >>> from napari_vlfe.core import transport_matrix
+    >>> from napari_vlfe.core import shadowed_target, transport_matrix
+    >>> labels, grid, rays = shadowed_target()  # E deep in the sample, N in front of it
     >>> B = transport_matrix(labels, grid, rays, alpha=0.5)
     >>> result = dose_mask(B, dose=0.1, budget=0.02)
     >>> result.metrics.budgets_met, result.metrics.doses_met == result.metrics.n_e

@@ -194,13 +194,8 @@ def compute_mask(
 
     Examples
     --------
-    >>> import numpy as np
-    >>> from napari_vlfe.core import RayBundle, VolumeGrid, compute_mask, paper_60x_setup
-    >>> rays = RayBundle.from_side(paper_60x_setup().illumination)
-    >>> grid = VolumeGrid.centred(np.linspace(-10, 10, 5), 12, 12, 6.0, 6.0)
-    >>> labels = np.zeros(grid.shape, np.uint8)
-    >>> labels[3, 5:7, 5:7] = 1   # E deep in the sample
-    >>> labels[1, 5:7, 5:7] = 2   # N in front of it
+    >>> from napari_vlfe.core import compute_mask, shadowed_target
+    >>> labels, grid, rays = shadowed_target()  # E deep in the sample, N in front of it
     >>> s2 = compute_mask(labels, grid, rays, "S2")
     >>> s2.metrics.n_leakage_zero, bool(s2.metrics.mean_e > 0)
     (True, True)

@@ -146,12 +146,8 @@ def raycast_masks(labels, grid: VolumeGrid, rays: RayBundle, strategies=STRATEGI
     S2 keeps the rays of S1 that miss N; here N shadows part of E, so S2 lights fewer rays than S1:
 
     >>> import numpy as np
-    >>> from napari_vlfe.core import RayBundle, VolumeGrid, paper_60x_setup
-    >>> rays = RayBundle.from_side(paper_60x_setup().illumination)
-    >>> grid = VolumeGrid.centred(np.linspace(-10, 10, 5), 12, 12, 6.0, 6.0)
-    >>> labels = np.zeros(grid.shape, np.uint8)
-    >>> labels[3, 5:7, 5:7] = 1   # E deep in the sample
-    >>> labels[1, 5:7, 5:7] = 2   # N in front of it
+    >>> from napari_vlfe.core import shadowed_target
+    >>> labels, grid, rays = shadowed_target()  # E deep in the sample, N in front of it
     >>> masks = raycast_masks(labels, grid, rays)
     >>> bool(0 < masks["S2"].sum() < masks["S1"].sum()), bool(np.all(masks["S2"] <= masks["S1"]))
     (True, True)

@@ -216,14 +216,8 @@ def sart(
 
     Examples
     --------
-    >>> import numpy as np
-    >>> from napari_vlfe.core import RayBundle, VolumeGrid, paper_60x_setup
-    >>> rays = RayBundle.from_side(paper_60x_setup().illumination)
-    >>> grid = VolumeGrid.centred(np.linspace(-10, 10, 5), 12, 12, 6.0, 6.0)
-    >>> labels = np.zeros(grid.shape, np.uint8)
-    >>> labels[3, 5:7, 5:7] = 1   # E deep in the sample
-    >>> labels[1, 5:7, 5:7] = 2   # N in front of it
-    >>> from napari_vlfe.core import transport_matrix
+    >>> from napari_vlfe.core import shadowed_target, transport_matrix
+    >>> labels, grid, rays = shadowed_target()  # E deep in the sample, N in front of it
     >>> B = transport_matrix(labels, grid, rays, alpha=0.5)
     >>> result = sart(B, n_iter=50)
     >>> bool(result.residuals[-1] < 0.1 * result.residuals[0]), bool(0 <= result.r.min() <= result.r.max() <= 1)
@@ -307,14 +301,8 @@ def projected_fista(
     --------
     FISTA minimises the plain residual ``||B r - v||``, so it ends below SART's at the same iterations:
 
-    >>> import numpy as np
-    >>> from napari_vlfe.core import RayBundle, VolumeGrid, paper_60x_setup
-    >>> rays = RayBundle.from_side(paper_60x_setup().illumination)
-    >>> grid = VolumeGrid.centred(np.linspace(-10, 10, 5), 12, 12, 6.0, 6.0)
-    >>> labels = np.zeros(grid.shape, np.uint8)
-    >>> labels[3, 5:7, 5:7] = 1   # E deep in the sample
-    >>> labels[1, 5:7, 5:7] = 2   # N in front of it
-    >>> from napari_vlfe.core import sart, transport_matrix
+    >>> from napari_vlfe.core import sart, shadowed_target, transport_matrix
+    >>> labels, grid, rays = shadowed_target()  # E deep in the sample, N in front of it
     >>> B = transport_matrix(labels, grid, rays, alpha=0.5)
     >>> bool(projected_fista(B, n_iter=100).residuals[-1] <= sart(B, n_iter=100).residuals[-1])
     True

@@ -160,11 +160,15 @@ def focal_stack_dask(
     supersample: int = 1,
     allow_outside_range: bool = False,
     chunks: tuple[int, int, int] = (1, 256, 256),
+    client=None,
+    progress: ProgressCallback = None,
 ) -> Volume:
-    """The lazy, chunked twin of :func:`focal_stack`: a dask array of planes x tiles.
+    """The chunked twin of :func:`focal_stack`, with its keywords: a Volume whose data is a dask array
+    of planes x tiles (lazy; persisted on ``client``'s workers when one is given).
 
     The light field enters the graph once (one key), so a distributed scheduler ships it to each
-    worker once; every block refocuses its planes on its lateral tile only.
+    worker once; every block refocuses its planes on its lateral tile only. ``progress`` is told
+    when the graph is built (and, with ``client``, computed); the blocks run when the array is.
     """
     import dask
     import dask.array as da
@@ -191,7 +195,14 @@ def focal_stack_dask(
                 tile_row.append(da.from_delayed(value, shape=(zs.size, ys.size, xs.size), dtype=np.float32))
             plane_row.append(tile_row)
         rows.append(plane_row)
-    return Volume(da.block(rows), grid, kind="focal stack")
+    report(progress, 0, 1, "refocus: graph built")
+    stack = da.block(rows)
+    if client is not None:
+        from napari_vlfe.core.cluster import persist_and_wait
+
+        stack = persist_and_wait(stack, client)
+    report(progress, 1, 1, "refocus: done")
+    return Volume(stack, grid, kind="focal stack")
 
 
 def _compute_with_progress(array, progress: ProgressCallback, step: str):

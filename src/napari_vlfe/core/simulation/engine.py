@@ -218,16 +218,10 @@ def simulate(scene: Scene, *, rerecord: bool = False, n_lenslets_imaging: tuple[
     --------
     S2 through attenuating labels, geometric rays: N gets exactly no light.
 
-    >>> import numpy as np
-    >>> from napari_vlfe.core import RayBundle, VolumeGrid, paper_60x_setup
-    >>> rays = RayBundle.from_side(paper_60x_setup().illumination)
-    >>> grid = VolumeGrid.centred(np.linspace(-10, 10, 5), 12, 12, 6.0, 6.0)
-    >>> labels = np.zeros(grid.shape, np.uint8)
-    >>> labels[3, 5:7, 5:7] = 1   # E deep in the sample
-    >>> labels[1, 5:7, 5:7] = 2   # N in front of it
+    >>> from napari_vlfe.core import shadowed_target
+    >>> labels, grid, rays = shadowed_target()  # E deep in the sample, N in front of it
     >>> from napari_vlfe.core import Effect, Scene
-    >>> side = paper_60x_setup().illumination
-    >>> scene = Scene(grid, [], side, side, "S2", [Effect("attenuation")], labels=labels, label_transmission=0.5)
+    >>> scene = Scene(grid, [], rays.side, rays.side, "S2", [Effect("attenuation")], labels=labels, label_transmission=0.5)
     >>> result = simulate(scene)
     >>> result.metrics.n_leakage_zero, bool(result.metrics.mean_e > 0)
     (True, True)

@@ -11,7 +11,8 @@ from napari_vlfe.core.labels import LABEL_E, LABEL_N
 from napari_vlfe.core.optics.presets import paper_60x_setup
 from napari_vlfe.core.optics.sampling import OpticalSetup, OpticalSide
 
-__all__ = ["microsphere_sample", "paper_fig2_grid", "poisson_disk_points", "random_sphere_labels", "sphere_labels"]
+__all__ = ["microsphere_sample", "paper_fig2_grid", "poisson_disk_points", "random_sphere_labels", "sphere_labels",
+           "shadowed_target"]
 
 
 def microsphere_sample(
@@ -110,3 +111,20 @@ def poisson_disk_points(extent_um, min_distance_um: float, n_points: int | None 
     engine = qmc.PoissonDisk(d=3, radius=float(min_distance_um), l_bounds=[0.0, 0.0, 0.0], u_bounds=extent, rng=seed)
     points = engine.fill_space() if n_points is None else engine.random(int(n_points))
     return np.asarray(points, dtype=np.float64)
+
+
+def shadowed_target(side: OpticalSide | None = None):
+    """A small scene with a known answer, for examples and quick checks: ``(labels, grid, rays)``.
+
+    E voxels (a 2 x 2 block, 12 um deep) with N voxels in front of them (the same block, nearer the
+    objective) on a 5 x 12 x 12 grid of 6 um voxels centred on the axis, and the illumination rays of
+    ``side`` (default the paper's 60x DMD path). N shadows part of E's rays: the case S2 exists for
+    (S1 lights N as well, S2 does not)."""
+    from napari_vlfe.core.optics.rays import RayBundle
+
+    side = paper_60x_setup().illumination if side is None else side
+    grid = VolumeGrid.centred(np.linspace(-10, 10, 5), 12, 12, 6.0, 6.0)
+    labels = np.zeros(grid.shape, np.uint8)
+    labels[3, 5:7, 5:7] = LABEL_E
+    labels[1, 5:7, 5:7] = LABEL_N
+    return labels, grid, RayBundle.from_side(side)

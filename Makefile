@@ -5,6 +5,10 @@ VENV := .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed-stamp
 OUT ?= out
+# test processes (pytest-xdist): one per core of the 2-core reference machine; PYTEST_WORKERS=0 runs
+# the suite in this process alone (a debugger, a print, one failing test)
+PYTEST_WORKERS ?= 2
+PYTEST_PARALLEL := $(if $(filter 0,$(PYTEST_WORKERS)),,-n $(PYTEST_WORKERS) --dist loadgroup)
 
 .PHONY: demo test test-fast lint mypy-baseline system-deps venv benchmarks screenshot clean
 
@@ -39,10 +43,10 @@ mypy-baseline: $(STAMP)
 
 # the whole suite (what CI runs); test-fast: all but the slow and cluster tests, for development
 test: system-deps $(STAMP) lint
-	@$(PY) -m pytest -q
+	@$(PY) -m pytest -q $(PYTEST_PARALLEL)
 
 test-fast: system-deps $(STAMP)
-	@$(PY) -m pytest -q -m "not slow and not cluster"
+	@$(PY) -m pytest -q $(PYTEST_PARALLEL) -m "not slow and not cluster"
 
 benchmarks: $(STAMP)
 	@$(PY) -m benchmarks.run_all

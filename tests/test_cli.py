@@ -27,6 +27,7 @@ def test_module_entry_point(guv_dir):
 
 
 @pytest.mark.slow
+@pytest.mark.xdist_group("wheel")  # the one demo run: the worker that holds the wheel fixtures
 def test_demo_writes_outputs(wheel_demo):
     """``napari-vlfe demo`` (run once for the suite, from the installed wheel: ``wheel_demo``)."""
     tmp_path, _, _ = wheel_demo

@@ -6,6 +6,8 @@ from pathlib import Path
 
 import pytest
 
+pytestmark = pytest.mark.xdist_group("wheel")
+
 
 def test_wheel_holds_sample_data_licence_and_manifest(wheel):
     import napari_vlfe

@@ -14,6 +14,8 @@ import pytest
 from napari_vlfe.core.closed_loop import COMPUTE_STAGES, LoopSetup, calibrate_through_devices, run_closed_loop
 from napari_vlfe.core.illumination.structured_light import Misalignment, fit_misalignment
 
+pytestmark = pytest.mark.xdist_group("loop")
+
 
 def _world_classes(world, grid, labels, frame):
     """E / N class of each of the world's objects at a frame: the loop label most of its voxels

@@ -11,6 +11,8 @@ import pytest
 from napari_vlfe.device.mm import CAMERA_LABEL, DLPC900SLM, SLM_LABEL, simulated_core
 from napari_vlfe.device.virtual import VirtualBackend
 
+pytestmark = pytest.mark.xdist_group("loop")
+
 
 @pytest.fixture
 def core(loop_world):

@@ -1,7 +1,11 @@
 import pytest
 
+#: how long a widget test waits for a step: a guard against a hang, not a speed target (a busy
+#: machine makes a step slow, never wrong; speed is measured in benchmarks/)
+PATIENCE_MS = 600_000
 
-def _wait_for(qtbot, widget, timeout=60_000):
+
+def _wait_for(qtbot, widget, timeout=PATIENCE_MS):
     """Wait until the widget's worker finished (returned, errored or was cancelled)."""
     worker = widget.worker
     assert worker is not None, "the widget started no worker"

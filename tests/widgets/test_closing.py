@@ -15,6 +15,8 @@ import textwrap
 
 import pytest
 
+from .conftest import PATIENCE_MS
+
 pytestmark = [pytest.mark.gui, pytest.mark.slow]
 
 SCENARIO = textwrap.dedent("""
@@ -110,7 +112,7 @@ def test_closing_the_dock_mid_step_cancels_and_joins(make_napari_viewer, qtbot):
     mask.strategy.value = "SART"
     mask.n_iter.value = 5000
     mask._start()
-    qtbot.waitUntil(lambda: mask.progress_bar.value > 0, timeout=60_000)  # SART is iterating
+    qtbot.waitUntil(lambda: mask.progress_bar.value > 0, timeout=PATIENCE_MS)  # SART is iterating
     viewer.window.remove_dock_widget(workspace)
     assert mask.closed and all(done.is_set() for done in mask._running)
     qtbot.wait(200)  # the queued "errored" (cancelled) and "finished" signals arrive

@@ -3,7 +3,9 @@
 import numpy as np
 import pytest
 
-pytestmark = pytest.mark.gui
+from .conftest import PATIENCE_MS
+
+pytestmark = [pytest.mark.gui, pytest.mark.xdist_group("loop")]
 
 
 @pytest.mark.slow
@@ -18,13 +20,13 @@ def test_loop_tab_calibrates_runs_and_saves(make_napari_viewer, qtbot, wait_for,
     dock.run_button.clicked.emit()  # before T: a message, no worker
     assert "calibrate T first" in dock.status.value
     dock.calibrate_button.clicked.emit()
-    wait_for(qtbot, dock, timeout=120_000)
+    wait_for(qtbot, dock, timeout=PATIENCE_MS)
     assert dock.calibration is not None and dock.calibration_info.value.startswith("T: 45 patterns")
     assert "camera-bound" in dock.calibration_info.tooltip
     dock.iterations.value = 3
     dock.strategy.value = "S1"
     dock.run_button.clicked.emit()
-    wait_for(qtbot, dock, timeout=120_000)
+    wait_for(qtbot, dock, timeout=PATIENCE_MS)
     assert dock.status.value.startswith("3 patterns; E/N measured") and "ms compute" in dock.status.value
     zstacks = viewer.layers["loop: z-stack under the masks"]
     labels = viewer.layers["loop: E/N/O followed"]
@@ -63,11 +65,11 @@ def test_pymmcore_widgets_dock_against_the_simulated_core(make_napari_viewer, qt
     core.setSLMImage(np.full((1080, 1920), 255, np.uint8))
     core.displaySLMImage()
     exposure.spinBox.setValue(20.0)
-    qtbot.waitUntil(lambda: core.getExposure() == 20.0, timeout=5000)
+    qtbot.waitUntil(lambda: core.getExposure() == 20.0, timeout=PATIENCE_MS)
     assert camera.get_exposure() == 20.0
-    with qtbot.waitSignal(core.events.imageSnapped, timeout=30_000):
+    with qtbot.waitSignal(core.events.imageSnapped, timeout=PATIENCE_MS):
         snap.click()
-    qtbot.waitUntil(lambda: camera.sample_frames == 1, timeout=30_000)
+    qtbot.waitUntil(lambda: camera.sample_frames == 1, timeout=PATIENCE_MS)
     image = core.getImage()
     assert image.shape == camera.sensor_shape() and image.max() > 0
     core.unloadAllDevices()
@@ -93,14 +95,14 @@ def test_napari_micromanager_window_drives_the_simulated_core(make_napari_viewer
     core.setSLMImage(dark)
     core.displaySLMImage()
     core.snap()
-    qtbot.waitUntil(lambda: "preview" in viewer.layers, timeout=30_000)
+    qtbot.waitUntil(lambda: "preview" in viewer.layers, timeout=PATIENCE_MS)
     under_dark = np.asarray(viewer.layers["preview"].data, float)
     assert under_dark.shape == camera.sensor_shape()
     core.setSLMImage(np.full((1080, 1920), 255, np.uint8))
     core.displaySLMImage()
     core.snap()
     qtbot.waitUntil(lambda: np.asarray(viewer.layers["preview"].data, float).mean() > under_dark.mean() + 1,
-                    timeout=30_000)
+                    timeout=PATIENCE_MS)
     window._cleanup()
     assert core.getSLMDevice() and core.getCameraDevice()  # not unloaded: the window does not own the core
     core.unloadAllDevices()

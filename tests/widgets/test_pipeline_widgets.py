@@ -9,6 +9,8 @@ from napari_vlfe.widgets._common import META
 from napari_vlfe.widgets._imaging import CalibrationWidget, ReconstructionWidget
 from napari_vlfe.widgets._masks import MaskWidget
 
+from .conftest import PATIENCE_MS
+
 pytestmark = pytest.mark.gui
 
 
@@ -391,7 +393,7 @@ def test_a_flood_of_progress_reports_shows_the_newest_without_nesting(viewer, qt
     depths = []
     widget.progress_bar.changed.connect(lambda *_: depths.append(len(traceback.extract_stack())))
     widget._start()
-    qtbot.waitUntil(lambda: widget.progress_bar.label == "report 300", timeout=30_000)
+    qtbot.waitUntil(lambda: widget.progress_bar.label == "report 300", timeout=PATIENCE_MS)
     assert widget.progress_bar.value == 300
     widget.gate.set()
     wait_for(qtbot, widget)

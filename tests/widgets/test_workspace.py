@@ -13,6 +13,8 @@ from qtpy.QtCore import QPoint, Qt
 from napari_vlfe.widgets._common import META
 from napari_vlfe.widgets._workspace import TABS, Workspace, open_workspace
 
+from .conftest import PATIENCE_MS
+
 pytestmark = pytest.mark.gui
 
 WINDOW = (1600, 1000)
@@ -27,12 +29,12 @@ def shown_viewer(make_napari_viewer):
 
 def _workspace(viewer, qtbot) -> Workspace:
     dock, workspace = viewer.window.add_plugin_dock_widget("napari-vlfe", "Workspace")
-    qtbot.waitUntil(lambda: workspace._placed, timeout=5000)
+    qtbot.waitUntil(lambda: workspace._placed, timeout=PATIENCE_MS)
     qtbot.wait(100)
     return workspace
 
 
-def _press(qtbot, step, button="run_button", timeout=120_000):
+def _press(qtbot, step, button="run_button", timeout=PATIENCE_MS):
     """Click a step's button as a user does, and wait while it computes."""
     getattr(step, button).native.click()
     if button == "run_button" and step.worker is not None:
@@ -361,7 +363,7 @@ def test_warm_up_pays_first_use_and_leaves_nothing_behind(shown_viewer, qtbot):
     added = []
     shown_viewer.layers.events.inserted.connect(lambda e: added.append((e.value.name, e.value.units)))
     workspace = _workspace(shown_viewer, qtbot)
-    qtbot.waitUntil(lambda: workspace.warmed_up, timeout=30_000)
+    qtbot.waitUntil(lambda: workspace.warmed_up, timeout=PATIENCE_MS)
     qtbot.wait(100)
     assert list(shown_viewer.layers) == [own]
     names = [n for n, _ in added]

@@ -7,6 +7,8 @@ import pytest
 
 from napari_vlfe.core.io.loop_records import export_nwb, is_loop_session, load_loop_session, save_loop_session
 
+pytestmark = pytest.mark.xdist_group("loop")
+
 
 @pytest.fixture(scope="module")
 def saved(loop_run, tmp_path_factory):

@@ -33,4 +33,12 @@ def edited(data: dict, path: str, value):
     return out
 
 
-DELETE = object()
+class _Delete:
+    """The sentinel "remove this field"; its repr names it (test ids must be the same in every
+    process: pytest-xdist's workers compare what they collected)."""
+
+    def __repr__(self):
+        return "DELETE"
+
+
+DELETE = _Delete()

@@ -9,6 +9,9 @@ OUT ?= out
 # the suite in this process alone (a debugger, a print, one failing test)
 PYTEST_WORKERS ?= 2
 PYTEST_PARALLEL := $(if $(filter 0,$(PYTEST_WORKERS)),,-n $(PYTEST_WORKERS) --dist loadgroup)
+# one BLAS/OpenMP thread per test process (and per dask worker it starts): two processes on two cores,
+# not four threads spinning on two (numba runs on one thread in the tests too: tests/conftest.py)
+TEST_THREADS := OPENBLAS_NUM_THREADS=1 OMP_NUM_THREADS=1 MKL_NUM_THREADS=1
 
 .PHONY: demo test test-fast lint mypy-baseline system-deps venv benchmarks screenshot clean
 
@@ -43,10 +46,10 @@ mypy-baseline: $(STAMP)
 
 # the whole suite (what CI runs); test-fast: all but the slow and cluster tests, for development
 test: system-deps $(STAMP) lint
-	@$(PY) -m pytest -q $(PYTEST_PARALLEL)
+	@$(TEST_THREADS) $(PY) -m pytest -q $(PYTEST_PARALLEL)
 
 test-fast: system-deps $(STAMP)
-	@$(PY) -m pytest -q $(PYTEST_PARALLEL) -m "not slow and not cluster"
+	@$(TEST_THREADS) $(PY) -m pytest -q $(PYTEST_PARALLEL) -m "not slow and not cluster"
 
 benchmarks: $(STAMP)
 	@$(PY) -m benchmarks.run_all

@@ -10,6 +10,12 @@ import pytest
 ROOT = Path(__file__).resolve().parents[1]
 
 
+def pytest_collection_modifyitems(config, items):
+    """The slow tests first (stable otherwise): with two test processes the long ones start early
+    and the many short ones fill in around them, instead of one long test ending the run alone."""
+    items.sort(key=lambda item: item.get_closest_marker("slow") is None)
+
+
 @pytest.fixture(autouse=True, scope="session")
 def _one_numba_thread():
     """Numba's parallel threads collapse on a loaded 2-core machine; tests run on one."""

@@ -10,6 +10,15 @@ import pytest
 ROOT = Path(__file__).resolve().parents[1]
 
 
+def pytest_ignore_collect(collection_path, config):
+    """With ``-m "... and not gui"`` the widget tests are not even imported (their modules import
+    Qt, magicgui and napari's window: seconds on a busy machine, for tests that would be deselected)."""
+    clauses = [c.strip() for c in (config.getoption("markexpr") or "").split(" and ")]
+    if "not gui" in clauses and collection_path.name == "widgets" and collection_path.parent == Path(__file__).parent:
+        return True
+    return None
+
+
 def pytest_collection_modifyitems(config, items):
     """The slow tests first (stable otherwise): with two test processes the long ones start early
     and the many short ones fill in around them, instead of one long test ending the run alone."""

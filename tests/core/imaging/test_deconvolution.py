@@ -189,5 +189,6 @@ def test_no_bright_frame_on_a_uniform_background(point_stack):
     assert np.abs(rim_over_centre(zero) - 1).max() > 0.3  # the zero boundary's faces are off
     ratio = rim_over_centre(lateral)[2:-2]  # the planes of the slab
     assert ratio.max() <= 1.05 and ratio.min() >= 0.9  # no frame: faces as bright as the centre
-    on_dask = richardson_lucy_dask(observed, psf, 30, chunks=(8, 8))
-    assert np.allclose(on_dask, lateral, rtol=1e-4, atol=1e-5 * observed.max())
+    # the dask twin with the same boundary, over fewer iterations (its tiles are many and small)
+    on_dask = richardson_lucy_dask(observed, psf, 10, chunks=(8, 8))
+    assert np.allclose(on_dask, richardson_lucy(observed, psf, 10), rtol=1e-4, atol=1e-5 * observed.max())

@@ -100,7 +100,7 @@ def test_tiles_under_a_quarter_of_the_working_set(large_frame):
     import distributed
 
     psf, lightfield = large_frame
-    n_iter = 8
+    n_iter = 4  # the working set is the model's and the arrays', reached in the first iteration
     # 1. the whole frame in a fresh worker process: its working set above the process at rest
     with distributed.LocalCluster(n_workers=1, threads_per_worker=1, processes=True, memory_limit=0,
                                   dashboard_address=None) as cluster, distributed.Client(cluster) as client:

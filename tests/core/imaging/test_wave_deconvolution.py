@@ -162,12 +162,13 @@ def test_tiles_on_a_cluster_equal_the_whole_frame(guv_dir, dask_client):
     truth = np.zeros(model.volume_shape, dtype=np.float32)
     truth[rng.integers(0, 3, 60), rng.integers(0, model.volume_shape[1], 60), rng.integers(0, model.volume_shape[2], 60)] = 1
     lf = _lightfield(model, model.forward(truth), side)
-    whole = wave_richardson_lucy(lf, psf, 12).data
-    threaded = wave_richardson_lucy_dask(lf, psf, 12, tile_lenslets=(8, 8))
+    # six iterations: a halo that missed a neighbour's light would show in the first
+    whole = wave_richardson_lucy(lf, psf, 6).data
+    threaded = wave_richardson_lucy_dask(lf, psf, 6, tile_lenslets=(8, 8))
     # the lattice extended by K // 2 = 4 lenslets each side (32) in tiles of 8; the field of view cut from it
     assert threaded.data.chunks[1] == (8, 16, 16, 8)
     assert np.abs(threaded.data.compute() - whole).max() <= 1e-5 * whole.max()
-    tiled = wave_richardson_lucy_dask(lf, psf, 12, tile_lenslets=(8, 8), client=dask_client)
+    tiled = wave_richardson_lucy_dask(lf, psf, 6, tile_lenslets=(8, 8), client=dask_client)
     result = dask_client.compute(tiled.data).result()
     assert tiled.grid.shape == whole.shape
     assert np.abs(result - whole).max() <= 1e-5 * whole.max()

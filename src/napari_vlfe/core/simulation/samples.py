@@ -122,7 +122,9 @@ def shadowed_target(side: OpticalSide | None = None):
     (S1 lights N as well, S2 does not)."""
     from napari_vlfe.core.optics.rays import RayBundle
 
-    side = paper_60x_setup().illumination if side is None else side
+    if side is None:
+        side = paper_60x_setup().illumination
+        assert side is not None  # the paper's preset has both sides
     grid = VolumeGrid.centred(np.linspace(-10, 10, 5), 12, 12, 6.0, 6.0)
     labels = np.zeros(grid.shape, np.uint8)
     labels[3, 5:7, 5:7] = LABEL_E

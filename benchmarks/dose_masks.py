@@ -339,7 +339,9 @@ a ray, so every budget holds; rounding to nearest can exceed a budget (the colum
 ## Accuracy and time per scene
 
 """ + "\n\n".join(sections) + "\n"
-    return write_text_atomic(docs / "dose_masks.md", text)
+    from .beam_transport import with_section_kept
+
+    return write_text_atomic(docs / "dose_masks.md", with_section_kept(docs / "dose_masks.md", text))
 
 
 def main(argv=None) -> None:

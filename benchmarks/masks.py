@@ -251,7 +251,9 @@ non-zero voxels.
 ## Accuracy and time per scene
 
 """ + "\n\n".join(tables) + "\n"
-    return write_text_atomic(docs / "mask_benchmark.md", text)
+    from .beam_transport import with_section_kept
+
+    return write_text_atomic(docs / "mask_benchmark.md", with_section_kept(docs / "mask_benchmark.md", text))
 
 
 def main(argv=None) -> None:

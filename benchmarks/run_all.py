@@ -1,6 +1,7 @@
 """Run every benchmark and reproduction; each writes its tables and plots to docs/."""
 
 from . import (
+    beam_transport,
     calibration,
     closed_loop,
     deconvolution_accuracy,
@@ -38,6 +39,7 @@ def main() -> None:
     fig3_fig7.main()
     print(masks.bench_masks(DOCS))
     print(dose_masks.bench_dose_masks(DOCS))
+    print(beam_transport.bench_beam_transport(DOCS))  # after masks and dose_masks: it adds to their docs
     ui_responsiveness.main()
     closed_loop.main()
 

@@ -16,9 +16,10 @@ from napari_vlfe._paths import sample_data_dir
 from napari_vlfe._tables import format_markdown_table
 from napari_vlfe.core.grid import VolumeGrid
 from napari_vlfe.core.io.atomic import write_text_atomic
+from napari_vlfe.core.optics.beams import aperture_diffraction_sigma
 from napari_vlfe.core.optics.rays import RayBundle
 from napari_vlfe.core.optics.sampling import MicrolensArray, Objective, OpticalSide, PixelDevice
-from napari_vlfe.core.simulation.engine import aperture_diffraction_sigma, simulate
+from napari_vlfe.core.simulation.engine import simulate
 from napari_vlfe.core.simulation.samples import poisson_disk_points
 from napari_vlfe.core.simulation.scene import Scene, Sphere, load_scene
 

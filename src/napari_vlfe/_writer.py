@@ -37,11 +37,23 @@ def write_dmd_frames(path: str, data, meta: dict) -> list[str]:
         raise ValueError("the layer is not an illumination mask (no ray geometry in its metadata)")
     # a mask layer shows the DMD image; the 4D mask it stands for is in its metadata
     mask = info.get("mask", data)
-    frames, exposures_us = mask_to_dmd_frames(np.asarray(mask, dtype=np.float32), rays)
+    # the layer says how its grey levels go onto the mirrors: "down" for a dose mask, whose budgets
+    # rounding to nearest could break
+    rounding = info.get("rounding", "nearest")
+    frames, exposures_us = mask_to_dmd_frames(np.asarray(mask, dtype=np.float32), rays, rounding=rounding)
     target = Path(path)
     if target.suffix.lower() in (".tif", ".tiff"):
+        import json
+
+        from napari_vlfe.core.io.atomic import write_text_atomic
         from napari_vlfe.core.io.volume_io import write_tiff
 
         write_tiff(target, frames.astype(np.uint8) * 255, "QYX")
-        return [str(target)]
+        # the stack's exposures beside it, as the PNG sequence has them: without them bit planes
+        # are not grey levels
+        index = target.with_name(target.stem + "_sequence.json")
+        write_text_atomic(index, json.dumps({"frames": [target.name], "n_frames": int(frames.shape[0]),
+                                             "shape": list(frames.shape[1:]), "rounding": rounding,
+                                             "exposures_us": [int(e) for e in exposures_us]}, indent=2) + "\n")
+        return [str(target), str(index)]
     return [str(p) for p in save_frames(frames, target.parent, prefix=target.stem, exposures_us=exposures_us.tolist())]

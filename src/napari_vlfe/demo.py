@@ -333,11 +333,20 @@ imaging space, S2 there, puts {imaging_s2.metrics.mean_e:.2f} on E and exactly 0
 
 def _stage_dose_masks(ctx: DemoContext) -> None:
     from napari_vlfe._tables import format_markdown_table
-    from napari_vlfe.core.illumination.dose import DOSE_METRIC_HEADER, dose_metrics, open_field_dose, scale_to_budgets
+    from napari_vlfe.core.illumination.dose import (
+        DOSE_METRIC_HEADER,
+        dose_mask,
+        dose_metrics,
+        open_field_dose,
+        scale_to_budgets,
+    )
     from napari_vlfe.core.illumination.feasibility import TARGET_HEADER
     from napari_vlfe.core.illumination.masks import compute_mask
+    from napari_vlfe.core.illumination.quantised import quantise_dose_mask
+    from napari_vlfe.core.illumination.transport import transport_matrix
     from napari_vlfe.core.io.atomic import write_text_atomic
     from napari_vlfe.core.optics.mla2 import Mla2Geometry, frame_to_mask
+    from napari_vlfe.core.simulation.engine import simulated_dose
     from napari_vlfe.device.frames import mask_to_bitplanes
 
     labels, grid, illumination, masks, B = ctx.state["masks"]
@@ -352,15 +361,34 @@ def _stage_dose_masks(ctx: DemoContext) -> None:
                                           objective=objective, feasibility=objective == "light", transport=B)
         solved = results[objective].solver
         rows.append([f"dose, {objective} ({solved.method})", f"{solved.time_s:.3f}"] + solved.metrics.as_row())
-    mask = results["light"].mask
-    write_tiff(ctx.out / "mask_dose.tif", mask, "QQYX")
-    # on the mirrors: six bit planes, rounded down so that no ray gets more than its share
+    line_plan = results["light"].mask
+    # the plan the user gets: on the pixels' beams (B_beam, the simulator's diffraction model), with
+    # 3 % headroom for its quadrature (q = 8 against the converged q = 16: docs/dose_masks.md), on
+    # the rays the mirrors show, then as 6 bit planes rounded down and repaired
+    start = time.perf_counter()
+    B_beam = transport_matrix(labels, grid, illumination, 0.9, model="beam")
+    t_beam = time.perf_counter() - start
+    margin = 0.03
+    beam_result = dose_mask(B_beam, dose, budget, margin=margin)
     geometry = Mla2Geometry.nominal(illumination)
-    planes, weights = mask_to_bitplanes(mask, geometry, 6, "down")
     index = geometry.pixel_rays()
-    shown = sum(w * frame_to_mask(p, geometry, index)[0] for p, w in zip(planes, weights))
-    on_mirrors = dose_metrics(B, shown, dose, budget)
-    rows.append(["dose, light, as 6 bit planes (rounded down)", "-"] + on_mirrors.as_row())
+    down = quantise_dose_mask(B_beam, beam_result.mask, 63, dose, budget, repair=False)
+    repaired = quantise_dose_mask(B_beam, beam_result.mask, 63, dose, budget, margin=margin)
+    planes, weights = mask_to_bitplanes(repaired.mask, geometry, 6, "down")
+    shown = np.sum([w * frame_to_mask(p, geometry, index)[0].astype(np.float64) for p, w in zip(planes, weights)], axis=0)
+    mask = shown.astype(np.float32)
+    write_tiff(ctx.out / "mask_dose.tif", mask, "QQYX")
+    write_tiff(ctx.out / "mask_dose_line_model.tif", line_plan, "QQYX")
+    check = {"labels": labels, "alpha": 0.9, "directions_per_pixel": 16}
+    rows.append(["dose, light (line B), in the simulator", "-"]
+                + simulated_dose(B_beam, line_plan, dose, budget, **check).as_row())
+    rows.append([f"dose, light (beam B, q = {B_beam.directions_per_pixel}, margin {margin:.0%}, {beam_result.method})",
+                 f"{t_beam + beam_result.time_s:.3f}"] + beam_result.metrics.as_row())
+    rows.append(["  as 6 bit planes, rounded down", "-"] + down.metrics.as_row())
+    rows.append([f"  as 6 bit planes, rounded down and repaired ({repaired.raised} levels raised)",
+                 f"{repaired.time_s:.3f}"] + dose_metrics(B_beam, shown, dose, budget).as_row())
+    in_simulator = simulated_dose(B_beam, shown, dose, budget, **check)
+    rows.append(["  those frames in the simulator", "-"] + in_simulator.as_row())
     table = format_markdown_table(["mask", "time (s)"] + DOSE_METRIC_HEADER, rows)
     target_table = format_markdown_table(TARGET_HEADER, [row.as_row() for row in results["light"].targets])
     write_text_atomic(ctx.out / "dose_targets.md", "# Dose masks of the demo scene\n\n" + table + "\n\n## Per target\n\n"
@@ -370,7 +398,14 @@ def _stage_dose_masks(ctx: DemoContext) -> None:
 Every E voxel asks for {dose} F and every N voxel allows at most {budget} F, F = {unit:.1f} being the open-field dose (what
 a voxel of a transparent sample receives with every mirror on). "light" meets every dose with the least total light,
 "weakest" gives the weakest E voxel as much as the budgets allow; S1, S2 and SART are dimmed by the one factor that puts
-their brightest N voxel at the budget. Every figure is B r computed afresh.
+their brightest N voxel at the budget. The first rows are planned on thin lines (B, the paper's model); "in the
+simulator" is what a mask delivers with attenuation + diffraction (the pixels' beams, 16 x 16 sub-rays per pixel).
+The user's mask is planned on the beams (B_beam: {B_beam.matrix.nnz:,} non-zeros against B's {B.matrix.nnz:,}, built in
+{t_beam:.2f} s), on the {illumination.n_rays - beam_result.info["rays_without_pixel"]:,} rays the mirrors show, and shown
+as 6 bit planes: rounded down (every budget kept, doses lost), then repaired level by level where a dose is short and
+every budget has room. On the mirrors, in the simulator: doses met {in_simulator.doses_met}/{in_simulator.n_e},
+budgets {"kept" if in_simulator.budgets_met else "NOT kept"} (weakest E voxel at {in_simulator.weakest_fraction:.3f} of
+its dose).
 
 {table}
 
@@ -379,7 +414,7 @@ needs, and what S2 gives it.
 
 {target_table}
 
-The "light" mask is `mask_dose.tif` (V, U, T, S).
+The mask on the mirrors is `mask_dose.tif` (V, U, T, S), the thin-line plan `mask_dose_line_model.tif`.
 """)
 
 

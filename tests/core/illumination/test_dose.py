@@ -219,7 +219,8 @@ def test_dose_mask_on_the_mirrors(shelled, rounding):
     for k in (2, 4, 8, 16):
         frames = mask_to_equal_frames(result.mask, geometry, k, rounding)
         shown = np.mean([frame_to_mask(frame, geometry)[0] for frame in frames], axis=0)
-        level = np.floor(result.mask * k + 1e-9) if rounding == "down" else np.rint(result.mask * k)
+        # down: a value within float32's precision of a level (4 epsilons) is that level
+        level = np.floor(result.mask * k * (1 + 4 * 2.0**-23) + 1e-9) if rounding == "down" else np.rint(result.mask * k)
         assert np.allclose(shown, level / k, atol=1e-6)
         metrics = dose_metrics(B, shown, 0.1, 0.02)
         if rounding == "down":

@@ -131,3 +131,44 @@ def test_bad_input_is_named(small_scene):
     fewer = np.where(labels == 2, 0, labels).astype(np.uint8)
     with pytest.raises(ValueError, match="rows"):
         compute_mask(labels, grid, rays, "SART", transport=transport_matrix(fewer, grid, rays, 0.8))
+
+
+@pytest.mark.parametrize("case", ["spheres", "all E", "random alpha 0.8"])
+def test_sart_says_converged_only_at_the_bounded_least_squares_optimum(small_scene, case):
+    """An outside check found monotone SART stopping 6-57 % above scipy's lsq_linear optimum while
+    saying converged (after 1 iteration with a volume full of E). Now ``converged`` means the
+    projected gradient is small: wherever SART says so its residual is the optimum's, and where it
+    is not at the optimum it says not."""
+    from napari_vlfe.core.illumination.solvers import OPTIMALITY_TOL, sart
+
+    labels, grid, rays = small_scene
+    if case == "all E":
+        labels = np.ones_like(labels)
+    elif case == "random alpha 0.8":
+        labels = np.random.default_rng(3).choice([0, 1, 2], labels.shape, p=[0.6, 0.2, 0.2]).astype(np.uint8)
+    B = transport_matrix(labels, grid, rays, alpha=0.8)
+    v = B.target
+    reached = sparse.csc_matrix(B.matrix)[:, np.flatnonzero(np.diff(sparse.csc_matrix(B.matrix).indptr))].astype(np.float64)
+    optimum = lsq_linear(reached, v, bounds=(0, 1), tol=1e-12, lsmr_tol="auto", max_iter=10000)
+    best = np.linalg.norm(reached @ optimum.x - v)
+    for n_iter in (1, 50, 2000):
+        result = sart(B, n_iter=n_iter)
+        residual = np.linalg.norm(B.matrix @ result.r - v)
+        assert result.stopped and np.isfinite(result.optimality)
+        if result.converged:
+            assert result.optimality <= OPTIMALITY_TOL
+            assert residual <= best * 1.01 + 1e-9, (case, n_iter)
+        if residual > best * 1.05 + 1e-6:
+            assert not result.converged, (case, n_iter, residual, best)
+
+
+def test_a_warm_start_never_lights_rays_outside_the_pupil(small_scene):
+    from napari_vlfe.core.illumination.solvers import projected_fista, sart
+
+    labels, grid, rays = small_scene
+    B = transport_matrix(labels, grid, rays, alpha=0.8)
+    outside = ~np.repeat(rays.pupil().ravel(), rays.n_t * rays.n_s)
+    assert outside.any()
+    for solver in (sart, projected_fista):
+        result = solver(B, n_iter=3, x0=np.ones(rays.n_rays))
+        assert result.r[outside].max() == 0.0, solver.__name__

@@ -4,6 +4,7 @@ import numpy as np
 import pytest
 
 from napari_vlfe.core.grid import VolumeGrid
+from napari_vlfe.core.optics.beams import aperture_diffraction_sigma, beam_kernel
 from napari_vlfe.core.optics.presets import paper_60x_setup
 from napari_vlfe.core.optics.rays import RayBundle
 from napari_vlfe.core.simulation import engine as sim
@@ -36,7 +37,7 @@ def _forbid(monkeypatch, name):
 
 
 def test_geometric_scene_runs_no_other_effect(setup, grid, monkeypatch):
-    for name in ("_log_transmission", "_blur_planes", "_beam_planes", "cell_slopes", "_rerecord", "_camera_noise"):
+    for name in ("_log_transmission", "_blur_planes", "_beam_planes", "beam_sub_rays", "_rerecord", "_camera_noise"):
         _forbid(monkeypatch, name)
     result = simulate(_scene(setup, grid))
     assert set(result.timings_s) == {"mask", "geometric"}
@@ -85,7 +86,7 @@ def test_diffraction_spreads_light_and_keeps_energy(setup, grid):
     n = RayBundle.from_side(side).n_directions
     k_max = side.objective.numerical_aperture / side.objective.immersion_index
     q = 3
-    sigma_k = sim.aperture_diffraction_sigma(side)
+    sigma_k = aperture_diffraction_sigma(side)
     # the sub-direction medians per axis, by sampling the box-Gaussian distribution independently
     rng = np.random.default_rng(0)
     draws = rng.uniform(-k_max / n, k_max / n, 400_000) + rng.normal(0, sigma_k, 400_000)
@@ -107,13 +108,13 @@ def test_beam_kernel_is_a_box_and_gaussian_integrated_over_cells():
     x = np.arange(-12, 12 + fine / 2, fine)
     density = np.convolve((np.abs(x) <= box / 2).astype(float), np.exp(-0.5 * (x / sigma) ** 2), mode="same")
     density /= density.sum()
-    kernel = sim.beam_kernel(cell, box, sigma)
+    kernel = beam_kernel(cell, box, sigma)
     half = kernel.size // 2
     brute = [density[np.abs(x - o * cell) < cell / 2].sum() for o in range(-half, half + 1)]
     assert kernel.sum() == pytest.approx(1.0)
     assert np.allclose(kernel, brute, atol=2e-3)
     # no Gaussian: the box's overlap with each cell, exactly
-    assert np.allclose(sim.beam_kernel(1.0, 2.0, 0.0), [0, 0.25, 0.5, 0.25, 0])
+    assert np.allclose(beam_kernel(1.0, 2.0, 0.0), [0, 0.25, 0.5, 0.25, 0])
 
 
 def test_oblique_beams_widen_as_their_slope_cell():

@@ -92,9 +92,10 @@ class _LP:
 
 
 def _build_lp(transport: TransportMatrix, d_abs: np.ndarray, b_abs: np.ndarray, objective: str,
-              dose_priority: float | None) -> _LP:
+              dose_priority: float | None, showable: np.ndarray | None = None) -> _LP:
     """The LP of ``objective`` over the rays that reach an E voxel with a dose (no other ray helps:
-    it only adds light, and light on N) and the N voxels with a finite budget.
+    it only adds light, and light on N), among the ``showable`` ones (flat bool over the rays,
+    default all), and the N voxels with a finite budget.
 
     Built from B's CSC arrays by slicing, without general sparse indexing (which copies B several
     times at the paper's scale)."""
@@ -120,6 +121,8 @@ def _build_lp(transport: TransportMatrix, d_abs: np.ndarray, b_abs: np.ndarray, 
     hits = np.append(is_dose_row[B.indices].astype(np.int64), 0)
     per_column = np.add.reduceat(hits, B.indptr[:-1]) if B.shape[1] else np.zeros(0, np.int64)
     per_column[np.diff(B.indptr) == 0] = 0
+    if showable is not None:
+        per_column[~showable] = 0  # a ray no mirror shows is no variable: it stays off
     active = np.flatnonzero(per_column > 0)
     starts, ends = B.indptr[active], B.indptr[active + 1]
     lengths = ends - starts

@@ -34,7 +34,7 @@ from napari_vlfe.core.optics.rays import RayBundle
 from napari_vlfe.core.progress import ProgressCallback, report
 
 __all__ = ["DOSE_OBJECTIVES", "DOSE_METHODS", "DoseMetrics", "DoseResult", "open_field_dose", "dose_mask",
-           "dose_metrics", "scale_to_budgets", "row_values"]
+           "dose_metrics", "scale_to_budgets", "row_values", "showable_rays"]
 
 #: "light": the least total light with every dose met; "weakest": the strongest weakest E voxel
 DOSE_OBJECTIVES = ("light", "weakest")
@@ -168,16 +168,23 @@ DOSE_METRIC_HEADER = ["min dose at E", "mean dose at E", "CV at E", "doses met",
                       "total light"]
 
 
-def dose_metrics(transport: TransportMatrix, mask, dose, budget) -> DoseMetrics:
+def dose_metrics(transport: TransportMatrix, mask, dose, budget, light=None) -> DoseMetrics:
     """Doses v = B r at E and N in fractions of F, against the required doses and the budgets.
 
-    ``v`` is computed with scipy's own sparse product in float64, not the solvers' kernels."""
+    ``v`` is computed with scipy's own sparse product in float64, not the solvers' kernels; or,
+    with ``light`` (per row of B, B's units), taken from elsewhere: e.g. the simulator's light at
+    B's voxels (:func:`~napari_vlfe.core.simulation.engine.simulated_dose`)."""
     r = mask_rays(transport, mask)
     B = transport.matrix
     d = _per_row("dose", dose, transport, LABEL_E, allow_inf=False)
     b = _per_row("budget", budget, transport, LABEL_N, allow_inf=True)
     unit = open_field_dose(transport.grid, transport.rays)
-    v = (sparse.csr_matrix(B) @ r) / unit
+    if light is None:
+        v = (sparse.csr_matrix(B) @ r) / unit
+    else:
+        v = np.asarray(light, dtype=np.float64).ravel() / unit
+        if v.shape != (B.shape[0],):
+            raise ValueError(f"light must hold one value per row of B ({B.shape[0]}), got {np.shape(light)}")
     is_e, is_n = transport.row_class == LABEL_E, transport.row_class == LABEL_N
     v_e, v_n = v[is_e], v[is_n]
     wanted = d > 0
@@ -246,6 +253,8 @@ def dose_mask(
     max_iter: int = 4000,
     time_limit_s: float | None = None,
     dose_priority: float | None = None,
+    mirrors="nominal",
+    margin: float = 0.0,
     progress: ProgressCallback = None,
 ) -> DoseResult:
     """A continuous mask r in [0, 1] that gives every E voxel its dose and keeps every N voxel
@@ -275,6 +284,17 @@ def dose_mask(
     dose_priority : float, optional
         ``"light"`` only: the light one whole missing dose of one E voxel is worth; default the
         number of rays that reach E (all of them on), so a dose is met wherever it can be.
+    mirrors : "nominal", Mla2Geometry, bool array (V, U, T, S) or None
+        Which rays the DMD can show: only those are variables, so a planned dose is one the device
+        can deliver. ``"nominal"`` (default): MLA2's nominal geometry on the side's DMD
+        (:meth:`~napari_vlfe.core.optics.mla2.Mla2Geometry.nominal`; at the paper's 60x set-up
+        7,112 of 779,240 rays fall between pixels); a geometry (a measured one) or a mask of the
+        showable rays; None: every ray (the paper's idealisation). ``info["rays_without_pixel"]``
+        says how many rays were left out.
+    margin : float
+        Headroom on every dose, a fraction: the LP asks for ``(1 + margin) d``, the metrics judge
+        against d. For what the plan's model leaves out (B_beam's quadrature against the converged
+        beam, a calibration's error); its price in light is in ``docs/dose_masks.md``.
 
     Returns
     -------
@@ -324,13 +344,16 @@ def dose_mask(
         raise ValueError(f"tol must be a number in (0, 1), got {tol!r}")
     if isinstance(max_iter, bool) or int(max_iter) != max_iter or max_iter < 1:
         raise ValueError(f"max_iter must be a positive integer, got {max_iter!r}")
+    if isinstance(margin, bool) or not isinstance(margin, (int, float)) or not 0 <= margin < 1:
+        raise ValueError(f"margin must be a fraction in [0, 1), got {margin!r}")
     if dose_priority is not None and not (dose_priority > 0 and math.isfinite(dose_priority)):
         raise ValueError(f"dose_priority must be a positive number, got {dose_priority!r}")
     d = _per_row("dose", dose, transport, LABEL_E, allow_inf=False)
     b = _per_row("budget", budget, transport, LABEL_N, allow_inf=True)
+    showable = showable_rays(transport.rays, mirrors)
     unit = open_field_dose(transport.grid, transport.rays)
     start = time.perf_counter()
-    lp = _build_lp(transport, d * unit, b * unit, objective, dose_priority)
+    lp = _build_lp(transport, d * (1.0 + margin) * unit, b * unit, objective, dose_priority, showable)
     if method == "auto":
         method = "exact" if lp.nnz <= EXACT_NNZ_LIMIT else "pdhg"
     report(progress, 0, 1, f"dose mask ({method})")
@@ -346,9 +369,32 @@ def dose_mask(
     metrics = dose_metrics(transport, r, _d_full(transport, d), _b_full(transport, b))
     value = (metrics.total_light + lp.priority * metrics.missing_dose if objective == "light"
              else metrics.weakest_fraction)
-    info = dict(info, n_active_rays=int(lp.n_rays), lp_shape=lp.shape, lp_nonzeros=lp.nnz, dose_priority=lp.priority)
+    info = dict(info, n_active_rays=int(lp.n_rays), lp_shape=lp.shape, lp_nonzeros=lp.nnz, dose_priority=lp.priority,
+                rays_without_pixel=0 if showable is None else int(showable.size - np.count_nonzero(showable)))
     return DoseResult(r.reshape(transport.rays.shape), objective, method, metrics, float(value), elapsed,
                       int(info.get("iterations", 0)), bool(info.get("converged", False)), info)
+
+
+def showable_rays(rays: RayBundle, mirrors="nominal") -> np.ndarray | None:
+    """The rays a DMD shows, flat bool (V*U*T*S,), for :func:`dose_mask`'s ``mirrors``: a ray shows
+    when at least one mirror lies behind it (:meth:`Mla2Geometry.pixel_rays`); None for every ray."""
+    from napari_vlfe.core.optics.mla2 import Mla2Geometry
+
+    if mirrors is None:
+        return None
+    if isinstance(mirrors, str):
+        if mirrors != "nominal":
+            raise ValueError(f"mirrors must be 'nominal', an Mla2Geometry, a bool mask of the rays or None, got {mirrors!r}")
+        mirrors = Mla2Geometry.nominal(rays)
+    if isinstance(mirrors, Mla2Geometry):
+        if mirrors.rays.shape != rays.shape:
+            raise ValueError(f"mirrors' geometry has rays {mirrors.rays.shape}; B's rays are {rays.shape}")
+        index = mirrors.pixel_rays()
+        return np.bincount(index[index >= 0], minlength=rays.n_rays) > 0
+    shown = np.asarray(mirrors)
+    if shown.shape != rays.shape or shown.dtype != bool:
+        raise ValueError(f"mirrors as an array must be bool of the rays' shape {rays.shape}, got {shown.dtype} {shown.shape}")
+    return shown.ravel()
 
 
 def _d_full(transport: TransportMatrix, d_e: np.ndarray) -> np.ndarray:

@@ -130,6 +130,8 @@ def compute_mask(
     objective: str = "light",
     feasibility: bool = False,
     transport: TransportMatrix | None = None,
+    model: str | None = None,
+    levels: int | None = 63,
     predict: bool = True,
     solver_options: dict | None = None,
     progress: ProgressCallback = None,
@@ -166,6 +168,15 @@ def compute_mask(
         (:func:`~.dose.target_feasibility`, against S2).
     transport : TransportMatrix, optional
         B of these labels, rays and ``alpha`` built before (a benchmark, a comparison): not rebuilt.
+    model : "line", "beam" or None
+        The transport B is built with (:func:`~.transport.transport_matrix`): thin lines, or the
+        pixels' beams (the simulator's ``diffraction`` model). Default: "beam" for "dose", whose
+        promise is the dose that arrives, "line" for the paper's strategies. Ignored with ``transport``.
+    levels : int or None
+        "dose" only: the mask comes out on the mirrors' grey levels, multiples of 1 / ``levels``
+        (63: the 6 bit planes the DMD path shows by default), rounded down and repaired so that every
+        budget holds and the doses are met (:func:`~.quantised.quantise_dose_mask`); the continuous
+        plan stays in ``solver``. None: the continuous plan.
     predict : bool
         Compute B (if needed), v = B r, the metrics and the coverage reference S1. ``False`` with a
         ray cast gives the mask alone, at the cost of the cast.
@@ -225,7 +236,9 @@ def compute_mask(
     transport_s = 0.0
     if transport is None and (predict or strategy in _SOLVED):
         start = time.perf_counter()
-        transport = transport_matrix(labels, grid, rays, alpha, progress=progress)
+        if model is None:
+            model = "beam" if strategy == "dose" else "line"
+        transport = transport_matrix(labels, grid, rays, alpha, model=model, progress=progress)
         transport_s = time.perf_counter() - start
     solver: SolverResult | DoseResult | None = None
     targets = None
@@ -249,6 +262,11 @@ def compute_mask(
 
             dose_result = dose_mask(transport, dose, budget, objective=objective, progress=progress, **options)
             solver, mask = dose_result, dose_result.mask
+            if levels is not None:
+                from napari_vlfe.core.illumination.quantised import quantise_dose_mask
+
+                mask = quantise_dose_mask(transport, mask, levels, dose, budget, margin=options.get("margin", 0.0),
+                                          mirrors=options.get("mirrors", "nominal")).mask
     mask_s = time.perf_counter() - start
     mask = np.asarray(mask, dtype=np.float32)
     if strategy == "dose" and feasibility:

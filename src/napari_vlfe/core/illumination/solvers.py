@@ -18,7 +18,7 @@ from scipy import sparse
 from napari_vlfe.core.illumination.transport import TransportMatrix
 from napari_vlfe.core.progress import ProgressCallback, report
 
-__all__ = ["SolverResult", "sart", "projected_fista"]
+__all__ = ["SolverResult", "sart", "projected_fista", "projected_gradient_norm", "OPTIMALITY_TOL"]
 
 
 @dataclass
@@ -29,7 +29,26 @@ class SolverResult:
     iterations: int
     residuals: list = field(default_factory=list)
     times_s: list = field(default_factory=list)
-    converged: bool = False
+    converged: bool = False  # the optimality measure is below its tolerance (SART); the target was reached (FISTA)
+    optimality: float = math.nan  # RMS Jacobi-scaled projected gradient step (projected_gradient_norm): 0 at the optimum
+    stopped: str = ""  # why the iterations ended
+
+
+#: SART's ``converged``: the projected gradient step (RMS per ray, mask values) at or below this
+OPTIMALITY_TOL = 1e-4
+
+
+def projected_gradient_norm(op, r: np.ndarray, residual: np.ndarray, col_sq: np.ndarray) -> float:
+    """The first-order optimality measure of ``min ||B r - v||^2 / 2, 0 <= r <= 1``: the length of
+    one Jacobi-scaled projected gradient step, ``||r - clip(r - D^-1 g, 0, 1)|| / ||1||`` with
+    ``g = B^T (B r - v)`` and D the squared column norms of B: the RMS change per ray (mask values,
+    0-1) that step would make. Zero exactly at the bounded optimum (KKT), continuous in r (a ray a
+    hair above 0 with a large positive gradient counts as at its bound)."""
+    if r.size == 0:
+        return 0.0
+    g = -op.rmatvec(residual)
+    step = np.clip(r - _safe_inverse(col_sq) * g, 0.0, 1.0) - r
+    return _norm(step) / math.sqrt(r.size)
 
 
 @numba.njit(parallel=True, cache=True, nogil=True)
@@ -113,6 +132,11 @@ def _prepare(transport, target, x0):
         if not np.all(np.isfinite(x0)):
             raise ValueError("x0 must be finite")
         r = np.clip(x0, 0.0, 1.0)
+        rays = getattr(transport, "rays", None)
+        if rays is not None and rays.n_rays == r.size:
+            # rays outside the NA carry no light whatever the warm start says (an S2 mask from
+            # elsewhere, a mask of ones): they stay dark
+            r[~np.repeat(rays.pupil().ravel(), rays.n_t * rays.n_s)] = 0.0
     return B, v, r
 
 
@@ -176,6 +200,7 @@ def sart(
     x0=None,
     tol: float = 0.0,
     monotone: bool = True,
+    optimality_tol: float = OPTIMALITY_TOL,
     progress: ProgressCallback = None,
 ) -> SolverResult:
     """SART for v = B r with r clamped to [0, 1] (paper: 500 iterations).
@@ -198,6 +223,11 @@ def sart(
         residual, not the plain one: on opaque paths and thick N layers in front of E the plain
         residual rose (an outside review measured 9.9 -> 16.7 and 136.8 -> 289) and light went onto N.
         ``False`` is the paper's plain SART.
+    optimality_tol : float
+        ``converged`` is True only where the relative projected gradient
+        (:func:`projected_gradient_norm`, in ``optimality``) is at or below this at the end; a stall
+        of the monotone step or a small change of the residual alone stops the iterations but is
+        not convergence (``stopped`` says which ended them).
 
     Notes
     -----
@@ -250,7 +280,9 @@ def sart(
                 break
             scale *= 0.5
         if monotone and norm_next > norm:
-            result.converged = True  # no step lowers the residual: a stationary point of the box problem
+            # no SART step lowers the plain residual: SART's direction is not its descent direction
+            # here, which is no proof of an optimum (the projected gradient below says how far)
+            result.stopped = "no step lowers the residual"
             break
         change = abs(norm - norm_next)
         r, residual, norm = r_next, residual_next, norm_next
@@ -258,10 +290,14 @@ def sart(
         result.residuals.append(norm)
         result.times_s.append(time.perf_counter() - start)
         if tol > 0 and change <= tol * max(norm, 1e-300):
-            result.converged = True
+            result.stopped = "residual change below tol"
             break
         if k % 10 == 0:
             report(progress, k, int(n_iter), "SART")
+    else:
+        result.stopped = "n_iter reached"
+    result.optimality = projected_gradient_norm(op, r, residual, problem.col_sq)
+    result.converged = bool(result.optimality <= optimality_tol)
     r_full = r_full.copy()
     r_full[active] = r
     result.r = r_full
@@ -363,12 +399,17 @@ def projected_fista(
         result.iterations = k + 1
         if target_residual is not None and norm <= target_residual:
             result.converged = True
+            result.stopped = "target residual reached"
             break
         if tol > 0 and norm_trial <= previous and abs(previous - norm) <= tol * max(previous, 1e-300):
             result.converged = True
+            result.stopped = "residual change below tol"
             break
         if k % 10 == 0:
             report(progress, k, int(n_iter), "projected FISTA")
+    else:
+        result.stopped = "n_iter reached"
+    result.optimality = projected_gradient_norm(op, r, v - Br_r, problem.col_sq)
     r_full[active] = r
     result.r = r_full
     return result

@@ -24,7 +24,13 @@ from napari_vlfe.core.labels import LABEL_E, check_labels
 from napari_vlfe.core.optics.rays import RayBundle
 from napari_vlfe.core.progress import ProgressCallback, report
 
-__all__ = ["TransportMatrix", "transport_matrix"]
+__all__ = ["TransportMatrix", "transport_matrix", "TRANSPORT_MODELS", "BEAM_DIRECTIONS_PER_PIXEL"]
+
+#: the transport models: thin lines through the lenslet centres, or the pixels' beams
+TRANSPORT_MODELS = ("line", "beam")
+#: sub-rays per axis of a beam in B_beam by default (the planned doses' convergence in q:
+#: ``docs/dose_masks.md``)
+BEAM_DIRECTIONS_PER_PIXEL = 8
 
 
 @dataclass
@@ -36,6 +42,8 @@ class TransportMatrix:
     row_class: np.ndarray  # LABEL_E or LABEL_N per row
     rays: RayBundle
     grid: VolumeGrid
+    model: str = "line"  # "line": thin rays through the lenslet centres; "beam": the pixels' beams
+    directions_per_pixel: int = 1  # sub-rays per axis of each beam ("beam" only)
 
     @property
     def target(self) -> np.ndarray:
@@ -130,9 +138,11 @@ def transport_matrix(
     chunk_directions: int | None = None,
     client=None,
     path: str = "auto",
+    model: str = "line",
+    directions_per_pixel: int | None = None,
     progress: ProgressCallback = None,
 ) -> TransportMatrix:
-    """Build B for a labelled volume.
+    """Build B for a labelled volume, of thin rays or of the pixels' beams.
 
     Parameters
     ----------
@@ -149,7 +159,17 @@ def transport_matrix(
     path : "auto", "voxel" or "ray"
         Find the (ray, voxel) pairs from the labelled voxels' side (cost grows with E and N voxels)
         or by walking every ray (cost grows with rays x planes); both give the same B, "auto"
-        takes the cheaper by an estimate.
+        takes the cheaper by an estimate. ("line" only.)
+    model : "line" or "beam"
+        ``"line"``: each ray a thin line through its lenslet's centre (the paper's model, the fast
+        approximation). ``"beam"``: each ray the beam of its DMD pixel, the model of the
+        simulator's ``diffraction`` effect (:mod:`~napari_vlfe.core.optics.beams`): the pixel's
+        cell of directions widened by the aperture's diffraction, ``directions_per_pixel``
+        sub-rays per axis, each spread over the lenslet aperture in every plane. What the beam
+        model costs and what it changes in the delivered dose: ``docs/dose_masks.md``.
+    directions_per_pixel : int, optional
+        ``"beam"`` only: sub-rays per axis over each pixel's cell (1-16); default
+        :data:`BEAM_DIRECTIONS_PER_PIXEL`, the order at which the planned doses converge.
 
     Returns
     -------
@@ -185,7 +205,19 @@ def transport_matrix(
     [1.0, 0.5, 0.25, 0.125]
     """
     labels = check_labels(labels, grid)
+    if model not in TRANSPORT_MODELS:
+        raise ValueError(f"model must be one of {TRANSPORT_MODELS}, got {model!r}")
+    if model == "line" and directions_per_pixel not in (None, 1):
+        raise ValueError(f"directions_per_pixel is for model='beam'; thin lines have 1, got {directions_per_pixel!r}")
     rows = transport_rows(labels, grid, rays, alpha, alpha_n, path)
+    if model == "beam":
+        from napari_vlfe.core.illumination._beam import beam_matrix
+
+        if client is not None or chunk_directions is not None:
+            raise ValueError("model='beam' is built on this machine's threads: leave chunk_directions and client unset")
+        q = BEAM_DIRECTIONS_PER_PIXEL if directions_per_pixel is None else directions_per_pixel
+        matrix = beam_matrix(labels, grid, rays, rows.row_of_voxel, rows.log_alpha, rows.planes, q, progress)
+        return TransportMatrix(matrix, rows.voxel_index, rows.row_class, rays, grid, "beam", int(q))
     n_dirs = rays.n_directions
     report(progress, 0, 1, "transport matrix B")
     if chunk_directions is None and client is None:

@@ -60,13 +60,14 @@ from napari_vlfe.core.illumination.raycast import raycast_masks
 from napari_vlfe.core.illumination.traversal import DEPOSIT, walk_rays
 from napari_vlfe.core.labels import LABEL_E, LABEL_N, LABEL_O
 from napari_vlfe.core.metrics import contrast_ratio
-from napari_vlfe.core.optics.rays import RayBundle, cell_slopes, lenslet_index
+from napari_vlfe.core.optics.beams import beam_kernel, beam_sub_rays
+from napari_vlfe.core.optics.rays import RayBundle, lenslet_index
 from napari_vlfe.core.optics.sampling import OpticalSide
 from napari_vlfe.core.progress import ProgressCallback, report
-from napari_vlfe.core.simulation.scene import Scene, scene_labels
+from napari_vlfe.core.simulation.scene import Effect, Scene, scene_labels
 from napari_vlfe.core.simulation.wave import wave_illumination
 
-__all__ = ["IlluminationMetrics", "SimulationResult", "simulate", "aperture_diffraction_sigma", "beam_kernel", "focus_mask", "light_field_focus_psf"]
+__all__ = ["IlluminationMetrics", "SimulationResult", "simulate", "simulated_dose", "focus_mask", "light_field_focus_psf"]
 
 
 # --- effects ------------------------------------------------------------------------------------
@@ -108,33 +109,6 @@ def _transport(intensity, scene: Scene, rays: RayBundle, log_alpha: np.ndarray |
     return light.reshape(grid.shape)
 
 
-def _box_gauss_cdf(x, box_um, sigma_um):
-    """CDF of a box of width ``box_um`` convolved with a Gaussian of ``sigma_um`` (unit area)."""
-    def ramp(y):  # integral of the Gaussian's CDF: y Phi(y / sigma) + sigma phi(y / sigma)
-        if sigma_um <= 0:
-            return np.maximum(y, 0.0)
-        from scipy.special import ndtr
-
-        r = y / sigma_um
-        return y * ndtr(r) + sigma_um * np.exp(-0.5 * r * r) / math.sqrt(2 * math.pi)
-
-    if box_um <= 0:
-        from scipy.special import ndtr
-
-        return ndtr(x / sigma_um) if sigma_um > 0 else (x >= 0).astype(np.float64)
-    return (ramp(x + box_um / 2) - ramp(x - box_um / 2)) / box_um
-
-
-def beam_kernel(cell_um: float, box_um: float, sigma_um: float) -> np.ndarray:
-    """1D kernel of a box (width ``box_um``) convolved with a Gaussian (``sigma_um``), integrated
-    exactly over cells of width ``cell_um`` centred on offsets 0, +-1, ...: sums to 1."""
-    half = int(math.ceil((box_um / 2 + 5 * sigma_um) / cell_um)) + 1
-    offsets = np.arange(-half, half + 1) * cell_um
-    weights = _box_gauss_cdf(offsets + cell_um / 2, box_um, sigma_um) - _box_gauss_cdf(offsets - cell_um / 2, box_um,
-                                                                                      sigma_um)
-    return weights / weights.sum()
-
-
 def _beam_planes(volume: np.ndarray, grid: VolumeGrid, box_um: float) -> np.ndarray:
     """Each plane convolved laterally with the lenslet aperture's box, integrated over the cells
     (zero outside the volume); the kernel is the same in every plane."""
@@ -161,19 +135,6 @@ def _blur_planes(volume: np.ndarray, sigma_um: np.ndarray, grid: VolumeGrid, wha
         sigma_px = (sigma_um[k] / grid.spacing_um[1], sigma_um[k] / grid.spacing_um[2])
         out[k] = ndimage.gaussian_filter(volume[k], sigma_px, mode="constant") if max(sigma_px) > 1e-3 else volume[k]
     return out
-
-
-# FWHM of sinc^2(pi x) is 0.8859; a Gaussian of the same FWHM has sigma = FWHM / 2.3548
-SINC2_SIGMA = 0.8859 / 2.3548
-
-
-def aperture_diffraction_sigma(side: OpticalSide) -> float:
-    """Far-field spread of one lenslet's aperture in the sample, as a sigma in direction cosine.
-
-    A uniformly lit square aperture of side d = m / M in a medium of index n diffracts into
-    ``sinc^2(pi n d k / lambda)``, first zero at ``k = lambda / (n d)``; the Gaussian of the same
-    FWHM has ``sigma = 0.376 lambda / (n d)``."""
-    return SINC2_SIGMA * side.wavelength_um / (side.objective.immersion_index * side.lateral_sample_spacing_um)
 
 
 class IlluminationMetrics(NamedTuple):
@@ -263,9 +224,7 @@ def simulate(scene: Scene, *, rerecord: bool = False, n_lenslets_imaging: tuple[
         q = diffraction.get("directions_per_pixel")
         if int(q) != q:
             raise ValueError(f"effect 'diffraction' parameter 'directions_per_pixel' must be an integer, got {q!r}")
-        side = scene.illumination
-        *slopes, sub_weight = cell_slopes(rays.n_directions, side.objective.numerical_aperture,
-                                          side.objective.immersion_index, int(q), aperture_diffraction_sigma(side))
+        *slopes, sub_weight = beam_sub_rays(rays, int(q))
     log_alpha = _log_transmission(transmission) if scene.effect("attenuation") is not None else None
     illumination = _transport(intensity, scene, rays, log_alpha, slopes, sub_weight)
     timings["attenuation" if log_alpha is not None else "geometric"] = time.perf_counter() - start
@@ -277,6 +236,23 @@ def simulate(scene: Scene, *, rerecord: bool = False, n_lenslets_imaging: tuple[
         illumination = _beam_planes(illumination, scene.grid, scale * rays.lenslet_spacing_um)
         timings["diffraction"] = time.perf_counter() - start
     return _finish(scene, rays, labels, mask, illumination, timings, rerecord, n_lenslets_imaging, seed, progress)
+
+
+def simulated_dose(transport, mask, dose, budget, *, labels, alpha: float, directions_per_pixel: int = 16):
+    """What a mask delivers at B's E and N voxels **in the simulator** with attenuation (labelled
+    voxels of transmission ``alpha``) + diffraction (``directions_per_pixel`` sub-rays per axis):
+    :class:`~napari_vlfe.core.illumination.dose.DoseMetrics` against the doses and budgets.
+
+    The check of a plan against the project's better model: a mask planned on thin lines is short
+    of its doses here; one planned on B_beam of the same quadrature meets them exactly."""
+    from napari_vlfe.core.illumination.dose import dose_metrics
+
+    rays, grid = transport.rays, transport.grid
+    scene = Scene(grid, [], rays.side, rays.side, np.asarray(mask, dtype=np.float64).reshape(rays.shape),
+                  [Effect("attenuation"), Effect("diffraction", {"directions_per_pixel": int(directions_per_pixel)})],
+                  name="dose check", labels=np.asarray(labels), label_transmission=float(alpha))
+    light = simulate(scene).illumination.astype(np.float64).ravel()[transport.voxel_index]
+    return dose_metrics(transport, mask, dose, budget, light=light)
 
 
 def _finish(scene, rays, labels, mask, illumination, timings, rerecord, n_lenslets_imaging, seed, progress):

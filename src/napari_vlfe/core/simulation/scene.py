@@ -65,7 +65,7 @@ class Sphere:
 PARAMETER_RANGES = {
     ("scattering", "extinction_per_um"): (0.0, 10.0),  # 1/um; 10/um extinguishes everything within 0.5 um
     ("scattering", "blur_um_per_um"): (0.0, 10.0),  # um of blur per um of depth
-    ("diffraction", "directions_per_pixel"): (1, 8),  # sub-rays per axis over a pixel's cell of directions
+    ("diffraction", "directions_per_pixel"): (1, 16),  # sub-rays per axis over a pixel's cell of directions
     ("wave_optics", "directions_per_pixel"): (1, 8),  # incoherent points per axis across a pixel
     ("misalignment", "scale"): (0.5, 2.0),
     ("misalignment", "shift_um"): (-1e4, 1e4),

@@ -1,0 +1,216 @@
+"""B_beam: the transport matrix of the beam model (:mod:`~napari_vlfe.core.optics.beams`).
+
+Column j of B_beam is the light ray j's beam delivers to the E and N voxels: the sum over its
+``q x q`` sub-rays (each walked with the exact traversal of
+:mod:`~napari_vlfe.core.illumination.traversal`, weight w_q, attenuated by the E and N voxels it
+crossed before) of the chord weight ``l / dz`` in every cell it enters, spread in that cell's plane
+by the lenslet aperture's box integrated over the voxels (``beam_kernel(dy, d, 0)`` x
+``beam_kernel(dx, d, 0)``). This is, term by term, what the simulator's ``diffraction`` effect
+computes for a mask (sub-rays deposited, then every plane convolved with the same box), so
+``B_beam @ r`` is the simulator's light at E and N with attenuation + diffraction.
+
+Columns are built one direction row v at a time by a serial kernel (numba, no GIL) on a pool of
+``numba.get_num_threads()`` threads: each ray's sub-rays deposit into a scratch volume (only the
+cells whose box reaches an E or N voxel), which the box then spreads onto the E and N rows. A
+row's value below float32's smallest normal is dropped, never kept as a denormal.
+"""
+
+from __future__ import annotations
+
+import math
+from concurrent.futures import ThreadPoolExecutor
+
+import numba
+import numpy as np
+from scipy import ndimage, sparse
+
+from napari_vlfe.core.grid import VolumeGrid
+from napari_vlfe.core.illumination.traversal import _cell_buffers, grid_geometry, trace
+from napari_vlfe.core.optics.beams import beam_kernel, beam_sub_rays
+from napari_vlfe.core.optics.rays import RayBundle
+from napari_vlfe.core.progress import ProgressCallback, report
+
+FLOAT32_TINY = float(np.finfo(np.float32).tiny)
+
+
+@numba.njit(cache=True, nogil=True)
+def _grow(array, needed):
+    if needed <= array.size:
+        return array
+    bigger = np.empty(max(needed, 2 * array.size), array.dtype)
+    bigger[:array.size] = array
+    return bigger
+
+
+@numba.njit(cache=True, nogil=True)
+def _beam_columns(v, geo, k_lo, k_hi, lens_y, lens_x, slope_y, slope_x, sub_weight, pupil, row_of_voxel,
+                  log_alpha, near, kernel_y, kernel_x, candidate, capacity):
+    """The columns of direction row v (U x T x S rays, in mask order): counts, row indices and
+    values (float32) of each, in column order with rows ascending."""
+    n_u = slope_y.shape[1]
+    n_q = slope_y.shape[2]
+    n_t = lens_y.shape[0]
+    n_s = lens_x.shape[0]
+    n_z, n_y, n_x = row_of_voxel.shape
+    n_rows = log_alpha.shape[0]
+    half_y = kernel_y.shape[0] // 2
+    half_x = kernel_x.shape[0] // 2
+    counts = np.zeros(n_u * n_t * n_s, np.int64)
+    indices = np.empty(capacity, np.int32)
+    data = np.empty(capacity, np.float32)
+    n_out = 0
+    cells = _cell_buffers(geo)
+    out_k, out_y, out_x, out_len = cells
+    n_cells_max = n_q * out_k.shape[0]
+    # scratch: the beam's light per cell (flat index) and per row, with the ray that last wrote it
+    cell_value = np.zeros(n_z * n_y * n_x)
+    cell_stamp = np.full(n_z * n_y * n_x, -1, np.int64)
+    touched_cells = np.empty(n_cells_max, np.int64)
+    row_value = np.zeros(n_rows)
+    row_stamp = np.full(n_rows, -1, np.int64)
+    touched_rows = np.empty(n_rows, np.int64)
+    for u in range(n_u):
+        if pupil[v, u] == 0:
+            continue  # outside the NA: an empty column
+        for t in range(n_t):
+            for s in range(n_s):
+                column = (u * n_t + t) * n_s + s
+                n_touched = 0
+                for q in range(n_q):
+                    w_q = sub_weight[v, u, q]
+                    if w_q == 0.0 or candidate[q, column] == 0:
+                        continue  # outside the NA, or it deposits nothing the box takes to E or N
+                    n = trace(lens_y[t], lens_x[s], slope_y[v, u, q], slope_x[v, u, q], geo, k_lo, k_hi, cells)
+                    log_t = 0.0
+                    for e in range(n):
+                        if log_t == -np.inf:
+                            break  # an opaque voxel stopped the sub-ray
+                        k, j, i = out_k[e], out_y[e], out_x[e]
+                        flat = (k * n_y + j) * n_x + i
+                        w = out_len[e] / geo.dz
+                        if near[k, j, i]:
+                            if cell_stamp[flat] != column:
+                                cell_stamp[flat] = column
+                                cell_value[flat] = 0.0
+                                touched_cells[n_touched] = flat
+                                n_touched += 1
+                            cell_value[flat] += w_q * w * (math.exp(log_t) if log_t != 0.0 else 1.0)
+                        row = row_of_voxel[k, j, i]
+                        if row >= 0:
+                            la = log_alpha[row]
+                            if la != 0.0:
+                                log_t += la * w  # alpha^(l/dz); -inf for an opaque voxel
+                # the aperture's box in each cell's plane, onto the E and N rows
+                n_rows_hit = 0
+                for c in range(n_touched):
+                    flat = touched_cells[c]
+                    value = cell_value[flat]
+                    if value == 0.0:
+                        continue
+                    k = flat // (n_y * n_x)
+                    j = (flat // n_x) % n_y
+                    i = flat % n_x
+                    for a in range(kernel_y.shape[0]):
+                        jj = j + a - half_y
+                        if jj < 0 or jj >= n_y or kernel_y[a] == 0.0:
+                            continue
+                        for b in range(kernel_x.shape[0]):
+                            ii = i + b - half_x
+                            if ii < 0 or ii >= n_x or kernel_x[b] == 0.0:
+                                continue
+                            row = row_of_voxel[k, jj, ii]
+                            if row < 0:
+                                continue
+                            if row_stamp[row] != column:
+                                row_stamp[row] = column
+                                row_value[row] = 0.0
+                                touched_rows[n_rows_hit] = row
+                                n_rows_hit += 1
+                            row_value[row] += value * kernel_y[a] * kernel_x[b]
+                if n_rows_hit == 0:
+                    continue
+                rows = touched_rows[:n_rows_hit]
+                rows.sort()
+                indices = _grow(indices, n_out + n_rows_hit)
+                data = _grow(data, n_out + n_rows_hit)
+                kept = 0
+                for r in rows:
+                    value = row_value[r]
+                    if value >= 1.1754943508222875e-38:
+                        indices[n_out + kept] = r
+                        data[n_out + kept] = value
+                        kept += 1
+                n_out += kept
+                counts[column] = kept
+    return counts, indices[:n_out], data[:n_out]
+
+
+def beam_rows_near(labels: np.ndarray, kernel_y: np.ndarray, kernel_x: np.ndarray) -> np.ndarray:
+    """The cells whose aperture box (in their plane) reaches an E or N voxel: labels dilated by
+    the kernel's footprint, uint8 (Z, Y, X)."""
+    footprint = np.zeros((1, kernel_y.size, kernel_x.size), bool)
+    footprint[0] = (kernel_y[:, None] > 0) & (kernel_x[None, :] > 0)
+    return ndimage.binary_dilation(labels > 0, structure=footprint).astype(np.uint8)
+
+
+def _candidates(near: np.ndarray, grid: VolumeGrid, rays: RayBundle, slope_y, slope_x, weight) -> np.ndarray:
+    """Which sub-rays can reach a cell of ``near``, uint8 (V, Q, U*T*S): the sub-ray enters one,
+    found from the voxels' side with the traversal's own slab rule and minimum chord (cheap for
+    sparse labels). The others deposit nothing where the box reaches E or N, so they are not walked."""
+    from napari_vlfe.core.illumination.traversal import STATES, walk_voxels
+
+    n_v, n_u, n_q = slope_y.shape
+    out = np.zeros((n_v, n_q, n_u * rays.n_t * rays.n_s), np.uint8)
+    pupil = rays.pupil()
+    labels = near.astype(np.uint8)
+    for q in range(n_q):
+        walked = pupil & (weight[:, :, q] > 0)
+        if walked.any():
+            states = walk_voxels(STATES, grid, rays.lenslet_y_um(), rays.lenslet_x_um(), slope_y[:, :, q],
+                                 slope_x[:, :, q], labels, pupil=walked)
+            out[:, q] = (states != 0).reshape(n_v, -1)
+    return out
+
+
+def beam_matrix(labels: np.ndarray, grid: VolumeGrid, rays: RayBundle, row_of_voxel: np.ndarray,
+                log_alpha: np.ndarray, planes: tuple[int, int], directions_per_pixel: int,
+                progress: ProgressCallback = None) -> sparse.csc_matrix:
+    """B_beam (rows: the labelled voxels in C order, columns: every ray) for checked labels."""
+    slope_y, slope_x, weight = beam_sub_rays(rays, directions_per_pixel)
+    _, dy, dx = grid.spacing_um
+    box = rays.lenslet_spacing_um
+    kernel_y, kernel_x = beam_kernel(dy, box, 0.0), beam_kernel(dx, box, 0.0)
+    near = beam_rows_near(labels, kernel_y, kernel_x)
+    candidate = _candidates(near, grid, rays, slope_y, slope_x, weight)
+    n_rows = log_alpha.size
+    n_v = rays.n_directions
+    n_cols = rays.n_rays
+    k_lo, k_hi = planes
+    lens_y, lens_x = (np.ascontiguousarray(a, np.float64) for a in (rays.lenslet_y_um(), rays.lenslet_x_um()))
+    pupil = rays.pupil().astype(np.uint8)
+    args = (grid_geometry(grid), int(k_lo), int(k_hi), lens_y, lens_x, np.ascontiguousarray(slope_y),
+            np.ascontiguousarray(slope_x), np.ascontiguousarray(weight), pupil, row_of_voxel,
+            np.ascontiguousarray(log_alpha, np.float64), near, kernel_y, kernel_x)
+    # a first guess of each direction row's entries: a few per labelled voxel and ray that can see it
+    capacity = int(min(2**28, max(1024, 4 * n_rows * rays.n_directions)))
+    per_v: list = [None] * n_v
+    report(progress, 0, n_v, "beam transport B_beam")
+    if k_hi >= k_lo and n_rows:
+        workers = max(1, min(numba.get_num_threads(), n_v))
+        with ThreadPoolExecutor(max_workers=workers) as pool:
+            futures = {pool.submit(_beam_columns, v, *args, candidate[v], capacity): v for v in range(n_v)}
+            for done, future in enumerate(futures):
+                per_v[futures[future]] = future.result()
+                report(progress, done + 1, n_v, "beam transport B_beam")
+    counts = np.zeros(n_cols, np.int64)
+    block = n_cols // n_v
+    for v, result in enumerate(per_v):
+        if result is not None:
+            counts[v * block:(v + 1) * block] = result[0]
+    indptr = np.zeros(n_cols + 1, np.int64)
+    np.cumsum(counts, out=indptr[1:])
+    parts = [r for r in per_v if r is not None]
+    indices = np.concatenate([r[1] for r in parts]) if parts else np.zeros(0, np.int32)
+    data = np.concatenate([r[2] for r in parts]) if parts else np.zeros(0, np.float32)
+    indptr = indptr.astype(np.int32) if indptr[-1] < 2**31 else indptr
+    return sparse.csc_matrix((data, indices, indptr), shape=(n_rows, n_cols), copy=False)

@@ -30,7 +30,11 @@ PAPER_FIG4 = {125: {"lateral": (3.75, 3.3, 4.2), "axial": (5.1, 3.5, 7.2)},
 OBJECTIVES = {"20x/0.75": (20, 0.75, 1.0), "40x/0.95": (40, 0.95, 1.0), "60x/1.40 oil": (60, 1.40, 1.515)}
 RAY_DEPTHS = 21  # "the average FWHM over all axial distances": a dense, even sampling of F
 WAVE_DEPTHS = 5
-FIG5_DEPTHS = 7
+FIG5_DEPTHS = 21
+# the ray model's quadrature: sub-rays per axis over each pixel's cell; Fig. 4's axial FWHM moves by
+# a fifth from q = 3 to q = 8 (the convergence table below), so the figures use RAY_Q
+RAY_Q = 8
+CONVERGENCE_Q = (3, 5, 8)
 TOLERANCE_PERCENT = 15
 
 
@@ -39,15 +43,17 @@ def side_for(mag, na, n, pitch_um):
                        PixelDevice(13.7, 1024, 768, "dmd"), 470, name="illumination")
 
 
-def sweep(side, depths, model="rays"):
-    """(z, lateral FWHM, axial FWHM, seconds) per focus depth."""
+def sweep(side, depths, model="rays", q=None):
+    """(z, lateral FWHM, axial FWHM, seconds) per focus depth; rays at ``q`` (default RAY_Q) sub-rays
+    per pixel axis, wave optics at its effect's default."""
     half = side.focusable_range_um() / 2
     rows = []
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")  # the focus scenes have no labels, hence no E: expected
         for z in depths:
             start = time.perf_counter()
-            _, _, lateral, axial = light_field_focus_psf(side, z, half_extent_um=max(12.0, 0.6 * half), model=model)
+            _, _, lateral, axial = light_field_focus_psf(side, z, half_extent_um=max(12.0, 0.6 * half), model=model,
+                                                         directions_per_pixel=(q or RAY_Q) if model == "rays" else None)
             rows.append((z, lateral, axial, time.perf_counter() - start))
     return np.array(rows)
 
@@ -75,6 +81,22 @@ def _summary(values):
 
 def _deviation(ours, paper_mean):
     return 100 * (ours.mean() / paper_mean - 1)
+
+
+def convergence():
+    """Mean FWHM over RAY_DEPTHS even depths at each quadrature q of the ray model, Fig. 4's set-ups."""
+    rows = []
+    for pitch in (125, 150):
+        side = side_for(40, 0.95, 1.0, pitch)
+        paper = PAPER_FIG4[pitch]
+        means = {q: sweep(side, even_depths(side, RAY_DEPTHS), q=q) for q in CONVERGENCE_Q}
+        for kind, column in (("lateral", 1), ("axial", 2)):
+            rows.append([f"m = {pitch} um", kind, f"{paper[kind][0]}"]
+                        + [f"{means[q][:, column].mean():.2f} ({_deviation(means[q][:, column], paper[kind][0]):+.0f} %)"
+                           for q in CONVERGENCE_Q])
+        rows.append([f"m = {pitch} um", "time per focus (s, median)", ""]
+                    + [f"{statistics.median(means[q][:, 3]):.3f}" for q in CONVERGENCE_Q])
+    return rows
 
 
 def fig4(plt):
@@ -153,10 +175,11 @@ def fig5(plt):
 
 def main() -> None:
     plt = _pyplot()
-    q_rays = EFFECTS["diffraction"]["directions_per_pixel"]
+    q_rays = RAY_Q
     q_wave = EFFECTS["wave_optics"]["directions_per_pixel"]
     fig4_rows, sampling_rows, model_rows, deviation = fig4(plt)
     fig5_rows = fig5(plt)
+    convergence_rows = convergence()
 
     def deviation_text(kind):
         return " and ".join(f"{v:+.0f} %" for v in deviation[kind]) + " (m = 125 and 150 um)"
@@ -183,9 +206,15 @@ FWHM through the brightest voxel (lateral: mean of x and y).
 
 ![Fig. 4](fig4_psf.png)
 
-Rays, {RAY_DEPTHS} focus depths evenly over the focusable range F:
+Rays ({q_rays} x {q_rays} sub-rays per pixel), {RAY_DEPTHS} focus depths evenly over the focusable range F:
 
 {format_markdown_table(["lenslets", "FWHM", "paper: mean (range)", "here: mean (range)", "deviation of the mean"], fig4_rows)}
+
+**Quadrature.** The ray model's figures depend on its sub-rays per pixel axis q (the simulator's
+`diffraction` default is {EFFECTS["diffraction"]["directions_per_pixel"]}, for speed); the means over the same {RAY_DEPTHS} depths at each q,
+against the paper's mean:
+
+{format_markdown_table(["lenslets", "FWHM", "paper"] + [f"q = {q}" for q in CONVERGENCE_Q], convergence_rows)}
 
 **Deviations.** The mean lateral FWHM deviates from the paper's by {deviation_text("lateral")}, the mean
 axial FWHM by {deviation_text("axial")}: {"each within" if within else "not all within"} the

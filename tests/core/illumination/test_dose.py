@@ -246,3 +246,22 @@ def test_every_dose_missing_is_a_feasible_point_of_the_light_lp(small_illuminati
     lp = _build_lp(B, doses, np.full(n_n, 3.0), "light", None)
     x = np.r_[np.zeros(lp.n_rays), np.ones(lp.m_e)]
     assert np.all(lp.matrix().astype(np.float64) @ x - lp.q >= 0)
+
+
+def test_the_light_objective_on_an_unreachable_dose_does_what_its_docstring_says():
+    """One ray that gives 83 % of one E voxel's dose (an outside check: r = 0 came back). By hand:
+    r = 0 costs w (the whole dose missing), r = 1 costs 1 + 0.17 w, so the ray is lit exactly when
+    w > 1 / 0.83. At dose_priority = 1 it stays off, as documented; the default priority lights it."""
+    side = OpticalSide(Objective(40, 0.95, 1.0), MicrolensArray(125, 2631), PixelDevice(13.7, 10, 10, "dmd"), 470)
+    rays = RayBundle(side, 1, 1, 1)
+    grid = VolumeGrid((1, 1, 1), (1.0, 1.0, 1.0), (0.0, 0.0, 0.0))
+    unit = open_field_dose(grid, rays)
+    B = TransportMatrix(sparse.csc_matrix(np.array([[0.83 * 0.1 * unit]], np.float32)), np.arange(1),
+                        np.array([LABEL_E]), rays, grid)
+    off = dose_mask(B, 0.1, 0.02, method="exact", dose_priority=1.0, mirrors=None)
+    assert off.mask.max() == 0.0 and off.metrics.missing_dose == pytest.approx(1.0)
+    for method in ("exact", "pdhg"):
+        lit = dose_mask(B, 0.1, 0.02, method=method, mirrors=None)
+        assert lit.mask.max() == pytest.approx(1.0, rel=1e-3), method
+        assert lit.metrics.weakest_fraction == pytest.approx(0.83, rel=1e-3)
+        assert lit.info["dose_priority"] > 1 / 0.83

@@ -140,7 +140,14 @@ def _build_lp(transport: TransportMatrix, d_abs: np.ndarray, b_abs: np.ndarray, 
         # x = (r, s): s_i in [0, 1] is the share of E voxel i's dose that is missing; a unit of it
         # costs dose_priority units of light (default: every active ray on), so a reachable dose
         # is met before light is saved, and an unreachable one is reported short, not infeasible
-        priority = float(n) if dose_priority is None else float(dose_priority)
+        # and at least twice what any E voxel's best ray costs per share of its dose (d_i / max_j
+        # B_ij): that ray is always worth lighting where the budgets allow, even alone and short
+        best = np.zeros(m_e)
+        on_e = indices < m_e
+        np.maximum.at(best, indices[on_e], data[on_e].astype(np.float64))
+        reached = best > 0
+        need = float(np.max(2.0 * d[reached] / best[reached])) if reached.any() else 0.0
+        priority = max(float(n), need) if dose_priority is None else float(dose_priority)
         extra_indices = np.arange(m_e, dtype=np.int32)
         extra_data = d.astype(np.float32)
         extra_counts = np.ones(m_e, dtype=np.int64)

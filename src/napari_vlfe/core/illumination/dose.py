@@ -270,8 +270,14 @@ def dose_mask(
     budget : float or array
         Largest dose allowed at N, fraction of F; ``inf`` for no limit.
     objective : "light" or "weakest"
-        ``"light"``: meet every dose with the least total light (sum of r); a dose that cannot be
-        met within the budgets is met as far as it can, and the shortfall reported.
+        ``"light"``: meet every dose with the least total light (sum of r). Where the budgets do
+        not allow every dose, it minimises light plus ``dose_priority`` times the *total* missing
+        share of the doses (an L1 trade-off, not max-min). With the default priority every E
+        voxel's best ray is worth its light, so a dose is met as far as the budgets let its rays go
+        (one ray that can give 83 % of a dose is lit), but the shortfall may fall on a few voxels
+        (some met in full, some far short) where ``"weakest"`` shares it evenly. With a priority
+        below the light a dose costs, a dose is left missing rather than paid for (that ray stays
+        off at ``dose_priority=1``). The shortfall is reported in ``metrics``.
         ``"weakest"``: maximise the smallest ratio dose / required dose over E within the budgets
         (using all the light the budgets allow).
     method : "auto", "pdhg" or "exact"
@@ -283,7 +289,9 @@ def dose_mask(
         Limits of PDHG; ``time_limit_s`` also bounds HiGHS, which then raises RuntimeError.
     dose_priority : float, optional
         ``"light"`` only: the light one whole missing dose of one E voxel is worth; default the
-        number of rays that reach E (all of them on), so a dose is met wherever it can be.
+        larger of the number of rays that reach E (all of them on) and twice the light any E
+        voxel's best ray costs per share of its dose (``max_i 2 d_i / max_j B_ij``), so a dose is
+        met wherever it can be, and pursued as far as it goes where it cannot.
     mirrors : "nominal", Mla2Geometry, bool array (V, U, T, S) or None
         Which rays the DMD can show: only those are variables, so a planned dose is one the device
         can deliver. ``"nominal"`` (default): MLA2's nominal geometry on the side's DMD

@@ -338,12 +338,14 @@ def focus_mask(rays: RayBundle, point_um) -> np.ndarray:
 
 
 def light_field_focus_psf(side: OpticalSide, z_focus_um: float, half_extent_um: float = 12.0,
-                          spacing_um: float = 0.5, imaging: OpticalSide | None = None, model: str = "rays"):
+                          spacing_um: float = 0.5, imaging: OpticalSide | None = None, model: str = "rays",
+                          directions_per_pixel: int | None = None):
     """Illumination around a light-field focus at (z_focus, 0, 0) and its lateral and axial FWHM (um).
 
     ``model``: "rays" (the ``diffraction`` effect: beams of the pixels' cells and the aperture's
-    spread) or "wave" (the ``wave_optics`` effect). Returns (illumination, grid, lateral_fwhm_um,
-    axial_fwhm_um); FWHM through the brightest voxel, lateral the mean of x and y.
+    spread) or "wave" (the ``wave_optics`` effect); ``directions_per_pixel`` the effect's quadrature
+    (default the effect's). Returns (illumination, grid, lateral_fwhm_um, axial_fwhm_um); FWHM
+    through the brightest voxel, lateral the mean of x and y.
     """
     from napari_vlfe.core.metrics import fwhm
 
@@ -355,7 +357,9 @@ def light_field_focus_psf(side: OpticalSide, z_focus_um: float, half_extent_um: 
                                                                             -n * spacing_um, -n * spacing_um))
     rays = RayBundle.from_side(side)
     mask = focus_mask(rays, (z_focus_um, 0.0, 0.0))
-    scene = Scene(grid, [], imaging or side, side, mask, ["diffraction" if model == "rays" else "wave_optics"],
+    effect = "diffraction" if model == "rays" else "wave_optics"
+    params = {} if directions_per_pixel is None else {"directions_per_pixel": int(directions_per_pixel)}
+    scene = Scene(grid, [], imaging or side, side, mask, [Effect(effect, params)],
                   name="focus", labels=np.zeros(grid.shape, np.uint8))
     illumination = simulate(scene).illumination.astype(np.float64)
     k, j, i = np.unravel_index(np.argmax(illumination), illumination.shape)

@@ -35,6 +35,16 @@ def measure(function, repeats: int = 3):
     return result, statistics.median(times), peak / 1e6
 
 
+def timed(function, repeats: int):
+    """(result, median seconds of ``repeats`` runs), no warm-up run: the first run counts."""
+    times, result = [], None
+    for _ in range(repeats):
+        start = time.perf_counter()
+        result = function()
+        times.append(time.perf_counter() - start)
+    return result, statistics.median(times)
+
+
 def machine() -> str:
     return f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores, Python {platform.python_version()}"
 

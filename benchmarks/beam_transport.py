@@ -19,7 +19,7 @@ from pathlib import Path
 
 import numpy as np
 
-from benchmarks._common import bench_main
+from benchmarks._common import bench_main, timed
 from napari_vlfe._figures import _pyplot, save_figure
 from napari_vlfe._tables import format_markdown_table
 from napari_vlfe.core.illumination.dose import dose_mask, dose_metrics
@@ -65,6 +65,51 @@ def _on_mirrors(B, mask, margin, geometry, index):
     return shown, repaired
 
 
+ROBUST_STEPS = 3
+
+
+def _worst_n(B, labels, alpha, mask, shift_um) -> float:
+    """The brightest N voxel over its budget in the simulator, the rays landing ``shift_um`` off."""
+    from napari_vlfe.core.illumination.dose import open_field_dose
+    from napari_vlfe.core.labels import LABEL_N
+    from napari_vlfe.core.simulation.engine import simulate
+    from napari_vlfe.core.simulation.scene import Effect, Scene
+
+    side = B.rays.side
+    scene = Scene(B.grid, [], side, side, np.asarray(mask, np.float64),
+                  [Effect("attenuation"), Effect("misalignment", {"shift_um": list(shift_um), "scale": 1.0})],
+                  labels=labels, label_transmission=alpha)
+    light = simulate(scene).illumination.astype(np.float64).ravel()[B.voxel_index]
+    return float(light[B.row_class == LABEL_N].max() / (BUDGET * open_field_dose(B.grid, B.rays)))
+
+
+def _robust(scene, grid, rays, quick):
+    from napari_vlfe.core.illumination.robust import calibration_shifts, robust_transport
+
+    labels, alpha = scene
+    d = rays.lenslet_spacing_um
+    B = transport_matrix(labels, grid, rays, alpha)
+    rows = []
+    for uncertainty in (0.5,):
+        shifts = calibration_shifts(uncertainty * d, ROBUST_STEPS)
+        on_grid = [tuple(s) for s in shifts[:: max(1, len(shifts) // 6)]]
+        rng = np.random.default_rng(0)
+        between = [tuple(s) for s in rng.uniform(-uncertainty * d, uncertainty * d, (6, 2))]
+        start = time.perf_counter()
+        nominal = dose_mask(B, DOSE, BUDGET)
+        t_nominal = time.perf_counter() - start
+        start = time.perf_counter()
+        robust = dose_mask(robust_transport(labels, grid, rays, alpha, shifts_um=shifts), DOSE, BUDGET)
+        t_robust = time.perf_counter() - start
+        for label, result, t in (("nominal T", nominal, t_nominal), ("robust", robust, t_robust)):
+            on_nominal = dose_metrics(B, result.mask, DOSE, BUDGET)
+            rows.append([f"{uncertainty:g}", label, f"{t:.2f}", f"{on_nominal.weakest_fraction:.4f}",
+                         f"{on_nominal.doses_met}/{on_nominal.n_e}", f"{on_nominal.total_light:.1f}",
+                         f"{max(_worst_n(B, labels, alpha, result.mask, s) for s in on_grid):.4f}",
+                         f"{max(_worst_n(B, labels, alpha, result.mask, s) for s in between):.4f}"])
+    return rows
+
+
 def _fmt(m) -> list[str]:
     return [f"{m.weakest_fraction:.4f}", f"{m.mean_dose_e / DOSE:.4f}", f"{m.doses_met}/{m.n_e}",
             f"{m.worst_budget_fraction:.4f}", "yes" if m.budgets_met else "no"]
@@ -80,7 +125,9 @@ def bench_beam_transport(docs: Path = Path("docs"), quick: bool = False) -> Path
     geometry = Mla2Geometry.nominal(rays)
     index = geometry.pixel_rays()
     chosen = mask_scenes(grid)
-    names = ["paper scale, 0.16 % E/N"] + ([] if quick else ["E behind N"])
+    # the model and margin tables on the paper-scale scene: on "E behind N" B_beam has 28 million
+    # non-zeros and each dose LP takes minutes here; that scene serves the robust table below
+    names = ["paper scale, 0.16 % E/N"]
     quadratures = (3, 8) if quick else QUADRATURES
     repeats = 1 if quick else 3
     # cold: the first build in this process loads (or compiles) the kernels
@@ -88,7 +135,7 @@ def bench_beam_transport(docs: Path = Path("docs"), quick: bool = False) -> Path
     start = time.perf_counter()
     transport_matrix(probe, grid, rays, 0.9, model="beam", directions_per_pixel=1)
     cold = time.perf_counter() - start
-    model_rows, margin_rows, plot = [], [], {}
+    model_rows, margin_rows, solver_rows, plot = [], [], [], {}
     for name in names:
         labels, alpha = chosen[name]
         check = {"labels": labels, "alpha": alpha, "directions_per_pixel": REFERENCE_Q}
@@ -107,6 +154,12 @@ def bench_beam_transport(docs: Path = Path("docs"), quick: bool = False) -> Path
                                f"{t_plan:.2f} ({plan.method})"] + _fmt(delivered))
             points.append((label, t_build + t_plan, delivered.weakest_fraction))
             if model == "beam" and q == BEAM_DIRECTIONS_PER_PIXEL:
+                # the speed target on B_beam: PDHG within 2 % of HiGHS's optimum in <= 2 s
+                exact, t_exact = timed(lambda B=B: dose_mask(B, DOSE, BUDGET, method="exact"), repeats)
+                fast, t_fast = timed(lambda B=B: dose_mask(B, DOSE, BUDGET, method="pdhg", tol=0.02), repeats)
+                off = fast.objective_value / exact.objective_value - 1 if exact.objective_value else 0.0
+                solver_rows.append([name, f"{B.matrix.nnz:,}", f"{t_exact:.2f}", f"{t_fast:.2f}", f"{fast.iterations}",
+                                    f"{off:+.2%}", "met" if t_fast <= 2.0 and abs(off) <= 0.02 else "not met"])
                 for margin in MARGINS:
                     start = time.perf_counter()
                     planned = dose_mask(B, DOSE, BUDGET, tol=1e-3, margin=margin)
@@ -117,6 +170,20 @@ def bench_beam_transport(docs: Path = Path("docs"), quick: bool = False) -> Path
                     margin_rows.append([name, f"{margin:.0%}", f"{t_total:.2f}", f"{own.total_light:.1f}",
                                         f"{repaired.raised}", f"{own.doses_met}/{own.n_e}"] + _fmt(in_sim))
         plot[name] = points
+    dense_text = ""
+    if not quick:
+        # the dense scene: every ray's beam meets labelled voxels, so every sub-ray of every ray is
+        # walked; one build at the cheapest quadrature says what that costs
+        labels, alpha = chosen["dense, 12.25 % E/N"]
+        dense, t_dense = _build(labels, grid, rays, alpha, "beam", 3, 1)
+        dense_text = (f"The dense scene (12.25 % E/N), where every ray's beam meets labelled voxels so every sub-ray "
+                      f"is walked: B_beam at q = 3 took {t_dense:.1f} s (one build) for {dense.matrix.nnz:,} "
+                      f"non-zeros ({_memory_mib(dense):.0f} MiB); the thin-line B of that scene is in "
+                      "`docs/mask_benchmark.md`. Its dose LPs are not run on B_beam here.")
+        del dense
+    # quick: the paper-scale scene, whose budgets do not bind (the robust plan equals the nominal one)
+    robust_scene = "paper scale, 0.16 % E/N" if quick else "E behind N"
+    robust_rows = _robust(chosen[robust_scene], grid, rays, quick)
     _plot(plot, docs / "beam_transport.png")
     header = ["scene", "model of B", "build (s)", "non-zeros", "memory (MiB)", "plan: dose LP (s)",
               "in the simulator: weakest E / dose", "mean E / dose", "doses met", "brightest N / budget",
@@ -143,6 +210,26 @@ on the rays the mirrors show, as {BIT_DEPTH} bit planes rounded down and repaire
 and simulated at q = {REFERENCE_Q}:
 
 {format_markdown_table(margin_header, margin_rows)}
+
+The dose LP on B_beam (q = {BEAM_DIRECTIONS_PER_PIXEL}): HiGHS against PDHG with a certified gap of 2 %
+(target: within 2 % of the optimum in <= 2 s; medians of {repeats}):
+
+{format_markdown_table(["scene", "B_beam non-zeros", "HiGHS (s)", "PDHG tol 0.02 (s)", "PDHG iterations",
+                        "PDHG off HiGHS's objective", "target"], solver_rows)}
+
+{dense_text}
+
+### Robust to the calibration's error
+
+A shift of T moves every illumination ray in the sample; a mask planned for the nominal T puts N over
+its budget (the "{robust_scene}" scene). `robust_transport` plans on the nominal B with the N rows of B at every shift of a
+{ROBUST_STEPS} x {ROBUST_STEPS} grid over the uncertainty (thin lines), and the result is
+simulated with the misalignment effect (attenuation, the rays shifted) at shifts on the grid and between its
+points:
+
+{format_markdown_table(["uncertainty (lenslets d)", "mask", "plan (s)", "weakest E / dose, nominal T",
+                        "doses met, nominal T", "total light", "brightest N / budget: on the grid",
+                        "between grid points"], robust_rows)}
 {END}"""
     text = "# Thin lines or beams: the transport a mask is planned with\n\n" + section.split("\n", 1)[1].rsplit("\n", 1)[0] + "\n"
     path = write_text_atomic(docs / "beam_transport.md", text)
@@ -183,6 +270,10 @@ def _plot(points: dict, path: Path) -> Path:
     ax.axhline(1.0, color="k", lw=0.5)
     ax.axhline(0.98, color="k", lw=0.5, ls=":")
     ax.set_xscale("log")
+    from matplotlib.ticker import NullFormatter, ScalarFormatter
+
+    ax.xaxis.set_major_formatter(ScalarFormatter())
+    ax.xaxis.set_minor_formatter(NullFormatter())  # the minor labels of a short log axis overlap
     ax.set_xlabel("build B + plan (s)")
     ax.set_ylabel(f"weakest E dose / required, simulated at q = {REFERENCE_Q}")
     ax.set_title("accuracy against time: the model of B", fontsize=9)

@@ -9,13 +9,12 @@ Writes ``docs/dose_masks.md``, ``docs/dose_pareto.png`` and ``docs/dose_quantisa
 
 from __future__ import annotations
 
-import statistics
 import time
 from pathlib import Path
 
 import numpy as np
 
-from benchmarks._common import bench_main
+from benchmarks._common import bench_main, timed
 from napari_vlfe._figures import _pyplot, save_figure
 from napari_vlfe._tables import format_markdown_table
 from napari_vlfe.core.illumination.dose import DOSE_METRIC_HEADER, dose_metrics, open_field_dose, scale_to_budgets
@@ -40,15 +39,6 @@ FRAME_COUNTS = (1, 2, 4, 8, 16, 32, 64)
 BIT_DEPTHS = (1, 2, 3, 4, 5, 6, 7, 8)
 
 
-def _timed(function, repeats: int):
-    times, result = [], None
-    for _ in range(repeats):
-        start = time.perf_counter()
-        result = function()
-        times.append(time.perf_counter() - start)
-    return result, statistics.median(times)
-
-
 def scenes(grid) -> dict:
     out = {"transparent (alpha = 1), 0.16 %": (random_sphere_labels(grid, 0.0016, seed=0), 1.0)}
     out.update(mask_scenes(grid))
@@ -64,7 +54,7 @@ def _dose(B, labels, grid, rays, **options):
 def _rows(B, labels, grid, rays, quick: bool):
     """(method, time s, DoseMetrics, note) for every method on one scene."""
     rows = []
-    masks, t_cast = _timed(lambda: raycast_masks(labels, grid, rays), 3)
+    masks, t_cast = timed(lambda: raycast_masks(labels, grid, rays), 3)
     for name in STRATEGIES:
         rows.append((name, t_cast, dose_metrics(B, scale_to_budgets(B, masks[name], BUDGET), DOSE, BUDGET),
                      "binary ray cast (one shared pass), dimmed to the budgets"))
@@ -91,7 +81,7 @@ def _rows(B, labels, grid, rays, quick: bool):
             rows.append((f"dose, {objective}, exact", t, result.metrics,
                          f"HiGHS; objective {result.objective_value:.6g}"))
         for tol in ((TARGET_GAP,) if quick else (TARGET_GAP, 0.001)):
-            pdhg, t = _timed(lambda objective=objective, tol=tol: _dose(
+            pdhg, t = timed(lambda objective=objective, tol=tol: _dose(
                 B, labels, grid, rays, objective=objective, solver_options={
                     "method": "pdhg", "tol": tol, "max_iter": 3000, "time_limit_s": PDHG_LIMIT_S}), 1)
             if tol == TARGET_GAP:
@@ -114,7 +104,7 @@ def _speed(B, labels, grid, rays, exact: dict, first_order: dict, repeats: int):
     for objective, (reference, t_exact) in exact.items():
         result, t = first_order[objective]
         if repeats > 1:
-            result, t = _timed(lambda objective=objective: _dose(
+            result, t = timed(lambda objective=objective: _dose(
                 B, labels, grid, rays, objective=objective, solver_options={
                     "method": "pdhg", "tol": TARGET_GAP, "max_iter": 3000, "time_limit_s": PDHG_LIMIT_S}), repeats)
         out.append((objective, t, None if reference is None else _off(result, reference), result, t_exact,

@@ -349,7 +349,8 @@ def test_dose_strategy_reads_the_features_table_and_lists_every_target(viewer, q
     dmd = _newest(viewer, "DMD image dose")
     meta = dmd.metadata[META]
     assert meta["rounding"] == "down"
-    B = transport_matrix(data, grid, meta["rays"], masks.alpha.value)
+    # the dose mask is planned on the pixels' beams (B_beam): its promise is checked there
+    B = transport_matrix(data, grid, meta["rays"], masks.alpha.value, model="beam")
     v = B.matrix @ np.asarray(meta["mask"], np.float64).ravel() / open_field_dose(grid, meta["rays"])
     assert masks.budget.value == 0.006
     assert v[B.row_class == 2].max() <= 0.006 * (1 + 1e-6)

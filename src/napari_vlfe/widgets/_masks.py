@@ -246,12 +246,17 @@ class MaskWidget(StepWidget):
                                   f"residual {metrics.residual:.3g}, rays lit {100 * metrics.fraction_lit:.2f} %")
             self.status.value = f"{strategy} mask: contrast E/N {contrast}, {100 * metrics.fraction_lit:.2f} % of rays lit"
             if strategy == "dose":
-                dose_result, targets = result.solver, result.targets
-                m = dose_result.metrics
+                from napari_vlfe.core.illumination.dose import dose_metrics
+
+                dose_result, targets, B = result.solver, result.targets, result.transport
+                # what the mirrors show: the plan on their grey levels, rounded down and repaired
+                m = dose_metrics(B, result.mask, dose, budget)
                 dropped = sum(1 for row in targets if row.s2_fraction == 0)
                 short = sum(1 for row in targets if not row.reachable)
+                model = f"beams, q = {B.directions_per_pixel}" if B.model == "beam" else "thin lines"
                 self.metrics.value = (
-                    f"dose ({objective}, {dose_result.method}): E dose min {m.min_dose_e:.3f} / mean {m.mean_dose_e:.3f}"
+                    f"dose ({objective}, {dose_result.method}, planned on {model}, on the mirrors' 6-bit levels): "
+                    f"E dose min {m.min_dose_e:.3f} / mean {m.mean_dose_e:.3f}"
                     f" F (CV {m.cv_dose_e:.2f}), {m.doses_met} of {m.n_e} E voxels at their dose; N max "
                     f"{m.max_dose_n:.4f} F, budgets {'kept' if m.budgets_met else 'EXCEEDED'}; total light "
                     f"{m.total_light:.1f}; {len(targets)} objects, {short} short of their dose within the budgets, "

@@ -160,7 +160,7 @@ def bench_beam_transport(docs: Path = Path("docs"), quick: bool = False) -> Path
                 off = fast.objective_value / exact.objective_value - 1 if exact.objective_value else 0.0
                 solver_rows.append([name, f"{B.matrix.nnz:,}", f"{t_exact:.2f}", f"{t_fast:.2f}", f"{fast.iterations}",
                                     f"{off:+.2%}", "met" if t_fast <= 2.0 and abs(off) <= 0.02 else "not met"])
-                for margin in MARGINS:
+                for margin in ((0.0, 0.03) if quick else MARGINS):
                     start = time.perf_counter()
                     planned = dose_mask(B, DOSE, BUDGET, tol=1e-3, margin=margin)
                     shown, repaired = _on_mirrors(B, planned.mask, margin, geometry, index)
@@ -181,9 +181,8 @@ def bench_beam_transport(docs: Path = Path("docs"), quick: bool = False) -> Path
                       f"non-zeros ({_memory_mib(dense):.0f} MiB); the thin-line B of that scene is in "
                       "`docs/mask_benchmark.md`. Its dose LPs are not run on B_beam here.")
         del dense
-    # quick: the paper-scale scene, whose budgets do not bind (the robust plan equals the nominal one)
-    robust_scene = "paper scale, 0.16 % E/N" if quick else "E behind N"
-    robust_rows = _robust(chosen[robust_scene], grid, rays, quick)
+    robust_scene = "E behind N"  # its budgets bind (not run in quick mode: its LPs take minutes)
+    robust_rows = [] if quick else _robust(chosen[robust_scene], grid, rays, quick)
     _plot(plot, docs / "beam_transport.png")
     header = ["scene", "model of B", "build (s)", "non-zeros", "memory (MiB)", "plan: dose LP (s)",
               "in the simulator: weakest E / dose", "mean E / dose", "doses met", "brightest N / budget",
@@ -222,7 +221,7 @@ The dose LP on B_beam (q = {BEAM_DIRECTIONS_PER_PIXEL}): HiGHS against PDHG with
 ### Robust to the calibration's error
 
 A shift of T moves every illumination ray in the sample; a mask planned for the nominal T puts N over
-its budget (the "{robust_scene}" scene). `robust_transport` plans on the nominal B with the N rows of B at every shift of a
+its budget (the "{robust_scene}" scene, where budgets bind). `robust_transport` plans on the nominal B with the N rows of B at every shift of a
 {ROBUST_STEPS} x {ROBUST_STEPS} grid over the uncertainty (thin lines), and the result is
 simulated with the misalignment effect (attenuation, the rays shifted) at shifts on the grid and between its
 points:

@@ -3,7 +3,7 @@ into the docs it names."""
 
 import pytest
 
-from benchmarks.beam_transport import END, START, bench_beam_transport
+from benchmarks.beam_transport import END, START, _splice, bench_beam_transport
 
 
 @pytest.mark.slow
@@ -20,6 +20,7 @@ def test_quick_beam_benchmark_writes_its_tables_and_splices_them(tmp_path):
     assert margins and all(line.rstrip().endswith("| yes |") for line in margins)
     spliced = (tmp_path / "dose_masks.md").read_text()
     assert spliced.startswith("# Dose masks") and START in spliced and END in spliced
-    bench_beam_transport(tmp_path, quick=True)  # again: the section is replaced, not repeated
-    assert (tmp_path / "dose_masks.md").read_text().count(START) == 1
+    _splice(tmp_path / "dose_masks.md", f"{START}\nnew\n{END}")  # again: replaced, not repeated
+    again = (tmp_path / "dose_masks.md").read_text()
+    assert again.count(START) == 1 and "\nnew\n" in again and again.startswith("# Dose masks")
     assert (tmp_path / "beam_transport.png").stat().st_size > 10_000

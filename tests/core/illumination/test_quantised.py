@@ -143,3 +143,25 @@ def test_a_beam_plan_is_met_in_the_simulator_and_a_line_plan_is_not(small_illumi
     assert in_sim.doses_met == n_e and in_sim.budgets_met
     line_in_sim = simulated_dose(beam, line_plan, DOSE, BUDGET, labels=labels, alpha=0.8, directions_per_pixel=4)
     assert line_in_sim.doses_met < n_e
+
+
+def test_bad_arguments_are_refused_with_their_names(planned):
+    from napari_vlfe.core.illumination.dose import showable_rays
+    from napari_vlfe.core.illumination.robust import robust_transport
+
+    B, labels, result = planned
+    for levels in (0, 1.5, True, 70000):
+        with pytest.raises(ValueError, match="levels"):
+            quantise_dose_mask(B, result.mask, levels)
+    with pytest.raises(ValueError, match="mask has shape"):
+        quantise_dose_mask(B, result.mask[:1], 3)
+    with pytest.raises(ValueError, match="in \\[0, 1\\]"):
+        quantise_dose_mask(B, result.mask + 2.0, 3)
+    with pytest.raises(ValueError, match="transport"):
+        quantise_dose_mask(B.matrix, result.mask, 3)
+    with pytest.raises(ValueError, match="margin"):
+        quantise_dose_mask(B, result.mask, 3, margin=-0.5)
+    with pytest.raises(ValueError, match="mirrors as an array"):
+        showable_rays(B.rays, np.ones(B.rays.shape, np.float32))
+    with pytest.raises(ValueError, match="shifts_um"):
+        robust_transport(labels, B.grid, B.rays, 0.8, shifts_um=[[np.nan, 0.0]])

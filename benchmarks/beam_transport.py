@@ -26,7 +26,7 @@ from napari_vlfe.core.illumination.dose import dose_mask, dose_metrics
 from napari_vlfe.core.illumination.quantised import quantise_dose_mask
 from napari_vlfe.core.illumination.transport import BEAM_DIRECTIONS_PER_PIXEL, transport_matrix
 from napari_vlfe.core.io.atomic import write_text_atomic
-from napari_vlfe.core.optics.mla2 import Mla2Geometry, frame_to_mask
+from napari_vlfe.core.optics.mla2 import Mla2Geometry, shown_mask
 from napari_vlfe.core.optics.presets import paper_60x_setup
 from napari_vlfe.core.optics.rays import RayBundle
 from napari_vlfe.core.simulation.engine import simulated_dose
@@ -57,11 +57,11 @@ def _memory_mib(B) -> float:
     return (m.data.nbytes + m.indices.nbytes + m.indptr.nbytes) / 2**20
 
 
-def _on_mirrors(B, mask, margin, geometry, index):
+def _on_mirrors(B, mask, margin, geometry):
     """6 bit planes of a plan, rounded down and repaired, read back from the frames."""
     repaired = quantise_dose_mask(B, mask, (1 << BIT_DEPTH) - 1, DOSE, BUDGET, margin=margin)
     planes, weights = mask_to_bitplanes(repaired.mask, geometry, BIT_DEPTH, "down")
-    shown = sum(w * frame_to_mask(p, geometry, index)[0].astype(np.float64) for p, w in zip(planes, weights))
+    shown = shown_mask(planes, weights, geometry)
     return shown, repaired
 
 
@@ -123,7 +123,6 @@ def bench_beam_transport(docs: Path = Path("docs"), quick: bool = False) -> Path
     grid = paper_fig2_grid(setup.imaging, setup.illumination)
     rays = RayBundle.from_side(setup.illumination)
     geometry = Mla2Geometry.nominal(rays)
-    index = geometry.pixel_rays()
     chosen = mask_scenes(grid)
     # the model and margin tables on the paper-scale scene: on "E behind N" B_beam has 28 million
     # non-zeros and each dose LP takes minutes here; that scene serves the robust table below
@@ -163,7 +162,7 @@ def bench_beam_transport(docs: Path = Path("docs"), quick: bool = False) -> Path
                 for margin in ((0.0, 0.03) if quick else MARGINS):
                     start = time.perf_counter()
                     planned = dose_mask(B, DOSE, BUDGET, tol=1e-3, margin=margin)
-                    shown, repaired = _on_mirrors(B, planned.mask, margin, geometry, index)
+                    shown, repaired = _on_mirrors(B, planned.mask, margin, geometry)
                     t_total = time.perf_counter() - start
                     in_sim = simulated_dose(B, shown, DOSE, BUDGET, **check)
                     own = dose_metrics(B, shown, DOSE, BUDGET)

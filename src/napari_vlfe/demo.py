@@ -345,7 +345,7 @@ def _stage_dose_masks(ctx: DemoContext) -> None:
     from napari_vlfe.core.illumination.quantised import quantise_dose_mask
     from napari_vlfe.core.illumination.transport import transport_matrix
     from napari_vlfe.core.io.atomic import write_text_atomic
-    from napari_vlfe.core.optics.mla2 import Mla2Geometry, frame_to_mask
+    from napari_vlfe.core.optics.mla2 import Mla2Geometry, shown_mask
     from napari_vlfe.core.simulation.engine import simulated_dose
     from napari_vlfe.device.frames import mask_to_bitplanes
 
@@ -371,11 +371,10 @@ def _stage_dose_masks(ctx: DemoContext) -> None:
     margin = 0.03
     beam_result = dose_mask(B_beam, dose, budget, margin=margin)
     geometry = Mla2Geometry.nominal(illumination)
-    index = geometry.pixel_rays()
     down = quantise_dose_mask(B_beam, beam_result.mask, 63, dose, budget, repair=False)
     repaired = quantise_dose_mask(B_beam, beam_result.mask, 63, dose, budget, margin=margin)
     planes, weights = mask_to_bitplanes(repaired.mask, geometry, 6, "down")
-    shown = np.sum([w * frame_to_mask(p, geometry, index)[0].astype(np.float64) for p, w in zip(planes, weights)], axis=0)
+    shown = shown_mask(planes, weights, geometry)
     mask = shown.astype(np.float32)
     write_tiff(ctx.out / "mask_dose.tif", mask, "QQYX")
     write_tiff(ctx.out / "mask_dose_line_model.tif", line_plan, "QQYX")

@@ -115,3 +115,22 @@ def test_grey_mask_on_the_virtual_dmd_integrates_to_its_grey_levels():
     lsb = lut[0]
     assert seen.mean() > 0.5
     assert np.max(np.abs(light[seen] - mask[seen] * 63 * lsb)) <= lsb
+
+
+def test_shown_mask_weights_the_frames_by_their_exposure(geometry):
+    """Two frames, the second a third of the exposure: each ray shows 2/3, 1/3, 1 or 0 by hand."""
+    from napari_vlfe.core.optics.mla2 import shown_mask
+
+    rays = geometry.rays
+    a = np.zeros(rays.shape, np.float32)
+    b = np.zeros(rays.shape, np.float32)
+    a[3, 4, 2, 5] = a[5, 5, 1, 1] = 1.0
+    b[5, 5, 1, 1] = b[6, 7, 3, 3] = 1.0
+    frames = np.stack([mask_to_frame(a, geometry), mask_to_frame(b, geometry)])
+    shown = shown_mask(frames, [2 / 3, 1 / 3], geometry)
+    assert shown[3, 4, 2, 5] == pytest.approx(2 / 3) and shown[5, 5, 1, 1] == pytest.approx(1.0)
+    assert shown[6, 7, 3, 3] == pytest.approx(1 / 3) and np.count_nonzero(shown) == 3
+    with pytest.raises(ValueError, match="one weight each"):
+        shown_mask(frames, [1.0], geometry)
+    with pytest.raises(ValueError, match="one weight each"):
+        shown_mask(frames[0], [1.0], geometry)

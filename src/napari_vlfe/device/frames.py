@@ -14,7 +14,7 @@ from pathlib import Path
 import numpy as np
 
 from napari_vlfe.core.io.atomic import atomic_path, write_text_atomic
-from napari_vlfe.core.optics.mla2 import Mla2Geometry, check_mask, mask_to_frame
+from napari_vlfe.core.optics.mla2 import Mla2Geometry, check_mask, levels_down, mask_to_frame
 from napari_vlfe.core.optics.rays import RayBundle
 
 __all__ = ["ROUNDINGS", "mask_to_bitplanes", "mask_to_equal_frames", "mask_to_dmd_frames", "quantise", "save_frames",
@@ -22,7 +22,6 @@ __all__ = ["ROUNDINGS", "mask_to_bitplanes", "mask_to_equal_frames", "mask_to_dm
 
 
 ROUNDINGS = ("nearest", "down")
-FLOAT32_LEVEL_SLACK = 4 * float(np.finfo(np.float32).eps)
 
 
 def quantise(mask, levels: int, rounding: str = "nearest") -> np.ndarray:
@@ -30,11 +29,9 @@ def quantise(mask, levels: int, rounding: str = "nearest") -> np.ndarray:
     gets more light than asked (with B >= 0, no voxel's dose rises: every N budget still holds)."""
     if rounding not in ROUNDINGS:
         raise ValueError(f"rounding must be one of {ROUNDINGS}, got {rounding!r}")
-    scaled = np.asarray(mask, dtype=np.float64) * levels
-    # a value that is a level up to rounding stays that level when rounding down: float32 holds a
-    # level k / L only to 6e-8 relative (a mask stored as float32, a TIFF), so 4 float32 epsilons count
-    # as the level; that adds at most 4.8e-7 of a ray's value, inside the budgets' margin (1e-6)
-    return (np.rint(scaled) if rounding == "nearest" else np.floor(scaled * (1 + FLOAT32_LEVEL_SLACK) + 1e-9)).astype(np.int64)
+    if rounding == "down":
+        return levels_down(mask, levels)
+    return np.rint(np.asarray(mask, dtype=np.float64) * levels).astype(np.int64)
 
 
 def mask_to_bitplanes(mask, geometry: Mla2Geometry, bit_depth: int = 8,

@@ -25,7 +25,7 @@ import numpy as np
 from scipy import ndimage, sparse
 
 from napari_vlfe.core.grid import VolumeGrid
-from napari_vlfe.core.illumination.traversal import _cell_buffers, grid_geometry, trace
+from napari_vlfe.core.illumination.traversal import STATES, _cell_buffers, grid_geometry, trace, walk_voxels
 from napari_vlfe.core.optics.beams import beam_kernel, beam_sub_rays
 from napari_vlfe.core.optics.rays import RayBundle
 from napari_vlfe.core.progress import ProgressCallback, report
@@ -157,8 +157,6 @@ def _candidates(near: np.ndarray, grid: VolumeGrid, rays: RayBundle, slope_y, sl
     """Which sub-rays can reach a cell of ``near``, uint8 (V, Q, U*T*S): the sub-ray enters one,
     found from the voxels' side with the traversal's own slab rule and minimum chord (cheap for
     sparse labels). The others deposit nothing where the box reaches E or N, so they are not walked."""
-    from napari_vlfe.core.illumination.traversal import STATES, walk_voxels
-
     n_v, n_u, n_q = slope_y.shape
     out = np.zeros((n_v, n_q, n_u * rays.n_t * rays.n_s), np.uint8)
     pupil = rays.pupil()

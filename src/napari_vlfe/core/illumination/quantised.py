@@ -30,14 +30,15 @@ from napari_vlfe.core.illumination.dose import (
     open_field_dose,
     showable_rays,
 )
+from napari_vlfe.core.illumination.solvers import segment_sums
 from napari_vlfe.core.illumination.transport import TransportMatrix
 from napari_vlfe.core.labels import LABEL_E, LABEL_N
+from napari_vlfe.core.optics.mla2 import levels_down
 
 __all__ = ["QuantisedMask", "quantise_dose_mask"]
 
 # the budgets are kept with this relative margin against float32 coefficients and summation order
 BUDGET_MARGIN = 1e-6
-
 
 @dataclass
 class QuantisedMask:
@@ -155,8 +156,7 @@ def quantise_dose_mask(transport: TransportMatrix, mask, levels: int, dose=0.3, 
     d = _d_full(transport, _per_row("dose", dose, transport, LABEL_E, allow_inf=False))
     b = _b_full(transport, _per_row("budget", budget, transport, LABEL_N, allow_inf=True))
     unit = open_field_dose(transport.grid, transport.rays)
-    # a value that is a level up to float32 rounding stays that level (as the DMD frames round it)
-    level = np.floor(mask.ravel() * levels * (1 + 4 * float(np.finfo(np.float32).eps)) + 1e-9).astype(np.int64)
+    level = levels_down(mask.ravel(), levels)  # as the DMD frames round it
     showable = showable_rays(transport.rays, mirrors)
     if showable is not None:
         level[~showable] = 0  # no mirror shows these rays: what the frames show has them dark
@@ -171,11 +171,9 @@ def quantise_dose_mask(transport: TransportMatrix, mask, levels: int, dose=0.3, 
         slack = np.where(is_e, np.inf, budget_abs * (1 - BUDGET_MARGIN) - light)
         slack = np.maximum(slack, 0.0)
         data = B.data.astype(np.float64)
-        gain = np.bincount(np.repeat(np.arange(B.shape[1]), np.diff(B.indptr)), weights=np.where(is_e[B.indices], data, 0.0),
-                           minlength=B.shape[1])
-        used = np.bincount(np.repeat(np.arange(B.shape[1]), np.diff(B.indptr)),
-                           weights=np.where(is_e[B.indices], 0.0, data / np.maximum(budget_abs[B.indices], 1e-300)),
-                           minlength=B.shape[1]) if B.nnz else np.zeros(B.shape[1])
+        on_e = is_e[B.indices]
+        gain = segment_sums(B.indptr, np.where(on_e, data, 0.0))
+        used = segment_sums(B.indptr, np.where(on_e, 0.0, data / np.maximum(budget_abs[B.indices], 1e-300)))
         score = gain / (1.0 + used)
         order = np.flatnonzero((gain > 0) & (level < levels) & (True if showable is None else showable))
         order = order[np.argsort(-score[order], kind="stable")]

@@ -19,7 +19,7 @@ import numpy as np
 
 from napari_vlfe.core.optics.rays import RayBundle
 
-__all__ = ["Mla2Geometry", "mask_to_frame", "frame_to_mask", "pattern_frames"]
+__all__ = ["Mla2Geometry", "mask_to_frame", "frame_to_mask", "pattern_frames", "levels_down", "FLOAT32_LEVEL_SLACK", "shown_mask"]
 
 
 @dataclass(frozen=True)
@@ -101,7 +101,30 @@ def frame_to_mask(frame, geometry: Mla2Geometry, pixel_rays: np.ndarray | None =
     return mask.astype(np.float32).reshape(geometry.rays.shape), counts.reshape(geometry.rays.shape)
 
 
+def shown_mask(frames, weights, geometry: Mla2Geometry) -> np.ndarray:
+    """The mask (V, U, T, S) float64 a sequence of binary frames shows: each ray's time average, the
+    frames weighted by their share of the exposure (``weights``, e.g. bit planes' 2^b / (2^K - 1))."""
+    frames = np.asarray(frames)
+    weights = np.asarray(weights, dtype=np.float64)
+    if frames.ndim != 3 or weights.shape != (frames.shape[0],):
+        raise ValueError(f"frames must be (K, H, W) with one weight each, got {frames.shape} and {weights.shape}")
+    index = geometry.pixel_rays()
+    return np.sum([w * frame_to_mask(f, geometry, index)[0].astype(np.float64) for f, w in zip(frames, weights)], axis=0)
+
+
 def pattern_frames(patterns: np.ndarray, geometry: Mla2Geometry) -> np.ndarray:
     """Structured-light patterns over the rays (P, V, U, T, S) as DMD frames (P, H, W)."""
     index = geometry.pixel_rays()
     return np.stack([mask_to_frame(pattern, geometry, 0.5, index) for pattern in patterns])
+
+
+#: a value within this relative distance below a level counts as that level when rounding down: float32
+#: holds a level k / L only to 6e-8 relative (a mask stored as float32, a TIFF); it adds at most 4.8e-7
+#: of a ray's value, inside the budgets' margin (1e-6)
+FLOAT32_LEVEL_SLACK = 4 * float(np.finfo(np.float32).eps)
+
+def levels_down(mask, levels: int) -> np.ndarray:
+    """Grey levels 0..``levels`` of a mask in [0, 1], rounded down (no ray gets more light than asked,
+    so with B >= 0 no budget breaks), a level up to float32 rounding staying that level."""
+    scaled = np.asarray(mask, dtype=np.float64) * levels
+    return np.floor(scaled * (1 + FLOAT32_LEVEL_SLACK) + 1e-9).astype(np.int64)

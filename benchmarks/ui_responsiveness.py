@@ -260,7 +260,8 @@ Target: no stall longer than {TARGET_S} s. Worst of all steps in all runs: {wors
 alone adding one layer of the z-stack's shape, in its world and units, in the same window: the floor
 under every step that adds a layer (median {floor_text}). Of the {len(adding)} steps that add layers,
 {within_floor} stall no longer (median) than the slower of their sample's two floors. "Open the workspace" pays the first-use costs
-of the layer kinds the steps add: imports and napari's unit registry in a worker thread, then one
+of the layer kinds the steps add: pint's unit registry on the GUI thread (pint's lazy build is not
+thread-safe), imports in a worker thread, then one
 layer of each kind (`Workspace.warm_up`: 2D and 3D images, points, int32 object labels, E/N/O labels
 with their colours), so that no step pays them.
 

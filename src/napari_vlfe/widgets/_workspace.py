@@ -103,8 +103,14 @@ class Workspace(QWidget):
     def _start_warm_up(self) -> None:
         """The first-use costs that need no window (imports, the unit registry, layer models) in a
         worker thread; then, back in the GUI thread, those that do (:meth:`warm_up`)."""
+        import pint
         from napari.qt.threading import create_worker
 
+        # pint builds its application registry lazily and not thread-safely: the object becomes a
+        # UnitRegistry before its definitions are loaded, so a layer the GUI thread adds meanwhile
+        # (a user's first click) finds no 'pixel' (UndefinedUnitError, seen in CI). Built here, on
+        # the GUI thread, before the worker starts: 0.2-0.3 s once per process, while the dock opens.
+        pint.get_application_registry().pixel
         worker = create_worker(_warm_up_models, _start_thread=False)
         worker.finished.connect(self._warm_up_if_open)
         self._warm_up_worker = worker  # held: a worker nobody holds may be collected mid-run
@@ -223,9 +229,10 @@ class Workspace(QWidget):
 
 def _warm_up_models() -> None:
     """Layer models of the kinds the steps add, made and dropped in a worker thread: their first use
-    imports pandas (features), scikit-image's colour module (label colours) and scipy.linalg, and
-    builds pint's unit registry, 1-1.5 s that would otherwise stall the window when the first layer
-    is added. Models hold no Qt objects, so a worker may make them."""
+    imports pandas (features), scikit-image's colour module (label colours) and scipy.linalg, 1-1.5 s
+    that would otherwise stall the window when the first layer is added (pint's unit registry is
+    built before, on the GUI thread: see :meth:`Workspace._start_warm_up`). Models hold no Qt
+    objects, so a worker may make them."""
     import numpy as np
     from napari.layers import Image, Labels, Points
 

@@ -18,7 +18,7 @@ TEST_THREADS := OPENBLAS_NUM_THREADS=1 OMP_NUM_THREADS=1 MKL_NUM_THREADS=1
 system-deps:
 	@bash scripts/ensure-system-deps.sh all
 
-$(STAMP): pyproject.toml
+$(STAMP): pyproject.toml setup.py
 	@bash scripts/ensure-system-deps.sh venv
 	@test -x $(PY) || $(PYTHON) -m venv $(VENV)
 	@$(PY) -m pip install -q --upgrade pip
@@ -34,7 +34,7 @@ demo: $(STAMP)
 # (pyproject.toml) over every import, and what modules load when imported (tests/test_import_rules.py);
 # mypy's errors checked against mypy-baseline.txt, which may only shrink.
 lint: $(STAMP)
-	@$(VENV)/bin/ruff check src tests benchmarks scripts
+	@$(VENV)/bin/ruff check src tests benchmarks scripts setup.py
 	@$(VENV)/bin/lint-imports --no-cache > .lint-imports.log || { cat .lint-imports.log; exit 1; }
 	@$(PY) -m pytest -q -p no:cacheprovider --no-header tests/test_import_rules.py
 	@$(VENV)/bin/mypy --no-error-summary | $(VENV)/bin/mypy-baseline filter --no-colors || { echo "mypy: a new error" \

@@ -1,7 +1,7 @@
 """Fig. 3g-i and Fig. 7 reproduced as renderings of simulated scenes.
 
 Fig. 3g-i: eight E and eight N regions in an axial slab, S1/S2/S3 with occlusion (attenuation) and
-diffraction (scenes `src/napari_vlfe/sample_data/scenes/fig3_S*.json`). Fig. 7: the Fig. 6a points with 20 of them
+diffraction (scenes `sample_data/scenes/fig3_S*.json`). Fig. 7: the Fig. 6a points with 20 of them
 excited by S2, and the resulting illumination.
 Run: ``.venv/bin/python -m benchmarks.fig3_fig7`` (writes docs/fig3_fig7.md and two PNGs).
 """

@@ -161,8 +161,9 @@ def wheel(tmp_path_factory) -> Path:
 @pytest.fixture(scope="session")
 def wheel_demo(wheel, tmp_path_factory):
     """``python -m napari_vlfe demo`` of the wheel in a fresh virtual environment, from a folder
-    outside the checkout: (output folder, where napari_vlfe was imported from, the environment's
-    site-packages). The CLI's and the packaging tests both read this one run."""
+    outside the checkout: (output folder, where napari_vlfe was imported from, where it found its
+    sample data, the environment's site-packages). The CLI's and the packaging tests both read this
+    one run."""
     base = tmp_path_factory.mktemp("fresh")
     env_dir = base / "venv"
     venv.EnvBuilder(with_pip=False).create(env_dir)
@@ -177,13 +178,14 @@ def wheel_demo(wheel, tmp_path_factory):
                    check=True, capture_output=True, text=True)
     Path(fresh_site, "test-deps.pth").write_text(sysconfig.get_paths()["purelib"] + "\n")
     env = {k: v for k, v in os.environ.items() if k not in ("PYTHONPATH", "NAPARI_VLFE_SAMPLE_DATA")}
-    where = subprocess.run([str(python), "-c", "import napari_vlfe; print(napari_vlfe.__file__)"], cwd=base,
-                           env=env, check=True, capture_output=True, text=True).stdout.strip()
+    where, samples = subprocess.run(
+        [str(python), "-c", "import napari_vlfe; print(napari_vlfe.__file__); print(napari_vlfe.sample_data_dir())"],
+        cwd=base, env=env, check=True, capture_output=True, text=True).stdout.split()
     out = base / "demo"
     run = subprocess.run([str(python), "-m", "napari_vlfe", "demo", "--quiet", "--out", str(out)], cwd=base,
                          env=env, capture_output=True, text=True)
     assert run.returncode == 0, run.stdout[-2000:] + run.stderr[-4000:]
-    return out, where, fresh_site
+    return out, where, samples, fresh_site
 
 
 # -- one dask.distributed cluster for the tests that only need "a real cluster" --------------------

@@ -30,7 +30,7 @@ def test_module_entry_point(guv_dir):
 @pytest.mark.xdist_group("wheel")  # the one demo run: the worker that holds the wheel fixtures
 def test_demo_writes_outputs(wheel_demo):
     """``napari-vlfe demo`` (run once for the suite, from the installed wheel: ``wheel_demo``)."""
-    tmp_path, _, _ = wheel_demo
+    tmp_path, *_ = wheel_demo
     assert (tmp_path / "report.md").is_file()
     assert (tmp_path / "raw_nominal_grid.png").stat().st_size > 10_000
     for name in ("guv_calibration.png", "guv_zstack.ome.tif", "guv_lenslet_grid.json", "microspheres_zstack.ome.tif",

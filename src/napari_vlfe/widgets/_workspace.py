@@ -110,7 +110,7 @@ class Workspace(QWidget):
         # UnitRegistry before its definitions are loaded, so a layer the GUI thread adds meanwhile
         # (a user's first click) finds no 'pixel' (UndefinedUnitError, seen in CI). Built here, on
         # the GUI thread, before the worker starts: 0.2-0.3 s once per process, while the dock opens.
-        pint.get_application_registry().pixel
+        pint.get_application_registry().parse_units("pixel")
         worker = create_worker(_warm_up_models, _start_thread=False)
         worker.finished.connect(self._warm_up_if_open)
         self._warm_up_worker = worker  # held: a worker nobody holds may be collected mid-run

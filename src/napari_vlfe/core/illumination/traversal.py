@@ -286,6 +286,21 @@ def _walk(mode, rays, geo, k_lo, k_hi, rows, intensity, n_parts, out):
                         states[j] = state
 
 
+def _check_outputs(mode, n_rays, counts, indptr, indices, data) -> None:
+    """The kernels write without bounds checks: an output of the wrong size or type would corrupt
+    memory, so it is refused here."""
+    if mode == COUNT and (counts is None or counts.shape != (n_rays,) or counts.dtype != np.int64):
+        raise ValueError(f"counts must be int64 of shape ({n_rays},) (one per ray), got "
+                         f"{None if counts is None else (counts.dtype, counts.shape)}")
+    if mode == FILL:
+        if indptr is None or indptr.shape != (n_rays + 1,) or indptr.dtype != np.int64:
+            raise ValueError(f"indptr must be int64 of shape ({n_rays + 1},) (CSC, one column per ray), got "
+                             f"{None if indptr is None else (indptr.dtype, indptr.shape)}")
+        if (indices is None or data is None or indices.dtype != np.int32 or indices.size < indptr[-1]
+                or data.size < indptr[-1]):
+            raise ValueError(f"indices (int32) and data must hold indptr[-1] = {int(indptr[-1])} entries")
+
+
 def walk_rays(mode: int, grid: VolumeGrid, lens_y_um, lens_x_um, slope_y, slope_x, row_of_voxel, log_alpha, *,
               planes=None, row_class=None, intensity=None, counts=None, indptr=None, indices=None, data=None,
               n_rows_out: int = 0, pupil=None, sub_weight=None):
@@ -336,6 +351,12 @@ def walk_rays(mode: int, grid: VolumeGrid, lens_y_um, lens_x_um, slope_y, slope_
                      else np.ascontiguousarray(sub_weight, dtype=np.float64),
                      np.ones((n_v, n_u), np.uint8) if pupil is None else np.ascontiguousarray(pupil, dtype=np.uint8))
     n_rays = n_v * n_u * rays.lens_y.size * rays.lens_x.size
+    _check_outputs(mode, n_rays, counts, indptr, indices, data)
+    if mode == DEPOSIT and (intensity is None or np.size(intensity) != n_rays):
+        raise ValueError(f"intensity must hold one value per ray ({n_rays}), got "
+                         f"{None if intensity is None else np.size(intensity)}")
+    if row_of_voxel.shape != tuple(grid.shape) or np.asarray(log_alpha).size < int(row_of_voxel.max(initial=-1)) + 1:
+        raise ValueError(f"row_of_voxel must have the grid's shape {tuple(grid.shape)} and log_alpha a value per row")
     k_lo, k_hi = (0, grid.shape[0] - 1) if planes is None else (int(planes[0]), int(planes[1]))
     n_parts = max(1, min(numba.get_num_threads(), n_v * n_u))
     out = Outputs(_placeholder(np.int64) if counts is None else counts,
@@ -576,6 +597,9 @@ def walk_voxels(mode: int, grid: VolumeGrid, lens_y_um, lens_x_um, slope_y, slop
     box = np.stack([geo.z_lo + k * geo.dz, geo.z_lo + (k + 1) * geo.dz, geo.y_lo + j * geo.dy,
                     geo.y_lo + (j + 1) * geo.dy, geo.x_lo + i0 * geo.dx, geo.x_lo + (i1 + 1) * geo.dx], axis=1)
     n_rays = n_v * n_u * rays.lens_y.size * rays.lens_x.size
+    _check_outputs(mode, n_rays, counts, indptr, indices, data)
+    if mode == FILL and (log_alpha is None or np.size(log_alpha) < int(np.count_nonzero(labels))):
+        raise ValueError("log_alpha must hold a value per labelled voxel (FILL)")
     out = Outputs(_placeholder(np.int64) if counts is None else counts,
                   _placeholder(np.int64) if indptr is None else indptr,
                   _placeholder(np.int32) if indices is None else indices,

@@ -1,0 +1,39 @@
+"""The traversal's entry points refuse what their kernels cannot take safely."""
+
+import numpy as np
+import pytest
+
+from napari_vlfe.core.grid import VolumeGrid
+
+
+def test_walks_refuse_outputs_of_the_wrong_size():
+    """The kernels write without bounds checks: a counts array of one entry per lenslet instead of
+    one per ray (a slip in the caller) crashed the process; it is refused with the expected form."""
+    from napari_vlfe.core.illumination.traversal import COUNT, FILL, walk_rays, walk_voxels
+
+    grid = VolumeGrid((4, 6, 6), (1.0, 1.0, 1.0), (0.0, 0.0, 0.0))
+    labels = np.zeros(grid.shape, np.uint8)
+    labels[1:3, 2:4, 2:4] = 2
+    row_of_voxel = np.full(grid.shape, -1, np.int32)
+    row_of_voxel[labels > 0] = np.arange(np.count_nonzero(labels), dtype=np.int32)
+    log_alpha = np.full(np.count_nonzero(labels), np.log(0.5))
+    lens = np.linspace(-2.0, 2.0, 3), np.linspace(-2.0, 2.0, 3)
+    slopes = np.zeros((2, 2)), np.zeros((2, 2))
+    n_rays = 2 * 2 * 3 * 3
+    for walk, volume in ((walk_rays, row_of_voxel), (walk_voxels, labels)):
+        extra = (log_alpha,) if walk is walk_rays else ()
+        with pytest.raises(ValueError, match=f"counts must be int64 of shape \\({n_rays},\\)"):
+            walk(COUNT, grid, *lens, *slopes, volume, *extra, counts=np.zeros(n_rays - 1, np.int64))
+        with pytest.raises(ValueError, match="counts must be int64"):
+            walk(COUNT, grid, *lens, *slopes, volume, *extra, counts=np.zeros(n_rays, np.int32))
+        with pytest.raises(ValueError, match="indptr must be int64"):
+            walk(FILL, grid, *lens, *slopes, volume, *extra, indptr=np.zeros(n_rays, np.int64),
+                 indices=np.zeros(4, np.int32), data=np.zeros(4))
+        counts = np.zeros(n_rays, np.int64)
+        walk(COUNT, grid, *lens, *slopes, volume, *extra, counts=counts)
+        indptr = np.concatenate([[0], np.cumsum(counts)])
+        with pytest.raises(ValueError, match="indices \\(int32\\) and data must hold"):
+            walk(FILL, grid, *lens, *slopes, volume, *extra, indptr=indptr, indices=np.zeros(int(indptr[-1]) - 1, np.int32),
+                 data=np.zeros(int(indptr[-1])), **({} if walk is walk_rays else {"log_alpha": log_alpha}))
+        # the right sizes work: every ray here crosses the 2 x 2 x 2 block or misses it whole
+        assert set(np.unique(counts)) <= {0, 2}

@@ -241,3 +241,53 @@ def test_pre_stored_pattern_mode(device):
         assert np.array_equal(shown[0], _frames(2)[1]) and np.array_equal(shown[1], _frames(2)[0])
         with pytest.raises(DeviceError, match="error 11"):  # an image that is not in flash
             drv.run_prestored([(3, 0)], exposure_us=1000)
+
+
+def test_start_is_refused_after_a_failed_upload_until_a_complete_one(device):
+    """30 patterns (two 24-bit images) uploaded and shown; then 30 new ones whose upload times out
+    in the first image's data (the LUT is already rewritten): the controller would play a mix of
+    old images, new ones and half-written ones. start() refuses, sends nothing, and works again
+    after a complete upload, which then shows exactly the new frames."""
+    drv = DLPC900Driver(backend=VirtualBackend(device), timeout_ms=5, retries=1).connect()
+    old, new = _frames(30, seed=1), _frames(30, seed=2)
+    drv.upload_sequence(old, exposure_us=500)
+    drv.start()
+    assert drv.sequence_state == "complete" and device.running
+    original = device._reply
+    lost = {"on": True}
+
+    def lose_image_data(message, data=b"", failed=False):
+        if lost["on"] and message.command == p.DLPC900.image_load:
+            return None
+        return original(message, data, failed)
+
+    device._reply = lose_image_data
+    with pytest.raises(TimeoutError):
+        drv.upload_sequence(new, exposure_us=500)
+    assert drv.sequence_state == "partial" and not device.running
+    # what the device would play now: neither the old sequence nor the new one
+    mixed = device.displayed_sequence()
+    assert not all(np.array_equal(a, b) for a, b in zip(mixed, new))
+    sent = device.messages_received
+    with pytest.raises(DeviceError, match="did not complete"):
+        drv.start()
+    assert device.messages_received == sent and not device.running  # nothing reached the controller
+    lost["on"] = False
+    drv.upload_sequence(new, exposure_us=500)
+    drv.start()
+    shown = device.displayed_sequence()
+    assert device.running and len(shown) == 30 and all(np.array_equal(a, b) for a, b in zip(shown, new))
+    drv.close()
+
+
+def test_start_is_refused_after_a_failed_prestored_lut(device):
+    drv = DLPC900Driver(backend=VirtualBackend(device), timeout_ms=5, retries=0).connect()
+    device.flash_images[0] = p.pack_patterns(_frames(1))
+    device.drop_reply_at.add(device.messages_received + 3)  # stop, mode, then the first LUT entry
+    with pytest.raises(TimeoutError):
+        drv.run_prestored([(0, 0), (0, 0)], exposure_us=500)
+    with pytest.raises(DeviceError, match="did not complete"):
+        drv.start()
+    drv.run_prestored([(0, 0)], exposure_us=500)
+    assert device.running and drv.sequence_state == "complete"
+    drv.close()

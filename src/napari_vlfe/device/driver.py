@@ -98,6 +98,10 @@ class DLPC900Driver:
         self._sequence = 0
         self.reports_sent = 0
         self.image_load_restarts = 0
+        # what the controller's pattern memory holds, as far as this driver knows: "unknown" (what it
+        # held when we connected), "partial" (an upload or a LUT change began and did not finish: a
+        # start would play new patterns, old ones and garbage mixed) or "complete"
+        self.sequence_state = "unknown"
 
     # -- connection ------------------------------------------------------------------------------
     @property
@@ -245,6 +249,17 @@ class DLPC900Driver:
         self.transact(self.commands.display_mode, bytes([p.DISPLAY_MODES[mode]]))
 
     def start(self) -> None:
+        """Start the pattern sequence loaded last.
+
+        Raises
+        ------
+        DeviceError
+            After an upload (or a pre-stored LUT) that failed part-way, until a complete one: the
+            controller would play the patterns of both mixed with half-written ones.
+        """
+        if self.sequence_state == "partial":
+            raise DeviceError("the last pattern upload did not complete, so the controller holds a mix of new and "
+                              "old patterns: upload the sequence again before starting it")
         self.transact(self.commands.pattern_start_stop, bytes([p.START_STOP["start"]]))
 
     def pause(self) -> None:
@@ -329,6 +344,7 @@ class DLPC900Driver:
             if progress is not None:
                 progress(counter["done"], total_chunks + 1, "uploading patterns")
 
+        self.sequence_state = "partial"  # until the last chunk's reply
         try:
             self.set_display_mode("pattern on the fly")
             for entry in entries:
@@ -344,6 +360,7 @@ class DLPC900Driver:
                 except (DeviceError, TimeoutError):
                     pass
             raise
+        self.sequence_state = "complete"
         if progress is not None:
             progress(total_chunks + 1, total_chunks + 1, "uploading patterns")
         return UploadReport(len(entries), len(images), sum(len(b) for parts in images for b in parts),
@@ -387,10 +404,12 @@ class DLPC900Driver:
                    for k, (image, bit) in enumerate(images_and_bits)]
         config = p.LutConfiguration.repeating(n, repeats)
         c = self.commands
+        self.sequence_state = "partial"
         self.set_display_mode("pre-stored")
         for entry in entries:
             self.transact(c.pattern_entry, entry.encode())
         self.transact(c.lut_config, config.encode())
+        self.sequence_state = "complete"
         self.start()
 
 

@@ -22,6 +22,7 @@ CLASSES = {
     "tests/reliability/test_bad_api_and_device.py": "public API and DMD parameters",
     "tests/reliability/test_fuzz_readers.py": "random bytes and JSON into every reader (hypothesis)",
     "tests/core/io/test_session.py": "sessions (SIGKILL during saves, validation on save and load)",
+    "tests/device/test_driver.py": "the DMD driver against the virtual DLPC900 (lost replies, unplugs, failed uploads)",
 }
 SILENT_CASES = [
     ("session save atomic per file, not as a set (mixes after a kill)",
@@ -36,6 +37,17 @@ SILENT_CASES = [
     ("scene named '../escaped' writes outside --out", "test_bad_cli.py::test_a_scene_name_cannot_write_outside_out"),
     ("mask_to_frame(threshold=nan) gives an all-off frame", "test_bad_api_and_device.py::test_bad_api_input[api-21]"),
     ("scattering blur 1e4 um/um hangs for minutes", "test_bad_scene_files.py::test_a_huge_blur_is_an_error_not_a_hang"),
+    # round 2 (issue 34)
+    ("start() after a failed upload plays old, new and half-written patterns",
+     "test_driver.py::test_start_is_refused_after_a_failed_upload_until_a_complete_one"),
+    ("float frames holding NaN upload with every NaN pixel on",
+     "test_bad_api_and_device.py::test_bad_device_parameters_send_nothing[device-10]"),
+    ("float frames 0.3 / 7.5 uploaded as binary", "test_bad_api_and_device.py::test_bad_api_input[api-30]"),
+    ("a NaN or uint16 300 SLM image through setSLMImage shows another grey",
+     "test_bad_api_and_device.py::test_slm_images_are_checked_before_pymmcore_plus_casts_them"),
+    ("target_feasibility accepts a NaN S2 mask", "test_bad_api_and_device.py::test_bad_api_input[api-40]"),
+    ("scale_to_budgets returns NaN for a NaN mask", "test_bad_api_and_device.py::test_bad_api_input[api-39]"),
+    ("a mask of 3.0 thresholded by mask_to_frame", "test_bad_api_and_device.py::test_bad_api_input[api-27]"),
 ]
 
 

@@ -42,6 +42,7 @@ from napari_vlfe.core.illumination.structured_light import (
 )
 from napari_vlfe.core.labels import LABEL_E, LABEL_N
 from napari_vlfe.core.metrics import contrast_ratio
+from napari_vlfe.core.optics.mla2 import slm_image
 from napari_vlfe.core.optics.rays import RayBundle
 from napari_vlfe.core.optics.sampling import OpticalSide
 from napari_vlfe.core.progress import ProgressCallback, report
@@ -220,7 +221,8 @@ def _snap(core) -> np.ndarray:
 
 
 def _show(core, image: np.ndarray) -> None:
-    core.setSLMImage(np.ascontiguousarray(image, dtype=np.uint8))
+    # checked before pymmcore-plus casts it to the SLM's uint8 (where NaN or 300 would become some grey)
+    core.setSLMImage(slm_image(image))
     core.displaySLMImage()
 
 

@@ -78,6 +78,12 @@ class DLPC900SLM(SLMDevice):
         return np.uint8
 
     def set_image(self, pixels: np.ndarray) -> None:
+        """Load an 8-bit grey image (shown by :meth:`display_image`).
+
+        UniMMCore's ``setSLMImage`` casts the caller's pixels to :meth:`dtype` (uint8) before this
+        method sees them, so a NaN, a uint16 300 (44 after the cast) or a float 0.5 is no longer
+        recognisable here: check them first with :func:`napari_vlfe.core.optics.mla2.slm_image`, as
+        the closed loop does."""
         pixels = np.asarray(pixels)
         if pixels.shape != self.shape() or pixels.dtype != np.uint8:
             raise ValueError(f"an SLM image must be uint8 {self.shape()}, got {pixels.dtype} {pixels.shape}")

@@ -300,7 +300,15 @@ def pack_patterns(patterns) -> np.ndarray:
     patterns = np.asarray(patterns)
     if patterns.ndim != 3 or not 1 <= patterns.shape[0] <= 24:
         raise ValueError(f"patterns must be (N, H, W) with 1 <= N <= 24, got shape {patterns.shape}")
-    bits = np.ascontiguousarray(patterns if patterns.dtype == bool else patterns != 0).view(np.uint8)
+    if patterns.dtype != bool:
+        # binary means 0 or 1 (or 0/255 as 8-bit images write them): NaN, 0.3 or 7.5 would
+        # otherwise be read as "on" without a word
+        on = (patterns == 1) | (patterns == 255)
+        if not (on | (patterns == 0)).all():
+            raise ValueError("patterns must be binary: bool, or numbers 0 and 1 (or 0 and 255); got other values "
+                             f"(e.g. {patterns[~(on | (patterns == 0))].ravel()[0]!r})")
+        patterns = on
+    bits = np.ascontiguousarray(patterns).view(np.uint8)
     image = np.empty(patterns.shape[1:] + (3,), dtype=np.uint8)
     _pack_kernel(bits, image)
     return image

@@ -210,7 +210,7 @@ def scale_to_budgets(transport: TransportMatrix, mask, budget) -> np.ndarray:
 
     How a binary or least-squares mask (S1-S3, SART, FISTA) is compared with a dose mask: dimmed
     until its brightest N voxel sits at its budget, or brightened until a mirror is fully on."""
-    r = np.clip(np.asarray(mask, dtype=np.float64).ravel(), 0.0, None)
+    r = np.clip(mask_rays(transport, mask), 0.0, None)
     b = _per_row("budget", budget, transport, LABEL_N, allow_inf=True)
     v_n = (sparse.csr_matrix(transport.matrix)[transport.row_class == LABEL_N] @ r) / open_field_dose(
         transport.grid, transport.rays)

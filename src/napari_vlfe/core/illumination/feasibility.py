@@ -10,6 +10,7 @@ import numpy as np
 from scipy import ndimage, optimize, sparse
 
 from napari_vlfe.core.illumination.dose import DOSE_TOLERANCE, _per_row, open_field_dose
+from napari_vlfe.core.illumination.metrics import mask_rays
 from napari_vlfe.core.illumination.transport import TransportMatrix
 from napari_vlfe.core.labels import LABEL_E, LABEL_N
 from napari_vlfe.core.progress import ProgressCallback, report
@@ -85,7 +86,7 @@ def target_feasibility(transport: TransportMatrix, dose=0.3, budget=0.05, object
     B_n_all = B[n_rows].tocsc()
     s2_dose = None
     if s2_mask is not None:
-        s2_dose = (B[e_rows] @ np.asarray(s2_mask, dtype=np.float64).ravel()) / unit
+        s2_dose = (B[e_rows] @ mask_rays(transport, s2_mask, "s2_mask")) / unit
     table = []
     labels = [int(i) for i in np.unique(ids) if i != 0]
     for count, label in enumerate(labels):

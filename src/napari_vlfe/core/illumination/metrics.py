@@ -39,13 +39,15 @@ METRIC_HEADER = ["mean v at E", "mean v at N", "contrast E/N", "E coverage vs S1
                  "rays lit"]
 
 
-def mask_rays(transport: TransportMatrix, mask) -> np.ndarray:
-    """A mask as float64 rays, one per column of B, checked (count and finite values)."""
+def mask_rays(transport: TransportMatrix, mask, name: str = "mask") -> np.ndarray:
+    """A mask as float64 rays, one per column of B, checked (count and finite values); ``name``
+    is the parameter the messages name."""
     r = np.asarray(mask, dtype=np.float64).ravel()
     if r.shape != (transport.matrix.shape[1],):
-        raise ValueError(f"mask has {r.size} rays; B has {transport.matrix.shape[1]} columns")
+        raise ValueError(f"{name} has {r.size} rays; B has {transport.matrix.shape[1]} columns "
+                         f"(a (V, U, T, S) = {transport.rays.shape} mask)")
     if not np.all(np.isfinite(r)):
-        raise ValueError("mask must be finite")
+        raise ValueError(f"{name} must be finite: {int(np.count_nonzero(~np.isfinite(r)))} rays are NaN or inf")
     return r
 
 

@@ -19,7 +19,8 @@ import numpy as np
 
 from napari_vlfe.core.optics.rays import RayBundle
 
-__all__ = ["Mla2Geometry", "mask_to_frame", "frame_to_mask", "pattern_frames", "levels_down", "FLOAT32_LEVEL_SLACK", "shown_mask"]
+__all__ = ["Mla2Geometry", "mask_to_frame", "frame_to_mask", "pattern_frames", "levels_down", "FLOAT32_LEVEL_SLACK", "shown_mask",
+           "slm_image"]
 
 
 @dataclass(frozen=True)
@@ -77,9 +78,47 @@ def check_mask(mask, geometry: Mla2Geometry) -> np.ndarray:
     return mask
 
 
+def slm_image(pixels, shape: tuple[int, int] | None = None) -> np.ndarray:
+    """An 8-bit SLM image (H, W) uint8, checked before any cast: bool (off/on = 0/255) or numbers
+    that are whole grey levels 0-255.
+
+    Micro-Manager's ``setSLMImage`` in pymmcore-plus casts the pixels to the device's dtype
+    (``np.asarray(pixels, dtype=uint8)``) before the device sees them, so NaN, 300 or 0.5 would
+    arrive as some other grey; callers check here first.
+
+    Raises
+    ------
+    ValueError
+        Wrong shape, NaN or inf, values outside 0-255 or between levels; the message says which.
+    """
+    pixels = np.asarray(pixels)
+    if pixels.ndim != 2 or (shape is not None and pixels.shape != tuple(shape)):
+        raise ValueError(f"an SLM image must be (H, W){'' if shape is None else f' = {tuple(shape)}'}, got {pixels.shape}")
+    if pixels.dtype == bool:
+        return pixels.astype(np.uint8) * np.uint8(255)
+    if not (np.issubdtype(pixels.dtype, np.integer) or np.issubdtype(pixels.dtype, np.floating)):
+        raise ValueError(f"an SLM image must hold numbers (grey levels 0-255) or bool, got {pixels.dtype}")
+    if pixels.dtype == np.uint8:
+        return np.ascontiguousarray(pixels)
+    if np.issubdtype(pixels.dtype, np.floating):
+        bad = ~np.isfinite(pixels)
+        if bad.any():
+            raise ValueError(f"an SLM image must be finite: {int(bad.sum())} pixels are NaN or inf")
+        if not np.array_equal(pixels, np.rint(pixels)):
+            raise ValueError("an SLM image holds whole grey levels 0-255; quantise a mask first "
+                             "(napari_vlfe.device.frames.quantise)")
+    low, high = pixels.min(initial=0), pixels.max(initial=0)
+    if low < 0 or high > 255:
+        raise ValueError(f"an SLM image holds grey levels 0-255 (8 bits), got values in [{low}, {high}]")
+    return pixels.astype(np.uint8)
+
+
 def mask_to_frame(mask, geometry: Mla2Geometry, threshold: float = 0.5, pixel_rays: np.ndarray | None = None) -> np.ndarray:
-    """Binary DMD frame (H, W) bool of a mask: a pixel is on when its ray's value exceeds ``threshold``."""
+    """Binary DMD frame (H, W) bool of a mask in [0, 1]: a pixel is on when its ray's value exceeds
+    ``threshold``. Values outside [0, 1] are refused (a mask is a transmission, not a count)."""
     mask = check_mask(mask, geometry)
+    if mask.dtype != bool and mask.size and (mask.min() < 0 or mask.max() > 1):
+        raise ValueError(f"mask values must lie in [0, 1], got [{mask.min()}, {mask.max()}]")
     if isinstance(threshold, bool) or not isinstance(threshold, (int, float, np.floating)) or not np.isfinite(threshold):
         raise ValueError(f"threshold must be a finite number, got {threshold!r}")
     index = geometry.pixel_rays() if pixel_rays is None else pixel_rays

@@ -257,6 +257,14 @@ def test_reconstruct_a_time_series_from_a_folder_and_a_stack(tmp_path, guv_dir):
     assert main(["reconstruct", str(stack), "--mode", "wave", "--out", str(tmp_path / "w"), "--quiet",
                  "--iterations", "1", "--depths=-1:1:1"]) == 0
     assert read_ome_zarr(tmp_path / "w" / "zstack.ome.zarr").data.shape == (3, 3, 84, 84)
+    # written frame by frame (N series of one page): once read as its first frame, exit 0
+    with tifffile.TiffWriter(stack) as writer:
+        for frame in frames:
+            writer.write(frame)
+    assert main(["reconstruct", str(stack), "--out", str(tmp_path / "p"), "--quiet", "--iterations", "1",
+                 "--depths=-1:1:1"]) == 0
+    assert read_ome_zarr(tmp_path / "p" / "zstack.ome.zarr").data.shape[:2] == (3, 3)
+    assert "series of 3 frames" in (tmp_path / "p" / "report.md").read_text()
 
 
 @pytest.mark.slow

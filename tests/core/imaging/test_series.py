@@ -113,3 +113,75 @@ def test_bad_frames_and_stores_are_named(tmp_path):
     (corrupt / "zarr.json").write_text("{not json")
     with pytest.raises(ValueError, match="broken.ome.zarr"):
         read_ome_zarr(corrupt)
+
+
+def _write_every_layout(folder, frames):
+    """The multi-frame layouts tifffile writes, each with the frames it must give back in order."""
+    import tifffile
+
+    layouts = {}
+    path = folder / "one_series.tif"
+    tifffile.imwrite(path, frames, photometric="minisblack")  # one series of N pages
+    layouts[path] = frames
+    path = folder / "page_by_page.tif"
+    with tifffile.TiffWriter(path) as writer:  # N series of one page (a camera loop writing frames)
+        for frame in frames:
+            writer.write(frame)
+    layouts[path] = frames
+    path = folder / "page_by_page.ome.tif"
+    with tifffile.TiffWriter(path, ome=True) as writer:
+        for frame in frames:
+            writer.write(frame)
+    layouts[path] = frames
+    path = folder / "contiguous.tif"
+    with tifffile.TiffWriter(path) as writer:
+        for frame in frames:
+            writer.write(frame, contiguous=True)
+    layouts[path] = frames
+    path = folder / "imagej_t.tif"
+    tifffile.imwrite(path, frames, imagej=True, metadata={"axes": "TYX"})
+    layouts[path] = frames
+    path = folder / "imagej_tz.tif"  # a hyperstack: frames in page order (t, z)
+    tifffile.imwrite(path, frames.reshape(2, 2, *frames.shape[1:]), imagej=True, metadata={"axes": "TZYX"})
+    layouts[path] = frames
+    return layouts
+
+
+def test_every_multi_page_layout_is_read_as_its_frames(tmp_path):
+    """Frames written page by page used to be read as one frame (tifffile.imread gives the first
+    series alone): every layout gives its T frames, in order, through open_frames, the reader
+    `reconstruct` uses; and read_raw_image refuses a series instead of returning its first frame."""
+    from napari_vlfe.core.imaging.pipeline import _stack_length
+    from napari_vlfe.core.imaging.raw_io import read_raw_image, tiff_frames
+
+    rng = np.random.default_rng(0)
+    frames = (rng.random((4, 12, 18)) * 4000).astype(np.uint16)
+    for path, expected in _write_every_layout(tmp_path, frames).items():
+        held = tiff_frames(path)
+        assert (held.count, held.shape, held.dtype) == (4, (12, 18), np.uint16), path.name
+        assert _stack_length(path) == 4, path.name
+        stack, names = open_frames(path)
+        assert stack.shape == (4, 12, 18) and len(names) == 4, path.name
+        assert np.array_equal(stack.compute(), expected), path.name
+        with pytest.raises(ValueError, match="holds 4 frames"):
+            read_raw_image(path)
+    import tifffile
+
+    single = tmp_path / "single.tif"
+    tifffile.imwrite(single, frames[0])
+    assert tiff_frames(single).count == 1 and np.array_equal(read_raw_image(single), frames[0])
+
+
+def test_series_of_different_frame_shapes_are_refused(tmp_path):
+    import tifffile
+
+    from napari_vlfe.core.imaging.raw_io import tiff_frames
+
+    path = tmp_path / "mixed.tif"
+    with tifffile.TiffWriter(path) as writer:
+        writer.write(np.zeros((12, 18), np.uint16))
+        writer.write(np.zeros((10, 18), np.uint16))
+    with pytest.raises(ValueError, match="series 1 holds"):
+        tiff_frames(path)
+    with pytest.raises(ValueError, match="series 1 holds"):
+        open_frames(path)

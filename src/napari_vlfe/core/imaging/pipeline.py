@@ -120,15 +120,13 @@ def _stack_length(path: Path) -> int:
     """Frames in a TIFF holding a (T, H, W) stack (1 for a single frame or another image type)."""
     if path.suffix.lower() not in (".tif", ".tiff") or not path.is_file():
         return 1
-    import tifffile
+    from napari_vlfe.core.imaging.raw_io import tiff_frames
 
     try:
-        with tifffile.TiffFile(path) as tif:
-            shape = tuple(tif.series[0].shape)
-    except Exception:  # unreadable: read_raw_image names the problem
+        # every layout: one series of N pages, N series of one page (written frame by frame), ImageJ
+        return tiff_frames(path).count
+    except ValueError:  # unreadable or inconsistent: read_raw_image names the problem
         return 1
-    # an RGB(A) frame is (H, W, 3|4), not a stack
-    return int(shape[0]) if len(shape) == 3 and shape[-1] not in (3, 4) else 1
 
 
 def open_raw_lightfield(path: str | os.PathLike, *, white=None, dark=None, setup=None) -> RawLightField:

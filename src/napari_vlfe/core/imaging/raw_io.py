@@ -15,10 +15,73 @@ import numpy as np
 
 from napari_vlfe.core.optics.sampling import MicrolensArray, Objective, OpticalSetup, OpticalSide, PixelDevice
 
-__all__ = ["read_raw_image", "lazy_raw_image", "correct_raw", "white_statistics", "read_lfc", "LfcCalibration", "RAW_SUFFIXES"]
+__all__ = ["read_raw_image", "lazy_raw_image", "correct_raw", "white_statistics", "read_lfc", "LfcCalibration", "RAW_SUFFIXES",
+           "TiffFrames", "tiff_frames"]
 
 #: the file types a raw light-field frame is read from
 RAW_SUFFIXES = (".tif", ".tiff", ".png")
+
+
+@dataclass(frozen=True)
+class TiffFrames:
+    """The sensor frames a TIFF holds, however it was written (:func:`tiff_frames`).
+
+    ``where`` gives each frame's (series, page within the series) in file order; ``None`` where the
+    frames are not one page each (e.g. a (T, H, W) array stored in one page's samples), which is
+    then read whole."""
+
+    count: int
+    shape: tuple[int, int]
+    dtype: np.dtype
+    where: tuple[tuple[int, int], ...] | None
+
+
+def tiff_frames(path: str | os.PathLike) -> TiffFrames:
+    """The 2D sensor frames of a TIFF, in every layout tifffile writes.
+
+    One series of N pages (``imwrite`` of a (T, H, W) stack), N series of one page each (a
+    ``TiffWriter`` writing frame by frame, plain or OME), an ImageJ hyperstack (T, Z or C axes, all
+    flattened in page order), or one frame. An RGB(A) frame of one page is one frame (its channels
+    are checked by :func:`read_raw_image`).
+
+    Raises
+    ------
+    ValueError
+        A truncated or corrupt file, or series that disagree in frame shape or type.
+    """
+    import tifffile
+
+    path = Path(path)
+    try:
+        with tifffile.TiffFile(path) as tif:
+            layout = [(tuple(series.shape), series.dtype, len(series.pages), series.axes) for series in tif.series]
+    except MemoryError:
+        raise  # too large for this machine, not corrupt
+    except Exception as exc:  # tifffile raises many types for truncated or corrupt files
+        raise ValueError(f"{path.name}: cannot read the image (truncated or corrupt file?): {exc}") from exc
+    if not layout:
+        raise ValueError(f"{path.name}: cannot read the image (truncated or corrupt file?): no image in it")
+    if len(layout) == 1 and len(layout[0][0]) == 3 and layout[0][3].endswith("S") and layout[0][0][-1] in (3, 4):
+        shape, dtype, _, _ = layout[0]
+        return TiffFrames(1, shape[:2], dtype, ((0, 0),))  # one colour frame
+    frame_shape, frame_dtype = None, None
+    where: list[tuple[int, int]] = []
+    contiguous = True
+    for index, (shape, dtype, n_pages, axes) in enumerate(layout):
+        if axes.endswith("S") or len(shape) < 2:
+            raise ValueError(f"{path.name}: series {index} has axes {axes!r} (shape {shape}); expected monochrome "
+                             "sensor frames (..., Y, X)")
+        if frame_shape is None:
+            frame_shape, frame_dtype = shape[-2:], dtype
+        elif shape[-2:] != frame_shape or dtype != frame_dtype:
+            raise ValueError(f"{path.name}: series {index} holds {shape[-2:]} {dtype} frames, series 0 "
+                             f"{frame_shape} {frame_dtype}; expected frames of one shape and type")
+        count = int(np.prod(shape[:-2], dtype=np.int64))
+        contiguous = contiguous and n_pages == count
+        where += [(index, k) for k in range(count)]
+    assert frame_shape is not None and frame_dtype is not None
+    return TiffFrames(len(where), (int(frame_shape[0]), int(frame_shape[1])), np.dtype(frame_dtype),
+                      tuple(where) if contiguous or len(layout) == 1 and len(where) == 1 else None)
 
 
 def read_raw_image(path: str | os.PathLike) -> np.ndarray:
@@ -38,6 +101,13 @@ def read_raw_image(path: str | os.PathLike) -> np.ndarray:
     suffix = path.suffix.lower()
     if suffix not in RAW_SUFFIXES:
         raise ValueError(f"{path.name}: unknown raw image type {suffix!r}; expected one of {RAW_SUFFIXES}")
+    if suffix in (".tif", ".tiff"):
+        held = tiff_frames(path)
+        if held.count != 1:
+            # tifffile.imread would return the first series alone (frames written one by one): never
+            # read a time series as its first frame without a word
+            raise ValueError(f"{path.name}: holds {held.count} frames of {held.shape[1]} x {held.shape[0]} px, a time "
+                             "series; expected one 2D sensor frame (read a series with open_frames, or `reconstruct`)")
     try:
         if suffix in (".tif", ".tiff"):
             import tifffile
@@ -109,16 +179,18 @@ def lazy_raw_image(path: str | os.PathLike, rows_per_chunk: int = 64):
         return da.from_array(image, chunks=(int(rows_per_chunk), -1))
     import tifffile
 
+    held = tiff_frames(path)
     try:
         with tifffile.TiffFile(path) as tif:
-            series = tif.series[0]
-            shape, dtype, pages = tuple(series.shape), series.dtype, len(tif.pages)
+            pages = len(tif.pages)
     except MemoryError:
         raise  # too large for this machine, not corrupt
     except Exception as exc:  # tifffile raises many types for truncated or corrupt files
         raise ValueError(f"{path.name}: cannot read the image (truncated or corrupt file?): {exc}") from exc
-    if len(shape) != 2 or pages != 1:
-        raise ValueError(f"{path.name}: expected a 2D sensor frame in one page, got shape {shape} in {pages} pages")
+    shape, dtype = held.shape, held.dtype
+    if held.count != 1 or pages != 1:
+        raise ValueError(f"{path.name}: expected one 2D sensor frame in one page, got {held.count} frame(s) of "
+                         f"{shape[1]} x {shape[0]} px in {pages} pages")
     if not (np.issubdtype(dtype, np.integer) or np.issubdtype(dtype, np.floating)):
         raise ValueError(f"{path.name}: unsupported pixel type {dtype}")
     read = dask.delayed(_read_rows, pure=True)

@@ -24,10 +24,16 @@ from napari_vlfe.core.progress import ProgressCallback, report
 __all__ = ["open_frames", "reconstruct_series"]
 
 
-def _read_page(path: str, index: int) -> np.ndarray:
+def _read_page(path: str, series: int, index: int) -> np.ndarray:
     import tifffile
 
-    return tifffile.imread(path, key=int(index))
+    return tifffile.imread(path, series=int(series), key=int(index))
+
+
+def _read_all_frames(path: str, count: int, shape: tuple[int, int]) -> np.ndarray:
+    import tifffile
+
+    return np.asarray(tifffile.imread(path)).reshape(count, *shape)
 
 
 def _read_file(path: str) -> np.ndarray:
@@ -64,28 +70,27 @@ def open_frames(source, *, exclude=()) -> tuple:
         if not files:
             raise ValueError(f"no frames ({', '.join(RAW_SUFFIXES)}) in {source}")
     elif isinstance(source, (str, os.PathLike)):
-        import tifffile
+        from napari_vlfe.core.imaging.raw_io import tiff_frames
 
         path = Path(source)
         if not path.is_file():
             raise FileNotFoundError(f"frames not found: {path}")
-        with tifffile.TiffFile(path) as tif:
-            shape, dtype = tuple(tif.series[0].shape), tif.series[0].dtype
-            pages = len(tif.pages)
-        if len(shape) == 2:
-            shape = (1, *shape)
-        if len(shape) != 3:
-            raise ValueError(f"{path.name}: expected a (T, H, W) stack of frames, got shape {shape}")
-        if pages == shape[0]:
+        if path.suffix.lower() not in (".tif", ".tiff"):
+            raise ValueError(f"{path.name}: a time series in one file is a TIFF; expected .tif or .tiff "
+                             "(or a folder of frames)")
+        # every layout tifffile writes: one series of N pages, N series of one page, ImageJ hyperstacks
+        held = tiff_frames(path)
+        if held.where is not None:
             # one page per frame: each task reads its own page
             read = dask.delayed(_read_page, pure=True)
-            frames = da.stack([da.from_delayed(read(str(path), t), shape=shape[1:], dtype=dtype)
-                               for t in range(shape[0])])
+            frames = da.stack([da.from_delayed(read(str(path), series, page), shape=held.shape, dtype=held.dtype)
+                               for series, page in held.where])
         else:
             # frames stored in fewer pages (e.g. as samples of one page): read once, lazily
-            whole = dask.delayed(tifffile.imread, pure=True)(str(path))
-            frames = da.from_delayed(whole, shape=shape, dtype=dtype).rechunk((1, *shape[1:]))
-        return frames, [f"{path.name} frame {t}" for t in range(shape[0])]
+            whole = dask.delayed(_read_all_frames, pure=True)(str(path), held.count, held.shape)
+            frames = da.from_delayed(whole, shape=(held.count, *held.shape), dtype=held.dtype).rechunk(
+                (1, *held.shape))
+        return frames, [f"{path.name} frame {t}" for t in range(held.count)]
     else:
         files = [Path(f) for f in source]
         if not files:

@@ -43,49 +43,86 @@ def test_a_failed_staged_write_leaves_the_target_as_it_was(tmp_path):
     assert sorted(p.name for p in tmp_path.iterdir()) == ["store"]
 
 
-def _kill_between_the_renames(tmp_path, target):
-    """A writer process SIGKILLed by its own second ``os.replace`` (the rename of the staging
-    folder onto the target, after the old target was moved aside): the worst moment to die."""
+def _kill_before_rename(target, k: int, text: str = "second"):
+    """A writer process SIGKILLed by its own ``k``-th ``os.replace`` of a :func:`staged_folder`
+    write over an existing ``target`` (1: staging -> ready, 2: the old target moved aside, 3: ready
+    onto the target; before 3 is the worst moment: no record under the name)."""
     script = textwrap.dedent(f"""
         import os, signal
         from napari_vlfe.core.io import atomic
         real, calls = os.replace, []
         def replace(src, dst):
             calls.append(dst)
-            if len(calls) == 2:
+            if len(calls) == {k}:
                 os.kill(os.getpid(), signal.SIGKILL)
             real(src, dst)
         atomic.os.replace = replace
         with atomic.staged_folder({str(target)!r}) as staging:
-            (staging / "a.txt").write_text("second")
+            (staging / "a.txt").write_text({text!r})
     """)
     run = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True)
     assert run.returncode == -9, run.stderr
 
 
-def test_killed_between_the_two_renames_the_next_write_finds_the_old_record(tmp_path):
+@pytest.mark.parametrize("k, left_as", [(1, "first"), (2, "first"), (3, "second")])
+def test_a_write_killed_at_each_rename_leaves_one_whole_record_that_readers_find(tmp_path, k, left_as):
+    """Readers (current_folder, read-only) find a whole record wherever the kill fell: the old one
+    before the write took effect, the new one once it was complete and the old one moved aside (the
+    name itself then empty). The next write's recovery puts that same record under the name and
+    removes every leftover; a write after the kill replaces it as usual."""
+    from napari_vlfe.core.io.atomic import current_folder
+
     target = tmp_path / "store"
     with staged_folder(target) as staging:
         (staging / "a.txt").write_text("first")
-    _kill_between_the_renames(tmp_path, target)
-    # the record is gone from its name, whole beside it; staging and old folders both left behind
-    assert not target.exists()
-    names = sorted(p.name for p in tmp_path.iterdir())
-    assert any(n.startswith(".store.old-") for n in names) and any(n.startswith(".store.staging-") for n in names)
+    _kill_before_rename(target, k)
+    before = sorted(p.name for p in tmp_path.iterdir())
+    assert (k == 3) == (not target.exists()), before
+    assert (current_folder(target) / "a.txt").read_text() == left_as
+    assert sorted(p.name for p in tmp_path.iterdir()) == before  # the reader changed nothing
     assert recover_folder(target) == target
-    assert (target / "a.txt").read_text() == "first"
+    assert (target / "a.txt").read_text() == left_as
     assert sorted(p.name for p in tmp_path.iterdir()) == ["store"]
-    # and a write after such a kill recovers first, then replaces
-    _kill_between_the_renames(tmp_path, target)
+    _kill_before_rename(target, k, "third")
     with staged_folder(target) as staging:
-        (staging / "a.txt").write_text("third")
-    assert (target / "a.txt").read_text() == "third"
+        (staging / "a.txt").write_text("fourth")
+    assert (target / "a.txt").read_text() == "fourth"
     assert sorted(p.name for p in tmp_path.iterdir()) == ["store"]
+
+
+def test_a_live_writers_folders_are_left_alone(tmp_path):
+    """Leftovers carry their writer's process id: another process's write in progress (this test's
+    parent process id stands for it) is never removed by a recovery."""
+    target = tmp_path / "store"
+    target.mkdir()
+    live = tmp_path / f".store.staging-{os.getppid()}-abc"
+    dead = tmp_path / ".store.staging-4194305-abc"
+    live.mkdir()
+    dead.mkdir()
+    recover_folder(target)
+    assert sorted(p.name for p in tmp_path.iterdir()) == [live.name, "store"]
+
+
+def test_a_killed_file_writers_temporary_file_is_removed_by_the_next_write(tmp_path):
+    from napari_vlfe.core.io.atomic import write_text_atomic
+
+    script = textwrap.dedent(f"""
+        import os, signal
+        from napari_vlfe.core.io.atomic import atomic_path
+        with atomic_path({str(tmp_path / "report.md")!r}) as tmp:
+            tmp.write_text("half")
+            os.kill(os.getpid(), signal.SIGKILL)
+    """)
+    run = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True)
+    assert run.returncode == -9, run.stderr
+    assert len(list(tmp_path.iterdir())) == 1 and not (tmp_path / "report.md").exists()
+    write_text_atomic(tmp_path / "report.md", "whole")
+    assert [p.name for p in tmp_path.iterdir()] == ["report.md"]
 
 
 def test_recover_leaves_other_folders_alone(tmp_path):
     (tmp_path / ".other.old-1234").mkdir()
     (tmp_path / "store").mkdir()
-    (tmp_path / ".store.old-1").mkdir()
+    (tmp_path / ".store.old-4194399-1").mkdir()  # no such process
     recover_folder(tmp_path / "store")
     assert sorted(os.listdir(tmp_path)) == [".other.old-1234", "store"]

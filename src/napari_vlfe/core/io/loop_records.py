@@ -36,7 +36,7 @@ from pathlib import Path
 import numpy as np
 
 from napari_vlfe.core.grid import VolumeGrid
-from napari_vlfe.core.io.atomic import staged_folder
+from napari_vlfe.core.io.atomic import current_folder, recover_folder, staged_folder
 
 __all__ = ["save_loop_session", "load_loop_session", "LoopSession", "export_nwb", "is_loop_session",
            "save_device_calibration", "load_device_calibration"]
@@ -47,8 +47,9 @@ _ARRAYS = ("patterns", "raw_widefield", "raw_masked", "zstack_widefield", "zstac
 
 
 def is_loop_session(path) -> bool:
-    """Whether ``path`` is a closed-loop session folder (its ``loop.json`` names the format)."""
-    index = Path(path) / "loop.json"
+    """Whether ``path`` is a closed-loop session folder (its ``loop.json`` names the format); a
+    session an overwrite killed between its renames counts (:func:`~napari_vlfe.core.io.atomic.current_folder`)."""
+    index = current_folder(path) / "loop.json"
     if not index.is_file():
         return False
     try:
@@ -66,7 +67,7 @@ def save_loop_session(result, folder, *, started_at: dt.datetime | None = None, 
     from napari_vlfe.core.optics.sampling import OpticalSetup
     from napari_vlfe.core.optics.setup_io import save_setup
 
-    folder = Path(folder)
+    folder = recover_folder(folder)  # an earlier save killed between its renames is finished (or undone) first
     if folder.exists() and not (folder.is_dir() and (is_loop_session(folder) or not any(folder.iterdir()))):
         raise ValueError(f"{folder} exists and is not a loop session (or an empty folder): not overwriting it")
     if not result.records:
@@ -137,10 +138,11 @@ class LoopSession:
 
 
 def load_loop_session(folder) -> LoopSession:
-    """Open a loop session folder (read only)."""
+    """Open a loop session folder (read only; one an overwrite killed between its renames is found
+    where it lies: :func:`~napari_vlfe.core.io.atomic.current_folder`)."""
     from napari_vlfe.core.optics.setup_io import load_setup
 
-    folder = Path(folder)
+    folder = current_folder(folder)
     if not is_loop_session(folder):
         raise ValueError(f"{folder} is not a napari-vlfe loop session (no loop.json of format {FORMAT!r})")
     index = json.loads((folder / "loop.json").read_text(encoding="utf-8"))
@@ -258,7 +260,7 @@ def save_device_calibration(measured, lenslet_grid, setup, folder) -> Path:
     from napari_vlfe.core.imaging.calibration import save_lenslet_grid
     from napari_vlfe.core.optics.setup_io import save_setup
 
-    folder = Path(folder)
+    folder = recover_folder(folder)  # an earlier save killed between its renames is finished (or undone) first
     if folder.exists() and not (folder.is_dir() and ((folder / "calibration.json").is_file() or not any(folder.iterdir()))):
         raise ValueError(f"{folder} exists and is not a calibration folder (or an empty one): not overwriting it")
     calibration = measured.calibration
@@ -287,7 +289,7 @@ def load_device_calibration(folder):
     from napari_vlfe.core.optics.rays import RayBundle
     from napari_vlfe.core.optics.setup_io import load_setup
 
-    folder = Path(folder)
+    folder = current_folder(folder)
     index_path = folder / "calibration.json"
     if not index_path.is_file():
         raise ValueError(f"{folder} holds no calibration.json (write one with napari-vlfe calibrate-devices)")

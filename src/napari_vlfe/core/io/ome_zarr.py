@@ -15,7 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
-from napari_vlfe.core.io.atomic import staged_folder
+from napari_vlfe.core.io.atomic import current_folder, recover_folder, staged_folder
 
 __all__ = ["write_ome_zarr", "read_ome_zarr", "OmeZarrVolume", "is_ome_zarr"]
 
@@ -89,6 +89,9 @@ def write_ome_zarr(path, data, spacing_um, *, time_interval_s: float | None = No
     spacing = tuple(float(v) for v in spacing_um)
     if len(spacing) != 3 or not all(np.isfinite(v) and v > 0 for v in spacing):
         raise ValueError(f"spacing_um must be three positive numbers (dz, dy, dx), got {spacing_um!r}")
+    recover_folder(path)  # an earlier write killed between its renames is finished (or undone) first
+    if path.exists() and not path.is_dir():
+        raise FileExistsError(f"{path} is a file, not an OME-Zarr store: not replacing it")
     if path.exists() and not overwrite:
         raise FileExistsError(f"{path} exists; pass overwrite=True to replace it")
     axes = "tzyx" if ndim == 4 else "zyx"
@@ -115,7 +118,7 @@ def write_ome_zarr(path, data, spacing_um, *, time_interval_s: float | None = No
 
 def is_ome_zarr(path) -> bool:
     """True for a folder holding an OME-Zarr image (``multiscales`` in its zarr attributes)."""
-    attributes = _attributes(path)
+    attributes = _attributes(current_folder(path))
     # NGFF 0.5 keeps the image metadata under "ome", 0.4 at the top
     return "multiscales" in attributes.get("ome", {}) or "multiscales" in attributes
 
@@ -149,7 +152,8 @@ def read_ome_zarr(path) -> OmeZarrVolume:
     from ome_zarr.io import parse_url
     from ome_zarr.reader import Multiscales, Reader
 
-    path = Path(path)
+    # a store an overwrite killed between its renames is read where it lies, never moved by a reader
+    path = current_folder(path)
     try:
         location = parse_url(str(path), mode="r")
         if location is None:

@@ -23,6 +23,10 @@ CLASSES = {
     "tests/reliability/test_fuzz_readers.py": "random bytes and JSON into every reader (hypothesis)",
     "tests/core/io/test_session.py": "sessions (SIGKILL during saves, validation on save and load)",
     "tests/device/test_driver.py": "the DMD driver against the virtual DLPC900 (lost replies, unplugs, failed uploads)",
+    "tests/core/io/test_atomic.py": "folder and file writes killed at each rename; live writers' folders kept",
+    "tests/core/io/test_kills_between_renames.py": "50 overwrites killed between their renames (OME-Zarr, loop sessions)",
+    "tests/core/io/test_ome_zarr.py": "OME-Zarr stores: lost chunks, edited shapes",
+    "tests/core/imaging/test_series.py": "time series: every multi-page TIFF layout, refusals",
 }
 SILENT_CASES = [
     ("session save atomic per file, not as a set (mixes after a kill)",
@@ -48,6 +52,18 @@ SILENT_CASES = [
     ("target_feasibility accepts a NaN S2 mask", "test_bad_api_and_device.py::test_bad_api_input[api-40]"),
     ("scale_to_budgets returns NaN for a NaN mask", "test_bad_api_and_device.py::test_bad_api_input[api-39]"),
     ("a mask of 3.0 thresholded by mask_to_frame", "test_bad_api_and_device.py::test_bad_api_input[api-27]"),
+    ("a TIFF written page by page read as its first frame (reconstruct exit 0)",
+     "test_series.py::test_every_multi_page_layout_is_read_as_its_frames"),
+    ("lost OME-Zarr chunks and an edited shape read as zeros",
+     "test_ome_zarr.py::test_lost_chunks_and_edited_shapes_are_refused_never_read_as_zeros"),
+    ("export-nwb writes a lost pattern chunk as an all-zero pattern",
+     "test_loop_records.py::test_export_refuses_a_session_with_a_lost_pattern_chunk"),
+    ("killed between the two renames: the record lost under its name (50 kills)",
+     "test_kills_between_renames.py::test_ome_zarr_series_overwrites_killed_between_the_renames"),
+    ("killed loop-session overwrite between the renames",
+     "test_kills_between_renames.py::test_loop_session_overwrites_killed_between_the_renames"),
+    ("killed writers' temporary files and staging folders never removed",
+     "test_atomic.py::test_a_killed_file_writers_temporary_file_is_removed_by_the_next_write"),
 ]
 
 

@@ -98,3 +98,23 @@ def test_cli_export_nwb(saved, tmp_path):
     assert main(["export-nwb", str(folder), "-o", str(out)]) == 0
     with NWBHDF5IO(str(out), "r") as io:
         assert len(io.read().intervals["photostimulation"]) == 10
+
+
+def test_export_refuses_a_session_with_a_lost_pattern_chunk(saved, tmp_path, capsys):
+    """A pattern chunk lost from the session used to be written into the NWB file as an all-zero
+    pattern 'as if projected': the export (and the CLI, in one line, exit 2) refuses it, writing nothing."""
+    import shutil
+
+    from napari_vlfe.cli import main
+
+    _, folder = saved
+    damaged = tmp_path / "damaged"
+    shutil.copytree(folder, damaged)
+    shutil.rmtree(damaged / "patterns.ome.zarr" / "s0" / "c" / "4")
+    with pytest.raises(ValueError, match=r"\(frame 4\) is missing"):
+        export_nwb(damaged, tmp_path / "x.nwb")
+    assert not (tmp_path / "x.nwb").exists()
+    assert main(["export-nwb", str(damaged), "-o", str(tmp_path / "y.nwb")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "frame 4" in err[0], err
+    assert not (tmp_path / "y.nwb").exists()

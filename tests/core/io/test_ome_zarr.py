@@ -60,3 +60,35 @@ def test_a_failed_write_leaves_no_store(tmp_path):
     with pytest.raises(RuntimeError, match="disk full"):
         write_ome_zarr(tmp_path / "broken.ome.zarr", broken, (1.0, 1.0, 1.0))
     assert list(tmp_path.iterdir()) == []
+
+
+def test_lost_chunks_and_edited_shapes_are_refused_never_read_as_zeros(tmp_path):
+    """zarr reads a chunk that is not there as its fill value (0): a frame whose chunk file was
+    lost, or frames beyond the written ones after an edit of the shape in zarr.json, came back as
+    zeros. An all-zero frame that zarr itself did not write (empty chunk) still reads as data."""
+    import json
+    import shutil
+
+    import pytest
+
+    from napari_vlfe.core.io.ome_zarr import read_ome_zarr, write_ome_zarr
+
+    series = np.stack([np.full((2, 70, 70), k + 1, np.float32) for k in range(3)])
+    series[1] = 0.0  # an all-zero frame: zarr leaves its chunk out
+    store = write_ome_zarr(tmp_path / "s.ome.zarr", series, (1.0, 2.0, 2.0), time_interval_s=0.5)
+    assert np.array_equal(np.asarray(read_ome_zarr(store).data), series)
+    assert "written" not in read_ome_zarr(store).attributes  # the record is the reader's, not the user's
+
+    lost = tmp_path / "lost.ome.zarr"
+    shutil.copytree(store, lost)
+    shutil.rmtree(lost / "s0" / "c" / "2")  # the last frame's chunk file gone
+    with pytest.raises(ValueError, match=r"chunk 2/0/0/0 of level 's0' \(frame 2\) is missing"):
+        read_ome_zarr(lost)
+
+    edited = tmp_path / "edited.ome.zarr"
+    shutil.copytree(store, edited)
+    meta = json.loads((edited / "s0" / "zarr.json").read_text())
+    meta["shape"][0] = 5
+    (edited / "s0" / "zarr.json").write_text(json.dumps(meta))
+    with pytest.raises(ValueError, match=r"has shape \[5, 2, 70, 70\], but \[3, 2, 70, 70\] was written"):
+        read_ome_zarr(edited)

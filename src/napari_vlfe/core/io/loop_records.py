@@ -133,7 +133,10 @@ class LoopSession:
 
         if name not in _ARRAYS:
             raise ValueError(f"name must be one of {_ARRAYS}, got {name!r}")
-        data = read_ome_zarr(self.folder / f"{name}.ome.zarr").data
+        data = read_ome_zarr(self.folder / f"{name}.ome.zarr").data  # refuses lost chunks, edited shapes
+        if data.shape[0] != len(self.records):
+            raise ValueError(f"{self.folder}: {name}.ome.zarr holds {data.shape[0]} frames, but loop.json records "
+                             f"{len(self.records)} iterations; the session is incomplete")
         return data[:, 0] if name in ("patterns", "raw_widefield", "raw_masked") else data
 
 

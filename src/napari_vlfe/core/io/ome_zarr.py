@@ -5,7 +5,9 @@ second) and its physical scale in every level's ``coordinateTransformations``, a
 halves y and x (never z) per level, so a viewer opens the series lazily at the resolution it shows.
 Dask arrays are written block by block (the graph computes into the store; nothing is assembled in
 one process). The store is written beside its final name and renamed into place once complete:
-readers never see half a store.
+readers never see half a store. The writer records each level's shape and the chunks zarr left
+out as empty (all fill value); the reader refuses a store whose shape was edited or whose written
+chunks are gone, which zarr alone would read as zeros.
 """
 
 from __future__ import annotations
@@ -112,8 +114,68 @@ def write_ome_zarr(path, data, spacing_um, *, time_interval_s: float | None = No
         group = zarr.open_group(str(staging), mode="w")
         write_image(array, group, scale_factors=tuple(factors), axes=axes, scale=scale, axes_units=units,
                     name=name, storage_options={"chunks": chunks})
-        group.attrs["napari_vlfe"] = dict(attributes or {})
+        # what was written, so that a reader can tell a chunk lost later from one zarr left out
+        # because it held only the fill value (an all-zero frame), and an edited shape from ours
+        group.attrs["napari_vlfe"] = {**dict(attributes or {}), WRITTEN_KEY: _written_chunks(staging)}
     return path
+
+
+#: the store attribute (under ``napari_vlfe``) recording each level's shape and its empty chunks
+WRITTEN_KEY = "written"
+
+
+def _levels(store: Path) -> list[tuple[str, dict]]:
+    """(path, array metadata) of each level of a zarr 3 OME-Zarr image written here."""
+    import json
+
+    meta = json.loads((store / "zarr.json").read_text())
+    multiscales = meta.get("attributes", {}).get("ome", {}).get("multiscales", [])
+    paths = [d["path"] for m in multiscales for d in m.get("datasets", [])]
+    return [(p, json.loads((store / p / "zarr.json").read_text())) for p in paths]
+
+
+def _chunk_files(store: Path, level: str, meta: dict):
+    """Each chunk's grid index and the file zarr keeps it in (default key encoding, "/")."""
+    import itertools
+
+    shape = meta["shape"]
+    chunk = meta["chunk_grid"]["configuration"]["chunk_shape"]
+    counts = [-(-n // c) for n, c in zip(shape, chunk)]
+    for index in itertools.product(*(range(n) for n in counts)):
+        yield index, store / level / "c" / Path(*(str(i) for i in index))
+
+
+def _written_chunks(store: Path) -> dict:
+    record = {}
+    for level, meta in _levels(store):
+        encoding = meta.get("chunk_key_encoding", {})
+        if encoding.get("name") != "default" or encoding.get("configuration", {}).get("separator", "/") != "/":
+            continue  # not zarr's default layout: nothing recorded, nothing checked
+        empty = [list(index) for index, file in _chunk_files(store, level, meta) if not file.is_file()]
+        record[level] = {"shape": list(meta["shape"]), "empty_chunks": empty}
+    return record
+
+
+def _check_written(store: Path, attributes: dict) -> None:
+    """Refuse a store whose arrays are not what its writer recorded: a shape edited since, or a
+    chunk the writer wrote that is gone (zarr would read it as the fill value, 0, silently)."""
+    record = attributes.get(WRITTEN_KEY)
+    if not isinstance(record, dict):
+        return  # written by another tool or an older napari-vlfe: nothing to check against
+    levels = dict(_levels(store))
+    for level, expected in record.items():
+        meta = levels.get(level)
+        if meta is None:
+            raise ValueError(f"{store}: level {level!r} is missing (the writer wrote it)")
+        if list(meta["shape"]) != list(expected["shape"]):
+            raise ValueError(f"{store}: level {level!r} has shape {meta['shape']}, but {expected['shape']} was "
+                             "written; the store was changed since (frames beyond the written ones would read as 0)")
+        empty = {tuple(index) for index in expected["empty_chunks"]}
+        for index, file in _chunk_files(store, level, meta):
+            if index not in empty and not file.is_file():
+                where = f" (frame {index[0]})" if len(index) == 4 else ""
+                raise ValueError(f"{store}: chunk {'/'.join(map(str, index))} of level {level!r}{where} is missing; "
+                                 "the writer wrote it, so the store is damaged (it would read as 0)")
 
 
 def is_ome_zarr(path) -> bool:
@@ -177,4 +239,6 @@ def read_ome_zarr(path) -> OmeZarrVolume:
     import zarr
 
     attributes = dict(zarr.open_group(str(path), mode="r").attrs.get("napari_vlfe", {}))
+    _check_written(path, attributes)
+    attributes.pop(WRITTEN_KEY, None)
     return OmeZarrVolume(list(node.data), axes, scale, units, attributes)

@@ -61,6 +61,65 @@ def _cmd_info(args) -> int:
     return 0
 
 
+class _Parser(argparse.ArgumentParser):
+    """argparse with a usage error in one line (the project's rule for every user error)."""
+
+    def error(self, message):
+        self.exit(2, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
+
+
+def _count(minimum: int):
+    """An ``--option`` type: a whole number >= ``minimum``."""
+
+    def parse(text: str) -> int:
+        try:
+            value = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected a whole number >= {minimum}, got {text!r}") from None
+        if value < minimum:
+            raise argparse.ArgumentTypeError(f"expected a whole number >= {minimum}, got {value}")
+        return value
+
+    return parse
+
+
+def _number(low: float | None = None, high: float | None = None, *, above: bool = False, unit: str = ""):
+    """An ``--option`` type: a finite number in [low, high] (or above ``low`` with ``above``)."""
+    import math
+
+    span = (f"> {low:g}" if above else f">= {low:g}") if high is None else f"in [{low:g}, {high:g}]"
+    expected = f"a finite number {span}{unit}" if low is not None else f"a finite number{unit}"
+
+    def parse(text: str) -> float:
+        try:
+            value = float(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected {expected}, got {text!r}") from None
+        if not math.isfinite(value) or (low is not None and (value <= low if above else value < low)) or (
+                high is not None and value > high):
+            raise argparse.ArgumentTypeError(f"expected {expected}, got {text}")
+        return value
+
+    return parse
+
+
+def _memory_size(text: str) -> int:
+    """``--memory-limit``: a size such as 2GiB or 500MB (dask's notation), in bytes."""
+    from dask.utils import parse_bytes
+
+    try:
+        value = int(parse_bytes(text))
+    except (ValueError, TypeError):
+        raise argparse.ArgumentTypeError(f"expected a memory size such as 2GiB or 500MB, got {text!r}") from None
+    if value <= 0:
+        raise argparse.ArgumentTypeError(f"expected a positive memory size such as 2GiB, got {text!r}")
+    return value
+
+
+#: more planes than any reconstruction here needs: a typo (a step of 1e-9) is refused, not allocated
+MAX_DEPTHS = 10_000
+
+
 def _parse_depths(text: str):
     """``--depths``: ``start:stop:step`` (um, stop included when on the grid) or a comma list."""
     import numpy as np
@@ -68,12 +127,19 @@ def _parse_depths(text: str):
     try:
         if ":" in text:
             start, stop, step = (float(v) for v in text.split(":"))
-            if step <= 0:
+            if not (np.isfinite([start, stop, step]).all() and step > 0 and stop >= start):
                 raise ValueError
+            count = int((stop - start) // step) + 1
+            if count > MAX_DEPTHS:
+                raise OverflowError(f"--depths {text!r} makes {count:,} planes; at most {MAX_DEPTHS:,} (is the step right?)")
             return np.arange(start, stop + step / 2, step)
-        return np.array([float(v) for v in text.split(",")])
+        depths = np.array([float(v) for v in text.split(",")])
+        if not np.isfinite(depths).all() or depths.size > MAX_DEPTHS:
+            raise ValueError
+        return depths
     except ValueError:
-        raise ValueError(f"--depths {text!r}: expected start:stop:step in um (e.g. -10:10:2) or a comma list") from None
+        raise ValueError(f"--depths {text!r}: expected start:stop:step in um (e.g. -10:10:2, stop >= start, "
+                         f"step > 0) or a comma list of at most {MAX_DEPTHS:,} finite depths") from None
 
 
 def _cmd_reconstruct(args) -> int:
@@ -84,6 +150,9 @@ def _cmd_reconstruct(args) -> int:
     from napari_vlfe.core.imaging.pipeline import open_raw_lightfield, reconstruct
     from napari_vlfe.core.io.volume_io import write_ome_tiff
 
+    if args.memory_limit is not None and not args.workers:
+        raise ValueError("--memory-limit is the limit of each local worker process: give it with --workers N")
+    given_depths = _parse_depths(args.depths) if args.depths else None  # checked before any work
     source = Path(args.raw)
     folder_frames = None
     if source.is_dir():
@@ -105,7 +174,7 @@ def _cmd_reconstruct(args) -> int:
     if sample.dark is None:
         notes.append(f"No dark frame: {sample.looked_for['dark']}; reconstructed without dark subtraction.")
     side = sample.setup.imaging
-    depths = _parse_depths(args.depths) if args.depths else sample.depths_um
+    depths = given_depths if given_depths is not None else sample.depths_um
     supersample = args.supersample or sample.supersample  # None: the mode's default
     half = side.focusable_range_um() / 2
     if depths is not None and np.any(np.abs(depths) > half * (1 + 1e-9)):
@@ -463,7 +532,7 @@ def _cmd_mask(args) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="napari-vlfe", description="Volumetric light-field excitation tools.")
+    parser = _Parser(prog="napari-vlfe", description="Volumetric light-field excitation tools.")
     parser.add_argument("--version", action="version", version=f"napari-vlfe {__version__}")
     sub = parser.add_subparsers(dest="command", required=True)
     info = sub.add_parser("info", help="print the sampling of both sides of an optical set-up")
@@ -481,19 +550,20 @@ def build_parser() -> argparse.ArgumentParser:
     rec.add_argument("--mode", choices=("fast", "wave"), default="fast",
                      help="fast: focal stack + 3D Richardson-Lucy with the ray PSF (the paper); wave: light-field "
                           "deconvolution with the wave-optics PSF (Broxton et al. 2013), sharper (default: fast)")
-    rec.add_argument("--supersample", type=int, help="voxels per lenslet; default: metadata.txt's, else 1 (fast) "
+    rec.add_argument("--supersample", type=_count(1), help="voxels per lenslet; default: metadata.txt's, else 1 (fast) "
                                                      "or 3 (wave)")
-    rec.add_argument("--iterations", type=int, help="Richardson-Lucy iterations (default 30)")
-    rec.add_argument("--interval", type=float, help="seconds between frames of a series (default 1)")
+    rec.add_argument("--iterations", type=_count(0), help="Richardson-Lucy iterations (default 30)")
+    rec.add_argument("--interval", type=_number(0, above=True, unit=" s"),
+                     help="seconds between frames of a series (default 1)")
     rec.add_argument("--no-antialias", action="store_true",
                      help="wave mode: no depth-dependent anti-aliasing (sharper, with the lenslet lattice near "
                           "the native plane; docs/imaging_modes.md)")
-    rec.add_argument("--tiles", type=int, help="reconstruct one frame out of core: decode in bands, deconvolve in "
+    rec.add_argument("--tiles", type=_count(1), help="reconstruct one frame out of core: decode in bands, deconvolve in "
                                                "lateral tiles of this many lenslets (wave) or voxels (fast), write "
                                                "zstack.ome.zarr (docs/scaling.md)")
-    rec.add_argument("--workers", type=int, help="run on a local dask.distributed cluster of this many worker "
+    rec.add_argument("--workers", type=_count(1), help="run on a local dask.distributed cluster of this many worker "
                                                  "processes (out of core, to OME-Zarr)")
-    rec.add_argument("--memory-limit", help="memory limit per local worker, e.g. 2GiB (default: dask's share of RAM)")
+    rec.add_argument("--memory-limit", type=_memory_size, help="memory limit per local worker, e.g. 2GiB (default: dask's share of RAM)")
     rec.add_argument("--scheduler", help="run on an existing dask.distributed cluster, e.g. tcp://host:8786 (frames "
                                          "and output folder on a file system its workers share)")
     rec.add_argument("--out", default="out/reconstruction", help="output folder (default: out/reconstruction)")
@@ -519,15 +589,15 @@ def build_parser() -> argparse.ArgumentParser:
                                       "session's, else the paper's 60x DMD path")
     mask.add_argument("--strategy", choices=MASK_STRATEGIES, default="S2",
                       help="S1/S2/S3 ray cast, SART/FISTA least squares on v = B r, dose LP (default S2)")
-    mask.add_argument("--alpha", type=float, default=0.9, help="transmission of a labelled voxel, 0-1 (default 0.9)")
-    mask.add_argument("--iterations", type=int, default=50, help="SART or FISTA iterations (default 50)")
-    mask.add_argument("--dose", type=float, default=0.1, help="dose: light every E voxel needs, fraction of the "
+    mask.add_argument("--alpha", type=_number(0, 1), default=0.9, help="transmission of a labelled voxel, 0-1 (default 0.9)")
+    mask.add_argument("--iterations", type=_count(1), default=50, help="SART or FISTA iterations (default 50)")
+    mask.add_argument("--dose", type=_number(0), default=0.1, help="dose: light every E voxel needs, fraction of the "
                                                               "open-field dose F (default 0.1)")
-    mask.add_argument("--budget", type=float, default=0.02, help="dose: most light any N voxel may get, fraction "
+    mask.add_argument("--budget", type=_number(0), default=0.02, help="dose: most light any N voxel may get, fraction "
                                                                  "of F (default 0.02)")
     mask.add_argument("--objective", choices=("light", "weakest"), default="light",
                       help="dose: least total light, or the strongest weakest E voxel (default light)")
-    mask.add_argument("--exposure", type=int, default=10_000, help="DMD exposure of a fully-on mirror, us "
+    mask.add_argument("--exposure", type=_count(1), default=10_000, help="DMD exposure of a fully-on mirror, us "
                                                                    "(default 10000)")
     mask.add_argument("--compare", action="store_true", help="also time S1-S3 and SART 1/10/50 alone, with metrics")
     mask.add_argument("--out", default="out/mask", help="output folder (default: out/mask)")
@@ -543,14 +613,16 @@ def build_parser() -> argparse.ArgumentParser:
         p.add_argument("--setup", help="set-up JSON with both sides (with --config)")
         p.add_argument("--white", help="the camera's white frame (with --config)")
         p.add_argument("--dark", help="the camera's dark frame (with --config, optional)")
-        p.add_argument("--exposure", type=float, default=10.0, help="camera and DMD exposure, ms (default 10)")
-        p.add_argument("--seed", type=int, default=0, help="the simulated sample's seed (default 0)")
+        p.add_argument("--exposure", type=_number(0, above=True, unit=" ms"), default=10.0,
+                       help="camera and DMD exposure, ms (default 10)")
+        p.add_argument("--seed", type=_count(0), default=0, help="the simulated sample's seed (default 0)")
         p.add_argument("--quiet", action="store_true", help="no progress bars")
         if name == "closed-loop":
             p.add_argument("--calibration", help="a folder from calibrate-devices (default with the simulated pair: "
                                                  "calibrate first)")
-            p.add_argument("--iterations", type=int, default=10, help="time points (default 10)")
-            p.add_argument("--interval", type=float, default=0.0, help="seconds between time points (default 0)")
+            p.add_argument("--iterations", type=_count(1), default=10, help="time points (default 10)")
+            p.add_argument("--interval", type=_number(0, unit=" s"), default=0.0,
+                           help="seconds between time points (default 0)")
             p.add_argument("--strategy", choices=("S1", "S2", "S3"), default="S2", help="mask strategy (default S2)")
             p.add_argument("--out", default="out/closed_loop", help="output folder (default out/closed_loop)")
             p.set_defaults(func=_cmd_closed_loop)
@@ -560,7 +632,7 @@ def build_parser() -> argparse.ArgumentParser:
     export = sub.add_parser("export-nwb", help="write a saved closed-loop session as an NWB file")
     export.add_argument("session", help="a session folder written by closed-loop (loop.json inside)")
     export.add_argument("-o", "--output", help="NWB file (default: SESSION.nwb)")
-    export.add_argument("--laser-power-mw", type=float, default=1.0,
+    export.add_argument("--laser-power-mw", type=_number(0, unit=" mW"), default=1.0,
                         help="laser power at the sample with every mirror on, mW (default 1, nominal)")
     export.set_defaults(func=_cmd_export_nwb)
     return parser
@@ -577,6 +649,7 @@ def _loop_devices(args):
 
     if args.config is None:
         logging.getLogger("pymmcore-plus").setLevel(logging.CRITICAL)  # no Micro-Manager installation is needed
+        _check_options_for_the_simulated_pair(args)
         setup, world = mm.guv_scale_microscope(seed=args.seed)
         core, _, _ = mm.simulated_core(world)
         return core, setup, world.white(), None, world
@@ -587,19 +660,37 @@ def _loop_devices(args):
 
     if not args.setup or not args.white:
         raise ValueError("with --config, give --setup (both optical sides) and --white (the camera's white frame)")
+    config = _input_file(args.config, "--config")
+    setup = load_setup(_input_file(args.setup, "--setup"))
+    white = read_raw_image(_input_file(args.white, "--white")).astype(np.float32)
+    dark = read_raw_image(_input_file(args.dark, "--dark")).astype(np.float32) if args.dark else None
     core = UniMMCore()
-    core.loadSystemConfiguration(args.config)
+    try:
+        core.loadSystemConfiguration(str(config))
+    except Exception as exc:  # pymmcore raises RuntimeError (and others) for a config it cannot load
+        first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+        raise ValueError(f"--config {config}: Micro-Manager could not load it: {first}") from None
     if not core.getCameraDevice():
         raise ValueError(f"{args.config} sets no camera device (Core-Camera)")
     mm.load_dlpc900(core)  # the DLPC900 on USB through libusb
-    dark = read_raw_image(args.dark).astype(np.float32) if args.dark else None
-    return core, load_setup(args.setup), read_raw_image(args.white).astype(np.float32), dark, None
+    return core, setup, white, dark, None
+
+
+def _check_options_for_the_simulated_pair(args) -> None:
+    """Options that only a real set-up uses are an error with the simulated pair, not ignored."""
+    given = [f"--{name}" for name in ("setup", "white", "dark") if getattr(args, name, None)]
+    if given:
+        raise ValueError(f"{', '.join(given)} {'apply' if len(given) > 1 else 'applies'} only with --config (a real "
+                         "camera); the simulated pair has its own")
 
 
 def _cmd_calibrate_devices(args) -> int:
     from napari_vlfe.core.io.loop_records import save_device_calibration
     from napari_vlfe.device import mm
 
+    if args.config is None:
+        _check_options_for_the_simulated_pair(args)
+    _output_folder(args.out)  # before any device work
     core, setup, white, dark, world = _loop_devices(args)
     if world is not None:
         core.setProperty(mm.CAMERA_LABEL, "sample", "mirror")
@@ -637,8 +728,15 @@ def _cmd_closed_loop(args) -> int:
     from napari_vlfe.core.io.loop_records import export_nwb, load_device_calibration, save_loop_session
     from napari_vlfe.device import mm
 
+    if args.config is None:
+        _check_options_for_the_simulated_pair(args)
+    elif not args.setup or not args.white:
+        raise ValueError("with --config, give --setup (both optical sides) and --white (the camera's white frame)")
+    calibration_folder = Path(args.calibration) if args.calibration else None
+    if calibration_folder is not None and not calibration_folder.is_dir():
+        raise FileNotFoundError(f"--calibration {calibration_folder}: no such folder (write one with calibrate-devices)")
+    out = _output_folder(args.out)  # before any device work
     core, setup, white, dark, world = _loop_devices(args)
-    out = Path(args.out)
     if args.calibration:
         grid, calibration = load_device_calibration(args.calibration)
     elif world is not None:
@@ -667,23 +765,41 @@ def _cmd_export_nwb(args) -> int:
     from napari_vlfe.core.io.loop_records import export_nwb
 
     session = Path(args.session)
-    path = export_nwb(session, args.output or session.with_suffix(".nwb"), laser_power_mw=args.laser_power_mw)
+    output = Path(args.output) if args.output else session.with_suffix(".nwb")
+    if output.is_dir():
+        raise IsADirectoryError(f"-o {output} is a folder; expected the NWB file to write")
+    if not output.parent.is_dir():
+        raise FileNotFoundError(f"-o {output}: its folder {output.parent} does not exist")
+    path = export_nwb(session, output, laser_power_mw=args.laser_power_mw)
     print(f"wrote {path}")
     return 0
 
 
 def main(argv: list[str] | None = None) -> int:
     """Run a command; bad input and OS errors are one line on stderr and exit status 2, no traceback."""
+    import logging
+    import warnings
+
     parser = build_parser()
     args = parser.parse_args(argv)
-    try:
-        return int(args.func(args) or 0)
-    except (ValueError, TypeError, OSError, OverflowError, KeyError, MemoryError) as exc:
-        message = str(exc).replace("\n", "; ") or type(exc).__name__
-        if isinstance(exc, KeyError):
-            message = f"missing field {exc}"
-        print(f"napari-vlfe {args.command}: error: {message}", file=sys.stderr)
-        return 2
-    except KeyboardInterrupt:
-        print(f"napari-vlfe {args.command}: interrupted", file=sys.stderr)
-        return 130
+    # pymmcore-plus logs an ERROR when it finds no Micro-Manager installation (none is needed for
+    # a Python device or a config with Python devices); a real failure reaches us as an exception
+    logging.getLogger("pymmcore-plus").setLevel(logging.CRITICAL)
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("default")
+        try:
+            status = int(args.func(args) or 0)
+        except (ValueError, TypeError, OSError, OverflowError, KeyError, MemoryError) as exc:
+            message = str(exc).replace("\n", "; ") or type(exc).__name__
+            if isinstance(exc, KeyError):
+                message = f"missing field {exc}"
+            # the error alone: the warnings that came before it are its symptoms
+            print(f"napari-vlfe {args.command}: error: {message}", file=sys.stderr)
+            return 2
+        except KeyboardInterrupt:
+            print(f"napari-vlfe {args.command}: interrupted", file=sys.stderr)
+            return 130
+    # warnings of a run that worked: one line each, once, after the run's own output
+    for text in dict.fromkeys(str(w.message).replace("\n", "; ") for w in caught):
+        print(f"napari-vlfe {args.command}: warning: {text}", file=sys.stderr)
+    return status

@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 from napari_vlfe.core.grid import VolumeGrid, sphere_coverage
-from napari_vlfe.core.illumination.dose import scale_to_budgets
+from napari_vlfe.core.illumination.dose import dose_mask, scale_to_budgets
 from napari_vlfe.core.illumination.feasibility import target_feasibility
 from napari_vlfe.core.illumination.metrics import mask_metrics
 from napari_vlfe.core.illumination.raycast import raycast_masks
@@ -78,6 +78,9 @@ API_CASES = [
      ValueError, "s2_mask must be finite"),
     (lambda: target_feasibility(transport_matrix(_labels(), GRID, RAYS), s2_mask=np.zeros(7)), ValueError,
      "s2_mask has 7 rays"),
+    (lambda: dose_mask(transport_matrix(_labels(), GRID, RAYS), max_iter=float("inf")), ValueError, "max_iter"),
+    (lambda: dose_mask(transport_matrix(_labels(), GRID, RAYS), time_limit_s=-1), ValueError, "time_limit_s"),
+    (lambda: dose_mask(transport_matrix(_labels(), GRID, RAYS), time_limit_s=float("nan")), ValueError, "time_limit_s"),
 ]
 
 

@@ -28,7 +28,7 @@ def _assert_one_line(result, *needles):
     assert result.returncode == 2, result.stdout + result.stderr
     lines = [line for line in result.stderr.splitlines() if line.strip()]
     assert len(lines) == 1, result.stderr
-    assert "Traceback" not in result.stderr and lines[0].startswith("napari-vlfe ")
+    assert "Traceback" not in result.stderr and lines[0].startswith(("napari-vlfe ", "napari-vlfe:"))
     for needle in needles:
         assert needle in lines[0], lines[0]
 
@@ -121,5 +121,114 @@ def test_demo_out_is_a_file(tmp_path):
 
 @pytest.mark.parametrize("args", [("simulate",), ("frobnicate",), ("info",)])
 def test_usage_errors_exit_2(args):
-    result = _run(*args)
-    assert result.returncode == 2 and "Traceback" not in result.stderr and "usage:" in result.stderr
+    _assert_one_line(_run(*args), "--help")
+
+
+GUV_RAW = sample_data_dir() / "guv" / "Lightfield_GUVExperim1.tif"
+
+# (arguments, what the one line must say): options checked before any work, none ignored (issue 34)
+OPTION_CASES = [
+    (["reconstruct", "x.tif", "--tiles", "0"], "argument --tiles: expected a whole number >= 1, got 0"),
+    (["reconstruct", "x.tif", "--supersample", "0"], "argument --supersample"),
+    (["reconstruct", "x.tif", "--iterations", "-1"], "argument --iterations"),
+    (["reconstruct", "x.tif", "--interval", "-2"], "argument --interval: expected a finite number > 0 s"),
+    (["reconstruct", "x.tif", "--interval", "nan"], "argument --interval"),
+    (["reconstruct", "x.tif", "--workers", "0"], "argument --workers"),
+    (["reconstruct", "x.tif", "--workers", "2", "--memory-limit", "lots"], "expected a memory size such as 2GiB"),
+    (["reconstruct", "x.tif", "--workers", "2", "--memory-limit", "-1"], "expected a positive memory size"),
+    (["reconstruct", str(GUV_RAW), "--memory-limit", "1GiB"], "give it with --workers N"),
+    (["reconstruct", str(GUV_RAW), "--depths=0:1:1e-10"], "10,000,000,000 planes; at most 10,000"),
+    (["reconstruct", str(GUV_RAW), "--depths=1:0:0.5"], "stop >= start"),
+    (["reconstruct", str(GUV_RAW), "--depths=a,b"], "comma list"),
+    (["reconstruct", str(GUV_RAW), "--depths=0,inf"], "finite depths"),
+    (["mask", "x", "--alpha", "2"], "argument --alpha: expected a finite number in [0, 1], got 2"),
+    (["mask", "x", "--alpha", "nan"], "argument --alpha"),
+    (["mask", "x", "--dose", "-1"], "argument --dose"),
+    (["mask", "x", "--budget", "inf"], "argument --budget"),
+    (["mask", "x", "--iterations", "0"], "argument --iterations"),
+    (["mask", "x", "--exposure", "0"], "argument --exposure"),
+    (["closed-loop", "--iterations", "0"], "argument --iterations: expected a whole number >= 1"),
+    (["closed-loop", "--interval", "-1"], "argument --interval"),
+    (["closed-loop", "--exposure", "0"], "argument --exposure: expected a finite number > 0 ms"),
+    (["closed-loop", "--seed", "-1"], "argument --seed"),
+    (["closed-loop", "--white", "w.tif"], "--white applies only with --config"),
+    (["calibrate-devices", "--setup", "s.json", "--dark", "d.tif"], "--setup, --dark apply only with --config"),
+    (["closed-loop", "--calibration", "no-such-folder"], "--calibration no-such-folder: no such folder"),
+    (["closed-loop", "--config", "x.cfg"], "give --setup (both optical sides) and --white"),
+    (["export-nwb", "session", "--laser-power-mw", "-1"], "argument --laser-power-mw"),
+]
+
+
+@pytest.mark.parametrize("argv, needle", OPTION_CASES, ids=[f"option-{k}" for k in range(len(OPTION_CASES))])
+def test_bad_options_are_one_line_before_any_work(argv, needle, capsys, tmp_path, monkeypatch):
+    from napari_vlfe.cli import main
+
+    monkeypatch.chdir(tmp_path)
+    try:
+        status = main(argv)
+    except SystemExit as exit_:  # argparse's usage errors
+        status = exit_.code
+    assert status == 2
+    err = [line for line in capsys.readouterr().err.splitlines() if line.strip()]
+    assert len(err) == 1 and err[0].startswith("napari-vlfe") and needle in err[0], err
+    assert sorted(p.name for p in tmp_path.iterdir()) == []  # nothing written, no out folder made
+
+
+def _calibration_folder(tmp_path, index=None, npz: bytes | None = None):
+    from napari_vlfe.core.optics.presets import paper_60x_setup
+    from napari_vlfe.core.optics.setup_io import save_setup
+
+    folder = tmp_path / "calibration"
+    folder.mkdir()
+    save_setup(paper_60x_setup(), folder / "setup.json")
+    text = index if isinstance(index, str) else json.dumps(
+        index or {"format": "napari-vlfe/calibration-T", "imaging_rays": [1, 2], "illumination_rays": [2, 2, 2]})
+    (folder / "calibration.json").write_text(text)
+    if npz is not None:
+        (folder / "calibration_T.npz").write_bytes(npz)
+    return folder
+
+
+@pytest.mark.parametrize("case", ["bad json", "bad rays", "not an npz"])
+def test_a_bad_calibration_folder_is_one_line(tmp_path, case):
+    if case == "bad json":
+        folder, needle = _calibration_folder(tmp_path, '{"format": "napari-vlfe/calibration-T", }'), "not valid JSON"
+    elif case == "bad rays":
+        folder, needle = _calibration_folder(tmp_path), "imaging_rays must be [directions per axis"
+    else:
+        good = {"format": "napari-vlfe/calibration-T", "imaging_rays": [2, 2, 2], "illumination_rays": [2, 2, 2]}
+        folder, needle = _calibration_folder(tmp_path, good, b"PK not really"), "not a sparse matrix"
+    _assert_one_line(_run("closed-loop", "--calibration", folder, "--iterations", "1", "--quiet",
+                          "--out", tmp_path / "out"), needle)
+
+
+def test_output_folders_are_checked_before_device_work(tmp_path):
+    (tmp_path / "file").write_text("x")
+    for command in ("closed-loop", "calibrate-devices"):
+        result = _run(command, "--out", tmp_path / "file", "--quiet")
+        _assert_one_line(result, "exists and is not a folder")
+        assert "patterns" not in result.stdout  # no calibration was measured first
+    _assert_one_line(_run("export-nwb", tmp_path, "-o", tmp_path), "is a folder; expected the NWB file")
+    _assert_one_line(_run("export-nwb", tmp_path, "-o", tmp_path / "no" / "x.nwb"), "does not exist")
+
+
+def test_a_garbage_micromanager_config_is_one_line_without_pymmcore_plus_logs(tmp_path):
+    """pymmcore-plus logs an ERROR (no Micro-Manager installation) before loading a config; the
+    user sees only the project's line, which names the file and Micro-Manager's own complaint."""
+    config = tmp_path / "bad.cfg"
+    config.write_text("garbage line\n")
+    setup = tmp_path / "setup.json"
+    from napari_vlfe.core.optics.presets import paper_60x_setup
+    from napari_vlfe.core.optics.setup_io import save_setup
+
+    save_setup(paper_60x_setup(), setup)
+    result = _run("closed-loop", "--config", config, "--setup", setup, "--white", GUV_RAW, "--quiet",
+                  "--out", tmp_path / "out")
+    _assert_one_line(result, "--config", "bad.cfg", "Micro-Manager could not load it")
+
+
+def test_a_session_with_a_bad_loop_json_is_one_line(tmp_path):
+    (tmp_path / "session").mkdir()
+    (tmp_path / "session" / "loop.json").write_text('{"format": "napari-vlfe/loop-session", "version": ')
+    result = _run("export-nwb", tmp_path / "session", "-o", tmp_path / "x.nwb")
+    assert result.returncode == 2 and len(result.stderr.strip().splitlines()) == 1, result.stderr

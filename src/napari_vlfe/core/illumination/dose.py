@@ -350,8 +350,12 @@ def dose_mask(
         raise ValueError(f"method must be one of {DOSE_METHODS}, got {method!r}")
     if not (isinstance(tol, (int, float)) and 0 < tol < 1):
         raise ValueError(f"tol must be a number in (0, 1), got {tol!r}")
-    if isinstance(max_iter, bool) or int(max_iter) != max_iter or max_iter < 1:
+    if (isinstance(max_iter, bool) or not isinstance(max_iter, (int, np.integer, float, np.floating))
+            or not math.isfinite(max_iter) or int(max_iter) != max_iter or max_iter < 1):
         raise ValueError(f"max_iter must be a positive integer, got {max_iter!r}")
+    if time_limit_s is not None and (isinstance(time_limit_s, bool) or not isinstance(time_limit_s, (int, float, np.number))
+                                     or not math.isfinite(time_limit_s) or time_limit_s <= 0):
+        raise ValueError(f"time_limit_s must be a positive number of seconds (or None: no limit), got {time_limit_s!r}")
     if isinstance(margin, bool) or not isinstance(margin, (int, float)) or not 0 <= margin < 1:
         raise ValueError(f"margin must be a fraction in [0, 1), got {margin!r}")
     if dose_priority is not None and not (dose_priority > 0 and math.isfinite(dose_priority)):

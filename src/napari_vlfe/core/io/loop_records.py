@@ -46,6 +46,19 @@ VERSION = 1
 _ARRAYS = ("patterns", "raw_widefield", "raw_masked", "zstack_widefield", "zstack_masked", "labels")
 
 
+def _read_json(path: Path) -> dict:
+    """A JSON index file as a dict; a bad file is a ValueError that names it."""
+    try:
+        value = json.loads(Path(path).read_text(encoding="utf-8"))
+    except UnicodeDecodeError as exc:
+        raise ValueError(f"{path}: not a text file ({exc.reason})") from None
+    except json.JSONDecodeError as exc:
+        raise ValueError(f"{path}: not valid JSON ({exc.msg} at line {exc.lineno}, column {exc.colno})") from None
+    if not isinstance(value, dict):
+        raise ValueError(f"{path}: expected a JSON object, got {type(value).__name__}")
+    return value
+
+
 def is_loop_session(path) -> bool:
     """Whether ``path`` is a closed-loop session folder (its ``loop.json`` names the format); a
     session an overwrite killed between its renames counts (:func:`~napari_vlfe.core.io.atomic.current_folder`)."""
@@ -148,12 +161,24 @@ def load_loop_session(folder) -> LoopSession:
     folder = current_folder(folder)
     if not is_loop_session(folder):
         raise ValueError(f"{folder} is not a napari-vlfe loop session (no loop.json of format {FORMAT!r})")
-    index = json.loads((folder / "loop.json").read_text(encoding="utf-8"))
+    index = _read_json(folder / "loop.json")
     if index.get("version") != VERSION:
         raise ValueError(f"{folder}: loop session version {index.get('version')!r}; this napari-vlfe reads {VERSION}")
     g = index["grid"]
     grid = VolumeGrid(tuple(g["shape"]), tuple(g["spacing_um"]), tuple(g["origin_um"]))
     return LoopSession(folder, index, load_setup(folder / "setup.json"), grid)
+
+
+def _decoded(session: LoopSession, name: str) -> np.ndarray:
+    """A session array in memory; a chunk that cannot be decoded (truncated) is a ValueError naming it."""
+    data = session.array(name)
+    try:
+        return np.asarray(data)
+    except MemoryError:
+        raise
+    except Exception as exc:  # zarr's codecs raise RuntimeError and others for a truncated chunk
+        raise ValueError(f"{session.folder / (name + '.ome.zarr')}: a chunk cannot be decoded (truncated or "
+                         f"corrupt?): {exc}") from exc
 
 
 def export_nwb(session, path, *, laser_power_mw: float = 1.0, subject_description: str | None = None) -> Path:
@@ -199,7 +224,7 @@ def export_nwb(session, path, *, laser_power_mw: float = 1.0, subject_descriptio
     nwb.add_ogen_site(site)
     starts = np.array([r["start_s"] for r in records], dtype=np.float64)
     exposures_s = np.array([r["exposure_ms"] for r in records], dtype=np.float64) / 1000.0
-    patterns = np.asarray(session.array("patterns"))
+    patterns = _decoded(session, "patterns")
     widefield = max(int(index["info"]["widefield_mirrors"]), 1)  # every mirror behind a lenslet
     power_w = laser_power_mw / 1000.0 * np.array([r["mirrors_on"] for r in records], np.float64) / widefield
     # power on at each display, off at the end of its exposure: two samples per pattern
@@ -215,7 +240,7 @@ def export_nwb(session, path, *, laser_power_mw: float = 1.0, subject_descriptio
         description="the DMD image of each projected pattern, as displayed", comments="one frame per pattern"))
     for name, description in (("raw_widefield", "light field recorded under wide-field light before the pattern"),
                               ("raw_masked", "light field re-recorded under the pattern")):
-        frames = np.asarray(session.array(name))
+        frames = _decoded(session, name)
         nwb.add_acquisition(ImageSeries(
             name=name, data=np.clip(np.rint(frames), 0, 65535).astype(np.uint16), unit="camera counts",
             timestamps=starts if name == "raw_masked" else np.maximum(starts - exposures_s, 0.0), device=camera,
@@ -296,13 +321,25 @@ def load_device_calibration(folder):
     index_path = folder / "calibration.json"
     if not index_path.is_file():
         raise ValueError(f"{folder} holds no calibration.json (write one with napari-vlfe calibrate-devices)")
-    index = json.loads(index_path.read_text(encoding="utf-8"))
+    index = _read_json(index_path)
     if index.get("format") != CALIBRATION_FORMAT:
         raise ValueError(f"{index_path} is not a napari-vlfe calibration (format {index.get('format')!r})")
     setup = load_setup(folder / "setup.json")
-    imaging = RayBundle(setup.imaging, *index["imaging_rays"])
-    illumination = RayBundle(setup.illumination, *index["illumination_rays"])
-    matrix = sparse.load_npz(folder / "calibration_T.npz").tocsr()
+    bundles = []
+    for key, side in (("imaging_rays", setup.imaging), ("illumination_rays", setup.illumination)):
+        counts = index.get(key)
+        if not (isinstance(counts, list) and len(counts) == 3 and all(isinstance(n, int) for n in counts)):
+            raise ValueError(f"{index_path}: {key} must be [directions per axis, lenslet rows, lenslet columns], "
+                             f"got {counts!r}")
+        bundles.append(RayBundle(side, *counts))
+    imaging, illumination = bundles
+    try:
+        matrix = sparse.load_npz(folder / "calibration_T.npz").tocsr()
+    except FileNotFoundError:
+        raise
+    except Exception as exc:  # numpy and zipfile raise many types for a file that is not a sparse npz
+        raise ValueError(f"{folder / 'calibration_T.npz'}: not a sparse matrix written by calibrate-devices "
+                         f"(truncated or another file?): {exc}") from exc
     if matrix.shape != (imaging.n_rays, illumination.n_rays):
         raise ValueError(f"{folder}: T is {matrix.shape}; the rays it names are {imaging.n_rays} x {illumination.n_rays}")
     return load_lenslet_grid(folder / "lenslet_grid.json"), CalibrationResult(

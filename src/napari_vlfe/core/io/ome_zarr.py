@@ -12,6 +12,7 @@ chunks are gone, which zarr alone would read as zeros.
 
 from __future__ import annotations
 
+import json
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -128,10 +129,16 @@ def _levels(store: Path) -> list[tuple[str, dict]]:
     """(path, array metadata) of each level of a zarr 3 OME-Zarr image written here."""
     import json
 
-    meta = json.loads((store / "zarr.json").read_text())
+    def read(file: Path) -> dict:
+        try:
+            return json.loads(file.read_text())
+        except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+            raise ValueError(f"{file}: cannot read the store's metadata (corrupt or missing?): {exc}") from None
+
+    meta = read(store / "zarr.json")
     multiscales = meta.get("attributes", {}).get("ome", {}).get("multiscales", [])
     paths = [d["path"] for m in multiscales for d in m.get("datasets", [])]
-    return [(p, json.loads((store / p / "zarr.json").read_text())) for p in paths]
+    return [(p, read(store / p / "zarr.json")) for p in paths]
 
 
 def _chunk_files(store: Path, level: str, meta: dict):
@@ -221,6 +228,8 @@ def read_ome_zarr(path) -> OmeZarrVolume:
         if location is None:
             raise ValueError(f"{path} is not an OME-Zarr store")
         nodes = [node for node in Reader(location)() if node.load(Multiscales) is not None]
+    except json.JSONDecodeError as exc:  # a ValueError, but one that names no file
+        raise ValueError(f"{path}: cannot read the OME-Zarr store (corrupt metadata: {exc})") from None
     except ValueError:
         raise
     except MemoryError:
@@ -238,7 +247,12 @@ def read_ome_zarr(path) -> OmeZarrVolume:
                  (1.0,) * len(axes))
     import zarr
 
-    attributes = dict(zarr.open_group(str(path), mode="r").attrs.get("napari_vlfe", {}))
-    _check_written(path, attributes)
+    try:
+        attributes = dict(zarr.open_group(str(path), mode="r").attrs.get("napari_vlfe", {}))
+        _check_written(path, attributes)
+    except (ValueError, MemoryError):
+        raise  # ours name the store and the chunk; JSONDecodeError is one too, and says where
+    except Exception as exc:  # zarr raises many types for unreadable metadata
+        raise ValueError(f"{path}: cannot read the OME-Zarr store (corrupt metadata?): {exc}") from exc
     attributes.pop(WRITTEN_KEY, None)
     return OmeZarrVolume(list(node.data), axes, scale, units, attributes)

@@ -68,6 +68,8 @@ SILENT_CASES = [
 
 
 def main() -> None:
+    import tests.core.io.test_kills_between_renames as kills
+
     collected = subprocess.run([sys.executable, "-m", "pytest", "--collect-only", "-q", "-p", "no:cacheprovider",
                                 *CLASSES], cwd=ROOT, capture_output=True, text=True, check=True).stdout
     ids = [line for line in collected.splitlines() if "::" in line]
@@ -92,6 +94,20 @@ FileNotFoundError, and no NaN comes out.
 The kill test saves a 4-mask session over a 3-mask one in a forked child and SIGKILLs it at a random
 moment within 1.3 times a save's duration, 60 times; every load afterwards is the whole old or the
 whole new session (never a mix), and the next save removes what the killed ones left.
+
+Overwrites killed between their two renames (the old record moved aside, the new one complete but
+not yet under the name: the moment that lost records before), {kills.OME_ZARR_TRIALS + kills.LOOP_TRIALS}
+times ({kills.OME_ZARR_TRIALS} OME-Zarr series, {kills.LOOP_TRIALS} loop sessions): every read finds the
+whole new record where it lies (`current_folder`, read-only), the next write finishes the swap, and
+nothing is left beside the record. A write killed at each of its three renames leaves one whole
+record (`test_atomic.py`); leftovers carry their writer's process id, so a live writer's are kept
+and a dead one's removed (temporary files of single-file writes too).
+
+Command-line errors: every option is checked before any work (counts, finite ranges, memory
+sizes, depth strings, options that apply only to a real set-up, output folders before device
+work); usage errors, library errors (a garbage Micro-Manager configuration, a calibration T that
+is not an npz, corrupt zarr metadata, a truncated chunk) and bad files are one line on stderr with
+exit status 2, without pymmcore-plus's discovery log or library warnings before it.
 
 ## The silent or hanging cases of the issue, each now a test
 

@@ -118,3 +118,18 @@ def test_export_refuses_a_session_with_a_lost_pattern_chunk(saved, tmp_path, cap
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "frame 4" in err[0], err
     assert not (tmp_path / "y.nwb").exists()
+
+
+def test_export_refuses_a_truncated_pattern_chunk_in_one_line(saved, tmp_path):
+    """A chunk cut short (a disk that filled up): zarr's codec raised a RuntimeError traceback; now
+    a ValueError that names the store."""
+    import shutil
+
+    _, folder = saved
+    damaged = tmp_path / "damaged"
+    shutil.copytree(folder, damaged)
+    chunk = next(p for p in (damaged / "patterns.ome.zarr" / "s0" / "c").rglob("*") if p.is_file())
+    chunk.write_bytes(chunk.read_bytes()[: chunk.stat().st_size // 2])
+    with pytest.raises(ValueError, match="patterns.ome.zarr: a chunk cannot be decoded"):
+        export_nwb(damaged, tmp_path / "x.nwb")
+    assert not (tmp_path / "x.nwb").exists()

@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import argparse
+import contextlib
+import logging
 import os
 import sys
 from pathlib import Path
@@ -777,7 +779,6 @@ def _cmd_export_nwb(args) -> int:
 
 def main(argv: list[str] | None = None) -> int:
     """Run a command; bad input and OS errors are one line on stderr and exit status 2, no traceback."""
-    import logging
     import warnings
 
     parser = build_parser()
@@ -785,7 +786,11 @@ def main(argv: list[str] | None = None) -> int:
     # pymmcore-plus logs an ERROR when it finds no Micro-Manager installation (none is needed for
     # a Python device or a config with Python devices); a real failure reaches us as an exception
     logging.getLogger("pymmcore-plus").setLevel(logging.CRITICAL)
-    with warnings.catch_warnings(record=True) as caught:
+    # libraries' log warnings (tifffile logs through logging, not warnings) are held like warnings
+    logged = _LogRecorder(logging.WARNING)
+    root = logging.getLogger()
+    root.addHandler(logged)
+    with warnings.catch_warnings(record=True) as caught, _removed_handler(root, logged):
         warnings.simplefilter("default")
         try:
             status = int(args.func(args) or 0)
@@ -800,6 +805,26 @@ def main(argv: list[str] | None = None) -> int:
             print(f"napari-vlfe {args.command}: interrupted", file=sys.stderr)
             return 130
     # warnings of a run that worked: one line each, once, after the run's own output
-    for text in dict.fromkeys(str(w.message).replace("\n", "; ") for w in caught):
+    texts = [str(w.message) for w in caught] + [record.getMessage() for record in logged.records]
+    for text in dict.fromkeys(t.replace("\n", "; ") for t in texts):
         print(f"napari-vlfe {args.command}: warning: {text}", file=sys.stderr)
     return status
+
+
+class _LogRecorder(logging.Handler):
+    """Keeps log records (warnings and errors of libraries) instead of printing them."""
+
+    def __init__(self, level):
+        super().__init__(level)
+        self.records: list[logging.LogRecord] = []
+
+    def emit(self, record):
+        self.records.append(record)
+
+
+@contextlib.contextmanager
+def _removed_handler(logger, handler):
+    try:
+        yield
+    finally:
+        logger.removeHandler(handler)

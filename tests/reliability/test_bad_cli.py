@@ -232,3 +232,19 @@ def test_a_session_with_a_bad_loop_json_is_one_line(tmp_path):
     (tmp_path / "session" / "loop.json").write_text('{"format": "napari-vlfe/loop-session", "version": ')
     result = _run("export-nwb", tmp_path / "session", "-o", tmp_path / "x.nwb")
     assert result.returncode == 2 and len(result.stderr.strip().splitlines()) == 1, result.stderr
+
+
+def test_a_truncated_raw_frame_is_one_line_without_library_logs(tmp_path):
+    """tifffile logs (through logging) what it finds wrong in a file; the CLI holds library logs and
+    warnings back on an error, so the user reads one line that names the file."""
+    import shutil
+
+    import tifffile
+
+    for name in ("setup.json", "Radiometry_GUVExperim1.tif", "DarkFrame_GUVExperim1.tif"):
+        shutil.copy(sample_data_dir() / "guv" / name, tmp_path / name)
+    tifffile.imwrite(tmp_path / "raw.tif", tifffile.imread(GUV_RAW))
+    data = (tmp_path / "raw.tif").read_bytes()
+    (tmp_path / "raw.tif").write_bytes(data[: 2 * len(data) // 3])
+    _assert_one_line(_run("reconstruct", tmp_path / "raw.tif", "--out", tmp_path / "out", "--quiet",
+                          "--depths=-1:1:1", "--iterations", "1"), "raw.tif", "truncated or corrupt")

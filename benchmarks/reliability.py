@@ -109,7 +109,10 @@ work); usage errors, library errors (a garbage Micro-Manager configuration, a ca
 is not an npz, corrupt zarr metadata, a truncated chunk) and bad files are one line on stderr with
 exit status 2, without pymmcore-plus's discovery log or library warnings before it.
 
-## The silent or hanging cases of the issue, each now a test
+## The silent or hanging cases of both rounds, each now a test
+
+Silent or hanging cases without a test (BAD): {sum(row[2] == "MISSING" for row in silent)} of {len(silent)}.
+`make test` runs every one of them.
 
 {format_markdown_table(["case", "test", "collected"], silent)}
 """

@@ -16,7 +16,7 @@ from napari_vlfe.core.optics.mla2 import Mla2Geometry, mask_to_frame, slm_image
 from napari_vlfe.core.optics.presets import paper_60x_setup
 from napari_vlfe.core.optics.rays import RayBundle
 from napari_vlfe.device import DLPC900Driver, VirtualBackend, VirtualDLPC900
-from napari_vlfe.device.frames import mask_to_dmd_frames
+from napari_vlfe.device.frames import mask_to_dmd_frames, quantise, save_frames
 from napari_vlfe.device.protocol import pack_patterns
 
 SETUP = paper_60x_setup()
@@ -78,6 +78,10 @@ API_CASES = [
      ValueError, "s2_mask must be finite"),
     (lambda: target_feasibility(transport_matrix(_labels(), GRID, RAYS), s2_mask=np.zeros(7)), ValueError,
      "s2_mask has 7 rays"),
+    (lambda: quantise(np.full(4, np.nan), 63), ValueError, "finite values in \\[0, 1\\]"),
+    (lambda: quantise(np.full(4, 1.5), 63), ValueError, "finite values in \\[0, 1\\]"),
+    (lambda: save_frames(np.full((1, 4, 4), np.nan), "unused"), ValueError, "frames must be binary"),
+    (lambda: save_frames(np.zeros((4, 4)), "unused"), ValueError, r"\(N, H, W\)"),
     (lambda: dose_mask(transport_matrix(_labels(), GRID, RAYS), max_iter=float("inf")), ValueError, "max_iter"),
     (lambda: dose_mask(transport_matrix(_labels(), GRID, RAYS), time_limit_s=-1), ValueError, "time_limit_s"),
     (lambda: dose_mask(transport_matrix(_labels(), GRID, RAYS), time_limit_s=float("nan")), ValueError, "time_limit_s"),

@@ -29,6 +29,11 @@ def quantise(mask, levels: int, rounding: str = "nearest") -> np.ndarray:
     gets more light than asked (with B >= 0, no voxel's dose rises: every N budget still holds)."""
     if rounding not in ROUNDINGS:
         raise ValueError(f"rounding must be one of {ROUNDINGS}, got {rounding!r}")
+    values = np.asarray(mask)
+    if values.dtype != bool and values.size and not (np.isfinite(values).all() and values.min() >= 0
+                                                    and values.max() <= 1):
+        raise ValueError("mask must hold finite values in [0, 1] (NaN, inf or values outside would become "
+                         "arbitrary grey levels)")
     if rounding == "down":
         return levels_down(mask, levels)
     return np.rint(np.asarray(mask, dtype=np.float64) * levels).astype(np.int64)
@@ -174,15 +179,23 @@ def save_frames(frames: np.ndarray, folder: str | os.PathLike, prefix: str = "fr
 
     import imageio.v3 as iio
 
+    frames = np.asarray(frames)
+    if frames.ndim != 3:
+        raise ValueError(f"frames must be (N, H, W), got shape {frames.shape}")
+    if frames.dtype != bool:
+        on = (frames == 1) | (frames == 255)
+        if not (on | (frames == 0)).all():  # NaN or 0.3 would be written as "on"
+            raise ValueError("frames must be binary: bool, or numbers 0 and 1 (or 0 and 255)")
+        frames = on
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
     paths = []
-    for k, frame in enumerate(np.asarray(frames)):
+    for k, frame in enumerate(frames):
         path = folder / f"{prefix}_{k:03d}.png"
         with atomic_path(path) as tmp:
-            iio.imwrite(tmp, (np.asarray(frame) != 0).astype(np.uint8) * 255, extension=".png")
+            iio.imwrite(tmp, frame.astype(np.uint8) * 255, extension=".png")
         paths.append(path)
-    index = {"frames": [p.name for p in paths], "shape": list(np.asarray(frames).shape[1:])}
+    index = {"frames": [p.name for p in paths], "shape": list(frames.shape[1:])}
     if exposures_us is not None:
         index["exposures_us"] = [int(e) for e in exposures_us]
     write_text_atomic(folder / f"{prefix}_sequence.json", json.dumps(index, indent=2, allow_nan=False) + "\n")

@@ -26,6 +26,7 @@ CLASSES = {
     "tests/core/io/test_atomic.py": "folder and file writes killed at each rename; live writers' folders kept",
     "tests/core/io/test_kills_between_renames.py": "50 overwrites killed between their renames (OME-Zarr, loop sessions)",
     "tests/core/io/test_ome_zarr.py": "OME-Zarr stores: lost chunks, edited shapes",
+    "tests/core/io/test_loop_records.py": "loop sessions and their NWB export: lost and truncated chunks",
     "tests/core/imaging/test_series.py": "time series: every multi-page TIFF layout, refusals",
 }
 SILENT_CASES = [

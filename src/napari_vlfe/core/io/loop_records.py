@@ -46,14 +46,11 @@ VERSION = 1
 _ARRAYS = ("patterns", "raw_widefield", "raw_masked", "zstack_widefield", "zstack_masked", "labels")
 
 
-def _read_json(path: Path) -> dict:
+def _read_json(path: Path, what: str) -> dict:
     """A JSON index file as a dict; a bad file is a ValueError that names it."""
-    try:
-        value = json.loads(Path(path).read_text(encoding="utf-8"))
-    except UnicodeDecodeError as exc:
-        raise ValueError(f"{path}: not a text file ({exc.reason})") from None
-    except json.JSONDecodeError as exc:
-        raise ValueError(f"{path}: not valid JSON ({exc.msg} at line {exc.lineno}, column {exc.colno})") from None
+    from napari_vlfe.core.optics.setup_io import read_json
+
+    value = read_json(path, what)
     if not isinstance(value, dict):
         raise ValueError(f"{path}: expected a JSON object, got {type(value).__name__}")
     return value
@@ -161,7 +158,7 @@ def load_loop_session(folder) -> LoopSession:
     folder = current_folder(folder)
     if not is_loop_session(folder):
         raise ValueError(f"{folder} is not a napari-vlfe loop session (no loop.json of format {FORMAT!r})")
-    index = _read_json(folder / "loop.json")
+    index = _read_json(folder / "loop.json", "loop session index")
     if index.get("version") != VERSION:
         raise ValueError(f"{folder}: loop session version {index.get('version')!r}; this napari-vlfe reads {VERSION}")
     g = index["grid"]
@@ -321,7 +318,7 @@ def load_device_calibration(folder):
     index_path = folder / "calibration.json"
     if not index_path.is_file():
         raise ValueError(f"{folder} holds no calibration.json (write one with napari-vlfe calibrate-devices)")
-    index = _read_json(index_path)
+    index = _read_json(index_path, "calibration index")
     if index.get("format") != CALIBRATION_FORMAT:
         raise ValueError(f"{index_path} is not a napari-vlfe calibration (format {index.get('format')!r})")
     setup = load_setup(folder / "setup.json")

@@ -43,10 +43,10 @@ _LENGTH_TO_UM = {"nm": 1e-3, "um": 1.0, "µm": 1.0, "μm": 1.0, "micron": 1.0, "
 class SetupError(ValueError):
     """A set-up file is missing fields or has invalid ones; ``problems`` lists each by name."""
 
-    def __init__(self, source: str, problems: list[str]):
+    def __init__(self, source: str, problems: list[str], what: str = "optical set-up"):
         self.source = source
         self.problems = list(problems)
-        super().__init__(f"invalid optical set-up in {source}:\n  - " + "\n  - ".join(self.problems))
+        super().__init__(f"invalid {what} in {source}:\n  - " + "\n  - ".join(self.problems))
 
 
 class _Collector:
@@ -282,11 +282,16 @@ def read_json(path: str | os.PathLike, what: str = "set-up") -> Any:
     except FileNotFoundError:
         raise FileNotFoundError(f"{what} file not found: {path}") from None
     except UnicodeDecodeError as exc:
-        raise SetupError(str(path), [f"not UTF-8 text: {exc}"]) from None
+        raise SetupError(str(path), [f"not UTF-8 text: {exc}"], _described(what)) from None
     try:
         return json.loads(text)
     except json.JSONDecodeError as exc:
-        raise SetupError(str(path), [f"not valid JSON (line {exc.lineno}, column {exc.colno}): {exc.msg}"]) from None
+        raise SetupError(str(path), [f"not valid JSON (line {exc.lineno}, column {exc.colno}): {exc.msg}"],
+                         _described(what)) from None
+
+
+def _described(what: str) -> str:
+    return "optical set-up" if what == "set-up" else what
 
 
 

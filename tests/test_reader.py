@@ -86,3 +86,77 @@ def test_napari_opens_a_series_without_loading_it(make_napari_viewer, tmp_path):
     assert [str(u) for u in layer.units] == ["second", "micrometer", "micrometer", "micrometer"]
     viewer.dims.set_point(0, 0.4)  # scroll to the third frame: shown from the store
     assert viewer.dims.point[0] == pytest.approx(0.4)
+
+
+def _placed_store(tmp_path):
+    from napari_vlfe.core.io.ome_zarr import write_ome_zarr
+    from napari_vlfe.core.labels import CLASS_RGBA
+
+    origin = (-1.5, -39.75, -34.75)
+    series = np.random.default_rng(0).random((2, 4, 160, 140)).astype(np.float32)
+    labels = np.zeros(series.shape, np.uint8)
+    labels[:, 1, 20:40, 30:50] = 1
+    labels[:, 2, 60:80, 10:30] = 2
+    store = write_ome_zarr(tmp_path / "z.ome.zarr", series, (1.0, 0.5, 0.5), time_interval_s=0.2, origin_um=origin,
+                           labels={"classes": (labels, {1: CLASS_RGBA[1], 2: CLASS_RGBA[2], "names": {1: "E", 2: "N"}})})
+    return store, origin, labels
+
+
+def _world(scale, translation, index):
+    return np.asarray(scale) * np.asarray(index) + np.asarray(translation)
+
+
+@pytest.mark.gui
+def test_ngff_readers_place_a_series_and_its_labels_where_the_plugin_does(make_napari_viewer, tmp_path):
+    """The sample origin is the NGFF translation of every level (the spec's dataset transforms):
+    ome-zarr-py's reader, applied as the spec says, puts every pyramid level and the E/N/O label
+    image exactly where napari-vlfe's layer lies (before, the origin was private and any other
+    reader placed the series 22.5 um away)."""
+    from ome_zarr.io import parse_url
+    from ome_zarr.reader import Label, Multiscales, Reader
+
+    from napari_vlfe.core.io.ome_zarr import read_ome_zarr_labels
+    from napari_vlfe.core.labels import CLASS_RGBA
+
+    store, origin, labels = _placed_store(tmp_path)
+    viewer = make_napari_viewer()
+    [ours] = viewer.open(str(store), plugin="napari-vlfe")
+    nodes = list(Reader(parse_url(str(store)))())
+    image = next(n for n in nodes if n.load(Multiscales) is not None and n.load(Label) is None)
+    label = next(n for n in nodes if n.load(Label) is not None)
+    for node in (image, label):
+        levels = node.metadata["coordinateTransformations"]
+        level0 = dict((t["type"], t[t["type"]]) for t in levels[0])
+        level1 = dict((t["type"], t[t["type"]]) for t in levels[1])
+        for corner in [(0, 0, 0, 0), (1, 3, 159, 139)]:
+            assert np.allclose(ours.data_to_world(corner), _world(level0["scale"], level0["translation"], corner))
+        # level 1 (y, x halved): its voxel 0 is the mean of level 0's first 2 x 2, half a voxel further
+        assert np.allclose(_world(level1["scale"], level1["translation"], (0, 0, 0, 0)),
+                           _world(level0["scale"], level0["translation"], (0, 0, 0.5, 0.5)))
+    assert np.allclose(ours.data_to_world((0, 0, 0, 0)), (0.0, *origin))
+    data, metadata = read_ome_zarr_labels(store, "classes")
+    assert np.array_equal(np.asarray(data), labels)
+    assert {c["label-value"]: tuple(c["rgba"]) for c in metadata["colors"]} == {1: CLASS_RGBA[1], 2: CLASS_RGBA[2]}
+    assert {p["label-value"]: p["class"] for p in metadata["properties"]} == {1: "E", 2: "N"}
+
+
+@pytest.mark.gui
+def test_napari_ome_zarr_reads_the_series_and_labels_in_their_units(make_napari_viewer, tmp_path):
+    """napari-ome-zarr (the reader napari offers first where it is installed) opens the series and
+    the label image with the plugin's scale and units and the classes' colours. Its 0.10 release
+    reads only the first transform of a dataset (the scale), so it drops every NGFF translation,
+    this store's and any other's: that part is napari-ome-zarr's, checked below as it stands."""
+    pytest.importorskip("napari_ome_zarr")
+    store, origin, labels = _placed_store(tmp_path)
+    viewer = make_napari_viewer()
+    [ours] = viewer.open(str(store), plugin="napari-vlfe")
+    theirs = viewer.open(str(store), plugin="napari-ome-zarr")
+    image = next(layer for layer in theirs if layer._type_string == "image")
+    label_layer = next(layer for layer in theirs if layer._type_string == "labels")
+    for layer in (image, label_layer):
+        assert tuple(layer.scale) == pytest.approx(tuple(ours.scale))
+        assert [str(u) for u in layer.units] == [str(u) for u in ours.units]
+    assert np.array_equal(np.asarray(label_layer.data[0]), labels)
+    assert np.allclose(label_layer.colormap.map(np.array([1]))[0], np.array((255, 48, 48, 255)) / 255)
+    # napari-ome-zarr 0.10: the translation is not applied (its reader, not the store)
+    assert np.allclose(image.data_to_world((0, 0, 0, 0)), 0.0)

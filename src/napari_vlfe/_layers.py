@@ -15,13 +15,14 @@ from pathlib import Path
 
 import numpy as np
 
-from napari_vlfe.core.labels import LABEL_E, LABEL_N, LABEL_O
+from napari_vlfe.core.labels import CLASS_RGBA, LABEL_E, LABEL_N, LABEL_O
 
 META = "napari_vlfe"
 
 CLASS_NAMES = {LABEL_O: "O (ignore)", LABEL_E: "E (excite)", LABEL_N: "N (do not excite)"}
 # a DirectLabelColormap's colour dict: None is the colour of any other value
-CLASS_COLOURS = {LABEL_O: "transparent", LABEL_E: "#ff3030", LABEL_N: "#3080ff", None: "transparent"}
+CLASS_COLOURS = {LABEL_O: "transparent", **{k: "#{:02x}{:02x}{:02x}".format(*CLASS_RGBA[k][:3]) for k in (LABEL_E, LABEL_N)},
+                 None: "transparent"}
 
 LayerData = tuple  # (data, kwargs, layer type), napari's LayerDataTuple
 

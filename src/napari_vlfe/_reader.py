@@ -107,9 +107,11 @@ def read_volume_zarr(path):
     if isinstance(path, list):
         path = path[0]
     volume = read_ome_zarr(path)
+    # the NGFF translation (where any NGFF reader puts the volume); stores written before it held
+    # the origin have it only in napari-vlfe's attributes
+    translate = volume.translation if volume.translation is not None and any(volume.translation) else None
     origin = volume.attributes.get("origin_um")
-    translate = None
-    if origin is not None and len(origin) == 3:
+    if translate is None and origin is not None and len(origin) == 3:
         translate = ((0.0,) if len(volume.axes) == 4 else ()) + tuple(float(v) for v in origin)
     kwargs = {"name": Path(path).name.split(".")[0], "scale": volume.scale, "axis_labels": volume.axes,
               "units": tuple(u or "pixel" for u in volume.units), "multiscale": len(volume.levels) > 1,

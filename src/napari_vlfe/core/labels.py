@@ -6,7 +6,7 @@ layers, the session files, the widgets) can name the classes without loading the
 
 import numpy as np
 
-__all__ = ["LABEL_O", "LABEL_E", "LABEL_N", "CLASSES", "CLASS_CODES", "check_labels"]
+__all__ = ["LABEL_O", "LABEL_E", "LABEL_N", "CLASSES", "CLASS_CODES", "CLASS_RGBA", "check_labels"]
 
 #: the label values of O (ignore), E (excite) and N (do not excite)
 LABEL_O, LABEL_E, LABEL_N = 0, 1, 2
@@ -14,6 +14,8 @@ LABEL_O, LABEL_E, LABEL_N = 0, 1, 2
 CLASSES = {LABEL_O: "O", LABEL_E: "E", LABEL_N: "N"}
 #: the value of each class letter (scene files name classes by letter)
 CLASS_CODES = {name: value for value, name in CLASSES.items()}
+#: the colour of each class (RGBA 0-255; O transparent): napari's layers and NGFF image-label metadata
+CLASS_RGBA = {LABEL_O: (0, 0, 0, 0), LABEL_E: (255, 48, 48, 255), LABEL_N: (48, 128, 255, 255)}
 
 
 def check_labels(labels, grid) -> np.ndarray:

@@ -213,10 +213,10 @@ def reconstruct_chunked(
         if client is not None:
             with client.as_current():
                 write_ome_zarr(out, data, grid.spacing_um, chunks=chunks, attributes=attributes, overwrite=True,
-                               name=f"{mode}-mode z-stack")
+                               name=f"{mode}-mode z-stack", origin_um=attributes["origin_um"])
         else:
             write_ome_zarr(out, data, grid.spacing_um, chunks=chunks, attributes=attributes, overwrite=True,
-                           name=f"{mode}-mode z-stack")
+                           name=f"{mode}-mode z-stack", origin_um=attributes["origin_um"])
         zstack = Volume(read_ome_zarr(out).data, grid, kind="z-stack")
     elif isinstance(zstack.data, da.Array):
         data = client.compute(zstack.data).result() if client is not None else zstack.data.compute()

@@ -220,7 +220,7 @@ def reconstruct_series(frames, side: OpticalSide, lenslet_grid: LensletGrid, out
                   "z_um": [float(z) for z in grid.z_um], "origin_um": [float(grid.z_um[0]), float(grid.y_um[0]),
                                                                      float(grid.x_um[0])]}
     kwargs = dict(time_interval_s=time_interval_s, attributes=attributes, overwrite=overwrite,
-                  name=f"{mode}-mode z-stacks")
+                  name=f"{mode}-mode z-stacks", origin_um=attributes["origin_um"])
     if client is not None:
         with client.as_current():
             path = write_ome_zarr(out, series, grid.spacing_um, **kwargs)

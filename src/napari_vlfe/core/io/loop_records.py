@@ -11,9 +11,12 @@ target and renamed onto it, so a reader sees the old session or the new one, nev
     patterns.ome.zarr          (t, 1, H, W) uint8, the DMD images as projected
     raw_widefield.ome.zarr     (t, 1, H, W) camera frames under wide-field light
     raw_masked.ome.zarr        (t, 1, H, W) camera frames under each pattern
-    zstack_widefield.ome.zarr  (t, z, y, x) reconstructions, um
+    zstack_widefield.ome.zarr  (t, z, y, x) reconstructions, um, placed at the grid's origin (NGFF
+                               translation), with labels/classes: the E/N/O labels as the loop
+                               followed them, an NGFF label image (image-label colours and names)
     zstack_masked.ome.zarr
-    labels.ome.zarr            (t, z, y, x) uint8 E/N/O as the loop followed them
+
+(Version 1 sessions kept the labels as a plain image, labels.ome.zarr; they are still read.)
 
 NWB (``export_nwb``), from NWB core types only (the decision and its evidence are in
 docs/closed_loop.md): the DMD and the camera as ``Device``; one ``OptogeneticStimulusSite``
@@ -42,7 +45,9 @@ __all__ = ["save_loop_session", "load_loop_session", "LoopSession", "export_nwb"
            "save_device_calibration", "load_device_calibration"]
 
 FORMAT = "napari-vlfe/closed-loop"
-VERSION = 1
+VERSION = 2
+READ_VERSIONS = (1, 2)
+LABELS_NAME = "classes"  # the label image of zstack_widefield.ome.zarr
 _ARRAYS = ("patterns", "raw_widefield", "raw_masked", "zstack_widefield", "zstack_masked", "labels")
 
 
@@ -96,12 +101,22 @@ def save_loop_session(result, folder, *, started_at: dt.datetime | None = None, 
         interval = float(np.median(np.diff([r.start_s for r in result.records]))) if len(result.records) > 1 else 1.0
         spacing = {"patterns": (1.0, dmd_pixel_um, dmd_pixel_um), "raw_widefield": (1.0, imaging_pixel_um, imaging_pixel_um),
                    "raw_masked": (1.0, imaging_pixel_um, imaging_pixel_um)}
+        from napari_vlfe.core.labels import CLASS_RGBA, CLASSES, LABEL_E, LABEL_N
+
+        classes = {value: CLASS_RGBA[value] for value in (LABEL_E, LABEL_N)}
+        classes["names"] = {value: CLASSES[value] for value in (LABEL_E, LABEL_N)}
         for name in _ARRAYS:
+            if name == "labels":
+                continue  # an NGFF label image of the wide-field z-stacks (below)
             data = np.asarray(getattr(result, name))
             if name in spacing:
                 data = data[:, None]  # (t, 1, y, x): a plane per time point
+            volume = name.startswith("zstack")
             write_ome_zarr(staging / f"{name}.ome.zarr", data, spacing.get(name, grid.spacing_um),
-                           time_interval_s=max(interval, 1e-6), pyramid_levels=1, name=name)
+                           time_interval_s=max(interval, 1e-6), pyramid_levels=1, name=name,
+                           origin_um=grid.origin_um if volume else None,
+                           labels={LABELS_NAME: (np.asarray(result.labels, np.uint8), classes)}
+                           if name == "zstack_widefield" else None)
         index = {
             "format": FORMAT, "version": VERSION, "started_at": started_at.isoformat(), "description": description,
             "grid": {"shape": list(grid.shape), "spacing_um": list(grid.spacing_um), "origin_um": list(grid.origin_um)},
@@ -143,7 +158,12 @@ class LoopSession:
 
         if name not in _ARRAYS:
             raise ValueError(f"name must be one of {_ARRAYS}, got {name!r}")
-        data = read_ome_zarr(self.folder / f"{name}.ome.zarr").data  # refuses lost chunks, edited shapes
+        if name == "labels" and self.index.get("version") != 1:
+            from napari_vlfe.core.io.ome_zarr import read_ome_zarr_labels
+
+            data = read_ome_zarr_labels(self.folder / "zstack_widefield.ome.zarr", LABELS_NAME)[0]
+        else:
+            data = read_ome_zarr(self.folder / f"{name}.ome.zarr").data  # refuses lost chunks, edited shapes
         if data.shape[0] != len(self.records):
             raise ValueError(f"{self.folder}: {name}.ome.zarr holds {data.shape[0]} frames, but loop.json records "
                              f"{len(self.records)} iterations; the session is incomplete")
@@ -159,8 +179,9 @@ def load_loop_session(folder) -> LoopSession:
     if not is_loop_session(folder):
         raise ValueError(f"{folder} is not a napari-vlfe loop session (no loop.json of format {FORMAT!r})")
     index = _read_json(folder / "loop.json", "loop session index")
-    if index.get("version") != VERSION:
-        raise ValueError(f"{folder}: loop session version {index.get('version')!r}; this napari-vlfe reads {VERSION}")
+    if index.get("version") not in READ_VERSIONS:
+        raise ValueError(f"{folder}: loop session version {index.get('version')!r}; this napari-vlfe reads "
+                         f"{', '.join(map(str, READ_VERSIONS))}")
     g = index["grid"]
     grid = VolumeGrid(tuple(g["shape"]), tuple(g["spacing_um"]), tuple(g["origin_um"]))
     return LoopSession(folder, index, load_setup(folder / "setup.json"), grid)

@@ -20,7 +20,7 @@ import numpy as np
 
 from napari_vlfe.core.io.atomic import current_folder, recover_folder, staged_folder
 
-__all__ = ["write_ome_zarr", "read_ome_zarr", "OmeZarrVolume", "is_ome_zarr"]
+__all__ = ["write_ome_zarr", "read_ome_zarr", "read_ome_zarr_labels", "OmeZarrVolume", "is_ome_zarr"]
 
 SPATIAL_UNIT = "micrometer"
 TIME_UNIT = "second"
@@ -36,6 +36,8 @@ class OmeZarrVolume:
     scale: tuple[float, ...]
     units: tuple[str | None, ...]
     attributes: dict
+    translation: tuple[float, ...] | None = None  # level 0's NGFF translation: where voxel 0's centre lies
+    labels: tuple[str, ...] = ()  # the NGFF label images in the store's labels group
 
     @property
     def data(self):
@@ -53,7 +55,7 @@ def _pyramid_factors(shape_yx, levels: int, smallest: int = 64) -> list[int]:
 
 def write_ome_zarr(path, data, spacing_um, *, time_interval_s: float | None = None, chunks=None,
                    pyramid_levels: int = 3, name: str = "z-stack", attributes: dict | None = None,
-                   overwrite: bool = False) -> Path:
+                   overwrite: bool = False, origin_um=None, labels: dict | None = None) -> Path:
     """Write a (Z, Y, X) volume or a (T, Z, Y, X) series as an OME-Zarr store.
 
     Parameters
@@ -70,11 +72,19 @@ def write_ome_zarr(path, data, spacing_um, *, time_interval_s: float | None = No
     chunks : tuple, optional
         Chunk shape of the full-resolution level; default one frame's whole volume per chunk.
     pyramid_levels : int
-        Extra levels, each halving y and x (stops before a side falls under 64 px).
+        Extra levels, each halving y and x, as long as the coarsest keeps at least 64 px a side
+        (a smaller volume has one level).
     attributes : dict, optional
         JSON-serialisable metadata kept under the store's ``napari_vlfe`` attribute.
     overwrite : bool
         Replace an existing store (else an existing path is an error).
+    origin_um : (z0, y0, x0), optional
+        Where the centre of voxel (0, 0, 0) lies, um: every level's NGFF ``translation``, so any
+        NGFF reader places the volume where napari-vlfe's layers lie (default 0).
+    labels : dict, optional
+        NGFF label images of the same shape, ``{name: (array, colours)}`` with ``colours`` a
+        ``{value: (r, g, b, a)}`` dict (0-255) and optional class names under ``"names"``: written
+        under the store's ``labels`` group with ``image-label`` metadata (nearest-neighbour pyramid).
 
     Returns
     -------
@@ -106,19 +116,78 @@ def write_ome_zarr(path, data, spacing_um, *, time_interval_s: float | None = No
             raise ValueError(f"time_interval_s must be a positive number of seconds, got {time_interval_s!r}")
         scale["t"] = interval
         units["t"] = TIME_UNIT
+    origin = (0.0, 0.0, 0.0) if origin_um is None else tuple(float(v) for v in origin_um)
+    if len(origin) != 3 or not all(np.isfinite(v) for v in origin):
+        raise ValueError(f"origin_um must be three finite numbers (z0, y0, x0) in um, got {origin_um!r}")
     if chunks is None:
         chunks = ((1,) if ndim == 4 else ()) + tuple(int(n) for n in data.shape[-3:])
     array = data if isinstance(data, da.Array) else da.from_array(np.asarray(data), chunks=chunks)
     array = array.rechunk(chunks)
     factors = _pyramid_factors(data.shape[-2:], int(pyramid_levels))
+    # each level's chunks: level 0's, cut to the level's own (halved) y and x
+    level_chunks = [{"chunks": tuple(chunks[:-2]) + tuple(max(1, min(c, -(-n // f))) for c, n in
+                                                          zip(chunks[-2:], data.shape[-2:]))}
+                    for f in [1] + factors]
     with staged_folder(path) as staging:
         group = zarr.open_group(str(staging), mode="w")
         write_image(array, group, scale_factors=tuple(factors), axes=axes, scale=scale, axes_units=units,
-                    name=name, storage_options={"chunks": chunks})
+                    name=name, storage_options=level_chunks)
+        for label_name, (label_data, colours) in (labels or {}).items():
+            _write_label_image(group, str(label_name), label_data, colours, array.shape, chunks, factors, axes,
+                               scale, units, level_chunks)
         # what was written, so that a reader can tell a chunk lost later from one zarr left out
         # because it held only the fill value (an all-zero frame), and an edited shape from ours
         group.attrs["napari_vlfe"] = {**dict(attributes or {}), WRITTEN_KEY: _written_chunks(staging)}
+        # last: the metadata files are edited in place, after zarr wrote its own attributes
+        _translate(staging, ((0.0,) if ndim == 4 else ()) + origin)
     return path
+
+
+def _write_label_image(group, name, data, colours, shape, chunks, factors, axes, scale, units, level_chunks):
+    import dask.array as da
+    from ome_zarr.scale import Methods
+    from ome_zarr.writer import write_labels
+
+    labels = data if isinstance(data, da.Array) else da.from_array(np.asarray(data), chunks=chunks)
+    if tuple(labels.shape) != tuple(shape):
+        raise ValueError(f"labels {name!r} have shape {tuple(labels.shape)}; the image is {tuple(shape)}")
+    if not np.issubdtype(labels.dtype, np.integer):
+        raise ValueError(f"labels {name!r} must be integers, got {labels.dtype}")
+    colours = dict(colours)
+    names = colours.pop("names", {})
+    metadata = {"colors": [{"label-value": int(v), "rgba": [int(c) for c in rgba]} for v, rgba in colours.items()]}
+    if names:
+        metadata["properties"] = [{"label-value": int(v), "class": str(n)} for v, n in names.items()]
+    write_labels(labels.rechunk(chunks), group, name=name, scaler=None, scale_factors=tuple(factors),
+                 method=Methods.NEAREST, axes=axes, scale=scale, axes_units=units, storage_options=level_chunks,
+                 label_metadata=metadata)
+
+
+def _multiscale_groups(store: Path) -> list[Path]:
+    """The image group and each NGFF label image group in it."""
+    groups = [store]
+    listing = store / "labels" / "zarr.json"
+    if listing.is_file():
+        names = json.loads(listing.read_text()).get("attributes", {}).get("ome", {}).get("labels", [])
+        groups += [store / "labels" / n for n in names]
+    return groups
+
+
+def _translate(store: Path, origin: tuple[float, ...]) -> None:
+    """Add ``origin`` to every level's NGFF translation (ome-zarr writes the levels' own half-voxel
+    shifts from a zero origin), in the image and its label images."""
+    for group in _multiscale_groups(store):
+        meta_path = group / "zarr.json"
+        meta = json.loads(meta_path.read_text())
+        for multiscale in meta["attributes"]["ome"]["multiscales"]:
+            for dataset in multiscale["datasets"]:
+                transforms = dataset["coordinateTransformations"]
+                shift = next((t for t in transforms if t.get("type") == "translation"), None)
+                if shift is None:
+                    shift = {"type": "translation", "translation": [0.0] * len(origin)}
+                    transforms.append(shift)
+                shift["translation"] = [float(a) + float(b) for a, b in zip(shift["translation"], origin)]
+        meta_path.write_text(json.dumps(meta, indent=2))
 
 
 #: the store attribute (under ``napari_vlfe``) recording each level's shape and its empty chunks
@@ -126,8 +195,8 @@ WRITTEN_KEY = "written"
 
 
 def _levels(store: Path) -> list[tuple[str, dict]]:
-    """(path, array metadata) of each level of a zarr 3 OME-Zarr image written here."""
-    import json
+    """(path, array metadata) of each level of a zarr 3 OME-Zarr image written here, its label
+    images' levels included (paths relative to the store)."""
 
     def read(file: Path) -> dict:
         try:
@@ -135,10 +204,15 @@ def _levels(store: Path) -> list[tuple[str, dict]]:
         except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
             raise ValueError(f"{file}: cannot read the store's metadata (corrupt or missing?): {exc}") from None
 
-    meta = read(store / "zarr.json")
-    multiscales = meta.get("attributes", {}).get("ome", {}).get("multiscales", [])
-    paths = [d["path"] for m in multiscales for d in m.get("datasets", [])]
-    return [(p, read(store / p / "zarr.json")) for p in paths]
+    levels = []
+    for group in _multiscale_groups(store):
+        meta = read(group / "zarr.json")
+        multiscales = meta.get("attributes", {}).get("ome", {}).get("multiscales", [])
+        prefix = group.relative_to(store).as_posix()
+        for path in (d["path"] for m in multiscales for d in m.get("datasets", [])):
+            level = path if prefix == "." else f"{prefix}/{path}"
+            levels.append((level, read(store / level / "zarr.json")))
+    return levels
 
 
 def _chunk_files(store: Path, level: str, meta: dict):
@@ -245,14 +319,33 @@ def read_ome_zarr(path) -> OmeZarrVolume:
     transforms = meta.get("coordinateTransformations", [[]])[0]
     scale = next((tuple(float(v) for v in t["scale"]) for t in transforms if t.get("type") == "scale"),
                  (1.0,) * len(axes))
+    translation = next((tuple(float(v) for v in t["translation"]) for t in transforms
+                        if t.get("type") == "translation"), None)
     import zarr
 
     try:
         attributes = dict(zarr.open_group(str(path), mode="r").attrs.get("napari_vlfe", {}))
         _check_written(path, attributes)
+        label_names = tuple(p.relative_to(path / "labels").as_posix() for p in _multiscale_groups(path)[1:])
     except (ValueError, MemoryError):
         raise  # ours name the store and the chunk; JSONDecodeError is one too, and says where
     except Exception as exc:  # zarr raises many types for unreadable metadata
         raise ValueError(f"{path}: cannot read the OME-Zarr store (corrupt metadata?): {exc}") from exc
     attributes.pop(WRITTEN_KEY, None)
-    return OmeZarrVolume(list(node.data), axes, scale, units, attributes)
+    return OmeZarrVolume(list(node.data), axes, scale, units, attributes, translation, label_names)
+
+
+def read_ome_zarr_labels(path, name: str):
+    """An NGFF label image of an OME-Zarr store: (full-resolution dask array, its ``image-label``
+    metadata). The store is checked as :func:`read_ome_zarr` checks it."""
+    import dask.array as da
+    import zarr
+
+    volume = read_ome_zarr(path)
+    if name not in volume.labels:
+        raise ValueError(f"{path} has no label image {name!r} (it has {list(volume.labels) or 'none'})")
+    store = current_folder(path)
+    group = zarr.open_group(str(store / "labels" / name), mode="r")
+    ome = dict(group.attrs.get("ome", {}))
+    first = ome["multiscales"][0]["datasets"][0]["path"]
+    return da.from_zarr(group[first]), ome.get("image-label", {})

@@ -234,15 +234,15 @@ of view takes its mask value from them.
 ## NWB records: the decision
 
 The loop's records are written with NWB's core types only: `OptogeneticStimulusSite` for the light-field
-excitation path, an `OptogeneticSeries` of each pattern's power, the DMD patterns as an `ImageSeries`
-in `stimulus`, and a `photostimulation` `TimeIntervals` table with one row per pattern (start, stop,
+excitation path, an `OptogeneticSeries` of each pattern's power, the DMD patterns as an `Images`
+set in `stimulus_template` (each distinct pattern once) with an `IndexSeries` of which was shown when, and a `photostimulation` `TimeIntervals` table with one row per pattern (start, stop,
 pattern index, exposure, targeted and spared object ids, predicted and measured contrast). The
 `ndx-patterned-ogen` extension was left out because it cannot join this environment as it is:
 
 {ndx}
 
 pymmcore-plus is what runs the devices, so numpy 2 stays; the extension's containers
-(`PatternedOptogeneticStimulusSite`, `OptogeneticStimulusTarget`, `PhotostimulationTable`) map onto
+(`PatternedOptogeneticStimulusSite`, `OptogeneticStimulusTarget`, `PatternedOptogeneticStimulusTable`) map onto
 the core types above one for one (site, target ids in the table, one row per stimulus), so a
 conversion is possible once the extension admits numpy 2. `make test` installs pymmcore-plus, pynwb,
 pymmcore-widgets and napari-micromanager in one environment, and the tests read back every NWB file they write with pynwb.

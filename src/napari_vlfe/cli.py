@@ -627,6 +627,7 @@ def build_parser() -> argparse.ArgumentParser:
                            help="seconds between time points (default 0)")
             p.add_argument("--strategy", choices=("S1", "S2", "S3"), default="S2", help="mask strategy (default S2)")
             p.add_argument("--out", default="out/closed_loop", help="output folder (default out/closed_loop)")
+            _nwb_options(p)
             p.set_defaults(func=_cmd_closed_loop)
         else:
             p.add_argument("--out", default="out/calibration_T", help="output folder (default out/calibration_T)")
@@ -634,6 +635,7 @@ def build_parser() -> argparse.ArgumentParser:
     export = sub.add_parser("export-nwb", help="write a saved closed-loop session as an NWB file")
     export.add_argument("session", help="a session folder written by closed-loop (loop.json inside)")
     export.add_argument("-o", "--output", help="NWB file (default: SESSION.nwb)")
+    _nwb_options(export)
     export.add_argument("--laser-power-mw", type=_number(0, unit=" mW"), default=1.0,
                         help="laser power at the sample with every mirror on, mW (default 1, nominal)")
     export.set_defaults(func=_cmd_export_nwb)
@@ -758,9 +760,37 @@ def _cmd_closed_loop(args) -> int:
     print(format_text_table(header[:6], [r[:6] for r in rows]))
     folder = save_loop_session(result, out / "session", description=f"napari-vlfe closed-loop, {args.iterations} "
                                f"iterations, {'simulated pair' if world is not None else args.config}")
-    nwb = export_nwb(folder, out / "session.nwb")
+    nwb = export_nwb(folder, out / "session.nwb", **_nwb_metadata(args))
     print(f"wrote {folder} and {nwb}")
     return 0
+
+
+def _nwb_options(p) -> None:
+    """The NWB file's Subject and general metadata (DANDI requires subject id, species, sex and age)."""
+    group = p.add_argument_group("NWB metadata (DANDI requires --subject-id, --species, --sex and --age)")
+    group.add_argument("--subject-id", help="the subject's identifier (no '/')")
+    group.add_argument("--species", help="Latin binomial (e.g. 'Mus musculus') or an NCBI taxonomy URL")
+    group.add_argument("--sex", choices=("M", "F", "U", "O"), help="M, F, U (unknown) or O (other)")
+    group.add_argument("--age", help="ISO 8601 duration, e.g. P90D")
+    group.add_argument("--experimenter", action="append", help="'Last, First'; repeat for several")
+    group.add_argument("--institution")
+    group.add_argument("--lab")
+    group.add_argument("--keyword", action="append", default=[], help="added to the file's keywords; repeat")
+
+
+def _nwb_metadata(args) -> dict:
+    import warnings
+
+    fields = {"subject_id": args.subject_id, "species": args.species, "sex": args.sex, "age": args.age}
+    given = {k: v for k, v in fields.items() if v is not None}
+    if given and "subject_id" not in given:
+        raise ValueError("--species, --sex and --age describe a subject: give --subject-id too")
+    missing = [f"--{k.replace('_', '-')}" for k in fields if k not in given]
+    if missing:
+        warnings.warn(f"the NWB file lacks {', '.join(missing)}: DANDI requires a Subject with id, species, sex and "
+                      "age", UserWarning, stacklevel=2)
+    return {"subject": given or None, "experimenter": args.experimenter, "institution": args.institution,
+            "lab": args.lab, "keywords": args.keyword}
 
 
 def _cmd_export_nwb(args) -> int:
@@ -772,7 +802,7 @@ def _cmd_export_nwb(args) -> int:
         raise IsADirectoryError(f"-o {output} is a folder; expected the NWB file to write")
     if not output.parent.is_dir():
         raise FileNotFoundError(f"-o {output}: its folder {output.parent} does not exist")
-    path = export_nwb(session, output, laser_power_mw=args.laser_power_mw)
+    path = export_nwb(session, output, laser_power_mw=args.laser_power_mw, **_nwb_metadata(args))
     print(f"wrote {path}")
     return 0
 
@@ -792,6 +822,9 @@ def main(argv: list[str] | None = None) -> int:
     root.addHandler(logged)
     with warnings.catch_warnings(record=True) as caught, _removed_handler(root, logged):
         warnings.simplefilter("default")
+        # libraries' deprecations are for their callers' developers, not for a user of the command
+        warnings.simplefilter("ignore", DeprecationWarning)
+        warnings.simplefilter("ignore", PendingDeprecationWarning)
         try:
             status = int(args.func(args) or 0)
         except (ValueError, TypeError, OSError, OverflowError, KeyError, MemoryError) as exc:

@@ -68,10 +68,14 @@ def test_nwb_holds_one_stimulation_per_pattern(saved, tmp_path):
         assert [list(v) for v in table["targeted"]] == [r.targeted for r in result.records]
         assert [list(v) for v in table["spared"]] == [r.spared for r in result.records]
         np.testing.assert_allclose(table["measured_contrast"], [r.measured_contrast for r in result.records])
-        patterns = nwb.stimulus["dmd_patterns"]
-        assert patterns.data.shape == (10, 1080, 1920)
-        np.testing.assert_array_equal(patterns.data[4], result.patterns[4])
-        np.testing.assert_allclose(patterns.timestamps[:], starts)
+        shown = nwb.stimulus["dmd_pattern_shown"]
+        library = nwb.stimulus_template["dmd_patterns"]
+        assert shown.indexed_images is library and len(shown.data) == 10
+        images = [library.order_of_images[int(k)] for k in shown.data[:]]  # what was shown, in order
+        for k in (0, 4, 9):
+            np.testing.assert_array_equal(images[k].data[:], result.patterns[k])
+        assert len(library.images) == len(np.unique(result.patterns.reshape(10, -1), axis=0))
+        np.testing.assert_allclose(shown.timestamps[:], starts)
         power = nwb.stimulus["excitation_power"]
         assert power.unit == "watts" and power.data.shape == (20,)
         wide = result.info["widefield_mirrors"]
@@ -132,4 +136,44 @@ def test_export_refuses_a_truncated_pattern_chunk_in_one_line(saved, tmp_path):
     chunk.write_bytes(chunk.read_bytes()[: chunk.stat().st_size // 2])
     with pytest.raises(ValueError, match="patterns.ome.zarr: a chunk cannot be decoded"):
         export_nwb(damaged, tmp_path / "x.nwb")
+    assert not (tmp_path / "x.nwb").exists()
+
+
+def test_nwb_passes_nwbinspector_dandi_with_the_subject_given(saved, tmp_path):
+    """nwbinspector's DANDI configuration, the validator DANDI runs: no CRITICAL message once the
+    Subject is given (species, sex, age, id), none of best-practice violation but the orientation
+    heuristic on camera frames (T, H, W) with fewer frames than rows, which the DANDI configuration
+    itself marks as not accurate; experimenter, institution and keywords present."""
+    pytest.importorskip("nwbinspector")
+    from nwbinspector import Importance, inspect_nwbfile, load_config
+
+    _, folder = saved
+    bare = export_nwb(folder, tmp_path / "bare.nwb")
+    messages = list(inspect_nwbfile(nwbfile_path=str(bare), config=load_config("dandi")))
+    assert any(m.check_function_name == "check_subject_exists" and m.importance == Importance.CRITICAL
+               for m in messages)  # without a Subject, DANDI refuses it
+    path = export_nwb(folder, tmp_path / "dandi.nwb",
+                      subject={"subject_id": "mouse-7", "species": "Mus musculus", "sex": "F", "age": "P90D"},
+                      experimenter="Doe, Jane", institution="A lab's institute", lab="Optogenetics",
+                      keywords=["zebrafish"])
+    messages = list(inspect_nwbfile(nwbfile_path=str(path), config=load_config("dandi")))
+    serious = [m for m in messages if m.importance in (Importance.CRITICAL, Importance.BEST_PRACTICE_VIOLATION)
+               and not (m.check_function_name == "check_data_orientation" and m.location.startswith("/acquisition/"))]
+    assert serious == [], [(m.check_function_name, m.location, m.message) for m in serious]
+    suggestions = {m.check_function_name for m in messages}
+    assert not suggestions & {"check_experimenter_exists", "check_institution", "check_keywords"}
+
+
+@pytest.mark.parametrize("subject, match", [
+    ({"species": "Mus musculus"}, "subject_id"),
+    ({"subject_id": "a/b"}, "subject_id"),
+    ({"subject_id": "m", "sex": "female"}, "sex must be one of"),
+    ({"subject_id": "m", "species": "mouse"}, "Latin binomial"),
+    ({"subject_id": "m", "age": "90 days"}, "ISO 8601"),
+    ({"subject_id": "m", "colour": "brown"}, "unknown fields"),
+])
+def test_export_checks_the_subject_as_dandi_does(saved, tmp_path, subject, match):
+    _, folder = saved
+    with pytest.raises(ValueError, match=match):
+        export_nwb(folder, tmp_path / "x.nwb", subject=subject)
     assert not (tmp_path / "x.nwb").exists()

@@ -199,22 +199,64 @@ def _decoded(session: LoopSession, name: str) -> np.ndarray:
                          f"corrupt?): {exc}") from exc
 
 
-def export_nwb(session, path, *, laser_power_mw: float = 1.0, subject_description: str | None = None) -> Path:
+#: keywords every export carries (more with ``keywords=``)
+NWB_KEYWORDS = ("optogenetics", "volumetric light-field excitation", "light-field microscopy", "DMD",
+                "closed loop")
+_SEXES = ("M", "F", "U", "O")
+
+
+def _check_subject(subject: dict | None) -> dict | None:
+    """The NWB Subject fields DANDI requires (subject_id, species, sex, age), checked as DANDI does."""
+    if subject is None:
+        return None
+    allowed = {"subject_id", "species", "sex", "age", "description", "strain", "genotype"}
+    unknown = set(subject) - allowed
+    if unknown:
+        raise ValueError(f"subject has unknown fields {sorted(unknown)}; expected some of {sorted(allowed)}")
+    subject = {k: str(v) for k, v in subject.items() if v is not None}
+    if not subject.get("subject_id") or "/" in subject["subject_id"]:
+        raise ValueError(f"subject_id must be a non-empty name without '/', got {subject.get('subject_id')!r}")
+    if subject.get("sex", "U") not in _SEXES:
+        raise ValueError(f"sex must be one of {_SEXES} (male, female, unknown, other), got {subject['sex']!r}")
+    species = subject.get("species")
+    if species is not None and not (species.startswith("http://purl.obolibrary.org/obo/NCBITaxon_")
+                                    or (len(species.split()) >= 2 and species[0].isupper())):
+        raise ValueError(f"species must be a Latin binomial ('Mus musculus') or an NCBI taxonomy URL, got {species!r}")
+    age = subject.get("age")
+    if age is not None and not (age.startswith("P") and any(c.isdigit() for c in age)):
+        raise ValueError(f"age must be an ISO 8601 duration such as 'P90D' or 'P12W', got {age!r}")
+    return subject
+
+
+def export_nwb(session, path, *, laser_power_mw: float = 1.0, subject_description: str | None = None,
+               subject: dict | None = None, experimenter=None, institution: str | None = None,
+               lab: str | None = None, keywords=()) -> Path:
     """Write a loop session (a folder or a :class:`LoopSession`) as an NWB file, atomically.
 
     ``laser_power_mw``: the laser power at the sample with every mirror on; the power of a pattern
     is that times the share of the lenslet block's mirrors it turns on (give the measured power;
     the default 1 mW is nominal and says so in the file).
+
+    ``subject``: the NWB Subject (``subject_id``, ``species``, ``sex``, ``age`` as an ISO 8601
+    duration, optional ``description``, ``strain``, ``genotype``): DANDI requires the first four.
+    ``experimenter`` (a name or a list), ``institution``, ``lab`` and ``keywords`` (added to
+    :data:`NWB_KEYWORDS`) go into the file's general metadata.
+
+    The DMD patterns are an ``Images`` set (each distinct pattern once) with an ``IndexSeries`` of
+    which one was shown when: the NWB model for stimulus templates, whatever the number of patterns.
     """
     from pynwb import NWBHDF5IO, NWBFile
+    from pynwb.base import ImageReferences, Images
     from pynwb.epoch import TimeIntervals
-    from pynwb.image import ImageSeries
+    from pynwb.image import GrayscaleImage, ImageSeries, IndexSeries
     from pynwb.ogen import OptogeneticSeries, OptogeneticStimulusSite
 
     from napari_vlfe.core.io.atomic import atomic_path
 
     if not (isinstance(laser_power_mw, (int, float)) and np.isfinite(laser_power_mw) and laser_power_mw >= 0):
         raise ValueError(f"laser_power_mw must be a finite power >= 0 mW, got {laser_power_mw!r}")
+    subject = _check_subject(subject)
+    experimenters = [experimenter] if isinstance(experimenter, str) else list(experimenter or [])
     session = session if isinstance(session, LoopSession) else load_loop_session(session)
     index, setup = session.index, session.setup
     records = session.records
@@ -224,7 +266,10 @@ def export_nwb(session, path, *, laser_power_mw: float = 1.0, subject_descriptio
         identifier=str(uuid.uuid4()), session_start_time=started_at,
         experiment_description=(f"Closed loop (record, reconstruct, select, project, re-record), strategy "
                                 f"{index['strategy']}, {len(records)} patterns; {setup.description or ''}").strip(),
-        source_script="napari-vlfe export-nwb", source_script_file_name="napari_vlfe/core/io/loop_records.py")
+        source_script="napari-vlfe export-nwb", source_script_file_name="napari_vlfe/core/io/loop_records.py",
+        keywords=list(dict.fromkeys([*NWB_KEYWORDS, *map(str, keywords)])),
+        **({"experimenter": experimenters} if experimenters else {}),
+        **({"institution": institution} if institution else {}), **({"lab": lab} if lab else {}))
     dmd_shape = index["info"].get("dmd_shape")
     ill, img = setup.illumination, setup.imaging
     dmd = nwb.create_device(name="DMD", description=(
@@ -253,9 +298,16 @@ def export_nwb(session, path, *, laser_power_mw: float = 1.0, subject_descriptio
         description=(f"power at the sample: {laser_power_mw:g} mW (with every mirror on"
                      f"{', nominal: not measured' if laser_power_mw == 1.0 else ''}) times each pattern's share of "
                      "the mirrors on; 0 after its exposure")))
-    nwb.add_stimulus(ImageSeries(
-        name="dmd_patterns", data=patterns, unit="mirror state (0 off, 255 on)", timestamps=starts, device=dmd,
-        description="the DMD image of each projected pattern, as displayed", comments="one frame per pattern"))
+    # each distinct pattern once, and which one was shown when
+    distinct, shown = np.unique(patterns.reshape(len(patterns), -1), axis=0, return_inverse=True)
+    templates = [GrayscaleImage(name=f"pattern_{k:04d}", data=row.reshape(patterns.shape[1:]),
+                                description="a DMD image as displayed (0 off, 255 on)") for k, row in enumerate(distinct)]
+    library = Images(name="dmd_patterns", images=templates, description="the distinct DMD images the loop projected",
+                     order_of_images=ImageReferences(name="order_of_images", data=templates))
+    nwb.add_stimulus_template(library)
+    nwb.add_stimulus(IndexSeries(
+        name="dmd_pattern_shown", data=np.asarray(shown, np.uint32).ravel(), indexed_images=library, unit="N/A",
+        timestamps=starts, description="which image of stimulus_template/dmd_patterns the DMD showed at each time"))
     for name, description in (("raw_widefield", "light field recorded under wide-field light before the pattern"),
                               ("raw_masked", "light field re-recorded under the pattern")):
         frames = _decoded(session, name)
@@ -282,10 +334,13 @@ def export_nwb(session, path, *, laser_power_mw: float = 1.0, subject_descriptio
                       measured_e=float(r["measured_e"]), measured_n=float(r["measured_n"]),
                       shift_um=[float(v) for v in r["shift_um"]])
     nwb.add_time_intervals(table)
-    if subject_description:
+    if subject is not None or subject_description:
         from pynwb.file import Subject
 
-        nwb.subject = Subject(subject_id="sample", description=subject_description)
+        fields = dict(subject or {"subject_id": "sample"})
+        if subject_description and "description" not in fields:
+            fields["description"] = subject_description
+        nwb.subject = Subject(**fields)
     path = Path(path)
     with atomic_path(path) as tmp, NWBHDF5IO(str(tmp), "w") as io:
         io.write(nwb)

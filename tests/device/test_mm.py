@@ -147,3 +147,57 @@ def test_slm_without_a_controller_says_so():
     slm = DLPC900SLM(backend=VirtualBackend(device))
     with pytest.raises(DeviceNotFound, match="found on USB"):
         slm.initialize()
+
+
+def _shown_on(device) -> np.ndarray:
+    """What the virtual controller's mirrors show, from its own decoding of the USB traffic."""
+    return device.showing()
+
+
+@pytest.mark.parametrize("as_image", ["bool array", "SLMImage of bool", "0/1 uint8"])
+def test_pymmcore_plus_mda_shows_each_events_slm_image(core, tmp_path, as_image):
+    """pymmcore-plus's own runner (``core.mda.run``) over slm_image events: every frame is taken
+    with that event's mask on the mirrors. A bool mask (which pymmcore-plus turns into 0/1 for an
+    SLM it does not know) lights its mirrors as a binary mask; the frames land in pymmcore-plus's
+    OME-TIFF writer with the sample-plane pixel size in um."""
+    import tifffile
+    import useq
+
+    core_, slm, camera = core
+    device = slm.driver.backend.device
+    height, width = slm.shape()
+    masks = [np.zeros((height, width), bool) for _ in range(2)]
+    masks[0][400:500, 800:900] = True
+    masks[1][600:700, 1000:1100] = True
+    shown = []
+    core_.mda.events.frameReady.connect(lambda image, event, meta: shown.append(_shown_on(device).copy()))
+
+    def wrap(mask):
+        if as_image == "bool array":
+            return mask
+        if as_image == "SLMImage of bool":
+            return useq.SLMImage(data=mask)
+        return mask.astype(np.uint8)
+
+    events = [useq.MDAEvent(index={"t": k}, slm_image=wrap(m), exposure=10.0) for k, m in enumerate(masks)]
+    core_.mda.run(events, output=str(tmp_path / "run.ome.tif"))
+    assert len(shown) == 2
+    for mask, mirrors in zip(masks, shown):
+        np.testing.assert_array_equal(mirrors > 0.5, mask)  # the mask's mirrors fully on, no others
+    with tifffile.TiffFile(tmp_path / "run.ome.tif") as tif:
+        assert tif.series[0].shape[0] == 2
+        pixels = tif.ome_metadata.split("PhysicalSizeX=\"")[1].split("\"")[0]
+    imaging = camera.microscope.imaging
+    assert float(pixels) == pytest.approx(imaging.device.pixel_pitch_um / imaging.objective.magnification)
+    assert core_.getPixelSizeUm() == pytest.approx(float(pixels))
+
+
+def test_pymmcore_plus_mda_time_lapse_to_ome_zarr(core, tmp_path):
+    """A plain time plan (no SLM events, so pymmcore-plus may sequence them) and its OME-Zarr writer."""
+    import useq
+
+    core_, _, _ = core
+    frames = []
+    core_.mda.events.frameReady.connect(lambda image, event, meta: frames.append(event.index["t"]))
+    core_.mda.run(useq.MDASequence(time_plan={"interval": 0, "loops": 3}), output=str(tmp_path / "run.ome.zarr"))
+    assert frames == [0, 1, 2] and (tmp_path / "run.ome.zarr").is_dir()

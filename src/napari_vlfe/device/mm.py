@@ -23,12 +23,14 @@ from collections.abc import Mapping, Sequence
 
 import numpy as np
 from pymmcore_plus.experimental.unicore import SimpleCameraDevice, SLMDevice, UniMMCore, pymm_property
+from pymmcore_plus.mda import MDAEngine
 
 from napari_vlfe.device.driver import DLPC900Driver
 from napari_vlfe.device.frames import image_to_bitplanes
 from napari_vlfe.device.virtual import VirtualBackend
 
-__all__ = ["DLPC900SLM", "SimulatedLightFieldCamera", "simulated_core", "load_dlpc900", "SLM_LABEL", "CAMERA_LABEL"]
+__all__ = ["DLPC900SLM", "DLPC900MDAEngine", "SimulatedLightFieldCamera", "simulated_core", "load_dlpc900", "SLM_LABEL",
+           "CAMERA_LABEL", "PIXEL_CONFIG"]
 
 SLM_LABEL = "DLPC900"
 CAMERA_LABEL = "LightFieldCamera"
@@ -93,8 +95,14 @@ class DLPC900SLM(SLMDevice):
         return np.zeros(self.shape(), np.uint8) if self._image is None else self._image.copy()
 
     def display_image(self) -> None:
-        """Upload the loaded image as a free-running sequence (bit planes for grey) and start it."""
+        """Upload the loaded image as a free-running sequence (bit planes for grey) and start it.
+
+        An image of only 0 and 1 is a binary mask (1 = on), as pymmcore-plus makes of a bool image
+        or a bool ``useq.SLMImage`` for an SLM it does not know, and as Micro-Manager's binary SLMs
+        read it: shown as one full-exposure frame, never as grey level 1/255."""
         image = self.get_image()
+        if image.max(initial=0) <= 1:
+            image = image * np.uint8(255)
         frames, exposures = image_to_bitplanes(image, int(round(self._exposure_ms * 1000)),
                                                self.driver.dmd.min_exposure_us)
         self._upload(frames, [int(e) for e in exposures], wait_for_trigger=False)
@@ -124,8 +132,10 @@ class DLPC900SLM(SLMDevice):
 
     def send_sequence(self, sequence: Sequence[np.ndarray]) -> None:
         frames = np.stack([np.asarray(image) for image in sequence])
-        if not set(np.unique(frames).tolist()) <= {0, 255}:
-            raise ValueError("an SLM sequence holds binary images (0 and 255 only); show grey with setSLMImage")
+        values = set(np.unique(frames).tolist())
+        if not (values <= {0, 255} or values <= {0, 1}):
+            raise ValueError("an SLM sequence holds binary images (0 and 255, or 0 and 1, only); show grey with "
+                             "setSLMImage")
         exposure = int(round(self._exposure_ms * 1000))
         self.driver.stop()
         self._pending = (frames > 0, [exposure] * len(frames))
@@ -234,12 +244,45 @@ class SimulatedLightFieldCamera(SimpleCameraDevice):
 
 
 def load_dlpc900(core: UniMMCore, backend=None, label: str = SLM_LABEL) -> DLPC900SLM:
-    """Load a DLPC900 SLM device into ``core`` (initialised, and made the core's SLM)."""
+    """Load a DLPC900 SLM device into ``core`` (initialised, and made the core's SLM).
+
+    The core's MDA engine, when it is pymmcore-plus's default, is replaced by
+    :class:`DLPC900MDAEngine`, so that ``core.mda.run`` shows every event's ``slm_image``.
+    """
     slm = DLPC900SLM(backend=backend)
     core.loadPyDevice(label, slm)
     core.initializeDevice(label)
     core.setSLMDevice(label)
+    if type(core.mda.engine) is MDAEngine:  # a user's own engine is left alone
+        core.mda.set_engine(DLPC900MDAEngine(core))
     return slm
+
+
+class DLPC900MDAEngine(MDAEngine):
+    """pymmcore-plus's MDA engine, with events that carry an SLM image run one by one.
+
+    pymmcore-plus 0.18.1 merges consecutive events into one hardware-sequenced event where it can;
+    a merged event keeps no ``slm_image`` when every event shows the same one (the SLM then shows
+    nothing), and fails to build when they differ (its ``slm_sequence`` wants bytes). Events with
+    an SLM image are therefore never merged; the rest are, as before.
+    """
+
+    def event_iterator(self, events):
+        batch = []
+        for event in events:
+            if getattr(event, "slm_image", None) is None:
+                batch.append(event)
+                continue
+            if batch:
+                yield from super().event_iterator(batch)
+                batch = []
+            yield event
+        if batch:
+            yield from super().event_iterator(batch)
+
+
+#: the simulated camera's pixel-size configuration (sample-plane um per camera pixel)
+PIXEL_CONFIG = "SamplePlane"
 
 
 def simulated_core(microscope, core: UniMMCore | None = None, backend: VirtualBackend | None = None
@@ -258,6 +301,13 @@ def simulated_core(microscope, core: UniMMCore | None = None, backend: VirtualBa
     core.loadPyDevice(CAMERA_LABEL, camera)
     core.initializeDevice(CAMERA_LABEL)
     core.setCameraDevice(CAMERA_LABEL)
+    # no shutter (the DMD is the light's switch): an autoshutter would look for one and fail
+    core.setAutoShutter(False)
+    # the camera pixel in the sample, um, so MDA outputs and napari-micromanager's layers are in um
+    imaging = microscope.imaging
+    core.definePixelSizeConfig(PIXEL_CONFIG)
+    core.setPixelSizeUm(PIXEL_CONFIG, imaging.device.pixel_pitch_um / imaging.objective.magnification)
+    core.setPixelSizeConfig(PIXEL_CONFIG)
     return core, slm, camera
 
 

@@ -1,5 +1,6 @@
 import subprocess
 import sys
+from pathlib import Path
 
 import pytest
 
@@ -367,3 +368,72 @@ def test_mask_refuses_objects_and_a_missing_file(labelled_session, tmp_path, cap
     assert "labels must be 0 (O), 1 (E) or 2 (N)" in capsys.readouterr().err
     assert main(["mask", str(tmp_path / "missing.ome.tif"), "--out", str(tmp_path / "o")]) == 2
     assert "labels not found" in capsys.readouterr().err
+
+
+@pytest.mark.slow
+@pytest.mark.cluster
+def test_reconstruct_on_a_scheduler_and_workers_started_apart_with_relative_paths(tmp_path, guv_dir):
+    """A `dask scheduler` and two `dask worker` processes started on their own, in a folder of their
+    own; the CLI runs from a third folder with a relative series folder and a relative --out. Every
+    path is made absolute before the tasks are built, so every chunk reaches the store (before,
+    the workers wrote the chunks into their own folder and the CLI reported success)."""
+    import json
+    import os
+    import shutil
+    import subprocess
+    import sys
+    import time
+
+    import numpy as np
+    import tifffile
+
+    from napari_vlfe.core.io.ome_zarr import read_ome_zarr
+
+    dask_cli = Path(sys.executable).with_name("dask")
+    workers_dir, cli_dir = tmp_path / "workers", tmp_path / "cli"
+    workers_dir.mkdir()
+    series = cli_dir / "series"
+    series.mkdir(parents=True)
+    for name in ("Radiometry_GUVExperim1.tif", "DarkFrame_GUVExperim1.tif", "metadata.txt", "setup.json"):
+        shutil.copy(guv_dir / name, series / name)
+    raw = tifffile.imread(guv_dir / "Lightfield_GUVExperim1.tif")
+    for k in range(3):
+        tifffile.imwrite(series / f"frame_{k:03d}.tif", np.roll(raw, 15 * k, axis=1))
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "NUMBA_NUM_THREADS": "1"}
+    scheduler_file = tmp_path / "scheduler.json"
+    scheduler = subprocess.Popen([str(dask_cli), "scheduler", "--scheduler-file", str(scheduler_file), "--port", "0",
+                                  "--dashboard-address", ":0", "--no-dashboard"], cwd=workers_dir, env=env,
+                                 stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    worker = None
+    try:
+        deadline = time.monotonic() + 60
+        while not scheduler_file.is_file() and time.monotonic() < deadline:
+            time.sleep(0.2)
+        address = json.loads(scheduler_file.read_text())["address"]
+        worker = subprocess.Popen([str(dask_cli), "worker", address, "--nworkers", "2", "--nthreads", "1",
+                                   "--no-dashboard", "--local-directory", str(workers_dir)], cwd=workers_dir, env=env,
+                                  stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        args = ["reconstruct", "series", "--scheduler", address, "--quiet", "--iterations", "2", "--depths=-1:1:1"]
+        run = subprocess.run([sys.executable, "-m", "napari_vlfe", *args, "--out", "rel/out"],
+                             cwd=cli_dir, env=env, capture_output=True, text=True, timeout=600)
+        # the count that catches it: paths left relative (as before the fix), the workers write
+        # into their own folder, and the CLI says so in one line, exit 2
+        unfixed = ("import os, sys, types; import napari_vlfe.core.io.ome_zarr as oz; "
+                   "oz.os = types.SimpleNamespace(path=types.SimpleNamespace(abspath=lambda p: p)); "
+                   "from napari_vlfe.cli import main; sys.exit(main(sys.argv[1:]))")
+        lost = subprocess.run([sys.executable, "-c", unfixed, *args, "--out", "rel/lost"], cwd=cli_dir, env=env,
+                              capture_output=True, text=True, timeout=600)
+    finally:
+        for process in (worker, scheduler):
+            if process is not None:
+                process.terminate()
+                process.wait(timeout=60)
+    assert run.returncode == 0, run.stdout[-2000:] + run.stderr[-3000:]
+    store = cli_dir / "rel" / "out" / "zstack.ome.zarr"
+    written = read_ome_zarr(store)  # refuses a store with a chunk missing
+    assert written.data.shape[:2] == (3, 3) and np.isfinite(np.asarray(written.data)).all()
+    assert np.asarray(written.data).max() > 0
+    assert not list(workers_dir.rglob("zstack.ome.zarr"))  # nothing written into the workers' folder
+    lines = [line for line in lost.stderr.splitlines() if line.strip()]
+    assert lost.returncode == 2 and len(lines) == 1 and "chunks of ['s0'] did not reach the store" in lines[0], lost.stderr
+    assert not (cli_dir / "rel" / "lost" / "zstack.ome.zarr").exists()

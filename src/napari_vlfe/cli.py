@@ -279,7 +279,10 @@ class _cluster:
             self.client = distributed.Client(args.scheduler)
         else:
             self.cluster = distributed.LocalCluster(n_workers=args.workers, threads_per_worker=1, processes=True,
-                                                    memory_limit=args.memory_limit or "auto", dashboard_address=None)
+                                                    memory_limit=args.memory_limit or "auto",
+                                                    # no dashboard; the scheduler's HTTP routes on a free
+                                                    # port (None would still bind 8787, another user's)
+                                                    dashboard_address=":0", scheduler_kwargs={"dashboard": False})
             self.client = distributed.Client(self.cluster)
         return self.client
 

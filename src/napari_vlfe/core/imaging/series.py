@@ -63,6 +63,9 @@ def open_frames(source, *, exclude=()) -> tuple:
         if frames.ndim != 3:
             raise ValueError(f"frames must be (T, H, W), got shape {frames.shape}")
         return frames.rechunk((1, *frames.shape[1:])), [f"frame {t}" for t in range(frames.shape[0])]
+    if isinstance(source, (str, os.PathLike)):
+        # absolute before any task is built: a dask worker resolves a relative path in its own folder
+        source = Path(os.path.abspath(source))
     if isinstance(source, (str, os.PathLike)) and Path(source).is_dir():
         excluded = {Path(p).resolve() for p in exclude}
         files = [f for f in sorted(Path(source).iterdir()) if f.is_file() and f.suffix.lower() in RAW_SUFFIXES
@@ -92,7 +95,7 @@ def open_frames(source, *, exclude=()) -> tuple:
                 (1, *held.shape))
         return frames, [f"{path.name} frame {t}" for t in range(held.count)]
     else:
-        files = [Path(f) for f in source]
+        files = [Path(os.path.abspath(f)) for f in source]
         if not files:
             raise ValueError("an empty list of frames")
     first = _read_file(str(files[0]))

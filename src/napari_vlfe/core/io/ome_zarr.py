@@ -13,6 +13,7 @@ chunks are gone, which zarr alone would read as zeros.
 from __future__ import annotations
 
 import json
+import os
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -95,7 +96,9 @@ def write_ome_zarr(path, data, spacing_um, *, time_interval_s: float | None = No
     import zarr
     from ome_zarr.writer import write_image
 
-    path = Path(path)
+    # absolute before any task is built: a dask worker elsewhere resolves a relative path against its
+    # own folder, and its chunks would land there
+    path = Path(os.path.abspath(path))
     ndim = len(data.shape)
     if ndim not in (3, 4):
         raise ValueError(f"data must be (Z, Y, X) or (T, Z, Y, X), got shape {tuple(data.shape)}")
@@ -125,8 +128,11 @@ def write_ome_zarr(path, data, spacing_um, *, time_interval_s: float | None = No
     array = array.rechunk(chunks)
     factors = _pyramid_factors(data.shape[-2:], int(pyramid_levels))
     # each level's chunks: level 0's, cut to the level's own (halved) y and x
+    # every chunk written, an all-zero one too: a chunk file missing after the write then means the
+    # write did not reach this store (a worker writing elsewhere), never "zarr left it out"
     level_chunks = [{"chunks": tuple(chunks[:-2]) + tuple(max(1, min(c, -(-n // f))) for c, n in
-                                                          zip(chunks[-2:], data.shape[-2:]))}
+                                                          zip(chunks[-2:], data.shape[-2:])),
+                     "config": {"write_empty_chunks": True}}
                     for f in [1] + factors]
     with staged_folder(path) as staging:
         group = zarr.open_group(str(staging), mode="w")
@@ -137,7 +143,14 @@ def write_ome_zarr(path, data, spacing_um, *, time_interval_s: float | None = No
                                scale, units, level_chunks)
         # what was written, so that a reader can tell a chunk lost later from one zarr left out
         # because it held only the fill value (an all-zero frame), and an edited shape from ours
-        group.attrs["napari_vlfe"] = {**dict(attributes or {}), WRITTEN_KEY: _written_chunks(staging)}
+        written = _written_chunks(staging)
+        missing = {level: len(r["empty_chunks"]) for level, r in written.items() if r["empty_chunks"]}
+        if missing:
+            total = sum(len(list(_chunk_files(staging, lv, meta))) for lv, meta in _levels(staging) if lv in missing)
+            raise ValueError(f"{path}: {sum(missing.values())} of {total} chunks of {sorted(missing)} did not reach the "
+                             "store: the workers that wrote them see another file system (give a path on one "
+                             "they share)")
+        group.attrs["napari_vlfe"] = {**dict(attributes or {}), WRITTEN_KEY: written}
         # last: the metadata files are edited in place, after zarr wrote its own attributes
         _translate(staging, ((0.0,) if ndim == 4 else ()) + origin)
     return path

@@ -6,6 +6,7 @@ package must still find them next to its code, so the build copies them in. All 
 (``napari_vlfe._paths.sample_data_dir``).
 """
 
+import re
 import shutil
 from pathlib import Path
 
@@ -33,4 +34,12 @@ class build_py_with_samples(build_py):
         return outputs
 
 
-setup(cmdclass={"build_py": build_py_with_samples})
+def readme_for_an_index_page() -> str:
+    """README.md with its images (relative links, which an index page such as PyPI's cannot show)
+    replaced by their captions and where the image lies in the source distribution."""
+    text = (Path(__file__).resolve().parent / "README.md").read_text(encoding="utf-8")
+    return re.sub(r"!\[([^\]]*)\]\(((?!https?://)[^)]+)\)", r"*[image: \1 (`\2` in the source distribution)]*", text)
+
+
+setup(cmdclass={"build_py": build_py_with_samples}, long_description=readme_for_an_index_page(),
+      long_description_content_type="text/markdown")

@@ -21,8 +21,9 @@ META = "napari_vlfe"
 
 CLASS_NAMES = {LABEL_O: "O (ignore)", LABEL_E: "E (excite)", LABEL_N: "N (do not excite)"}
 # a DirectLabelColormap's colour dict: None is the colour of any other value
-CLASS_COLOURS = {LABEL_O: "transparent", **{k: "#{:02x}{:02x}{:02x}".format(*CLASS_RGBA[k][:3]) for k in (LABEL_E, LABEL_N)},
-                 None: "transparent"}
+CLASS_COLOURS: dict[int | None, str] = {
+    LABEL_O: "transparent", **{k: "#{:02x}{:02x}{:02x}".format(*CLASS_RGBA[k][:3]) for k in (LABEL_E, LABEL_N)},
+    None: "transparent"}
 
 LayerData = tuple  # (data, kwargs, layer type), napari's LayerDataTuple
 

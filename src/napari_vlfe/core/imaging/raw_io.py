@@ -63,7 +63,7 @@ def tiff_frames(path: str | os.PathLike) -> TiffFrames:
         raise ValueError(f"{path.name}: cannot read the image (truncated or corrupt file?): no image in it")
     if len(layout) == 1 and len(layout[0][0]) == 3 and layout[0][3].endswith("S") and layout[0][0][-1] in (3, 4):
         shape, dtype, _, _ = layout[0]
-        return TiffFrames(1, shape[:2], dtype, ((0, 0),))  # one colour frame
+        return TiffFrames(1, (int(shape[0]), int(shape[1])), np.dtype(dtype), ((0, 0),))  # one colour frame
     frame_shape, frame_dtype = None, None
     where: list[tuple[int, int]] = []
     contiguous = True

@@ -103,7 +103,7 @@ def save_loop_session(result, folder, *, started_at: dt.datetime | None = None, 
                    "raw_masked": (1.0, imaging_pixel_um, imaging_pixel_um)}
         from napari_vlfe.core.labels import CLASS_RGBA, CLASSES, LABEL_E, LABEL_N
 
-        classes = {value: CLASS_RGBA[value] for value in (LABEL_E, LABEL_N)}
+        classes: dict = {value: CLASS_RGBA[value] for value in (LABEL_E, LABEL_N)}
         classes["names"] = {value: CLASSES[value] for value in (LABEL_E, LABEL_N)}
         for name in _ARRAYS:
             if name == "labels":

@@ -358,7 +358,7 @@ def read_ome_zarr_labels(path, name: str):
     if name not in volume.labels:
         raise ValueError(f"{path} has no label image {name!r} (it has {list(volume.labels) or 'none'})")
     store = current_folder(path)
+    meta = json.loads((store / "labels" / name / "zarr.json").read_text())["attributes"]["ome"]
+    first = str(meta["multiscales"][0]["datasets"][0]["path"])
     group = zarr.open_group(str(store / "labels" / name), mode="r")
-    ome = dict(group.attrs.get("ome", {}))
-    first = ome["multiscales"][0]["datasets"][0]["path"]
-    return da.from_zarr(group[first]), ome.get("image-label", {})
+    return da.from_zarr(group[first]), dict(meta.get("image-label", {}))

@@ -654,9 +654,8 @@ def _loop_devices(args):
 
     from napari_vlfe.device import mm
 
-    if args.config is None:
+    if args.config is None:  # the options were checked by the command (_check_device_options)
         logging.getLogger("pymmcore-plus").setLevel(logging.CRITICAL)  # no Micro-Manager installation is needed
-        _check_options_for_the_simulated_pair(args)
         setup, world = mm.guv_scale_microscope(seed=args.seed)
         core, _, _ = mm.simulated_core(world)
         return core, setup, world.white(), None, world
@@ -665,8 +664,6 @@ def _loop_devices(args):
     from napari_vlfe.core.imaging.raw_io import read_raw_image
     from napari_vlfe.core.optics.setup_io import load_setup
 
-    if not args.setup or not args.white:
-        raise ValueError("with --config, give --setup (both optical sides) and --white (the camera's white frame)")
     config = _input_file(args.config, "--config")
     setup = load_setup(_input_file(args.setup, "--setup"))
     white = read_raw_image(_input_file(args.white, "--white")).astype(np.float32)
@@ -683,8 +680,13 @@ def _loop_devices(args):
     return core, setup, white, dark, None
 
 
-def _check_options_for_the_simulated_pair(args) -> None:
-    """Options that only a real set-up uses are an error with the simulated pair, not ignored."""
+def _check_device_options(args) -> None:
+    """The device options, before any work: a real set-up needs its optics and white frame, and
+    options only a real set-up uses are an error with the simulated pair, never ignored."""
+    if args.config is not None:
+        if not args.setup or not args.white:
+            raise ValueError("with --config, give --setup (both optical sides) and --white (the camera's white frame)")
+        return
     given = [f"--{name}" for name in ("setup", "white", "dark") if getattr(args, name, None)]
     if given:
         raise ValueError(f"{', '.join(given)} {'apply' if len(given) > 1 else 'applies'} only with --config (a real "
@@ -695,8 +697,7 @@ def _cmd_calibrate_devices(args) -> int:
     from napari_vlfe.core.io.loop_records import save_device_calibration
     from napari_vlfe.device import mm
 
-    if args.config is None:
-        _check_options_for_the_simulated_pair(args)
+    _check_device_options(args)
     _output_folder(args.out)  # before any device work
     core, setup, white, dark, world = _loop_devices(args)
     if world is not None:
@@ -735,10 +736,7 @@ def _cmd_closed_loop(args) -> int:
     from napari_vlfe.core.io.loop_records import export_nwb, load_device_calibration, save_loop_session
     from napari_vlfe.device import mm
 
-    if args.config is None:
-        _check_options_for_the_simulated_pair(args)
-    elif not args.setup or not args.white:
-        raise ValueError("with --config, give --setup (both optical sides) and --white (the camera's white frame)")
+    _check_device_options(args)
     calibration_folder = Path(args.calibration) if args.calibration else None
     if calibration_folder is not None and not calibration_folder.is_dir():
         raise FileNotFoundError(f"--calibration {calibration_folder}: no such folder (write one with calibrate-devices)")

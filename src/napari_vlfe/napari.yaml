@@ -52,5 +52,5 @@ contributions:
   menus:
     napari/layers/segment:
       - command: napari-vlfe.open_annotation
-    napari/layers/filters:
+    napari/layers/filter:
       - command: napari-vlfe.open_reconstruction

@@ -277,5 +277,5 @@ def open_annotation(viewer: napari.viewer.Viewer) -> None:
 
 
 def open_reconstruction(viewer: napari.viewer.Viewer) -> None:
-    """Layers > Filters: the workspace at step 2."""
+    """Layers > Filter: the workspace at step 2."""
     open_workspace(viewer, "reconstruction")

@@ -160,7 +160,12 @@ def test_annotation_mask_and_illumination(viewer, qtbot, microspheres, wait_for)
     objects = _newest(viewer, "objects")
     assert objects.data.max() >= 4
     classes = _newest(viewer, "E/N/O labels")
-    assert classes.n_edit_dimensions == 3 and tuple(classes.scale) == pytest.approx(truth.scale)
+    # a 2D brush paints the plane shown; the tab's 3D brush paints across planes
+    assert classes.n_edit_dimensions == 2 and tuple(classes.scale) == pytest.approx(truth.scale)
+    annotation.brush_3d.value = True
+    assert classes.n_edit_dimensions == 3
+    annotation.brush_3d.value = False
+    assert classes.n_edit_dimensions == 2
     assert annotation.assign(1, "E") > 0 and annotation.assign(2, "N") > 0
     assert set(np.unique(classes.data)) == {0, 1, 2}
     # clicking an object through the layer's callback
@@ -399,3 +404,18 @@ def test_a_flood_of_progress_reports_shows_the_newest_without_nesting(viewer, qt
     widget.gate.set()
     wait_for(qtbot, widget)
     assert depths and max(depths) - min(depths) < 20, (min(depths), max(depths))
+
+
+def test_a_2d_brush_stroke_paints_the_plane_shown_and_the_3d_brush_its_neighbours(viewer):
+    """napari's own painting on the E/N/O layer: with the default brush, a stroke in the 2D view
+    changes the plane shown only (it painted the planes above and below before); with the tab's
+    3D brush, a ball across them."""
+    from napari_vlfe.core.grid import VolumeGrid
+    from napari_vlfe.widgets._annotation import make_class_layer
+
+    grid = VolumeGrid.centred(np.linspace(-4.0, 4.0, 9), 30, 30, 1.0, 1.0)
+    for brush_3d, planes in ((False, {4}), (True, {2, 3, 4, 5, 6})):  # a ball of diameter 5 planes
+        layer = make_class_layer(viewer, grid, name=f"brush {brush_3d}", brush_3d=brush_3d)
+        layer.brush_size = 5
+        layer.paint((4, 15, 15), 1)
+        assert set(np.flatnonzero(layer.data.any(axis=(1, 2)))) == planes, brush_3d

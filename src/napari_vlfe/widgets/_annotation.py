@@ -1,9 +1,9 @@
-"""E/N/O annotation on a Labels layer: class colours and names, 3D painting, auto-seeding."""
+"""E/N/O annotation on a Labels layer: class colours and names, a 2D brush (3D on request), auto-seeding."""
 
 from typing import TYPE_CHECKING
 
 import numpy as np
-from magicgui.widgets import ComboBox, FloatSpinBox, PushButton, SpinBox
+from magicgui.widgets import CheckBox, ComboBox, FloatSpinBox, PushButton, SpinBox
 
 from napari_vlfe._layers import META, class_labels_kwargs
 from napari_vlfe.core.labels import LABEL_E, LABEL_N, LABEL_O
@@ -21,15 +21,16 @@ from napari_vlfe.widgets._common import (
 if TYPE_CHECKING:
     import napari
 
-def make_class_layer(viewer, grid, name: str = "E/N/O labels", data=None, **meta):
-    """Create (or replace) the E/N/O Labels layer on a volume grid: fixed colours, class names, 3D painting."""
+def make_class_layer(viewer, grid, name: str = "E/N/O labels", data=None, brush_3d: bool = False, **meta):
+    """Create (or replace) the E/N/O Labels layer on a volume grid: fixed colours, class names; the
+    brush paints the plane shown (``brush_3d``: a ball across the planes above and below too)."""
     labels = np.zeros(grid.shape, np.uint8) if data is None else np.asarray(data, np.uint8)
     if labels.shape != grid.shape:
         raise ValueError(f"labels of shape {labels.shape} do not fit the volume grid {grid.shape}")
     if name in viewer.layers:
         viewer.layers.remove(name)
     layer = viewer.add_labels(labels, **class_labels_kwargs(grid, name, **meta))
-    layer.n_edit_dimensions = 3
+    layer.n_edit_dimensions = 3 if brush_3d else 2
     layer.selected_label = LABEL_E
     show_layer(viewer, layer)
     _let_the_window_breathe()
@@ -75,10 +76,14 @@ class AnnotationWidget(StepWidget):
                                                  "layer (cellpose, stardist, manual) on the z-stack's grid.")
         self.click_class = describe(ComboBox(label="a click makes it", choices=["E", "N", "O"], value="E"),
                                     "The class a click on an object gives all its voxels.")
+        self.brush_3d = describe(CheckBox(text="3D brush (paint the planes above and below)", value=False),
+                                 "Off: a brush stroke paints the plane shown. On: a ball of the brush's size, "
+                                 "across the neighbouring planes too.")
         self.extend([self.volume_layer, self.create_button, self.threshold, self.min_voxels, self.objects_layer,
-                     self.click_class])
+                     self.click_class, self.brush_3d])
         self.finish_layout()
         self.create_button.changed.connect(self.create_labels)
+        self.brush_3d.changed.connect(self._set_brush)
         self.objects_layer.changed.connect(self._listen_to_objects)
         self._listen_to_objects()
 
@@ -94,11 +99,18 @@ class AnnotationWidget(StepWidget):
     def create_labels(self, *_):
         try:
             grid = self._grid()
-            return make_class_layer(self._viewer, grid, f"E/N/O labels [{self._source()}]", source=self._source())
+            return make_class_layer(self._viewer, grid, f"E/N/O labels [{self._source()}]", source=self._source(),
+                                    brush_3d=self.brush_3d.value)
         except ValueError as exc:
             notify(str(exc), error=True)
             self.status.value = f"error: {exc}"
             return None
+
+    def _set_brush(self, *_):
+        """The brush of every E/N/O layer in the viewer: one plane, or a ball across planes."""
+        for layer in self._viewer.layers:
+            if layer.metadata.get(META, {}).get("classes"):
+                layer.n_edit_dimensions = 3 if self.brush_3d.value else 2
 
     def classes_layer(self):
         """The E/N/O layer of the chosen z-stack's source (made when there is none)."""

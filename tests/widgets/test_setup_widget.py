@@ -30,3 +30,16 @@ def test_plugin_widget_docks_through_napari(make_napari_viewer):
     viewer = make_napari_viewer()
     dock, widget = viewer.window.add_plugin_dock_widget("napari-vlfe", "Workspace")
     assert isinstance(widget, Workspace) and isinstance(widget.steps["setup"], OpticalSetupWidget)
+
+
+def test_load_with_an_empty_field_says_what_is_missing(make_napari_viewer, tmp_path):
+    """An empty file field is the current folder to magicgui; Load said '[Errno 21] Is a directory'."""
+    viewer = make_napari_viewer()
+    widget = OpticalSetupWidget(viewer)
+    before = widget.pitch_um.value
+    widget.load()
+    assert "choose a set-up file first" in widget.status.value and "Errno" not in widget.status.value
+    widget.path.value = tmp_path
+    widget.load()
+    assert "choose a set-up file first" in widget.status.value
+    assert widget.pitch_um.value == before

@@ -157,6 +157,10 @@ class OpticalSetupWidget(Container):
 
     def load(self, *_):
         path = Path(self.path.value)
+        if not str(self.path.value).strip() or path == Path(".") or path.is_dir():
+            # an empty field is the current folder to magicgui: say what is missing, not "[Errno 21]"
+            self._notify("choose a set-up file first (setup.json or napari-LF's metadata.txt)", error=True)
+            return
         try:
             self.set_setup(load_setup(path))
         except (ValueError, FileNotFoundError, OSError) as exc:

@@ -48,10 +48,13 @@ def test_dock_connects_uploads_and_runs_a_simulated_dmd(viewer, qtbot, wait_for,
     dock.mask_layer.reset_choices()
     dock.mask_layer.value = mask_layer
     dock.exposure_us.value = 2000
+    assert not dock.start_button.enabled  # nothing uploaded yet: Start would fail (error 5)
     dock._start()
     wait_for(qtbot, dock)
-    assert "uploaded 1 pattern" in dock.live.value
+    assert "uploaded 1 pattern" in dock.report.value and dock.start_button.enabled
     assert dock.status.value == "uploading to the DMD: done"  # not left at "uploading ..."
+    dock.refresh_status()  # the 1 s status poll keeps the upload report
+    assert dock.live.value == "stopped" and "uploaded 1 pattern" in dock.report.value
     assert dock._command("start")
     assert dock.live.value == "running"
     shown = dock.virtual_device.displayed_sequence()
@@ -80,9 +83,16 @@ def test_dock_reports_device_errors_without_raising(viewer, qtbot, wait_for, mas
     dock.virtual_device.unplug_after_reports = dock.virtual_device.reports_received + 5
     dock._start()
     wait_for(qtbot, dock)
-    assert "disconnected" in dock.status.value
+    assert "disconnected" in dock.status.value and not dock.start_button.enabled
     dock.virtual_device.replug()
     assert dock.connect()  # usable again after reconnecting
+    assert not dock.start_button.enabled  # the half upload is not offered for starting
+    # a device error reads by command name and the guide's meaning, not a bare number
+    from napari_vlfe.device import DeviceError
+
+    dock.driver.sequence_state = "unknown"  # what a fresh connection to a controller knows
+    with pytest.raises(DeviceError, match=r"pattern start/stop \(0x1a24\) failed: error \d+ \("):
+        dock.driver.start()  # nothing in the controller's LUT: it refuses
     dock.disconnect()
 
 

@@ -207,7 +207,7 @@ class DLPC900Driver:
                     payload = report[4:4 + length]
                     if flags & p.FLAG_ERROR:
                         code = self.error_code() if command != self.commands.error_code else None
-                        raise DeviceError(f"command {command:#06x} failed: error {code} "
+                        raise DeviceError(f"{self.commands.name_of(command)} ({command:#06x}) failed: error {code} "
                                           f"({p.ERROR_CODES.get(code, 'not defined')})", code)
                     return payload
             except usb.core.USBTimeoutError:

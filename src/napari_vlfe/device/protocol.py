@@ -63,6 +63,13 @@ class CommandSet:
     hardware_status: int  # 0x1A0A, 2.1.1
     main_status: int  # 0x1A0C, 2.1.3
 
+    def name_of(self, command: int) -> str:
+        """The command's name ("pattern start/stop") for a message, its number if this set has none."""
+        for field, value in vars(self).items():
+            if value == command and field not in ("name", "vendor_id", "product_id"):
+                return field.replace("_", " ").replace("start stop", "start/stop")
+        return f"{command:#06x}"
+
 
 DLPC900 = CommandSet(
     name="DLPC900 (DLP LightCrafter 6500/9000)", vendor_id=0x0451, product_id=0xC900,

@@ -35,14 +35,18 @@ class DeviceDock(StepWidget):
         self.trigger = describe(ComboBox(label="trigger", choices=["internal", "external (wait for trigger)"],
                                          value="internal"), "Start each pattern on the controller's clock or on a "
                                                             "trigger input.")
-        self.start_button = describe(PushButton(text="Start", enabled=False), "Start the uploaded sequence.")
+        self.start_button = describe(PushButton(text="Start", enabled=False),
+                                     "Start the uploaded sequence (after a complete upload only).")
         self.stop_button = describe(PushButton(text="Stop", enabled=False), "Stop the sequence.")
         self.live = Label(value="")
         self.live.tooltip = "The controller's sequencer state, polled every second."
+        self.report = Label(value="")
+        self.report.native.setWordWrap(True)
+        self.report.tooltip = "What the last upload sent (kept until the next upload)."
         self.extend([self.simulated, self.connect_button, self.disconnect_button, self.info, self.mask_layer,
                      self.exposure_us, self.dark_us, self.trigger])
         self.finish_layout()
-        self.extend([self.start_button, self.stop_button, self.live])
+        self.extend([self.start_button, self.stop_button, self.live, self.report])
         self.driver = None
         self.virtual_device = None
         self.connect_button.changed.connect(self.connect)
@@ -59,6 +63,7 @@ class DeviceDock(StepWidget):
     def _fail(self, exc: Exception) -> None:
         self.live.value = f"error: {exc}"
         notify(f"DMD: {exc}", error=True)
+        self._sync_start()
 
     def connect(self, *_):
         from napari_vlfe.device import DeviceError, DLPC900Driver, VirtualBackend, VirtualDLPC900
@@ -78,10 +83,17 @@ class DeviceDock(StepWidget):
             self.info.value = "not connected"
             self._fail(exc)
             return False
-        for button in (self.disconnect_button, self.start_button, self.stop_button):
+        for button in (self.disconnect_button, self.stop_button):
             button.enabled = True
+        self._sync_start()  # Start only once a complete sequence is uploaded
         self._timer.start()
         return True
+
+    def _sync_start(self) -> None:
+        """Start is offered only for a complete upload (the driver refuses a partial one anyway)."""
+        driver = self.driver
+        self.start_button.enabled = bool(driver is not None and driver.connected
+                                         and driver.sequence_state == "complete")
 
     def disconnect(self, *_):
         self._timer.stop()
@@ -102,6 +114,7 @@ class DeviceDock(StepWidget):
             self._fail(exc)
             return
         self.live.value = "running" if status["running"] else "stopped"
+        self._sync_start()
 
     def _command(self, name: str):
         try:
@@ -133,7 +146,8 @@ class DeviceDock(StepWidget):
                                           wait_for_trigger=wait, progress=progress)
 
         def done(report):
-            self.live.value = (f"uploaded {report.n_patterns} pattern(s): {report.encoded_bytes:,} bytes in "
-                               f"{report.reports_sent:,} HID reports ({report.seconds:.2f} s)")
+            self.report.value = (f"uploaded {report.n_patterns} pattern(s): {report.encoded_bytes:,} bytes in "
+                                 f"{report.reports_sent:,} HID reports ({report.seconds:.2f} s)")
+            self._sync_start()
 
         return job, done

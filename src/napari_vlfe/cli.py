@@ -813,7 +813,10 @@ def main(argv: list[str] | None = None) -> int:
     import warnings
 
     parser = build_parser()
-    args = parser.parse_args(argv)
+    try:
+        args = parser.parse_args(argv)
+    except SystemExit as exit_:  # a usage error (already one line on stderr) or --help/--version
+        return exit_.code if isinstance(exit_.code, int) else 2
     # pymmcore-plus logs an ERROR when it finds no Micro-Manager installation (none is needed for
     # a Python device or a config with Python devices); a real failure reaches us as an exception
     logging.getLogger("pymmcore-plus").setLevel(logging.CRITICAL)

@@ -2,6 +2,7 @@
 hold only a quarter of the whole frame's working set above their resident set at rest."""
 
 import contextlib
+import os
 
 import numpy as np
 import pytest
@@ -233,7 +234,9 @@ def _warm_up_bands(folder):
     _whole_fast_frame(frame, depths, 1)
     files = []
     for name in ("raw", "white", "dark"):
-        files.append(f"{folder}/warm-{name}.tif")
+        # a file of each worker's own: client.run runs this on every worker at once, and one worker
+        # rewriting a file another is reading gave it an empty header
+        files.append(f"{folder}/warm-{os.getpid()}-{name}.tif")
         tifffile.imwrite(files[-1], getattr(frame, name))
     raw, white, dark = (lazy_raw_image(f) for f in files)
     with dask.config.set(scheduler="threads"):  # inside a task the default would be this cluster

@@ -34,6 +34,7 @@ class TiffFrames:
     shape: tuple[int, int]
     dtype: np.dtype
     where: tuple[tuple[int, int], ...] | None
+    pages: int = 1  # pages in the file, all series together
 
 
 def tiff_frames(path: str | os.PathLike) -> TiffFrames:
@@ -55,6 +56,7 @@ def tiff_frames(path: str | os.PathLike) -> TiffFrames:
     try:
         with tifffile.TiffFile(path) as tif:
             layout = [(tuple(series.shape), series.dtype, len(series.pages), series.axes) for series in tif.series]
+            pages = len(tif.pages)
     except MemoryError:
         raise  # too large for this machine, not corrupt
     except Exception as exc:  # tifffile raises many types for truncated or corrupt files
@@ -63,7 +65,7 @@ def tiff_frames(path: str | os.PathLike) -> TiffFrames:
         raise ValueError(f"{path.name}: cannot read the image (truncated or corrupt file?): no image in it")
     if len(layout) == 1 and len(layout[0][0]) == 3 and layout[0][3].endswith("S") and layout[0][0][-1] in (3, 4):
         shape, dtype, _, _ = layout[0]
-        return TiffFrames(1, (int(shape[0]), int(shape[1])), np.dtype(dtype), ((0, 0),))  # one colour frame
+        return TiffFrames(1, (int(shape[0]), int(shape[1])), np.dtype(dtype), ((0, 0),), pages)  # one colour frame
     frame_shape, frame_dtype = None, None
     where: list[tuple[int, int]] = []
     contiguous = True
@@ -81,7 +83,7 @@ def tiff_frames(path: str | os.PathLike) -> TiffFrames:
         where += [(index, k) for k in range(count)]
     assert frame_shape is not None and frame_dtype is not None
     return TiffFrames(len(where), (int(frame_shape[0]), int(frame_shape[1])), np.dtype(frame_dtype),
-                      tuple(where) if contiguous or len(layout) == 1 and len(where) == 1 else None)
+                      tuple(where) if contiguous or len(layout) == 1 and len(where) == 1 else None, pages)
 
 
 def read_raw_image(path: str | os.PathLike) -> np.ndarray:
@@ -177,20 +179,11 @@ def lazy_raw_image(path: str | os.PathLike, rows_per_chunk: int = 64):
     if path.suffix.lower() not in (".tif", ".tiff"):
         image = read_raw_image(path)  # validates; read once here
         return da.from_array(image, chunks=(int(rows_per_chunk), -1))
-    import tifffile
-
     held = tiff_frames(path)
-    try:
-        with tifffile.TiffFile(path) as tif:
-            pages = len(tif.pages)
-    except MemoryError:
-        raise  # too large for this machine, not corrupt
-    except Exception as exc:  # tifffile raises many types for truncated or corrupt files
-        raise ValueError(f"{path.name}: cannot read the image (truncated or corrupt file?): {exc}") from exc
     shape, dtype = held.shape, held.dtype
-    if held.count != 1 or pages != 1:
+    if held.count != 1 or held.pages != 1:
         raise ValueError(f"{path.name}: expected one 2D sensor frame in one page, got {held.count} frame(s) of "
-                         f"{shape[1]} x {shape[0]} px in {pages} pages")
+                         f"{shape[1]} x {shape[0]} px in {held.pages} pages")
     if not (np.issubdtype(dtype, np.integer) or np.issubdtype(dtype, np.floating)):
         raise ValueError(f"{path.name}: unsupported pixel type {dtype}")
     read = dask.delayed(_read_rows, pure=True)

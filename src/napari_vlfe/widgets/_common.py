@@ -156,21 +156,7 @@ class LayerChoice(ComboBox):
             # just become usable, e.g. a frame decoded in place), never one of another kind
             self._set(self._newest_preferred())
 
-    def _gone(self) -> bool:
-        """The step closed or its widget deleted: the layer list's events must not touch this box
-        (setting a deleted Qt combo box's value crashes the process)."""
-        if getattr(self._owner, "closed", False):
-            return True
-        try:
-            from qtpy import sip
-
-            return bool(sip.isdeleted(self.native))
-        except (ImportError, TypeError, RuntimeError):
-            return False
-
     def _inserted(self, event):
-        if self._gone():
-            return
         current = self.value
         self._keep(current)
         layer = event.value
@@ -179,8 +165,6 @@ class LayerChoice(ComboBox):
             self._set(layer)
 
     def _removed(self, event):
-        if self._gone():
-            return
         if self._picked is event.value:
             self._picked = None
         self._keep(self.value)

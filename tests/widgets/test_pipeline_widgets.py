@@ -419,32 +419,3 @@ def test_a_2d_brush_stroke_paints_the_plane_shown_and_the_3d_brush_its_neighbour
         layer.brush_size = 5
         layer.paint((4, 15, 15), 1)
         assert set(np.flatnonzero(layer.data.any(axis=(1, 2)))) == planes, brush_3d
-
-
-def test_a_picker_keeps_the_users_choice_and_never_falls_back_to_a_ground_truth(viewer):
-    """Step 3's z-stack picker (issue 33): before a pick it follows the newest z-stack; a layer the
-    user picked stays picked while others come and go; when the picked one goes, the newest z-stack
-    takes its place, and with none left the picker is empty: never the ground truth, which it offers
-    but does not choose (it labelled the ground truth after any removal before)."""
-    from napari_vlfe.widgets._annotation import AnnotationWidget
-
-    volume = np.zeros((4, 8, 8), np.float32)
-    truth = viewer.add_image(volume, name="ground truth", metadata={META: {"kind": "ground truth"}})
-    first = viewer.add_image(volume, name="z-stack A")
-    widget = AnnotationWidget(viewer)
-    picker = widget.volume_layer
-    assert picker.value is first and truth in [c for c in picker.choices]
-    second = viewer.add_image(volume, name="z-stack B")
-    assert picker.value is second  # no pick yet: the default follows the work
-    picker.value = first  # the user's pick
-    third = viewer.add_image(volume, name="z-stack C")
-    viewer.layers.remove(second)
-    assert picker.value is first
-    viewer.layers.remove(first)  # the picked layer gone: the newest z-stack
-    assert picker.value is third
-    viewer.add_image(volume, name="z-stack D")
-    assert picker.value.name == "z-stack D"  # its replacement was no pick of the user's: follows again
-    viewer.layers.remove("z-stack D")
-    viewer.layers.remove(third)
-    assert picker.value is None and "ground truth" in viewer.layers  # empty, not the ground truth
-    assert widget._start() is None and "choose" in widget.status.value

@@ -96,41 +96,21 @@ class LayerChoice(ComboBox):
     """A combo box of the viewer's layers that a step can use.
 
     ``accepts(layer)`` decides what is offered (any compatible layer, from napari-vlfe or another
-    tool); ``preferred(layer)`` what may become the default: until the user picks a layer, the
-    newest preferred layer is chosen whenever one is added, so the default follows the work (the
-    previous step's newest output). A layer the user picked stays picked while others come and go;
-    when the chosen layer is removed, the newest preferred layer takes its place, or none (never
-    an accepted layer of another kind, such as a ground truth).
+    tool); ``preferred(layer)`` what may become the default: the newest preferred layer is chosen
+    whenever one is added, so the default follows the work (the previous step's newest output).
     """
 
     def __init__(self, owner, label: str, accepts, preferred=None, tooltip: str = ""):
         self._owner, self._accepts = owner, accepts
         self._preferred = preferred or accepts
-        self._picked = None  # the layer the user chose, if any
-        self._setting = False
-        super().__init__(label=label, choices=self._choices, tooltip=tooltip or None, nullable=True)
+        super().__init__(label=label, choices=self._choices, tooltip=tooltip or None)
         layers = owner._viewer.layers
         layers.events.inserted.connect(self._inserted)
-        layers.events.removed.connect(self._removed)
-        self.changed.connect(self._user_changed)
-        self._set(self._newest_preferred())
-
-    def _set(self, layer) -> None:
-        self._setting = True
-        try:
-            self.value = layer
-        finally:
-            self._setting = False
-
-    def _user_changed(self, value) -> None:
-        if not self._setting:
-            self._picked = value
-
-    def _newest_preferred(self):
-        for layer in reversed(list(self._owner._viewer.layers)):  # opened after the data: the newest
-            if self._safe(self._accepts, layer) and self._safe(self._preferred, layer):
-                return layer
-        return None
+        layers.events.removed.connect(lambda e: self.reset_choices())
+        for layer in reversed(list(layers)):  # opened after the data: the newest preferred layer
+            if self._safe(self._preferred, layer):
+                self.value = layer
+                break
 
     @staticmethod
     def _safe(test, layer) -> bool:
@@ -142,32 +122,11 @@ class LayerChoice(ComboBox):
     def _choices(self, *_):
         return [(layer.name, layer) for layer in self._owner._viewer.layers if self._safe(self._accepts, layer)]
 
-    def _keep(self, current) -> None:
-        """Choices refreshed, ``current`` kept when it is still a layer of the viewer."""
-        self._setting = True
-        try:
-            self.reset_choices()
-        finally:
-            self._setting = False
-        if current is not None and current in self._owner._viewer.layers and self._safe(self._accepts, current):
-            self._set(current)
-        else:
-            # none chosen yet, or the chosen one gone: the newest preferred layer (a layer that has
-            # just become usable, e.g. a frame decoded in place), never one of another kind
-            self._set(self._newest_preferred())
-
     def _inserted(self, event):
-        current = self.value
-        self._keep(current)
+        self.reset_choices()
         layer = event.value
-        picked = self._picked is not None and self._picked in self._owner._viewer.layers
-        if not picked and self._safe(self._accepts, layer) and self._safe(self._preferred, layer):
-            self._set(layer)
-
-    def _removed(self, event):
-        if self._picked is event.value:
-            self._picked = None
-        self._keep(self.value)
+        if self._safe(self._accepts, layer) and self._safe(self._preferred, layer):
+            self.value = layer
 
 
 class _Relay(QObject):

@@ -287,11 +287,6 @@ class StepWidget(Container):
 
         if self.closed:
             return None
-        if any(not done.is_set() for done in self._running):
-            # one core call per step: a second click while it runs would start a second worker on
-            # the same devices and data (two calibrations of T interleaved gave a wrong T)
-            notify(f"{self.busy_text}: still running; wait for it or cancel it first")
-            return None
         self._cancel.clear()
         self._watch_window()
         bar = progress(total=0, desc=self.busy_text)
@@ -396,10 +391,7 @@ class StepWidget(Container):
                                _connect={"returned": returned, "errored": errored, "finished": finished})
         self._relay = relay  # keep the relay alive as long as the worker
         self.worker = worker
-        buttons = self.action_buttons()
-        self._enabled_before = {id(b): b.enabled for b in buttons}
-        for button in buttons:
-            button.enabled = False
+        self.run_button.enabled = False
         self.cancel_button.enabled = True
         self.status.value = self.busy_text
         self.progress_bar.value, self.progress_bar.max = 0, 1
@@ -407,17 +399,9 @@ class StepWidget(Container):
         worker.start()
         return worker
 
-    def action_buttons(self) -> list:
-        """The buttons that start work in this step: disabled while a core call runs."""
-        return [self.run_button]
-
     def _idle(self) -> None:
         self.progress_bar.visible = False
-        # what was enabled before the run is enabled again; what the result enabled stays enabled
-        before = getattr(self, "_enabled_before", {})
-        for button in self.action_buttons():
-            if before.get(id(button), True):
-                button.enabled = True
+        self.run_button.enabled = True
         self.cancel_button.enabled = False
 
     def cancel(self, *_):

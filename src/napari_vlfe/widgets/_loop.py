@@ -79,10 +79,6 @@ class LoopDock(StepWidget):
         self.calibrate_button.changed.connect(self.calibrate)
         self.save_button.changed.connect(self.save)
 
-    def action_buttons(self) -> list:
-        # calibrating T, running the loop and saving all use the one core: never two at once
-        return [self.run_button, self.calibrate_button, self.save_button]
-
     def _open_devices(self):
         """The core, its set-up and white frame (made in the GUI thread: they are cheap)."""
         if self.core is not None:

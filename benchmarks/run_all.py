@@ -18,6 +18,7 @@ from . import (
     simulation,
     startup,
     table1_sampling,
+    threads,
     ui_responsiveness,
 )
 from ._common import DOCS
@@ -31,6 +32,7 @@ def main() -> None:
     imaging.main()
     deconvolution_accuracy.main()
     imaging_modes.main()
+    threads.main()
     refocus_speed.main()
     scaling.main()
     dmd_encoding.main()

@@ -437,3 +437,38 @@ def test_reconstruct_on_a_scheduler_and_workers_started_apart_with_relative_path
     lines = [line for line in lost.stderr.splitlines() if line.strip()]
     assert lost.returncode == 2 and len(lines) == 1 and "chunks of ['s0'] did not reach the store" in lines[0], lost.stderr
     assert not (cli_dir / "rel" / "lost" / "zstack.ome.zarr").exists()
+
+
+def test_threads_option_bounds_the_reconstruction(tmp_path, guv_dir, monkeypatch):
+    """``--threads 1``: the core call runs with one numba and FFT thread and one BLAS thread."""
+    import numba
+    from threadpoolctl import threadpool_info
+
+    import napari_vlfe.core.imaging.pipeline as pipeline
+    from napari_vlfe.core.threads import current_threads
+
+    seen = {}
+    original = pipeline.reconstruct
+
+    def recording(*args, **kwargs):
+        seen["numba"], seen["threads"] = numba.get_num_threads(), current_threads()
+        seen["blas"] = {p["num_threads"] for p in threadpool_info() if p["user_api"] == "blas"}
+        return original(*args, **kwargs)
+
+    monkeypatch.setattr(pipeline, "reconstruct", recording)
+    out = tmp_path / "one_thread"
+    assert main(["reconstruct", str(guv_dir / "Lightfield_GUVExperim1.tif"), "--out", str(out), "--quiet",
+                 "--depths=-2:2:2", "--iterations", "2", "--threads", "1"]) == 0
+    assert seen == {"numba": 1, "threads": 1, "blas": {1}}
+    assert (out / "zstack.ome.tif").is_file()
+
+
+def test_threads_option_refuses_nonsense(tmp_path, guv_dir, capsys, monkeypatch):
+    assert main(["reconstruct", str(guv_dir / "Lightfield_GUVExperim1.tif"), "--out", str(tmp_path / "a"),
+                 "--threads", "0"]) == 2
+    assert "--threads: expected a whole number >= 1" in capsys.readouterr().err
+    monkeypatch.setenv("NAPARI_VLFE_THREADS", "lots")
+    assert main(["reconstruct", str(guv_dir / "Lightfield_GUVExperim1.tif"), "--out", str(tmp_path / "b"),
+                 "--quiet"]) == 2
+    err = capsys.readouterr().err
+    assert "NAPARI_VLFE_THREADS must be a positive whole number" in err and len(err.strip().splitlines()) == 1

@@ -122,6 +122,11 @@ def _memory_size(text: str) -> int:
 MAX_DEPTHS = 10_000
 
 
+def _threads_option(p) -> None:
+    p.add_argument("--threads", type=_count(1), help="threads for numba, BLAS and FFTs (default: the CPUs not busy "
+                   "with other work, or NAPARI_VLFE_THREADS)")
+
+
 def _parse_depths(text: str):
     """``--depths``: ``start:stop:step`` (um, stop included when on the grid) or a comma list."""
     import numpy as np
@@ -573,17 +578,20 @@ def build_parser() -> argparse.ArgumentParser:
                                          "and output folder on a file system its workers share)")
     rec.add_argument("--out", default="out/reconstruction", help="output folder (default: out/reconstruction)")
     rec.add_argument("--quiet", action="store_true", help="no progress bars")
+    _threads_option(rec)
     info.set_defaults(func=_cmd_info)
     rec.set_defaults(func=_cmd_reconstruct)
     demo = sub.add_parser("demo", help="run the headless pipeline on the shipped sample")
     demo.add_argument("--out", default="out", help="output folder (default: out)")
     demo.add_argument("--quiet", action="store_true", help="no progress bars")
+    _threads_option(demo)
     demo.set_defaults(func=_cmd_demo)
     simulate = sub.add_parser("simulate", help="simulate a scene: illumination volume, metrics, figures")
     simulate.add_argument("scene", help="scene JSON (format napari-vlfe/scene)")
     simulate.add_argument("--out", default="out/simulation", help="output folder (default: out/simulation)")
     simulate.add_argument("--rerecord", action="store_true", help="also render the re-recorded raw light field")
     simulate.add_argument("--quiet", action="store_true", help="no progress bars")
+    _threads_option(simulate)
     simulate.set_defaults(func=_cmd_simulate)
     from napari_vlfe.core.illumination.masks import MASK_STRATEGIES  # the list only: no kernels load
 
@@ -607,6 +615,7 @@ def build_parser() -> argparse.ArgumentParser:
     mask.add_argument("--compare", action="store_true", help="also time S1-S3 and SART 1/10/50 alone, with metrics")
     mask.add_argument("--out", default="out/mask", help="output folder (default: out/mask)")
     mask.add_argument("--quiet", action="store_true", help="no progress bars")
+    _threads_option(mask)
     mask.set_defaults(func=_cmd_mask)
     for name, helptext in (("calibrate-devices", "measure the calibration T through Micro-Manager devices (structured "
                                                  "light on a mirror)"),
@@ -622,6 +631,7 @@ def build_parser() -> argparse.ArgumentParser:
                        help="camera and DMD exposure, ms (default 10)")
         p.add_argument("--seed", type=_count(0), default=0, help="the simulated sample's seed (default 0)")
         p.add_argument("--quiet", action="store_true", help="no progress bars")
+        _threads_option(p)
         if name == "closed-loop":
             p.add_argument("--calibration", help="a folder from calibrate-devices (default with the simulated pair: "
                                                  "calibrate first)")
@@ -830,7 +840,14 @@ def main(argv: list[str] | None = None) -> int:
         warnings.simplefilter("ignore", DeprecationWarning)
         warnings.simplefilter("ignore", PendingDeprecationWarning)
         try:
-            status = int(args.func(args) or 0)
+            if hasattr(args, "threads"):
+                from napari_vlfe.core.threads import thread_limits
+
+                # numba, BLAS, FFTs and dask's local scheduler: the user's number, else the free CPUs
+                with thread_limits(args.threads):
+                    status = int(args.func(args) or 0)
+            else:
+                status = int(args.func(args) or 0)
         except (ValueError, TypeError, OSError, OverflowError, KeyError, MemoryError) as exc:
             message = str(exc).replace("\n", "; ") or type(exc).__name__
             if isinstance(exc, KeyError):

@@ -275,6 +275,36 @@ def test_setup_tab_edits_reach_step_one(shown_viewer, qtbot, guv_dir):
     assert raw.metadata[META]["setup"].illumination is not None
 
 
+
+def test_setup_tab_threads_bound_every_steps_core_call(shown_viewer, qtbot, guv_dir, monkeypatch):
+    """Set-up's threads (1 here) reach the steps: the calibration runs with one numba and BLAS thread."""
+    import numba
+    from threadpoolctl import threadpool_info
+
+    import napari_vlfe.core.imaging.calibration as calibration_module
+
+    seen = {}
+    original = calibration_module.calibrate_lenslet_grid
+
+    def recording(*args, **kwargs):
+        seen["numba"] = numba.get_num_threads()
+        seen["blas"] = {p["num_threads"] for p in threadpool_info() if p["user_api"] == "blas"}
+        return original(*args, **kwargs)
+
+    monkeypatch.setattr(calibration_module, "calibrate_lenslet_grid", recording)
+    workspace = _workspace(shown_viewer, qtbot)
+    setup = workspace.steps["setup"]
+    assert setup.threads.value == 0 and "not busy" in setup.threads.tooltip
+    setup.threads.value = 1
+    calibration = workspace.show_step("calibration")
+    calibration.raw_file.value = guv_dir / "Lightfield_GUVExperim1.tif"
+    calibration.open_button.native.click()
+    _press(qtbot, calibration)
+    assert seen == {"numba": 1, "blas": {1}}
+    setup.threads.value = 0  # back to the default: no fixed number
+    assert all(step.threads is None for step in workspace.steps.values() if hasattr(step, "threads")
+               and step is not setup)
+
 def test_pickers_offer_a_users_own_layers(shown_viewer, qtbot):
     """A Labels layer from another tool, of the z-stack's shape, is offered as objects; a plain 3D
     Labels layer with 1 / 2 as E/N labels; a focal stack is offered to step 3 but not chosen."""

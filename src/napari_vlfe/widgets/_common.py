@@ -220,6 +220,9 @@ class StepWidget(Container):
         self._running: list[threading.Event] = []  # one "done" event per core call not yet returned
         self._closed = {"yes": False}  # a dict: the destroyed handler must not hold the widget
         self._watch = None
+        #: threads of the step's core calls (None: :func:`~napari_vlfe.core.threads.default_threads`);
+        #: the workspace sets it from the Set-up tab
+        self.threads: int | None = None
         self.run_button = PushButton(text=self.run_label)
         self.cancel_button = PushButton(text="Cancel", enabled=False)
         self.progress_bar = ProgressBar(value=0, min=0, max=1, visible=False, label="")
@@ -294,9 +297,14 @@ class StepWidget(Container):
         done = threading.Event()
         self._running.append(done)
 
+        threads = self.threads
+
         def work(progress_callback):
+            from napari_vlfe.core.threads import thread_limits
+
             try:
-                return job(progress_callback)
+                with thread_limits(threads):  # the Set-up tab's threads, else the free CPUs
+                    return job(progress_callback)
             finally:
                 done.set()  # the core call returned or raised: shutdown() may stop waiting
 

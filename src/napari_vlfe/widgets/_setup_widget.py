@@ -41,6 +41,10 @@ class OpticalSetupWidget(Container):
         self.width_px = SpinBox(label="width (px)", value=2048, min=1, max=100000)
         self.height_px = SpinBox(label="height (px)", value=2048, min=1, max=100000)
         self.wavelength_nm = FloatSpinBox(label="wavelength (nm)", value=593, min=100, max=20000)
+        from napari_vlfe.core.threads import available_cpus
+
+        # every step's core call runs with this many threads (0: the CPUs not busy when it starts)
+        self.threads = SpinBox(label="threads (0: auto)", value=0, min=0, max=available_cpus())
         self.update_button = PushButton(text="Update sampling")
         self.apply_button = PushButton(text="Use for step 1's frame", enabled=False)
         self.save_button = PushButton(text="Save set-up as JSON…")
@@ -55,7 +59,7 @@ class OpticalSetupWidget(Container):
             self.path, self.load_button, self.magnification, self.numerical_aperture, self.immersion_index,
             self.pitch_um, self.focal_length_um, self.pixel_pitch_um, self.width_px, self.height_px,
             self.wavelength_nm, self.update_button, self.apply_button, self.table, self.save_path, self.save_button,
-            self.status,
+            self.threads, self.status,
         ])
         for widget, text, unit in (
                 (self.path, "A set-up file (setup.json, napari-LF's metadata.txt) to load into the form.", ""),
@@ -76,6 +80,9 @@ class OpticalSetupWidget(Container):
                              "range F, depth of field S.", ""),
                 (self.save_path, "Where to save the form as JSON.", ""),
                 (self.save_button, "Save the form's set-up (the illumination side is kept).", ""),
+                (self.threads, "Threads every step's computation may use (numba, BLAS, FFTs, dask). 0: the CPUs "
+                               "not busy with other work when a step starts (other users' jobs, other "
+                               "plugins), so a shared machine is not oversubscribed.", ""),
                 (self.status, "What the form did last.", "")):
             describe(widget, text, unit)
         self.load_button.changed.connect(self.load)

@@ -191,7 +191,16 @@ class Workspace(QWidget):
         setup.applied.connect(self._use_setup)
         calibration.raw_layer.changed.connect(self._show_chosen_setup)
         calibration.finished.connect(lambda _: self.steps["reconstruction"].light_field_ready())
+        setup.threads.changed.connect(self._use_threads)
         self._show_chosen_setup()
+
+    def _use_threads(self, value: int) -> None:
+        """The Set-up tab's threads reach every step (0: the default, the CPUs not busy)."""
+        from napari_vlfe.widgets._common import StepWidget
+
+        for step in self.steps.values():
+            if isinstance(step, StepWidget):
+                step.threads = int(value) or None
 
     def _show_chosen_setup(self, *_):
         layer = self.steps["calibration"].raw_layer.value

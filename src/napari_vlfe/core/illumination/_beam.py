@@ -10,7 +10,7 @@ computes for a mask (sub-rays deposited, then every plane convolved with the sam
 ``B_beam @ r`` is the simulator's light at E and N with attenuation + diffraction.
 
 Columns are built one direction row v at a time by a serial kernel (numba, no GIL) on a pool of
-``numba.get_num_threads()`` threads: each ray's sub-rays deposit into a scratch volume (only the
+``current_threads()`` threads (:mod:`napari_vlfe.core.threads`): each ray's sub-rays deposit into a scratch volume (only the
 cells whose box reaches an E or N voxel), which the box then spreads onto the E and N rows. A
 row's value below float32's smallest normal is dropped, never kept as a denormal.
 """
@@ -29,6 +29,7 @@ from napari_vlfe.core.illumination.traversal import STATES, _cell_buffers, grid_
 from napari_vlfe.core.optics.beams import beam_kernel, beam_sub_rays
 from napari_vlfe.core.optics.rays import RayBundle
 from napari_vlfe.core.progress import ProgressCallback, report
+from napari_vlfe.core.threads import current_threads
 
 FLOAT32_TINY = float(np.finfo(np.float32).tiny)
 
@@ -194,7 +195,7 @@ def beam_matrix(labels: np.ndarray, grid: VolumeGrid, rays: RayBundle, row_of_vo
     per_v: list = [None] * n_v
     report(progress, 0, n_v, "beam transport B_beam")
     if k_hi >= k_lo and n_rows:
-        workers = max(1, min(numba.get_num_threads(), n_v))
+        workers = max(1, min(current_threads(), n_v))
         with ThreadPoolExecutor(max_workers=workers) as pool:
             futures = {pool.submit(_beam_columns, v, *args, candidate[v], capacity): v for v in range(n_v)}
             for done, future in enumerate(futures):

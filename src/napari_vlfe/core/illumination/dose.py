@@ -32,6 +32,7 @@ from napari_vlfe.core.illumination.transport import TransportMatrix
 from napari_vlfe.core.labels import LABEL_E, LABEL_N
 from napari_vlfe.core.optics.rays import RayBundle
 from napari_vlfe.core.progress import ProgressCallback, report
+from napari_vlfe.core.threads import limits_threads
 
 __all__ = ["DOSE_OBJECTIVES", "DOSE_METHODS", "DoseMetrics", "DoseResult", "open_field_dose", "dose_mask",
            "dose_metrics", "scale_to_budgets", "row_values", "showable_rays"]
@@ -242,6 +243,7 @@ class DoseResult:
     info: dict = field(default_factory=dict)
 
 
+@limits_threads
 def dose_mask(
     transport: TransportMatrix,
     dose=0.3,
@@ -255,6 +257,7 @@ def dose_mask(
     dose_priority: float | None = None,
     mirrors="nominal",
     margin: float = 0.0,
+    threads: int | None = None,
     progress: ProgressCallback = None,
 ) -> DoseResult:
     """A continuous mask r in [0, 1] that gives every E voxel its dose and keeps every N voxel
@@ -303,6 +306,9 @@ def dose_mask(
         Headroom on every dose, a fraction: the LP asks for ``(1 + margin) d``, the metrics judge
         against d. For what the plan's model leaves out (B_beam's quadrature against the converged
         beam, a calibration's error); its price in light is in ``docs/dose_masks.md``.
+    threads : int, optional
+        Threads for numba, BLAS, FFTs and dask's local scheduler (:func:`~napari_vlfe.core.threads.thread_limits`);
+        default :func:`~napari_vlfe.core.threads.default_threads` (the free CPUs; 1 in a dask worker).
 
     Returns
     -------

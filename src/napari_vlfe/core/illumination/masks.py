@@ -19,6 +19,7 @@ from napari_vlfe.core.grid import VolumeGrid
 from napari_vlfe.core.labels import LABEL_E, check_labels
 from napari_vlfe.core.optics.rays import RayBundle
 from napari_vlfe.core.progress import ProgressCallback
+from napari_vlfe.core.threads import limits_threads
 
 if TYPE_CHECKING:  # the kernels' modules load when a mask is computed, not when the names are read
     from napari_vlfe.core.illumination.dose import DoseResult
@@ -115,6 +116,7 @@ def _check_transport(transport, grid: VolumeGrid, rays: RayBundle, labels: np.nd
     return transport
 
 
+@limits_threads
 def compute_mask(
     labels,
     grid: VolumeGrid,
@@ -134,6 +136,7 @@ def compute_mask(
     levels: int | None = 63,
     predict: bool = True,
     solver_options: dict | None = None,
+    threads: int | None = None,
     progress: ProgressCallback = None,
 ) -> MaskResult:
     """The illumination mask of E/N/O labels by one strategy, and the light it puts on E and N.
@@ -186,6 +189,9 @@ def compute_mask(
         :func:`~.dose.dose_mask` (``method``, ``tol``, ``max_iter``, ``time_limit_s``, ``dose_priority``).
     progress : callable, optional
         ``progress(done, total, message)``; raise :class:`~napari_vlfe.core.progress.Cancelled` to stop.
+    threads : int, optional
+        Threads for numba, BLAS, FFTs and dask's local scheduler (:func:`~napari_vlfe.core.threads.thread_limits`);
+        default :func:`~napari_vlfe.core.threads.default_threads` (the free CPUs; 1 in a dask worker).
 
     Returns
     -------

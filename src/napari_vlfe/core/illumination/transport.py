@@ -23,6 +23,7 @@ from napari_vlfe.core.illumination.traversal import COUNT, FILL, walk_rays, walk
 from napari_vlfe.core.labels import LABEL_E, check_labels
 from napari_vlfe.core.optics.rays import RayBundle
 from napari_vlfe.core.progress import ProgressCallback, report
+from napari_vlfe.core.threads import one_thread_per_task
 
 __all__ = ["TransportMatrix", "transport_matrix", "TRANSPORT_MODELS", "BEAM_DIRECTIONS_PER_PIXEL"]
 
@@ -71,6 +72,7 @@ class TransportRows(NamedTuple):
     path: str
 
 
+@one_thread_per_task
 def _block(grid, labels, rows: TransportRows, rays, v0, v1):
     """CSC columns of the rays with v in [v0, v1), by the ray walk or its voxel-driven twin."""
     row_of_voxel, log_alpha, planes, path = rows.row_of_voxel, rows.log_alpha, rows.planes, rows.path

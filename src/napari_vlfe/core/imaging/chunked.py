@@ -47,6 +47,7 @@ from napari_vlfe.core.imaging.refocus import check_depths, normalised_by_ray_cou
 from napari_vlfe.core.optics.rays import pupil_mask
 from napari_vlfe.core.optics.sampling import OpticalSide
 from napari_vlfe.core.progress import ProgressCallback
+from napari_vlfe.core.threads import limits_threads, one_thread_per_task
 
 __all__ = ["reconstruct_chunked"]
 
@@ -58,6 +59,7 @@ ROWS_PER_PASS = 2
 WAVE_TILE_LENSLETS = (32, 32)
 
 
+@one_thread_per_task
 def _band_partial(raw_rows, dark_rows, white_rows, white_stats, first_row, grid, n, t0, t1, slope_y, slope_x, n_s, n_t,
                   d, depths, y_axis, x_axis):
     """Decode one band of lenslet rows and return its unnormalised contribution to every plane.
@@ -80,17 +82,20 @@ def _band_partial(raw_rows, dark_rows, white_rows, white_stats, first_row, grid,
     return planes.astype(np.float32)
 
 
+@one_thread_per_task
 def _normalise(total, aperture, slope_y, slope_x, n_t, n_s, d, depths, y_axis, x_axis):
     """The summed band contributions divided by the ray count, plane by plane (as in refocus)."""
     counts = ray_counts(aperture, slope_y, slope_x, d, depths, y_axis, x_axis, n_t, n_s)  # needs no data
     return normalised_by_ray_count(total, counts, aperture).astype(np.float32)
 
 
+@one_thread_per_task
 def _decode_band(raw_rows, dark_rows, white_rows, white_stats, first_row, grid, n, t0, t1):
     """Decode one band of lenslet rows (V, U, t1 - t0, S), white- and dark-corrected."""
     return decode_rows(correct_raw(raw_rows, dark_rows, white_rows, white_stats=white_stats), first_row, grid, n, t0, t1)
 
 
+@limits_threads(blas=1)
 def reconstruct_chunked(
     raw,
     side: OpticalSide,
@@ -109,6 +114,7 @@ def reconstruct_chunked(
     antialias: bool = True,
     out=None,
     client=None,
+    threads: int | None = None,
     progress: ProgressCallback = None,
 ) -> tuple[Volume | None, Volume]:
     """Decode, refocus and deconvolve a frame in bands and tiles; returns (focal stack, z-stack).
@@ -137,6 +143,9 @@ def reconstruct_chunked(
     client : dask.distributed.Client, optional
         Run the graph on this cluster (default: the client this process made current, if any;
         else the threaded scheduler).
+    threads : int, optional
+        Threads for numba, BLAS, FFTs and dask's local scheduler (:func:`~napari_vlfe.core.threads.thread_limits`);
+        default :func:`~napari_vlfe.core.threads.default_threads` (the free CPUs; 1 in a dask worker).
 
     Returns
     -------

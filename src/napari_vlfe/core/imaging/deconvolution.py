@@ -19,6 +19,7 @@ from napari_vlfe.core.imaging._projector import hat_weights
 from napari_vlfe.core.imaging.lightfield import LightField
 from napari_vlfe.core.imaging.rl import inverse_sensitivity, ratio_floor, richardson_lucy_loop, rl_update
 from napari_vlfe.core.progress import ProgressCallback
+from napari_vlfe.core.threads import current_threads
 
 __all__ = ["focal_stack_psf", "richardson_lucy", "richardson_lucy_dask", "richardson_lucy_planes_dask",
            "boundary_padding", "BOUNDARIES"]
@@ -108,7 +109,7 @@ class FFTConvolver:
         self.symmetric = bool(difference.max() <= 1e-5 * float(psf.max() or 1.0))
         del difference
         self.mirror = psf if self.symmetric else mirror.copy()
-        self.workers = workers if workers is not None else -1
+        self.workers = workers if workers is not None else current_threads()
         self._cache: dict[tuple, tuple] = {}
 
     @property

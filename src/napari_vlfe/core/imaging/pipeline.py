@@ -22,6 +22,7 @@ from napari_vlfe.core.imaging.refocus import focal_stack
 from napari_vlfe.core.optics.sampling import OpticalSetup, OpticalSide
 from napari_vlfe.core.optics.setup_io import load_setup
 from napari_vlfe.core.progress import ProgressCallback, report
+from napari_vlfe.core.threads import limits_threads
 
 __all__ = ["DEFAULT_RL_ITERATIONS", "DEFAULT_WAVE_ITERATIONS", "MODES", "ImagingResult", "frames_in_folder", "RawLightField", "reconstruct", "open_raw_lightfield",
            "find_raw_beside"]
@@ -224,6 +225,7 @@ class ImagingResult:
     observed: np.ndarray | None = None  # wave mode: the pixel positions under a lenslet that carry data
 
 
+@limits_threads
 def reconstruct(
     raw: np.ndarray,
     side: OpticalSide,
@@ -238,6 +240,7 @@ def reconstruct(
     n_directions: int | None = None,
     allow_outside_range: bool = False,
     antialias: bool = True,
+    threads: int | None = None,
     progress: ProgressCallback = None,
 ) -> ImagingResult:
     """Calibrate (unless a grid is given), decode, and reconstruct one raw frame, in one of two modes.
@@ -271,6 +274,9 @@ def reconstruct(
         Wave mode: the depth-dependent anti-aliasing of
         :func:`~.wave_deconvolution.wave_richardson_lucy` (off: sharper against the truth, with the
         lenslet lattice near the native plane; docs/imaging_modes.md).
+    threads : int, optional
+        Threads for numba, BLAS, FFTs and dask's local scheduler (:func:`~napari_vlfe.core.threads.thread_limits`);
+        default :func:`~napari_vlfe.core.threads.default_threads` (the free CPUs; 1 in a dask worker).
 
     References
     ----------

@@ -14,6 +14,7 @@ from napari_vlfe.core.grid import Volume
 from napari_vlfe.core.imaging._projector import back_project_planes, padded_views
 from napari_vlfe.core.imaging.lightfield import LightField
 from napari_vlfe.core.progress import ProgressCallback, report
+from napari_vlfe.core.threads import one_thread_per_task
 
 __all__ = ["focal_stack", "focal_stack_dask"]
 
@@ -44,6 +45,7 @@ def normalised_by_ray_count(plane: np.ndarray, count: np.ndarray, aperture: np.n
     return np.where(valid, plane / np.where(valid, count, 1.0), 0.0)
 
 
+@one_thread_per_task
 def _refocus_block(data, aperture, slope_y, slope_x, d, z_values, y_axis, x_axis) -> np.ndarray:
     """Refocused planes for the given depths on the (y_axis, x_axis) tile; float32 (nz, ny, nx)."""
     planes, counts = back_project_planes(data, aperture, slope_y, slope_x, d, z_values, y_axis, x_axis)

@@ -20,6 +20,7 @@ from napari_vlfe.core.imaging.calibration import LensletGrid
 from napari_vlfe.core.imaging.lightfield import directions_per_lenslet
 from napari_vlfe.core.optics.sampling import OpticalSide
 from napari_vlfe.core.progress import ProgressCallback, report
+from napari_vlfe.core.threads import limits_threads, one_thread_per_task
 
 __all__ = ["open_frames", "reconstruct_series"]
 
@@ -104,6 +105,7 @@ def open_frames(source, *, exclude=()) -> tuple:
     return frames, [f.name for f in files]
 
 
+@one_thread_per_task
 def _fast_frame(raw, side, grid, white, dark, depths, supersample, n_iter):
     from napari_vlfe.core.imaging.pipeline import reconstruct
 
@@ -112,6 +114,7 @@ def _fast_frame(raw, side, grid, white, dark, depths, supersample, n_iter):
     return np.asarray(result.zstack.data, dtype=np.float32)
 
 
+@one_thread_per_task
 def _wave_frame(raw, side, grid, white, dark, setup, n_iter):
     from napari_vlfe.core.imaging.lightfield import decode_lightfield
     from napari_vlfe.core.imaging.raw_io import correct_raw
@@ -123,11 +126,12 @@ def _wave_frame(raw, side, grid, white, dark, setup, n_iter):
     return np.asarray(volume.data, dtype=np.float32)
 
 
+@limits_threads(blas=1)
 def reconstruct_series(frames, side: OpticalSide, lenslet_grid: LensletGrid, out, *, white: np.ndarray,
                        dark: np.ndarray | None = None, depths_um=None, supersample: int | None = None,
                        n_iter: int | None = None, mode: str = "fast", time_interval_s: float | None = None,
                        n_directions: int | None = None, client=None, overwrite: bool = False,
-                       progress: ProgressCallback = None):
+                       threads: int | None = None, progress: ProgressCallback = None):
     """Reconstruct every frame of a series with one calibration into a (T, Z, Y, X) OME-Zarr store.
 
     Parameters
@@ -147,6 +151,9 @@ def reconstruct_series(frames, side: OpticalSide, lenslet_grid: LensletGrid, out
         Time between frames, written as the t axis's scale (1 s when not known).
     client : distributed.Client, optional
         Run on this cluster (the store must be on a file system its workers share).
+    threads : int, optional
+        Threads for numba, BLAS, FFTs and dask's local scheduler (:func:`~napari_vlfe.core.threads.thread_limits`);
+        default :func:`~napari_vlfe.core.threads.default_threads` (the free CPUs; 1 in a dask worker).
 
     Returns
     -------

@@ -32,6 +32,7 @@ from napari_vlfe.core.imaging.lightfield import LightField
 from napari_vlfe.core.imaging.rl import inverse_sensitivity, ratio_floor, richardson_lucy_loop, rl_update
 from napari_vlfe.core.imaging.wave_psf import LightFieldPSF
 from napari_vlfe.core.progress import ProgressCallback, report
+from napari_vlfe.core.threads import current_threads, one_thread_per_task, split_rows
 
 __all__ = ["WaveLightFieldModel", "wave_richardson_lucy", "wave_richardson_lucy_dask", "wave_model", "lit_pixels",
            "observed_pixels", "lateral_sampling_um"]
@@ -161,7 +162,7 @@ class WaveLightFieldModel:
             for rows_from, rows_to in ((slice(c, k), slice(0, k - c)), (slice(0, c), slice(p_t - c, p_t))):
                 for cols_from, cols_to in ((slice(c, k), slice(0, k - c)), (slice(0, c), slice(p_s - c, p_s))):
                     placed[rows_to, cols_to] = kernels[rows_from, cols_from, :, c0:c1]
-            spectra[..., c0:c1] = fft.rfft2(placed, axes=(0, 1), workers=-1)  # complex64
+            spectra[..., c0:c1] = fft.rfft2(placed, axes=(0, 1), workers=current_threads())  # complex64
         del kernels, placed
         self.matrices = spectra.reshape(-1, n_obs, n_cols)
         self.volume_shape = (n_z, self.t_ext * ss, self.s_ext * ss)
@@ -180,16 +181,32 @@ class WaveLightFieldModel:
         x = volume.reshape(n_z, self.t_ext, ss, self.s_ext, ss).transpose(0, 2, 4, 1, 3)
         return x.reshape(n_z * ss * ss, self.t_ext, self.s_ext)
 
+    def _adjoint_products(self, rows: np.ndarray) -> np.ndarray:
+        """``H_f^H r_f`` per frequency f: (F, n_obs) -> (F, Z s^2), frequencies split over the threads."""
+        conj_rows = np.conj(rows)
+        columns = np.empty((rows.shape[0], self.matrices.shape[2]), dtype=np.complex64)
+
+        def products(a, b):  # H^H y = conj(H^T conj(y)): no conjugated copy of the matrices
+            np.matmul(conj_rows[a:b, None, :], self.matrices[a:b], out=columns[a:b, None, :])
+
+        split_rows(products, rows.shape[0])
+        return np.conj(columns, out=columns)
+
     def forward(self, volume: np.ndarray) -> np.ndarray:
         """``H x``: the observed light field (n_obs, T, S) float32 of a volume ``volume_shape``."""
         volume = np.asarray(volume, dtype=np.float32)
         if volume.shape != self.volume_shape:
             raise ValueError(f"volume must have shape {self.volume_shape}, got {volume.shape}")
-        spectra = fft.rfft2(self._phases(volume), s=self.fft_shape, workers=-1)
+        spectra = fft.rfft2(self._phases(volume), s=self.fft_shape, workers=current_threads())
         n_f = spectra.shape[1] * spectra.shape[2]
         columns = spectra.reshape(spectra.shape[0], n_f).T.astype(np.complex64)  # (F, Z s^2)
-        rows = np.matmul(self.matrices, columns[:, :, None])[:, :, 0]  # (F, n_obs)
-        out = fft.irfft2(rows.T.reshape(self.n_obs, *spectra.shape[1:]), s=self.fft_shape, workers=-1)
+        rows = np.empty((n_f, self.n_obs), dtype=np.complex64)  # (F, n_obs)
+
+        def products(a, b):  # one small product per frequency, frequencies split over the threads
+            np.matmul(self.matrices[a:b], columns[a:b, :, None], out=rows[a:b, :, None])
+
+        split_rows(products, n_f)
+        out = fft.irfft2(rows.T.reshape(self.n_obs, *spectra.shape[1:]), s=self.fft_shape, workers=current_threads())
         m, (t, s_) = self.margin, self.n_lenslets
         return np.ascontiguousarray(out[:, m:m + t, m:m + s_], dtype=np.float32)
 
@@ -202,12 +219,11 @@ class WaveLightFieldModel:
         m = self.margin
         padded = np.zeros((self.n_obs, *self.fft_shape), dtype=np.float32)
         padded[:, m:m + t, m:m + s_] = lightfield
-        spectra = fft.rfft2(padded, workers=-1)
+        spectra = fft.rfft2(padded, workers=current_threads())
         n_f = spectra.shape[1] * spectra.shape[2]
         rows = spectra.reshape(self.n_obs, n_f).T.astype(np.complex64)  # (F, n_obs)
-        # H^H y = conj(H^T conj(y)): no conjugated copy of the matrices
-        columns = np.conj(np.matmul(np.conj(rows)[:, None, :], self.matrices)[:, 0, :])  # (F, Z s^2)
-        out = fft.irfft2(columns.T.reshape(columns.shape[1], *spectra.shape[1:]), s=self.fft_shape, workers=-1)
+        columns = self._adjoint_products(rows)  # (F, Z s^2)
+        out = fft.irfft2(columns.T.reshape(columns.shape[1], *spectra.shape[1:]), s=self.fft_shape, workers=current_threads())
         out = out[:, :self.t_ext, :self.s_ext]
         n_z, ss = self.volume_shape[0], self.supersample
         out = out.reshape(n_z, ss, ss, self.t_ext, self.s_ext).transpose(0, 3, 1, 4, 2)
@@ -229,11 +245,11 @@ class WaveLightFieldModel:
             raise ValueError(f"lightfield must have shape {shape} (the extended lattice), got {lightfield.shape}")
         # every voxel of the field of view gathers from lenslets within m of it, all inside the
         # extended lattice, and the FFT length covers that lattice: no wrap-around
-        spectra = fft.rfft2(lightfield, s=self.fft_shape, workers=-1)
+        spectra = fft.rfft2(lightfield, s=self.fft_shape, workers=current_threads())
         n_f = spectra.shape[1] * spectra.shape[2]
         rows = spectra.reshape(self.n_obs, n_f).T.astype(np.complex64)
-        columns = np.conj(np.matmul(np.conj(rows)[:, None, :], self.matrices)[:, 0, :])
-        out = fft.irfft2(columns.T.reshape(columns.shape[1], *spectra.shape[1:]), s=self.fft_shape, workers=-1)
+        columns = self._adjoint_products(rows)
+        out = fft.irfft2(columns.T.reshape(columns.shape[1], *spectra.shape[1:]), s=self.fft_shape, workers=current_threads())
         out = out[:, m:m + t, m:m + s_]
         n_z, ss = self.volume_shape[0], self.supersample
         out = out.reshape(n_z, ss, ss, t, s_).transpose(0, 3, 1, 4, 2)
@@ -369,6 +385,7 @@ def observed_pixels(side, lenslet_grid, n_pixels: int, *, white=None, dark=None)
     return lit_pixels(decode_lightfield(correct_raw(white, dark), lenslet_grid, side, n_pixels))
 
 
+@one_thread_per_task
 def _forward_block(block, model):
     """``H x`` of one tile: its volume with a halo of m lenslets -> the light field of its lenslets."""
     ss, m = model.supersample, model.margin
@@ -378,6 +395,7 @@ def _forward_block(block, model):
     return model.forward(padded)[:, :core[0], :core[1]]
 
 
+@one_thread_per_task
 def _adjoint_block(block, model):
     """``H^T r`` of one tile: the ratio over its lenslets with a halo of m -> its volume."""
     ss, m = model.supersample, model.margin
@@ -387,6 +405,7 @@ def _adjoint_block(block, model):
     return model.adjoint_core(padded)[:, :core[0] * ss, :core[1] * ss]
 
 
+@one_thread_per_task
 def _smooth_block(block, sigmas):
     return _smooth_planes(np.array(block, dtype=np.float32), sigmas)
 

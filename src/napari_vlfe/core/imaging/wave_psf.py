@@ -38,6 +38,7 @@ from scipy import fft, special
 
 from napari_vlfe.core.optics.sampling import OpticalSide
 from napari_vlfe.core.progress import ProgressCallback, report
+from napari_vlfe.core.threads import current_threads
 
 __all__ = ["debye_field", "debye_power", "LightFieldPSF", "wave_lightfield_psf", "psf_extent_lenslets", "MARGIN_LENSLETS"]
 
@@ -193,9 +194,9 @@ def _sensor_image(field_z: np.ndarray, r_table_um: np.ndarray, offset_um: tuple[
     lens = np.exp(-1j * math.pi / (side.wavelength_um * mla.focal_length_um) * local**2)
     field = (field * lens[:, None] * lens[None, :]).astype(np.complex64)
     size = transfer.shape[0]
-    spectrum = fft.fft2(field, s=(size, size), workers=-1)
+    spectrum = fft.fft2(field, s=(size, size), workers=current_threads())
     spectrum *= transfer
-    sensor = fft.ifft2(spectrum, workers=-1)[:width, :width]
+    sensor = fft.ifft2(spectrum, workers=current_threads())[:width, :width]
     intensity = (sensor.real.astype(np.float64) ** 2 + sensor.imag.astype(np.float64) ** 2)
     # integrate over each sensor pixel
     n_sensor = k_lenslets * n_pixels

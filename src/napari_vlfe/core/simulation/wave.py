@@ -37,6 +37,7 @@ from scipy import fft
 from napari_vlfe.core.grid import VolumeGrid
 from napari_vlfe.core.optics.rays import RayBundle, cell_directions, slopes_of_cosines
 from napari_vlfe.core.progress import ProgressCallback, report
+from napari_vlfe.core.threads import current_threads
 
 __all__ = ["wave_illumination", "WINDOW_ZEROS"]
 
@@ -138,7 +139,7 @@ def wave_illumination(grid: VolumeGrid, rays: RayBundle, mask, *, directions_per
                 phase = 2 * np.pi * (z * kz + f_x * centre_x + f_y * centre_y)
                 # the window's sample i sits at (i - n/2) h from its centre: shift by n/2 samples
                 phase -= 2 * np.pi * (f_x * (nx_w // 2) * hx + f_y * (ny_w // 2) * hy)
-                field = fft.ifft2(np.where(passed, spectrum * np.exp(1j * phase), 0.0), workers=-1)
+                field = fft.ifft2(np.where(passed, spectrum * np.exp(1j * phase), 0.0), workers=current_threads())
                 # samples are 1/(h_y h_x) times the field's spectrum density: intensity per area
                 intensity = np.abs(field) ** 2 / (hx * hy) ** 2
                 # a pixel of intensity 1 puts 1/cos(theta) through the plane (before the pupil)

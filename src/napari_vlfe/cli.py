@@ -38,6 +38,8 @@ def _cmd_info(args) -> int:
     from napari_vlfe.core.imaging.raw_io import RAW_SUFFIXES
     from napari_vlfe.core.optics.setup_io import load_setup
 
+    if Path(args.setup).is_dir():
+        return _info_on_folder(Path(args.setup))
     source = _input_file(args.setup, "set-up or raw frame")
     if source.suffix.lower() in RAW_SUFFIXES:
         # a raw frame: its metadata beside it, with the sensor's real size
@@ -60,6 +62,46 @@ def _cmd_info(args) -> int:
         print(setup.description)
         print()
     print(sampling_table_text(setup))
+    return 0
+
+
+def _info_on_folder(folder: Path) -> int:
+    """``info FOLDER``: what ``reconstruct FOLDER`` would use, before it runs."""
+    from napari_vlfe._tables import sampling_table_text
+    from napari_vlfe.core.imaging.pipeline import (
+        DEFAULT_RL_ITERATIONS,
+        DEFAULT_SUPERSAMPLE,
+        DEFAULT_WAVE_ITERATIONS,
+        frames_in_folder,
+        open_raw_lightfield,
+    )
+
+    frames = frames_in_folder(folder)
+    if not frames:
+        raise FileNotFoundError(f"no frames in {folder}: expected images other than the white and dark frames")
+    sample = open_raw_lightfield(frames[0])
+    side = sample.setup.imaging
+    count = sample.n_frames if len(frames) == 1 else len(frames)
+    print(f"{folder}: {count} light-field frame{'s' if count != 1 else ''} "
+          f"({frames[0].name}{' ...' if len(frames) > 1 else ''}, {side.device.width_px} x {side.device.height_px} px)")
+    for key in ("white", "dark"):
+        path = getattr(sample, f"{key}_path")
+        print(f"{key} frame: {path.name}" if path is not None else f"{key} frame: none ({sample.looked_for[key]})")
+    depths = sample.depths_um if sample.depths_um is not None else side.default_depths_um()
+    where = "metadata.txt" if sample.depths_um is not None else "the focusable range at spacing S"
+    print(f"planes: {depths.size} from {depths[0]:g} to {depths[-1]:g} um ({where})")
+    for mode, default_iterations in (("fast", DEFAULT_RL_ITERATIONS), ("wave", DEFAULT_WAVE_ITERATIONS)):
+        supersample = sample.supersample or DEFAULT_SUPERSAMPLE[mode]
+        iterations = sample.iterations or default_iterations
+        print(f"{mode} mode: supersampling {supersample}"
+              f" ({'metadata.txt' if sample.supersample else 'default'}), {iterations} Richardson-Lucy iterations "
+              f"({'metadata.txt max_iter' if sample.iterations else 'default'})")
+    mla = side.microlens_array
+    if mla.sensor_distance_um is not None:
+        print(f"array-to-sensor distance: {mla.sensor_distance_um:g} um (lenslet focal length {mla.focal_length_um:g} um; "
+              "the wave PSF propagates over it)")
+    print()
+    print(sampling_table_text(sample.setup))
     return 0
 
 
@@ -175,28 +217,58 @@ def _cmd_reconstruct(args) -> int:
         raw_path = _input_file(args.raw, "raw frame")
     out = _output_folder(args.out)
     sample = open_raw_lightfield(raw_path, white=args.white, dark=args.dark, setup=args.setup)
-    if sample.white is None:
-        raise FileNotFoundError(f"{sample.looked_for['white']}; pass --white")
+    side = sample.setup.imaging
+    given_grid = _given_grid(args, sample.raw.shape, side)
+    if sample.white is None and given_grid is None:
+        raise FileNotFoundError(f"{sample.looked_for['white']}; pass --white (or a saved grid: --calibration)")
+    psf_path = _psf_option(args)
     notes = []
+    if sample.white is None:
+        notes.append(f"No white frame ({sample.looked_for['white']}): the saved lenslet grid decodes the frame, "
+                     "without flat-field correction.")
     if sample.dark is None:
         notes.append(f"No dark frame: {sample.looked_for['dark']}; reconstructed without dark subtraction.")
-    side = sample.setup.imaging
+    mla = side.microlens_array
+    if mla.sensor_distance_um is not None and mla.sensor_distance_um != mla.focal_length_um:
+        notes.append(f"Array-to-sensor distance {mla.sensor_distance_um:g} um (lenslet focal length "
+                     f"{mla.focal_length_um:g} um): " + ("the wave PSF propagates over it." if args.mode == "wave" else
+                     "the fast mode's ray model takes its directions from the NA, so the distance does not enter it."))
+    if args.iterations is None and sample.iterations is not None:
+        notes.append(f"{sample.iterations} Richardson-Lucy iterations: metadata.txt's max_iter (--iterations to change).")
+        args.iterations = sample.iterations
     depths = given_depths if given_depths is not None else sample.depths_um
     supersample = args.supersample or sample.supersample  # None: the mode's default
     half = side.focusable_range_um() / 2
     if depths is not None and np.any(np.abs(depths) > half * (1 + 1e-9)):
         notes.append(f"Depths reach {np.abs(depths).max():.1f} um, beyond the focusable range +/-{half:.1f} um: "
                      "planes there are refocused from few rays.")
+    many = folder_frames is not None or sample.n_frames > 1
+    if (many or args.tiles or args.workers or args.scheduler) and (psf_path is not None or sample.white is None):
+        raise ValueError("the series and out-of-core reconstructions need " +
+                         ("no --psf (they build the PSF once per run)" if psf_path is not None
+                          else "a white frame (pass --white)"))
     with _cluster(args) as client:
-        if folder_frames is not None or sample.n_frames > 1:
+        if many:
             frames = folder_frames if folder_frames is not None else raw_path
-            return _reconstruct_series(args, sample, frames, depths, supersample, out, notes, client)
+            return _reconstruct_series(args, sample, frames, depths, supersample, out, notes, client, given_grid)
         if client is not None or args.tiles:
-            return _reconstruct_out_of_core(args, sample, raw_path, depths, supersample, out, notes, client)
+            return _reconstruct_out_of_core(args, sample, raw_path, depths, supersample, out, notes, client, given_grid)
+    psf = None
+    if psf_path is not None and psf_path.is_file():
+        from napari_vlfe.core.imaging.wave_psf import load_lightfield_psf
+
+        psf = load_lightfield_psf(psf_path, side=side)
+        notes.append(f"Wave PSF read from {psf_path} (computed before, in {psf.seconds:.1f} s).")
     result = reconstruct(sample.raw, side, white=sample.white, dark=sample.dark, depths_um=depths,
                          supersample=supersample, n_iter=args.iterations, mode=args.mode, allow_outside_range=True,
-                         antialias=not args.no_antialias,
+                         antialias=not args.no_antialias, lenslet_grid=given_grid, psf=psf,
                          progress=None if args.quiet else _tqdm_progress())
+    if psf_path is not None and psf is None:
+        from napari_vlfe.core.imaging.wave_psf import save_lightfield_psf
+
+        save_lightfield_psf(result.psf, psf_path)
+        notes.append(f"Wave PSF saved to {psf_path}: a later reconstruction with the same optics, depths and "
+                     "supersampling reads it (--psf) instead of computing it.")
     supersample, iterations = result.supersample, result.n_iter
     grid = result.lenslet_grid
     save_lenslet_grid(grid, out / "lenslet_grid.json")
@@ -205,9 +277,11 @@ def _cmd_reconstruct(args) -> int:
         write_ome_tiff(result.focal_stack, out / "focal_stack.ome.tif", f"{raw_path.name}: focal stack")
         files.insert(0, "`focal_stack.ome.tif`")
     write_ome_tiff(result.zstack, out / "zstack.ome.tif", f"{raw_path.name}: z-stack ({result.mode} mode)")
-    raw_with_grid(sample.white.astype(np.float32), grid.centres_xy(), grid.pitch_px,
-                  f"{sample.white_path.name} with the fitted lenslet grid", out / "calibration.png",
-                  rotation_deg=grid.rotation_deg)
+    shown, shown_name = ((sample.white, sample.white_path.name) if sample.white is not None
+                         else (sample.raw, raw_path.name))
+    raw_with_grid(shown.astype(np.float32), grid.centres_xy(), grid.pitch_px,
+                  f"{shown_name} with the {'saved' if given_grid is not None else 'fitted'} lenslet grid",
+                  out / "calibration.png", rotation_deg=grid.rotation_deg)
     shown = {"z-stack": result.zstack} if result.focal_stack is None else {"focal stack": result.focal_stack,
                                                                           "z-stack": result.zstack}
     volume_montage(shown, out / "zstack_montage.png",
@@ -216,10 +290,12 @@ def _cmd_reconstruct(args) -> int:
     t = result.timings_s
     lines = [
         f"# Reconstruction of {raw_path.name}", "",
-        f"White frame {sample.white_path.name}" + (f", dark frame {sample.dark_path.name}" if sample.dark is not None
-                                                   else ", no dark frame") + f"; optics from {side.name} side of "
+        (f"White frame {sample.white_path.name}" if sample.white is not None else "No white frame")
+        + (f", dark frame {sample.dark_path.name}" if sample.dark is not None else ", no dark frame")
+        + f"; optics from {side.name} side of "
         f"{'the given set-up' if args.setup else 'the metadata beside the frame'}.", "",
-        f"Lenslet grid: pitch {grid.pitch_x_px:.3f} x {grid.pitch_y_px:.3f} px, rotation {grid.rotation_deg:+.3f} deg, "
+        ("Lenslet grid from " + Path(args.calibration).name + " (calibrated before):" if given_grid is not None
+         else "Lenslet grid:") + f" pitch {grid.pitch_x_px:.3f} x {grid.pitch_y_px:.3f} px, rotation {grid.rotation_deg:+.3f} deg, "
         f"{grid.n_s} x {grid.n_t} lenslets; centroids of {grid.n_lenslets_fitted:,} lenslets within "
         f"{grid.centroid_max_px:.3f} px of the model (99 %: {grid.centroid_p99_px:.3f} px).",
         f"Light field {result.lightfield.shape} (V, U, T, S).",
@@ -240,14 +316,107 @@ def _cmd_reconstruct(args) -> int:
     return 0
 
 
-def _calibrated(sample, out) -> tuple:
+def _cmd_calibrate(args) -> int:
+    """Fit the lenslet grid once per optical set-up: from a white frame, or from a napari-LF ``.lfc``
+    (its optics, its stored dark frame, and the radiometry frame it names, beside it)."""
+    import time
+
+    import numpy as np
+
+    from napari_vlfe._figures import raw_with_grid
+    from napari_vlfe.core.imaging.calibration import calibrate_lenslet_grid, save_lenslet_grid
+    from napari_vlfe.core.imaging.pipeline import setup_beside
+    from napari_vlfe.core.imaging.raw_io import read_lfc, read_raw_image
+
+    source = _input_file(args.white, "white frame or napari-LF .lfc")
+    out = Path(args.out)
+    if out.suffix.lower() != ".json" or out.is_dir():
+        raise ValueError(f"--out must be a .json file for the lenslet grid, got {args.out!r}")
+    _output_folder(str(out.parent) if str(out.parent) else ".")
+    lfc = None
+    if source.suffix.lower() == ".lfc":
+        lfc = read_lfc(source)
+        if not lfc.white_frame_name:
+            raise ValueError(f"{source.name} names no radiometry frame (/geometry calibration_image_filename)")
+        white_path = _input_file(str(source.parent / lfc.white_frame_name), f"radiometry frame {source.name} names")
+        white = read_raw_image(white_path)
+        side = read_lfc(source, device_shape_px=white.shape).setup.imaging
+        dark = lfc.dark_frame if args.dark is None else read_raw_image(_input_file(args.dark, "dark frame"))
+        if dark is not None and dark.shape != white.shape:
+            raise ValueError(f"the dark frame is {dark.shape}; the radiometry frame {white_path.name} is {white.shape}")
+        optics_from = f"the optics of {source.name}"
+    else:
+        white_path = source
+        white = read_raw_image(white_path)
+        setup, metadata = setup_beside(white_path, white.shape, args.setup)
+        side = setup.imaging
+        dark = None
+        if args.dark is not None:
+            dark = read_raw_image(_input_file(args.dark, "dark frame"))
+            if dark.shape != white.shape:
+                raise ValueError(f"the dark frame is {dark.shape}; the white frame is {white.shape}")
+        optics_from = f"the optics of {metadata.name}" if metadata is not None else "the .lfc beside it"
+    start = time.perf_counter()
+    grid = calibrate_lenslet_grid(white, side.lenslet_pitch_px, dark=dark)
+    seconds = time.perf_counter() - start
+    save_lenslet_grid(grid, out)
+    figure = out.with_suffix(".png")
+    raw_with_grid(white.astype(np.float32), grid.centres_xy(), grid.pitch_px, f"{white_path.name} with the fitted "
+                  "lenslet grid", figure, rotation_deg=grid.rotation_deg)
+    print(f"lenslet grid of {white_path.name} ({optics_from}{', dark frame subtracted' if dark is not None else ''}): "
+          f"pitch {grid.pitch_x_px:.3f} x {grid.pitch_y_px:.3f} px, rotation {grid.rotation_deg:+.3f} deg, "
+          f"{grid.n_s} x {grid.n_t} lenslets, centroids within {grid.centroid_max_px:.3f} px of the model "
+          f"(99 %: {grid.centroid_p99_px:.3f} px); {seconds:.2f} s")
+    if lfc is not None:
+        print(f"napari-LF's calibration in {source.name}: pitch {lfc.pitch_x_px:.3f} x {lfc.pitch_y_px:.3f} px, "
+              f"rotation {lfc.rotation_deg:+.3f} deg, {lfc.n_s} x {lfc.n_t} lenslets")
+    print(f"written to {out.resolve()} (figure: {figure.name}); use it with "
+          f"napari-vlfe reconstruct RAW --calibration {out}")
+    return 0
+
+
+def _psf_option(args) -> Path | None:
+    """``--psf``: the wave PSF file to read (if it exists) or to write (if not)."""
+    if not args.psf:
+        return None
+    if args.mode != "wave":
+        raise ValueError("--psf is the wave mode's light-field PSF: give it with --mode wave")
+    path = Path(args.psf)
+    if path.suffix.lower() != ".npz" or path.is_dir():
+        raise ValueError(f"--psf must be a .npz file (read if it exists, written if not), got {args.psf!r}")
+    return path
+
+
+def _given_grid(args, shape, side):
+    """``--calibration``: the saved lenslet grid, checked against the frame and the optics (None without it)."""
+    if not args.calibration:
+        return None
+    from napari_vlfe.core.imaging.calibration import load_lenslet_grid
+
+    path = _input_file(args.calibration, "lenslet grid (--calibration)")
+    if path.suffix.lower() == ".lfc":
+        raise ValueError(f"--calibration takes a lenslet grid JSON; make one from {path.name} first: "
+                         f"napari-vlfe calibrate {path} --out lenslet_grid.json")
+    grid = load_lenslet_grid(path)
+    if tuple(grid.image_shape) not in ((0, 0), tuple(shape)):
+        raise ValueError(f"{path.name} was fitted on a {grid.image_shape[1]} x {grid.image_shape[0]} px frame; "
+                         f"the raw frame is {shape[1]} x {shape[0]} px")
+    nominal = side.lenslet_pitch_px
+    if abs(grid.pitch_px / nominal - 1) > 0.1:
+        raise ValueError(f"{path.name} has a lenslet pitch of {grid.pitch_px:.2f} px; the optics give {nominal:.2f} px "
+                         "(another set-up's calibration?)")
+    return grid
+
+
+def _calibrated(sample, out, grid=None) -> tuple:
     """The lenslet grid fitted on the white frame and saved beside the outputs, and the seconds it took."""
     import time
 
     from napari_vlfe.core.imaging.calibration import calibrate_lenslet_grid, save_lenslet_grid
 
     start = time.perf_counter()
-    grid = calibrate_lenslet_grid(sample.white, sample.setup.imaging.lenslet_pitch_px, dark=sample.dark)
+    if grid is None:
+        grid = calibrate_lenslet_grid(sample.white, sample.setup.imaging.lenslet_pitch_px, dark=sample.dark)
     seconds = time.perf_counter() - start
     save_lenslet_grid(grid, out / "lenslet_grid.json")
     return grid, seconds
@@ -299,7 +468,7 @@ class _cluster:
         return False
 
 
-def _reconstruct_out_of_core(args, sample, raw_path, depths, supersample, out, notes, client) -> int:
+def _reconstruct_out_of_core(args, sample, raw_path, depths, supersample, out, notes, client, grid=None) -> int:
     """One frame in bands and tiles (``reconstruct_chunked``), the z-stack written to OME-Zarr."""
     import time
 
@@ -313,7 +482,7 @@ def _reconstruct_out_of_core(args, sample, raw_path, depths, supersample, out, n
         notes.append(f"The metadata's supersampling {supersample} is not used: the chunked fast mode refocuses one "
                      "voxel per lenslet (supersampling 1).")
         supersample = 1
-    grid, calibrate_s = _calibrated(sample, out)
+    grid, calibrate_s = _calibrated(sample, out, grid)
     tile = (args.tiles, args.tiles) if args.tiles else None
 
     def frame(path, array):
@@ -354,14 +523,14 @@ def _reconstruct_out_of_core(args, sample, raw_path, depths, supersample, out, n
     return 0
 
 
-def _reconstruct_series(args, sample, frames, depths, supersample, out, notes, client=None) -> int:
+def _reconstruct_series(args, sample, frames, depths, supersample, out, notes, client=None, grid=None) -> int:
     """``reconstruct`` on a time series: one calibration, every frame into ``zstack.ome.zarr``."""
     import time
 
     from napari_vlfe.core.imaging.series import reconstruct_series
 
     side = sample.setup.imaging
-    grid, calibrate_s = _calibrated(sample, out)
+    grid, calibrate_s = _calibrated(sample, out, grid)
     start = time.perf_counter()
     store, volume_grid = reconstruct_series(frames, side, grid, out / "zstack.ome.zarr", white=sample.white,
                                             dark=sample.dark, depths_um=depths, supersample=supersample,
@@ -546,7 +715,8 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--version", action="version", version=f"napari-vlfe {__version__}")
     sub = parser.add_subparsers(dest="command", required=True)
     info = sub.add_parser("info", help="print the sampling of both sides of an optical set-up")
-    info.add_argument("setup", help="set-up JSON (napari-vlfe), napari-LF metadata.txt, or a raw frame with its "
+    info.add_argument("setup", help="set-up JSON (napari-vlfe), napari-LF metadata.txt, a folder of frames (what "
+                      "reconstruct would use), or a raw frame with its "
                                     "metadata beside it")
 
     rec = sub.add_parser("reconstruct", help="your own light field: calibrate, decode, refocus, deconvolve")
@@ -555,6 +725,10 @@ def build_parser() -> argparse.ArgumentParser:
     rec.add_argument("--white", help="white (radiometry) frame; default: found beside the raw frame")
     rec.add_argument("--dark", help="dark frame; default: found beside the raw frame")
     rec.add_argument("--setup", help="set-up JSON or napari-LF metadata.txt; default: the one beside the raw frame")
+    rec.add_argument("--calibration", help="a lenslet grid saved before (napari-vlfe calibrate, or a reconstruction's "
+                     "lenslet_grid.json): no calibration, and the white frame becomes optional")
+    rec.add_argument("--psf", help="wave mode: the PSF file (.npz); read when it exists (it must be for the same "
+                     "optics, depths and supersampling), else computed and written there")
     rec.add_argument("--depths", help="planes in um, start:stop:step or a comma list; default: metadata.txt's "
                                       "slices, else spacing S over the focusable range")
     rec.add_argument("--mode", choices=("fast", "wave"), default="fast",
@@ -581,6 +755,17 @@ def build_parser() -> argparse.ArgumentParser:
     _threads_option(rec)
     info.set_defaults(func=_cmd_info)
     rec.set_defaults(func=_cmd_reconstruct)
+    cal = sub.add_parser("calibrate", help="fit the lenslet grid once per set-up: a white frame (or napari-LF .lfc) "
+                         "-> lenslet_grid.json for reconstruct --calibration")
+    cal.add_argument("white", help="the white (radiometry) frame with setup.json, metadata.txt or .lfc beside it, or a "
+                     "napari-LF .lfc (its optics, dark frame and the radiometry frame it names)")
+    cal.add_argument("--dark", help="dark frame (default: none; a .lfc's own)")
+    cal.add_argument("--setup", help="set-up JSON or napari-LF metadata.txt; default: the one beside the frame")
+    cal.add_argument("--out", default="lenslet_grid.json", help="the grid's JSON file (default: lenslet_grid.json); "
+                     "a figure of the fit is written beside it (.png)")
+    _threads_option(cal)
+    cal.set_defaults(func=_cmd_calibrate)
+
     demo = sub.add_parser("demo", help="run the headless pipeline on the shipped sample")
     demo.add_argument("--out", default="out", help="output folder (default: out)")
     demo.add_argument("--quiet", action="store_true", help="no progress bars")

@@ -172,18 +172,25 @@ def single_blas_thread():
 
 def one_thread_per_task(function):
     """Decorate a function dask runs as a task: it runs with one numba and FFT thread (this thread's;
-    BLAS pools are the process's and left to the caller: dask's worker processes start with one)."""
+    BLAS pools are the process's and left to the caller: dask's worker processes start with one).
+
+    numba is limited only where it is loaded: a task whose module uses numba has loaded it with
+    that module, and a worker that never needs it is spared its ~100 MB (the tiled wave mode's
+    memory bound depends on it)."""
     @functools.wraps(function)
     def run(*args, **kwargs):
-        import numba
+        import sys
 
+        numba = sys.modules.get("numba")
         token = _current.set(1)
-        previous = numba.get_num_threads()
-        numba.set_num_threads(1)
+        previous = numba.get_num_threads() if numba is not None else None
+        if numba is not None:
+            numba.set_num_threads(1)
         try:
             return function(*args, **kwargs)
         finally:
-            numba.set_num_threads(previous)
+            if numba is not None:
+                numba.set_num_threads(previous)
             _current.reset(token)
 
     return run

@@ -25,7 +25,7 @@ from napari_vlfe.core.progress import ProgressCallback, report
 from napari_vlfe.core.threads import limits_threads
 
 __all__ = ["DEFAULT_RL_ITERATIONS", "DEFAULT_WAVE_ITERATIONS", "MODES", "ImagingResult", "frames_in_folder", "RawLightField", "reconstruct", "open_raw_lightfield",
-           "find_raw_beside"]
+           "find_raw_beside", "setup_beside"]
 
 #: Chosen from docs/deconvolution_accuracy.md: on the synthetic microsphere sample the error against
 # the truth stops falling between 30 and 100 iterations, while the time grows linearly.
@@ -44,8 +44,8 @@ MODES = ("fast", "wave")
 class RawLightField:
     """A raw frame with its optics and, where found, its white and dark frames.
 
-    ``depths_um`` and ``supersample`` are the reconstruction napari-LF's metadata asks for (None
-    without it); ``looked_for`` says, for a white or dark frame not found, what was searched."""
+    ``depths_um``, ``supersample`` and ``iterations`` are the reconstruction napari-LF's metadata
+    asks for (None without it); ``looked_for`` says, for a white or dark frame not found, what was searched."""
 
     raw: np.ndarray
     setup: OpticalSetup
@@ -56,6 +56,7 @@ class RawLightField:
     dark_path: Path | None = None
     depths_um: np.ndarray | None = None
     supersample: int | None = None
+    iterations: int | None = None  # napari-LF's deconvolve.max_iter
     looked_for: dict = field(default_factory=dict)
     n_frames: int = 1  # a multi-page TIFF of a time series: ``raw`` is its first frame
 
@@ -130,6 +131,39 @@ def _stack_length(path: Path) -> int:
         return 1
 
 
+def setup_beside(path: str | os.PathLike, shape: tuple[int, int], setup=None) -> tuple[OpticalSetup, Path | None]:
+    """The optics of the frame at ``path`` (of ``shape`` pixels): from ``setup`` (``setup.json`` or
+    napari-LF ``metadata.txt``), else the one beside the frame, else a ``.lfc`` file there. Returns
+    (set-up, the metadata file or None for a ``.lfc``); raises ValueError naming what is missing or
+    contradicts the frame."""
+    path = Path(path)
+    folder = path.parent
+    loaded = None
+    metadata = Path(setup) if setup is not None else None
+    if metadata is None:
+        for candidate in ("setup.json", "metadata.txt"):
+            if (folder / candidate).is_file():
+                metadata = folder / candidate
+                break
+    if metadata is not None:
+        loaded = load_setup(metadata, device_shape_px=shape)
+    else:
+        lfcs = sorted(folder.glob("*.lfc"))
+        if lfcs:
+            loaded = read_lfc(lfcs[0], device_shape_px=shape).setup
+    if loaded is None:
+        raise ValueError(
+            f"no optics metadata beside {path.name}: expected setup.json, metadata.txt or a .lfc file in {folder} "
+            "(or pass one)"
+        )
+    if (loaded.imaging.device.height_px, loaded.imaging.device.width_px) != tuple(shape):
+        raise ValueError(
+            f"{path.name} is {shape[1]} x {shape[0]} px but the set-up's camera is "
+            f"{loaded.imaging.device.width_px} x {loaded.imaging.device.height_px} px: contradictory metadata"
+        )
+    return loaded, metadata
+
+
 def open_raw_lightfield(path: str | os.PathLike, *, white=None, dark=None, setup=None) -> RawLightField:
     """Open a raw light-field frame with the metadata and calibration frames beside it.
 
@@ -162,34 +196,13 @@ def open_raw_lightfield(path: str | os.PathLike, *, white=None, dark=None, setup
     else:
         raw = read_raw_image(path)
     folder = path.parent
-    loaded = None
-    metadata = Path(setup) if setup is not None else None
-    if metadata is None:
-        for candidate in ("setup.json", "metadata.txt"):
-            if (folder / candidate).is_file():
-                metadata = folder / candidate
-                break
-    if metadata is not None:
-        loaded = load_setup(metadata, device_shape_px=raw.shape)
-    else:
-        lfcs = sorted(folder.glob("*.lfc"))
-        if lfcs:
-            loaded = read_lfc(lfcs[0], device_shape_px=raw.shape).setup
-    if loaded is None:
-        raise ValueError(
-            f"no optics metadata beside {path.name}: expected setup.json, metadata.txt or a .lfc file in {folder} "
-            "(or pass one)"
-        )
-    if (loaded.imaging.device.height_px, loaded.imaging.device.width_px) != raw.shape:
-        raise ValueError(
-            f"{path.name} is {raw.shape[1]} x {raw.shape[0]} px but the set-up's camera is "
-            f"{loaded.imaging.device.width_px} x {loaded.imaging.device.height_px} px: contradictory metadata"
-        )
+    loaded, metadata = setup_beside(path, raw.shape, setup)
     # napari-LF's metadata.txt also names the frames and the reconstruction, whichever file gave the optics
     napari_lf = metadata if metadata is not None and metadata.name != "setup.json" else folder / "metadata.txt"
     hints = napari_lf_hints(napari_lf) if napari_lf.is_file() else {}
     result = RawLightField(raw=raw, setup=loaded, source=path, depths_um=hints.get("depths_um"),
-                           supersample=hints.get("supersample"), n_frames=n_frames)
+                           supersample=hints.get("supersample"), iterations=hints.get("iterations"),
+                           n_frames=n_frames)
     for key, given, hint_names in (("white", white, _WHITE_HINTS), ("dark", dark, _DARK_HINTS)):
         if given is not None:
             frame_path, missing = Path(given), ""
@@ -240,6 +253,7 @@ def reconstruct(
     n_directions: int | None = None,
     allow_outside_range: bool = False,
     antialias: bool = True,
+    psf=None,
     threads: int | None = None,
     progress: ProgressCallback = None,
 ) -> ImagingResult:
@@ -274,6 +288,10 @@ def reconstruct(
         Wave mode: the depth-dependent anti-aliasing of
         :func:`~.wave_deconvolution.wave_richardson_lucy` (off: sharper against the truth, with the
         lenslet lattice near the native plane; docs/imaging_modes.md).
+    psf : LightFieldPSF, optional
+        Wave mode: the PSF computed or loaded before (:func:`~.wave_psf.load_lightfield_psf`), for
+        these optics, depths and supersampling; by default computed (or taken from this process's
+        cache, :func:`~.wave_psf.wave_lightfield_psf`).
     threads : int, optional
         Threads for numba, BLAS, FFTs and dask's local scheduler (:func:`~napari_vlfe.core.threads.thread_limits`);
         default :func:`~napari_vlfe.core.threads.default_threads` (the free CPUs; 1 in a dask worker).
@@ -318,7 +336,9 @@ def reconstruct(
     timings["decode"] = time.perf_counter() - start
     if mode == "wave":
         return _reconstruct_wave(lightfield, lenslet_grid, side, white, dark, depths_um, supersample, n_iter,
-                                 timings, progress, antialias)
+                                 timings, progress, antialias, psf)
+    if psf is not None:
+        raise ValueError("psf is the wave mode's light-field PSF: the fast mode computes its own (mode='wave' to use it)")
     start = time.perf_counter()
     report(progress, 2, steps, "imaging: refocusing the focal stack")
     stack = focal_stack(lightfield, depths_um, supersample=supersample, allow_outside_range=allow_outside_range)
@@ -333,7 +353,7 @@ def reconstruct(
 
 
 def _reconstruct_wave(lightfield, lenslet_grid, side, white, dark, depths_um, supersample, n_iter, timings, progress,
-                      antialias=True):
+                      antialias=True, psf=None):
     from napari_vlfe.core.imaging.wave_deconvolution import wave_model, wave_richardson_lucy
 
     steps = 4
@@ -341,7 +361,7 @@ def _reconstruct_wave(lightfield, lenslet_grid, side, white, dark, depths_um, su
     start = time.perf_counter()
     report(progress, 2, steps, "imaging: wave-optics light-field PSF")
     psf, model, observed = wave_model(side, lenslet_grid, depths, supersample, lightfield.data.shape[0], white=white,
-                                      dark=dark)
+                                      dark=dark, psf=psf)
     timings["psf"] = time.perf_counter() - start
     start = time.perf_counter()
     report(progress, 3, steps, "imaging: deconvolving the light field (Richardson-Lucy, wave PSF)")

@@ -293,6 +293,7 @@ class LfcCalibration:
     dark_frame: np.ndarray | None
     num_z_slices: int
     um_per_z_slice: float
+    white_frame_name: str = ""  # /geometry calibration_image_filename: the radiometry frame it was fitted on
 
 
 def read_lfc(path: str | os.PathLike, device_shape_px: tuple[int, int] | None = None) -> LfcCalibration:
@@ -387,4 +388,5 @@ def read_lfc(path: str | os.PathLike, device_shape_px: tuple[int, int] | None = 
             reverse_coefficients=reverse, dark_frame=dark,
             num_z_slices=integer(rs, "num_z_slices", "/rayspread", low=0) if "num_z_slices" in rs else 0,
             um_per_z_slice=number(rs, "um_per_z_slice", "/rayspread") if "um_per_z_slice" in rs else 0.0,
+            white_frame_name=str(np.asarray(geo.get("calibration_image_filename", "")).item() or ""),
         )

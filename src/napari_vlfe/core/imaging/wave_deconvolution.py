@@ -360,16 +360,26 @@ def wave_richardson_lucy(lightfield: LightField, psf: LightFieldPSF, n_iter: int
 
 
 def wave_model(side, lenslet_grid, depths_um, supersample: int, n_pixels: int, *, white=None, dark=None,
-               progress: ProgressCallback = None):
+               psf: LightFieldPSF | None = None, progress: ProgressCallback = None):
     """The wave mode's set-up for a calibrated array: (PSF, model, observed pixels).
 
     The PSF of the planes (:func:`~.wave_psf.wave_lightfield_psf`), the pixel positions the white
     frame lights (:func:`lit_pixels` of its decoded light field; the pupil without one) and the
-    operator on the array's T x S lenslets. Computed once per set-up and shared by every frame.
+    operator on the array's T x S lenslets. Computed once per set-up and shared by every frame;
+    ``psf``, one computed or loaded before (:func:`~.wave_psf.load_lightfield_psf`), must be for
+    these optics, pixels, depths and supersampling.
     """
     from napari_vlfe.core.imaging.wave_psf import wave_lightfield_psf
 
-    psf = wave_lightfield_psf(side, n_pixels, depths_um, supersample, progress=progress)
+    if psf is None:
+        psf = wave_lightfield_psf(side, n_pixels, depths_um, supersample, progress=progress)
+    else:
+        depths = np.atleast_1d(np.asarray(depths_um, np.float64))
+        if (psf.side != side or psf.n_pixels != int(n_pixels) or psf.supersample != int(supersample)
+                or psf.depths_um.shape != depths.shape or not np.allclose(psf.depths_um, depths, rtol=0, atol=1e-9)):
+            raise ValueError(f"psf was computed for other optics, pixels ({psf.n_pixels}), supersampling "
+                             f"({psf.supersample}) or depths ({psf.depths_um.size}) than this reconstruction's "
+                             f"({int(n_pixels)} pixels, supersampling {int(supersample)}, {depths.size} depths)")
     observed = observed_pixels(side, lenslet_grid, n_pixels, white=white, dark=dark)
     return psf, WaveLightFieldModel(psf, (lenslet_grid.n_t, lenslet_grid.n_s), observed), observed
 

@@ -30,8 +30,11 @@ pixel. The window covers the geometric blur ``|z| tan(alpha)`` plus ``MARGIN_LEN
 from __future__ import annotations
 
 import math
+import threading
 import time
+from collections import OrderedDict
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 from scipy import fft, special
@@ -40,7 +43,8 @@ from napari_vlfe.core.optics.sampling import OpticalSide
 from napari_vlfe.core.progress import ProgressCallback, report
 from napari_vlfe.core.threads import current_threads
 
-__all__ = ["debye_field", "debye_power", "LightFieldPSF", "wave_lightfield_psf", "psf_extent_lenslets", "MARGIN_LENSLETS"]
+__all__ = ["debye_field", "debye_power", "LightFieldPSF", "wave_lightfield_psf", "psf_extent_lenslets", "MARGIN_LENSLETS",
+           "save_lightfield_psf", "load_lightfield_psf", "clear_psf_cache", "PSF_FORMAT"]
 
 #: lenslets beyond the geometric blur that a window keeps on each side: the diffraction tails
 # of the lenslet aperture and of the objective's focus (a few lambda / NA) fit well inside one
@@ -215,7 +219,8 @@ def _transfer_function(size: int, step_um: float, wavelength_um: float, distance
 
 
 def wave_lightfield_psf(side: OpticalSide, n_pixels: int, depths_um, supersample: int = 3, *,
-                        oversample: int | None = None, progress: ProgressCallback = None) -> LightFieldPSF:
+                        oversample: int | None = None, cache: bool = True,
+                        progress: ProgressCallback = None) -> LightFieldPSF:
     """The light-field PSF of every depth and sub-lenslet offset by scalar diffraction.
 
     Parameters
@@ -230,6 +235,11 @@ def wave_lightfield_psf(side: OpticalSide, n_pixels: int, depths_um, supersample
         s: voxels per lenslet and axis (1 to 8; Broxton et al. use 1 to 5).
     oversample : int, optional
         Field samples per sensor pixel and axis; default the least >= 2 at Nyquist.
+    cache : bool
+        Keep the PSF in this process, by its optics, pixels, depths, supersampling and oversampling
+        (the :data:`PSF_CACHE_ITEMS` newest, at most :data:`PSF_CACHE_BYTES` together): the same
+        call again returns it (read-only) instead of recomputing it. Between sessions:
+        :func:`save_lightfield_psf` and :func:`load_lightfield_psf`.
 
     Returns
     -------
@@ -264,6 +274,47 @@ def wave_lightfield_psf(side: OpticalSide, n_pixels: int, depths_um, supersample
     q = _default_oversample(side, n_pixels) if oversample is None else int(oversample)
     if q < 1:
         raise ValueError(f"oversample must be a positive integer, got {oversample!r}")
+    key = (side, n_pixels, tuple(depths.tolist()), s, q)
+    if cache:
+        with _cache_lock:
+            kept = _psf_cache.get(key)
+            if kept is not None:
+                _psf_cache.move_to_end(key)
+        if kept is not None:
+            report(progress, depths.size, depths.size, "wave PSF: computed before (cached)")
+            return kept
+    psf = _computed_psf(side, n_pixels, depths, s, q, progress)
+    if cache:
+        _keep(key, psf)
+    return psf
+
+
+#: the wave PSFs one process keeps (:func:`wave_lightfield_psf`): the newest few, within a memory bound
+PSF_CACHE_ITEMS = 4
+PSF_CACHE_BYTES = 1 << 30
+_psf_cache: OrderedDict = OrderedDict()
+_cache_lock = threading.Lock()
+
+
+def _keep(key, psf: LightFieldPSF) -> None:
+    if psf.data.nbytes > PSF_CACHE_BYTES:
+        return
+    psf.data.flags.writeable = False  # shared by every later caller
+    with _cache_lock:
+        _psf_cache[key] = psf
+        _psf_cache.move_to_end(key)
+        while len(_psf_cache) > PSF_CACHE_ITEMS or sum(p.data.nbytes for p in _psf_cache.values()) > PSF_CACHE_BYTES:
+            _psf_cache.popitem(last=False)
+
+
+def clear_psf_cache() -> None:
+    """Forget the PSFs this process kept."""
+    with _cache_lock:
+        _psf_cache.clear()
+
+
+def _computed_psf(side: OpticalSide, n_pixels: int, depths: np.ndarray, s: int, q: int,
+                  progress: ProgressCallback) -> LightFieldPSF:
     start = time.perf_counter()
     o, mla = side.objective, side.microlens_array
     half = psf_extent_lenslets(side, depths)
@@ -289,7 +340,7 @@ def wave_lightfield_psf(side: OpticalSide, n_pixels: int, depths_um, supersample
         field_z = fields[iz]
         size = fft.next_fast_len(width)
         if size not in transfers:
-            transfers[size] = _transfer_function(size, step_image_um, side.wavelength_um, mla.focal_length_um)
+            transfers[size] = _transfer_function(size, step_image_um, side.wavelength_um, mla.sensor_distance)
         pad = (k_all - (2 * h + 1)) // 2 * n_pixels
         for a, b in canon:
             image = _sensor_image(field_z, r_table, (offsets[a], offsets[b]), h, side, n_pixels, q, transfers[size])
@@ -312,3 +363,78 @@ def wave_lightfield_psf(side: OpticalSide, n_pixels: int, depths_um, supersample
     out *= np.float32(scale)
     report(progress, depths.size, depths.size, "wave PSF: done")
     return LightFieldPSF(out, depths, s, n_pixels, side, q, time.perf_counter() - start)
+
+
+#: the format name in a saved PSF (``.npz``)
+PSF_FORMAT = "napari-vlfe/wave-psf"
+
+
+def _side_json(side: OpticalSide) -> str:
+    import json
+
+    from napari_vlfe.core.optics.sampling import OpticalSetup
+    from napari_vlfe.core.optics.setup_io import setup_to_dict
+
+    return json.dumps(setup_to_dict(OpticalSetup(imaging=side))["imaging"], sort_keys=True)
+
+
+def save_lightfield_psf(psf: LightFieldPSF, path) -> Path:
+    """Write a wave PSF (``.npz``, atomically) with the optics, pixels, depths and sampling it is for,
+    so that :func:`load_lightfield_psf` can tell whether it fits a later reconstruction."""
+    from napari_vlfe.core.io.atomic import write_atomic
+
+    path = Path(path)
+    if path.suffix.lower() != ".npz":
+        raise ValueError(f"a wave PSF is saved as .npz, got {path.name!r}")
+
+    def write(target: Path) -> None:
+        with open(target, "wb") as f:
+            np.savez(f, format=np.array(PSF_FORMAT), data=psf.data, depths_um=np.asarray(psf.depths_um, np.float64),
+                     supersample=np.int64(psf.supersample), n_pixels=np.int64(psf.n_pixels),
+                     oversample=np.int64(psf.oversample), side=np.array(_side_json(psf.side)),
+                     seconds=np.float64(psf.seconds))
+
+    return write_atomic(path, write)
+
+
+def load_lightfield_psf(path, *, side: OpticalSide | None = None, n_pixels: int | None = None, depths_um=None,
+                        supersample: int | None = None) -> LightFieldPSF:
+    """Read a PSF written by :func:`save_lightfield_psf`; with the reconstruction's optics, pixels,
+    depths or supersampling given, refuse one made for others (ValueError naming what differs)."""
+    import json
+
+    from napari_vlfe.core.optics.setup_io import setup_from_dict
+
+    path = Path(path)
+    try:
+        with np.load(path, allow_pickle=False) as stored:
+            fields = {k: stored[k] for k in stored.files}
+    except (OSError, ValueError) as exc:
+        raise ValueError(f"{path}: not a readable wave PSF (.npz): {exc}") from None
+    if str(fields.get("format", "")) != PSF_FORMAT:
+        raise ValueError(f"{path}: expected format {PSF_FORMAT!r}, got {str(fields.get('format'))!r}")
+    missing = [k for k in ("data", "depths_um", "supersample", "n_pixels", "oversample", "side") if k not in fields]
+    if missing:
+        raise ValueError(f"{path}: missing {', '.join(missing)}")
+    stored_side = setup_from_dict({"imaging": json.loads(str(fields["side"]))}, source=str(path)).imaging
+    psf = LightFieldPSF(np.asarray(fields["data"], np.float32), np.asarray(fields["depths_um"], np.float64),
+                        int(fields["supersample"]), int(fields["n_pixels"]), stored_side, int(fields["oversample"]),
+                        float(fields.get("seconds", 0.0)))
+    if psf.data.ndim != 5 or psf.data.shape[1:3] != (psf.supersample, psf.supersample) or \
+            psf.data.shape[0] != psf.depths_um.size or psf.data.shape[-1] % psf.n_pixels:
+        raise ValueError(f"{path}: PSF data of shape {psf.data.shape} does not fit its {psf.depths_um.size} depths, "
+                         f"supersampling {psf.supersample} and {psf.n_pixels} pixels per lenslet")
+    differs = []
+    if side is not None and _side_json(side) != _side_json(stored_side):
+        differs.append("the optics")
+    if n_pixels is not None and int(n_pixels) != psf.n_pixels:
+        differs.append(f"pixels per lenslet ({psf.n_pixels}, not {int(n_pixels)})")
+    if depths_um is not None:
+        depths = np.atleast_1d(np.asarray(depths_um, np.float64))
+        if depths.shape != psf.depths_um.shape or not np.allclose(depths, psf.depths_um, rtol=0, atol=1e-9):
+            differs.append(f"the depths ({psf.depths_um.size} from {psf.depths_um[0]:g} to {psf.depths_um[-1]:g} um)")
+    if supersample is not None and int(supersample) != psf.supersample:
+        differs.append(f"supersampling ({psf.supersample}, not {int(supersample)})")
+    if differs:
+        raise ValueError(f"{path} was computed for other " + ", ".join(differs) + ": delete it or give another file")
+    return psf

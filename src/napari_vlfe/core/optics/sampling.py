@@ -91,16 +91,30 @@ class MicrolensArray:
         Lenslet pitch m (centre-to-centre distance) in um.
     focal_length_um : float
         Lenslet focal length in um.
+    sensor_distance_um : float, optional
+        Distance from the array to the sensor (napari-LF's ``ulens_focal_distance``); None: the
+        focal length (the sensor in the lenslets' back focal plane). The wave PSF propagates the
+        field over it; the ray model's directions come from the NA and do not depend on it.
     """
 
     pitch_um: float
     focal_length_um: float
+    sensor_distance_um: float | None = None
 
     def __post_init__(self):
         object.__setattr__(self, "pitch_um", _require_positive("microlens_array.pitch_um", self.pitch_um))
         object.__setattr__(
             self, "focal_length_um", _require_positive("microlens_array.focal_length_um", self.focal_length_um)
         )
+        if self.sensor_distance_um is not None:
+            distance = _require_positive("microlens_array.sensor_distance_um", self.sensor_distance_um)
+            # the focal length itself is the default: one set-up, one description
+            object.__setattr__(self, "sensor_distance_um", None if distance == self.focal_length_um else distance)
+
+    @property
+    def sensor_distance(self) -> float:
+        """Array-to-sensor distance (um): ``sensor_distance_um``, else the focal length."""
+        return self.focal_length_um if self.sensor_distance_um is None else self.sensor_distance_um
 
     @property
     def f_number(self) -> float:

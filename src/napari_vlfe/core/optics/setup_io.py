@@ -127,10 +127,12 @@ def _length(value_um: float, unit: str = "um") -> dict:
     return {"value": round(value_um / _LENGTH_TO_UM[unit], 12), "unit": unit}
 
 
-def _build(collector: _Collector, where: str, factory, **kwargs):
-    """Construct an optics object if all its fields were read; record its own validation error."""
-    if any(v is None for v in kwargs.values()):
+def _build(collector: _Collector, where: str, factory, optional=(), **kwargs):
+    """Construct an optics object if all its fields were read (those named in ``optional`` may be
+    None: left to the factory's default); record its own validation error."""
+    if any(v is None for k, v in kwargs.items() if k not in optional):
         return None
+    kwargs = {k: v for k, v in kwargs.items() if v is not None}
     try:
         return factory(**kwargs)
     except ValueError as exc:
@@ -142,7 +144,7 @@ _KNOWN = {
     "": {"format", "version", "imaging", "illumination", "description"},
     "side": {"objective", "microlens_array", "device", "wavelength"},
     "objective": {"magnification", "numerical_aperture", "immersion_index", "tube_lens_focal_length"},
-    "microlens_array": {"pitch", "focal_length"},
+    "microlens_array": {"pitch", "focal_length", "sensor_distance"},
     "device": {"kind", "pixel_pitch", "width_px", "height_px"},
 }
 
@@ -189,6 +191,8 @@ def _side_from_dict(c: _Collector, data: dict, where: str) -> OpticalSide | None
             MicrolensArray,
             pitch_um=c.get(mla, "pitch", w, "length"),
             focal_length_um=c.get(mla, "focal_length", w, "length"),
+            sensor_distance_um=c.get(mla, "sensor_distance", w, "length", required=False),
+            optional=("sensor_distance_um",),
         )
     device = None
     if dev is not None:
@@ -254,7 +258,8 @@ def _side_to_dict(side: OpticalSide) -> dict:
             "immersion_index": o.immersion_index,
             "tube_lens_focal_length": _length(o.tube_lens_focal_length_mm * 1e3, "mm"),
         },
-        "microlens_array": {"pitch": _length(m.pitch_um), "focal_length": _length(m.focal_length_um)},
+        "microlens_array": {"pitch": _length(m.pitch_um), "focal_length": _length(m.focal_length_um),
+                            **({} if m.sensor_distance_um is None else {"sensor_distance": _length(m.sensor_distance_um)})},
         "device": {"kind": d.kind, "pixel_pitch": _length(d.pixel_pitch_um), "width_px": d.width_px, "height_px": d.height_px},
         "wavelength": _length(side.wavelength_nm * 1e-3, "nm"),
     }
@@ -324,6 +329,9 @@ def read_napari_lf_metadata(
     pitch = c.get(cal, "ulens_pitch", w, "length", unit="um")
     pixel = c.get(cal, "pixel_size", w, "length", unit="um")
     focal = c.get(cal, "ulens_focal_length", w, "length", unit="um")
+    # the array-to-sensor distance napari-LF records beside the focal length (the sea urchin's
+    # 2433 um against 2500 um): the wave PSF propagates over it
+    distance = c.get(cal, "ulens_focal_distance", w, "length", unit="um", required=False)
     mag = c.get(cal, "objective_magnification", w, "number")
     na = c.get(cal, "objective_na", w, "number")
     n = c.get(cal, "medium_index", w, "number")
@@ -336,7 +344,8 @@ def read_napari_lf_metadata(
         device_shape_px = (side_px, side_px)
     objective = _build(c, "calibrate", Objective, magnification=mag, numerical_aperture=na, immersion_index=n,
                        tube_lens_focal_length_mm=200.0 if tube_mm is None else tube_mm)
-    mla = _build(c, "calibrate", MicrolensArray, pitch_um=pitch, focal_length_um=focal)
+    mla = _build(c, "calibrate", MicrolensArray, pitch_um=pitch, focal_length_um=focal, sensor_distance_um=distance,
+                 optional=("sensor_distance_um",))
     device = _build(c, "calibrate", PixelDevice, pixel_pitch_um=pixel, width_px=device_shape_px[1],
                     height_px=device_shape_px[0], kind="camera")
     side = None
@@ -351,8 +360,9 @@ def read_napari_lf_metadata(
 
 def napari_lf_hints(path: str | os.PathLike) -> dict:
     """What napari-LF's ``metadata.txt`` says beyond the optics: the file names of the raw, white
-    (radiometry) and dark frames, and the reconstruction's slices, spacing, z centre and
-    supersampling. Missing or malformed entries are left out; an unreadable file gives ``{}``."""
+    (radiometry) and dark frames, and the reconstruction's slices, spacing, z centre, supersampling
+    and iterations (``deconvolve.max_iter``). Missing or malformed entries are left out; an
+    unreadable file gives ``{}``."""
     try:
         data = read_json(Path(path))
     except (OSError, ValueError):
@@ -382,6 +392,11 @@ def napari_lf_hints(path: str | os.PathLike) -> dict:
             hints["supersample"] = supersample
     except (KeyError, TypeError, ValueError):
         pass
+    deconvolve = data.get("deconvolve")
+    if isinstance(deconvolve, dict):
+        value = deconvolve.get("max_iter")
+        if isinstance(value, int) and not isinstance(value, bool) and value >= 1:
+            hints["iterations"] = value
     return hints
 
 

@@ -391,21 +391,13 @@ def _given_grid(args, shape, side):
     """``--calibration``: the saved lenslet grid, checked against the frame and the optics (None without it)."""
     if not args.calibration:
         return None
-    from napari_vlfe.core.imaging.calibration import load_lenslet_grid
+    from napari_vlfe.core.imaging.calibration import check_saved_grid, load_lenslet_grid
 
     path = _input_file(args.calibration, "lenslet grid (--calibration)")
     if path.suffix.lower() == ".lfc":
         raise ValueError(f"--calibration takes a lenslet grid JSON; make one from {path.name} first: "
                          f"napari-vlfe calibrate {path} --out lenslet_grid.json")
-    grid = load_lenslet_grid(path)
-    if tuple(grid.image_shape) not in ((0, 0), tuple(shape)):
-        raise ValueError(f"{path.name} was fitted on a {grid.image_shape[1]} x {grid.image_shape[0]} px frame; "
-                         f"the raw frame is {shape[1]} x {shape[0]} px")
-    nominal = side.lenslet_pitch_px
-    if abs(grid.pitch_px / nominal - 1) > 0.1:
-        raise ValueError(f"{path.name} has a lenslet pitch of {grid.pitch_px:.2f} px; the optics give {nominal:.2f} px "
-                         "(another set-up's calibration?)")
-    return grid
+    return check_saved_grid(load_lenslet_grid(path), shape, side.lenslet_pitch_px, path.name)
 
 
 def _calibrated(sample, out, grid=None) -> tuple:

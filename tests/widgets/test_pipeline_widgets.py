@@ -419,3 +419,29 @@ def test_a_2d_brush_stroke_paints_the_plane_shown_and_the_3d_brush_its_neighbour
         layer.brush_size = 5
         layer.paint((4, 15, 15), 1)
         assert set(np.flatnonzero(layer.data.any(axis=(1, 2)))) == planes, brush_3d
+
+
+def test_calibration_with_a_saved_lenslet_grid_needs_no_white_frame(viewer, qtbot, guv_dir, tmp_path, wait_for):
+    """Step 1 loads a grid saved by ``napari-vlfe calibrate``: a frame with no white frame beside it decodes."""
+    import shutil
+
+    from napari_vlfe.cli import main
+
+    grid_path = tmp_path / "lenslet_grid.json"
+    assert main(["calibrate", str(guv_dir / "Radiometry_GUVExperim1.tif"), "--out", str(grid_path)]) == 0
+    frames = tmp_path / "frames"
+    frames.mkdir()
+    for name in ("Lightfield_GUVExperim1.tif", "metadata.txt"):
+        shutil.copy(guv_dir / name, frames / name)
+    widget = CalibrationWidget(viewer)
+    viewer.window.add_dock_widget(widget)
+    widget.raw_file.value = frames / "Lightfield_GUVExperim1.tif"
+    raw = widget.open_file()
+    widget._start()
+    assert widget.worker is None and "saved lenslet grid" in widget.status.value  # no white frame: said, not run
+    widget.grid_file.value = grid_path
+    widget._start()
+    wait_for(qtbot, widget)
+    assert widget.status.value.startswith("saved grid lenslet_grid.json: pitch 15.3")
+    lightfield = raw.metadata[META]["lightfield"]
+    assert lightfield.data.shape == (15, 15, 28, 28) and np.isfinite(lightfield.data).all()

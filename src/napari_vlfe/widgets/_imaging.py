@@ -55,6 +55,10 @@ class CalibrationWidget(StepWidget):
                                   "Optional: the dark frame, subtracted before calibrating and decoding.")
         self.setup_file = describe(FileEdit(label="set-up file", filter="*.json *.txt", mode="r"),
                                    "Optional: a set-up (setup.json or metadata.txt) that replaces the frame's own.")
+        self.grid_file = describe(FileEdit(label="saved lenslet grid", filter="*.json", mode="r"),
+                                  "Optional: a lenslet grid saved before (napari-vlfe calibrate, or a reconstruction's "
+                                  "lenslet_grid.json) for this set-up: no calibration, and the white frame becomes "
+                                  "optional (without one, no flat-field correction).")
         self.optics = Label(value="")
         self.optics.native.setWordWrap(True)
         self.optics.tooltip = "The optics the calibration uses (edit them in the Set-up tab)."
@@ -65,7 +69,7 @@ class CalibrationWidget(StepWidget):
                                      "Open the decoded 4D light field's views L[v, u] in their own viewer, on the "
                                      "centre view.")
         self.extend([self.raw_file, self.open_button, self.raw_layer, self.white_file, self.dark_file,
-                     self.setup_file, self.optics, self.n_directions])
+                     self.setup_file, self.grid_file, self.optics, self.n_directions])
         self.finish_layout()
         self.append(self.views_button)
         self.views_window = None
@@ -150,15 +154,23 @@ class CalibrationWidget(StepWidget):
         for name, frame in (("white", white), ("dark", dark)):
             if frame is not None and frame.shape != layer.data.shape:
                 raise ValueError(f"the {name} frame is {frame.shape}; the raw frame is {layer.data.shape}")
-        if white is None:
-            raise ValueError(f"no white (radiometry) frame was found beside '{layer.name}'; it is needed to calibrate")
+        grid_path = checked_path(self.grid_file, "saved lenslet grid")
+        saved = None
+        if grid_path is not None:
+            from napari_vlfe.core.imaging.calibration import check_saved_grid, load_lenslet_grid
+
+            saved = check_saved_grid(load_lenslet_grid(grid_path), layer.data.shape, setup.imaging.lenslet_pitch_px,
+                                     grid_path.name)
+        if white is None and saved is None:
+            raise ValueError(f"no white (radiometry) frame was found beside '{layer.name}'; it is needed to calibrate "
+                             "(or choose a saved lenslet grid)")
         raw = np.asarray(layer.data)
         side = setup.imaging
         n_directions = self.n_directions.value or None
 
         def job(progress):
-            progress(0, 2, "calibrating the lenslet grid")
-            grid = calibrate_lenslet_grid(white, side.lenslet_pitch_px, dark=dark)
+            progress(0, 2, "calibrating the lenslet grid" if saved is None else "the saved lenslet grid")
+            grid = saved if saved is not None else calibrate_lenslet_grid(white, side.lenslet_pitch_px, dark=dark)
             progress(1, 2, "decoding the 4D light field")
             lf = decode_lightfield(correct_raw(raw, dark, white), grid, side, n_directions)
             progress(2, 2, "decoded")
@@ -182,7 +194,8 @@ class CalibrationWidget(StepWidget):
                                metadata={META: {"lenslet_grid": grid, "source": source}})
             self._viewer.layers.selection.active = layer
             self.show_optics()
-            self.status.value = (f"pitch {grid.pitch_x_px:.3f} x {grid.pitch_y_px:.3f} px, rotation "
+            self.status.value = (("saved grid " + grid_path.name + ": " if saved is not None else "")
+                                 + f"pitch {grid.pitch_x_px:.3f} x {grid.pitch_y_px:.3f} px, rotation "
                                  f"{grid.rotation_deg:+.3f} deg, lenslet centroids within "
                                  f"{grid.centroid_max_px:.2f} px (99 %: {grid.centroid_p99_px:.2f} px); "
                                  f"light field {lf.data.shape[0]} x {lf.data.shape[1]} directions, "

@@ -645,3 +645,17 @@ def load_lenslet_grid(path: str | os.PathLike) -> LensletGrid:
     if not isinstance(data, dict) or data.get("format") != "napari-vlfe/lenslet-grid":
         raise ValueError(f"{path}: expected format 'napari-vlfe/lenslet-grid', got {data.get('format')!r}")
     return LensletGrid.from_dict(data)
+
+
+def check_saved_grid(grid: LensletGrid, shape, nominal_pitch_px: float, name: str = "the lenslet grid") -> LensletGrid:
+    """A saved grid for a frame of ``shape`` (rows, columns) and optics of ``nominal_pitch_px``:
+    refused (ValueError naming ``name``) when it was fitted on a frame of another size or its pitch
+    is more than 10 % from the optics' (another set-up's calibration)."""
+    shape = tuple(int(v) for v in shape)
+    if tuple(grid.image_shape) not in ((0, 0), shape):
+        raise ValueError(f"{name} was fitted on a {grid.image_shape[1]} x {grid.image_shape[0]} px frame; "
+                         f"the raw frame is {shape[1]} x {shape[0]} px")
+    if abs(grid.pitch_px / nominal_pitch_px - 1) > 0.1:
+        raise ValueError(f"{name} has a lenslet pitch of {grid.pitch_px:.2f} px; the optics give {nominal_pitch_px:.2f} px "
+                         "(another set-up's calibration?)")
+    return grid

@@ -77,8 +77,10 @@ def test_reconstruct_your_own_data_with_napari_lf_metadata(tmp_path, guv_dir):
     with tifffile.TiffFile(out / "zstack.ome.tif") as tif:
         stack = tif.asarray()
         ome = tif.ome_metadata
-    assert stack.shape[0] == 15 and "z from -7.00 to 7.00 um" in report and "supersampling 3" in report
-    d = 100 / 60 / 3  # lenslet pitch in the sample over the supersampling, um
+    # the default (rays) mode works on the lenslet grid: metadata's supersampling is said to be unused
+    assert stack.shape[0] == 15 and "z from -7.00 to 7.00 um" in report and "supersampling 1" in report
+    assert "The metadata's supersampling 3 is not used: the rays mode" in report
+    d = 100 / 60  # lenslet pitch in the sample, um
     import re
 
     size_x = float(re.search(r'PhysicalSizeX="([0-9.eE+-]+)"', ome).group(1))
@@ -116,23 +118,26 @@ def test_reconstruct_in_wave_mode(tmp_path, guv_dir):
     # metadata.txt's supersampling 3 over 28 x 28 lenslets, the depths given
     assert stack.shape == (5, 84, 84)
     assert not (out / "focal_stack.ome.tif").exists()
-    assert "`focal_stack.ome.tif`" not in report and "depth-dependent anti-aliasing" in report
-    plain = tmp_path / "plain"
-    assert main(["reconstruct", str(guv_dir / "Lightfield_GUVExperim1.tif"), "--mode", "wave", "--out", str(plain),
-                 "--quiet", "--iterations", "2", "--depths=-2:2:1", "--no-antialias"]) == 0
-    assert "no anti-aliasing" in (plain / "report.md").read_text()
-    with tifffile.TiffFile(plain / "zstack.ome.tif") as tif:
-        unsmoothed = tif.asarray()
-    assert unsmoothed.shape == stack.shape and unsmoothed.min() >= 0
-    assert not np.allclose(unsmoothed, stack, rtol=1e-3)  # the flag reaches the deconvolution
+    assert "`focal_stack.ome.tif`" not in report and "no anti-aliasing" in report  # the default
+    smoothed = tmp_path / "smoothed"
+    assert main(["reconstruct", str(guv_dir / "Lightfield_GUVExperim1.tif"), "--mode", "wave", "--out", str(smoothed),
+                 "--quiet", "--iterations", "2", "--depths=-2:2:1", "--antialias"]) == 0
+    assert "depth-dependent anti-aliasing every iteration" in (smoothed / "report.md").read_text()
+    with tifffile.TiffFile(smoothed / "zstack.ome.tif") as tif:
+        antialiased = tif.asarray()
+    assert antialiased.shape == stack.shape and antialiased.min() >= 0
+    assert not np.allclose(antialiased, stack, rtol=1e-3)  # the flag reaches the deconvolution
+    assert main(["reconstruct", str(guv_dir / "Lightfield_GUVExperim1.tif"), "--mode", "wave", "--out",
+                 str(tmp_path / "both"), "--antialias", "--no-antialias"]) == 2
 
 
 @pytest.mark.cluster
 @pytest.mark.slow
 def test_fast_mode_out_of_core_on_the_guv_sample(tmp_path, guv_dir):
-    """The default (fast) mode with `--workers 2` on napari-LF's GUV frame, whose metadata asks for
-    supersampling 3: the chunked fast mode refocuses one voxel per lenslet, says so in the report and
-    equals the in-memory reconstruction at supersampling 1 within 1e-5 of the maximum."""
+    """With `--workers 2` the default mode is the fast one (the rays mode runs in memory) on napari-LF's
+    GUV frame, whose metadata asks for supersampling 3: the chunked fast mode refocuses one voxel per
+    lenslet, says so in the report and equals the in-memory fast reconstruction at supersampling 1
+    within 1e-5 of the maximum."""
     import numpy as np
     import tifffile
 
@@ -140,7 +145,8 @@ def test_fast_mode_out_of_core_on_the_guv_sample(tmp_path, guv_dir):
 
     raw = guv_dir / "Lightfield_GUVExperim1.tif"
     common = ["--quiet", "--iterations", "4"]
-    assert main(["reconstruct", str(raw), "--out", str(tmp_path / "whole"), "--supersample", "1", *common]) == 0
+    assert main(["reconstruct", str(raw), "--out", str(tmp_path / "whole"), "--supersample", "1", "--mode", "fast",
+                 *common]) == 0
     out = tmp_path / "workers"
     assert main(["reconstruct", str(raw), "--out", str(out), "--workers", "2", *common]) == 0
     report = (out / "report.md").read_text()
@@ -149,8 +155,10 @@ def test_fast_mode_out_of_core_on_the_guv_sample(tmp_path, guv_dir):
         whole = tif.asarray()
     stored = np.asarray(read_ome_zarr(out / "zstack.ome.zarr").data)
     np.testing.assert_allclose(stored, whole, rtol=0, atol=1e-5 * whole.max())
+    assert "fast mode" in report
     # the user's own choice is refused, not overridden
     assert main(["reconstruct", str(raw), "--out", str(out), "--workers", "2", "--supersample", "2", *common]) == 2
+    assert main(["reconstruct", str(raw), "--out", str(out), "--workers", "2", "--mode", "rays", *common]) == 2
 
 
 @pytest.mark.cluster

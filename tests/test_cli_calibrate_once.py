@@ -154,12 +154,20 @@ def test_metadata_iterations_and_sensor_distance_are_honoured(tmp_path, capsys):
     assert setup.imaging.microlens_array.sensor_distance_um == 2433.0
     assert setup.imaging.microlens_array.focal_length_um == 2500.0
     assert load_setup(save_setup(setup, tmp_path / "setup.json")).imaging == setup.imaging  # kept in setup.json
+    # napari-LF's max_iter counts its own (wave-optics) iterations: the wave mode runs them
     out = tmp_path / "urchin"
     assert main(["reconstruct", str(URCHIN / "light_field.tif"), "--out", str(out), "--quiet", "--depths=-5:5:5",
-                 "--supersample", "1"]) == 0
+                 "--supersample", "1", "--mode", "wave"]) == 0
     report = (out / "report.md").read_text()
-    assert "15 Richardson-Lucy iterations" in report and "metadata.txt's max_iter" in report
-    assert "Array-to-sensor distance 2433 um" in report
+    assert "15 Richardson-Lucy iterations" in report and "metadata.txt's max_iter (--iterations" in report
+    assert "Array-to-sensor distance 2433 um" in report and "the wave PSF propagates over it" in report
+    # ... and the ray modes say why they run their own number
+    out = tmp_path / "urchin_rays"
+    assert main(["reconstruct", str(URCHIN / "light_field.tif"), "--out", str(out), "--quiet", "--depths=-5:5:5"]) == 0
+    report = (out / "report.md").read_text()
+    assert "30 Richardson-Lucy iterations, rays mode" in report
+    assert "metadata.txt's max_iter (15) counts napari-LF's wave-optics iterations" in report
+    assert "The metadata's supersampling 4 is not used" in report
 
 
 def test_the_wave_psf_propagates_over_the_sensor_distance(guv_dir):
@@ -191,4 +199,5 @@ def test_info_on_a_folder_says_what_reconstruct_would_use(capsys):
     assert "white frame: radiometry_frame.tif" in said and "dark frame: dark_frame.tif" in said
     assert "planes: 10 from -22.5 to 22.5 um (metadata.txt)" in said
     assert "wave mode: supersampling 4 (metadata.txt), 15 Richardson-Lucy iterations (metadata.txt max_iter)" in said
+    assert "rays mode (the default): supersampling 1 (default), 30 Richardson-Lucy iterations (default)" in said
     assert "array-to-sensor distance: 2433 um" in said

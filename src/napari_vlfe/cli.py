@@ -69,9 +69,10 @@ def _info_on_folder(folder: Path) -> int:
     """``info FOLDER``: what ``reconstruct FOLDER`` would use, before it runs."""
     from napari_vlfe._tables import sampling_table_text
     from napari_vlfe.core.imaging.pipeline import (
-        DEFAULT_RL_ITERATIONS,
+        DEFAULT_MODE,
         DEFAULT_SUPERSAMPLE,
-        DEFAULT_WAVE_ITERATIONS,
+        MODES,
+        default_iterations,
         frames_in_folder,
         open_raw_lightfield,
     )
@@ -90,12 +91,15 @@ def _info_on_folder(folder: Path) -> int:
     depths = sample.depths_um if sample.depths_um is not None else side.default_depths_um()
     where = "metadata.txt" if sample.depths_um is not None else "the focusable range at spacing S"
     print(f"planes: {depths.size} from {depths[0]:g} to {depths[-1]:g} um ({where})")
-    for mode, default_iterations in (("fast", DEFAULT_RL_ITERATIONS), ("wave", DEFAULT_WAVE_ITERATIONS)):
-        supersample = sample.supersample or DEFAULT_SUPERSAMPLE[mode]
-        iterations = sample.iterations or default_iterations
-        print(f"{mode} mode: supersampling {supersample}"
-              f" ({'metadata.txt' if sample.supersample else 'default'}), {iterations} Richardson-Lucy iterations "
-              f"({'metadata.txt max_iter' if sample.iterations else 'default'})")
+    for mode in MODES:
+        # as reconstruct decides: the rays mode on the lenslet grid, napari-LF's max_iter for its own (wave) solver
+        from_metadata = {"supersample": bool(sample.supersample) and mode != "rays",
+                         "iterations": bool(sample.iterations) and mode == "wave"}
+        supersample = sample.supersample if from_metadata["supersample"] else DEFAULT_SUPERSAMPLE[mode]
+        iterations = sample.iterations if from_metadata["iterations"] else default_iterations(mode)
+        print(f"{mode} mode{' (the default)' if mode == DEFAULT_MODE else ''}: supersampling {supersample} "
+              f"({'metadata.txt' if from_metadata['supersample'] else 'default'}), {iterations} Richardson-Lucy "
+              f"iterations ({'metadata.txt max_iter' if from_metadata['iterations'] else 'default'})")
     mla = side.microlens_array
     if mla.sensor_distance_um is not None:
         print(f"array-to-sensor distance: {mla.sensor_distance_um:g} um (lenslet focal length {mla.focal_length_um:g} um; "
@@ -218,6 +222,13 @@ def _cmd_reconstruct(args) -> int:
     out = _output_folder(args.out)
     sample = open_raw_lightfield(raw_path, white=args.white, dark=args.dark, setup=args.setup)
     side = sample.setup.imaging
+    out_of_core = bool(args.tiles or args.workers or args.scheduler) and not (folder_frames is not None
+                                                                              or sample.n_frames > 1)
+    if args.mode is None:
+        args.mode = "fast" if out_of_core else "rays"
+    elif args.mode == "rays" and out_of_core:
+        raise ValueError("--mode rays runs in memory (one frame, or a series frame by frame): out of core "
+                         "(--tiles, --workers, --scheduler) give --mode fast or wave")
     given_grid = _given_grid(args, sample.raw.shape, side)
     if sample.white is None and given_grid is None:
         raise FileNotFoundError(f"{sample.looked_for['white']}; pass --white (or a saved grid: --calibration)")
@@ -232,12 +243,25 @@ def _cmd_reconstruct(args) -> int:
     if mla.sensor_distance_um is not None and mla.sensor_distance_um != mla.focal_length_um:
         notes.append(f"Array-to-sensor distance {mla.sensor_distance_um:g} um (lenslet focal length "
                      f"{mla.focal_length_um:g} um): " + ("the wave PSF propagates over it." if args.mode == "wave" else
-                     "the fast mode's ray model takes its directions from the NA, so the distance does not enter it."))
+                     f"the {args.mode} mode's ray model takes its directions from the NA, so the distance does not enter it."))
     if args.iterations is None and sample.iterations is not None:
-        notes.append(f"{sample.iterations} Richardson-Lucy iterations: metadata.txt's max_iter (--iterations to change).")
-        args.iterations = sample.iterations
+        if args.mode == "wave":  # napari-LF's own solver: Richardson-Lucy with the wave-optics PSF
+            notes.append(f"{sample.iterations} Richardson-Lucy iterations: metadata.txt's max_iter (--iterations to "
+                         "change).")
+            args.iterations = sample.iterations
+        else:
+            from napari_vlfe.core.imaging.pipeline import default_iterations
+
+            notes.append(f"metadata.txt's max_iter ({sample.iterations}) counts napari-LF's wave-optics iterations; the "
+                         f"{args.mode} mode converges differently and runs its own {default_iterations(args.mode)} "
+                         "(docs/imaging_modes.md; --iterations to change).")
     depths = given_depths if given_depths is not None else sample.depths_um
     supersample = args.supersample or sample.supersample  # None: the mode's default
+    if args.mode == "rays" and args.supersample is None and supersample not in (None, 1):
+        # a hint of napari-LF's metadata, not the user's choice: the rays mode works on the lenslet grid
+        notes.append(f"The metadata's supersampling {supersample} is not used: the rays mode deconvolves on the "
+                     "lenslet grid (--mode wave for finer voxels).")
+        supersample = 1
     half = side.focusable_range_um() / 2
     if depths is not None and np.any(np.abs(depths) > half * (1 + 1e-9)):
         notes.append(f"Depths reach {np.abs(depths).max():.1f} um, beyond the focusable range +/-{half:.1f} um: "
@@ -261,7 +285,7 @@ def _cmd_reconstruct(args) -> int:
         notes.append(f"Wave PSF read from {psf_path} (computed before, in {psf.seconds:.1f} s).")
     result = reconstruct(sample.raw, side, white=sample.white, dark=sample.dark, depths_um=depths,
                          supersample=supersample, n_iter=args.iterations, mode=args.mode, allow_outside_range=True,
-                         antialias=not args.no_antialias, lenslet_grid=given_grid, psf=psf,
+                         antialias=args.antialias, lenslet_grid=given_grid, psf=psf,
                          progress=None if args.quiet else _tqdm_progress())
     if psf_path is not None and psf is None:
         from napari_vlfe.core.imaging.wave_psf import save_lightfield_psf
@@ -302,9 +326,10 @@ def _cmd_reconstruct(args) -> int:
         f"z-stack {z.shape} (Z, Y, X), spacing {z.spacing_um[0]:.3f} x {z.spacing_um[1]:.3f} x {z.spacing_um[2]:.3f} um, "
         f"z from {z.z_um[0]:.2f} to {z.z_um[-1]:.2f} um, supersampling {supersample}, {iterations} Richardson-Lucy "
         f"iterations, {result.mode} mode ("
-        + ("focal stack deconvolved with the ray model's PSF" if result.mode == "fast"
-           else "light field deconvolved with the wave-optics PSF, Broxton et al. 2013"
-           + (", no anti-aliasing" if args.no_antialias else ", depth-dependent anti-aliasing")) + ").",
+        + ({"fast": "focal stack deconvolved with the ray model's PSF, a quick preview",
+            "rays": "light field deconvolved with the ray model"}.get(result.mode)
+           or "light field deconvolved with the wave-optics PSF, Broxton et al. 2013"
+           + (", depth-dependent anti-aliasing every iteration" if args.antialias else ", no anti-aliasing")) + ").",
         "Time: " + ", ".join(f"{k} {v:.2f} s" for k, v in t.items()) + ".", "",
         "Files: " + ", ".join(files) + " (OME-TIFF, physical sizes in um), `lenslet_grid.json`, "
         "`calibration.png`, `zstack_montage.png`.",
@@ -487,7 +512,7 @@ def _reconstruct_out_of_core(args, sample, raw_path, depths, supersample, out, n
                                     dark=None if sample.dark is None else frame(sample.dark_path, sample.dark),
                                     white_stats=white_statistics(sample.white, sample.dark), depths_um=depths,
                                     mode=args.mode, n_iter=args.iterations, supersample=supersample, tile=tile,
-                                    antialias=not args.no_antialias, out=out / "zstack.ome.zarr", client=client,
+                                    antialias=args.antialias, out=out / "zstack.ome.zarr", client=client,
                                     progress=None if args.quiet else _tqdm_progress())
     seconds = time.perf_counter() - start
     z = zstack.grid
@@ -723,17 +748,23 @@ def build_parser() -> argparse.ArgumentParser:
                      "optics, depths and supersampling), else computed and written there")
     rec.add_argument("--depths", help="planes in um, start:stop:step or a comma list; default: metadata.txt's "
                                       "slices, else spacing S over the focusable range")
-    rec.add_argument("--mode", choices=("fast", "wave"), default="fast",
-                     help="fast: focal stack + 3D Richardson-Lucy with the ray PSF (the paper); wave: light-field "
-                          "deconvolution with the wave-optics PSF (Broxton et al. 2013), sharper (default: fast)")
+    rec.add_argument("--mode", choices=("rays", "fast", "wave"),
+                     help="rays (default): the light field deconvolved with the ray model, which separates depths; "
+                          "fast: focal stack + 3D Richardson-Lucy (the paper's Fig. 2), a quick preview that "
+                          "separates depths poorly on thick samples; wave: the light field deconvolved with the "
+                          "wave-optics PSF (Broxton et al. 2013), sharpest and slowest (docs/imaging_modes.md). "
+                          "Out of core (--tiles, --workers, --scheduler) the default is fast")
     rec.add_argument("--supersample", type=_count(1), help="voxels per lenslet; default: metadata.txt's, else 1 (fast) "
                                                      "or 3 (wave)")
-    rec.add_argument("--iterations", type=_count(0), help="Richardson-Lucy iterations (default 30)")
+    rec.add_argument("--iterations", type=_count(0), help="Richardson-Lucy iterations (default: metadata.txt's "
+                     "max_iter, else 30 (fast) or 20 (wave))")
     rec.add_argument("--interval", type=_number(0, above=True, unit=" s"),
                      help="seconds between frames of a series (default 1)")
-    rec.add_argument("--no-antialias", action="store_true",
-                     help="wave mode: no depth-dependent anti-aliasing (sharper, with the lenslet lattice near "
-                          "the native plane; docs/imaging_modes.md)")
+    aliasing = rec.add_mutually_exclusive_group()
+    aliasing.add_argument("--antialias", action="store_true",
+                          help="wave mode: smooth each plane every iteration down to the detail the light field holds "
+                               "at its depth (dims the planes next to the native plane; docs/imaging_modes.md)")
+    aliasing.add_argument("--no-antialias", action="store_true", help="wave mode: no anti-aliasing (the default)")
     rec.add_argument("--tiles", type=_count(1), help="reconstruct one frame out of core: decode in bands, deconvolve in "
                                                "lateral tiles of this many lenslets (wave) or voxels (fast), write "
                                                "zstack.ome.zarr (docs/scaling.md)")

@@ -69,7 +69,7 @@ def _stage_guv_imaging(ctx: DemoContext) -> None:
     from napari_vlfe._figures import perspective_montage, raw_with_grid, volume_montage
     from napari_vlfe.core.imaging.calibration import save_lenslet_grid
     from napari_vlfe.core.imaging.lightfield import perspective_views
-    from napari_vlfe.core.imaging.pipeline import DEFAULT_RL_ITERATIONS, open_raw_lightfield, reconstruct
+    from napari_vlfe.core.imaging.pipeline import open_raw_lightfield, reconstruct
     from napari_vlfe.core.io.volume_io import write_ome_tiff
 
     sample = open_raw_lightfield(sample_data_dir() / "guv" / "Lightfield_GUVExperim1.tif")
@@ -90,10 +90,10 @@ def _stage_guv_imaging(ctx: DemoContext) -> None:
     write_ome_tiff(result.zstack, ctx.out / "guv_zstack.ome.tif", "GUV z-stack")
     # a finer display stack: 1 um planes, 2 pixels per lenslet (as napari-LF's 10-slice example)
     fine = reconstruct(sample.raw, side, white=sample.white, dark=sample.dark, lenslet_grid=grid,
-                       depths_um=np.arange(-7.0, 7.5, 1.0), supersample=2)
+                       depths_um=np.arange(-7.0, 7.5, 1.0), supersample=2, mode="fast")
     write_ome_tiff(fine.zstack, ctx.out / "guv_zstack_fine.ome.tif", "GUV z-stack, 1 um planes")
     volume_montage({"focal stack": fine.focal_stack, "z-stack": fine.zstack}, ctx.out / "guv_zstack_montage.png",
-                   title="GUV: focal stack and Richardson-Lucy z-stack (1 um planes, 2 px per lenslet)")
+                   title="GUV: focal stack and its 3D Richardson-Lucy z-stack (fast mode, 1 um planes, 2 px per lenslet)")
     ctx.state["guv"] = result
     t = result.timings_s
     ctx.section("GUV imaging pipeline (real data)", f"""
@@ -104,7 +104,8 @@ rotation {grid.rotation_deg:+.3f} deg, {grid.n_s} x {grid.n_t} lenslets (napari-
 (99th percentile {grid.centroid_p99_px:.3f} px).
 Light field {result.lightfield.shape} (V, U, T, S); focal stack {result.focal_stack.data.shape} at
 {result.focal_stack.grid.spacing_um[0]:.2f} um spacing (S) over the focusable range; z-stack by
-{DEFAULT_RL_ITERATIONS} Richardson-Lucy iterations.
+{result.n_iter} Richardson-Lucy iterations on the light field with the ray model ({result.mode} mode, the default;
+the montage shows the fast mode's focal-stack deconvolution on finer planes).
 
 Times (s): calibrate {t["calibrate"]:.3f}, decode {t["decode"]:.3f}, refocus {t["refocus"]:.3f}, deconvolve {t["deconvolve"]:.3f}.
 
@@ -126,10 +127,12 @@ def _stage_guv_wave(ctx: DemoContext) -> None:
     # napari-LF's planes for its reference reconstruction of this frame: 10 slices 1 um apart
     depths = np.arange(-4.5, 5.0, 1.0)
     results = {mode: reconstruct(sample.raw, side, white=sample.white, dark=sample.dark, lenslet_grid=grid,
-                                 depths_um=depths, supersample=3, mode=mode) for mode in ("fast", "wave")}
+                                 depths_um=depths, supersample=1 if mode == "rays" else 3, mode=mode)
+               for mode in ("rays", "fast", "wave")}
     write_ome_tiff(results["wave"].zstack, ctx.out / "guv_zstack_wave.ome.tif", "GUV z-stack, wave mode")
     volume_montage({f"{mode} mode": r.zstack for mode, r in results.items()}, ctx.out / "guv_modes_montage.png",
-                   title="GUV: fast mode (focal stack + 3D RL) and wave mode (light-field PSF), 1 um planes")
+                   title="GUV: rays mode (light-field RL, ray model), fast mode (focal stack + 3D RL) and wave mode "
+                         "(light-field PSF), 1 um planes")
     rows = []
     for mode, r in results.items():
         volume, spacing = np.asarray(r.zstack.data), r.zstack.grid.spacing_um
@@ -141,10 +144,12 @@ def _stage_guv_wave(ctx: DemoContext) -> None:
     store, _ = reconstruct_series(frames, side, grid, ctx.out / "guv_series.ome.zarr", white=sample.white,
                                   dark=sample.dark, depths_um=depths, mode="fast", time_interval_s=0.1,
                                   overwrite=True)
-    ctx.section("GUV in both imaging modes, and a time series", """
-The same frame on napari-LF's planes (10 x 1 um), 3 voxels per lenslet, in the fast mode (the paper's
-focal stack and 3D Richardson-Lucy) and the wave mode (Broxton et al. 2013: the light-field PSF by
-scalar diffraction, Richardson-Lucy on the light field; `docs/imaging_modes.md` has the full table):
+    ctx.section("GUV in the three imaging modes, and a time series", """
+The same frame on napari-LF's planes (10 x 1 um) in the rays mode (the default: Richardson-Lucy on the
+light field with the ray model, one voxel per lenslet), the fast mode (the paper's focal stack and 3D
+Richardson-Lucy, 3 voxels per lenslet) and the wave mode (Broxton et al. 2013: the light-field PSF by
+scalar diffraction, Richardson-Lucy on the light field, 3 voxels per lenslet; `docs/imaging_modes.md`
+has the full table):
 
 | mode | membrane FWHM, thinnest plane (um) | axial spot length (um) | seconds (PSF included) |
 |---|---|---|---|

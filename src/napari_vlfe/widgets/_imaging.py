@@ -212,14 +212,17 @@ class ReconstructionWidget(StepWidget):
 
     def __init__(self, viewer: "napari.viewer.Viewer"):
         super().__init__(viewer)
-        from napari_vlfe.core.imaging.pipeline import DEFAULT_RL_ITERATIONS
+        from napari_vlfe.core.imaging.pipeline import DEFAULT_MODE, default_iterations
 
         self.lightfield_layer = LayerChoice(self, "light field", carries("lightfield"),
                                             tooltip="A raw frame decoded in step 1 (its 4D light field).")
-        self.mode = describe(ComboBox(label="mode", value="fast", choices=[
-            ("fast: focal stack + 3D RL", "fast"), ("wave: diffraction PSF, sharper", "wave")]),
-            "fast: synthetic-aperture focal stack deconvolved by 3D Richardson-Lucy (the paper); wave: the "
-            "light-field PSF by scalar diffraction (Broxton 2013), sharper and slower.")
+        self.mode = describe(ComboBox(label="mode", value=DEFAULT_MODE, choices=[
+            ("rays: light-field RL, separates depths", "rays"), ("fast: focal stack + 3D RL, preview", "fast"),
+            ("wave: diffraction PSF, sharpest", "wave")]),
+            "rays (default): the light field deconvolved with the ray model, which puts each structure in its "
+            "plane; fast: the synthetic-aperture focal stack deconvolved by 3D Richardson-Lucy (the paper), a quick "
+            "preview that shows nearly the same picture on every plane of a thick sample; wave: the light-field PSF "
+            "by scalar diffraction (Broxton 2013), sharpest and slowest (docs/imaging_modes.md).")
         self.z_min = describe(FloatSpinBox(label="first depth", value=0.0, min=-10000, max=10000, step=0.5),
                               "Depth of the first plane from the focal plane (+z into the sample).", "um")
         self.z_max = describe(FloatSpinBox(label="last depth", value=0.0, min=-10000, max=10000, step=0.5),
@@ -228,7 +231,7 @@ class ReconstructionWidget(StepWidget):
                            "Distance between planes (the optics' default: the depth of field S).", "um")
         self.supersample = describe(SpinBox(label="voxels per lenslet", value=1, min=1, max=8),
                                     "Lateral voxels per lenslet and axis (wave mode resolves finer than a lenslet).")
-        self.n_iter = describe(SpinBox(label="RL iterations", value=DEFAULT_RL_ITERATIONS, min=0, max=1000),
+        self.n_iter = describe(SpinBox(label="RL iterations", value=default_iterations(DEFAULT_MODE), min=0, max=1000),
                                "Richardson-Lucy iterations (0: the focal stack alone).")
         self.defaults_button = describe(PushButton(text="Depths from the optics"),
                                         "Planes spaced by the depth of field S over the focusable range F.")
@@ -265,15 +268,11 @@ class ReconstructionWidget(StepWidget):
 
     def use_mode_defaults(self, *_):
         """Each mode's own supersampling and iterations (docs/imaging_modes.md)."""
-        from napari_vlfe.core.imaging.pipeline import (
-            DEFAULT_RL_ITERATIONS,
-            DEFAULT_SUPERSAMPLE,
-            DEFAULT_WAVE_ITERATIONS,
-        )
+        from napari_vlfe.core.imaging.pipeline import DEFAULT_SUPERSAMPLE, default_iterations
 
         mode = self.mode.value
         self.supersample.value = DEFAULT_SUPERSAMPLE[mode]
-        self.n_iter.value = DEFAULT_RL_ITERATIONS if mode == "fast" else DEFAULT_WAVE_ITERATIONS
+        self.n_iter.value = default_iterations(mode)
 
     def use_defaults(self, *_):
         layer = self.lightfield_layer.value
@@ -315,6 +314,9 @@ class ReconstructionWidget(StepWidget):
         source = source_name(source_layer)
         depths, supersample, n_iter, mode = self.depths(), self.supersample.value, self.n_iter.value, self.mode.value
         show_stack = self.show_focal_stack.value
+        if mode == "rays" and supersample != 1:
+            raise ValueError("the rays mode deconvolves on the lenslet grid: set voxels per lenslet to 1 (or choose "
+                             "the wave mode for finer voxels)")
 
         def job(progress):
             if mode == "wave":
@@ -325,6 +327,11 @@ class ReconstructionWidget(StepWidget):
                 planes = check_depths(lf, depths, allow_outside_range=False)
                 psf = wave_lightfield_psf(lf.side, lf.data.shape[0], planes, supersample, progress=progress)
                 stack, zstack = None, wave_richardson_lucy(lf, psf, n_iter, progress=progress)
+            elif mode == "rays":
+                from napari_vlfe.core.imaging.ray_deconvolution import ray_richardson_lucy
+
+                stack = focal_stack(lf, depths, supersample=1, progress=progress)
+                zstack = ray_richardson_lucy(lf, stack.grid.z_um, n_iter, allow_outside_range=True, progress=progress)
             else:
                 stack = focal_stack(lf, depths, supersample=supersample, progress=progress)
                 psf = focal_stack_psf(lf, stack.grid, supersample=supersample)

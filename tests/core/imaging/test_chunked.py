@@ -14,7 +14,7 @@ def spheres():
 @pytest.mark.slow
 def test_chunked_pipeline_equals_in_memory(spheres):
     reference = reconstruct(spheres.raw, spheres.side, white=spheres.white, dark=spheres.dark,
-                            lenslet_grid=spheres.lenslet_grid, n_iter=10)
+                            lenslet_grid=spheres.lenslet_grid, n_iter=10, mode="fast")
     focal, zstack = reconstruct_chunked(spheres.raw, spheres.side, spheres.lenslet_grid, white=spheres.white,
                                         dark=spheres.dark, n_iter=10, lenslet_rows_per_chunk=3, tile=(5, 5))
     assert np.allclose(focal.data, reference.focal_stack.data, rtol=1e-4, atol=1e-4 * reference.focal_stack.data.max())
@@ -29,7 +29,7 @@ def test_chunked_reads_dask_frames(spheres):
     focal, zstack = reconstruct_chunked(raw, spheres.side, spheres.lenslet_grid, white=spheres.white,
                                         dark=spheres.dark, n_iter=3)
     reference = reconstruct(spheres.raw, spheres.side, white=spheres.white, dark=spheres.dark,
-                            lenslet_grid=spheres.lenslet_grid, n_iter=3)
+                            lenslet_grid=spheres.lenslet_grid, n_iter=3, mode="fast")
     assert np.allclose(focal.data, reference.focal_stack.data, rtol=1e-4, atol=1e-4 * focal.data.max())
     # the PSF is wider than the 14 x 12-lenslet plane: deconvolved in chunks of planes
     np.testing.assert_allclose(zstack.data, reference.zstack.data, rtol=0, atol=1e-5 * reference.zstack.data.max())

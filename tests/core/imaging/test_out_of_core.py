@@ -215,7 +215,7 @@ def _whole_fast_frame(frame, depths, n_iter):
     reset_peak_memory()
     rest, _ = process_memory_mib()
     zstack = reconstruct(frame.raw, frame.side, white=frame.white, dark=frame.dark, lenslet_grid=frame.lenslet_grid,
-                         depths_um=depths, n_iter=n_iter).zstack.data
+                         depths_um=depths, n_iter=n_iter, mode="fast").zstack.data
     return zstack, process_memory_mib()[1] - rest
 
 

@@ -133,9 +133,17 @@ def test_guv_wave_mode_is_as_sharp_as_napari_lf(guv_wave, napari_lf_reference):
     ref_thinnest = thinnest_membrane_fwhm(ref, (1.0, ref_dx, ref_dx))
     assert thinnest <= 1.1 * ref_thinnest
     assert axial_spot_length(volume, grid.spacing_um) <= 1.1 * axial_spot_length(ref, (1.0, ref_dx, ref_dx))
-    # the lenslet lattice is no stronger than in napari-LF's volume, plane by plane at its worst
-    assert max(lattice_artefact(p, 3) for p in volume) <= max(lattice_artefact(p, 4) for p in ref)
-    assert projection_correlation(volume, dx, ref, ref_dx) > 0.9
+    # the planes next to the native plane keep napari-LF's peak profile: each plane's peak as a share
+    # of the stack's within 25 % of napari-LF's (per-iteration anti-aliasing, the old default, left
+    # them at a fifth of it)
+    share = volume.reshape(10, -1).max(axis=1) / volume.max()
+    ref_share = ref.reshape(10, -1).max(axis=1) / ref.max()
+    for plane in (4, 5):  # z = -0.5 and +0.5 um
+        assert share[plane] == pytest.approx(ref_share[plane], rel=0.25), (share, ref_share)
+    # without anti-aliasing the lenslet lattice shows a little more than in napari-LF's volume
+    # (docs/imaging_modes.md): at its worst plane within 1.3x of napari-LF's worst
+    assert max(lattice_artefact(p, 3) for p in volume) <= 1.3 * max(lattice_artefact(p, 4) for p in ref)
+    assert projection_correlation(volume, dx, ref, ref_dx) > 0.95
 
 
 def test_guv_wave_mode_has_no_bright_frame(guv_wave):

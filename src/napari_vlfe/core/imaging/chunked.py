@@ -111,7 +111,7 @@ def reconstruct_chunked(
     lenslet_rows_per_chunk: int = 8,
     tile: tuple[int, int] | None = None,
     white_stats: tuple[float, float] | None = None,
-    antialias: bool = True,
+    antialias: bool = False,
     out=None,
     client=None,
     threads: int | None = None,
@@ -156,16 +156,12 @@ def reconstruct_chunked(
     import dask.array as da
 
     from napari_vlfe.core.cluster import current_client
-    from napari_vlfe.core.imaging.pipeline import (
-        DEFAULT_RL_ITERATIONS,
-        DEFAULT_SUPERSAMPLE,
-        DEFAULT_WAVE_ITERATIONS,
-        MODES,
-    )
+    from napari_vlfe.core.imaging.pipeline import DEFAULT_SUPERSAMPLE, default_iterations
 
     client = current_client(client)
-    if mode not in MODES:
-        raise ValueError(f"mode must be one of {MODES}, got {mode!r}")
+    if mode not in ("fast", "wave"):
+        raise ValueError(f"mode must be 'fast' or 'wave' out of core, got {mode!r} (the rays mode runs in memory: "
+                         "reconstruct(), or a series frame by frame)")
     if raw.ndim != 2:
         raise ValueError(f"raw must be a 2D frame (H, W), got shape {raw.shape}")
     if lenslet_grid.image_shape not in ((0, 0), tuple(raw.shape)):
@@ -174,7 +170,7 @@ def reconstruct_chunked(
         raise ValueError(f"lenslet_rows_per_chunk must be a positive integer, got {lenslet_rows_per_chunk!r}")
     if mode == "wave" and white is None:
         raise ValueError("white: wave mode needs the white frame (its lit pixels and normalisation)")
-    n_iter = (DEFAULT_RL_ITERATIONS if mode == "fast" else DEFAULT_WAVE_ITERATIONS) if n_iter is None else int(n_iter)
+    n_iter = default_iterations(mode) if n_iter is None else int(n_iter)
     supersample = DEFAULT_SUPERSAMPLE[mode] if supersample is None else int(supersample)
     n = directions_per_lenslet(lenslet_grid, n_directions)
     n_t = lenslet_grid.n_t

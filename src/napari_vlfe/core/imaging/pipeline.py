@@ -24,20 +24,34 @@ from napari_vlfe.core.optics.setup_io import load_setup
 from napari_vlfe.core.progress import ProgressCallback, report
 from napari_vlfe.core.threads import limits_threads
 
-__all__ = ["DEFAULT_RL_ITERATIONS", "DEFAULT_WAVE_ITERATIONS", "MODES", "ImagingResult", "frames_in_folder", "RawLightField", "reconstruct", "open_raw_lightfield",
+__all__ = ["DEFAULT_MODE", "DEFAULT_RAY_ITERATIONS", "DEFAULT_RL_ITERATIONS", "DEFAULT_WAVE_ITERATIONS", "MODES",
+           "default_iterations", "ImagingResult", "frames_in_folder", "RawLightField", "reconstruct", "open_raw_lightfield",
            "find_raw_beside", "setup_beside"]
 
 #: Chosen from docs/deconvolution_accuracy.md: on the synthetic microsphere sample the error against
 # the truth stops falling between 30 and 100 iterations, while the time grows linearly.
 DEFAULT_RL_ITERATIONS = 30
-#: Chosen from docs/imaging_modes.md: on GUV the membrane FWHM reaches napari-LF's (15 iterations of
-# its own) by 30 iterations; beyond, the lattice artefact passes napari-LF's and the correlation
-# with its volume falls (noise grows into specks).
-DEFAULT_WAVE_ITERATIONS = 30
-# voxels per lenslet and axis of each mode by default (wave: Broxton et al. use 3 to 5)
-DEFAULT_SUPERSAMPLE = {"fast": 1, "wave": 3}
-#: "fast": focal stack and 3D Richardson-Lucy (the paper); "wave": wave-optics light-field deconvolution
-MODES = ("fast", "wave")
+#: Chosen from docs/imaging_modes.md (no anti-aliasing, the default): on GUV, 20 iterations keep the
+# planes beside the native plane within 15 % of napari-LF's peak profile (its own 15 iterations)
+# with the membrane at 1.2 um; 30 sharpen the membrane past napari-LF's but dim those planes by a
+# quarter, and the correlation with its volume falls (noise grows into specks).
+DEFAULT_WAVE_ITERATIONS = 20
+#: Chosen from docs/imaging_modes.md: on the sea urchin the depth separation (planes two or more
+# apart, their mean correlation) falls from 0.90 at 10 iterations to 0.83 at 30, past the wave mode's.
+DEFAULT_RAY_ITERATIONS = 30
+# voxels per lenslet and axis of each mode by default (wave: Broxton et al. use 3 to 5; rays: the
+# lenslet grid, on which its projectors are exact transposes)
+DEFAULT_SUPERSAMPLE = {"rays": 1, "fast": 1, "wave": 3}
+#: "rays" (the default): the light field deconvolved with the ray model; "fast": focal stack and 3D
+#: Richardson-Lucy (the paper's Fig. 2; a quick preview, it separates depths poorly on thick
+#: samples); "wave": the light field deconvolved with the wave-optics PSF (sharpest, slowest)
+MODES = ("rays", "fast", "wave")
+DEFAULT_MODE = "rays"
+
+
+def default_iterations(mode: str) -> int:
+    """Each mode's Richardson-Lucy iterations by default (docs/imaging_modes.md)."""
+    return {"rays": DEFAULT_RAY_ITERATIONS, "fast": DEFAULT_RL_ITERATIONS, "wave": DEFAULT_WAVE_ITERATIONS}[mode]
 
 
 @dataclass
@@ -249,18 +263,23 @@ def reconstruct(
     depths_um=None,
     supersample: int | None = None,
     n_iter: int | None = None,
-    mode: str = "fast",
+    mode: str = DEFAULT_MODE,
     n_directions: int | None = None,
     allow_outside_range: bool = False,
-    antialias: bool = True,
+    antialias: bool = False,
     psf=None,
     threads: int | None = None,
     progress: ProgressCallback = None,
 ) -> ImagingResult:
-    """Calibrate (unless a grid is given), decode, and reconstruct one raw frame, in one of two modes.
+    """Calibrate (unless a grid is given), decode, and reconstruct one raw frame, in one of three modes.
 
+    * ``"rays"`` (default): refocus a focal stack (kept, to look at), and deconvolve the light field
+      itself with the ray model's projector (:mod:`.ray_deconvolution`): the views' parallax places
+      each structure in its plane (sea urchin: planes two or more apart correlate 0.83, against 0.96
+      for the fast mode; docs/imaging_modes.md);
     * ``"fast"`` (the paper's Fig. 2): refocus a focal stack, deconvolve it in 3D with the ray
-      model's shift-invariant focal-stack PSF;
+      model's shift-invariant focal-stack PSF; a quick preview, which on a thick sample shows
+      nearly the same picture on every plane;
     * ``"wave"`` (Broxton et al. 2013): compute the light-field PSF by scalar diffraction and
       deconvolve the light field itself (:mod:`.wave_deconvolution`); sharper, about as fast on
       small frames, and its memory grows with depths x supersample^2 x pixels.
@@ -277,17 +296,16 @@ def reconstruct(
     depths_um : array_like, optional
         Planes (um); default spacing S over the focusable range F.
     supersample : int, optional
-        Voxels per lenslet and axis; default 1 (fast) or 3 (wave).
+        Voxels per lenslet and axis; default 1 (rays, fast; rays takes no other) or 3 (wave).
     n_iter : int, optional
-        Richardson-Lucy iterations; default ``DEFAULT_RL_ITERATIONS`` (fast) or
-        ``DEFAULT_WAVE_ITERATIONS`` (wave).
-    mode : {"fast", "wave"}
+        Richardson-Lucy iterations; default :func:`default_iterations` of the mode.
+    mode : {"rays", "fast", "wave"}
     allow_outside_range : bool
         Refocus beyond the focusable range F/2 without raising (fast mode).
     antialias : bool
         Wave mode: the depth-dependent anti-aliasing of
-        :func:`~.wave_deconvolution.wave_richardson_lucy` (off: sharper against the truth, with the
-        lenslet lattice near the native plane; docs/imaging_modes.md).
+        :func:`~.wave_deconvolution.wave_richardson_lucy`, applied every iteration (off by default:
+        it dims the planes next to the native plane far below napari-LF's; docs/imaging_modes.md).
     psf : LightFieldPSF, optional
         Wave mode: the PSF computed or loaded before (:func:`~.wave_psf.load_lightfield_psf`), for
         these optics, depths and supersampling; by default computed (or taken from this process's
@@ -318,8 +336,13 @@ def reconstruct(
         raise ValueError(f"mode must be one of {MODES}, got {mode!r}")
     if supersample is None:
         supersample = DEFAULT_SUPERSAMPLE[mode]
+    if mode == "rays" and supersample != 1:
+        raise ValueError(f"the rays mode deconvolves on the lenslet grid: supersample must be 1, got {supersample!r} "
+                         "(finer voxels: mode='wave')")
     if n_iter is None:
-        n_iter = DEFAULT_RL_ITERATIONS if mode == "fast" else DEFAULT_WAVE_ITERATIONS
+        n_iter = default_iterations(mode)
+    if psf is not None and mode != "wave":
+        raise ValueError(f"psf is the wave mode's light-field PSF: the {mode} mode needs none (mode='wave' to use it)")
     timings = {}
     steps = 4
     start = time.perf_counter()
@@ -337,12 +360,19 @@ def reconstruct(
     if mode == "wave":
         return _reconstruct_wave(lightfield, lenslet_grid, side, white, dark, depths_um, supersample, n_iter,
                                  timings, progress, antialias, psf)
-    if psf is not None:
-        raise ValueError("psf is the wave mode's light-field PSF: the fast mode computes its own (mode='wave' to use it)")
     start = time.perf_counter()
     report(progress, 2, steps, "imaging: refocusing the focal stack")
     stack = focal_stack(lightfield, depths_um, supersample=supersample, allow_outside_range=allow_outside_range)
     timings["refocus"] = time.perf_counter() - start
+    if mode == "rays":
+        from napari_vlfe.core.imaging.ray_deconvolution import ray_richardson_lucy
+
+        start = time.perf_counter()
+        report(progress, 3, steps, "imaging: deconvolving the light field (Richardson-Lucy, ray model)")
+        zstack = ray_richardson_lucy(lightfield, stack.grid.z_um, n_iter, allow_outside_range=True)
+        timings["deconvolve"] = time.perf_counter() - start
+        report(progress, steps, steps, "imaging: done")
+        return ImagingResult(lenslet_grid, lightfield, stack, None, zstack, timings, "rays", int(n_iter), 1)
     start = time.perf_counter()
     report(progress, 3, steps, "imaging: deconvolving (Richardson-Lucy)")
     psf = focal_stack_psf(lightfield, stack.grid, supersample=supersample)
@@ -353,7 +383,7 @@ def reconstruct(
 
 
 def _reconstruct_wave(lightfield, lenslet_grid, side, white, dark, depths_um, supersample, n_iter, timings, progress,
-                      antialias=True, psf=None):
+                      antialias=False, psf=None):
     from napari_vlfe.core.imaging.wave_deconvolution import wave_model, wave_richardson_lucy
 
     steps = 4

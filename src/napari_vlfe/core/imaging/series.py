@@ -106,11 +106,12 @@ def open_frames(source, *, exclude=()) -> tuple:
 
 
 @one_thread_per_task
-def _fast_frame(raw, side, grid, white, dark, depths, supersample, n_iter):
+def _fast_frame(raw, side, grid, white, dark, depths, supersample, n_iter, mode="fast"):
+    """One frame in a ray-model mode ("fast" or "rays"): the in-memory pipeline's."""
     from napari_vlfe.core.imaging.pipeline import reconstruct
 
     result = reconstruct(np.asarray(raw), side, lenslet_grid=grid, white=white, dark=dark, depths_um=depths,
-                         supersample=supersample, n_iter=n_iter, mode="fast", allow_outside_range=True)
+                         supersample=supersample, n_iter=n_iter, mode=mode, allow_outside_range=True)
     return np.asarray(result.zstack.data, dtype=np.float32)
 
 
@@ -129,7 +130,7 @@ def _wave_frame(raw, side, grid, white, dark, setup, n_iter):
 @limits_threads(blas=1)
 def reconstruct_series(frames, side: OpticalSide, lenslet_grid: LensletGrid, out, *, white: np.ndarray,
                        dark: np.ndarray | None = None, depths_um=None, supersample: int | None = None,
-                       n_iter: int | None = None, mode: str = "fast", time_interval_s: float | None = None,
+                       n_iter: int | None = None, mode: str = "rays", time_interval_s: float | None = None,
                        n_directions: int | None = None, client=None, overwrite: bool = False,
                        threads: int | None = None, progress: ProgressCallback = None):
     """Reconstruct every frame of a series with one calibration into a (T, Z, Y, X) OME-Zarr store.
@@ -168,12 +169,7 @@ def reconstruct_series(frames, side: OpticalSide, lenslet_grid: LensletGrid, out
     import dask
     import dask.array as da
 
-    from napari_vlfe.core.imaging.pipeline import (
-        DEFAULT_RL_ITERATIONS,
-        DEFAULT_SUPERSAMPLE,
-        DEFAULT_WAVE_ITERATIONS,
-        MODES,
-    )
+    from napari_vlfe.core.imaging.pipeline import DEFAULT_SUPERSAMPLE, MODES, default_iterations
     from napari_vlfe.core.io.ome_zarr import write_ome_zarr
 
     if mode not in MODES:
@@ -181,7 +177,9 @@ def reconstruct_series(frames, side: OpticalSide, lenslet_grid: LensletGrid, out
     if white is None:
         raise ValueError("white: the series' white (radiometry) frame is needed to normalise its frames")
     supersample = DEFAULT_SUPERSAMPLE[mode] if supersample is None else int(supersample)
-    n_iter = (DEFAULT_RL_ITERATIONS if mode == "fast" else DEFAULT_WAVE_ITERATIONS) if n_iter is None else int(n_iter)
+    n_iter = default_iterations(mode) if n_iter is None else int(n_iter)
+    if mode == "rays" and supersample != 1:
+        raise ValueError(f"the rays mode deconvolves on the lenslet grid: supersample must be 1, got {supersample}")
     stack, names = open_frames(frames)
     if tuple(stack.shape[1:]) != tuple(np.shape(white)):
         raise ValueError(f"frames are {tuple(stack.shape[1:])} px but the white frame is {np.shape(white)}")
@@ -200,7 +198,7 @@ def reconstruct_series(frames, side: OpticalSide, lenslet_grid: LensletGrid, out
         return [dask.delayed(v) for v in values]
 
     # one frame's volume grid follows from the calibration and the mode, before any frame is read
-    if mode == "fast":
+    if mode in ("fast", "rays"):
         from napari_vlfe.core.imaging.lightfield import LightField
         from napari_vlfe.core.imaging.refocus import check_depths
         from napari_vlfe.core.optics.rays import pupil_mask
@@ -211,7 +209,7 @@ def reconstruct_series(frames, side: OpticalSide, lenslet_grid: LensletGrid, out
         grid = geometry.lateral_grid(depths, supersample)
         shared = share(side, lenslet_grid, white, dark)
         task = dask.delayed(_fast_frame, pure=True)
-        volumes = [task(stack[t], *shared, depths, supersample, n_iter) for t in range(stack.shape[0])]
+        volumes = [task(stack[t], *shared, depths, supersample, n_iter, mode) for t in range(stack.shape[0])]
     else:
         from napari_vlfe.core.imaging.wave_deconvolution import wave_model, wave_volume_grid
 

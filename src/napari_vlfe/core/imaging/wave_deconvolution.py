@@ -284,7 +284,7 @@ def _smooth_planes(volume: np.ndarray, sigmas) -> np.ndarray:
 
 def wave_richardson_lucy(lightfield: LightField, psf: LightFieldPSF, n_iter: int = 15, *,
                          observed: np.ndarray | None = None, extend: bool = True, white_corrected: bool = True,
-                         antialias: bool = True, model: WaveLightFieldModel | None = None,
+                         antialias: bool = False, model: WaveLightFieldModel | None = None,
                          progress: ProgressCallback = None) -> Volume:
     """Deconvolve a light field into a volume with the wave-optics PSF (Richardson-Lucy).
 
@@ -304,7 +304,10 @@ def wave_richardson_lucy(lightfield: LightField, psf: LightFieldPSF, n_iter: int
         After each update, smooth every plane with a Gaussian whose FWHM makes up the difference
         between the voxel and :func:`lateral_sampling_um` at its depth (no smoothing where the light
         field samples finer than the voxels): detail the data cannot hold is not invented, which is
-        what shows as the lenslet lattice near the native plane.
+        what shows as the lenslet lattice near the native plane. Off by default: smoothing every
+        iteration compounds (k iterations blur by about sqrt(k) sigma), so the planes next to the
+        native plane lose most of their peak (GUV, 30 iterations: 0.05 of the stack's peak where
+        napari-LF's reconstruction has 0.27-0.32; docs/imaging_modes.md).
     model : WaveLightFieldModel, optional
         A model built before (its spectra are the set-up cost).
     progress : callable, optional
@@ -429,7 +432,7 @@ def _even_chunks(n: int, most: int) -> tuple[int, ...]:
 
 def wave_richardson_lucy_dask(lightfield: LightField, psf: LightFieldPSF, n_iter: int = 15, *,
                               observed: np.ndarray | None = None, extend: bool = True, white_corrected: bool = True,
-                              antialias: bool = True, progress: ProgressCallback = None, tile_lenslets=(32, 32),
+                              antialias: bool = False, progress: ProgressCallback = None, tile_lenslets=(32, 32),
                               client=None) -> Volume:
     """:func:`wave_richardson_lucy` over lateral tiles of the lenslet lattice with dask: the same
     keywords (but ``model``, a whole frame's operator, which tiles do not use) and the same result.

@@ -1,9 +1,11 @@
-"""Lenslet calibration on real arrays: how far the lenslet centroids lie from each model, and its cost.
+"""Lenslet calibration on real arrays: how far each model is from the lenslets, measured on the fit's
+centroids and independently by the lenslet images' edges, and its cost.
 
-For napari-LF's GUV frame (shipped sample) and its distorted sea-urchin frame (``tests/data``):
-a straight lattice, the lattice plus a cubic warp, and the default (cubic warp plus the local
-correction), each with the largest and the 99th-percentile centroid deviation, the time and the
-traced peak memory. Run: ``.venv/bin/python -m benchmarks.calibration`` (writes docs/calibration.md
+For napari-LF's GUV frame (shipped sample), its distorted sea-urchin frame (``tests/data``) and the
+sea urchin with black borders: a straight lattice, the lattice plus a cubic warp, and the default
+(cubic warp plus the local correction), with the lenslets classed (measured, cut, shaded), the
+largest and 99th-percentile deviations, the time and the traced peak memory; and the edge measure's
+own error on synthetic lattices of known centres. Run: ``.venv/bin/python -m benchmarks.calibration`` (writes docs/calibration.md
 and docs/calibration_deviation.png).
 """
 
@@ -14,10 +16,11 @@ from pathlib import Path
 import numpy as np
 import tifffile
 
-from napari_vlfe._figures import _pyplot, save_figure
+from napari_vlfe._figures import lenslet_deviation_map
 from napari_vlfe._paths import sample_data_dir
 from napari_vlfe._tables import format_markdown_table
-from napari_vlfe.core.imaging.calibration import calibrate_lenslet_grid, lenslet_centroids
+from napari_vlfe.core.imaging.calibration import calibrate_lenslet_grid
+from napari_vlfe.core.imaging.lenslet_quality import lenslet_quality
 from napari_vlfe.core.io.atomic import write_text_atomic
 
 from ._common import DOCS, machine, measure
@@ -41,113 +44,112 @@ def frames():
     return out
 
 
-def deviation_map(white, dark, grid):
-    image = np.clip(white.astype(np.float64) - dark, 0, None)
-    centroids, mass, whole = lenslet_centroids(image, grid)
-    good = whole & (mass > 0)
-    lit = good & (mass > 0.5 * np.median(mass[good]))
-    distance = np.hypot(*(centroids - grid.centres_xy()).transpose(2, 0, 1))
-    return np.where(lit, distance, np.nan)
+def _with_black_borders(white, dark, columns=15):
+    """The frame with ``columns`` black columns each side: a camera wider than its image circle."""
+    white = white.copy()
+    white[:, :columns], white[:, -columns:] = dark[:, :columns], dark[:, -columns:]
+    return white
 
 
-def _edge_centre_x(image, x, y, pitch):
-    """x of a lenslet image's centre from its two half-maximum edges (median over 5 rows): an
-    estimate independent of the centroid, blind to light inside the disk."""
-    from scipy import ndimage
-
-    xs = np.arange(x - 0.7 * pitch, x + 0.7 * pitch + 1e-9, 0.05)
-    centres = []
-    for dy in (-2, -1, 0, 1, 2):
-        profile = ndimage.map_coordinates(image, [np.full_like(xs, y + dy), xs], order=1)
-        half = 0.5 * (profile.max() + profile.min())
-        lo = hi = xs.size // 2
-        while lo > 0 and profile[lo - 1] >= half:
-            lo -= 1
-        while hi < xs.size - 1 and profile[hi + 1] >= half:
-            hi += 1
-        centres.append(0.5 * (xs[lo] + xs[hi]))
-    return float(np.median(centres))
+def _radial_split(quality, shape):
+    """(p99 inside half the frame's radius, p99 outside): where the edge measure's deviations are."""
+    centres = quality.centres_xy
+    h, w = shape
+    r = np.hypot(centres[..., 0] - (w - 1) / 2, centres[..., 1] - (h - 1) / 2) / (0.5 * min(h, w))
+    d = quality.edge_deviation_px
+    inner, outer = d[(r < 0.5) & np.isfinite(d)], d[(r >= 0.5) & np.isfinite(d)]
+    return (float(np.percentile(inner, 99)) if inner.size else float("nan"),
+            float(np.percentile(outer, 99)) if outer.size else float("nan"))
 
 
-def worst_lenslets(white, dark, grid, pitch, count=8):
-    """The lenslets farthest from the model: their centroid's and their edges' x offset, and the
-    median offset of their neighbours (a deviation the neighbours share is the model's; one they do
-    not share is the lenslet's own)."""
-    image = np.clip(white.astype(np.float64) - dark, 0, None)
-    centroids, mass, whole = lenslet_centroids(image, grid)
-    good = whole & (mass > 0)
-    lit = good & (mass > 0.5 * np.median(mass[good]))
-    model = grid.centres_xy()
-    offset = centroids - model
-    distance = np.where(lit, np.hypot(*offset.transpose(2, 0, 1)), -1.0)
+def _synthetic_bias():
+    """The edge measure on the forward model's white frames with their true lattices: its own error."""
+    from napari_vlfe.core import paper_60x_setup
+    from napari_vlfe.core.imaging.forward import synthetic_microsphere_sample
+
+    side = paper_60x_setup().imaging
     rows = []
-    for k in np.argsort(distance.ravel())[::-1][:count]:
-        t, s = divmod(int(k), grid.n_s)
-        x, y = model[t, s]
-        around = offset[max(t - 1, 0):t + 2, max(s - 1, 0):s + 2, 0].ravel()
-        around = np.delete(around, np.flatnonzero((np.arange(around.size) == around.size // 2)
-                                                 & (around.size == 9)))
-        rows.append([f"({t}, {s})", f"{distance[t, s]:.2f}", f"{offset[t, s, 0]:+.2f}",
-                     f"{_edge_centre_x(image, x, y, pitch) - x:+.2f}", f"{np.nanmedian(around):+.2f}"])
+    for rotation, pitch in ((0.0, None), (0.7, 21.3)):
+        sample = synthetic_microsphere_sample(side, (20, 24), seed=None, rotation_deg=rotation, lenslet_pitch_px=pitch)
+        quality = lenslet_quality(sample.white, sample.lenslet_grid, sample.dark)
+        p99, worst = quality.edge_stats()
+        rows.append([f"synthetic 24 x 20 lenslets, pitch {sample.lenslet_grid.pitch_px:.2f} px, rotation {rotation:g} deg",
+                     f"{p99:.3f}", f"{worst:.3f}", f"{np.nanmean(quality.edge_deviation_px):.3f}"])
     return rows
 
 
 def main() -> None:
-    rows, maps, worst = [], {}, []
-    for name, (white, dark, pitch) in frames().items():
+    rows, worst_rows, radial, quality_for_map = [], [], {}, None
+    cases = dict(frames())
+    urchin_name = next(name for name in cases if name.startswith("sea urchin"))
+    white, dark, pitch = cases[urchin_name]
+    cases[urchin_name.replace("sea urchin (napari-LF)", "sea urchin, 15 black columns each side")] = (
+        _with_black_borders(white, dark), dark, pitch)
+    for name, (white, dark, pitch) in cases.items():
         for model, options in MODELS.items():
+            if "black" in name and "default" not in model:
+                continue
             grid, seconds, peak_mb = measure(lambda w=white, d=dark, p=pitch, o=options: calibrate_lenslet_grid(
                 w, p, dark=d, **o), 3)
-            rows.append([name, model, f"{grid.pitch_px:.3f}", f"{grid.rotation_deg:+.3f}", f"{grid.n_lenslets_fitted:,}",
-                         f"{grid.centroid_p99_px:.3f}", f"{grid.centroid_max_px:.3f}", f"{grid.residual_px:.3f}",
-                         "met" if grid.centroid_p99_px <= TARGET_P99_PX else "not met",
-                         "met" if grid.centroid_max_px <= TARGET_MAX_PX else "not met",
+            quality = lenslet_quality(white, grid, dark)
+            edge_p99, edge_max = quality.edge_stats()
+            rows.append([name, model, f"{grid.pitch_px:.3f}", f"{grid.rotation_deg:+.3f}", f"{quality.count('measured'):,}",
+                         f"{quality.count('cut')}", f"{quality.count('shaded')}",
+                         f"{grid.centroid_p99_px:.3f}", f"{grid.centroid_max_px:.3f}", f"{edge_p99:.3f}", f"{edge_max:.3f}",
+                         "met" if edge_p99 <= TARGET_P99_PX and edge_max <= TARGET_MAX_PX else "not met",
                          f"{seconds:.2f}", f"{peak_mb:.0f}"])
-            if name.startswith("sea urchin") and model != "lattice + cubic warp":
-                maps[model] = deviation_map(white, dark, grid)
-                if "default" in model:
-                    worst = worst_lenslets(white, dark, grid, pitch)
-    plt = _pyplot()
-    fig, axes = plt.subplots(1, 2, figsize=(10, 4.4))
-    for ax, (model, values) in zip(axes, maps.items()):
-        im = ax.imshow(values, cmap="magma", vmin=0, vmax=max(1.0, float(np.nanmax(values))), origin="upper")
-        ax.set_title(f"sea urchin: {model}\nmax {np.nanmax(values):.2f} px, 99 % {np.nanpercentile(values, 99):.2f} px",
-                     fontsize=8)
-        ax.set_xlabel("lenslet column s")
-        ax.set_ylabel("lenslet row t")
-        fig.colorbar(im, ax=ax, label="centroid deviation (px)")
-    fig.tight_layout()
-    save_figure(fig, DOCS / "calibration_deviation.png")
+            if name == urchin_name and "default" in model:
+                quality_for_map = quality
+                radial = _radial_split(quality, white.shape)
+                centroids = quality.centroid_deviation_px
+                for t, s, x, y, d in quality.worst(8):
+                    worst_rows.append([f"({t}, {s})", f"({x:.0f}, {y:.0f})", f"{d:.2f}", f"{centroids[t, s]:.2f}"])
+    lenslet_deviation_map(quality_for_map, "sea urchin, default model", DOCS / "calibration_deviation.png")
+    bias = _synthetic_bias()
     text = f"""# Lenslet calibration on real, distorted arrays
 
 Generated by `python -m benchmarks.calibration` on {machine()}.
 
-Each lenslet's centroid (its light above the gap level, in the cell the model gives it) against the
-model's centre, over every whole lenslet with at least half the median light: the largest and the
-99th-percentile distance (targets {TARGET_P99_PX} and {TARGET_MAX_PX} px), and the RMS. Times are medians of 3
-warm runs of `calibrate_lenslet_grid` (dark subtraction, lattice, warp); memory is the traced peak of
-one run.
+Every lenslet is classed first (`napari_vlfe.core.imaging.lenslet_quality`): **cut** when its cell
+reaches outside the exposed area (found from the white frame itself: the frame averaged over one
+lenslet, below a fifth of its 95th percentile) or the sensor, **shaded** when its light is less than
+half its neighbours' median (dust), **measured** otherwise. Cut and shaded lenslets enter neither the
+fit nor any figure. Two deviations from the model are given over the measured lenslets:
 
-{format_markdown_table(["frame", "model", "pitch (px)", "rotation (deg)", "lenslets", "99 % (px)", "max (px)", "RMS (px)", "99 % target", "max target", "time (s)", "peak (MB)"], rows)}
+* the **centroids** the warp was fitted to (the fit's own residual: not an independent measure);
+* the **edges**: where the lenslet image crosses half its level along the lattice's two directions,
+  on chords beside the centre line; the middle of the two crossings is a centre that uses no
+  centroid and no fit. Targets on this measure: 99th percentile {TARGET_P99_PX} px, maximum {TARGET_MAX_PX} px.
 
-![Centroid deviation over the sea-urchin array](calibration_deviation.png)
+Times are medians of 3 warm runs of `calibrate_lenslet_grid` (dark subtraction, lattice, warp);
+memory is the traced peak of one run.
 
-A straight lattice through the sea-urchin array misses its corner lenslets by pixels; the cubic warp
-(napari-LF's model) follows the bowl of the rows but leaves a smooth residual near the corners; the
-local correction (the residual smoothed over about one lenslet, lenslets off their own neighbours
-left out) follows it, to the array's edges. What remains are single lenslets off their neighbourhood:
-the sea urchin's farthest, with the x offset of their centroid, of their half-maximum edges (a
-second estimate, blind to light inside the disk) and the median of their neighbours' centroid offsets:
+{format_markdown_table(["frame", "model", "pitch (px)", "rotation (deg)", "measured", "cut", "shaded", "centroids 99 % (px)", "centroids max (px)", "edges 99 % (px)", "edges max (px)", "edge targets", "time (s)", "peak (MB)"], rows)}
 
-{format_markdown_table(["lenslet (t, s)", "deviation (px)", "centroid x - model", "edges x - model", "neighbours x - model"], worst)}
+The edge measure's own error, on the forward model's white frames against the lattices they were
+rendered with (no fit involved):
 
-Where the two estimates agree in sign and size and the neighbours sit on the model, the lenslet's image
-itself is displaced against the array: a smooth model cannot follow it, and fitting each lenslet on
-its own centroid would make the deviation measured here an echo of the fit. The max target stays
-unmet for these few lenslets; the 99th percentile holds.
-Decoding, refocusing and the forward model read lenslet centres from the model (`LensletGrid.centres_xy`),
-so they use the warped centres. A synthetic frame bent by a known cubic warp of up to 3.5 px is
-recovered within 0.05 px at every lenslet (`tests/core/imaging/test_calibration.py`).
+{format_markdown_table(["frame", "99 % (px)", "max (px)", "mean (px)"], bias)}
+
+![Edge deviation over the sea-urchin array](calibration_deviation.png)
+
+With black borders (the second sea-urchin row: 15 columns each side set to the dark level, as on a
+camera wider than its image circle) the lenslets they cut are named and left out; the measured ones
+keep the clean frame's figures, where before they were counted whole and their centroids, pulled
+inward by the cut, were reported as the model's error.
+
+Where the sea urchin's deviations are: 99th percentile {radial[0]:.3f} px inside half the frame's
+radius, {radial[1]:.3f} px outside it. The farthest lenslets:
+
+{format_markdown_table(["lenslet (t, s)", "centre (x, y) px", "edges - model (px)", "centroid - model (px)"], worst_rows)}
+
+Why the sea urchin misses the edge targets: its white frame is 8-bit with about 55 levels above the
+dark frame, and towards its borders the lenslet images are cut on one side by a second aperture
+(cat's-eye vignetting). There the image's edge midpoint and its centroid move apart (both measure
+the pupil image, which is no longer centred on the lenslet), and the white frame holds no feature
+that marks the lenslet's own centre: no model fitted to this frame can be checked against it to
+better than that difference. The GUV frame, unvignetted, meets both targets on the same measure.
+Decoding, refocusing and the forward model read lenslet centres from the model (`LensletGrid.centres_xy`).
 """
     write_text_atomic(DOCS / "calibration.md", text)
     print(text)

@@ -101,3 +101,35 @@ def volume_montage(volumes: dict, path: str | Path, n_planes: int = 6, title: st
         fig.suptitle(title, fontsize=9)
     fig.tight_layout()
     return save_figure(fig, path)
+
+
+def lenslet_deviation_map(quality, title: str, path: str | Path) -> Path:
+    """Each lenslet's distance from the model by its edges (:func:`~.lenslet_quality.lenslet_quality`),
+    with the lenslets left out (cut by the exposed area, shaded, dark) drawn in their own colours and
+    the farthest ones ringed."""
+    from matplotlib.colors import ListedColormap
+
+    plt = _pyplot()
+    deviation = quality.edge_deviation_px
+    p99, worst = quality.edge_stats()
+    fig, ax = plt.subplots(figsize=(7, 6))
+    top = max(0.5, float(np.nanmax(deviation))) if np.isfinite(deviation).any() else 0.5
+    im = ax.imshow(deviation, cmap="magma", vmin=0, vmax=top, interpolation="nearest")
+    left_out = np.ma.masked_where(~np.isin(quality.classes, (1, 2, 3)), quality.classes)
+    ax.imshow(left_out, cmap=ListedColormap(["#3a7bd5", "#2ca02c", "#7f7f7f"]), vmin=1, vmax=3,
+              interpolation="nearest")
+    for t, s, _, _, _ in quality.worst(5):
+        ax.add_patch(plt.Circle((s, t), 1.5, fill=False, color="cyan", lw=1.2))
+    fig.colorbar(im, ax=ax, label="edge-midpoint centre - model (px)")
+    from matplotlib.patches import Patch
+
+    ax.legend(handles=[Patch(color="#3a7bd5", label=f"cut ({quality.count('cut')})"),
+                       Patch(color="#2ca02c", label=f"shaded ({quality.count('shaded')})"),
+                       Patch(color="#7f7f7f", label=f"dark ({quality.count('dark')})")],
+              loc="upper right", fontsize=7, framealpha=0.8)
+    ax.set_xlabel("lenslet column s")
+    ax.set_ylabel("lenslet row t")
+    stats = f"max {worst:.2f} px, 99 % {p99:.2f} px" if np.isfinite(p99) else "none measured"
+    ax.set_title(f"{title}\n{quality.count('measured'):,} lenslets measured by their edges: {stats}", fontsize=9)
+    fig.tight_layout()
+    return save_figure(fig, path)

@@ -301,6 +301,7 @@ def _cmd_reconstruct(args) -> int:
         write_ome_tiff(result.focal_stack, out / "focal_stack.ome.tif", f"{raw_path.name}: focal stack")
         files.insert(0, "`focal_stack.ome.tif`")
     write_ome_tiff(result.zstack, out / "zstack.ome.tif", f"{raw_path.name}: z-stack ({result.mode} mode)")
+    quality = _lenslet_quality(sample.white, sample.dark, grid, out, sample.white_path)
     shown, shown_name = ((sample.white, sample.white_path.name) if sample.white is not None
                          else (sample.raw, raw_path.name))
     raw_with_grid(shown.astype(np.float32), grid.centres_xy(), grid.pitch_px,
@@ -321,7 +322,8 @@ def _cmd_reconstruct(args) -> int:
         ("Lenslet grid from " + Path(args.calibration).name + " (calibrated before):" if given_grid is not None
          else "Lenslet grid:") + f" pitch {grid.pitch_x_px:.3f} x {grid.pitch_y_px:.3f} px, rotation {grid.rotation_deg:+.3f} deg, "
         f"{grid.n_s} x {grid.n_t} lenslets; centroids of {grid.n_lenslets_fitted:,} lenslets within "
-        f"{grid.centroid_max_px:.3f} px of the model (99 %: {grid.centroid_p99_px:.3f} px).",
+        f"{grid.centroid_max_px:.3f} px of the model they were fitted to (99 %: {grid.centroid_p99_px:.3f} px). "
+        + (quality.summary() + " Map: `calibration_deviation.png`." if quality is not None else ""),
         f"Light field {result.lightfield.shape} (V, U, T, S).",
         f"z-stack {z.shape} (Z, Y, X), spacing {z.spacing_um[0]:.3f} x {z.spacing_um[1]:.3f} x {z.spacing_um[2]:.3f} um, "
         f"z from {z.z_um[0]:.2f} to {z.z_um[-1]:.2f} um, supersampling {supersample}, {iterations} Richardson-Lucy "
@@ -332,7 +334,7 @@ def _cmd_reconstruct(args) -> int:
            + (", depth-dependent anti-aliasing every iteration" if args.antialias else ", no anti-aliasing")) + ").",
         "Time: " + ", ".join(f"{k} {v:.2f} s" for k, v in t.items()) + ".", "",
         "Files: " + ", ".join(files) + " (OME-TIFF, physical sizes in um), `lenslet_grid.json`, "
-        "`calibration.png`, `zstack_montage.png`.",
+        "`calibration.png`" + (", `calibration_deviation.png`" if quality is not None else "") + ", `zstack_montage.png`.",
     ]
     report = _write_report(out, lines, notes)
     for note in notes:
@@ -392,10 +394,12 @@ def _cmd_calibrate(args) -> int:
           f"pitch {grid.pitch_x_px:.3f} x {grid.pitch_y_px:.3f} px, rotation {grid.rotation_deg:+.3f} deg, "
           f"{grid.n_s} x {grid.n_t} lenslets, centroids within {grid.centroid_max_px:.3f} px of the model "
           f"(99 %: {grid.centroid_p99_px:.3f} px); {seconds:.2f} s")
+    quality = _lenslet_quality(white, dark, grid, out.parent, white_path, out.stem + "_deviation.png")
+    print(quality.summary())
     if lfc is not None:
         print(f"napari-LF's calibration in {source.name}: pitch {lfc.pitch_x_px:.3f} x {lfc.pitch_y_px:.3f} px, "
               f"rotation {lfc.rotation_deg:+.3f} deg, {lfc.n_s} x {lfc.n_t} lenslets")
-    print(f"written to {out.resolve()} (figure: {figure.name}); use it with "
+    print(f"written to {out.resolve()} (figures: {figure.name}, {out.stem}_deviation.png); use it with "
           f"napari-vlfe reconstruct RAW --calibration {out}")
     return 0
 
@@ -423,6 +427,20 @@ def _given_grid(args, shape, side):
         raise ValueError(f"--calibration takes a lenslet grid JSON; make one from {path.name} first: "
                          f"napari-vlfe calibrate {path} --out lenslet_grid.json")
     return check_saved_grid(load_lenslet_grid(path), shape, side.lenslet_pitch_px, path.name)
+
+
+def _lenslet_quality(white, dark, grid, out: Path, white_path: Path | None, figure: str = "calibration_deviation.png"):
+    """The grid's lenslets classed and measured by their edges on the white frame, with the map
+    written to ``out / figure`` (None without a white frame)."""
+    if white is None:
+        return None
+    from napari_vlfe._figures import lenslet_deviation_map
+    from napari_vlfe.core.imaging.lenslet_quality import lenslet_quality
+
+    quality = lenslet_quality(white, grid, dark)
+    lenslet_deviation_map(quality, f"{white_path.name if white_path is not None else 'white frame'}: lenslet "
+                          "centres against the model", out / figure)
+    return quality
 
 
 def _calibrated(sample, out, grid=None) -> tuple:

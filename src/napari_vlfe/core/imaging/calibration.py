@@ -581,9 +581,10 @@ def fit_lenslet_warp(image: np.ndarray, grid: LensletGrid, degree: int = 3, iter
     -----
     Alternates (1) centroids in the cells of the current model and (2) a robust least-squares fit of
     ``centroid - lattice = sum_k c_k a^i b^j`` (a, b the lenslet indices scaled to [-1, 1]; Tukey
-    weights), then the smoothed residual. Lenslets count when their cell lies on the sensor and their
-    light is at least half the median (dead or clipped ones do not); the reported deviations are over
-    those lenslets.
+    weights), then the smoothed residual. Lenslets count when their cell lies on the sensor and in
+    the exposed area (:func:`exposed_area`: not cut by a black border) and their light is at least
+    half the median (dead or clipped ones do not); the reported deviations are over those lenslets,
+    measured on the centroids the fit used (an independent measure: :func:`~.lenslet_quality.lenslet_quality`).
     """
     if int(degree) != degree or not 0 <= degree <= MAX_WARP_DEGREE:
         raise ValueError(f"degree must be an integer in [0, {MAX_WARP_DEGREE}], got {degree!r}")
@@ -595,9 +596,11 @@ def fit_lenslet_warp(image: np.ndarray, grid: LensletGrid, degree: int = 3, iter
     model = replace(grid, warp_degree=0, warp_x=(), warp_y=(), warp_map_xy=())
     fits = degree > 0 or local_sigma is not None
     terms = warp_terms(*model._scaled(s, t), max(degree, 0))
+    # lenslets an unexposed border cuts: their centroids move inward, away from a right model
+    exposed = exposed_area(image, grid.pitch_px)
     for _ in range(iterations if fits else 0):
         centroids, mass, whole = lenslet_centroids(image, model)
-        lit = _lit(mass, whole)
+        lit = _lit(mass, whole & cells_in_exposed(exposed, model))
         if lit.sum() < 2 * terms.shape[-1]:
             break  # too few lenslets for a warp: keep the lattice
         coefficients = _robust_fit(terms[lit], centroids[lit] - lattice[lit])
@@ -616,12 +619,46 @@ def fit_lenslet_warp(image: np.ndarray, grid: LensletGrid, degree: int = 3, iter
         model = replace(grid, warp_degree=degree, warp_x=tuple(map(float, coefficients[:, 0])),
                         warp_y=tuple(map(float, coefficients[:, 1])), warp_map_xy=warp_map)
     centroids, mass, whole = lenslet_centroids(image, model)
-    lit = _lit(mass, whole)
+    lit = _lit(mass, whole & cells_in_exposed(exposed, model))
     if not lit.any():
         return replace(model, residual_px=float("nan"), n_lenslets_fitted=0)
     distance = np.hypot(*(centroids[lit] - model.centres_xy()[lit]).T)
     return replace(model, residual_px=float(np.sqrt(np.mean(distance**2))), n_lenslets_fitted=int(lit.sum()),
                    centroid_p99_px=float(np.percentile(distance, 99)), centroid_max_px=float(distance.max()))
+
+
+#: the exposed area: the frame smoothed over a lenslet above this share of its 95th percentile
+EXPOSED_SHARE = 0.2
+
+
+def exposed_area(white: np.ndarray, pitch_px: float, dark: np.ndarray | None = None) -> np.ndarray:
+    """Pixels the light reaches (bool, H x W): the white frame, dark-subtracted, averaged over one
+    lenslet pitch, above ``EXPOSED_SHARE`` of that average's 95th percentile. Unexposed borders
+    (black columns of a camera larger than the image circle, a field stop) fall outside it;
+    vignetted corners, dimmer but lit, stay inside."""
+    image = np.asarray(white, dtype=np.float32)
+    if dark is not None:
+        image = image - np.asarray(dark, dtype=np.float32)
+    size = max(3, int(math.ceil(pitch_px)))
+    smooth = ndimage.uniform_filter(image, size=size, mode="nearest")
+    level = float(np.percentile(smooth, 95))
+    return smooth > EXPOSED_SHARE * level if level > 0 else np.zeros(image.shape, bool)
+
+
+def cells_in_exposed(exposed: np.ndarray, grid: LensletGrid) -> np.ndarray:
+    """Per lenslet (T, S), whether its cell (a square of one pitch around its model centre) lies in
+    the exposed area (98 % of its pixels: the cell's rounding at its corners aside)."""
+    centres = grid.centres_xy()
+    half = 0.5 * grid.pitch_px
+    h, w = exposed.shape
+    summed = np.cumsum(np.cumsum(np.pad(exposed.astype(np.int64), ((1, 0), (1, 0))), axis=0), axis=1)
+    x0 = np.clip(np.floor(centres[..., 0] - half + 0.5).astype(np.int64), 0, w)
+    x1 = np.clip(np.floor(centres[..., 0] + half + 0.5).astype(np.int64), 0, w)
+    y0 = np.clip(np.floor(centres[..., 1] - half + 0.5).astype(np.int64), 0, h)
+    y1 = np.clip(np.floor(centres[..., 1] + half + 0.5).astype(np.int64), 0, h)
+    area = (x1 - x0) * (y1 - y0)
+    inside = summed[y1, x1] - summed[y0, x1] - summed[y1, x0] + summed[y0, x0]
+    return (area > 0) & (inside >= 0.98 * area)
 
 
 def _lit(mass: np.ndarray, whole: np.ndarray) -> np.ndarray:

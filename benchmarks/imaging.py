@@ -21,9 +21,11 @@ from napari_vlfe.core.imaging.chunked import reconstruct_chunked
 from napari_vlfe.core.imaging.deconvolution import focal_stack_psf, richardson_lucy
 from napari_vlfe.core.imaging.forward import synthetic_microsphere_sample
 from napari_vlfe.core.imaging.lightfield import decode_lightfield
-from napari_vlfe.core.imaging.pipeline import open_raw_lightfield, reconstruct
+from napari_vlfe.core.imaging.pipeline import DEFAULT_MODE, open_raw_lightfield, reconstruct
 from napari_vlfe.core.imaging.raw_io import correct_raw, white_statistics
+from napari_vlfe.core.imaging.ray_deconvolution import ray_richardson_lucy
 from napari_vlfe.core.imaging.refocus import focal_stack
+from napari_vlfe.core.imaging.wave_deconvolution import WAVE_MODEL_BUDGET_BYTES
 from napari_vlfe.core.io.atomic import write_text_atomic
 from napari_vlfe.core.optics.presets import paper_60x_setup
 
@@ -36,6 +38,70 @@ NAPARI_LF = {"guv": "7 s calibration, 10.8 s for 10 planes, 52-102 s for 15 RL i
              "frame": "204 s (2160 x 2592 frame)", "memory": "659 MB"}
 
 
+WAVE_PLANES, WAVE_ITERATIONS = 11, 20
+
+_WAVE_RUN = """
+import resource, sys, time
+budget = float(sys.argv[2])
+if budget:
+    import napari_vlfe.core.imaging.wave_deconvolution as wave
+    wave.WAVE_MODEL_BUDGET_BYTES = int(budget)
+    wave.wave_tile_lenslets.__defaults__ = (int(budget),)
+from napari_vlfe.cli import main
+start = time.perf_counter()
+status = main(["reconstruct", sys.argv[1], "--mode", "wave", "--out", sys.argv[3], "--quiet", "--iterations", sys.argv[4],
+               "--depths=" + sys.argv[5], "--supersample", "3"])
+print(status, time.perf_counter() - start, resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024)
+"""
+
+
+def wave_memory():
+    """(rows, the default's peak MB, its tile): ``napari-vlfe reconstruct --mode wave`` on a 2160 x 2592
+    frame in a fresh process, by default and with the whole frame's model forced."""
+    import subprocess
+    import sys
+    import tempfile
+    from pathlib import Path
+
+    from napari_vlfe.core.imaging.wave_deconvolution import wave_tile_lenslets
+    from napari_vlfe.core.imaging.wave_psf import wave_lightfield_psf
+    from napari_vlfe.core.optics.rays import pupil_mask
+    from napari_vlfe.core.optics.sampling import MicrolensArray, Objective, OpticalSetup, OpticalSide, PixelDevice
+    from napari_vlfe.core.optics.setup_io import save_setup
+
+    side = OpticalSide(objective=Objective(20, 0.5, 1.33, 200.0), microlens_array=MicrolensArray(150.0, 3000.0),
+                       device=PixelDevice(150.0 / 28, 2592, 2160, "camera"), wavelength_nm=550.0, name="imaging")
+    depths = np.linspace(-20, 20, WAVE_PLANES)
+    d = side.lateral_sample_spacing_um
+    rng = np.random.default_rng(0)
+    centres = np.column_stack([rng.uniform(-18, 18, 30), rng.uniform(-35 * d, 35 * d, (30, 2))])
+    frame = synthetic_microsphere_sample(side, (77, 92), centres_um=centres, radii_um=2 * d, depths_um=depths,
+                                         image_shape=(2160, 2592), seed=0, lenslet_pitch_px=28.0)
+    psf = wave_lightfield_psf(side, 28, depths, 3)
+    print("psf", psf.data.shape, psf.data.nbytes / 1e6)
+    tile = wave_tile_lenslets(psf, (77, 92), int(pupil_mask(28, 28).sum()))
+    rows, default_mb = [], float("nan")
+    with tempfile.TemporaryDirectory() as folder:
+        folder = Path(folder)
+        import tifffile
+
+        for name, image in (("ant_leg_like.tif", frame.raw), ("white_radiometry.tif", frame.white),
+                            ("dark.tif", frame.dark)):
+            tifffile.imwrite(folder / name, image)
+        save_setup(OpticalSetup(imaging=side), folder / "setup.json")
+        for label, budget in (("default (tiles when the model exceeds the budget)", 0.0),
+                              ("the whole frame's model forced (the mode before)", 1e15)):
+            done = subprocess.run([sys.executable, "-c", _WAVE_RUN, str(folder / "ant_leg_like.tif"), str(budget),
+                                   str(folder / f"out{int(budget > 0)}"), str(WAVE_ITERATIONS),
+                                   f"{depths[0]:g}:{depths[-1]:g}:{depths[1] - depths[0]:g}"],
+                                  check=True, capture_output=True, text=True)
+            status, seconds, peak_mb = done.stdout.strip().splitlines()[-1].split()
+            rows.append([label, f"{float(seconds):.1f}", f"{float(peak_mb):.0f}"])
+            if budget == 0.0:
+                default_mb = float(peak_mb)
+    return rows, default_mb, tile
+
+
 def stages(raw, white, dark, side, depths, n_iter, repeats):
     rows = []
     grid, t_cal, m_cal = measure(lambda: calibrate_lenslet_grid(white, side.lenslet_pitch_px, dark=dark), repeats)
@@ -46,11 +112,15 @@ def stages(raw, white, dark, side, depths, n_iter, repeats):
         return richardson_lucy(stack, focal_stack_psf(lf, stack.grid), n_iter)
 
     zstack, t_dcv, m_dcv = measure(deconvolve, repeats)
+    _, t_ray, m_ray = measure(lambda: ray_richardson_lucy(lf, stack.grid.z_um, n_iter, allow_outside_range=True), repeats)
     rows += [("calibrate", t_cal, m_cal), ("correct + decode", t_dec, m_dec), ("refocus", t_ref, m_ref),
-             (f"PSF + deconvolve ({n_iter} RL iterations)", t_dcv, m_dcv)]
-    total, t_all, m_all = measure(lambda: reconstruct(raw, side, white=white, dark=dark, depths_um=depths, n_iter=n_iter),
-                                  repeats)
-    rows.append(("whole pipeline (calibration to z-stack)", t_all, m_all))
+             (f"fast mode: PSF + 3D deconvolution ({n_iter} RL iterations)", t_dcv, m_dcv),
+             (f"rays mode: light-field deconvolution ({n_iter} RL iterations)", t_ray, m_ray)]
+    for mode in ("rays", "fast"):
+        _, t_all, m_all = measure(lambda mode=mode: reconstruct(raw, side, white=white, dark=dark, depths_um=depths,
+                                                                n_iter=n_iter, mode=mode), repeats)
+        rows.append((f"whole pipeline, {mode} mode{' (default)' if mode == DEFAULT_MODE else ''} "
+                     "(calibration to z-stack)", t_all, m_all))
     return rows, grid, lf, stack, zstack
 
 
@@ -66,7 +136,7 @@ def main() -> None:
               f"{stack.data.shape[0]} planes at S = {side.depth_of_field_um():.2f} um, 30 iterations.", "",
               format_markdown_table(["step", "median s", "peak MB"],
                                     [[n, f"{t:.3f}", f"{m:.1f}"] for n, t, m in rows]), ""]
-    guv_total = rows[-1][1]
+    guv_total = rows[-2][1]
     # (b) 2048 x 2048 synthetic frame
     setup = paper_60x_setup()
     cam = setup.imaging
@@ -79,7 +149,7 @@ def main() -> None:
     frame = synthetic_microsphere_sample(cam, N_LENSLETS, centres_um=centres, radii_um=rng.uniform(5, 10, n_spheres),
                                          depths_um=depths, image_shape=(2048, 2048))
     rows, grid, lf, stack, zstack = stages(frame.raw, frame.white, frame.dark, cam, depths, N_ITER, 3)
-    big_total, big_mem = rows[-1][1], rows[-1][2]
+    big_total, big_mem = rows[-2][1], rows[-2][2]  # the default mode's
     lines += ["## (b) Synthetic 2048 x 2048 frame (paper's camera: 60x/1.2 NA water, 250 um lenslets, 7.4 um pixels)", "",
               f"{grid.n_s} x {grid.n_t} lenslets of {grid.pitch_px:.2f} px, {lf.shape[0]} x {lf.shape[1]} directions, "
               f"{len(depths)} planes over F = {cam.focusable_range_um():.1f} um, {N_ITER} iterations.", "",
@@ -87,7 +157,8 @@ def main() -> None:
                                     [[n, f"{t:.3f}", f"{m:.1f}"] for n, t, m in rows]), ""]
     # (c) the chunked graph with a saved calibration, against the in-memory run with the same calibration
     in_memory, t_mem, m_mem = measure(
-        lambda: reconstruct(frame.raw, cam, white=frame.white, dark=frame.dark, lenslet_grid=grid, depths_um=depths),
+        lambda: reconstruct(frame.raw, cam, white=frame.white, dark=frame.dark, lenslet_grid=grid, depths_um=depths,
+                            mode="fast"),
         3)
     stats = white_statistics(frame.white, frame.dark)  # saved with the calibration
     (focal_c, zstack_c), t_chunk, m_chunk = measure(
@@ -98,7 +169,7 @@ def main() -> None:
     psf_shape = in_memory.psf.shape
     lines += ["## (c) The same frame as a chunked dask graph (saved calibration)", "",
               format_markdown_table(["run", "median s", "peak MB", "max abs. difference / max"], [
-                  ["in memory (`reconstruct`)", f"{t_mem:.3f}", f"{m_mem:.1f}", "-"],
+                  ["in memory (`reconstruct`, fast mode)", f"{t_mem:.3f}", f"{m_mem:.1f}", "-"],
                   [f"chunked (`reconstruct_chunked`, bands of {band_rows} lenslet rows)", f"{t_chunk:.3f}",
                    f"{m_chunk:.1f}",
                    f"{diff:.1e}"]]), "",
@@ -110,6 +181,18 @@ def main() -> None:
               "threaded scheduler all those tasks share this one process, so the peak above is the whole graph's in "
               "one process, not what one worker of a cluster holds: that, and runs with each worker limited to a "
               "quarter of the in-memory working set, are in `docs/scaling.md`.", ""]
+    wave_rows, wave_default_mb, wave_tile = wave_memory()
+    lines += ["## (d) Wave mode on a 2160 x 2592 frame: peak memory", "",
+              "A synthetic frame of the ant leg's size and lenslets (napari-LF's 2160 x 2592 recording, 28 px pitch: "
+              f"77 x 92 lenslets), 20x/0.5 NA, {WAVE_PLANES} planes, 3 voxels per lenslet, {WAVE_ITERATIONS} iterations, "
+              "the white and dark frames beside it, each run alone in a fresh process; memory is the process's "
+              "resident peak (`ru_maxrss`: the interpreter, the libraries and the frames included).", "",
+              format_markdown_table(["run", "seconds", "peak resident MB"], wave_rows), "",
+              f"The default holds the whole frame's model only while its spectra fit "
+              f"{WAVE_MODEL_BUDGET_BYTES // 2**20} MiB; this frame's would not, so it runs in tiles of {wave_tile} x "
+              f"{wave_tile} lenslets with halos (the same operator: `tests/core/imaging/test_out_of_core.py`). "
+              f"Peak {wave_default_mb:.0f} MB against napari-LF's {NAPARI_LF['memory']} (its own run of the ant leg, "
+              "quoted by the imaging issue) and the 1 GB target.", ""]
     lines += ["## Against the targets and napari-LF", "",
               format_markdown_table(["measure", "napari-vlfe", "target", "napari-LF 0.1.7 (2 cores)"], [
                   ["GUV, calibration to z-stack", f"{guv_total:.2f} s", "<= 1 s", NAPARI_LF["guv"]],

@@ -26,13 +26,31 @@ def save_figure(fig, path: str | Path, dpi: int = 120) -> Path:
     return Path(path)
 
 
+#: frames are shown at most this many pixels across (block means beyond)
+MAX_SHOWN_PX = 1200
+
+
+def _binned(image: np.ndarray, most: int) -> np.ndarray:
+    """``image`` binned by the least whole factor that brings its larger side to ``most`` or below."""
+    factor = max(1, int(np.ceil(max(image.shape) / most)))
+    if factor == 1:
+        return image
+    h, w = (image.shape[0] // factor) * factor, (image.shape[1] // factor) * factor
+    return image[:h, :w].reshape(h // factor, factor, w // factor, factor).mean(axis=(1, 3))
+
+
 def raw_with_grid(raw: np.ndarray, centres_xy: np.ndarray, pitch_px: float, title: str, path: str | Path,
                   rotation_deg: float = 0.0) -> Path:
     """The raw sensor image with lenslet boundaries drawn around each lenslet centre."""
     plt = _pyplot()
     fig, ax = plt.subplots(figsize=(7, 7))
-    lo, hi = np.percentile(raw, [0.5, 99.5])
-    ax.imshow(raw, cmap="gray", vmin=lo, vmax=hi, interpolation="nearest")
+    # the figure is 840 px wide: a large frame is shown binned (block means), in its own pixel
+    # coordinates; matplotlib would otherwise hold an RGBA copy of the whole frame in float64
+    # (180 MB for 2160 x 2592, the peak of a whole reconstruction)
+    shown = _binned(np.asarray(raw, dtype=np.float32), MAX_SHOWN_PX)
+    lo, hi = np.percentile(shown, [0.5, 99.5])
+    ax.imshow(shown, cmap="gray", vmin=lo, vmax=hi, interpolation="nearest",
+              extent=(-0.5, raw.shape[1] - 0.5, raw.shape[0] - 0.5, -0.5))
     theta = np.deg2rad(rotation_deg)
     ex = np.array([np.cos(theta), np.sin(theta)]) * pitch_px / 2
     ey = np.array([-np.sin(theta), np.cos(theta)]) * pitch_px / 2
@@ -104,7 +122,7 @@ def volume_montage(volumes: dict, path: str | Path, n_planes: int = 6, title: st
 
 
 def lenslet_deviation_map(quality, title: str, path: str | Path) -> Path:
-    """Each lenslet's distance from the model by its edges (:func:`~.lenslet_quality.lenslet_quality`),
+    """Each lenslet's distance from the model by its edges (:func:`~.lenslet_residuals.lenslet_quality`),
     with the lenslets left out (cut by the exposed area, shaded, dark) drawn in their own colours and
     the farthest ones ringed."""
     from matplotlib.colors import ListedColormap

@@ -288,8 +288,10 @@ def _cmd_reconstruct(args) -> int:
                          antialias=args.antialias, lenslet_grid=given_grid, psf=psf,
                          progress=None if args.quiet else _tqdm_progress())
     if psf_path is not None and psf is None:
-        from napari_vlfe.core.imaging.wave_psf import save_lightfield_psf
+        from napari_vlfe.core.imaging.wave_psf import LightFieldPSF, save_lightfield_psf
 
+        if not isinstance(result.psf, LightFieldPSF):  # the wave mode always makes one
+            raise TypeError("the wave reconstruction returned no light-field PSF to save")
         save_lightfield_psf(result.psf, psf_path)
         notes.append(f"Wave PSF saved to {psf_path}: a later reconstruction with the same optics, depths and "
                      "supersampling reads it (--psf) instead of computing it.")
@@ -302,10 +304,10 @@ def _cmd_reconstruct(args) -> int:
         files.insert(0, "`focal_stack.ome.tif`")
     write_ome_tiff(result.zstack, out / "zstack.ome.tif", f"{raw_path.name}: z-stack ({result.mode} mode)")
     quality = _lenslet_quality(sample.white, sample.dark, grid, out, sample.white_path)
-    shown, shown_name = ((sample.white, sample.white_path.name) if sample.white is not None
-                         else (sample.raw, raw_path.name))
-    raw_with_grid(shown.astype(np.float32), grid.centres_xy(), grid.pitch_px,
-                  f"{shown_name} with the {'saved' if given_grid is not None else 'fitted'} lenslet grid",
+    backdrop, backdrop_name = ((sample.white, sample.white_path.name) if sample.white is not None
+                               and sample.white_path is not None else (sample.raw, raw_path.name))
+    raw_with_grid(backdrop.astype(np.float32), grid.centres_xy(), grid.pitch_px,
+                  f"{backdrop_name} with the {'saved' if given_grid is not None else 'fitted'} lenslet grid",
                   out / "calibration.png", rotation_deg=grid.rotation_deg)
     shown = {"z-stack": result.zstack} if result.focal_stack is None else {"focal stack": result.focal_stack,
                                                                           "z-stack": result.zstack}
@@ -315,8 +317,8 @@ def _cmd_reconstruct(args) -> int:
     t = result.timings_s
     lines = [
         f"# Reconstruction of {raw_path.name}", "",
-        (f"White frame {sample.white_path.name}" if sample.white is not None else "No white frame")
-        + (f", dark frame {sample.dark_path.name}" if sample.dark is not None else ", no dark frame")
+        (f"White frame {sample.white_path.name}" if sample.white_path is not None else "No white frame")
+        + (f", dark frame {sample.dark_path.name}" if sample.dark_path is not None else ", no dark frame")
         + f"; optics from {side.name} side of "
         f"{'the given set-up' if args.setup else 'the metadata beside the frame'}.", "",
         ("Lenslet grid from " + Path(args.calibration).name + " (calibrated before):" if given_grid is not None
@@ -435,7 +437,7 @@ def _lenslet_quality(white, dark, grid, out: Path, white_path: Path | None, figu
     if white is None:
         return None
     from napari_vlfe._figures import lenslet_deviation_map
-    from napari_vlfe.core.imaging.lenslet_quality import lenslet_quality
+    from napari_vlfe.core.imaging.lenslet_residuals import lenslet_quality
 
     quality = lenslet_quality(white, grid, dark)
     lenslet_deviation_map(quality, f"{white_path.name if white_path is not None else 'white frame'}: lenslet "

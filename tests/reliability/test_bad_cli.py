@@ -96,7 +96,7 @@ def test_a_scene_name_cannot_write_outside_out(tmp_path, scene_dict):
 
 
 def test_info_on_a_folder_and_a_missing_file(tmp_path):
-    _assert_one_line(_run("info", tmp_path), "is a folder")
+    _assert_one_line(_run("info", tmp_path), "no frames in")  # a folder: what reconstruct would use, if any
     _assert_one_line(_run("info", tmp_path / "none.json"), "none.json")
 
 

@@ -23,10 +23,15 @@ import functools
 import operator
 import os
 import threading
+from collections.abc import Callable
+from typing import ParamSpec, TypeVar, overload
 
 __all__ = ["THREADS_ENV", "available_cpus", "busy_cpus", "current_threads", "default_threads", "limits_threads",
            "one_thread_per_task",
            "single_blas_thread", "thread_limits", "check_threads"]
+
+P = ParamSpec("P")
+R = TypeVar("R")
 
 #: Environment variable with the default number of threads (a positive integer)
 THREADS_ENV = "NAPARI_VLFE_THREADS"
@@ -154,7 +159,8 @@ def thread_limits(threads: int | None = None, *, blas: int | None = None):
 
     token = _current.set(threads)
     previous_numba = numba.get_num_threads()
-    numba.set_num_threads(max(1, min(threads, numba.config.NUMBA_NUM_THREADS)))
+    pool_size = numba.config.NUMBA_NUM_THREADS  # type: ignore[attr-defined]  # set at import from the environment
+    numba.set_num_threads(max(1, min(threads, int(pool_size))))
     try:
         with _blas().limit(limits=blas or threads), dask.config.set(num_workers=threads):
             yield threads
@@ -196,9 +202,18 @@ def one_thread_per_task(function):
     return run
 
 
-def limits_threads(function=None, *, blas: int | None = None):
+@overload
+def limits_threads(function: Callable[P, R], *, blas: int | None = None) -> Callable[P, R]: ...
+
+
+@overload
+def limits_threads(function: None = None, *, blas: int | None = None) -> Callable[[Callable[P, R]], Callable[P, R]]: ...
+
+
+def limits_threads(function=None, *, blas=None):
     """Decorate a public entry point with a ``threads`` parameter: its body runs inside
-    :func:`thread_limits` (``blas`` as there: 1 for entry points that run dask tasks side by side)."""
+    :func:`thread_limits` (``blas`` as there: 1 for entry points that run dask tasks side by side).
+    The signature (and its types) stay the function's."""
     import inspect
 
     def decorate(function):
@@ -222,8 +237,8 @@ def split_rows(function, n_rows: int, threads: int | None = None) -> None:
     each, with one BLAS thread: the batched small products of the wave model, parallel without
     OpenBLAS's own threads (which spin, and lose most on a busy machine). ``function`` writes its
     part of the result itself; the parts must not overlap."""
-    threads = current_threads() if threads is None else check_threads(threads)
-    parts = max(1, min(int(threads), int(n_rows)))
+    count = current_threads() if threads is None else (check_threads(threads) or 1)
+    parts = max(1, min(count, int(n_rows)))
     bounds = [n_rows * i // parts for i in range(parts + 1)]
     with single_blas_thread():
         if parts == 1:

@@ -3,6 +3,7 @@
 from typing import TYPE_CHECKING
 
 import numpy as np
+from magicgui.types import FileDialogMode
 from magicgui.widgets import CheckBox, ComboBox, FileEdit, FloatSpinBox, Label, PushButton, SpinBox
 
 from napari_vlfe._layers import contrast_range, raw_affine_kwargs
@@ -55,7 +56,7 @@ class CalibrationWidget(StepWidget):
                                   "Optional: the dark frame, subtracted before calibrating and decoding.")
         self.setup_file = describe(FileEdit(label="set-up file", filter="*.json *.txt", mode="r"),
                                    "Optional: a set-up (setup.json or metadata.txt) that replaces the frame's own.")
-        self.grid_file = describe(FileEdit(label="saved lenslet grid", filter="*.json", mode="r"),
+        self.grid_file = describe(FileEdit(label="saved lenslet grid", filter="*.json", mode=FileDialogMode.EXISTING_FILE),
                                   "Optional: a lenslet grid saved before (napari-vlfe calibrate, or a reconstruction's "
                                   "lenslet_grid.json) for this set-up: no calibration, and the white frame becomes "
                                   "optional (without one, no flat-field correction).")
@@ -321,12 +322,13 @@ class ReconstructionWidget(StepWidget):
         def job(progress):
             if mode == "wave":
                 from napari_vlfe.core.imaging.refocus import check_depths
-                from napari_vlfe.core.imaging.wave_deconvolution import wave_richardson_lucy
+                from napari_vlfe.core.imaging.wave_deconvolution import wave_deconvolve
                 from napari_vlfe.core.imaging.wave_psf import wave_lightfield_psf
 
                 planes = check_depths(lf, depths, allow_outside_range=False)
                 psf = wave_lightfield_psf(lf.side, lf.data.shape[0], planes, supersample, progress=progress)
-                stack, zstack = None, wave_richardson_lucy(lf, psf, n_iter, progress=progress)
+                # a large frame runs in tiles, within the wave mode's memory budget
+                stack, zstack = None, wave_deconvolve(lf, psf, n_iter, progress=progress)
             elif mode == "rays":
                 from napari_vlfe.core.imaging.ray_deconvolution import ray_richardson_lucy
 

@@ -167,3 +167,23 @@ def test_wave_mode_is_sharper_than_fast_mode(guv_dir, guv_wave):
     assert widths["wave"] < 0.7 * widths["fast"]
     with pytest.raises(ValueError, match="mode"):
         reconstruct(sample.raw, sample.setup.imaging, white=sample.white, mode="sharp")
+
+
+def test_wave_mode_past_its_memory_budget_runs_in_tiles_with_the_same_result(guv_dir, monkeypatch):
+    """A frame whose whole model would exceed the budget is deconvolved in tiles with halos: the
+    z-stack equals the whole-frame one within float32 rounding (here the budget is shrunk to force it)."""
+    import napari_vlfe.core.imaging.wave_deconvolution as wave
+
+    sample = open_raw_lightfield(guv_dir / "Lightfield_GUVExperim1.tif")
+    options = dict(white=sample.white, dark=sample.dark, depths_um=[-2.0, 0.0, 2.0], supersample=2, n_iter=4,
+                   mode="wave")
+    whole = reconstruct(sample.raw, sample.setup.imaging, **options)
+    psf, observed = whole.psf, whole.observed
+    full_bytes = wave.wave_model_bytes(psf, (28, 28), int(observed.sum()))
+    small = wave.wave_model_bytes(psf, (16, 16), int(observed.sum())) + 1
+    assert wave.wave_tile_lenslets(psf, (28, 28), int(observed.sum()), small) == 16 and small < full_bytes
+    monkeypatch.setattr(wave, "WAVE_MODEL_BUDGET_BYTES", small)
+    monkeypatch.setattr(wave.wave_tile_lenslets, "__defaults__", (small,))
+    tiled = reconstruct(sample.raw, sample.setup.imaging, **options)
+    assert tiled.zstack.grid == whole.zstack.grid
+    np.testing.assert_allclose(tiled.zstack.data, whole.zstack.data, rtol=0, atol=1e-5 * whole.zstack.data.max())

@@ -584,7 +584,7 @@ def fit_lenslet_warp(image: np.ndarray, grid: LensletGrid, degree: int = 3, iter
     weights), then the smoothed residual. Lenslets count when their cell lies on the sensor and in
     the exposed area (:func:`exposed_area`: not cut by a black border) and their light is at least
     half the median (dead or clipped ones do not); the reported deviations are over those lenslets,
-    measured on the centroids the fit used (an independent measure: :func:`~.lenslet_quality.lenslet_quality`).
+    measured on the centroids the fit used (an independent measure: :func:`~.lenslet_residuals.lenslet_quality`).
     """
     if int(degree) != degree or not 0 <= degree <= MAX_WARP_DEGREE:
         raise ValueError(f"degree must be an integer in [0, {MAX_WARP_DEGREE}], got {degree!r}")

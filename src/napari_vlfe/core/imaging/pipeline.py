@@ -46,6 +46,7 @@ DEFAULT_SUPERSAMPLE = {"rays": 1, "fast": 1, "wave": 3}
 #: Richardson-Lucy (the paper's Fig. 2; a quick preview, it separates depths poorly on thick
 #: samples); "wave": the light field deconvolved with the wave-optics PSF (sharpest, slowest)
 MODES = ("rays", "fast", "wave")
+#: the mode a reconstruction runs in when not told: the one that separates depths on a thick sample
 DEFAULT_MODE = "rays"
 
 
@@ -384,18 +385,26 @@ def reconstruct(
 
 def _reconstruct_wave(lightfield, lenslet_grid, side, white, dark, depths_um, supersample, n_iter, timings, progress,
                       antialias=False, psf=None):
-    from napari_vlfe.core.imaging.wave_deconvolution import wave_model, wave_richardson_lucy
+    from napari_vlfe.core.imaging.wave_deconvolution import (
+        WaveLightFieldModel,
+        wave_deconvolve,
+        wave_model,
+        wave_tile_lenslets,
+    )
 
     steps = 4
     depths = side.default_depths_um() if depths_um is None else np.asarray(depths_um, dtype=np.float64)
     start = time.perf_counter()
     report(progress, 2, steps, "imaging: wave-optics light-field PSF")
-    psf, model, observed = wave_model(side, lenslet_grid, depths, supersample, lightfield.data.shape[0], white=white,
-                                      dark=dark, psf=psf)
+    psf, _, observed = wave_model(side, lenslet_grid, depths, supersample, lightfield.data.shape[0], white=white,
+                                  dark=dark, psf=psf, build=False)
+    tile = wave_tile_lenslets(psf, lightfield.data.shape[2:], int(np.count_nonzero(observed)))
+    model = WaveLightFieldModel(psf, lightfield.data.shape[2:], observed) if tile is None else None
     timings["psf"] = time.perf_counter() - start
     start = time.perf_counter()
-    report(progress, 3, steps, "imaging: deconvolving the light field (Richardson-Lucy, wave PSF)")
-    zstack = wave_richardson_lucy(lightfield, psf, n_iter, observed=observed, model=model, antialias=antialias)
+    report(progress, 3, steps, "imaging: deconvolving the light field (Richardson-Lucy, wave PSF)"
+           + ("" if tile is None else f", in tiles of {tile} x {tile} lenslets"))
+    zstack = wave_deconvolve(lightfield, psf, n_iter, observed=observed, antialias=antialias, model=model, tile=tile)
     timings["deconvolve"] = time.perf_counter() - start
     report(progress, steps, steps, "imaging: done")
     return ImagingResult(lenslet_grid, lightfield, None, psf, zstack, timings, "wave", int(n_iter), int(supersample),

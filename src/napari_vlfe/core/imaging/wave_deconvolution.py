@@ -34,7 +34,7 @@ from napari_vlfe.core.imaging.wave_psf import LightFieldPSF
 from napari_vlfe.core.progress import ProgressCallback, report
 from napari_vlfe.core.threads import current_threads, one_thread_per_task, split_rows
 
-__all__ = ["WaveLightFieldModel", "wave_richardson_lucy", "wave_richardson_lucy_dask", "wave_model", "lit_pixels",
+__all__ = ["WAVE_MODEL_BUDGET_BYTES", "wave_deconvolve", "wave_model_bytes", "wave_tile_lenslets", "WaveLightFieldModel", "wave_richardson_lucy", "wave_richardson_lucy_dask", "wave_model", "lit_pixels",
            "observed_pixels", "lateral_sampling_um"]
 
 
@@ -363,14 +363,14 @@ def wave_richardson_lucy(lightfield: LightField, psf: LightFieldPSF, n_iter: int
 
 
 def wave_model(side, lenslet_grid, depths_um, supersample: int, n_pixels: int, *, white=None, dark=None,
-               psf: LightFieldPSF | None = None, progress: ProgressCallback = None):
+               psf: LightFieldPSF | None = None, build: bool = True, progress: ProgressCallback = None):
     """The wave mode's set-up for a calibrated array: (PSF, model, observed pixels).
 
     The PSF of the planes (:func:`~.wave_psf.wave_lightfield_psf`), the pixel positions the white
     frame lights (:func:`lit_pixels` of its decoded light field; the pupil without one) and the
     operator on the array's T x S lenslets. Computed once per set-up and shared by every frame;
     ``psf``, one computed or loaded before (:func:`~.wave_psf.load_lightfield_psf`), must be for
-    these optics, pixels, depths and supersampling.
+    these optics, pixels, depths and supersampling. ``build=False``: the model is left to the caller (None).
     """
     from napari_vlfe.core.imaging.wave_psf import wave_lightfield_psf
 
@@ -384,6 +384,8 @@ def wave_model(side, lenslet_grid, depths_um, supersample: int, n_pixels: int, *
                              f"({psf.supersample}) or depths ({psf.depths_um.size}) than this reconstruction's "
                              f"({int(n_pixels)} pixels, supersampling {int(supersample)}, {depths.size} depths)")
     observed = observed_pixels(side, lenslet_grid, n_pixels, white=white, dark=dark)
+    if not build:  # the caller decides how to hold the model (whole, or in tiles)
+        return psf, None, observed
     return psf, WaveLightFieldModel(psf, (lenslet_grid.n_t, lenslet_grid.n_s), observed), observed
 
 
@@ -456,8 +458,9 @@ def wave_richardson_lucy_dask(lightfield: LightField, psf: LightFieldPSF, n_iter
     tile_lenslets : (int, int)
         Largest tile in lenslets (the lattice, extended by m on each side, is split into near-equal
         tiles of at most this size; at least 2 m, so a halo never spans more than one neighbour).
-    client : distributed.Client, optional
+    client : distributed.Client or False, optional
         Default: the client this process made current, if any; else the threaded scheduler.
+        False: the threaded scheduler, whatever client is current.
 
     Returns
     -------
@@ -479,7 +482,7 @@ def wave_richardson_lucy_dask(lightfield: LightField, psf: LightFieldPSF, n_iter
 
     from napari_vlfe.core.cluster import current_client, persist_and_wait
 
-    client = current_client(client)
+    client = None if client is False else current_client(client)  # False: this process's threads
     if isinstance(n_iter, bool) or int(n_iter) != n_iter or n_iter < 0:
         raise ValueError(f"n_iter must be a non-negative integer, got {n_iter!r}")
     tile = tuple(int(v) for v in np.broadcast_to(np.asarray(tile_lenslets), (2,)))
@@ -565,3 +568,51 @@ def wave_richardson_lucy_dask(lightfield: LightField, psf: LightFieldPSF, n_iter
     # computed before returning: the scattered light field and model are held until then
     fov = persist(x[:, m * ss:(m + n_t) * ss, m * ss:(m + n_s) * ss])
     return Volume(fov, wave_volume_grid(psf.side, (n_t, n_s), psf.depths_um, ss))
+
+
+#: the in-memory wave mode runs in lateral tiles when the whole frame's model would exceed this
+#: (its spectra are most of the mode's memory; docs/imaging_modes.md)
+WAVE_MODEL_BUDGET_BYTES = 256 * 2**20
+#: the tile sizes (lenslets) tried, largest first, for a model within the budget
+WAVE_TILE_CHOICES = (64, 48, 32, 24, 16)
+
+
+def wave_model_bytes(psf: LightFieldPSF, n_lenslets, n_observed: int) -> int:
+    """Bytes of the spectra of :class:`WaveLightFieldModel` for ``n_lenslets`` (T, S), extended."""
+    m = psf.n_lenslets // 2
+    p_t, p_s = (fft.next_fast_len(int(v) + 2 * m) for v in n_lenslets)
+    return int(p_t * (p_s // 2 + 1) * int(n_observed) * psf.data.shape[0] * psf.supersample**2 * 8)
+
+
+def wave_tile_lenslets(psf: LightFieldPSF, n_lenslets, n_observed: int,
+                       budget_bytes: int = WAVE_MODEL_BUDGET_BYTES) -> int | None:
+    """The tile (lenslets) the wave mode runs in, or None when the whole frame's model fits the budget:
+    the largest of :data:`WAVE_TILE_CHOICES` whose model does (the smallest if none does)."""
+    if wave_model_bytes(psf, n_lenslets, n_observed) <= budget_bytes:
+        return None
+    m = psf.n_lenslets // 2
+    for tile in WAVE_TILE_CHOICES:
+        if tile >= 2 * m and wave_model_bytes(psf, (tile, tile), n_observed) <= budget_bytes:
+            return tile
+    return max(WAVE_TILE_CHOICES[-1], 2 * m)
+
+
+def wave_deconvolve(lightfield: LightField, psf: LightFieldPSF, n_iter: int, *, observed: np.ndarray | None = None,
+                    antialias: bool = False, model: WaveLightFieldModel | None = None, tile: int | None = None,
+                    budget_bytes: int = WAVE_MODEL_BUDGET_BYTES, progress: ProgressCallback = None) -> Volume:
+    """The wave mode's deconvolution within a memory budget: the whole frame's model when its spectra
+    fit ``budget_bytes`` (:func:`wave_richardson_lucy`), else lateral tiles with halos on this
+    process's threads (:func:`wave_richardson_lucy_dask`), which compute the same operator.
+
+    ``tile``: the tile (lenslets) chosen before (:func:`wave_tile_lenslets`); ``model``: the
+    whole-frame model built before. Returns a numpy :class:`Volume` either way.
+    """
+    observed = lightfield.aperture if observed is None else np.asarray(observed, dtype=bool)
+    if tile is None and model is None:
+        tile = wave_tile_lenslets(psf, lightfield.data.shape[2:], int(observed.sum()), budget_bytes)
+    if tile is None:
+        return wave_richardson_lucy(lightfield, psf, n_iter, observed=observed, model=model, antialias=antialias,
+                                    progress=progress)
+    tiled = wave_richardson_lucy_dask(lightfield, psf, n_iter, observed=observed, antialias=antialias,
+                                      tile_lenslets=(tile, tile), client=False, progress=progress)
+    return Volume(np.asarray(tiled.data), tiled.grid, kind="z-stack")  # the persisted dask array, computed

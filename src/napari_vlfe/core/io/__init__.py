@@ -4,8 +4,8 @@ renamed into place), and atomic writing (a temporary file, then a rename: an int
 loses nothing).
 
 ``session`` and ``loop_records`` (records of the pipeline's objects) may import: ``core.imaging``,
-``core.illumination``, ``core.optics``, ``core.io.ome_zarr``, ``core.io.volume_io``, ``core.grid``, ``core.labels``, ``core.metrics``, ``core.progress``, ``core.cluster``, ``core.io.atomic``.
-``ome_zarr`` and ``volume_io`` (formats) may import: ``core.optics``, ``core.grid``, ``core.labels``, ``core.metrics``, ``core.progress``, ``core.cluster``, ``core.io.atomic``.
+``core.illumination``, ``core.optics``, ``core.io.ome_zarr``, ``core.io.volume_io``, ``core.grid``, ``core.labels``, ``core.metrics``, ``core.progress``, ``core.cluster``, ``core.io.atomic``, ``core.threads``.
+``ome_zarr`` and ``volume_io`` (formats) may import: ``core.optics``, ``core.grid``, ``core.labels``, ``core.metrics``, ``core.progress``, ``core.cluster``, ``core.io.atomic``, ``core.threads``.
 ``atomic`` may import nothing of the project.
 """
 

@@ -5,7 +5,7 @@ through the shared traversal, attenuation, diffraction, scattering, misalignment
 through the imaging forward model, camera noise) ; samples (synthetic samples with a known answer).
 
 May import: ``core.imaging``, ``core.illumination``, ``core.io.session``, ``core.io.loop_records``,
-``core.optics``, ``core.io.ome_zarr``, ``core.io.volume_io``, ``core.grid``, ``core.labels``, ``core.metrics``, ``core.progress``, ``core.cluster``, ``core.io.atomic``.
+``core.optics``, ``core.io.ome_zarr``, ``core.io.volume_io``, ``core.grid``, ``core.labels``, ``core.metrics``, ``core.progress``, ``core.cluster``, ``core.io.atomic``, ``core.threads``.
 """
 
 from napari_vlfe._lazy import lazy_exports

@@ -10,7 +10,7 @@ import pytest
 from napari_vlfe.core import paper_60x_setup
 from napari_vlfe.core.imaging.calibration import calibrate_lenslet_grid, exposed_area
 from napari_vlfe.core.imaging.forward import synthetic_microsphere_sample
-from napari_vlfe.core.imaging.lenslet_quality import lenslet_quality
+from napari_vlfe.core.imaging.lenslet_residuals import lenslet_quality
 from napari_vlfe.core.imaging.pipeline import open_raw_lightfield
 
 

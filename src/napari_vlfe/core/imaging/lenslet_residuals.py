@@ -33,7 +33,7 @@ from scipy import ndimage
 
 from napari_vlfe.core.imaging.calibration import LensletGrid, cells_in_exposed, exposed_area, lenslet_centroids
 
-__all__ = ["LENSLET_CLASSES", "LensletQuality", "exposed_area", "lenslet_quality"]
+__all__ = ["LENSLET_CLASSES", "LensletQuality", "lenslet_quality"]
 
 #: per-lenslet classes of :class:`LensletQuality`
 LENSLET_CLASSES = {0: "measured", 1: "cut", 2: "shaded", 3: "dark", 4: "off the sensor"}

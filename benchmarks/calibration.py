@@ -30,6 +30,9 @@ MODELS = {"straight lattice": {"distortion_degree": 0, "local_sigma": None},
           "lattice + cubic warp": {"distortion_degree": 3, "local_sigma": None},
           "lattice + cubic warp + local correction (default)": {}}
 TARGET_P99_PX, TARGET_MAX_PX = 0.3, 0.5
+# black columns each side of the sea urchin's white frame: more than its 18 px margin, so that they cut
+# its outer lenslet columns as the ant leg's 15 px borders cut its 28 px lenslets
+BORDER_COLUMNS = 30
 
 
 def frames():
@@ -44,7 +47,7 @@ def frames():
     return out
 
 
-def _with_black_borders(white, dark, columns=15):
+def _with_black_borders(white, dark, columns=BORDER_COLUMNS):
     """The frame with ``columns`` black columns each side: a camera wider than its image circle."""
     white = white.copy()
     white[:, :columns], white[:, -columns:] = dark[:, :columns], dark[:, -columns:]
@@ -79,11 +82,11 @@ def _synthetic_bias():
 
 
 def main() -> None:
-    rows, worst_rows, radial, quality_for_map = [], [], {}, None
+    rows, worst_rows, radial, quality_for_map, disagreement = [], [], (), None, (float("nan"),) * 3
     cases = dict(frames())
     urchin_name = next(name for name in cases if name.startswith("sea urchin"))
     white, dark, pitch = cases[urchin_name]
-    cases[urchin_name.replace("sea urchin (napari-LF)", "sea urchin, 15 black columns each side")] = (
+    cases[urchin_name.replace("sea urchin (napari-LF)", f"sea urchin, {BORDER_COLUMNS} black columns each side")] = (
         _with_black_borders(white, dark), dark, pitch)
     for name, (white, dark, pitch) in cases.items():
         for model, options in MODELS.items():
@@ -101,6 +104,9 @@ def main() -> None:
             if name == urchin_name and "default" in model:
                 quality_for_map = quality
                 radial = _radial_split(quality, white.shape)
+                apart = quality.disagreement_px()
+                apart = apart[np.isfinite(apart)]
+                disagreement = (float(np.median(apart)), float(np.percentile(apart, 99)), float(apart.max()))
                 centroids = quality.centroid_deviation_px
                 for t, s, x, y, d in quality.worst(8):
                     worst_rows.append([f"({t}, {s})", f"({x:.0f}, {y:.0f})", f"{d:.2f}", f"{centroids[t, s]:.2f}"])
@@ -133,8 +139,8 @@ rendered with (no fit involved):
 
 ![Edge deviation over the sea-urchin array](calibration_deviation.png)
 
-With black borders (the second sea-urchin row: 15 columns each side set to the dark level, as on a
-camera wider than its image circle) the lenslets they cut are named and left out; the measured ones
+With black borders (the last sea-urchin row: {BORDER_COLUMNS} columns each side set to the dark level, as on
+a camera wider than its image circle) the lenslets they cut are named and left out; the measured ones
 keep the clean frame's figures, where before they were counted whole and their centroids, pulled
 inward by the cut, were reported as the model's error.
 
@@ -143,12 +149,14 @@ radius, {radial[1]:.3f} px outside it. The farthest lenslets:
 
 {format_markdown_table(["lenslet (t, s)", "centre (x, y) px", "edges - model (px)", "centroid - model (px)"], worst_rows)}
 
-Why the sea urchin misses the edge targets: its white frame is 8-bit with about 55 levels above the
-dark frame, and towards its borders the lenslet images are cut on one side by a second aperture
-(cat's-eye vignetting). There the image's edge midpoint and its centroid move apart (both measure
-the pupil image, which is no longer centred on the lenslet), and the white frame holds no feature
-that marks the lenslet's own centre: no model fitted to this frame can be checked against it to
-better than that difference. The GUV frame, unvignetted, meets both targets on the same measure.
+Why the sea urchin misses the edge targets: the white frame itself does not define its lenslets'
+centres that well. The two centres measured on each lenslet image, the middle of its edges and its
+centroid, lie {disagreement[0]:.3f} px apart at the median, {disagreement[1]:.3f} px at the 99th percentile and
+{disagreement[2]:.3f} px at most: the light inside the images is not symmetric about their edges (an 8-bit frame
+with about 55 levels above the dark frame, and, towards the borders, images cut on one side by a
+second aperture, cat's-eye vignetting). A model fitted to either centre is off the other by that
+much, so no fit to this frame can be checked to better than it; the model follows the centroids,
+which use all of each image's light. The GUV frame meets both targets on the edge measure.
 Decoding, refocusing and the forward model read lenslet centres from the model (`LensletGrid.centres_xy`).
 """
     write_text_atomic(DOCS / "calibration.md", text)

@@ -29,8 +29,15 @@ from napari_vlfe.core.imaging.calibration import calibrate_lenslet_grid
 from napari_vlfe.core.imaging.deconvolution import focal_stack_psf, richardson_lucy
 from napari_vlfe.core.imaging.forward import microsphere_volume
 from napari_vlfe.core.imaging.lightfield import LightField, decode_lightfield
-from napari_vlfe.core.imaging.pipeline import DEFAULT_RL_ITERATIONS, DEFAULT_WAVE_ITERATIONS, open_raw_lightfield
+from napari_vlfe.core.imaging.pipeline import (
+    DEFAULT_MODE,
+    DEFAULT_SUPERSAMPLE,
+    MODES,
+    default_iterations,
+    open_raw_lightfield,
+)
 from napari_vlfe.core.imaging.raw_io import correct_raw
+from napari_vlfe.core.imaging.ray_deconvolution import ray_richardson_lucy
 from napari_vlfe.core.imaging.refocus import focal_stack
 from napari_vlfe.core.imaging.wave_deconvolution import WaveLightFieldModel, lit_pixels, wave_richardson_lucy
 from napari_vlfe.core.imaging.wave_psf import wave_lightfield_psf
@@ -49,10 +56,12 @@ from ._common import DOCS, machine, measure
 REFERENCE = Path(__file__).resolve().parent.parent / "tests" / "data" / "napari-lf-guv-reference" / "napari_lf_rl15_z10.tif"
 REFERENCE_VOXEL_UM = 100.0 / 60.0 / 4.0
 DEPTHS_UM = np.arange(-4.5, 5.0, 1.0)
-ITERATIONS = (5, 15, 30, 60)
-# (mode, supersample, anti-aliasing of the wave mode)
-CONFIGS = (("fast", 1, False), ("fast", 3, False), ("wave", 1, True), ("wave", 3, True), ("wave", 3, False),
-           ("wave", 5, True))
+ITERATIONS = (5, 15, 20, 30, 60)
+# (mode, supersample, the wave mode's per-iteration anti-aliasing)
+CONFIGS = (("rays", 1, False), ("fast", 1, False), ("fast", 3, False), ("wave", 1, False), ("wave", 3, False),
+           ("wave", 3, True), ("wave", 5, False))
+# the planes beside the native plane in napari-LF's 10 (z = -0.5 and +0.5 um)
+NATIVE_PLANES = (4, 5)
 RENDER_SUPERSAMPLE = 6
 
 
@@ -62,11 +71,30 @@ def resolution(volume: np.ndarray, spacing_um) -> tuple[float, float]:
 
 
 def _label(mode, s, antialias):
-    return mode if mode == "fast" or antialias else f"{mode}, no anti-aliasing"
+    return f"{mode}, anti-aliasing every iteration" if antialias else mode
+
+
+def peak_shares(volume: np.ndarray) -> np.ndarray:
+    """Each plane's peak as a share of the stack's peak."""
+    peaks = volume.reshape(volume.shape[0], -1).max(axis=1)
+    return peaks / max(float(peaks.max()), 1e-30)
+
+
+def depth_separation(volume: np.ndarray, border: float = 0.1) -> float:
+    """Mean correlation of the planes two or more apart, a ``border`` share cut from each side (lower: the
+    planes differ more, depth is shown)."""
+    z, y, x = volume.shape
+    cy, cx = int(y * border), int(x * border)
+    flat = volume[:, cy:y - cy, cx:x - cx].reshape(z, -1)
+    return float(np.mean([np.corrcoef(flat[i], flat[j])[0, 1] for i in range(z) for j in range(i + 2, z)]))
 
 
 def _runner(lightfield: LightField, mode: str, supersample: int, antialias: bool, observed=None):
     """A function of k (iterations) that reconstructs from the light field, all set-up included."""
+    if mode == "rays":
+        def run(k):
+            return ray_richardson_lucy(lightfield, DEPTHS_UM, k)
+        return run
     if mode == "fast":
         def run(k):
             stack = focal_stack(lightfield, DEPTHS_UM, supersample=supersample)
@@ -96,8 +124,9 @@ def guv_rows(reference):
             fwhm_um, axial_um = resolution(volume.data, volume.grid.spacing_um)
             r = projection_correlation(volume.data, volume.grid.spacing_um[1], reference, REFERENCE_VOXEL_UM)
             lattice = max(lattice_artefact(p, s) for p in volume.data) if s > 1 else float("nan")
+            share = peak_shares(volume.data)
             results.append(dict(mode=mode, s=s, aa=antialias, k=k, fwhm=fwhm_um, axial=axial_um, r=r,
-                                lattice=lattice, seconds=seconds))
+                                lattice=lattice, seconds=seconds, share=[float(share[i]) for i in NATIVE_PLANES]))
             print(results[-1], flush=True)
     return side, results
 
@@ -136,152 +165,164 @@ def synthetic_rows(side):
 
 
 def end_to_end_rows():
-    """``reconstruct(mode=...)`` from the raw frame (calibration included) on the GUV frame with
-    metadata.txt's planes, and on the 2048 x 2048 sea-urchin frame."""
+    """Each mode at its defaults (as ``napari-vlfe reconstruct`` runs it: the metadata's supersampling
+    for fast and wave, its max_iter for wave) from the raw frame, calibration included, on napari-LF's
+    GUV and sea-urchin frames: seconds, traced peak, threads, and the depth separation of the z-stack."""
     from napari_vlfe.core.imaging.pipeline import reconstruct
+    from napari_vlfe.core.threads import default_threads
 
-    rows, wave_seconds = [], {}
+    rows, summary = [], {}
     guv = open_raw_lightfield(sample_data_dir() / "guv" / "Lightfield_GUVExperim1.tif")
     urchin_path = Path(__file__).resolve().parent.parent / "tests" / "data" / "napari-lf-seaurchin" / "light_field.tif"
     urchin = open_raw_lightfield(urchin_path)
-    for name, sample, mode in (("GUV 436 x 436", guv, "fast"), ("GUV 436 x 436", guv, "wave"),
-                               ("sea urchin 2048 x 2048", urchin, "fast"), ("sea urchin 2048 x 2048", urchin, "wave")):
-        def run(sample=sample, mode=mode):
-            supersample = sample.supersample if mode == "wave" else None
-            return reconstruct(sample.raw, sample.setup.imaging, white=sample.white, dark=sample.dark,
-                               depths_um=sample.depths_um, supersample=supersample, mode=mode,
-                               allow_outside_range=True)
-        result, seconds, peak_mb = measure(run, 1 if "2048" in name else 3)
-        if mode == "wave":
-            wave_seconds[name] = seconds
-        z = result.zstack.grid
-        rows.append([name, mode, f"{z.shape[0]} planes, {z.spacing_um[0]:g} um", result.supersample, result.n_iter,
-                     f"{seconds:.1f}", f"{peak_mb:.0f}",
-                     ", ".join(f"{k} {v:.1f}" for k, v in result.timings_s.items())])
-        print(rows[-1], flush=True)
-    return format_markdown_table(["frame", "mode", "planes", "supersample", "iterations", "seconds (median)",
-                                  "peak traced MB", "stages (s)"], rows), wave_seconds
+    for name, sample in (("GUV 436 x 436", guv), ("sea urchin 2048 x 2048", urchin)):
+        for mode in MODES:
+            supersample = 1 if mode == "rays" else (sample.supersample or DEFAULT_SUPERSAMPLE[mode])
+            n_iter = (sample.iterations if mode == "wave" and sample.iterations else default_iterations(mode))
+
+            def run(sample=sample, mode=mode, supersample=supersample, n_iter=n_iter):
+                return reconstruct(sample.raw, sample.setup.imaging, white=sample.white, dark=sample.dark,
+                                   depths_um=sample.depths_um, supersample=supersample, n_iter=n_iter, mode=mode,
+                                   allow_outside_range=True)
+            threads = default_threads()
+            result, seconds, peak_mb = measure(run, 1 if "2048" in name else 3)
+            z = result.zstack.grid
+            separation = depth_separation(np.asarray(result.zstack.data))
+            summary[(name, mode)] = dict(seconds=seconds, peak=peak_mb, separation=separation, threads=threads)
+            rows.append([name, mode + (" (default)" if mode == DEFAULT_MODE else ""),
+                         f"{z.shape[0]} planes, {z.spacing_um[0]:g} um", result.supersample, result.n_iter,
+                         f"{seconds:.1f}", f"{peak_mb:.0f}", threads, f"{separation:.3f}",
+                         ", ".join(f"{k} {v:.1f}" for k, v in result.timings_s.items())])
+            print(rows[-1], flush=True)
+    table = format_markdown_table(["frame", "mode", "planes", "supersample", "iterations", "seconds (median)",
+                                   "peak traced MB", "threads", "depth separation", "stages (s)"], rows)
+    return table, summary
 
 
 def main() -> None:
     reference = tifffile.imread(REFERENCE)
     ref_fwhm, ref_axial = resolution(reference, (1.0, REFERENCE_VOXEL_UM, REFERENCE_VOXEL_UM))
     ref_lattice = max(lattice_artefact(p, 4) for p in reference)
+    ref_share = peak_shares(reference)[list(NATIVE_PLANES)]
     side, guv = guv_rows(reference)
     synthetic = synthetic_rows(side)
     by_key = {(r["mode"], r["s"], r["aa"], r["k"]): r for r in synthetic}
+
+    def is_default(r):
+        return (r["k"] == default_iterations(r["mode"]) and r["s"] == DEFAULT_SUPERSAMPLE[r["mode"]]
+                and not r["aa"])
+
     rows = []
     for r in guv:
         e = by_key[(r["mode"], r["s"], r["aa"], r["k"])]
-        default = (r["k"] == (DEFAULT_RL_ITERATIONS if r["mode"] == "fast" else DEFAULT_WAVE_ITERATIONS)
-                   and r["s"] == (1 if r["mode"] == "fast" else 3) and (r["aa"] or r["mode"] == "fast"))
         lattice = "-" if np.isnan(r["lattice"]) else f"{r['lattice']:.4f}"
-        rows.append([_label(r["mode"], r["s"], r["aa"]) + (" (default)" if default else ""), r["s"], r["k"], f"{r['fwhm']:.2f}",
-                     f"{r['axial']:.2f}", lattice, f"{r['r']:.3f}", f"{r['seconds']:.2f}", f"{e['error']:.3f}",
-                     f"{e['seconds']:.2f}"])
-    rows.append(["napari-LF 0.1.7 (reference)", 4, 15, f"{ref_fwhm:.2f}", f"{ref_axial:.2f}", f"{ref_lattice:.4f}",
-                 "1", "59-109 (its README)", "-", "-"])
+        rows.append([_label(r["mode"], r["s"], r["aa"]) + (" (default)" if is_default(r) else ""), r["s"], r["k"],
+                     f"{r['fwhm']:.2f}", f"{r['share'][0]:.2f} / {r['share'][1]:.2f}", f"{r['axial']:.2f}", lattice,
+                     f"{r['r']:.3f}", f"{r['seconds']:.2f}", f"{e['error']:.3f}", f"{e['seconds']:.2f}"])
+    rows.append(["napari-LF 0.1.7 (reference)", 4, 15, f"{ref_fwhm:.2f}", f"{ref_share[0]:.2f} / {ref_share[1]:.2f}",
+                 f"{ref_axial:.2f}", f"{ref_lattice:.4f}", "1", "59-109 (its README)", "-", "-"])
     table = format_markdown_table(
-        ["mode", "supersample", "iterations", "membrane FWHM (um)", "axial spot (um)", "lattice artefact",
-         "r with napari-LF", "GUV seconds", "synthetic error", "synthetic seconds"], rows)
-    end_to_end, end_to_end_seconds = end_to_end_rows()
+        ["mode", "supersample", "iterations", "membrane FWHM (um)", "peak share z = -0.5 / +0.5", "axial spot (um)",
+         "lattice artefact", "r with napari-LF", "GUV seconds", "synthetic error", "synthetic seconds"], rows)
+    end_to_end, summary = end_to_end_rows()
 
     plt = _pyplot()
     fig, axes = plt.subplots(1, 3, figsize=(13, 3.8))
     for mode, s, antialias in CONFIGS:
         g = [r for r in guv if r["mode"] == mode and r["s"] == s and r["aa"] == antialias]
         e = [r for r in synthetic if r["mode"] == mode and r["s"] == s and r["aa"] == antialias]
-        style = ("o-" if antialias else "^:") if mode == "wave" else "s--"
+        style = {"rays": "D-", "fast": "s--"}.get(mode, "^:" if antialias else "o-")
         label = f"{_label(mode, s, antialias)}, s = {s}"
         axes[0].plot([r["seconds"] for r in g], [r["fwhm"] for r in g], style, label=label)
-        axes[1].plot([r["seconds"] for r in g], [r["axial"] for r in g], style, label=label)
+        axes[1].plot([r["seconds"] for r in g], [r["share"][0] for r in g], style, label=label)
         axes[2].plot([r["seconds"] for r in e], [r["error"] for r in e], style, label=label)
     axes[0].axhline(ref_fwhm, color="gray", ls=":", label="napari-LF (15 it)")
-    axes[1].axhline(ref_axial, color="gray", ls=":", label="napari-LF (15 it)")
-    for ax, title in zip(axes, ("GUV membrane FWHM (um)", "GUV axial spot length (um)",
+    axes[1].axhline(ref_share[0], color="gray", ls=":", label="napari-LF (15 it)")
+    for ax, title in zip(axes, ("GUV membrane FWHM (um)", "GUV peak share of the plane at z = -0.5 um",
                                 "synthetic: error against the truth")):
         ax.set_xscale("log")
         ax.set_xlabel("seconds, light field to volume (median of 3)")
         ax.set_title(title, fontsize=9)
-    axes[0].legend(fontsize=7)
+    axes[0].legend(fontsize=6)
     fig.suptitle(f"Imaging modes: accuracy against time (points: {', '.join(map(str, ITERATIONS))} iterations)",
                  fontsize=10)
     save_figure(fig, DOCS / "imaging_modes.png")
-    wave_default = next(r for r in guv if r["mode"] == "wave" and r["s"] == 3 and r["aa"]
-                        and r["k"] == DEFAULT_WAVE_ITERATIONS)
-    plain = next(r for r in guv if r["mode"] == "wave" and r["s"] == 3 and not r["aa"]
-                 and r["k"] == DEFAULT_WAVE_ITERATIONS)
-    aa_error = by_key[("wave", 3, True, DEFAULT_WAVE_ITERATIONS)]["error"]
-    plain_error = by_key[("wave", 3, False, DEFAULT_WAVE_ITERATIONS)]["error"]
-    plain_lattice = plain["lattice"]
-    targets = format_markdown_table(["target (issue 13)", "figure", "napari-LF, same measure", "met"], [
-        ["membrane FWHM <= 1.3 um (thinnest plane)", f"{wave_default['fwhm']:.2f} um", f"{ref_fwhm:.2f} um",
-         "yes" if wave_default["fwhm"] <= 1.3 else "no"],
-        ["axial spot length <= 2.0 um", f"{wave_default['axial']:.2f} um", f"{ref_axial:.2f} um",
-         "yes" if wave_default["axial"] <= 2.0 else "no"],
-        ["lattice artefact no stronger than napari-LF's", f"{wave_default['lattice']:.4f}", f"{ref_lattice:.4f}",
-         "yes" if wave_default["lattice"] <= ref_lattice else "no"],
-        ["GUV <= 5 s including the PSF", f"{end_to_end_seconds['GUV 436 x 436']:.1f} s from the raw frame", "7 s + 52-102 s",
-         "yes" if end_to_end_seconds["GUV 436 x 436"] <= 5 else "no"],
-        ["2048 x 2048 frame <= 60 s", f"{end_to_end_seconds['sea urchin 2048 x 2048']:.1f} s from the raw frame", "-",
-         "yes" if end_to_end_seconds["sea urchin 2048 x 2048"] <= 60 else "no"],
-    ])
+
+    def guv_default(mode):
+        return next(r for r in guv if r["mode"] == mode and is_default(r))
+
+    per_mode = []
+    for mode in MODES:
+        g, u = guv_default(mode), summary[("sea urchin 2048 x 2048", mode)]
+        within = all(abs(a / b - 1) <= 0.25 for a, b in zip(g["share"], ref_share))
+        per_mode.append([mode + (" (default)" if mode == DEFAULT_MODE else ""), f"{g['fwhm']:.2f}",
+                         f"{g['share'][0]:.2f} / {g['share'][1]:.2f}" + (" (within 25 %)" if within else ""),
+                         f"{u['separation']:.3f}", f"{summary[('GUV 436 x 436', mode)]['seconds']:.1f}",
+                         f"{u['seconds']:.1f}", f"{u['peak']:.0f}", str(u["threads"])])
+    per_mode.append(["napari-LF 0.1.7", f"{ref_fwhm:.2f}", f"{ref_share[0]:.2f} / {ref_share[1]:.2f}", "-",
+                     "59-109 (its README)", "-", "659 (ant leg, quoted by the imaging issue)", "-"])
+    per_mode_table = format_markdown_table(
+        ["mode", "GUV membrane FWHM (um)", "GUV peak share z = -0.5 / +0.5", "sea urchin depth separation",
+         "GUV seconds", "sea urchin seconds", "sea urchin peak traced MB", "threads"], per_mode)
+    wave_aa = next(r for r in guv if r["mode"] == "wave" and r["s"] == 3 and r["aa"]
+                   and r["k"] == default_iterations("wave"))
+    wave = guv_default("wave")
     text = f"""# Imaging modes: what accuracy costs in time
 
 Generated by `python -m benchmarks.imaging_modes` on {machine()}.
 
-**fast**: the paper's focal stack deconvolved in 3D with the ray model's shift-invariant PSF
-(`reconstruct(mode="fast")`). **wave**: the light field deconvolved with the wave-optics light-field PSF
-(Broxton et al. 2013; `core/imaging/wave_psf.py`, `wave_deconvolution.py`; `reconstruct(mode="wave")`,
-`napari-vlfe reconstruct --mode wave`). Seconds run from the decoded light field to the volume and
-include each mode's PSF (median of 3 after a warm-up; calibration, 0.3 s, is common to both and left out).
+**rays** (the default): the light field deconvolved with the ray model's projector
+(`core/imaging/ray_deconvolution.py`): the views' parallax puts each structure in its plane.
+**fast**: the paper's focal stack deconvolved in 3D with the ray model's shift-invariant PSF, a quick
+preview: on a thick sample it shows nearly the same picture on every plane. **wave**: the light field
+deconvolved with the wave-optics light-field PSF (Broxton et al. 2013; `wave_psf.py`,
+`wave_deconvolution.py`), sharpest, slowest. `reconstruct(mode=...)`, `napari-vlfe reconstruct --mode ...`.
+
+## Each mode at its defaults
+
+{per_mode_table}
+
+Depth separation: the mean correlation of the z-stack's planes two or more apart (a tenth cut from
+each border; lower: the planes differ more). Sea urchin: its metadata's 10 planes 5 um apart, each
+mode as `napari-vlfe reconstruct` runs it (table at the end). Peak share: each plane's peak over the
+stack's, for the planes beside the native plane (napari-LF's planes, below); napari-LF's own volume
+gives the reference. Threads: `core.threads.default_threads()` when the run started (the CPUs not busy;
+`docs/threads.md`).
+
+## On GUV, over iterations and supersampling
 
 **GUV** (napari-LF's real sample, 28 x 28 lenslets, 60x/1.2): napari-LF's planes, 10 slices 1 um apart
 from -4.5 to 4.5 um. Membrane FWHM: median over 72 radial lines of the FWHM across the ring (above each
 line's minimum), in the thinnest plane. Axial spot: FWHM along z through the brightest spot (after a
 1-voxel lateral Gaussian). r: Pearson correlation of the xy maximum projection with napari-LF 0.1.7's own
 reconstruction (15 iterations, supersample 4; `tests/data/napari-lf-guv-reference/`), registered by phase
-correlation. The same measures on napari-LF's volume: membrane **{ref_fwhm:.2f} um**, axial spot
-**{ref_axial:.2f} um** (the issue measured 1.23 and 1.8 um with its own method; the numbers here all use
-the one method above). napari-LF itself took 7 s for its PSF and 52-102 s for 15 iterations on a
-2-core machine (its reference README).
+correlation. Seconds run from the decoded light field to the volume and include each mode's PSF (median
+of 3 after a warm-up). The same measures on napari-LF's volume are the last row.
 
 **Synthetic**: 8 microspheres of 1.2-3 um diameter in a 20 x 20 lenslet field of the same optics,
 rendered with the wave PSF at {RENDER_SUPERSAMPLE} voxels per lenslet (including spheres' light from
 beyond the field of view), Poisson noise at 2000 photons in the brightest pixel. Error: relative L2
-after the best scale against the spheres rasterised on each mode's grid.
+after the best scale against the spheres rasterised on each mode's grid (a coarser grid is an easier
+truth: compare within a row family).
 
 {table}
 
 ![accuracy against time](imaging_modes.png)
 
-{targets}
+**The wave mode's anti-aliasing**, a Gaussian per plane after every iteration (down to the detail the
+light field holds at that depth), compounds: k iterations blur by about sqrt(k) sigma, so the planes
+beside the native plane lose their peak. At {default_iterations("wave")} iterations, supersample 3, their peak shares are
+{wave_aa['share'][0]:.2f} / {wave_aa['share'][1]:.2f} with it and {wave['share'][0]:.2f} / {wave['share'][1]:.2f} without (napari-LF
+{ref_share[0]:.2f} / {ref_share[1]:.2f}); the membrane {wave_aa['fwhm']:.2f} against {wave['fwhm']:.2f} um. It is off by
+default (`antialias=True`, `--antialias` to use it); without it the lenslet lattice shows a little
+more ({wave['lattice']:.4f} against napari-LF's {ref_lattice:.4f}; `core.metrics.lattice_artefact`).
 
-The end-to-end times are from the raw frame with calibration (table below), on metadata.txt's planes
-(15 for GUV); the resolution figures are on napari-LF's planes, beside its volume.
+## From the raw frame, at 2048 x 2048
 
-Wave mode at its defaults (supersample 3, {DEFAULT_WAVE_ITERATIONS} iterations) on GUV: membrane
-{wave_default['fwhm']:.2f} um, axial spot {wave_default['axial']:.2f} um, lattice artefact
-{wave_default['lattice']:.4f} (napari-LF {ref_lattice:.4f}), in {wave_default['seconds']:.2f} s.
-
-Lattice artefact: the share of the plane's varying power at the lenslet lattice's frequency and its
-harmonics (`core.metrics.lattice_artefact`), in the worst plane. Wave mode smooths each plane by what
-its depth's light-field sampling cannot hold (`lateral_sampling_um`: one sample per lenslet at the
-native plane, finer away from it), which keeps the lattice below napari-LF's. It has a price, and
-the synthetic column shows it: against the truth, the default's error is {aa_error:.3f} with the
-smoothing and {plain_error:.3f} without ({DEFAULT_WAVE_ITERATIONS} iterations, supersample 3), because
-small spheres near the native plane are smoothed with the lattice; without it the lattice on GUV is
-{plain_lattice:.4f}, {plain_lattice / ref_lattice:.1f}x napari-LF's. `antialias=False`
-(`wave_richardson_lucy`) gives the sharper, lattice-marked volume. Errors of different supersampling
-are on different grids (a coarser grid is an easier truth), so compare them within a row family.
-
-## From the raw frame, and at 2048 x 2048
-
-`reconstruct(mode=...)` with calibration, on each data set's own metadata.txt planes and supersampling
-(wave) or the fast mode's default (1); napari-LF's GUV and sea-urchin frames. The wave mode in
-lateral tiles that exchange halos every iteration (`wave_richardson_lucy_dask`, equal to the whole
-frame), its memory per worker against frame size and depth, and runs under memory limits are in
-`docs/scaling.md`.
+`reconstruct(mode=...)` with calibration, on each data set's own metadata.txt planes, its supersampling
+(fast, wave; the rays mode works on the lenslet grid) and, for the wave mode, its max_iter (napari-LF's
+wave-optics iteration count). A wave model past its memory budget runs in lateral tiles with halos
+(`docs/imaging_benchmark.md` (d); equal to the whole frame, `docs/scaling.md`).
 
 {end_to_end}
 """

@@ -66,6 +66,12 @@ def test_the_guv_grid_holds_by_its_edges(guv):
     p99, worst = quality.edge_stats()
     assert quality.count("measured") == 784 and worst <= 0.25 and p99 <= 0.2
     assert len(quality.worst(3)) == 3 and quality.worst(3)[0][4] == pytest.approx(worst)
+    # the two centres of each lenslet image: the edge measure's deviation is their distance where the
+    # model sits on the centroids
+    apart = quality.disagreement_px()
+    assert np.isfinite(apart).all() and apart.max() <= 0.3
+    np.testing.assert_allclose(np.hypot(*(quality.edge_centres_xy - quality.centres_xy).transpose(2, 0, 1)),
+                               quality.edge_deviation_px, atol=1e-9)
 
 
 def test_hard_cases_stay_finite():

@@ -56,6 +56,8 @@ class LensletQuality:
         The model's centres.
     exposed : bool (H, W)
         The exposed area.
+    edge_centres_xy, centroids_xy : float (T, S, 2)
+        The two measured centres (NaN where not measured).
     """
 
     classes: np.ndarray
@@ -63,6 +65,13 @@ class LensletQuality:
     centroid_deviation_px: np.ndarray
     centres_xy: np.ndarray
     exposed: np.ndarray
+    edge_centres_xy: np.ndarray
+    centroids_xy: np.ndarray
+
+    def disagreement_px(self) -> np.ndarray:
+        """Per measured lenslet, the distance between its edge-midpoint centre and its centroid: how
+        well the white frame itself defines the lenslet's centre (NaN where not measured)."""
+        return np.hypot(*(self.edge_centres_xy - self.centroids_xy).transpose(2, 0, 1))
 
     def count(self, name: str) -> int:
         code = {v: k for k, v in LENSLET_CLASSES.items()}[name]
@@ -205,10 +214,13 @@ def lenslet_quality(white: np.ndarray, grid: LensletGrid, dark: np.ndarray | Non
     flat_centres = centres[measured]
     edge = np.full((n_t, n_s), np.nan)
     centroid = np.full((n_t, n_s), np.nan)
+    edge_centres = np.full((n_t, n_s, 2), np.nan)
+    measured_centroids = np.where(measured[..., None], centroids, np.nan)
     if flat_centres.size:
         along_s = _edge_midpoints(image, flat_centres, e_s, e_t, grid.pitch_px)
         along_t = _edge_midpoints(image, flat_centres, e_t, e_s, grid.pitch_px)
         estimate = flat_centres + along_s[:, None] * e_s + along_t[:, None] * e_t
+        edge_centres[measured] = estimate
         edge[measured] = np.hypot(*(estimate - flat_centres).T)
         centroid[measured] = np.hypot(*(centroids[measured] - flat_centres).T)
-    return LensletQuality(classes, edge, centroid, centres, exposed)
+    return LensletQuality(classes, edge, centroid, centres, exposed, edge_centres, measured_centroids)

@@ -78,7 +78,6 @@ def wave_memory():
     frame = synthetic_microsphere_sample(side, (77, 92), centres_um=centres, radii_um=2 * d, depths_um=depths,
                                          image_shape=(2160, 2592), seed=0, lenslet_pitch_px=28.0)
     psf = wave_lightfield_psf(side, 28, depths, 3)
-    print("psf", psf.data.shape, psf.data.nbytes / 1e6)
     tile = wave_tile_lenslets(psf, (77, 92), int(pupil_mask(28, 28).sum()))
     rows, default_mb = [], float("nan")
     with tempfile.TemporaryDirectory() as folder:

@@ -103,7 +103,8 @@ def _runner(lightfield: LightField, mode: str, supersample: int, antialias: bool
         return run
 
     def run(k):
-        psf = wave_lightfield_psf(lightfield.side, lightfield.data.shape[0], DEPTHS_UM, supersample)
+        # computed each time (cache=False): the seconds include the PSF, as on a set-up's first frame
+        psf = wave_lightfield_psf(lightfield.side, lightfield.data.shape[0], DEPTHS_UM, supersample, cache=False)
         mask = lightfield.aperture if observed is None else observed
         model = WaveLightFieldModel(psf, lightfield.data.shape[2:], mask)
         return wave_richardson_lucy(lightfield, psf, k, observed=mask, model=model, antialias=antialias)
@@ -169,6 +170,7 @@ def end_to_end_rows():
     for fast and wave, its max_iter for wave) from the raw frame, calibration included, on napari-LF's
     GUV and sea-urchin frames: seconds, traced peak, threads, and the depth separation of the z-stack."""
     from napari_vlfe.core.imaging.pipeline import reconstruct
+    from napari_vlfe.core.imaging.wave_psf import clear_psf_cache
     from napari_vlfe.core.threads import default_threads
 
     rows, summary = [], {}
@@ -181,6 +183,7 @@ def end_to_end_rows():
             n_iter = (sample.iterations if mode == "wave" and sample.iterations else default_iterations(mode))
 
             def run(sample=sample, mode=mode, supersample=supersample, n_iter=n_iter):
+                clear_psf_cache()  # the wave PSF computed in every run, as for a set-up's first frame
                 return reconstruct(sample.raw, sample.setup.imaging, white=sample.white, dark=sample.dark,
                                    depths_um=sample.depths_um, supersample=supersample, n_iter=n_iter, mode=mode,
                                    allow_outside_range=True)

@@ -33,10 +33,12 @@ import json, statistics, sys, time
 import numpy as np
 from napari_vlfe import sample_data_dir
 from napari_vlfe.core.imaging.pipeline import open_raw_lightfield, reconstruct
+from napari_vlfe.core.imaging.wave_psf import clear_psf_cache
 from napari_vlfe.core.threads import default_threads
 sample = open_raw_lightfield(sample_data_dir() / "guv" / "Lightfield_GUVExperim1.tif")
 side = sample.setup.imaging
 def run():
+    clear_psf_cache()  # every run computes its PSF, as a set-up's first frame does
     return reconstruct(sample.raw, side, white=sample.white, dark=sample.dark, depths_um=sample.depths_um,
                        supersample=sample.supersample, mode="wave")
 run()

@@ -150,3 +150,28 @@ def test_the_wave_model_gives_the_same_light_field_on_any_number_of_threads():
             if 0 <= tt < 6 and 0 <= ss < 7:
                 expected[:, :, tt, ss] = kernel[dt, :, ds, :]
     np.testing.assert_allclose(got, expected[observed], atol=1e-5 * float(expected.max()))
+
+
+def test_this_processs_own_busy_threads_are_not_somebody_elses():
+    """A thread of ours computing (numpy without the GIL) is runnable, and is not counted as another
+    user's work: the default must not shrink because our own pools are still spinning."""
+    import threading
+
+    from napari_vlfe.core.threads import _own_running
+
+    stop = threading.Event()
+
+    def spin():
+        a = np.ones((400, 400))
+        while not stop.is_set():
+            a = np.sqrt(a * 1.0001)  # releases the GIL
+
+    worker = threading.Thread(target=spin, daemon=True)
+    worker.start()
+    try:
+        time.sleep(0.1)
+        counts = sorted(_own_running() for _ in range(9))
+    finally:
+        stop.set()
+        worker.join()
+    assert counts[4] >= 2  # the reader and the spinning thread, most of the time

@@ -67,10 +67,29 @@ def available_cpus() -> int:
         return max(1, os.cpu_count() or 1)
 
 
+def _own_running() -> int:
+    """Threads of this process the kernel has runnable now (our own pools' workers, still spinning
+    after a parallel region, are not somebody else's work)."""
+    count = 0
+    try:
+        tasks = os.listdir("/proc/self/task")
+    except OSError:
+        return 1
+    for task in tasks:
+        try:
+            with open(f"/proc/self/task/{task}/stat") as f:
+                # the state follows the command name in parentheses, which may hold spaces
+                state = f.read().rsplit(")", 1)[1].split()[0]
+        except (OSError, IndexError):
+            continue
+        count += state == "R"
+    return max(count, 1)
+
+
 def busy_cpus() -> int:
     """CPUs busy with other work now: the kernel's count of runnable threads (``/proc/loadavg``),
-    less the one asking. The median of a few readings 2 ms apart, so one short burst does not count;
-    0 where the count cannot be read (not Linux)."""
+    less this process's own. The median of a few readings 2 ms apart, so one short burst does not
+    count; 0 where the count cannot be read (not Linux)."""
     import time
 
     readings = []
@@ -80,7 +99,7 @@ def busy_cpus() -> int:
                 running = int(f.read().split()[3].split("/")[0])
         except (OSError, ValueError, IndexError):
             return 0
-        readings.append(max(0, running - 1))
+        readings.append(max(0, running - _own_running()))
         if i < 4:
             time.sleep(0.002)
     return sorted(readings)[len(readings) // 2]

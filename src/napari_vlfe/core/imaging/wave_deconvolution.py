@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import math
 import time
+import uuid
 
 import numpy as np
 from scipy import fft, ndimage
@@ -169,6 +170,12 @@ class WaveLightFieldModel:
         m = self.margin
         self.fov = (slice(None), slice(m * ss, (m + t) * ss), slice(m * ss, (m + s_) * ss))
         self.n_obs = n_obs
+        self._token = uuid.uuid4().hex  # one model, one name in dask graphs
+
+    def __dask_tokenize__(self):
+        # dask would otherwise hash the model by pickling it: a transient copy of its spectra (a
+        # quarter of a GB for a 24-lenslet tile), the wave mode's resident peak
+        return ("WaveLightFieldModel", self._token)
 
     def __getstate__(self):
         # a model sent to a worker carries its spectra, not the PSF they came from (as large again)

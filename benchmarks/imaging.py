@@ -41,7 +41,7 @@ NAPARI_LF = {"guv": "7 s calibration, 10.8 s for 10 planes, 52-102 s for 15 RL i
 WAVE_PLANES, WAVE_ITERATIONS = 11, 20
 
 _WAVE_RUN = """
-import resource, sys, time
+import sys, time
 budget = float(sys.argv[2])
 if budget:
     import napari_vlfe.core.imaging.wave_deconvolution as wave
@@ -51,7 +51,11 @@ from napari_vlfe.cli import main
 start = time.perf_counter()
 status = main(["reconstruct", sys.argv[1], "--mode", "wave", "--out", sys.argv[3], "--quiet", "--iterations", sys.argv[4],
                "--depths=" + sys.argv[5], "--supersample", "3"])
-print(status, time.perf_counter() - start, resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024)
+seconds = time.perf_counter() - start
+# VmHWM: this process's own resident peak (ru_maxrss would carry the forking parent's over the exec)
+with open("/proc/self/status") as status_file:
+    peak = next(int(line.split()[1]) for line in status_file if line.startswith("VmHWM")) / 1024
+print(status, seconds, peak)
 """
 
 
@@ -185,7 +189,7 @@ def main() -> None:
               "A synthetic frame of the ant leg's size and lenslets (napari-LF's 2160 x 2592 recording, 28 px pitch: "
               f"77 x 92 lenslets), 20x/0.5 NA, {WAVE_PLANES} planes, 3 voxels per lenslet, {WAVE_ITERATIONS} iterations, "
               "the white and dark frames beside it, each run alone in a fresh process; memory is the process's "
-              "resident peak (`ru_maxrss`: the interpreter, the libraries and the frames included).", "",
+              "resident peak (`VmHWM`: the interpreter, the libraries and the frames included).", "",
               format_markdown_table(["run", "seconds", "peak resident MB"], wave_rows), "",
               f"The default holds the whole frame's model only while its spectra fit "
               f"{WAVE_MODEL_BUDGET_BYTES // 2**20} MiB; this frame's would not, so it runs in tiles of {wave_tile} x "

@@ -31,7 +31,13 @@ from dataclasses import dataclass
 import numpy as np
 from scipy import ndimage
 
-from napari_vlfe.core.imaging.calibration import LensletGrid, cells_in_exposed, exposed_area, lenslet_centroids
+from napari_vlfe.core.imaging.calibration import (
+    LensletGrid,
+    _neighbour_median,
+    cells_in_exposed,
+    exposed_area,
+    lenslet_centroids,
+)
 
 __all__ = ["LENSLET_CLASSES", "LensletQuality", "lenslet_quality"]
 
@@ -196,16 +202,10 @@ def lenslet_quality(white: np.ndarray, grid: LensletGrid, dark: np.ndarray | Non
     classes = np.full((n_t, n_s), 4, np.int8)
     classes[whole] = 0
     classes[whole & ~in_exposed] = 1
-    padded = np.pad(np.where(whole & in_exposed, mass, np.nan), 1, constant_values=np.nan)
-    neighbours = np.stack([padded[1 + dt:1 + dt + n_t, 1 + ds:1 + ds + n_s] for dt in (-1, 0, 1) for ds in (-1, 0, 1)
-                           if (dt, ds) != (0, 0)])
-    with np.errstate(all="ignore"):
-        import warnings
-
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore", RuntimeWarning)  # lenslets without measured neighbours
-            local = np.nanmedian(neighbours, axis=0)
-    shaded = (classes == 0) & np.isfinite(local) & (mass < SHADED_SHARE * local)
+    # the median light of the 3 x 3 neighbours in the exposed area (calibration's own neighbour
+    # median; a lenslet without such neighbours keeps its own light, so it is not shaded)
+    local = _neighbour_median(mass[..., None], whole & in_exposed)[..., 0]
+    shaded = (classes == 0) & (mass < SHADED_SHARE * local)
     classes[shaded] = 2
     classes[(classes == 0) & ~(mass > 0)] = 3
     measured = classes == 0

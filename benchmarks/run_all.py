@@ -6,6 +6,7 @@ from . import (
     closed_loop,
     deconvolution_accuracy,
     dmd_encoding,
+    dmd_upload,
     dose_masks,
     fig3_fig7,
     fig4_fig5,
@@ -36,6 +37,7 @@ def main() -> None:
     refocus_speed.main()
     scaling.main()
     dmd_encoding.main()
+    dmd_upload.main()
     simulation.main()
     fig4_fig5.main()
     fig3_fig7.main()

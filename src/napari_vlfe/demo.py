@@ -458,7 +458,7 @@ def _stage_dmd(ctx: DemoContext) -> None:
     geometry = Mla2Geometry.nominal(illumination, shape)
     on_dmd = frame_to_mask(shown[0], geometry)[1] > 0  # rays with mirrors behind them
     dose = sum(frame_to_mask(frame, geometry)[0].astype(np.float64) * e for frame, e in zip(shown[3:], lut_exposures[3:]))
-    lsb = lut_exposures[3]
+    lsb = sum(lut_exposures[3:]) / 63  # one grey level of the exposure the planes add up to
     error_lsb = float(np.max(np.abs(dose / lsb - masks["SART50"].astype(np.float64) * 63)[on_dmd]))
     ctx.section("DMD frames (DLP LightCrafter 6500, 1920 x 1080)", f"""
 S1, S2 and S3 rendered through MLA2 ({illumination.side.lenslet_pitch_px:.2f} DMD pixels per lenslet, lenslets invert
@@ -468,8 +468,8 @@ All {frames.shape[0]} patterns uploaded in one sequence to the virtual DLPC900 o
 (LUT definitions, LUT configuration, images last-first): {report.reports_sent:,} HID reports in {report.seconds:.2f} s;
 the sequencer {"runs" if running else "does not run"}, and the mirror sequence it holds
 {"equals" if same else "DIFFERS FROM"} the frames sent. LUT exposures read back from the controller:
-{lut_exposures[:3]} us for S1-S3 and {lut_exposures[3:]} us for the bit planes (binary-weighted: each twice the one
-before); each mirror's light over the bit planes matches the SART grey level within {error_lsb:.2f} LSB.
+{lut_exposures[:3]} us for S1-S3 and {lut_exposures[3:]} us for the bit planes (binary-weighted, adding up to
+{sum(lut_exposures[3:]):,} us, the exposure asked); each mirror's light over the bit planes matches the SART grey level within {error_lsb:.2f} LSB.
 The same {frames.shape[0]} patterns packed in one 24-bit image and ERLE-compressed: `dmd/sequence_image0.splash`,
 {len(blob):,} bytes ({100 * len(blob) / (shape[0] * shape[1] * 3):.2f} % of raw).
 """)

@@ -8,7 +8,9 @@ from napari_vlfe.device import (
     DeviceDisconnected,
     DeviceError,
     DeviceNotFound,
+    DeviceStalled,
     DLPC900Driver,
+    PatternMemoryFull,
     VirtualBackend,
     VirtualDLPC900,
 )
@@ -291,3 +293,210 @@ def test_start_is_refused_after_a_failed_prestored_lut(device):
     drv.run_prestored([(0, 0)], exposure_us=500)
     assert device.running and drv.sequence_state == "complete"
     drv.close()
+
+
+# -- issue 32: limits per bit depth, errors of the link, a library of sequences, several controllers ---
+
+# TI's DLP SDK, LCr6500::Pattern::Exposure::MININUM (preloaded patterns, external trigger), bit depths 2-8;
+# 1 bit: DLPU018's block-load minimum. Written here from the sources, not read from the project.
+SDK_MINIMUM_US = {1: 105, 2: 320, 3: 420, 4: 840, 5: 1230, 6: 1506, 7: 2016, 8: 4065}
+
+
+@pytest.mark.parametrize("bits", range(1, 9))
+def test_each_bit_depth_has_its_minimum_exposure_refused_before_traffic(driver, device, bits):
+    device.flash_images = {0: p.pack_patterns(_frames(8))}
+    minimum = SDK_MINIMUM_US[bits]
+    sent = driver.reports_sent
+    source = "DLPU018 block-load minimum" if bits == 1 else "TI DLP SDK"
+    with pytest.raises(ValueError, match=rf"\[{minimum}, .*{bits}-bit patterns on the DLP6500 \({source}"):
+        driver.run_prestored([(0, 0)], exposure_us=minimum - 1, bit_depths=bits)
+    assert driver.reports_sent == sent  # refused before the first USB write
+    driver.run_prestored([(0, 0)], exposure_us=minimum, bit_depths=bits)
+    assert device.running and device.lut_entries()[0].bit_depth == bits
+    # the controller's side refuses the same on its own (error 14), whatever the host checked
+    driver.stop()
+    entry = p.PatternEntry(index=0, exposure_us=minimum - 1, dark_time_us=0, image_index=0, bit_position=0,
+                           bit_depth=bits)
+    with pytest.raises(DeviceError, match="error 14"):
+        driver.transact(p.DLPC900.pattern_entry, entry.encode())
+
+
+def test_trigger_and_idle_settings_with_their_limits(driver, device):
+    sent = driver.reports_sent
+    for kwargs in (dict(rising_delay_us=-21), dict(falling_delay_us=20_001), dict(rising_delay_us=0.5)):
+        with pytest.raises(ValueError, match=r"\[-20, 20000\]"):
+            driver.set_trigger_out(1, **kwargs)
+    with pytest.raises(ValueError, match="TRIG_OUT_1"):
+        driver.set_trigger_out(3)
+    assert driver.reports_sent == sent
+    driver.set_trigger_out(1, inverted=True, rising_delay_us=-20, falling_delay_us=20_000)
+    driver.set_trigger_out(2, rising_delay_us=15)
+    driver.set_trigger_in2(falling_edge_starts=True)
+    assert device.trigger_out1 == (1, -20, 20_000) and device.trigger_out2[:2] == (0, 15)
+    assert device.trigger_in2 == 1
+    driver.set_idle(True)
+    assert device.idle and not device.running
+    driver.set_idle(False)
+    assert not device.idle
+
+
+def test_two_stored_sequences_switch_without_reuploading(driver, device):
+    """A: three binary masks; B: two grey masks of four bit planes each, one external trigger per mask.
+    Switching between them, and re-ordering A, sends LUT definitions only: no image load message,
+    a handful of reports against thousands for the upload."""
+    from napari_vlfe.device.frames import bitplane_exposures_us, grey_sequence_timing
+
+    a = _frames(3, seed=11)
+    rng = np.random.default_rng(5)
+    greys = [np.kron(rng.integers(0, 16, (27, 48)), np.ones((40, 40), np.int64)) for _ in range(2)]
+    planes = np.concatenate([np.stack([(g >> b) & 1 for b in range(4)]).astype(bool) for g in greys])
+    exposures, darks, waits = [], [], []
+    for _ in greys:
+        e, d, w = grey_sequence_timing(bitplane_exposures_us(15 * 300, 4), 500, True)
+        exposures += e
+        darks += d
+        waits += w
+    upload_a = driver.upload_sequence(a, exposure_us=1000, name="A")
+    upload_b = driver.upload_sequence(planes, exposure_us=exposures, dark_time_us=darks, wait_for_trigger=waits,
+                                      name="B")
+    assert sorted(driver.library) == ["A", "B"] and set(driver.library["A"].images).isdisjoint(driver.library["B"].images)
+    c = p.DLPC900
+    device.log.clear()
+    sent = driver.select_sequence("A")
+    driver.start()
+    assert all(np.array_equal(x, y) for x, y in zip(device.displayed_sequence(), a))
+    assert sent == 1 + 1 + 3 + 1 and sent < upload_a.reports_sent / 10  # stop, mode, 3 definitions, configuration
+    assert c.image_load_init not in _commands(device) and c.image_load not in _commands(device)
+    device.log.clear()
+    driver.select_sequence("A", order=[2, 0, 1])
+    driver.start()
+    assert [np.array_equal(x, a[k]) for x, k in zip(device.displayed_sequence(), [2, 0, 1])] == [True] * 3
+    device.log.clear()
+    sent = driver.select_sequence("B")
+    assert c.image_load_init not in _commands(device) and c.image_load not in _commands(device)
+    assert sent == 1 + 1 + 8 + 1 and sent < upload_b.reports_sent / 10
+    lut = device.lut_entries()
+    assert [e.wait_for_trigger for e in lut] == [True, False, False, False] * 2
+    assert [e.dark_time_us for e in lut] == [0, 0, 0, 500] * 2
+    driver.start()
+    # a camera-triggered grey mask takes one trigger: the mirrors show its grey (level / 15) until the next
+    for step in range(4):
+        np.testing.assert_allclose(device.showing(), greys[step % 2] / 15.0, atol=2 / 4500)
+        device.trigger_in()
+    # the same frames shown again are recognised: LUT only
+    driver.stop()
+    report = driver.show_frames(a, exposure_us=1000)
+    again = driver.show_frames(a, exposure_us=1000)
+    assert not report.reused and again.reused and again.n_images == 0 and again.reports_sent < 10
+
+
+def test_a_full_pattern_memory_forgets_the_least_recently_shown(driver, device):
+    names = [f"s{k}" for k in range(driver.dmd.max_images)]
+    for k, name in enumerate(names):  # one 24-bit image each: the memory is full
+        driver.upload_sequence(_frames(1, seed=k), exposure_us=500, name=name)
+    with pytest.raises(PatternMemoryFull, match="do not fit the pattern memory"):
+        driver.upload_sequence(_frames(1, seed=99), exposure_us=500, name="new")
+    driver.select_sequence("s0")  # shown again: now the most recent
+    driver.show_frames(_frames(1, seed=99), exposure_us=500, name="new")
+    assert "s1" not in driver.library and "s0" in driver.library and "new" in driver.library
+    driver.start()
+    assert np.array_equal(device.displayed_sequence()[0], _frames(1, seed=99)[0])
+
+
+def test_two_controllers_the_one_named_by_serial_number():
+    from napari_vlfe.device import list_controllers
+
+    first = VirtualDLPC900(serial_number="LCR6500-A")
+    second = VirtualDLPC900(dmd=p.DMD_MODELS[2], serial_number="LCR9000-B")
+    backend = VirtualBackend(first, second)
+    listed = list_controllers(backend)  # read through pyusb's own string-descriptor requests
+    assert [x["serial_number"] for x in listed] == ["LCR6500-A", "LCR9000-B"]
+    with pytest.raises(DeviceError, match="2 .* attached .*'LCR6500-A', 'LCR9000-B'.*serial_number="):
+        DLPC900Driver(backend=backend).connect()
+    with pytest.raises(DeviceNotFound, match="'LCR0000'"):
+        DLPC900Driver(backend=backend, serial_number="LCR0000").connect()
+    with DLPC900Driver(backend=backend, serial_number="LCR9000-B", timeout_ms=10) as drv:
+        assert drv.dmd.name == "DLP9000" and second.claimed and not first.claimed
+        drv.upload_sequence(_frames(2, shape=(1600, 2560)), exposure_us=500)
+    assert first.messages_received == 0 and second.messages_received > 0
+    assert backend.open_handles == 0
+
+
+def test_malformed_short_and_long_replies_are_device_errors(driver, device):
+    device.reply_fault_at[device.messages_received] = "short"
+    with pytest.raises(DeviceError, match="shorter than its 4-byte header"):
+        driver.main_status()
+    device.reply_fault_at[device.messages_received] = "too long"
+    with pytest.raises(DeviceError, match="more than the controller's 512-byte buffer"):
+        driver.main_status()
+    device._replies.clear()  # what the faulty replies left behind
+    device.reply_fault_at[device.messages_received] = "spurious error"
+    with pytest.raises(DeviceError, match="error bit set but the controller's error code reads 0") as caught:
+        driver.stop()
+    assert caught.value.code == 0
+    assert driver.main_status()["running"] is False  # the link works on
+
+
+def test_a_reply_longer_than_one_report_is_read_whole():
+    tag = "firmware tag " * 9  # 117 bytes + type + NUL: the reply spans three 64-byte reports
+    device = VirtualDLPC900(firmware_tag=tag)
+    with DLPC900Driver(backend=VirtualBackend(device), timeout_ms=10) as drv:
+        assert drv.firmware_tag() == tag
+        assert drv.main_status()["running"] is False  # the continuation reports were all consumed
+
+
+def test_an_out_report_that_times_out_mid_message_is_sent_again(driver, device):
+    """A report of an image chunk (8 reports a message) not taken: the driver sends it again and
+    the rest after it, so the controller never reads the next message as the rest of this one."""
+    frames = _frames(2, seed=4)
+    device.out_timeout_mid_message = {"command": p.DLPC900.image_load, "report": 3, "times": 2}
+    before = device.messages_received
+    driver.upload_sequence(frames, exposure_us=500)
+    assert driver.resyncs == 2 and device.out_timeout_mid_message["times"] == 0
+    # every message the driver sent arrived whole (none swallowed into another): one log line each
+    assert device.messages_received - before == len(device.log) - before
+    driver.start()
+    assert all(np.array_equal(x, y) for x, y in zip(device.displayed_sequence(), frames))
+
+
+def test_a_controller_that_stops_taking_reports_mid_message_is_a_clear_error(driver, device):
+    device.out_timeout_mid_message = {"command": p.DLPC900.image_load, "report": 3, "times": driver.retries + 1}
+    with pytest.raises(DeviceError, match=r"stopped taking reports after 3 of 8 of a message"):
+        driver.upload_sequence(_frames(1), exposure_us=500)
+
+
+def test_a_stall_is_cleared_and_a_lasting_one_is_not_an_unplug(driver, device):
+    start = device.write_attempts
+    device.stall_out_at = {start + 5}
+    driver.upload_sequence(_frames(1, seed=2), exposure_us=500)
+    driver.start()
+    assert np.array_equal(device.displayed_sequence()[0], _frames(1, seed=2)[0])
+    device.stall_for_ever = True
+    device.stall_out_at = {device.write_attempts}
+    with pytest.raises(DeviceStalled, match="stalls and a clear-halt did not lift it") as caught:
+        driver.stop()
+    assert not isinstance(caught.value, DeviceDisconnected)
+    assert driver.connected  # plugged in: the driver keeps the device
+
+
+def test_image_chunks_without_replies_are_confirmed_per_image(device):
+    with DLPC900Driver(backend=VirtualBackend(device), timeout_ms=10, chunk_replies=False) as drv:
+        frames = _frames(30, seed=8)
+        drv.upload_sequence(frames, exposure_us=500)
+        flags = [f for command, f, _ in device.log if command == p.DLPC900.image_load]
+        assert flags and all(not f & p.FLAG_REPLY for f in flags)  # as TI's SDK and mcSIM send them
+        drv.start()
+        assert all(np.array_equal(x, y) for x, y in zip(device.displayed_sequence(), frames))
+
+
+@pytest.mark.parametrize("variant, byte", [("guide", 0x00), ("ti-sdk", 0x01)])
+def test_header_reserved_bytes_follow_the_chosen_source(device, variant, byte):
+    with DLPC900Driver(backend=VirtualBackend(device), timeout_ms=10, header_variant=variant) as drv:
+        entries, config, images = drv.plan_sequence(_frames(1), exposure_us=500)
+        blob = images[0][0]
+        assert blob[24] == byte and blob[29] == byte and blob[26] == 0x01
+        drv.upload_sequence(_frames(1), exposure_us=500)
+        drv.start()
+        assert np.array_equal(device.displayed_sequence()[0], _frames(1)[0])
+    with pytest.raises(ValueError, match="header_variant"):
+        DLPC900Driver(header_variant="other")

@@ -54,27 +54,32 @@ def test_grey_image_as_binary_weighted_bit_planes(core):
     mmc.displaySLMImage()
     device = slm.driver.backend.device
     entries = device.lut_entries()
-    # 10 ms over 2^k - 1 levels: k = 6 is the most whose least plane lasts >= 105 us (10000 // 63 = 158)
+    # 10 ms over 2^k - 1 levels: k = 6 is the most whose least plane lasts >= 105 us (10000 / 63 = 158.7);
+    # by hand, C(k) = round(10000 (2^k - 1) / 63) = 0, 159, 476, 1111, 2381, 4921, 10000: planes C(k+1) - C(k)
     assert len(entries) == 6
-    assert [e.exposure_us for e in entries] == [158 * 2**b for b in range(6)]
+    assert [e.exposure_us for e in entries] == [159, 317, 635, 1270, 2540, 5079]
+    assert sum(e.exposure_us for e in entries) == 10_000  # a fully-on mirror gets the whole exposure
     levels = (image.astype(np.int64) * 63) // 255  # 63 levels, rounded down
     for b, plane in enumerate(device.displayed_sequence()):
         np.testing.assert_array_equal(plane, ((levels >> b) & 1).astype(bool))
-    # what an exposure sees: the exposure-weighted mean of the planes, level / 63, never above the grey asked
+    # what an exposure sees: the exposure-weighted mean of the planes, level / 63 to within the integer
+    # microseconds (3 us of 10 ms: ceil(6 / 2) runs of set bits, each off by at most 1 us), never
+    # above the grey asked by more than that
     assert levels.max() == 63 and np.count_nonzero(np.bincount(levels.ravel())) == 64
     seen = slm.showing()
-    np.testing.assert_allclose(seen, levels / 63.0, atol=1e-12)
-    assert np.all(seen <= image / 255.0 + 1e-12)
+    np.testing.assert_allclose(seen, levels / 63.0, atol=3e-4)
+    assert np.all(seen <= image / 255.0 + 3e-4)
 
 
 def test_short_exposure_takes_fewer_planes(core):
     mmc, slm, _ = core
     image = np.full((1080, 1920), 100, np.uint8)
-    mmc.setSLMExposure(SLM_LABEL, 5.0)  # 5000 // 63 = 79 us < 105; 5000 // 31 = 161: five planes
+    mmc.setSLMExposure(SLM_LABEL, 5.0)  # 5000 / 63 = 79 us < 105; 5000 / 31 = 161: five planes
     mmc.setSLMImage(image)
     mmc.displaySLMImage()
     entries = slm.driver.backend.device.lut_entries()
-    assert [e.exposure_us for e in entries] == [161 * 2**b for b in range(5)]
+    # C(k) = round(5000 (2^k - 1) / 31) = 0, 161, 484, 1129, 2419, 5000
+    assert [e.exposure_us for e in entries] == [161, 323, 645, 1290, 2581]
     with pytest.raises(ValueError, match="SLM exposure"):
         mmc.setSLMExposure(SLM_LABEL, 0.05)
 
@@ -201,3 +206,49 @@ def test_pymmcore_plus_mda_time_lapse_to_ome_zarr(core, tmp_path):
     core_.mda.events.frameReady.connect(lambda image, event, meta: frames.append(event.index["t"]))
     core_.mda.run(useq.MDASequence(time_plan={"interval": 0, "loops": 3}), output=str(tmp_path / "run.ome.zarr"))
     assert frames == [0, 1, 2] and (tmp_path / "run.ome.zarr").is_dir()
+
+
+def test_an_image_shown_again_comes_from_the_pattern_memory(core):
+    """Two grey images alternated in a real UniMMCore: each is uploaded once, then shown from the
+    controller's memory with its LUT only; the mirrors still show the right one each time."""
+    mmc, slm, _ = core
+    device = slm.driver.backend.device
+    blocks = np.random.default_rng(4).integers(0, 256, (135, 240)).astype(np.uint8)
+    images = [np.tile(np.arange(256, dtype=np.uint8), (1080, 8))[:, :1920], np.kron(blocks, np.ones((8, 8), np.uint8))]
+    mmc.setSLMExposure(SLM_LABEL, 10.0)
+    reports = []
+    for k in range(4):
+        mmc.setSLMImage(images[k % 2])
+        mmc.displaySLMImage()
+        reports.append(int(mmc.getProperty(SLM_LABEL, "usb_reports")))
+        levels = (images[k % 2].astype(np.int64) * 63) // 255
+        np.testing.assert_allclose(slm.showing(), levels / 63.0, atol=3e-4)
+    assert int(mmc.getProperty(SLM_LABEL, "reused_uploads")) == 2
+    assert reports[2] < reports[0] / 10 and reports[3] < reports[1] / 10
+    assert sum(command == 0x1A2B for command, _, _ in device.log[-20:]) == 0
+
+
+def test_slm_by_serial_number_and_idle_at_shutdown():
+    from napari_vlfe.device.virtual import VirtualDLPC900
+
+    first, second = VirtualDLPC900(serial_number="A-1"), VirtualDLPC900(serial_number="B-2")
+    slm = DLPC900SLM(backend=VirtualBackend(first, second), serial_number="B-2")
+    slm.initialize()
+    slm.set_image(np.full((1080, 1920), 255, np.uint8))
+    slm.display_image()
+    assert second.running and first.messages_received == 0
+    slm.shutdown()
+    assert second.idle and not second.running and not second.claimed
+
+
+def test_slm_trigger_delays_are_core_properties_with_the_guides_limits(core):
+    mmc, slm, _ = core
+    device = slm.driver.backend.device
+    mmc.setProperty(SLM_LABEL, "trigger_in_delay_us", 300)
+    mmc.setProperty(SLM_LABEL, "trigger_out_delay_us", -20)
+    assert device.trigger_in1[0] == 300 and device.trigger_out1 == (0, -20, -20)
+    assert (mmc.getPropertyLowerLimit(SLM_LABEL, "trigger_in_delay_us"),
+            mmc.getPropertyUpperLimit(SLM_LABEL, "trigger_in_delay_us")) == (105, 65535)
+    with pytest.raises(Exception, match="limit|range|105"):
+        mmc.setProperty(SLM_LABEL, "trigger_in_delay_us", 50)
+    assert device.trigger_in1[0] == 300

@@ -116,6 +116,46 @@ def test_dock_upload_can_be_cancelled(viewer, qtbot, wait_for, mask_layer):
     dock.disconnect()
 
 
+def test_dock_grey_mask_on_one_trigger_kept_on_the_controller_and_idle_on_close(viewer, qtbot, wait_for, mask_layer):
+    """Through the dock's own fields and buttons: a grey mask on an external trigger waits for one
+    trigger (its first bit plane) and has one dark gap (after its last); uploaded again it is found
+    in the pattern memory (LUT only); "Show stored" with an order re-orders it without an upload;
+    Disconnect leaves the mirrors idling."""
+    dock = DeviceDock(viewer)
+    viewer.window.add_dock_widget(dock)
+    dock.serial_number.value = "VDLPC900-0001"  # the virtual controller's USB serial number
+    assert dock.connect()
+    grey = np.random.default_rng(2).random(mask_layer.metadata[META]["mask"].shape).astype(np.float32)
+    mask_layer.metadata[META]["mask"] = grey
+    dock.mask_layer.reset_choices()
+    dock.mask_layer.value = mask_layer
+    dock.trigger.value = "external (wait for trigger)"
+    dock.dark_us.value = 700
+    dock.trigger_delay_us.value = 250
+    dock.keep_as.value = "grey S2"
+    dock._start()
+    wait_for(qtbot, dock)
+    device = dock.virtual_device
+    lut = device.lut_entries()
+    assert len(lut) == 6 and [e.wait_for_trigger for e in lut] == [True] + [False] * 5
+    assert [e.dark_time_us for e in lut] == [0] * 5 + [700]
+    assert sum(e.exposure_us for e in lut) == 10_000  # the planes add up to the exposure asked
+    assert device.trigger_in1[0] == 250 and "uploaded 6 pattern" in dock.report.value
+    assert dock.stored.choices == ("grey S2",)
+    loads = sum(command == 0x1A2B for command, _, _ in device.log)
+    dock._start()
+    wait_for(qtbot, dock)
+    assert "already on the controller" in dock.report.value
+    assert sum(command == 0x1A2B for command, _, _ in device.log) == loads  # no image data sent again
+    dock.order.value = "5, 4, 3, 2, 1, 0"
+    assert dock.show_stored() is not None and "nothing uploaded" in dock.report.value
+    assert [e.bit_position for e in device.lut_entries()] == [5, 4, 3, 2, 1, 0]
+    assert sum(command == 0x1A2B for command, _, _ in device.log) == loads
+    assert dock.start_button.enabled and dock._command("start") and device.running
+    dock.disconnect()
+    assert device.idle and not device.running
+
+
 @pytest.mark.slow
 def test_session_save_and_reopen(viewer, tmp_path, mask_layer, microspheres):
     from napari_vlfe.widgets._annotation import make_class_layer

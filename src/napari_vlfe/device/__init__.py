@@ -8,9 +8,21 @@ Where a mask's rays fall on the mirrors (``Mla2Geometry``, mask <-> binary frame
 May import: ``napari_vlfe.core`` (any of it), numpy, pyusb, libusb-package; never Qt or napari.
 """
 
-from napari_vlfe.device.driver import DeviceDisconnected, DeviceError, DeviceNotFound, DLPC900Driver, Microseconds
+from napari_vlfe.device.driver import (
+    DeviceDisconnected,
+    DeviceError,
+    DeviceNotFound,
+    DeviceStalled,
+    DLPC900Driver,
+    Microseconds,
+    PatternMemoryFull,
+    StoredSequence,
+    list_controllers,
+)
 from napari_vlfe.device.frames import (
     ROUNDINGS,
+    bitplane_exposures_us,
+    grey_sequence_timing,
     image_to_bitplanes,
     mask_to_bitplanes,
     mask_to_dmd_frames,
@@ -21,7 +33,9 @@ from napari_vlfe.device.frames import (
 from napari_vlfe.device.virtual import VirtualBackend, VirtualDLPC900
 
 __all__ = [
-    "DeviceDisconnected", "DeviceError", "DeviceNotFound", "DLPC900Driver", "Microseconds", "ROUNDINGS",
+    "DeviceDisconnected", "DeviceError", "DeviceNotFound", "DeviceStalled", "DLPC900Driver", "Microseconds",
+    "PatternMemoryFull", "StoredSequence", "list_controllers", "bitplane_exposures_us", "grey_sequence_timing",
+    "ROUNDINGS",
     "image_to_bitplanes", "mask_to_bitplanes", "mask_to_dmd_frames", "mask_to_equal_frames", "quantise",
     "save_frames", "VirtualBackend", "VirtualDLPC900",
 ]

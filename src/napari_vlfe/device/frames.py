@@ -18,7 +18,7 @@ from napari_vlfe.core.optics.mla2 import Mla2Geometry, check_mask, levels_down, 
 from napari_vlfe.core.optics.rays import RayBundle
 
 __all__ = ["ROUNDINGS", "mask_to_bitplanes", "mask_to_equal_frames", "mask_to_dmd_frames", "quantise", "save_frames",
-           "image_to_bitplanes"]
+           "image_to_bitplanes", "bitplane_exposures_us", "grey_sequence_timing"]
 
 
 ROUNDINGS = ("nearest", "down")
@@ -37,6 +37,52 @@ def quantise(mask, levels: int, rounding: str = "nearest") -> np.ndarray:
     if rounding == "down":
         return levels_down(mask, levels)
     return np.rint(np.asarray(mask, dtype=np.float64) * levels).astype(np.int64)
+
+
+def bitplane_exposures_us(exposure_us: int, bit_depth: int) -> np.ndarray:
+    """Integer exposures of ``bit_depth`` binary-weighted bit planes that add up to ``exposure_us``.
+
+    Plane b lasts ``C(b + 1) - C(b)`` microseconds with ``C(k) = round(E (2^k - 1) / (2^B - 1))``
+    (halves up): each plane is E 2^b / (2^B - 1) rounded with the rounding carried from the planes
+    below, so the planes sum to E exactly and a fully-on mirror gets the whole exposure.
+
+    Notes
+    -----
+    For a grey level g (bits g_b) the light is ``sum_b g_b E_b``; against the ideal ``g E / (2^B - 1)``
+    each run of consecutive set bits i..j contributes ``delta(j + 1) - delta(i)`` with
+    ``|delta| <= 1/2`` us (the rounding of C), so the light is within ``ceil(B / 2)`` us of the ideal
+    for every level: at most 4 us at 8 planes, 0.04 of the shortest plane the controller allows
+    (105 us). The old rule, ``lsb = E // (2^B - 1)``, left ``E mod (2^B - 1)`` us off the top and
+    scaled every level by the same shortfall (a fully-on mirror got 9,954 of 10,000 us at 6 planes,
+    26,775 of 27,029 at 8).
+    """
+    if isinstance(bit_depth, bool) or int(bit_depth) != bit_depth or not 1 <= bit_depth <= 8:
+        raise ValueError(f"bit_depth must be an integer in [1, 8], got {bit_depth!r}")
+    if isinstance(exposure_us, bool) or not isinstance(exposure_us, (int, np.integer)) or exposure_us < 1:
+        raise ValueError(f"exposure_us must be a positive whole number of microseconds, got {exposure_us!r}")
+    levels = (1 << int(bit_depth)) - 1
+    k = np.arange(int(bit_depth) + 1, dtype=np.int64)
+    # C(k) = floor(E (2^k - 1) / levels + 1/2), in integers
+    cumulative = (2 * int(exposure_us) * ((np.int64(1) << k) - 1) + levels) // (2 * levels)
+    return np.diff(cumulative)
+
+
+def grey_sequence_timing(exposures_us, dark_time_us: int = 0, wait_for_trigger: bool = False
+                         ) -> tuple[list[int], list[int], list[bool]]:
+    """Per-pattern exposures, dark times and trigger flags for one mask shown as several frames.
+
+    A grey mask's bit planes are one exposure: only its first plane waits for a trigger (a camera
+    frame starts the mask, the planes after it run on the controller's clock) and the dark time
+    follows its last plane, so a camera-triggered grey mask takes one trigger and one dark gap, as
+    a binary one does.
+    """
+    exposures = [int(e) for e in np.asarray(exposures_us).ravel()]
+    if not exposures:
+        raise ValueError("exposures_us must hold at least one exposure")
+    n = len(exposures)
+    darks = [0] * (n - 1) + [int(dark_time_us)]
+    waits = [bool(wait_for_trigger)] + [False] * (n - 1)
+    return exposures, darks, waits
 
 
 def mask_to_bitplanes(mask, geometry: Mla2Geometry, bit_depth: int = 8,
@@ -90,9 +136,10 @@ def mask_to_dmd_frames(mask, rays: RayBundle, dmd_shape: tuple[int, int] | None 
         One frame for a binary mask; ``bit_depth`` bit planes, least significant first, for a
         continuous one.
     exposures_us : (K,) int64
-        ``[exposure_us]`` for a binary mask; ``lsb * 2^b`` for bit plane b, with
-        ``lsb = exposure_us // (2^bit_depth - 1)``, exactly binary-weighted, so each mirror's
-        time-integrated light is its grey level times ``lsb``.
+        ``[exposure_us]`` for a binary mask; for bit plane b, ``exposure_us 2^b / (2^bit_depth - 1)``
+        rounded with the rounding carried (:func:`bitplane_exposures_us`): the planes add up to
+        ``exposure_us``, so a fully-on mirror gets all of it, and grey level g gets
+        ``g exposure_us / (2^bit_depth - 1)`` within ``ceil(bit_depth / 2)`` us.
     """
     mask = np.asarray(mask, dtype=np.float32)
     geometry = Mla2Geometry.nominal(rays, dmd_shape)
@@ -105,15 +152,20 @@ def mask_to_dmd_frames(mask, rays: RayBundle, dmd_shape: tuple[int, int] | None 
         if exposure_us < min_exposure_us:
             raise ValueError(f"exposure_us must be at least {min_exposure_us} us, got {exposure_us}")
         return mask_to_frame(mask, geometry)[None], np.array([int(exposure_us)], dtype=np.int64)
-    if isinstance(bit_depth, bool) or int(bit_depth) != bit_depth or not 1 <= bit_depth <= 8:
-        raise ValueError(f"bit_depth must be an integer in [1, 8], got {bit_depth!r}")
-    lsb = int(exposure_us) // ((1 << int(bit_depth)) - 1)
-    if lsb < min_exposure_us:
-        raise ValueError(f"exposure_us = {exposure_us} us gives a least significant bit plane of {lsb} us with "
-                         f"{bit_depth} bit planes; it must be at least {min_exposure_us} us: use exposure_us >= "
-                         f"{min_exposure_us * ((1 << int(bit_depth)) - 1)} or fewer bit planes")
+    exposures = bitplane_exposures_us(exposure_us, bit_depth)
+    if exposures[0] < min_exposure_us:
+        levels = (1 << int(bit_depth)) - 1
+        raise ValueError(f"exposure_us = {exposure_us} us gives a least significant bit plane of {exposures[0]} us "
+                         f"with {bit_depth} bit planes; it must be at least {min_exposure_us} us (the 1-bit block-load "
+                         f"minimum, DLPU018): use exposure_us >= {_shortest_total(min_exposure_us, levels)} or fewer "
+                         "bit planes")
     frames, _ = mask_to_bitplanes(mask, geometry, int(bit_depth), rounding)
-    return frames, lsb * (np.int64(1) << np.arange(int(bit_depth), dtype=np.int64))
+    return frames, exposures
+
+
+def _shortest_total(min_exposure_us: int, levels: int) -> int:
+    """The shortest exposure whose least significant plane (round(E / levels)) lasts min_exposure_us."""
+    return int(levels * min_exposure_us - levels // 2)
 
 
 def mask_to_equal_frames(mask, geometry: Mla2Geometry, n_frames: int, rounding: str = "nearest") -> np.ndarray:
@@ -149,7 +201,7 @@ def image_to_bitplanes(image, exposure_us: int, min_exposure_us: int = 105) -> t
     most bits whose least significant plane still lasts ``min_exposure_us`` (the controller's
     shortest 1-bit exposure, DLPU018): with k planes each pixel shows level
     ``floor(g (2^k - 1) / 255)`` of ``2^k - 1`` (rounded down, so no mirror is brighter than
-    asked), plane b lasting ``lsb * 2^b`` with ``lsb = exposure_us // (2^k - 1)``.
+    asked), the planes lasting :func:`bitplane_exposures_us` (they add up to ``exposure_us``).
 
     Returns
     -------
@@ -164,12 +216,11 @@ def image_to_bitplanes(image, exposure_us: int, min_exposure_us: int = 105) -> t
     if set(np.unique(image).tolist()) <= {0, 255}:  # a binary image: one frame
         return (image > 0)[None], np.array([int(exposure_us)], dtype=np.int64)
     bits = 8
-    while bits > 1 and int(exposure_us) // ((1 << bits) - 1) < min_exposure_us:
+    while bits > 1 and bitplane_exposures_us(exposure_us, bits)[0] < min_exposure_us:
         bits -= 1
-    lsb = int(exposure_us) // ((1 << bits) - 1)
     levels = (image.astype(np.int64) * ((1 << bits) - 1)) // 255
     frames = np.stack([((levels >> b) & 1).astype(bool) for b in range(bits)])
-    return frames, lsb * (np.int64(1) << np.arange(bits, dtype=np.int64))
+    return frames, bitplane_exposures_us(exposure_us, bits)
 
 
 def save_frames(frames: np.ndarray, folder: str | os.PathLike, prefix: str = "frame",

@@ -25,7 +25,7 @@ import numpy as np
 from pymmcore_plus.experimental.unicore import SimpleCameraDevice, SLMDevice, UniMMCore, pymm_property
 from pymmcore_plus.mda import MDAEngine
 
-from napari_vlfe.device.driver import DLPC900Driver
+from napari_vlfe.device.driver import DLPC900Driver, Microseconds
 from napari_vlfe.device.frames import image_to_bitplanes
 from napari_vlfe.device.virtual import VirtualBackend
 
@@ -46,11 +46,19 @@ class DLPC900SLM(SLMDevice):
         :class:`~napari_vlfe.device.virtual.VirtualBackend`.
     driver : DLPC900Driver, optional
         An existing driver (it is connected on ``initialize`` if it is not).
+    serial_number : str, optional
+        Which controller, when several are attached (:func:`~napari_vlfe.device.driver.list_controllers`).
+
+    Images and sequences stay in the controller's pattern memory: showing one again (the same
+    pixels) sends only its LUT, a few HID reports instead of an upload (``reused_uploads``).
     """
 
-    def __init__(self, backend=None, driver: DLPC900Driver | None = None) -> None:
+    def __init__(self, backend=None, driver: DLPC900Driver | None = None, serial_number: str | None = None) -> None:
         super().__init__()
-        self.driver = driver if driver is not None else DLPC900Driver(backend=backend)
+        self.driver = driver if driver is not None else DLPC900Driver(backend=backend, serial_number=serial_number)
+        self._reused = 0
+        self._trigger_in_delay_us = 105  # DLPU018 2.4.3.1 reset value
+        self._trigger_out_delay_us = 0
         self._image: np.ndarray | None = None
         self._exposure_ms = 10.0
         self._bit_planes = 0
@@ -66,11 +74,9 @@ class DLPC900SLM(SLMDevice):
         self._image = np.zeros(self.shape(), np.uint8)
 
     def shutdown(self) -> None:
+        """Stop, leave the mirrors in idle mode (DLPU018 2.3.1.2) and release the controller."""
         if self.driver.connected:
-            try:
-                self.driver.stop()
-            finally:
-                self.driver.close()
+            self.driver.close(idle=True)
 
     # -- image -----------------------------------------------------------------------------------
     def shape(self) -> tuple[int, int]:
@@ -108,7 +114,8 @@ class DLPC900SLM(SLMDevice):
         self._upload(frames, [int(e) for e in exposures], wait_for_trigger=False)
 
     def _upload(self, frames, exposures, wait_for_trigger: bool) -> None:
-        report = self.driver.upload_sequence(frames, exposures, wait_for_trigger=wait_for_trigger, repeats=None)
+        report = self.driver.show_frames(frames, exposures, wait_for_trigger=wait_for_trigger, repeats=None)
+        self._reused += bool(report.reused)
         self.driver.start()
         self._bit_planes = int(len(frames))
         self._upload_s = float(report.seconds)
@@ -175,6 +182,31 @@ class DLPC900SLM(SLMDevice):
     def upload_seconds(self) -> float:
         """Wall time of the last pattern upload over USB."""
         return self._upload_s
+
+    @pymm_property(limits=(105, 65535))
+    def trigger_in_delay_us(self) -> int:
+        """TRIG_IN_1: microseconds from the trigger's edge to the pattern (DLPU018 2.4.3.1)."""
+        return self._trigger_in_delay_us
+
+    @trigger_in_delay_us.setter  # type: ignore[no-redef]
+    def trigger_in_delay_us(self, value: int) -> None:
+        self.driver.set_trigger_in(Microseconds(int(value)))
+        self._trigger_in_delay_us = int(value)
+
+    @pymm_property(limits=(-20, 20000))
+    def trigger_out_delay_us(self) -> int:
+        """TRIG_OUT_1's edges against each pattern's exposure, microseconds (DLPU018 2.4.2.1)."""
+        return self._trigger_out_delay_us
+
+    @trigger_out_delay_us.setter  # type: ignore[no-redef]
+    def trigger_out_delay_us(self, value: int) -> None:
+        self.driver.set_trigger_out(1, rising_delay_us=int(value), falling_delay_us=int(value))
+        self._trigger_out_delay_us = int(value)
+
+    @pymm_property(is_read_only=True)
+    def reused_uploads(self) -> int:
+        """Images or sequences shown from the pattern memory without uploading them again."""
+        return self._reused
 
     @pymm_property(is_read_only=True)
     def usb_reports(self) -> int:
@@ -243,13 +275,15 @@ class SimulatedLightFieldCamera(SimpleCameraDevice):
                 "napari_vlfe_slm_dark": str(dark), "napari_vlfe_render_s": f"{time.perf_counter() - start:.4f}"}
 
 
-def load_dlpc900(core: UniMMCore, backend=None, label: str = SLM_LABEL) -> DLPC900SLM:
-    """Load a DLPC900 SLM device into ``core`` (initialised, and made the core's SLM).
+def load_dlpc900(core: UniMMCore, backend=None, label: str = SLM_LABEL, serial_number: str | None = None
+                 ) -> DLPC900SLM:
+    """Load a DLPC900 SLM device into ``core`` (initialised, and made the core's SLM); with several
+    controllers attached, ``serial_number`` names the one.
 
     The core's MDA engine, when it is pymmcore-plus's default, is replaced by
     :class:`DLPC900MDAEngine`, so that ``core.mda.run`` shows every event's ``slm_image``.
     """
-    slm = DLPC900SLM(backend=backend)
+    slm = DLPC900SLM(backend=backend, serial_number=serial_number)
     core.loadPyDevice(label, slm)
     core.initializeDevice(label)
     core.setSLMDevice(label)

@@ -31,7 +31,7 @@ __all__ = [
     "CommandSet", "DLPC900", "DmdModel", "DMD_MODELS", "ERROR_CODES", "MAIN_STATUS_BITS",
     "HARDWARE_STATUS_BITS", "Message", "build_message", "split_reports", "parse_message", "parse_reply_header",
     "PatternEntry", "LutConfiguration", "pack_patterns", "unpack_patterns", "erle_encode", "erle_decode",
-    "rle_decode", "splash_header", "splash_image", "parse_splash", "SPLASH_SIGNATURE",
+    "rle_decode", "splash_header", "splash_image", "parse_splash", "SPLASH_SIGNATURE", "HEADER_VARIANTS",
 ]
 
 REPORT_SIZE = 64
@@ -62,6 +62,9 @@ class CommandSet:
     firmware_type: int  # 0x0206, 2.1.5: DMD type and firmware tag
     hardware_status: int  # 0x1A0A, 2.1.1
     main_status: int  # 0x1A0C, 2.1.3
+    trigger_out2: int = 0x1A1E  # 2.4.2.2; TI's SDK sends it in trigger out 1's five-byte layout
+    trigger_in2: int = 0x1A36  # 2.4.3.2: byte 0 bit 0, the edge that starts the sequence
+    idle_mode: int = 0x0201  # 2.3.1.2 DMD Idle Mode: 1 = mirrors in a 50/50 duty cycle, 0 = off
 
     def name_of(self, command: int) -> str:
         """The command's name ("pattern start/stop") for a message, its number if this set has none."""
@@ -86,6 +89,10 @@ class DmdModel:
 
     ``min_exposure_us``: the shortest 1-bit exposure with every DMD block loaded, from DLPU018's
     "DMD Block Load Minimum Exposure Times" table (also the minimum trigger-in delay, 2.4.3.1).
+    ``min_exposure_us_by_bit_depth``: the shortest exposure of one LUT entry of bit depth 1-8; 1 bit
+    is the guide's block-load minimum, 2-8 bits TI's DLP SDK (``LCr6500::Pattern::Exposure::MININUM``,
+    "the maximum pattern rate for preloaded patterns with external trigger": 320, 420, 840, 1230,
+    1506, 2016, 4065 us; TI's GUI shows 4,046 us for 8 bits, the SDK's larger figure is kept).
     A dual-controller DMD takes each image as two halves, the left one through the primary and the
     right one through the secondary controller (2.4.4.4.2).
     """
@@ -97,6 +104,13 @@ class DmdModel:
     controllers: int
     min_exposure_us: int
     max_lut_entries: int = 400  # 0x1A31 bytes 1:0, 1-400 (960 only for the DLP5500)
+    min_exposure_us_by_bit_depth: tuple[int, ...] = (105, 320, 420, 840, 1230, 1506, 2016, 4065)
+
+    def min_exposure_for(self, bit_depth: int) -> int:
+        """The shortest exposure of a LUT entry of ``bit_depth`` bits (1-8) on this DMD."""
+        if isinstance(bit_depth, bool) or int(bit_depth) != bit_depth or not 1 <= bit_depth <= 8:
+            raise ValueError(f"bit_depth must be a whole number in [1, 8], got {bit_depth!r}")
+        return max(int(self.min_exposure_us), int(self.min_exposure_us_by_bit_depth[int(bit_depth) - 1]))
 
     @property
     def image_width(self) -> int:
@@ -593,8 +607,17 @@ SPLASH_SIGNATURE = bytes([0x53, 0x70, 0x6C, 0x64])  # "Spld", DLPU018 Table 2-10
 COMPRESSION_NONE, COMPRESSION_RLE, COMPRESSION_ERLE = 0, 1, 2
 
 
-def splash_header(width: int, height: int, n_body_bytes: int, compression: int = COMPRESSION_ERLE) -> bytes:
+#: the two readings of the header's reserved bytes 24 and 29 (``docs/dmd_protocol.md``)
+HEADER_VARIANTS = {"guide": 0x00, "ti-sdk": 0x01}
+
+
+def splash_header(width: int, height: int, n_body_bytes: int, compression: int = COMPRESSION_ERLE,
+                  variant: str = "guide") -> bytes:
     """The 48-byte image header of DLPU018 Table 2-109.
+
+    ``variant``: "guide" writes the reserved bytes 24 and 29 as 0x00 (the table, Pycrafter6500),
+    "ti-sdk" as 0x01 (TI's SDK and a capture of TI's GUI); a firmware that wants the other can be
+    given it without a code change (``DLPC900Driver(header_variant=...)``).
 
     Signature (4), width (2; half the DMD's width on dual-controller DMDs), height (2), the number
     of bytes of encoded image data (4), reserved 0xFF x 8, background colour BB GG RR 00 (4),
@@ -602,17 +625,21 @@ def splash_header(width: int, height: int, n_body_bytes: int, compression: int =
     The byte count is that of the encoded data after the header (the table's wording; what mcSIM
     recorded from TI's GUI); ``docs/dmd_protocol.md`` gives the evidence against the other reading.
     """
-    header = (SPLASH_SIGNATURE + struct.pack("<HHI", width, height, n_body_bytes) + b"\xff" * 8 + bytes(4)
-              + bytes([0x00, compression, 0x01]) + bytes(21))
+    if variant not in HEADER_VARIANTS:
+        raise ValueError(f"variant must be one of {sorted(HEADER_VARIANTS)}, got {variant!r}")
+    reserved = HEADER_VARIANTS[variant]
+    header = bytearray(SPLASH_SIGNATURE + struct.pack("<HHI", width, height, n_body_bytes) + b"\xff" * 8 + bytes(4)
+                       + bytes([0x00, compression, 0x01]) + bytes(21))
+    header[24] = header[29] = reserved
     assert len(header) == 48
-    return header
+    return bytes(header)
 
 
-def splash_image(image: np.ndarray) -> bytes:
+def splash_image(image: np.ndarray, variant: str = "guide") -> bytes:
     """Header and ERLE body of one 24-bit image (H, W, 3): what 0x1A2A/0x1A2B carry."""
     height, width = image.shape[:2]
     body = erle_encode(image)
-    return splash_header(width, height, len(body)) + body
+    return splash_header(width, height, len(body), variant=variant) + body
 
 
 def parse_splash(blob: bytes, *, complete: bool = True) -> np.ndarray:

@@ -41,13 +41,22 @@ class VirtualDLPC900:
     flash_images : dict, optional
         Images stored in flash (index -> (H, W, 3) uint8 in wire byte order), for pre-stored
         pattern mode.
+    serial_number : str
+        The USB serial number string (iSerialNumber), to tell several controllers apart.
+    firmware_tag : str
+        What 0x0206 returns after the DMD type byte (a long one makes the reply span reports).
     """
 
     def __init__(self, commands: p.CommandSet = p.DLPC900, dmd: p.DmdModel = p.DMD_MODELS[1],
-                 flash_images: dict | None = None):
+                 flash_images: dict | None = None, serial_number: str = "VDLPC900-0001",
+                 firmware_tag: str = "virtual DLPC900"):
         self.commands = commands
         self.dmd = dmd
         self.flash_images = dict(flash_images or {})
+        self.serial_number = str(serial_number)
+        self.firmware_tag = str(firmware_tag)
+        self.kernel_driver_active = True  # the HID driver holds a freshly plugged controller
+        self.claimed = False
         self.mode = p.DISPLAY_MODES["video"]
         self.running = False
         self.position = 0  # the LUT entry shown while running (advanced by trigger_in)
@@ -59,6 +68,9 @@ class VirtualDLPC900:
         self.error = 0
         self.trigger_in1 = (105, 0)  # delay reset value d105 us (DLPU018 2.4.3.1), rising edge
         self.trigger_out1 = (0, 0, 0)
+        self.trigger_out2 = (0, 0, 0)
+        self.trigger_in2 = 0  # 2.4.3.2: 0 = a rising edge starts the sequence
+        self.idle = False  # 2.3.1.2, reset value: disabled
         self._incoming = bytearray()
         self._replies: deque[bytes] = deque()
         self._loads: dict[int, tuple[int, int, bytearray]] = {}  # controller -> (image index, size, data)
@@ -69,6 +81,20 @@ class VirtualDLPC900:
         self.late_reply_at: set[int] = set()  # the reply to the k-th message arrives after the next one
         self._held: deque[bytes] = deque()
         self.unplug_after_reports: int | None = None
+        # faults of the link, by the count of report writes tried (0-based): an OUT report that
+        # times out (not taken), a stalled OUT endpoint (until a clear-halt, or for ever)
+        self.out_timeout_at: set[int] = set()
+        self.stall_out_at: set[int] = set()
+        self.stall_for_ever = False
+        # {"command": c, "report": r, "times": n}: report r (> 0) of the next messages of command c
+        # times out n times (a controller busy part-way through a message)
+        self.out_timeout_mid_message: dict | None = None
+        self.halted = False
+        self.write_attempts = 0
+        # faults of the replies, by the count of messages received (0-based): "short" (a 2-byte
+        # report), "spurious error" (the error bit with error code 0), "too long" (a length field
+        # beyond the 512-byte buffer)
+        self.reply_fault_at: dict[int, str] = {}
         self.reports_received = 0
         self.messages_received = 0
         self.log: list[tuple[int, int, int]] = []  # (command, flags, sequence) of each message
@@ -96,14 +122,30 @@ class VirtualDLPC900:
         (bit planes of 2^b exposures make grey this way)."""
         if not self.running:
             return None
-        entries = self.lut_entries()
-        if any(entry.wait_for_trigger for entry in entries):
-            return self._plane(entries[self.position % len(entries)]).astype(np.float64)
+        entries = self._trigger_group()
         weights = np.array([entry.exposure_us for entry in entries], dtype=np.float64)
         total = np.zeros((self.dmd.height, self.dmd.width), np.float64)
         for entry, w in zip(entries, weights):
             total += w * self._plane(entry)
         return total / weights.sum()
+
+    def _trigger_starts(self) -> list[int]:
+        return [k for k, entry in enumerate(self.lut_entries()) if entry.wait_for_trigger]
+
+    def _trigger_group(self) -> list[p.PatternEntry]:
+        """The entries one trigger shows: from a waiting entry up to the next waiting one (those in
+        between run on the internal clock, 2.4.4.3.5 byte 5 bit 7); all of them when none waits."""
+        entries = self.lut_entries()
+        starts = self._trigger_starts()
+        if not starts:
+            return entries
+        first = starts[self.position % len(starts)]
+        group = [entries[first]]
+        k = (first + 1) % len(entries)
+        while k != first and not entries[k].wait_for_trigger:
+            group.append(entries[k])
+            k = (k + 1) % len(entries)
+        return group
 
     def _plane(self, entry: p.PatternEntry) -> np.ndarray:
         if self.mode == p.DISPLAY_MODES["pre-stored"]:
@@ -113,14 +155,29 @@ class VirtualDLPC900:
         return self._unpacked[entry.image_index][entry.bit_position]
 
     def trigger_in(self) -> None:
-        """A rising edge on TRIG_IN_1 (e.g. a camera's exposure-out): the next LUT entry."""
-        if self.running and self.lut:
-            self.position = (self.position + 1) % len(self.lut)
+        """A rising edge on TRIG_IN_1 (e.g. a camera's exposure-out): the next entry that waits for
+        a trigger, with the entries after it that do not."""
+        starts = self._trigger_starts()
+        if self.running and starts:
+            self.position = (self.position + 1) % len(starts)
 
     # -- HID endpoints ---------------------------------------------------------------------------
     def write_report(self, report: bytes) -> None:
         if not self.plugged:
             raise usb.core.USBError("No such device (it may have been disconnected)", -4, errno.ENODEV)
+        attempt = self.write_attempts
+        self.write_attempts += 1
+        if self.halted or attempt in self.stall_out_at:
+            self.halted = True
+            raise usb.core.USBError("Pipe error (endpoint halted)", -9, errno.EPIPE)
+        if attempt in self.out_timeout_at:
+            raise usb.core.USBTimeoutError("Operation timed out", -7, errno.ETIMEDOUT)
+        fault = self.out_timeout_mid_message
+        if fault and fault["times"] > 0 and len(self._incoming) >= 6:
+            position = len(self._incoming) // p.REPORT_SIZE
+            if position == fault["report"] and struct.unpack_from("<H", self._incoming, 4)[0] == fault["command"]:
+                fault["times"] -= 1
+                raise usb.core.USBTimeoutError("Operation timed out", -7, errno.ETIMEDOUT)
         self.reports_received += 1
         if self.unplug_after_reports is not None and self.reports_received >= self.unplug_after_reports:
             self.unplug()
@@ -143,6 +200,11 @@ class VirtualDLPC900:
             self._handle(message)
             self.messages_received += 1
 
+    def clear_halt(self) -> None:
+        """A CLEAR_FEATURE(ENDPOINT_HALT): lifts a stall unless the fault stays."""
+        if not self.stall_for_ever:
+            self.halted = False
+
     def read_report(self) -> bytes | None:
         if not self.plugged:
             raise usb.core.USBError("No such device (it may have been disconnected)", -4, errno.ENODEV)
@@ -159,28 +221,37 @@ class VirtualDLPC900:
 
     def replug(self) -> None:
         """Power-cycle: the controller restarts in its reset state, its RAM (LUT, images) cleared."""
-        self.__init__(self.commands, self.dmd, self.flash_images)
+        self.__init__(self.commands, self.dmd, self.flash_images, self.serial_number, self.firmware_tag)
 
     # -- replies ---------------------------------------------------------------------------------
     def _reply(self, message: p.Message, data: bytes = b"", failed: bool = False) -> None:
         if not message.flags & p.FLAG_REPLY:
             return
-        # the reply repeats the flags with the error bit added, and the sequence byte (DLPU018 1.2.2)
+        # the reply repeats the flags with the error bit added, and the sequence byte (DLPU018 1.2.2);
+        # a reply longer than one report continues in whole 64-byte reports
         flags = (message.flags & (p.FLAG_READ | p.FLAG_REPLY)) | (p.FLAG_ERROR if failed else 0)
-        report = (struct.pack("<BBH", flags, message.sequence, len(data)) + data).ljust(p.REPORT_SIZE, b"\0")
+        fault = self.reply_fault_at.get(self.messages_received)
+        length = len(data)
+        if fault == "spurious error":
+            flags |= p.FLAG_ERROR
+        elif fault == "too long":
+            length = 1000
+        reports = p.split_reports(struct.pack("<BBH", flags, message.sequence, length) + data)
+        if fault == "short":
+            reports = [reports[0][:2]]
         if self.messages_received in self.drop_reply_at:
             return
         if self.messages_received in self.late_reply_at:
-            self._held.append(report)
+            self._held.extend(reports)
             return
         if self.drop_replies > 0:
             self.drop_replies -= 1
             return
         if self.late_replies > 0:
             self.late_replies -= 1
-            self._held.append(report)
+            self._held.extend(reports)
             return
-        self._replies.append(report)
+        self._replies.extend(reports)
         while self._held:  # a delayed reply arrives after the next one
             self._replies.append(self._held.popleft())
 
@@ -203,7 +274,8 @@ class VirtualDLPC900:
             c.pattern_entry: self._pattern_entry, c.image_load_init: self._image_load_init,
             c.image_load: self._image_load, c.image_load_init_secondary: self._image_load_init,
             c.image_load_secondary: self._image_load, c.trigger_in1: self._trigger_in1,
-            c.trigger_out1: self._trigger_out1,
+            c.trigger_out1: self._trigger_out1, c.trigger_out2: self._trigger_out2, c.trigger_in2: self._trigger_in2,
+            c.idle_mode: self._idle_mode,
         }.get(m.command)
         if handler is None:
             return self._fail(m, 3)  # invalid command number
@@ -216,7 +288,7 @@ class VirtualDLPC900:
         if m.command == c.firmware_version:  # 2.1.4: application, API, software and sequencer revisions
             return self._ok(m, struct.pack("<IIII", 0x0606_0000, 0x0001_0000, 0x0004_0000, 0x0001_0000))
         if m.command == c.firmware_type:  # 2.1.5: DMD type, then the firmware tag (NUL terminated)
-            return self._ok(m, bytes([self.dmd.type_code]) + b"virtual DLPC900\0")
+            return self._ok(m, bytes([self.dmd.type_code]) + self.firmware_tag.encode() + b"\0")
         if m.command == c.hardware_status:  # 2.1.1: bit 0 init OK; bit 4 secondary controller present
             return self._ok(m, bytes([0x01 | (0x10 if self.dmd.controllers == 2 else 0)]))
         if m.command == c.main_status:  # 2.1.3: bit 1 sequencer running
@@ -276,8 +348,8 @@ class VirtualDLPC900:
         if (raw_image & 0x7FF) >= self.dmd.max_images and self.mode == p.DISPLAY_MODES["pattern on the fly"]:
             return self._fail(m, 17)  # pattern image memory address out of range
         bit_depth = ((m.data[5] >> 1) & 0x7) + 1
-        if bit_depth == 1 and exposure < self.dmd.min_exposure_us:
-            return self._fail(m, 14)  # shorter than the block-load minimum of the whole DMD
+        if exposure < self.dmd.min_exposure_for(bit_depth):
+            return self._fail(m, 14)  # shorter than the DMD allows for this bit depth
         try:
             entry = p.PatternEntry.decode(m.data)
         except ValueError:
@@ -372,14 +444,39 @@ class VirtualDLPC900:
 
     def _trigger_out1(self, m: p.Message) -> None:
         # 2.4.2.1: polarity, rising and falling edge delays as int16 us in [-20, 20000]
+        self._trigger_out(m, "trigger_out1", check_falling=True)
+
+    def _trigger_out2(self, m: p.Message) -> None:
+        # 2.4.2.2, in trigger out 1's layout as TI's SDK sends it (the falling delay unused)
+        self._trigger_out(m, "trigger_out2", check_falling=False)
+
+    def _trigger_out(self, m: p.Message, attribute: str, check_falling: bool) -> None:
         if self.running:
             return self._fail(m, 5)
         if len(m.data) != 5:
             return self._fail(m, 6)
         invert, rising, falling = struct.unpack("<Bhh", m.data)
-        if not (-20 <= rising <= 20000 and -20 <= falling <= 20000):
+        if not -20 <= rising <= 20000 or (check_falling and not -20 <= falling <= 20000):
             return self._fail(m, 13)
-        self.trigger_out1 = (invert & 1, rising, falling)
+        setattr(self, attribute, (invert & 1, rising, falling))
+        return self._ok(m)
+
+    def _trigger_in2(self, m: p.Message) -> None:
+        # 2.4.3.2: byte 0 bit 0, 0 = started on a rising edge, stopped on a falling one; stop first
+        if self.running:
+            return self._fail(m, 5)
+        if len(m.data) != 1:
+            return self._fail(m, 6)
+        self.trigger_in2 = m.data[0] & 1
+        return self._ok(m)
+
+    def _idle_mode(self, m: p.Message) -> None:
+        # 2.3.1.2: 1 enables the 50/50 duty cycle of the mirrors, 0 disables it
+        if len(m.data) != 1 or m.data[0] > 1:
+            return self._fail(m, 6)
+        if m.data[0] and self.running:
+            return self._fail(m, 5)
+        self.idle = bool(m.data[0])
         return self._ok(m)
 
 
@@ -387,26 +484,43 @@ def _descriptor(**fields):
     return SimpleNamespace(extra_descriptors=[], **fields)
 
 
-class VirtualBackend(usb.backend.IBackend):
-    """A pyusb backend with one virtual DLPC900 on bus 1, address 7."""
+_STRINGS = {1: "Texas Instruments", 2: "DLPC900"}  # iManufacturer, iProduct; 3 is the serial number
 
-    def __init__(self, device: VirtualDLPC900 | None = None):
+
+class VirtualBackend(usb.backend.IBackend):
+    """A pyusb backend with one or several virtual DLPC900s on bus 1 (addresses 7, 8, ...)."""
+
+    def __init__(self, device: VirtualDLPC900 | None = None, *more: VirtualDLPC900):
         super().__init__()
-        self.device = device or VirtualDLPC900()
-        self.kernel_driver_active = True
-        self.claimed = False
+        self.devices = [device or VirtualDLPC900(), *more]
+        self.device = self.devices[0]
         self.open_handles = 0
 
+    # the first controller's interface state, as the single-device tests read it
+    @property
+    def kernel_driver_active(self) -> bool:
+        return self.device.kernel_driver_active
+
+    @kernel_driver_active.setter
+    def kernel_driver_active(self, value: bool) -> None:
+        self.device.kernel_driver_active = bool(value)
+
+    @property
+    def claimed(self) -> bool:
+        return self.device.claimed
+
     def enumerate_devices(self):
-        if self.device.plugged:
-            yield self.device
+        for device in self.devices:
+            if device.plugged:
+                yield device
 
     def get_device_descriptor(self, dev):
         c = dev.commands
+        address = 7 + self.devices.index(dev)
         return _descriptor(bLength=18, bDescriptorType=1, bcdUSB=0x0200, bDeviceClass=0, bDeviceSubClass=0,
                            bDeviceProtocol=0, bMaxPacketSize0=64, idVendor=c.vendor_id, idProduct=c.product_id,
-                           bcdDevice=0x0100, iManufacturer=0, iProduct=0, iSerialNumber=0, bNumConfigurations=1,
-                           address=7, bus=1, port_number=1, port_numbers=(1,), speed=2)
+                           bcdDevice=0x0100, iManufacturer=1, iProduct=2, iSerialNumber=3, bNumConfigurations=1,
+                           address=address, bus=1, port_number=address - 6, port_numbers=(address - 6,), speed=2)
 
     def get_configuration_descriptor(self, dev, config):
         return _descriptor(bLength=9, bDescriptorType=2, wTotalLength=41, bNumInterfaces=1, bConfigurationValue=1,
@@ -437,26 +551,29 @@ class VirtualBackend(usb.backend.IBackend):
         return 1
 
     def claim_interface(self, dev_handle, intf):
-        if self.kernel_driver_active:
+        if dev_handle.kernel_driver_active:
             raise usb.core.USBError("Resource busy (the kernel HID driver holds the interface)", -6, errno.EBUSY)
-        self.claimed = True
+        dev_handle.claimed = True
 
     def release_interface(self, dev_handle, intf):
-        self.claimed = False
+        dev_handle.claimed = False
 
     def is_kernel_driver_active(self, dev_handle, intf):
-        return self.kernel_driver_active
+        return dev_handle.kernel_driver_active
 
     def detach_kernel_driver(self, dev_handle, intf):
-        self.kernel_driver_active = False
+        dev_handle.kernel_driver_active = False
 
     def attach_kernel_driver(self, dev_handle, intf):
-        self.kernel_driver_active = True
+        dev_handle.kernel_driver_active = True
+
+    def clear_halt(self, dev_handle, ep):
+        dev_handle.clear_halt()
 
     def intr_write(self, dev_handle, ep, intf, data, timeout):
         if ep != 0x01:
             raise usb.core.USBError(f"no OUT endpoint {ep:#x}", -5, errno.EINVAL)
-        if not self.claimed:
+        if not dev_handle.claimed:
             raise usb.core.USBError("interface not claimed", -3, errno.EACCES)
         dev_handle.write_report(bytes(data))
         return len(data)
@@ -472,4 +589,18 @@ class VirtualBackend(usb.backend.IBackend):
         return n
 
     def ctrl_transfer(self, dev_handle, bmRequestType, bRequest, wValue, wIndex, data, timeout):
+        # GET_DESCRIPTOR of a string (USB 2.0 9.4.3, 9.6.7): index 0 lists the languages (US English)
+        if bmRequestType == 0x80 and bRequest == 0x06 and wValue >> 8 == 0x03 and not isinstance(data, int):
+            index = wValue & 0xFF
+            if index == 0:
+                payload = bytes([4, 3, 0x09, 0x04])
+            else:
+                text = dev_handle.serial_number if index == 3 else _STRINGS.get(index)
+                if text is None:
+                    raise usb.core.USBError("Pipe error (no such string)", -9, errno.EPIPE)
+                encoded = text.encode("utf-16-le")
+                payload = bytes([2 + len(encoded), 3]) + encoded
+            n = min(len(data), len(payload))
+            data[:n] = array.array("B", payload[:n])
+            return n
         return 0 if isinstance(data, int) else len(data)

@@ -206,7 +206,8 @@ class DLPC900Driver:
                 f"no {c.name} found on USB (vendor {c.vendor_id:04x}, product {c.product_id:04x}): is it plugged in "
                 "and powered, and may this user access it (udev rule)?"
             )
-        serials = [_serial_number(d) for d in found]
+        # string descriptors are read only where a choice is to be made
+        serials = [_serial_number(d) for d in found] if self.serial_number is not None or len(found) > 1 else [None]
         if self.serial_number is not None:
             if self.serial_number not in serials:
                 for other in found:

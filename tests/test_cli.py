@@ -14,6 +14,17 @@ def test_info_prints_both_sides(capsys, guv_dir):
     assert "S " in out and "F " in out
 
 
+@pytest.mark.parametrize("name", ["setup.json", "metadata.txt"])
+def test_info_imports_only_what_it_prints(guv_dir, name):
+    """``info`` reads a set-up and prints a table: no numba kernels, no scipy, no dask (issue 35: it
+    loaded the whole imaging pipeline for a helper it did not use), in a fresh interpreter."""
+    code = ("import sys\nfrom napari_vlfe.cli import main\n"
+            f"assert main(['info', {str(guv_dir / name)!r}]) == 0\n"
+            "print(sorted(m for m in ('numba', 'scipy', 'dask', 'napari', 'qtpy') if m in sys.modules))")
+    out = subprocess.run([sys.executable, "-c", code], check=True, capture_output=True, text=True).stdout
+    assert out.strip().splitlines()[-1] == "[]"
+
+
 def test_info_bad_file_exits_2(capsys, tmp_path):
     path = tmp_path / "bad.json"
     path.write_text("{}")

@@ -33,6 +33,20 @@ def _tqdm_progress():
     return progress
 
 
+_POOL_VARIABLES = ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS")
+
+
+def _limit_pools_loaded_later(threads: int, given: bool) -> None:
+    """BLAS and OpenMP libraries a command loads after its thread limit began (scipy's OpenBLAS on
+    its first import) read their pool size from the environment when they load: set it for this
+    process, the user's ``--threads`` over their environment, the default only where it is unset."""
+    for name in _POOL_VARIABLES:
+        if given:
+            os.environ[name] = str(threads)
+        else:
+            os.environ.setdefault(name, str(threads))
+
+
 def _cmd_info(args) -> int:
     from napari_vlfe._tables import sampling_table_text
     from napari_vlfe.core.imaging.raw_io import RAW_SUFFIXES
@@ -48,8 +62,7 @@ def _cmd_info(args) -> int:
         setup = open_raw_lightfield(source).setup
         print(f"raw frame {source.name}: {setup.imaging.device.width_px} x {setup.imaging.device.height_px} px")
     else:
-        from napari_vlfe.core.imaging.pipeline import find_raw_beside
-        from napari_vlfe.core.imaging.raw_io import read_raw_image
+        from napari_vlfe.core.imaging.raw_io import find_raw_beside, read_raw_image
 
         raw_path = find_raw_beside(source) if source.name != "setup.json" else None
         shape = read_raw_image(raw_path).shape if raw_path is not None else None
@@ -73,9 +86,9 @@ def _info_on_folder(folder: Path) -> int:
         DEFAULT_SUPERSAMPLE,
         MODES,
         default_iterations,
-        frames_in_folder,
         open_raw_lightfield,
     )
+    from napari_vlfe.core.imaging.raw_io import frames_in_folder
 
     frames = frames_in_folder(folder)
     if not frames:
@@ -211,7 +224,7 @@ def _cmd_reconstruct(args) -> int:
     if source.is_dir():
         # a folder of frames (a time series): the first image that is not a white or dark frame
         # stands for the set; the white and dark frames beside it are found as for one frame
-        from napari_vlfe.core.imaging.pipeline import frames_in_folder
+        from napari_vlfe.core.imaging.raw_io import frames_in_folder
 
         folder_frames = frames_in_folder(source)
         if not folder_frames:
@@ -1072,7 +1085,8 @@ def main(argv: list[str] | None = None) -> int:
                 from napari_vlfe.core.threads import thread_limits
 
                 # numba, BLAS, FFTs and dask's local scheduler: the user's number, else the free CPUs
-                with thread_limits(args.threads):
+                with thread_limits(args.threads) as threads:
+                    _limit_pools_loaded_later(threads, given=args.threads is not None)
                     status = int(args.func(args) or 0)
             else:
                 status = int(args.func(args) or 0)

@@ -22,6 +22,7 @@ import contextvars
 import functools
 import operator
 import os
+import sys
 import threading
 from collections.abc import Callable
 from typing import ParamSpec, TypeVar, overload
@@ -40,6 +41,7 @@ THREADS_ENV = "NAPARI_VLFE_THREADS"
 # workers and dask's included, starts without one and so with the default)
 _current: contextvars.ContextVar[int | None] = contextvars.ContextVar("napari_vlfe_threads", default=None)
 _controller = None
+_controller_modules = 0
 _controller_lock = threading.Lock()
 
 
@@ -142,12 +144,15 @@ def current_threads() -> int:
 
 
 def _blas():
-    global _controller
+    """threadpoolctl's view of the loaded BLAS and OpenMP libraries, built again after imports: a
+    library loaded later (scipy's own OpenBLAS, on its first import) is otherwise never limited."""
+    global _controller, _controller_modules
     with _controller_lock:
-        if _controller is None:
+        if _controller is None or _controller_modules != len(sys.modules):
             from threadpoolctl import ThreadpoolController
 
             _controller = ThreadpoolController()
+            _controller_modules = len(sys.modules)
         return _controller
 
 

@@ -207,7 +207,8 @@ class DLPC900Driver:
                 "and powered, and may this user access it (udev rule)?"
             )
         # string descriptors are read only where a choice is to be made
-        serials = [_serial_number(d) for d in found] if self.serial_number is not None or len(found) > 1 else [None]
+        serials: list[str | None] = ([_serial_number(d) for d in found] if self.serial_number is not None
+                                     or len(found) > 1 else [None])
         if self.serial_number is not None:
             if self.serial_number not in serials:
                 for other in found:

@@ -17,7 +17,14 @@ from napari_vlfe.core.grid import Volume
 from napari_vlfe.core.imaging.calibration import LensletGrid, calibrate_lenslet_grid
 from napari_vlfe.core.imaging.deconvolution import focal_stack_psf, richardson_lucy
 from napari_vlfe.core.imaging.lightfield import LightField, decode_lightfield
-from napari_vlfe.core.imaging.raw_io import correct_raw, read_lfc, read_raw_image
+from napari_vlfe.core.imaging.raw_io import (  # the frame finders live with the readers: info needs no pipeline
+    _DARK_HINTS,
+    _WHITE_HINTS,
+    _find_frame,
+    correct_raw,
+    read_lfc,
+    read_raw_image,
+)
 from napari_vlfe.core.imaging.refocus import focal_stack
 from napari_vlfe.core.optics.sampling import OpticalSetup, OpticalSide
 from napari_vlfe.core.optics.setup_io import load_setup
@@ -25,8 +32,7 @@ from napari_vlfe.core.progress import ProgressCallback, report
 from napari_vlfe.core.threads import limits_threads
 
 __all__ = ["DEFAULT_MODE", "DEFAULT_RAY_ITERATIONS", "DEFAULT_RL_ITERATIONS", "DEFAULT_WAVE_ITERATIONS", "MODES",
-           "default_iterations", "ImagingResult", "frames_in_folder", "RawLightField", "reconstruct", "open_raw_lightfield",
-           "find_raw_beside", "setup_beside"]
+           "default_iterations", "ImagingResult", "RawLightField", "reconstruct", "open_raw_lightfield", "setup_beside"]
 
 #: Chosen from docs/deconvolution_accuracy.md: on the synthetic microsphere sample the error against
 # the truth stops falling between 30 and 100 iterations, while the time grows linearly.
@@ -74,63 +80,6 @@ class RawLightField:
     iterations: int | None = None  # napari-LF's deconvolve.max_iter
     looked_for: dict = field(default_factory=dict)
     n_frames: int = 1  # a multi-page TIFF of a time series: ``raw`` is its first frame
-
-
-_WHITE_HINTS = ("radiometry", "white", "flat")
-_DARK_HINTS = ("dark",)
-
-
-def _named_frame(folder: Path, named: str, exclude: Path | None = None) -> Path | None:
-    """The file metadata names, or one with its stem and any raw-image extension, in ``folder``."""
-    from napari_vlfe.core.imaging.raw_io import RAW_SUFFIXES
-
-    stem = Path(named).stem
-    for candidate in [folder / named] + [folder / (stem + suffix) for suffix in RAW_SUFFIXES]:
-        if candidate.is_file() and candidate != exclude:
-            return candidate
-    return None
-
-
-def _find_frame(folder: Path, raw_path: Path, named: str | None, hints: tuple[str, ...], what: str):
-    """The frame metadata names (any image extension), else the first image whose name holds a hint.
-    Returns (path or None, what was looked for)."""
-    from napari_vlfe.core.imaging.raw_io import RAW_SUFFIXES
-
-    tried = []
-    if named:
-        found = _named_frame(folder, named, exclude=raw_path)
-        if found is not None:
-            return found, ""
-        tried.append(f"{named!r} (named in metadata.txt, any of {', '.join(RAW_SUFFIXES)})")
-    images = [f for f in sorted(folder.iterdir()) if f.is_file() and f.suffix.lower() in RAW_SUFFIXES and f != raw_path]
-    for other in images:
-        if any(h in other.name.lower() for h in hints):
-            return other, ""
-    tried.append(f"an image ({', '.join(RAW_SUFFIXES)}) whose name contains {' or '.join(repr(h) for h in hints)}")
-    return None, f"no {what} frame in {folder}: looked for " + "; then ".join(tried)
-
-
-def find_raw_beside(metadata_path: str | os.PathLike) -> Path | None:
-    """The raw frame napari-LF's metadata names (or a single non-white, non-dark image) beside it."""
-    from napari_vlfe.core.optics.setup_io import napari_lf_hints
-
-    metadata_path = Path(metadata_path)
-    folder = metadata_path.parent
-    named = napari_lf_hints(metadata_path).get("raw")
-    found = _named_frame(folder, named) if named else None
-    if found is not None:
-        return found
-    images = frames_in_folder(folder)
-    return images[0] if len(images) == 1 else None
-
-
-def frames_in_folder(folder: str | os.PathLike) -> list[Path]:
-    """The light-field frames of a folder, in name order: its images that are not white or dark frames
-    by name (``*radiometry*``, ``*white*``, ``*flat*``, ``*dark*``)."""
-    from napari_vlfe.core.imaging.raw_io import RAW_SUFFIXES
-
-    return [f for f in sorted(Path(folder).iterdir()) if f.is_file() and f.suffix.lower() in RAW_SUFFIXES
-            and not any(h in f.name.lower() for h in _WHITE_HINTS + _DARK_HINTS)]
 
 
 def _stack_length(path: Path) -> int:

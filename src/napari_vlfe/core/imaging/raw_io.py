@@ -16,7 +16,7 @@ import numpy as np
 from napari_vlfe.core.optics.sampling import MicrolensArray, Objective, OpticalSetup, OpticalSide, PixelDevice
 
 __all__ = ["read_raw_image", "lazy_raw_image", "correct_raw", "white_statistics", "read_lfc", "LfcCalibration", "RAW_SUFFIXES",
-           "TiffFrames", "tiff_frames"]
+           "TiffFrames", "tiff_frames", "find_raw_beside", "frames_in_folder"]
 
 #: the file types a raw light-field frame is read from
 RAW_SUFFIXES = (".tif", ".tiff", ".png")
@@ -390,3 +390,56 @@ def read_lfc(path: str | os.PathLike, device_shape_px: tuple[int, int] | None = 
             um_per_z_slice=number(rs, "um_per_z_slice", "/rayspread") if "um_per_z_slice" in rs else 0.0,
             white_frame_name=str(np.asarray(geo.get("calibration_image_filename", "")).item() or ""),
         )
+
+
+# -- finding the frames of a recording (napari-LF's folder layout) ------------------------------
+
+_WHITE_HINTS = ("radiometry", "white", "flat")
+_DARK_HINTS = ("dark",)
+
+
+def _named_frame(folder: Path, named: str, exclude: Path | None = None) -> Path | None:
+    """The file metadata names, or one with its stem and any raw-image extension, in ``folder``."""
+    stem = Path(named).stem
+    for candidate in [folder / named] + [folder / (stem + suffix) for suffix in RAW_SUFFIXES]:
+        if candidate.is_file() and candidate != exclude:
+            return candidate
+    return None
+
+
+def _find_frame(folder: Path, raw_path: Path, named: str | None, hints: tuple[str, ...], what: str):
+    """The frame metadata names (any image extension), else the first image whose name holds a hint.
+    Returns (path or None, what was looked for)."""
+    tried = []
+    if named:
+        found = _named_frame(folder, named, exclude=raw_path)
+        if found is not None:
+            return found, ""
+        tried.append(f"{named!r} (named in metadata.txt, any of {', '.join(RAW_SUFFIXES)})")
+    images = [f for f in sorted(folder.iterdir()) if f.is_file() and f.suffix.lower() in RAW_SUFFIXES and f != raw_path]
+    for other in images:
+        if any(h in other.name.lower() for h in hints):
+            return other, ""
+    tried.append(f"an image ({', '.join(RAW_SUFFIXES)}) whose name contains {' or '.join(repr(h) for h in hints)}")
+    return None, f"no {what} frame in {folder}: looked for " + "; then ".join(tried)
+
+
+def find_raw_beside(metadata_path: str | os.PathLike) -> Path | None:
+    """The raw frame napari-LF's metadata names (or a single non-white, non-dark image) beside it."""
+    from napari_vlfe.core.optics.setup_io import napari_lf_hints
+
+    metadata_path = Path(metadata_path)
+    folder = metadata_path.parent
+    named = napari_lf_hints(metadata_path).get("raw")
+    found = _named_frame(folder, named) if named else None
+    if found is not None:
+        return found
+    images = frames_in_folder(folder)
+    return images[0] if len(images) == 1 else None
+
+
+def frames_in_folder(folder: str | os.PathLike) -> list[Path]:
+    """The light-field frames of a folder, in name order: its images that are not white or dark frames
+    by name (``*radiometry*``, ``*white*``, ``*flat*``, ``*dark*``)."""
+    return [f for f in sorted(Path(folder).iterdir()) if f.is_file() and f.suffix.lower() in RAW_SUFFIXES
+            and not any(h in f.name.lower() for h in _WHITE_HINTS + _DARK_HINTS)]

@@ -218,10 +218,10 @@ def _on_two_workers(kind, problem, limit_mib=None):
     import dask
     import distributed
 
-    bounded = {"distributed.worker.memory.target": False, "distributed.worker.memory.spill": False,
-               "distributed.worker.memory.pause": False}
+    from napari_vlfe.core.cluster import WORKER_MEMORY_POLICY  # the CLI's workers: no spilling, no pausing
+
     limit = 0 if limit_mib is None else f"{limit_mib:.0f}MiB"
-    with dask.config.set(bounded), distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True,
+    with dask.config.set(WORKER_MEMORY_POLICY), distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True,
                                                             memory_limit=limit, dashboard_address=None) as cluster, \
             distributed.Client(cluster) as client:
         client.wait_for_workers(2)
@@ -345,6 +345,9 @@ def _model_mib(pixels: int, n_lenslets_psf: int, n_obs: int, n_columns: int) -> 
 RECORDS = DOCS / "scaling.json"
 
 
+SLOWDOWN_TARGET = 3.0  # issue 35: out of core within 3x of in memory
+
+
 def main() -> None:
     """Measure, keep the measurements (``docs/scaling.json``) and write the doc; ``--render``
     rewrites the doc from the kept measurements (after a change of its text)."""
@@ -434,6 +437,10 @@ def render(series, records) -> None:
     fast_sizes = [r for r in records if r["kind"] == "fast" and r["planes"] == 61]
     fast_time = (f"{min(r['split_s'] / r['whole_s'] for r in fast_sizes):.1f} to "
                  f"{max(r['split_s'] / r['whole_s'] for r in fast_sizes):.1f}")
+    slow_rows = [r for r in records if "split_s" in r and "whole_s" in r and r["whole_s"]]
+    slowdown = "; ".join(f"{r['kind']} {r['pixels']} x {r['pixels']}, {r['planes']} planes: "
+                         f"{r['split_s'] / r['whole_s']:.2f}x ({'met' if r['split_s'] / r['whole_s'] <= SLOWDOWN_TARGET else 'not met'})"
+                         for r in slow_rows)
     _plot(records, DOCS / "scaling.png")
     text = f"""# Scaling: series on workers, and memory in and out of core
 
@@ -463,6 +470,11 @@ camera (33.8 px lenslets), planes over F, {FAST_ITERATIONS} iterations. MiB abov
 memory ratio is per worker against the whole frame, the time ratio two workers against one process.
 
 {table}
+
+Slowdown out of core against in memory (the time ratio; target <= {SLOWDOWN_TARGET:g}x): {slowdown}.
+The two worker processes run with the CLI's memory policy (`core.cluster.WORKER_MEMORY_POLICY`: no spilling,
+no pausing; `napari-vlfe reconstruct --workers N --memory-limit M` refuses a limit below a worker's
+resting set plus its first tasks' kernels and buffers, naming the minimum).
 
 ![memory against frame size and depth](scaling.png)
 

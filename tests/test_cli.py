@@ -174,6 +174,49 @@ def test_fast_mode_out_of_core_on_the_guv_sample(tmp_path, guv_dir):
 
 @pytest.mark.cluster
 @pytest.mark.slow
+def test_memory_limited_workers_finish_with_dasks_defaults(tmp_path, guv_dir, capsys, monkeypatch):
+    """Issue 35: with dask's own memory settings (spill at 70 % of the limit, pause at 80 %) a worker
+    whose limit is a few times its working set pauses at rest and the run never ends. The CLI's
+    workers neither spill nor pause, so at the smallest limit it accepts the run finishes, equal to
+    the in-memory fast reconstruction; a limit below a worker at rest is refused at once, naming the
+    minimum; workers killed by a limit the work outgrows end in one line, not a traceback."""
+    import dask
+    import distributed  # noqa: F401  (its config defaults load with it)
+    import numpy as np
+    import tifffile
+
+    import napari_vlfe.core.cluster as cluster
+    from napari_vlfe.core.io.ome_zarr import read_ome_zarr
+
+    assert dask.config.get("distributed.worker.memory.pause") == 0.8  # dask's defaults, untouched here
+    assert dask.config.get("distributed.worker.memory.spill") == 0.7
+    raw = guv_dir / "Lightfield_GUVExperim1.tif"
+    common = ["--quiet", "--iterations", "4", "--mode", "fast", "--supersample", "1"]
+    assert main(["reconstruct", str(raw), "--out", str(tmp_path / "whole"), *common]) == 0
+    capsys.readouterr()
+    assert main(["reconstruct", str(raw), "--out", str(tmp_path / "low"), "--workers", "2", "--memory-limit", "150MiB",
+                 *common]) == 2
+    err = capsys.readouterr().err
+    assert "MiB at rest" in err and "give at least" in err and len(err.strip().splitlines()) == 1
+    minimum = float(err.split("give at least ")[1].split(" MiB")[0])
+    limit = f"{int(np.ceil(minimum)) + 1}MiB"
+    out = tmp_path / "limited"
+    assert main(["reconstruct", str(raw), "--out", str(out), "--workers", "2", "--memory-limit", limit, *common]) == 0
+    with tifffile.TiffFile(tmp_path / "whole" / "zstack.ome.tif") as tif:
+        whole = tif.asarray()
+    stored = np.asarray(read_ome_zarr(out / "zstack.ome.zarr").data)
+    np.testing.assert_allclose(stored, whole, rtol=0, atol=1e-5 * whole.max())
+    # past the check (no headroom asked), a limit the workers' kernels alone outgrow kills them
+    monkeypatch.setattr(cluster, "_FIRST_TASK_HEADROOM_MIB", 0.0)
+    capsys.readouterr()
+    assert main(["reconstruct", str(raw), "--out", str(tmp_path / "killed"), "--workers", "2", "--memory-limit",
+                 "175MiB", *common]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert "killed for passing their memory limit of 175.00 MiB" in err[-1]
+
+
+@pytest.mark.cluster
+@pytest.mark.slow
 def test_reconstruct_out_of_core_on_local_workers(tmp_path, guv_dir):
     """`--workers 2 --tiles 10`: one frame in bands and tiles on two worker processes, written to
     OME-Zarr in tiles, equal to the in-memory `reconstruct` of the same frame within 1e-5 of the max."""

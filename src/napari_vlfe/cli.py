@@ -502,11 +502,10 @@ class _cluster:
         if args.scheduler:
             self.client = distributed.Client(args.scheduler)
         else:
-            self.cluster = distributed.LocalCluster(n_workers=args.workers, threads_per_worker=1, processes=True,
-                                                    memory_limit=args.memory_limit or "auto",
-                                                    # no dashboard; the scheduler's HTTP routes on a free
-                                                    # port (None would still bind 8787, another user's)
-                                                    dashboard_address=":0", scheduler_kwargs={"dashboard": False})
+            from napari_vlfe.core.cluster import local_cluster
+
+            # no spilling or pausing (the graphs' blocks are bounded); a limit below a worker at rest is refused
+            self.cluster = local_cluster(args.workers, args.memory_limit)
             self.client = distributed.Client(self.cluster)
         return self.client
 
@@ -516,6 +515,23 @@ class _cluster:
         if self.cluster is not None:
             self.cluster.close()
         return False
+
+
+@contextlib.contextmanager
+def _workers_killed_by_their_limit(args):
+    """A run whose workers the nanny killed for passing their ``--memory-limit`` (dask gives up on a
+    task after its workers died, or cancels what they held) ends in one line that says so."""
+    try:
+        yield
+    except Exception as exc:
+        names = {type(exc).__name__} | {type(e).__name__ for e in (exc.__cause__, exc.__context__) if e is not None}
+        if getattr(args, "memory_limit", None) and names & {"KilledWorker", "FuturesCancelledError", "CancelledError"}:
+            from dask.utils import format_bytes
+
+            raise MemoryError(f"the workers were killed for passing their memory limit of "
+                              f"{format_bytes(args.memory_limit)} ({type(exc).__name__}): give a larger "
+                              "--memory-limit or more, smaller tiles (--tiles)") from exc
+        raise
 
 
 def _reconstruct_out_of_core(args, sample, raw_path, depths, supersample, out, notes, client, grid=None) -> int:
@@ -541,12 +557,14 @@ def _reconstruct_out_of_core(args, sample, raw_path, depths, supersample, out, n
         return lazy_raw_image(path) if path is not None and path.suffix.lower() in (".tif", ".tiff") else array
 
     start = time.perf_counter()
-    _, zstack = reconstruct_chunked(frame(raw_path, sample.raw), side, grid, white=frame(sample.white_path, sample.white),
-                                    dark=None if sample.dark is None else frame(sample.dark_path, sample.dark),
-                                    white_stats=white_statistics(sample.white, sample.dark), depths_um=depths,
-                                    mode=args.mode, n_iter=args.iterations, supersample=supersample, tile=tile,
-                                    antialias=args.antialias, out=out / "zstack.ome.zarr", client=client,
-                                    progress=None if args.quiet else _tqdm_progress())
+    with _workers_killed_by_their_limit(args):
+        _, zstack = reconstruct_chunked(frame(raw_path, sample.raw), side, grid,
+                                        white=frame(sample.white_path, sample.white),
+                                        dark=None if sample.dark is None else frame(sample.dark_path, sample.dark),
+                                        white_stats=white_statistics(sample.white, sample.dark), depths_um=depths,
+                                        mode=args.mode, n_iter=args.iterations, supersample=supersample, tile=tile,
+                                        antialias=args.antialias, out=out / "zstack.ome.zarr", client=client,
+                                        progress=None if args.quiet else _tqdm_progress())
     seconds = time.perf_counter() - start
     z = zstack.grid
     where = (f"the cluster at {args.scheduler}" if args.scheduler else

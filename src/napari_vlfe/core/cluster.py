@@ -9,9 +9,32 @@ from __future__ import annotations
 import resource
 import sys
 
-__all__ = ["current_client", "persist_and_wait", "scattered_array", "process_memory_mib", "reset_peak_memory", "worker_memory_mib", "worker_spilled_mib"]
+__all__ = ["current_client", "persist_and_wait", "scattered_array", "process_memory_mib", "reset_peak_memory",
+           "worker_memory_mib", "worker_spilled_mib", "WORKER_MEMORY_POLICY", "TERMINATE_FRACTION", "worker_rest_mib",
+           "local_cluster"]
 
 _MIB = 2.0**20
+
+#: dask's memory thresholds for this project's graphs. Their tasks hold bounded blocks (bands of
+#: lenslet rows, tiles, blocks of planes) whose results go to a store, and a worker's limit counts
+#: its whole resident set, the interpreter and its libraries (about 160 MiB here) included. dask's
+#: fractions of that limit (spill at 60-70 %, pause at 80 %) then sit at or below a worker at rest
+#: when the limit is a few times the working set: spilling cannot shrink the interpreter, and a
+#: paused worker holds its memory and stops the very tasks that would free it (measured: workers
+#: pausing and resuming for over 1,200 s on a 2048^2 frame at a quarter of its working set). So no
+#: spilling and no pausing; the nanny still terminates a worker past ``TERMINATE_FRACTION``.
+WORKER_MEMORY_POLICY = {"distributed.worker.memory.target": False, "distributed.worker.memory.spill": False,
+                        "distributed.worker.memory.pause": False}
+#: dask's default: a nanny restarts its worker past this fraction of the limit
+TERMINATE_FRACTION = 0.95
+# above an imported worker's resting set: the numba kernels its first task loads (57 MiB measured
+# here) and the bounded tasks' buffers (16-52 MiB per worker for the fast mode's bands in
+# docs/scaling.md); a 1024^2 frame at 61 planes needed 245-250 MiB per worker in all
+_FIRST_TASK_HEADROOM_MIB = 112.0
+# what a reconstruction's worker imports before its first task runs
+_WORKER_MODULES = ("distributed", "distributed.worker", "numpy", "scipy.ndimage", "numba", "tifffile",
+                   "napari_vlfe.core.imaging.chunked", "napari_vlfe.core.imaging.series",
+                   "napari_vlfe.core.io.ome_zarr")
 
 
 def _proc_status() -> dict[str, float]:
@@ -133,3 +156,60 @@ def scattered_array(array, client=None, keep: list | None = None, row_starts=Non
     if keep is not None:
         keep.extend(futures)
     return da.concatenate([da.from_delayed(f, shape=p.shape, dtype=p.dtype) for f, p in zip(futures, pieces)])
+
+
+def worker_rest_mib(modules: tuple[str, ...] = _WORKER_MODULES) -> float:
+    """The resident set of a fresh interpreter that has imported ``modules`` (what a worker of this
+    project's graphs holds at rest, MiB), measured in a subprocess (about 2 s)."""
+    import subprocess
+
+    code = ("import " + ", ".join(modules) + "\nfrom napari_vlfe.core.cluster import process_memory_mib\n"
+            "print(process_memory_mib()[0])")
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    return float(done.stdout.strip().splitlines()[-1])
+
+
+def local_cluster(n_workers: int, memory_limit: int | str | None = None, *, threads_per_worker: int = 1):
+    """A ``distributed.LocalCluster`` of worker processes for this project's graphs.
+
+    Parameters
+    ----------
+    n_workers : int
+        Worker processes.
+    memory_limit : int (bytes) or str, optional
+        Each worker's limit; default dask's share of the machine's memory ("auto").
+
+    Raises
+    ------
+    ValueError
+        A limit below what a worker holds at rest plus the first tasks' headroom, over the nanny's
+        termination fraction: every worker would be killed at once and restarted, over and over.
+        The message names the minimum.
+
+    Notes
+    -----
+    The workers neither spill nor pause (:data:`WORKER_MEMORY_POLICY`); the limit still terminates a
+    worker that passes ``TERMINATE_FRACTION`` of it.
+    """
+    import dask
+    import distributed
+    from dask.utils import format_bytes, parse_bytes
+
+    if memory_limit not in (None, "auto", 0):
+        limit = parse_bytes(memory_limit) if isinstance(memory_limit, str) else int(memory_limit)
+        rest = worker_rest_mib()
+        minimum = (rest + _FIRST_TASK_HEADROOM_MIB) / TERMINATE_FRACTION * _MIB
+        if limit < minimum:
+            raise ValueError(f"a memory limit of {format_bytes(limit)} per worker is below what a worker needs "
+                             f"before its first task: {rest:.0f} MiB at rest (the interpreter, numpy, scipy, "
+                             f"numba, dask) and {_FIRST_TASK_HEADROOM_MIB:.0f} MiB for the kernels and buffers of its "
+                             f"first tasks, under the "
+                             f"{TERMINATE_FRACTION:.0%} at which dask restarts a worker: give at least "
+                             f"{format_bytes(int(minimum))} (the work itself comes on top)")
+    with dask.config.set(WORKER_MEMORY_POLICY):
+        # the config travels to the worker processes as they start
+        return distributed.LocalCluster(n_workers=n_workers, threads_per_worker=threads_per_worker, processes=True,
+                                        memory_limit=memory_limit or "auto",
+                                        # no dashboard; the scheduler's HTTP routes on a free port (None
+                                        # would still bind 8787, another user's)
+                                        dashboard_address=":0", scheduler_kwargs={"dashboard": False})

@@ -63,8 +63,7 @@ def large_frame(guv_dir):
 # The tiles bound what a worker holds by design, so the workers neither spill nor pause; with
 # distributed's defaults (spill from 70 % of the limit, which here is barely above the interpreter's
 # own resident set) every block is spilled as it arrives: 2.5 GB written for 16 MB held, measured.
-BOUNDED = {"distributed.worker.memory.target": False, "distributed.worker.memory.spill": False,
-           "distributed.worker.memory.pause": False}
+from napari_vlfe.core.cluster import WORKER_MEMORY_POLICY as BOUNDED  # noqa: E402  (the CLI's workers' policy)
 
 
 @contextlib.contextmanager

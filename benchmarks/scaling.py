@@ -169,8 +169,9 @@ def _fast_problem(pixels: int, n_planes: int):
 def _fast_whole(frame, depths, files=None):
     from napari_vlfe.core.imaging.pipeline import reconstruct
 
+    # the fast mode by name: the in-memory default is the rays mode, a different reconstruction
     return reconstruct(frame.raw, frame.side, white=frame.white, dark=frame.dark, lenslet_grid=frame.lenslet_grid,
-                       depths_um=depths, n_iter=FAST_ITERATIONS).zstack.data
+                       depths_um=depths, n_iter=FAST_ITERATIONS, mode="fast").zstack.data
 
 
 def _warm(kind):

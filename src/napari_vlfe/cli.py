@@ -821,7 +821,9 @@ def build_parser() -> argparse.ArgumentParser:
                                                "zstack.ome.zarr (docs/scaling.md)")
     rec.add_argument("--workers", type=_count(1), help="run on a local dask.distributed cluster of this many worker "
                                                  "processes (out of core, to OME-Zarr)")
-    rec.add_argument("--memory-limit", type=_memory_size, help="memory limit per local worker, e.g. 2GiB (default: dask's share of RAM)")
+    rec.add_argument("--memory-limit", type=_memory_size,
+                     help="memory limit per local worker (its whole resident set), e.g. 2GiB (default: dask's share "
+                          "of RAM); the workers neither spill nor pause, and a limit below a worker at rest is refused")
     rec.add_argument("--scheduler", help="run on an existing dask.distributed cluster, e.g. tcp://host:8786 (frames "
                                          "and output folder on a file system its workers share)")
     rec.add_argument("--out", default="out/reconstruction", help="output folder (default: out/reconstruction)")

@@ -27,9 +27,12 @@ WORKER_MEMORY_POLICY = {"distributed.worker.memory.target": False, "distributed.
                         "distributed.worker.memory.pause": False}
 #: dask's default: a nanny restarts its worker past this fraction of the limit
 TERMINATE_FRACTION = 0.95
-# above an imported worker's resting set: the numba kernels its first task loads (57 MiB measured
-# here) and the bounded tasks' buffers (16-52 MiB per worker for the fast mode's bands in
-# docs/scaling.md); a 1024^2 frame at 61 planes needed 245-250 MiB per worker in all
+# above an imported worker's resting set: the numba kernels and readers its first task loads (57
+# MiB measured here) and room for the bounded tasks' buffers and results (16-55 MiB per worker for
+# the fast mode's bands, docs/scaling.md). Measured with the CLI: a 1024^2 frame at 61 planes needs
+# 245-250 MiB per worker; a 2048^2 one is killed at 250. Below this floor a worker can pass the
+# nanny's threshold while it holds results but runs no task, which dask does not count against a
+# task: the workers were then restarted for ever (a 2048^2 frame at 236 MiB ran past 300 s).
 _FIRST_TASK_HEADROOM_MIB = 112.0
 # what a reconstruction's worker imports before its first task runs
 _WORKER_MODULES = ("distributed", "distributed.worker", "numpy", "scipy.ndimage", "numba", "tifffile",

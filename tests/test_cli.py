@@ -206,8 +206,8 @@ def test_memory_limited_workers_finish_with_dasks_defaults(tmp_path, guv_dir, ca
         whole = tif.asarray()
     stored = np.asarray(read_ome_zarr(out / "zstack.ome.zarr").data)
     np.testing.assert_allclose(stored, whole, rtol=0, atol=1e-5 * whole.max())
-    # past the check (no headroom asked), a limit the workers' kernels alone outgrow kills them
-    monkeypatch.setattr(cluster, "_FIRST_TASK_HEADROOM_MIB", 0.0)
+    # past the check (a worker's rest taken as 50 MiB), a limit the workers' kernels alone outgrow kills them
+    monkeypatch.setattr(cluster, "worker_rest_mib", lambda: 50.0)
     capsys.readouterr()
     assert main(["reconstruct", str(raw), "--out", str(tmp_path / "killed"), "--workers", "2", "--memory-limit",
                  "175MiB", *common]) == 2

@@ -264,8 +264,7 @@ class DLPC900Driver:
         duty cycle, which keeps mirrors from sticking while the DMD is left unused)."""
         if idle and self.device is not None:
             try:
-                self.stop()
-                self.set_idle(True)
+                self.set_idle(True)  # stops the sequence first
             except (DeviceError, TimeoutError):
                 pass  # closing must not fail on a controller that refuses or has gone
         device, self.device = self.device, None

@@ -127,8 +127,10 @@ def mask_to_dmd_frames(mask, rays: RayBundle, dmd_shape: tuple[int, int] | None 
     min_exposure_us : int
         The controller's shortest 1-bit exposure (105 us on the DLP6500 and DLP9000, DLPU018).
     rounding : "nearest" or "down"
-        How a continuous mask is quantised to grey levels; "down" never gives a ray more than its
-        value, so a dose mask keeps every N budget on the mirrors (:func:`quantise`).
+        How a continuous mask is quantised to grey levels; "down" never gives a ray a level above
+        its value, so a dose mask keeps every N budget on the mirrors (:func:`quantise`), to within
+        the integer microseconds of the planes (a level's light may pass its share of the exposure
+        by up to ceil(bit_depth / 2) us: 3 us, 3e-4 of a 10 ms exposure at 6 planes).
 
     Returns
     -------

@@ -559,6 +559,14 @@ class DLPC900Driver:
             raise DeviceDisconnected("not connected: call connect() first")
         return self.dmd
 
+    def _define_lut(self, mode: str, entries: Sequence[p.PatternEntry], config: p.LutConfiguration) -> None:
+        """The display mode, one LUT definition per pattern, then the configuration that activates
+        them (DLPU018 2.4.1, 2.4.4.3.5, 2.4.4.3.4: in this order)."""
+        self.set_display_mode(mode)
+        for entry in entries:
+            self.transact(self.commands.pattern_entry, entry.encode())
+        self.transact(self.commands.lut_config, config.encode())
+
     def _check_frames(self, frames) -> np.ndarray:
         dmd = self._model()
         frames = np.asarray(frames)
@@ -635,7 +643,6 @@ class DLPC900Driver:
 
             save_frames(frames, keep_dir,
                         exposures_us=[e.exposure_us for e in entries])
-        c = self.commands
         start = time.perf_counter()
         sent_before = self.reports_sent
         total_chunks = sum(-(-len(blob) // p.MAX_IMAGE_CHUNK) for parts in images for blob in parts)
@@ -651,10 +658,7 @@ class DLPC900Driver:
             self.library.pop(name, None)  # its old images are being overwritten
         self.selected = None
         try:
-            self.set_display_mode("pattern on the fly")
-            for entry in entries:
-                self.transact(c.pattern_entry, entry.encode())
-            self.transact(c.lut_config, config.encode())
+            self._define_lut("pattern on the fly", entries, config)
             for position in reversed(range(len(images))):  # last image first, as in DLPU018's example
                 for controller, blob in enumerate(images[position]):
                     self._load_image(controller, indices[position], blob, chunk_done)
@@ -737,13 +741,9 @@ class DLPC900Driver:
                                   image_index=stored.slots[k][0], bit_position=stored.slots[k][1],
                                   wait_for_trigger=waits[i]) for i, k in enumerate(picks)]
         config = p.LutConfiguration.repeating(len(entries), stored.repeats if isinstance(repeats, str) else repeats)
-        c = self.commands
         before = self.reports_sent
         self.sequence_state = "partial"
-        self.set_display_mode("pattern on the fly")
-        for entry in entries:
-            self.transact(c.pattern_entry, entry.encode())
-        self.transact(c.lut_config, config.encode())
+        self._define_lut("pattern on the fly", entries, config)
         self.sequence_state = "complete"
         self.selected = name
         self.library[name] = self.library.pop(name)  # most recently shown last: forgotten last
@@ -803,29 +803,28 @@ class DLPC900Driver:
                                   bit_position=int(bit), bit_depth=depths[k], wait_for_trigger=waits[k])
                    for k, (image, bit) in enumerate(images_and_bits)]
         config = p.LutConfiguration.repeating(n, repeats)
-        c = self.commands
         self.sequence_state = "partial"
         self.selected = None
-        self.set_display_mode("pre-stored")
-        for entry in entries:
-            self.transact(c.pattern_entry, entry.encode())
-        self.transact(c.lut_config, config.encode())
+        self._define_lut("pre-stored", entries, config)
         self.sequence_state = "complete"
         self.start()
 
 
-def _per_pattern(name: str, value, n: int) -> list[int]:
-    """One integer of microseconds per pattern from a scalar or a sequence of length n."""
+def _one_per_pattern(name: str, value, n: int, noun: str = "value") -> list:
+    """``value`` for each of n patterns: a scalar repeated, or a sequence of length n."""
     values = list(value) if isinstance(value, (list, tuple, np.ndarray)) else [value] * n
     if len(values) != n:
-        raise ValueError(f"{name} must be one value or one per pattern ({n}), got {len(values)}")
-    return [_as_microseconds(name, v) for v in values]
+        raise ValueError(f"{name} must be one {noun} or one per pattern ({n}), got {len(values)}")
+    return values
+
+
+def _per_pattern(name: str, value, n: int) -> list[int]:
+    """One integer of microseconds per pattern from a scalar or a sequence of length n."""
+    return [_as_microseconds(name, v) for v in _one_per_pattern(name, value, n)]
 
 
 def _per_pattern_depth(value, n: int) -> list[int]:
-    values = list(value) if isinstance(value, (list, tuple, np.ndarray)) else [value] * n
-    if len(values) != n:
-        raise ValueError(f"bit_depths must be one value or one per pattern ({n}), got {len(values)}")
+    values = _one_per_pattern("bit_depths", value, n)
     for v in values:
         if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or not 1 <= v <= 8:
             raise ValueError(f"bit_depths must be whole numbers in [1, 8] (DLPU018 2.4.4.3.5), got {v!r}")
@@ -839,10 +838,7 @@ def _timings(exposure_us, dark_time_us, n: int, dmd: p.DmdModel, *, wait_for_tri
     the DMD's block-load minimum, DLPU018; 2-8 bits: TI's DLP SDK, ``DmdModel.min_exposure_for``)."""
     exposures = _per_pattern("exposure_us", exposure_us, n)
     darks = _per_pattern("dark_time_us", dark_time_us, n)
-    waits_in = list(wait_for_trigger) if isinstance(wait_for_trigger, (list, tuple, np.ndarray)) else [wait_for_trigger] * n
-    if len(waits_in) != n:
-        raise ValueError(f"wait_for_trigger must be one flag or one per pattern ({n}), got {len(waits_in)}")
-    waits = [bool(w) for w in waits_in]
+    waits = [bool(w) for w in _one_per_pattern("wait_for_trigger", wait_for_trigger, n, "flag")]
     depths = [1] * n if bit_depths is None else list(bit_depths)
     for k, (exposure, dark, depth) in enumerate(zip(exposures, darks, depths)):
         minimum = dmd.min_exposure_for(depth)

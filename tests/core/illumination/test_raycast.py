@@ -96,6 +96,35 @@ def test_voxel_driven_and_ray_driven_traversals_agree(scene, seed):
     assert voxel.any() and np.array_equal(ray_states(labels, grid, rays, path="ray"), voxel)
 
 
+def test_voxel_driven_walks_on_boundaries_blocks_and_axis_rays(scene):
+    """The voxel-driven walks in their hardest cases: voxel edges on the lenslet lattice (every ray
+    starts on a boundary), axis-parallel directions (slope 0 along y, x or both), and labels in
+    large blocks of one class touching blocks of the other (the ray cast tests boxes that span many
+    planes, lines and columns; B walks each plane's cells in the rays' own order). The states equal
+    the brute-force definition and the ray walk; B equals the ray walk's, entry for entry."""
+    side, rays, _ = scene
+    d = rays.lenslet_spacing_um
+    # y: 24 cells centred on 0 put edges at multiples of d, where the lenslet rows are; x: 25 cells
+    # put them at half multiples, where the 32 lenslet columns are
+    grid = VolumeGrid.centred(np.linspace(-12, 12, 13), 24, 25, d, d)
+    slope_y, slope_x = rays.slopes()
+    assert np.any(slope_y == 0.0) and np.any(slope_x == 0.0)
+    labels = random_sphere_labels(grid, 0.05, radius_range_um=(3, 6), seed=7)
+    labels[3:8, 5:12, 6:14] = 1  # a block of E
+    labels[1:3, 5:12, 6:10] = 2  # N in front of part of it
+    labels[3:8, 12:15, 6:14] = 2  # N touching it along y
+    labels[5, 8:10, 14:17] = 2  # and along x, in one plane
+    states = ray_states(labels, grid, rays, path="voxel")
+    assert np.array_equal(states, _reference_states(labels, grid, rays))
+    assert np.array_equal(states, ray_states(labels, grid, rays, path="ray"))
+    for alpha in (0.7, 0.0):
+        by_voxel = transport_matrix(labels, grid, rays, alpha, path="voxel").matrix
+        by_ray = transport_matrix(labels, grid, rays, alpha, path="ray").matrix
+        assert by_voxel.nnz > 1000
+        assert np.array_equal(by_voxel.indptr, by_ray.indptr) and np.array_equal(by_voxel.indices, by_ray.indices)
+        assert np.allclose(by_voxel.data, by_ray.data, rtol=1e-6, atol=0)
+
+
 def test_one_sample_per_plane_misses_voxels_the_exact_traversal_enters(scene):
     """The outside review: S2 sampled once per plane lights rays that cross N (2.4 % of S2's rays at
     U = 9) and S1 lights fewer rays. With every cell entered, no S2-lit ray crosses an N voxel."""

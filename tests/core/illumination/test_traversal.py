@@ -20,20 +20,26 @@ def test_walks_refuse_outputs_of_the_wrong_size():
     lens = np.linspace(-2.0, 2.0, 3), np.linspace(-2.0, 2.0, 3)
     slopes = np.zeros((2, 2)), np.zeros((2, 2))
     n_rays = 2 * 2 * 3 * 3
-    for walk, volume in ((walk_rays, row_of_voxel), (walk_voxels, labels)):
-        extra = (log_alpha,) if walk is walk_rays else ()
-        with pytest.raises(ValueError, match=f"counts must be int64 of shape \\({n_rays},\\)"):
-            walk(COUNT, grid, *lens, *slopes, volume, *extra, counts=np.zeros(n_rays - 1, np.int64))
-        with pytest.raises(ValueError, match="counts must be int64"):
-            walk(COUNT, grid, *lens, *slopes, volume, *extra, counts=np.zeros(n_rays, np.int32))
-        with pytest.raises(ValueError, match="indptr must be int64"):
-            walk(FILL, grid, *lens, *slopes, volume, *extra, indptr=np.zeros(n_rays, np.int64),
-                 indices=np.zeros(4, np.int32), data=np.zeros(4))
-        counts = np.zeros(n_rays, np.int64)
-        walk(COUNT, grid, *lens, *slopes, volume, *extra, counts=counts)
-        indptr = np.concatenate([[0], np.cumsum(counts)])
-        with pytest.raises(ValueError, match="indices \\(int32\\) and data must hold"):
-            walk(FILL, grid, *lens, *slopes, volume, *extra, indptr=indptr, indices=np.zeros(int(indptr[-1]) - 1, np.int32),
-                 data=np.zeros(int(indptr[-1])), **({} if walk is walk_rays else {"log_alpha": log_alpha}))
-        # the right sizes work: every ray here crosses the 2 x 2 x 2 block or misses it whole
-        assert set(np.unique(counts)) <= {0, 2}
+    with pytest.raises(ValueError, match=f"counts must be int64 of shape \\({n_rays},\\)"):
+        walk_rays(COUNT, grid, *lens, *slopes, row_of_voxel, log_alpha, counts=np.zeros(n_rays - 1, np.int64))
+    with pytest.raises(ValueError, match="counts must be int64"):
+        walk_rays(COUNT, grid, *lens, *slopes, row_of_voxel, log_alpha, counts=np.zeros(n_rays, np.int32))
+    with pytest.raises(ValueError, match="indptr must be int64"):
+        walk_rays(FILL, grid, *lens, *slopes, row_of_voxel, log_alpha, indptr=np.zeros(n_rays, np.int64),
+                  indices=np.zeros(4, np.int32), data=np.zeros(4))
+    counts = np.zeros(n_rays, np.int64)
+    walk_rays(COUNT, grid, *lens, *slopes, row_of_voxel, log_alpha, counts=counts)
+    indptr = np.concatenate([[0], np.cumsum(counts)])
+    with pytest.raises(ValueError, match="indices \\(int32\\) and data must hold"):
+        walk_rays(FILL, grid, *lens, *slopes, row_of_voxel, log_alpha, indptr=indptr,
+                  indices=np.zeros(int(indptr[-1]) - 1, np.int32), data=np.zeros(int(indptr[-1])))
+    # the right sizes work: every ray here crosses the 2 x 2 x 2 block or misses it whole
+    assert set(np.unique(counts)) <= {0, 2}
+    # the voxel-driven walk allocates its own outputs: it refuses a mode it has none for, and FILL
+    # without a transmission per labelled voxel
+    with pytest.raises(ValueError, match="walk_voxels computes STATES .* or FILL"):
+        walk_voxels(COUNT, grid, *lens, *slopes, labels)
+    with pytest.raises(ValueError, match="log_alpha must hold a value per labelled voxel"):
+        walk_voxels(FILL, grid, *lens, *slopes, labels, log_alpha=log_alpha[:-1])
+    voxel_indptr, _, _ = walk_voxels(FILL, grid, *lens, *slopes, labels, log_alpha=log_alpha)
+    assert np.array_equal(voxel_indptr, indptr)

@@ -25,22 +25,13 @@ import numpy as np
 from scipy import ndimage, sparse
 
 from napari_vlfe.core.grid import VolumeGrid
-from napari_vlfe.core.illumination.traversal import STATES, _cell_buffers, grid_geometry, trace, walk_voxels
+from napari_vlfe.core.illumination.traversal import STATES, _cell_buffers, _grow, grid_geometry, trace, walk_voxels
 from napari_vlfe.core.optics.beams import beam_kernel, beam_sub_rays
 from napari_vlfe.core.optics.rays import RayBundle
 from napari_vlfe.core.progress import ProgressCallback, report
 from napari_vlfe.core.threads import current_threads
 
 FLOAT32_TINY = float(np.finfo(np.float32).tiny)
-
-
-@numba.njit(cache=True, nogil=True)
-def _grow(array, needed):
-    if needed <= array.size:
-        return array
-    bigger = np.empty(max(needed, 2 * array.size), array.dtype)
-    bigger[:array.size] = array
-    return bigger
 
 
 @numba.njit(cache=True, nogil=True)

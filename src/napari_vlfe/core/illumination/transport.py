@@ -72,30 +72,24 @@ class TransportRows(NamedTuple):
     path: str
 
 
-@one_thread_per_task
-def _block(grid, labels, rows: TransportRows, rays, v0, v1):
+def _columns(grid, labels, rows: TransportRows, rays, v0, v1):
     """CSC columns of the rays with v in [v0, v1), by the ray walk or its voxel-driven twin."""
     row_of_voxel, log_alpha, planes, path = rows.row_of_voxel, rows.log_alpha, rows.planes, rows.path
     n_rows_total = rows.voxel_index.size
     slope_y, slope_x = rays.slopes()
     n_cols = (v1 - v0) * rays.n_directions * rays.n_t * rays.n_s
-    counts = np.zeros(n_cols, dtype=np.int64)
     pupil = rays.pupil()[v0:v1]  # no column outside the NA
     lenses = (rays.lenslet_y_um(), rays.lenslet_x_um(), slope_y[v0:v1], slope_x[v0:v1])
     if path == "voxel":
-        walk_voxels(COUNT, grid, *lenses, labels, counts=counts, pupil=pupil)
+        # one search for the pairs; float32 values straight from the kernel, light below float32's
+        # smallest normal (and behind an opaque voxel) never stored, not even as a denormal
+        indptr, indices, data = walk_voxels(FILL, grid, *lenses, labels, log_alpha=log_alpha, pupil=pupil)
     else:
+        counts = np.zeros(n_cols, dtype=np.int64)
         walk_rays(COUNT, grid, *lenses, row_of_voxel, log_alpha, counts=counts, planes=planes, pupil=pupil)
-    indptr = np.zeros(n_cols + 1, dtype=np.int64)
-    np.cumsum(counts, out=indptr[1:])
-    indices = np.empty(indptr[-1], dtype=np.int32)
-    if path == "voxel":
-        # float32 values straight from the kernel; light below float32's smallest normal (and
-        # behind an opaque voxel) is written as an exact 0 and dropped, never kept as a denormal
-        data = np.empty(indptr[-1], dtype=np.float32)
-        walk_voxels(FILL, grid, *lenses, labels, log_alpha=log_alpha, indptr=indptr, indices=indices, data=data,
-                    pupil=pupil)
-    else:
+        indptr = np.zeros(n_cols + 1, dtype=np.int64)
+        np.cumsum(counts, out=indptr[1:])
+        indices = np.empty(indptr[-1], dtype=np.int32)
         data = np.empty(indptr[-1], dtype=np.float64)
         walk_rays(FILL, grid, *lenses, row_of_voxel, log_alpha, indptr=indptr, indices=indices, data=data,
                   planes=planes, pupil=pupil)
@@ -106,6 +100,13 @@ def _block(grid, labels, rows: TransportRows, rays, v0, v1):
     if not data.all():
         matrix.eliminate_zeros()
     return matrix
+
+
+@one_thread_per_task
+def _block(grid, labels, rows: TransportRows, rays, v0, v1):
+    """A block of B as a dask task: :func:`_columns` on one numba thread (the task's own), beside
+    the other tasks."""
+    return _columns(grid, labels, rows, rays, v0, v1)
 
 
 def transport_rows(labels, grid: VolumeGrid, rays: RayBundle, alpha: float, alpha_n: float | None,
@@ -223,7 +224,7 @@ def transport_matrix(
     n_dirs = rays.n_directions
     report(progress, 0, 1, "transport matrix B")
     if chunk_directions is None and client is None:
-        matrix = _block(grid, labels, rows, rays, 0, n_dirs)
+        matrix = _columns(grid, labels, rows, rays, 0, n_dirs)
     else:
         import dask
 

@@ -105,13 +105,14 @@ class Outputs(NamedTuple):
 
 
 class Runs(NamedTuple):
-    """Runs of voxels of one class along x (:func:`label_runs`): first and last column, the row of
-    the first voxel, the class, and the run's box [z lo, z hi, y lo, y hi, x lo, x hi] (um)."""
+    """Runs of voxels of one class along x (:func:`label_runs`), in C order: first and last column,
+    the row of B of the first voxel, the first run of each line (k, j) of the volume (Z * Y + 1
+    entries) and each run's box [z lo, z hi, y lo, y hi, x lo, x hi] (um)."""
 
     i0: np.ndarray
     i1: np.ndarray
     row0: np.ndarray
-    cls: np.ndarray
+    first_of_line: np.ndarray
     box: np.ndarray
 
 
@@ -392,21 +393,22 @@ def ray_cells(grid: VolumeGrid, y0_um: float, x0_um: float, slope_y: float, slop
 
 
 @numba.njit(cache=True, nogil=True)
-def _reachable_lenslets(box, sy, sx, lens_y, lens_x, inv_dt, inv_ds):
-    """The lenslets (t0..t1, s0..s1) whose ray of slope (sy, sx) can reach ``box``: its lateral sweep
-    over the box's depth [zl, zh], ``[x + sx zl, x + sx zh]`` sorted by the slope's sign, overlaps
-    the box (a hair wider: the slab test decides)."""
-    zl, zh, yl, yh, xl, xh = box[0], box[1], box[2], box[3], box[4], box[5]
+def _reachable_lenslets(zl, zh, yl, yh, xl, xh, sy, sx, y_first, x_first, n_t, n_s, inv_dt, inv_ds):
+    """The lenslets (t0..t1, s0..s1) whose ray of slope (sy, sx) can reach the box [zl, zh] x [yl, yh]
+    x [xl, xh]: its lateral sweep over the box's depth, ``[x + sx zl, x + sx zh]`` sorted by the
+    slope's sign, overlaps the box (a hair wider: the slab test decides). The lenslets: n_t rows
+    from y_first, n_s columns from x_first, 1 / inv_dt and 1 / inv_ds apart. (Scalars only: an
+    array argument costs two atomic reference counts a call, in the kernels' innermost loops.)"""
     sx_lo, sx_hi = (sx, 0.0) if sx < 0 else (0.0, sx)
     sy_lo, sy_hi = (sy, 0.0) if sy < 0 else (0.0, sy)
-    lo_x = (xl - (sx_hi * zh + sx_lo * zl) - lens_x[0]) * inv_ds
-    hi_x = (xh - (sx_hi * zl + sx_lo * zh) - lens_x[0]) * inv_ds
-    lo_y = (yl - (sy_hi * zh + sy_lo * zl) - lens_y[0]) * inv_dt
-    hi_y = (yh - (sy_hi * zl + sy_lo * zh) - lens_y[0]) * inv_dt
+    lo_x = (xl - (sx_hi * zh + sx_lo * zl) - x_first) * inv_ds
+    hi_x = (xh - (sx_hi * zl + sx_lo * zh) - x_first) * inv_ds
+    lo_y = (yl - (sy_hi * zh + sy_lo * zl) - y_first) * inv_dt
+    hi_y = (yh - (sy_hi * zl + sy_lo * zh) - y_first) * inv_dt
     s0 = max(0, int(math.ceil(lo_x - 1e-9)))
-    s1 = min(lens_x.shape[0] - 1, int(math.floor(hi_x + 1e-9)))
+    s1 = min(n_s - 1, int(math.floor(hi_x + 1e-9)))
     t0 = max(0, int(math.ceil(lo_y - 1e-9)))
-    t1 = min(lens_y.shape[0] - 1, int(math.floor(hi_y + 1e-9)))
+    t1 = min(n_t - 1, int(math.floor(hi_y + 1e-9)))
     return t0, t1, s0, s1
 
 
@@ -425,96 +427,113 @@ def _store_states(first_e, first_n, states, base):
 
 
 @numba.njit(cache=True, nogil=True)
-def _fill_column(lo, hi, indices, data, entry, chords, log_alpha, dz):
-    """One column of B: its voxels ordered by the depth the ray enters them (insertion sort:
-    columns are short), then each voxel's transmission up to it times its chord's weight."""
-    for a in range(lo + 1, hi):
-        key_entry = entry[a]
-        key_row = indices[a]
-        key_chord = chords[a]
-        b = a - 1
-        while b >= lo and entry[b] > key_entry:
-            entry[b + 1] = entry[b]
-            indices[b + 1] = indices[b]
-            chords[b + 1] = chords[b]
-            b -= 1
-        entry[b + 1] = key_entry
-        indices[b + 1] = key_row
-        chords[b + 1] = key_chord
-    log_t = 0.0
-    for a in range(lo, hi):
-        w = chords[a] / dz
-        if log_t == -np.inf:
-            data[a] = 0.0  # behind an opaque voxel: no light (dropped from B)
-            continue
-        value = math.exp(log_t) * w
-        # below float32's smallest normal: an exact 0 (dropped), never a denormal
-        data[a] = value if value >= 1.1754943508222875e-38 else 0.0
-        la = log_alpha[indices[a]]
-        if la != 0.0:
-            log_t += la * w
+def _grow(array, needed):
+    """``array``, or a copy at least twice as long when ``needed`` entries do not fit."""
+    if needed <= array.size:
+        return array
+    bigger = np.empty(max(needed, 2 * array.size), array.dtype)
+    bigger[:array.size] = array
+    return bigger
 
 
-@numba.njit(parallel=True, cache=True, nogil=True)
-def _voxel_walk(mode, runs, log_alpha, rays, geo, n_parts, out, scratch):
-    # the arrays are named before the parallel loop (see _walk)
-    counts, indptr, indices, data, _, states = out
-    entry, chords = scratch
-    run_i0, run_i1, run_row0, run_class, boxes = runs
+@numba.njit(cache=True, nogil=True)
+def _voxel_states(vu0, vu1, boxes, box_class, rays, geo, states):
+    """The ray states of the directions vu0 <= vu < vu1 (serially: threads take ranges), from boxes
+    that each lie inside one class (:func:`label_boxes`): a ray enters a class where it first enters
+    one of its boxes, so its first E and N depths are minima over the boxes it enters (boxes may
+    overlap). Written into ``states``."""
     lens_y, lens_x, slope_y, slope_x, _, pupil = rays
-    n_v, n_u = slope_y.shape
+    n_u = slope_y.shape[1]
     n_t = lens_y.shape[0]
     n_s = lens_x.shape[0]
     inv_dt = 1.0 / (lens_y[1] - lens_y[0]) if n_t > 1 else 1.0
     inv_ds = 1.0 / (lens_x[1] - lens_x[0]) if n_s > 1 else 1.0
     n_ts = n_t * n_s
-    for part in numba.prange(n_parts):
-        first_e = np.empty(n_ts)
-        first_n = np.empty(n_ts)
-        cursor = np.zeros(n_ts, np.int64)
-        for vu in range(part, n_v * n_u, n_parts):
-            v = vu // n_u
-            u = vu % n_u
-            if pupil[v, u] == 0:
-                continue  # outside the NA: no light, no column of B, no state
-            base = vu * n_ts
-            if mode == STATES:
-                first_e[:] = np.inf
-                first_n[:] = np.inf
-            elif mode == FILL:
-                for r in range(n_ts):
-                    cursor[r] = indptr[base + r]
-            sy = slope_y[v, u]
-            sx = slope_x[v, u]
-            inv_x, inv_y = _inverse(sx), _inverse(sy)
-            norm = math.sqrt(1.0 + sx * sx + sy * sy)
-            for q in range(boxes.shape[0]):
-                box = boxes[q]
-                t0, t1, s0, s1 = _reachable_lenslets(box, sy, sx, lens_y, lens_x, inv_dt, inv_ds)
+    first = np.empty((2, n_ts))  # the depth each ray first enters E (0) and N (1); inf: never
+    x_enter = np.empty(n_s)  # per lenslet column: the box's depth range inside its x slab
+    x_leave = np.empty(n_s)
+    for vu in range(vu0, vu1):
+        v = vu // n_u
+        u = vu % n_u
+        if pupil[v, u] == 0:
+            continue  # outside the NA: no light, no state
+        first[:] = np.inf
+        sy = slope_y[v, u]
+        sx = slope_x[v, u]
+        inv_x, inv_y = _inverse(sx), _inverse(sy)
+        norm = math.sqrt(1.0 + sx * sx + sy * sy)
+        for q in range(boxes.shape[0]):
+            zl, zh, yl, yh, xl, xh = boxes[q, 0], boxes[q, 1], boxes[q, 2], boxes[q, 3], boxes[q, 4], boxes[q, 5]
+            t0, t1, s0, s1 = _reachable_lenslets(zl, zh, yl, yh, xl, xh, sy, sx, lens_y[0], lens_x[0], n_t, n_s,
+                                                 inv_dt, inv_ds)
+            if s1 < s0:
+                continue
+            depth = first[box_class[q] - 1]
+            for s in range(s0, s1 + 1):
+                a_x, b_x = _slab(lens_x[s], sx, inv_x, xl, xh)
+                x_enter[s] = max(zl, a_x)
+                x_leave[s] = min(zh, b_x)
+            for t in range(t0, t1 + 1):
+                a_y, b_y = _slab(lens_y[t], sy, inv_y, yl, yh)
+                row = t * n_s
+                # without branches: most candidates enter the box, and the loop is short
+                for s in range(s0, s1 + 1):
+                    za = max(a_y, x_enter[s])
+                    zb = min(b_y, x_leave[s])
+                    now = depth[row + s]
+                    depth[row + s] = za if (zb - za) * norm > geo.min_chord and za < now else now
+        _store_states(first[0], first[1], states, vu * n_ts)
+
+
+@numba.njit(cache=True, nogil=True)
+def _direction_pairs(runs, log_alpha, lens_y, lens_x, sy, sx, geo, x_enter, x_leave, log_t, pair_ray, pair_row,
+                     pair_value):
+    """The (ray, voxel) pairs of one direction (slopes sy, sx), each with its entry of B.
+
+    The runs are taken plane by plane, and within a plane line by line and cell by cell in the
+    direction the rays move (lines in y reversed where sy < 0, cells in x where sx < 0): a ray's
+    cells within one plane form a staircase monotone in y and x, so every ray meets its voxels in
+    the order it enters them, and its transmission ``log_t`` is carried from pair to pair with no
+    sort. Returns how many pairs, or -1 when the buffers are too short (the caller grows them and
+    asks again: arrays never reassigned in this loop keep it fast)."""
+    run_i0, run_i1, run_row0, first_of_line, boxes = runs
+    n_t = lens_y.shape[0]
+    n_s = lens_x.shape[0]
+    inv_dt = 1.0 / (lens_y[1] - lens_y[0]) if n_t > 1 else 1.0
+    inv_ds = 1.0 / (lens_x[1] - lens_x[0]) if n_s > 1 else 1.0
+    inv_x, inv_y = _inverse(sx), _inverse(sy)
+    norm = math.sqrt(1.0 + sx * sx + sy * sy)
+    size = pair_ray.shape[0]
+    log_t[:] = 0.0
+    n_pairs = 0
+    for k in range(geo.n_z):
+        for jj in range(geo.n_y):
+            line = k * geo.n_y + (jj if sy >= 0.0 else geo.n_y - 1 - jj)
+            first, last = first_of_line[line], first_of_line[line + 1]
+            for qq in range(last - first):
+                q = first + qq if sx >= 0.0 else last - 1 - qq
+                zl, zh, yl, yh, xl, xh = boxes[q, 0], boxes[q, 1], boxes[q, 2], boxes[q, 3], boxes[q, 4], boxes[q, 5]
+                t0, t1, s0, s1 = _reachable_lenslets(zl, zh, yl, yh, xl, xh, sy, sx, lens_y[0], lens_x[0], n_t, n_s,
+                                                 inv_dt, inv_ds)
+                if s1 < s0:
+                    continue
+                for s in range(s0, s1 + 1):
+                    a_x, b_x = _slab(lens_x[s], sx, inv_x, xl, xh)
+                    x_enter[s] = max(zl, a_x)
+                    x_leave[s] = min(zh, b_x)
+                i0, i1 = run_i0[q], run_i1[q]
                 for t in range(t0, t1 + 1):
-                    a_y, b_y = _slab(lens_y[t], sy, inv_y, box[2], box[3])
-                    za_y = max(box[0], a_y)
-                    zb_y = min(box[1], b_y)
-                    if not zb_y > za_y:
-                        continue
+                    a_y, b_y = _slab(lens_y[t], sy, inv_y, yl, yh)
                     for s in range(s0, s1 + 1):
-                        x0 = lens_x[s]
-                        a_x, b_x = _slab(x0, sx, inv_x, box[4], box[5])
-                        za = max(za_y, a_x)
-                        zb = min(zb_y, b_x)
+                        za = max(a_y, x_enter[s])
+                        zb = min(b_y, x_leave[s])
                         if (zb - za) * norm <= geo.min_chord:
                             continue
                         r = t * n_s + s
-                        if mode == STATES:
-                            # entering the run's box is entering its first cell on the ray
-                            if run_class[q] == 1:
-                                if za < first_e[r]:
-                                    first_e[r] = za
-                            elif za < first_n[r]:
-                                first_n[r] = za
-                            continue
+                        if log_t[r] == -np.inf:
+                            continue  # behind an opaque voxel: no light
                         # the run's cells the ray passes, each with its own slab (same edges)
-                        i0, i1 = run_i0[q], run_i1[q]
+                        x0 = lens_x[s]
                         if sx == 0.0:
                             ia = ib = min(max(int(math.floor((x0 - geo.x_lo) / geo.dx)), i0), i1)
                         else:
@@ -524,26 +543,118 @@ def _voxel_walk(mode, runs, log_alpha, rays, geo, n_parts, out, scratch):
                                 ia, ib = ib, ia
                             # a cell the rounding of floor could leave out would hold a chord of
                             # ~1e-15 um, below the touch threshold anyway
-                        for i in range(ia, ib + 1):
-                            c_a, c_b = _slab(x0, sx, inv_x, geo.x_lo + i * geo.dx, geo.x_lo + (i + 1) * geo.dx)
-                            ca = max(za, c_a)
-                            chord = (min(zb, c_b) - ca) * norm
-                            if chord <= geo.min_chord:
-                                continue
-                            if mode == COUNT:
-                                counts[base + r] += 1
+                        if n_pairs + ib - ia + 1 > size:
+                            return -1
+                        for ii in range(ib - ia + 1):
+                            i = ia + ii if sx >= 0.0 else ib - ii
+                            if ia == ib:
+                                chord = (zb - za) * norm  # the ray stays in one cell of the run
                             else:
-                                slot = cursor[r]
-                                indices[slot] = run_row0[q] + (i - i0)
-                                chords[slot] = chord  # float64: the weights' error adds up along the ray
-                                entry[slot] = ca
-                                cursor[r] = slot + 1
-            if mode == STATES:
-                _store_states(first_e, first_n, states, base)
-            elif mode == FILL:
-                for r in range(n_ts):
-                    _fill_column(indptr[base + r], indptr[base + r + 1], indices, data, entry, chords, log_alpha,
-                                 geo.dz)
+                                c_a, c_b = _slab(x0, sx, inv_x, geo.x_lo + i * geo.dx, geo.x_lo + (i + 1) * geo.dx)
+                                chord = (min(zb, c_b) - max(za, c_a)) * norm
+                                if chord <= geo.min_chord:
+                                    continue
+                            row = run_row0[q] + (i - i0)
+                            w = chord / geo.dz  # chords in float64: their error adds up along the ray
+                            now = log_t[r]
+                            value = (math.exp(now) if now != 0.0 else 1.0) * w
+                            # below float32's smallest normal: an exact 0, not stored (never a denormal)
+                            if value >= 1.1754943508222875e-38:
+                                pair_ray[n_pairs] = r
+                                pair_row[n_pairs] = row
+                                pair_value[n_pairs] = value
+                                n_pairs += 1
+                            la = log_alpha[row]
+                            if la != 0.0:
+                                log_t[r] = now + la * w  # alpha^(l/dz); -inf for an opaque voxel
+    return n_pairs
+
+
+@numba.njit(cache=True, nogil=True)
+def _voxel_fill(vu0, vu1, runs, log_alpha, rays, geo, counts, indices, data):
+    """B's columns for the directions vu0 <= vu < vu1 (serially: threads take ranges): the entries
+    of each ray into ``counts`` (all rays), row indices and values in column order into ``indices``
+    and ``data`` (numpy's: its large allocations fault in huge pages, numba's in 4 KiB ones, ~5x
+    the time), grown when short; returns them and how many entries were written. The pairs of one
+    direction are found in one search (:func:`_direction_pairs`) into a scratch that stays in cache
+    (not one the length of B), then placed column by column (a counting sort by ray, which keeps
+    each ray's depth order)."""
+    lens_y, lens_x, slope_y, slope_x, _, pupil = rays
+    n_u = slope_y.shape[1]
+    n_ts = lens_y.shape[0] * lens_x.shape[0]
+    x_enter = np.empty(lens_x.shape[0])  # per lenslet column: the box's depth range inside its x slab
+    x_leave = np.empty(lens_x.shape[0])
+    log_t = np.empty(n_ts)
+    size = 4096
+    pair_ray = np.empty(size, np.int32)
+    pair_row = np.empty(size, np.int32)
+    pair_value = np.empty(size, np.float32)
+    start = np.empty(n_ts + 1, np.int64)
+    n_out = 0
+    for vu in range(vu0, vu1):
+        v = vu // n_u
+        u = vu % n_u
+        if pupil[v, u] == 0:
+            continue  # outside the NA: no light, no column of B
+        while True:
+            n_pairs = _direction_pairs(runs, log_alpha, lens_y, lens_x, slope_y[v, u], slope_x[v, u], geo, x_enter,
+                                       x_leave, log_t, pair_ray, pair_row, pair_value)
+            if n_pairs >= 0:
+                break
+            size *= 2
+            pair_ray = np.empty(size, np.int32)
+            pair_row = np.empty(size, np.int32)
+            pair_value = np.empty(size, np.float32)
+        indices = _grow(indices, n_out + n_pairs)
+        data = _grow(data, n_out + n_pairs)
+        base = vu * n_ts
+        for p in range(n_pairs):
+            counts[base + pair_ray[p]] += 1
+        start[0] = n_out
+        for r in range(n_ts):
+            start[r + 1] = start[r] + counts[base + r]
+        for p in range(n_pairs):
+            r = pair_ray[p]
+            slot = start[r]
+            indices[slot] = pair_row[p]
+            data[slot] = pair_value[p]
+            start[r] = slot + 1
+        n_out += n_pairs
+    return indices, data, n_out
+
+
+@numba.njit(cache=True, nogil=True)
+def _label_boxes(labels):
+    """Boxes that cover every labelled voxel, each inside one class: from each voxel no box covers
+    yet (C order), grown along x, then y, then z while the whole face added has its class (it may
+    overlap boxes before it). (k0, k1, j0, j1, i0, i1, class) per box, inclusive."""
+    n_z, n_y, n_x = labels.shape
+    covered = np.zeros(labels.shape, np.uint8)
+    out = np.empty((16, 7), np.int64)
+    n = 0
+    for k in range(n_z):
+        for j in range(n_y):
+            for i in range(n_x):
+                c = labels[k, j, i]
+                if c == 0 or covered[k, j, i]:
+                    continue
+                i1 = i
+                while i1 + 1 < n_x and labels[k, j, i1 + 1] == c:
+                    i1 += 1
+                j1 = j
+                while j1 + 1 < n_y and np.all(labels[k, j1 + 1, i:i1 + 1] == c):
+                    j1 += 1
+                k1 = k
+                while k1 + 1 < n_z and np.all(labels[k1 + 1, j:j1 + 1, i:i1 + 1] == c):
+                    k1 += 1
+                covered[k:k1 + 1, j:j1 + 1, i:i1 + 1] = 1
+                if n == out.shape[0]:
+                    bigger = np.empty((2 * n, 7), np.int64)
+                    bigger[:n] = out
+                    out = bigger
+                out[n, 0], out[n, 1], out[n, 2], out[n, 3], out[n, 4], out[n, 5], out[n, 6] = k, k1, j, j1, i, i1, c
+                n += 1
+    return out[:n]
 
 
 def label_runs(labels) -> tuple[np.ndarray, ...]:
@@ -570,43 +681,106 @@ def label_runs(labels) -> tuple[np.ndarray, ...]:
         i1.astype(np.int64), first_row.astype(np.int64), flat[r, i0].astype(np.uint8)
 
 
+def _direction_ranges(pupil: np.ndarray, n_ranges: int) -> list[tuple[int, int]]:
+    """Contiguous ranges of the flat directions (v * U + u) with about equal numbers inside the
+    pupil (the walked ones), at most ``n_ranges``, none empty."""
+    walked = np.cumsum(pupil.ravel() != 0)
+    total = int(walked[-1]) if walked.size else 0
+    if total == 0:
+        return []
+    n_ranges = max(1, min(n_ranges, total))
+    # the range ends where the walked count passes each equal share
+    ends = np.searchsorted(walked, np.linspace(0, total, n_ranges + 1)[1:-1], side="left") + 1
+    bounds = np.unique(np.concatenate([[0], ends, [walked.size]]))
+    return [(int(a), int(b)) for a, b in zip(bounds[:-1], bounds[1:])]
+
+
 def walk_voxels(mode: int, grid: VolumeGrid, lens_y_um, lens_x_um, slope_y, slope_x, labels, *, log_alpha=None,
-                counts=None, indptr=None, indices=None, data=None, pupil=None):
-    """The voxel-driven twin of :func:`walk_rays` for STATES, COUNT and FILL.
+                pupil=None, threads: int | None = None):
+    """The voxel-driven twin of :func:`walk_rays` for STATES and FILL.
 
     Labelled voxels are grouped into runs of one class along x (boxes). For each direction inside
     the NA and each run, the few lenslets whose ray can reach the box are tested with the same slab
     rule, edges and minimum chord as the traversal; a ray that enters a box enters the run's cells
     its x range covers, each tested with its own slab. So the (ray, voxel) pairs are those of the
-    ray walk; FILL then orders each ray's voxels by the depth it enters them and applies the same
-    transmissions. Rows are the labelled voxels in C order (``np.flatnonzero``). The cost grows with
-    the runs x directions and the pairs found, not with rays x planes.
+    ray walk. STATES needs only the depth where a ray first enters each class: it tests boxes that
+    each lie inside one class and together cover it (:func:`_label_boxes`, grown along x, y and z:
+    about a third as many as the runs in a dense scene), the first entry being the minimum over the
+    boxes a ray enters. FILL finds the pairs once per direction (one search, no count pass), groups them by ray,
+    orders each ray's voxels by the depth it enters them and applies the same transmissions. Rows
+    are the labelled voxels in C order (``np.flatnonzero``). The cost grows with the runs x
+    directions and the pairs found, not with rays x planes. Directions are split into contiguous
+    ranges over ``threads`` threads (default: numba's thread count for this thread).
 
-    Returns STATES: uint8 (V*U*T*S,); COUNT, FILL: None (arrays written in place; FILL's ``data``
-    may be float32, the chords and transmissions are computed in float64 all the same).
+    Returns
+    -------
+    STATES: uint8 (V*U*T*S,). FILL: B's CSC arrays ``(indptr int64 (rays + 1,), indices int32, data
+    float32)``, without the entries that are exactly 0 (behind an opaque voxel, or below float32's
+    smallest normal); chords and transmissions are computed in float64.
     """
+    if mode not in (STATES, FILL):
+        raise ValueError(f"walk_voxels computes STATES ({STATES}) or FILL ({FILL}), got mode {mode!r}")
     slope_y = np.ascontiguousarray(slope_y, dtype=np.float64)
     slope_x = np.ascontiguousarray(slope_x, dtype=np.float64)
     n_v, n_u = slope_y.shape
     rays = RayArrays(np.ascontiguousarray(lens_y_um, dtype=np.float64), np.ascontiguousarray(lens_x_um, dtype=np.float64),
                      slope_y, slope_x, _placeholder(),
                      np.ones((n_v, n_u), np.uint8) if pupil is None else np.ascontiguousarray(pupil, dtype=np.uint8))
-    k, j, i0, i1, row0, cls = label_runs(labels)
-    # each run's box [z, y, x lo/hi], from the same edge formulas as the traversal
-    geo = grid_geometry(grid)
-    box = np.stack([geo.z_lo + k * geo.dz, geo.z_lo + (k + 1) * geo.dz, geo.y_lo + j * geo.dy,
-                    geo.y_lo + (j + 1) * geo.dy, geo.x_lo + i0 * geo.dx, geo.x_lo + (i1 + 1) * geo.dx], axis=1)
-    n_rays = n_v * n_u * rays.lens_y.size * rays.lens_x.size
-    _check_outputs(mode, n_rays, counts, indptr, indices, data)
-    if mode == FILL and (log_alpha is None or np.size(log_alpha) < int(np.count_nonzero(labels))):
+    n_labelled = int(np.count_nonzero(labels))
+    if mode == FILL and (log_alpha is None or np.size(log_alpha) < n_labelled):
         raise ValueError("log_alpha must hold a value per labelled voxel (FILL)")
-    out = Outputs(_placeholder(np.int64) if counts is None else counts,
-                  _placeholder(np.int64) if indptr is None else indptr,
-                  _placeholder(np.int32) if indices is None else indices,
-                  _placeholder() if data is None else data, np.zeros((1, 1)),
-                  np.zeros(n_rays if mode == STATES else 1, np.uint8))
-    scratch = (np.empty(data.size), np.empty(data.size)) if data is not None else (_placeholder(), _placeholder())
-    _voxel_walk(mode, Runs(i0, i1, row0, cls, box), _placeholder() if log_alpha is None
-                else np.ascontiguousarray(log_alpha, np.float64), rays, geo,
-                max(1, min(numba.get_num_threads(), n_v * n_u)), out, scratch)
-    return out.states if mode == STATES else None
+    geo = grid_geometry(grid)
+
+    def edges(k0, k1, j0, j1, i0, i1):
+        # each box's [z, y, x lo/hi], from the same edge formulas as the traversal
+        return np.ascontiguousarray(np.stack([geo.z_lo + k0 * geo.dz, geo.z_lo + (k1 + 1) * geo.dz,
+                                              geo.y_lo + j0 * geo.dy, geo.y_lo + (j1 + 1) * geo.dy,
+                                              geo.x_lo + i0 * geo.dx, geo.x_lo + (i1 + 1) * geo.dx], axis=1))
+
+    n_ts = rays.lens_y.size * rays.lens_x.size
+    n_rays = n_v * n_u * n_ts
+    states = np.zeros(n_rays if mode == STATES else 1, np.uint8)
+    counts = np.zeros(n_rays if mode == FILL else 1, np.int64)
+    if mode == STATES:
+        # the states need only where a ray first enters each class: boxes inside a class, far fewer
+        # than the runs (and each met by fewer rays than the runs it covers)
+        found = _label_boxes(np.ascontiguousarray(labels, dtype=np.uint8))
+        boxes = edges(found[:, 0], found[:, 1], found[:, 2], found[:, 3], found[:, 4], found[:, 5])
+        box_class = np.ascontiguousarray(found[:, 6], dtype=np.uint8)
+    else:
+        k, j, i0, i1, row0, _ = label_runs(labels)
+        # runs come in C order: the first run of each line (k, j) of the volume
+        first_of_line = np.searchsorted(k * labels.shape[1] + j, np.arange(labels.shape[0] * labels.shape[1] + 1))
+        runs = Runs(i0, i1, row0, first_of_line.astype(np.int64), edges(k, k, j, j, i0, i1))
+        log_alpha = np.ascontiguousarray(log_alpha, np.float64)
+    n_threads = max(1, int(threads if threads is not None else numba.get_num_threads()))
+    # a few ranges per thread, so a thread that finishes early takes another
+    ranges = _direction_ranges(rays.pupil, 4 * n_threads if n_threads > 1 else 1)
+
+    def walk(bounds):
+        if mode == STATES:
+            _voxel_states(bounds[0], bounds[1], boxes, box_class, rays, geo, states)
+            return None
+        n_walked = int(np.count_nonzero(rays.pupil.ravel()[bounds[0]:bounds[1]]))
+        # a first guess of the range's entries (each labelled voxel met by ~2 rays per direction),
+        # capped: the buffers grow when it is short; pages never written are never mapped
+        capacity = min(max(1024, 2 * n_labelled * n_walked), 2**24)
+        indices, data, n_out = _voxel_fill(bounds[0], bounds[1], runs, log_alpha, rays, geo, counts,
+                                           np.empty(capacity, np.int32), np.empty(capacity, np.float32))
+        return indices[:n_out], data[:n_out]
+
+    if len(ranges) > 1 and n_threads > 1:
+        from concurrent.futures import ThreadPoolExecutor
+
+        with ThreadPoolExecutor(max_workers=min(n_threads, len(ranges))) as pool:
+            parts = list(pool.map(walk, ranges))
+    else:
+        parts = [walk(bounds) for bounds in ranges]
+    if mode == STATES:
+        return states
+    indptr = np.zeros(n_rays + 1, np.int64)
+    np.cumsum(counts, out=indptr[1:])
+    if len(parts) == 1:
+        return indptr, parts[0][0], parts[0][1]
+    return (indptr, np.concatenate([p[0] for p in parts]) if parts else np.zeros(0, np.int32),
+            np.concatenate([p[1] for p in parts]) if parts else np.zeros(0, np.float32))

@@ -53,6 +53,10 @@ def _beam_columns(v, geo, k_lo, k_hi, lens_y, lens_x, slope_y, slope_x, sub_weig
     n_out = 0
     cells = _cell_buffers(geo)
     out_k, out_y, out_x, out_len = cells
+    # what the traversal's other modes would read and write: unused when it only lists cells
+    no_rows = (row_of_voxel, log_alpha, np.zeros(1, np.uint8))
+    no_outputs = (np.zeros(1, np.int64), np.zeros(1, np.int64), np.zeros(1, np.int32), np.zeros(1), np.zeros((1, 1)),
+                  np.zeros(1, np.uint8))
     n_cells_max = n_q * out_k.shape[0]
     # scratch: the beam's light per cell (flat index) and per row, with the ray that last wrote it
     cell_value = np.zeros(n_z * n_y * n_x)
@@ -72,7 +76,8 @@ def _beam_columns(v, geo, k_lo, k_hi, lens_y, lens_x, slope_y, slope_x, sub_weig
                     w_q = sub_weight[v, u, q]
                     if w_q == 0.0 or candidate[q, column] == 0:
                         continue  # outside the NA, or it deposits nothing the box takes to E or N
-                    n = trace(lens_y[t], lens_x[s], slope_y[v, u, q], slope_x[v, u, q], geo, k_lo, k_hi, cells)
+                    n = trace(lens_y[t], lens_x[s], slope_y[v, u, q], slope_x[v, u, q], geo, k_lo, k_hi, cells,
+                              no_rows, no_outputs)
                     log_t = 0.0
                     for e in range(n):
                         if log_t == -np.inf:

@@ -62,23 +62,84 @@ def _csr_matvec(indptr, indices, data, x, out):
     return out
 
 
+@numba.njit(parallel=True, cache=True, nogil=True)
+def _product_and_misfit(indptr, indices, data, x, target, out):
+    """``out = B x`` (CSR, float32 coefficients, float64 sums) and ``||B x - target||^2`` in one
+    pass: the solvers' forward product and residual norm fused (one read of B, no temporaries)."""
+    total = 0.0
+    for i in numba.prange(out.shape[0]):
+        acc = 0.0
+        for q in range(indptr[i], indptr[i + 1]):
+            acc += np.float64(data[q]) * x[indices[q]]
+        out[i] = acc
+        misfit = acc - target[i]
+        total += misfit * misfit
+    return total
+
+
+@numba.njit(parallel=True, cache=True, nogil=True)
+def _clipped_adjoint_step(indptr, indices, data, y, weight, start, scale, step, out):
+    """``step = weight * B^T y`` (the adjoint's CSR, i.e. B's CSC) and ``out = clip(start + scale *
+    step, 0, 1)`` in one pass: SART's update (weight the scaled inverse column sums, scale 1) and
+    FISTA's projected gradient step (weight minus the step sizes) fused."""
+    for j in numba.prange(out.shape[0]):
+        acc = 0.0
+        for q in range(indptr[j], indptr[j + 1]):
+            acc += np.float64(data[q]) * y[indices[q]]
+        value = weight[j] * acc
+        step[j] = value
+        out[j] = min(max(start[j] + scale * value, 0.0), 1.0)
+    return out
+
+
+@numba.njit(parallel=True, cache=True, nogil=True)
+def _clipped_step(start, scale, step, out):
+    """``out = clip(start + scale * step, 0, 1)``: SART's step taken again at a smaller scale."""
+    for j in numba.prange(out.shape[0]):
+        out[j] = min(max(start[j] + scale * step[j], 0.0), 1.0)
+    return out
+
+
+@numba.njit(parallel=True, cache=True, nogil=True)
+def _momentum(current, trial, previous, a, b, out):
+    """FISTA's extrapolation ``current + a (trial - current) + b (current - previous)``, one pass."""
+    for j in numba.prange(out.shape[0]):
+        out[j] = current[j] + a * (trial[j] - current[j]) + b * (current[j] - previous[j])
+    return out
+
+
 class _Operator:
     """B and B^T as parallel numba CSR products (float32 coefficients, float64 vectors and sums),
-    from B in CSC form.
+    from B in CSC form, with the solvers' fused steps.
 
-    The CSC arrays of B are the CSR arrays of B^T, so only B's CSR copy is built."""
+    The CSC arrays of B are the CSR arrays of B^T, so only B's CSR copy is built. Column indices
+    are unsigned: numba then skips the wrap-around test of a negative index at every gather."""
 
     def __init__(self, csc: sparse.csc_matrix):
         self.shape = csc.shape
-        self.adjoint = (csc.indptr.astype(np.int64), csc.indices.astype(np.int32), csc.data.astype(np.float32))
+        self.adjoint = (csc.indptr.astype(np.int64), csc.indices.astype(np.uint32), csc.data.astype(np.float32))
         csr = csc.tocsr()
-        self.forward = (csr.indptr.astype(np.int64), csr.indices.astype(np.int32), csr.data.astype(np.float32))
+        self.forward = (csr.indptr.astype(np.int64), csr.indices.astype(np.uint32), csr.data.astype(np.float32))
 
     def matvec(self, x):
         return _csr_matvec(*self.forward, np.ascontiguousarray(x, dtype=np.float64), np.empty(self.shape[0]))
 
     def rmatvec(self, y):
         return _csr_matvec(*self.adjoint, np.ascontiguousarray(y, dtype=np.float64), np.empty(self.shape[1]))
+
+    def matvec_misfit(self, x, target) -> tuple[np.ndarray, float]:
+        """``(B x, ||B x - target||)``."""
+        out = np.empty(self.shape[0])
+        total = _product_and_misfit(*self.forward, np.ascontiguousarray(x, dtype=np.float64),
+                                    np.ascontiguousarray(target, dtype=np.float64), out)
+        return out, math.sqrt(total)
+
+    def clipped_step(self, y, weight, start, scale=1.0) -> tuple[np.ndarray, np.ndarray]:
+        """``(step, clip(start + scale * step, 0, 1))`` with ``step = weight * B^T y``."""
+        step, out = np.empty(self.shape[1]), np.empty(self.shape[1])
+        _clipped_adjoint_step(*self.adjoint, np.ascontiguousarray(y, dtype=np.float64), weight, start, float(scale),
+                              step, out)
+        return step, out
 
 
 def _norm(a: np.ndarray) -> float:
@@ -265,20 +326,31 @@ def sart(
     inv_col = _safe_inverse(problem.col_sums, relaxation)
     result = SolverResult(r_full, 0)
     start = time.perf_counter()
-    residual = v - op.matvec(r)
-    norm = _norm(residual)
+    fused = isinstance(op, _Operator)
+    Br, norm = op.matvec_misfit(r, v) if fused else (op.matvec(r), math.nan)
+    residual = v - Br
+    norm = norm if fused else _norm(residual)
     result.residuals.append(norm)
     result.times_s.append(0.0)
     for k in range(int(n_iter)):
-        step = inv_col * op.rmatvec(residual * inv_row)
         scale = 1.0
+        if fused:
+            # the adjoint product, the column weights and the clipped step in one pass
+            step, r_next = op.clipped_step(residual * inv_row, inv_col, r)
+        else:
+            step = inv_col * op.rmatvec(residual * inv_row)
+            r_next = np.clip(r + step, 0.0, 1.0)
         while True:
-            r_next = np.clip(r + scale * step, 0.0, 1.0)
-            residual_next = v - op.matvec(r_next)
-            norm_next = _norm(residual_next)
+            if fused:
+                B_next, norm_next = op.matvec_misfit(r_next, v)
+                residual_next = v - B_next
+            else:
+                residual_next = v - op.matvec(r_next)
+                norm_next = _norm(residual_next)
             if not monotone or norm_next <= norm or scale <= 1.0 / 64:
                 break
             scale *= 0.5
+            r_next = _clipped_step(r, scale, step, np.empty_like(r)) if fused else np.clip(r + scale * step, 0.0, 1.0)
         if monotone and norm_next > norm:
             # no SART step lowers the plain residual: SART's direction is not its descent direction
             # here, which is no proof of an optimum (the projected gradient below says how far)
@@ -368,19 +440,26 @@ def projected_fista(
     r = r_full[active].copy()
     r_full = r_full.copy()
     r_full[only_n] = 0.0
+    fused = isinstance(op, _Operator)
     Br_r = op.matvec(r)
     z, Bz = r.copy(), Br_r.copy()
     momentum = 1.0
     result = SolverResult(r_full, 0)
     start = time.perf_counter()
     norm = _norm(Br_r - v)
+    minus_step = -step
     for k in range(int(n_iter)):
         # monotone FISTA (Beck & Teboulle 2009, MFISTA): the projected step from z is taken only if
         # it lowers the residual; the momentum still uses it, and is dropped when it overshoots
         # (adaptive restart, O'Donoghue & Candes 2015)
-        trial = np.clip(z - step * op.rmatvec(Bz - v), 0.0, 1.0)
-        B_trial = op.matvec(trial)
-        norm_trial = _norm(B_trial - v)
+        if fused:
+            # the gradient, the step and the projection in one pass; the product and its misfit in another
+            _, trial = op.clipped_step(Bz - v, minus_step, z)
+            B_trial, norm_trial = op.matvec_misfit(trial, v)
+        else:
+            trial = np.clip(z - step * op.rmatvec(Bz - v), 0.0, 1.0)
+            B_trial = op.matvec(trial)
+            norm_trial = _norm(B_trial - v)
         if norm_trial <= norm:
             r_next, B_next, norm_next = trial, B_trial, norm_trial
         else:
@@ -388,7 +467,8 @@ def projected_fista(
         momentum_next = 0.5 * (1 + math.sqrt(1 + 4 * momentum * momentum))
         # B is linear: B z follows from the products already made
         a, b = momentum / momentum_next, (momentum - 1) / momentum_next
-        z = r_next + a * (trial - r_next) + b * (r_next - r)
+        z = _momentum(r_next, trial, r, a, b, np.empty_like(r)) if fused else (
+            r_next + a * (trial - r_next) + b * (r_next - r))
         Bz = B_next + a * (B_trial - B_next) + b * (B_next - Br_r)
         if norm_trial > norm:
             z, Bz, momentum_next = r_next.copy(), B_next.copy(), 1.0

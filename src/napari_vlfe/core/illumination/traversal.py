@@ -49,7 +49,7 @@ from napari_vlfe.core.grid import VolumeGrid
 
 __all__ = ["ray_cells", "MIN_CHORD"]
 
-COUNT, FILL, DEPOSIT, STATES = 0, 1, 2, 3
+COUNT, FILL, DEPOSIT, STATES, TRACE = 0, 1, 2, 3, 4
 #: a chord shorter than this fraction of the smallest voxel spacing is a touch, not an entry
 MIN_CHORD = 1e-9
 
@@ -151,64 +151,136 @@ def _inverse(slope):
     return 1.0 / slope if slope != 0.0 else 0.0
 
 
+def _make_follow(mode, every_voxel=False):
+    """The traversal of one ray for one ``mode``, compiled for it alone (the mode is a constant of
+    the closure: the other modes' code is not in the loop; measured 1.3x the time per step with
+    every mode's tests in it). ``every_voxel``: every voxel is its own row (flat C order), with no
+    table to look rows up in (the simulator's walk)."""
+
+    @numba.njit(cache=True, nogil=True)
+    def follow(y0, x0, sy, sx, geo, k_lo, k_hi, cells, rows, w_q, out, slot, part):
+        """Follow the ray ``(y0 + sy z, x0 + sx z)`` between the planes k_lo and k_hi (inclusive)
+        through every cell it enters, in order, and do the walk's ``mode`` at each as it is entered
+        (no buffer of cells read again): TRACE writes the cells and their chords (um) into
+        ``cells`` (k, y, x, length; ``Z + Y + X`` entries each); the other modes act on the cells
+        the ray sees (a row in ``rows``) with the log transmission accumulated before each,
+        stopping at an opaque one, and at the first cell after which the ray's state can no
+        longer change (STATES). Returns ``(entries, state)``: cells written (TRACE), B's entries
+        counted or written from ``slot`` (COUNT, FILL; returned as the next slot), or the ray's
+        state bits (STATES)."""
+        row_of_voxel, log_alpha, row_class = rows
+        counts, indptr, indices, data, deposit, states = out
+        n = slot
+        state = 0
+        za = geo.z_lo + k_lo * geo.dz
+        zb = geo.z_lo + (k_hi + 1) * geo.dz
+        inv_x, inv_y = _inverse(sx), _inverse(sy)
+        a, b = _slab(x0, sx, inv_x, geo.x_lo, geo.x_lo + geo.n_x * geo.dx)
+        za, zb = max(za, a), min(zb, b)
+        a, b = _slab(y0, sy, inv_y, geo.y_lo, geo.y_lo + geo.n_y * geo.dy)
+        za, zb = max(za, a), min(zb, b)
+        if not zb > za:
+            return n, state
+        norm = math.sqrt(1.0 + sx * sx + sy * sy)  # chord length per um of depth
+        # the cell holding the ray just after it enters (the midpoint of a tiny step, clamped to the grid)
+        zm = za + min(0.5 * (zb - za), geo.min_chord)
+        k = min(max(int(math.floor((zm - geo.z_lo) / geo.dz)), k_lo), k_hi)
+        j = min(max(int(math.floor((y0 + sy * zm - geo.y_lo) / geo.dy)), 0), geo.n_y - 1)
+        i = min(max(int(math.floor((x0 + sx * zm - geo.x_lo) / geo.dx)), 0), geo.n_x - 1)
+        step_y = 1 if sy > 0 else -1
+        step_x = 1 if sx > 0 else -1
+        # the cell's far edge along y and x: its upper edge when the ray moves up, its lower one when down
+        edge_y = 1 if sy > 0 else 0
+        edge_x = 1 if sx > 0 else 0
+        # depth of the next boundary along each axis, from the same edge formulas as the slab test;
+        # each is computed again only when the ray steps along its axis
+        z_next_z = geo.z_lo + (k + 1) * geo.dz
+        z_next_y = (geo.y_lo + (j + edge_y) * geo.dy - y0) * inv_y if sy != 0.0 else np.inf
+        z_next_x = (geo.x_lo + (i + edge_x) * geo.dx - x0) * inv_x if sx != 0.0 else np.inf
+        log_t = 0.0
+        z = za
+        while True:
+            z_next = min(z_next_z, z_next_y, z_next_x, zb)
+            length = (z_next - z) * norm
+            if length > geo.min_chord:
+                if mode == TRACE:
+                    cells[0][n] = k
+                    cells[1][n] = j
+                    cells[2][n] = i
+                    cells[3][n] = length
+                    n += 1
+                else:
+                    row = (k * geo.n_y + j) * geo.n_x + i if every_voxel else row_of_voxel[k, j, i]
+                    if row >= 0:
+                        w = length / geo.dz
+                        if mode == FILL:
+                            indices[n] = row
+                            data[n] = math.exp(log_t) * w
+                        elif mode == DEPOSIT:
+                            deposit[part, row] += w_q * w * math.exp(log_t)
+                        elif mode == STATES:
+                            if row_class[row] == 1:
+                                state |= 1
+                            elif state & 1:
+                                state |= 2
+                            else:
+                                state |= 6
+                            if state & 3 == 3:
+                                break  # E and N both met: nothing further changes the state
+                        n += 1
+                        la = log_alpha[row]
+                        if la != 0.0:
+                            log_t += la * w  # alpha^(l/dz); -inf for an opaque voxel
+                            if log_t == -np.inf:
+                                break  # an opaque voxel stopped the ray: no light beyond it
+            if z_next >= zb:
+                break
+            z = z_next
+            # step every axis whose boundary is at this depth (a corner steps two or three at once)
+            if z_next_z == z_next:
+                k += 1
+                if k > k_hi:
+                    break
+                z_next_z = geo.z_lo + (k + 1) * geo.dz
+            if z_next_y == z_next:
+                j += step_y
+                if j < 0 or j >= geo.n_y:
+                    break
+                z_next_y = (geo.y_lo + (j + edge_y) * geo.dy - y0) * inv_y
+            if z_next_x == z_next:
+                i += step_x
+                if i < 0 or i >= geo.n_x:
+                    break
+                z_next_x = (geo.x_lo + (i + edge_x) * geo.dx - x0) * inv_x
+        return n, state
+
+    return follow
+
+
+#: one compiled traversal per mode
+_FOLLOW = {(mode, every): _make_follow(mode, every) for mode in (COUNT, FILL, DEPOSIT, STATES, TRACE)
+           for every in (False, True)}
+
+
+def _no_rows():
+    return Rows(np.full((1, 1, 1), -1, np.int32), _placeholder(), _placeholder(np.uint8))
+
+
+def _no_outputs():
+    return Outputs(_placeholder(np.int64), _placeholder(np.int64), _placeholder(np.int32), _placeholder(),
+                   np.zeros((1, 1)), np.zeros(1, np.uint8))
+
+
+_trace = _FOLLOW[TRACE, False]
+
+
 @numba.njit(cache=True, nogil=True)
-def trace(y0, x0, sy, sx, geo, k_lo, k_hi, cells):
+def trace(y0, x0, sy, sx, geo, k_lo, k_hi, cells, rows, out):
     """Cells entered by the ray ``(y0 + sy z, x0 + sx z)`` between the planes k_lo and k_hi
     (inclusive), in order; writes cell indices and chord lengths (um) into the buffers ``cells``
-    (k, y, x, length; ``Z + Y + X`` entries each) and returns how many."""
-    out_k, out_y, out_x, out_len = cells
-    za = geo.z_lo + k_lo * geo.dz
-    zb = geo.z_lo + (k_hi + 1) * geo.dz
-    inv_x, inv_y = _inverse(sx), _inverse(sy)
-    a, b = _slab(x0, sx, inv_x, geo.x_lo, geo.x_lo + geo.n_x * geo.dx)
-    za, zb = max(za, a), min(zb, b)
-    a, b = _slab(y0, sy, inv_y, geo.y_lo, geo.y_lo + geo.n_y * geo.dy)
-    za, zb = max(za, a), min(zb, b)
-    n = 0
-    if not zb > za:
-        return n
-    norm = math.sqrt(1.0 + sx * sx + sy * sy)  # chord length per um of depth
-    # the cell holding the ray just after it enters (the midpoint of a tiny step, clamped to the grid)
-    zm = za + min(0.5 * (zb - za), geo.min_chord)
-    k = min(max(int(math.floor((zm - geo.z_lo) / geo.dz)), k_lo), k_hi)
-    j = min(max(int(math.floor((y0 + sy * zm - geo.y_lo) / geo.dy)), 0), geo.n_y - 1)
-    i = min(max(int(math.floor((x0 + sx * zm - geo.x_lo) / geo.dx)), 0), geo.n_x - 1)
-    step_y = 1 if sy > 0 else -1
-    step_x = 1 if sx > 0 else -1
-    z = za
-    while True:
-        # depth of the next boundary along each axis, from the same edge formulas as the slab test
-        z_next_z = geo.z_lo + (k + 1) * geo.dz
-        z_next_y = np.inf
-        if sy != 0.0:
-            z_next_y = (geo.y_lo + (j + (1 if sy > 0 else 0)) * geo.dy - y0) * inv_y
-        z_next_x = np.inf
-        if sx != 0.0:
-            z_next_x = (geo.x_lo + (i + (1 if sx > 0 else 0)) * geo.dx - x0) * inv_x
-        z_next = min(z_next_z, z_next_y, z_next_x, zb)
-        length = (z_next - z) * norm
-        if length > geo.min_chord:
-            out_k[n] = k
-            out_y[n] = j
-            out_x[n] = i
-            out_len[n] = length
-            n += 1
-        if z_next >= zb:
-            break
-        z = z_next
-        # step every axis whose boundary is at this depth (a corner steps two or three at once)
-        if z_next_z == z_next:
-            k += 1
-            if k > k_hi:
-                break
-        if z_next_y == z_next:
-            j += step_y
-            if j < 0 or j >= geo.n_y:
-                break
-        if z_next_x == z_next:
-            i += step_x
-            if i < 0 or i >= geo.n_x:
-                break
+    (k, y, x, length; ``Z + Y + X`` entries each) and returns how many. ``rows`` and ``out`` are
+    unused placeholders (:func:`_no_rows`, :func:`_no_outputs`), made once by the caller."""
+    n, _ = _trace(y0, x0, sy, sx, geo, k_lo, k_hi, cells, rows, 1.0, out, 0, 0)
     return n
 
 
@@ -219,72 +291,53 @@ def _cell_buffers(geo):
             np.empty(n_buffer, np.float64))
 
 
-@numba.njit(parallel=True, cache=True, nogil=True)
-def _walk(mode, rays, geo, k_lo, k_hi, rows, intensity, n_parts, out):
-    # the arrays are named before the parallel loop: numba's parfors do not write through an
-    # array read from a tuple inside the loop (measured: every count stayed 0)
-    lens_y, lens_x, slope_y, slope_x, sub_weight, pupil = rays
-    counts, indptr, indices, data, deposit, states = out
-    row_of_voxel, log_alpha, row_class = rows
-    dz = geo.dz
-    n_v, n_u, n_q = slope_y.shape
-    n_t = lens_y.shape[0]
-    n_s = lens_x.shape[0]
-    # directions are split into n_parts interleaved sets; each part writes only its own rays'
-    # columns of B, its own states and its own deposit buffer, so parts never race
-    for part in numba.prange(n_parts):
-        cells = _cell_buffers(geo)
-        out_k, out_y, out_x, out_len = cells
-        for vu in range(part, n_v * n_u, n_parts):
-            v = vu // n_u
-            u = vu % n_u
-            if pupil[v, u] == 0:
-                continue  # outside the NA: no light, no column of B, no state
-            for t in range(n_t):
-                for s in range(n_s):
-                    j = (vu * n_t + t) * n_s + s
-                    weight = 1.0
-                    if mode == DEPOSIT:
-                        weight = intensity[j]
-                        if weight == 0.0:
-                            continue
-                    slot = indptr[j] if mode == FILL else 0
-                    state = 0
-                    for q in range(n_q):
-                        w_q = weight * sub_weight[v, u, q]
-                        if w_q == 0.0:
-                            continue
-                        n = trace(lens_y[t], lens_x[s], slope_y[v, u, q], slope_x[v, u, q], geo, k_lo, k_hi, cells)
-                        # the cells in order: what the mode does at each voxel the ray sees, with the
-                        # log transmission accumulated before it
-                        log_t = 0.0
-                        for e in range(n):
-                            row = row_of_voxel[out_k[e], out_y[e], out_x[e]]
-                            if row < 0:
+def _make_walk(mode, every_voxel):
+    """Every ray's walk for one ``mode`` (:func:`_make_follow`)."""
+    follow = _FOLLOW[mode, every_voxel]
+
+    @numba.njit(parallel=True, cache=True, nogil=True)
+    def walk(rays, geo, k_lo, k_hi, rows, intensity, n_parts, out):
+        # the arrays are named before the parallel loop: numba's parfors do not write through an
+        # array read from a tuple inside the loop (measured: every count stayed 0)
+        lens_y, lens_x, slope_y, slope_x, sub_weight, pupil = rays
+        counts, indptr, indices, data, deposit, states = out
+        n_v, n_u, n_q = slope_y.shape
+        n_t = lens_y.shape[0]
+        n_s = lens_x.shape[0]
+        # directions are split into n_parts interleaved sets; each part writes only its own rays'
+        # columns of B, its own states and its own deposit buffer, so parts never race
+        for part in numba.prange(n_parts):
+            cells = _cell_buffers(geo)
+            for vu in range(part, n_v * n_u, n_parts):
+                v = vu // n_u
+                u = vu % n_u
+                if pupil[v, u] == 0:
+                    continue  # outside the NA: no light, no column of B, no state
+                for t in range(n_t):
+                    for s in range(n_s):
+                        j = (vu * n_t + t) * n_s + s
+                        weight = 1.0
+                        if mode == DEPOSIT:
+                            weight = intensity[j]
+                            if weight == 0.0:
                                 continue
-                            if log_t == -np.inf:
-                                break  # an opaque voxel stopped the ray
-                            w = out_len[e] / dz
-                            if mode == FILL:
-                                indices[slot] = row
-                                data[slot] = math.exp(log_t) * w
-                            elif mode == DEPOSIT:
-                                deposit[part, row] += w_q * w * math.exp(log_t)
-                            elif mode == STATES:
-                                if row_class[row] == 1:
-                                    state |= 1
-                                elif state & 1:
-                                    state |= 2
-                                else:
-                                    state |= 6
-                            slot += 1
-                            la = log_alpha[row]
-                            if la != 0.0:
-                                log_t += la * w  # alpha^(l/dz); -inf for an opaque voxel
-                    if mode == COUNT:
-                        counts[j] = slot
-                    elif mode == STATES:
-                        states[j] = state
+                        slot = indptr[j] if mode == FILL else 0
+                        state = 0
+                        for q in range(n_q):
+                            w_q = weight * sub_weight[v, u, q]
+                            if w_q == 0.0:
+                                continue
+                            slot, state = follow(lens_y[t], lens_x[s], slope_y[v, u, q], slope_x[v, u, q], geo,
+                                                 k_lo, k_hi, cells, rows, w_q, out, slot, part)
+                        if mode == COUNT:
+                            counts[j] = slot
+                        elif mode == STATES:
+                            states[j] = state
+
+    return walk
+
+
+_WALK = {(mode, every): _make_walk(mode, every) for mode in (COUNT, FILL, DEPOSIT, STATES) for every in (False, True)}
 
 
 def _check_outputs(mode, n_rays, counts, indptr, indices, data) -> None:
@@ -315,8 +368,9 @@ def walk_rays(mode: int, grid: VolumeGrid, lens_y_um, lens_x_um, slope_y, slope_
         Where the rays of lenslet row t and column s cross z = 0.
     slope_y, slope_x : float64 (V, U) or (V, U, Q)
         Lateral shift per um of depth; (V, U, Q): Q sub-rays per ray (DEPOSIT only).
-    row_of_voxel : int32 (Z, Y, X)
-        The row of each voxel the rays see, -1 for voxels they pass without effect.
+    row_of_voxel : int32 (Z, Y, X) or None
+        The row of each voxel the rays see, -1 for voxels they pass without effect; None: every
+        voxel is its own row, in flat C order (no table read at each step).
     log_alpha : float64 (rows,)
         log transmission of each row's voxel per axial crossing (0 transparent, -inf opaque).
     planes : (k_lo, k_hi), optional
@@ -356,8 +410,11 @@ def walk_rays(mode: int, grid: VolumeGrid, lens_y_um, lens_x_um, slope_y, slope_
     if mode == DEPOSIT and (intensity is None or np.size(intensity) != n_rays):
         raise ValueError(f"intensity must hold one value per ray ({n_rays}), got "
                          f"{None if intensity is None else np.size(intensity)}")
-    if row_of_voxel.shape != tuple(grid.shape) or np.asarray(log_alpha).size < int(row_of_voxel.max(initial=-1)) + 1:
-        raise ValueError(f"row_of_voxel must have the grid's shape {tuple(grid.shape)} and log_alpha a value per row")
+    every_voxel = row_of_voxel is None
+    n_rows = int(np.prod(grid.shape)) if every_voxel else int(row_of_voxel.max(initial=-1)) + 1
+    if (not every_voxel and row_of_voxel.shape != tuple(grid.shape)) or np.asarray(log_alpha).size < n_rows:
+        raise ValueError(f"row_of_voxel must have the grid's shape {tuple(grid.shape)} (or be None: every voxel a "
+                         "row) and log_alpha a value per row")
     k_lo, k_hi = (0, grid.shape[0] - 1) if planes is None else (int(planes[0]), int(planes[1]))
     n_parts = max(1, min(numba.get_num_threads(), n_v * n_u))
     out = Outputs(_placeholder(np.int64) if counts is None else counts,
@@ -366,12 +423,13 @@ def walk_rays(mode: int, grid: VolumeGrid, lens_y_um, lens_x_um, slope_y, slope_
                   _placeholder() if data is None else data,
                   np.zeros((n_parts if mode == DEPOSIT else 1, max(1, n_rows_out))),
                   np.zeros(n_rays if mode == STATES else 1, np.uint8))
-    rows = Rows(row_of_voxel, np.ascontiguousarray(log_alpha, dtype=np.float64),
+    rows = Rows(np.full((1, 1, 1), -1, np.int32) if every_voxel else row_of_voxel,
+                np.ascontiguousarray(log_alpha, dtype=np.float64),
                 _placeholder(np.uint8) if row_class is None else np.ascontiguousarray(row_class, dtype=np.uint8))
     if k_hi >= k_lo and min(grid.shape) > 0:
-        _walk(mode, rays, grid_geometry(grid), k_lo, k_hi, rows,
-              _placeholder() if intensity is None else np.ascontiguousarray(intensity, dtype=np.float64).ravel(),
-              n_parts, out)
+        _WALK[mode, every_voxel](rays, grid_geometry(grid), k_lo, k_hi, rows,
+                                 _placeholder() if intensity is None
+                                 else np.ascontiguousarray(intensity, dtype=np.float64).ravel(), n_parts, out)
     elif mode == COUNT and counts is not None:
         counts[:] = 0
     if mode == DEPOSIT:
@@ -388,7 +446,8 @@ def ray_cells(grid: VolumeGrid, y0_um: float, x0_um: float, slope_y: float, slop
         return np.zeros((0, 3), np.int64), np.zeros(0)
     geo = grid_geometry(grid)
     cells = _cell_buffers(geo)
-    n = trace(float(y0_um), float(x0_um), float(slope_y), float(slope_x), geo, 0, grid.shape[0] - 1, cells)
+    n = trace(float(y0_um), float(x0_um), float(slope_y), float(slope_x), geo, 0, grid.shape[0] - 1, cells,
+              _no_rows(), _no_outputs())
     return np.stack([c[:n] for c in cells[:3]], axis=1), cells[3][:n]
 
 

@@ -100,10 +100,10 @@ def _transport(intensity, scene: Scene, rays: RayBundle, log_alpha: np.ndarray |
     with ``log_alpha``, attenuated by the voxels crossed before)."""
     grid = scene.grid
     n_voxels = int(np.prod(grid.shape))
-    row_of_voxel = np.arange(n_voxels, dtype=np.int32).reshape(grid.shape)
     lens_y, lens_x, scale = _ray_geometry(scene, rays)
     slope_y, slope_x = slopes
-    light = walk_rays(DEPOSIT, grid, lens_y, lens_x, scale * slope_y, scale * slope_x, row_of_voxel,
+    # every voxel is a row of its own (row_of_voxel None): no table read at each step
+    light = walk_rays(DEPOSIT, grid, lens_y, lens_x, scale * slope_y, scale * slope_x, None,
                       np.zeros(n_voxels) if log_alpha is None else log_alpha, intensity=intensity,
                       n_rows_out=n_voxels, pupil=rays.pupil(), sub_weight=sub_weight)
     return light.reshape(grid.shape)

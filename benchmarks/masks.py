@@ -39,6 +39,7 @@ def _median_time(function, repeats=5):
     times = []
     result = None
     for _ in range(repeats):
+        result = None  # the last result freed first: each run allocates as a user's next call would
         start = time.perf_counter()
         result = function()
         times.append(time.perf_counter() - start)
@@ -164,6 +165,63 @@ def _scaling(setup, grid, labels, alpha):
     return rows
 
 
+# the issue's ratios against the plain references (benchmarks/_references.py), same B, one run
+WALK_RATIO_TARGET, SART_RATIO_TARGET, FISTA_RATIO_TARGET = 1.2, 1.2, 1.1
+
+
+def _against_references(grid, rays, labels, alpha, sart_iterations: int, fista_iterations: int = 100):
+    """Rows of (job, package, reference, ratio, target, check): each pair timed alone, warm,
+    medians of 3 (1 for the long SART runs), the reference's result checked against the package's."""
+    import numba
+
+    from benchmarks import _references as ref
+    from napari_vlfe.core.illumination.solvers import projected_fista, sart
+    from napari_vlfe.core.illumination.traversal import DEPOSIT, walk_rays
+
+    rows = []
+    B, t_b = _median_time(lambda: transport_matrix(labels, grid, rays, alpha), 3)
+    sampled, t_sampled = _median_time(lambda: ref.sampled_transport(labels, grid, rays, alpha), 3)
+    per_entry = (t_b / B.matrix.nnz) / (t_sampled / sampled.nnz)
+    rows.append(["B, thin lines (s)", f"{t_b:.3f}", f"{t_sampled:.3f} (one sample per plane)", f"{t_b / t_sampled:.2f}x",
+                 f"B <= {B_TARGET_S * 1e3:.0f} ms: {'met' if t_b <= B_TARGET_S else 'not met'}",
+                 f"{B.matrix.nnz:,} vs {sampled.nnz:,} entries ({per_entry:.2f}x per entry): the sampling misses "
+                 f"{1 - sampled.nnz / B.matrix.nnz:.0%} of the (ray, voxel) pairs"])
+    # the simulator's walk: every voxel attenuates (alpha), every ray lit, one thread
+    n_voxels = int(np.prod(grid.shape))
+    log_alpha = np.full(n_voxels, np.log(alpha))
+    intensity = np.ones(rays.n_rays)
+    slope_y, slope_x = rays.slopes()
+    previous = numba.get_num_threads()
+    numba.set_num_threads(1)
+    try:
+        ours, t_walk = _median_time(lambda: walk_rays(DEPOSIT, grid, rays.lenslet_y_um(), rays.lenslet_x_um(), slope_y,
+                                                      slope_x, None, log_alpha, intensity=intensity,
+                                                      n_rows_out=n_voxels, pupil=rays.pupil()), 3)
+        (plain, steps), t_plain = _median_time(lambda: ref.plain_deposit(grid, rays, intensity, log_alpha), 3)
+    finally:
+        numba.set_num_threads(previous)
+    deviation = float(np.max(np.abs(ours - plain)) / plain.max())
+    ratio = t_walk / t_plain
+    rows.append(["simulator's walk, one thread (ns per voxel step)", f"{1e9 * t_walk / steps:.2f}",
+                 f"{1e9 * t_plain / steps:.2f} (incremental DDA)", f"{ratio:.2f}x",
+                 f"<= {WALK_RATIO_TARGET}x: {'met' if ratio <= WALK_RATIO_TARGET else 'not met'}",
+                 f"{steps:,} steps; light equal to {deviation:.1e} of the maximum"])
+    for name, run_package, run_reference, target in (
+            (f"SART-{sart_iterations}", lambda: sart(B, n_iter=sart_iterations).residuals[-1],
+             lambda: ref.float32_sart(B.matrix, B.target, sart_iterations), SART_RATIO_TARGET),
+            (f"FISTA, {fista_iterations} iterations", lambda: projected_fista(B, n_iter=fista_iterations).residuals[-1],
+             lambda: ref.float32_fista(B.matrix, B.target, fista_iterations), FISTA_RATIO_TARGET)):
+        repeats = 1 if sart_iterations >= 100 and name.startswith("SART") else 3
+        run_package(), run_reference()  # warm: compiled kernels, cached operators
+        residual, t_package = _median_time(run_package, repeats)
+        residual_ref, t_reference = _median_time(run_reference, repeats)
+        ratio = t_package / t_reference
+        rows.append([f"{name} (s)", f"{t_package:.2f}", f"{t_reference:.2f} (float32, fused)", f"{ratio:.2f}x",
+                     f"<= {target}x: {'met' if ratio <= target else 'not met'}",
+                     f"residual {residual:.5f} vs {residual_ref:.5f}"])
+    return rows
+
+
 def bench_masks(docs: Path = Path("docs"), quick: bool = False) -> Path:
     """Run the mask benchmark and write ``docs/mask_benchmark.md`` and ``docs/mask_pareto.png``."""
     import numba
@@ -204,6 +262,7 @@ def bench_masks(docs: Path = Path("docs"), quick: bool = False) -> Path:
                      f"{'reaching' if fista.converged else 'not reaching'} it.")
     _pareto(all_rows, docs / "mask_pareto.png")
     scaling = _scaling(setup, grid, *chosen["dense, 12.25 % E/N"])
+    references = _against_references(grid, rays, *chosen["dense, 12.25 % E/N"], max(sart_iterations))
     n = max(sart_iterations)
     text = f"""# Illumination masks: what accuracy costs in time
 
@@ -243,6 +302,17 @@ small by design.
 
 Paper: 7-10 s for the ray-cast masks (Matlab, i7 2.7 GHz); up to 8 hours for B plus SART at 12.25 %
 non-zero voxels.
+
+## Against references written here (dense scene)
+
+Each job of the package against the plain way to do it, written apart in `benchmarks/_references.py`
+and checked against the package's result: B from one sample per plane (the prototype the exact
+traversal replaced), a textbook incremental DDA for the simulator's attenuated light (one thread
+each), and SART / projected FISTA in float32 with two fused passes over B per iteration. Ratios are
+package / reference, measured here in one run; the package keeps float64 sums and chords, and
+SART's monotone step.
+
+{format_markdown_table(["job", "package", "reference", "ratio", "target", "check"], references)}
 
 ## Scaling (dense scene)
 

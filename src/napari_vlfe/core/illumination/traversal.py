@@ -211,7 +211,7 @@ def _make_follow(mode, every_voxel=False):
                     n += 1
                 else:
                     row = (k * geo.n_y + j) * geo.n_x + i if every_voxel else row_of_voxel[k, j, i]
-                    if row >= 0:
+                    if every_voxel or row >= 0:
                         w = length / geo.dz
                         if mode == FILL:
                             indices[n] = row
@@ -452,22 +452,24 @@ def ray_cells(grid: VolumeGrid, y0_um: float, x0_um: float, slope_y: float, slop
 
 
 @numba.njit(cache=True, nogil=True)
+def _reachable_range(lo, hi, zl, zh, slope, first, n, inv_pitch):
+    """The lenslets (a..b along one axis: n of them from ``first``, 1 / inv_pitch apart) whose ray of
+    this slope can reach [lo, hi] at some depth in [zl, zh]: its lateral sweep over the depths,
+    ``[x + slope zl, x + slope zh]`` sorted by the slope's sign, overlaps the interval (a hair
+    wider: the slab test decides). Scalars only: an array argument costs reference counts a call,
+    in the kernels' innermost loops."""
+    s_lo, s_hi = (slope, 0.0) if slope < 0 else (0.0, slope)
+    lo_i = (lo - (s_hi * zh + s_lo * zl) - first) * inv_pitch
+    hi_i = (hi - (s_hi * zl + s_lo * zh) - first) * inv_pitch
+    return max(0, int(math.ceil(lo_i - 1e-9))), min(n - 1, int(math.floor(hi_i + 1e-9)))
+
+
+@numba.njit(cache=True, nogil=True)
 def _reachable_lenslets(zl, zh, yl, yh, xl, xh, sy, sx, y_first, x_first, n_t, n_s, inv_dt, inv_ds):
     """The lenslets (t0..t1, s0..s1) whose ray of slope (sy, sx) can reach the box [zl, zh] x [yl, yh]
-    x [xl, xh]: its lateral sweep over the box's depth, ``[x + sx zl, x + sx zh]`` sorted by the
-    slope's sign, overlaps the box (a hair wider: the slab test decides). The lenslets: n_t rows
-    from y_first, n_s columns from x_first, 1 / inv_dt and 1 / inv_ds apart. (Scalars only: an
-    array argument costs two atomic reference counts a call, in the kernels' innermost loops.)"""
-    sx_lo, sx_hi = (sx, 0.0) if sx < 0 else (0.0, sx)
-    sy_lo, sy_hi = (sy, 0.0) if sy < 0 else (0.0, sy)
-    lo_x = (xl - (sx_hi * zh + sx_lo * zl) - x_first) * inv_ds
-    hi_x = (xh - (sx_hi * zl + sx_lo * zh) - x_first) * inv_ds
-    lo_y = (yl - (sy_hi * zh + sy_lo * zl) - y_first) * inv_dt
-    hi_y = (yh - (sy_hi * zl + sy_lo * zh) - y_first) * inv_dt
-    s0 = max(0, int(math.ceil(lo_x - 1e-9)))
-    s1 = min(n_s - 1, int(math.floor(hi_x + 1e-9)))
-    t0 = max(0, int(math.ceil(lo_y - 1e-9)))
-    t1 = min(n_t - 1, int(math.floor(hi_y + 1e-9)))
+    x [xl, xh] (:func:`_reachable_range` along each axis)."""
+    t0, t1 = _reachable_range(yl, yh, zl, zh, sy, y_first, n_t, inv_dt)
+    s0, s1 = _reachable_range(xl, xh, zl, zh, sx, x_first, n_s, inv_ds)
     return t0, t1, s0, s1
 
 
@@ -545,8 +547,8 @@ def _voxel_states(vu0, vu1, boxes, box_class, rays, geo, states):
 
 
 @numba.njit(cache=True, nogil=True)
-def _direction_pairs(runs, log_alpha, lens_y, lens_x, sy, sx, geo, x_enter, x_leave, log_t, pair_ray, pair_row,
-                     pair_value):
+def _direction_pairs(runs, log_alpha, lens_y, lens_x, sy, sx, geo, y_enter, y_leave, x_enter, x_leave, log_t,
+                     pair_ray, pair_row, pair_value):
     """The (ray, voxel) pairs of one direction (slopes sy, sx), each with its entry of B.
 
     The runs are taken plane by plane, and within a plane line by line and cell by cell in the
@@ -566,14 +568,26 @@ def _direction_pairs(runs, log_alpha, lens_y, lens_x, sy, sx, geo, x_enter, x_le
     log_t[:] = 0.0
     n_pairs = 0
     for k in range(geo.n_z):
+        # the plane's and each line's part of the search, shared by the runs of the line
+        zl = geo.z_lo + k * geo.dz
+        zh = geo.z_lo + (k + 1) * geo.dz
         for jj in range(geo.n_y):
-            line = k * geo.n_y + (jj if sy >= 0.0 else geo.n_y - 1 - jj)
+            j = jj if sy >= 0.0 else geo.n_y - 1 - jj
+            line = k * geo.n_y + j
             first, last = first_of_line[line], first_of_line[line + 1]
+            if first == last:
+                continue
+            yl = geo.y_lo + j * geo.dy
+            yh = geo.y_lo + (j + 1) * geo.dy
+            t0, t1 = _reachable_range(yl, yh, zl, zh, sy, lens_y[0], n_t, inv_dt)
+            if t1 < t0:
+                continue
+            for t in range(t0, t1 + 1):
+                y_enter[t], y_leave[t] = _slab(lens_y[t], sy, inv_y, yl, yh)
             for qq in range(last - first):
                 q = first + qq if sx >= 0.0 else last - 1 - qq
-                zl, zh, yl, yh, xl, xh = boxes[q, 0], boxes[q, 1], boxes[q, 2], boxes[q, 3], boxes[q, 4], boxes[q, 5]
-                t0, t1, s0, s1 = _reachable_lenslets(zl, zh, yl, yh, xl, xh, sy, sx, lens_y[0], lens_x[0], n_t, n_s,
-                                                 inv_dt, inv_ds)
+                xl, xh = boxes[q, 4], boxes[q, 5]
+                s0, s1 = _reachable_range(xl, xh, zl, zh, sx, lens_x[0], n_s, inv_ds)
                 if s1 < s0:
                     continue
                 for s in range(s0, s1 + 1):
@@ -582,7 +596,7 @@ def _direction_pairs(runs, log_alpha, lens_y, lens_x, sy, sx, geo, x_enter, x_le
                     x_leave[s] = min(zh, b_x)
                 i0, i1 = run_i0[q], run_i1[q]
                 for t in range(t0, t1 + 1):
-                    a_y, b_y = _slab(lens_y[t], sy, inv_y, yl, yh)
+                    a_y, b_y = y_enter[t], y_leave[t]
                     for s in range(s0, s1 + 1):
                         za = max(a_y, x_enter[s])
                         zb = min(b_y, x_leave[s])
@@ -641,8 +655,10 @@ def _voxel_fill(vu0, vu1, runs, log_alpha, rays, geo, counts, indices, data):
     lens_y, lens_x, slope_y, slope_x, _, pupil = rays
     n_u = slope_y.shape[1]
     n_ts = lens_y.shape[0] * lens_x.shape[0]
-    x_enter = np.empty(lens_x.shape[0])  # per lenslet column: the box's depth range inside its x slab
+    x_enter = np.empty(lens_x.shape[0])  # per lenslet column: the run's depth range inside its x slab
     x_leave = np.empty(lens_x.shape[0])
+    y_enter = np.empty(lens_y.shape[0])  # per lenslet row: the line's y slab
+    y_leave = np.empty(lens_y.shape[0])
     log_t = np.empty(n_ts)
     size = 4096
     pair_ray = np.empty(size, np.int32)
@@ -656,8 +672,8 @@ def _voxel_fill(vu0, vu1, runs, log_alpha, rays, geo, counts, indices, data):
         if pupil[v, u] == 0:
             continue  # outside the NA: no light, no column of B
         while True:
-            n_pairs = _direction_pairs(runs, log_alpha, lens_y, lens_x, slope_y[v, u], slope_x[v, u], geo, x_enter,
-                                       x_leave, log_t, pair_ray, pair_row, pair_value)
+            n_pairs = _direction_pairs(runs, log_alpha, lens_y, lens_x, slope_y[v, u], slope_x[v, u], geo, y_enter,
+                                       y_leave, x_enter, x_leave, log_t, pair_ray, pair_row, pair_value)
             if n_pairs >= 0:
                 break
             size *= 2
@@ -740,15 +756,16 @@ def label_runs(labels) -> tuple[np.ndarray, ...]:
         i1.astype(np.int64), first_row.astype(np.int64), flat[r, i0].astype(np.uint8)
 
 
-def _direction_ranges(pupil: np.ndarray, n_ranges: int) -> list[tuple[int, int]]:
-    """Contiguous ranges of the flat directions (v * U + u) with about equal numbers inside the
-    pupil (the walked ones), at most ``n_ranges``, none empty."""
-    walked = np.cumsum(pupil.ravel() != 0)
-    total = int(walked[-1]) if walked.size else 0
-    if total == 0:
+def _direction_ranges(pupil: np.ndarray, n_ranges: int, work=None) -> list[tuple[int, int]]:
+    """Contiguous ranges of the flat directions (v * U + u) with about equal work (``work`` per
+    direction, default 1) inside the pupil (the walked ones), at most ``n_ranges``, none empty."""
+    inside = pupil.ravel() != 0
+    if not inside.any():
         return []
-    n_ranges = max(1, min(n_ranges, total))
-    # the range ends where the walked count passes each equal share
+    walked = np.cumsum(inside * (1.0 if work is None else np.ravel(work)))
+    total = float(walked[-1])
+    n_ranges = max(1, min(n_ranges, int(inside.sum())))
+    # the range ends where the walked work passes each equal share
     ends = np.searchsorted(walked, np.linspace(0, total, n_ranges + 1)[1:-1], side="left") + 1
     bounds = np.unique(np.concatenate([[0], ends, [walked.size]]))
     return [(int(a), int(b)) for a, b in zip(bounds[:-1], bounds[1:])]
@@ -814,7 +831,10 @@ def walk_voxels(mode: int, grid: VolumeGrid, lens_y_um, lens_x_um, slope_y, slop
         log_alpha = np.ascontiguousarray(log_alpha, np.float64)
     n_threads = max(1, int(threads if threads is not None else numba.get_num_threads()))
     # a few ranges per thread, so a thread that finishes early takes another
-    ranges = _direction_ranges(rays.pupil, 4 * n_threads if n_threads > 1 else 1)
+    # oblique directions cross more cells per plane: their share of the work is larger
+    dz, dy, dx = grid.spacing_um
+    work = 1.0 + dz * (np.abs(slope_y) / dy + np.abs(slope_x) / dx)
+    ranges = _direction_ranges(rays.pupil, 4 * n_threads if n_threads > 1 else 1, work)
 
     def walk(bounds):
         if mode == STATES:

@@ -148,7 +148,7 @@ def _sampled_columns(lens_y, lens_x, slope_y, slope_x, pupil, z_um, y_lo, x_lo, 
 def sampled_transport(labels, grid, rays, alpha) -> sparse.csc_matrix:
     """B of one sample per plane (the ray's centre at each plane's depth, weight 1, transmission
     alpha per labelled voxel before), count then fill, CSC float32."""
-    (dz, dy, dx), (z0, y0, x0) = grid.spacing_um, grid.origin_um
+    (_, dy, dx), (_, y0, x0) = grid.spacing_um, grid.origin_um
     flat = labels.ravel()
     voxels = np.flatnonzero(flat)
     row_of_voxel = np.full(labels.shape, -1, np.int32)

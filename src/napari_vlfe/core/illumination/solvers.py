@@ -326,23 +326,23 @@ def sart(
     inv_col = _safe_inverse(problem.col_sums, relaxation)
     result = SolverResult(r_full, 0)
     start = time.perf_counter()
-    fused = isinstance(op, _Operator)
-    Br, norm = op.matvec_misfit(r, v) if fused else (op.matvec(r), math.nan)
+    fused = op if isinstance(op, _Operator) else None  # in memory: the fused passes
+    Br, norm = fused.matvec_misfit(r, v) if fused is not None else (op.matvec(r), math.nan)
     residual = v - Br
-    norm = norm if fused else _norm(residual)
+    norm = norm if fused is not None else _norm(residual)
     result.residuals.append(norm)
     result.times_s.append(0.0)
     for k in range(int(n_iter)):
         scale = 1.0
-        if fused:
+        if fused is not None:
             # the adjoint product, the column weights and the clipped step in one pass
-            step, r_next = op.clipped_step(residual * inv_row, inv_col, r)
+            step, r_next = fused.clipped_step(residual * inv_row, inv_col, r)
         else:
             step = inv_col * op.rmatvec(residual * inv_row)
             r_next = np.clip(r + step, 0.0, 1.0)
         while True:
-            if fused:
-                B_next, norm_next = op.matvec_misfit(r_next, v)
+            if fused is not None:
+                B_next, norm_next = fused.matvec_misfit(r_next, v)
                 residual_next = v - B_next
             else:
                 residual_next = v - op.matvec(r_next)
@@ -350,7 +350,8 @@ def sart(
             if not monotone or norm_next <= norm or scale <= 1.0 / 64:
                 break
             scale *= 0.5
-            r_next = _clipped_step(r, scale, step, np.empty_like(r)) if fused else np.clip(r + scale * step, 0.0, 1.0)
+            r_next = (_clipped_step(r, scale, step, np.empty_like(r)) if fused is not None
+                      else np.clip(r + scale * step, 0.0, 1.0))
         if monotone and norm_next > norm:
             # no SART step lowers the plain residual: SART's direction is not its descent direction
             # here, which is no proof of an optimum (the projected gradient below says how far)
@@ -440,7 +441,7 @@ def projected_fista(
     r = r_full[active].copy()
     r_full = r_full.copy()
     r_full[only_n] = 0.0
-    fused = isinstance(op, _Operator)
+    fused = op if isinstance(op, _Operator) else None  # in memory: the fused passes
     Br_r = op.matvec(r)
     z, Bz = r.copy(), Br_r.copy()
     momentum = 1.0
@@ -452,10 +453,10 @@ def projected_fista(
         # monotone FISTA (Beck & Teboulle 2009, MFISTA): the projected step from z is taken only if
         # it lowers the residual; the momentum still uses it, and is dropped when it overshoots
         # (adaptive restart, O'Donoghue & Candes 2015)
-        if fused:
+        if fused is not None:
             # the gradient, the step and the projection in one pass; the product and its misfit in another
-            _, trial = op.clipped_step(Bz - v, minus_step, z)
-            B_trial, norm_trial = op.matvec_misfit(trial, v)
+            _, trial = fused.clipped_step(Bz - v, minus_step, z)
+            B_trial, norm_trial = fused.matvec_misfit(trial, v)
         else:
             trial = np.clip(z - step * op.rmatvec(Bz - v), 0.0, 1.0)
             B_trial = op.matvec(trial)
@@ -467,7 +468,7 @@ def projected_fista(
         momentum_next = 0.5 * (1 + math.sqrt(1 + 4 * momentum * momentum))
         # B is linear: B z follows from the products already made
         a, b = momentum / momentum_next, (momentum - 1) / momentum_next
-        z = _momentum(r_next, trial, r, a, b, np.empty_like(r)) if fused else (
+        z = _momentum(r_next, trial, r, a, b, np.empty_like(r)) if fused is not None else (
             r_next + a * (trial - r_next) + b * (r_next - r))
         Bz = B_next + a * (B_trial - B_next) + b * (B_next - Br_r)
         if norm_trial > norm:

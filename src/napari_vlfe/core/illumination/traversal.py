@@ -493,7 +493,8 @@ def _grow(array, needed):
     if needed <= array.size:
         return array
     bigger = np.empty(max(needed, 2 * array.size), array.dtype)
-    bigger[:array.size] = array
+    for a in range(array.size):  # element by element: a slice assignment costs seconds to compile
+        bigger[a] = array[a]
     return bigger
 
 
@@ -699,6 +700,18 @@ def _voxel_fill(vu0, vu1, runs, log_alpha, rays, geo, counts, indices, data):
 
 
 @numba.njit(cache=True, nogil=True)
+def _all_of_class(labels, k0, k1, j0, j1, i0, i1, c):
+    """Whether every voxel of the block [k0..k1] x [j0..j1] x [i0..i1] has class c (plain loops:
+    an array expression here took numba 3.9 s to compile, most of a first mask on an empty cache)."""
+    for k in range(k0, k1 + 1):
+        for j in range(j0, j1 + 1):
+            for i in range(i0, i1 + 1):
+                if labels[k, j, i] != c:
+                    return False
+    return True
+
+
+@numba.njit(cache=True, nogil=True)
 def _label_boxes(labels):
     """Boxes that cover every labelled voxel, each inside one class: from each voxel no box covers
     yet (C order), grown along x, then y, then z while the whole face added has its class (it may
@@ -717,15 +730,21 @@ def _label_boxes(labels):
                 while i1 + 1 < n_x and labels[k, j, i1 + 1] == c:
                     i1 += 1
                 j1 = j
-                while j1 + 1 < n_y and np.all(labels[k, j1 + 1, i:i1 + 1] == c):
+                while j1 + 1 < n_y and _all_of_class(labels, k, k, j1 + 1, j1 + 1, i, i1, c):
                     j1 += 1
                 k1 = k
-                while k1 + 1 < n_z and np.all(labels[k1 + 1, j:j1 + 1, i:i1 + 1] == c):
+                while k1 + 1 < n_z and _all_of_class(labels, k1 + 1, k1 + 1, j, j1, i, i1, c):
                     k1 += 1
-                covered[k:k1 + 1, j:j1 + 1, i:i1 + 1] = 1
+                for kk in range(k, k1 + 1):
+                    for jj in range(j, j1 + 1):
+                        for ii in range(i, i1 + 1):
+                            covered[kk, jj, ii] = 1
                 if n == out.shape[0]:
                     bigger = np.empty((2 * n, 7), np.int64)
-                    bigger[:n] = out
+                    # element by element: a slice assignment here cost numba 2.6 s to compile
+                    for a in range(n):
+                        for b in range(7):
+                            bigger[a, b] = out[a, b]
                     out = bigger
                 out[n, 0], out[n, 1], out[n, 2], out[n, 3], out[n, 4], out[n, 5], out[n, 6] = k, k1, j, j1, i, i1, c
                 n += 1

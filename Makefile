@@ -23,6 +23,8 @@ $(STAMP): pyproject.toml setup.py
 	@test -x $(PY) || $(PYTHON) -m venv $(VENV)
 	@$(PY) -m pip install -q --upgrade pip
 	@$(PY) -m pip install -q -e ".[testing]"
+	@# numba's kernels compiled once, at install: a first mask, test or demo then loads them
+	@$(VENV)/bin/napari-vlfe warm-up
 	@touch $(STAMP)
 
 venv: $(STAMP)

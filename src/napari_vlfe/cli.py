@@ -7,6 +7,7 @@ import contextlib
 import logging
 import os
 import sys
+import time
 from pathlib import Path
 
 from napari_vlfe import __version__
@@ -45,6 +46,17 @@ def _limit_pools_loaded_later(threads: int, given: bool) -> None:
             os.environ[name] = str(threads)
         else:
             os.environ.setdefault(name, str(threads))
+
+
+def _cmd_warm_up(args) -> int:
+    from napari_vlfe.warmup import warm_up
+
+    start = time.perf_counter()
+    seconds = warm_up(processes=args.processes)
+    for name, value in seconds.items():
+        print(f"{name}: {value:.1f} s")
+    print(f"numba's kernels compiled or loaded in {time.perf_counter() - start:.1f} s; a first mask now loads them")
+    return 0
 
 
 def _cmd_info(args) -> int:
@@ -906,6 +918,11 @@ def build_parser() -> argparse.ArgumentParser:
         else:
             p.add_argument("--out", default="out/calibration_T", help="output folder (default out/calibration_T)")
             p.set_defaults(func=_cmd_calibrate_devices)
+    warm = sub.add_parser("warm-up", help="compile numba's kernels into its cache once (after installing): a first "
+                          "mask then loads them instead of compiling for seconds")
+    warm.add_argument("--processes", type=_count(1), default=None,
+                      help="compile in this many processes (default: the free CPUs)")
+    warm.set_defaults(func=_cmd_warm_up)
     export = sub.add_parser("export-nwb", help="write a saved closed-loop session as an NWB file")
     export.add_argument("session", help="a session folder written by closed-loop (loop.json inside)")
     export.add_argument("-o", "--output", help="NWB file (default: SESSION.nwb)")

@@ -151,115 +151,105 @@ def _inverse(slope):
     return 1.0 / slope if slope != 0.0 else 0.0
 
 
-def _make_follow(mode, every_voxel=False):
-    """The traversal of one ray for one ``mode``, compiled for it alone (the mode is a constant of
-    the closure: the other modes' code is not in the loop; measured 1.3x the time per step with
-    every mode's tests in it). ``every_voxel``: every voxel is its own row (flat C order), with no
-    table to look rows up in (the simulator's walk)."""
-
-    @numba.njit(cache=True, nogil=True)
-    def follow(y0, x0, sy, sx, geo, k_lo, k_hi, cells, rows, w_q, out, slot, part):
-        """Follow the ray ``(y0 + sy z, x0 + sx z)`` between the planes k_lo and k_hi (inclusive)
-        through every cell it enters, in order, and do the walk's ``mode`` at each as it is entered
-        (no buffer of cells read again): TRACE writes the cells and their chords (um) into
-        ``cells`` (k, y, x, length; ``Z + Y + X`` entries each); the other modes act on the cells
-        the ray sees (a row in ``rows``) with the log transmission accumulated before each,
-        stopping at an opaque one, and at the first cell after which the ray's state can no
-        longer change (STATES). Returns ``(entries, state)``: cells written (TRACE), B's entries
-        counted or written from ``slot`` (COUNT, FILL; returned as the next slot), or the ray's
-        state bits (STATES)."""
-        row_of_voxel, log_alpha, row_class = rows
-        counts, indptr, indices, data, deposit, states = out
-        n = slot
-        state = 0
-        za = geo.z_lo + k_lo * geo.dz
-        zb = geo.z_lo + (k_hi + 1) * geo.dz
-        inv_x, inv_y = _inverse(sx), _inverse(sy)
-        a, b = _slab(x0, sx, inv_x, geo.x_lo, geo.x_lo + geo.n_x * geo.dx)
-        za, zb = max(za, a), min(zb, b)
-        a, b = _slab(y0, sy, inv_y, geo.y_lo, geo.y_lo + geo.n_y * geo.dy)
-        za, zb = max(za, a), min(zb, b)
-        if not zb > za:
-            return n, state
-        norm = math.sqrt(1.0 + sx * sx + sy * sy)  # chord length per um of depth
-        # the cell holding the ray just after it enters (the midpoint of a tiny step, clamped to the grid)
-        zm = za + min(0.5 * (zb - za), geo.min_chord)
-        k = min(max(int(math.floor((zm - geo.z_lo) / geo.dz)), k_lo), k_hi)
-        j = min(max(int(math.floor((y0 + sy * zm - geo.y_lo) / geo.dy)), 0), geo.n_y - 1)
-        i = min(max(int(math.floor((x0 + sx * zm - geo.x_lo) / geo.dx)), 0), geo.n_x - 1)
-        step_y = 1 if sy > 0 else -1
-        step_x = 1 if sx > 0 else -1
-        # the cell's far edge along y and x: its upper edge when the ray moves up, its lower one when down
-        edge_y = 1 if sy > 0 else 0
-        edge_x = 1 if sx > 0 else 0
-        # depth of the next boundary along each axis, from the same edge formulas as the slab test;
-        # each is computed again only when the ray steps along its axis
-        z_next_z = geo.z_lo + (k + 1) * geo.dz
-        z_next_y = (geo.y_lo + (j + edge_y) * geo.dy - y0) * inv_y if sy != 0.0 else np.inf
-        z_next_x = (geo.x_lo + (i + edge_x) * geo.dx - x0) * inv_x if sx != 0.0 else np.inf
-        log_t = 0.0
-        z = za
-        while True:
-            z_next = min(z_next_z, z_next_y, z_next_x, zb)
-            length = (z_next - z) * norm
-            if length > geo.min_chord:
-                if mode == TRACE:
-                    cells[0][n] = k
-                    cells[1][n] = j
-                    cells[2][n] = i
-                    cells[3][n] = length
-                    n += 1
-                else:
-                    row = (k * geo.n_y + j) * geo.n_x + i if every_voxel else row_of_voxel[k, j, i]
-                    if every_voxel or row >= 0:
-                        w = length / geo.dz
-                        if mode == FILL:
-                            indices[n] = row
-                            data[n] = math.exp(log_t) * w
-                        elif mode == DEPOSIT:
-                            deposit[part, row] += w_q * w * math.exp(log_t)
-                        elif mode == STATES:
-                            if row_class[row] == 1:
-                                state |= 1
-                            elif state & 1:
-                                state |= 2
-                            else:
-                                state |= 6
-                            if state & 3 == 3:
-                                break  # E and N both met: nothing further changes the state
-                        n += 1
-                        la = log_alpha[row]
-                        if la != 0.0:
-                            log_t += la * w  # alpha^(l/dz); -inf for an opaque voxel
-                            if log_t == -np.inf:
-                                break  # an opaque voxel stopped the ray: no light beyond it
-            if z_next >= zb:
-                break
-            z = z_next
-            # step every axis whose boundary is at this depth (a corner steps two or three at once)
-            if z_next_z == z_next:
-                k += 1
-                if k > k_hi:
-                    break
-                z_next_z = geo.z_lo + (k + 1) * geo.dz
-            if z_next_y == z_next:
-                j += step_y
-                if j < 0 or j >= geo.n_y:
-                    break
-                z_next_y = (geo.y_lo + (j + edge_y) * geo.dy - y0) * inv_y
-            if z_next_x == z_next:
-                i += step_x
-                if i < 0 or i >= geo.n_x:
-                    break
-                z_next_x = (geo.x_lo + (i + edge_x) * geo.dx - x0) * inv_x
+@numba.njit(cache=True, nogil=True, inline="always")
+def _follow(mode, every_voxel, y0, x0, sy, sx, geo, k_lo, k_hi, cells, rows, w_q, out, slot, part):
+    """Follow the ray ``(y0 + sy z, x0 + sx z)`` between the planes k_lo and k_hi (inclusive)
+    through every cell it enters, in order, and do the walk's ``mode`` at each as it is entered
+    (no buffer of cells read again). Inlined where it is called, always with a constant mode (and
+    ``every_voxel``): the compiler drops the other modes' code from the loop (measured 1.3x the
+    time per step with every mode's tests in it). ``every_voxel``: every voxel is its own row
+    (flat C order), with no table to look rows up in (the simulator's walk). TRACE writes the
+    cells and their chords (um) into ``cells`` (k, y, x, length; ``Z + Y + X`` entries each); the
+    other modes act on the cells the ray sees (a row in ``rows``) with the log transmission
+    accumulated before each, stopping at an opaque one, and at the first cell after which the
+    ray's state can no longer change (STATES). Returns ``(entries, state)``: cells written (TRACE), B's entries
+    counted or written from ``slot`` (COUNT, FILL; returned as the next slot), or the ray's
+    state bits (STATES)."""
+    row_of_voxel, log_alpha, row_class = rows
+    counts, indptr, indices, data, deposit, states = out
+    n = slot
+    state = 0
+    za = geo.z_lo + k_lo * geo.dz
+    zb = geo.z_lo + (k_hi + 1) * geo.dz
+    inv_x, inv_y = _inverse(sx), _inverse(sy)
+    a, b = _slab(x0, sx, inv_x, geo.x_lo, geo.x_lo + geo.n_x * geo.dx)
+    za, zb = max(za, a), min(zb, b)
+    a, b = _slab(y0, sy, inv_y, geo.y_lo, geo.y_lo + geo.n_y * geo.dy)
+    za, zb = max(za, a), min(zb, b)
+    if not zb > za:
         return n, state
-
-    return follow
-
-
-#: one compiled traversal per mode
-_FOLLOW = {(mode, every): _make_follow(mode, every) for mode in (COUNT, FILL, DEPOSIT, STATES, TRACE)
-           for every in (False, True)}
+    norm = math.sqrt(1.0 + sx * sx + sy * sy)  # chord length per um of depth
+    # the cell holding the ray just after it enters (the midpoint of a tiny step, clamped to the grid)
+    zm = za + min(0.5 * (zb - za), geo.min_chord)
+    k = min(max(int(math.floor((zm - geo.z_lo) / geo.dz)), k_lo), k_hi)
+    j = min(max(int(math.floor((y0 + sy * zm - geo.y_lo) / geo.dy)), 0), geo.n_y - 1)
+    i = min(max(int(math.floor((x0 + sx * zm - geo.x_lo) / geo.dx)), 0), geo.n_x - 1)
+    step_y = 1 if sy > 0 else -1
+    step_x = 1 if sx > 0 else -1
+    # the cell's far edge along y and x: its upper edge when the ray moves up, its lower one when down
+    edge_y = 1 if sy > 0 else 0
+    edge_x = 1 if sx > 0 else 0
+    # depth of the next boundary along each axis, from the same edge formulas as the slab test;
+    # each is computed again only when the ray steps along its axis
+    z_next_z = geo.z_lo + (k + 1) * geo.dz
+    z_next_y = (geo.y_lo + (j + edge_y) * geo.dy - y0) * inv_y if sy != 0.0 else np.inf
+    z_next_x = (geo.x_lo + (i + edge_x) * geo.dx - x0) * inv_x if sx != 0.0 else np.inf
+    log_t = 0.0
+    z = za
+    while True:
+        z_next = min(z_next_z, z_next_y, z_next_x, zb)
+        length = (z_next - z) * norm
+        if length > geo.min_chord:
+            if mode == TRACE:
+                cells[0][n] = k
+                cells[1][n] = j
+                cells[2][n] = i
+                cells[3][n] = length
+                n += 1
+            else:
+                row = (k * geo.n_y + j) * geo.n_x + i if every_voxel else row_of_voxel[k, j, i]
+                if every_voxel or row >= 0:
+                    w = length / geo.dz
+                    if mode == FILL:
+                        indices[n] = row
+                        data[n] = math.exp(log_t) * w
+                    elif mode == DEPOSIT:
+                        deposit[part, row] += w_q * w * math.exp(log_t)
+                    elif mode == STATES:
+                        if row_class[row] == 1:
+                            state |= 1
+                        elif state & 1:
+                            state |= 2
+                        else:
+                            state |= 6
+                        if state & 3 == 3:
+                            break  # E and N both met: nothing further changes the state
+                    n += 1
+                    la = log_alpha[row]
+                    if la != 0.0:
+                        log_t += la * w  # alpha^(l/dz); -inf for an opaque voxel
+                        if log_t == -np.inf:
+                            break  # an opaque voxel stopped the ray: no light beyond it
+        if z_next >= zb:
+            break
+        z = z_next
+        # step every axis whose boundary is at this depth (a corner steps two or three at once)
+        if z_next_z == z_next:
+            k += 1
+            if k > k_hi:
+                break
+            z_next_z = geo.z_lo + (k + 1) * geo.dz
+        if z_next_y == z_next:
+            j += step_y
+            if j < 0 or j >= geo.n_y:
+                break
+            z_next_y = (geo.y_lo + (j + edge_y) * geo.dy - y0) * inv_y
+        if z_next_x == z_next:
+            i += step_x
+            if i < 0 or i >= geo.n_x:
+                break
+            z_next_x = (geo.x_lo + (i + edge_x) * geo.dx - x0) * inv_x
+    return n, state
 
 
 def _no_rows():
@@ -271,16 +261,13 @@ def _no_outputs():
                    np.zeros((1, 1)), np.zeros(1, np.uint8))
 
 
-_trace = _FOLLOW[TRACE, False]
-
-
 @numba.njit(cache=True, nogil=True)
 def trace(y0, x0, sy, sx, geo, k_lo, k_hi, cells, rows, out):
     """Cells entered by the ray ``(y0 + sy z, x0 + sx z)`` between the planes k_lo and k_hi
     (inclusive), in order; writes cell indices and chord lengths (um) into the buffers ``cells``
     (k, y, x, length; ``Z + Y + X`` entries each) and returns how many. ``rows`` and ``out`` are
     unused placeholders (:func:`_no_rows`, :func:`_no_outputs`), made once by the caller."""
-    n, _ = _trace(y0, x0, sy, sx, geo, k_lo, k_hi, cells, rows, 1.0, out, 0, 0)
+    n, _ = _follow(TRACE, False, y0, x0, sy, sx, geo, k_lo, k_hi, cells, rows, 1.0, out, 0, 0)
     return n
 
 
@@ -292,8 +279,8 @@ def _cell_buffers(geo):
 
 
 def _make_walk(mode, every_voxel):
-    """Every ray's walk for one ``mode`` (:func:`_make_follow`)."""
-    follow = _FOLLOW[mode, every_voxel]
+    """Every ray's walk for one ``mode`` (and ``every_voxel``), compiled for it alone: the two are
+    constants of the closure, so :func:`_follow` is inlined with them."""
 
     @numba.njit(parallel=True, cache=True, nogil=True)
     def walk(rays, geo, k_lo, k_hi, rows, intensity, n_parts, out):
@@ -327,8 +314,9 @@ def _make_walk(mode, every_voxel):
                             w_q = weight * sub_weight[v, u, q]
                             if w_q == 0.0:
                                 continue
-                            slot, state = follow(lens_y[t], lens_x[s], slope_y[v, u, q], slope_x[v, u, q], geo,
-                                                 k_lo, k_hi, cells, rows, w_q, out, slot, part)
+                            slot, state = _follow(mode, every_voxel, lens_y[t], lens_x[s], slope_y[v, u, q],
+                                                  slope_x[v, u, q], geo, k_lo, k_hi, cells, rows, w_q, out, slot,
+                                                  part)
                         if mode == COUNT:
                             counts[j] = slot
                         elif mode == STATES:

@@ -25,6 +25,8 @@ from napari_vlfe.device import mm
 from ._common import DOCS, machine
 
 TARGET_COMPUTE_MS = 100.0  # the issue's budget: the loop is camera-bound
+BUSY_TARGET_MS = 60.0  # issue 35: the computation's median beside one busy neighbour process
+_NEIGHBOUR = "while True:\n    pass"
 REPORT_PERIOD_S = 1e-3  # full-speed USB HID: one 64-byte interrupt report per 1 ms frame
 
 
@@ -113,6 +115,18 @@ def bench_closed_loop(docs=DOCS, iterations: int = 10, pip_dry_run: bool = True)
         truth = [_truth(world, result, k) for k in range(iterations)]
         runs[strategy] = (result, wall, truth, uploads)
         core.unloadAllDevices()
+    # S2 again beside one CPU-bound neighbour process (a shared machine), with the default threads
+    neighbour = subprocess.Popen([sys.executable, "-c", _NEIGHBOUR])
+    try:
+        time.sleep(0.5)  # running when the loop starts
+        core, slm, camera = mm.simulated_core(world)
+        busy = run_closed_loop(core, LoopSetup(setup.imaging, setup.illumination, grid, measured.calibration,
+                                               white=white, strategy="S2"), iterations)
+        core.unloadAllDevices()
+    finally:
+        neighbour.kill()
+        neighbour.wait()
+    busy_compute = [1000 * r.compute_s for r in busy.records[1:]]
 
     sections = []
     fig, axes = plt.subplots(1, 3, figsize=(15, 4.2))
@@ -205,7 +219,10 @@ closer estimate of N (the truth columns show by how much).
 
 Computation before the projection (reconstruct, register, mask, frame): median {statistics.median(compute):.1f} ms,
 at most {max(compute):.1f} ms against the target of {TARGET_COMPUTE_MS:g} ms: **{met}**. The first iteration also
-computes the focal-stack PSF and loads the numba kernels. The device stages are what the simulated pair
+computes the focal-stack PSF and loads the numba kernels. Beside one busy neighbour (a CPU-bound
+process started before the loop, default threads): median {statistics.median(busy_compute):.1f} ms, at most
+{max(busy_compute):.1f} ms, against the target of {BUSY_TARGET_MS:g} ms (median):
+**{'met' if statistics.median(busy_compute) <= BUSY_TARGET_MS else 'not met'}**. The device stages are what the simulated pair
 costs here: `project` is the virtual controller receiving and decoding the USB stream
 ({usb_reports:.0f} HID reports for the last pattern); a real DLPC900 takes at full-speed USB HID one 64-byte
 report per millisecond, about {usb_reports * REPORT_PERIOD_S:.1f} s per uploaded pattern (an estimate from the

@@ -62,6 +62,10 @@ def _beam_columns(v, geo, k_lo, k_hi, lens_y, lens_x, slope_y, slope_x, sub_weig
     cell_value = np.zeros(n_z * n_y * n_x)
     cell_stamp = np.full(n_z * n_y * n_x, -1, np.int64)
     touched_cells = np.empty(n_cells_max, np.int64)
+    # and each one's (k, j, i): recovering them from the flat index took three integer divisions
+    touched_k = np.empty(n_cells_max, np.int64)
+    touched_j = np.empty(n_cells_max, np.int64)
+    touched_i = np.empty(n_cells_max, np.int64)
     row_value = np.zeros(n_rows)
     row_stamp = np.full(n_rows, -1, np.int64)
     touched_rows = np.empty(n_rows, np.int64)
@@ -90,6 +94,9 @@ def _beam_columns(v, geo, k_lo, k_hi, lens_y, lens_x, slope_y, slope_x, sub_weig
                                 cell_stamp[flat] = column
                                 cell_value[flat] = 0.0
                                 touched_cells[n_touched] = flat
+                                touched_k[n_touched] = k
+                                touched_j[n_touched] = j
+                                touched_i[n_touched] = i
                                 n_touched += 1
                             cell_value[flat] += w_q * w * (math.exp(log_t) if log_t != 0.0 else 1.0)
                         row = row_of_voxel[k, j, i]
@@ -104,9 +111,7 @@ def _beam_columns(v, geo, k_lo, k_hi, lens_y, lens_x, slope_y, slope_x, sub_weig
                     value = cell_value[flat]
                     if value == 0.0:
                         continue
-                    k = flat // (n_y * n_x)
-                    j = (flat // n_x) % n_y
-                    i = flat % n_x
+                    k, j, i = touched_k[c], touched_j[c], touched_i[c]
                     for a in range(kernel_y.shape[0]):
                         jj = j + a - half_y
                         if jj < 0 or jj >= n_y or kernel_y[a] == 0.0:
@@ -127,7 +132,6 @@ def _beam_columns(v, geo, k_lo, k_hi, lens_y, lens_x, slope_y, slope_x, sub_weig
                 if n_rows_hit == 0:
                     continue
                 rows = touched_rows[:n_rows_hit]
-                rows.sort()
                 indices = _grow(indices, n_out + n_rows_hit)
                 data = _grow(data, n_out + n_rows_hit)
                 kept = 0
@@ -208,4 +212,7 @@ def beam_matrix(labels: np.ndarray, grid: VolumeGrid, rays: RayBundle, row_of_vo
     indices = np.concatenate([r[1] for r in parts]) if parts else np.zeros(0, np.int32)
     data = np.concatenate([r[2] for r in parts]) if parts else np.zeros(0, np.float32)
     indptr = indptr.astype(np.int32) if indptr[-1] < 2**31 else indptr
-    return sparse.csc_matrix((data, indices, indptr), shape=(n_rows, n_cols), copy=False)
+    matrix = sparse.csc_matrix((data, indices, indptr), shape=(n_rows, n_cols), copy=False)
+    matrix.has_sorted_indices = False
+    matrix.sort_indices()
+    return matrix

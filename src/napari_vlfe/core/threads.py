@@ -108,12 +108,13 @@ def busy_cpus() -> int:
 
 
 def _in_dask_worker() -> bool:
-    try:
-        from distributed import get_worker
-    except ImportError:
+    # a dask worker has imported distributed already: importing it only to ask cost 0.4 s, on
+    # the first mask of every session that never uses dask
+    distributed = sys.modules.get("distributed")
+    if distributed is None:
         return False
     try:
-        get_worker()
+        distributed.get_worker()
     except ValueError:
         return False
     return True

@@ -13,5 +13,6 @@ def test_closed_loop_benchmark_writes_its_tables_and_plot(tmp_path):
                     "## NWB records: the decision"):
         assert heading in text, heading
     assert "| reconstruct | computation |" in text and "| project | device |" in text
+    assert "Beside one busy neighbour" in text and "against the target of 60 ms (median)" in text
     assert "installed `ome-writers`" in text and "requires `numpy>=2`" in text
     assert (tmp_path / "closed_loop.png").stat().st_size > 10_000

@@ -30,11 +30,13 @@ voxel it sees is the walk's ``mode``:
 Rays whose direction lies outside the NA (``kx^2 + ky^2 > (NA/n)^2``, DESIGN.md) are not walked in
 any mode: they carry no light.
 
-One kernel serves all four, so the voxels B counts, the values it stores, the light the simulator
-deposits and the voxels the ray cast tests can never disagree. The ray cast also has a voxel-driven
-path for sparse labels (:mod:`~napari_vlfe.core.illumination.raycast`) that tests each labelled
-voxel's box against the rays that can reach it with the same chord rule; a test holds the two
-equal, and both against a brute-force reference written independently in the tests.
+One traversal (:func:`_follow`) serves all four, inlined into a walk compiled for each mode, so
+the voxels B counts, the values it stores, the light the simulator deposits and the voxels the ray
+cast tests can never disagree. The ray cast and B also have a voxel-driven path
+(:func:`walk_voxels`, the cheaper one wherever labels are a small part of the volume) that tests
+the labelled voxels' boxes against the rays that can reach them with the same slab rule, edges and
+chord threshold; tests hold the two equal, and both against a brute-force reference written
+independently in the tests.
 """
 
 from __future__ import annotations

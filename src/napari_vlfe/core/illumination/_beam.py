@@ -25,7 +25,16 @@ import numpy as np
 from scipy import ndimage, sparse
 
 from napari_vlfe.core.grid import VolumeGrid
-from napari_vlfe.core.illumination.traversal import STATES, _cell_buffers, _grow, grid_geometry, trace, walk_voxels
+from napari_vlfe.core.illumination.traversal import (
+    STATES,
+    _cell_buffers,
+    _grow,
+    _no_outputs,
+    _no_rows,
+    grid_geometry,
+    trace,
+    walk_voxels,
+)
 from napari_vlfe.core.optics.beams import beam_kernel, beam_sub_rays
 from napari_vlfe.core.optics.rays import RayBundle
 from napari_vlfe.core.progress import ProgressCallback, report
@@ -36,9 +45,10 @@ FLOAT32_TINY = float(np.finfo(np.float32).tiny)
 
 @numba.njit(cache=True, nogil=True)
 def _beam_columns(v, geo, k_lo, k_hi, lens_y, lens_x, slope_y, slope_x, sub_weight, pupil, row_of_voxel,
-                  log_alpha, near, kernel_y, kernel_x, candidate, capacity):
+                  log_alpha, near, kernel_y, kernel_x, no_rows, no_outputs, candidate, capacity):
     """The columns of direction row v (U x T x S rays, in mask order): counts, row indices and
-    values (float32) of each, in column order with rows ascending."""
+    values (float32) of each, in column order, each column's rows in the order the beam first met
+    them (:func:`beam_matrix` sorts them once, for all columns)."""
     n_u = slope_y.shape[1]
     n_q = slope_y.shape[2]
     n_t = lens_y.shape[0]
@@ -53,10 +63,6 @@ def _beam_columns(v, geo, k_lo, k_hi, lens_y, lens_x, slope_y, slope_x, sub_weig
     n_out = 0
     cells = _cell_buffers(geo)
     out_k, out_y, out_x, out_len = cells
-    # what the traversal's other modes would read and write: unused when it only lists cells
-    no_rows = (row_of_voxel, log_alpha, np.zeros(1, np.uint8))
-    no_outputs = (np.zeros(1, np.int64), np.zeros(1, np.int64), np.zeros(1, np.int32), np.zeros(1), np.zeros((1, 1)),
-                  np.zeros(1, np.uint8))
     n_cells_max = n_q * out_k.shape[0]
     # scratch: the beam's light per cell (flat index) and per row, with the ray that last wrote it
     cell_value = np.zeros(n_z * n_y * n_x)
@@ -189,7 +195,9 @@ def beam_matrix(labels: np.ndarray, grid: VolumeGrid, rays: RayBundle, row_of_vo
     pupil = rays.pupil().astype(np.uint8)
     args = (grid_geometry(grid), int(k_lo), int(k_hi), lens_y, lens_x, np.ascontiguousarray(slope_y),
             np.ascontiguousarray(slope_x), np.ascontiguousarray(weight), pupil, row_of_voxel,
-            np.ascontiguousarray(log_alpha, np.float64), near, kernel_y, kernel_x)
+            np.ascontiguousarray(log_alpha, np.float64), near, kernel_y, kernel_x,
+            # what the traversal's other modes would read and write: unused when it only lists cells
+            _no_rows(), _no_outputs())
     # a first guess of each direction row's entries: a few per labelled voxel and ray that can see it
     capacity = int(min(2**28, max(1024, 4 * n_rows * rays.n_directions)))
     per_v: list = [None] * n_v

@@ -134,12 +134,29 @@ class _Operator:
                                     np.ascontiguousarray(target, dtype=np.float64), out)
         return out, math.sqrt(total)
 
-    def clipped_step(self, y, weight, start, scale=1.0) -> tuple[np.ndarray, np.ndarray]:
-        """``(step, clip(start + scale * step, 0, 1))`` with ``step = weight * B^T y``."""
+    def clipped_step(self, y, weight, start) -> tuple[np.ndarray, np.ndarray]:
+        """``(step, clip(start + step, 0, 1))`` with ``step = weight * B^T y``."""
         step, out = np.empty(self.shape[1]), np.empty(self.shape[1])
-        _clipped_adjoint_step(*self.adjoint, np.ascontiguousarray(y, dtype=np.float64), weight, start, float(scale),
-                              step, out)
+        _clipped_adjoint_step(*self.adjoint, np.ascontiguousarray(y, dtype=np.float64), weight, start, 1.0, step, out)
         return step, out
+
+
+def _forward_misfit(op, x, target) -> tuple[np.ndarray, float]:
+    """``(B x, ||B x - target||)``: one fused pass in memory, the operator's product otherwise
+    (blocked B, :mod:`.blocked`)."""
+    if isinstance(op, _Operator):
+        return op.matvec_misfit(x, target)
+    product = op.matvec(x)
+    return product, _norm(product - target)
+
+
+def _projected_step(op, y, weight, start) -> tuple[np.ndarray, np.ndarray]:
+    """``(step, clip(start + step, 0, 1))`` with ``step = weight * B^T y``: one fused pass in
+    memory, the operator's adjoint product otherwise."""
+    if isinstance(op, _Operator):
+        return op.clipped_step(y, weight, start)
+    step = weight * op.rmatvec(y)
+    return step, _clipped_step(start, 1.0, step, np.empty_like(start))
 
 
 def _norm(a: np.ndarray) -> float:
@@ -326,32 +343,21 @@ def sart(
     inv_col = _safe_inverse(problem.col_sums, relaxation)
     result = SolverResult(r_full, 0)
     start = time.perf_counter()
-    fused = op if isinstance(op, _Operator) else None  # in memory: the fused passes
-    Br, norm = fused.matvec_misfit(r, v) if fused is not None else (op.matvec(r), math.nan)
+    Br, norm = _forward_misfit(op, r, v)
     residual = v - Br
-    norm = norm if fused is not None else _norm(residual)
     result.residuals.append(norm)
     result.times_s.append(0.0)
     for k in range(int(n_iter)):
         scale = 1.0
-        if fused is not None:
-            # the adjoint product, the column weights and the clipped step in one pass
-            step, r_next = fused.clipped_step(residual * inv_row, inv_col, r)
-        else:
-            step = inv_col * op.rmatvec(residual * inv_row)
-            r_next = np.clip(r + step, 0.0, 1.0)
+        # the adjoint product, the column weights and the clipped step (one pass in memory)
+        step, r_next = _projected_step(op, residual * inv_row, inv_col, r)
         while True:
-            if fused is not None:
-                B_next, norm_next = fused.matvec_misfit(r_next, v)
-                residual_next = v - B_next
-            else:
-                residual_next = v - op.matvec(r_next)
-                norm_next = _norm(residual_next)
+            B_next, norm_next = _forward_misfit(op, r_next, v)
+            residual_next = v - B_next
             if not monotone or norm_next <= norm or scale <= 1.0 / 64:
                 break
             scale *= 0.5
-            r_next = (_clipped_step(r, scale, step, np.empty_like(r)) if fused is not None
-                      else np.clip(r + scale * step, 0.0, 1.0))
+            r_next = _clipped_step(r, scale, step, np.empty_like(r))
         if monotone and norm_next > norm:
             # no SART step lowers the plain residual: SART's direction is not its descent direction
             # here, which is no proof of an optimum (the projected gradient below says how far)
@@ -441,7 +447,6 @@ def projected_fista(
     r = r_full[active].copy()
     r_full = r_full.copy()
     r_full[only_n] = 0.0
-    fused = op if isinstance(op, _Operator) else None  # in memory: the fused passes
     Br_r = op.matvec(r)
     z, Bz = r.copy(), Br_r.copy()
     momentum = 1.0
@@ -453,14 +458,9 @@ def projected_fista(
         # monotone FISTA (Beck & Teboulle 2009, MFISTA): the projected step from z is taken only if
         # it lowers the residual; the momentum still uses it, and is dropped when it overshoots
         # (adaptive restart, O'Donoghue & Candes 2015)
-        if fused is not None:
-            # the gradient, the step and the projection in one pass; the product and its misfit in another
-            _, trial = fused.clipped_step(Bz - v, minus_step, z)
-            B_trial, norm_trial = fused.matvec_misfit(trial, v)
-        else:
-            trial = np.clip(z - step * op.rmatvec(Bz - v), 0.0, 1.0)
-            B_trial = op.matvec(trial)
-            norm_trial = _norm(B_trial - v)
+        # the gradient, the step and the projection; the product and its misfit (a pass each in memory)
+        _, trial = _projected_step(op, Bz - v, minus_step, z)
+        B_trial, norm_trial = _forward_misfit(op, trial, v)
         if norm_trial <= norm:
             r_next, B_next, norm_next = trial, B_trial, norm_trial
         else:
@@ -468,8 +468,7 @@ def projected_fista(
         momentum_next = 0.5 * (1 + math.sqrt(1 + 4 * momentum * momentum))
         # B is linear: B z follows from the products already made
         a, b = momentum / momentum_next, (momentum - 1) / momentum_next
-        z = _momentum(r_next, trial, r, a, b, np.empty_like(r)) if fused is not None else (
-            r_next + a * (trial - r_next) + b * (r_next - r))
+        z = _momentum(r_next, trial, r, a, b, np.empty_like(r))
         Bz = B_next + a * (B_trial - B_next) + b * (B_next - Br_r)
         if norm_trial > norm:
             z, Bz, momentum_next = r_next.copy(), B_next.copy(), 1.0

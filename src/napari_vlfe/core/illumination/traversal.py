@@ -164,9 +164,9 @@ def _follow(mode, every_voxel, y0, x0, sy, sx, geo, k_lo, k_hi, cells, rows, w_q
     cells and their chords (um) into ``cells`` (k, y, x, length; ``Z + Y + X`` entries each); the
     other modes act on the cells the ray sees (a row in ``rows``) with the log transmission
     accumulated before each, stopping at an opaque one, and at the first cell after which the
-    ray's state can no longer change (STATES). Returns ``(entries, state)``: cells written (TRACE), B's entries
-    counted or written from ``slot`` (COUNT, FILL; returned as the next slot), or the ray's
-    state bits (STATES)."""
+    ray's state can no longer change (STATES). Returns ``(entries, state)``: cells written
+    (TRACE), B's entries counted or written from ``slot`` (COUNT, FILL; returned as the next
+    slot), or the ray's state bits (STATES)."""
     row_of_voxel, log_alpha, row_class = rows
     counts, indptr, indices, data, deposit, states = out
     n = slot
@@ -255,10 +255,12 @@ def _follow(mode, every_voxel, y0, x0, sy, sx, geo, k_lo, k_hi, cells, rows, w_q
 
 
 def _no_rows():
+    """Rows for a walk that reads none (TRACE, or every voxel its own row): placeholders."""
     return Rows(np.full((1, 1, 1), -1, np.int32), _placeholder(), _placeholder(np.uint8))
 
 
 def _no_outputs():
+    """Outputs for a walk that writes none of them (TRACE): placeholders."""
     return Outputs(_placeholder(np.int64), _placeholder(np.int64), _placeholder(np.int32), _placeholder(),
                    np.zeros((1, 1)), np.zeros(1, np.uint8))
 
@@ -413,7 +415,7 @@ def walk_rays(mode: int, grid: VolumeGrid, lens_y_um, lens_x_um, slope_y, slope_
                   _placeholder() if data is None else data,
                   np.zeros((n_parts if mode == DEPOSIT else 1, max(1, n_rows_out))),
                   np.zeros(n_rays if mode == STATES else 1, np.uint8))
-    rows = Rows(np.full((1, 1, 1), -1, np.int32) if every_voxel else row_of_voxel,
+    rows = Rows(_no_rows().row_of_voxel if every_voxel else row_of_voxel,
                 np.ascontiguousarray(log_alpha, dtype=np.float64),
                 _placeholder(np.uint8) if row_class is None else np.ascontiguousarray(row_class, dtype=np.uint8))
     if k_hi >= k_lo and min(grid.shape) > 0:
@@ -446,8 +448,7 @@ def _reachable_range(lo, hi, zl, zh, slope, first, n, inv_pitch):
     """The lenslets (a..b along one axis: n of them from ``first``, 1 / inv_pitch apart) whose ray of
     this slope can reach [lo, hi] at some depth in [zl, zh]: its lateral sweep over the depths,
     ``[x + slope zl, x + slope zh]`` sorted by the slope's sign, overlaps the interval (a hair
-    wider: the slab test decides). Scalars only: an array argument costs reference counts a call,
-    in the kernels' innermost loops."""
+    wider: the slab test decides)."""
     s_lo, s_hi = (slope, 0.0) if slope < 0 else (0.0, slope)
     lo_i = (lo - (s_hi * zh + s_lo * zl) - first) * inv_pitch
     hi_i = (hi - (s_hi * zl + s_lo * zh) - first) * inv_pitch
@@ -491,7 +492,7 @@ def _grow(array, needed):
 @numba.njit(cache=True, nogil=True)
 def _voxel_states(vu0, vu1, boxes, box_class, rays, geo, states):
     """The ray states of the directions vu0 <= vu < vu1 (serially: threads take ranges), from boxes
-    that each lie inside one class (:func:`label_boxes`): a ray enters a class where it first enters
+    that each lie inside one class (:func:`_label_boxes`): a ray enters a class where it first enters
     one of its boxes, so its first E and N depths are minima over the boxes it enters (boxes may
     overlap). Written into ``states``."""
     lens_y, lens_x, slope_y, slope_x, _, pupil = rays
@@ -691,8 +692,7 @@ def _voxel_fill(vu0, vu1, runs, log_alpha, rays, geo, counts, indices, data):
 
 @numba.njit(cache=True, nogil=True)
 def _all_of_class(labels, k0, k1, j0, j1, i0, i1, c):
-    """Whether every voxel of the block [k0..k1] x [j0..j1] x [i0..i1] has class c (plain loops:
-    an array expression here took numba 3.9 s to compile, most of a first mask on an empty cache)."""
+    """Whether every voxel of the block [k0..k1] x [j0..j1] x [i0..i1] has class c."""
     for k in range(k0, k1 + 1):
         for j in range(j0, j1 + 1):
             for i in range(i0, i1 + 1):
@@ -791,9 +791,9 @@ def walk_voxels(mode: int, grid: VolumeGrid, lens_y_um, lens_x_um, slope_y, slop
     ray walk. STATES needs only the depth where a ray first enters each class: it tests boxes that
     each lie inside one class and together cover it (:func:`_label_boxes`, grown along x, y and z:
     about a third as many as the runs in a dense scene), the first entry being the minimum over the
-    boxes a ray enters. FILL finds the pairs once per direction (one search, no count pass), groups them by ray,
-    orders each ray's voxels by the depth it enters them and applies the same transmissions. Rows
-    are the labelled voxels in C order (``np.flatnonzero``). The cost grows with the runs x
+    boxes a ray enters. FILL finds the pairs once per direction (one search, no count pass) in the
+    order each ray enters its voxels (:func:`_direction_pairs`), carrying the same transmissions,
+    then groups them by ray. Rows are the labelled voxels in C order (``np.flatnonzero``). The cost grows with the runs x
     directions and the pairs found, not with rays x planes. Directions are split into contiguous
     ranges over ``threads`` threads (default: numba's thread count for this thread).
 
@@ -839,8 +839,8 @@ def walk_voxels(mode: int, grid: VolumeGrid, lens_y_um, lens_x_um, slope_y, slop
         runs = Runs(i0, i1, row0, first_of_line.astype(np.int64), edges(k, k, j, j, i0, i1))
         log_alpha = np.ascontiguousarray(log_alpha, np.float64)
     n_threads = max(1, int(threads if threads is not None else numba.get_num_threads()))
-    # a few ranges per thread, so a thread that finishes early takes another
-    # oblique directions cross more cells per plane: their share of the work is larger
+    # a few ranges per thread, so a thread that finishes early takes another, split by their work:
+    # oblique directions cross more cells per plane
     dz, dy, dx = grid.spacing_um
     work = 1.0 + dz * (np.abs(slope_y) / dy + np.abs(slope_x) / dx)
     ranges = _direction_ranges(rays.pupil, 4 * n_threads if n_threads > 1 else 1, work)

@@ -126,21 +126,36 @@ def layer_grid(layer):
 
 
 def session_layers(folder) -> list[LayerData]:
-    """The layers of a saved session folder: the z-stack, the E/N/O labels (coloured, with the set-up
-    and lenslet grid) and every mask."""
+    """The layers of a saved session folder: the raw frame (on its lenslet calibration), the z-stack,
+    the E/N/O labels (coloured, with the set-up and lenslet grid) and every mask, named after the
+    session's source as the steps name them ("z-stack [GUV]"). The masks' DMD images are computed
+    here: call it off the GUI thread (seconds for several masks)."""
     from napari_vlfe.core.io.session import load_session
 
     session = load_session(folder)
+    source = session.source
+    tag = f" [{source}]" if source else ""
+    shared = {"source": source} if source else {}
     layers = []
+    if session.raw is not None and session.setup is not None:
+        data, kwargs, kind = raw_layer(session.raw, session.setup, source or "raw frame")
+        if session.lenslet_grid is not None:
+            spacing = session.setup.imaging.lateral_sample_spacing_um  # d = m / M
+            kwargs = {**kwargs, **raw_affine_kwargs(session.lenslet_grid, spacing)}
+            kwargs["metadata"][META]["lenslet_grid"] = session.lenslet_grid
+        kwargs["contrast_limits"] = contrast_range(data)
+        layers.append((data, kwargs, kind))
     if session.zstack is not None:
-        layers.append((session.zstack, {"name": "z-stack", **session.grid.napari_kwargs(),
+        layers.append((session.zstack, {"name": f"z-stack{tag}", **session.grid.napari_kwargs(),
                                         "contrast_limits": contrast_range(session.zstack),
-                                        "metadata": {META: {"grid": session.grid, "kind": "z-stack"}}}, "image"))
+                                        "metadata": {META: {"grid": session.grid, "kind": "z-stack", **shared}}},
+                       "image"))
     if session.labels is not None:
-        layers.append((session.labels, class_labels_kwargs(session.grid, setup=session.setup,
-                                                           lenslet_grid=session.lenslet_grid), "labels"))
+        layers.append((session.labels, class_labels_kwargs(session.grid, f"E/N/O labels{tag}", setup=session.setup,
+                                                           lenslet_grid=session.lenslet_grid, **shared), "labels"))
     for name, (mask, rays) in session.masks.items():
-        layers.append(mask_layer(mask, rays, name))
+        rounding = session.mask_rounding.get(name, "nearest")
+        layers.append(mask_layer(mask, rays, name, rounding=rounding, **shared))
     if not layers and session.setup is not None:
         raise ValueError(f"the session in {Path(folder)} holds a set-up only, no volume, labels or masks to show")
     return layers

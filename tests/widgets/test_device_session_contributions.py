@@ -157,10 +157,14 @@ def test_dock_grey_mask_on_one_trigger_kept_on_the_controller_and_idle_on_close(
 
 
 @pytest.mark.slow
-def test_session_save_and_reopen(viewer, tmp_path, mask_layer, microspheres):
+def test_session_save_and_reopen(viewer, qtbot, wait_for, tmp_path, mask_layer, microspheres):
+    """Save and Open run in workers (their buttons disabled meanwhile); the reopened session keeps
+    the source's names, the raw frame on its lenslet calibration (step 1 decodes it again without a
+    white frame) and each mask's rounding on the mirrors (a dose mask's "down" keeps its budgets)."""
     from napari_vlfe.widgets._annotation import make_class_layer
 
     grid = microspheres[1].metadata[META]["grid"]
+    raw = microspheres[0]
     volume = np.random.default_rng(1).random(grid.shape).astype(np.float32)
     viewer.add_image(volume, name="z-stack [x]", **grid.napari_kwargs(),
                      metadata={META: {"grid": grid, "kind": "z-stack", "source": "x"}})
@@ -168,23 +172,32 @@ def test_session_save_and_reopen(viewer, tmp_path, mask_layer, microspheres):
     data = np.array(labels.data)
     data[2:4, 5:8, 5:8] = 1
     labels.data = data
+    mask_layer.metadata = {**mask_layer.metadata, META: {**mask_layer.metadata[META], "rounding": "down"}}
     widget = SessionWidget(viewer)
     widget.folder.value = tmp_path / "session"
     assert widget.save() is not None
+    assert not widget.run_button.enabled and not widget.open_button.enabled
+    assert widget.save() is None  # one worker at a time
+    wait_for(qtbot, widget)
+    assert widget.status.value.startswith("saved") and widget.run_button.enabled
     reopened = SessionWidget(viewer)
     reopened.folder.value = tmp_path / "session"
     viewer.layers.clear()
-    layers = reopened.open()
-    assert {layer.name for layer in layers} == {"z-stack", "E/N/O labels", "mask S2"}
-    assert np.array_equal(viewer.layers["E/N/O labels"].data, data)
-    assert np.array_equal(viewer.layers["z-stack"].data, volume)  # the labels' volume comes back too
-    assert tuple(viewer.layers["z-stack"].scale) == pytest.approx(grid.spacing_um)
+    assert reopened.open() is not None
+    wait_for(qtbot, reopened)
+    names = {layer.name for layer in reopened.opened}
+    assert names == {"x", "z-stack [x]", "E/N/O labels [x]", "mask S2"}, names
+    assert np.array_equal(viewer.layers["E/N/O labels [x]"].data, data)
+    assert np.array_equal(viewer.layers["z-stack [x]"].data, volume)  # the labels' volume comes back too
+    assert tuple(viewer.layers["z-stack [x]"].scale) == pytest.approx(grid.spacing_um)
+    assert np.array_equal(viewer.layers["x"].data, raw.data)
     assert viewer.layers["mask S2"].data.shape == mask_layer.data.shape  # the DMD image again
     assert viewer.layers["mask S2"].metadata[META]["mask"].shape == mask_layer.metadata[META]["mask"].shape
+    assert viewer.layers["mask S2"].metadata[META]["rounding"] == "down"
     # napari can open the folder through the plugin's reader too
     opened = viewer.open(str(tmp_path / "session"), plugin="napari-vlfe")
-    assert len(opened) == 3
-    assert len(viewer.open(str(tmp_path / "session" / "session.json"), plugin=None)) == 3  # File > Open
+    assert len(opened) == 4
+    assert len(viewer.open(str(tmp_path / "session" / "session.json"), plugin=None)) == 4  # File > Open
 
 
 def test_sample_data_and_writers(viewer, tmp_path, mask_layer):

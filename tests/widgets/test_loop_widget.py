@@ -20,7 +20,15 @@ def test_loop_tab_calibrates_runs_and_saves(make_napari_viewer, qtbot, wait_for,
     dock.run_button.clicked.emit()  # before T: a message, no worker
     assert "calibrate T first" in dock.status.value
     dock.calibrate_button.clicked.emit()
+    # one calibration at a time (issue 33: two clicks ran two workers on one core, and reported the
+    # mixed-up result of both): while it runs, the buttons are disabled and a second start is refused
+    assert not dock.calibrate_button.enabled and not dock.run_button.enabled and not dock.save_button.enabled
+    first = dock.worker
+    dock.calibrate_button.clicked.emit()
+    dock.run_button.clicked.emit()
+    assert dock.worker is first
     wait_for(qtbot, dock, timeout=PATIENCE_MS)
+    assert dock.calibrate_button.enabled and dock.run_button.enabled
     assert dock.calibration is not None and dock.calibration_info.value.startswith("T: 45 patterns")
     assert "camera-bound" in dock.calibration_info.tooltip
     dock.iterations.value = 3
@@ -28,8 +36,14 @@ def test_loop_tab_calibrates_runs_and_saves(make_napari_viewer, qtbot, wait_for,
     dock.run_button.clicked.emit()
     wait_for(qtbot, dock, timeout=PATIENCE_MS)
     assert dock.status.value.startswith("3 patterns; E/N measured") and "ms compute" in dock.status.value
-    zstacks = viewer.layers["loop: z-stack under the masks"]
-    labels = viewer.layers["loop: E/N/O followed"]
+    # the loop's layers come from the simulated devices' world: in a viewer of their own, never over
+    # the user's sample, with their axes named and in their units
+    assert not any(layer.name.startswith("loop:") for layer in viewer.layers)
+    window = dock.loop_viewer
+    zstacks = window.layers["loop: z-stack under the masks"]
+    labels = window.layers["loop: E/N/O followed"]
+    assert tuple(window.dims.axis_labels) == ("t", "z", "y", "x") == tuple(zstacks.axis_labels)
+    assert str(zstacks.units[0]) == "second"
     grid = dock.last.grid
     assert zstacks.data.shape == (3, *grid.shape) and labels.data.shape == zstacks.data.shape
     np.testing.assert_allclose(zstacks.scale[1:], grid.spacing_um)
@@ -38,12 +52,21 @@ def test_loop_tab_calibrates_runs_and_saves(make_napari_viewer, qtbot, wait_for,
     # the labels line up with the volume in the window's world coordinates: same extent on every axis
     np.testing.assert_allclose(zstacks.extent.world, labels.extent.world)
     dock.session_folder.value = tmp_path / "session"
-    dock.save_button.clicked.emit()
+    dock.save_button.clicked.emit()  # in a worker: the window stays responsive while it writes
+    assert not dock.save_button.enabled
+    wait_for(qtbot, dock, timeout=PATIENCE_MS)
+    assert dock.status.value.startswith("saved") and dock.save_button.enabled
     assert (tmp_path / "session" / "loop.json").is_file()
     with NWBHDF5IO(str(tmp_path / "session.nwb"), "r") as io:
         assert len(io.read().intervals["photostimulation"]) == 3
     screenshot = viewer.screenshot(canvas_only=False)
     assert screenshot.shape[0] > 100
+    # the loop's own viewer closed (napari's fixture counts the viewers left open); hidden first:
+    # closing a shown second viewer with 4D image + labels segfaults Mesa's llvmpipe here (a bare
+    # napari script does the same, without the plugin)
+    window.window._qt_window.hide()
+    qtbot.wait(100)
+    window.close()
 
 
 def test_pymmcore_widgets_dock_against_the_simulated_core(make_napari_viewer, qtbot, loop_world):

@@ -299,7 +299,7 @@ def test_session_with_an_empty_folder_field_saves_nothing(viewer, tmp_path, monk
     assert widget.save() is None
     assert "session folder: empty" in widget.status.value
     assert list(tmp_path.iterdir()) == []
-    assert widget.open() == []
+    assert widget.open() is None
     assert "session folder: empty" in widget.status.value
 
 
@@ -399,7 +399,7 @@ def test_a_flood_of_progress_reports_shows_the_newest_without_nesting(viewer, qt
     depths = []
     widget.progress_bar.changed.connect(lambda *_: depths.append(len(traceback.extract_stack())))
     widget._start()
-    qtbot.waitUntil(lambda: widget.progress_bar.label == "report 300", timeout=PATIENCE_MS)
+    qtbot.waitUntil(lambda: widget.progress_line.value == "report 300", timeout=PATIENCE_MS)
     assert widget.progress_bar.value == 300
     widget.gate.set()
     wait_for(qtbot, widget)
@@ -445,3 +445,49 @@ def test_calibration_with_a_saved_lenslet_grid_needs_no_white_frame(viewer, qtbo
     assert widget.status.value.startswith("saved grid lenslet_grid.json: pitch 15.3")
     lightfield = raw.metadata[META]["lightfield"]
     assert lightfield.data.shape == (15, 15, 28, 28) and np.isfinite(lightfield.data).all()
+
+
+def test_a_picker_keeps_the_users_choice_and_never_falls_back_to_a_ground_truth(viewer):
+    """Step 3's z-stack picker (issue 33): before a pick it follows the newest z-stack; a layer the
+    user picked stays picked while others come and go; when the picked one goes, the newest z-stack
+    takes its place, and with none left the picker is empty: never the ground truth, which it offers
+    but does not choose (after any removal it fell back to its first choice, the ground truth)."""
+    from napari_vlfe.widgets._annotation import AnnotationWidget
+
+    volume = np.zeros((4, 8, 8), np.float32)
+    truth = viewer.add_image(volume, name="ground truth", metadata={META: {"kind": "ground truth"}})
+    first = viewer.add_image(volume, name="z-stack A")
+    widget = AnnotationWidget(viewer)
+    picker = widget.volume_layer
+    assert picker.value is first and truth in list(picker.choices)
+    second = viewer.add_image(volume, name="z-stack B")
+    assert picker.value is second  # no pick yet: the default follows the work
+    picker.native.setCurrentIndex(picker.native.findText("z-stack A"))  # the user's pick, in the box
+    assert picker.value is first
+    third = viewer.add_image(volume, name="z-stack C")
+    viewer.add_points(np.zeros((1, 3)), name="points")  # a layer of another kind comes and goes
+    viewer.layers.remove("points")
+    viewer.layers.remove(second)
+    assert picker.value is first
+    viewer.layers.remove(first)  # the picked layer gone: the newest z-stack
+    assert picker.value is third
+    viewer.add_image(volume, name="z-stack D")
+    assert picker.value.name == "z-stack D"  # its replacement was no pick of the user's: follows again
+    viewer.layers.remove("z-stack D")
+    viewer.layers.remove(third)
+    assert picker.value is None and "ground truth" in viewer.layers  # empty, not the ground truth
+    assert widget._start() is None and "choose" in widget.status.value
+
+
+def test_the_comparison_plot_is_drawn_off_the_gui_thread_and_marks_infinite_contrast():
+    """The plot is pixels made without Qt (a worker may draw it); S2's infinite contrast is a
+    triangle on the top edge, not a point at an arbitrary 1e4."""
+    from types import SimpleNamespace
+
+    from napari_vlfe.widgets._masks import compare_plot
+
+    curve = [("S1", 0.01, SimpleNamespace(contrast=3.0)), ("S2", 0.012, SimpleNamespace(contrast=float("inf"))),
+             ("SART-10", 0.2, SimpleNamespace(contrast=40.0))]
+    picture = compare_plot(curve, 300, 240)
+    assert picture.shape == (240, 300, 4) and picture.dtype == np.uint8
+    assert len(np.unique(picture.reshape(-1, 4), axis=0)) > 10  # drawn, not blank

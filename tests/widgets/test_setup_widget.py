@@ -43,3 +43,17 @@ def test_load_with_an_empty_field_says_what_is_missing(make_napari_viewer, tmp_p
     widget.load()
     assert "choose a set-up file first" in widget.status.value
     assert widget.pitch_um.value == before
+
+
+def test_save_with_an_empty_field_names_the_field(make_napari_viewer, tmp_path, monkeypatch):
+    """Save with its field empty wrote to the working folder's name ('[Errno 21] Is a directory')."""
+    monkeypatch.chdir(tmp_path)
+    viewer = make_napari_viewer()
+    widget = OpticalSetupWidget(viewer)
+    widget.save_path.value = ""
+    widget.save()
+    assert widget.status.value.startswith("save to: ") and "Errno" not in widget.status.value
+    assert list(tmp_path.iterdir()) == []
+    widget.save_path.value = tmp_path / "mine.json"
+    widget.save()
+    assert (tmp_path / "mine.json").is_file() and "saved" in widget.status.value

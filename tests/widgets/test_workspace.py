@@ -36,7 +36,16 @@ def _workspace(viewer, qtbot) -> Workspace:
 
 def _press(qtbot, step, button="run_button", timeout=PATIENCE_MS):
     """Click a step's button as a user does, and wait while it computes."""
+    before = step.worker
     getattr(step, button).native.click()
+    if step.worker is not before and step.busy:
+        # a double click (issue 33): one worker per step; the button is disabled and a second start
+        # past it (the step's own entry point) is refused while the first runs
+        first = step.worker
+        assert not getattr(step, button).enabled
+        getattr(step, button).native.click()
+        step._start()
+        assert step.worker is first
     if button == "run_button" and step.worker is not None:
         qtbot.waitUntil(lambda: not step.cancel_button.enabled, timeout=timeout)
         qtbot.wait(50)
@@ -89,6 +98,58 @@ def _screenshot(viewer, name, tmp_path):
     return target
 
 
+def _clipped_fields(workspace, qtbot, key: str) -> list[str]:
+    """The fields of a tab whose value a user cannot read at the dock's width: a field (spin box,
+    combo box, path, check box) that sticks out of the tab's visible area, or whose text box is
+    narrower than the text it holds (a spin box's value, a check box's text; a path field at least
+    its minimum, a combo box at least eight characters: those elide by design)."""
+    from magicgui.widgets import CheckBox, ComboBox, FileEdit, FloatSpinBox, LineEdit, SpinBox
+    from qtpy.QtCore import QPoint
+
+    from napari_vlfe.widgets._workspace import PATH_FIELD_MIN_PX
+
+    workspace.show_step(key)
+    qtbot.wait(50)
+    index = [k for k, *_ in TABS].index(key)
+    viewport = workspace.tabs.widget(index).viewport()
+    clipped = []
+    for widget in workspace.steps[key]:
+        if not isinstance(widget, (CheckBox, ComboBox, FileEdit, FloatSpinBox, LineEdit, SpinBox)) or not widget.visible:
+            continue
+        native = widget.line_edit.native if isinstance(widget, FileEdit) else widget.native
+        left = native.mapTo(viewport, QPoint(0, 0)).x()
+        if left < 0 or left + native.width() > viewport.width() + 1:
+            clipped.append(f"{key}.{widget.label}: {left}..{left + native.width()} px of {viewport.width()}")
+            continue
+        metrics = native.fontMetrics()
+        if isinstance(widget, (FloatSpinBox, SpinBox)):
+            text = native.lineEdit().text()
+            need, have = metrics.horizontalAdvance(text), native.lineEdit().width()
+        elif isinstance(widget, CheckBox):
+            need, have = metrics.horizontalAdvance(native.text()) + 20, native.width()
+        elif isinstance(widget, FileEdit):
+            need, have = PATH_FIELD_MIN_PX, native.width()
+        elif isinstance(widget, ComboBox):
+            need, have = metrics.horizontalAdvance("x" * 8), native.width()
+        else:
+            need, have = metrics.horizontalAdvance("x" * 8), native.width()
+        if have < need:
+            clipped.append(f"{key}.{widget.label}: {have} px for {need} px")
+    return clipped
+
+
+def _tabs_in_reach(workspace) -> list[str]:
+    """Tab buttons whose title does not fit in them, or that lie outside the dock."""
+    bad = []
+    for index in range(workspace.tabs.count()):
+        button = workspace.tabs.tabButton(index)
+        right = button.mapTo(workspace, button.rect().topRight()).x()
+        if (not button.isVisible() or right > workspace.width()
+                or button.fontMetrics().horizontalAdvance(button.text()) > button.width()):
+            bad.append(button.text())
+    return bad
+
+
 def _end_to_end(viewer, qtbot, tmp_path, open_sample, in_focus: bool):
     from napari.utils.notifications import notification_manager
 
@@ -105,6 +166,8 @@ def _end_to_end(viewer, qtbot, tmp_path, open_sample, in_focus: bool):
     assert setup.pitch_um.value == side.microlens_array.pitch_um
     _press(qtbot, calibration)
     assert calibration.status.value.endswith("done") and "pitch" in calibration.status.value
+    # every value readable after a run (the progress text used to widen the form's labels)
+    assert _clipped_fields(workspace, qtbot, "calibration") == []
 
     reconstruction = workspace.show_step("reconstruction")
     assert reconstruction.lightfield_layer.value is raw
@@ -112,6 +175,7 @@ def _end_to_end(viewer, qtbot, tmp_path, open_sample, in_focus: bool):
     assert depths is not None and len(depths) > 2  # the optics' planes, not 0 / 0 / 0
     _press(qtbot, reconstruction)
     assert reconstruction.status.value.endswith("done")
+    assert _clipped_fields(workspace, qtbot, "reconstruction") == []
     zstack = _newest(viewer, "z-stack")
     assert viewer.dims.axis_labels == ("z", "y", "x")
     z_low, z_high = np.asarray(zstack.extent.world)[:, 0]
@@ -164,6 +228,8 @@ def _end_to_end(viewer, qtbot, tmp_path, open_sample, in_focus: bool):
     assert mask_step.labels_layer.value is classes
     _press(qtbot, mask_step)
     assert mask_step.status.value.endswith("done"), mask_step.status.value
+    assert _clipped_fields(workspace, qtbot, "mask") == [] and _clipped_fields(workspace, qtbot, "annotation") == []
+    mask_step = workspace.show_step("mask")
     dmd = _newest(viewer, "DMD image")
     assert dmd.ndim == 2 and dmd.metadata[META]["mask"].ndim == 4  # the DMD image, the 4D mask behind it
     assert mask_step._canvas is None  # the comparison plot is opt-in
@@ -238,6 +304,9 @@ def test_one_dock_with_every_step_and_menu_entries_that_focus_a_tab(shown_viewer
     docks = [d for d in viewer.window._qt_window.findChildren(QDockWidget) if "napari-vlfe" in d.windowTitle()]
     assert len(docks) == 1
     assert _canvas_fraction(viewer) >= 0.6
+    assert _tabs_in_reach(workspace) == []  # every tab one click away: no scroll arrows
+    clipped = [field for key, *_ in TABS for field in _clipped_fields(workspace, qtbot, key)]
+    assert clipped == [], clipped
 
 
 def test_every_control_has_a_tooltip_with_its_unit_or_range(shown_viewer, qtbot):

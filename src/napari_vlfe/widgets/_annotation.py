@@ -76,7 +76,7 @@ class AnnotationWidget(StepWidget):
                                                  "layer (cellpose, stardist, manual) on the z-stack's grid.")
         self.click_class = describe(ComboBox(label="a click makes it", choices=["E", "N", "O"], value="E"),
                                     "The class a click on an object gives all its voxels.")
-        self.brush_3d = describe(CheckBox(text="3D brush (paint the planes above and below)", value=False),
+        self.brush_3d = describe(CheckBox(text="3D brush (across planes)", value=False),
                                  "Off: a brush stroke paints the plane shown. On: a ball of the brush's size, "
                                  "across the neighbouring planes too.")
         self.extend([self.volume_layer, self.create_button, self.threshold, self.min_voxels, self.objects_layer,
@@ -144,7 +144,7 @@ class AnnotationWidget(StepWidget):
             layer = self.add_or_update(f"objects [{source}]", objects, "labels", **grid.napari_kwargs(),
                                        metadata={META: {"grid": grid, "objects": True, "source": source}})
             layer.opacity = 0.4
-            self.objects_layer.value = layer
+            self.objects_layer.follow(layer)
             self._listen_to_objects()
             self.classes_layer()
             self._viewer.layers.selection.active = layer

@@ -18,8 +18,12 @@ __all__ = ["META", "StepWidget", "notify", "LayerChoice", "describe", "show_laye
 
 
 def describe(widget, text: str, unit: str = ""):
-    """Give a control its tooltip: what it sets, in which unit, and (for a number) its range."""
+    """Give a control its tooltip: what it sets, in which unit, and (for a number) its range; the
+    unit goes into the field's label too ("spacing (um)"), where a user reads it."""
     tip = text
+    label = getattr(widget, "label", "")
+    if unit and label and f"({unit})" not in label:
+        widget.label = f"{label} ({unit})"
     low, high = getattr(widget, "min", None), getattr(widget, "max", None)
     if low is not None and high is not None:
         tip += f" Range {low:g} to {high:g}{(' ' + unit) if unit else ''}."
@@ -96,21 +100,35 @@ class LayerChoice(ComboBox):
     """A combo box of the viewer's layers that a step can use.
 
     ``accepts(layer)`` decides what is offered (any compatible layer, from napari-vlfe or another
-    tool); ``preferred(layer)`` what may become the default: the newest preferred layer is chosen
-    whenever one is added, so the default follows the work (the previous step's newest output).
+    tool); ``preferred(layer)`` what may become the default: until the user picks a layer, the
+    newest preferred layer is chosen whenever one is added, so the default follows the work (the
+    previous step's newest output). A layer the user picked stays picked while others come and go;
+    when the chosen layer is removed, the newest preferred layer takes its place, or none: never an
+    accepted layer of another kind (a ground truth, a user's other image), which a user must pick.
     """
 
     def __init__(self, owner, label: str, accepts, preferred=None, tooltip: str = ""):
         self._owner, self._accepts = owner, accepts
         self._preferred = preferred or accepts
-        super().__init__(label=label, choices=self._choices, tooltip=tooltip or None)
+        self._picked = None  # the layer the user chose, if any
+        self._setting = False  # True while the box itself sets its value (not a user's pick)
+        super().__init__(label=label, choices=self._choices, tooltip=tooltip or None, nullable=True)
         layers = owner._viewer.layers
-        layers.events.inserted.connect(self._inserted)
-        layers.events.removed.connect(lambda e: self.reset_choices())
-        for layer in reversed(list(layers)):  # opened after the data: the newest preferred layer
-            if self._safe(self._preferred, layer):
-                self.value = layer
-                break
+        inserted, removed = self._inserted, self._removed
+        layers.events.inserted.connect(inserted)
+        layers.events.removed.connect(removed)
+        self.changed.connect(self._user_changed)
+
+        def disconnect(*_):
+            # the Qt box is gone: the layer list (which outlives it, e.g. at a viewer's teardown) must
+            # not call into it; setting a deleted box's value aborts the process
+            with contextlib.suppress(Exception):
+                layers.events.inserted.disconnect(inserted)
+            with contextlib.suppress(Exception):
+                layers.events.removed.disconnect(removed)
+
+        self.native.destroyed.connect(disconnect)
+        self._set(self._newest_preferred())
 
     @staticmethod
     def _safe(test, layer) -> bool:
@@ -122,11 +140,77 @@ class LayerChoice(ComboBox):
     def _choices(self, *_):
         return [(layer.name, layer) for layer in self._owner._viewer.layers if self._safe(self._accepts, layer)]
 
-    def _inserted(self, event):
-        self.reset_choices()
-        layer = event.value
-        if self._safe(self._accepts, layer) and self._safe(self._preferred, layer):
+    def _set(self, layer) -> None:
+        self._setting = True
+        try:
             self.value = layer
+        finally:
+            self._setting = False
+
+    def follow(self, layer) -> None:
+        """Choose ``layer`` as the step's default (a step's own new output), not as a user's pick:
+        the default goes on following the work."""
+        self._set(layer)
+
+    def _user_changed(self, value) -> None:
+        if not self._setting:
+            self._picked = value
+
+    def _newest_preferred(self):
+        for layer in reversed(list(self._owner._viewer.layers)):  # opened after the data: the newest
+            if self._safe(self._accepts, layer) and self._safe(self._preferred, layer):
+                return layer
+        return None
+
+    def _gone(self) -> bool:
+        """The step closed, or the Qt box deleted: events must not touch it."""
+        if getattr(self._owner, "closed", False):
+            return True
+        try:
+            from qtpy import sip
+
+            return bool(sip.isdeleted(self.native))
+        except (ImportError, TypeError, RuntimeError):
+            return False
+
+    def _keep(self, current) -> None:
+        """Choices refreshed, ``current`` kept while it is a usable layer of the viewer, else the
+        newest preferred layer, or none."""
+        self._setting = True
+        try:
+            self.reset_choices()
+        finally:
+            self._setting = False
+        usable = current is not None and current in self._owner._viewer.layers and self._safe(self._accepts, current)
+        self._set(current if usable else self._newest_preferred())
+
+    def reset_choices(self, *_):
+        """Refresh the offered layers; the value the box held stays chosen when it is still offered
+        (a refresh is never a user's pick)."""
+        setting, self._setting = self._setting, True
+        try:
+            super().reset_choices()
+        finally:
+            self._setting = setting
+
+    def _inserted(self, event):
+        if self._gone():
+            return
+        with contextlib.suppress(RuntimeError):  # deleted between the test and the call
+            current = self.value
+            self._keep(current)
+            layer = event.value
+            picked = self._picked is not None and self._picked in self._owner._viewer.layers
+            if not picked and self._safe(self._accepts, layer) and self._safe(self._preferred, layer):
+                self._set(layer)
+
+    def _removed(self, event):
+        if self._gone():
+            return
+        if self._picked is event.value:
+            self._picked = None
+        with contextlib.suppress(RuntimeError):
+            self._keep(self.value)
 
 
 class _Relay(QObject):
@@ -226,8 +310,15 @@ class StepWidget(Container):
         self.run_button = PushButton(text=self.run_label)
         self.cancel_button = PushButton(text="Cancel", enabled=False)
         self.progress_bar = ProgressBar(value=0, min=0, max=1, visible=False, label="")
+        # the running step's message: a line of its own (as the bar's row label it widened every label
+        # of the form, clipping the fields' values)
+        self.progress_line = Label(value="", visible=False)
+        self.progress_line.native.setWordWrap(True)
+        self.progress_line.tooltip = "What the running step is doing."
         self.status = Label(value="")
         self.status.native.setWordWrap(True)
+        #: buttons that start work of this step: disabled while any of its workers runs (one at a time)
+        self.busy_buttons: list = [self.run_button]
         self.run_button.tooltip = "Run this step in the background (the viewer stays usable; Cancel stops it)."
         self.cancel_button.tooltip = "Stop the running step at its next chunk; nothing of it is added."
         self.status.tooltip = "What the step did last, with its figures."
@@ -251,7 +342,7 @@ class StepWidget(Container):
         return self._closed["yes"]
 
     def finish_layout(self) -> None:
-        self.extend([self.run_button, self.cancel_button, self.progress_bar, self.status])
+        self.extend([self.run_button, self.cancel_button, self.progress_bar, self.progress_line, self.status])
 
     # subclasses implement: prepare() -> (callable taking a progress callback, result handler)
     def prepare(self):
@@ -284,11 +375,17 @@ class StepWidget(Container):
             self._watch = _CloseWatch(self.shutdown)
             window.installEventFilter(self._watch)
 
+    @property
+    def busy(self) -> bool:
+        """Whether a worker of this step is running (a second one is refused: two workers on one
+        step raced each other's results, e.g. two calibrations of T on one core)."""
+        return bool(self._running) or (self.worker is not None and self.worker.is_running)
+
     def run(self, job: Callable, on_result: Callable):
         from napari.qt.threading import create_worker
         from napari.utils import progress
 
-        if self.closed:
+        if self.closed or self.busy:
             return None
         self._cancel.clear()
         self._watch_window()
@@ -356,7 +453,7 @@ class StepWidget(Container):
                     bar.refresh()
                     self.progress_bar.max = max(total, 1)  # the dock's own bar: napari's sits in a collapsed dock
                     self.progress_bar.value = min(done_, max(total, 1))
-                    self.progress_bar.label = message
+                    self.progress_line.value = message
             finally:
                 newest["showing"] = False
 
@@ -399,18 +496,27 @@ class StepWidget(Container):
                                _connect={"returned": returned, "errored": errored, "finished": finished})
         self._relay = relay  # keep the relay alive as long as the worker
         self.worker = worker
-        self.run_button.enabled = False
+        for button in self.busy_buttons:
+            button.enabled = False
         self.cancel_button.enabled = True
         self.status.value = self.busy_text
         self.progress_bar.value, self.progress_bar.max = 0, 1
         self.progress_bar.visible = True
+        self.progress_line.value, self.progress_line.visible = self.busy_text, True
         worker.start()
         return worker
 
     def _idle(self) -> None:
         self.progress_bar.visible = False
-        self.run_button.enabled = True
+        self.progress_line.visible = False
         self.cancel_button.enabled = False
+        self.sync_buttons()
+
+    def sync_buttons(self) -> None:
+        """Enable the step's buttons for its state (none runs): by default every busy button;
+        a step whose buttons need a previous result overrides it."""
+        for button in self.busy_buttons:
+            button.enabled = True
 
     def cancel(self, *_):
         """Ask the running core call to stop at its next chunk boundary."""

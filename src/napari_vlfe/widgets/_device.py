@@ -72,6 +72,9 @@ class DeviceDock(StepWidget):
                      self.report])
         self.driver = None
         self.virtual_device = None
+        # while an upload runs, nothing else talks to the controller (one message at a time on its link)
+        self.busy_buttons += [self.connect_button, self.disconnect_button, self.show_button, self.start_button,
+                              self.stop_button]
         self.connect_button.changed.connect(self.connect)
         self.disconnect_button.changed.connect(self.disconnect)
         self.start_button.changed.connect(lambda *_: self._command("start"))
@@ -83,6 +86,7 @@ class DeviceDock(StepWidget):
         self._timer = QTimer(self.native)
         self._timer.setInterval(1000)
         self._timer.timeout.connect(self.refresh_status)
+        self.sync_buttons()
 
     def _fail(self, exc: Exception) -> None:
         self.live.value = f"error: {exc}"
@@ -109,9 +113,7 @@ class DeviceDock(StepWidget):
             self.info.value = "not connected"
             self._fail(exc)
             return False
-        for button in (self.disconnect_button, self.stop_button):
-            button.enabled = True
-        self._sync_start()  # Start only once a complete sequence is uploaded
+        self.sync_buttons()  # Start only once a complete sequence is uploaded
         self._sync_stored()
         self._timer.start()
         return True
@@ -139,6 +141,15 @@ class DeviceDock(StepWidget):
         self._sync_start()
         return sent
 
+    def sync_buttons(self) -> None:
+        """After an upload: Connect while none is connected, the rest while one is; Start after a
+        complete upload only."""
+        connected = self.driver is not None and self.driver.connected
+        self.connect_button.enabled = not connected
+        for button in (self.disconnect_button, self.stop_button, self.show_button, self.run_button):
+            button.enabled = connected
+        self._sync_start()
+
     def _sync_start(self) -> None:
         """Start is offered only for a complete upload (the driver refuses a partial one anyway)."""
         driver = self.driver
@@ -151,8 +162,7 @@ class DeviceDock(StepWidget):
             self.driver.close(idle=True)  # stopped, mirrors idling (DLPU018 2.3.1.2), released
         self.driver = None
         self.info.value = "not connected"
-        for button in (self.disconnect_button, self.start_button, self.stop_button):
-            button.enabled = False
+        self.sync_buttons()
         self.stored.choices = []
 
     def refresh_status(self):

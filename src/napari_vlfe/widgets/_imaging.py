@@ -162,6 +162,10 @@ class CalibrationWidget(StepWidget):
 
             saved = check_saved_grid(load_lenslet_grid(grid_path), layer.data.shape, setup.imaging.lenslet_pitch_px,
                                      grid_path.name)
+        saved_name = None if grid_path is None else grid_path.name
+        if white is None and saved is None and meta.get("lenslet_grid") is not None:
+            # a frame already calibrated (a reopened session keeps its grid, not its white frame)
+            saved, saved_name = meta["lenslet_grid"], "the frame's own lenslet grid"
         if white is None and saved is None:
             raise ValueError(f"no white (radiometry) frame was found beside '{layer.name}'; it is needed to calibrate "
                              "(or choose a saved lenslet grid)")
@@ -195,7 +199,7 @@ class CalibrationWidget(StepWidget):
                                metadata={META: {"lenslet_grid": grid, "source": source}})
             self._viewer.layers.selection.active = layer
             self.show_optics()
-            self.status.value = (("saved grid " + grid_path.name + ": " if saved is not None else "")
+            self.status.value = ((f"saved grid {saved_name}: " if saved is not None else "")
                                  + f"pitch {grid.pitch_x_px:.3f} x {grid.pitch_y_px:.3f} px, rotation "
                                  f"{grid.rotation_deg:+.3f} deg, lenslet centroids within "
                                  f"{grid.centroid_max_px:.2f} px (99 %: {grid.centroid_p99_px:.2f} px); "
@@ -257,7 +261,7 @@ class ReconstructionWidget(StepWidget):
         self.lightfield_layer.reset_choices()
         for layer in reversed(list(self._viewer.layers)):
             if "lightfield" in layer.metadata.get(META, {}):
-                self.lightfield_layer.value = layer
+                self.lightfield_layer.follow(layer)
                 break
         self._defaults_if_unset()
 
@@ -336,7 +340,7 @@ class ReconstructionWidget(StepWidget):
                 zstack = ray_richardson_lucy(lf, stack.grid.z_um, n_iter, allow_outside_range=True, progress=progress)
             else:
                 stack = focal_stack(lf, depths, supersample=supersample, progress=progress)
-                psf = focal_stack_psf(lf, stack.grid, supersample=supersample)
+                psf = focal_stack_psf(lf, stack.grid, supersample=supersample, progress=progress)
                 zstack = richardson_lucy(stack, psf, n_iter, progress=progress)
             # contrast limits here, in the worker: napari would scan the volumes on the main thread
             return [(kind, volume, contrast_range(volume.data)) for kind, volume in

@@ -52,8 +52,9 @@ class LoopDock(StepWidget):
                                    "Time points of the loop (a useq-schema time plan).")
         self.interval = describe(FloatSpinBox(label="interval", value=0.0, min=0.0, max=3600.0, step=0.5),
                                  "Least time between the starts of two iterations.", "s")
-        self.exposure = describe(FloatSpinBox(label="exposure", value=10.0, min=0.2, max=10_000.0, step=1.0),
-                                 "Camera and DMD exposure of each record.", "ms")
+        # in us, as the DMD tab's exposure: one unit per quantity across the tabs
+        self.exposure_us = describe(SpinBox(label="exposure", value=10_000, min=200, max=10_000_000, step=1000),
+                                    "Camera and DMD exposure of each record.", "us")
         self.strategy = describe(ComboBox(label="strategy", choices=["S1", "S2", "S3"], value="S2"),
                                  "The ray cast that makes each mask from the followed labels.")
         self.session_folder = describe(FileEdit(label="session", mode="d", value="out/closed_loop/session"),
@@ -61,9 +62,14 @@ class LoopDock(StepWidget):
         self.save_button = describe(PushButton(text="Save session + NWB", enabled=False),
                                     "Write the last loop's patterns, frames, volumes and records.")
         self.extend([self.devices, self.calibrate_button, self.calibration_info, self.iterations, self.interval,
-                     self.exposure, self.strategy])
+                     self.exposure_us, self.strategy])
         self.finish_layout()
         self.extend([self.session_folder, self.save_button])
+        self.busy_buttons += [self.calibrate_button, self.save_button]
+        self._missing = _micromanager_missing()
+        #: the loop's own viewer: its (t, z, y, x) layers come from the simulated devices' world, not
+        #: the user's sample, so they never lie over the user's layers in the main viewer
+        self.loop_viewer = None
         self.core = None
         self.setup = None
         self.white = None
@@ -71,13 +77,17 @@ class LoopDock(StepWidget):
         self.grid = None
         self.calibration = None
         self.last = None
-        missing = _micromanager_missing()
-        if missing:
-            for button in (self.calibrate_button, self.run_button):
-                button.enabled = False
-            self.status.value = missing
+        self.sync_buttons()
+        if self._missing:
+            self.status.value = self._missing
         self.calibrate_button.changed.connect(self.calibrate)
         self.save_button.changed.connect(self.save)
+
+    def sync_buttons(self) -> None:
+        """Calibrate and run need the micromanager extra; Save needs a loop run."""
+        for button in (self.calibrate_button, self.run_button):
+            button.enabled = self._missing is None
+        self.save_button.enabled = self.last is not None
 
     def _open_devices(self):
         """The core, its set-up and white frame (made in the GUI thread: they are cheap)."""
@@ -102,7 +112,7 @@ class LoopDock(StepWidget):
             notify(str(exc), error=True)
             return None
         core, setup, white, world = self.core, self.setup, self.white, self.world
-        exposure = float(self.exposure.value)
+        exposure = self.exposure_us.value / 1000.0
 
         def job(progress):
             if world is not None:
@@ -142,7 +152,7 @@ class LoopDock(StepWidget):
         if self.core is None or self.calibration is None:
             raise ValueError("calibrate T first (Calibrate T)")
         setup = LoopSetup(self.setup.imaging, self.setup.illumination, self.grid, self.calibration, white=self.white,
-                          strategy=self.strategy.value, exposure_ms=float(self.exposure.value))
+                          strategy=self.strategy.value, exposure_ms=self.exposure_us.value / 1000.0)
         sequence = useq.MDASequence(time_plan={"interval": float(self.interval.value),
                                                "loops": int(self.iterations.value)})
         core = self.core
@@ -157,39 +167,77 @@ class LoopDock(StepWidget):
 
         return job, self.show_result
 
+    def _viewer_for_loop(self):
+        """The loop's own napari viewer (made on first use, again after the user closed it)."""
+        import napari
+
+        window = self.loop_viewer
+        alive = window is not None and window.window is not None and window.window._qt_window is not None
+        if alive:
+            try:
+                alive = window.window._qt_window.isVisible()
+            except RuntimeError:  # closed: its Qt window deleted
+                alive = False
+        if not alive:
+            self.loop_viewer = napari.Viewer(title="napari-vlfe closed loop (simulated devices)")
+        return self.loop_viewer
+
     def show_result(self, result):
         import numpy as np
 
-        from napari_vlfe._layers import CLASS_COLOURS
+        from napari_vlfe._layers import CLASS_COLOURS, contrast_range
+        from napari_vlfe.widgets._common import show_layer
 
         self.last = result
         g = result.grid
-        scale, translate = (1.0, *g.spacing_um), (0.0, *g.origin_um)
-        self.add_or_update("loop: z-stack under the masks", result.zstack_masked, scale=scale, translate=translate,
-                           units=("s", "um", "um", "um"), colormap="magma", blending="additive")
-        self.add_or_update("loop: E/N/O followed", result.labels, kind="labels", scale=scale, translate=translate,
-                           units=("s", "um", "um", "um"), colormap=dict(CLASS_COLOURS), opacity=0.5)
+        window = self._viewer_for_loop()
+        placement = {"scale": (1.0, *g.spacing_um), "translate": (0.0, *g.origin_um), "axis_labels": ("t", "z", "y", "x"),
+                     "units": ("s", "um", "um", "um")}
+        for name, data, kind, extra in (
+                ("loop: z-stack under the masks", result.zstack_masked, "image",
+                 {"colormap": "magma", "blending": "additive", "contrast_limits": contrast_range(result.zstack_masked)}),
+                ("loop: E/N/O followed", result.labels, "labels", {"colormap": dict(CLASS_COLOURS), "opacity": 0.5})):
+            if name in window.layers:
+                window.layers.remove(name)
+            layer = getattr(window, f"add_{kind}")(data, name=name, **placement, **extra)
+        window.dims.axis_labels = ("t", "z", "y", "x")
+        show_layer(window, layer)
         measured = np.array([r.measured_contrast for r in result.records])
         predicted = np.array([r.predicted_contrast for r in result.records])
         compute = np.array([r.compute_s for r in result.records]) * 1000
         self.status.value = (f"{len(result.records)} patterns; E/N measured {np.median(measured):.3g}, predicted "
-                             f"{np.median(predicted):.3g}; {np.median(compute):.0f} ms compute (medians)")
-        self.save_button.enabled = True
+                             f"{np.median(predicted):.3g}; {np.median(compute):.0f} ms compute (medians); layers in "
+                             "the closed loop's window")
 
     def save(self, *_):
+        """Write the last loop's session and its NWB file beside it, in a worker (seconds of HDF5
+        and Zarr writing that stalled the window on the GUI thread)."""
         from pathlib import Path
 
         from napari_vlfe.core.io.loop_records import export_nwb, save_loop_session
+        from napari_vlfe.widgets._common import checked_path
 
         if self.last is None:
             return None
-        folder = Path(self.session_folder.value)
         try:
-            save_loop_session(self.last, folder, description="napari-vlfe closed loop (napari dock)")
-            nwb = export_nwb(folder, folder.with_suffix(".nwb"))
+            folder = Path(checked_path(self.session_folder, "session", folder=True, required=True, must_exist=False))
         except (ValueError, OSError) as exc:
             self.status.value = f"error: {exc}"
             notify(str(exc), error=True)
             return None
-        self.status.value = f"saved {folder} and {nwb.name}"
-        return nwb
+        last = self.last
+
+        def job(progress):
+            progress(0, 2, f"saving the loop session to {folder.name}")
+            save_loop_session(last, folder, description="napari-vlfe closed loop (napari dock)")
+            progress(1, 2, f"writing {folder.with_suffix('.nwb').name}")
+            return export_nwb(folder, folder.with_suffix(".nwb"))
+
+        def done(nwb):
+            self.status.value = f"saved {folder} and {nwb.name}"
+
+        self.busy_text = "saving the session"
+        try:
+            return self.run(job, done)
+        finally:
+            self.busy_text = LoopDock.busy_text

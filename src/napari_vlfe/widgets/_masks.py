@@ -225,6 +225,7 @@ class MaskWidget(StepWidget):
             if compare:  # only when asked: S1-S3 and SART at 1 / 10 / 50 iterations, each timed alone
                 curve = compare_strategies(labels, grid, rays, alpha=alpha, transport=result.transport,
                                            transport_s=result.timings.transport_s, progress=progress)
+                curve = compare_plot(curve)  # drawn here: the GUI thread only shows its pixels
             # the DMD image and the contrast limits here, in the worker, not on the main thread
             dmd = mask_layer(result.mask, rays, f"DMD image {strategy} [{source}]", strategy=strategy, source=source,
                              rounding=result.rounding)
@@ -234,7 +235,10 @@ class MaskWidget(StepWidget):
             result, limits, (image, kwargs, _), curve = outcome
             # the DMD image (the whole lenslet block of the DMD, larger than the camera's field) first,
             # then the illumination in the volume, which the camera frames
-            self.add_or_update(kwargs.pop("name"), image, "image", **kwargs)
+            dmd_layer = self.add_or_update(kwargs.pop("name"), image, "image", **kwargs)
+            # what a mirror's grey means (fraction of the frame time it is on) and how large it is
+            dmd_layer.colorbar.visible = True
+            self._viewer.scale_bar.visible = True
             self.add_or_update(f"illumination {strategy} [{source}]", result.illumination, "image",
                                **grid.napari_kwargs(), colormap="inferno", blending="additive", contrast_limits=limits,
                                metadata={META: {"grid": grid, "illumination": True, "source": source}})
@@ -271,25 +275,49 @@ class MaskWidget(StepWidget):
 
         return job, done
 
-    def _plot(self, curve):
-        from matplotlib.backends.backend_qtagg import FigureCanvasQTAgg
-        from matplotlib.figure import Figure
+    def _plot(self, picture: np.ndarray) -> None:
+        """Show the comparison plot (an RGBA image drawn in the worker by :func:`compare_plot`)."""
+        from qtpy.QtGui import QImage, QPixmap
+        from qtpy.QtWidgets import QLabel
 
         if self._canvas is None:
-            # a fixed height: in a scrolling tab the plot keeps its size instead of being squeezed
-            self._canvas = FigureCanvasQTAgg(Figure(figsize=(3.2, 2.6), layout="constrained"))
-            self._canvas.setMinimumHeight(240)
+            self._canvas = QLabel()
+            self._canvas.setToolTip("Contrast E/N against time of each strategy on these labels (log-log); "
+                                    "a triangle at the top: no light at N (infinite contrast).")
             self.native.layout().addWidget(self._canvas)
-        figure = self._canvas.figure
-        figure.clear()
-        ax = figure.add_subplot(111)
-        for name, seconds, m in curve:
-            value = min(m.contrast, 1e4)
-            ax.plot(max(seconds, 1e-5), value, "o")
-            ax.annotate(name, (max(seconds, 1e-5), value), fontsize=6, xytext=(2, 2), textcoords="offset points")
-        ax.set_xscale("log")
-        ax.set_yscale("log")
-        ax.set_xlabel("time (s)", fontsize=7)
-        ax.set_ylabel("contrast E/N", fontsize=7)
-        ax.tick_params(labelsize=6)
-        self._canvas.draw_idle()
+        h, w = picture.shape[:2]
+        image = QImage(picture.data, w, h, 4 * w, QImage.Format.Format_RGBA8888).copy()  # owns its pixels
+        self._canvas.setPixmap(QPixmap.fromImage(image))
+        self._canvas.setMinimumHeight(h)
+
+
+def compare_plot(curve, width_px: int = 300, height_px: int = 240) -> np.ndarray:
+    """The comparison plot (contrast E/N against seconds, log-log) as an RGBA image, drawn with
+    matplotlib's Agg canvas without pyplot: safe in a worker thread, so the GUI thread only shows
+    pixels (drawing it there stalled the window a second). A strategy that leaves every N voxel dark
+    (infinite contrast, S2) is drawn as a triangle on the plot's top edge and named so; labels
+    alternate above and below their points so that neighbours do not overlap."""
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    dpi = 100
+    figure = Figure(figsize=(width_px / dpi, height_px / dpi), dpi=dpi, layout="constrained")
+    canvas = FigureCanvasAgg(figure)
+    ax = figure.add_subplot(111)
+    points = [(name, max(seconds, 1e-5), m.contrast) for name, seconds, m in curve]
+    finite = [c for _, _, c in points if np.isfinite(c) and c > 0]
+    top = 10 * max(finite) if finite else 10.0
+    for k, (name, seconds, contrast) in enumerate(sorted(points, key=lambda p: p[1])):
+        infinite = not np.isfinite(contrast)
+        value = top if infinite else max(contrast, 1e-6)
+        ax.plot(seconds, value, "^" if infinite else "o", clip_on=False)
+        ax.annotate(f"{name} (inf)" if infinite else name, (seconds, value), fontsize=6,
+                    xytext=(3, 4 if k % 2 == 0 else -9), textcoords="offset points")
+    ax.set_xscale("log")
+    ax.set_yscale("log")
+    ax.set_ylim(top=top * 1.5)
+    ax.set_xlabel("time (s)", fontsize=7)
+    ax.set_ylabel("contrast E/N (triangle: no light at N)", fontsize=6)
+    ax.tick_params(labelsize=6)
+    canvas.draw()
+    return np.asarray(canvas.buffer_rgba()).copy()

@@ -1,22 +1,25 @@
-"""Save the working session (set-up, calibration, z-stack, labels, masks) to a folder, and reopen it."""
+"""Save the working session (set-up, calibration, raw frame, z-stack, labels, masks) to a folder, and
+reopen it; both in a worker (writing, reading and the masks' DMD images take seconds)."""
 
 from typing import TYPE_CHECKING
 
 import numpy as np
-from magicgui.widgets import Container, FileEdit, Label, PushButton
+from magicgui.widgets import FileEdit, PushButton
 
 from napari_vlfe._layers import META, session_layers
-from napari_vlfe.widgets._common import checked_path, notify
+from napari_vlfe.widgets._common import StepWidget, checked_path, notify
 
 if TYPE_CHECKING:
     import napari
 
 
 def session_from_viewer(viewer):
+    """The session the viewer's layers hold: the E/N/O labels with the z-stack and the raw frame of
+    their source, the set-up and lenslet grid, and every mask with its rounding on the mirrors.
+    Arrays a user can edit (labels) are copied, so a save in a worker writes what was there."""
     from napari_vlfe.core.io.session import Session
 
     session = Session()
-    source = None
     for layer in viewer.layers:
         meta = layer.metadata.get(META, {})
         if "setup" in meta and session.setup is None:
@@ -24,65 +27,109 @@ def session_from_viewer(viewer):
         if "lenslet_grid" in meta and session.lenslet_grid is None:
             session.lenslet_grid = meta["lenslet_grid"]
         if meta.get("classes"):
-            session.labels, session.grid = layer.data, meta["grid"]
-            source = meta.get("source")
+            session.labels, session.grid = np.array(layer.data), meta["grid"]
+            session.source = meta.get("source")
         if "mask" in meta:  # the layer shows the DMD image; the 4D mask is in its metadata
             session.masks[layer.name] = (meta["mask"], meta["rays"])
+            if meta.get("rounding", "nearest") != "nearest":
+                session.mask_rounding[layer.name] = meta["rounding"]
+
+    def of_source(kind):
+        layers = [layer for layer in viewer.layers if layer.metadata.get(META, {}).get("kind") == kind]
+        same = [layer for layer in layers if source_of(layer) == session.source]
+        return (same or layers or [None])[-1]
+
+    def source_of(layer):
+        return layer.metadata[META].get("source") or layer.name
+
     # the z-stack the labels were drawn on: on their grid, of their source when there are several
     if session.grid is not None:
         stacks = [layer for layer in viewer.layers if layer.metadata.get(META, {}).get("kind") == "z-stack"
                   and layer.metadata[META].get("grid") == session.grid]
-        same = [layer for layer in stacks if layer.metadata[META].get("source") == source]
+        same = [layer for layer in stacks if layer.metadata[META].get("source") == session.source]
         if same or stacks:
             session.zstack = np.asarray((same or stacks)[-1].data)
+    raw = of_source("raw light field")
+    if raw is not None and raw.ndim == 2:
+        meta = raw.metadata[META]
+        session.raw = np.asarray(raw.data)
+        session.setup = meta.get("setup", session.setup)
+        session.lenslet_grid = meta.get("lenslet_grid", session.lenslet_grid)
+        session.source = session.source or source_of(raw)
     return session
 
 
-class SessionWidget(Container):
+class SessionWidget(StepWidget):
+    """Save or reopen the work; the dock stays usable meanwhile."""
+
+    run_label = "Save session"
+    busy_text = "saving the session"
+
     def __init__(self, viewer: "napari.viewer.Viewer"):
-        super().__init__(labels=True)
-        self._viewer = viewer
+        super().__init__(viewer)
         self.folder = FileEdit(label="session folder", mode="d",
                                tooltip="The folder a session is saved to (made when missing) or opened from.")
-        self.save_button = PushButton(text="Save session",
-                                      tooltip="Save the set-up, lenslet calibration, z-stack, E/N/O labels and masks.")
-        self.open_button = PushButton(text="Open session", tooltip="Open a saved session's z-stack, labels and masks.")
-        self.status = Label(value="")
+        self.open_button = PushButton(text="Open session",
+                                      tooltip="Open a saved session's raw frame, z-stack, labels and masks.")
+        self.run_button.tooltip = "Save the set-up, lenslet calibration, raw frame, z-stack, E/N/O labels and masks."
         self.status.tooltip = "What was saved or opened last."
-        self.extend([self.folder, self.save_button, self.open_button, self.status])
-        self.save_button.changed.connect(self.save)
+        self.append(self.folder)
+        self.finish_layout()
+        self.insert(2, self.open_button)  # beside Save
+        self.busy_buttons.append(self.open_button)
         self.open_button.changed.connect(self.open)
 
-    def save(self, *_):
+    def prepare(self):
         from napari_vlfe.core.io.session import save_session
 
+        # an empty field would save into the working directory
+        folder = checked_path(self.folder, "session folder", folder=True, required=True, must_exist=False)
+        session = session_from_viewer(self._viewer)
+
+        def job(progress):
+            progress(0, 1, f"writing {folder.name}")
+            return save_session(session, folder)
+
+        def done(path):
+            self.status.value = f"saved {path.parent}"
+
+        return job, done
+
+    def save(self, *_):
+        """Save (the Save button): the worker, or None when the field is wrong (the status says why)."""
+        return self._start()
+
+    def open(self, *_):
+        """Open the folder's session (the Open button): its layers are read and their DMD images made
+        in a worker, then added one by one; returns the worker, or None (the status says why)."""
+        from napari_vlfe.widgets._annotation import make_class_layer
+
         try:
-            # an empty field would save into the working directory
-            folder = checked_path(self.folder, "session folder", folder=True, required=True, must_exist=False)
-            path = save_session(session_from_viewer(self._viewer), folder)
+            folder = checked_path(self.folder, "session folder", folder=True, required=True)
         except (ValueError, OSError) as exc:
             notify(str(exc), error=True)
             self.status.value = f"error: {exc}"
             return None
-        self.status.value = f"saved {path.parent}"
-        return path
 
-    def open(self, *_):
-        from napari_vlfe.widgets._annotation import make_class_layer
+        def job(progress):
+            progress(0, 1, f"reading {folder.name}")
+            return session_layers(folder)
 
+        def done(layers):
+            added = []
+            for data, kwargs, kind in layers:
+                if kind == "labels":
+                    meta = dict(kwargs["metadata"][META])
+                    layer = make_class_layer(self._viewer, meta.pop("grid"), data=data, name=kwargs["name"],
+                                             **{k: v for k, v in meta.items() if k != "classes"})
+                else:
+                    layer = self.add_or_update(kwargs.pop("name"), data, kind, **kwargs)
+                added.append(layer)
+            self.opened = added
+            self.status.value = f"opened {len(added)} layers"
+
+        self.busy_text = "opening the session"
         try:
-            layers = session_layers(checked_path(self.folder, "session folder", folder=True, required=True))
-        except (ValueError, OSError) as exc:
-            notify(str(exc), error=True)
-            self.status.value = f"error: {exc}"
-            return []
-        added = []
-        for data, kwargs, kind in layers:
-            if kind == "labels":
-                meta = dict(kwargs["metadata"][META])
-                layer = make_class_layer(self._viewer, meta.pop("grid"), data=data, **{k: v for k, v in meta.items() if k != "classes"})
-            else:
-                layer = getattr(self._viewer, f"add_{kind}")(data, **kwargs)
-            added.append(layer)
-        self.status.value = f"opened {len(added)} layers"
-        return added
+            return self.run(job, done)
+        finally:
+            self.busy_text = SessionWidget.busy_text

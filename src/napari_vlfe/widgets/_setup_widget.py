@@ -186,8 +186,12 @@ class OpticalSetupWidget(Container):
 
     def save(self, *_):
         try:
+            from napari_vlfe.widgets._common import checked_path
+
             setup = self.setup_from_form()
-            path = save_setup(setup, Path(self.save_path.value))
+            # an empty field reads as the working folder: say so, not "[Errno 21] Is a directory"
+            target = checked_path(self.save_path, "save to", required=True, must_exist=False)
+            path = save_setup(setup, target)
         except (ValueError, OSError) as exc:
             self._notify(str(exc), error=True)
             return

@@ -10,7 +10,16 @@ from __future__ import annotations
 from typing import TYPE_CHECKING
 
 from qtpy.QtCore import Qt
-from qtpy.QtWidgets import QScrollArea, QTabWidget, QVBoxLayout, QWidget
+from qtpy.QtWidgets import (
+    QButtonGroup,
+    QGridLayout,
+    QScrollArea,
+    QSizePolicy,
+    QStackedWidget,
+    QToolButton,
+    QVBoxLayout,
+    QWidget,
+)
 
 from napari_vlfe.widgets._annotation import AnnotationWidget
 from napari_vlfe.widgets._common import META, source_name
@@ -43,6 +52,74 @@ TABS = (
 
 #: the widest the workspace gets: the width of napari's layer controls, whose column it joins
 DOCK_WIDTH_PX = 330
+#: tab buttons per row: nine titles in rows of three fit the dock's width without scroll arrows
+TABS_PER_ROW = 3
+#: the widest a field's label gets; a longer one wraps onto a second line
+LABEL_MAX_PX = 104
+#: the narrowest a path field gets: wide enough for a file name's tail ("...guv/white.tif")
+PATH_FIELD_MIN_PX = 150
+
+
+class TabRows(QWidget):
+    """Tabs as rows of buttons over a stack of pages: every step is one click away at the dock's
+    width (a tab bar showed four of nine titles, the others behind scroll arrows). Offers the part of
+    QTabWidget's interface the workspace uses (count, tabText, widget, currentIndex, setCurrentIndex)."""
+
+    def __init__(self, per_row: int = TABS_PER_ROW):
+        super().__init__()
+        self._per_row = per_row
+        self._buttons: list[QToolButton] = []
+        self._group = QButtonGroup(self)
+        self._group.setExclusive(True)
+        self._grid = QGridLayout()
+        self._grid.setContentsMargins(2, 2, 2, 2)
+        self._grid.setSpacing(2)
+        self._stack = QStackedWidget()
+        layout = QVBoxLayout(self)
+        layout.setContentsMargins(0, 0, 0, 0)
+        layout.setSpacing(2)
+        layout.addLayout(self._grid)
+        layout.addWidget(self._stack)
+        self._group.idClicked.connect(self.setCurrentIndex)
+        # the tab in front reads as chosen (napari's theme draws a checked tool button like the rest)
+        self.setStyleSheet("QToolButton:checked { font-weight: bold; border-bottom: 2px solid palette(highlight); }")
+
+    def addTab(self, page: QWidget, title: str) -> int:  # noqa: N802 (QTabWidget's name)
+        index = len(self._buttons)
+        button = QToolButton()
+        button.setText(title)
+        button.setCheckable(True)
+        button.setAutoRaise(True)
+        button.setSizePolicy(QSizePolicy.Policy.Expanding, QSizePolicy.Policy.Fixed)
+        self._group.addButton(button, index)
+        self._grid.addWidget(button, index // self._per_row, index % self._per_row)
+        self._buttons.append(button)
+        self._stack.addWidget(page)
+        if index == 0:
+            button.setChecked(True)
+        return index
+
+    def setTabToolTip(self, index: int, tip: str) -> None:  # noqa: N802
+        self._buttons[index].setToolTip(tip)
+
+    def tabButton(self, index: int) -> QToolButton:  # noqa: N802
+        return self._buttons[index]
+
+    def count(self) -> int:
+        return len(self._buttons)
+
+    def tabText(self, index: int) -> str:  # noqa: N802
+        return self._buttons[index].text()
+
+    def widget(self, index: int) -> QWidget:
+        return self._stack.widget(index)
+
+    def currentIndex(self) -> int:  # noqa: N802
+        return self._stack.currentIndex()
+
+    def setCurrentIndex(self, index: int) -> None:  # noqa: N802
+        self._buttons[index].setChecked(True)
+        self._stack.setCurrentIndex(index)
 
 
 class Workspace(QWidget):
@@ -51,9 +128,7 @@ class Workspace(QWidget):
     def __init__(self, viewer: napari.viewer.Viewer):
         super().__init__()
         self._viewer = viewer
-        self.tabs = QTabWidget()
-        self.tabs.setUsesScrollButtons(True)
-        self.tabs.setElideMode(Qt.TextElideMode.ElideNone)
+        self.tabs = TabRows()
         self.steps = {}
         for key, title, tip, widget_class in TABS:
             step = widget_class(viewer)
@@ -180,8 +255,11 @@ class Workspace(QWidget):
         window.splitDockWidget(layer_list, dock, Qt.Orientation.Vertical)
         docks = [d for d in (controls, layer_list) if d is not None] + [dock]
         height = max(window.height(), 600)
-        shares = {3: (0.32, 0.26, 0.42), 2: (0.4, 0.6)}[len(docks)]
+        shares = {3: (0.30, 0.28, 0.42), 2: (0.4, 0.6)}[len(docks)]
         window.resizeDocks(docks, [int(height * f) for f in shares], Qt.Orientation.Vertical)
+        # the column as wide as the workspace wants (napari's layer controls leave it ~270 px, where
+        # a label and a value do not both fit)
+        window.resizeDocks([dock], [DOCK_WIDTH_PX], Qt.Orientation.Horizontal)
         return True
 
     def _link(self):
@@ -251,22 +329,60 @@ def _warm_up_models() -> None:
 
 
 def _narrow(container) -> None:
-    """Let a step's fields shrink to the column (a path field's text scrolls; its button stays)."""
+    """Fit a step's form to the dock's width: labels wrap within :data:`LABEL_MAX_PX` (magicgui gives
+    every label the widest one's width, which pushed the fields out of sight), status lines wrap, a
+    path field keeps room for a file name (its chooser a narrow button), a combo box elides."""
     from magicgui.widgets import ComboBox, FileEdit, Label
     from qtpy.QtWidgets import QSizePolicy
 
+    _cap_labels(container)
     for widget in container:
         if isinstance(widget, Label):
             # a status line wraps at the column's width instead of widening the tab past it
             widget.native.setSizePolicy(QSizePolicy.Policy.Ignored, QSizePolicy.Policy.Preferred)
             widget.native.setMinimumWidth(1)
         elif isinstance(widget, FileEdit):
-            widget.line_edit.native.setMinimumWidth(40)
+            # the text shows its tail (the file's name), not its start: a path's end is what tells
+            # two files apart ("ession" was all a 40 px field showed)
+            widget.line_edit.native.setMinimumWidth(PATH_FIELD_MIN_PX)
+            button = widget.choose_btn.native
+            button.setToolTip(f"Choose: {button.text()}")
+            button.setText("…")
+            button.setFixedWidth(button.fontMetrics().horizontalAdvance("…") + 16)
+            _show_the_tail(widget)
         elif isinstance(widget, ComboBox):
             from qtpy.QtWidgets import QComboBox
 
             widget.native.setSizeAdjustPolicy(QComboBox.SizeAdjustPolicy.AdjustToMinimumContentsLengthWithIcon)
             widget.native.setMinimumContentsLength(8)
+
+
+def _cap_labels(container) -> None:
+    """Every label of the form as wide as the widest, up to :data:`LABEL_MAX_PX`; longer ones wrap
+    onto a second line (magicgui widens every label to the widest, uncapped)."""
+    labelled = [w._labeled_widget() for w in container]
+    labelled = [w for w in labelled if w is not None]
+    if not labelled:
+        return
+    widest = max(w._label_widget.native.sizeHint().width() for w in labelled)
+    width = min(widest, LABEL_MAX_PX)
+    for w in labelled:
+        label = w._label_widget.native
+        label.setWordWrap(True)
+        w.label_width = width
+        label.setMaximumWidth(width)
+
+
+def _show_the_tail(edit) -> None:
+    """Scroll a path field to its end whenever its text changes (a line edit shows its start)."""
+    line = edit.line_edit.native
+
+    def to_end(*_):
+        if not line.hasFocus():
+            line.setCursorPosition(len(line.text()))
+
+    line.textChanged.connect(to_end)
+    to_end()
 
 
 WORKSPACE_NAME = "Workspace"

@@ -192,3 +192,25 @@ def test_no_bright_frame_on_a_uniform_background(point_stack):
     # the dask twin with the same boundary, over fewer iterations (its tiles are many and small)
     on_dask = richardson_lucy_dask(observed, psf, 10, chunks=(8, 8))
     assert np.allclose(on_dask, richardson_lucy(observed, psf, 10), rtol=1e-4, atol=1e-5 * observed.max())
+
+
+def test_psf_reports_each_plane_and_stops_when_its_callback_raises(point_stack):
+    """The dock's cancel reaches the PSF between planes (issue 33: the PSF had no progress hook, so
+    a cancel in step 2 waited for the whole PSF)."""
+    from napari_vlfe.core.progress import Cancelled
+
+    lf, stack, psf = point_stack
+    seen = []
+    again = focal_stack_psf(lf, stack.grid, progress=lambda done, total, message: seen.append((done, total)))
+    n = psf.shape[0]
+    assert seen == [(k + 1, n) for k in range(n)] and np.array_equal(again, psf)
+
+    def cancel_at_two(done, total, message):
+        if done == 2:
+            raise Cancelled()
+        seen.append(done)
+
+    seen.clear()
+    with pytest.raises(Cancelled):
+        focal_stack_psf(lf, stack.grid, progress=cancel_at_two)
+    assert seen == [1]

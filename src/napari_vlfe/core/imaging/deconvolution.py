@@ -25,11 +25,13 @@ __all__ = ["focal_stack_psf", "richardson_lucy", "richardson_lucy_dask", "richar
            "boundary_padding", "BOUNDARIES"]
 
 
-def focal_stack_psf(lightfield: LightField, grid: VolumeGrid, supersample: int = 1) -> np.ndarray:
+def focal_stack_psf(lightfield: LightField, grid: VolumeGrid, supersample: int = 1, progress=None) -> np.ndarray:
     """Focal stack of a point source, normalised to unit sum, shape (2Z - 1, 2R + 1, 2R + 1).
 
     The point sits on the optical axis at the middle plane of a grid with the spacing of ``grid``;
     R covers the widest defocus blur, ``(Z - 1) dz max|slope| / dx`` pixels, plus one lenslet.
+    ``progress(done, total, message)`` is called after each plane (a callback that raises stops it:
+    a cancel in the dock lands within one plane).
 
     Notes
     -----
@@ -80,6 +82,8 @@ def focal_stack_psf(lightfield: LightField, grid: VolumeGrid, supersample: int =
         px = hat_weights(delta_z * slope_x, axis, width=d)  # (V, U, X), the refocusing hat of one lenslet
         py = hat_weights(delta_z * slope_y, axis, width=d)  # (V, U, Y)
         psf[k] = np.clip(np.einsum("vu,vuy,vux->yx", aperture, py, px, optimize=True) / count, 0, None)
+        if progress is not None:
+            progress(k + 1, psf.shape[0], f"PSF plane {k + 1} of {psf.shape[0]}")
     psf /= np.float32(psf.sum(dtype=np.float64))
     return psf
 

@@ -33,6 +33,7 @@ __all__ = ["Session", "SessionError", "save_session", "load_session", "is_sessio
 FORMAT = "napari-vlfe/session"
 VERSION = 2  # 1: files beside session.json (still read); 2: files in the generation session.json names
 GENERATIONS = ".generations"
+ROUNDINGS = ("nearest", "down")  # a mask's grey levels on the mirrors (device.frames.mask_to_dmd_frames)
 
 
 class SessionError(ValueError):
@@ -50,6 +51,13 @@ class Session:
     grid: VolumeGrid | None = None
     masks: dict = field(default_factory=dict)  # name -> (mask (V, U, T, S), RayBundle)
     zstack: np.ndarray | None = None  # the volume the labels were drawn on, on ``grid``
+    #: the name of the sample the work came from (its layers are named after it: "z-stack [GUV]")
+    source: str | None = None
+    #: the raw light-field frame (2D, camera pixels), calibrated by ``lenslet_grid``
+    raw: np.ndarray | None = None
+    #: how each mask's grey levels are quantised on the mirrors ("down" keeps a dose mask's budgets);
+    #: a mask not named here is rounded to the nearest level
+    mask_rounding: dict = field(default_factory=dict)
 
 
 def is_session(path: str | os.PathLike) -> bool:
@@ -97,6 +105,13 @@ def _checked_mask(name: str, mask, rays) -> np.ndarray:
     return mask.astype(np.float32)
 
 
+def _checked_raw(raw) -> np.ndarray:
+    raw = np.asarray(raw)
+    if raw.ndim != 2 or not np.issubdtype(raw.dtype, np.number) or not np.all(np.isfinite(raw)):
+        raise SessionError(f"the raw frame must be a 2D array of finite numbers, got shape {raw.shape}, {raw.dtype}")
+    return raw
+
+
 def _stem(name: str) -> str:
     return "".join(ch if ch.isalnum() or ch in "-_" else "_" for ch in name)[:80] or "mask"
 
@@ -129,6 +144,14 @@ def save_session(session: Session, folder: str | os.PathLike) -> Path:
     labels = None if session.labels is None else _checked_labels(session.labels, session.grid)
     zstack = None if session.zstack is None else _checked_zstack(session.zstack, session.grid)
     masks = {str(name): (_checked_mask(str(name), mask, rays), rays) for name, (mask, rays) in session.masks.items()}
+    raw = None if session.raw is None else _checked_raw(session.raw)
+    if session.source is not None and not isinstance(session.source, str):
+        raise SessionError(f"Session.source must be a name (str), got {type(session.source).__name__}")
+    rounding = {str(name): value for name, value in session.mask_rounding.items()}
+    for name, value in rounding.items():
+        if name not in masks or value not in ROUNDINGS:
+            raise SessionError(f"Session.mask_rounding[{name!r}] must name a mask and be one of {ROUNDINGS}, "
+                               f"got {value!r}")
     stems = [_stem(name) for name in masks]
     if len(set(stems)) != len(stems):
         raise SessionError(f"mask names {sorted(masks)} give the same file name twice; rename one")
@@ -152,11 +175,17 @@ def save_session(session: Session, folder: str | os.PathLike) -> Path:
                 g = session.grid
                 index["grid"] = {"shape": list(g.shape), "spacing_um": list(g.spacing_um),
                                  "origin_um": list(g.origin_um)}
+        if raw is not None:
+            np.save(target / "raw.npy", raw)
+            index["raw"] = "raw.npy"
+        if session.source is not None:
+            index["source"] = session.source
         for (name, (mask, rays)), stem in zip(masks.items(), stems):
             np.save(target / f"mask_{stem}.npy", mask)
             save_setup(OpticalSetup(rays.side), target / f"mask_{stem}_side.json")
             index["masks"][name] = {"file": f"mask_{stem}.npy", "side": f"mask_{stem}_side.json",
-                                    "rays": [rays.n_directions, rays.n_t, rays.n_s]}
+                                    "rays": [rays.n_directions, rays.n_t, rays.n_s],
+                                    "rounding": rounding.get(name, "nearest")}
     pointer = write_text_atomic(folder / "session.json", json.dumps(index, indent=2, allow_nan=False) + "\n")
     _clean(folder, keep=generation)
     return pointer
@@ -234,6 +263,14 @@ def load_session(folder: str | os.PathLike) -> Session:
                 except SessionError as exc:
                     raise SessionError(f"{path}: {exc}") from None
         session.grid = grid
+    if "raw" in index:
+        path = member("raw")
+        try:
+            session.raw = _checked_raw(_load_array(path))
+        except SessionError as exc:
+            raise SessionError(f"{path}: {exc}") from None
+    if "source" in index:
+        session.source = _field(index, "source", str, pointer)
     masks = index.get("masks", {})
     if not isinstance(masks, dict):
         raise SessionError(f"{pointer}: field 'masks' must be an object")
@@ -251,4 +288,9 @@ def load_session(folder: str | os.PathLike) -> Session:
             session.masks[name] = (_checked_mask(name, _load_array(path), rays), rays)
         except SessionError as exc:
             raise SessionError(f"{path}: {exc}") from None
+        rounding = entry.get("rounding", "nearest")  # version 1 and early 2: rounded to the nearest level
+        if rounding not in ROUNDINGS:
+            raise SessionError(f"{pointer}: mask {name!r} field 'rounding' must be one of {ROUNDINGS}, got {rounding!r}")
+        if rounding != "nearest":
+            session.mask_rounding[name] = rounding
     return session

@@ -21,6 +21,9 @@ from napari_vlfe._tables import format_markdown_table
 from napari_vlfe.core.io.atomic import atomic_path, write_text_atomic
 
 TARGET_S = 0.25
+#: issue 33's target: no step's longest stall above this multiple of napari's own floor (napari alone
+#: adding one layer of the z-stack's shape, in the same window and run)
+TARGET_RATIO = 1.5
 PROBE_MS = 5
 AFTER_S = 1.0
 
@@ -107,12 +110,48 @@ def _phase(probe, rows, sample, name, action, step=None, viewer=None, until=None
     rows.append({"sample": sample, "step": name, "seconds": stop - start - AFTER_S, "stall": gap, "added": added})
 
 
-def _drive(sample: str, rows: list, trace: bool = False) -> None:
+def _cancel_latency(probe, rows, sample, step, viewer, wait_s: float = 1.0) -> None:
+    """Click a step's Run, then its Cancel after ``wait_s``: the time from Cancel to the step idle
+    (the worker stopped at its next report) and the longest stall over the whole run."""
+    from qtpy.QtCore import QEventLoop, QTimer
+
+    probe.phase = f"{sample}: cancel"
+    iterations = step.n_iter.value
+    step.n_iter.value = 1000  # a run that lasts past the click (the sample's usual one can end first)
+    start = time.perf_counter()
+    step.run_button.native.click()
+    loop = QEventLoop()
+    QTimer.singleShot(int(wait_s * 1000), loop.quit)
+    loop.exec()
+    clicked = time.perf_counter()
+    step.cancel_button.native.click()
+    _run_until(lambda: not step.cancel_button.enabled)
+    stop = time.perf_counter()
+    step.n_iter.value = iterations
+    if step.status.value != "cancelled":
+        raise RuntimeError(f"{sample} cancel: {step.status.value}")
+    rows.append({"sample": sample, "step": "2 cancel after 1 s", "seconds": stop - clicked - AFTER_S,
+                 "stall": probe.longest_gap(start, stop), "added": 0})
+
+
+_HIDDEN: list = []  # the loop's viewers, hidden until the process ends
+
+
+def _close_hidden(window) -> None:
+    """Close a second viewer hidden first (closing a shown one holding 4D image + labels segfaults
+    Mesa's llvmpipe here, with napari alone too)."""
+    window.window._qt_window.hide()
+    _run_until(lambda: True)
+    window.close()
+
+
+def _drive(sample: str, rows: list, trace: bool = False, loop: bool = False) -> None:
     import napari
 
     from napari_vlfe._paths import sample_data_dir
     from napari_vlfe.widgets._workspace import open_workspace
 
+    first = len(rows)
     viewer = napari.Viewer(show=True)
     viewer.window._qt_window.resize(1600, 1000)
     _run_until(lambda: True)  # the window drawn
@@ -151,12 +190,37 @@ def _drive(sample: str, rows: list, trace: bool = False) -> None:
     for strategy in ("S2", "SART"):
         mask.strategy.value = strategy
         phase(f"4 mask {strategy}", mask.run_button.native.click, mask)
+    mask.strategy.value = "S2"
+    mask.compare.value = True
+    phase("4 mask S2 + compare strategies", mask.run_button.native.click, mask)
+    mask.compare.value = False
     simulation = workspace.show_step("simulation")
     phase("5 simulate (re-record)", simulation.run_button.native.click, simulation)
     device = workspace.show_step("device")
     phase("6 connect (simulated DMD)", device.connect_button.native.click)
     phase("6 upload the mask", device.run_button.native.click, device)
     device.disconnect()
+    reconstruction = workspace.show_step("reconstruction")
+    _cancel_latency(probe, rows, sample, reconstruction, viewer)
+    import tempfile
+
+    with tempfile.TemporaryDirectory() as folder:
+        session = workspace.show_step("session")
+        session.folder.value = Path(folder) / "session"
+        phase("save session", session.run_button.native.click, session)
+        phase("open session", session.open_button.native.click, session)
+        if loop:
+            dock = workspace.show_step("loop")
+            phase("7 calibrate T", dock.calibrate_button.native.click, dock)
+            dock.iterations.value = 3
+            phase("7 run the loop (3 iterations)", dock.run_button.native.click, dock)
+            dock.session_folder.value = Path(folder) / "loop"
+            phase("7 save session + NWB", dock.save_button.native.click, dock)
+            if dock.loop_viewer is not None:
+                # hidden, not closed: closing a second viewer that holds 4D image + labels aborts
+                # Mesa's llvmpipe here now and then (GLError in a mesh's draw during the teardown)
+                dock.loop_viewer.window._qt_window.hide()
+                _HIDDEN.append(dock.loop_viewer)
     # napari's own cost of a new layer in this window, nothing of napari-vlfe around it: the floor
     # under every step that adds one
     volume = workspace.steps["annotation"].volume_layer.value
@@ -170,7 +234,16 @@ def _drive(sample: str, rows: list, trace: bool = False) -> None:
         rng.random(shape, np.float32), contrast_limits=(0, 1), name="floor image", **world))
     phase("napari alone: add_labels", lambda: viewer.add_labels(
         np.zeros(shape, np.uint8), name="floor labels", **world))
+    if loop:
+        # the loop's layers open a viewer of their own: napari's cost of a new window, for comparison
+        windows = []
+        phase("napari alone: a new viewer", lambda: windows.append(napari.Viewer(title="floor viewer")))
+        _close_hidden(windows[0])
     probe.timer.stop()
+    # napari's floor in this run: the slower of its two additions (every ratio is against it)
+    floor = max(r["stall"] for r in rows[first:] if r["step"].startswith("napari alone: add_"))
+    for r in rows[first:]:
+        r["ratio"] = r["stall"] / floor
     viewer.close()
 
 
@@ -210,9 +283,11 @@ def _summarise(rows: list[dict]) -> list[dict]:
     out = []
     for (sample, step), runs in summary.items():
         stalls = [r["stall"] for r in runs]
+        ratios = [r["ratio"] for r in runs]
         out.append({"sample": sample, "step": step, "runs": len(runs), "added": max(r["added"] for r in runs),
                     "seconds": statistics.median(r["seconds"] for r in runs),
-                    "stall": statistics.median(stalls), "worst": max(stalls)})
+                    "stall": statistics.median(stalls), "worst": max(stalls),
+                    "ratio": statistics.median(ratios), "worst_ratio": max(ratios)})
     return out
 
 
@@ -227,15 +302,22 @@ def main(trace: bool = False, runs: int = 3) -> None:
         rows: list[dict] = []
         for _ in range(runs):  # a fresh viewer each run: the machine is shared and a single run is noisy
             for sample in ("GUV", "microspheres"):
-                _drive(sample, rows, trace)
+                _drive(sample, rows, trace, loop=sample == "GUV")  # the loop's devices: one world
     finally:
         if display is not None:
             display.stop()
     summary = _summarise(rows)
     table = [[r["sample"], r["step"], str(r["added"]), f"{r['seconds']:.2f}", f"{r['stall']:.3f}", f"{r['worst']:.3f}",
-              "met" if r["worst"] <= TARGET_S else "median only" if r["stall"] <= TARGET_S else "not met"]
+              f"{r['ratio']:.2f}x", f"{r['worst_ratio']:.2f}x",
+              "met" if r["worst_ratio"] <= TARGET_RATIO else "median only" if r["ratio"] <= TARGET_RATIO else "not met"]
              for r in summary]
     steps = [r for r in summary if not r["step"].startswith(("napari alone", "open the workspace"))]
+    every = [r for r in summary if not r["step"].startswith("napari alone")]
+    ratio_met = sum(r["worst_ratio"] <= TARGET_RATIO for r in every)
+    ratio_median = sum(r["ratio"] <= TARGET_RATIO for r in every)
+    over = [f"{r['sample']} {r['step']} ({r['ratio']:.2f}x)" for r in every if r["ratio"] > TARGET_RATIO]
+    cancels = [r for r in summary if r["step"].startswith("2 cancel")]
+    cancel_text = ", ".join(f"{r['sample']} {r['seconds']:.2f} s" for r in cancels)
     floors = {r["sample"]: r for r in summary if r["step"] == "napari alone: add_labels"}
     images = {r["sample"]: r for r in summary if r["step"] == "napari alone: add_image"}
     worst = max(r["worst"] for r in steps)
@@ -254,7 +336,14 @@ result is shown (the layers it adds are drawn then). "Duration" is click to resu
 in a fresh viewer, every step once per run in the order a user works, driven through the
 workspace's buttons; the table gives the median over the runs and the worst.
 
-Target: no stall longer than {TARGET_S} s. Worst of all steps in all runs: {worst:.3f} s
+**Against napari's floor** (issue 33's target: every step's longest stall at most {TARGET_RATIO}x the
+floor, napari alone adding one layer of the z-stack's shape in the same window and run; the ratio
+is taken per run against that run's floor, the slower of napari's two additions): within
+{TARGET_RATIO}x in every run, {ratio_met} of {len(every)} steps; by their median, {ratio_median} of
+{len(every)}{"" if not over else "; above it (median): " + "; ".join(over)}. Cancel in step 2, one
+second into the run, to the step idle (median): {cancel_text}.
+
+The older absolute target: no stall longer than {TARGET_S} s. Worst of all steps in all runs: {worst:.3f} s
 ({"met" if worst <= TARGET_S else "not met"}); steps within the target in every run: {n_met} of
 {len(steps)}, by their median: {n_median} of {len(steps)}. The last two rows of each sample are napari
 alone adding one layer of the z-stack's shape, in its world and units, in the same window: the floor
@@ -266,7 +355,7 @@ layer of each kind (`Workspace.warm_up`: 2D and 3D images, points, int32 object 
 with their colours), so that no step pays them.
 
 {format_markdown_table(["sample", "step", "layers added", "duration (s)", "longest stall, median (s)",
-                        "worst (s)", f"<= {TARGET_S} s"], table)}
+                        "worst (s)", "/ floor, median", "/ floor, worst", f"<= {TARGET_RATIO}x floor"], table)}
 
 ![longest stall per step](ui_responsiveness.png)
 
@@ -276,7 +365,11 @@ worker (napari would otherwise scan each new volume on the main thread), the DMD
 and the DMD frames of an upload too; the numba kernels release the GIL (`nogil=True`); a step that
 adds several layers lets the window handle its events between two of them; progress reports that
 pile up are shown newest-first instead of one inside another (napari's progress bar handles pending
-events while it updates); step 2 adds the focal stack only when asked. What remains (`--trace` prints
+events while it updates); step 2 adds the focal stack only when asked; saving and opening a
+session (its masks' DMD images included) and the loop's session + NWB run in workers; the
+comparison plot is drawn to pixels in the worker (matplotlib's Agg canvas, no pyplot), the GUI
+thread only shows them; every step reports between its planes, iterations or patterns (the PSF of
+step 2 too), so Cancel lands at the next report. What remains (`--trace` prints
 the main thread's stack at each stall): napari building a new layer's controls, visuals and overlays
 and drawing it, which grows with the layers already in the viewer, and the microsphere sample's
 synthetic frame, which napari's sample-data menu makes on the main thread.

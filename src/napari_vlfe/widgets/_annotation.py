@@ -27,9 +27,20 @@ def make_class_layer(viewer, grid, name: str = "E/N/O labels", data=None, brush_
     labels = np.zeros(grid.shape, np.uint8) if data is None else np.asarray(data, np.uint8)
     if labels.shape != grid.shape:
         raise ValueError(f"labels of shape {labels.shape} do not fit the volume grid {grid.shape}")
+    kwargs = class_labels_kwargs(grid, name, **meta)
     if name in viewer.layers:
+        layer = viewer.layers[name]
+        if layer.__class__.__name__ == "Labels" and layer.data.shape == labels.shape:
+            # the same layer again (a reset, a reopened session): new data in place; removing and
+            # adding a Labels layer costs napari about half a second of the GUI thread
+            layer.data = labels
+            layer.metadata, layer.features = kwargs["metadata"], kwargs["features"]
+            layer.scale, layer.translate = kwargs["scale"], kwargs["translate"]
+            layer.n_edit_dimensions = 3 if brush_3d else 2
+            show_layer(viewer, layer)
+            return layer
         viewer.layers.remove(name)
-    layer = viewer.add_labels(labels, **class_labels_kwargs(grid, name, **meta))
+    layer = viewer.add_labels(labels, **kwargs)
     layer.n_edit_dimensions = 3 if brush_3d else 2
     layer.selected_label = LABEL_E
     show_layer(viewer, layer)
@@ -38,7 +49,7 @@ def make_class_layer(viewer, grid, name: str = "E/N/O labels", data=None, brush_
 
 
 def _is_3d_image(layer) -> bool:
-    return type(layer).__name__ == "Image" and layer.ndim == 3 and not layer.rgb and layer_grid(layer) is not None
+    return layer.__class__.__name__ == "Image" and layer.ndim == 3 and not layer.rgb and layer_grid(layer) is not None
 
 
 def _is_reconstruction(layer) -> bool:
@@ -48,7 +59,7 @@ def _is_reconstruction(layer) -> bool:
 
 
 def _is_objects(layer) -> bool:
-    return (type(layer).__name__ == "Labels" and layer.ndim == 3 and not layer.metadata.get(META, {}).get("classes")
+    return (layer.__class__.__name__ == "Labels" and layer.ndim == 3 and not layer.metadata.get(META, {}).get("classes")
             and layer_grid(layer) is not None)
 
 

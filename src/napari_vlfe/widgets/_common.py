@@ -536,7 +536,9 @@ class StepWidget(Container):
         source); the layer is then shown where the user looks (:func:`show_layer`)."""
         if name in self._viewer.layers:
             layer = self._viewer.layers[name]
-            if layer.data.shape == getattr(data, "shape", None) and type(layer).__name__.lower() == kind:
+            # __class__, not type(): a dock's viewer hands out layers behind napari's PublicOnlyProxy,
+            # whose type() is the proxy (every update removed and re-added the layer, a floor's stall)
+            if layer.data.shape == getattr(data, "shape", None) and layer.__class__.__name__.lower() == kind:
                 layer.data = data
                 for key in ("scale", "translate", "metadata", "contrast_limits"):
                     if key in kwargs:

@@ -25,7 +25,7 @@ if TYPE_CHECKING:
 
 
 def _is_2d_image(layer) -> bool:
-    return type(layer).__name__ == "Image" and layer.ndim == 2 and not layer.rgb
+    return layer.__class__.__name__ == "Image" and layer.ndim == 2 and not layer.rgb
 
 
 def _is_raw_frame(layer) -> bool:

@@ -90,7 +90,7 @@ class LoopDock(StepWidget):
         self.save_button.enabled = self.last is not None
 
     def _open_devices(self):
-        """The core, its set-up and white frame (made in the GUI thread: they are cheap)."""
+        """The core, its set-up and white frame, made once (in the calibration's worker)."""
         if self.core is not None:
             return
         import logging
@@ -105,16 +105,13 @@ class LoopDock(StepWidget):
     def calibrate(self, *_):
         from napari_vlfe.device import mm
 
-        try:
-            self._open_devices()
-        except (ValueError, OSError, RuntimeError) as exc:
-            self.status.value = f"error: {exc}"
-            notify(str(exc), error=True)
-            return None
-        core, setup, white, world = self.core, self.setup, self.white, self.world
         exposure = self.exposure_us.value / 1000.0
 
         def job(progress):
+            # the devices are made here, in the worker: the simulated camera's world takes 0.3 s
+            progress(0, 1, "opening the devices")
+            self._open_devices()
+            core, setup, white, world = self.core, self.setup, self.white, self.world
             if world is not None:
                 core.setProperty(mm.CAMERA_LABEL, "sample", "mirror")
             try:
@@ -157,6 +154,9 @@ class LoopDock(StepWidget):
                                                "loops": int(self.iterations.value)})
         core = self.core
         total = int(self.iterations.value)
+        # the loop's window now, before the worker: napari's cost of a new viewer is paid apart from
+        # the cost of the layers the result adds to it (together they stalled the GUI thread twice as long)
+        self._viewer_for_loop()
 
         def job(progress):
             def said(record):
@@ -186,7 +186,7 @@ class LoopDock(StepWidget):
         import numpy as np
 
         from napari_vlfe._layers import CLASS_COLOURS, contrast_range
-        from napari_vlfe.widgets._common import show_layer
+        from napari_vlfe.widgets._common import _let_the_window_breathe, show_layer
 
         self.last = result
         g = result.grid
@@ -200,6 +200,7 @@ class LoopDock(StepWidget):
             if name in window.layers:
                 window.layers.remove(name)
             layer = getattr(window, f"add_{kind}")(data, name=name, **placement, **extra)
+            _let_the_window_breathe()  # one layer's cost at a time
         window.dims.axis_labels = ("t", "z", "y", "x")
         show_layer(window, layer)
         measured = np.array([r.measured_contrast for r in result.records])
@@ -214,7 +215,7 @@ class LoopDock(StepWidget):
         and Zarr writing that stalled the window on the GUI thread)."""
         from pathlib import Path
 
-        from napari_vlfe.core.io.loop_records import export_nwb, save_loop_session
+        from napari_vlfe.core.io.loop_records import save_and_export
         from napari_vlfe.widgets._common import checked_path
 
         if self.last is None:
@@ -228,10 +229,9 @@ class LoopDock(StepWidget):
         last = self.last
 
         def job(progress):
-            progress(0, 2, f"saving the loop session to {folder.name}")
-            save_loop_session(last, folder, description="napari-vlfe closed loop (napari dock)")
-            progress(1, 2, f"writing {folder.with_suffix('.nwb').name}")
-            return export_nwb(folder, folder.with_suffix(".nwb"))
+            progress(0, 1, f"saving the loop session to {folder.name} and {folder.with_suffix('.nwb').name}")
+            # in a process of its own: pynwb and h5py hold the GIL for seconds (the window froze)
+            return save_and_export(last, folder, description="napari-vlfe closed loop (napari dock)")[1]
 
         def done(nwb):
             self.status.value = f"saved {folder} and {nwb.name}"

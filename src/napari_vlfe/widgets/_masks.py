@@ -29,7 +29,7 @@ DOSE_CLASSES = {1: "E", 2: "N"}  # rows of the labels layer's features table tha
 
 def is_class_labels(layer) -> bool:
     """A 3D Labels layer on a grid (napari-vlfe's E/N/O layer, or a user's own with 1 = E, 2 = N)."""
-    return type(layer).__name__ == "Labels" and layer.ndim == 3 and layer_grid(layer) is not None
+    return layer.__class__.__name__ == "Labels" and layer.ndim == 3 and layer_grid(layer) is not None
 
 
 def _is_classes(layer) -> bool:
@@ -238,7 +238,7 @@ class MaskWidget(StepWidget):
             dmd_layer = self.add_or_update(kwargs.pop("name"), image, "image", **kwargs)
             # what a mirror's grey means (fraction of the frame time it is on) and how large it is
             dmd_layer.colorbar.visible = True
-            self._viewer.scale_bar.visible = True
+            self._viewer.canvas.overlays.scale_bar.visible = True
             self.add_or_update(f"illumination {strategy} [{source}]", result.illumination, "image",
                                **grid.napari_kwargs(), colormap="inferno", blending="additive", contrast_limits=limits,
                                metadata={META: {"grid": grid, "illumination": True, "source": source}})

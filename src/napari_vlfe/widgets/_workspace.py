@@ -221,7 +221,7 @@ class Workspace(QWidget):
                                   ("add_labels", objects, {}),
                                   ("add_labels", np.ones((2, 2, 2), np.uint8), classes)):
             kind = add[4:]
-            if not kwargs and any(type(layer).__name__.lower() == kind and layer.ndim == data.ndim
+            if not kwargs and any(layer.__class__.__name__.lower() == kind and layer.ndim == data.ndim
                                   and getattr(layer.data, "dtype", None) == data.dtype for layer in layers):
                 continue  # the user's own layers paid for it already
             # in the units of the layers there (um, as the steps' layers, in an empty viewer):

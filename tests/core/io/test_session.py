@@ -124,6 +124,11 @@ def test_round_trip_and_old_sessions_still_load(tmp_path):
     (lambda s: s.masks.update(bad=(np.full(next(iter(s.masks.values()))[0].shape, 2.0, np.float32),
                                    next(iter(s.masks.values()))[1])), r"\[0, 1\]"),
     (lambda s: s.masks.update(bad=(np.zeros(3), "not rays")), "RayBundle"),
+    (lambda s: setattr(s, "raw", np.zeros((2, 2, 2))), "raw frame must be a 2D"),
+    (lambda s: setattr(s, "raw", np.full((4, 4), np.nan)), "raw frame must be a 2D array of finite"),
+    (lambda s: s.mask_rounding.update({"mask 0": "up"}), r"mask_rounding\['mask 0'\]"),
+    (lambda s: s.mask_rounding.update({"no such mask": "down"}), "must name a mask"),
+    (lambda s: setattr(s, "source", 3), "Session.source must be a name"),
 ])
 def test_save_validates_before_writing(tmp_path, change, match):
     session = _session(OLD, 1)
@@ -171,3 +176,25 @@ def test_save_over_a_file_is_refused(tmp_path):
     (tmp_path / "file").write_text("x")
     with pytest.raises(SessionError, match="not a folder"):
         save_session(_session(OLD, 1), tmp_path / "file")
+
+
+def test_the_source_name_raw_frame_and_rounding_come_back(tmp_path):
+    """A reopened session keeps the name of its sample, its raw frame and how each mask is rounded
+    on the mirrors (a dose mask's "down" keeps its budgets); a mask saved without a rounding (and
+    every mask of an older session) reads as rounded to the nearest level."""
+    session = _session(OLD, 2)
+    session.source = "Lightfield_GUVExperim1"
+    session.raw = np.arange(12, dtype=np.uint16).reshape(3, 4)
+    session.mask_rounding = {"mask 1": "down"}
+    save_session(session, tmp_path / "s")
+    index = json.loads((tmp_path / "s" / "session.json").read_text())
+    assert index["source"] == "Lightfield_GUVExperim1"
+    assert {name: entry["rounding"] for name, entry in index["masks"].items()} == {"mask 0": "nearest",
+                                                                                 "mask 1": "down"}
+    loaded = load_session(tmp_path / "s")
+    assert loaded.source == "Lightfield_GUVExperim1" and loaded.mask_rounding == {"mask 1": "down"}
+    assert loaded.raw.dtype == np.uint16 and np.array_equal(loaded.raw, session.raw)
+    for entry in index["masks"].values():
+        del entry["rounding"]
+    (tmp_path / "s" / "session.json").write_text(json.dumps(index))
+    assert load_session(tmp_path / "s").mask_rounding == {}

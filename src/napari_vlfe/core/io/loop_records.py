@@ -41,7 +41,8 @@ import numpy as np
 from napari_vlfe.core.grid import VolumeGrid
 from napari_vlfe.core.io.atomic import current_folder, recover_folder, staged_folder
 
-__all__ = ["save_loop_session", "load_loop_session", "LoopSession", "export_nwb", "is_loop_session",
+__all__ = ["save_loop_session", "load_loop_session", "LoopSession", "export_nwb", "save_and_export",
+           "is_loop_session",
            "save_device_calibration", "load_device_calibration"]
 
 FORMAT = "napari-vlfe/closed-loop"
@@ -349,6 +350,26 @@ def export_nwb(session, path, *, laser_power_mw: float = 1.0, subject_descriptio
 
 
 CALIBRATION_FORMAT = "napari-vlfe/calibration-T"
+
+
+def save_and_export(result, folder, *, description: str = "", separate_process: bool = True) -> tuple[Path, Path]:
+    """Save a loop's session into ``folder`` and export its NWB file beside it (``folder.nwb``);
+    returns both paths.
+
+    With ``separate_process`` (the default) the work runs in a spawned process: pynwb, hdmf and
+    h5py hold Python's GIL for seconds at a time while they build and write the file, which froze a
+    GUI thread beside the writing thread (docs/ui_responsiveness.md: 5 s stalls); a process of its
+    own holds its own interpreter lock. The result is pickled to it (its arrays, some MB).
+    """
+    folder = Path(folder)
+    if not separate_process:
+        session = save_loop_session(result, folder, description=description)
+        return session, export_nwb(folder, folder.with_suffix(".nwb"))
+    import multiprocessing
+    from concurrent.futures import ProcessPoolExecutor
+
+    with ProcessPoolExecutor(1, mp_context=multiprocessing.get_context("spawn")) as pool:
+        return pool.submit(save_and_export, result, folder, description=description, separate_process=False).result()
 
 
 def save_device_calibration(measured, lenslet_grid, setup, folder) -> Path:

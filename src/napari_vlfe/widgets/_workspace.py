@@ -255,7 +255,7 @@ class Workspace(QWidget):
         window.splitDockWidget(layer_list, dock, Qt.Orientation.Vertical)
         docks = [d for d in (controls, layer_list) if d is not None] + [dock]
         height = max(window.height(), 600)
-        shares = {3: (0.30, 0.28, 0.42), 2: (0.4, 0.6)}[len(docks)]
+        shares = {3: (0.30, 0.32, 0.38), 2: (0.4, 0.6)}[len(docks)]
         window.resizeDocks(docks, [int(height * f) for f in shares], Qt.Orientation.Vertical)
         # the column as wide as the workspace wants (napari's layer controls leave it ~270 px, where
         # a label and a value do not both fit)

@@ -1,6 +1,6 @@
 """Mask computation: S1/S2/S3 ray casts or SART/FISTA on v = B r, with metrics and accuracy-time plot."""
 
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 from magicgui.widgets import CheckBox, ComboBox, FileEdit, FloatSpinBox, Label, PushButton, SpinBox
@@ -13,6 +13,7 @@ from napari_vlfe.widgets._common import (
     META,
     LayerChoice,
     StepWidget,
+    _let_the_window_breathe,
     checked_path,
     describe,
     layer_grid,
@@ -114,7 +115,7 @@ class MaskWidget(StepWidget):
         self.strategy.changed.connect(self._show_dose_controls)
         self._read_features()
         self._show_dose_controls()
-        self._canvas = None
+        self._canvas: Any = None  # the comparison plot's QLabel, made on first use
         self._last = None
         self.mask_window = None
         self.window_button.changed.connect(self.open_window)
@@ -239,6 +240,7 @@ class MaskWidget(StepWidget):
             # what a mirror's grey means (fraction of the frame time it is on) and how large it is
             dmd_layer.colorbar.visible = True
             self._viewer.canvas.overlays.scale_bar.visible = True
+            _let_the_window_breathe()  # the colour bar's visuals drawn before the next layer is added
             self.add_or_update(f"illumination {strategy} [{source}]", result.illumination, "image",
                                **grid.napari_kwargs(), colormap="inferno", blending="additive", contrast_limits=limits,
                                metadata={META: {"grid": grid, "illumination": True, "source": source}})
@@ -281,12 +283,14 @@ class MaskWidget(StepWidget):
         from qtpy.QtWidgets import QLabel
 
         if self._canvas is None:
-            self._canvas = QLabel()
-            self._canvas.setToolTip("Contrast E/N against time of each strategy on these labels (log-log); "
-                                    "a triangle at the top: no light at N (infinite contrast).")
-            self.native.layout().addWidget(self._canvas)
+            canvas = QLabel()
+            canvas.setToolTip("Contrast E/N against time of each strategy on these labels (log-log); "
+                              "a triangle at the top: no light at N (infinite contrast).")
+            self.native.layout().addWidget(canvas)
+            self._canvas = canvas
         h, w = picture.shape[:2]
-        image = QImage(picture.data, w, h, 4 * w, QImage.Format.Format_RGBA8888).copy()  # owns its pixels
+        pixels = np.ascontiguousarray(picture).tobytes()
+        image = QImage(pixels, w, h, 4 * w, QImage.Format.Format_RGBA8888).copy()  # owns its pixels
         self._canvas.setPixmap(QPixmap.fromImage(image))
         self._canvas.setMinimumHeight(h)
 

@@ -111,7 +111,7 @@ class TabRows(QWidget):
     def tabText(self, index: int) -> str:  # noqa: N802
         return self._buttons[index].text()
 
-    def widget(self, index: int) -> QWidget:
+    def widget(self, index: int) -> QWidget | None:
         return self._stack.widget(index)
 
     def currentIndex(self) -> int:  # noqa: N802

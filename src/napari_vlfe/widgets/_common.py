@@ -114,20 +114,12 @@ class LayerChoice(ComboBox):
         self._setting = False  # True while the box itself sets its value (not a user's pick)
         super().__init__(label=label, choices=self._choices, tooltip=tooltip or None, nullable=True)
         layers = owner._viewer.layers
-        inserted, removed = self._inserted, self._removed
-        layers.events.inserted.connect(inserted)
-        layers.events.removed.connect(removed)
+        # the layer list outlives the box (a viewer's teardown removes every layer after the docks
+        # are gone): both handlers first ask whether the box still exists (_gone); no Python slot on
+        # the box's own destruction (Qt calls those while it tears the widget down)
+        layers.events.inserted.connect(self._inserted)
+        layers.events.removed.connect(self._removed)
         self.changed.connect(self._user_changed)
-
-        def disconnect(*_):
-            # the Qt box is gone: the layer list (which outlives it, e.g. at a viewer's teardown) must
-            # not call into it; setting a deleted box's value aborts the process
-            with contextlib.suppress(Exception):
-                layers.events.inserted.disconnect(inserted)
-            with contextlib.suppress(Exception):
-                layers.events.removed.disconnect(removed)
-
-        self.native.destroyed.connect(disconnect)
         self._set(self._newest_preferred())
 
     @staticmethod

@@ -324,7 +324,10 @@ class StepWidget(Container):
             closed["yes"] = True
             cancel.set()
 
-        self.native.destroyed.connect(on_destroyed)
+        # connected only while a core call runs (see run): a step nobody holds is collected by
+        # Python's garbage collector, which may clear the objects this handler uses before sip
+        # deletes the widget and Qt emits destroyed (seen: the Event's lock gone, and a segfault)
+        self._on_destroyed = on_destroyed
 
     run_label = "Run"
 
@@ -373,15 +376,19 @@ class StepWidget(Container):
         step raced each other's results, e.g. two calibrations of T on one core)."""
         return bool(self._running) or (self.worker is not None and self.worker.is_running)
 
-    def run(self, job: Callable, on_result: Callable):
+    def run(self, job: Callable, on_result: Callable, busy_text: str | None = None):
+        """Run ``job(progress)`` in a worker and hand its result to ``on_result`` in the GUI thread;
+        ``busy_text`` names this run in the status line and notifications (default: the step's
+        :attr:`busy_text`). Returns the worker, or None while another run of the step is going."""
         from napari.qt.threading import create_worker
         from napari.utils import progress
 
         if self.closed or self.busy:
             return None
+        text = busy_text or self.busy_text
         self._cancel.clear()
         self._watch_window()
-        bar = progress(total=0, desc=self.busy_text)
+        bar = progress(total=0, desc=text)
         cancel, closed = self._cancel, self._closed
         done = threading.Event()
         self._running.append(done)
@@ -457,27 +464,29 @@ class StepWidget(Container):
             try:
                 on_result(result)
             except Exception as exc:  # a bad result must not crash the viewer
-                notify(f"{self.busy_text} failed: {exc}", error=True)
+                notify(f"{text} failed: {exc}", error=True)
                 self.status.value = f"error: {exc}"
                 return
             self.finished.emit(result)
             # the step's figures, then "done": the status line never keeps saying "computing"
             said = self.status.value
-            self.status.value = f"{self.busy_text}: done" if said == self.busy_text else f"{said} - done"
+            self.status.value = f"{text}: done" if said == text else f"{said} - done"
 
         @alive
         def errored(exc):
             running["yes"] = False
             if isinstance(exc, Cancelled):
                 self.status.value = "cancelled"
-                notify(f"{self.busy_text} cancelled")
+                notify(f"{text} cancelled")
             else:
                 self.status.value = f"error: {exc}"
-                notify(f"{self.busy_text} failed: {exc}", error=True)
+                notify(f"{text} failed: {exc}", error=True)
 
         def finished():
             if done in self._running:
                 self._running.remove(done)
+            with contextlib.suppress(RuntimeError, TypeError):  # the widget may be gone already
+                self.native.destroyed.disconnect(self._on_destroyed)
             with contextlib.suppress(RuntimeError):  # napari's bar, whose dock may be gone with its window
                 bar.close()
             self._relay = None
@@ -491,10 +500,11 @@ class StepWidget(Container):
         for button in self.busy_buttons:
             button.enabled = False
         self.cancel_button.enabled = True
-        self.status.value = self.busy_text
+        self.status.value = text
         self.progress_bar.value, self.progress_bar.max = 0, 1
         self.progress_bar.visible = True
-        self.progress_line.value, self.progress_line.visible = self.busy_text, True
+        self.progress_line.value, self.progress_line.visible = text, True
+        self.native.destroyed.connect(self._on_destroyed)  # until finished(): the worker holds the step
         worker.start()
         return worker
 

@@ -135,11 +135,7 @@ class LoopDock(StepWidget):
                 f"{measured.decode_s:.2f} s; {100 * measured.calibration.fraction_mapped:.1f} % of imaging rays mapped")
             self.status.value = "T measured"
 
-        self.busy_text = "calibrating T"
-        try:
-            return self.run(job, done)
-        finally:
-            self.busy_text = LoopDock.busy_text
+        return self.run(job, done, busy_text="calibrating T")
 
     def prepare(self):
         import useq
@@ -236,8 +232,4 @@ class LoopDock(StepWidget):
         def done(nwb):
             self.status.value = f"saved {folder} and {nwb.name}"
 
-        self.busy_text = "saving the session"
-        try:
-            return self.run(job, done)
-        finally:
-            self.busy_text = LoopDock.busy_text
+        return self.run(job, done, busy_text="saving the session")

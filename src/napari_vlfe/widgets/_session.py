@@ -128,8 +128,4 @@ class SessionWidget(StepWidget):
             self.opened = added
             self.status.value = f"opened {len(added)} layers"
 
-        self.busy_text = "opening the session"
-        try:
-            return self.run(job, done)
-        finally:
-            self.busy_text = SessionWidget.busy_text
+        return self.run(job, done, busy_text="opening the session")

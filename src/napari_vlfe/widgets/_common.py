@@ -133,11 +133,12 @@ class LayerChoice(ComboBox):
         return [(layer.name, layer) for layer in self._owner._viewer.layers if self._safe(self._accepts, layer)]
 
     def _set(self, layer) -> None:
-        self._setting = True
+        """Set the value as the box's own choice (never counted as a user's pick)."""
+        setting, self._setting = self._setting, True
         try:
             self.value = layer
         finally:
-            self._setting = False
+            self._setting = setting
 
     def follow(self, layer) -> None:
         """Choose ``layer`` as the step's default (a step's own new output), not as a user's pick:
@@ -168,11 +169,7 @@ class LayerChoice(ComboBox):
     def _keep(self, current) -> None:
         """Choices refreshed, ``current`` kept while it is a usable layer of the viewer, else the
         newest preferred layer, or none."""
-        self._setting = True
-        try:
-            self.reset_choices()
-        finally:
-            self._setting = False
+        self.reset_choices()
         usable = current is not None and current in self._owner._viewer.layers and self._safe(self._accepts, current)
         self._set(current if usable else self._newest_preferred())
 

@@ -530,11 +530,13 @@ class StepWidget(Container):
             raise ValueError(f"layer '{layer.name}' carries no {what}; run the previous step first")
         return value
 
-    def add_or_update(self, name: str, data, kind: str = "image", **kwargs):
+    def add_or_update(self, name: str, data, kind: str = "image", viewer=None, **kwargs):
         """Add a step's output layer, or replace the one of the same name (the same step on the same
-        source); the layer is then shown where the user looks (:func:`show_layer`)."""
-        if name in self._viewer.layers:
-            layer = self._viewer.layers[name]
+        source); the layer is then shown where the user looks (:func:`show_layer`). ``viewer``: a
+        viewer other than the step's own (the loop's window)."""
+        viewer = self._viewer if viewer is None else viewer
+        if name in viewer.layers:
+            layer = viewer.layers[name]
             # __class__, not type(): a dock's viewer hands out layers behind napari's PublicOnlyProxy,
             # whose type() is the proxy (every update removed and re-added the layer, a floor's stall)
             if layer.data.shape == getattr(data, "shape", None) and layer.__class__.__name__.lower() == kind:
@@ -542,10 +544,10 @@ class StepWidget(Container):
                 for key in ("scale", "translate", "metadata", "contrast_limits"):
                     if key in kwargs:
                         setattr(layer, key, kwargs[key])
-                show_layer(self._viewer, layer)
+                show_layer(viewer, layer)
                 return layer
-            self._viewer.layers.remove(name)
-        layer = getattr(self._viewer, f"add_{kind}")(data, name=name, **kwargs)
-        show_layer(self._viewer, layer)
+            viewer.layers.remove(name)
+        layer = getattr(viewer, f"add_{kind}")(data, name=name, **kwargs)
+        show_layer(viewer, layer)
         _let_the_window_breathe()
         return layer

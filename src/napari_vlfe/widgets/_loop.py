@@ -182,7 +182,6 @@ class LoopDock(StepWidget):
         import numpy as np
 
         from napari_vlfe._layers import CLASS_COLOURS, contrast_range
-        from napari_vlfe.widgets._common import _let_the_window_breathe, show_layer
 
         self.last = result
         g = result.grid
@@ -193,12 +192,8 @@ class LoopDock(StepWidget):
                 ("loop: z-stack under the masks", result.zstack_masked, "image",
                  {"colormap": "magma", "blending": "additive", "contrast_limits": contrast_range(result.zstack_masked)}),
                 ("loop: E/N/O followed", result.labels, "labels", {"colormap": dict(CLASS_COLOURS), "opacity": 0.5})):
-            if name in window.layers:
-                window.layers.remove(name)
-            layer = getattr(window, f"add_{kind}")(data, name=name, **placement, **extra)
-            _let_the_window_breathe()  # one layer's cost at a time
+            self.add_or_update(name, data, kind, viewer=window, **placement, **extra)
         window.dims.axis_labels = ("t", "z", "y", "x")
-        show_layer(window, layer)
         measured = np.array([r.measured_contrast for r in result.records])
         predicted = np.array([r.predicted_contrast for r in result.records])
         compute = np.array([r.compute_s for r in result.records]) * 1000

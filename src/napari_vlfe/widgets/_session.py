@@ -7,7 +7,7 @@ import numpy as np
 from magicgui.widgets import FileEdit, PushButton
 
 from napari_vlfe._layers import META, session_layers
-from napari_vlfe.widgets._common import StepWidget, checked_path, notify
+from napari_vlfe.widgets._common import StepWidget, checked_path, notify, source_name
 
 if TYPE_CHECKING:
     import napari
@@ -34,28 +34,27 @@ def session_from_viewer(viewer):
             if meta.get("rounding", "nearest") != "nearest":
                 session.mask_rounding[layer.name] = meta["rounding"]
 
-    def of_source(kind):
-        layers = [layer for layer in viewer.layers if layer.metadata.get(META, {}).get("kind") == kind]
-        same = [layer for layer in layers if source_of(layer) == session.source]
+    def newest(kind, **required):
+        """The newest layer of a kind (with the metadata ``required``), of the labels' source when
+        there are several."""
+        meta = [(layer, layer.metadata.get(META, {})) for layer in viewer.layers]
+        layers = [layer for layer, m in meta
+                  if m.get("kind") == kind and all(m.get(k) == v for k, v in required.items())]
+        same = [layer for layer in layers if source_name(layer) == session.source]
         return (same or layers or [None])[-1]
-
-    def source_of(layer):
-        return layer.metadata[META].get("source") or layer.name
 
     # the z-stack the labels were drawn on: on their grid, of their source when there are several
     if session.grid is not None:
-        stacks = [layer for layer in viewer.layers if layer.metadata.get(META, {}).get("kind") == "z-stack"
-                  and layer.metadata[META].get("grid") == session.grid]
-        same = [layer for layer in stacks if layer.metadata[META].get("source") == session.source]
-        if same or stacks:
-            session.zstack = np.asarray((same or stacks)[-1].data)
-    raw = of_source("raw light field")
+        stack = newest("z-stack", grid=session.grid)
+        if stack is not None:
+            session.zstack = np.asarray(stack.data)
+    raw = newest("raw light field")
     if raw is not None and raw.ndim == 2:
         meta = raw.metadata[META]
         session.raw = np.asarray(raw.data)
         session.setup = meta.get("setup", session.setup)
         session.lenslet_grid = meta.get("lenslet_grid", session.lenslet_grid)
-        session.source = session.source or source_of(raw)
+        session.source = session.source or source_name(raw)
     return session
 
 

@@ -36,11 +36,26 @@ class Probe:
     the GIL)."""
 
     def __init__(self, trace: bool = False):
+        import gc
         import threading
 
         from qtpy.QtCore import QTimer
 
         self.ticks: list[float] = [time.perf_counter()]
+        # the interpreter's full garbage collections (generation 2), (start, stop): automatic ones
+        # come when enough objects have been made, inside whatever runs then, and take 0.2-0.4 s in a
+        # process holding napari and the steps' layers; napari runs one at every layer removal
+        self.collections: list[tuple[float, float]] = []
+        self._collecting = 0.0
+
+        def collected(phase, info):
+            if phase == "start":
+                self._collecting = time.perf_counter()
+            elif info["generation"] == 2:
+                self.collections.append((self._collecting, time.perf_counter()))
+
+        self._gc_callback = collected
+        gc.callbacks.append(collected)
         self.timer = QTimer()
         self.timer.setInterval(PROBE_MS)
         self.timer.timeout.connect(lambda: self.ticks.append(time.perf_counter()))
@@ -67,9 +82,23 @@ class Probe:
                     lines.append(f"  {'MAIN' if ident == self._main else ident}: {where}")
                 print("\n".join(lines), flush=True)
 
-    def longest_gap(self, start: float, stop: float) -> float:
+    def stop(self) -> None:
+        import gc
+
+        self.timer.stop()
+        if self._gc_callback in gc.callbacks:
+            gc.callbacks.remove(self._gc_callback)
+
+    def longest_gap(self, start: float, stop: float, less_collections: bool = False) -> float:
+        """The longest gap between ticks in [start, stop]; with ``less_collections``, each gap less
+        the full garbage collections inside it."""
         times = np.array([start] + [t for t in self.ticks if start <= t <= stop] + [stop])
-        return float(np.diff(times).max())
+        gaps = np.diff(times)
+        if less_collections:
+            for begin, end in self.collections:
+                overlap = np.minimum(times[1:], end) - np.maximum(times[:-1], begin)
+                gaps = gaps - np.clip(overlap, 0.0, None)
+        return float(gaps.max())
 
 
 def _run_until(condition, timeout_s: float = 600.0) -> None:
@@ -103,11 +132,13 @@ def _phase(probe, rows, sample, name, action, step=None, viewer=None, until=None
         _run_until(until or (lambda: True))
     stop = time.perf_counter()
     gap = probe.longest_gap(start, stop)
+    less_gc = probe.longest_gap(start, stop, less_collections=True)
     status = "" if step is None else step.status.value
     if step is not None and not status.endswith("done"):
         raise RuntimeError(f"{sample} {name}: {status}")
     added = sum(id(layer) not in before for layer in viewer.layers) if viewer is not None else 0
-    rows.append({"sample": sample, "step": name, "seconds": stop - start - AFTER_S, "stall": gap, "added": added})
+    rows.append({"sample": sample, "step": name, "seconds": stop - start - AFTER_S, "stall": gap, "added": added,
+                 "less_gc": less_gc})
 
 
 def _cancel_latency(probe, rows, sample, step, viewer, wait_s: float = 1.0) -> None:
@@ -131,7 +162,8 @@ def _cancel_latency(probe, rows, sample, step, viewer, wait_s: float = 1.0) -> N
     if step.status.value != "cancelled":
         raise RuntimeError(f"{sample} cancel: {step.status.value}")
     rows.append({"sample": sample, "step": "2 cancel after 1 s", "seconds": stop - clicked - AFTER_S,
-                 "stall": probe.longest_gap(start, stop), "added": 0})
+                 "stall": probe.longest_gap(start, stop), "added": 0,
+                 "less_gc": probe.longest_gap(start, stop, less_collections=True)})
 
 
 _HIDDEN: list = []  # the loop's viewers, hidden until the process ends
@@ -234,16 +266,20 @@ def _drive(sample: str, rows: list, trace: bool = False, loop: bool = False) -> 
         rng.random(shape, np.float32), contrast_limits=(0, 1), name="floor image", **world))
     phase("napari alone: add_labels", lambda: viewer.add_labels(
         np.zeros(shape, np.uint8), name="floor labels", **world))
+    # and removing one: napari collects the whole process's garbage at every removal
+    phase("napari alone: remove a layer", lambda: viewer.layers.remove("floor labels"))
     if loop:
         # the loop's layers open a viewer of their own: napari's cost of a new window, for comparison
         windows = []
         phase("napari alone: a new viewer", lambda: windows.append(napari.Viewer(title="floor viewer")))
         _close_hidden(windows[0])
-    probe.timer.stop()
+    probe.stop()
     # napari's floor in this run: the slower of its two additions (every ratio is against it)
     floor = max(r["stall"] for r in rows[first:] if r["step"].startswith("napari alone: add_"))
+    floor_less_gc = max(r["less_gc"] for r in rows[first:] if r["step"].startswith("napari alone: add_"))
     for r in rows[first:]:
         r["ratio"] = r["stall"] / floor
+        r["ratio_less_gc"] = r["less_gc"] / floor_less_gc
     viewer.close()
 
 
@@ -287,7 +323,9 @@ def _summarise(rows: list[dict]) -> list[dict]:
         out.append({"sample": sample, "step": step, "runs": len(runs), "added": max(r["added"] for r in runs),
                     "seconds": statistics.median(r["seconds"] for r in runs),
                     "stall": statistics.median(stalls), "worst": max(stalls),
-                    "ratio": statistics.median(ratios), "worst_ratio": max(ratios)})
+                    "ratio": statistics.median(ratios), "worst_ratio": max(ratios),
+                    "less_gc": statistics.median(r["less_gc"] for r in runs),
+                    "ratio_less_gc": statistics.median(r["ratio_less_gc"] for r in runs)})
     return out
 
 
@@ -309,13 +347,18 @@ def main(trace: bool = False, runs: int = 3) -> None:
     summary = _summarise(rows)
     table = [[r["sample"], r["step"], str(r["added"]), f"{r['seconds']:.2f}", f"{r['stall']:.3f}", f"{r['worst']:.3f}",
               f"{r['ratio']:.2f}x", f"{r['worst_ratio']:.2f}x",
-              "met" if r["worst_ratio"] <= TARGET_RATIO else "median only" if r["ratio"] <= TARGET_RATIO else "not met"]
+              "met" if r["worst_ratio"] <= TARGET_RATIO else "median only" if r["ratio"] <= TARGET_RATIO else "not met",
+              f"{r['less_gc']:.3f}", f"{r['ratio_less_gc']:.2f}x"]
              for r in summary]
     steps = [r for r in summary if not r["step"].startswith(("napari alone", "open the workspace"))]
     every = [r for r in summary if not r["step"].startswith("napari alone")]
     ratio_met = sum(r["worst_ratio"] <= TARGET_RATIO for r in every)
     ratio_median = sum(r["ratio"] <= TARGET_RATIO for r in every)
-    over = [f"{r['sample']} {r['step']} ({r['ratio']:.2f}x)" for r in every if r["ratio"] > TARGET_RATIO]
+    over = [f"{r['sample']} {r['step']} ({r['ratio']:.2f}x; {r['ratio_less_gc']:.2f}x less full collections)"
+            for r in every if r["ratio"] > TARGET_RATIO]
+    ratio_less_gc = sum(r["ratio_less_gc"] <= TARGET_RATIO for r in every)
+    removals = {r["sample"]: r for r in summary if r["step"] == "napari alone: remove a layer"}
+    removal_text = ", ".join(f"{s} {r['stall']:.3f} s ({r['ratio']:.2f}x)" for s, r in removals.items())
     cancels = [r for r in summary if r["step"].startswith("2 cancel")]
     cancel_text = ", ".join(f"{r['sample']} {r['seconds']:.2f} s" for r in cancels)
     floors = {r["sample"]: r for r in summary if r["step"] == "napari alone: add_labels"}
@@ -343,19 +386,36 @@ is taken per run against that run's floor, the slower of napari's two additions)
 {len(every)}{"" if not over else "; above it (median): " + "; ".join(over)}. Cancel in step 2, one
 second into the run, to the step idle (median): {cancel_text}.
 
+**Full garbage collections.** Python collects the whole process's cyclic garbage when enough new
+objects have been made since the last full collection, inside whatever runs then; with napari, the
+steps' layers and the numerics loaded a full collection takes 0.2-0.4 s here, and napari runs one
+at every layer removal (napari alone removing a layer, median: {removal_text}). The probe records
+each one (`gc.callbacks`); the last two columns give each step's longest stall less the full
+collections that fell inside it, and its ratio to the floor measured the same way. By that measure
+{ratio_less_gc} of {len(every)} steps are within {TARGET_RATIO}x by their median. The target is judged on
+the stall as the user sees it, collections included.
+
 The older absolute target: no stall longer than {TARGET_S} s. Worst of all steps in all runs: {worst:.3f} s
 ({"met" if worst <= TARGET_S else "not met"}); steps within the target in every run: {n_met} of
-{len(steps)}, by their median: {n_median} of {len(steps)}. The last two rows of each sample are napari
-alone adding one layer of the z-stack's shape, in its world and units, in the same window: the floor
-under every step that adds a layer (median {floor_text}). Of the {len(adding)} steps that add layers,
-{within_floor} stall no longer (median) than the slower of their sample's two floors. "Open the workspace" pays the first-use costs
-of the layer kinds the steps add: pint's unit registry on the GUI thread (pint's lazy build is not
-thread-safe), imports in a worker thread, then one
-layer of each kind (`Workspace.warm_up`: 2D and 3D images, points, int32 object labels, E/N/O labels
-with their colours), so that no step pays them.
+{len(steps)}, by their median: {n_median} of {len(steps)}. The "napari alone" rows of each sample are napari
+adding one layer of the z-stack's shape, in its world and units, in the same window (the floor
+under every step that adds a layer, median {floor_text}), removing one, and (GUV) opening a new
+viewer. Of the {len(adding)} steps that add layers, {within_floor} stall no longer (median) than the slower of
+their sample's two floors.
+
+"Open the workspace" builds the tab in front and the Set-up tab; a worker thread imports what the
+other steps import (the core's numerics, pandas, Micro-Manager's packages), compiles napari's numba
+kernels for label textures and makes the synthetic sample napari's sample menu would otherwise make
+on the GUI thread; then the other tabs are built one per turn of the event loop, and one layer of
+each kind the steps add is added and removed (`Workspace.warm_up`: 2D and 3D images, points, int32
+object labels, E/N/O labels with their colours), so that no step pays napari's first-use costs of
+them. Its longest stall is one of those removals (napari's full collection). pint's unit registry is
+built on the GUI thread first (pint's lazy build is not thread-safe). The loop's window and its two
+layers are made when T has been measured; a run fills them in.
 
 {format_markdown_table(["sample", "step", "layers added", "duration (s)", "longest stall, median (s)",
-                        "worst (s)", "/ floor, median", "/ floor, worst", f"<= {TARGET_RATIO}x floor"], table)}
+                        "worst (s)", "/ floor, median", "/ floor, worst", f"<= {TARGET_RATIO}x floor",
+                        "less full collections, median (s)", "/ floor, less collections"], table)}
 
 ![longest stall per step](ui_responsiveness.png)
 

@@ -46,6 +46,28 @@ def test_napari_opens_it_through_the_plugin(make_napari_viewer, guv_dir):
     assert tuple(layers[0].scale) == pytest.approx((6.5 / 60, 6.5 / 60))
 
 
+def test_a_folder_it_cannot_open_goes_to_napari_by_default(make_napari_viewer, tmp_path):
+    """npe2 offers every folder to every reader that takes folders (it matches no folder name), so
+    napari asks which reader to use: napari-vlfe declines the folder (``None``), and napari's own
+    dialog preselects another reader, whose OK opens it (napari's first button in display-name order:
+    "Volumetric ..." had sorted before "napari builtins" and failed)."""
+    from napari._qt.dialogs.qt_reader_dialog import QtReaderDialog, open_with_dialog_choices, prepare_remaining_readers
+
+    folder = tmp_path / "plain tiffs"
+    folder.mkdir()
+    for index in range(2):
+        tifffile.imwrite(folder / f"plane_{index}.tif", np.full((4, 5), index, np.uint16))
+    viewer = make_napari_viewer()
+    readers = prepare_remaining_readers([str(folder)], None, None)
+    assert "napari-vlfe" in readers and len(readers) > 1
+    assert get_reader(str(folder)) is None
+    dialog = QtReaderDialog(pth=str(folder), readers=readers)
+    choice = dialog._get_plugin_choice()  # the button napari checks first
+    assert choice != readers["napari-vlfe"]
+    open_with_dialog_choices(choice, False, str(folder), readers, [str(folder)], False, viewer.window._qt_viewer)
+    assert [layer.data.shape for layer in viewer.layers] == [(2, 4, 5)]
+
+
 def _series_store(tmp_path):
     import dask.array as da
 

@@ -2,6 +2,11 @@
 
 from __future__ import annotations
 
+import functools
+from typing import NamedTuple
+
+import numpy as np
+
 from napari_vlfe._layers import META, raw_layer
 from napari_vlfe._paths import sample_data_dir
 
@@ -12,17 +17,40 @@ def guv_lightfield():
     return read_raw_lightfield(str(sample_data_dir() / "guv" / "Lightfield_GUVExperim1.tif"))
 
 
+@functools.lru_cache(maxsize=1)
+def _microsphere_frames():
+    """The synthetic sample, made once per process (0.2-0.5 s): napari's sample menu calls its
+    provider on the GUI thread, so the workspace's warm-up worker makes it ahead of that call."""
+    from napari_vlfe.core.simulation.samples import microsphere_sample
+
+    sample = microsphere_sample()
+    # the frames and the truth alone (the sample's 4D light field is not shown), read-only: shared
+    # by every call, each of which hands out copies
+    kept = _Frames(sample.raw, sample.white, sample.dark, sample.truth.data, sample.truth.grid)
+    for array in kept[:4]:
+        array.flags.writeable = False
+    return kept
+
+
+class _Frames(NamedTuple):
+    raw: np.ndarray
+    white: np.ndarray
+    dark: np.ndarray
+    truth: np.ndarray
+    grid: object
+
+
 def microsphere_lightfield():
     """A raw frame of 10-20 um spheres through the paper's 60x camera, with its ground truth volume."""
     from napari_vlfe.core.optics.presets import paper_60x_setup
     from napari_vlfe.core.optics.sampling import OpticalSetup
-    from napari_vlfe.core.simulation.samples import microsphere_sample
 
-    sample = microsphere_sample()
+    sample = _microsphere_frames()
     setup = paper_60x_setup(camera_px=sample.raw.shape)
     setup = OpticalSetup(setup.imaging, setup.illumination, "synthetic microspheres (ground truth attached)")
-    raw = raw_layer(sample.raw, setup, "microspheres raw light field", white=sample.white, dark=sample.dark)
-    truth = (sample.truth.data, {"name": "microspheres ground truth", "visible": False, **sample.truth.grid.napari_kwargs(),
-                                 "metadata": {META: {"grid": sample.truth.grid, "kind": "ground truth",
+    raw = raw_layer(sample.raw.copy(), setup, "microspheres raw light field", white=sample.white.copy(),
+                    dark=sample.dark.copy())
+    truth = (sample.truth.copy(), {"name": "microspheres ground truth", "visible": False, **sample.grid.napari_kwargs(),
+                                   "metadata": {META: {"grid": sample.grid, "kind": "ground truth",
                                                        "source": "microspheres raw light field"}}}, "image")
     return [raw, truth]

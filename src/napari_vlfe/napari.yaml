@@ -1,5 +1,5 @@
 name: napari-vlfe
-display_name: Volumetric light-field excitation
+display_name: napari-vlfe volumetric light-field excitation
 contributions:
   commands:
     - id: napari-vlfe.workspace

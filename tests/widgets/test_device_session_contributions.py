@@ -205,6 +205,13 @@ def test_sample_data_and_writers(viewer, tmp_path, mask_layer):
     assert viewer.layers[-1].data.shape == (436, 436)
     viewer.open_sample("napari-vlfe", "microspheres")
     truth = viewer.layers["microspheres ground truth"]
+    # the sample is made once per process; each opening gets arrays of its own, writable
+    raw = viewer.layers["microspheres raw light field"]
+    raw.data[0, 0] += 7
+    viewer.open_sample("napari-vlfe", "microspheres")
+    again = [layer for layer in viewer.layers if layer.name.startswith("microspheres raw light field")][-1]
+    assert again is not raw and again.data.flags.writeable
+    assert int(again.data[0, 0]) == int(raw.data[0, 0]) - 7
     from napari_vlfe._writer import write_dmd_frames, write_volume
     from napari_vlfe.core.io.volume_io import read_ome_tiff
 

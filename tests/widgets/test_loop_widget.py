@@ -31,6 +31,12 @@ def test_loop_tab_calibrates_runs_and_saves(make_napari_viewer, qtbot, wait_for,
     assert dock.calibrate_button.enabled and dock.run_button.enabled
     assert dock.calibration is not None and dock.calibration_info.value.startswith("T: 45 patterns")
     assert "camera-bound" in dock.calibration_info.tooltip
+    # the loop's window opens once T is measured, its two layers waiting for a run (napari's cost of
+    # a new viewer and its first layers paid before the run, not with the result)
+    names = ["loop: z-stack under the masks", "loop: E/N/O followed"]
+    waiting = dock.loop_viewer
+    assert [layer.name for layer in waiting.layers] == names
+    placeholders = [waiting.layers[name] for name in names]
     dock.iterations.value = 3
     dock.strategy.value = "S1"
     dock.run_button.clicked.emit()
@@ -42,6 +48,9 @@ def test_loop_tab_calibrates_runs_and_saves(make_napari_viewer, qtbot, wait_for,
     window = dock.loop_viewer
     zstacks = window.layers["loop: z-stack under the masks"]
     labels = window.layers["loop: E/N/O followed"]
+    assert window is waiting and zstacks is placeholders[0] and labels is placeholders[1]  # filled in
+    finite = dock.last.zstack_masked[np.isfinite(dock.last.zstack_masked)]
+    np.testing.assert_allclose(zstacks.contrast_limits, (finite.min(), finite.max()), rtol=1e-6)
     assert tuple(window.dims.axis_labels) == ("t", "z", "y", "x") == tuple(zstacks.axis_labels)
     assert str(zstacks.units[0]) == "second"
     grid = dock.last.grid

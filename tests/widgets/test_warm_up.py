@@ -60,3 +60,44 @@ def test_warm_up_worker_finds_the_unit_registry_built(tmp_path):
         pytest.skip(f"napari built pint's registry before the dock opened ({result['lazy_before']})")
     assert result.get("done"), result
     assert result["type"] == "UnitRegistry" and result["pixel_defined"], result
+
+
+OPENING = textwrap.dedent("""
+    import json, sys
+    import napari
+    import napari_vlfe.widgets._workspace as ws
+
+    HEAVY = ("pandas", "napari_vlfe.core.illumination.traversal", "napari_vlfe.core.imaging.deconvolution",
+             "pymmcore_plus", "useq")
+    viewer = napari.Viewer(show=False)
+    workspace = ws.Workspace(viewer)
+    out = {"heavy_at_open": [m for m in HEAVY if m in sys.modules], "built_at_open": sorted(workspace.steps.built())}
+    workspace.tabs.tabButton(3).click()  # "4 Mask": built when shown
+    out["built_after_click"] = sorted(workspace.steps.built())
+    ws._warm_up_models()  # what the dock's worker runs
+    before = set(sys.modules)
+    steps = dict(workspace.steps)  # every step built
+    out["imported_by_steps"] = sorted(m for m in set(sys.modules) - before
+                                      if m.split(".")[0] in {"napari_vlfe", "pandas", "scipy", "numba", "skimage",
+                                                             "pymmcore_plus", "useq", "pydantic"})
+    out["steps"] = sorted(steps)
+    viewer.close()
+    print(json.dumps(out))
+""")
+
+
+def test_opening_the_dock_leaves_the_heavy_imports_to_the_warm_up_worker(tmp_path):
+    """In a fresh process the dock opens with two steps built and none of the core's numerics
+    imported on the GUI thread; a tab is built when shown; once the warm-up worker's imports have
+    run, building every step imports nothing more (the worker's list covers the steps' imports)."""
+    script = tmp_path / "opening.py"
+    script.write_text(OPENING)
+    run = subprocess.run([sys.executable, str(script)], capture_output=True, text=True, timeout=300,
+                         env=dict(os.environ))
+    assert run.returncode == 0, f"{run.stdout[-2000:]}\n{run.stderr[-4000:]}"
+    result = json.loads(run.stdout.strip().splitlines()[-1])
+    assert result["heavy_at_open"] == [], result
+    assert result["built_at_open"] == ["calibration", "setup"], result
+    assert result["built_after_click"] == ["calibration", "mask", "setup"], result
+    assert result["imported_by_steps"] == [], result
+    assert len(result["steps"]) == 9

@@ -134,6 +134,7 @@ class LoopDock(StepWidget):
                 f"{measured.capture_s:.2f} s (camera-bound {measured.camera_bound_s:.2f} s), decode "
                 f"{measured.decode_s:.2f} s; {100 * measured.calibration.fraction_mapped:.1f} % of imaging rays mapped")
             self.status.value = "T measured"
+            self._loop_window()
 
         return self.run(job, done, busy_text="calibrating T")
 
@@ -150,9 +151,8 @@ class LoopDock(StepWidget):
                                                "loops": int(self.iterations.value)})
         core = self.core
         total = int(self.iterations.value)
-        # the loop's window now, before the worker: napari's cost of a new viewer is paid apart from
-        # the cost of the layers the result adds to it (together they stalled the GUI thread twice as long)
-        self._viewer_for_loop()
+        # made when T was measured; again here if the user closed it since
+        self._loop_window()
 
         def job(progress):
             def said(record):
@@ -162,6 +162,22 @@ class LoopDock(StepWidget):
             return run_closed_loop(core, setup, sequence, progress=progress, on_iteration=said)
 
         return job, self.show_result
+
+    def _loop_window(self):
+        """The loop's window with its two layers, empty until a run fills them in. Made when T has
+        been measured, before any run: napari's cost of a new viewer and of its first layers
+        (controls, visuals, shaders) is paid then, each in its own turn of the event loop, and a
+        run's result only fills the layers in (together they had stalled the window 2-3x napari's
+        cost of adding one layer)."""
+        import numpy as np
+
+        window = self._viewer_for_loop()
+        for name, data, kind, extra in self._layer_kinds(np.zeros((1, 1, 2, 2), np.float32),
+                                                         np.zeros((1, 1, 2, 2), np.uint8)):
+            if name not in window.layers:
+                self.add_or_update(name, data, kind, viewer=window, axis_labels=self.AXES, units=self.UNITS,
+                                   **extra)
+        return window
 
     def _viewer_for_loop(self):
         """The loop's own napari viewer (made on first use, again after the user closed it)."""
@@ -175,25 +191,52 @@ class LoopDock(StepWidget):
             except RuntimeError:  # closed: its Qt window deleted
                 alive = False
         if not alive:
+            from napari_vlfe.widgets._common import _let_the_window_breathe
+
             self.loop_viewer = napari.Viewer(title="napari-vlfe closed loop (simulated devices)")
+            _let_the_window_breathe()  # the window drawn before its first layer is added
         return self.loop_viewer
+
+    #: the loop's layers: iteration (s apart), then the z-stack's axes
+    AXES = ("t", "z", "y", "x")
+    UNITS = ("s", "um", "um", "um")
+
+    @staticmethod
+    def _layer_kinds(zstack, labels):
+        """(name, data, kind, look) of the loop's two layers."""
+        from napari_vlfe._layers import CLASS_COLOURS, contrast_range
+
+        return (("loop: z-stack under the masks", zstack, "image",
+                 {"colormap": "magma", "blending": "additive", "contrast_limits": contrast_range(zstack)}),
+                ("loop: E/N/O followed", labels, "labels", {"colormap": dict(CLASS_COLOURS), "opacity": 0.5}))
 
     def show_result(self, result):
         import numpy as np
 
-        from napari_vlfe._layers import CLASS_COLOURS, contrast_range
+        from napari_vlfe.widgets._common import _let_the_window_breathe
 
         self.last = result
         g = result.grid
         window = self._viewer_for_loop()
-        placement = {"scale": (1.0, *g.spacing_um), "translate": (0.0, *g.origin_um), "axis_labels": ("t", "z", "y", "x"),
-                     "units": ("s", "um", "um", "um")}
-        for name, data, kind, extra in (
-                ("loop: z-stack under the masks", result.zstack_masked, "image",
-                 {"colormap": "magma", "blending": "additive", "contrast_limits": contrast_range(result.zstack_masked)}),
-                ("loop: E/N/O followed", result.labels, "labels", {"colormap": dict(CLASS_COLOURS), "opacity": 0.5})):
-            self.add_or_update(name, data, kind, viewer=window, **placement, **extra)
-        window.dims.axis_labels = ("t", "z", "y", "x")
+        placement = {"scale": (1.0, *g.spacing_um), "translate": (0.0, *g.origin_um)}
+        reshaped = False
+        for name, data, kind, extra in self._layer_kinds(result.zstack_masked, result.labels):
+            layer = window.layers[name] if name in window.layers else None
+            if layer is not None and layer.__class__.__name__.lower() == kind and layer.ndim == data.ndim:
+                # the layer made before the run (or by the last run) takes the result in place
+                reshaped |= layer.data.shape != data.shape
+                layer.data = data
+                layer.scale, layer.translate = placement["scale"], placement["translate"]
+                if "contrast_limits" in extra:  # the range first: the placeholder's was (0, 1)
+                    layer.contrast_limits_range = extra["contrast_limits"]
+                    layer.contrast_limits = extra["contrast_limits"]
+                _let_the_window_breathe()
+            else:
+                self.add_or_update(name, data, kind, viewer=window, axis_labels=self.AXES, units=self.UNITS,
+                                   **placement, **extra)
+        window.dims.axis_labels = self.AXES
+        if reshaped:  # the view framed the placeholders (or another run's volume)
+            window.reset_view()
         measured = np.array([r.measured_contrast for r in result.records])
         predicted = np.array([r.predicted_contrast for r in result.records])
         compute = np.array([r.compute_s for r in result.records]) * 1000

@@ -7,9 +7,10 @@ light field becomes step 2's default, the Set-up tab shows and edits the optics 
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from typing import TYPE_CHECKING
 
-from qtpy.QtCore import Qt
+from qtpy.QtCore import Qt, Signal
 from qtpy.QtWidgets import (
     QButtonGroup,
     QGridLayout,
@@ -50,6 +51,9 @@ TABS = (
     ("session", "Session", "Save or reopen the work", SessionWidget),
 )
 
+_KEYS = tuple(key for key, *_ in TABS)
+_CLASSES = {key: widget_class for key, _, _, widget_class in TABS}
+
 #: the widest the workspace gets: the width of napari's layer controls, whose column it joins
 DOCK_WIDTH_PX = 330
 #: tab buttons per row: nine titles in rows of three fit the dock's width without scroll arrows
@@ -63,7 +67,11 @@ PATH_FIELD_MIN_PX = 150
 class TabRows(QWidget):
     """Tabs as rows of buttons over a stack of pages: every step is one click away at the dock's
     width (a tab bar showed four of nine titles, the others behind scroll arrows). Offers the part of
-    QTabWidget's interface the workspace uses (count, tabText, widget, currentIndex, setCurrentIndex)."""
+    QTabWidget's interface the workspace uses (count, tabText, widget, currentIndex, setCurrentIndex,
+    currentChanged)."""
+
+    #: the index of the page brought to the front (before it is shown)
+    currentChanged = Signal(int)  # noqa: N815 (QTabWidget's name)
 
     def __init__(self, per_row: int = TABS_PER_ROW):
         super().__init__()
@@ -119,7 +127,38 @@ class TabRows(QWidget):
 
     def setCurrentIndex(self, index: int) -> None:  # noqa: N802
         self._buttons[index].setChecked(True)
+        self.currentChanged.emit(index)
         self._stack.setCurrentIndex(index)
+
+
+class _Steps(Mapping):
+    """The workspace's steps by key (every key of :data:`TABS`), each step's widget built on first
+    use: building all nine when the dock opened imported the core's modules on the GUI thread (1.2 s
+    in a fresh process, the window frozen). Iterating builds every step; :meth:`built` gives only
+    those built so far (what closing and the thread setting act on)."""
+
+    def __init__(self, build):
+        self._build = build
+        self._made: dict = {}
+
+    def __getitem__(self, key: str):
+        if key not in self._made:
+            if key not in _KEYS:
+                raise KeyError(key)
+            self._made[key] = self._build(key)
+        return self._made[key]
+
+    def __contains__(self, key) -> bool:
+        return key in _KEYS
+
+    def __iter__(self):
+        return iter(_KEYS)
+
+    def __len__(self) -> int:
+        return len(_KEYS)
+
+    def built(self) -> dict:
+        return dict(self._made)
 
 
 class Workspace(QWidget):
@@ -128,19 +167,23 @@ class Workspace(QWidget):
     def __init__(self, viewer: napari.viewer.Viewer):
         super().__init__()
         self._viewer = viewer
+        self._threads: int | None = None
         self.tabs = TabRows()
-        self.steps = {}
-        for key, title, tip, widget_class in TABS:
-            step = widget_class(viewer)
-            self.steps[key] = step
+        self._pages: dict[str, QScrollArea] = {}
+        for key, title, tip, _ in TABS:
             scroll = QScrollArea()
             scroll.setWidgetResizable(True)
             scroll.setHorizontalScrollBarPolicy(Qt.ScrollBarPolicy.ScrollBarAlwaysOff)
             scroll.setFrameShape(QScrollArea.Shape.NoFrame)
-            _narrow(step)
-            scroll.setWidget(step.native)
+            self._pages[key] = scroll
             index = self.tabs.addTab(scroll, title)
             self.tabs.setTabToolTip(index, tip)
+        # the tab in front, and those the others talk to, now; the rest when the dock has opened
+        # (after the warm-up's worker imported what they import) or when first shown
+        self.steps = _Steps(self._build_step)
+        for key in ("calibration", "setup"):
+            self.steps[key]
+        self.tabs.currentChanged.connect(lambda index: self.steps[_KEYS[index]])
         layout = QVBoxLayout(self)
         layout.setContentsMargins(0, 0, 0, 0)
         layout.addWidget(self.tabs)
@@ -148,6 +191,16 @@ class Workspace(QWidget):
         self._placed = False
         self.warmed_up = False
         self._link()
+
+    def _build_step(self, key: str) -> QWidget:
+        from napari_vlfe.widgets._common import StepWidget
+
+        step = _CLASSES[key](self._viewer)
+        _narrow(step)
+        self._pages[key].setWidget(step.native)
+        if isinstance(step, StepWidget):
+            step.threads = self._threads
+        return step
 
     def event(self, event):
         """Taken out of its dock (the dock closed: napari re-parents the widget to nothing, then
@@ -163,7 +216,7 @@ class Workspace(QWidget):
         none is left running."""
         from napari_vlfe.widgets._common import StepWidget
 
-        results = [step.shutdown() for step in self.steps.values() if isinstance(step, StepWidget)]
+        results = [step.shutdown() for step in self.steps.built().values() if isinstance(step, StepWidget)]
         return all(results)
 
     def showEvent(self, event):  # noqa: N802 (Qt's name)
@@ -192,8 +245,18 @@ class Workspace(QWidget):
         worker.start()
 
     def _warm_up_if_open(self) -> None:
+        """Back on the GUI thread: the steps not built yet, one per turn of the event loop (each
+        20-30 ms once its imports are done), then :meth:`warm_up`."""
+        from qtpy.QtCore import QTimer
+
         try:
-            if self._viewer.window is not None and self.isVisible():
+            if self._viewer.window is None or not self.isVisible():
+                return
+            missing = [key for key in _KEYS if key not in self.steps.built()]
+            if missing:
+                self.steps[missing[0]]
+                QTimer.singleShot(0, self._warm_up_if_open)
+            else:
                 self.warm_up()
         except RuntimeError:  # the dock or the viewer closed while the worker ran
             pass
@@ -228,7 +291,9 @@ class Workspace(QWidget):
             # napari warns when a viewer mixes units
             kwargs = {"name": f"napari-vlfe warm-up {kind}", **kwargs, "units": (unit,) * data.ndim}
             layer = getattr(self._viewer, add)(data, **kwargs)
-            _let_the_window_breathe()
+            _let_the_window_breathe()  # drawn: its shaders compiled
+            # one at a time: each removal is napari's full garbage collection (0.2-0.3 s) and a wait
+            # for the GL queue; five in one batch stalled the window longer than any one of them
             layers.remove(layer)
             _let_the_window_breathe()
         self.warmed_up = True
@@ -276,9 +341,10 @@ class Workspace(QWidget):
         """The Set-up tab's threads reach every step (0: the default, the CPUs not busy)."""
         from napari_vlfe.widgets._common import StepWidget
 
-        for step in self.steps.values():
+        self._threads = int(value) or None
+        for step in self.steps.built().values():
             if isinstance(step, StepWidget):
-                step.threads = int(value) or None
+                step.threads = self._threads
 
     def _show_chosen_setup(self, *_):
         layer = self.steps["calibration"].raw_layer.value
@@ -314,17 +380,42 @@ class Workspace(QWidget):
         return self.steps[key]
 
 
+#: what the steps' widgets import when built (the core's numerics, pandas for the mask's table,
+#: Micro-Manager's packages for the loop): 1.2 s in a fresh process, imported by the warm-up's worker
+STEP_IMPORTS = ("napari_vlfe.core.imaging.pipeline", "napari_vlfe.core.imaging.deconvolution",
+                "napari_vlfe.core.imaging.refocus", "napari_vlfe.core.illumination.masks",
+                "napari_vlfe.core.illumination.feasibility", "pandas", "pymmcore_plus", "useq")
+
+
 def _warm_up_models() -> None:
-    """Layer models of the kinds the steps add, made and dropped in a worker thread: their first use
-    imports pandas (features), scikit-image's colour module (label colours) and scipy.linalg, 1-1.5 s
-    that would otherwise stall the window when the first layer is added (pint's unit registry is
-    built before, on the GUI thread: see :meth:`Workspace._start_warm_up`). Models hold no Qt
-    objects, so a worker may make them."""
+    """The steps' imports (:data:`STEP_IMPORTS`), and layer models of the kinds the steps add, made
+    and dropped in a worker thread: their first use imports pandas (features), scikit-image's colour
+    module (label colours) and scipy.linalg, and compiles napari's numba kernels that turn labels
+    into textures: 1-1.5 s that would otherwise stall the window when the first layer is added
+    (pint's unit registry is built before, on the GUI thread: see :meth:`Workspace._start_warm_up`).
+    Models hold no Qt objects, so a worker may make them."""
+    import importlib
+
     import numpy as np
     from napari.layers import Image, Labels, Points
 
+    from napari_vlfe._layers import CLASS_COLOURS
+
+    for name in STEP_IMPORTS:
+        try:
+            importlib.import_module(name)
+        except ImportError:  # an optional extra not installed: its step says so when used
+            pass
+    # the synthetic sample napari's sample menu would otherwise make on the GUI thread
+    from napari_vlfe._sample_data import _microsphere_frames
+
+    _microsphere_frames()
     Image(np.zeros((2, 2, 2), np.float32), units="um")
-    Labels(np.zeros((2, 2, 2), np.int32), units="um", features={"index": [0], "class": ["O"]})
+    objects = Labels(np.arange(8, dtype=np.int32).reshape(2, 2, 2), units="um",
+                     features={"index": [0], "class": ["O"]})
+    classes = Labels(np.ones((2, 2, 2), np.uint8), units="um", colormap=dict(CLASS_COLOURS))
+    for layer in (objects, classes):
+        layer.colormap._data_to_texture(np.asarray(layer.data))
     Points(np.zeros((1, 2)), units="um")
 
 

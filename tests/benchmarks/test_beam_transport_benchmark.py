@@ -12,6 +12,7 @@ def test_quick_beam_benchmark_writes_its_tables_and_splices_them(tmp_path):
     path = bench_beam_transport(tmp_path, quick=True)
     text = path.read_text()
     assert "python -m benchmarks.beam_transport --quick" in text
+    assert "ns per voxel step" in text  # the machine's speed in the same run, beside the build times
     rows = {line.split("|")[2].strip(): line for line in text.splitlines() if line.startswith("| paper scale")}
     assert "thin lines" in rows and "beams, q = 8" in rows
     weakest = {name: float(line.split("|")[7]) for name, line in rows.items() if name in ("thin lines", "beams, q = 8")}

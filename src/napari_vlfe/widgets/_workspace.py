@@ -183,7 +183,7 @@ class Workspace(QWidget):
         self.steps = _Steps(self._build_step)
         for key in ("calibration", "setup"):
             self.steps[key]
-        self.tabs.currentChanged.connect(lambda index: self.steps[_KEYS[index]])
+        self.tabs.currentChanged.connect(self._build_shown)
         layout = QVBoxLayout(self)
         layout.setContentsMargins(0, 0, 0, 0)
         layout.addWidget(self.tabs)
@@ -191,6 +191,9 @@ class Workspace(QWidget):
         self._placed = False
         self.warmed_up = False
         self._link()
+
+    def _build_shown(self, index: int) -> None:
+        self.steps[_KEYS[index]]
 
     def _build_step(self, key: str) -> QWidget:
         from napari_vlfe.widgets._common import StepWidget

@@ -136,6 +136,23 @@ def test_b_beam_times_a_mask_is_the_simulated_light_with_attenuation_and_diffrac
     assert B.model == "beam" and B.directions_per_pixel == 4
 
 
+@pytest.mark.parametrize("alpha", [0.6, 0.0])
+def test_b_beam_columns_come_out_canonical(alpha):
+    """B_beam says its rows are sorted within each column (scipy then trusts it, and no longer
+    sorts 75 million entries): every column's rows strictly ascending (no row twice), and the same
+    matrix as scipy's own sort of it, entry for entry."""
+    side, rays, grid, labels = _scene(seed=7)
+    B = transport_matrix(labels, grid, rays, alpha=alpha, model="beam", directions_per_pixel=3).matrix
+    assert B.has_sorted_indices and B.nnz > 0
+    column_of = np.repeat(np.arange(B.shape[1]), np.diff(B.indptr))
+    same_column = column_of[1:] == column_of[:-1]
+    assert np.all(np.diff(B.indices.astype(np.int64))[same_column] > 0)
+    resorted = B.copy()
+    resorted.has_sorted_indices = False
+    resorted.sort_indices()
+    assert np.array_equal(resorted.indices, B.indices) and np.array_equal(resorted.data, B.data)
+
+
 def test_b_beam_on_labels_no_ray_reaches_and_empty_labels():
     side, rays, grid, labels = _scene()
     empty = transport_matrix(np.zeros(grid.shape, np.uint8), grid, rays, model="beam", directions_per_pixel=2)

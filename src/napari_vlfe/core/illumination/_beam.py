@@ -11,8 +11,9 @@ computes for a mask (sub-rays deposited, then every plane convolved with the sam
 
 Columns are built one direction row v at a time by a serial kernel (numba, no GIL) on a pool of
 ``current_threads()`` threads (:mod:`napari_vlfe.core.threads`): each ray's sub-rays deposit into a scratch volume (only the
-cells whose box reaches an E or N voxel), which the box then spreads onto the E and N rows. A
-row's value below float32's smallest normal is dropped, never kept as a denormal.
+cells whose box reaches an E or N voxel), which the box then spreads onto the E and N rows, plane
+by plane, so that each column's rows come out ascending. A row's value below float32's smallest
+normal is dropped, never kept as a denormal.
 """
 
 from __future__ import annotations
@@ -47,8 +48,12 @@ FLOAT32_TINY = float(np.finfo(np.float32).tiny)
 def _beam_columns(v, geo, k_lo, k_hi, lens_y, lens_x, slope_y, slope_x, sub_weight, pupil, row_of_voxel,
                   log_alpha, near, kernel_y, kernel_x, no_rows, no_outputs, candidate, capacity):
     """The columns of direction row v (U x T x S rays, in mask order): counts, row indices and
-    values (float32) of each, in column order, each column's rows in the order the beam first met
-    them (:func:`beam_matrix` sorts them once, for all columns)."""
+    values (float32) of each, in column order, each column's rows ascending.
+
+    Rows are the labelled voxels in C order and the aperture's box spreads a cell's light within
+    its plane only, so the rows of plane k all come before those of plane k + 1: a column's cells
+    are bucketed by plane (a counting sort), spread plane by plane, and the few rows of one plane
+    sorted among themselves (scipy's sort of all rows afterwards took a fifth of the build)."""
     n_u = slope_y.shape[1]
     n_q = slope_y.shape[2]
     n_t = lens_y.shape[0]
@@ -72,9 +77,12 @@ def _beam_columns(v, geo, k_lo, k_hi, lens_y, lens_x, slope_y, slope_x, sub_weig
     touched_k = np.empty(n_cells_max, np.int64)
     touched_j = np.empty(n_cells_max, np.int64)
     touched_i = np.empty(n_cells_max, np.int64)
+    # the touched cells by plane (positions into the touched lists), and where each plane starts
+    by_plane = np.empty(n_cells_max, np.int64)
+    plane_start = np.zeros(n_z + 1, np.int64)
     row_value = np.zeros(n_rows)
     row_stamp = np.full(n_rows, -1, np.int64)
-    touched_rows = np.empty(n_rows, np.int64)
+    plane_rows = np.empty(n_rows, np.int64)
     for u in range(n_u):
         if pupil[v, u] == 0:
             continue  # outside the NA: an empty column
@@ -89,6 +97,8 @@ def _beam_columns(v, geo, k_lo, k_hi, lens_y, lens_x, slope_y, slope_x, sub_weig
                     n = trace(lens_y[t], lens_x[s], slope_y[v, u, q], slope_x[v, u, q], geo, k_lo, k_hi, cells,
                               no_rows, no_outputs)
                     log_t = 0.0
+                    # the transmission so far, recomputed only where a labelled voxel changed it
+                    transmission = 1.0
                     for e in range(n):
                         if log_t == -np.inf:
                             break  # an opaque voxel stopped the sub-ray
@@ -104,49 +114,72 @@ def _beam_columns(v, geo, k_lo, k_hi, lens_y, lens_x, slope_y, slope_x, sub_weig
                                 touched_j[n_touched] = j
                                 touched_i[n_touched] = i
                                 n_touched += 1
-                            cell_value[flat] += w_q * w * (math.exp(log_t) if log_t != 0.0 else 1.0)
+                            cell_value[flat] += w_q * w * transmission
                         row = row_of_voxel[k, j, i]
                         if row >= 0:
                             la = log_alpha[row]
                             if la != 0.0:
                                 log_t += la * w  # alpha^(l/dz); -inf for an opaque voxel
-                # the aperture's box in each cell's plane, onto the E and N rows
-                n_rows_hit = 0
-                for c in range(n_touched):
-                    flat = touched_cells[c]
-                    value = cell_value[flat]
-                    if value == 0.0:
-                        continue
-                    k, j, i = touched_k[c], touched_j[c], touched_i[c]
-                    for a in range(kernel_y.shape[0]):
-                        jj = j + a - half_y
-                        if jj < 0 or jj >= n_y or kernel_y[a] == 0.0:
-                            continue
-                        for b in range(kernel_x.shape[0]):
-                            ii = i + b - half_x
-                            if ii < 0 or ii >= n_x or kernel_x[b] == 0.0:
-                                continue
-                            row = row_of_voxel[k, jj, ii]
-                            if row < 0:
-                                continue
-                            if row_stamp[row] != column:
-                                row_stamp[row] = column
-                                row_value[row] = 0.0
-                                touched_rows[n_rows_hit] = row
-                                n_rows_hit += 1
-                            row_value[row] += value * kernel_y[a] * kernel_x[b]
-                if n_rows_hit == 0:
+                                transmission = math.exp(log_t)
+                if n_touched == 0:
                     continue
-                rows = touched_rows[:n_rows_hit]
-                indices = _grow(indices, n_out + n_rows_hit)
-                data = _grow(data, n_out + n_rows_hit)
+                # the touched cells by plane: counts, starts, then each cell into its plane's slots
+                plane_start[:] = 0
+                for c in range(n_touched):
+                    plane_start[touched_k[c] + 1] += 1
+                for k in range(n_z):
+                    plane_start[k + 1] += plane_start[k]
+                for c in range(n_touched):
+                    k = touched_k[c]
+                    by_plane[plane_start[k]] = c
+                    plane_start[k] += 1
+                # (each start has moved to the next plane's: plane k is [start(k - 1), start(k)))
                 kept = 0
-                for r in rows:
-                    value = row_value[r]
-                    if value >= 1.1754943508222875e-38:
-                        indices[n_out + kept] = r
-                        data[n_out + kept] = value
-                        kept += 1
+                begin = 0
+                for k in range(n_z):
+                    stop = plane_start[k]
+                    n_plane = 0
+                    # the aperture's box in this plane, onto the E and N rows
+                    for p in range(begin, stop):
+                        c = by_plane[p]
+                        value = cell_value[touched_cells[c]]
+                        if value == 0.0:
+                            continue
+                        j, i = touched_j[c], touched_i[c]
+                        for a in range(kernel_y.shape[0]):
+                            jj = j + a - half_y
+                            if jj < 0 or jj >= n_y or kernel_y[a] == 0.0:
+                                continue
+                            for b in range(kernel_x.shape[0]):
+                                ii = i + b - half_x
+                                if ii < 0 or ii >= n_x or kernel_x[b] == 0.0:
+                                    continue
+                                row = row_of_voxel[k, jj, ii]
+                                if row < 0:
+                                    continue
+                                if row_stamp[row] != column:
+                                    row_stamp[row] = column
+                                    row_value[row] = 0.0
+                                    # insertion into this plane's rows, kept ascending (a few per plane)
+                                    m = n_plane
+                                    while m > 0 and plane_rows[m - 1] > row:
+                                        plane_rows[m] = plane_rows[m - 1]
+                                        m -= 1
+                                    plane_rows[m] = row
+                                    n_plane += 1
+                                row_value[row] += value * kernel_y[a] * kernel_x[b]
+                    begin = stop
+                    if n_plane == 0:
+                        continue
+                    indices = _grow(indices, n_out + kept + n_plane)
+                    data = _grow(data, n_out + kept + n_plane)
+                    for m in range(n_plane):
+                        r = plane_rows[m]
+                        value = row_value[r]
+                        if value >= 1.1754943508222875e-38:
+                            indices[n_out + kept] = r
+                            data[n_out + kept] = value
+                            kept += 1
                 n_out += kept
                 counts[column] = kept
     return counts, indices[:n_out], data[:n_out]
@@ -221,6 +254,5 @@ def beam_matrix(labels: np.ndarray, grid: VolumeGrid, rays: RayBundle, row_of_vo
     data = np.concatenate([r[2] for r in parts]) if parts else np.zeros(0, np.float32)
     indptr = indptr.astype(np.int32) if indptr[-1] < 2**31 else indptr
     matrix = sparse.csc_matrix((data, indices, indptr), shape=(n_rows, n_cols), copy=False)
-    matrix.has_sorted_indices = False
-    matrix.sort_indices()
+    matrix.has_sorted_indices = True  # each column's rows ascending, no row twice (the kernel's order)
     return matrix

@@ -49,13 +49,18 @@ SCENARIO = textwrap.dedent("""
 """)
 
 
-def test_warm_up_worker_finds_the_unit_registry_built(tmp_path):
+def _in_a_fresh_process(tmp_path, scenario: str) -> dict:
+    """Run a scenario in a new interpreter (nothing imported yet) and read the JSON it prints last."""
     script = tmp_path / "scenario.py"
-    script.write_text(SCENARIO)
+    script.write_text(scenario)
     run = subprocess.run([sys.executable, str(script)], capture_output=True, text=True, timeout=300,
                          env=dict(os.environ))
     assert run.returncode == 0, f"{run.stdout[-2000:]}\n{run.stderr[-4000:]}"
-    result = json.loads(run.stdout.strip().splitlines()[-1])
+    return json.loads(run.stdout.strip().splitlines()[-1])
+
+
+def test_warm_up_worker_finds_the_unit_registry_built(tmp_path):
+    result = _in_a_fresh_process(tmp_path, SCENARIO)
     if result["lazy_before"] != "LazyRegistry":
         pytest.skip(f"napari built pint's registry before the dock opened ({result['lazy_before']})")
     assert result.get("done"), result
@@ -90,12 +95,7 @@ def test_opening_the_dock_leaves_the_heavy_imports_to_the_warm_up_worker(tmp_pat
     """In a fresh process the dock opens with two steps built and none of the core's numerics
     imported on the GUI thread; a tab is built when shown; once the warm-up worker's imports have
     run, building every step imports nothing more (the worker's list covers the steps' imports)."""
-    script = tmp_path / "opening.py"
-    script.write_text(OPENING)
-    run = subprocess.run([sys.executable, str(script)], capture_output=True, text=True, timeout=300,
-                         env=dict(os.environ))
-    assert run.returncode == 0, f"{run.stdout[-2000:]}\n{run.stderr[-4000:]}"
-    result = json.loads(run.stdout.strip().splitlines()[-1])
+    result = _in_a_fresh_process(tmp_path, OPENING)
     assert result["heavy_at_open"] == [], result
     assert result["built_at_open"] == ["calibration", "setup"], result
     assert result["built_after_click"] == ["calibration", "mask", "setup"], result

@@ -491,3 +491,22 @@ def test_the_comparison_plot_is_drawn_off_the_gui_thread_and_marks_infinite_cont
     picture = compare_plot(curve, 300, 240)
     assert picture.shape == (240, 300, 4) and picture.dtype == np.uint8
     assert len(np.unique(picture.reshape(-1, 4), axis=0)) > 10  # drawn, not blank
+
+
+def test_a_steps_output_layer_is_updated_in_place_even_when_its_shape_changes(viewer):
+    """A step run again (more planes, another grid) hands its layer new data: the same layer takes it
+    and its placement, so the user's layer settings stay and napari pays no removal (a full garbage
+    collection); data with another number of axes, or of another kind, replaces the layer."""
+    step = MaskWidget(viewer)
+    first = step.add_or_update("illumination S2 [x]", np.zeros((3, 4, 5), np.float32), "image",
+                               scale=(2.0, 1.0, 1.0), contrast_limits=(0.0, 1.0))
+    first.opacity = 0.4  # the user's choice
+    again = step.add_or_update("illumination S2 [x]", np.ones((6, 8, 5), np.float32), "image",
+                               scale=(1.0, 0.5, 1.0), contrast_limits=(0.0, 2.0))
+    assert again is first and again.data.shape == (6, 8, 5) and again.opacity == 0.4
+    assert tuple(again.scale) == (1.0, 0.5, 1.0) and tuple(again.contrast_limits) == (0.0, 2.0)
+    assert viewer.layers[-1].extent.data[1].tolist() == [5, 7, 4]  # napari re-sliced it: its new extent
+    flat = step.add_or_update("illumination S2 [x]", np.ones((8, 5), np.float32), "image")
+    assert flat is not first and flat.ndim == 2 and len(viewer.layers) == 1
+    labels = step.add_or_update("illumination S2 [x]", np.ones((8, 5), np.uint8), "labels")
+    assert labels.__class__.__name__ == "Labels" and len(viewer.layers) == 1

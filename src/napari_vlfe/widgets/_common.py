@@ -538,8 +538,10 @@ class StepWidget(Container):
         if name in viewer.layers:
             layer = viewer.layers[name]
             # __class__, not type(): a dock's viewer hands out layers behind napari's PublicOnlyProxy,
-            # whose type() is the proxy (every update removed and re-added the layer, a floor's stall)
-            if layer.data.shape == getattr(data, "shape", None) and layer.__class__.__name__.lower() == kind:
+            # whose type() is the proxy (every update removed and re-added the layer, a floor's stall).
+            # Of another shape but as many axes, the layer takes the data too: napari re-slices it,
+            # where a removal would cost a full garbage collection (docs/ui_responsiveness.md)
+            if layer.ndim == getattr(data, "ndim", None) and layer.__class__.__name__.lower() == kind:
                 layer.data = data
                 for key in ("scale", "translate", "metadata", "contrast_limits"):
                     if key in kwargs:

@@ -221,19 +221,11 @@ class LoopDock(StepWidget):
         placement = {"scale": (1.0, *g.spacing_um), "translate": (0.0, *g.origin_um)}
         reshaped = False
         for name, data, kind, extra in self._layer_kinds(result.zstack_masked, result.labels):
-            layer = window.layers[name] if name in window.layers else None
-            if layer is not None and layer.__class__.__name__.lower() == kind and layer.ndim == data.ndim:
-                # the layer made before the run (or by the last run) takes the result in place
-                reshaped |= layer.data.shape != data.shape
-                layer.data = data
-                layer.scale, layer.translate = placement["scale"], placement["translate"]
-                if "contrast_limits" in extra:  # the range first: the placeholder's was (0, 1)
-                    layer.contrast_limits_range = extra["contrast_limits"]
-                    layer.contrast_limits = extra["contrast_limits"]
-                _let_the_window_breathe()
-            else:
-                self.add_or_update(name, data, kind, viewer=window, axis_labels=self.AXES, units=self.UNITS,
-                                   **placement, **extra)
+            # the layers made before the run (or by the last run) take the result in place
+            reshaped |= name in window.layers and window.layers[name].data.shape != data.shape
+            self.add_or_update(name, data, kind, viewer=window, axis_labels=self.AXES, units=self.UNITS,
+                               **placement, **extra)
+            _let_the_window_breathe()
         window.dims.axis_labels = self.AXES
         if reshaped:  # the view framed the placeholders (or another run's volume)
             window.reset_view()

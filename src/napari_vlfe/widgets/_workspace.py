@@ -418,7 +418,10 @@ def _warm_up_models() -> None:
                      features={"index": [0], "class": ["O"]})
     classes = Labels(np.ones((2, 2, 2), np.uint8), units="um", colormap=dict(CLASS_COLOURS))
     for layer in (objects, classes):
-        layer.colormap._data_to_texture(np.asarray(layer.data))
+        try:  # napari's own step from labels to a texture (private: a napari without it is no error)
+            layer.colormap._data_to_texture(np.asarray(layer.data))
+        except (AttributeError, TypeError):
+            pass
     Points(np.zeros((1, 2)), units="um")
 
 

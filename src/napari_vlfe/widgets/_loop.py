@@ -159,9 +159,13 @@ class LoopDock(StepWidget):
                 progress(record.index + 1, total, f"closed loop: iteration {record.index + 1}: E/N measured "
                          f"{record.measured_contrast:.3g}, predicted {record.predicted_contrast:.3g}")
 
-            return run_closed_loop(core, setup, sequence, progress=progress, on_iteration=said)
+            from napari_vlfe._layers import contrast_range
 
-        return job, self.show_result
+            result = run_closed_loop(core, setup, sequence, progress=progress, on_iteration=said)
+            # the z-stacks' contrast limits here, in the worker, not by a scan on the GUI thread
+            return result, contrast_range(result.zstack_masked)
+
+        return job, lambda outcome: self.show_result(*outcome)
 
     def _loop_window(self):
         """The loop's window with its two layers, empty until a run fills them in. Made when T has
@@ -173,7 +177,7 @@ class LoopDock(StepWidget):
 
         window = self._viewer_for_loop()
         for name, data, kind, extra in self._layer_kinds(np.zeros((1, 1, 2, 2), np.float32),
-                                                         np.zeros((1, 1, 2, 2), np.uint8)):
+                                                         np.zeros((1, 1, 2, 2), np.uint8), (0.0, 1.0)):
             if name not in window.layers:
                 self.add_or_update(name, data, kind, viewer=window, axis_labels=self.AXES, units=self.UNITS,
                                    **extra)
@@ -202,15 +206,15 @@ class LoopDock(StepWidget):
     UNITS = ("s", "um", "um", "um")
 
     @staticmethod
-    def _layer_kinds(zstack, labels):
-        """(name, data, kind, look) of the loop's two layers."""
-        from napari_vlfe._layers import CLASS_COLOURS, contrast_range
+    def _layer_kinds(zstack, labels, limits):
+        """(name, data, kind, look) of the loop's two layers; ``limits``: the z-stacks' contrast limits."""
+        from napari_vlfe._layers import CLASS_COLOURS
 
         return (("loop: z-stack under the masks", zstack, "image",
-                 {"colormap": "magma", "blending": "additive", "contrast_limits": contrast_range(zstack)}),
+                 {"colormap": "magma", "blending": "additive", "contrast_limits": limits}),
                 ("loop: E/N/O followed", labels, "labels", {"colormap": dict(CLASS_COLOURS), "opacity": 0.5}))
 
-    def show_result(self, result):
+    def show_result(self, result, limits):
         import numpy as np
 
         from napari_vlfe.widgets._common import _let_the_window_breathe
@@ -220,7 +224,7 @@ class LoopDock(StepWidget):
         window = self._viewer_for_loop()
         placement = {"scale": (1.0, *g.spacing_um), "translate": (0.0, *g.origin_um)}
         reshaped = False
-        for name, data, kind, extra in self._layer_kinds(result.zstack_masked, result.labels):
+        for name, data, kind, extra in self._layer_kinds(result.zstack_masked, result.labels, limits):
             # the layers made before the run (or by the last run) take the result in place
             reshaped |= name in window.layers and window.layers[name].data.shape != data.shape
             self.add_or_update(name, data, kind, viewer=window, axis_labels=self.AXES, units=self.UNITS,

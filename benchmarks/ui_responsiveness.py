@@ -406,12 +406,17 @@ their sample's two floors.
 "Open the workspace" builds the tab in front and the Set-up tab; a worker thread imports what the
 other steps import (the core's numerics, pandas, Micro-Manager's packages), compiles napari's numba
 kernels for label textures and makes the synthetic sample napari's sample menu would otherwise make
-on the GUI thread; then the other tabs are built one per turn of the event loop, and one layer of
-each kind the steps add is added and removed (`Workspace.warm_up`: 2D and 3D images, points, int32
-object labels, E/N/O labels with their colours), so that no step pays napari's first-use costs of
-them. Its longest stall is one of those removals (napari's full collection). pint's unit registry is
-built on the GUI thread first (pint's lazy build is not thread-safe). The loop's window and its two
-layers are made when T has been measured; a run fills them in.
+on the GUI thread; then the other tabs are built one per turn of the event loop, and a layer of
+each kind the steps add (`Workspace.warm_up`: 2D and 3D images, points, int32 object labels, E/N/O
+labels with their colours) is handed to napari's own factories for layer controls and canvas
+visuals, one per turn, and dropped before it is drawn, so that no step pays napari's first-use
+costs of them. None enters the layer list: adding and removing them (as before) put them in the
+user's list for a moment and cost a full collection at each removal. Last, in a turn of its own,
+one full collection: the one the warm-up's imports and models bring on, which Python would
+otherwise run inside the user's first step. pint's unit registry is built on the GUI thread first
+(pint's lazy build is not thread-safe). The loop's window and its two layers are made when T has
+been measured, one part per turn (a full collection, the viewer hidden, each layer, the window
+shown); a run fills them in.
 
 {format_markdown_table(["sample", "step", "layers added", "duration (s)", "longest stall, median (s)",
                         "worst (s)", "/ floor, median", "/ floor, worst", f"<= {TARGET_RATIO}x floor",

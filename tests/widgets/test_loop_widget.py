@@ -32,10 +32,14 @@ def test_loop_tab_calibrates_runs_and_saves(make_napari_viewer, qtbot, wait_for,
     assert dock.calibration is not None and dock.calibration_info.value.startswith("T: 45 patterns")
     assert "camera-bound" in dock.calibration_info.tooltip
     # the loop's window opens once T is measured, its two layers waiting for a run (napari's cost of
-    # a new viewer and its first layers paid before the run, not with the result)
+    # a new viewer and its first layers paid before the run, not with the result), made one part
+    # per turn of the event loop and shown once its layers are there
     names = ["loop: z-stack under the masks", "loop: E/N/O followed"]
+    qtbot.waitUntil(lambda: dock.loop_viewer is not None and dock.loop_viewer.window._qt_window.isVisible(),
+                    timeout=PATIENCE_MS)
     waiting = dock.loop_viewer
     assert [layer.name for layer in waiting.layers] == names
+    assert dock._window_parts == []
     placeholders = [waiting.layers[name] for name in names]
     dock.iterations.value = 3
     dock.strategy.value = "S1"
@@ -73,6 +77,32 @@ def test_loop_tab_calibrates_runs_and_saves(make_napari_viewer, qtbot, wait_for,
     # the loop's own viewer closed (napari's fixture counts the viewers left open); hidden first:
     # closing a shown second viewer with 4D image + labels segfaults Mesa's llvmpipe here (a bare
     # napari script does the same, without the plugin)
+    window.window._qt_window.hide()
+    qtbot.wait(100)
+    window.close()
+
+
+def test_a_run_clicked_while_the_loop_window_is_being_made_finishes_it_first(make_napari_viewer, qtbot):
+    """The loop's window is made one part per turn of the event loop after T is measured; a run that
+    starts before the last part finishes the rest at once: one window, shown, both layers, and the
+    turns still queued do nothing more."""
+    import napari
+
+    from napari_vlfe.widgets._workspace import open_workspace
+
+    viewer = make_napari_viewer(show=True)
+    dock = open_workspace(viewer, "loop").steps["loop"]
+    before = len(napari.Viewer._instances) if hasattr(napari.Viewer, "_instances") else None
+    dock._loop_window_in_turns()
+    assert dock.loop_viewer is None and len(dock._window_parts) == 5  # nothing made yet in this turn
+    window = dock._loop_window()  # what a run does first
+    assert dock._window_parts == [] and window is dock.loop_viewer
+    assert window.window._qt_window.isVisible()
+    assert [layer.name for layer in window.layers] == ["loop: z-stack under the masks", "loop: E/N/O followed"]
+    qtbot.wait(200)  # the queued turns run: nothing more is made
+    assert dock.loop_viewer is window and len(window.layers) == 2
+    if before is not None:
+        assert len(napari.Viewer._instances) == before + 1
     window.window._qt_window.hide()
     qtbot.wait(100)
     window.close()

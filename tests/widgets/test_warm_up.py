@@ -101,3 +101,72 @@ def test_opening_the_dock_leaves_the_heavy_imports_to_the_warm_up_worker(tmp_pat
     assert result["built_after_click"] == ["calibration", "mask", "setup"], result
     assert result["imported_by_steps"] == [], result
     assert len(result["steps"]) == 9
+
+
+CLOSED_EARLY = textwrap.dedent("""
+    import json
+    import napari
+    import napari_vlfe.widgets._workspace as ws
+
+    viewer = napari.Viewer(show=False)
+    workspace = ws.Workspace(viewer)
+    viewer.window.add_dock_widget(workspace, name="napari-vlfe")
+    workspace._start_warm_up()
+    running = not workspace._warm_up_done.is_set()
+    viewer.close()
+    print(json.dumps({"running_at_close": running}))
+    # the interpreter exits now, the worker still importing: PyQt's objects are torn down after
+    # the exit handlers
+""")
+
+
+def test_closing_napari_while_the_warm_up_imports_exits_cleanly(tmp_path):
+    """napari closed (and Python exiting) while the warm-up worker still imports: the exit waits for
+    it, instead of the worker emitting into signals PyQt has deleted, which aborts the process."""
+    result = _in_a_fresh_process(tmp_path, CLOSED_EARLY)  # a non-zero exit fails here
+    assert result["running_at_close"] is True
+
+
+TWO_DOCKS = textwrap.dedent("""
+    import gc, json, time
+    import napari
+    from qtpy.QtWidgets import QApplication
+    import napari_vlfe.widgets._workspace as ws
+
+    app = QApplication.instance() or QApplication([])
+    explicit = []  # full collections asked for by name (napari asks at each layer removal)
+    collect = gc.collect
+
+    def counting(*args):
+        explicit.append(args)
+        return collect(*args)
+
+    gc.collect = counting
+    out = []
+    for _ in range(2):
+        viewer = napari.Viewer(show=True)
+        workspace = ws.Workspace(viewer)
+        viewer.window.add_dock_widget(workspace, name="napari-vlfe")  # shown: the warm-up starts
+        end = time.monotonic() + 200
+        while not workspace.warmed_up and time.monotonic() < end:
+            app.processEvents()
+            time.sleep(0.005)
+        out.append({"imported": workspace._warm_up_imported, "collections": len(explicit),
+                    "layers": len(viewer.layers), "warmed_up": workspace.warmed_up})
+        explicit.clear()
+        viewer.window._qt_window.hide()
+    print(json.dumps(out))
+""")
+
+
+
+def test_the_first_dock_pays_the_collection_its_imports_bring_on_and_a_second_does_not(tmp_path):
+    """The steps' imports (hundreds of modules) make enough objects to bring on one of Python's full
+    collections (0.2-0.4 s beside napari): the warm-up runs it in a turn of its own, after its
+    other parts, not inside the user's first step. A second dock in the same process imports
+    nothing and collects nothing; neither leaves a layer behind."""
+    first, second = _in_a_fresh_process(tmp_path, TWO_DOCKS)
+    assert first["warmed_up"] and second["warmed_up"]
+    assert first["imported"] >= 50 and first["collections"] == 1, first
+    assert second["imported"] == 0 and second["collections"] == 0, second
+    assert first["layers"] == second["layers"] == 0

@@ -450,24 +450,76 @@ def test_painting_in_3d_changes_the_labels(shown_viewer, qtbot, microspheres):
     assert near[:, 1].min() >= 8 - 5 and near[:, 1].max() <= 15 + 5 and near[:, 2].min() >= 8 - 5
 
 
+def _warm_up_with_factories_spied(viewer, qtbot, monkeypatch, fail: bool):
+    """Open the dock with napari's factory for layer controls recorded, or with its factory for
+    canvas visuals failing as in a napari where it takes another form (napari's own layer additions
+    use their own bindings of both); returns (the layers the factory was given, the layers
+    inserted into the list)."""
+    import napari._qt.layer_controls.qt_layer_controls_container as containers
+    import napari._vispy.utils.visual as visuals
+
+    given = []
+    if fail:
+        def failing(layer, **kwargs):
+            given.append(layer)
+            raise TypeError("create_vispy_layer() takes another form in this napari")
+
+        monkeypatch.setattr(visuals, "create_vispy_layer", failing)
+    else:
+        original = containers.create_qt_layer_controls
+
+        def recording(layer):
+            given.append(layer)
+            return original(layer)
+
+        monkeypatch.setattr(containers, "create_qt_layer_controls", recording)
+    inserted = []
+    viewer.layers.events.inserted.connect(lambda e: inserted.append((e.value.name, e.value.units)))
+    workspace = _workspace(viewer, qtbot)
+    qtbot.waitUntil(lambda: workspace.warmed_up, timeout=PATIENCE_MS)
+    qtbot.wait(100)
+    return given, inserted
+
+
 @pytest.mark.slow
-def test_warm_up_pays_first_use_and_leaves_nothing_behind(shown_viewer, qtbot):
-    """Opening the dock makes and drops a layer of every kind the steps add (objects as int32 labels,
-    E/N/O with the class colours): nothing stays in the layer list, no units warning, and a user's
-    own layers in pixels are met in pixels."""
+def test_warm_up_pays_first_use_without_touching_the_layer_list(shown_viewer, qtbot, monkeypatch):
+    """Opening the dock hands a layer of every kind the steps add (objects as int32 labels, E/N/O
+    with the class colours) to napari's own factories for layer controls and canvas visuals, and
+    never to the layer list: no layer comes and goes (a removal is napari's full garbage collection),
+    no units warning; the kinds the user's own layers already are are skipped."""
+    from napari.layers import Image, Labels, Points
+    from napari.utils.colormaps import DirectLabelColormap
     from napari.utils.notifications import notification_manager
 
     own = shown_viewer.add_image(np.zeros((4, 4), np.float32), name="user frame", units="pixel")
     start = len(notification_manager.records)
-    added = []
-    shown_viewer.layers.events.inserted.connect(lambda e: added.append((e.value.name, e.value.units)))
-    workspace = _workspace(shown_viewer, qtbot)
-    qtbot.waitUntil(lambda: workspace.warmed_up, timeout=PATIENCE_MS)
-    qtbot.wait(100)
+    given, inserted = _warm_up_with_factories_spied(shown_viewer, qtbot, monkeypatch, fail=False)
     assert list(shown_viewer.layers) == [own]
-    names = [n for n, _ in added]
+    assert inserted == []
+    kinds = sorted((type(layer).__name__, layer.ndim, str(getattr(layer.data, "dtype", "")),
+                    isinstance(layer.colormap, DirectLabelColormap) if isinstance(layer, Labels) else None)
+                   for layer in given)
     # the user's 2D float image paid for that kind already
-    assert sorted(names) == sorted(["napari-vlfe warm-up points", "napari-vlfe warm-up image",
-                                    "napari-vlfe warm-up labels", "napari-vlfe warm-up classes"])
-    assert all(str(u) == "pixel" for _, units in added for u in units)
+    assert kinds == sorted([("Points", 2, "float64", None), ("Image", 3, "float32", None),
+                            ("Labels", 3, "int32", False), ("Labels", 3, "uint8", True)])
+    assert all(isinstance(layer, (Image, Labels, Points)) for layer in given)
+    assert all(str(u) == "pixel" for layer in given for u in layer.units)
+    assert _warnings(notification_manager.records, start) == []
+
+
+@pytest.mark.slow
+def test_warm_up_falls_back_to_adding_and_removing_where_napari_lacks_its_factories(shown_viewer, qtbot,
+                                                                                     monkeypatch):
+    """Where napari's factories take another form, each kind is added and removed instead: nothing
+    stays in the layer list, and a user's own layers in pixels are met in pixels."""
+    from napari.utils.notifications import notification_manager
+
+    own = shown_viewer.add_image(np.zeros((4, 4), np.float32), name="user frame", units="pixel")
+    start = len(notification_manager.records)
+    given, inserted = _warm_up_with_factories_spied(shown_viewer, qtbot, monkeypatch, fail=True)
+    assert len(given) == 4
+    assert list(shown_viewer.layers) == [own]
+    assert sorted(n for n, _ in inserted) == sorted(["napari-vlfe warm-up points", "napari-vlfe warm-up image",
+                                                     "napari-vlfe warm-up labels", "napari-vlfe warm-up classes"])
+    assert all(str(u) == "pixel" for _, units in inserted for u in units)
     assert _warnings(notification_manager.records, start) == []

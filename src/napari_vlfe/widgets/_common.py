@@ -85,6 +85,12 @@ def open_4d_window(data, lenslet_spacing_um: float, title: str, name: str, contr
     return window
 
 
+#: the delay between two parts of a job split over turns of the event loop: a timer of 0 ms is a
+#: posted event, run before any timer that is due, so the window's own timers would wait for the
+#: whole chain
+TURN_MS = 10
+
+
 def _let_the_window_breathe() -> None:
     """Handle pending events (paints, timers, clicks) between two layers a step adds: each new layer
     costs napari 0.15-0.25 s of main-thread work on a slow machine; in one go a step's three layers

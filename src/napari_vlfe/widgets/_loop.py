@@ -8,6 +8,7 @@ Every core call runs in a worker.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from typing import TYPE_CHECKING
 
 from magicgui.widgets import ComboBox, FileEdit, FloatSpinBox, Label, PushButton, SpinBox
@@ -69,7 +70,9 @@ class LoopDock(StepWidget):
         self._missing = _micromanager_missing()
         #: the loop's own viewer: its (t, z, y, x) layers come from the simulated devices' world, not
         #: the user's sample, so they never lie over the user's layers in the main viewer
-        self.loop_viewer = None
+        self.loop_viewer: napari.Viewer | None = None
+        #: the parts of making the loop's window still to run, one per turn of the event loop
+        self._window_parts: list = []
         self.core = None
         self.setup = None
         self.white = None
@@ -134,7 +137,7 @@ class LoopDock(StepWidget):
                 f"{measured.capture_s:.2f} s (camera-bound {measured.camera_bound_s:.2f} s), decode "
                 f"{measured.decode_s:.2f} s; {100 * measured.calibration.fraction_mapped:.1f} % of imaging rays mapped")
             self.status.value = "T measured"
-            self._loop_window()
+            self._loop_window_in_turns()
 
         return self.run(job, done, busy_text="calibrating T")
 
@@ -168,37 +171,91 @@ class LoopDock(StepWidget):
         return job, lambda outcome: self.show_result(*outcome)
 
     def _loop_window(self):
-        """The loop's window with its two layers, empty until a run fills them in. Made when T has
-        been measured, before any run: napari's cost of a new viewer and of its first layers
-        (controls, visuals, shaders) is paid then, each in its own turn of the event loop, and a
-        run's result only fills the layers in (together they had stalled the window 2-3x napari's
-        cost of adding one layer)."""
-        import numpy as np
-
+        """The loop's window with its two layers, empty until a run fills them in: made at once where
+        :meth:`_loop_window_in_turns` has not made it (the user closed it since), finished at once
+        where that is still under way."""
+        while self._window_parts:
+            self._window_parts.pop(0)()
         window = self._viewer_for_loop()
-        for name, data, kind, extra in self._layer_kinds(np.zeros((1, 1, 2, 2), np.float32),
-                                                         np.zeros((1, 1, 2, 2), np.uint8), (0.0, 1.0)):
+        for name, data, kind, extra in self._placeholders():
             if name not in window.layers:
                 self.add_or_update(name, data, kind, viewer=window, axis_labels=self.AXES, units=self.UNITS,
                                    **extra)
         return window
 
-    def _viewer_for_loop(self):
-        """The loop's own napari viewer (made on first use, again after the user closed it)."""
+    def _placeholders(self):
+        import numpy as np
+
+        return self._layer_kinds(np.zeros((1, 1, 2, 2), np.float32), np.zeros((1, 1, 2, 2), np.uint8), (0.0, 1.0))
+
+    def _loop_window_in_turns(self) -> None:
+        """The loop's window and its two layers, made when T has been measured, before any run, so
+        that a run's result only fills the layers in. Each part in its own turn of the event loop,
+        the window hidden until its layers are there: a full garbage collection first, then the
+        viewer, each layer, the window shown. Together (a new viewer, two layers, and the collection
+        that making them brought on) they had stalled the window 2.5x napari's cost of adding one
+        layer (docs/ui_responsiveness.md).
+
+        The collection is one Python would run anyway inside these parts: the objects that the
+        calibration and a new viewer make pass its threshold, and a full collection takes 0.2-0.4 s
+        in this process. Run in a turn of its own, it does not stack on the viewer's own cost."""
+        import gc
+        from functools import partial
+
+        from qtpy.QtCore import QTimer
+
+        from napari_vlfe.widgets._common import TURN_MS
+
+        if self._window_alive() or self._window_parts:
+            return
+        self.loop_viewer = None  # closed by the user, if any: a new one
+
+        def hidden():  # the viewer the second part made, still hidden
+            if self.loop_viewer is None:
+                raise RuntimeError("the loop's window was closed while it was made")
+            return self.loop_viewer
+
+        def add(name, data, kind, extra) -> None:
+            self.add_or_update(name, data, kind, viewer=hidden(), axis_labels=self.AXES, units=self.UNITS, **extra)
+
+        parts: list[Callable[[], object]] = [gc.collect, lambda: self._viewer_for_loop(show=False)]
+        parts += [partial(add, *placeholder) for placeholder in self._placeholders()]
+        parts.append(lambda: hidden().window.show())
+        self._window_parts = parts
+
+        def next_part():
+            if not parts:  # a run finished them meanwhile (:meth:`_loop_window`)
+                return
+            try:
+                parts.pop(0)()
+            except RuntimeError:  # its window closed meanwhile: a run makes a new one
+                parts.clear()
+                self.loop_viewer = None
+            if parts:
+                QTimer.singleShot(TURN_MS, next_part)
+
+        QTimer.singleShot(TURN_MS, next_part)
+
+    def _window_alive(self) -> bool:
+        window = self.loop_viewer
+        if window is None or window.window is None or window.window._qt_window is None:
+            return False
+        try:
+            return window.window._qt_window.isVisible()
+        except RuntimeError:  # closed: its Qt window deleted
+            return False
+
+    def _viewer_for_loop(self, show: bool = True):
+        """The loop's own napari viewer (made on first use, again after the user closed it); hidden
+        with ``show=False``, for :meth:`_loop_window_in_turns` to show."""
         import napari
 
-        window = self.loop_viewer
-        alive = window is not None and window.window is not None and window.window._qt_window is not None
-        if alive:
-            try:
-                alive = window.window._qt_window.isVisible()
-            except RuntimeError:  # closed: its Qt window deleted
-                alive = False
-        if not alive:
+        if not self._window_alive():
             from napari_vlfe.widgets._common import _let_the_window_breathe
 
-            self.loop_viewer = napari.Viewer(title="napari-vlfe closed loop (simulated devices)")
-            _let_the_window_breathe()  # the window drawn before its first layer is added
+            self.loop_viewer = napari.Viewer(title="napari-vlfe closed loop (simulated devices)", show=show)
+            if show:
+                _let_the_window_breathe()  # the window drawn before its first layer is added
         return self.loop_viewer
 
     #: the loop's layers: iteration (s apart), then the z-stack's axes

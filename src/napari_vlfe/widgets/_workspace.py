@@ -7,6 +7,7 @@ light field becomes step 2's default, the Set-up tab shows and edits the optics 
 
 from __future__ import annotations
 
+import threading
 from collections.abc import Mapping
 from typing import TYPE_CHECKING
 
@@ -53,6 +54,26 @@ TABS = (
 
 _KEYS = tuple(key for key, *_ in TABS)
 _CLASSES = {key: widget_class for key, _, _, widget_class in TABS}
+
+#: how long closing the dock waits for the warm-up worker (its imports take seconds on a slow machine)
+WARM_UP_JOIN_S = 60.0
+#: the warm-up collects once when its worker imported at least this many modules: the steps'
+#: imports (some 900 modules: scipy, pandas, pymmcore-plus, numba's compiler) make enough objects
+#: to bring on a full collection; a later dock in the same process imports none
+WARM_UP_COLLECT_AFTER_MODULES = 50
+#: the warm-up workers' ends, one event each, set when its work is done
+_WARM_UPS: list = []
+
+
+def _join_warm_ups() -> None:
+    """Wait for the warm-up workers still running (at exit: a worker still importing when Python
+    tears PyQt's objects down would emit into deleted signals, which aborts the process)."""
+    from qtpy.QtCore import QThreadPool
+
+    if any(not done.wait(WARM_UP_JOIN_S) for done in list(_WARM_UPS)):
+        return
+    # the work is done; the worker's own ends (its signals) still run on the pool's thread
+    QThreadPool.globalInstance().waitForDone(int(WARM_UP_JOIN_S * 1000))
 
 #: the widest the workspace gets: the width of napari's layer controls, whose column it joins
 DOCK_WIDTH_PX = 330
@@ -190,6 +211,9 @@ class Workspace(QWidget):
         self.setMaximumWidth(DOCK_WIDTH_PX)
         self._placed = False
         self.warmed_up = False
+        self._warm_up_imported = 0  # modules the warm-up worker imported
+        self._warm_up_done = threading.Event()
+        self._warm_up_done.set()  # none started yet
         self._link()
 
     def _build_shown(self, index: int) -> None:
@@ -220,6 +244,9 @@ class Workspace(QWidget):
         from napari_vlfe.widgets._common import StepWidget
 
         results = [step.shutdown() for step in self.steps.built().values() if isinstance(step, StepWidget)]
+        # the warm-up worker cannot be cancelled (imports), but it ends within seconds: joined, so
+        # that napari closing meanwhile never leaves a thread emitting into deleted Qt objects
+        results.append(self._warm_up_done.wait(WARM_UP_JOIN_S))
         return all(results)
 
     def showEvent(self, event):  # noqa: N802 (Qt's name)
@@ -242,9 +269,27 @@ class Workspace(QWidget):
         # (a user's first click) finds no 'pixel' (UndefinedUnitError, seen in CI). Built here, on
         # the GUI thread, before the worker starts: 0.2-0.3 s once per process, while the dock opens.
         pint.get_application_registry().parse_units("pixel")
-        worker = create_worker(_warm_up_models, _start_thread=False)
+        done = self._warm_up_done
+        done.clear()
+
+        def job():
+            import sys
+
+            before = len(sys.modules)
+            try:
+                _warm_up_models()
+            finally:
+                self._warm_up_imported = len(sys.modules) - before
+                done.set()
+
+        worker = create_worker(job, _start_thread=False)
         worker.finished.connect(self._warm_up_if_open)
         self._warm_up_worker = worker  # held: a worker nobody holds may be collected mid-run
+        if not _WARM_UPS:
+            import atexit
+
+            atexit.register(_join_warm_ups)
+        _WARM_UPS[:] = [event for event in _WARM_UPS if not event.is_set()] + [done]
         worker.start()
 
     def _warm_up_if_open(self) -> None:
@@ -252,27 +297,29 @@ class Workspace(QWidget):
         20-30 ms once its imports are done), then :meth:`warm_up`."""
         from qtpy.QtCore import QTimer
 
+        from napari_vlfe.widgets._common import TURN_MS
+
         try:
             if self._viewer.window is None or not self.isVisible():
                 return
             missing = [key for key in _KEYS if key not in self.steps.built()]
             if missing:
                 self.steps[missing[0]]
-                QTimer.singleShot(0, self._warm_up_if_open)
+                QTimer.singleShot(TURN_MS, self._warm_up_if_open)
             else:
                 self.warm_up()
         except RuntimeError:  # the dock or the viewer closed while the worker ran
             pass
 
     def warm_up(self) -> None:
-        """Pay napari's first-use costs of the layer kinds the steps add (imports, controls, shaders:
-        0.4-1 s each on a slow machine) once, when the dock opens, instead of inside the first step
-        that adds such a layer (docs/ui_responsiveness.md)."""
+        """Pay napari's first-use costs of the layer kinds the steps add (imports, layer controls,
+        canvas visuals: 0.2-0.4 s for the first int32 labels on a slow machine) once, when the dock
+        opens, instead of inside the first step that adds such a layer (docs/ui_responsiveness.md).
+        One kind per turn of the event loop; :attr:`warmed_up` when all are done."""
         import numpy as np
 
         from napari_vlfe._layers import class_labels_kwargs
         from napari_vlfe.core.grid import VolumeGrid
-        from napari_vlfe.widgets._common import _let_the_window_breathe
 
         layers = self._viewer.layers
         unit = str(layers[-1].units[-1]) if len(layers) else "um"
@@ -281,6 +328,7 @@ class Workspace(QWidget):
         objects = np.zeros((2, 2, 2), np.int32)
         objects[0, 0, 0] = 1
         classes = class_labels_kwargs(VolumeGrid.centred([0.0, 1.0], 2, 2, 1.0, 1.0), "napari-vlfe warm-up classes")
+        kinds = []
         for add, data, kwargs in (("add_image", np.zeros((2, 2), np.float32), {}),
                                   ("add_points", np.zeros((1, 2)), {}),
                                   ("add_image", np.zeros((2, 2, 2), np.float32), {}),
@@ -292,14 +340,31 @@ class Workspace(QWidget):
                 continue  # the user's own layers paid for it already
             # in the units of the layers there (um, as the steps' layers, in an empty viewer):
             # napari warns when a viewer mixes units
-            kwargs = {"name": f"napari-vlfe warm-up {kind}", **kwargs, "units": (unit,) * data.ndim}
-            layer = getattr(self._viewer, add)(data, **kwargs)
-            _let_the_window_breathe()  # drawn: its shaders compiled
-            # one at a time: each removal is napari's full garbage collection (0.2-0.3 s) and a wait
-            # for the GL queue; five in one batch stalled the window longer than any one of them
-            layers.remove(layer)
-            _let_the_window_breathe()
-        self.warmed_up = True
+            kinds.append((add, data, {"name": f"napari-vlfe warm-up {kind}", **kwargs, "units": (unit,) * data.ndim}))
+        self._warm_up_kinds = kinds
+        self._warm_up_next()
+
+    def _warm_up_next(self) -> None:
+        import gc
+
+        from qtpy.QtCore import QTimer
+
+        from napari_vlfe.widgets._common import TURN_MS
+
+        try:
+            if self._warm_up_kinds:
+                _pay_first_use(self._viewer, *self._warm_up_kinds.pop(0))
+                QTimer.singleShot(TURN_MS, self._warm_up_next)
+                return
+            # last, in a turn of its own: the full garbage collection that the warm-up's imports
+            # and models bring on (0.2-0.4 s here), where the worker imported the steps' modules
+            # (the first dock of the process). Python would run it anyway once enough objects have
+            # been made, inside whatever runs then: the user's first step
+            if self._warm_up_imported >= WARM_UP_COLLECT_AFTER_MODULES:
+                gc.collect()
+            self.warmed_up = True
+        except RuntimeError:  # the viewer closed meanwhile
+            pass
 
     def join_layer_column(self) -> bool:
         """Move the workspace's dock under napari's layer list, once, when first shown.
@@ -388,6 +453,47 @@ class Workspace(QWidget):
 STEP_IMPORTS = ("napari_vlfe.core.imaging.pipeline", "napari_vlfe.core.imaging.deconvolution",
                 "napari_vlfe.core.imaging.refocus", "napari_vlfe.core.illumination.masks",
                 "napari_vlfe.core.illumination.feasibility", "pandas", "pymmcore_plus", "useq")
+
+
+def _pay_first_use(viewer, add: str, data, kwargs: dict) -> None:
+    """napari's first-use costs of one layer kind, paid without touching the user's layer list.
+
+    napari's own factories make the layer's controls and its canvas visual, which are then dropped
+    before they are drawn (so no GL resources are made). Adding and removing a layer instead costs a
+    full garbage collection at the removal (napari's, 0.2-0.4 s in a process holding napari and the
+    numerics) and puts a layer in the user's list for a moment: that stays only as the way for a
+    napari without those (private) factories."""
+    from napari.layers import Image, Labels, Points
+
+    from napari_vlfe.widgets._common import _let_the_window_breathe
+
+    layer = {"add_image": Image, "add_labels": Labels, "add_points": Points}[add](data, **kwargs)
+    try:
+        from napari._qt.layer_controls.qt_layer_controls_container import create_qt_layer_controls
+        from napari._vispy.utils.qt_font import FontInfo
+        from napari._vispy.utils.visual import create_vispy_layer
+
+        # the visual is never drawn, so a font of its own does (the canvas's is not a plugin's to reach)
+        font_info = FontInfo()
+    except (ImportError, AttributeError, TypeError):
+        font_info = None
+    if font_info is not None:
+        controls = visual = None
+        try:
+            controls = create_qt_layer_controls(layer)
+            visual = create_vispy_layer(layer, font_info=font_info)
+            return
+        except (TypeError, KeyError, AttributeError):  # another napari's signatures: the long way
+            pass
+        finally:
+            if controls is not None:
+                controls.close()
+                controls.deleteLater()
+            if visual is not None:
+                visual.close()
+    viewer.add_layer(layer)
+    _let_the_window_breathe()  # drawn: its shaders compiled
+    viewer.layers.remove(layer)
 
 
 def _warm_up_models() -> None:

@@ -7,6 +7,7 @@ light field becomes step 2's default, the Set-up tab shows and edits the optics 
 
 from __future__ import annotations
 
+import atexit
 import threading
 from collections.abc import Mapping
 from typing import TYPE_CHECKING
@@ -55,7 +56,7 @@ TABS = (
 _KEYS = tuple(key for key, *_ in TABS)
 _CLASSES = {key: widget_class for key, _, _, widget_class in TABS}
 
-#: how long closing the dock waits for the warm-up worker (its imports take seconds on a slow machine)
+#: how long the exit waits for a warm-up worker still importing (seconds on a slow machine)
 WARM_UP_JOIN_S = 60.0
 #: the warm-up collects once when its worker imported at least this many modules: the steps'
 #: imports (some 900 modules: scipy, pandas, pymmcore-plus, numba's compiler) make enough objects
@@ -70,10 +71,12 @@ def _join_warm_ups() -> None:
     tears PyQt's objects down would emit into deleted signals, which aborts the process)."""
     from qtpy.QtCore import QThreadPool
 
-    if any(not done.wait(WARM_UP_JOIN_S) for done in list(_WARM_UPS)):
-        return
+    if not _WARM_UPS or any(not done.wait(WARM_UP_JOIN_S) for done in list(_WARM_UPS)):
+        return  # none started in this process, or one still running after the wait
     # the work is done; the worker's own ends (its signals) still run on the pool's thread
     QThreadPool.globalInstance().waitForDone(int(WARM_UP_JOIN_S * 1000))
+
+atexit.register(_join_warm_ups)
 
 #: the widest the workspace gets: the width of napari's layer controls, whose column it joins
 DOCK_WIDTH_PX = 330
@@ -243,10 +246,9 @@ class Workspace(QWidget):
         none is left running."""
         from napari_vlfe.widgets._common import StepWidget
 
+        # the warm-up worker is not joined here: superqt holds it and its signals past the dock, and
+        # the exit waits for it (_join_warm_ups); waiting here would freeze the window while it imports
         results = [step.shutdown() for step in self.steps.built().values() if isinstance(step, StepWidget)]
-        # the warm-up worker cannot be cancelled (imports), but it ends within seconds: joined, so
-        # that napari closing meanwhile never leaves a thread emitting into deleted Qt objects
-        results.append(self._warm_up_done.wait(WARM_UP_JOIN_S))
         return all(results)
 
     def showEvent(self, event):  # noqa: N802 (Qt's name)
@@ -285,10 +287,6 @@ class Workspace(QWidget):
         worker = create_worker(job, _start_thread=False)
         worker.finished.connect(self._warm_up_if_open)
         self._warm_up_worker = worker  # held: a worker nobody holds may be collected mid-run
-        if not _WARM_UPS:
-            import atexit
-
-            atexit.register(_join_warm_ups)
         _WARM_UPS[:] = [event for event in _WARM_UPS if not event.is_set()] + [done]
         worker.start()
 

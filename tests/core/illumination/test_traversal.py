@@ -1,4 +1,5 @@
-"""The traversal's entry points refuse what their kernels cannot take safely."""
+"""The traversal's entry points refuse what their kernels cannot take safely; its own exponential
+agrees with numpy's."""
 
 import numpy as np
 import pytest
@@ -43,3 +44,20 @@ def test_walks_refuse_outputs_of_the_wrong_size():
         walk_voxels(FILL, grid, *lens, *slopes, labels, log_alpha=log_alpha[:-1])
     voxel_indptr, _, _ = walk_voxels(FILL, grid, *lens, *slopes, labels, log_alpha=log_alpha)
     assert np.array_equal(voxel_indptr, indptr)
+
+
+def test_the_vectorised_exponential_is_within_one_ulp_of_numpys():
+    """B's transmissions come from the traversal's own exp (a loop the compiler vectorises); held
+    against numpy's over every exponent a transmission takes: 0 (nothing crossed yet), the
+    subnormal edge, the log transmissions of a few voxels and of thousands, to where the clamp
+    holds the result a normal float64. Past the clamp the result is tiny and positive, never NaN."""
+    from napari_vlfe.core.illumination.traversal import _exp_into
+
+    x = np.concatenate([[0.0, -0.0, -5e-324, -1e-300], -np.logspace(-300, np.log10(708.0), 20001),
+                        np.linspace(-708.0, 0.0, 200001), np.linspace(0.0, 708.0, 2001)])
+    out = _exp_into(x, np.empty_like(x))
+    expected = np.exp(x)
+    assert np.all(np.abs(out - expected) <= np.spacing(expected))
+    assert out[0] == 1.0 and out[1] == 1.0
+    beyond = _exp_into(np.array([-709.0, -1e4, -np.inf]), np.empty(3))
+    assert np.all(np.isfinite(beyond)) and np.all((beyond > 0) & (beyond < 1e-300))

@@ -12,7 +12,9 @@ computes for a mask (sub-rays deposited, then every plane convolved with the sam
 Columns are built one direction row v at a time by a serial kernel (numba, no GIL) on a pool of
 ``current_threads()`` threads (:mod:`napari_vlfe.core.threads`): each ray's sub-rays deposit into a scratch volume (only the
 cells whose box reaches an E or N voxel), which the box then spreads onto the E and N rows, plane
-by plane, so that each column's rows come out ascending. A row's value below float32's smallest
+by plane, so that each column's rows come out ascending. What a cell is (labelled, near one, or
+neither) and where its box spreads are tabled once per build (:func:`_beam_cells`), not looked up
+per column (measured 1.2x the build on the dense scene). A row's value below float32's smallest
 normal is dropped, never kept as a denormal.
 """
 
@@ -45,23 +47,72 @@ FLOAT32_TINY = float(np.finfo(np.float32).tiny)
 
 
 @numba.njit(cache=True, nogil=True)
-def _beam_columns(v, geo, k_lo, k_hi, lens_y, lens_x, slope_y, slope_x, sub_weight, pupil, row_of_voxel,
-                  log_alpha, near, kernel_y, kernel_x, no_rows, no_outputs, candidate, capacity):
+def _beam_cells(near, row_of_voxel, kernel_y, kernel_x):
+    """What the columns' kernel looks up per cell, flat in C order: ``kind`` (int32: the cell's row
+    where it is labelled, -1 where only its box reaches a labelled voxel, -2 where neither: one
+    lookup per step of a sub-ray instead of two), and each near cell's spread onto the labelled
+    voxels of its plane (CSR: ``start`` int64, then rows ascending and ``kernel_y[a] kernel_x[b]``):
+    the aperture's box, its bounds and zero taps resolved once, not per column."""
+    n_z, n_y, n_x = near.shape
+    half_y = kernel_y.shape[0] // 2
+    half_x = kernel_x.shape[0] // 2
+    n_cells = n_z * n_y * n_x
+    kind = np.full(n_cells, -2, np.int32)
+    start = np.zeros(n_cells + 1, np.int64)
+    n = 0
+    for k in range(n_z):
+        for j in range(n_y):
+            for i in range(n_x):
+                if not near[k, j, i]:
+                    if row_of_voxel[k, j, i] >= 0:
+                        kind[(k * n_y + j) * n_x + i] = row_of_voxel[k, j, i]  # attenuates, spreads nowhere
+                    continue
+                kind[(k * n_y + j) * n_x + i] = max(row_of_voxel[k, j, i], -1)
+                for a in range(kernel_y.shape[0]):
+                    jj = j + a - half_y
+                    if 0 <= jj < n_y and kernel_y[a] != 0.0:
+                        for b in range(kernel_x.shape[0]):
+                            ii = i + b - half_x
+                            if 0 <= ii < n_x and kernel_x[b] != 0.0 and row_of_voxel[k, jj, ii] >= 0:
+                                n += 1
+    rows = np.empty(n, np.int32)
+    weights = np.empty(n)
+    n = 0
+    for k in range(n_z):
+        for j in range(n_y):
+            for i in range(n_x):
+                flat = (k * n_y + j) * n_x + i
+                if near[k, j, i]:
+                    for a in range(kernel_y.shape[0]):
+                        jj = j + a - half_y
+                        if 0 <= jj < n_y and kernel_y[a] != 0.0:
+                            for b in range(kernel_x.shape[0]):
+                                ii = i + b - half_x
+                                if 0 <= ii < n_x and kernel_x[b] != 0.0 and row_of_voxel[k, jj, ii] >= 0:
+                                    rows[n] = row_of_voxel[k, jj, ii]
+                                    weights[n] = kernel_y[a] * kernel_x[b]
+                                    n += 1
+                start[flat + 1] = n
+    return kind, start, rows, weights
+
+
+@numba.njit(cache=True, nogil=True)
+def _beam_columns(v, geo, k_lo, k_hi, lens_y, lens_x, slope_y, slope_x, sub_weight, pupil, kind, spread_start,
+                  spread_row, spread_weight, log_alpha, no_rows, no_outputs, candidate, capacity):
     """The columns of direction row v (U x T x S rays, in mask order): counts, row indices and
     values (float32) of each, in column order, each column's rows ascending.
 
     Rows are the labelled voxels in C order and the aperture's box spreads a cell's light within
     its plane only, so the rows of plane k all come before those of plane k + 1: a column's cells
-    are bucketed by plane (a counting sort), spread plane by plane, and the few rows of one plane
-    sorted among themselves (scipy's sort of all rows afterwards took a fifth of the build)."""
+    are bucketed by plane (a counting sort), spread plane by plane (:func:`_beam_cells`' table),
+    and the few rows of one plane sorted among themselves (scipy's sort of all rows afterwards
+    took a fifth of the build)."""
     n_u = slope_y.shape[1]
     n_q = slope_y.shape[2]
     n_t = lens_y.shape[0]
     n_s = lens_x.shape[0]
-    n_z, n_y, n_x = row_of_voxel.shape
+    n_z, n_y, n_x = geo.n_z, geo.n_y, geo.n_x
     n_rows = log_alpha.shape[0]
-    half_y = kernel_y.shape[0] // 2
-    half_x = kernel_x.shape[0] // 2
     counts = np.zeros(n_u * n_t * n_s, np.int64)
     indices = np.empty(capacity, np.int32)
     data = np.empty(capacity, np.float32)
@@ -69,14 +120,12 @@ def _beam_columns(v, geo, k_lo, k_hi, lens_y, lens_x, slope_y, slope_x, sub_weig
     cells = _cell_buffers(geo)
     out_k, out_y, out_x, out_len = cells
     n_cells_max = n_q * out_k.shape[0]
+    inv_dz = 1.0 / geo.dz
     # scratch: the beam's light per cell (flat index) and per row, with the ray that last wrote it
-    cell_value = np.zeros(n_z * n_y * n_x)
-    cell_stamp = np.full(n_z * n_y * n_x, -1, np.int64)
+    cell_value = np.zeros(kind.shape[0])
+    cell_stamp = np.full(kind.shape[0], -1, np.int64)
     touched_cells = np.empty(n_cells_max, np.int64)
-    # and each one's (k, j, i): recovering them from the flat index took three integer divisions
     touched_k = np.empty(n_cells_max, np.int64)
-    touched_j = np.empty(n_cells_max, np.int64)
-    touched_i = np.empty(n_cells_max, np.int64)
     # the touched cells by plane (positions into the touched lists), and where each plane starts
     by_plane = np.empty(n_cells_max, np.int64)
     plane_start = np.zeros(n_z + 1, np.int64)
@@ -97,30 +146,29 @@ def _beam_columns(v, geo, k_lo, k_hi, lens_y, lens_x, slope_y, slope_x, sub_weig
                     n = trace(lens_y[t], lens_x[s], slope_y[v, u, q], slope_x[v, u, q], geo, k_lo, k_hi, cells,
                               no_rows, no_outputs)
                     log_t = 0.0
-                    # the transmission so far, recomputed only where a labelled voxel changed it
-                    transmission = 1.0
+                    # w_q times the transmission so far over dz: recomputed only where a labelled
+                    # voxel changed the transmission
+                    scale = w_q * inv_dz
                     for e in range(n):
-                        if log_t == -np.inf:
-                            break  # an opaque voxel stopped the sub-ray
-                        k, j, i = out_k[e], out_y[e], out_x[e]
-                        flat = (k * n_y + j) * n_x + i
-                        w = out_len[e] / geo.dz
-                        if near[k, j, i]:
-                            if cell_stamp[flat] != column:
-                                cell_stamp[flat] = column
-                                cell_value[flat] = 0.0
-                                touched_cells[n_touched] = flat
-                                touched_k[n_touched] = k
-                                touched_j[n_touched] = j
-                                touched_i[n_touched] = i
-                                n_touched += 1
-                            cell_value[flat] += w_q * w * transmission
-                        row = row_of_voxel[k, j, i]
+                        k = out_k[e]
+                        flat = (k * n_y + out_y[e]) * n_x + out_x[e]
+                        row = kind[flat]
+                        if row == -2:
+                            continue  # its box reaches no E or N voxel, and it attenuates nothing
+                        if cell_stamp[flat] != column:
+                            cell_stamp[flat] = column
+                            cell_value[flat] = 0.0
+                            touched_cells[n_touched] = flat
+                            touched_k[n_touched] = k
+                            n_touched += 1
+                        cell_value[flat] += scale * out_len[e]
                         if row >= 0:
                             la = log_alpha[row]
                             if la != 0.0:
-                                log_t += la * w  # alpha^(l/dz); -inf for an opaque voxel
-                                transmission = math.exp(log_t)
+                                log_t += la * (out_len[e] * inv_dz)  # alpha^(l/dz); -inf for an opaque voxel
+                                if log_t == -np.inf:
+                                    break  # an opaque voxel stopped the sub-ray
+                                scale = w_q * inv_dz * math.exp(log_t)
                 if n_touched == 0:
                     continue
                 # the touched cells by plane: counts, starts, then each cell into its plane's slots
@@ -134,6 +182,13 @@ def _beam_columns(v, geo, k_lo, k_hi, lens_y, lens_x, slope_y, slope_x, sub_weig
                     by_plane[plane_start[k]] = c
                     plane_start[k] += 1
                 # (each start has moved to the next plane's: plane k is [start(k - 1), start(k)))
+                # room for the column once: at most a box of rows per touched cell
+                needed = n_out
+                for c in range(n_touched):
+                    flat = touched_cells[c]
+                    needed += spread_start[flat + 1] - spread_start[flat]
+                indices = _grow(indices, needed)
+                data = _grow(data, needed)
                 kept = 0
                 begin = 0
                 for k in range(n_z):
@@ -141,38 +196,24 @@ def _beam_columns(v, geo, k_lo, k_hi, lens_y, lens_x, slope_y, slope_x, sub_weig
                     n_plane = 0
                     # the aperture's box in this plane, onto the E and N rows
                     for p in range(begin, stop):
-                        c = by_plane[p]
-                        value = cell_value[touched_cells[c]]
+                        flat = touched_cells[by_plane[p]]
+                        value = cell_value[flat]
                         if value == 0.0:
                             continue
-                        j, i = touched_j[c], touched_i[c]
-                        for a in range(kernel_y.shape[0]):
-                            jj = j + a - half_y
-                            if jj < 0 or jj >= n_y or kernel_y[a] == 0.0:
-                                continue
-                            for b in range(kernel_x.shape[0]):
-                                ii = i + b - half_x
-                                if ii < 0 or ii >= n_x or kernel_x[b] == 0.0:
-                                    continue
-                                row = row_of_voxel[k, jj, ii]
-                                if row < 0:
-                                    continue
-                                if row_stamp[row] != column:
-                                    row_stamp[row] = column
-                                    row_value[row] = 0.0
-                                    # insertion into this plane's rows, kept ascending (a few per plane)
-                                    m = n_plane
-                                    while m > 0 and plane_rows[m - 1] > row:
-                                        plane_rows[m] = plane_rows[m - 1]
-                                        m -= 1
-                                    plane_rows[m] = row
-                                    n_plane += 1
-                                row_value[row] += value * kernel_y[a] * kernel_x[b]
+                        for m0 in range(spread_start[flat], spread_start[flat + 1]):
+                            row = spread_row[m0]
+                            if row_stamp[row] != column:
+                                row_stamp[row] = column
+                                row_value[row] = 0.0
+                                # insertion into this plane's rows, kept ascending (a few per plane)
+                                m = n_plane
+                                while m > 0 and plane_rows[m - 1] > row:
+                                    plane_rows[m] = plane_rows[m - 1]
+                                    m -= 1
+                                plane_rows[m] = row
+                                n_plane += 1
+                            row_value[row] += value * spread_weight[m0]
                     begin = stop
-                    if n_plane == 0:
-                        continue
-                    indices = _grow(indices, n_out + kept + n_plane)
-                    data = _grow(data, n_out + kept + n_plane)
                     for m in range(n_plane):
                         r = plane_rows[m]
                         value = row_value[r]
@@ -226,9 +267,10 @@ def beam_matrix(labels: np.ndarray, grid: VolumeGrid, rays: RayBundle, row_of_vo
     k_lo, k_hi = planes
     lens_y, lens_x = (np.ascontiguousarray(a, np.float64) for a in (rays.lenslet_y_um(), rays.lenslet_x_um()))
     pupil = rays.pupil().astype(np.uint8)
+    kind, spread_start, spread_row, spread_weight = _beam_cells(near, row_of_voxel, kernel_y, kernel_x)
     args = (grid_geometry(grid), int(k_lo), int(k_hi), lens_y, lens_x, np.ascontiguousarray(slope_y),
-            np.ascontiguousarray(slope_x), np.ascontiguousarray(weight), pupil, row_of_voxel,
-            np.ascontiguousarray(log_alpha, np.float64), near, kernel_y, kernel_x,
+            np.ascontiguousarray(slope_x), np.ascontiguousarray(weight), pupil, kind, spread_start, spread_row,
+            spread_weight, np.ascontiguousarray(log_alpha, np.float64),
             # what the traversal's other modes would read and write: unused when it only lists cells
             _no_rows(), _no_outputs())
     # a first guess of each direction row's entries: a few per labelled voxel and ray that can see it

@@ -46,6 +46,21 @@ def _median_time(function, repeats=5):
     return result, statistics.median(times)
 
 
+def _alternating_medians(first, second, repeats=7):
+    """Both results and the medians of their times, the two timed alone, in turn: on a shared
+    machine whose speed moves within minutes, each sees the same moments (one after the other
+    moved a fast job's ratio from 0.7x to 1.2x between two runs)."""
+    times: tuple[list, list] = ([], [])
+    results = [None, None]
+    for _ in range(repeats):
+        for n, function in enumerate((first, second)):
+            results[n] = None  # the last result freed first: each run allocates as a user's next call would
+            start = time.perf_counter()
+            results[n] = function()
+            times[n].append(time.perf_counter() - start)
+    return results[0], statistics.median(times[0]), results[1], statistics.median(times[1])
+
+
 def _e_behind_n(grid: VolumeGrid, seed=0) -> np.ndarray:
     """E spheres in the deeper half, a layer of N spheres in front of them."""
     labels = random_sphere_labels(grid, 0.03, radius_range_um=(6, 10), e_share=1.0, seed=seed)
@@ -171,7 +186,8 @@ WALK_RATIO_TARGET, SART_RATIO_TARGET, FISTA_RATIO_TARGET = 1.2, 1.2, 1.1
 
 def _against_references(grid, rays, labels, alpha, sart_iterations: int, fista_iterations: int = 100):
     """Rows of (job, package, reference, ratio, target, check): each pair timed alone, warm,
-    medians of 3 (1 for the long SART runs), the reference's result checked against the package's."""
+    medians of 3 (1 for the long SART runs; B and its reference 7 times, in turn), the reference's
+    result checked against the package's."""
     import numba
 
     from benchmarks import _references as ref
@@ -179,8 +195,8 @@ def _against_references(grid, rays, labels, alpha, sart_iterations: int, fista_i
     from napari_vlfe.core.illumination.traversal import DEPOSIT, walk_rays
 
     rows = []
-    B, t_b = _median_time(lambda: transport_matrix(labels, grid, rays, alpha), 3)
-    sampled, t_sampled = _median_time(lambda: ref.sampled_transport(labels, grid, rays, alpha), 3)
+    B, t_b, sampled, t_sampled = _alternating_medians(lambda: transport_matrix(labels, grid, rays, alpha),
+                                                      lambda: ref.sampled_transport(labels, grid, rays, alpha))
     per_entry = (t_b / B.matrix.nnz) / (t_sampled / sampled.nnz)
     rows.append(["B, thin lines (s)", f"{t_b:.3f}", f"{t_sampled:.3f} (one sample per plane)", f"{t_b / t_sampled:.2f}x",
                  f"B <= {B_TARGET_S * 1e3:.0f} ms: {'met' if t_b <= B_TARGET_S else 'not met'}",
@@ -309,8 +325,8 @@ Each job of the package against the plain way to do it, written apart in `benchm
 and checked against the package's result: B from one sample per plane (the prototype the exact
 traversal replaced), a textbook incremental DDA for the simulator's attenuated light (one thread
 each), and SART / projected FISTA in float32 with two fused passes over B per iteration. Ratios are
-package / reference, measured here in one run; the package keeps float64 sums and chords, and
-SART's monotone step.
+package / reference, measured here in one run (B and its reference: medians of 7, timed in turn);
+the package keeps float64 sums and chords, and SART's monotone step.
 
 {format_markdown_table(["job", "package", "reference", "ratio", "target", "check"], references)}
 

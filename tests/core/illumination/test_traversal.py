@@ -61,3 +61,47 @@ def test_the_vectorised_exponential_is_within_one_ulp_of_numpys():
     assert out[0] == 1.0 and out[1] == 1.0
     beyond = _exp_into(np.array([-709.0, -1e4, -np.inf]), np.empty(3))
     assert np.all(np.isfinite(beyond)) and np.all((beyond > 0) & (beyond < 1e-300))
+
+
+
+_JOIN_IN_A_FRESH_PROCESS = """
+import sys
+import numpy as np
+from napari_vlfe.core.illumination.traversal import concatenate_releasing
+
+def peak_mib():
+    # this process's own high-water mark (getrusage's ru_maxrss carries the parent's across exec)
+    with open("/proc/self/status") as status:
+        return int(status.read().split("VmHWM:")[1].split("kB")[0]) / 1024
+
+parts = [np.full(n, k, np.int32) for k, n in enumerate([8_000_000, 24_000_000, 16_000_000, 16_000_000])]
+expected_sum = sum(int(p.sum(dtype=np.int64)) for p in parts)
+before = peak_mib()
+if sys.argv[1] == "releasing":
+    joined = concatenate_releasing(parts, np.int32)
+else:
+    joined = np.concatenate(parts)
+print(peak_mib() - before, joined.nbytes / 2**20, int(joined.sum(dtype=np.int64)) == expected_sum)
+"""
+
+
+def test_joining_the_parts_of_b_holds_one_part_beside_the_result_not_all_of_them():
+    """B's threads each return a part; joining them with np.concatenate held every part and the
+    whole result in memory at once (the dense scene's B_beam, 573 MiB, peaked at 1,378 MiB resident;
+    864 MiB since). Each part is freed as soon as it is copied, so the process's peak resident
+    memory grows by about the largest part, not by the result; np.concatenate, measured the same
+    way in a fresh process, grows it by the whole result."""
+    import subprocess
+    import sys
+
+    def grown(how):
+        out = subprocess.run([sys.executable, "-c", _JOIN_IN_A_FRESH_PROCESS, how], capture_output=True, text=True,
+                             check=True, timeout=120).stdout.split()
+        assert out[2] == "True", out
+        return float(out[0]), float(out[1])
+
+    releasing, result_mib = grown("releasing")
+    concatenated, _ = grown("concatenate")
+    largest_part_mib = 24_000_000 * 4 / 2**20
+    assert concatenated >= 0.9 * result_mib  # the measure sees what np.concatenate holds
+    assert releasing <= largest_part_mib + 8

@@ -34,6 +34,7 @@ from napari_vlfe.core.illumination.traversal import (
     _grow,
     _no_outputs,
     _no_rows,
+    concatenate_releasing,
     grid_geometry,
     trace,
     walk_voxels,
@@ -280,10 +281,13 @@ def beam_matrix(labels: np.ndarray, grid: VolumeGrid, rays: RayBundle, row_of_vo
     if k_hi >= k_lo and n_rows:
         workers = max(1, min(current_threads(), n_v))
         with ThreadPoolExecutor(max_workers=workers) as pool:
+            future = None
             futures = {pool.submit(_beam_columns, v, *args, candidate[v], capacity): v for v in range(n_v)}
             for done, future in enumerate(futures):
                 per_v[futures[future]] = future.result()
                 report(progress, done + 1, n_v, "beam transport B_beam")
+            futures.clear()  # a done future holds its result: the parts would outlive their copy
+            del future  # (the loop's last one)
     counts = np.zeros(n_cols, np.int64)
     block = n_cols // n_v
     for v, result in enumerate(per_v):
@@ -291,9 +295,11 @@ def beam_matrix(labels: np.ndarray, grid: VolumeGrid, rays: RayBundle, row_of_vo
             counts[v * block:(v + 1) * block] = result[0]
     indptr = np.zeros(n_cols + 1, np.int64)
     np.cumsum(counts, out=indptr[1:])
-    parts = [r for r in per_v if r is not None]
-    indices = np.concatenate([r[1] for r in parts]) if parts else np.zeros(0, np.int32)
-    data = np.concatenate([r[2] for r in parts]) if parts else np.zeros(0, np.float32)
+    index_parts = [r[1] for r in per_v if r is not None]
+    data_parts = [r[2] for r in per_v if r is not None]
+    per_v.clear()  # the parts' only other references: each is freed as soon as it is copied
+    indices = concatenate_releasing(index_parts, np.int32)
+    data = concatenate_releasing(data_parts, np.float32)
     indptr = indptr.astype(np.int32) if indptr[-1] < 2**31 else indptr
     matrix = sparse.csc_matrix((data, indices, indptr), shape=(n_rows, n_cols), copy=False)
     matrix.has_sorted_indices = True  # each column's rows ascending, no row twice (the kernel's order)

@@ -816,6 +816,23 @@ def label_runs(labels) -> tuple[np.ndarray, ...]:
         i1.astype(np.int64), first_row.astype(np.int64), flat[r, i0].astype(np.uint8)
 
 
+def concatenate_releasing(parts: list, dtype) -> np.ndarray:
+    """``np.concatenate(parts)``, each part dropped from ``parts`` (the list is emptied) as soon as
+    it is copied: the peak is the result and one part, not twice the result, and the pages a
+    copied part frees are the ones the next part's copy takes (fresh pages cost up to 4 ms per MB
+    on a virtual machine whose host has taken back the guest's free memory; B_beam of the dense
+    scene is 573 MiB)."""
+    out = np.empty(sum(int(np.size(p)) for p in parts), dtype)
+    at = 0
+    for n in range(len(parts)):
+        part, parts[n] = parts[n], None
+        out[at:at + part.size] = part
+        at += part.size
+        del part
+    parts.clear()
+    return out
+
+
 def _direction_ranges(pupil: np.ndarray, n_ranges: int, work=None) -> list[tuple[int, int]]:
     """Contiguous ranges of the flat directions (v * U + u) with about equal work (``work`` per
     direction, default 1) inside the pupil (the walked ones), at most ``n_ranges``, none empty."""
@@ -921,5 +938,7 @@ def walk_voxels(mode: int, grid: VolumeGrid, lens_y_um, lens_x_um, slope_y, slop
     np.cumsum(counts, out=indptr[1:])
     if len(parts) == 1:
         return indptr, parts[0][0], parts[0][1]
-    return (indptr, np.concatenate([p[0] for p in parts]) if parts else np.zeros(0, np.int32),
-            np.concatenate([p[1] for p in parts]) if parts else np.zeros(0, np.float32))
+    index_parts = [p[0] for p in parts]
+    data_parts = [p[1] for p in parts]
+    parts.clear()
+    return indptr, concatenate_releasing(index_parts, np.int32), concatenate_releasing(data_parts, np.float32)

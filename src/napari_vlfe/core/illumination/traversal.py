@@ -549,7 +549,7 @@ def _exp_into(x, out):
     """``out[i] = exp(x[i])`` in a loop the compiler vectorises (numba's ``math.exp`` is a scalar
     libm call: 4.3 ns a value here against 1.1 ns). Range reduction ``x = k ln 2 + r`` with
     |r| <= ln 2 / 2, a degree-13 Taylor polynomial in r (truncation below 1e-17 relative), and k
-    added to the result's exponent bits: within 2 ulp of numpy's exp (tested). ``x`` is clamped to
+    added to the result's exponent bits: within 1 ulp of numpy's exp (tested). ``x`` is clamped to
     [-708, 708], where the result stays a normal float64; a transmission that small is dropped by
     the caller anyway (below float32's smallest normal)."""
     bits = out.view(np.int64)

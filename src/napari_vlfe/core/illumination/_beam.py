@@ -60,30 +60,17 @@ def _beam_cells(near, row_of_voxel, kernel_y, kernel_x):
     n_cells = n_z * n_y * n_x
     kind = np.full(n_cells, -2, np.int32)
     start = np.zeros(n_cells + 1, np.int64)
-    n = 0
-    for k in range(n_z):
-        for j in range(n_y):
-            for i in range(n_x):
-                if not near[k, j, i]:
-                    if row_of_voxel[k, j, i] >= 0:
-                        kind[(k * n_y + j) * n_x + i] = row_of_voxel[k, j, i]  # attenuates, spreads nowhere
-                    continue
-                kind[(k * n_y + j) * n_x + i] = max(row_of_voxel[k, j, i], -1)
-                for a in range(kernel_y.shape[0]):
-                    jj = j + a - half_y
-                    if 0 <= jj < n_y and kernel_y[a] != 0.0:
-                        for b in range(kernel_x.shape[0]):
-                            ii = i + b - half_x
-                            if 0 <= ii < n_x and kernel_x[b] != 0.0 and row_of_voxel[k, jj, ii] >= 0:
-                                n += 1
-    rows = np.empty(n, np.int32)
-    weights = np.empty(n)
+    rows = np.empty(1024, np.int32)
+    weights = np.empty(1024)
     n = 0
     for k in range(n_z):
         for j in range(n_y):
             for i in range(n_x):
                 flat = (k * n_y + j) * n_x + i
                 if near[k, j, i]:
+                    kind[flat] = max(row_of_voxel[k, j, i], -1)
+                    rows = _grow(rows, n + kernel_y.shape[0] * kernel_x.shape[0])
+                    weights = _grow(weights, n + kernel_y.shape[0] * kernel_x.shape[0])
                     for a in range(kernel_y.shape[0]):
                         jj = j + a - half_y
                         if 0 <= jj < n_y and kernel_y[a] != 0.0:
@@ -93,7 +80,11 @@ def _beam_cells(near, row_of_voxel, kernel_y, kernel_x):
                                     rows[n] = row_of_voxel[k, jj, ii]
                                     weights[n] = kernel_y[a] * kernel_x[b]
                                     n += 1
+                elif row_of_voxel[k, j, i] >= 0:
+                    kind[flat] = row_of_voxel[k, j, i]  # attenuates, spreads nowhere
                 start[flat + 1] = n
+    rows = rows[:n].copy()
+    weights = weights[:n].copy()
     return kind, start, rows, weights
 
 

@@ -67,7 +67,7 @@ def test_the_vectorised_exponential_is_within_one_ulp_of_numpys():
 _JOIN_IN_A_FRESH_PROCESS = """
 import sys
 import numpy as np
-from napari_vlfe.core.illumination.traversal import concatenate_releasing
+from napari_vlfe.core.illumination.traversal import _concatenate_releasing
 
 def peak_mib():
     # this process's own high-water mark (getrusage's ru_maxrss carries the parent's across exec)
@@ -78,7 +78,7 @@ parts = [np.full(n, k, np.int32) for k, n in enumerate([8_000_000, 24_000_000, 1
 expected_sum = sum(int(p.sum(dtype=np.int64)) for p in parts)
 before = peak_mib()
 if sys.argv[1] == "releasing":
-    joined = concatenate_releasing(parts, np.int32)
+    joined = _concatenate_releasing(parts, np.int32)
 else:
     joined = np.concatenate(parts)
 print(peak_mib() - before, joined.nbytes / 2**20, int(joined.sum(dtype=np.int64)) == expected_sum)

@@ -31,10 +31,10 @@ from napari_vlfe.core.grid import VolumeGrid
 from napari_vlfe.core.illumination.traversal import (
     STATES,
     _cell_buffers,
+    _concatenate_releasing,
     _grow,
     _no_outputs,
     _no_rows,
-    concatenate_releasing,
     grid_geometry,
     trace,
     walk_voxels,
@@ -289,8 +289,8 @@ def beam_matrix(labels: np.ndarray, grid: VolumeGrid, rays: RayBundle, row_of_vo
     index_parts = [r[1] for r in per_v if r is not None]
     data_parts = [r[2] for r in per_v if r is not None]
     per_v.clear()  # the parts' only other references: each is freed as soon as it is copied
-    indices = concatenate_releasing(index_parts, np.int32)
-    data = concatenate_releasing(data_parts, np.float32)
+    indices = _concatenate_releasing(index_parts, np.int32)
+    data = _concatenate_releasing(data_parts, np.float32)
     indptr = indptr.astype(np.int32) if indptr[-1] < 2**31 else indptr
     matrix = sparse.csc_matrix((data, indices, indptr), shape=(n_rows, n_cols), copy=False)
     matrix.has_sorted_indices = True  # each column's rows ascending, no row twice (the kernel's order)

@@ -816,7 +816,7 @@ def label_runs(labels) -> tuple[np.ndarray, ...]:
         i1.astype(np.int64), first_row.astype(np.int64), flat[r, i0].astype(np.uint8)
 
 
-def concatenate_releasing(parts: list, dtype) -> np.ndarray:
+def _concatenate_releasing(parts: list, dtype) -> np.ndarray:
     """``np.concatenate(parts)``, each part dropped from ``parts`` (the list is emptied) as soon as
     it is copied: the peak is the result and one part, not twice the result, and the pages a
     copied part frees are the ones the next part's copy takes (fresh pages cost up to 4 ms per MB
@@ -941,4 +941,4 @@ def walk_voxels(mode: int, grid: VolumeGrid, lens_y_um, lens_x_um, slope_y, slop
     index_parts = [p[0] for p in parts]
     data_parts = [p[1] for p in parts]
     parts.clear()
-    return indptr, concatenate_releasing(index_parts, np.int32), concatenate_releasing(data_parts, np.float32)
+    return indptr, _concatenate_releasing(index_parts, np.int32), _concatenate_releasing(data_parts, np.float32)

@@ -118,11 +118,18 @@ def test_b_beam_matches_a_brute_force_integration_of_the_beam_model():
     assert deviation["line"] > 10 * deviation[16]
 
 
-@pytest.mark.parametrize("alpha", [1.0, 0.6, 0.0])
-def test_b_beam_times_a_mask_is_the_simulated_light_with_attenuation_and_diffraction(alpha):
+@pytest.mark.parametrize("alpha, grown", [(1.0, False), (0.6, False), (0.0, False), (0.6, True)])
+def test_b_beam_times_a_mask_is_the_simulated_light_with_attenuation_and_diffraction(alpha, grown, monkeypatch):
     """Two implementations of one model: B_beam's columns (per ray, its sub-rays' cells spread by
     the box) and the simulator (every lit sub-ray deposited into the volume, then each plane
-    convolved with the box by scipy), opaque and transparent extremes included."""
+    convolved with the box by scipy), opaque and transparent extremes included. ``grown``: the
+    kernel's buffers start at one entry, so it stops at every direction row's first columns and is
+    asked again from there after each growth (a column asked again once kept its first attempt's
+    cells as its own and lost entries)."""
+    if grown:
+        from napari_vlfe.core.illumination import _beam
+
+        monkeypatch.setattr(_beam, "_first_capacity", lambda n_rows, n_directions: 1)
     side, rays, grid, labels = _scene(seed=5)
     rng = np.random.default_rng(2)
     mask = rng.random(rays.shape) * (rng.random(rays.shape) < 0.4)

@@ -21,6 +21,7 @@ normal is dropped, never kept as a denormal.
 from __future__ import annotations
 
 import math
+import threading
 from concurrent.futures import ThreadPoolExecutor
 
 import numba
@@ -88,11 +89,27 @@ def _beam_cells(near, row_of_voxel, kernel_y, kernel_x):
     return kind, start, rows, weights
 
 
+def _beam_scratch(n_cells: int, geo, n_q: int, n_rows: int) -> tuple:
+    """One thread's scratch for :func:`_beam_columns`, kept from one direction row to the next (the
+    stamps name rays, never repeated within a build): the beam's light per cell and per row with the
+    ray that last wrote it, the touched cells (flat index and plane), their order by plane, each
+    plane's start, and one plane's rows."""
+    n_cells_max = n_q * (geo.n_z + geo.n_y + geo.n_x + 3)
+    return (np.zeros(n_cells), np.full(n_cells, -1, np.int64), np.empty(n_cells_max, np.int64),
+            np.empty(n_cells_max, np.int64), np.empty(n_cells_max, np.int64), np.zeros(geo.n_z + 1, np.int64),
+            np.zeros(n_rows), np.full(n_rows, -1, np.int64), np.empty(n_rows, np.int64))
+
+
 @numba.njit(cache=True, nogil=True)
-def _beam_columns(v, geo, k_lo, k_hi, lens_y, lens_x, slope_y, slope_x, sub_weight, pupil, kind, spread_start,
-                  spread_row, spread_weight, log_alpha, no_rows, no_outputs, candidate, capacity):
-    """The columns of direction row v (U x T x S rays, in mask order): counts, row indices and
-    values (float32) of each, in column order, each column's rows ascending.
+def _beam_columns(v, first, n_out, geo, k_lo, k_hi, lens_y, lens_x, slope_y, slope_x, sub_weight, pupil, kind,
+                  spread_start, spread_row, spread_weight, log_alpha, no_rows, no_outputs, candidate, scratch,
+                  counts, indices, data):
+    """The columns of direction row v (U x T x S rays, in mask order) from column ``first`` on:
+    each column's count into ``counts`` and its row indices and values (float32) into ``indices``
+    and ``data`` from ``n_out`` on, in column order, each column's rows ascending. Returns
+    ``(n_out, next column)``; the next column is U x T x S when all are written, else the first that
+    did not fit (the caller grows the buffers and asks again from there: numpy's allocations fault
+    in huge pages, numba's in 4 KiB ones, and the join after the build copies them all).
 
     Rows are the labelled voxels in C order and the aperture's box spreads a cell's light within
     its plane only, so the rows of plane k all come before those of plane k + 1: a column's cells
@@ -104,118 +121,119 @@ def _beam_columns(v, geo, k_lo, k_hi, lens_y, lens_x, slope_y, slope_x, sub_weig
     n_t = lens_y.shape[0]
     n_s = lens_x.shape[0]
     n_z, n_y, n_x = geo.n_z, geo.n_y, geo.n_x
-    n_rows = log_alpha.shape[0]
-    counts = np.zeros(n_u * n_t * n_s, np.int64)
-    indices = np.empty(capacity, np.int32)
-    data = np.empty(capacity, np.float32)
-    n_out = 0
+    n_ts = n_t * n_s
+    n_columns = n_u * n_ts
     cells = _cell_buffers(geo)
     out_k, out_y, out_x, out_len = cells
-    n_cells_max = n_q * out_k.shape[0]
     inv_dz = 1.0 / geo.dz
-    # scratch: the beam's light per cell (flat index) and per row, with the ray that last wrote it
-    cell_value = np.zeros(kind.shape[0])
-    cell_stamp = np.full(kind.shape[0], -1, np.int64)
-    touched_cells = np.empty(n_cells_max, np.int64)
-    touched_k = np.empty(n_cells_max, np.int64)
-    # the touched cells by plane (positions into the touched lists), and where each plane starts
-    by_plane = np.empty(n_cells_max, np.int64)
-    plane_start = np.zeros(n_z + 1, np.int64)
-    row_value = np.zeros(n_rows)
-    row_stamp = np.full(n_rows, -1, np.int64)
-    plane_rows = np.empty(n_rows, np.int64)
-    for u in range(n_u):
+    cell_value, cell_stamp, touched_cells, touched_k, by_plane, plane_start, row_value, row_stamp, plane_rows = scratch
+    for column in range(first, n_columns):
+        u = column // n_ts
         if pupil[v, u] == 0:
             continue  # outside the NA: an empty column
-        for t in range(n_t):
-            for s in range(n_s):
-                column = (u * n_t + t) * n_s + s
-                n_touched = 0
-                for q in range(n_q):
-                    w_q = sub_weight[v, u, q]
-                    if w_q == 0.0 or candidate[q, column] == 0:
-                        continue  # outside the NA, or it deposits nothing the box takes to E or N
-                    n = trace(lens_y[t], lens_x[s], slope_y[v, u, q], slope_x[v, u, q], geo, k_lo, k_hi, cells,
-                              no_rows, no_outputs)
-                    log_t = 0.0
-                    # w_q times the transmission so far over dz: recomputed only where a labelled
-                    # voxel changed the transmission
-                    scale = w_q * inv_dz
-                    for e in range(n):
-                        k = out_k[e]
-                        flat = (k * n_y + out_y[e]) * n_x + out_x[e]
-                        row = kind[flat]
-                        if row == -2:
-                            continue  # its box reaches no E or N voxel, and it attenuates nothing
-                        if cell_stamp[flat] != column:
-                            cell_stamp[flat] = column
-                            cell_value[flat] = 0.0
-                            touched_cells[n_touched] = flat
-                            touched_k[n_touched] = k
-                            n_touched += 1
-                        cell_value[flat] += scale * out_len[e]
-                        if row >= 0:
-                            la = log_alpha[row]
-                            if la != 0.0:
-                                log_t += la * (out_len[e] * inv_dz)  # alpha^(l/dz); -inf for an opaque voxel
-                                if log_t == -np.inf:
-                                    break  # an opaque voxel stopped the sub-ray
-                                scale = w_q * inv_dz * math.exp(log_t)
-                if n_touched == 0:
+        t = (column // n_s) % n_t
+        s = column % n_s
+        ray = v * n_columns + column  # the stamp: unique within the build
+        n_touched = 0
+        for q in range(n_q):
+            w_q = sub_weight[v, u, q]
+            if w_q == 0.0 or candidate[q, column] == 0:
+                continue  # outside the NA, or it deposits nothing the box takes to E or N
+            n = trace(lens_y[t], lens_x[s], slope_y[v, u, q], slope_x[v, u, q], geo, k_lo, k_hi, cells,
+                      no_rows, no_outputs)
+            log_t = 0.0
+            # w_q times the transmission so far over dz: recomputed only where a labelled
+            # voxel changed the transmission
+            scale = w_q * inv_dz
+            for e in range(n):
+                k = out_k[e]
+                flat = (k * n_y + out_y[e]) * n_x + out_x[e]
+                row = kind[flat]
+                if row == -2:
+                    continue  # its box reaches no E or N voxel, and it attenuates nothing
+                if cell_stamp[flat] != ray:
+                    cell_stamp[flat] = ray
+                    cell_value[flat] = 0.0
+                    touched_cells[n_touched] = flat
+                    touched_k[n_touched] = k
+                    n_touched += 1
+                cell_value[flat] += scale * out_len[e]
+                if row >= 0:
+                    la = log_alpha[row]
+                    if la != 0.0:
+                        log_t += la * (out_len[e] * inv_dz)  # alpha^(l/dz); -inf for an opaque voxel
+                        if log_t == -np.inf:
+                            break  # an opaque voxel stopped the sub-ray
+                        scale = w_q * inv_dz * math.exp(log_t)
+        if n_touched == 0:
+            continue
+        # room for the column: at most its touched cells' boxes of rows
+        needed = n_out
+        for c in range(n_touched):
+            flat = touched_cells[c]
+            needed += spread_start[flat + 1] - spread_start[flat]
+        if needed > indices.shape[0]:
+            for c in range(n_touched):
+                cell_stamp[touched_cells[c]] = -1  # asked again, the column starts afresh
+            return n_out, column
+        # the touched cells by plane: counts, starts, then each cell into its plane's slots
+        plane_start[:] = 0
+        for c in range(n_touched):
+            plane_start[touched_k[c] + 1] += 1
+        for k in range(n_z):
+            plane_start[k + 1] += plane_start[k]
+        for c in range(n_touched):
+            k = touched_k[c]
+            by_plane[plane_start[k]] = c
+            plane_start[k] += 1
+        # (each start has moved to the next plane's: plane k is [start(k - 1), start(k)))
+        kept = 0
+        begin = 0
+        for k in range(n_z):
+            stop = plane_start[k]
+            n_plane = 0
+            # the aperture's box in this plane, onto the E and N rows
+            for p in range(begin, stop):
+                flat = touched_cells[by_plane[p]]
+                value = cell_value[flat]
+                if value == 0.0:
                     continue
-                # the touched cells by plane: counts, starts, then each cell into its plane's slots
-                plane_start[:] = 0
-                for c in range(n_touched):
-                    plane_start[touched_k[c] + 1] += 1
-                for k in range(n_z):
-                    plane_start[k + 1] += plane_start[k]
-                for c in range(n_touched):
-                    k = touched_k[c]
-                    by_plane[plane_start[k]] = c
-                    plane_start[k] += 1
-                # (each start has moved to the next plane's: plane k is [start(k - 1), start(k)))
-                # room for the column once: at most a box of rows per touched cell
-                needed = n_out
-                for c in range(n_touched):
-                    flat = touched_cells[c]
-                    needed += spread_start[flat + 1] - spread_start[flat]
-                indices = _grow(indices, needed)
-                data = _grow(data, needed)
-                kept = 0
-                begin = 0
-                for k in range(n_z):
-                    stop = plane_start[k]
-                    n_plane = 0
-                    # the aperture's box in this plane, onto the E and N rows
-                    for p in range(begin, stop):
-                        flat = touched_cells[by_plane[p]]
-                        value = cell_value[flat]
-                        if value == 0.0:
-                            continue
-                        for m0 in range(spread_start[flat], spread_start[flat + 1]):
-                            row = spread_row[m0]
-                            if row_stamp[row] != column:
-                                row_stamp[row] = column
-                                row_value[row] = 0.0
-                                # insertion into this plane's rows, kept ascending (a few per plane)
-                                m = n_plane
-                                while m > 0 and plane_rows[m - 1] > row:
-                                    plane_rows[m] = plane_rows[m - 1]
-                                    m -= 1
-                                plane_rows[m] = row
-                                n_plane += 1
-                            row_value[row] += value * spread_weight[m0]
-                    begin = stop
-                    for m in range(n_plane):
-                        r = plane_rows[m]
-                        value = row_value[r]
-                        if value >= 1.1754943508222875e-38:
-                            indices[n_out + kept] = r
-                            data[n_out + kept] = value
-                            kept += 1
-                n_out += kept
-                counts[column] = kept
-    return counts, indices[:n_out], data[:n_out]
+                for m0 in range(spread_start[flat], spread_start[flat + 1]):
+                    row = spread_row[m0]
+                    if row_stamp[row] != ray:
+                        row_stamp[row] = ray
+                        row_value[row] = 0.0
+                        # insertion into this plane's rows, kept ascending (a few per plane)
+                        m = n_plane
+                        while m > 0 and plane_rows[m - 1] > row:
+                            plane_rows[m] = plane_rows[m - 1]
+                            m -= 1
+                        plane_rows[m] = row
+                        n_plane += 1
+                    row_value[row] += value * spread_weight[m0]
+            begin = stop
+            for m in range(n_plane):
+                r = plane_rows[m]
+                value = row_value[r]
+                if value >= 1.1754943508222875e-38:
+                    indices[n_out + kept] = r
+                    data[n_out + kept] = value
+                    kept += 1
+        n_out += kept
+        counts[column] = kept
+    return n_out, n_columns
+
+
+def _first_capacity(n_rows: int, n_directions: int) -> int:
+    """A first guess of one direction row's entries: a few per labelled voxel and ray that can see it."""
+    return int(min(2**28, max(1024, 4 * n_rows * n_directions)))
+
+
+def _keeping(array: np.ndarray, n: int, size: int) -> np.ndarray:
+    """A longer buffer (``size``) holding ``array[:n]``; the rest never written, so never mapped."""
+    grown = np.empty(size, array.dtype)
+    grown[:n] = array[:n]
+    return grown
 
 
 def beam_rows_near(labels: np.ndarray, kernel_y: np.ndarray, kernel_x: np.ndarray) -> np.ndarray:
@@ -265,29 +283,43 @@ def beam_matrix(labels: np.ndarray, grid: VolumeGrid, rays: RayBundle, row_of_vo
             spread_weight, np.ascontiguousarray(log_alpha, np.float64),
             # what the traversal's other modes would read and write: unused when it only lists cells
             _no_rows(), _no_outputs())
-    # a first guess of each direction row's entries: a few per labelled voxel and ray that can see it
-    capacity = int(min(2**28, max(1024, 4 * n_rows * rays.n_directions)))
+    capacity = _first_capacity(n_rows, rays.n_directions)
+    counts = np.zeros(n_cols, np.int64)
+    block = n_cols // n_v
+    n_q = slope_y.shape[2]
+    local = threading.local()
+
+    def columns_of(v):
+        scratch = getattr(local, "scratch", None)
+        if scratch is None:
+            scratch = local.scratch = _beam_scratch(kind.size, args[0], n_q, n_rows)
+        indices, data = np.empty(capacity, np.int32), np.empty(capacity, np.float32)
+        n_out, column = 0, 0
+        while True:
+            n_out, column = _beam_columns(v, column, n_out, *args, candidate[v], scratch,
+                                          counts[v * block:(v + 1) * block], indices, data)
+            if column == block:
+                return indices[:n_out], data[:n_out]
+            # grown by numpy, keeping what is written (a column adds at most a row per labelled voxel)
+            size = max(2 * indices.size, n_out + n_rows)
+            indices, data = _keeping(indices, n_out, size), _keeping(data, n_out, size)
+
     per_v: list = [None] * n_v
     report(progress, 0, n_v, "beam transport B_beam")
     if k_hi >= k_lo and n_rows:
         workers = max(1, min(current_threads(), n_v))
         with ThreadPoolExecutor(max_workers=workers) as pool:
             future = None
-            futures = {pool.submit(_beam_columns, v, *args, candidate[v], capacity): v for v in range(n_v)}
+            futures = {pool.submit(columns_of, v): v for v in range(n_v)}
             for done, future in enumerate(futures):
                 per_v[futures[future]] = future.result()
                 report(progress, done + 1, n_v, "beam transport B_beam")
             futures.clear()  # a done future holds its result: the parts would outlive their copy
             del future  # (the loop's last one)
-    counts = np.zeros(n_cols, np.int64)
-    block = n_cols // n_v
-    for v, result in enumerate(per_v):
-        if result is not None:
-            counts[v * block:(v + 1) * block] = result[0]
     indptr = np.zeros(n_cols + 1, np.int64)
     np.cumsum(counts, out=indptr[1:])
-    index_parts = [r[1] for r in per_v if r is not None]
-    data_parts = [r[2] for r in per_v if r is not None]
+    index_parts = [r[0] for r in per_v if r is not None]
+    data_parts = [r[1] for r in per_v if r is not None]
     per_v.clear()  # the parts' only other references: each is freed as soon as it is copied
     indices = _concatenate_releasing(index_parts, np.int32)
     data = _concatenate_releasing(data_parts, np.float32)

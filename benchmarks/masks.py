@@ -90,14 +90,16 @@ def _median_mask(labels, grid, rays, strategy, repeats=5, **options):
 
 def _evaluate(labels, grid, rays, alpha, sart_iterations):
     rows = []
-    B, t_b = _median_time(lambda: transport_matrix(labels, grid, rays, alpha), 3)
+    # the fast jobs against the targets: medians of 7 and 9 runs (of 3 and 5, a moment of the shared
+    # machine's slowness moved one strategy of the dense scene from 16.5 to 26 ms between runs)
+    B, t_b = _median_time(lambda: transport_matrix(labels, grid, rays, alpha), 7)
     # each strategy alone (its own call, as a user asks for one mask), and the shared pass that
     # computes all three states at once
     masks, alone = {}, {}
     for name in STRATEGIES:
-        result, alone[name] = _median_mask(labels, grid, rays, name)
+        result, alone[name] = _median_mask(labels, grid, rays, name, 9)
         masks[name] = result.mask
-    _, t_cast = _median_time(lambda: raycast_masks(labels, grid, rays))
+    _, t_cast = _median_time(lambda: raycast_masks(labels, grid, rays), 9)
     for name in STRATEGIES:
         rows.append((name, alone[name], mask_metrics(B, masks[name], masks["S1"]), "ray cast of this strategy alone"))
     rows.append(("S1+S2+S3 shared pass", t_cast, mask_metrics(B, masks["S2"], masks["S1"]),
@@ -294,7 +296,7 @@ voxel) pairs are found from the labelled voxels' side (runs of one class along x
 few rays per direction that can reach them) or by walking every ray, whichever an estimate says is
 cheaper; both give the same masks and the same B (tested). B holds float32 values, int32 indices.
 
-Times are warm medians (5 runs for ray casts, 3 for B and short solves, 1 for 50 and more iterations).
+Times are warm medians (9 runs for ray casts, 7 for B, 3 for short solves, 1 for 50 and more iterations).
 Each strategy is timed alone (`compute_mask(..., strategy)`, one call per mask, its own time for the
 mask), and the shared pass
 that computes all three (`raycast_masks`) is timed apart: it is not divided among them. Cold start, in

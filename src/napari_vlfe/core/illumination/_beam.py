@@ -300,7 +300,8 @@ def beam_matrix(labels: np.ndarray, grid: VolumeGrid, rays: RayBundle, row_of_vo
                                           counts[v * block:(v + 1) * block], indices, data)
             if column == block:
                 return indices[:n_out], data[:n_out]
-            # grown by numpy, keeping what is written (a column adds at most a row per labelled voxel)
+            # grown by numpy, keeping what is written: doubled (and by at least one column's distinct
+            # rows) until the column that stopped fits
             size = max(2 * indices.size, n_out + n_rows)
             indices, data = _keeping(indices, n_out, size), _keeping(data, n_out, size)
 
@@ -309,13 +310,12 @@ def beam_matrix(labels: np.ndarray, grid: VolumeGrid, rays: RayBundle, row_of_vo
     if k_hi >= k_lo and n_rows:
         workers = max(1, min(current_threads(), n_v))
         with ThreadPoolExecutor(max_workers=workers) as pool:
-            future = None
-            futures = {pool.submit(columns_of, v): v for v in range(n_v)}
-            for done, future in enumerate(futures):
-                per_v[futures[future]] = future.result()
-                report(progress, done + 1, n_v, "beam transport B_beam")
-            futures.clear()  # a done future holds its result: the parts would outlive their copy
-            del future  # (the loop's last one)
+            # map's results in order, each future dropped as it is yielded: per_v holds the only
+            # reference to each part, so the join below frees each once it is copied
+            for v, part in enumerate(pool.map(columns_of, range(n_v))):
+                per_v[v] = part
+                report(progress, v + 1, n_v, "beam transport B_beam")
+            part = None
     indptr = np.zeros(n_cols + 1, np.int64)
     np.cumsum(counts, out=indptr[1:])
     index_parts = [r[0] for r in per_v if r is not None]

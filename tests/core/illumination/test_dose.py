@@ -265,3 +265,40 @@ def test_the_light_objective_on_an_unreachable_dose_does_what_its_docstring_says
         assert lit.mask.max() == pytest.approx(1.0, rel=1e-3), method
         assert lit.metrics.weakest_fraction == pytest.approx(0.83, rel=1e-3)
         assert lit.info["dose_priority"] > 1 / 0.83
+
+
+def test_auto_tries_highs_above_the_exact_limit_and_falls_back_to_pdhg(small_illumination, monkeypatch):
+    """Above EXACT_NNZ_LIMIT, "auto" gives HiGHS a bounded first try where rows x non-zeros says it
+    should finish (on the microsphere sample PDHG's 4,000 iterations left 21 doses short where HiGHS
+    met all in 8 s), and hands what is left to PDHG when HiGHS does not finish. The limits are
+    lowered here so that a small LP takes each branch; the optimum is scipy's linprog on the LP
+    written out in the test."""
+    from scipy.optimize import linprog
+
+    from napari_vlfe.core.illumination import dose as dose_module
+
+    side, rays, grid = small_illumination
+    labels = random_sphere_labels(grid, 0.12, radius_range_um=(2, 5), seed=0)
+    B = transport_matrix(labels, grid, rays, alpha=0.9)
+    unit = open_field_dose(grid, rays)
+    dose, budget = 0.05, 0.01
+    # the "light" LP without slack (every dose reachable here): min sum r, B_E r >= d F, B_N r <= b F
+    is_e, is_n = B.row_class == LABEL_E, B.row_class == LABEL_N
+    matrix = sparse.csr_matrix(B.matrix, dtype=np.float64)
+    optimum = linprog(np.ones(B.matrix.shape[1]), A_ub=sparse.vstack([-matrix[is_e], matrix[is_n]]),
+                      b_ub=np.r_[np.full(is_e.sum(), -dose * unit), np.full(is_n.sum(), budget * unit)],
+                      bounds=(0, 1), method="highs")
+    assert optimum.status == 0
+    monkeypatch.setattr(dose_module, "EXACT_NNZ_LIMIT", 0)
+    tried = dose_mask(B, dose, budget, mirrors=None)
+    assert tried.method == "exact" and "exact_attempt_s" not in tried.info
+    assert tried.metrics.doses_met == tried.metrics.n_e and tried.metrics.budgets_met
+    assert tried.metrics.total_light == pytest.approx(optimum.fun, rel=1e-6)
+    monkeypatch.setattr(dose_module, "EXACT_ATTEMPT_S", 1e-9)  # HiGHS stops at once: PDHG takes over
+    fallen_back = dose_mask(B, dose, budget, mirrors=None, tol=0.02)
+    assert fallen_back.method == "pdhg" and 0 < fallen_back.info["exact_attempt_s"] < 5
+    assert fallen_back.metrics.budgets_met and fallen_back.info["certified_gap"] <= 0.02
+    assert fallen_back.metrics.total_light <= optimum.fun * (1 + 0.02)
+    monkeypatch.setattr(dose_module, "EXACT_WORK_LIMIT", 0.0)  # too large an LP to try: PDHG alone
+    alone = dose_mask(B, dose, budget, mirrors=None, tol=0.02)
+    assert alone.method == "pdhg" and "exact_attempt_s" not in alone.info

@@ -74,7 +74,10 @@ def test_nwb_holds_one_stimulation_per_pattern(saved, tmp_path):
         images = [library.order_of_images[int(k)] for k in shown.data[:]]  # what was shown, in order
         for k in (0, 4, 9):
             np.testing.assert_array_equal(images[k].data[:], result.patterns[k])
-        assert len(library.images) == len(np.unique(result.patterns.reshape(10, -1), axis=0))
+        # each distinct pattern once: an image counts when no earlier one equals it
+        patterns = result.patterns
+        n_distinct = sum(not any(np.array_equal(patterns[j], patterns[k]) for j in range(k)) for k in range(len(patterns)))
+        assert len(library.images) == n_distinct
         np.testing.assert_allclose(shown.timestamps[:], starts)
         power = nwb.stimulus["excitation_power"]
         assert power.unit == "watts" and power.data.shape == (20,)

@@ -39,10 +39,18 @@ __all__ = ["DOSE_OBJECTIVES", "DOSE_METHODS", "DoseMetrics", "DoseResult", "open
 
 #: "light": the least total light with every dose met; "weakest": the strongest weakest E voxel
 DOSE_OBJECTIVES = ("light", "weakest")
-#: "exact": HiGHS; "pdhg": restarted PDHG with a certified gap; "auto": exact up to EXACT_NNZ_LIMIT
+#: "exact": HiGHS; "pdhg": restarted PDHG with a certified gap; "auto": HiGHS where it is expected
+#: to finish (EXACT_NNZ_LIMIT, EXACT_WORK_LIMIT, EXACT_ATTEMPT_S), PDHG where not
 DOSE_METHODS = ("auto", "pdhg", "exact")
 # "auto" solves exactly up to this many non-zeros of the LP (HiGHS: 0.1 s at 18k, 15 s at 4.8M here)
 EXACT_NNZ_LIMIT = 1_000_000
+# above it, "auto" tries HiGHS first where rows x non-zeros (a dual simplex's iterations grow with the
+# rows, each one's pricing with the non-zeros) is at most this, for at most EXACT_ATTEMPT_S seconds.
+# Measured here: the microsphere sample's dose LP on B_beam (1,513 rows, 2.9 M non-zeros: 4.4e9)
+# HiGHS 7-8 s exact, PDHG 39 s for 4,000 iterations with a certified gap of 62 % (21 of 145 doses
+# short); the dense benchmark scene (18,514 rows, 6 M: 1.1e11) HiGHS > 120 s, PDHG 23 s
+EXACT_WORK_LIMIT = 2e10
+EXACT_ATTEMPT_S = 30.0
 # a dose counts as met within this relative tolerance (float32 coefficients of B, solver tolerance)
 DOSE_TOLERANCE = 1e-6
 
@@ -284,8 +292,12 @@ def dose_mask(
         ``"weakest"``: maximise the smallest ratio dose / required dose over E within the budgets
         (using all the light the budgets allow).
     method : "auto", "pdhg" or "exact"
-        First-order primal-dual (large scenes) or HiGHS's LP solver (the reference); "auto" is
-        exact up to ``EXACT_NNZ_LIMIT`` non-zeros of the LP, PDHG above.
+        First-order primal-dual (large scenes) or HiGHS's LP solver (the reference). "auto": exact
+        up to ``EXACT_NNZ_LIMIT`` non-zeros of the LP; above it, where rows x non-zeros is at most
+        ``EXACT_WORK_LIMIT``, HiGHS for at most ``EXACT_ATTEMPT_S`` seconds (PDHG can take far
+        longer on such an LP and still leave doses short), then PDHG for the rest of
+        ``time_limit_s`` if HiGHS did not finish (``info["exact_attempt_s"]`` says how long it
+        ran); PDHG alone on larger LPs.
     tol : float
         Relative KKT tolerance of PDHG (primal infeasibility, dual infeasibility, duality gap).
     max_iter, time_limit_s
@@ -372,14 +384,31 @@ def dose_mask(
     unit = open_field_dose(transport.grid, transport.rays)
     start = time.perf_counter()
     lp = _build_lp(transport, d * (1.0 + margin) * unit, b * unit, objective, dose_priority, showable)
+    attempt = None  # "auto" above EXACT_NNZ_LIMIT: HiGHS's time limit for a first try
     if method == "auto":
         method = "exact" if lp.nnz <= EXACT_NNZ_LIMIT else "pdhg"
-    report(progress, 0, 1, f"dose mask ({method})")
+        if method == "pdhg" and float(lp.shape[0]) * lp.nnz <= EXACT_WORK_LIMIT:
+            attempt = EXACT_ATTEMPT_S if time_limit_s is None else min(EXACT_ATTEMPT_S, time_limit_s)
     r = np.zeros(transport.matrix.shape[1])
-    info = {"iterations": 0, "converged": True}
+    info: dict = {"iterations": 0, "converged": True}
     if lp.n_rays and lp.shape[0]:
-        x, info = (_solve_exact(lp, time_limit_s) if method == "exact"
-                   else _pdhg(lp, tol, max_iter, time_limit_s, progress))
+        x = None
+        if attempt is not None:
+            report(progress, 0, 1, "dose mask (exact, HiGHS)")
+            tried = time.perf_counter()
+            try:
+                x, info = _solve_exact(lp, attempt)
+                method = "exact"
+            except RuntimeError:  # not within its time (or HiGHS failed): PDHG for the rest
+                used = time.perf_counter() - tried
+                if time_limit_s is not None:
+                    time_limit_s = max(time_limit_s - used, 1e-3)
+                info = {"exact_attempt_s": used}
+        report(progress, 0, 1, f"dose mask ({method})")
+        if x is None:
+            x, solved = (_solve_exact(lp, time_limit_s) if method == "exact"
+                         else _pdhg(lp, tol, max_iter, time_limit_s, progress))
+            info = {**info, **solved}
         # HiGHS meets the budgets to its tolerance, PDHG's point is repaired already: one pass for both
         r[lp.active], _ = lp.feasible_objective(x[:lp.n_rays])
     elapsed = time.perf_counter() - start

@@ -31,6 +31,7 @@ frames as ``ImageSeries`` in ``acquisition``.
 from __future__ import annotations
 
 import datetime as dt
+import hashlib
 import json
 import uuid
 from dataclasses import asdict, dataclass
@@ -229,6 +230,25 @@ def _check_subject(subject: dict | None) -> dict | None:
     return subject
 
 
+def _distinct_images(images: np.ndarray) -> tuple[list[np.ndarray], np.ndarray]:
+    """The distinct images of a stack, in the order first met, and each image's index among them.
+    Images are grouped by a hash of their bytes and compared in full within a group: ``np.unique``
+    with ``axis=0`` makes each row of a DMD image one structured field (two million of them) and
+    took 28 s for ten images."""
+    first_of: dict[bytes, list[int]] = {}
+    distinct: list[np.ndarray] = []
+    shown = np.empty(len(images), np.int64)
+    for k, image in enumerate(images):
+        group = first_of.setdefault(hashlib.blake2b(np.ascontiguousarray(image).tobytes(), digest_size=16).digest(), [])
+        index = next((i for i in group if np.array_equal(distinct[i], image)), None)
+        if index is None:
+            index = len(distinct)
+            distinct.append(image)
+            group.append(index)
+        shown[k] = index
+    return distinct, shown
+
+
 def export_nwb(session, path, *, laser_power_mw: float = 1.0, subject_description: str | None = None,
                subject: dict | None = None, experimenter=None, institution: str | None = None,
                lab: str | None = None, keywords=()) -> Path:
@@ -299,10 +319,10 @@ def export_nwb(session, path, *, laser_power_mw: float = 1.0, subject_descriptio
         description=(f"power at the sample: {laser_power_mw:g} mW (with every mirror on"
                      f"{', nominal: not measured' if laser_power_mw == 1.0 else ''}) times each pattern's share of "
                      "the mirrors on; 0 after its exposure")))
-    # each distinct pattern once, and which one was shown when
-    distinct, shown = np.unique(patterns.reshape(len(patterns), -1), axis=0, return_inverse=True)
-    templates = [GrayscaleImage(name=f"pattern_{k:04d}", data=row.reshape(patterns.shape[1:]),
-                                description="a DMD image as displayed (0 off, 255 on)") for k, row in enumerate(distinct)]
+    # each distinct pattern once (in the order first shown), and which one was shown when
+    distinct, shown = _distinct_images(patterns)
+    templates = [GrayscaleImage(name=f"pattern_{k:04d}", data=image,
+                                description="a DMD image as displayed (0 off, 255 on)") for k, image in enumerate(distinct)]
     library = Images(name="dmd_patterns", images=templates, description="the distinct DMD images the loop projected",
                      order_of_images=ImageReferences(name="order_of_images", data=templates))
     nwb.add_stimulus_template(library)

@@ -297,7 +297,8 @@ def dose_mask(
         ``EXACT_WORK_LIMIT``, HiGHS for at most ``EXACT_ATTEMPT_S`` seconds (PDHG can take far
         longer on such an LP and still leave doses short), then PDHG for the rest of
         ``time_limit_s`` if HiGHS did not finish (``info["exact_attempt_s"]`` says how long it
-        ran); PDHG alone on larger LPs.
+        ran); PDHG alone on larger LPs. HiGHS reports no progress while it runs (scipy's interface
+        takes no callback), so a cancel lands when it returns: within ``EXACT_ATTEMPT_S`` under "auto".
     tol : float
         Relative KKT tolerance of PDHG (primal infeasibility, dual infeasibility, duality gap).
     max_iter, time_limit_s

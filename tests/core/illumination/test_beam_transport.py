@@ -118,18 +118,27 @@ def test_b_beam_matches_a_brute_force_integration_of_the_beam_model():
     assert deviation["line"] > 10 * deviation[16]
 
 
-@pytest.mark.parametrize("alpha, grown", [(1.0, False), (0.6, False), (0.0, False), (0.6, True)])
-def test_b_beam_times_a_mask_is_the_simulated_light_with_attenuation_and_diffraction(alpha, grown, monkeypatch):
+def _squeeze(monkeypatch, squeezed):
+    """``buffers``: the kernel's output buffers start at one entry, so it stops at every direction
+    row's first columns and is asked again from there after each growth (a column asked again once
+    kept its first attempt's cells as its own and lost entries). ``candidates``: the sub-rays that
+    can reach a near cell are found one by one even where nearly all can."""
+    from napari_vlfe.core.illumination import _beam
+
+    if squeezed == "buffers":
+        monkeypatch.setattr(_beam, "_first_capacity", lambda n_rows, n_directions: 1)
+    elif squeezed == "candidates":  # each sub-ray's candidates found, never all taken at once
+        monkeypatch.setattr(_beam, "ALL_CANDIDATES_FRACTION", 2.0)
+
+
+@pytest.mark.parametrize("alpha, squeezed", [(1.0, None), (0.6, None), (0.0, None), (0.6, "buffers"),
+                                             (0.6, "candidates")])
+def test_b_beam_times_a_mask_is_the_simulated_light_with_attenuation_and_diffraction(alpha, squeezed, monkeypatch):
     """Two implementations of one model: B_beam's columns (per ray, its sub-rays' cells spread by
     the box) and the simulator (every lit sub-ray deposited into the volume, then each plane
-    convolved with the box by scipy), opaque and transparent extremes included. ``grown``: the
-    kernel's buffers start at one entry, so it stops at every direction row's first columns and is
-    asked again from there after each growth (a column asked again once kept its first attempt's
-    cells as its own and lost entries)."""
-    if grown:
-        from napari_vlfe.core.illumination import _beam
-
-        monkeypatch.setattr(_beam, "_first_capacity", lambda n_rows, n_directions: 1)
+    convolved with the box by scipy), opaque and transparent extremes included, with the kernel's
+    buffers squeezed and every sub-ray's candidates found (:func:`_squeeze`)."""
+    _squeeze(monkeypatch, squeezed)
     side, rays, grid, labels = _scene(seed=5)
     rng = np.random.default_rng(2)
     mask = rng.random(rays.shape) * (rng.random(rays.shape) < 0.4)
@@ -143,11 +152,12 @@ def test_b_beam_times_a_mask_is_the_simulated_light_with_attenuation_and_diffrac
     assert B.model == "beam" and B.directions_per_pixel == 4
 
 
-@pytest.mark.parametrize("alpha", [0.6, 0.0])
-def test_b_beam_columns_come_out_canonical(alpha):
+@pytest.mark.parametrize("alpha, squeezed", [(0.6, None), (0.0, None), (0.6, "candidates")])
+def test_b_beam_columns_come_out_canonical(alpha, squeezed, monkeypatch):
     """B_beam says its rows are sorted within each column (scipy then trusts it, and no longer
     sorts 75 million entries): every column's rows strictly ascending (no row twice), and the same
     matrix as scipy's own sort of it, entry for entry."""
+    _squeeze(monkeypatch, squeezed)
     side, rays, grid, labels = _scene(seed=7)
     B = transport_matrix(labels, grid, rays, alpha=alpha, model="beam", directions_per_pixel=3).matrix
     assert B.has_sorted_indices and B.nnz > 0
@@ -158,6 +168,37 @@ def test_b_beam_columns_come_out_canonical(alpha):
     resorted.has_sorted_indices = False
     resorted.sort_indices()
     assert np.array_equal(resorted.indices, B.indices) and np.array_equal(resorted.data, B.data)
+
+
+@pytest.mark.parametrize("share", [0.25, 0.01])
+def test_walking_every_sub_ray_gives_the_matrix_the_candidates_give(share, monkeypatch):
+    """A sub-ray that is not a candidate enters no cell whose box reaches E or N, so walking it adds
+    nothing: B_beam with every sub-ray walked equals, entry for entry, B_beam with only the
+    candidates walked. Dense labels (a quarter E or N) take the every-sub-ray path by default,
+    sparse ones (1 %) find each sub-ray's candidates, and the candidates leave sub-rays out there."""
+    from napari_vlfe.core.illumination import _beam
+    from napari_vlfe.core.optics.beams import beam_kernel, beam_sub_rays
+
+    side, rays, grid, _ = _scene()
+    rng = np.random.default_rng(11)
+    labels = rng.choice([0, LABEL_E, LABEL_N], grid.shape, p=[1 - share, share / 2, share / 2]).astype(np.uint8)
+    slope_y, slope_x, weight = beam_sub_rays(rays, 3)
+    kernel = beam_kernel(grid.spacing_um[1], rays.lenslet_spacing_um, 0.0)
+    near = _beam.beam_rows_near(labels, kernel, kernel)
+    # the sub-rays that carry light, laid out as the candidates are: (V, q, U x T x S), u the slowest
+    lit = ((weight > 0) & rays.pupil()[:, :, None]).transpose(0, 2, 1)
+    walked = np.repeat(lit, rays.n_t * rays.n_s, axis=2)
+    candidates = _beam._candidates(near, grid, rays, slope_y, slope_x, weight)
+    if share == 0.25:
+        assert candidates.all()  # nearly every middle sub-ray enters a near cell: all are walked
+    else:
+        assert 0 < np.count_nonzero(candidates & walked) < 0.5 * np.count_nonzero(walked)
+    given = transport_matrix(labels, grid, rays, alpha=0.6, model="beam", directions_per_pixel=3).matrix
+    monkeypatch.setattr(_beam, "ALL_CANDIDATES_FRACTION", 0.0 if share == 0.01 else 2.0)  # the other path
+    other = transport_matrix(labels, grid, rays, alpha=0.6, model="beam", directions_per_pixel=3).matrix
+    assert given.nnz > 0
+    assert np.array_equal(given.indptr, other.indptr) and np.array_equal(given.indices, other.indices)
+    assert np.array_equal(given.data, other.data)
 
 
 def test_b_beam_on_labels_no_ray_reaches_and_empty_labels():

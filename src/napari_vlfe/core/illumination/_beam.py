@@ -46,6 +46,8 @@ from napari_vlfe.core.progress import ProgressCallback, report
 from napari_vlfe.core.threads import current_threads
 
 FLOAT32_TINY = float(np.finfo(np.float32).tiny)
+#: where at least this share of the middle sub-ray's rays enters a near cell, every sub-ray is walked
+ALL_CANDIDATES_FRACTION = 0.9
 
 
 @numba.njit(cache=True, nogil=True)
@@ -247,11 +249,25 @@ def beam_rows_near(labels: np.ndarray, kernel_y: np.ndarray, kernel_x: np.ndarra
 def _candidates(near: np.ndarray, grid: VolumeGrid, rays: RayBundle, slope_y, slope_x, weight) -> np.ndarray:
     """Which sub-rays can reach a cell of ``near``, uint8 (V, Q, U*T*S): the sub-ray enters one,
     found from the voxels' side with the traversal's own slab rule and minimum chord (cheap for
-    sparse labels). The others deposit nothing where the box reaches E or N, so they are not walked."""
+    sparse labels). The others deposit nothing where the box reaches E or N, so they are not walked.
+    Every sub-ray is a candidate where at least ``ALL_CANDIDATES_FRACTION`` of the middle sub-ray's
+    rays are (walking one that deposits nothing costs time, never accuracy)."""
     n_v, n_u, n_q = slope_y.shape
     out = np.zeros((n_v, n_q, n_u * rays.n_t * rays.n_s), np.uint8)
     pupil = rays.pupil()
     labels = near.astype(np.uint8)
+    # the middle sub-ray first: where nearly every one of its rays enters a near cell (dense labels)
+    # the others would be walked almost all, and finding which costs more than walking them all
+    # (the dense scene: 97 % of the sub-rays kept, found in 0.3 s at q = 3 and 1.7 s at q = 8)
+    middle = n_q // 2
+    walked = pupil & (weight[:, :, middle] > 0)
+    if n_q > 1 and walked.any():
+        states = walk_voxels(STATES, grid, rays.lenslet_y_um(), rays.lenslet_x_um(), slope_y[:, :, middle],
+                             slope_x[:, :, middle], labels, pupil=walked)
+        n_hits = np.count_nonzero(states)
+        if n_hits >= ALL_CANDIDATES_FRACTION * np.count_nonzero(walked) * rays.n_t * rays.n_s:
+            out[:] = 1
+            return out
     for q in range(n_q):
         walked = pupil & (weight[:, :, q] > 0)
         if walked.any():

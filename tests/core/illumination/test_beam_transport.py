@@ -121,12 +121,14 @@ def test_b_beam_matches_a_brute_force_integration_of_the_beam_model():
 def _squeeze(monkeypatch, squeezed):
     """``buffers``: the kernel's output buffers start at one entry, so it stops at every direction
     row's first columns and is asked again from there after each growth (a column asked again once
-    kept its first attempt's cells as its own and lost entries). ``candidates``: the sub-rays that
+    kept its first attempt's cells as its own and lost entries), and the matrix's arrays, sized with
+    no headroom, grow as the rows are copied in. ``candidates``: the sub-rays that
     can reach a near cell are found one by one even where nearly all can."""
     from napari_vlfe.core.illumination import _beam
 
     if squeezed == "buffers":
         monkeypatch.setattr(_beam, "_first_capacity", lambda n_rows, n_directions: 1)
+        monkeypatch.setattr(_beam, "_OUTPUT_HEADROOM", 0.0)  # the matrix's arrays grown row after row
     elif squeezed == "candidates":  # each sub-ray's candidates found, never all taken at once
         monkeypatch.setattr(_beam, "ALL_CANDIDATES_FRACTION", 2.0)
 

@@ -15,12 +15,16 @@ cells whose box reaches an E or N voxel), which the box then spreads onto the E 
 by plane, so that each column's rows come out ascending. What a cell is (labelled, near one, or
 neither) and where its box spreads are tabled once per build (:func:`_beam_cells`), not looked up
 per column (measured 1.2x the build on the dense scene). A row's value below float32's smallest
-normal is dropped, never kept as a denormal.
+normal is dropped, never kept as a denormal. Each direction row is written into one of a few output
+buffers reused from row to row and copied into the matrix's arrays in row order, so the 573 MiB of
+the dense scene's matrix are written into new memory once, not twice (parts, then their join):
+1.3x the dense build here, where a first touch of memory costs 2-4 ms per MB.
 """
 
 from __future__ import annotations
 
 import math
+import queue
 import threading
 from concurrent.futures import ThreadPoolExecutor
 
@@ -32,7 +36,6 @@ from napari_vlfe.core.grid import VolumeGrid
 from napari_vlfe.core.illumination.traversal import (
     STATES,
     _cell_buffers,
-    _concatenate_releasing,
     _grow,
     _no_outputs,
     _no_rows,
@@ -231,6 +234,10 @@ def _first_capacity(n_rows: int, n_directions: int) -> int:
     return int(min(2**28, max(1024, 4 * n_rows * n_directions)))
 
 
+#: the matrix's arrays are sized at this times the entries the rows done so far foretell
+_OUTPUT_HEADROOM = 1.25
+
+
 def _keeping(array: np.ndarray, n: int, size: int) -> np.ndarray:
     """A longer buffer (``size``) holding ``array[:n]``; the rest never written, so never mapped."""
     grown = np.empty(size, array.dtype)
@@ -305,40 +312,53 @@ def beam_matrix(labels: np.ndarray, grid: VolumeGrid, rays: RayBundle, row_of_vo
     n_q = slope_y.shape[2]
     local = threading.local()
 
+    workers = max(1, min(current_threads(), n_v))
+    # each direction row is written into one of a few output buffers, reused from row to row (memory
+    # touched once stays mapped: a first touch costs 2-4 ms per MB on this VM), then copied into the
+    # matrix's own arrays in row order; a worker waits for a buffer while the rows ahead are copied
+    outputs: queue.SimpleQueue = queue.SimpleQueue()
+    for _ in range(workers + 1):  # one row done ahead of the row being copied may wait
+        outputs.put(None)
+
     def columns_of(v):
         scratch = getattr(local, "scratch", None)
         if scratch is None:
             scratch = local.scratch = _beam_scratch(kind.size, args[0], n_q, n_rows)
-        indices, data = np.empty(capacity, np.int32), np.empty(capacity, np.float32)
+        buffers = outputs.get()
+        indices, data = buffers if buffers is not None else (np.empty(capacity, np.int32),
+                                                             np.empty(capacity, np.float32))
         n_out, column = 0, 0
         while True:
             n_out, column = _beam_columns(v, column, n_out, *args, candidate[v], scratch,
                                           counts[v * block:(v + 1) * block], indices, data)
             if column == block:
-                return indices[:n_out], data[:n_out]
+                return indices, data, n_out
             # grown by numpy, keeping what is written: doubled (and by at least one column's distinct
             # rows) until the column that stopped fits
             size = max(2 * indices.size, n_out + n_rows)
             indices, data = _keeping(indices, n_out, size), _keeping(data, n_out, size)
 
-    per_v: list = [None] * n_v
+    # the matrix's arrays: sized from the rows done so far (their entries per lit ray) with headroom,
+    # grown when short; pages never written are never mapped, so the surplus costs address space only
+    lit = rays.pupil().sum(axis=1) * (n_cols // (n_v * rays.n_directions))
+    indices, data = np.empty(0, np.int32), np.empty(0, np.float32)
+    n_total = 0
     report(progress, 0, n_v, "beam transport B_beam")
     if k_hi >= k_lo and n_rows:
-        workers = max(1, min(current_threads(), n_v))
         with ThreadPoolExecutor(max_workers=workers) as pool:
-            # map's results in order, each future dropped as it is yielded: per_v holds the only
-            # reference to each part, so the join below frees each once it is copied
-            for v, part in enumerate(pool.map(columns_of, range(n_v))):
-                per_v[v] = part
+            for v, (part_indices, part_data, n_out) in enumerate(pool.map(columns_of, range(n_v))):
+                if n_total + n_out > indices.size:
+                    per_ray = (n_total + n_out) / max(1, int(lit[:v + 1].sum()))
+                    size = max(2 * indices.size, int(_OUTPUT_HEADROOM * per_ray * lit.sum()), n_total + n_out)
+                    indices, data = _keeping(indices, n_total, size), _keeping(data, n_total, size)
+                indices[n_total:n_total + n_out] = part_indices[:n_out]
+                data[n_total:n_total + n_out] = part_data[:n_out]
+                n_total += n_out
+                outputs.put((part_indices, part_data))
                 report(progress, v + 1, n_v, "beam transport B_beam")
-            part = None
+    indices, data = indices[:n_total], data[:n_total]
     indptr = np.zeros(n_cols + 1, np.int64)
     np.cumsum(counts, out=indptr[1:])
-    index_parts = [r[0] for r in per_v if r is not None]
-    data_parts = [r[1] for r in per_v if r is not None]
-    per_v.clear()  # the parts' only other references: each is freed as soon as it is copied
-    indices = _concatenate_releasing(index_parts, np.int32)
-    data = _concatenate_releasing(data_parts, np.float32)
     indptr = indptr.astype(np.int32) if indptr[-1] < 2**31 else indptr
     matrix = sparse.csc_matrix((data, indices, indptr), shape=(n_rows, n_cols), copy=False)
     matrix.has_sorted_indices = True  # each column's rows ascending, no row twice (the kernel's order)

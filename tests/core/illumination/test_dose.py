@@ -302,3 +302,45 @@ def test_auto_tries_highs_above_the_exact_limit_and_falls_back_to_pdhg(small_ill
     monkeypatch.setattr(dose_module, "EXACT_WORK_LIMIT", 0.0)  # too large an LP to try: PDHG alone
     alone = dose_mask(B, dose, budget, mirrors=None, tol=0.02)
     assert alone.method == "pdhg" and "exact_attempt_s" not in alone.info
+
+
+def test_a_cancel_returns_at_once_while_highs_solves(small_illumination, monkeypatch):
+    """HiGHS takes no callback through scipy, so "auto"'s timed attempt runs in a thread of its own
+    and is watched: a cancel (the progress callback raising) returns within a quarter second
+    instead of when HiGHS ends. The solve here is HiGHS itself, held 3 s longer after it finished (a
+    stand-in for a large LP); without a cancel the same call still returns HiGHS's optimum."""
+    import threading
+    import time
+
+    from napari_vlfe.core.illumination import dose as dose_module
+    from napari_vlfe.core.progress import Cancelled
+
+    side, rays, grid = small_illumination
+    labels = random_sphere_labels(grid, 0.12, radius_range_um=(2, 5), seed=0)
+    B = transport_matrix(labels, grid, rays, alpha=0.9)
+    solve = dose_module._solve_exact
+    finished = threading.Event()
+
+    def slow(lp, time_limit_s=None):
+        result = solve(lp, time_limit_s)
+        time.sleep(3.0)
+        finished.set()
+        return result
+
+    monkeypatch.setattr(dose_module, "_solve_exact", slow)
+    monkeypatch.setattr(dose_module, "EXACT_NNZ_LIMIT", 0)  # "auto" makes its timed attempt
+    seen = []
+
+    def cancel_after_half_a_second(done, total, message):
+        seen.append(message)
+        if "HiGHS" in message and time.perf_counter() - start > 0.5:
+            raise Cancelled()
+
+    start = time.perf_counter()
+    with pytest.raises(Cancelled):
+        dose_mask(B, 0.05, 0.01, mirrors=None, progress=cancel_after_half_a_second)
+    assert time.perf_counter() - start < 1.5 and not finished.is_set()
+    assert any(m.startswith("dose mask (exact, HiGHS):") for m in seen)
+    finished.wait(10)
+    done = dose_mask(B, 0.05, 0.01, mirrors=None, progress=lambda *a: None)
+    assert done.method == "exact" and done.metrics.budgets_met and done.metrics.doses_met == done.metrics.n_e

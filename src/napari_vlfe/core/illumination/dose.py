@@ -18,6 +18,7 @@ at most 5 % on any N voxel.
 from __future__ import annotations
 
 import math
+import threading
 import time
 from dataclasses import dataclass, field
 
@@ -298,7 +299,10 @@ def dose_mask(
         longer on such an LP and still leave doses short), then PDHG for the rest of
         ``time_limit_s`` if HiGHS did not finish (``info["exact_attempt_s"]`` says how long it
         ran); PDHG alone on larger LPs. HiGHS reports no progress while it runs (scipy's interface
-        takes no callback), so a cancel lands when it returns: within ``EXACT_ATTEMPT_S`` under "auto".
+        takes no callback): with a time limit (``time_limit_s``, or "auto"'s attempt) and a
+        ``progress`` callback it runs in a thread of its own and a cancel returns within 0.25 s
+        (HiGHS itself runs on to its limit in the background); without a limit, a cancel lands
+        when it returns.
     tol : float
         Relative KKT tolerance of PDHG (primal infeasibility, dual infeasibility, duality gap).
     max_iter, time_limit_s
@@ -398,7 +402,7 @@ def dose_mask(
             report(progress, 0, 1, "dose mask (exact, HiGHS)")
             tried = time.perf_counter()
             try:
-                x, info = _solve_exact(lp, attempt)
+                x, info = _solve_watched(lp, attempt, progress)
                 method = "exact"
             except RuntimeError:  # not within its time (or HiGHS failed): PDHG for the rest
                 used = time.perf_counter() - tried
@@ -407,7 +411,7 @@ def dose_mask(
                 info = {"exact_attempt_s": used}
         report(progress, 0, 1, f"dose mask ({method})")
         if x is None:
-            x, solved = (_solve_exact(lp, time_limit_s) if method == "exact"
+            x, solved = (_solve_watched(lp, time_limit_s, progress) if method == "exact"
                          else _pdhg(lp, tol, max_iter, time_limit_s, progress))
             info = {**info, **solved}
         # HiGHS meets the budgets to its tolerance, PDHG's point is repaired already: one pass for both
@@ -421,6 +425,36 @@ def dose_mask(
                 rays_without_pixel=0 if showable is None else int(showable.size - np.count_nonzero(showable)))
     return DoseResult(r.reshape(transport.rays.shape), objective, method, metrics, float(value), elapsed,
                       int(info.get("iterations", 0)), bool(info.get("converged", False)), info)
+
+
+def _solve_watched(lp, time_limit_s: float | None, progress: ProgressCallback) -> tuple[np.ndarray, dict]:
+    """HiGHS on the LP; with a time limit and a progress callback, in a thread of its own, watched:
+    a report every quarter second (seconds run against the limit), so that a cancel (the callback
+    raising) returns within one. HiGHS cannot be interrupted through scipy: a cancelled solve runs
+    on in the background until it ends or meets its time limit, and its result is dropped."""
+    if progress is None or time_limit_s is None:
+        return _solve_exact(lp, time_limit_s)
+    outcome: dict = {}
+
+    def solve():
+        try:
+            outcome["result"] = _solve_exact(lp, time_limit_s)
+        except Exception as error:  # handed to the caller below
+            outcome["error"] = error
+
+    start = time.perf_counter()
+    worker = threading.Thread(target=solve, name="napari-vlfe HiGHS", daemon=True)
+    worker.start()
+    total = max(1, int(math.ceil(time_limit_s)))
+    while True:
+        worker.join(0.25)
+        if not worker.is_alive():
+            break
+        elapsed = time.perf_counter() - start
+        report(progress, min(int(elapsed), total), total, f"dose mask (exact, HiGHS): {elapsed:.0f} s")
+    if "error" in outcome:
+        raise outcome["error"]
+    return outcome["result"]
 
 
 def showable_rays(rays: RayBundle, mirrors="nominal") -> np.ndarray | None:

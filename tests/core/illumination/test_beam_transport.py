@@ -222,3 +222,37 @@ def test_transport_model_arguments_are_checked():
         transport_matrix(labels, grid, rays, model="beam", directions_per_pixel=0)
     with pytest.raises(ValueError, match="chunk_directions"):
         transport_matrix(labels, grid, rays, model="beam", chunk_directions=2)
+
+
+def test_a_cancel_mid_build_returns_and_leaves_no_worker_waiting():
+    """The caller's report raising (a cancel) between two direction rows ends the build: the rows not
+    begun are dropped, the rows running finish (a worker never waits for an output buffer: in an
+    earlier version one could, and a row that took its buffer after the rows behind it had taken
+    them all waited forever; that race is not forced here), and the next build gives the matrix."""
+    import threading
+
+    from napari_vlfe.core.progress import Cancelled
+    from napari_vlfe.core.threads import thread_limits
+
+    side, rays, grid, labels = _scene(seed=5)
+    outcome = {}
+
+    def build():
+        def cancel(done, total, message):
+            if done >= 2:
+                raise Cancelled()
+
+        try:
+            with thread_limits(2):
+                transport_matrix(labels, grid, rays, alpha=0.6, model="beam", directions_per_pixel=4,
+                                 progress=cancel)
+        except Cancelled:
+            outcome["cancelled"] = True
+
+    worker = threading.Thread(target=build, daemon=True)
+    worker.start()
+    worker.join(60)
+    assert not worker.is_alive() and outcome.get("cancelled")
+    with thread_limits(2):
+        B = transport_matrix(labels, grid, rays, alpha=0.6, model="beam", directions_per_pixel=4)
+    assert B.matrix.nnz > 0 and B.matrix.shape == (np.count_nonzero(labels), rays.n_rays)

@@ -344,3 +344,62 @@ def test_a_cancel_returns_at_once_while_highs_solves(small_illumination, monkeyp
     finished.wait(10)
     done = dose_mask(B, 0.05, 0.01, mirrors=None, progress=lambda *a: None)
     assert done.method == "exact" and done.metrics.budgets_met and done.metrics.doses_met == done.metrics.n_e
+
+
+def test_a_cancelled_feasibility_table_leaves_the_objects_not_begun(small_illumination, monkeypatch):
+    """The objects' LPs run side by side on the step's threads; a cancel at the first object's report
+    stops there: the LPs of objects not yet begun never run. The table itself equals the one solved
+    object by object in this test (each object's LPs written out afresh with scipy)."""
+    import time
+
+    from scipy import ndimage, optimize
+
+    from napari_vlfe.core.illumination import feasibility as feasibility_module
+    from napari_vlfe.core.progress import Cancelled
+    from napari_vlfe.core.threads import thread_limits
+
+    side, rays, grid = small_illumination
+    labels = random_sphere_labels(grid, 0.12, radius_range_um=(1, 2), seed=3)
+    B = transport_matrix(labels, grid, rays, alpha=0.9)
+    n_objects = ndimage.label(labels == LABEL_E)[1]
+    assert n_objects >= 8
+    calls = []
+    linprog = optimize.linprog
+
+    def counted(*args, **kwargs):  # HiGHS, slowed to the pace of a large object's LP
+        calls.append(1)
+        time.sleep(0.2)
+        return linprog(*args, **kwargs)
+
+    monkeypatch.setattr(feasibility_module.optimize, "linprog", counted)
+
+    def cancel(done, total, message):
+        raise Cancelled()
+
+    with thread_limits(2), pytest.raises(Cancelled):
+        target_feasibility(B, 0.05, 0.01, progress=cancel)
+    time.sleep(1.5)  # the LPs begun when the cancel came have ended by now
+    begun = len(calls)
+    # two LPs per object: the one reported, the one beside it, and the two the freed workers began
+    # before the report came; not all 8 or more
+    assert begun <= 2 * 4 < 2 * n_objects
+    monkeypatch.setattr(feasibility_module.optimize, "linprog", linprog)
+    with thread_limits(2):
+        table = target_feasibility(B, 0.05, 0.01)
+    assert len(table) == n_objects
+    # the reachable share of each object alone, from its own LP written here
+    unit = open_field_dose(grid, rays)
+    objects = ndimage.label(labels == LABEL_E)[0].ravel()[B.voxel_index]
+    matrix = sparse.csr_matrix(B.matrix, dtype=np.float64)
+    n_rows = matrix[B.row_class == LABEL_N]
+    for row in table[:3]:
+        mine = matrix[(B.row_class == LABEL_E) & (objects == row.label)]
+        rays_k = np.flatnonzero(np.asarray(abs(mine).sum(axis=0)).ravel() > 0)
+        e_k, n_k = mine[:, rays_k], n_rows[:, rays_k]
+        t_max = float(np.min(np.asarray(e_k.sum(axis=1)).ravel() / (0.05 * unit)))
+        res = linprog(np.r_[np.zeros(rays_k.size), -1.0],
+                      A_ub=sparse.vstack([sparse.hstack([-e_k, np.full((e_k.shape[0], 1), 0.05 * unit)]),
+                                          sparse.hstack([n_k, np.zeros((n_k.shape[0], 1))])]),
+                      b_ub=np.r_[np.zeros(e_k.shape[0]), np.full(n_k.shape[0], 0.01 * unit)],
+                      bounds=[(0, 1)] * rays_k.size + [(0, t_max)], method="highs")
+        assert res.status == 0 and row.reachable_fraction == pytest.approx(res.x[-1], rel=1e-6, abs=1e-9)

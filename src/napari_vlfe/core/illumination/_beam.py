@@ -313,20 +313,20 @@ def beam_matrix(labels: np.ndarray, grid: VolumeGrid, rays: RayBundle, row_of_vo
     local = threading.local()
 
     workers = max(1, min(current_threads(), n_v))
-    # each direction row is written into one of a few output buffers, reused from row to row (memory
-    # touched once stays mapped: a first touch costs 2-4 ms per MB on this VM), then copied into the
-    # matrix's own arrays in row order; a worker waits for a buffer while the rows ahead are copied
+    # each direction row is written into an output buffer that an earlier row used (memory touched
+    # once stays mapped: a first touch costs 2-4 ms per MB on this VM), then copied into the matrix's
+    # own arrays in row order and handed back; a new one only when none is free (never waiting: a
+    # worker that waited for a buffer the caller no longer returns, after a cancel, would never end)
     outputs: queue.SimpleQueue = queue.SimpleQueue()
-    for _ in range(workers + 1):  # one row done ahead of the row being copied may wait
-        outputs.put(None)
 
     def columns_of(v):
         scratch = getattr(local, "scratch", None)
         if scratch is None:
             scratch = local.scratch = _beam_scratch(kind.size, args[0], n_q, n_rows)
-        buffers = outputs.get()
-        indices, data = buffers if buffers is not None else (np.empty(capacity, np.int32),
-                                                             np.empty(capacity, np.float32))
+        try:
+            indices, data = outputs.get_nowait()
+        except queue.Empty:
+            indices, data = np.empty(capacity, np.int32), np.empty(capacity, np.float32)
         n_out, column = 0, 0
         while True:
             n_out, column = _beam_columns(v, column, n_out, *args, candidate[v], scratch,

@@ -4,6 +4,7 @@ dose needs (exact LPs, HiGHS), beside what S2 gives it."""
 from __future__ import annotations
 
 import math
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 
 import numpy as np
@@ -14,6 +15,7 @@ from napari_vlfe.core.illumination.metrics import mask_rays
 from napari_vlfe.core.illumination.transport import TransportMatrix
 from napari_vlfe.core.labels import LABEL_E, LABEL_N
 from napari_vlfe.core.progress import ProgressCallback, report
+from napari_vlfe.core.threads import current_threads
 
 __all__ = ["TargetFeasibility", "TARGET_HEADER", "target_feasibility"]
 
@@ -87,9 +89,9 @@ def target_feasibility(transport: TransportMatrix, dose=0.3, budget=0.05, object
     s2_dose = None
     if s2_mask is not None:
         s2_dose = (B[e_rows] @ mask_rays(transport, s2_mask, "s2_mask")) / unit
-    table = []
     labels = [int(i) for i in np.unique(ids) if i != 0]
-    for count, label in enumerate(labels):
+
+    def one(label: int) -> TargetFeasibility:
         mine = ids == label
         wanted = mine & (d > 0)
         rows_k = e_rows[wanted]
@@ -100,9 +102,8 @@ def target_feasibility(transport: TransportMatrix, dose=0.3, budget=0.05, object
         if s2_dose is not None and wanted.any():
             s2 = float(np.min(s2_dose[wanted] / d[wanted]))
         if rays.size == 0 or rows_k.size == 0:
-            table.append(TargetFeasibility(label, int(mine.sum()), float(d[mine].min()) if mine.any() else 0.0,
-                                           0.0 if rows_k.size else math.inf, math.inf if rows_k.size else 0.0, s2))
-            continue
+            return TargetFeasibility(label, int(mine.sum()), float(d[mine].min()) if mine.any() else 0.0,
+                                     0.0 if rows_k.size else math.inf, math.inf if rows_k.size else 0.0, s2)
         A_e = B_k[:, rays].tocsr()
         A_n = B_n_all[:, rays].tocsr()
         reached = np.diff(A_n.indptr) > 0
@@ -128,6 +129,17 @@ def target_feasibility(transport: TransportMatrix, dose=0.3, budget=0.05, object
                                    bounds=np.column_stack([np.zeros(n + 1), np.r_[np.ones(n), np.inf]]),
                                    method="highs")
             needed = float(res.x[-1]) / unit if res.status == 0 else math.inf
-        table.append(TargetFeasibility(label, int(mine.sum()), float(d[wanted].min()), min(share, t_max), needed, s2))
-        report(progress, count + 1, len(labels), "target feasibility")
+        return TargetFeasibility(label, int(mine.sum()), float(d[wanted].min()), min(share, t_max), needed, s2)
+
+    # the objects' LPs side by side on the step's threads (HiGHS releases the GIL), in object order
+    table: list[TargetFeasibility] = []
+    workers = max(1, min(current_threads(), len(labels)))
+    pool = ThreadPoolExecutor(max_workers=workers, thread_name_prefix="napari-vlfe feasibility")
+    try:
+        for count, row in enumerate(pool.map(one, labels)):
+            table.append(row)
+            report(progress, count + 1, len(labels), "target feasibility")
+    finally:
+        # a cancel (the report raising) leaves the LPs not yet begun unbegun
+        pool.shutdown(wait=False, cancel_futures=True)
     return table

@@ -316,7 +316,8 @@ def beam_matrix(labels: np.ndarray, grid: VolumeGrid, rays: RayBundle, row_of_vo
     # each direction row is written into an output buffer that an earlier row used (memory touched
     # once stays mapped: a first touch costs 2-4 ms per MB on this VM), then copied into the matrix's
     # own arrays in row order and handed back; a new one only when none is free (never waiting: a
-    # worker that waited for a buffer the caller no longer returns, after a cancel, would never end)
+    # row could wait for buffers held by the rows done ahead of it, which are copied only after it,
+    # or, after a cancel, for buffers never handed back)
     outputs: queue.SimpleQueue = queue.SimpleQueue()
 
     def columns_of(v):

@@ -87,10 +87,10 @@ print(peak_mib() - before, joined.nbytes / 2**20, int(joined.sum(dtype=np.int64)
 
 def test_joining_the_parts_of_b_holds_one_part_beside_the_result_not_all_of_them():
     """B's threads each return a part; joining them with np.concatenate held every part and the
-    whole result in memory at once (the dense scene's B_beam, 573 MiB, peaked at 1,378 MiB resident;
-    864 MiB since). Each part is freed as soon as it is copied, so the process's peak resident
-    memory grows by about the largest part, not by the result; np.concatenate, measured the same
-    way in a fresh process, grows it by the whole result."""
+    whole result in memory at once (the dense scene's B_beam, 573 MiB, when it was joined so, peaked
+    at 1,378 MiB resident; 864 MiB with this join). Each part is freed as soon as it is copied, so
+    the process's peak resident memory grows by about the largest part, not by the result;
+    np.concatenate, measured the same way in a fresh process, grows it by the whole result."""
     import subprocess
     import sys
 

@@ -114,7 +114,7 @@ def _beam_columns(v, first, n_out, geo, k_lo, k_hi, lens_y, lens_x, slope_y, slo
     and ``data`` from ``n_out`` on, in column order, each column's rows ascending. Returns
     ``(n_out, next column)``; the next column is U x T x S when all are written, else the first that
     did not fit (the caller grows the buffers and asks again from there: numpy's allocations fault
-    in huge pages, numba's in 4 KiB ones, and the join after the build copies them all).
+    in huge pages, numba's in 4 KiB ones, and every entry is copied into the matrix's arrays after).
 
     Rows are the labelled voxels in C order and the aperture's box spreads a cell's light within
     its plane only, so the rows of plane k all come before those of plane k + 1: a column's cells
@@ -341,7 +341,7 @@ def beam_matrix(labels: np.ndarray, grid: VolumeGrid, rays: RayBundle, row_of_vo
 
     # the matrix's arrays: sized from the rows done so far (their entries per lit ray) with headroom,
     # grown when short; pages never written are never mapped, so the surplus costs address space only
-    lit = rays.pupil().sum(axis=1) * (n_cols // (n_v * rays.n_directions))
+    lit = rays.pupil().sum(axis=1) * (rays.n_t * rays.n_s)  # lit rays per direction row
     indices, data = np.empty(0, np.int32), np.empty(0, np.float32)
     n_total = 0
     report(progress, 0, n_v, "beam transport B_beam")

@@ -820,8 +820,9 @@ def _concatenate_releasing(parts: list, dtype) -> np.ndarray:
     """``np.concatenate(parts)``, each part dropped from ``parts`` (the list is emptied) as soon as
     it is copied: the peak is the result and one part, not twice the result, and the pages a
     copied part frees are the ones the next part's copy takes (fresh pages cost up to 4 ms per MB
-    on a virtual machine whose host has taken back the guest's free memory; B_beam of the dense
-    scene is 573 MiB)."""
+    on a virtual machine whose host has taken back the guest's free memory). Used for the threads'
+    parts of :func:`walk_voxels`' FILL (the thin-line B); B_beam copies each direction row into
+    its matrix as it comes (:mod:`~napari_vlfe.core.illumination._beam`)."""
     out = np.empty(sum(int(np.size(p)) for p in parts), dtype)
     at = 0
     for n in range(len(parts)):

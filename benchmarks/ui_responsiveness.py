@@ -89,6 +89,10 @@ class Probe:
         if self._gc_callback in gc.callbacks:
             gc.callbacks.remove(self._gc_callback)
 
+    def collections_in(self, start: float, stop: float) -> list[float]:
+        """How long each full collection that began and ended in [start, stop] took (s)."""
+        return [end - begin for begin, end in self.collections if start <= begin and end <= stop]
+
     def longest_gap(self, start: float, stop: float, less_collections: bool = False) -> float:
         """The longest gap between ticks in [start, stop]; with ``less_collections``, each gap less
         the full garbage collections inside it."""
@@ -138,7 +142,7 @@ def _phase(probe, rows, sample, name, action, step=None, viewer=None, until=None
         raise RuntimeError(f"{sample} {name}: {status}")
     added = sum(id(layer) not in before for layer in viewer.layers) if viewer is not None else 0
     rows.append({"sample": sample, "step": name, "seconds": stop - start - AFTER_S, "stall": gap, "added": added,
-                 "less_gc": less_gc})
+                 "less_gc": less_gc, "collections": probe.collections_in(start, stop)})
 
 
 def _cancel_latency(probe, rows, sample, step, viewer, wait_s: float = 1.0) -> None:
@@ -163,7 +167,8 @@ def _cancel_latency(probe, rows, sample, step, viewer, wait_s: float = 1.0) -> N
         raise RuntimeError(f"{sample} cancel: {step.status.value}")
     rows.append({"sample": sample, "step": "2 cancel after 1 s", "seconds": stop - clicked - AFTER_S,
                  "stall": probe.longest_gap(start, stop), "added": 0,
-                 "less_gc": probe.longest_gap(start, stop, less_collections=True)})
+                 "less_gc": probe.longest_gap(start, stop, less_collections=True),
+                 "collections": probe.collections_in(start, stop)})
 
 
 _HIDDEN: list = []  # the loop's viewers, hidden until the process ends
@@ -274,12 +279,17 @@ def _drive(sample: str, rows: list, trace: bool = False, loop: bool = False) -> 
         phase("napari alone: a new viewer", lambda: windows.append(napari.Viewer(title="floor viewer")))
         _close_hidden(windows[0])
     probe.stop()
+    import gc
+
+    tracked = len(gc.get_objects())  # what a full collection walks, at the end of the run
     # napari's floor in this run: the slower of its two additions (every ratio is against it)
     floor = max(r["stall"] for r in rows[first:] if r["step"].startswith("napari alone: add_"))
     floor_less_gc = max(r["less_gc"] for r in rows[first:] if r["step"].startswith("napari alone: add_"))
     for r in rows[first:]:
         r["ratio"] = r["stall"] / floor
         r["ratio_less_gc"] = r["less_gc"] / floor_less_gc
+        r["collection_ratios"] = [seconds / floor for seconds in r["collections"]]
+        r["tracked_objects"] = tracked
     viewer.close()
 
 
@@ -385,6 +395,27 @@ def main(trace: bool = False, runs: int = 3) -> None:
     over = [f"{r['sample']} {r['step']} ({r['ratio']:.2f}x; {r['ratio_less_gc']:.2f}x less full collections)"
             for r in every if r["ratio"] > TARGET_RATIO]
     ratio_less_gc = sum(r["ratio_less_gc"] <= TARGET_RATIO for r in every)
+    # every full collection the probe saw inside a step (napari's own rows included), against its run's floor
+    collected = [(seconds, ratio) for r in rows for seconds, ratio in zip(r["collections"], r["collection_ratios"])]
+    collection_text = ""
+    ends = sorted({(r["sample"], r["tracked_objects"]) for r in rows})
+    objects_text = f"{min(n for _, n in ends):,}-{max(n for _, n in ends):,} objects at the end of a run"
+    if collected:
+        seconds = sorted(c[0] for c in collected)
+        ratios = sorted(c[1] for c in collected)
+        over_target = sum(ratio > TARGET_RATIO for ratio in ratios)
+        collection_text = (
+            f" In these runs the probe saw {len(collected)} full collections inside the steps (napari's own rows "
+            f"included): each took {np.median(seconds):.3f} s by their median ({seconds[0]:.3f}-{seconds[-1]:.3f} s), "
+            f"{np.median(ratios):.2f}x the floor of its run ({ratios[0]:.2f}-{ratios[-1]:.2f}x)")
+        if over_target == len(ratios):
+            collection_text += (
+                f", each alone longer than {TARGET_RATIO}x the floor: a step inside which Python runs one misses "
+                "the target by the collection itself, wherever it falls.")
+        else:
+            collection_text += f"; {over_target} of them alone took longer than {TARGET_RATIO}x the floor."
+        collection_text += (" A due collection run at a step's start instead, while its worker computes (tried, "
+                            "not kept), moved the stall to that step rather than removing it.")
     removals = {r["sample"]: r for r in summary if r["step"] == "napari alone: remove a layer"}
     removal_text = ", ".join(f"{s} {r['stall']:.3f} s ({r['ratio']:.2f}x)" for s, r in removals.items())
     cancels = [r for r in summary if r["step"].startswith("2 cancel")]
@@ -417,13 +448,13 @@ is taken per run against that run's floor, the slower of napari's two additions)
 second into the run, to the step idle (median): {cancel_text}.
 
 **Full garbage collections.** Python collects the whole process's cyclic garbage when enough new
-objects have been made since the last full collection, inside whatever runs then; with napari, the
-steps' layers and the numerics loaded a full collection takes 0.2-0.4 s here, and napari runs one
+objects have been made since the last full collection, inside whatever runs then (with napari, the
+steps' layers and the numerics loaded, it walks {objects_text}), and napari runs one
 at every layer removal (napari alone removing a layer, median: {removal_text}). The probe records
 each one (`gc.callbacks`); the last two columns give each step's longest stall less the full
 collections that fell inside it, and its ratio to the floor measured the same way. By that measure
 {ratio_less_gc} of {len(every)} steps are within {TARGET_RATIO}x by their median. The target is judged on
-the stall as the user sees it, collections included.
+the stall as the user sees it, collections included.{collection_text}
 
 The older absolute target: no stall longer than {TARGET_S} s. Worst of all steps in all runs: {worst:.3f} s
 ({"met" if worst <= TARGET_S else "not met"}); steps within the target in every run: {n_met} of

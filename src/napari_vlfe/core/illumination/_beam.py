@@ -19,6 +19,15 @@ normal is dropped, never kept as a denormal. Each direction row is written into 
 buffers reused from row to row and copied into the matrix's arrays in row order, so the 573 MiB of
 the dense scene's matrix are written into new memory once, not twice (parts, then their join):
 1.3x the dense build here, where a first touch of memory costs 2-4 ms per MB.
+
+Each sub-ray is traced from its own lenslet although, on a grid where p lenslets span m whole voxels
+(the Fig. 2 grid: 5 lenslets, 6 voxels), a ray's trace is another lenslet's moved by whole voxels.
+A kernel that traced one period's lenslets per direction (25 of 1,610) and built each column plane
+by plane from that table (no per-column bucketing) was measured against this one, the two timed in
+turn on one thread on the dense scene: no faster (6.1-7.2 s against 5.9-6.6 s), and no faster with
+the per-cell tables packed side by side or with a plane's cells and rows kept in short lists instead
+of stamped tables. Walking the table's entries alone (no deposit, no spread) took 2.1 s: the cost is
+per cell entered and per row written, not in the traversal.
 """
 
 from __future__ import annotations

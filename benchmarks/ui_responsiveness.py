@@ -397,9 +397,9 @@ def main(trace: bool = False, runs: int = 3) -> None:
     ratio_less_gc = sum(r["ratio_less_gc"] <= TARGET_RATIO for r in every)
     # every full collection the probe saw inside a step (napari's own rows included), against its run's floor
     collected = [(seconds, ratio) for r in rows for seconds, ratio in zip(r["collections"], r["collection_ratios"])]
+    tracked = [r["tracked_objects"] for r in rows]  # one count per run, on each of its rows
+    objects_text = f"{min(tracked):,}-{max(tracked):,} objects at the end of a run"
     collection_text = ""
-    ends = sorted({(r["sample"], r["tracked_objects"]) for r in rows})
-    objects_text = f"{min(n for _, n in ends):,}-{max(n for _, n in ends):,} objects at the end of a run"
     if collected:
         seconds = sorted(c[0] for c in collected)
         ratios = sorted(c[1] for c in collected)

@@ -19,6 +19,7 @@ import numpy as np
 from benchmarks._common import DOCS, machine
 from napari_vlfe._tables import format_markdown_table
 from napari_vlfe.core.io.atomic import atomic_path, write_text_atomic
+from napari_vlfe.widgets._collector import DUE_GROWTH, GIVE_UP_S, IDLE_MS
 
 TARGET_S = 0.25
 #: issue 33's target: no step's longest stall above this multiple of napari's own floor (napari alone
@@ -26,6 +27,11 @@ TARGET_S = 0.25
 TARGET_RATIO = 1.5
 PROBE_MS = 5
 AFTER_S = 1.0
+#: after a step's window, the time a user takes to read its result before the next click: the
+#: workspace runs a due full collection once it has been quiet for 1.5 s after a worker (IdleCollector),
+#: which falls here, outside the step's window; these pauses are measured as a row of their own
+PAUSE_S = 1.5
+IDLE_ROW = "between steps (the user reading; idle collections)"
 
 
 class Probe:
@@ -61,6 +67,7 @@ class Probe:
         self.timer.timeout.connect(lambda: self.ticks.append(time.perf_counter()))
         self.timer.start()
         self.phase = ""
+        self.pauses: list[tuple[float, float]] = []  # the windows between steps (PAUSE_S each)
         if trace:
             self._main = threading.main_thread().ident
             threading.Thread(target=self._watch, daemon=True).start()
@@ -125,6 +132,18 @@ def _run_until(condition, timeout_s: float = 600.0) -> None:
     loop.exec()
 
 
+def _pause(probe) -> None:
+    """Run the event loop PAUSE_S after a step's window, as a user reads its result; the window is
+    kept on the probe (its stalls are the row :data:`IDLE_ROW`)."""
+    from qtpy.QtCore import QEventLoop, QTimer
+
+    start = time.perf_counter()
+    loop = QEventLoop()
+    QTimer.singleShot(int(PAUSE_S * 1000), loop.quit)
+    loop.exec()
+    probe.pauses.append((start, time.perf_counter()))
+
+
 def _phase(probe, rows, sample, name, action, step=None, viewer=None, until=None):
     probe.phase = f"{sample}: {name}"
     before = {id(layer) for layer in viewer.layers} if viewer is not None else set()
@@ -143,6 +162,7 @@ def _phase(probe, rows, sample, name, action, step=None, viewer=None, until=None
     added = sum(id(layer) not in before for layer in viewer.layers) if viewer is not None else 0
     rows.append({"sample": sample, "step": name, "seconds": stop - start - AFTER_S, "stall": gap, "added": added,
                  "less_gc": less_gc, "collections": probe.collections_in(start, stop)})
+    _pause(probe)
 
 
 def _cancel_latency(probe, rows, sample, step, viewer, wait_s: float = 1.0) -> None:
@@ -169,6 +189,7 @@ def _cancel_latency(probe, rows, sample, step, viewer, wait_s: float = 1.0) -> N
                  "stall": probe.longest_gap(start, stop), "added": 0,
                  "less_gc": probe.longest_gap(start, stop, less_collections=True),
                  "collections": probe.collections_in(start, stop)})
+    _pause(probe)
 
 
 _HIDDEN: list = []  # the loop's viewers, hidden until the process ends
@@ -279,6 +300,11 @@ def _drive(sample: str, rows: list, trace: bool = False, loop: bool = False) -> 
         phase("napari alone: a new viewer", lambda: windows.append(napari.Viewer(title="floor viewer")))
         _close_hidden(windows[0])
     probe.stop()
+    # the pauses between steps, as one row: their longest stall and the collections inside them
+    rows.append({"sample": sample, "step": IDLE_ROW, "seconds": sum(b - a for a, b in probe.pauses), "added": 0,
+                 "stall": max(probe.longest_gap(a, b) for a, b in probe.pauses),
+                 "less_gc": max(probe.longest_gap(a, b, less_collections=True) for a, b in probe.pauses),
+                 "collections": [c for a, b in probe.pauses for c in probe.collections_in(a, b)]})
     import gc
 
     tracked = len(gc.get_objects())  # what a full collection walks, at the end of the run
@@ -388,15 +414,16 @@ def main(trace: bool = False, runs: int = 3) -> None:
               "met" if r["worst_ratio"] <= TARGET_RATIO else "median only" if r["ratio"] <= TARGET_RATIO else "not met",
               f"{r['less_gc']:.3f}", f"{r['ratio_less_gc']:.2f}x"]
              for r in summary]
-    steps = [r for r in summary if not r["step"].startswith(("napari alone", "open the workspace"))]
-    every = [r for r in summary if not r["step"].startswith("napari alone")]
+    steps = [r for r in summary if not r["step"].startswith(("napari alone", "open the workspace", IDLE_ROW))]
+    every = [r for r in summary if not r["step"].startswith(("napari alone", IDLE_ROW))]
     ratio_met = sum(r["worst_ratio"] <= TARGET_RATIO for r in every)
     ratio_median = sum(r["ratio"] <= TARGET_RATIO for r in every)
     over = [f"{r['sample']} {r['step']} ({r['ratio']:.2f}x; {r['ratio_less_gc']:.2f}x less full collections)"
             for r in every if r["ratio"] > TARGET_RATIO]
     ratio_less_gc = sum(r["ratio_less_gc"] <= TARGET_RATIO for r in every)
     # every full collection the probe saw inside a step (napari's own rows included), against its run's floor
-    collected = [(seconds, ratio) for r in rows for seconds, ratio in zip(r["collections"], r["collection_ratios"])]
+    collected = [(seconds, ratio) for r in rows if r["step"] != IDLE_ROW
+                 for seconds, ratio in zip(r["collections"], r["collection_ratios"])]
     tracked = [r["tracked_objects"] for r in rows]  # one count per run, on each of its rows
     objects_text = f"{min(tracked):,}-{max(tracked):,} objects at the end of a run"
     collection_text = ""
@@ -414,8 +441,22 @@ def main(trace: bool = False, runs: int = 3) -> None:
                 "the target by the collection itself, wherever it falls.")
         else:
             collection_text += f"; {over_target} of them alone took longer than {TARGET_RATIO}x the floor."
-        collection_text += (" A due collection run at a step's start instead, while its worker computes (tried, "
-                            "not kept), moved the stall to that step rather than removing it.")
+
+    idle_runs = [r for r in rows if r["step"] == IDLE_ROW]
+    idle_seconds = sorted(c for r in idle_runs for c in r["collections"])
+    idle_ratios = sorted(c for r in idle_runs for c in r["collection_ratios"])
+    idle_rows = {r["sample"]: r for r in summary if r["step"] == IDLE_ROW}
+    per_sample = {s: sum(len(r["collections"]) for r in idle_runs if r["sample"] == s) for s in idle_rows}
+    idle_text = (f"In these runs the workspace ran {len(idle_seconds)} full collections between steps ("
+                 + ", ".join(f"{s} {n}" for s, n in per_sample.items())
+                 + f" in {len(idle_runs) // max(1, len(idle_rows))} runs each)")
+    if idle_seconds:
+        idle_text += (f", each {np.median(idle_seconds):.3f} s by their median ({idle_seconds[0]:.3f}-"
+                      f"{idle_seconds[-1]:.3f} s), {np.median(idle_ratios):.2f}x the floor of its run "
+                      f"({idle_ratios[0]:.2f}-{idle_ratios[-1]:.2f}x)")
+    idle_text += ("; the row \"" + IDLE_ROW + "\" gives the longest stall of those pauses (median over the runs: "
+                  + ", ".join(f"{s} {r['stall']:.3f} s, {r['ratio']:.2f}x" for s, r in idle_rows.items())
+                  + "). It is not a step and is not counted among them.")
     removals = {r["sample"]: r for r in summary if r["step"] == "napari alone: remove a layer"}
     removal_text = ", ".join(f"{s} {r['stall']:.3f} s ({r['ratio']:.2f}x)" for s, r in removals.items())
     cancels = [r for r in summary if r["step"].startswith("2 cancel")]
@@ -435,7 +476,8 @@ def main(trace: bool = False, runs: int = 3) -> None:
 Generated by `python -m benchmarks.ui_responsiveness` on {machine()}, napari in a shown 1600 x 1000
 window (Xvfb, Mesa llvmpipe). A QTimer on the main thread ticks every {PROBE_MS} ms; a step's
 *longest stall* is the longest gap between ticks from its button click until {AFTER_S:g} s after its
-result is shown (the layers it adds are drawn then). "Duration" is click to result. {runs} runs of
+result is shown (the layers it adds are drawn then); the driver then waits {PAUSE_S:g} s more, as a user
+reads the result, before the next click. "Duration" is click to result. {runs} runs of
 each sample, each in a fresh process (a fresh napari, the dock opened, as a user starts), every
 step once per run in the order a user works, driven through the workspace's buttons; the table
 gives the median over the runs and the worst.
@@ -455,6 +497,18 @@ each one (`gc.callbacks`); the last two columns give each step's longest stall l
 collections that fell inside it, and its ratio to the floor measured the same way. By that measure
 {ratio_less_gc} of {len(every)} steps are within {TARGET_RATIO}x by their median. The target is judged on
 the stall as the user sees it, collections included.{collection_text}
+
+**Collections at idle** (`napari_vlfe.widgets._collector`). Left to Python, the collection falls
+inside whatever allocates when it is due: before this, inside GUV's SART mask, on top of the
+stall of its layers' additions, and the one step over the target. Run at a step's start instead
+(tried, not kept), it competed with the step's worker for the two cores and that step went over. The workspace
+now runs a due collection (the oldest generation grown by {DUE_GROWTH:g} of what the last full
+collection kept, half way to Python's own trigger) once it has been quiet for {IDLE_MS / 1000:g} s
+after a step: no worker running or showing its result, no mouse button held, the pointer where it
+was; and only from the event loop's own wait (Qt's aboutToBlock), never inside a step's or
+napari's processEvents. A user who moves the mouse or clicks again postpones it, up to
+{GIVE_UP_S:g} s, after which Python collects as before. The freeze is the collection's own, alone
+rather than on top of a layer's drawing. {idle_text}
 
 The older absolute target: no stall longer than {TARGET_S} s. Worst of all steps in all runs: {worst:.3f} s
 ({"met" if worst <= TARGET_S else "not met"}); steps within the target in every run: {n_met} of
@@ -490,7 +544,9 @@ What keeps the main thread free: every step computes in a worker thread (napari'
 `thread_worker`), and what it hands back is ready to show: contrast limits are computed in the
 worker (napari would otherwise scan each new volume on the main thread), the DMD image of a mask
 and the DMD frames of an upload too; the numba kernels release the GIL (`nogil=True`); a step that
-adds several layers lets the window handle its events between two of them; progress reports that
+adds several layers lets the window handle its events between two of them (and the mask step
+between the scale bar and the DMD image's colour bar, whose first draws each compile their shaders
+and render their text); progress reports that
 pile up are shown newest-first instead of one inside another (napari's progress bar handles pending
 events while it updates); step 2 adds the focal stack only when asked; saving and opening a
 session (its masks' DMD images included) and the loop's session + NWB run in workers; the

@@ -12,6 +12,7 @@ from qtpy.QtCore import QObject, Signal, Slot
 
 from napari_vlfe._layers import META, layer_grid
 from napari_vlfe.core.progress import Cancelled
+from napari_vlfe.widgets._collector import IdleCollector
 
 __all__ = ["META", "StepWidget", "notify", "LayerChoice", "describe", "show_layer", "source_name", "layer_grid",
            "open_4d_window", "carries"]
@@ -100,6 +101,13 @@ def _let_the_window_breathe() -> None:
     app = QApplication.instance()
     if app is not None:
         app.processEvents()
+
+
+#: the steps' core calls running now, in every workspace of the process, and their results being shown
+_WORKERS_RUNNING = [0]
+_RESULTS_SHOWING = [0]
+#: the process's one idle collector (Python's garbage collector is one per process)
+IDLE_COLLECTOR = IdleCollector(busy=lambda: _WORKERS_RUNNING[0] > 0 or _RESULTS_SHOWING[0] > 0)
 
 
 class LayerChoice(ComboBox):
@@ -464,13 +472,19 @@ class StepWidget(Container):
         @alive
         def returned(result):
             running["yes"] = False
+            # busy while the result is shown: adding layers hands the event loop its pending events
+            # (_let_the_window_breathe), this worker's "finished" among them
+            _RESULTS_SHOWING[0] += 1
             try:
-                on_result(result)
-            except Exception as exc:  # a bad result must not crash the viewer
-                notify(f"{text} failed: {exc}", error=True)
-                self.status.value = f"error: {exc}"
-                return
-            self.finished.emit(result)
+                try:
+                    on_result(result)
+                except Exception as exc:  # a bad result must not crash the viewer
+                    notify(f"{text} failed: {exc}", error=True)
+                    self.status.value = f"error: {exc}"
+                    return
+                self.finished.emit(result)
+            finally:
+                _RESULTS_SHOWING[0] -= 1
             # the step's figures, then "done": the status line never keeps saying "computing"
             said = self.status.value
             self.status.value = f"{text}: done" if said == text else f"{said} - done"
@@ -486,6 +500,7 @@ class StepWidget(Container):
                 notify(f"{text} failed: {exc}", error=True)
 
         def finished():
+            _WORKERS_RUNNING[0] -= 1
             if done in self._running:
                 self._running.remove(done)
             with contextlib.suppress(RuntimeError, TypeError):  # the widget may be gone already
@@ -494,6 +509,8 @@ class StepWidget(Container):
                 bar.close()
             self._relay = None
             alive(self._idle)()
+            # a full collection that is due runs once the workspace is quiet, not in the next click
+            IDLE_COLLECTOR.step_ended()
 
         # our own "errored" handler: failures become notifications, not re-raised tracebacks
         worker = create_worker(work, report, _start_thread=False,
@@ -508,6 +525,7 @@ class StepWidget(Container):
         self.progress_bar.visible = True
         self.progress_line.value, self.progress_line.visible = text, True
         self.native.destroyed.connect(self._on_destroyed)  # until finished(): the worker holds the step
+        _WORKERS_RUNNING[0] += 1
         worker.start()
         return worker
 

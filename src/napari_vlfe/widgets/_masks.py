@@ -237,10 +237,15 @@ class MaskWidget(StepWidget):
             # the DMD image (the whole lenslet block of the DMD, larger than the camera's field) first,
             # then the illumination in the volume, which the camera frames
             dmd_layer = self.add_or_update(kwargs.pop("name"), image, "image", **kwargs)
-            # what a mirror's grey means (fraction of the frame time it is on) and how large it is
+            # how large a mirror is, then what its grey means (fraction of the frame time it is on):
+            # each overlay's first draw compiles its shaders and renders its text (0.1-0.2 s here),
+            # so each is drawn in a paint of its own, and both before the next layer is added
+            scale_bar = self._viewer.canvas.overlays.scale_bar
+            if not scale_bar.visible:
+                scale_bar.visible = True
+                _let_the_window_breathe()
             dmd_layer.colorbar.visible = True
-            self._viewer.canvas.overlays.scale_bar.visible = True
-            _let_the_window_breathe()  # the colour bar's visuals drawn before the next layer is added
+            _let_the_window_breathe()
             self.add_or_update(f"illumination {strategy} [{source}]", result.illumination, "image",
                                **grid.napari_kwargs(), colormap="inferno", blending="additive", contrast_limits=limits,
                                metadata={META: {"grid": grid, "illumination": True, "source": source}})

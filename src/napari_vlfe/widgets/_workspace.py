@@ -347,7 +347,7 @@ class Workspace(QWidget):
 
         from qtpy.QtCore import QTimer
 
-        from napari_vlfe.widgets._common import TURN_MS
+        from napari_vlfe.widgets._common import IDLE_COLLECTOR, TURN_MS
 
         try:
             if self._warm_up_kinds:
@@ -360,6 +360,7 @@ class Workspace(QWidget):
             # been made, inside whatever runs then: the user's first step
             if self._warm_up_imported >= WARM_UP_COLLECT_AFTER_MODULES:
                 gc.collect()
+                IDLE_COLLECTOR.collected()  # the baseline the next idle collection is due against
             self.warmed_up = True
         except RuntimeError:  # the viewer closed meanwhile
             pass

@@ -137,7 +137,8 @@ class IdleCollector:
         self._looking = False
         start = time.perf_counter()
         gc.collect()
-        self.runs.append((time.perf_counter() - start, time.perf_counter()))
+        end = time.perf_counter()
+        self.runs.append((end - start, end))
         # the new baseline in a later turn: the window repaints first
         QTimer.singleShot(BASELINE_MS, self.collected)
 

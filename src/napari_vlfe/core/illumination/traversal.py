@@ -456,12 +456,13 @@ def _reachable_range(lo, hi, zl, zh, slope, first, n, inv_pitch):
 
 
 @numba.njit(cache=True, nogil=True)
-def _reachable_lenslets(zl, zh, yl, yh, xl, xh, sy, sx, y_first, x_first, n_t, n_s, inv_dt, inv_ds):
-    """The lenslets (t0..t1, s0..s1) whose ray of slope (sy, sx) can reach the box [zl, zh] x [yl, yh]
-    x [xl, xh] (:func:`_reachable_range` along each axis)."""
-    t0, t1 = _reachable_range(yl, yh, zl, zh, sy, y_first, n_t, inv_dt)
-    s0, s1 = _reachable_range(xl, xh, zl, zh, sx, x_first, n_s, inv_ds)
-    return t0, t1, s0, s1
+def _reachable_ranges(lo, hi, zl, zh, slope, first, n, inv_pitch, out_a, out_b):
+    """:func:`_reachable_range` of every box along one axis (its bounds ``lo``, ``hi``, ``zl``,
+    ``zh`` as arrays) into ``out_a``, ``out_b``: one loop over the boxes with nothing else in it,
+    which the compiler vectorises (measured 1.4-1.5x the dense scene's states against the ranges
+    taken box by box among the slab tests)."""
+    for q in range(lo.shape[0]):
+        out_a[q], out_b[q] = _reachable_range(lo[q], hi[q], zl[q], zh[q], slope, first, n, inv_pitch)
 
 
 @numba.njit(cache=True, nogil=True)
@@ -505,6 +506,13 @@ def _voxel_states(vu0, vu1, boxes, box_class, rays, geo, states):
     first = np.empty((2, n_ts))  # the depth each ray first enters E (0) and N (1); inf: never
     x_enter = np.empty(n_s)  # per lenslet column: the box's depth range inside its x slab
     x_leave = np.empty(n_s)
+    # the boxes' bounds as columns, and each direction's reachable lenslets of every box
+    zl, zh = np.ascontiguousarray(boxes[:, 0]), np.ascontiguousarray(boxes[:, 1])
+    yl, yh = np.ascontiguousarray(boxes[:, 2]), np.ascontiguousarray(boxes[:, 3])
+    xl, xh = np.ascontiguousarray(boxes[:, 4]), np.ascontiguousarray(boxes[:, 5])
+    n_boxes = boxes.shape[0]
+    t_first, t_last = np.empty(n_boxes, np.int64), np.empty(n_boxes, np.int64)
+    s_first, s_last = np.empty(n_boxes, np.int64), np.empty(n_boxes, np.int64)
     for vu in range(vu0, vu1):
         v = vu // n_u
         u = vu % n_u
@@ -515,19 +523,19 @@ def _voxel_states(vu0, vu1, boxes, box_class, rays, geo, states):
         sx = slope_x[v, u]
         inv_x, inv_y = _inverse(sx), _inverse(sy)
         norm = math.sqrt(1.0 + sx * sx + sy * sy)
-        for q in range(boxes.shape[0]):
-            zl, zh, yl, yh, xl, xh = boxes[q, 0], boxes[q, 1], boxes[q, 2], boxes[q, 3], boxes[q, 4], boxes[q, 5]
-            t0, t1, s0, s1 = _reachable_lenslets(zl, zh, yl, yh, xl, xh, sy, sx, lens_y[0], lens_x[0], n_t, n_s,
-                                                 inv_dt, inv_ds)
+        _reachable_ranges(yl, yh, zl, zh, sy, lens_y[0], n_t, inv_dt, t_first, t_last)
+        _reachable_ranges(xl, xh, zl, zh, sx, lens_x[0], n_s, inv_ds, s_first, s_last)
+        for q in range(n_boxes):
+            t0, t1, s0, s1 = t_first[q], t_last[q], s_first[q], s_last[q]
             if s1 < s0:
                 continue
             depth = first[box_class[q] - 1]
             for s in range(s0, s1 + 1):
-                a_x, b_x = _slab(lens_x[s], sx, inv_x, xl, xh)
-                x_enter[s] = max(zl, a_x)
-                x_leave[s] = min(zh, b_x)
+                a_x, b_x = _slab(lens_x[s], sx, inv_x, xl[q], xh[q])
+                x_enter[s] = max(zl[q], a_x)
+                x_leave[s] = min(zh[q], b_x)
             for t in range(t0, t1 + 1):
-                a_y, b_y = _slab(lens_y[t], sy, inv_y, yl, yh)
+                a_y, b_y = _slab(lens_y[t], sy, inv_y, yl[q], yh[q])
                 row = t * n_s
                 # without branches: most candidates enter the box, and the loop is short
                 for s in range(s0, s1 + 1):

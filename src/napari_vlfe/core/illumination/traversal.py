@@ -459,7 +459,7 @@ def _reachable_range(lo, hi, zl, zh, slope, first, n, inv_pitch):
 def _reachable_ranges(lo, hi, zl, zh, slope, first, n, inv_pitch, out_a, out_b):
     """:func:`_reachable_range` of every box along one axis (its bounds ``lo``, ``hi``, ``zl``,
     ``zh`` as arrays) into ``out_a``, ``out_b``: one loop over the boxes with nothing else in it,
-    which the compiler vectorises (measured 1.4-1.5x the dense scene's states against the ranges
+    which the compiler vectorises (measured 1.3-1.6x the dense scene's states against the ranges
     taken box by box among the slab tests)."""
     for q in range(lo.shape[0]):
         out_a[q], out_b[q] = _reachable_range(lo[q], hi[q], zl[q], zh[q], slope, first, n, inv_pitch)

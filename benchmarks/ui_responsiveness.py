@@ -28,8 +28,8 @@ TARGET_RATIO = 1.5
 PROBE_MS = 5
 AFTER_S = 1.0
 #: after a step's window, the time a user takes to read its result before the next click: the
-#: workspace runs a due full collection once it has been quiet for 1.5 s after a worker (IdleCollector),
-#: which falls here, outside the step's window; these pauses are measured as a row of their own
+#: workspace runs a due full collection once it has been quiet for IDLE_MS after a worker
+#: (IdleCollector), which falls here, outside the step's window; these pauses are a row of their own
 PAUSE_S = 1.5
 IDLE_ROW = "between steps (the user reading; idle collections)"
 

@@ -4,6 +4,7 @@ reporting failures as notifications, and finding the pipeline objects that layer
 import contextlib
 import threading
 import time
+import weakref
 from collections.abc import Callable
 
 from magicgui.widgets import ComboBox, Container, Label, ProgressBar, PushButton
@@ -103,11 +104,12 @@ def _let_the_window_breathe() -> None:
         app.processEvents()
 
 
-#: the steps' core calls running now, in every workspace of the process, and their results being shown
-_WORKERS_RUNNING = [0]
+#: every step widget of the process (all workspaces), and how many results are being shown now
+_STEPS: "weakref.WeakSet[StepWidget]" = weakref.WeakSet()
 _RESULTS_SHOWING = [0]
-#: the process's one idle collector (Python's garbage collector is one per process)
-IDLE_COLLECTOR = IdleCollector(busy=lambda: _WORKERS_RUNNING[0] > 0 or _RESULTS_SHOWING[0] > 0)
+#: the process's one idle collector (Python's garbage collector is one per process): busy while any
+#: step's core call runs or its result is shown
+IDLE_COLLECTOR = IdleCollector(busy=lambda: _RESULTS_SHOWING[0] > 0 or any(step.busy for step in list(_STEPS)))
 
 
 class LayerChoice(ComboBox):
@@ -307,6 +309,7 @@ class StepWidget(Container):
         self._running: list[threading.Event] = []  # one "done" event per core call not yet returned
         self._closed = {"yes": False}  # a dict: the destroyed handler must not hold the widget
         self._watch = None
+        _STEPS.add(self)  # the idle collector asks every step whether it is busy
         #: threads of the step's core calls (None: :func:`~napari_vlfe.core.threads.default_threads`);
         #: the workspace sets it from the Set-up tab
         self.threads: int | None = None
@@ -500,7 +503,6 @@ class StepWidget(Container):
                 notify(f"{text} failed: {exc}", error=True)
 
         def finished():
-            _WORKERS_RUNNING[0] -= 1
             if done in self._running:
                 self._running.remove(done)
             with contextlib.suppress(RuntimeError, TypeError):  # the widget may be gone already
@@ -525,7 +527,6 @@ class StepWidget(Container):
         self.progress_bar.visible = True
         self.progress_line.value, self.progress_line.visible = text, True
         self.native.destroyed.connect(self._on_destroyed)  # until finished(): the worker holds the step
-        _WORKERS_RUNNING[0] += 1
         worker.start()
         return worker
 

@@ -27,11 +27,11 @@ by plane from that table (no per-column bucketing) was measured against this one
 turn on one thread on the dense scene: no faster (6.1-7.2 s against 5.9-6.6 s), and no faster with
 the per-cell tables packed side by side or with a plane's cells and rows kept in short lists instead
 of stamped tables. Walking the table's entries alone (no deposit, no spread) took 2.1 s: the cost is
-per cell entered and per row written, not in the traversal. Nor was a kernel whose sub-rays deposit
-as the traversal enters each cell (a mode of its own, the cells' flat index kept as it steps, no
-buffer of cells read back): the kernel alone on five direction rows of the dense scene, the two run
-in alternate processes six times each, took 1.79-2.25 s (median 1.86) against this one's 1.81-2.59 s
-(median 1.88). Timed within one process, one after the other, such variants read 0.8-0.9x of this
+per cell entered and per row written, not in the traversal. A kernel whose sub-rays deposit as the
+traversal enters each cell (a mode of its own, the cells' flat index kept as it steps, no buffer of
+cells read back) was no faster either: the kernel alone on five direction rows of the dense scene,
+the two run in alternate processes six times each, took 1.79-2.25 s (median 1.86) against this
+one's 1.81-2.59 s (median 1.88). Timed within one process, one after the other, such variants read 0.8-0.9x of this
 one: the order misleads there, so variants are timed in processes of their own.
 """
 

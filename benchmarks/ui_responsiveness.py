@@ -32,6 +32,8 @@ AFTER_S = 1.0
 #: (IdleCollector), which falls here, outside the step's window; these pauses are a row of their own
 PAUSE_S = 1.5
 IDLE_ROW = "between steps (the user reading; idle collections)"
+#: napari making a new viewer: the floor (beside its additions) of a step that opens a window
+WINDOW_FLOOR_ROW = "napari alone: a new viewer"
 
 
 class Probe:
@@ -270,6 +272,7 @@ def _drive(sample: str, rows: list, trace: bool = False, loop: bool = False) -> 
         if loop:
             dock = workspace.show_step("loop")
             phase("7 calibrate T", dock.calibrate_button.native.click, dock)
+            rows[-1]["opens_window"] = True  # the loop's own viewer, made once T is measured
             dock.iterations.value = 3
             phase("7 run the loop (3 iterations)", dock.run_button.native.click, dock)
             dock.session_folder.value = Path(folder) / "loop"
@@ -279,6 +282,9 @@ def _drive(sample: str, rows: list, trace: bool = False, loop: bool = False) -> 
                 # Mesa's llvmpipe here now and then (GLError in a mesh's draw during the teardown)
                 dock.loop_viewer.window._qt_window.hide()
                 _HIDDEN.append(dock.loop_viewer)
+    if sample != "GUV":
+        # its ground truth, a sample of its own, opened as a user compares it with their z-stack
+        phase("open the ground truth", lambda: viewer.open_sample("napari-vlfe", "microspheres_truth"))
     # napari's own cost of a new layer in this window, nothing of napari-vlfe around it: the floor
     # under every step that adds one
     volume = workspace.steps["annotation"].volume_layer.value
@@ -297,7 +303,7 @@ def _drive(sample: str, rows: list, trace: bool = False, loop: bool = False) -> 
     if loop:
         # the loop's layers open a viewer of their own: napari's cost of a new window, for comparison
         windows = []
-        phase("napari alone: a new viewer", lambda: windows.append(napari.Viewer(title="floor viewer")))
+        phase(WINDOW_FLOOR_ROW, lambda: windows.append(napari.Viewer(title="floor viewer")))
         _close_hidden(windows[0])
     probe.stop()
     # the pauses between steps, as one row: their longest stall and the collections inside them
@@ -311,9 +317,14 @@ def _drive(sample: str, rows: list, trace: bool = False, loop: bool = False) -> 
     # napari's floor in this run: the slower of its two additions (every ratio is against it)
     floor = max(r["stall"] for r in rows[first:] if r["step"].startswith("napari alone: add_"))
     floor_less_gc = max(r["less_gc"] for r in rows[first:] if r["step"].startswith("napari alone: add_"))
+    # a step that opens a napari window is held against napari's own new window too (the slower)
+    window = [r for r in rows[first:] if r["step"] == WINDOW_FLOOR_ROW]
     for r in rows[first:]:
-        r["ratio"] = r["stall"] / floor
-        r["ratio_less_gc"] = r["less_gc"] / floor_less_gc
+        opens = r.get("opens_window", False) and bool(window)
+        own = max(floor, window[0]["stall"]) if opens else floor
+        own_less_gc = max(floor_less_gc, window[0]["less_gc"]) if opens else floor_less_gc
+        r["ratio"] = r["stall"] / own
+        r["ratio_less_gc"] = r["less_gc"] / own_less_gc
         r["collection_ratios"] = [seconds / floor for seconds in r["collections"]]
         r["tracked_objects"] = tracked
     viewer.close()
@@ -484,7 +495,9 @@ gives the median over the runs and the worst.
 
 **Against napari's floor** (issue 33's target: every step's longest stall at most {TARGET_RATIO}x the
 floor, napari alone adding one layer of the z-stack's shape in the same window and run; the ratio
-is taken per run against that run's floor, the slower of napari's two additions): within
+is taken per run against that run's floor, the slower of napari's two additions; a step that opens
+a napari window, GUV's "7 calibrate T" (the loop's own viewer), against the slower of that and
+napari's own new viewer in the same run, the row "{WINDOW_FLOOR_ROW}"): within
 {TARGET_RATIO}x in every run, {ratio_met} of {len(every)} steps; by their median, {ratio_median} of
 {len(every)}{"" if not over else "; above it (median): " + "; ".join(over)}. Cancel in step 2, one
 second into the run, to the step idle (median): {cancel_text}.

@@ -41,16 +41,25 @@ class _Frames(NamedTuple):
 
 
 def microsphere_lightfield():
-    """A raw frame of 10-20 um spheres through the paper's 60x camera, with its ground truth volume."""
+    """A raw frame of 10-20 um spheres through the paper's 60x camera (its ground truth volume is a
+    sample of its own: napari's ``open_sample`` adds a provider's layers with no turn of the event
+    loop between them, and the hidden 3D truth beside the frame made opening the frame 1.5x napari's
+    cost of one layer)."""
     from napari_vlfe.core.optics.presets import paper_60x_setup
     from napari_vlfe.core.optics.sampling import OpticalSetup
 
     sample = _microsphere_frames()
     setup = paper_60x_setup(camera_px=sample.raw.shape)
-    setup = OpticalSetup(setup.imaging, setup.illumination, "synthetic microspheres (ground truth attached)")
-    raw = raw_layer(sample.raw.copy(), setup, "microspheres raw light field", white=sample.white.copy(),
-                    dark=sample.dark.copy())
-    truth = (sample.truth.copy(), {"name": "microspheres ground truth", "visible": False, **sample.grid.napari_kwargs(),
+    setup = OpticalSetup(setup.imaging, setup.illumination,
+                         "synthetic microspheres (ground truth: Open Sample > microsphere ground truth)")
+    return [raw_layer(sample.raw.copy(), setup, "microspheres raw light field", white=sample.white.copy(),
+                      dark=sample.dark.copy())]
+
+
+def microsphere_ground_truth():
+    """The volume the synthetic microsphere frame was made from (the same spheres, made once per
+    process), in the sample's world and units: what a reconstruction of that frame is held against."""
+    sample = _microsphere_frames()
+    return [(sample.truth.copy(), {"name": "microspheres ground truth", **sample.grid.napari_kwargs(),
                                    "metadata": {META: {"grid": sample.grid, "kind": "ground truth",
-                                                       "source": "microspheres raw light field"}}}, "image")
-    return [raw, truth]
+                                                       "source": "microspheres raw light field"}}}, "image")]

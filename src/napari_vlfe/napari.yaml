@@ -26,6 +26,9 @@ contributions:
     - id: napari-vlfe.sample_microspheres
       python_name: napari_vlfe._sample_data:microsphere_lightfield
       title: Synthetic microsphere light field
+    - id: napari-vlfe.sample_microsphere_truth
+      python_name: napari_vlfe._sample_data:microsphere_ground_truth
+      title: Synthetic microsphere ground truth volume
   widgets:
     - command: napari-vlfe.workspace
       display_name: Workspace
@@ -49,6 +52,9 @@ contributions:
     - command: napari-vlfe.sample_microspheres
       key: microspheres
       display_name: Synthetic microsphere light field
+    - command: napari-vlfe.sample_microsphere_truth
+      key: microspheres_truth
+      display_name: Synthetic microsphere ground truth volume
   menus:
     napari/layers/segment:
       - command: napari-vlfe.open_annotation

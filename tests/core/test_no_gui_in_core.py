@@ -48,7 +48,7 @@ save_session(Session(setup=setup, grid=grid, labels=labels, masks={{"S2": (mask,
 layers = _reader.get_reader(r"{tmp_path}/session")(r"{tmp_path}/session")
 assert [kind for _, _, kind in layers] == ["labels", "image"]
 assert layers[0][1]["colormap"][1] == "#ff3030"
-_sample_data.microsphere_lightfield()
+_sample_data.microsphere_lightfield(); _sample_data.microsphere_ground_truth()
 _writer.write_dmd_frames(r"{tmp_path}/frames.png", layers[1][0], layers[1][1])
 """ + _loaded(GUI)
     assert _run(code) == []

@@ -25,9 +25,9 @@ def viewer(make_napari_viewer):
 
 @pytest.fixture
 def microspheres(viewer):
-    from napari_vlfe._sample_data import microsphere_lightfield
+    from napari_vlfe._sample_data import microsphere_ground_truth, microsphere_lightfield
 
-    layers = []
-    for data, kwargs, kind in microsphere_lightfield():
+    layers = []  # the raw frame, then its ground truth
+    for data, kwargs, kind in microsphere_lightfield() + microsphere_ground_truth():
         layers.append(getattr(viewer, f"add_{kind}")(data, **kwargs))
     return layers

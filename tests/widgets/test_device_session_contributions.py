@@ -204,7 +204,12 @@ def test_sample_data_and_writers(viewer, tmp_path, mask_layer):
     viewer.open_sample("napari-vlfe", "guv")
     assert viewer.layers[-1].data.shape == (436, 436)
     viewer.open_sample("napari-vlfe", "microspheres")
+    # the frame alone: its ground truth is a sample of its own, made from the same spheres
+    assert [layer.name for layer in viewer.layers][-1] == "microspheres raw light field"
+    assert "microspheres ground truth" not in viewer.layers
+    viewer.open_sample("napari-vlfe", "microspheres_truth")
     truth = viewer.layers["microspheres ground truth"]
+    assert truth.ndim == 3 and truth.visible and [str(u) for u in truth.units] == ["micrometer"] * 3
     # the sample is made once per process; each opening gets arrays of its own, writable
     raw = viewer.layers["microspheres raw light field"]
     raw.data[0, 0] += 7

@@ -277,6 +277,7 @@ def test_microspheres_end_to_end_as_a_user(shown_viewer, qtbot, tmp_path):
         return viewer.layers["microspheres raw light field"]
 
     workspace, raw, zstack, classes = _end_to_end(viewer, qtbot, tmp_path, open_microspheres, in_focus=False)
+    viewer.open_sample("napari-vlfe", "microspheres_truth")  # as a user compares: File > Open Sample
     truth = viewer.layers["microspheres ground truth"]
     # the frame lies over the spheres that made it: the ground truth's centroid (an outside reference)
     d = raw.metadata[META]["lightfield"].lenslet_spacing_um

@@ -51,7 +51,7 @@ def microsphere_lightfield():
     sample = _microsphere_frames()
     setup = paper_60x_setup(camera_px=sample.raw.shape)
     setup = OpticalSetup(setup.imaging, setup.illumination,
-                         "synthetic microspheres (ground truth: Open Sample > microsphere ground truth)")
+                         "synthetic microspheres (ground truth: Open Sample > Synthetic microsphere ground truth volume)")
     return [raw_layer(sample.raw.copy(), setup, "microspheres raw light field", white=sample.white.copy(),
                       dark=sample.dark.copy())]
 

@@ -40,6 +40,10 @@ class _Frames(NamedTuple):
     grid: object
 
 
+#: the frame's layer name, which its ground truth (a sample of its own) names as its source
+MICROSPHERES_RAW_NAME = "microspheres raw light field"
+
+
 def microsphere_lightfield():
     """A raw frame of 10-20 um spheres through the paper's 60x camera (its ground truth volume is a
     sample of its own: napari's ``open_sample`` adds a provider's layers with no turn of the event
@@ -52,7 +56,7 @@ def microsphere_lightfield():
     setup = paper_60x_setup(camera_px=sample.raw.shape)
     setup = OpticalSetup(setup.imaging, setup.illumination,
                          "synthetic microspheres (ground truth: Open Sample > Synthetic microsphere ground truth volume)")
-    return [raw_layer(sample.raw.copy(), setup, "microspheres raw light field", white=sample.white.copy(),
+    return [raw_layer(sample.raw.copy(), setup, MICROSPHERES_RAW_NAME, white=sample.white.copy(),
                       dark=sample.dark.copy())]
 
 
@@ -62,4 +66,4 @@ def microsphere_ground_truth():
     sample = _microsphere_frames()
     return [(sample.truth.copy(), {"name": "microspheres ground truth", **sample.grid.napari_kwargs(),
                                    "metadata": {META: {"grid": sample.grid, "kind": "ground truth",
-                                                       "source": "microspheres raw light field"}}}, "image")]
+                                                       "source": MICROSPHERES_RAW_NAME}}}, "image")]

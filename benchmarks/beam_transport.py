@@ -225,10 +225,23 @@ def bench_beam_transport(docs: Path = Path("docs"), quick: bool = False) -> Path
         nnz, dense_mib = dense.matrix.nnz, _memory_mib(dense)
         dense = None
         _, t_dense = _build(labels, grid, rays, alpha, "beam", 3, 3)
+        # and once at the default quadrature, the one a user's plan is made with: the sub-rays walked
+        # grow as q^2, so this is what the dense scene's converged B_beam costs
+        q_default = BEAM_DIRECTIONS_PER_PIXEL
+        default, t_default = _build(labels, grid, rays, alpha, "beam", q_default, 1)
+        nnz_default, default_mib = default.matrix.nnz, _memory_mib(default)
+        default = None
         peak = f", its resident memory rising {rise:.0f} MiB at the peak of the first build" if rise is not None else ""
+
+        def target(seconds):
+            return "met" if seconds <= 2.0 else "not met"
+
         dense_text = (f"The dense scene (12.25 % E/N), where every ray's beam meets labelled voxels so every sub-ray "
                       f"is walked: B_beam at q = 3 took {t_dense:.1f} s (median of 3 builds; the first in this "
-                      f"process {t_first:.1f} s) for {nnz:,} non-zeros ({dense_mib:.0f} MiB{peak}); the thin-line B "
+                      f"process {t_first:.1f} s) for {nnz:,} non-zeros ({dense_mib:.0f} MiB{peak}); at the default "
+                      f"q = {q_default} ({q_default ** 2} sub-rays per ray against 9) one build took {t_default:.1f} s "
+                      f"for {nnz_default:,} non-zeros ({default_mib:.0f} MiB). The target of 2 s: {target(t_dense)} at "
+                      f"q = 3, {target(t_default)} at q = {q_default}, on {numba.get_num_threads()} threads. The thin-line B "
                       "of that scene is in `docs/mask_benchmark.md`. Its dose LPs are not run on B_beam here.")
     robust_scene = "E behind N"  # its budgets bind (not run in quick mode: its LPs take minutes)
     robust_rows = [] if quick else _robust(chosen[robust_scene], grid, rays, quick)
